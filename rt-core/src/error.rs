@@ -1,0 +1,27 @@
+//! The crate's error type at its boundary: what is wrong with an experiment description.
+
+/// Why an experiment description was refused. The message names the offending field by its dotted
+/// path (`controller.kp`) and says what was expected, in the units the description uses.
+#[derive(Debug, thiserror::Error)]
+pub enum SpecError {
+    /// Not JSON, a wrong type, an unknown key or kind, or a number JSON cannot hold.
+    #[error("invalid experiment description: {0}")]
+    Json(#[from] serde_json::Error),
+    /// Well-formed but not acceptable: out of range, non-finite, inconsistent.
+    #[error("{field}: {message}")]
+    Invalid { field: String, message: String },
+}
+
+impl SpecError {
+    pub(crate) fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
+        SpecError::Invalid { field: field.into(), message: message.into() }
+    }
+
+    /// The dotted path of the offending field, when known.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            SpecError::Invalid { field, .. } => Some(field),
+            SpecError::Json(_) => None,
+        }
+    }
+}

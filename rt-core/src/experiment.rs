@@ -1,0 +1,290 @@
+//! One experiment, stepped tick by tick: reference, controller or open-loop program, and the safety
+//! envelope. This is the code the simulator runner and the real-time loop both drive.
+//!
+//! Each tick: read the sensors, check the envelope on the measured values, compute the command (or the
+//! safe command once tripped), write the valves, and return the tick's [`Sample`]. A trip latches: the
+//! experiment ends at that tick with both muscles commanded to P0. `tick` allocates nothing, reads no
+//! clock and does no I/O beyond the [`Rig`] it is handed.
+
+use serde::Serialize;
+
+use crate::controller::{ControlTerms, Controller, Gains};
+use crate::reference::Reference;
+use crate::rig::{PressureCommand, Rig, RigFault, SensorReading};
+use crate::spec::{Envelope, ExperimentConfig, Program};
+
+/// Everything recorded at one tick. Angles in radians, pressures in pascals, voltages in volts.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct Sample {
+    /// Tick index from the experiment's start (0-based): the sequence number of the sample.
+    pub seq: u64,
+    pub t_s: f64,
+    pub theta_ref_rad: f64,
+    /// Measured angle (encoder).
+    pub theta_rad: f64,
+    /// θr − θ (against the raw reference, whatever the controller uses).
+    pub error_rad: f64,
+    pub p1_cmd_pa: f64,
+    pub p2_cmd_pa: f64,
+    /// Measured pressures (sensors).
+    pub p1_pa: f64,
+    pub p2_pa: f64,
+    pub v1_volts: f64,
+    pub v2_volts: f64,
+    pub u_p_pa: f64,
+    pub u_i_pa: f64,
+    pub u_ff_pa: f64,
+}
+
+/// Why a trip happened.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TripReason {
+    /// |θ| crossed the envelope's angle limit.
+    AngleLimit,
+    /// A measured pressure crossed the envelope's pressure limit.
+    PressureLimit,
+    /// The rig's I/O failed.
+    RigFault,
+}
+
+impl TripReason {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TripReason::AngleLimit => "angle_limit",
+            TripReason::PressureLimit => "pressure_limit",
+            TripReason::RigFault => "rig_fault",
+        }
+    }
+}
+
+/// A latched trip: the reason, when, and the measured value against its limit (SI).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Trip {
+    pub reason: TripReason,
+    pub t_s: f64,
+    pub value: f64,
+    pub limit: f64,
+}
+
+impl std::fmt::Display for Trip {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.reason {
+            TripReason::AngleLimit => write!(
+                f,
+                "angle {:.2}° crossed the ±{:.2}° limit at t = {:.4} s",
+                self.value.to_degrees(),
+                self.limit.to_degrees(),
+                self.t_s
+            ),
+            TripReason::PressureLimit => write!(
+                f,
+                "pressure {:.2} psi crossed the {:.2} psi limit at t = {:.4} s",
+                crate::units::pa_to_psi(self.value),
+                crate::units::pa_to_psi(self.limit),
+                self.t_s
+            ),
+            TripReason::RigFault => write!(f, "rig I/O fault at t = {:.4} s", self.t_s),
+        }
+    }
+}
+
+/// How far an experiment has got.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "state", rename_all = "snake_case")]
+pub enum Status {
+    Running,
+    Completed,
+    Tripped { trip: Trip },
+    /// Ended early on request (stop, e-stop, watchdog); the reason is the caller's.
+    Stopped { reason: StopReason },
+}
+
+/// Why the caller ended an experiment early.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    Stop,
+    Estop,
+    Watchdog,
+}
+
+/// What one tick produced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickOutcome {
+    pub sample: Sample,
+    /// Set on the tick the experiment ended (completed or tripped).
+    pub ended: Option<Status>,
+}
+
+enum Mode {
+    ClosedLoop { controller: Controller, reference: Reference },
+    FreeVibration,
+    Static { hold_s: f64 },
+}
+
+/// A running experiment.
+pub struct Experiment {
+    mode: Mode,
+    /// The staircase of the static test (empty otherwise); allocated once at construction.
+    static_dp_pa: Vec<f64>,
+    envelope: Envelope,
+    basic_pressure_pa: f64,
+    dt_s: f64,
+    total_ticks: u64,
+    next_tick: u64,
+    status: Status,
+}
+
+impl Experiment {
+    pub fn new(config: &ExperimentConfig) -> Experiment {
+        let dt_s = config.dt_s();
+        let p0 = config.plant.basic_pressure_pa;
+        let (mode, static_dp_pa) = match &config.program {
+            Program::ClosedLoop { gains, reference } => (
+                Mode::ClosedLoop {
+                    controller: Controller::new(*gains, dt_s, p0, config.plant.max_pressure_pa),
+                    reference: *reference,
+                },
+                Vec::new(),
+            ),
+            Program::FreeVibration { .. } => (Mode::FreeVibration, Vec::new()),
+            Program::Static { dp_pa, hold_s } => (Mode::Static { hold_s: *hold_s }, dp_pa.clone()),
+        };
+        Experiment {
+            mode,
+            static_dp_pa,
+            envelope: config.envelope,
+            basic_pressure_pa: p0,
+            dt_s,
+            total_ticks: config.total_ticks,
+            next_tick: 0,
+            status: Status::Running,
+        }
+    }
+
+    pub fn status(&self) -> Status {
+        self.status
+    }
+
+    pub fn is_running(&self) -> bool {
+        matches!(self.status, Status::Running)
+    }
+
+    /// Replaces the controller's gains between two ticks, bumplessly. Returns false (and changes
+    /// nothing) for open-loop experiments.
+    pub fn set_gains(&mut self, gains: Gains) -> bool {
+        match &mut self.mode {
+            Mode::ClosedLoop { controller, .. } => {
+                controller.set_gains(gains);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Ends the experiment now; the next command written is the safe one.
+    pub fn stop(&mut self, reason: StopReason) {
+        if self.is_running() {
+            self.status = Status::Stopped { reason };
+        }
+    }
+
+    fn safe_command(&self) -> PressureCommand {
+        PressureCommand { p1_pa: self.basic_pressure_pa, p2_pa: self.basic_pressure_pa }
+    }
+
+    fn check_envelope(&self, r: &SensorReading, t_s: f64) -> Option<Trip> {
+        let e = &self.envelope;
+        if r.theta_rad.abs() > e.max_angle_rad {
+            return Some(Trip { reason: TripReason::AngleLimit, t_s, value: r.theta_rad, limit: e.max_angle_rad });
+        }
+        let p_max = r.p1_pa.max(r.p2_pa);
+        if p_max > e.max_pressure_pa {
+            return Some(Trip { reason: TripReason::PressureLimit, t_s, value: p_max, limit: e.max_pressure_pa });
+        }
+        None
+    }
+
+    /// Runs one tick against the rig. Call it once per period until `ended` is set.
+    pub fn tick<R: Rig>(&mut self, rig: &mut R) -> TickOutcome {
+        let seq = self.next_tick;
+        let t_s = seq as f64 * self.dt_s;
+        self.next_tick += 1;
+        let reading = rig.read_sensors();
+        let mut sample = Sample { seq, t_s, ..Sample::default() };
+        let mut ended = None;
+
+        let (command, terms, theta_ref) = match (self.status, reading) {
+            (Status::Running, Ok(r)) => {
+                if let Some(trip) = self.check_envelope(&r, t_s) {
+                    self.status = Status::Tripped { trip };
+                    ended = Some(self.status);
+                    (self.safe_command(), ControlTerms::default(), 0.0)
+                } else {
+                    self.command(&r, t_s)
+                }
+            }
+            (Status::Running, Err(RigFault::SensorRead | RigFault::ValveWrite)) => {
+                self.status = Status::Tripped {
+                    trip: Trip { reason: TripReason::RigFault, t_s, value: 0.0, limit: 0.0 },
+                };
+                ended = Some(self.status);
+                (self.safe_command(), ControlTerms::default(), 0.0)
+            }
+            _ => (self.safe_command(), ControlTerms::default(), 0.0),
+        };
+
+        let reading = reading.unwrap_or_default();
+        let volts = match rig.write_valves(command) {
+            Ok(v) => v,
+            Err(_) => {
+                if self.is_running() {
+                    self.status = Status::Tripped {
+                        trip: Trip { reason: TripReason::RigFault, t_s, value: 0.0, limit: 0.0 },
+                    };
+                    ended = Some(self.status);
+                }
+                Default::default()
+            }
+        };
+
+        if self.is_running() && self.next_tick >= self.total_ticks {
+            self.status = Status::Completed;
+            ended = Some(self.status);
+        }
+
+        sample.theta_ref_rad = theta_ref;
+        sample.theta_rad = reading.theta_rad;
+        sample.error_rad = theta_ref - reading.theta_rad;
+        sample.p1_cmd_pa = command.p1_pa;
+        sample.p2_cmd_pa = command.p2_pa;
+        sample.p1_pa = reading.p1_pa;
+        sample.p2_pa = reading.p2_pa;
+        sample.v1_volts = volts.v1_volts;
+        sample.v2_volts = volts.v2_volts;
+        sample.u_p_pa = terms.p_pa;
+        sample.u_i_pa = terms.i_pa;
+        sample.u_ff_pa = terms.ff_pa;
+        TickOutcome { sample, ended }
+    }
+
+    #[inline]
+    fn command(&mut self, r: &SensorReading, t_s: f64) -> (PressureCommand, ControlTerms, f64) {
+        let p0 = self.basic_pressure_pa;
+        match &mut self.mode {
+            Mode::ClosedLoop { controller, reference } => {
+                let theta_ref = reference.at(t_s);
+                let out = controller.update(theta_ref, r.theta_rad);
+                (out.command, out.terms, theta_ref)
+            }
+            Mode::FreeVibration => (PressureCommand { p1_pa: p0, p2_pa: p0 }, ControlTerms::default(), 0.0),
+            Mode::Static { hold_s } => {
+                let last = self.static_dp_pa.len().saturating_sub(1);
+                let step = ((t_s / *hold_s + 1e-9) as usize).min(last);
+                let dp = self.static_dp_pa.get(step).copied().unwrap_or(0.0);
+                (PressureCommand { p1_pa: p0 + dp / 2.0, p2_pa: p0 - dp / 2.0 }, ControlTerms::default(), 0.0)
+            }
+        }
+    }
+}

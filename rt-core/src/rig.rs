@@ -1,0 +1,62 @@
+//! The boundary between the control code and a rig: what an experiment reads and writes each tick.
+//!
+//! The simulator ([`crate::plant::SimRig`]) implements [`Rig`]; a hardware backend (the report's NI
+//! PCI-6024E board with the encoder on a counter) implements the same trait, so controllers and
+//! experiments never know which one they drive. Implementations must not allocate or block in
+//! `read_sensors`/`write_valves`: they are called on the real-time path.
+
+use serde::Serialize;
+
+/// What the rig's sensors report at one instant, converted to SI.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct SensorReading {
+    /// Link angle from the encoder, radians (positive in the direction muscle 1 pulls).
+    pub theta_rad: f64,
+    /// Gauge pressure in muscle 1 from its sensor, pascals.
+    pub p1_pa: f64,
+    /// Gauge pressure in muscle 2 from its sensor, pascals.
+    pub p2_pa: f64,
+}
+
+/// Pressure commands for the two proportional valves, pascals (gauge).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct PressureCommand {
+    pub p1_pa: f64,
+    pub p2_pa: f64,
+}
+
+/// What actually went out to the valves after conversion (V = Kv·Pr) and the DAC, volts.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct ValveOutput {
+    pub v1_volts: f64,
+    pub v2_volts: f64,
+}
+
+/// A fault reported by a rig's I/O. Copy and allocation-free so it can cross the real-time path.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum RigFault {
+    #[error("sensor read failed")]
+    SensorRead,
+    #[error("valve write failed")]
+    ValveWrite,
+}
+
+/// A one-link, two-muscle rig: the simulator or real hardware.
+pub trait Rig {
+    /// Samples the encoder and both pressure sensors.
+    fn read_sensors(&mut self) -> Result<SensorReading, RigFault>;
+
+    /// Sends pressure commands to the valves (saturated to the valve range by the implementation) and
+    /// returns the voltages written.
+    fn write_valves(&mut self, command: PressureCommand) -> Result<ValveOutput, RigFault>;
+
+    /// The command of the safe state: both muscles at the basic pressure P0, so the link rests at its
+    /// neutral angle with no stored pressure difference.
+    fn safe_command(&self) -> PressureCommand;
+
+    /// Lets `dt_s` seconds of rig time pass. A simulator integrates its physics here; hardware,
+    /// where time passes by itself, does nothing.
+    fn advance(&mut self, dt_s: f64) {
+        let _ = dt_s;
+    }
+}

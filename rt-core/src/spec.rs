@@ -1,0 +1,508 @@
+//! Experiment descriptions: the JSON that `rt-core simulate`, the wire protocol and the server's API
+//! share, and its validation into a resolved, SI [`ExperimentConfig`].
+//!
+//! Field names are a contract with users' scripts: extend, never rename. Defaults:
+//! - `rate_hz` 1000 (the report gives no controller rate; 1 kHz assumed), 100–10,000 accepted;
+//! - `seed` 0; `basic_pressure_psi` the preset's P0;
+//! - `controller` gains omitted take the report's tables (4.1 for `pi`, 4.2 for `pi_ff`), `lpf_tau_s`
+//!   0.125 s, `error_against` `"raw"`;
+//! - `plant`: `model` `"nonlinear"`, `force_law` `"experimental"` (Eq. 3.29), `pressure_lag_s` and
+//!   `max_pressure_rate_psi_per_s` the preset's assumptions, `flow_limit` true, `max_pressure_psi` 50,
+//!   `quantization` true, `noise` false;
+//! - `limits`: `max_angle_deg` 80 % of the stroke limit, `max_pressure_psi` 5 psi over the command
+//!   maximum;
+//! - `duration_s` is required, except for `static`, where it defaults to one `hold_s` per step.
+
+use serde::{Deserialize, Serialize};
+
+use crate::controller::{ErrorAgainst, FeedForward, Gains};
+use crate::error::SpecError;
+use crate::muscle::{MuscleId, MusclePreset};
+use crate::plant::{ForceLaw, PlantConfig, PlantModel};
+use crate::reference::Reference;
+use crate::units::{deg_to_rad, psi_to_pa, rad_to_deg};
+
+/// An experiment as users write it (degrees, psi, seconds).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSpec {
+    pub muscle: MuscleId,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub controller: Option<ControllerSpec>,
+    pub reference: ReferenceSpec,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub duration_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rate_hz: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub basic_pressure_psi: Option<f64>,
+    #[serde(default)]
+    pub plant: PlantSpec,
+    #[serde(default)]
+    pub limits: LimitsSpec,
+}
+
+/// Controller and gains in the report's units.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ControllerSpec {
+    /// Eq. 4.1: kp in psi/rad, ki in psi/(rad·s).
+    Pi {
+        #[serde(default)]
+        kp: Option<f64>,
+        #[serde(default)]
+        ki: Option<f64>,
+    },
+    /// §4.2: kfp in psi/rad, kfv in psi·s/rad, plus PI.
+    PiFf {
+        #[serde(default)]
+        kp: Option<f64>,
+        #[serde(default)]
+        ki: Option<f64>,
+        #[serde(default)]
+        kfp: Option<f64>,
+        #[serde(default)]
+        kfv: Option<f64>,
+        #[serde(default)]
+        lpf_tau_s: Option<f64>,
+        #[serde(default)]
+        error_against: ErrorAgainst,
+    },
+}
+
+/// The reference or open-loop program, in degrees, psi and seconds.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ReferenceSpec {
+    Step {
+        amplitude_deg: f64,
+        #[serde(default)]
+        delay_s: f64,
+    },
+    Sine {
+        amplitude_deg: f64,
+        period_s: f64,
+        #[serde(default)]
+        offset_deg: f64,
+    },
+    Ramp {
+        amplitude_deg: f64,
+        slope_deg_per_s: f64,
+        #[serde(default)]
+        delay_s: f64,
+    },
+    Square {
+        amplitude_deg: f64,
+        period_s: f64,
+    },
+    Chirp {
+        amplitude_deg: f64,
+        f0_hz: f64,
+        f1_hz: f64,
+        /// Defaults to the whole duration.
+        #[serde(default)]
+        sweep_s: Option<f64>,
+    },
+    /// §3.3.2: both muscles at P0, the link released from `initial_deg`.
+    FreeVibration { initial_deg: f64 },
+    /// Eq. 3.54–3.56: a staircase of pressure differences, each held `hold_s`.
+    Static { dp_psi: Vec<f64>, hold_s: f64 },
+}
+
+impl ReferenceSpec {
+    /// The `kind` tag, for listings and filters.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ReferenceSpec::Step { .. } => "step",
+            ReferenceSpec::Sine { .. } => "sine",
+            ReferenceSpec::Ramp { .. } => "ramp",
+            ReferenceSpec::Square { .. } => "square",
+            ReferenceSpec::Chirp { .. } => "chirp",
+            ReferenceSpec::FreeVibration { .. } => "free_vibration",
+            ReferenceSpec::Static { .. } => "static",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForceLawName {
+    Experimental,
+    Theoretical,
+}
+
+/// Simulator overrides. Every field is optional (see the module docs for defaults).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlantSpec {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<PlantModel>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub force_law: Option<ForceLawName>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub pressure_lag_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_pressure_rate_psi_per_s: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub flow_limit: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_pressure_psi: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quantization: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub noise: Option<bool>,
+}
+
+/// Safety envelope overrides; crossing one trips the rig to its safe state.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsSpec {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_angle_deg: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_pressure_psi: Option<f64>,
+}
+
+/// The safety envelope, SI. Checked on measured values every tick.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Envelope {
+    pub max_angle_rad: f64,
+    pub max_pressure_pa: f64,
+}
+
+/// What an experiment does, resolved to SI.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Program {
+    ClosedLoop { gains: Gains, reference: Reference },
+    FreeVibration { initial_rad: f64 },
+    Static { dp_pa: Vec<f64>, hold_s: f64 },
+}
+
+/// A validated experiment, SI, ready to run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ExperimentConfig {
+    pub muscle: MuscleId,
+    pub plant: PlantConfig,
+    pub program: Program,
+    pub envelope: Envelope,
+    pub rate_hz: f64,
+    pub duration_s: f64,
+    /// Number of ticks, and so of samples: round(duration × rate).
+    pub total_ticks: u64,
+}
+
+impl ExperimentConfig {
+    pub fn dt_s(&self) -> f64 {
+        1.0 / self.rate_hz
+    }
+
+    pub fn preset(&self) -> &'static MusclePreset {
+        self.muscle.preset()
+    }
+}
+
+/// Default controller rate (an assumption: the report does not state one).
+pub const DEFAULT_RATE_HZ: f64 = 1000.0;
+pub const MIN_RATE_HZ: f64 = 100.0;
+pub const MAX_RATE_HZ: f64 = 10_000.0;
+/// Longest experiment accepted, seconds.
+pub const MAX_DURATION_S: f64 = 3600.0;
+/// Largest gain accepted, in the report's units (psi/rad and kin).
+pub const MAX_GAIN: f64 = 1.0e5;
+
+impl ExperimentSpec {
+    /// Parses and validates a JSON description.
+    pub fn from_json(text: &str) -> Result<ExperimentSpec, SpecError> {
+        let spec: ExperimentSpec = serde_json::from_str(text)?;
+        spec.resolve()?;
+        Ok(spec)
+    }
+
+    /// Validates the description and resolves it to SI with every default filled in.
+    pub fn resolve(&self) -> Result<ExperimentConfig, SpecError> {
+        let preset = self.muscle.preset();
+        let rate_hz = self.rate_hz.unwrap_or(DEFAULT_RATE_HZ);
+        check_range("rate_hz", rate_hz, MIN_RATE_HZ, MAX_RATE_HZ, "Hz")?;
+        let dt = 1.0 / rate_hz;
+
+        let plant = self.resolve_plant(preset)?;
+        let envelope = self.resolve_envelope(preset, &plant)?;
+        let p0 = plant.basic_pressure_pa;
+
+        let duration_s = match (&self.reference, self.duration_s) {
+            (ReferenceSpec::Static { dp_psi, hold_s }, None) => dp_psi.len() as f64 * hold_s,
+            (_, Some(d)) => d,
+            (_, None) => return Err(SpecError::invalid("duration_s", "is required (seconds)")),
+        };
+        check_range("duration_s", duration_s, 10.0 * dt, MAX_DURATION_S, "s")?;
+        let total_ticks = (duration_s * rate_hz).round() as u64;
+
+        let max_angle_deg = rad_to_deg(envelope.max_angle_rad);
+        let check_amplitude = |field: &str, deg: f64| -> Result<(), SpecError> {
+            check_finite(field, deg)?;
+            if deg.abs() > max_angle_deg {
+                return Err(SpecError::invalid(
+                    field,
+                    format!("{deg}° is outside the rig's angle envelope of ±{max_angle_deg}°"),
+                ));
+            }
+            Ok(())
+        };
+        let check_period = |field: &str, period: f64| check_range(field, period, 10.0 * dt, MAX_DURATION_S, "s");
+        let check_delay = |field: &str, delay: f64| check_range(field, delay, 0.0, duration_s, "s");
+
+        let reference = match self.reference {
+            ReferenceSpec::Step { amplitude_deg, delay_s } => {
+                check_amplitude("reference.amplitude_deg", amplitude_deg)?;
+                check_delay("reference.delay_s", delay_s)?;
+                Some(Reference::Step { amplitude_rad: deg_to_rad(amplitude_deg), delay_s })
+            }
+            ReferenceSpec::Sine { amplitude_deg, period_s, offset_deg } => {
+                check_finite("reference.offset_deg", offset_deg)?;
+                check_amplitude("reference.amplitude_deg", amplitude_deg.abs() + offset_deg.abs())?;
+                check_period("reference.period_s", period_s)?;
+                Some(Reference::Sine {
+                    amplitude_rad: deg_to_rad(amplitude_deg),
+                    period_s,
+                    offset_rad: deg_to_rad(offset_deg),
+                })
+            }
+            ReferenceSpec::Ramp { amplitude_deg, slope_deg_per_s, delay_s } => {
+                check_amplitude("reference.amplitude_deg", amplitude_deg)?;
+                check_range("reference.slope_deg_per_s", slope_deg_per_s, 1e-3, 1000.0, "°/s")?;
+                check_delay("reference.delay_s", delay_s)?;
+                Some(Reference::Ramp {
+                    amplitude_rad: deg_to_rad(amplitude_deg),
+                    slope_rad_per_s: deg_to_rad(slope_deg_per_s),
+                    delay_s,
+                })
+            }
+            ReferenceSpec::Square { amplitude_deg, period_s } => {
+                check_amplitude("reference.amplitude_deg", amplitude_deg)?;
+                check_period("reference.period_s", period_s)?;
+                Some(Reference::Square { amplitude_rad: deg_to_rad(amplitude_deg), period_s })
+            }
+            ReferenceSpec::Chirp { amplitude_deg, f0_hz, f1_hz, sweep_s } => {
+                check_amplitude("reference.amplitude_deg", amplitude_deg)?;
+                let f_max = rate_hz / 10.0;
+                check_range("reference.f0_hz", f0_hz, 0.0, f_max, "Hz")?;
+                check_range("reference.f1_hz", f1_hz, 0.0, f_max, "Hz")?;
+                let sweep_s = sweep_s.unwrap_or(duration_s);
+                check_range("reference.sweep_s", sweep_s, 10.0 * dt, MAX_DURATION_S, "s")?;
+                Some(Reference::Chirp { amplitude_rad: deg_to_rad(amplitude_deg), f0_hz, f1_hz, sweep_s })
+            }
+            ReferenceSpec::FreeVibration { .. } | ReferenceSpec::Static { .. } => None,
+        };
+
+        let program = match (&self.reference, reference) {
+            (_, Some(reference)) => {
+                let gains = self.resolve_gains(preset)?;
+                Program::ClosedLoop { gains, reference }
+            }
+            (ReferenceSpec::FreeVibration { initial_deg }, None) => {
+                self.forbid_controller()?;
+                check_amplitude("reference.initial_deg", *initial_deg)?;
+                if *initial_deg == 0.0 {
+                    return Err(SpecError::invalid("reference.initial_deg", "must be non-zero to excite a vibration"));
+                }
+                Program::FreeVibration { initial_rad: deg_to_rad(*initial_deg) }
+            }
+            (ReferenceSpec::Static { dp_psi, hold_s }, None) => {
+                self.forbid_controller()?;
+                if dp_psi.is_empty() || dp_psi.len() > 1000 {
+                    return Err(SpecError::invalid("reference.dp_psi", "must hold 1 to 1000 pressure differences"));
+                }
+                check_range("reference.hold_s", *hold_s, 10.0 * dt, 600.0, "s")?;
+                let reach = 2.0 * crate::units::pa_to_psi(p0.min(plant.max_pressure_pa - p0));
+                for (i, dp) in dp_psi.iter().enumerate() {
+                    check_range(&format!("reference.dp_psi[{i}]"), *dp, -reach, reach, "psi")?;
+                }
+                let needed = dp_psi.len() as f64 * hold_s;
+                if duration_s + 0.5 * dt < needed {
+                    return Err(SpecError::invalid(
+                        "duration_s",
+                        format!("{duration_s} s is shorter than the staircase ({needed} s)"),
+                    ));
+                }
+                Program::Static { dp_pa: dp_psi.iter().map(|dp| psi_to_pa(*dp)).collect(), hold_s: *hold_s }
+            }
+            (_, None) => unreachable!("closed-loop references always resolve"),
+        };
+
+        Ok(ExperimentConfig { muscle: self.muscle, plant, program, envelope, rate_hz, duration_s, total_ticks })
+    }
+
+    fn forbid_controller(&self) -> Result<(), SpecError> {
+        if self.controller.is_some() {
+            return Err(SpecError::invalid(
+                "controller",
+                format!("a {} experiment runs open loop: omit the controller", self.reference.kind()),
+            ));
+        }
+        Ok(())
+    }
+
+    fn resolve_gains(&self, preset: &MusclePreset) -> Result<Gains, SpecError> {
+        let gain = |field: &str, value: Option<f64>, default: f64| -> Result<f64, SpecError> {
+            let v = value.unwrap_or(default);
+            check_range(field, v, 0.0, MAX_GAIN, "in the report's psi units")?;
+            Ok(psi_to_pa(v))
+        };
+        match &self.controller {
+            None => Err(SpecError::invalid(
+                "controller",
+                format!("a {} experiment needs a controller (kind \"pi\" or \"pi_ff\")", self.reference.kind()),
+            )),
+            Some(ControllerSpec::Pi { kp, ki }) => Ok(Gains {
+                kp_pa_per_rad: gain("controller.kp", *kp, preset.pi.kp_psi_per_rad)?,
+                ki_pa_per_rad_s: gain("controller.ki", *ki, preset.pi.ki_psi_per_rad_s)?,
+                feed_forward: None,
+            }),
+            Some(ControllerSpec::PiFf { kp, ki, kfp, kfv, lpf_tau_s, error_against }) => {
+                let ff = preset.feed_forward;
+                let lpf_tau_s = lpf_tau_s.unwrap_or(ff.lpf_tau_s);
+                check_range("controller.lpf_tau_s", lpf_tau_s, 1e-3, 10.0, "s")?;
+                Ok(Gains {
+                    kp_pa_per_rad: gain("controller.kp", *kp, ff.kp_psi_per_rad)?,
+                    ki_pa_per_rad_s: gain("controller.ki", *ki, ff.ki_psi_per_rad_s)?,
+                    feed_forward: Some(FeedForward {
+                        kfp_pa_per_rad: gain("controller.kfp", *kfp, ff.kfp_psi_per_rad)?,
+                        kfv_pa_s_per_rad: gain("controller.kfv", *kfv, ff.kfv_psi_s_per_rad)?,
+                        lpf_tau_s,
+                        error_against: *error_against,
+                    }),
+                })
+            }
+        }
+    }
+
+    fn resolve_plant(&self, preset: &MusclePreset) -> Result<PlantConfig, SpecError> {
+        let mut plant = PlantConfig::from_preset(preset);
+        let p = &self.plant;
+        if let Some(model) = p.model {
+            plant.model = model;
+        }
+        if p.force_law == Some(ForceLawName::Theoretical) {
+            plant.force_law = ForceLaw::theoretical(preset);
+        }
+        if let Some(lag) = p.pressure_lag_s {
+            check_range("plant.pressure_lag_s", lag, 0.0, 1.0, "s")?;
+            plant.pressure.lag_s = lag;
+        }
+        if let Some(rate) = p.max_pressure_rate_psi_per_s {
+            check_range("plant.max_pressure_rate_psi_per_s", rate, 1e-3, 1e5, "psi/s")?;
+            plant.pressure.max_rate_pa_per_s = Some(psi_to_pa(rate));
+        }
+        if p.flow_limit == Some(false) {
+            plant.pressure.max_rate_pa_per_s = None;
+        }
+        if let Some(max) = p.max_pressure_psi {
+            check_range("plant.max_pressure_psi", max, 1.0, 100.0, "psi (the valves' range)")?;
+            plant.max_pressure_pa = psi_to_pa(max);
+        }
+        if let Some(p0) = self.basic_pressure_psi {
+            check_range("basic_pressure_psi", p0, 1.0, 100.0, "psi")?;
+            plant.basic_pressure_pa = psi_to_pa(p0);
+        }
+        if plant.basic_pressure_pa >= plant.max_pressure_pa {
+            return Err(SpecError::invalid(
+                "basic_pressure_psi",
+                "the basic pressure must be below the maximum commanded pressure (plant.max_pressure_psi)",
+            ));
+        }
+        plant.quantization = p.quantization.unwrap_or(plant.quantization);
+        plant.noise = p.noise.unwrap_or(plant.noise);
+        plant.seed = self.seed.unwrap_or(0);
+        Ok(plant)
+    }
+
+    fn resolve_envelope(&self, preset: &MusclePreset, plant: &PlantConfig) -> Result<Envelope, SpecError> {
+        let stroke_deg = rad_to_deg(preset.stroke_limit_rad());
+        let max_angle_deg = self.limits.max_angle_deg.unwrap_or(preset.default_max_angle_deg());
+        check_range("limits.max_angle_deg", max_angle_deg, 0.1, stroke_deg.floor(), "° (the muscles' stroke)")?;
+        let p0_psi = crate::units::pa_to_psi(plant.basic_pressure_pa);
+        let default_max_pressure = crate::units::pa_to_psi(plant.max_pressure_pa) + 5.0;
+        let max_pressure_psi = self.limits.max_pressure_psi.unwrap_or(default_max_pressure);
+        check_finite("limits.max_pressure_psi", max_pressure_psi)?;
+        if max_pressure_psi <= p0_psi || max_pressure_psi > 145.0 {
+            return Err(SpecError::invalid(
+                "limits.max_pressure_psi",
+                format!("must lie above the basic pressure ({p0_psi} psi) and within the sensors' 145 psi"),
+            ));
+        }
+        Ok(Envelope { max_angle_rad: deg_to_rad(max_angle_deg), max_pressure_pa: psi_to_pa(max_pressure_psi) })
+    }
+}
+
+fn check_finite(field: &str, value: f64) -> Result<(), SpecError> {
+    if value.is_finite() { Ok(()) } else { Err(SpecError::invalid(field, "must be a finite number")) }
+}
+
+fn check_range(field: &str, value: f64, min: f64, max: f64, unit: &str) -> Result<(), SpecError> {
+    check_finite(field, value)?;
+    if value < min || value > max {
+        return Err(SpecError::invalid(field, format!("{value} is outside {min}..={max} {unit}")));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn resolve(json: &str) -> Result<ExperimentConfig, SpecError> {
+        serde_json::from_str::<ExperimentSpec>(json)?.resolve()
+    }
+
+    #[test]
+    fn the_issue_example_resolves_with_documented_defaults() {
+        let c = resolve(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi", "kp": 65, "ki": 1000},
+                "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3, "rate_hz": 1000,
+                "seed": 1, "plant": {"model": "nonlinear", "pressure_lag_s": 0.002}}"#,
+        )
+        .unwrap();
+        assert_eq!(c.total_ticks, 3000);
+        assert_eq!(c.plant.pressure.lag_s, 0.002);
+        assert_eq!(c.plant.seed, 1);
+        assert!(c.plant.quantization && !c.plant.noise);
+        let Program::ClosedLoop { gains, .. } = c.program else { panic!() };
+        assert!((gains.kp_pa_per_rad - 65.0 * crate::units::PA_PER_PSI).abs() < 1e-9);
+    }
+
+    #[test]
+    fn omitted_gains_come_from_the_tables() {
+        let c = resolve(r#"{"muscle": "am-04", "controller": {"kind": "pi_ff"}, "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 4}, "duration_s": 8}"#).unwrap();
+        let Program::ClosedLoop { gains, .. } = c.program else { panic!() };
+        assert!((gains.kp_pa_per_rad / crate::units::PA_PER_PSI - 1500.0).abs() < 1e-9);
+        assert_eq!(gains.feed_forward.unwrap().error_against, ErrorAgainst::Raw);
+    }
+
+    /// Each bad description is refused with a message naming what is wrong.
+    #[test]
+    fn bad_descriptions_are_refused_with_the_field_named() {
+        let base = r#""muscle": "rub-125", "controller": {"kind": "pi"}, "duration_s": 1"#;
+        let cases = [
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "colour": 1}}"#), "unknown field `colour`"),
+            (format!(r#"{{{base}, "reference": {{"kind": "wobble"}}}}"#), "unknown variant `wobble`"),
+            (r#"{"muscle": "am-03", "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}"#.into(), "unknown variant `am-03`"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 45}}}}"#), "reference.amplitude_deg"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "rate_hz": 1e6}}"#), "rate_hz"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 1e999}}}}"#), "number out of range"),
+            (r#"{"muscle": "rub-125", "controller": {"kind": "pi", "kp": -3}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}"#.into(), "controller.kp"),
+            (r#"{"muscle": "rub-125", "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}"#.into(), "needs a controller"),
+            (r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "free_vibration", "initial_deg": 5}, "duration_s": 1}"#.into(), "open loop"),
+            (r#"{"muscle": "rub-125", "reference": {"kind": "static", "dp_psi": [100], "hold_s": 1}}"#.into(), "reference.dp_psi[0]"),
+            (r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}}"#.into(), "duration_s: is required"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "plant": {{"pressure_lag_s": "fast"}}}}"#), "invalid type"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "limits": {{"max_pressure_psi": 10}}}}"#), "limits.max_pressure_psi"),
+        ];
+        for (json, expected) in cases {
+            let err = resolve(&json).expect_err(&json).to_string();
+            assert!(err.contains(expected), "{json}\n  gave: {err}\n  expected: {expected}");
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! Helpers shared by the system tests: locating and starting the workspace binaries.
