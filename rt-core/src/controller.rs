@@ -5,9 +5,10 @@
 //! θf is θr through a first-order low-pass (τ = 0.125 s in the report). Its derivative is taken from the
 //! filter equation, θf' = (θr − θf)/τ, so no numerical differentiation is needed. Fig. 4.2 is lost from
 //! the text, so the PI error is taken against either the raw or the filtered reference
-//! ([`ErrorAgainst`]); the default is `Raw`: Kfv/Kfp (0.2–0.44 s) exceeds the filter's τ, so the
-//! feed-forward is a lead network on θr, which only makes sense with the loop closed on θr itself (and
-//! `Raw` tracks the report's sine cases better, see the crate's tests).
+//! ([`ErrorAgainst`]). The default is `Filtered`: the feed-forward then drives the link along θf and the
+//! PI only corrects the deviation from that same signal, instead of fighting the filter's lag; on the
+//! simulated rig it tracks the report's 2 s sines best (RUB-125 max error 0.76° vs 1.21° with `Raw`,
+//! AM-02 3.50° vs 4.00°; see `tests/report_ground_truth.rs`).
 //!
 //! δPr is saturated symmetrically so both commands stay in [0, Pmax]; the integrator stops while the
 //! output is saturated in the direction the error pushes (conditional-integration anti-windup). Gains
@@ -24,9 +25,9 @@ use crate::rig::PressureCommand;
 #[serde(rename_all = "snake_case")]
 pub enum ErrorAgainst {
     /// θe = θr − θ.
-    #[default]
     Raw,
     /// θe = θf − θ.
+    #[default]
     Filtered,
 }
 

@@ -127,9 +127,9 @@ pub struct Assumptions {
     pub operating_contraction: f64,
     /// Highest pressure the valves are commanded to: Table 2.1 rates every muscle at 50 psi.
     pub max_pressure_psi: f64,
-    /// Flow limit, as the fastest rate of change of a muscle's pressure. AM-04's value makes its link
-    /// no faster than §4.1's 8.64 mm/s contraction at 35 psi (see `plant::pneumatics`); the others are
-    /// scaled by internal volume (∝ D²·L from Table 2.1), RUB-125 ×15.9 and AM-02 ×11.9.
+    /// Flow limit, as the fastest rate of change of a muscle's pressure: AM-04's is
+    /// [`AM04_PRESSURE_RATE_PSI_PER_S`] (from §4.1's 8.64 mm/s); the others are scaled by internal
+    /// volume (∝ D²·L from Table 2.1), RUB-125 ×15.9 and AM-02 ×11.9.
     pub max_pressure_rate_psi_per_s: f64,
     /// First-order pressure lag of valve plus muscle volume used by default. Not in the report; chosen
     /// so that the Table 4.1 and 4.2 gains are stable as they were on the real rig (see
@@ -254,7 +254,7 @@ pub static RUB_125: MusclePreset = MusclePreset {
         basic_pressure_psi: 30.0,
         operating_contraction: 0.108,
         max_pressure_psi: 50.0,
-        max_pressure_rate_psi_per_s: 4.0 * 15.9,
+        max_pressure_rate_psi_per_s: AM04_PRESSURE_RATE_PSI_PER_S * 15.9,
         pressure_lag_s: DEFAULT_PRESSURE_LAG_S,
     },
 };
@@ -303,7 +303,7 @@ pub static AM_02: MusclePreset = MusclePreset {
         basic_pressure_psi: 30.0,
         operating_contraction: 0.200,
         max_pressure_psi: 50.0,
-        max_pressure_rate_psi_per_s: 4.0 * 11.9,
+        max_pressure_rate_psi_per_s: AM04_PRESSURE_RATE_PSI_PER_S * 11.9,
         pressure_lag_s: DEFAULT_PRESSURE_LAG_S,
     },
 };
@@ -352,7 +352,7 @@ pub static AM_04: MusclePreset = MusclePreset {
         basic_pressure_psi: 35.0,
         operating_contraction: 0.235,
         max_pressure_psi: 50.0,
-        max_pressure_rate_psi_per_s: 4.0,
+        max_pressure_rate_psi_per_s: AM04_PRESSURE_RATE_PSI_PER_S,
         pressure_lag_s: DEFAULT_PRESSURE_LAG_S,
     },
 };
@@ -420,3 +420,10 @@ mod tests {
         }
     }
 }
+
+/// AM-04's flow limit as a pressure rate. With a pressure rate limit the PI step of Table 4.1 rings
+/// the lightly damped mode (the rate-limited valve cannot follow the controller at 10 Hz, which sustains
+/// a small oscillation); 1.5 psi/s is the highest rate, in steps of 0.5 psi/s, at which the link,
+/// ringing included, stays under §4.1's 8.64 mm/s (0.192 rad/s at r = 0.045 m). The quasi-static
+/// contraction speed at this rate is 1.7 mm/s.
+pub const AM04_PRESSURE_RATE_PSI_PER_S: f64 = 1.5;

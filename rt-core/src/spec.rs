@@ -5,7 +5,7 @@
 //! - `rate_hz` 1000 (the report gives no controller rate; 1 kHz assumed), 100–10,000 accepted;
 //! - `seed` 0; `basic_pressure_psi` the preset's P0;
 //! - `controller` gains omitted take the report's tables (4.1 for `pi`, 4.2 for `pi_ff`), `lpf_tau_s`
-//!   0.125 s, `error_against` `"raw"`;
+//!   0.125 s, `error_against` `"filtered"`;
 //! - `plant`: `model` `"nonlinear"`, `force_law` `"experimental"` (Eq. 3.29), `pressure_lag_s` and
 //!   `max_pressure_rate_psi_per_s` the preset's assumptions, `flow_limit` true, `max_pressure_psi` 50,
 //!   `quantization` true, `noise` false;
@@ -478,7 +478,7 @@ mod tests {
         let c = resolve(r#"{"muscle": "am-04", "controller": {"kind": "pi_ff"}, "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 4}, "duration_s": 8}"#).unwrap();
         let Program::ClosedLoop { gains, .. } = c.program else { panic!() };
         assert!((gains.kp_pa_per_rad / crate::units::PA_PER_PSI - 1500.0).abs() < 1e-9);
-        assert_eq!(gains.feed_forward.unwrap().error_against, ErrorAgainst::Raw);
+        assert_eq!(gains.feed_forward.unwrap().error_against, ErrorAgainst::Filtered);
     }
 
     /// Each bad description is refused with a message naming what is wrong.
