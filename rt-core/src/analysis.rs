@@ -1,2 +1,4 @@
 //! Loop analysis.
-pub fn analyze(_c: &crate::spec::ExperimentConfig) -> Vec<u8> { Vec::new() }
+pub fn analyze(_c: &crate::spec::ExperimentConfig) -> Vec<u8> {
+    Vec::new()
+}

@@ -95,9 +95,13 @@ impl std::fmt::Display for Trip {
 pub enum Status {
     Running,
     Completed,
-    Tripped { trip: Trip },
+    Tripped {
+        trip: Trip,
+    },
     /// Ended early on request (stop, e-stop, watchdog); the reason is the caller's.
-    Stopped { reason: StopReason },
+    Stopped {
+        reason: StopReason,
+    },
 }
 
 /// Why the caller ended an experiment early.
@@ -118,9 +122,14 @@ pub struct TickOutcome {
 }
 
 enum Mode {
-    ClosedLoop { controller: Controller, reference: Reference },
+    ClosedLoop {
+        controller: Controller,
+        reference: Reference,
+    },
     FreeVibration,
-    Static { hold_s: f64 },
+    Static {
+        hold_s: f64,
+    },
 }
 
 /// A running experiment.
@@ -191,17 +200,30 @@ impl Experiment {
     }
 
     fn safe_command(&self) -> PressureCommand {
-        PressureCommand { p1_pa: self.basic_pressure_pa, p2_pa: self.basic_pressure_pa }
+        PressureCommand {
+            p1_pa: self.basic_pressure_pa,
+            p2_pa: self.basic_pressure_pa,
+        }
     }
 
     fn check_envelope(&self, r: &SensorReading, t_s: f64) -> Option<Trip> {
         let e = &self.envelope;
         if r.theta_rad.abs() > e.max_angle_rad {
-            return Some(Trip { reason: TripReason::AngleLimit, t_s, value: r.theta_rad, limit: e.max_angle_rad });
+            return Some(Trip {
+                reason: TripReason::AngleLimit,
+                t_s,
+                value: r.theta_rad,
+                limit: e.max_angle_rad,
+            });
         }
         let p_max = r.p1_pa.max(r.p2_pa);
         if p_max > e.max_pressure_pa {
-            return Some(Trip { reason: TripReason::PressureLimit, t_s, value: p_max, limit: e.max_pressure_pa });
+            return Some(Trip {
+                reason: TripReason::PressureLimit,
+                t_s,
+                value: p_max,
+                limit: e.max_pressure_pa,
+            });
         }
         None
     }
@@ -212,7 +234,11 @@ impl Experiment {
         let t_s = seq as f64 * self.dt_s;
         self.next_tick += 1;
         let reading = rig.read_sensors();
-        let mut sample = Sample { seq, t_s, ..Sample::default() };
+        let mut sample = Sample {
+            seq,
+            t_s,
+            ..Sample::default()
+        };
         let mut ended = None;
 
         let (command, terms, theta_ref) = match (self.status, reading) {
@@ -227,7 +253,12 @@ impl Experiment {
             }
             (Status::Running, Err(RigFault::SensorRead | RigFault::ValveWrite)) => {
                 self.status = Status::Tripped {
-                    trip: Trip { reason: TripReason::RigFault, t_s, value: 0.0, limit: 0.0 },
+                    trip: Trip {
+                        reason: TripReason::RigFault,
+                        t_s,
+                        value: 0.0,
+                        limit: 0.0,
+                    },
                 };
                 ended = Some(self.status);
                 (self.safe_command(), ControlTerms::default(), 0.0)
@@ -241,7 +272,12 @@ impl Experiment {
             Err(_) => {
                 if self.is_running() {
                     self.status = Status::Tripped {
-                        trip: Trip { reason: TripReason::RigFault, t_s, value: 0.0, limit: 0.0 },
+                        trip: Trip {
+                            reason: TripReason::RigFault,
+                            t_s,
+                            value: 0.0,
+                            limit: 0.0,
+                        },
                     };
                     ended = Some(self.status);
                 }
@@ -273,17 +309,34 @@ impl Experiment {
     fn command(&mut self, r: &SensorReading, t_s: f64) -> (PressureCommand, ControlTerms, f64) {
         let p0 = self.basic_pressure_pa;
         match &mut self.mode {
-            Mode::ClosedLoop { controller, reference } => {
+            Mode::ClosedLoop {
+                controller,
+                reference,
+            } => {
                 let theta_ref = reference.at(t_s);
                 let out = controller.update(theta_ref, r.theta_rad);
                 (out.command, out.terms, theta_ref)
             }
-            Mode::FreeVibration => (PressureCommand { p1_pa: p0, p2_pa: p0 }, ControlTerms::default(), 0.0),
+            Mode::FreeVibration => (
+                PressureCommand {
+                    p1_pa: p0,
+                    p2_pa: p0,
+                },
+                ControlTerms::default(),
+                0.0,
+            ),
             Mode::Static { hold_s } => {
                 let last = self.static_dp_pa.len().saturating_sub(1);
                 let step = ((t_s / *hold_s + 1e-9) as usize).min(last);
                 let dp = self.static_dp_pa.get(step).copied().unwrap_or(0.0);
-                (PressureCommand { p1_pa: p0 + dp / 2.0, p2_pa: p0 - dp / 2.0 }, ControlTerms::default(), 0.0)
+                (
+                    PressureCommand {
+                        p1_pa: p0 + dp / 2.0,
+                        p2_pa: p0 - dp / 2.0,
+                    },
+                    ControlTerms::default(),
+                    0.0,
+                )
             }
         }
     }

@@ -13,7 +13,11 @@ use rt_core::runner::{self, RunSummary};
 use rt_core::spec::{ExperimentConfig, ExperimentSpec};
 
 #[derive(Parser)]
-#[command(name = "rt-core", version, about = "Muscle Lab real-time core: simulator, controllers and loop analysis")]
+#[command(
+    name = "rt-core",
+    version,
+    about = "Muscle Lab real-time core: simulator, controllers and loop analysis"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -49,7 +53,11 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("rt-core: {err:#}");
-            if err.downcast_ref::<UsageError>().is_some() { ExitCode::from(2) } else { ExitCode::FAILURE }
+            if err.downcast_ref::<UsageError>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }
@@ -70,7 +78,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             print_json(&rt_core::analysis::analyze(&config))
         }
         Command::Presets => {
-            let presets: Vec<_> = rt_core::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
+            let presets: Vec<_> = rt_core::muscle::MuscleId::ALL
+                .iter()
+                .map(|m| m.preset())
+                .collect();
             print_json(&presets)
         }
     }
@@ -79,14 +90,17 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 fn load(file: &str) -> anyhow::Result<ExperimentConfig> {
     let text = if file == "-" {
         let mut s = String::new();
-        std::io::stdin().read_to_string(&mut s).map_err(|e| UsageError(format!("reading stdin: {e}")))?;
+        std::io::stdin()
+            .read_to_string(&mut s)
+            .map_err(|e| UsageError(format!("reading stdin: {e}")))?;
         s
     } else {
         std::fs::read_to_string(file).map_err(|e| UsageError(format!("reading {file}: {e}")))?
     };
-    let spec: ExperimentSpec =
-        serde_json::from_str(&text).map_err(|e| UsageError(format!("{file}: {}", rt_core::SpecError::from(e))))?;
-    spec.resolve().map_err(|e| UsageError(format!("{file}: {e}")).into())
+    let spec: ExperimentSpec = serde_json::from_str(&text)
+        .map_err(|e| UsageError(format!("{file}: {}", rt_core::SpecError::from(e))))?;
+    spec.resolve()
+        .map_err(|e| UsageError(format!("{file}: {e}")).into())
 }
 
 fn write_csv(path: &Path, samples: &[rt_core::experiment::Sample]) -> anyhow::Result<()> {

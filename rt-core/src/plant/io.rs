@@ -30,6 +30,15 @@ pub const ADC_LSB_V: f64 = 10.0 / 4096.0;
 /// Valve accuracy (Table 2.2: 0.5 % of full scale).
 pub const VALVE_ACCURACY_PA: f64 = 0.005 * VALVE_FULL_SCALE_PA;
 
+/// Rounds to the nearest integer (ties to even) without a libm call: adding and subtracting 1.5·2⁵²
+/// leaves the integer part in the mantissa. Exact for |x| < 2⁵¹, far beyond any converter's range;
+/// `f64::round` is a function call on baseline x86-64 and was a tenth of the simulator's time.
+#[inline]
+fn round_nearest(x: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0;
+    (x + MAGIC) - MAGIC
+}
+
 /// Switches of the I/O chain model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct IoOptions {
@@ -72,7 +81,7 @@ impl IoChain {
     #[inline]
     pub fn encoder(&self, theta_rad: f64) -> f64 {
         if self.quantization {
-            (theta_rad / ENCODER_COUNT_RAD).round() * ENCODER_COUNT_RAD
+            round_nearest(theta_rad / ENCODER_COUNT_RAD) * ENCODER_COUNT_RAD
         } else {
             theta_rad
         }
@@ -81,8 +90,13 @@ impl IoChain {
     /// Converts a pressure command to the DAC voltage actually written (V = Kv·P, clamped to 0–10 V).
     #[inline]
     pub fn valve_volts(&self, command_pa: f64) -> f64 {
-        let v = (command_pa / VALVE_FULL_SCALE_PA * VALVE_FULL_SCALE_V).clamp(0.0, VALVE_FULL_SCALE_V);
-        if self.quantization { (v / DAC_LSB_V).round() * DAC_LSB_V } else { v }
+        let v =
+            (command_pa / VALVE_FULL_SCALE_PA * VALVE_FULL_SCALE_V).clamp(0.0, VALVE_FULL_SCALE_V);
+        if self.quantization {
+            round_nearest(v / DAC_LSB_V) * DAC_LSB_V
+        } else {
+            v
+        }
     }
 
     /// The pressure valve `i` (0 or 1) delivers for a command voltage, including its accuracy error.
@@ -100,7 +114,7 @@ impl IoChain {
             v += self.sensor_noise.sample(&mut self.rng);
         }
         if self.quantization {
-            v = ((v / ADC_LSB_V).round() * ADC_LSB_V).clamp(-5.0, 5.0 - ADC_LSB_V);
+            v = (round_nearest(v / ADC_LSB_V) * ADC_LSB_V).clamp(-5.0, 5.0 - ADC_LSB_V);
         }
         (v - 1.0) / 4.0 * SENSOR_FULL_SCALE_PA
     }
@@ -111,7 +125,20 @@ mod tests {
     use super::*;
 
     fn chain(quantization: bool, noise: bool) -> IoChain {
-        IoChain::new(IoOptions { quantization, noise, seed: 7 })
+        IoChain::new(IoOptions {
+            quantization,
+            noise,
+            seed: 7,
+        })
+    }
+
+    #[test]
+    fn round_nearest_matches_round_half_even() {
+        for x in [
+            0.0, 0.4, 0.5, 0.6, 1.5, 2.5, -0.4, -0.6, -2.5, 4095.49, -123_456.7,
+        ] {
+            assert_eq!(round_nearest(x), x.round_ties_even(), "{x}");
+        }
     }
 
     #[test]
@@ -144,7 +171,11 @@ mod tests {
     #[test]
     fn valve_offsets_stay_within_the_accuracy_and_depend_on_the_seed() {
         let a = chain(false, true);
-        let b = IoChain::new(IoOptions { quantization: false, noise: true, seed: 8 });
+        let b = IoChain::new(IoOptions {
+            quantization: false,
+            noise: true,
+            seed: 8,
+        });
         for i in 0..2 {
             assert!(a.valve_offset_pa[i].abs() <= VALVE_ACCURACY_PA);
         }

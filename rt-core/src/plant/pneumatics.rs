@@ -19,8 +19,23 @@ pub struct PressureDynamics {
 
 impl PressureDynamics {
     /// The pressure `h` seconds later, starting from `p_pa` with the valve holding `target_pa`.
-    #[inline]
     pub fn advance(&self, p_pa: f64, target_pa: f64, h_s: f64) -> f64 {
+        self.advance_with_decay(p_pa, target_pa, h_s, self.decay(h_s))
+    }
+
+    /// exp(−h/τ): the fraction of a pressure gap left after `h_s` in the linear (unlimited) regime.
+    pub fn decay(&self, h_s: f64) -> f64 {
+        if self.lag_s == 0.0 {
+            0.0
+        } else {
+            (-h_s / self.lag_s).exp()
+        }
+    }
+
+    /// [`advance`](Self::advance) with `decay_h = self.decay(h_s)` computed once by the caller, which
+    /// spares an `exp` per call on the simulator's hot path.
+    #[inline]
+    pub fn advance_with_decay(&self, p_pa: f64, target_pa: f64, h_s: f64, decay_h: f64) -> f64 {
         let gap = target_pa - p_pa;
         if gap == 0.0 || h_s <= 0.0 {
             return p_pa;
@@ -41,10 +56,7 @@ impl PressureDynamics {
             }
             return target_pa - dir * linear_gap * (-remaining / self.lag_s).exp();
         }
-        if self.lag_s == 0.0 {
-            return target_pa;
-        }
-        target_pa - gap * (-remaining / self.lag_s).exp()
+        target_pa - gap * decay_h
     }
 }
 
@@ -62,7 +74,11 @@ mod tests {
                 ((target - p) / d.lag_s).clamp(-d.max_rate_pa_per_s, d.max_rate_pa_per_s)
             };
             let next = p + rate * dt;
-            p = if (target - p) * (target - next) < 0.0 { target } else { next };
+            p = if (target - p) * (target - next) < 0.0 {
+                target
+            } else {
+                next
+            };
         }
         p
     }
@@ -78,16 +94,25 @@ mod tests {
             (0.001, 27_000.0, 5_000.0, 4_000.0, 0.002),
         ];
         for (lag_s, rate, p, target, h) in cases {
-            let d = PressureDynamics { lag_s, max_rate_pa_per_s: rate };
+            let d = PressureDynamics {
+                lag_s,
+                max_rate_pa_per_s: rate,
+            };
             let exact = d.advance(p, target, h);
             let approx = euler(&d, p, target, h);
-            assert!((exact - approx).abs() < 1.0, "{d:?} {p}->{target} in {h}: {exact} vs {approx}");
+            assert!(
+                (exact - approx).abs() < 1.0,
+                "{d:?} {p}->{target} in {h}: {exact} vs {approx}"
+            );
         }
     }
 
     #[test]
     fn flow_limit_bounds_the_rate() {
-        let d = PressureDynamics { lag_s: 0.001, max_rate_pa_per_s: 27_000.0 };
+        let d = PressureDynamics {
+            lag_s: 0.001,
+            max_rate_pa_per_s: 27_000.0,
+        };
         let p = d.advance(0.0, 100_000.0, 0.5);
         assert!((p - 13_500.0).abs() < 1e-9);
     }
