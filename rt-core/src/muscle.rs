@@ -362,6 +362,13 @@ pub static AM_04: MusclePreset = MusclePreset {
 /// Default pressure lag for every preset (see [`Assumptions::pressure_lag_s`]).
 pub const DEFAULT_PRESSURE_LAG_S: f64 = 0.001;
 
+/// AM-04's flow limit as a pressure rate. With a pressure rate limit the PI step of Table 4.1 rings
+/// the lightly damped mode (the rate-limited valve cannot follow the controller at 10 Hz, which sustains
+/// a small oscillation); 1.5 psi/s is the highest rate, in steps of 0.5 psi/s, at which the link,
+/// ringing included, stays under §4.1's 8.64 mm/s (0.192 rad/s at r = 0.045 m). The quasi-static
+/// contraction speed at this rate is 1.7 mm/s.
+pub const AM04_PRESSURE_RATE_PSI_PER_S: f64 = 1.5;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -443,10 +450,3 @@ mod tests {
         }
     }
 }
-
-/// AM-04's flow limit as a pressure rate. With a pressure rate limit the PI step of Table 4.1 rings
-/// the lightly damped mode (the rate-limited valve cannot follow the controller at 10 Hz, which sustains
-/// a small oscillation); 1.5 psi/s is the highest rate, in steps of 0.5 psi/s, at which the link,
-/// ringing included, stays under §4.1's 8.64 mm/s (0.192 rad/s at r = 0.045 m). The quasi-static
-/// contraction speed at this rate is 1.7 mm/s.
-pub const AM04_PRESSURE_RATE_PSI_PER_S: f64 = 1.5;

@@ -248,6 +248,23 @@ impl Rig for SimRig {
     }
 }
 
+impl PlantConfig {
+    /// The plant's small-signal stiffness and pressure gain about θ = 0 with both muscles at P0:
+    /// (Kd in N·m/rad, Kc in m³), found by central differences of the torque this model integrates.
+    /// For the presets at their own P0 these are Table 4.1's Kd and Kc.
+    pub fn linearized(&self) -> (f64, f64) {
+        let rig = SimRig::new(*self);
+        let p0 = self.basic_pressure_pa;
+        let (h_theta, h_dp) = (1e-6, 1.0);
+        let kd =
+            -(rig.torque_nm(h_theta, p0, p0) - rig.torque_nm(-h_theta, p0, p0)) / (2.0 * h_theta);
+        let kc = (rig.torque_nm(0.0, p0 + h_dp / 2.0, p0 - h_dp / 2.0)
+            - rig.torque_nm(0.0, p0 - h_dp / 2.0, p0 + h_dp / 2.0))
+            / (2.0 * h_dp);
+        (kd, kc)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -308,22 +325,5 @@ mod tests {
                 "{m}: {a} vs static {expected}"
             );
         }
-    }
-}
-
-impl PlantConfig {
-    /// The plant's small-signal stiffness and pressure gain about θ = 0 with both muscles at P0:
-    /// (Kd in N·m/rad, Kc in m³), found by central differences of the torque this model integrates.
-    /// For the presets at their own P0 these are Table 4.1's Kd and Kc.
-    pub fn linearized(&self) -> (f64, f64) {
-        let rig = SimRig::new(*self);
-        let p0 = self.basic_pressure_pa;
-        let (h_theta, h_dp) = (1e-6, 1.0);
-        let kd =
-            -(rig.torque_nm(h_theta, p0, p0) - rig.torque_nm(-h_theta, p0, p0)) / (2.0 * h_theta);
-        let kc = (rig.torque_nm(0.0, p0 + h_dp / 2.0, p0 - h_dp / 2.0)
-            - rig.torque_nm(0.0, p0 - h_dp / 2.0, p0 + h_dp / 2.0))
-            / (2.0 * h_dp);
-        (kd, kc)
     }
 }

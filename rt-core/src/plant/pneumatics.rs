@@ -42,6 +42,9 @@ impl PressureDynamics {
         }
         let dir = gap.signum();
         let mag = gap.abs();
+        if self.max_rate_pa_per_s == f64::INFINITY {
+            return target_pa - gap * decay_h;
+        }
         // Below this gap the lag's own rate, gap/τ, is under the flow limit.
         let linear_gap = self.max_rate_pa_per_s * self.lag_s;
         let mut remaining = h_s;

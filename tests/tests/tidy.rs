@@ -1,0 +1,102 @@
+//! Conventions checked by `cargo test` rather than by memory: module docs, the architecture map and
+//! rt-core's dependency invariant.
+
+use std::path::Path;
+
+use system_tests::workspace_root;
+
+fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            rust_files(&path, out);
+        } else if path.extension().is_some_and(|e| e == "rs") {
+            out.push(path);
+        }
+    }
+}
+
+#[test]
+fn every_source_file_starts_with_a_module_doc() {
+    let mut files = Vec::new();
+    for dir in [
+        "rt-core/src",
+        "rt-core/tests",
+        "rt-core/benches",
+        "tests/src",
+        "tests/tests",
+    ] {
+        rust_files(&workspace_root().join(dir), &mut files);
+    }
+    assert!(files.len() > 10);
+    let missing: Vec<_> = files
+        .iter()
+        .filter(|f| {
+            !std::fs::read_to_string(f)
+                .unwrap()
+                .trim_start()
+                .starts_with("//!")
+        })
+        .collect();
+    assert!(missing.is_empty(), "files without a //! doc: {missing:?}");
+}
+
+#[test]
+fn architecture_names_every_rt_core_module_and_workspace_member() {
+    let arch = std::fs::read_to_string(workspace_root().join("ARCHITECTURE.md")).unwrap();
+    let mut files = Vec::new();
+    rust_files(&workspace_root().join("rt-core/src"), &mut files);
+    for f in files {
+        let stem = f.file_stem().unwrap().to_str().unwrap();
+        let name = match stem {
+            "lib" => continue,
+            "main" => "main.rs".to_string(),
+            "mod" => f
+                .parent()
+                .unwrap()
+                .file_name()
+                .unwrap()
+                .to_str()
+                .unwrap()
+                .to_string(),
+            s => s.to_string(),
+        };
+        assert!(
+            arch.contains(&format!("`{name}`")) || arch.contains(&format!("::{name}`")),
+            "ARCHITECTURE.md does not name {name}"
+        );
+    }
+    for member in ["rt-core/", "tests/", "server/", "web/", "migrations/"] {
+        assert!(
+            arch.contains(&format!("`{member}`")),
+            "ARCHITECTURE.md does not name {member}"
+        );
+    }
+}
+
+#[test]
+fn rt_core_depends_on_no_async_http_sql_or_mcap_crate() {
+    let manifest = std::fs::read_to_string(workspace_root().join("rt-core/Cargo.toml")).unwrap();
+    let deps = manifest
+        .split("[dependencies]")
+        .nth(1)
+        .unwrap()
+        .split("\n[")
+        .next()
+        .unwrap();
+    for forbidden in [
+        "tokio",
+        "axum",
+        "hyper",
+        "sqlx",
+        "mcap",
+        "reqwest",
+        "tower",
+        "async-std",
+    ] {
+        assert!(
+            !deps.lines().any(|l| l.trim_start().starts_with(forbidden)),
+            "rt-core depends on {forbidden}"
+        );
+    }
+}
