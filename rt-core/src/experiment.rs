@@ -10,7 +10,7 @@ use serde::Serialize;
 
 use crate::controller::{ControlTerms, Controller, Gains};
 use crate::reference::Reference;
-use crate::rig::{PressureCommand, Rig, RigFault, SensorReading};
+use crate::rig::{PressureCommand, Rig, SensorReading};
 use crate::spec::{Envelope, ExperimentConfig, Program};
 
 /// Everything recorded at one tick. Angles in radians, pressures in pascals, voltages in volts.
@@ -65,6 +65,17 @@ pub struct Trip {
     pub t_s: f64,
     pub value: f64,
     pub limit: f64,
+}
+
+impl Trip {
+    fn rig_fault(t_s: f64) -> Trip {
+        Trip {
+            reason: TripReason::RigFault,
+            t_s,
+            value: 0.0,
+            limit: 0.0,
+        }
+    }
 }
 
 impl std::fmt::Display for Trip {
@@ -241,49 +252,29 @@ impl Experiment {
         };
         let mut ended = None;
 
+        let safe = (self.safe_command(), ControlTerms::default(), 0.0);
         let (command, terms, theta_ref) = match (self.status, reading) {
-            (Status::Running, Ok(r)) => {
-                if let Some(trip) = self.check_envelope(&r, t_s) {
-                    self.status = Status::Tripped { trip };
-                    ended = Some(self.status);
-                    (self.safe_command(), ControlTerms::default(), 0.0)
-                } else {
-                    self.command(&r, t_s)
+            (Status::Running, Ok(r)) => match self.check_envelope(&r, t_s) {
+                Some(trip) => {
+                    ended = self.trip(trip);
+                    safe
                 }
+                None => self.command(&r, t_s),
+            },
+            (Status::Running, Err(_)) => {
+                ended = self.trip(Trip::rig_fault(t_s));
+                safe
             }
-            (Status::Running, Err(RigFault::SensorRead | RigFault::ValveWrite)) => {
-                self.status = Status::Tripped {
-                    trip: Trip {
-                        reason: TripReason::RigFault,
-                        t_s,
-                        value: 0.0,
-                        limit: 0.0,
-                    },
-                };
-                ended = Some(self.status);
-                (self.safe_command(), ControlTerms::default(), 0.0)
-            }
-            _ => (self.safe_command(), ControlTerms::default(), 0.0),
+            _ => safe,
         };
 
         let reading = reading.unwrap_or_default();
-        let volts = match rig.write_valves(command) {
-            Ok(v) => v,
-            Err(_) => {
-                if self.is_running() {
-                    self.status = Status::Tripped {
-                        trip: Trip {
-                            reason: TripReason::RigFault,
-                            t_s,
-                            value: 0.0,
-                            limit: 0.0,
-                        },
-                    };
-                    ended = Some(self.status);
-                }
-                Default::default()
+        let volts = rig.write_valves(command).unwrap_or_else(|_| {
+            if self.is_running() {
+                ended = self.trip(Trip::rig_fault(t_s));
             }
-        };
+            Default::default()
+        });
 
         if self.is_running() && self.next_tick >= self.total_ticks {
             self.status = Status::Completed;
@@ -303,6 +294,12 @@ impl Experiment {
         sample.u_i_pa = terms.i_pa;
         sample.u_ff_pa = terms.ff_pa;
         TickOutcome { sample, ended }
+    }
+
+    /// Latches a trip and returns the status to report as the end of the experiment.
+    fn trip(&mut self, trip: Trip) -> Option<Status> {
+        self.status = Status::Tripped { trip };
+        Some(self.status)
     }
 
     #[inline]
@@ -339,5 +336,103 @@ impl Experiment {
                 )
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::plant::SimRig;
+    use crate::rig::{RigFault, ValveOutput};
+    use crate::spec::ExperimentSpec;
+
+    /// A simulated rig whose sensors fail from a given tick on, recording every command written.
+    struct FailingRig {
+        inner: SimRig,
+        fail_from: usize,
+        reads: usize,
+        written: Vec<PressureCommand>,
+    }
+
+    impl Rig for FailingRig {
+        fn read_sensors(&mut self) -> Result<SensorReading, RigFault> {
+            self.reads += 1;
+            if self.reads > self.fail_from {
+                Err(RigFault::SensorRead)
+            } else {
+                self.inner.read_sensors()
+            }
+        }
+        fn write_valves(&mut self, command: PressureCommand) -> Result<ValveOutput, RigFault> {
+            self.written.push(command);
+            self.inner.write_valves(command)
+        }
+        fn safe_command(&self) -> PressureCommand {
+            self.inner.safe_command()
+        }
+    }
+
+    fn step_config() -> ExperimentConfig {
+        let json = r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}"#;
+        serde_json::from_str::<ExperimentSpec>(json)
+            .unwrap()
+            .resolve()
+            .unwrap()
+    }
+
+    #[test]
+    fn a_sensor_fault_trips_and_commands_the_safe_state() {
+        let config = step_config();
+        let mut rig = FailingRig {
+            inner: SimRig::new(config.plant),
+            fail_from: 50,
+            reads: 0,
+            written: Vec::new(),
+        };
+        let mut experiment = Experiment::new(&config);
+        let mut ended = None;
+        for _ in 0..100 {
+            let outcome = experiment.tick(&mut rig);
+            if outcome.ended.is_some() {
+                ended = outcome.ended;
+                break;
+            }
+        }
+        let Some(Status::Tripped { trip }) = ended else {
+            panic!("{ended:?}")
+        };
+        assert_eq!(trip.reason, TripReason::RigFault);
+        assert_eq!(rig.written.len(), 51);
+        assert_eq!(*rig.written.last().unwrap(), rig.safe_command());
+        assert_ne!(
+            rig.written[49],
+            rig.safe_command(),
+            "the controller was acting before the fault"
+        );
+    }
+
+    #[test]
+    fn stop_takes_effect_on_the_next_tick_and_latches() {
+        let config = step_config();
+        let mut rig = SimRig::new(config.plant);
+        let mut experiment = Experiment::new(&config);
+        for _ in 0..10 {
+            experiment.tick(&mut rig);
+        }
+        experiment.stop(StopReason::Estop);
+        let outcome = experiment.tick(&mut rig);
+        assert_eq!(
+            (outcome.sample.p1_cmd_pa, outcome.sample.p2_cmd_pa),
+            (rig.safe_command().p1_pa, rig.safe_command().p2_pa)
+        );
+        assert_eq!(
+            experiment.status(),
+            Status::Stopped {
+                reason: StopReason::Estop
+            }
+        );
+        // Latched: later ticks keep the safe command.
+        let later = experiment.tick(&mut rig);
+        assert_eq!(later.sample.p1_cmd_pa, rig.safe_command().p1_pa);
     }
 }
