@@ -133,9 +133,9 @@ pub struct Assumptions {
     /// [`AM04_PRESSURE_RATE_PSI_PER_S`] (from §4.1's 8.64 mm/s); the others are scaled by internal
     /// volume (∝ D²·L from Table 2.1), RUB-125 ×15.9 and AM-02 ×11.9.
     pub max_pressure_rate_psi_per_s: f64,
-    /// First-order pressure lag of valve plus muscle volume used by default. Not in the report; chosen
-    /// so that the Table 4.1 and 4.2 gains are stable as they were on the real rig (see
-    /// `analysis` for the margins it leaves).
+    /// First-order pressure lag of valve plus muscle volume used by default. Not in the report: 1 ms
+    /// for RUB-125 and AM-02 (their Table 4.1 loops tolerate up to 3.3 ms and any lag respectively),
+    /// [`AM04_PRESSURE_LAG_S`] for AM-04. See `analysis` for the margins these leave.
     pub pressure_lag_s: f64,
 }
 
@@ -355,19 +355,24 @@ pub static AM_04: MusclePreset = MusclePreset {
         operating_contraction: 0.235,
         max_pressure_psi: 50.0,
         max_pressure_rate_psi_per_s: AM04_PRESSURE_RATE_PSI_PER_S,
-        pressure_lag_s: DEFAULT_PRESSURE_LAG_S,
+        pressure_lag_s: AM04_PRESSURE_LAG_S,
     },
 };
 
-/// Default pressure lag for every preset (see [`Assumptions::pressure_lag_s`]).
+/// Default pressure lag of RUB-125 and AM-02 (see [`Assumptions::pressure_lag_s`]).
 pub const DEFAULT_PRESSURE_LAG_S: f64 = 0.001;
 
-/// AM-04's flow limit as a pressure rate. With a pressure rate limit the PI step of Table 4.1 rings
-/// the lightly damped mode (the rate-limited valve cannot follow the controller at 10 Hz, which sustains
-/// a small oscillation); 1.5 psi/s is the highest rate, in steps of 0.5 psi/s, at which the link,
-/// ringing included, stays under §4.1's 8.64 mm/s (0.192 rad/s at r = 0.045 m). The quasi-static
-/// contraction speed at this rate is 1.7 mm/s.
-pub const AM04_PRESSURE_RATE_PSI_PER_S: f64 = 1.5;
+/// AM-04's flow limit as a pressure rate: 3 psi/s. Its Table 4.1 PI step then contracts at up to
+/// 7.1 mm/s (0.157 rad/s at the link, ringing included), under §4.1's 8.64 mm/s, while the report's
+/// 4 s, 5° sine (0.137 rad/s peak) remains mostly feasible (amplitude ratio 0.68 under PI). A faster
+/// limit breaks the 8.64 mm/s bound at the step's reversal, where the pressure slope flips.
+pub const AM04_PRESSURE_RATE_PSI_PER_S: f64 = 3.0;
+
+/// AM-04's pressure lag: 80 ms, for "the large air capacity of the muscle and the small inlet" (§4.1),
+/// 16× RUB-125's volume. The Table 4.1 PI loop is stable for lags under 3.2 ms or over 54 ms (see
+/// `analysis`); only the long one fits a muscle this large, and it is what keeps the rate-limited
+/// valve from sustaining a 10 Hz limit cycle (with a 1 ms lag it rings at ±0.3° for ever).
+pub const AM04_PRESSURE_LAG_S: f64 = 0.080;
 
 #[cfg(test)]
 mod tests {
