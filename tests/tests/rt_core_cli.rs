@@ -62,6 +62,23 @@ fn the_shipped_example_simulates_and_writes_its_samples() {
     assert_eq!(lines.count(), 3000);
 }
 
+/// The issue's own example (2 ms lag) rings far more than the shipped default (1 ms): what the loop
+/// analysis predicts (phase margin 4.9° against 8.8°).
+#[test]
+fn more_pressure_lag_means_more_overshoot() {
+    let overshoot = |file: &str| {
+        let path = workspace_root().join("examples").join(file);
+        json(&rt_core(&["simulate", path.to_str().unwrap()], ""))["metrics"]["overshoot_pct"]
+            .as_f64()
+            .unwrap()
+    };
+    let (fast, slow) = (
+        overshoot("step-rub125.json"),
+        overshoot("step-rub125-lag-2ms.json"),
+    );
+    assert!(slow > 2.0 * fast, "1 ms: {fast} %, 2 ms: {slow} %");
+}
+
 #[test]
 fn stdin_descriptions_and_identification_results() {
     let out = rt_core(
