@@ -189,7 +189,7 @@ impl Controller {
     fn feed_forward_pa(&self, gains: &Gains, theta_ref_rad: f64) -> f64 {
         match gains.feed_forward {
             Some(ff) => {
-                let rate = (theta_ref_rad - self.filtered_ref_rad) / ff.lpf_tau_s;
+                let rate = (theta_ref_rad - self.filtered_ref_rad) * ff.lpf_tau_s.recip();
                 ff.kfp_pa_per_rad * self.filtered_ref_rad + ff.kfv_pa_s_per_rad * rate
             }
             None => 0.0,

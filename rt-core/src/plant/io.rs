@@ -27,6 +27,15 @@ pub const DAC_LSB_V: f64 = 20.0 / 4096.0;
 pub const SENSOR_FULL_SCALE_PA: f64 = 1.0e6;
 /// One ADC step: 12 bits over ±5 V.
 pub const ADC_LSB_V: f64 = 10.0 / 4096.0;
+// Reciprocals as constants: the hot path multiplies instead of dividing.
+const COUNTS_PER_RAD: f64 = 1.0 / ENCODER_COUNT_RAD;
+const VALVE_V_PER_PA: f64 = VALVE_FULL_SCALE_V / VALVE_FULL_SCALE_PA;
+const VALVE_PA_PER_V: f64 = VALVE_FULL_SCALE_PA / VALVE_FULL_SCALE_V;
+const DAC_CODES_PER_V: f64 = 4096.0 / 20.0;
+const ADC_CODES_PER_V: f64 = 4096.0 / 10.0;
+const SENSOR_V_PER_PA: f64 = 4.0 / SENSOR_FULL_SCALE_PA;
+const SENSOR_PA_PER_V: f64 = SENSOR_FULL_SCALE_PA / 4.0;
+
 /// Valve accuracy (Table 2.2: 0.5 % of full scale).
 pub const VALVE_ACCURACY_PA: f64 = 0.005 * VALVE_FULL_SCALE_PA;
 
@@ -81,7 +90,7 @@ impl IoChain {
     #[inline]
     pub fn encoder(&self, theta_rad: f64) -> f64 {
         if self.quantization {
-            round_nearest(theta_rad / ENCODER_COUNT_RAD) * ENCODER_COUNT_RAD
+            round_nearest(theta_rad * COUNTS_PER_RAD) * ENCODER_COUNT_RAD
         } else {
             theta_rad
         }
@@ -90,10 +99,9 @@ impl IoChain {
     /// Converts a pressure command to the DAC voltage actually written (V = Kv·P, clamped to 0–10 V).
     #[inline]
     pub fn valve_volts(&self, command_pa: f64) -> f64 {
-        let v =
-            (command_pa / VALVE_FULL_SCALE_PA * VALVE_FULL_SCALE_V).clamp(0.0, VALVE_FULL_SCALE_V);
+        let v = (command_pa * VALVE_V_PER_PA).clamp(0.0, VALVE_FULL_SCALE_V);
         if self.quantization {
-            round_nearest(v / DAC_LSB_V) * DAC_LSB_V
+            round_nearest(v * DAC_CODES_PER_V) * DAC_LSB_V
         } else {
             v
         }
@@ -102,21 +110,20 @@ impl IoChain {
     /// The pressure valve `i` (0 or 1) delivers for a command voltage, including its accuracy error.
     #[inline]
     pub fn valve_output_pa(&self, i: usize, volts: f64) -> f64 {
-        (volts / VALVE_FULL_SCALE_V * VALVE_FULL_SCALE_PA + self.valve_offset_pa[i])
-            .clamp(0.0, VALVE_FULL_SCALE_PA)
+        (volts * VALVE_PA_PER_V + self.valve_offset_pa[i]).clamp(0.0, VALVE_FULL_SCALE_PA)
     }
 
     /// A pressure sensor's reading (through its 1–5 V output and the ADC) of the true pressure.
     #[inline]
     pub fn pressure_sensor(&mut self, p_pa: f64) -> f64 {
-        let mut v = 1.0 + 4.0 * p_pa / SENSOR_FULL_SCALE_PA;
+        let mut v = 1.0 + p_pa * SENSOR_V_PER_PA;
         if self.noise {
             v += self.sensor_noise.sample(&mut self.rng);
         }
         if self.quantization {
-            v = (round_nearest(v / ADC_LSB_V) * ADC_LSB_V).clamp(-5.0, 5.0 - ADC_LSB_V);
+            v = (round_nearest(v * ADC_CODES_PER_V) * ADC_LSB_V).clamp(-5.0, 5.0 - ADC_LSB_V);
         }
-        (v - 1.0) / 4.0 * SENSOR_FULL_SCALE_PA
+        (v - 1.0) * SENSOR_PA_PER_V
     }
 }
 
