@@ -6,7 +6,7 @@
 //! experiment ends at that tick with both muscles commanded to P0. `tick` allocates nothing, reads no
 //! clock and does no I/O beyond the [`Rig`] it is handed.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::controller::{ControlTerms, Controller, Gains};
 use crate::reference::Reference;
@@ -14,7 +14,7 @@ use crate::rig::{PressureCommand, Rig, SensorReading};
 use crate::spec::{Envelope, ExperimentConfig, Program};
 
 /// Everything recorded at one tick. Angles in radians, pressures in pascals, voltages in volts.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Sample {
     /// Tick index from the experiment's start (0-based): the sequence number of the sample.
     pub seq: u64,
@@ -37,7 +37,7 @@ pub struct Sample {
 }
 
 /// Why a trip happened.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TripReason {
     /// |θ| crossed the envelope's angle limit.
@@ -46,6 +46,10 @@ pub enum TripReason {
     PressureLimit,
     /// The rig's I/O failed.
     RigFault,
+    /// The operator pressed the emergency stop.
+    Estop,
+    /// The controlling server stopped sending heartbeats during an experiment.
+    Watchdog,
 }
 
 impl TripReason {
@@ -54,12 +58,14 @@ impl TripReason {
             TripReason::AngleLimit => "angle_limit",
             TripReason::PressureLimit => "pressure_limit",
             TripReason::RigFault => "rig_fault",
+            TripReason::Estop => "estop",
+            TripReason::Watchdog => "watchdog",
         }
     }
 }
 
 /// A latched trip: the reason, when, and the measured value against its limit (SI).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Trip {
     pub reason: TripReason,
     pub t_s: f64,
@@ -68,13 +74,18 @@ pub struct Trip {
 }
 
 impl Trip {
-    fn rig_fault(t_s: f64) -> Trip {
+    /// A trip that carries no measured value (fault, e-stop, watchdog).
+    pub fn without_value(reason: TripReason, t_s: f64) -> Trip {
         Trip {
-            reason: TripReason::RigFault,
+            reason,
             t_s,
             value: 0.0,
             limit: 0.0,
         }
+    }
+
+    fn rig_fault(t_s: f64) -> Trip {
+        Trip::without_value(TripReason::RigFault, t_s)
     }
 }
 
@@ -96,12 +107,16 @@ impl std::fmt::Display for Trip {
                 self.t_s
             ),
             TripReason::RigFault => write!(f, "rig I/O fault at t = {:.4} s", self.t_s),
+            TripReason::Estop => write!(f, "emergency stop at t = {:.4} s", self.t_s),
+            TripReason::Watchdog => {
+                write!(f, "heartbeats stopped; watchdog at t = {:.4} s", self.t_s)
+            }
         }
     }
 }
 
 /// How far an experiment has got.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "state", rename_all = "snake_case")]
 pub enum Status {
     Running,
@@ -116,7 +131,7 @@ pub enum Status {
 }
 
 /// Why the caller ended an experiment early.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StopReason {
     Stop,
@@ -185,6 +200,11 @@ impl Experiment {
 
     pub fn status(&self) -> Status {
         self.status
+    }
+
+    /// Number of ticks the experiment lasts if nothing ends it early.
+    pub fn total_ticks(&self) -> u64 {
+        self.total_ticks
     }
 
     pub fn is_running(&self) -> bool {

@@ -8,6 +8,7 @@
 //! Start at [`runner::simulate`] for a whole run, or [`experiment::Experiment::tick`] for one tick.
 
 pub mod analysis;
+pub mod client;
 pub mod controller;
 pub mod error;
 pub mod experiment;
@@ -15,9 +16,11 @@ pub mod identify;
 pub mod metrics;
 pub mod muscle;
 pub mod plant;
+pub mod protocol;
 pub mod reference;
 pub mod rig;
 pub mod runner;
+pub mod serve;
 pub mod spec;
 pub mod units;
 

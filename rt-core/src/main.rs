@@ -40,6 +40,41 @@ enum Command {
     },
     /// Print the muscle presets (every figure of the report's tables, and the assumptions) as JSON.
     Presets,
+    /// Drive a rig in real time and serve one controlling client (plus observers) over the wire
+    /// protocol (PROTOCOL.md). Prints one JSON line with the listening addresses once ready.
+    Serve {
+        /// Unix socket to listen on.
+        #[arg(long, value_name = "PATH")]
+        socket: Option<PathBuf>,
+        /// TCP address to listen on (e.g. 127.0.0.1:7400; port 0 picks a free one).
+        #[arg(long, value_name = "ADDR")]
+        tcp: Option<String>,
+        /// The rig's name.
+        #[arg(long, default_value = "sim")]
+        name: String,
+        /// The simulated rig's muscle preset.
+        #[arg(long, default_value = "rub-125")]
+        muscle: String,
+        /// Loop rate, Hz (100 to 10,000).
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Heartbeat timeout during experiments, milliseconds.
+        #[arg(long, default_value_t = 250.0)]
+        watchdog_ms: f64,
+        /// Do not ask for SCHED_FIFO and mlockall.
+        #[arg(long)]
+        no_realtime: bool,
+    },
+    /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate.
+    BenchLoop {
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Do not ask for SCHED_FIFO and mlockall.
+        #[arg(long)]
+        no_realtime: bool,
+    },
 }
 
 /// A failure that is the user's to fix (exit code 2).
@@ -76,6 +111,59 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Analyze { file } => {
             let config = load(&file)?;
             print_json(&rt_core::analysis::analyze(&config))
+        }
+        Command::Serve {
+            socket,
+            tcp,
+            name,
+            muscle,
+            rate,
+            watchdog_ms,
+            no_realtime,
+        } => {
+            let muscle = rt_core::muscle::MuscleId::from_name(&muscle).ok_or_else(|| {
+                UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)"))
+            })?;
+            if !(watchdog_ms.is_finite() && (10.0..=60_000.0).contains(&watchdog_ms)) {
+                return Err(UsageError("--watchdog-ms must be between 10 and 60000".into()).into());
+            }
+            let options = rt_core::serve::ServeOptions {
+                name,
+                muscle,
+                rate_hz: rate,
+                watchdog_s: watchdog_ms / 1000.0,
+                unix_socket: socket,
+                tcp,
+                realtime: !no_realtime,
+            };
+            rt_core::serve::serve(options, |listening| {
+                let line = serde_json::json!({
+                    "listening": {
+                        "socket": listening.unix_socket.as_ref().map(|p| p.display().to_string()),
+                        "tcp": listening.tcp.map(|a| a.to_string()),
+                    }
+                });
+                println!("{line}");
+            })
+            .map_err(|e| match e {
+                rt_core::serve::ServeError::Listen { .. } => anyhow::Error::new(e),
+                other => UsageError(other.to_string()).into(),
+            })
+        }
+        Command::BenchLoop {
+            seconds,
+            rate,
+            no_realtime,
+        } => {
+            if !(seconds.is_finite() && (0.1..=3600.0).contains(&seconds))
+                || !(100.0..=10_000.0).contains(&rate)
+            {
+                return Err(UsageError(
+                    "--seconds must be 0.1..=3600 and --rate 100..=10000".into(),
+                )
+                .into());
+            }
+            print_json(&rt_core::serve::bench_loop(seconds, rate, !no_realtime))
         }
         Command::Presets => {
             let presets: Vec<_> = rt_core::muscle::MuscleId::ALL

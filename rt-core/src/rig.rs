@@ -5,10 +5,10 @@
 //! experiments never know which one they drive. Implementations must not allocate or block in
 //! `read_sensors`/`write_valves`: they are called on the real-time path.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What the rig's sensors report at one instant, converted to SI.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct SensorReading {
     /// Link angle from the encoder, radians (positive in the direction muscle 1 pulls).
     pub theta_rad: f64,
@@ -19,14 +19,14 @@ pub struct SensorReading {
 }
 
 /// Pressure commands for the two proportional valves, pascals (gauge).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct PressureCommand {
     pub p1_pa: f64,
     pub p2_pa: f64,
 }
 
 /// What actually went out to the valves after conversion (V = Kv·Pr) and the DAC, volts.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct ValveOutput {
     pub v1_volts: f64,
     pub v2_volts: f64,
@@ -58,5 +58,12 @@ pub trait Rig {
     /// where time passes by itself, does nothing.
     fn advance(&mut self, dt_s: f64) {
         let _ = dt_s;
+    }
+
+    /// Puts the link at `theta_rad`, at rest, for a free-vibration test. A simulator can; on hardware
+    /// the technician holds the link by hand, so the default says it cannot (returns false).
+    fn place_link(&mut self, theta_rad: f64) -> bool {
+        let _ = theta_rad;
+        false
     }
 }

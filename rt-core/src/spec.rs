@@ -116,6 +116,55 @@ pub enum ReferenceSpec {
     },
 }
 
+impl ControllerSpec {
+    /// The `kind` tag.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            ControllerSpec::Pi { .. } => "pi",
+            ControllerSpec::PiFf { .. } => "pi_ff",
+        }
+    }
+
+    /// Validates the gains and converts them to SI; omitted gains take the preset's tables (4.1 for
+    /// `pi`, 4.2 for `pi_ff`).
+    pub fn resolve(&self, preset: &MusclePreset) -> Result<Gains, SpecError> {
+        let gain = |field: &str, value: Option<f64>, default: f64| -> Result<f64, SpecError> {
+            let v = value.unwrap_or(default);
+            check_range(field, v, 0.0, MAX_GAIN, "in the report's psi units")?;
+            Ok(psi_to_pa(v))
+        };
+        match self {
+            ControllerSpec::Pi { kp, ki } => Ok(Gains {
+                kp_pa_per_rad: gain("controller.kp", *kp, preset.pi.kp_psi_per_rad)?,
+                ki_pa_per_rad_s: gain("controller.ki", *ki, preset.pi.ki_psi_per_rad_s)?,
+                feed_forward: None,
+            }),
+            ControllerSpec::PiFf {
+                kp,
+                ki,
+                kfp,
+                kfv,
+                lpf_tau_s,
+                error_against,
+            } => {
+                let ff = preset.feed_forward;
+                let lpf_tau_s = lpf_tau_s.unwrap_or(ff.lpf_tau_s);
+                check_range("controller.lpf_tau_s", lpf_tau_s, 1e-3, 10.0, "s")?;
+                Ok(Gains {
+                    kp_pa_per_rad: gain("controller.kp", *kp, ff.kp_psi_per_rad)?,
+                    ki_pa_per_rad_s: gain("controller.ki", *ki, ff.ki_psi_per_rad_s)?,
+                    feed_forward: Some(FeedForward {
+                        kfp_pa_per_rad: gain("controller.kfp", *kfp, ff.kfp_psi_per_rad)?,
+                        kfv_pa_s_per_rad: gain("controller.kfv", *kfv, ff.kfv_psi_s_per_rad)?,
+                        lpf_tau_s,
+                        error_against: *error_against,
+                    }),
+                })
+            }
+        }
+    }
+}
+
 impl ReferenceSpec {
     /// The `kind` tag, for listings and filters.
     pub fn kind(&self) -> &'static str {
@@ -413,11 +462,6 @@ impl ExperimentSpec {
     }
 
     fn resolve_gains(&self, preset: &MusclePreset) -> Result<Gains, SpecError> {
-        let gain = |field: &str, value: Option<f64>, default: f64| -> Result<f64, SpecError> {
-            let v = value.unwrap_or(default);
-            check_range(field, v, 0.0, MAX_GAIN, "in the report's psi units")?;
-            Ok(psi_to_pa(v))
-        };
         match &self.controller {
             None => Err(SpecError::invalid(
                 "controller",
@@ -426,33 +470,7 @@ impl ExperimentSpec {
                     self.reference.kind()
                 ),
             )),
-            Some(ControllerSpec::Pi { kp, ki }) => Ok(Gains {
-                kp_pa_per_rad: gain("controller.kp", *kp, preset.pi.kp_psi_per_rad)?,
-                ki_pa_per_rad_s: gain("controller.ki", *ki, preset.pi.ki_psi_per_rad_s)?,
-                feed_forward: None,
-            }),
-            Some(ControllerSpec::PiFf {
-                kp,
-                ki,
-                kfp,
-                kfv,
-                lpf_tau_s,
-                error_against,
-            }) => {
-                let ff = preset.feed_forward;
-                let lpf_tau_s = lpf_tau_s.unwrap_or(ff.lpf_tau_s);
-                check_range("controller.lpf_tau_s", lpf_tau_s, 1e-3, 10.0, "s")?;
-                Ok(Gains {
-                    kp_pa_per_rad: gain("controller.kp", *kp, ff.kp_psi_per_rad)?,
-                    ki_pa_per_rad_s: gain("controller.ki", *ki, ff.ki_psi_per_rad_s)?,
-                    feed_forward: Some(FeedForward {
-                        kfp_pa_per_rad: gain("controller.kfp", *kfp, ff.kfp_psi_per_rad)?,
-                        kfv_pa_s_per_rad: gain("controller.kfv", *kfv, ff.kfv_psi_s_per_rad)?,
-                        lpf_tau_s,
-                        error_against: *error_against,
-                    }),
-                })
-            }
+            Some(controller) => controller.resolve(preset),
         }
     }
 

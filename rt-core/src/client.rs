@@ -1,0 +1,136 @@
+//! The one client of the core's protocol: connect over a Unix socket or TCP, say hello, send
+//! commands, receive telemetry. Blocking std I/O with a reader thread that decodes frames into a
+//! channel, so any caller (a test, the async server through a blocking task) can use it.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+use std::os::unix::net::UnixStream;
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::thread;
+use std::time::Duration;
+
+use crate::protocol::{
+    ClientMessage, CoreMessage, FrameDecoder, PROTOCOL_VERSION, RigDescription, Role, encode,
+};
+
+/// Why a connection failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("cannot connect to {endpoint}: {source}")]
+    Connect {
+        endpoint: String,
+        source: std::io::Error,
+    },
+    #[error("endpoint {0:?} is neither unix:PATH nor tcp://HOST:PORT")]
+    Endpoint(String),
+    #[error("connection lost: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("the core did not say hello in time")]
+    NoHello,
+    #[error("the core refused the hello: {0}")]
+    Refused(String),
+}
+
+/// An open connection to a core.
+pub struct Client {
+    writer: Box<dyn Write + Send>,
+    incoming: Receiver<CoreMessage>,
+    pub rig: RigDescription,
+    pub role: Role,
+}
+
+impl Client {
+    /// Connects to `unix:PATH` (or a bare path) or `tcp://HOST:PORT` and says hello as `name`.
+    pub fn connect(endpoint: &str, name: &str) -> Result<Client, ClientError> {
+        let connect_err = |source| ClientError::Connect {
+            endpoint: endpoint.to_string(),
+            source,
+        };
+        if let Some(addr) = endpoint.strip_prefix("tcp://") {
+            let stream = TcpStream::connect(addr).map_err(connect_err)?;
+            let _ = stream.set_nodelay(true);
+            let reader = stream.try_clone()?;
+            Client::handshake(Box::new(stream), Box::new(reader), name)
+        } else {
+            let path = endpoint.strip_prefix("unix:").unwrap_or(endpoint);
+            if path.is_empty() || path.contains("://") {
+                return Err(ClientError::Endpoint(endpoint.to_string()));
+            }
+            let stream = UnixStream::connect(path).map_err(connect_err)?;
+            let reader = stream.try_clone()?;
+            Client::handshake(Box::new(stream), Box::new(reader), name)
+        }
+    }
+
+    fn handshake(
+        mut writer: Box<dyn Write + Send>,
+        mut reader: Box<dyn Read + Send>,
+        name: &str,
+    ) -> Result<Client, ClientError> {
+        let (tx, rx) = mpsc::channel();
+        thread::Builder::new()
+            .name("rt-client-read".into())
+            .spawn(move || {
+                let mut decoder = FrameDecoder::new();
+                let mut buf = vec![0u8; 64 * 1024];
+                while let Ok(n) = reader.read(&mut buf) {
+                    if n == 0 {
+                        break;
+                    }
+                    decoder.push(&buf[..n]);
+                    while let Some(frame) = decoder.next_message::<CoreMessage>() {
+                        let message = frame.unwrap_or_else(|e| CoreMessage::Error {
+                            message: e.to_string(),
+                        });
+                        if tx.send(message).is_err() {
+                            return;
+                        }
+                    }
+                }
+            })?;
+        writer.write_all(&encode(&ClientMessage::Hello {
+            protocol: PROTOCOL_VERSION,
+            client: Some(name.to_string()),
+        }))?;
+        loop {
+            match rx.recv_timeout(Duration::from_secs(5)) {
+                Ok(CoreMessage::Hello { rig, role, .. }) => {
+                    return Ok(Client {
+                        writer,
+                        incoming: rx,
+                        rig,
+                        role,
+                    });
+                }
+                Ok(CoreMessage::Error { message }) => return Err(ClientError::Refused(message)),
+                Ok(_) => continue,
+                Err(_) => return Err(ClientError::NoHello),
+            }
+        }
+    }
+
+    /// Sends one message.
+    pub fn send(&mut self, message: &ClientMessage) -> Result<(), ClientError> {
+        self.send_raw(&encode(message))
+    }
+
+    /// Sends raw bytes (for tests of the core's handling of bad frames).
+    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), ClientError> {
+        self.writer.write_all(bytes)?;
+        self.writer.flush()?;
+        Ok(())
+    }
+
+    /// The next message, waiting at most `timeout`; None on timeout or when the core has gone.
+    pub fn recv_timeout(&self, timeout: Duration) -> Option<CoreMessage> {
+        match self.incoming.recv_timeout(timeout) {
+            Ok(m) => Some(m),
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
+        }
+    }
+
+    /// Whether the core has closed the connection (no more messages will come).
+    pub fn recv(&self) -> Option<CoreMessage> {
+        self.incoming.recv().ok()
+    }
+}

@@ -1,0 +1,145 @@
+//! Listeners and connections: each accepted stream gets a reader thread (bytes → frames → hub) and a
+//! writer thread (hub → bytes). A frame that stays incomplete for [`TRUNCATION_TIMEOUT`] is reported as
+//! truncated and dropped, so a half-sent frame never stalls a connection.
+
+use std::io::{ErrorKind, Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Sender, sync_channel};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use crate::protocol::{ClientMessage, FrameDecoder};
+
+use super::hub::{Frame, HubInput};
+
+/// How long an incomplete frame may wait for the rest of its bytes.
+pub const TRUNCATION_TIMEOUT: Duration = Duration::from_secs(1);
+/// Frames queued for one connection's writer (about 10 s of 1 kHz telemetry).
+const OUT_QUEUE: usize = 1024;
+const READ_POLL: Duration = Duration::from_millis(100);
+
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+/// A stream the core can serve: Unix or TCP.
+pub trait Stream: Read + Write + Send + 'static {
+    fn split(&self) -> std::io::Result<Self>
+    where
+        Self: Sized;
+    fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()>;
+}
+
+impl Stream for UnixStream {
+    fn split(&self) -> std::io::Result<Self> {
+        self.try_clone()
+    }
+    fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()> {
+        UnixStream::set_read_timeout(self, timeout)
+    }
+}
+
+impl Stream for TcpStream {
+    fn split(&self) -> std::io::Result<Self> {
+        self.try_clone()
+    }
+    fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()> {
+        let _ = self.set_nodelay(true);
+        TcpStream::set_read_timeout(self, timeout)
+    }
+}
+
+/// Accepts Unix connections for ever on a thread of its own.
+pub fn accept_unix(listener: UnixListener, hub: Sender<HubInput>) {
+    thread::Builder::new()
+        .name("accept-unix".into())
+        .spawn(move || {
+            for stream in listener.incoming().flatten() {
+                start_connection(stream, hub.clone());
+            }
+        })
+        .expect("spawning the accept thread");
+}
+
+/// Accepts TCP connections for ever on a thread of its own.
+pub fn accept_tcp(listener: TcpListener, hub: Sender<HubInput>) {
+    thread::Builder::new()
+        .name("accept-tcp".into())
+        .spawn(move || {
+            for stream in listener.incoming().flatten() {
+                start_connection(stream, hub.clone());
+            }
+        })
+        .expect("spawning the accept thread");
+}
+
+fn start_connection<S: Stream>(stream: S, hub: Sender<HubInput>) {
+    let Ok(mut writer) = stream.split() else {
+        return;
+    };
+    if stream.set_read_timeout(Some(READ_POLL)).is_err() {
+        return;
+    }
+    let id = NEXT_ID.fetch_add(1, Ordering::Relaxed);
+    let (out_tx, out_rx) = sync_channel::<Frame>(OUT_QUEUE);
+    if hub.send(HubInput::Connected { id, out: out_tx }).is_err() {
+        return;
+    }
+    let _ = thread::Builder::new()
+        .name(format!("conn-{id}-write"))
+        .spawn(move || {
+            for frame in out_rx {
+                if writer.write_all(&frame).is_err() {
+                    break;
+                }
+            }
+        });
+    let _ = thread::Builder::new()
+        .name(format!("conn-{id}-read"))
+        .spawn(move || read_loop(id, stream, hub));
+}
+
+fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
+    let mut decoder = FrameDecoder::new();
+    let mut buf = vec![0u8; 64 * 1024];
+    let mut incomplete_since: Option<Instant> = None;
+    loop {
+        match stream.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => decoder.push(&buf[..n]),
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
+                ) => {}
+            Err(_) => break,
+        }
+        while let Some(result) = decoder.next_message::<ClientMessage>() {
+            let input = match result {
+                Ok(message) => HubInput::Message { id, message },
+                Err(e) => HubInput::BadFrame {
+                    id,
+                    message: e.to_string(),
+                },
+            };
+            if hub.send(input).is_err() {
+                return;
+            }
+        }
+        if decoder.pending() == 0 {
+            incomplete_since = None;
+        } else if incomplete_since.get_or_insert_with(Instant::now).elapsed() >= TRUNCATION_TIMEOUT
+        {
+            let message = format!(
+                "truncated frame: {} bytes waited {TRUNCATION_TIMEOUT:?} for the rest; dropped",
+                decoder.pending()
+            );
+            decoder.reset();
+            incomplete_since = None;
+            if hub.send(HubInput::BadFrame { id, message }).is_err() {
+                return;
+            }
+        }
+    }
+    let _ = hub.send(HubInput::Disconnected { id });
+}

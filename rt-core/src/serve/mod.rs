@@ -1,0 +1,294 @@
+//! `rt-core serve`: the long-running process that drives one rig in real time and serves one
+//! controlling client (plus read-only observers) over the [`crate::protocol`].
+//!
+//! Threads: `rt-loop` (the fixed-rate loop, [`rt_loop`]), `hub` (owns the loop's queue ends,
+//! [`hub`]), one accept thread per listener and a reader and a writer per connection ([`conn`]).
+//! This is the crate's I/O edge: the modules above it stay pure.
+
+pub mod clock;
+pub mod conn;
+pub mod hub;
+pub mod rt_loop;
+
+use std::net::TcpListener;
+use std::os::unix::net::UnixListener;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::sync::mpsc;
+use std::thread;
+
+use serde::Serialize;
+
+use crate::muscle::MuscleId;
+use crate::plant::{PlantConfig, SimRig};
+use crate::protocol::{LoopStats, RigDescription};
+use crate::units::{pa_to_psi, rad_to_deg};
+
+use rt_loop::{OverrunPolicy, RtLoop};
+
+/// How to run the core.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub name: String,
+    pub muscle: MuscleId,
+    pub rate_hz: f64,
+    pub watchdog_s: f64,
+    pub unix_socket: Option<PathBuf>,
+    pub tcp: Option<String>,
+    /// Ask for SCHED_FIFO and mlockall (warn if refused).
+    pub realtime: bool,
+}
+
+/// Why the core could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error("no listener: give a Unix socket path, a TCP address, or both")]
+    NoListener,
+    #[error("rate {0} Hz is outside 100..=10000")]
+    Rate(f64),
+    #[error("cannot listen on {what}: {source}")]
+    Listen {
+        what: String,
+        source: std::io::Error,
+    },
+}
+
+/// Where the core listens once started (the TCP address resolved, for port 0).
+#[derive(Debug, Clone)]
+pub struct Listening {
+    pub unix_socket: Option<PathBuf>,
+    pub tcp: Option<std::net::SocketAddr>,
+}
+
+/// The rig description a simulated rig of `muscle` announces.
+pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64) -> RigDescription {
+    let preset = muscle.preset();
+    RigDescription {
+        name: name.to_string(),
+        muscle,
+        backend: "simulator".into(),
+        rate_hz,
+        watchdog_s,
+        max_angle_deg: preset.default_max_angle_deg(),
+        max_pressure_psi: preset.default_max_pressure_psi(),
+        basic_pressure_psi: preset.assumptions.basic_pressure_psi,
+    }
+}
+
+/// Starts the core on a simulated rig and serves until the process ends. `on_listening` is called
+/// once the listeners are bound (the binary prints it; tests read it).
+pub fn serve(
+    options: ServeOptions,
+    on_listening: impl FnOnce(&Listening),
+) -> Result<(), ServeError> {
+    if !(100.0..=10_000.0).contains(&options.rate_hz) {
+        return Err(ServeError::Rate(options.rate_hz));
+    }
+    if options.unix_socket.is_none() && options.tcp.is_none() {
+        return Err(ServeError::NoListener);
+    }
+    let unix = match &options.unix_socket {
+        Some(path) => {
+            let _ = std::fs::remove_file(path);
+            Some(
+                UnixListener::bind(path).map_err(|source| ServeError::Listen {
+                    what: path.display().to_string(),
+                    source,
+                })?,
+            )
+        }
+        None => None,
+    };
+    let tcp = match &options.tcp {
+        Some(addr) => Some(
+            TcpListener::bind(addr).map_err(|source| ServeError::Listen {
+                what: addr.clone(),
+                source,
+            })?,
+        ),
+        None => None,
+    };
+    let listening = Listening {
+        unix_socket: options.unix_socket.clone(),
+        tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()),
+    };
+
+    let rig = SimRig::new(PlantConfig::from_preset(options.muscle.preset()));
+    let description = describe_sim(
+        &options.name,
+        options.muscle,
+        options.rate_hz,
+        options.watchdog_s,
+    );
+    let (rt, ends) = RtLoop::new(
+        rig,
+        options.rate_hz,
+        options.watchdog_s,
+        OverrunPolicy::CatchUp,
+    );
+    let stop = Arc::new(AtomicBool::new(false));
+    let realtime = options.realtime;
+    let loop_stop = stop.clone();
+    let rt_thread = thread::Builder::new()
+        .name("rt-loop".into())
+        .spawn(move || {
+            if realtime {
+                for warning in clock::try_realtime(80) {
+                    eprintln!("rt-core: warning: {warning}");
+                }
+            }
+            rt.run(&loop_stop);
+        })
+        .expect("spawning the loop thread");
+
+    let (hub_tx, hub_rx) = mpsc::channel();
+    if let Some(listener) = unix {
+        conn::accept_unix(listener, hub_tx.clone());
+    }
+    if let Some(listener) = tcp {
+        conn::accept_tcp(listener, hub_tx.clone());
+    }
+    on_listening(&listening);
+    let hub = hub::Hub::new(description, ends, hub_rx);
+    let hub_thread = thread::Builder::new()
+        .name("hub".into())
+        .spawn(move || hub.run())
+        .expect("spawning the hub");
+    let _keep_open = hub_tx;
+    let _ = hub_thread.join();
+    let _ = rt_thread.join();
+    Ok(())
+}
+
+/// Jitter of the real loop and of a bare `clock_nanosleep` loop at the same rate.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchLoopReport {
+    pub rate_hz: f64,
+    pub seconds: f64,
+    pub rt_core: JitterFigures,
+    pub bare: JitterFigures,
+    pub p99_ratio: f64,
+}
+
+/// Wake-up jitter |actual − intended| in microseconds.
+#[derive(Debug, Clone, Serialize)]
+pub struct JitterFigures {
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub p999_us: f64,
+    pub max_us: f64,
+    pub overruns: u64,
+}
+
+impl From<LoopStats> for JitterFigures {
+    fn from(s: LoopStats) -> JitterFigures {
+        JitterFigures {
+            p50_us: s.p50_us,
+            p99_us: s.p99_us,
+            p999_us: s.p999_us,
+            max_us: s.max_us,
+            overruns: s.overruns,
+        }
+    }
+}
+
+/// Runs the real loop (simulator attached, a step experiment running and its telemetry drained) for
+/// `seconds`, then a bare absolute-deadline sleep loop for as long, and reports both.
+pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport {
+    use crate::experiment::Experiment;
+    use crate::spec::ExperimentSpec;
+    use rt_loop::RtCommand;
+
+    if realtime {
+        for warning in clock::try_realtime(80) {
+            eprintln!("rt-core: warning: {warning}");
+        }
+    }
+    let muscle = MuscleId::Rub125;
+    let rig = SimRig::new(PlantConfig::from_preset(muscle.preset()));
+    let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, OverrunPolicy::CatchUp);
+    let spec: ExperimentSpec = serde_json::from_value(serde_json::json!({
+        "muscle": muscle, "controller": {"kind": "pi_ff"},
+        "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2},
+        "duration_s": seconds + 5.0, "rate_hz": rate_hz
+    }))
+    .expect("a valid description");
+    let config = spec.resolve().expect("a valid description");
+    let _ = ends.commands.push(RtCommand::Start {
+        run: 1,
+        experiment: Box::new(Experiment::new(&config)),
+        place_link_rad: None,
+    });
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let loop_stop = stop.clone();
+    let handle = thread::Builder::new()
+        .name("rt-loop".into())
+        .spawn(move || {
+            if realtime {
+                let _ = clock::try_realtime(80);
+            }
+            rt.run(&loop_stop);
+        })
+        .expect("spawning the loop thread");
+    let ticks = (seconds * rate_hz) as usize;
+    let mut late = Vec::with_capacity(ticks);
+    let mut overruns = 0;
+    let mut samples = 0u64;
+    while late.len() < ticks {
+        while let Ok(t) = ends.timing.pop() {
+            late.push(t.late_ns);
+            overruns += t.overrun as u64;
+        }
+        while let Ok(item) = ends.telemetry.pop() {
+            if let rt_loop::Telemetry::Sample { .. } = item {
+                samples += 1;
+            }
+        }
+        thread::sleep(std::time::Duration::from_millis(1));
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = handle.join();
+    late.truncate(ticks);
+    let rt_stats = hub::summarize(&mut late, ticks as u64, overruns);
+    let _ = samples;
+
+    let bare_stats = thread::spawn(move || {
+        if realtime {
+            let _ = clock::try_realtime(80);
+        }
+        let period = (1e9 / rate_hz).round() as u64;
+        let mut late = Vec::with_capacity(ticks);
+        let mut overruns = 0;
+        let mut deadline = clock::now_ns() + period;
+        for _ in 0..ticks {
+            clock::sleep_until_ns(deadline);
+            late.push(clock::now_ns().saturating_sub(deadline));
+            if clock::now_ns() > deadline + period {
+                overruns += 1;
+            }
+            deadline += period;
+        }
+        hub::summarize(&mut late, ticks as u64, overruns)
+    })
+    .join()
+    .expect("the bare loop runs");
+
+    BenchLoopReport {
+        rate_hz,
+        seconds,
+        p99_ratio: if bare_stats.p99_us > 0.0 {
+            rt_stats.p99_us / bare_stats.p99_us
+        } else {
+            f64::NAN
+        },
+        rt_core: rt_stats.into(),
+        bare: bare_stats.into(),
+    }
+}
+
+/// The latest reading in the report's units (for status lines).
+pub fn reading_summary(theta_rad: f64, p1_pa: f64, p2_pa: f64) -> (f64, f64, f64) {
+    (rad_to_deg(theta_rad), pa_to_psi(p1_pa), pa_to_psi(p2_pa))
+}

@@ -1,0 +1,368 @@
+//! The fixed-rate loop: one thread that owns the rig and the running experiment, and talks to the rest
+//! of the process only through bounded lock-free SPSC queues (rtrb).
+//!
+//! Per tick: take queued commands, check the watchdog, tick the experiment (or hold the safe command
+//! when idle), let the rig's time pass, push the sample and any event, then sleep to the next absolute
+//! deadline. Nothing here allocates, locks, logs or does I/O: experiments arrive built and boxed, and
+//! finished ones leave through a return queue to be freed elsewhere.
+//!
+//! Overrun policy: a tick that wakes after its period has ended counts as an overrun. With the
+//! simulator ([`OverrunPolicy::CatchUp`]) no tick is skipped, so simulated time never loses a period:
+//! late ticks run back to back until the loop is on schedule again. A hardware rig
+//! ([`OverrunPolicy::Skip`]) skips the missed deadlines and resumes on the next one, because its
+//! physics ran on in real time anyway.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use rtrb::{Consumer, Producer};
+
+use crate::controller::Gains;
+use crate::experiment::{Experiment, Sample, Status, StopReason, Trip, TripReason};
+use crate::protocol::{CoreEvent, EndReason};
+use crate::rig::{Rig, SensorReading};
+
+use super::clock;
+
+/// What the I/O side asks of the loop.
+pub enum RtCommand {
+    Start {
+        run: u64,
+        experiment: Box<Experiment>,
+        place_link_rad: Option<f64>,
+    },
+    SetGains(Gains),
+    Stop,
+    Estop,
+    ClearTrip,
+    Heartbeat,
+    /// Ends the loop (process shutdown); the rig is left in its safe state.
+    Shutdown,
+}
+
+/// Why the loop refused a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Refusal {
+    Running,
+    Tripped,
+    NotRunning,
+    OpenLoop,
+}
+
+impl Refusal {
+    pub fn message(self) -> &'static str {
+        match self {
+            Refusal::Running => "an experiment is already running",
+            Refusal::Tripped => "the rig is tripped: clear the trip first",
+            Refusal::NotRunning => "no experiment is running",
+            Refusal::OpenLoop => "the running experiment is open loop and has no gains",
+        }
+    }
+}
+
+/// What the loop reports.
+#[derive(Debug, Clone, Copy)]
+pub enum Telemetry {
+    Sample {
+        run: u64,
+        sample: Sample,
+    },
+    Event(CoreEvent),
+    /// A sensor reading while idle (every `idle_report_ticks`).
+    Reading(SensorReading),
+    Refused {
+        command: &'static str,
+        why: Refusal,
+    },
+    Accepted {
+        command: &'static str,
+    },
+}
+
+/// Timing of one tick: how late it woke (ns) and whether it overran its period.
+#[derive(Debug, Clone, Copy)]
+pub struct TickTiming {
+    pub late_ns: u64,
+    pub overrun: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OverrunPolicy {
+    CatchUp,
+    Skip,
+}
+
+/// The queues' far ends, held by the I/O side.
+pub struct LoopEnds {
+    pub commands: Producer<RtCommand>,
+    pub telemetry: Consumer<Telemetry>,
+    pub timing: Consumer<TickTiming>,
+    pub finished: Consumer<Box<Experiment>>,
+}
+
+/// Queue sizes: telemetry holds 2 s at 10 kHz so a briefly stalled I/O thread loses nothing.
+pub const TELEMETRY_CAPACITY: usize = 1 << 15;
+const COMMAND_CAPACITY: usize = 64;
+const TIMING_CAPACITY: usize = 1 << 15;
+const FINISHED_CAPACITY: usize = 16;
+
+pub struct RtLoop<R: Rig> {
+    rig: R,
+    period_ns: u64,
+    dt_s: f64,
+    policy: OverrunPolicy,
+    watchdog_ticks: u64,
+    idle_report_ticks: u64,
+    commands: Consumer<RtCommand>,
+    telemetry: Producer<Telemetry>,
+    timing: Producer<TickTiming>,
+    finished: Producer<Box<Experiment>>,
+    active: Option<(u64, Box<Experiment>)>,
+    trip: Option<Trip>,
+    tick: u64,
+    last_heartbeat_tick: u64,
+    dropped: u64,
+    overrun_burst: u64,
+}
+
+impl<R: Rig> RtLoop<R> {
+    /// A loop at `rate_hz` over `rig`, with its queues' other ends.
+    pub fn new(
+        rig: R,
+        rate_hz: f64,
+        watchdog_s: f64,
+        policy: OverrunPolicy,
+    ) -> (RtLoop<R>, LoopEnds) {
+        let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_CAPACITY);
+        let (tele_tx, tele_rx) = rtrb::RingBuffer::new(TELEMETRY_CAPACITY);
+        let (timing_tx, timing_rx) = rtrb::RingBuffer::new(TIMING_CAPACITY);
+        let (fin_tx, fin_rx) = rtrb::RingBuffer::new(FINISHED_CAPACITY);
+        let rt = RtLoop {
+            rig,
+            period_ns: (1e9 / rate_hz).round() as u64,
+            dt_s: 1.0 / rate_hz,
+            policy,
+            watchdog_ticks: (watchdog_s * rate_hz).round().max(1.0) as u64,
+            idle_report_ticks: (rate_hz / 20.0).round().max(1.0) as u64,
+            commands: cmd_rx,
+            telemetry: tele_tx,
+            timing: timing_tx,
+            finished: fin_tx,
+            active: None,
+            trip: None,
+            tick: 0,
+            last_heartbeat_tick: 0,
+            dropped: 0,
+            overrun_burst: 0,
+        };
+        (
+            rt,
+            LoopEnds {
+                commands: cmd_tx,
+                telemetry: tele_rx,
+                timing: timing_rx,
+                finished: fin_rx,
+            },
+        )
+    }
+
+    /// Runs until `stop` is set or a Shutdown command arrives.
+    pub fn run(mut self, stop: &Arc<AtomicBool>) -> R {
+        let mut deadline = clock::now_ns() + self.period_ns;
+        while !stop.load(Ordering::Relaxed) {
+            clock::sleep_until_ns(deadline);
+            let woke = clock::now_ns();
+            let late_ns = woke.saturating_sub(deadline);
+            if !self.step() {
+                break;
+            }
+            let done = clock::now_ns();
+            let overrun = done > deadline + self.period_ns;
+            let _ = self.timing.push(TickTiming { late_ns, overrun });
+            deadline += self.period_ns;
+            if overrun {
+                self.overrun_burst += 1;
+                if self.policy == OverrunPolicy::Skip && done > deadline {
+                    let missed = (done - deadline) / self.period_ns + 1;
+                    deadline += missed * self.period_ns;
+                }
+            } else if self.overrun_burst > 0 {
+                let count = self.overrun_burst;
+                self.overrun_burst = 0;
+                self.emit(Telemetry::Event(CoreEvent::OverrunBurst { count }));
+            }
+        }
+        self.rig_to_safe_state();
+        self.rig
+    }
+
+    fn rig_to_safe_state(&mut self) {
+        let safe = self.rig.safe_command();
+        let _ = self.rig.write_valves(safe);
+    }
+
+    fn emit(&mut self, item: Telemetry) {
+        if self.telemetry.push(item).is_err() {
+            self.dropped += 1;
+        }
+    }
+
+    /// One tick. Returns false when told to shut down.
+    pub fn step(&mut self) -> bool {
+        while let Ok(command) = self.commands.pop() {
+            if !self.handle(command) {
+                return false;
+            }
+        }
+        if self.dropped > 0 && self.telemetry.slots() > 1 {
+            let count = std::mem::take(&mut self.dropped);
+            self.emit(Telemetry::Event(CoreEvent::SamplesDropped { count }));
+        }
+
+        let watchdog_expired =
+            self.tick.saturating_sub(self.last_heartbeat_tick) > self.watchdog_ticks;
+        if let Some((_, experiment)) = &mut self.active {
+            if watchdog_expired && experiment.is_running() {
+                experiment.stop(StopReason::Watchdog);
+            }
+        }
+
+        match self.active.take() {
+            Some((run, mut experiment)) => {
+                let outcome = experiment.tick(&mut self.rig);
+                self.emit(Telemetry::Sample {
+                    run,
+                    sample: outcome.sample,
+                });
+                let ended = outcome.ended.or(match experiment.status() {
+                    Status::Stopped { .. } => Some(experiment.status()),
+                    _ => None,
+                });
+                match ended {
+                    Some(status) => self.finish(run, experiment, status, outcome.sample),
+                    None => self.active = Some((run, experiment)),
+                }
+            }
+            None => {
+                let reading = self.rig.read_sensors();
+                self.rig_to_safe_state();
+                if self.tick.is_multiple_of(self.idle_report_ticks)
+                    && let Ok(reading) = reading
+                {
+                    self.emit(Telemetry::Reading(reading));
+                }
+            }
+        }
+        self.rig.advance(self.dt_s);
+        self.tick += 1;
+        true
+    }
+
+    fn finish(&mut self, run: u64, experiment: Box<Experiment>, status: Status, last: Sample) {
+        let samples = last.seq + 1;
+        let (reason, trip) = match status {
+            Status::Completed | Status::Running => (EndReason::Completed, None),
+            Status::Tripped { trip } => (EndReason::Tripped, Some(trip)),
+            Status::Stopped {
+                reason: StopReason::Stop,
+            } => (EndReason::Stopped, None),
+            Status::Stopped {
+                reason: StopReason::Estop,
+            } => (
+                EndReason::Estop,
+                Some(Trip::without_value(TripReason::Estop, last.t_s)),
+            ),
+            Status::Stopped {
+                reason: StopReason::Watchdog,
+            } => (
+                EndReason::Watchdog,
+                Some(Trip::without_value(TripReason::Watchdog, last.t_s)),
+            ),
+        };
+        if let Some(trip) = trip {
+            self.latch(trip);
+        }
+        self.emit(Telemetry::Event(CoreEvent::ExperimentEnded {
+            run,
+            reason,
+            samples,
+            trip,
+        }));
+        // Freed on the I/O side; if that queue is full (it never should be) this tick pays the free.
+        let _ = self.finished.push(experiment);
+    }
+
+    fn latch(&mut self, trip: Trip) {
+        if self.trip.is_none() {
+            self.trip = Some(trip);
+            self.emit(Telemetry::Event(CoreEvent::Tripped { trip }));
+        }
+    }
+
+    fn refuse(&mut self, command: &'static str, why: Refusal) {
+        self.emit(Telemetry::Refused { command, why });
+    }
+
+    fn handle(&mut self, command: RtCommand) -> bool {
+        match command {
+            RtCommand::Heartbeat => self.last_heartbeat_tick = self.tick,
+            RtCommand::Start {
+                run,
+                experiment,
+                place_link_rad,
+            } => {
+                if self.active.is_some() {
+                    let _ = self.finished.push(experiment);
+                    self.refuse("start", Refusal::Running);
+                } else if self.trip.is_some() {
+                    let _ = self.finished.push(experiment);
+                    self.refuse("start", Refusal::Tripped);
+                } else {
+                    if let Some(theta) = place_link_rad {
+                        self.rig.place_link(theta);
+                    }
+                    self.last_heartbeat_tick = self.tick;
+                    let total_ticks = experiment.total_ticks();
+                    self.active = Some((run, experiment));
+                    self.emit(Telemetry::Event(CoreEvent::ExperimentStarted {
+                        run,
+                        total_ticks,
+                    }));
+                }
+            }
+            RtCommand::SetGains(gains) => match &mut self.active {
+                Some((run, experiment)) => {
+                    let run = *run;
+                    if experiment.set_gains(gains) {
+                        self.emit(Telemetry::Event(CoreEvent::GainsChanged { run }));
+                    } else {
+                        self.refuse("set_gains", Refusal::OpenLoop);
+                    }
+                }
+                None => self.refuse("set_gains", Refusal::NotRunning),
+            },
+            RtCommand::Stop => match &mut self.active {
+                Some((_, experiment)) => experiment.stop(StopReason::Stop),
+                None => self.refuse("stop", Refusal::NotRunning),
+            },
+            RtCommand::Estop => match &mut self.active {
+                Some((_, experiment)) => experiment.stop(StopReason::Estop),
+                None => {
+                    let t_s = self.tick as f64 * self.dt_s;
+                    self.latch(Trip::without_value(TripReason::Estop, t_s));
+                }
+            },
+            RtCommand::ClearTrip => {
+                if self.trip.take().is_some() {
+                    self.emit(Telemetry::Event(CoreEvent::TripCleared));
+                } else {
+                    self.emit(Telemetry::Accepted {
+                        command: "clear_trip",
+                    });
+                }
+            }
+            RtCommand::Shutdown => return false,
+        }
+        true
+    }
+}
