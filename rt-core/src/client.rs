@@ -5,7 +5,7 @@
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::os::unix::net::UnixStream;
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::mpsc::{self, Receiver};
 use std::thread;
 use std::time::Duration;
 
@@ -123,10 +123,7 @@ impl Client {
 
     /// The next message, waiting at most `timeout`; None on timeout or when the core has gone.
     pub fn recv_timeout(&self, timeout: Duration) -> Option<CoreMessage> {
-        match self.incoming.recv_timeout(timeout) {
-            Ok(m) => Some(m),
-            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-        }
+        self.incoming.recv_timeout(timeout).ok()
     }
 
     /// Whether the core has closed the connection (no more messages will come).

@@ -155,9 +155,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             rate,
             no_realtime,
         } => {
-            if !(seconds.is_finite() && (0.1..=3600.0).contains(&seconds))
-                || !(100.0..=10_000.0).contains(&rate)
-            {
+            let valid = (0.1..=3600.0).contains(&seconds) && (100.0..=10_000.0).contains(&rate);
+            if !valid {
                 return Err(UsageError(
                     "--seconds must be 0.1..=3600 and --rate 100..=10000".into(),
                 )

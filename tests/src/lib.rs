@@ -32,3 +32,53 @@ pub fn binary(name: &str) -> PathBuf {
     assert!(path.exists(), "{} was not built", path.display());
     path
 }
+
+/// A running `rt-core serve` on a Unix socket in a temporary folder, killed on drop.
+pub struct Core {
+    pub child: std::process::Child,
+    pub socket: PathBuf,
+    _dir: tempfile::TempDir,
+}
+
+impl Core {
+    /// Starts the real core binary with `args` added, and waits until it listens.
+    pub fn start(args: &[&str]) -> Core {
+        use std::io::BufRead;
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let socket = dir.path().join("core.sock");
+        let mut child = Command::new(binary("rt-core"))
+            .args(["serve", "--socket", socket.to_str().expect("utf-8 path")])
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .expect("rt-core serve starts");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let mut line = String::new();
+        std::io::BufReader::new(stdout)
+            .read_line(&mut line)
+            .expect("a listening line");
+        assert!(line.contains("listening"), "unexpected first line: {line}");
+        Core {
+            child,
+            socket,
+            _dir: dir,
+        }
+    }
+
+    pub fn endpoint(&self) -> String {
+        format!("unix:{}", self.socket.display())
+    }
+
+    /// Whether the process is still alive.
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+}
+
+impl Drop for Core {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

@@ -116,7 +116,10 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
         }
         while let Some(result) = decoder.next_message::<ClientMessage>() {
             let input = match result {
-                Ok(message) => HubInput::Message { id, message },
+                Ok(message) => HubInput::Message {
+                    id,
+                    message: Box::new(message),
+                },
                 Err(e) => HubInput::BadFrame {
                     id,
                     message: e.to_string(),

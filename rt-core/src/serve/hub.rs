@@ -26,10 +26,21 @@ pub type Frame = Arc<Vec<u8>>;
 
 /// What connections tell the hub.
 pub enum HubInput {
-    Connected { id: ConnId, out: SyncSender<Frame> },
-    Message { id: ConnId, message: ClientMessage },
-    BadFrame { id: ConnId, message: String },
-    Disconnected { id: ConnId },
+    Connected {
+        id: ConnId,
+        out: SyncSender<Frame>,
+    },
+    Message {
+        id: ConnId,
+        message: Box<ClientMessage>,
+    },
+    BadFrame {
+        id: ConnId,
+        message: String,
+    },
+    Disconnected {
+        id: ConnId,
+    },
     Shutdown,
 }
 
@@ -134,7 +145,7 @@ impl Hub {
                 }
             }
             HubInput::BadFrame { id, message } => self.reply(id, CoreMessage::Error { message }),
-            HubInput::Message { id, message } => self.on_message(id, message),
+            HubInput::Message { id, message } => self.on_message(id, *message),
             HubInput::Shutdown => {}
         }
     }

@@ -221,10 +221,11 @@ impl<R: Rig> RtLoop<R> {
 
         let watchdog_expired =
             self.tick.saturating_sub(self.last_heartbeat_tick) > self.watchdog_ticks;
-        if let Some((_, experiment)) = &mut self.active {
-            if watchdog_expired && experiment.is_running() {
-                experiment.stop(StopReason::Watchdog);
-            }
+        if let Some((_, experiment)) = &mut self.active
+            && watchdog_expired
+            && experiment.is_running()
+        {
+            experiment.stop(StopReason::Watchdog);
         }
 
         match self.active.take() {

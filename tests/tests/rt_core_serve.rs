@@ -1,0 +1,328 @@
+//! `rt-core serve` as the server will use it: the real process on a Unix socket in a temp dir,
+//! driven through `rt_core::client`.
+
+use std::time::{Duration, Instant};
+
+use rt_core::client::Client;
+use rt_core::experiment::Sample;
+use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason, MAX_FRAME_BYTES, Role};
+use rt_core::spec::{ControllerSpec, ExperimentSpec};
+use system_tests::Core;
+
+fn spec(json: serde_json::Value) -> ExperimentSpec {
+    serde_json::from_value(json).expect("a valid description")
+}
+
+fn step(duration_s: f64) -> ExperimentSpec {
+    spec(
+        serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s}),
+    )
+}
+
+/// What one run delivered.
+#[derive(Default)]
+struct Run {
+    run: Option<u64>,
+    samples: Vec<Sample>,
+    ended: Option<(EndReason, u64)>,
+    events: Vec<CoreEvent>,
+    errors: Vec<String>,
+}
+
+/// Receives until the run ends or `timeout`, sending heartbeats every 50 ms if `heartbeat`, and
+/// calling `during(&mut client, samples so far)` after each message.
+fn follow(
+    client: &mut Client,
+    timeout: Duration,
+    heartbeat: bool,
+    mut during: impl FnMut(&mut Client, &[Sample]),
+) -> Run {
+    let mut run = Run::default();
+    let start = Instant::now();
+    let mut last_beat = Instant::now();
+    while start.elapsed() < timeout && run.ended.is_none() {
+        if heartbeat && last_beat.elapsed() >= Duration::from_millis(50) {
+            client.send(&ClientMessage::Heartbeat).unwrap();
+            last_beat = Instant::now();
+        }
+        match client.recv_timeout(Duration::from_millis(20)) {
+            Some(CoreMessage::Samples {
+                run: r,
+                first_seq,
+                samples,
+            }) => {
+                assert_eq!(Some(r), run.run, "samples of another run");
+                assert_eq!(
+                    first_seq,
+                    run.samples.len() as u64,
+                    "gap in sequence numbers"
+                );
+                run.samples.extend(samples);
+            }
+            Some(CoreMessage::Event { event }) => {
+                match event {
+                    CoreEvent::ExperimentStarted { run: r, .. } => run.run = Some(r),
+                    CoreEvent::ExperimentEnded {
+                        reason, samples, ..
+                    } => run.ended = Some((reason, samples)),
+                    _ => {}
+                }
+                run.events.push(event);
+            }
+            Some(CoreMessage::Error { message }) => run.errors.push(message),
+            _ => {}
+        }
+        during(client, &run.samples);
+    }
+    run
+}
+
+fn control(core: &Core) -> Client {
+    let client = Client::connect(&core.endpoint(), "test").expect("connects");
+    assert_eq!(client.role, Role::Control);
+    client
+}
+
+#[test]
+fn a_2_s_step_delivers_every_sample_in_sequence() {
+    let core = Core::start(&[]);
+    let mut client = control(&core);
+    assert_eq!(client.rig.name, "sim");
+    assert_eq!(client.rig.rate_hz, 1000.0);
+    client
+        .send(&ClientMessage::Start {
+            experiment: step(2.0),
+        })
+        .unwrap();
+    let run = follow(&mut client, Duration::from_secs(10), true, |_, _| {});
+    assert_eq!(
+        run.ended,
+        Some((EndReason::Completed, 2000)),
+        "errors: {:?}",
+        run.errors
+    );
+    assert_eq!(run.samples.len(), 2000);
+    assert!(
+        run.samples
+            .iter()
+            .enumerate()
+            .all(|(i, s)| s.seq == i as u64)
+    );
+    let last = run.samples.last().unwrap();
+    assert!(
+        (last.theta_rad - 5f64.to_radians()).abs() < 0.2 * 5f64.to_radians(),
+        "the link followed the step"
+    );
+}
+
+#[test]
+fn gains_change_mid_run() {
+    let core = Core::start(&[]);
+    let mut client = control(&core);
+    let sine = spec(
+        serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi", "kp": 65, "ki": 1000},
+        "reference": {"kind": "sine", "amplitude_deg": 3, "period_s": 1}, "duration_s": 2}),
+    );
+    client
+        .send(&ClientMessage::Start { experiment: sine })
+        .unwrap();
+    let mut sent = false;
+    let run = follow(&mut client, Duration::from_secs(10), true, |c, samples| {
+        if !sent && samples.len() >= 500 {
+            let controller = ControllerSpec::Pi {
+                kp: Some(130.0),
+                ki: Some(1000.0),
+            };
+            c.send(&ClientMessage::SetGains { controller }).unwrap();
+            sent = true;
+        }
+    });
+    assert_eq!(run.ended.map(|e| e.0), Some(EndReason::Completed));
+    assert!(
+        run.events
+            .iter()
+            .any(|e| matches!(e, CoreEvent::GainsChanged { .. }))
+    );
+    // Kp = u_p / error: 65 psi/rad early, 130 late.
+    let kp_psi = |s: &Sample| s.u_p_pa / s.error_rad / rt_core::units::PA_PER_PSI;
+    let early = run.samples[100..400]
+        .iter()
+        .filter(|s| s.error_rad.abs() > 1e-3)
+        .map(kp_psi)
+        .collect::<Vec<_>>();
+    let late = run.samples[1500..1900]
+        .iter()
+        .filter(|s| s.error_rad.abs() > 1e-3)
+        .map(kp_psi)
+        .collect::<Vec<_>>();
+    assert!(
+        !early.is_empty() && early.iter().all(|k| (k - 65.0).abs() < 1e-6),
+        "{early:?}"
+    );
+    assert!(
+        !late.is_empty() && late.iter().all(|k| (k - 130.0).abs() < 1e-6),
+        "{late:?}"
+    );
+}
+
+#[test]
+fn estop_commands_p0_at_once_and_latches_until_cleared() {
+    let core = Core::start(&[]);
+    let mut client = control(&core);
+    let p0 = client.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
+    client
+        .send(&ClientMessage::Start {
+            experiment: step(5.0),
+        })
+        .unwrap();
+    let mut sent_at: Option<usize> = None;
+    let run = follow(&mut client, Duration::from_secs(10), true, |c, samples| {
+        if sent_at.is_none() && samples.len() >= 300 {
+            c.send(&ClientMessage::Estop).unwrap();
+            sent_at = Some(samples.len());
+        }
+    });
+    let (reason, count) = run.ended.expect("the run ended");
+    assert_eq!(reason, EndReason::Estop);
+    assert!(count < 5000 && count as usize >= sent_at.unwrap());
+    let last = run.samples.last().unwrap();
+    assert_eq!(
+        (last.p1_cmd_pa, last.p2_cmd_pa),
+        (p0, p0),
+        "the e-stop tick commands P0"
+    );
+    assert!(
+        run.samples[..run.samples.len() - 1]
+            .iter()
+            .rev()
+            .take(5)
+            .all(|s| s.p1_cmd_pa != p0),
+        "no P0 before it"
+    );
+    assert!(
+        run.events
+            .iter()
+            .any(|e| matches!(e, CoreEvent::Tripped { .. }))
+    );
+
+    // Latched: a new start is refused until the trip is cleared.
+    client
+        .send(&ClientMessage::Start {
+            experiment: step(0.5),
+        })
+        .unwrap();
+    let refused = follow(&mut client, Duration::from_millis(500), true, |_, _| {});
+    assert!(
+        refused.errors.iter().any(|e| e.contains("tripped")),
+        "{:?}",
+        refused.errors
+    );
+    client.send(&ClientMessage::ClearTrip).unwrap();
+    client
+        .send(&ClientMessage::Start {
+            experiment: step(0.5),
+        })
+        .unwrap();
+    let again = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
+    assert!(
+        again
+            .events
+            .iter()
+            .any(|e| matches!(e, CoreEvent::TripCleared))
+    );
+    assert_eq!(again.ended, Some((EndReason::Completed, 500)));
+}
+
+#[test]
+fn silence_trips_the_watchdog_within_its_time_plus_one_tick() {
+    let core = Core::start(&["--watchdog-ms", "250"]);
+    let mut client = control(&core);
+    let p0 = client.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
+    client
+        .send(&ClientMessage::Start {
+            experiment: step(5.0),
+        })
+        .unwrap();
+    let run = follow(&mut client, Duration::from_secs(10), false, |_, _| {});
+    let (reason, count) = run.ended.expect("the run ended");
+    assert_eq!(reason, EndReason::Watchdog);
+    // 250 ticks of silence at 1 kHz, then the safe state on the next tick.
+    assert!((250..=252).contains(&count), "{count} samples");
+    let last = run.samples.last().unwrap();
+    assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0));
+}
+
+#[test]
+fn garbage_truncated_and_oversized_frames_get_errors_and_the_core_keeps_serving() {
+    let mut core = Core::start(&[]);
+    let mut client = control(&core);
+    let expect_error = |client: &mut Client, bytes: &[u8], wait: Duration, needle: &str| {
+        client.send_raw(bytes).unwrap();
+        let deadline = Instant::now() + wait;
+        while Instant::now() < deadline {
+            if let Some(CoreMessage::Error { message }) =
+                client.recv_timeout(Duration::from_millis(50))
+            {
+                assert!(message.contains(needle), "{message}");
+                return;
+            }
+        }
+        panic!("no error frame for {needle}");
+    };
+    let garbage = b"\x00\x00\x00\x0bhello world";
+    expect_error(&mut client, garbage, Duration::from_secs(2), "malformed");
+    let mut oversized = ((MAX_FRAME_BYTES + 1) as u32).to_be_bytes().to_vec();
+    oversized.extend(vec![b' '; MAX_FRAME_BYTES + 1]);
+    expect_error(&mut client, &oversized, Duration::from_secs(5), "exceeds");
+    expect_error(
+        &mut client,
+        b"\x00\x00\x01\x00{\"type\":",
+        Duration::from_secs(3),
+        "truncated",
+    );
+    assert!(core.is_running());
+    client
+        .send(&ClientMessage::Start {
+            experiment: step(0.3),
+        })
+        .unwrap();
+    let run = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
+    assert_eq!(
+        run.ended,
+        Some((EndReason::Completed, 300)),
+        "{:?}",
+        run.errors
+    );
+}
+
+#[test]
+fn a_second_client_observes_read_only() {
+    let core = Core::start(&[]);
+    let mut controller = control(&core);
+    let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
+    assert_eq!(observer.role, Role::Observer);
+    observer.send(&ClientMessage::Estop).unwrap();
+    let refused = follow(&mut observer, Duration::from_millis(500), false, |_, _| {});
+    assert!(
+        refused.errors.iter().any(|e| e.contains("read-only")),
+        "{:?}",
+        refused.errors
+    );
+
+    controller
+        .send(&ClientMessage::Start {
+            experiment: step(0.5),
+        })
+        .unwrap();
+    let watched =
+        std::thread::spawn(move || follow(&mut observer, Duration::from_secs(5), false, |_, _| {}));
+    let run = follow(&mut controller, Duration::from_secs(5), true, |_, _| {});
+    assert_eq!(run.ended, Some((EndReason::Completed, 500)));
+    let watched = watched.join().unwrap();
+    assert_eq!(
+        watched.samples.len(),
+        500,
+        "the observer sees every sample too"
+    );
+}
