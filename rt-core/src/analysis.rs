@@ -104,9 +104,7 @@ impl LoopAnalysis {
 pub fn analyze(config: &ExperimentConfig) -> LoopAnalysis {
     match &config.program {
         Program::ClosedLoop { gains, .. } => analyze_loop(&config.plant, gains, config.rate_hz),
-        Program::FreeVibration { .. } | Program::Static { .. } => {
-            analyze_open_loop(&config.plant, config.rate_hz)
-        }
+        Program::FreeVibration { .. } | Program::Static { .. } => analyze_open_loop(&config.plant, config.rate_hz),
     }
 }
 
@@ -119,8 +117,7 @@ pub fn analyze_loop(plant: &PlantConfig, gains: &Gains, rate_hz: f64) -> LoopAna
     if !(kp.is_finite() && ki.is_finite()) {
         return LoopAnalysis::degenerate();
     }
-    let Some((poles, spectral_radius)) = poles_of(sampled.closed_loop_matrix(kp, ki), sampled.ts)
-    else {
+    let Some((poles, spectral_radius)) = poles_of(sampled.closed_loop_matrix(kp, ki), sampled.ts) else {
         return LoopAnalysis::degenerate();
     };
     let stable = spectral_radius < 1.0;
@@ -145,12 +142,7 @@ fn analyze_open_loop(plant: &PlantConfig, rate_hz: f64) -> LoopAnalysis {
     let Some((poles, spectral_radius)) = poles_of(sampled.phi.clone(), sampled.ts) else {
         return LoopAnalysis::degenerate();
     };
-    LoopAnalysis {
-        stable: spectral_radius < 1.0,
-        poles,
-        spectral_radius,
-        ..LoopAnalysis::degenerate()
-    }
+    LoopAnalysis { stable: spectral_radius < 1.0, poles, spectral_radius, ..LoopAnalysis::degenerate() }
 }
 
 /// The linear plant discretized with a zero-order hold. θ is state 0 (Cy = e₀ᵀ).
@@ -183,17 +175,8 @@ impl SampledPlant {
         let psi = e.view((0, n), (n, n)).into_owned();
         let gamma = e.view((0, 2 * n), (n, 1)).column(0).into_owned();
         let phi_minus_i = &a * &psi;
-        let finite = phi
-            .iter()
-            .chain(phi_minus_i.iter())
-            .chain(gamma.iter())
-            .all(|v| v.is_finite());
-        finite.then_some(SampledPlant {
-            ts,
-            phi,
-            phi_minus_i,
-            gamma,
-        })
+        let finite = phi.iter().chain(phi_minus_i.iter()).chain(gamma.iter()).all(|v| v.is_finite());
+        finite.then_some(SampledPlant { ts, phi, phi_minus_i, gamma })
     }
 
     fn n(&self) -> usize {
@@ -226,17 +209,10 @@ fn continuous_model(plant: &PlantConfig) -> Option<(DMatrix<f64>, DVector<f64>)>
     let (kd, kc) = plant.linearized();
     let (j, c, tau) = (plant.j_kg_m2, plant.c_nm_s_per_rad, plant.pressure.lag_s);
     let (a, b) = if tau == 0.0 {
-        (
-            DMatrix::from_row_slice(2, 2, &[0.0, 1.0, -kd / j, -c / j]),
-            DVector::from_column_slice(&[0.0, kc / j]),
-        )
+        (DMatrix::from_row_slice(2, 2, &[0.0, 1.0, -kd / j, -c / j]), DVector::from_column_slice(&[0.0, kc / j]))
     } else {
         (
-            DMatrix::from_row_slice(
-                3,
-                3,
-                &[0.0, 1.0, 0.0, -kd / j, -c / j, kc / j, 0.0, 0.0, -1.0 / tau],
-            ),
+            DMatrix::from_row_slice(3, 3, &[0.0, 1.0, 0.0, -kd / j, -c / j, kc / j, 0.0, 0.0, -1.0 / tau]),
             DVector::from_column_slice(&[0.0, 0.0, 1.0 / tau]),
         )
     };
@@ -265,34 +241,19 @@ fn expm(a: &DMatrix<f64>) -> Option<DMatrix<f64>> {
     ];
     const THETA_13: f64 = 5.371_920_351_148_152;
     let n = a.nrows();
-    let norm = a
-        .column_iter()
-        .map(|c| c.iter().map(|v| v.abs()).sum::<f64>())
-        .fold(0.0, f64::max);
+    let norm = a.column_iter().map(|c| c.iter().map(|v| v.abs()).sum::<f64>()).fold(0.0, f64::max);
     if !norm.is_finite() {
         return None;
     }
-    let s = if norm > THETA_13 {
-        (norm / THETA_13).log2().ceil().max(0.0) as i32
-    } else {
-        0
-    };
+    let s = if norm > THETA_13 { (norm / THETA_13).log2().ceil().max(0.0) as i32 } else { 0 };
     let a = a * 2f64.powi(-s);
     let id = DMatrix::<f64>::identity(n, n);
     let a2 = &a * &a;
     let a4 = &a2 * &a2;
     let a6 = &a4 * &a2;
-    let u_inner = &a6 * (&a6 * B[13] + &a4 * B[11] + &a2 * B[9])
-        + &a6 * B[7]
-        + &a4 * B[5]
-        + &a2 * B[3]
-        + &id * B[1];
+    let u_inner = &a6 * (&a6 * B[13] + &a4 * B[11] + &a2 * B[9]) + &a6 * B[7] + &a4 * B[5] + &a2 * B[3] + &id * B[1];
     let u = &a * u_inner;
-    let v = &a6 * (&a6 * B[12] + &a4 * B[10] + &a2 * B[8])
-        + &a6 * B[6]
-        + &a4 * B[4]
-        + &a2 * B[2]
-        + &id * B[0];
+    let v = &a6 * (&a6 * B[12] + &a4 * B[10] + &a2 * B[8]) + &a6 * B[6] + &a4 * B[4] + &a2 * B[2] + &id * B[0];
     let mut r = (&v - &u).lu().solve(&(&v + &u))?;
     for _ in 0..s {
         r = &r * &r;
@@ -409,15 +370,7 @@ impl OpenLoop {
             }
             gamma[i] = p.gamma[i] / d[i];
         }
-        OpenLoop {
-            n,
-            ts: p.ts,
-            phi_minus_i,
-            gamma,
-            cy: d[0],
-            kp,
-            ki,
-        }
+        OpenLoop { n, ts: p.ts, phi_minus_i, gamma, cy: d[0], kp, ki }
     }
 
     /// L at ω rad/s, or `None` where it is not finite (a plant pole on the unit circle).
@@ -457,11 +410,7 @@ impl OpenLoop {
             }
         }
         for k in (0..n).rev() {
-            let s: Complex<f64> = a[k][k + 1..n]
-                .iter()
-                .zip(&v[k + 1..n])
-                .map(|(x, y)| x * y)
-                .sum();
+            let s: Complex<f64> = a[k][k + 1..n].iter().zip(&v[k + 1..n]).map(|(x, y)| x * y).sum();
             v[k] = (v[k] - s) / a[k][k];
         }
         let plant = v[0] * self.cy;
@@ -475,12 +424,7 @@ impl OpenLoop {
     }
 
     /// Bisects [lo, hi] (log-frequency) for the sign change of `f(L)`; returns ω and L there.
-    fn refine(
-        &self,
-        mut lo: f64,
-        mut hi: f64,
-        f: impl Fn(Complex<f64>) -> f64,
-    ) -> Option<(f64, Complex<f64>)> {
+    fn refine(&self, mut lo: f64, mut hi: f64, f: impl Fn(Complex<f64>) -> f64) -> Option<(f64, Complex<f64>)> {
         let f_lo = f(self.at(lo)?);
         for _ in 0..BISECTIONS {
             let mid = (lo * hi).sqrt();
@@ -514,11 +458,7 @@ impl Margins {
         let ratio = (w_max / w_min).ln() / (GRID_POINTS - 1) as f64;
         let grid: Vec<(f64, Option<Complex<f64>>)> = (0..GRID_POINTS)
             .map(|i| {
-                let w = if i + 1 == GRID_POINTS {
-                    w_max
-                } else {
-                    w_min * (ratio * i as f64).exp()
-                };
+                let w = if i + 1 == GRID_POINTS { w_max } else { w_min * (ratio * i as f64).exp() };
                 (w, open.at(w))
             })
             .collect();
@@ -556,22 +496,10 @@ impl Margins {
             phase_crossovers.push((nyquist, -20.0 * l.re.abs().log10()));
         }
 
-        let phase_crossovers: Vec<(f64, f64)> = phase_crossovers
-            .into_iter()
-            .filter(|(_, g)| g.is_finite())
-            .collect();
-        let gm = phase_crossovers
-            .iter()
-            .copied()
-            .min_by(|a, b| a.1.abs().total_cmp(&b.1.abs()));
-        let gain_crossovers: Vec<(f64, f64)> = gain_crossovers
-            .into_iter()
-            .filter(|(_, pm)| pm.is_finite())
-            .collect();
-        let pm = gain_crossovers
-            .iter()
-            .copied()
-            .min_by(|a, b| a.1.total_cmp(&b.1));
+        let phase_crossovers: Vec<(f64, f64)> = phase_crossovers.into_iter().filter(|(_, g)| g.is_finite()).collect();
+        let gm = phase_crossovers.iter().copied().min_by(|a, b| a.1.abs().total_cmp(&b.1.abs()));
+        let gain_crossovers: Vec<(f64, f64)> = gain_crossovers.into_iter().filter(|(_, pm)| pm.is_finite()).collect();
+        let pm = gain_crossovers.iter().copied().min_by(|a, b| a.1.total_cmp(&b.1));
 
         let delay_margin_s = if !stable {
             Some(0.0)
@@ -579,14 +507,9 @@ impl Margins {
             None
         } else {
             let positive = gain_crossovers.iter().filter(|(_, pm)| *pm > 0.0);
-            let from_positive = positive
-                .map(|(w, pm)| pm.to_radians() / w)
-                .min_by(f64::total_cmp);
+            let from_positive = positive.map(|(w, pm)| pm.to_radians() / w).min_by(f64::total_cmp);
             from_positive.or_else(|| {
-                gain_crossovers
-                    .iter()
-                    .map(|(w, pm)| pm.rem_euclid(360.0).to_radians() / w)
-                    .min_by(f64::total_cmp)
+                gain_crossovers.iter().map(|(w, pm)| pm.rem_euclid(360.0).to_radians() / w).min_by(f64::total_cmp)
             })
         };
 
@@ -624,11 +547,7 @@ mod tests {
     }
 
     fn pi(kp_psi: f64, ki_psi: f64) -> Gains {
-        Gains {
-            kp_pa_per_rad: kp_psi * PA_PER_PSI,
-            ki_pa_per_rad_s: ki_psi * PA_PER_PSI,
-            feed_forward: None,
-        }
+        Gains { kp_pa_per_rad: kp_psi * PA_PER_PSI, ki_pa_per_rad_s: ki_psi * PA_PER_PSI, feed_forward: None }
     }
 
     fn table_4_1(m: MuscleId) -> Gains {
@@ -640,24 +559,14 @@ mod tests {
     fn continuous_roots(p: &PlantConfig, g: &Gains) -> Vec<Complex<f64>> {
         let (kd, kc) = p.linearized();
         let j = p.j_kg_m2;
-        let (a2, a1, a0) = (
-            p.c_nm_s_per_rad / j,
-            (kd + g.kp_pa_per_rad * kc) / j,
-            g.ki_pa_per_rad_s * kc / j,
-        );
-        let companion =
-            DMatrix::from_row_slice(3, 3, &[0.0, 1.0, 0.0, 0.0, 0.0, 1.0, -a0, -a1, -a2]);
+        let (a2, a1, a0) = (p.c_nm_s_per_rad / j, (kd + g.kp_pa_per_rad * kc) / j, g.ki_pa_per_rad_s * kc / j);
+        let companion = DMatrix::from_row_slice(3, 3, &[0.0, 1.0, 0.0, 0.0, 0.0, 1.0, -a0, -a1, -a2]);
         companion.complex_eigenvalues().iter().copied().collect()
     }
 
     fn routh_stable(p: &PlantConfig, g: &Gains) -> bool {
         let (kd, kc) = p.linearized();
-        let (a3, a2, a1, a0) = (
-            p.j_kg_m2,
-            p.c_nm_s_per_rad,
-            kd + g.kp_pa_per_rad * kc,
-            g.ki_pa_per_rad_s * kc,
-        );
+        let (a3, a2, a1, a0) = (p.j_kg_m2, p.c_nm_s_per_rad, kd + g.kp_pa_per_rad * kc, g.ki_pa_per_rad_s * kc);
         a3 > 0.0 && a2 > 0.0 && a1 > 0.0 && a0 > 0.0 && a2 * a1 > a3 * a0
     }
 
@@ -666,10 +575,7 @@ mod tests {
         let m = DMatrix::from_row_slice(3, 3, &[0.1, 2.0, -0.3, -4.0, -0.5, 1.0, 0.0, 0.7, -9.0]);
         let ours = expm(&m).unwrap();
         let theirs = m.exp();
-        assert!(
-            (&ours - &theirs).norm() < 1e-12 * theirs.norm(),
-            "{ours} vs {theirs}"
-        );
+        assert!((&ours - &theirs).norm() < 1e-12 * theirs.norm(), "{ours} vs {theirs}");
         let big = DMatrix::from_row_slice(1, 1, &[-30.0]);
         assert!((expm(&big).unwrap()[(0, 0)] - (-30.0f64).exp()).abs() < 1e-25);
         assert!(expm(&DMatrix::from_row_slice(1, 1, &[1e300])).is_none());
@@ -694,18 +600,11 @@ mod tests {
             let a = analyze_loop(&p, &g, 10_000.0);
             assert_eq!(a.poles.len(), 3, "{m}");
             for root in continuous_roots(&p, &g) {
-                let closest = a
-                    .poles
-                    .iter()
-                    .map(|q| (Complex::new(q.re, q.im) - root).norm())
-                    .fold(f64::INFINITY, f64::min);
+                let closest =
+                    a.poles.iter().map(|q| (Complex::new(q.re, q.im) - root).norm()).fold(f64::INFINITY, f64::min);
                 assert!(closest < 0.01 * root.norm(), "{m}: {root} vs {:?}", a.poles);
             }
-            assert_eq!(
-                a.stable,
-                continuous_roots(&p, &g).iter().all(|r| r.re < 0.0),
-                "{m}"
-            );
+            assert_eq!(a.stable, continuous_roots(&p, &g).iter().all(|r| r.re < 0.0), "{m}");
         }
     }
 
@@ -715,37 +614,19 @@ mod tests {
         for m in MuscleId::ALL {
             let p = plant(m, 0.0);
             let base = table_4_1(m);
-            for (kp_mul, ki_mul) in [
-                (1.0, 1.0),
-                (0.1, 1.0),
-                (0.1, 3.0),
-                (0.2, 5.0),
-                (2.0, 1.0),
-                (1.0, 10.0),
-                (0.0, 0.5),
-            ] {
-                let g = pi(
-                    base.kp_pa_per_rad / PA_PER_PSI * kp_mul,
-                    base.ki_pa_per_rad_s / PA_PER_PSI * ki_mul,
-                );
+            for (kp_mul, ki_mul) in
+                [(1.0, 1.0), (0.1, 1.0), (0.1, 3.0), (0.2, 5.0), (2.0, 1.0), (1.0, 10.0), (0.0, 0.5)]
+            {
+                let g = pi(base.kp_pa_per_rad / PA_PER_PSI * kp_mul, base.ki_pa_per_rad_s / PA_PER_PSI * ki_mul);
                 // Skip gain sets the sampling could tip either way.
                 let (kd, kc) = p.linearized();
-                let (a3, a2, a1, a0) = (
-                    p.j_kg_m2,
-                    p.c_nm_s_per_rad,
-                    kd + g.kp_pa_per_rad * kc,
-                    g.ki_pa_per_rad_s * kc,
-                );
+                let (a3, a2, a1, a0) = (p.j_kg_m2, p.c_nm_s_per_rad, kd + g.kp_pa_per_rad * kc, g.ki_pa_per_rad_s * kc);
                 if ((a2 * a1 - a3 * a0) / (a3 * a0)).abs() < 0.05 {
                     continue;
                 }
                 let expected = routh_stable(&p, &g);
                 let a = analyze_loop(&p, &g, 10_000.0);
-                assert_eq!(
-                    a.stable, expected,
-                    "{m} ×({kp_mul}, {ki_mul}): radius {}",
-                    a.spectral_radius
-                );
+                assert_eq!(a.stable, expected, "{m} ×({kp_mul}, {ki_mul}): radius {}", a.spectral_radius);
                 checked[expected as usize] += 1;
             }
         }
@@ -757,11 +638,8 @@ mod tests {
         let p = plant(MuscleId::Rub125, 0.001);
         let stable = analyze_loop(&p, &table_4_1(MuscleId::Rub125), 1000.0);
         assert!(stable.stable);
-        let (gm, pm, dm) = (
-            stable.gain_margin_db.unwrap(),
-            stable.phase_margin_deg.unwrap(),
-            stable.delay_margin_s.unwrap(),
-        );
+        let (gm, pm, dm) =
+            (stable.gain_margin_db.unwrap(), stable.phase_margin_deg.unwrap(), stable.delay_margin_s.unwrap());
         assert!(gm > 0.0 && pm > 0.0 && dm > 0.0, "{stable:?}");
         // Raising the gain by a bit less than the gain margin keeps it stable, a bit more does not.
         let k = 10f64.powf(gm / 20.0);
@@ -774,26 +652,16 @@ mod tests {
         assert!(analyze_loop(&p, &scaled(k * 0.98), 1000.0).stable);
         let over = analyze_loop(&p, &scaled(k * 1.02), 1000.0);
         assert!(!over.stable);
-        assert!(
-            over.gain_margin_db.unwrap() < 0.0 || over.phase_margin_deg.unwrap() < 0.0,
-            "{over:?}"
-        );
+        assert!(over.gain_margin_db.unwrap() < 0.0 || over.phase_margin_deg.unwrap() < 0.0, "{over:?}");
         assert_eq!(over.delay_margin_s, Some(0.0));
         // The delay margin is the phase margin over the crossover frequency.
         let wc = stable.crossover_hz.unwrap() * std::f64::consts::TAU;
         assert!((dm - pm.to_radians() / wc).abs() < 1e-12);
 
         // A large lag destabilizes the Table 4.1 loop.
-        let laggy = analyze_loop(
-            &plant(MuscleId::Rub125, 0.05),
-            &table_4_1(MuscleId::Rub125),
-            1000.0,
-        );
+        let laggy = analyze_loop(&plant(MuscleId::Rub125, 0.05), &table_4_1(MuscleId::Rub125), 1000.0);
         assert!(!laggy.stable);
-        assert!(
-            laggy.gain_margin_db.unwrap() < 0.0 || laggy.phase_margin_deg.unwrap() < 0.0,
-            "{laggy:?}"
-        );
+        assert!(laggy.gain_margin_db.unwrap() < 0.0 || laggy.phase_margin_deg.unwrap() < 0.0, "{laggy:?}");
     }
 
     /// A pure delay of whole ticks (a shift register on the command, modelled exactly) is tolerated up
@@ -838,10 +706,7 @@ mod tests {
             let ticks = dm / s.ts;
             assert!(ticks >= 1.0, "{m}: {ticks}");
             assert!(stable_with_delay(ticks.floor() as usize), "{m}: dm {dm}");
-            assert!(
-                !stable_with_delay(ticks.floor() as usize + 1),
-                "{m}: dm {dm}"
-            );
+            assert!(!stable_with_delay(ticks.floor() as usize + 1), "{m}: dm {dm}");
         }
     }
 
@@ -851,45 +716,21 @@ mod tests {
         let zero = analyze_loop(&p, &pi(0.0, 0.0), 1000.0);
         assert!(zero.stable);
         assert_eq!(zero.poles.len(), 3);
-        assert_eq!(
-            (
-                zero.gain_margin_db,
-                zero.phase_margin_deg,
-                zero.delay_margin_s
-            ),
-            (None, None, None)
-        );
+        assert_eq!((zero.gain_margin_db, zero.phase_margin_deg, zero.delay_margin_s), (None, None, None));
         let open = analyze_open_loop(&p, 1000.0);
         assert_eq!(open.poles, zero.poles);
         // The mechanical pair: ωn = √(Kd/J), ζ from c.
         let (j, c, k) = (p.j_kg_m2, p.c_nm_s_per_rad, p.kd_nm_per_rad);
         let wd = (k / j - (c / (2.0 * j)).powi(2)).sqrt();
         let pair = open.poles.iter().find(|q| q.im > 0.0).unwrap();
-        assert!(
-            (pair.re + c / (2.0 * j)).abs() < 1e-6 && (pair.im - wd).abs() < 1e-6,
-            "{pair:?}"
-        );
+        assert!((pair.re + c / (2.0 * j)).abs() < 1e-6 && (pair.im - wd).abs() < 1e-6, "{pair:?}");
     }
 
     #[test]
     fn no_panics_on_extreme_finite_input() {
         let p = plant(MuscleId::Rub125, 0.001);
-        for (kp, ki) in [
-            (1e12, 1e12),
-            (1e300, 0.0),
-            (-1e5, 3.0),
-            (0.0, 1e300),
-            (1e-300, 1e-300),
-        ] {
-            let a = analyze_loop(
-                &p,
-                &Gains {
-                    kp_pa_per_rad: kp,
-                    ki_pa_per_rad_s: ki,
-                    feed_forward: None,
-                },
-                1000.0,
-            );
+        for (kp, ki) in [(1e12, 1e12), (1e300, 0.0), (-1e5, 3.0), (0.0, 1e300), (1e-300, 1e-300)] {
+            let a = analyze_loop(&p, &Gains { kp_pa_per_rad: kp, ki_pa_per_rad_s: ki, feed_forward: None }, 1000.0);
             assert!(!a.spectral_radius.is_nan(), "{kp} {ki}: {a:?}");
         }
         let mut weird = p;

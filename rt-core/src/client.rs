@@ -9,18 +9,13 @@ use std::sync::mpsc::{self, Receiver};
 use std::thread;
 use std::time::Duration;
 
-use crate::protocol::{
-    ClientMessage, CoreMessage, FrameDecoder, PROTOCOL_VERSION, RigDescription, Role, encode,
-};
+use crate::protocol::{ClientMessage, CoreMessage, FrameDecoder, PROTOCOL_VERSION, RigDescription, Role, encode};
 
 /// Why a connection failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
     #[error("cannot connect to {endpoint}: {source}")]
-    Connect {
-        endpoint: String,
-        source: std::io::Error,
-    },
+    Connect { endpoint: String, source: std::io::Error },
     #[error("endpoint {0:?} is neither unix:PATH nor tcp://HOST:PORT")]
     Endpoint(String),
     #[error("connection lost: {0}")]
@@ -42,10 +37,7 @@ pub struct Client {
 impl Client {
     /// Connects to `unix:PATH` (or a bare path) or `tcp://HOST:PORT` and says hello as `name`.
     pub fn connect(endpoint: &str, name: &str) -> Result<Client, ClientError> {
-        let connect_err = |source| ClientError::Connect {
-            endpoint: endpoint.to_string(),
-            source,
-        };
+        let connect_err = |source| ClientError::Connect { endpoint: endpoint.to_string(), source };
         if let Some(addr) = endpoint.strip_prefix("tcp://") {
             let stream = TcpStream::connect(addr).map_err(connect_err)?;
             let _ = stream.set_nodelay(true);
@@ -68,39 +60,28 @@ impl Client {
         name: &str,
     ) -> Result<Client, ClientError> {
         let (tx, rx) = mpsc::channel();
-        thread::Builder::new()
-            .name("rt-client-read".into())
-            .spawn(move || {
-                let mut decoder = FrameDecoder::new();
-                let mut buf = vec![0u8; 64 * 1024];
-                while let Ok(n) = reader.read(&mut buf) {
-                    if n == 0 {
-                        break;
-                    }
-                    decoder.push(&buf[..n]);
-                    while let Some(frame) = decoder.next_message::<CoreMessage>() {
-                        let message = frame.unwrap_or_else(|e| CoreMessage::Error {
-                            message: e.to_string(),
-                        });
-                        if tx.send(message).is_err() {
-                            return;
-                        }
+        thread::Builder::new().name("rt-client-read".into()).spawn(move || {
+            let mut decoder = FrameDecoder::new();
+            let mut buf = vec![0u8; 64 * 1024];
+            while let Ok(n) = reader.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                decoder.push(&buf[..n]);
+                while let Some(frame) = decoder.next_message::<CoreMessage>() {
+                    let message = frame.unwrap_or_else(|e| CoreMessage::Error { message: e.to_string() });
+                    if tx.send(message).is_err() {
+                        return;
                     }
                 }
-            })?;
-        writer.write_all(&encode(&ClientMessage::Hello {
-            protocol: PROTOCOL_VERSION,
-            client: Some(name.to_string()),
-        }))?;
+            }
+        })?;
+        writer
+            .write_all(&encode(&ClientMessage::Hello { protocol: PROTOCOL_VERSION, client: Some(name.to_string()) }))?;
         loop {
             match rx.recv_timeout(Duration::from_secs(5)) {
                 Ok(CoreMessage::Hello { rig, role, .. }) => {
-                    return Ok(Client {
-                        writer,
-                        incoming: rx,
-                        rig,
-                        role,
-                    });
+                    return Ok(Client { writer, incoming: rx, rig, role });
                 }
                 Ok(CoreMessage::Error { message }) => return Err(ClientError::Refused(message)),
                 Ok(_) => continue,

@@ -90,16 +90,8 @@ pub struct Controller {
 impl Controller {
     /// A controller ticking every `dt_s` seconds around `basic_pressure_pa`, with commands kept in
     /// [0, `max_pressure_pa`].
-    pub fn new(
-        gains: Gains,
-        dt_s: f64,
-        basic_pressure_pa: f64,
-        max_pressure_pa: f64,
-    ) -> Controller {
-        let max_delta_pa = 2.0
-            * basic_pressure_pa
-                .min(max_pressure_pa - basic_pressure_pa)
-                .max(0.0);
+    pub fn new(gains: Gains, dt_s: f64, basic_pressure_pa: f64, max_pressure_pa: f64) -> Controller {
+        let max_delta_pa = 2.0 * basic_pressure_pa.min(max_pressure_pa - basic_pressure_pa).max(0.0);
         Controller {
             lpf_alpha: lpf_alpha(&gains, dt_s),
             gains,
@@ -121,13 +113,8 @@ impl Controller {
     /// Replaces the gains between two ticks without a step in the output.
     pub fn set_gains(&mut self, gains: Gains) {
         if self.started {
-            let before = self.unsaturated_without_integral(
-                &self.gains,
-                self.last_ref_rad,
-                self.last_theta_rad,
-            );
-            let after =
-                self.unsaturated_without_integral(&gains, self.last_ref_rad, self.last_theta_rad);
+            let before = self.unsaturated_without_integral(&self.gains, self.last_ref_rad, self.last_theta_rad);
+            let after = self.unsaturated_without_integral(&gains, self.last_ref_rad, self.last_theta_rad);
             self.integral_pa += before - after;
         }
         self.lpf_alpha = lpf_alpha(&gains, self.dt_s);
@@ -154,8 +141,8 @@ impl Controller {
         let delta_p_pa = unsaturated.clamp(-self.max_delta_pa, self.max_delta_pa);
         let saturated = delta_p_pa != unsaturated;
 
-        let winding_up = (unsaturated > self.max_delta_pa && error > 0.0)
-            || (unsaturated < -self.max_delta_pa && error < 0.0);
+        let winding_up =
+            (unsaturated > self.max_delta_pa && error > 0.0) || (unsaturated < -self.max_delta_pa && error < 0.0);
         if !winding_up {
             self.integral_pa = (self.integral_pa + self.gains.ki_pa_per_rad_s * error * self.dt_s)
                 .clamp(-self.max_delta_pa, self.max_delta_pa);
@@ -163,10 +150,7 @@ impl Controller {
 
         let p0 = self.basic_pressure_pa;
         ControlOutput {
-            command: PressureCommand {
-                p1_pa: p0 + delta_p_pa / 2.0,
-                p2_pa: p0 - delta_p_pa / 2.0,
-            },
+            command: PressureCommand { p1_pa: p0 + delta_p_pa / 2.0, p2_pa: p0 - delta_p_pa / 2.0 },
             delta_p_pa,
             terms: ControlTerms { p_pa, i_pa, ff_pa },
             filtered_reference_rad: self.filtered_ref_rad,
@@ -177,10 +161,7 @@ impl Controller {
     #[inline]
     fn error(&self, gains: &Gains, theta_ref_rad: f64, theta_rad: f64) -> f64 {
         match gains.feed_forward {
-            Some(FeedForward {
-                error_against: ErrorAgainst::Filtered,
-                ..
-            }) => self.filtered_ref_rad - theta_rad,
+            Some(FeedForward { error_against: ErrorAgainst::Filtered, .. }) => self.filtered_ref_rad - theta_rad,
             _ => theta_ref_rad - theta_rad,
         }
     }
@@ -196,21 +177,13 @@ impl Controller {
         }
     }
 
-    fn unsaturated_without_integral(
-        &self,
-        gains: &Gains,
-        theta_ref_rad: f64,
-        theta_rad: f64,
-    ) -> f64 {
-        gains.kp_pa_per_rad * self.error(gains, theta_ref_rad, theta_rad)
-            + self.feed_forward_pa(gains, theta_ref_rad)
+    fn unsaturated_without_integral(&self, gains: &Gains, theta_ref_rad: f64, theta_rad: f64) -> f64 {
+        gains.kp_pa_per_rad * self.error(gains, theta_ref_rad, theta_rad) + self.feed_forward_pa(gains, theta_ref_rad)
     }
 }
 
 fn lpf_alpha(gains: &Gains, dt_s: f64) -> f64 {
-    let tau = gains
-        .feed_forward
-        .map_or(DEFAULT_LPF_TAU_S, |ff| ff.lpf_tau_s);
+    let tau = gains.feed_forward.map_or(DEFAULT_LPF_TAU_S, |ff| ff.lpf_tau_s);
     1.0 - (-dt_s / tau).exp()
 }
 
@@ -223,11 +196,7 @@ mod tests {
     const PMAX: f64 = 50.0 * PA_PER_PSI;
 
     fn pi(kp_psi: f64, ki_psi: f64) -> Gains {
-        Gains {
-            kp_pa_per_rad: kp_psi * PA_PER_PSI,
-            ki_pa_per_rad_s: ki_psi * PA_PER_PSI,
-            feed_forward: None,
-        }
+        Gains { kp_pa_per_rad: kp_psi * PA_PER_PSI, ki_pa_per_rad_s: ki_psi * PA_PER_PSI, feed_forward: None }
     }
 
     #[test]
@@ -271,11 +240,7 @@ mod tests {
         for k in 0..200 {
             last = c.update(0.02 * (k as f64 * 0.01).sin(), 0.001).delta_p_pa;
         }
-        c.set_gains(Gains {
-            kp_pa_per_rad: 200.0 * PA_PER_PSI,
-            ki_pa_per_rad_s: 50.0,
-            feed_forward: Some(ff),
-        });
+        c.set_gains(Gains { kp_pa_per_rad: 200.0 * PA_PER_PSI, ki_pa_per_rad_s: 50.0, feed_forward: Some(ff) });
         let next = c.update(0.02 * (200.0f64 * 0.01).sin(), 0.001).delta_p_pa;
         // The output moves by one tick's worth of change, not by ΔKp·e or the feed-forward term.
         assert!((next - last).abs() < 0.05 * PA_PER_PSI, "{last} -> {next}");
@@ -289,16 +254,8 @@ mod tests {
             lpf_tau_s: 0.125,
             error_against: ErrorAgainst::Filtered,
         };
-        let mut c = Controller::new(
-            Gains {
-                kp_pa_per_rad: 0.0,
-                ki_pa_per_rad_s: 0.0,
-                feed_forward: Some(ff),
-            },
-            1e-3,
-            P0,
-            PMAX,
-        );
+        let mut c =
+            Controller::new(Gains { kp_pa_per_rad: 0.0, ki_pa_per_rad_s: 0.0, feed_forward: Some(ff) }, 1e-3, P0, PMAX);
         let mut out = ControlOutput::default();
         for _ in 0..5_000 {
             out = c.update(0.05, 0.0);

@@ -14,10 +14,7 @@ pub enum SpecError {
 
 impl SpecError {
     pub(crate) fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
-        SpecError::Invalid {
-            field: field.into(),
-            message: message.into(),
-        }
+        SpecError::Invalid { field: field.into(), message: message.into() }
     }
 
     /// The dotted path of the offending field, when known.

@@ -76,12 +76,7 @@ pub struct Trip {
 impl Trip {
     /// A trip that carries no measured value (fault, e-stop, watchdog).
     pub fn without_value(reason: TripReason, t_s: f64) -> Trip {
-        Trip {
-            reason,
-            t_s,
-            value: 0.0,
-            limit: 0.0,
-        }
+        Trip { reason, t_s, value: 0.0, limit: 0.0 }
     }
 
     fn rig_fault(t_s: f64) -> Trip {
@@ -148,14 +143,9 @@ pub struct TickOutcome {
 }
 
 enum Mode {
-    ClosedLoop {
-        controller: Controller,
-        reference: Reference,
-    },
+    ClosedLoop { controller: Controller, reference: Reference },
     FreeVibration,
-    Static {
-        hold_s: f64,
-    },
+    Static { hold_s: f64 },
 }
 
 /// A running experiment.
@@ -231,30 +221,17 @@ impl Experiment {
     }
 
     fn safe_command(&self) -> PressureCommand {
-        PressureCommand {
-            p1_pa: self.basic_pressure_pa,
-            p2_pa: self.basic_pressure_pa,
-        }
+        PressureCommand { p1_pa: self.basic_pressure_pa, p2_pa: self.basic_pressure_pa }
     }
 
     fn check_envelope(&self, r: &SensorReading, t_s: f64) -> Option<Trip> {
         let e = &self.envelope;
         if r.theta_rad.abs() > e.max_angle_rad {
-            return Some(Trip {
-                reason: TripReason::AngleLimit,
-                t_s,
-                value: r.theta_rad,
-                limit: e.max_angle_rad,
-            });
+            return Some(Trip { reason: TripReason::AngleLimit, t_s, value: r.theta_rad, limit: e.max_angle_rad });
         }
         let p_max = r.p1_pa.max(r.p2_pa);
         if p_max > e.max_pressure_pa {
-            return Some(Trip {
-                reason: TripReason::PressureLimit,
-                t_s,
-                value: p_max,
-                limit: e.max_pressure_pa,
-            });
+            return Some(Trip { reason: TripReason::PressureLimit, t_s, value: p_max, limit: e.max_pressure_pa });
         }
         None
     }
@@ -265,11 +242,7 @@ impl Experiment {
         let t_s = seq as f64 * self.dt_s;
         self.next_tick += 1;
         let reading = rig.read_sensors();
-        let mut sample = Sample {
-            seq,
-            t_s,
-            ..Sample::default()
-        };
+        let mut sample = Sample { seq, t_s, ..Sample::default() };
         let mut ended = None;
 
         let safe = (self.safe_command(), ControlTerms::default(), 0.0);
@@ -326,34 +299,17 @@ impl Experiment {
     fn command(&mut self, r: &SensorReading, t_s: f64) -> (PressureCommand, ControlTerms, f64) {
         let p0 = self.basic_pressure_pa;
         match &mut self.mode {
-            Mode::ClosedLoop {
-                controller,
-                reference,
-            } => {
+            Mode::ClosedLoop { controller, reference } => {
                 let theta_ref = reference.at(t_s);
                 let out = controller.update(theta_ref, r.theta_rad);
                 (out.command, out.terms, theta_ref)
             }
-            Mode::FreeVibration => (
-                PressureCommand {
-                    p1_pa: p0,
-                    p2_pa: p0,
-                },
-                ControlTerms::default(),
-                0.0,
-            ),
+            Mode::FreeVibration => (PressureCommand { p1_pa: p0, p2_pa: p0 }, ControlTerms::default(), 0.0),
             Mode::Static { hold_s } => {
                 let last = self.static_dp_pa.len().saturating_sub(1);
                 let step = ((t_s / *hold_s + 1e-9) as usize).min(last);
                 let dp = self.static_dp_pa.get(step).copied().unwrap_or(0.0);
-                (
-                    PressureCommand {
-                        p1_pa: p0 + dp / 2.0,
-                        p2_pa: p0 - dp / 2.0,
-                    },
-                    ControlTerms::default(),
-                    0.0,
-                )
+                (PressureCommand { p1_pa: p0 + dp / 2.0, p2_pa: p0 - dp / 2.0 }, ControlTerms::default(), 0.0)
             }
         }
     }
@@ -377,11 +333,7 @@ mod tests {
     impl Rig for FailingRig {
         fn read_sensors(&mut self) -> Result<SensorReading, RigFault> {
             self.reads += 1;
-            if self.reads > self.fail_from {
-                Err(RigFault::SensorRead)
-            } else {
-                self.inner.read_sensors()
-            }
+            if self.reads > self.fail_from { Err(RigFault::SensorRead) } else { self.inner.read_sensors() }
         }
         fn write_valves(&mut self, command: PressureCommand) -> Result<ValveOutput, RigFault> {
             self.written.push(command);
@@ -394,21 +346,13 @@ mod tests {
 
     fn step_config() -> ExperimentConfig {
         let json = r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}"#;
-        serde_json::from_str::<ExperimentSpec>(json)
-            .unwrap()
-            .resolve()
-            .unwrap()
+        serde_json::from_str::<ExperimentSpec>(json).unwrap().resolve().unwrap()
     }
 
     #[test]
     fn a_sensor_fault_trips_and_commands_the_safe_state() {
         let config = step_config();
-        let mut rig = FailingRig {
-            inner: SimRig::new(config.plant),
-            fail_from: 50,
-            reads: 0,
-            written: Vec::new(),
-        };
+        let mut rig = FailingRig { inner: SimRig::new(config.plant), fail_from: 50, reads: 0, written: Vec::new() };
         let mut experiment = Experiment::new(&config);
         let mut ended = None;
         for _ in 0..100 {
@@ -418,17 +362,11 @@ mod tests {
                 break;
             }
         }
-        let Some(Status::Tripped { trip }) = ended else {
-            panic!("{ended:?}")
-        };
+        let Some(Status::Tripped { trip }) = ended else { panic!("{ended:?}") };
         assert_eq!(trip.reason, TripReason::RigFault);
         assert_eq!(rig.written.len(), 51);
         assert_eq!(*rig.written.last().unwrap(), rig.safe_command());
-        assert_ne!(
-            rig.written[49],
-            rig.safe_command(),
-            "the controller was acting before the fault"
-        );
+        assert_ne!(rig.written[49], rig.safe_command(), "the controller was acting before the fault");
     }
 
     #[test]
@@ -445,12 +383,7 @@ mod tests {
             (outcome.sample.p1_cmd_pa, outcome.sample.p2_cmd_pa),
             (rig.safe_command().p1_pa, rig.safe_command().p2_pa)
         );
-        assert_eq!(
-            experiment.status(),
-            Status::Stopped {
-                reason: StopReason::Estop
-            }
-        );
+        assert_eq!(experiment.status(), Status::Stopped { reason: StopReason::Estop });
         // Latched: later ticks keep the safe command.
         let later = experiment.tick(&mut rig);
         assert_eq!(later.sample.p1_cmd_pa, rig.safe_command().p1_pa);

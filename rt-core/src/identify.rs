@@ -105,10 +105,7 @@ pub fn from_run(config: &ExperimentConfig, samples: &[Sample]) -> Identification
                 static_points: Some(
                     points
                         .iter()
-                        .map(|(dp, theta)| StaticPoint {
-                            dp_psi: pa_to_psi(*dp),
-                            theta_deg: rad_to_deg(*theta),
-                        })
+                        .map(|(dp, theta)| StaticPoint { dp_psi: pa_to_psi(*dp), theta_deg: rad_to_deg(*theta) })
                         .collect(),
                 ),
                 ..Identification::default()
@@ -121,10 +118,7 @@ pub fn from_run(config: &ExperimentConfig, samples: &[Sample]) -> Identification
 /// Identifies T, ζ, Kd and c from a free-vibration record (measured θ), given the inertia J.
 pub fn free_vibration(samples: &[Sample], j_kg_m2: f64) -> Result<FreeVibrationFit, IdentifyError> {
     const NEEDED: usize = 3;
-    let too_few = |found| IdentifyError::TooFewCycles {
-        needed: NEEDED,
-        found,
-    };
+    let too_few = |found| IdentifyError::TooFewCycles { needed: NEEDED, found };
     if samples.len() < 3 {
         return Err(too_few(0));
     }
@@ -219,13 +213,9 @@ pub fn theta_per_dp(points: &[(f64, f64)]) -> Result<f64, IdentifyError> {
 /// Least-squares straight line y = slope·x + intercept: (slope, intercept).
 fn line_fit(points: impl Iterator<Item = (f64, f64)> + Clone) -> (f64, f64) {
     let n = points.clone().count() as f64;
-    let (sx, sy) = points
-        .clone()
-        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
+    let (sx, sy) = points.clone().fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
     let (mx, my) = (sx / n, sy / n);
-    let (sxy, sxx) = points.fold((0.0, 0.0), |(a, b), (x, y)| {
-        (a + (x - mx) * (y - my), b + (x - mx) * (x - mx))
-    });
+    let (sxy, sxx) = points.fold((0.0, 0.0), |(a, b), (x, y)| (a + (x - mx) * (y - my), b + (x - mx) * (x - mx)));
     let slope = sxy / sxx;
     (slope, my - slope * mx)
 }
@@ -276,14 +266,7 @@ pub fn fit_force_law(points: &[ForcePoint]) -> Option<ForceFit> {
         .map(|(p, r)| (r / p.force_n).abs() * 100.0)
         .fold(0.0, f64::max);
     let rms_error_n = (residual.norm_squared() / points.len() as f64).sqrt();
-    Some(ForceFit {
-        a_m2: x[0] / scale,
-        b_n: x[1],
-        c_m2: x[2] / scale,
-        d_n: x[3],
-        max_error_pct,
-        rms_error_n,
-    })
+    Some(ForceFit { a_m2: x[0] / scale, b_n: x[1], c_m2: x[2] / scale, d_n: x[3], max_error_pct, rms_error_n })
 }
 
 /// (P, ε, F) data from a force law over a grid of Table 3.1's pressure and contraction ranges: what
@@ -300,11 +283,7 @@ pub fn force_data(
         let p_pa = crate::units::psi_to_pa(lerp(pressures_psi, i));
         for k in 0..n {
             let contraction = lerp(contractions, k);
-            data.push(ForcePoint {
-                p_pa,
-                contraction,
-                force_n: law.force_n(p_pa, contraction),
-            });
+            data.push(ForcePoint { p_pa, contraction, force_n: law.force_n(p_pa, contraction) });
         }
     }
     data
@@ -322,49 +301,22 @@ mod tests {
             let preset = m.preset();
             let tc = preset.test_conditions;
             let law = ForceLaw::experimental(preset);
-            let fit = fit_force_law(&force_data(
-                &law,
-                tc.pressure_range_psi,
-                tc.contraction_range,
-                6,
-            ))
-            .unwrap();
-            let ForceLaw::Experimental { a_m2, c_m2, .. } = law else {
-                unreachable!()
-            };
-            assert!(
-                (fit.a_m2 - a_m2).abs() < 1e-9 * a_m2.abs(),
-                "{m}: a {} vs {a_m2}",
-                fit.a_m2
-            );
+            let fit = fit_force_law(&force_data(&law, tc.pressure_range_psi, tc.contraction_range, 6)).unwrap();
+            let ForceLaw::Experimental { a_m2, c_m2, .. } = law else { unreachable!() };
+            assert!((fit.a_m2 - a_m2).abs() < 1e-9 * a_m2.abs(), "{m}: a {} vs {a_m2}", fit.a_m2);
             assert!((fit.c_m2 - c_m2).abs() < 1e-9 * c_m2.abs(), "{m}");
-            assert!(
-                fit.b_n.abs() < 1e-6 && fit.d_n.abs() < 1e-3 && fit.max_error_pct < 1e-6,
-                "{m}: {fit:?}"
-            );
+            assert!(fit.b_n.abs() < 1e-6 && fit.d_n.abs() < 1e-3 && fit.max_error_pct < 1e-6, "{m}: {fit:?}");
 
             // The theoretical law is curved in ε: a straight-line fit leaves a visible error.
             let theory = ForceLaw::theoretical(preset);
-            let fit = fit_force_law(&force_data(
-                &theory,
-                tc.pressure_range_psi,
-                tc.contraction_range,
-                6,
-            ))
-            .unwrap();
-            assert!(
-                fit.max_error_pct > 0.01 && fit.rms_error_n > 0.0,
-                "{m}: {fit:?}"
-            );
+            let fit = fit_force_law(&force_data(&theory, tc.pressure_range_psi, tc.contraction_range, 6)).unwrap();
+            assert!(fit.max_error_pct > 0.01 && fit.rms_error_n > 0.0, "{m}: {fit:?}");
         }
     }
 
     #[test]
     fn too_short_records_are_refused() {
         assert!(free_vibration(&[], 0.029).is_err());
-        assert_eq!(
-            theta_per_dp(&[(1000.0, 0.1)]),
-            Err(IdentifyError::TooFewSteps)
-        );
+        assert_eq!(theta_per_dp(&[(1000.0, 0.1)]), Err(IdentifyError::TooFewSteps));
     }
 }

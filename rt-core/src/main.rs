@@ -13,11 +13,7 @@ use rt_core::runner::{self, RunSummary};
 use rt_core::spec::{ExperimentConfig, ExperimentSpec};
 
 #[derive(Parser)]
-#[command(
-    name = "rt-core",
-    version,
-    about = "Muscle Lab real-time core: simulator, controllers and loop analysis"
-)]
+#[command(name = "rt-core", version, about = "Muscle Lab real-time core: simulator, controllers and loop analysis")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -88,11 +84,7 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             eprintln!("rt-core: {err:#}");
-            if err.downcast_ref::<UsageError>().is_some() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::FAILURE
-            }
+            if err.downcast_ref::<UsageError>().is_some() { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
 }
@@ -103,8 +95,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let config = load(&file)?;
             let run = runner::simulate(&config);
             if let Some(path) = samples_csv {
-                write_csv(&path, &run.samples)
-                    .with_context(|| format!("writing samples to {}", path.display()))?;
+                write_csv(&path, &run.samples).with_context(|| format!("writing samples to {}", path.display()))?;
             }
             print_json(&RunSummary::new(&config, &run.samples, run.status))
         }
@@ -112,18 +103,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let config = load(&file)?;
             print_json(&rt_core::analysis::analyze(&config))
         }
-        Command::Serve {
-            socket,
-            tcp,
-            name,
-            muscle,
-            rate,
-            watchdog_ms,
-            no_realtime,
-        } => {
-            let muscle = rt_core::muscle::MuscleId::from_name(&muscle).ok_or_else(|| {
-                UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)"))
-            })?;
+        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime } => {
+            let muscle = rt_core::muscle::MuscleId::from_name(&muscle)
+                .ok_or_else(|| UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)")))?;
             if !(watchdog_ms.is_finite() && (10.0..=60_000.0).contains(&watchdog_ms)) {
                 return Err(UsageError("--watchdog-ms must be between 10 and 60000".into()).into());
             }
@@ -150,25 +132,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 other => UsageError(other.to_string()).into(),
             })
         }
-        Command::BenchLoop {
-            seconds,
-            rate,
-            no_realtime,
-        } => {
+        Command::BenchLoop { seconds, rate, no_realtime } => {
             let valid = (0.1..=3600.0).contains(&seconds) && (100.0..=10_000.0).contains(&rate);
             if !valid {
-                return Err(UsageError(
-                    "--seconds must be 0.1..=3600 and --rate 100..=10000".into(),
-                )
-                .into());
+                return Err(UsageError("--seconds must be 0.1..=3600 and --rate 100..=10000".into()).into());
             }
             print_json(&rt_core::serve::bench_loop(seconds, rate, !no_realtime))
         }
         Command::Presets => {
-            let presets: Vec<_> = rt_core::muscle::MuscleId::ALL
-                .iter()
-                .map(|m| m.preset())
-                .collect();
+            let presets: Vec<_> = rt_core::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
             print_json(&presets)
         }
     }
@@ -177,17 +149,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 fn load(file: &str) -> anyhow::Result<ExperimentConfig> {
     let text = if file == "-" {
         let mut s = String::new();
-        std::io::stdin()
-            .read_to_string(&mut s)
-            .map_err(|e| UsageError(format!("reading stdin: {e}")))?;
+        std::io::stdin().read_to_string(&mut s).map_err(|e| UsageError(format!("reading stdin: {e}")))?;
         s
     } else {
         std::fs::read_to_string(file).map_err(|e| UsageError(format!("reading {file}: {e}")))?
     };
-    let spec: ExperimentSpec = serde_json::from_str(&text)
-        .map_err(|e| UsageError(format!("{file}: {}", rt_core::SpecError::from(e))))?;
-    spec.resolve()
-        .map_err(|e| UsageError(format!("{file}: {e}")).into())
+    let spec: ExperimentSpec =
+        serde_json::from_str(&text).map_err(|e| UsageError(format!("{file}: {}", rt_core::SpecError::from(e))))?;
+    spec.resolve().map_err(|e| UsageError(format!("{file}: {e}")).into())
 }
 
 fn write_csv(path: &Path, samples: &[rt_core::experiment::Sample]) -> anyhow::Result<()> {

@@ -50,18 +50,12 @@ pub const SPEED_WINDOW_S: f64 = 0.010;
 
 /// Computes the metrics that apply to the run's program.
 pub fn compute(config: &ExperimentConfig, samples: &[Sample]) -> Metrics {
-    let mut m = Metrics {
-        max_speed_rad_s: max_speed_rad_s(samples, config.dt_s()),
-        ..Metrics::default()
-    };
+    let mut m = Metrics { max_speed_rad_s: max_speed_rad_s(samples, config.dt_s()), ..Metrics::default() };
     let Program::ClosedLoop { reference, .. } = config.program else {
         return m;
     };
     match reference {
-        Reference::Step {
-            amplitude_rad,
-            delay_s,
-        } => step_metrics(&mut m, samples, amplitude_rad, delay_s),
+        Reference::Step { amplitude_rad, delay_s } => step_metrics(&mut m, samples, amplitude_rad, delay_s),
         Reference::Sine { period_s, .. } => {
             tracking_error(&mut m, samples, period_s);
             let (lag, ratio) = phase_and_ratio(samples, period_s).unzip();
@@ -82,10 +76,7 @@ pub fn max_speed_rad_s(samples: &[Sample], dt_s: f64) -> Option<f64> {
         return None;
     }
     let span = 2.0 * w as f64 * dt_s;
-    samples
-        .windows(2 * w + 1)
-        .map(|win| ((win[2 * w].theta_rad - win[0].theta_rad) / span).abs())
-        .reduce(f64::max)
+    samples.windows(2 * w + 1).map(|win| ((win[2 * w].theta_rad - win[0].theta_rad) / span).abs()).reduce(f64::max)
 }
 
 fn step_metrics(m: &mut Metrics, samples: &[Sample], amplitude: f64, delay_s: f64) {
@@ -95,20 +86,10 @@ fn step_metrics(m: &mut Metrics, samples: &[Sample], amplitude: f64, delay_s: f6
     let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= delay_s).collect();
     // Work in "fraction of the step" so negative steps read the same.
     let frac = |s: &Sample| s.theta_rad / amplitude;
-    let first_reaching = |level: f64| {
-        after
-            .iter()
-            .find(|s| frac(s) >= level)
-            .map(|s| s.t_s - delay_s)
-    };
+    let first_reaching = |level: f64| after.iter().find(|s| frac(s) >= level).map(|s| s.t_s - delay_s);
     m.delay_s = first_reaching(0.5);
-    m.rise_time_s = first_reaching(0.1)
-        .zip(first_reaching(0.9))
-        .map(|(t10, t90)| t90 - t10);
-    let peak = after
-        .iter()
-        .map(|s| frac(s))
-        .fold(f64::NEG_INFINITY, f64::max);
+    m.rise_time_s = first_reaching(0.1).zip(first_reaching(0.9)).map(|(t10, t90)| t90 - t10);
+    let peak = after.iter().map(|s| frac(s)).fold(f64::NEG_INFINITY, f64::max);
     if peak.is_finite() {
         m.overshoot_pct = Some(((peak - 1.0) * 100.0).max(0.0));
     }
@@ -124,11 +105,7 @@ fn step_metrics(m: &mut Metrics, samples: &[Sample], amplitude: f64, delay_s: f6
 }
 
 fn tracking_error(m: &mut Metrics, samples: &[Sample], from_s: f64) {
-    let errors: Vec<f64> = samples
-        .iter()
-        .filter(|s| s.t_s >= from_s)
-        .map(|s| s.error_rad)
-        .collect();
+    let errors: Vec<f64> = samples.iter().filter(|s| s.t_s >= from_s).map(|s| s.error_rad).collect();
     if errors.is_empty() {
         return;
     }
@@ -175,14 +152,7 @@ mod tests {
             .map(|k| {
                 let t = k as f64 * dt;
                 let (r, y) = f(t);
-                Sample {
-                    seq: k as u64,
-                    t_s: t,
-                    theta_ref_rad: r,
-                    theta_rad: y,
-                    error_rad: r - y,
-                    ..Sample::default()
-                }
+                Sample { seq: k as u64, t_s: t, theta_ref_rad: r, theta_rad: y, error_rad: r - y, ..Sample::default() }
             })
             .collect()
     }
@@ -206,18 +176,13 @@ mod tests {
         let wd = wn * (1.0 - zeta * zeta).sqrt();
         let a = 0.1;
         let s = samples_from(1e-4, 40_000, |t| {
-            let y =
-                1.0 - (-zeta * wn * t).exp() * ((wd * t).cos() + zeta * wn / wd * (wd * t).sin());
+            let y = 1.0 - (-zeta * wn * t).exp() * ((wd * t).cos() + zeta * wn / wd * (wd * t).sin());
             (a, a * y)
         });
         let mut m = Metrics::default();
         step_metrics(&mut m, &s, a, 0.0);
         let expected_os = 100.0 * (-PI * zeta / (1.0 - zeta * zeta).sqrt()).exp();
-        assert!(
-            (m.overshoot_pct.unwrap() - expected_os).abs() < 0.05,
-            "{:?}",
-            m.overshoot_pct
-        );
+        assert!((m.overshoot_pct.unwrap() - expected_os).abs() < 0.05, "{:?}", m.overshoot_pct);
         // 2 % settling of this response is close to 4/(ζωn) (envelope estimate), from below.
         let ts = m.settling_time_s.unwrap();
         assert!(ts > 0.4 && ts < 4.0 / (zeta * wn) * 1.05, "{ts}");

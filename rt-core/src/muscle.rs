@@ -34,9 +34,7 @@ impl MuscleId {
 
     /// Looks a preset up by its name (case-insensitive).
     pub fn from_name(name: &str) -> Option<MuscleId> {
-        Self::ALL
-            .into_iter()
-            .find(|m| m.name().eq_ignore_ascii_case(name))
+        Self::ALL.into_iter().find(|m| m.name().eq_ignore_ascii_case(name))
     }
 
     /// The preset's figures.
@@ -391,16 +389,8 @@ mod tests {
             let kd = 4.0 * PI * PI * p.j_kg_m2 / (p.period_s * p.period_s);
             let c = 4.0 * PI * p.damping_ratio * p.j_kg_m2 / p.period_s;
             let kc = m.preset().free_vibration.theta_per_dp_rad_per_pa.abs() * p.kd_nm_per_rad;
-            assert!(
-                rel(kd, p.kd_nm_per_rad) < 1e-3,
-                "{m}: Kd {kd} vs {}",
-                p.kd_nm_per_rad
-            );
-            assert!(
-                rel(c, p.c_nm_s_per_rad) < 2e-3,
-                "{m}: c {c} vs {}",
-                p.c_nm_s_per_rad
-            );
+            assert!(rel(kd, p.kd_nm_per_rad) < 1e-3, "{m}: Kd {kd} vs {}", p.kd_nm_per_rad);
+            assert!(rel(c, p.c_nm_s_per_rad) < 2e-3, "{m}: c {c} vs {}", p.c_nm_s_per_rad);
             // θ/ΔP is printed with three significant figures, so Kc agrees to that.
             assert!(rel(kc, p.kc_m3) < 2e-3, "{m}: Kc {kc} vs {}", p.kc_m3);
             // Table 3.2 is Table 4.1 rounded.
@@ -424,10 +414,7 @@ mod tests {
     fn names_round_trip() {
         for m in MuscleId::ALL {
             assert_eq!(MuscleId::from_name(m.name()), Some(m));
-            assert_eq!(
-                serde_json::to_string(&m).unwrap(),
-                format!("\"{}\"", m.name())
-            );
+            assert_eq!(serde_json::to_string(&m).unwrap(), format!("\"{}\"", m.name()));
         }
         assert_eq!(MuscleId::from_name("AM-04"), Some(MuscleId::Am04));
         assert_eq!(MuscleId::from_name("am-03"), None);
@@ -438,20 +425,10 @@ mod tests {
         for m in MuscleId::ALL {
             let p = m.preset();
             let [lo, hi] = p.test_conditions.contraction_range;
-            assert!(
-                (lo..=hi).contains(&p.assumptions.operating_contraction),
-                "{m}"
-            );
+            assert!((lo..=hi).contains(&p.assumptions.operating_contraction), "{m}");
             let [plo, phi] = p.test_conditions.pressure_range_psi;
-            assert!(
-                (plo..=phi).contains(&p.assumptions.basic_pressure_psi),
-                "{m}"
-            );
-            assert!(
-                p.default_max_angle_deg() >= 10.0,
-                "{m}: {}",
-                p.default_max_angle_deg()
-            );
+            assert!((plo..=phi).contains(&p.assumptions.basic_pressure_psi), "{m}");
+            assert!(p.default_max_angle_deg() >= 10.0, "{m}: {}", p.default_max_angle_deg());
         }
     }
 }

@@ -222,12 +222,7 @@ impl FrameDecoder {
         if self.buffer.len() < 4 {
             return None;
         }
-        let len = u32::from_be_bytes([
-            self.buffer[0],
-            self.buffer[1],
-            self.buffer[2],
-            self.buffer[3],
-        ]) as usize;
+        let len = u32::from_be_bytes([self.buffer[0], self.buffer[1], self.buffer[2], self.buffer[3]]) as usize;
         if len > MAX_FRAME_BYTES {
             let available = self.buffer.len() - 4;
             let dropped = available.min(len);
@@ -246,9 +241,7 @@ impl FrameDecoder {
     /// The next complete frame decoded as a message of type `M`.
     pub fn next_message<M: for<'de> Deserialize<'de>>(&mut self) -> Option<Result<M, FrameError>> {
         self.next_frame().map(|frame| {
-            frame.and_then(|payload| {
-                serde_json::from_slice(&payload).map_err(|e| FrameError::Malformed(e.to_string()))
-            })
+            frame.and_then(|payload| serde_json::from_slice(&payload).map_err(|e| FrameError::Malformed(e.to_string())))
         })
     }
 }
@@ -260,10 +253,7 @@ mod tests {
     #[test]
     fn frames_round_trip_whatever_the_chunking() {
         let messages = vec![
-            ClientMessage::Hello {
-                protocol: PROTOCOL_VERSION,
-                client: Some("test".into()),
-            },
+            ClientMessage::Hello { protocol: PROTOCOL_VERSION, client: Some("test".into()) },
             ClientMessage::Heartbeat,
             ClientMessage::Estop,
         ];
@@ -288,32 +278,19 @@ mod tests {
         let len = (MAX_FRAME_BYTES + 10) as u32;
         decoder.push(&len.to_be_bytes());
         decoder.push(&vec![b'x'; 1000]);
-        assert_eq!(
-            decoder.next_frame(),
-            Some(Err(FrameError::Oversized { len: len as usize }))
-        );
+        assert_eq!(decoder.next_frame(), Some(Err(FrameError::Oversized { len: len as usize })));
         decoder.push(&vec![b'x'; MAX_FRAME_BYTES + 10 - 1000]);
         decoder.push(&encode(&ClientMessage::Heartbeat));
-        assert_eq!(
-            decoder.next_message::<ClientMessage>(),
-            Some(Ok(ClientMessage::Heartbeat))
-        );
+        assert_eq!(decoder.next_message::<ClientMessage>(), Some(Ok(ClientMessage::Heartbeat)));
     }
 
     #[test]
     fn malformed_payloads_are_errors_not_panics() {
         let mut decoder = FrameDecoder::new();
-        for payload in [
-            &b"not json"[..],
-            b"{\"type\": \"launch_missiles\"}",
-            b"\xff\xfe",
-        ] {
+        for payload in [&b"not json"[..], b"{\"type\": \"launch_missiles\"}", b"\xff\xfe"] {
             decoder.push(&(payload.len() as u32).to_be_bytes());
             decoder.push(payload);
-            assert!(matches!(
-                decoder.next_message::<ClientMessage>(),
-                Some(Err(FrameError::Malformed(_)))
-            ));
+            assert!(matches!(decoder.next_message::<ClientMessage>(), Some(Err(FrameError::Malformed(_)))));
         }
     }
 }

@@ -68,11 +68,7 @@ impl RunSummary {
     pub fn new(config: &ExperimentConfig, samples: &[Sample], status: Status) -> RunSummary {
         let (status_name, trip, trip_message) = match status {
             Status::Completed | Status::Running => ("completed", None, None),
-            Status::Tripped { trip } => (
-                "tripped",
-                Some(trip.reason.as_str()),
-                Some(trip.to_string()),
-            ),
+            Status::Tripped { trip } => ("tripped", Some(trip.reason.as_str()), Some(trip.to_string())),
             Status::Stopped { .. } => ("stopped", None, None),
         };
         RunSummary {

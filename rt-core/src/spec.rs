@@ -139,14 +139,7 @@ impl ControllerSpec {
                 ki_pa_per_rad_s: gain("controller.ki", *ki, preset.pi.ki_psi_per_rad_s)?,
                 feed_forward: None,
             }),
-            ControllerSpec::PiFf {
-                kp,
-                ki,
-                kfp,
-                kfv,
-                lpf_tau_s,
-                error_against,
-            } => {
+            ControllerSpec::PiFf { kp, ki, kfp, kfv, lpf_tau_s, error_against } => {
                 let ff = preset.feed_forward;
                 let lpf_tau_s = lpf_tau_s.unwrap_or(ff.lpf_tau_s);
                 check_range("controller.lpf_tau_s", lpf_tau_s, 1e-3, 10.0, "s")?;
@@ -305,32 +298,18 @@ impl ExperimentSpec {
             }
             Ok(())
         };
-        let check_period =
-            |field: &str, period: f64| check_range(field, period, 10.0 * dt, MAX_DURATION_S, "s");
+        let check_period = |field: &str, period: f64| check_range(field, period, 10.0 * dt, MAX_DURATION_S, "s");
         let check_delay = |field: &str, delay: f64| check_range(field, delay, 0.0, duration_s, "s");
 
         let reference = match self.reference {
-            ReferenceSpec::Step {
-                amplitude_deg,
-                delay_s,
-            } => {
+            ReferenceSpec::Step { amplitude_deg, delay_s } => {
                 check_amplitude("reference.amplitude_deg", amplitude_deg)?;
                 check_delay("reference.delay_s", delay_s)?;
-                Some(Reference::Step {
-                    amplitude_rad: deg_to_rad(amplitude_deg),
-                    delay_s,
-                })
+                Some(Reference::Step { amplitude_rad: deg_to_rad(amplitude_deg), delay_s })
             }
-            ReferenceSpec::Sine {
-                amplitude_deg,
-                period_s,
-                offset_deg,
-            } => {
+            ReferenceSpec::Sine { amplitude_deg, period_s, offset_deg } => {
                 check_finite("reference.offset_deg", offset_deg)?;
-                check_amplitude(
-                    "reference.amplitude_deg",
-                    amplitude_deg.abs() + offset_deg.abs(),
-                )?;
+                check_amplitude("reference.amplitude_deg", amplitude_deg.abs() + offset_deg.abs())?;
                 check_period("reference.period_s", period_s)?;
                 Some(Reference::Sine {
                     amplitude_rad: deg_to_rad(amplitude_deg),
@@ -338,19 +317,9 @@ impl ExperimentSpec {
                     offset_rad: deg_to_rad(offset_deg),
                 })
             }
-            ReferenceSpec::Ramp {
-                amplitude_deg,
-                slope_deg_per_s,
-                delay_s,
-            } => {
+            ReferenceSpec::Ramp { amplitude_deg, slope_deg_per_s, delay_s } => {
                 check_amplitude("reference.amplitude_deg", amplitude_deg)?;
-                check_range(
-                    "reference.slope_deg_per_s",
-                    slope_deg_per_s,
-                    1e-3,
-                    1000.0,
-                    "°/s",
-                )?;
+                check_range("reference.slope_deg_per_s", slope_deg_per_s, 1e-3, 1000.0, "°/s")?;
                 check_delay("reference.delay_s", delay_s)?;
                 Some(Reference::Ramp {
                     amplitude_rad: deg_to_rad(amplitude_deg),
@@ -358,35 +327,19 @@ impl ExperimentSpec {
                     delay_s,
                 })
             }
-            ReferenceSpec::Square {
-                amplitude_deg,
-                period_s,
-            } => {
+            ReferenceSpec::Square { amplitude_deg, period_s } => {
                 check_amplitude("reference.amplitude_deg", amplitude_deg)?;
                 check_period("reference.period_s", period_s)?;
-                Some(Reference::Square {
-                    amplitude_rad: deg_to_rad(amplitude_deg),
-                    period_s,
-                })
+                Some(Reference::Square { amplitude_rad: deg_to_rad(amplitude_deg), period_s })
             }
-            ReferenceSpec::Chirp {
-                amplitude_deg,
-                f0_hz,
-                f1_hz,
-                sweep_s,
-            } => {
+            ReferenceSpec::Chirp { amplitude_deg, f0_hz, f1_hz, sweep_s } => {
                 check_amplitude("reference.amplitude_deg", amplitude_deg)?;
                 let f_max = rate_hz / 10.0;
                 check_range("reference.f0_hz", f0_hz, 0.0, f_max, "Hz")?;
                 check_range("reference.f1_hz", f1_hz, 0.0, f_max, "Hz")?;
                 let sweep_s = sweep_s.unwrap_or(duration_s);
                 check_range("reference.sweep_s", sweep_s, 10.0 * dt, MAX_DURATION_S, "s")?;
-                Some(Reference::Chirp {
-                    amplitude_rad: deg_to_rad(amplitude_deg),
-                    f0_hz,
-                    f1_hz,
-                    sweep_s,
-                })
+                Some(Reference::Chirp { amplitude_rad: deg_to_rad(amplitude_deg), f0_hz, f1_hz, sweep_s })
             }
             ReferenceSpec::FreeVibration { .. } | ReferenceSpec::Static { .. } => None,
         };
@@ -400,22 +353,14 @@ impl ExperimentSpec {
                 self.forbid_controller()?;
                 check_amplitude("reference.initial_deg", *initial_deg)?;
                 if *initial_deg == 0.0 {
-                    return Err(SpecError::invalid(
-                        "reference.initial_deg",
-                        "must be non-zero to excite a vibration",
-                    ));
+                    return Err(SpecError::invalid("reference.initial_deg", "must be non-zero to excite a vibration"));
                 }
-                Program::FreeVibration {
-                    initial_rad: deg_to_rad(*initial_deg),
-                }
+                Program::FreeVibration { initial_rad: deg_to_rad(*initial_deg) }
             }
             (ReferenceSpec::Static { dp_psi, hold_s }, None) => {
                 self.forbid_controller()?;
                 if dp_psi.is_empty() || dp_psi.len() > 1000 {
-                    return Err(SpecError::invalid(
-                        "reference.dp_psi",
-                        "must hold 1 to 1000 pressure differences",
-                    ));
+                    return Err(SpecError::invalid("reference.dp_psi", "must hold 1 to 1000 pressure differences"));
                 }
                 check_range("reference.hold_s", *hold_s, 10.0 * dt, 600.0, "s")?;
                 let reach = 2.0 * crate::units::pa_to_psi(p0.min(plant.max_pressure_pa - p0));
@@ -429,33 +374,19 @@ impl ExperimentSpec {
                         format!("{duration_s} s is shorter than the staircase ({needed} s)"),
                     ));
                 }
-                Program::Static {
-                    dp_pa: dp_psi.iter().map(|dp| psi_to_pa(*dp)).collect(),
-                    hold_s: *hold_s,
-                }
+                Program::Static { dp_pa: dp_psi.iter().map(|dp| psi_to_pa(*dp)).collect(), hold_s: *hold_s }
             }
             (_, None) => unreachable!("closed-loop references always resolve"),
         };
 
-        Ok(ExperimentConfig {
-            muscle: self.muscle,
-            plant,
-            program,
-            envelope,
-            rate_hz,
-            duration_s,
-            total_ticks,
-        })
+        Ok(ExperimentConfig { muscle: self.muscle, plant, program, envelope, rate_hz, duration_s, total_ticks })
     }
 
     fn forbid_controller(&self) -> Result<(), SpecError> {
         if self.controller.is_some() {
             return Err(SpecError::invalid(
                 "controller",
-                format!(
-                    "a {} experiment runs open loop: omit the controller",
-                    self.reference.kind()
-                ),
+                format!("a {} experiment runs open loop: omit the controller", self.reference.kind()),
             ));
         }
         Ok(())
@@ -465,10 +396,7 @@ impl ExperimentSpec {
         match &self.controller {
             None => Err(SpecError::invalid(
                 "controller",
-                format!(
-                    "a {} experiment needs a controller (kind \"pi\" or \"pi_ff\")",
-                    self.reference.kind()
-                ),
+                format!("a {} experiment needs a controller (kind \"pi\" or \"pi_ff\")", self.reference.kind()),
             )),
             Some(controller) => controller.resolve(preset),
         }
@@ -488,26 +416,14 @@ impl ExperimentSpec {
             plant.pressure.lag_s = lag;
         }
         if let Some(rate) = p.max_pressure_rate_psi_per_s {
-            check_range(
-                "plant.max_pressure_rate_psi_per_s",
-                rate,
-                1e-3,
-                1e5,
-                "psi/s",
-            )?;
+            check_range("plant.max_pressure_rate_psi_per_s", rate, 1e-3, 1e5, "psi/s")?;
             plant.pressure.max_rate_pa_per_s = Some(psi_to_pa(rate));
         }
         if p.flow_limit == Some(false) {
             plant.pressure.max_rate_pa_per_s = None;
         }
         if let Some(max) = p.max_pressure_psi {
-            check_range(
-                "plant.max_pressure_psi",
-                max,
-                1.0,
-                100.0,
-                "psi (the valves' range)",
-            )?;
+            check_range("plant.max_pressure_psi", max, 1.0, 100.0, "psi (the valves' range)")?;
             plant.max_pressure_pa = psi_to_pa(max);
         }
         if let Some(p0) = self.basic_pressure_psi {
@@ -526,23 +442,10 @@ impl ExperimentSpec {
         Ok(plant)
     }
 
-    fn resolve_envelope(
-        &self,
-        preset: &MusclePreset,
-        plant: &PlantConfig,
-    ) -> Result<Envelope, SpecError> {
+    fn resolve_envelope(&self, preset: &MusclePreset, plant: &PlantConfig) -> Result<Envelope, SpecError> {
         let stroke_deg = rad_to_deg(preset.stroke_limit_rad());
-        let max_angle_deg = self
-            .limits
-            .max_angle_deg
-            .unwrap_or(preset.default_max_angle_deg());
-        check_range(
-            "limits.max_angle_deg",
-            max_angle_deg,
-            0.1,
-            stroke_deg.floor(),
-            "° (the muscles' stroke)",
-        )?;
+        let max_angle_deg = self.limits.max_angle_deg.unwrap_or(preset.default_max_angle_deg());
+        check_range("limits.max_angle_deg", max_angle_deg, 0.1, stroke_deg.floor(), "° (the muscles' stroke)")?;
         let p0_psi = crate::units::pa_to_psi(plant.basic_pressure_pa);
         let default_max_pressure = crate::units::pa_to_psi(plant.max_pressure_pa) + 5.0;
         let max_pressure_psi = self.limits.max_pressure_psi.unwrap_or(default_max_pressure);
@@ -550,33 +453,21 @@ impl ExperimentSpec {
         if max_pressure_psi <= p0_psi || max_pressure_psi > 145.0 {
             return Err(SpecError::invalid(
                 "limits.max_pressure_psi",
-                format!(
-                    "must lie above the basic pressure ({p0_psi} psi) and within the sensors' 145 psi"
-                ),
+                format!("must lie above the basic pressure ({p0_psi} psi) and within the sensors' 145 psi"),
             ));
         }
-        Ok(Envelope {
-            max_angle_rad: deg_to_rad(max_angle_deg),
-            max_pressure_pa: psi_to_pa(max_pressure_psi),
-        })
+        Ok(Envelope { max_angle_rad: deg_to_rad(max_angle_deg), max_pressure_pa: psi_to_pa(max_pressure_psi) })
     }
 }
 
 fn check_finite(field: &str, value: f64) -> Result<(), SpecError> {
-    if value.is_finite() {
-        Ok(())
-    } else {
-        Err(SpecError::invalid(field, "must be a finite number"))
-    }
+    if value.is_finite() { Ok(()) } else { Err(SpecError::invalid(field, "must be a finite number")) }
 }
 
 fn check_range(field: &str, value: f64, min: f64, max: f64, unit: &str) -> Result<(), SpecError> {
     check_finite(field, value)?;
     if value < min || value > max {
-        return Err(SpecError::invalid(
-            field,
-            format!("{value} is outside {min}..={max} {unit}"),
-        ));
+        return Err(SpecError::invalid(field, format!("{value} is outside {min}..={max} {unit}")));
     }
     Ok(())
 }
@@ -601,23 +492,16 @@ mod tests {
         assert_eq!(c.plant.pressure.lag_s, 0.002);
         assert_eq!(c.plant.seed, 1);
         assert!(c.plant.quantization && !c.plant.noise);
-        let Program::ClosedLoop { gains, .. } = c.program else {
-            panic!()
-        };
+        let Program::ClosedLoop { gains, .. } = c.program else { panic!() };
         assert!((gains.kp_pa_per_rad - 65.0 * crate::units::PA_PER_PSI).abs() < 1e-9);
     }
 
     #[test]
     fn omitted_gains_come_from_the_tables() {
         let c = resolve(r#"{"muscle": "am-04", "controller": {"kind": "pi_ff"}, "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 4}, "duration_s": 8}"#).unwrap();
-        let Program::ClosedLoop { gains, .. } = c.program else {
-            panic!()
-        };
+        let Program::ClosedLoop { gains, .. } = c.program else { panic!() };
         assert!((gains.kp_pa_per_rad / crate::units::PA_PER_PSI - 1500.0).abs() < 1e-9);
-        assert_eq!(
-            gains.feed_forward.unwrap().error_against,
-            ErrorAgainst::Filtered
-        );
+        assert_eq!(gains.feed_forward.unwrap().error_against, ErrorAgainst::Filtered);
     }
 
     /// Each bad description is refused with a message naming what is wrong.
@@ -641,10 +525,7 @@ mod tests {
         ];
         for (json, expected) in cases {
             let err = resolve(&json).expect_err(&json).to_string();
-            assert!(
-                err.contains(expected),
-                "{json}\n  gave: {err}\n  expected: {expected}"
-            );
+            assert!(err.contains(expected), "{json}\n  gave: {err}\n  expected: {expected}");
         }
     }
 }

@@ -46,10 +46,7 @@ mod tests {
         let kgf_per_cm2_in_pa = 98_066.5;
         for (kgf, psi) in [(2.0, 28.4), (3.0, 42.6), (4.0, 56.8)] {
             let got = pa_to_psi(kgf * kgf_per_cm2_in_pa);
-            assert!(
-                (got - psi).abs() < 0.1,
-                "{kgf} kgf/cm² = {got} psi, report {psi}"
-            );
+            assert!((got - psi).abs() < 0.1, "{kgf} kgf/cm² = {got} psi, report {psi}");
         }
         assert!((pa_to_psi(psi_to_pa(37.5)) - 37.5).abs() < 1e-12);
     }

@@ -33,10 +33,7 @@ fn observe(config: &ExperimentConfig) -> (Observed, f64) {
     let run = simulate(config);
     let amplitude = AMPLITUDE_DEG.to_radians();
     let tail_from = run.samples.len() * 4 / 5;
-    let tail_error = run.samples[tail_from..]
-        .iter()
-        .map(|s| s.error_rad.abs())
-        .fold(0.0, f64::max);
+    let tail_error = run.samples[tail_from..].iter().map(|s| s.error_rad.abs()).fold(0.0, f64::max);
     let tripped = matches!(run.status, Status::Tripped { .. });
     let observed = if tripped || tail_error > 0.5 * amplitude || !tail_error.is_finite() {
         Observed::Diverged
@@ -66,11 +63,7 @@ fn analysis_predicts_the_simulated_step_response() {
                     continue;
                 }
                 let (observed, tail) = observe(&cfg);
-                let expected = if analysis.stable {
-                    Observed::Settled
-                } else {
-                    Observed::Diverged
-                };
+                let expected = if analysis.stable { Observed::Settled } else { Observed::Diverged };
                 if observed != expected {
                     failures.push(format!(
                         "{muscle} kp {kp} lag {lag_ms} ms: analysis {} (radius {:.5}), simulation {observed:?} \
@@ -83,22 +76,10 @@ fn analysis_predicts_the_simulated_step_response() {
             }
         }
     }
-    assert!(
-        failures.is_empty(),
-        "{} disagreements:\n{}",
-        failures.len(),
-        failures.join("\n")
-    );
-    assert!(
-        counts[0] >= 5 && counts[1] >= 5,
-        "grid too one-sided: {counts:?} (unstable, stable), {skipped} skipped"
-    );
+    assert!(failures.is_empty(), "{} disagreements:\n{}", failures.len(), failures.join("\n"));
+    assert!(counts[0] >= 5 && counts[1] >= 5, "grid too one-sided: {counts:?} (unstable, stable), {skipped} skipped");
     // Slow integrator poles (AM-02's small Kc) put many cases too close to call in 4 s.
-    assert!(
-        counts[0] + counts[1] >= 30,
-        "only {} of 72 cases decided",
-        counts[0] + counts[1]
-    );
+    assert!(counts[0] + counts[1] >= 30, "only {} of 72 cases decided", counts[0] + counts[1]);
 }
 
 /// Open-loop programs are analysed as the plant alone: stable, no margins.
@@ -106,33 +87,17 @@ fn analysis_predicts_the_simulated_step_response() {
 fn open_loop_programs_have_plant_poles_and_no_margins() {
     let json = r#"{"muscle":"am-02","reference":{"kind":"free_vibration","initial_deg":3},"duration_s":2,
                    "plant":{"model":"linear","pressure_lag_s":0.002}}"#;
-    let cfg = serde_json::from_str::<ExperimentSpec>(json)
-        .unwrap()
-        .resolve()
-        .unwrap();
+    let cfg = serde_json::from_str::<ExperimentSpec>(json).unwrap().resolve().unwrap();
     let a = analyze(&cfg);
     assert!(a.stable && a.spectral_radius < 1.0);
     assert_eq!(a.poles.len(), 3);
-    assert_eq!(
-        (a.gain_margin_db, a.phase_margin_deg, a.delay_margin_s),
-        (None, None, None)
-    );
+    assert_eq!((a.gain_margin_db, a.phase_margin_deg, a.delay_margin_s), (None, None, None));
     // The link's damped oscillation J·θ'' + c·θ' + Kd·θ = 0.
-    let (j, c, kd) = (
-        cfg.plant.j_kg_m2,
-        cfg.plant.c_nm_s_per_rad,
-        cfg.plant.kd_nm_per_rad,
-    );
+    let (j, c, kd) = (cfg.plant.j_kg_m2, cfg.plant.c_nm_s_per_rad, cfg.plant.kd_nm_per_rad);
     let pair = a.poles.iter().find(|p| p.im > 0.0).unwrap();
     let wd = (kd / j - (c / (2.0 * j)).powi(2)).sqrt();
-    assert!(
-        (pair.re + c / (2.0 * j)).abs() < 1e-6 && (pair.im - wd).abs() < 1e-6,
-        "{pair:?}"
-    );
+    assert!((pair.re + c / (2.0 * j)).abs() < 1e-6 && (pair.im - wd).abs() < 1e-6, "{pair:?}");
     // About the report's period (Table 4.1 rounds it).
     let period = std::f64::consts::TAU / pair.im;
-    assert!(
-        (period - MuscleId::Am02.preset().pi.period_s).abs() < 0.05 * period,
-        "{period}"
-    );
+    assert!((period - MuscleId::Am02.preset().pi.period_s).abs() < 0.05 * period, "{period}");
 }

@@ -10,10 +10,7 @@ use rt_core::runner::{RunSummary, simulate};
 use rt_core::spec::{ExperimentConfig, ExperimentSpec};
 
 fn config(json: &str) -> ExperimentConfig {
-    serde_json::from_str::<ExperimentSpec>(json)
-        .expect(json)
-        .resolve()
-        .expect(json)
+    serde_json::from_str::<ExperimentSpec>(json).expect(json).resolve().expect(json)
 }
 
 fn rel_err(got: f64, want: f64) -> f64 {
@@ -33,10 +30,8 @@ fn free_vibration_and_static_tests_identify_table_3_2_within_3_percent() {
         let run = simulate(&fv);
         let fit = identify::free_vibration(&run.samples, preset.pi.j_kg_m2).unwrap();
         let table = preset.free_vibration;
-        let (kd_err, c_err) = (
-            rel_err(fit.kd_nm_per_rad, table.kd_nm_per_rad),
-            rel_err(fit.c_nm_s_per_rad, table.c_nm_s_per_rad),
-        );
+        let (kd_err, c_err) =
+            (rel_err(fit.kd_nm_per_rad, table.kd_nm_per_rad), rel_err(fit.c_nm_s_per_rad, table.c_nm_s_per_rad));
         eprintln!(
             "{m}: Kd {:.2} ({:.2} %), c {:.4} ({:.2} %), T {:.4} s, ζ {:.4}",
             fit.kd_nm_per_rad,
@@ -46,18 +41,8 @@ fn free_vibration_and_static_tests_identify_table_3_2_within_3_percent() {
             fit.period_s,
             fit.damping_ratio
         );
-        assert!(
-            kd_err < 0.03,
-            "{m}: Kd {} vs {}",
-            fit.kd_nm_per_rad,
-            table.kd_nm_per_rad
-        );
-        assert!(
-            c_err < 0.03,
-            "{m}: c {} vs {}",
-            fit.c_nm_s_per_rad,
-            table.c_nm_s_per_rad
-        );
+        assert!(kd_err < 0.03, "{m}: Kd {} vs {}", fit.kd_nm_per_rad, table.kd_nm_per_rad);
+        assert!(c_err < 0.03, "{m}: c {} vs {}", fit.c_nm_s_per_rad, table.c_nm_s_per_rad);
 
         let st = config(&format!(
             r#"{{"muscle": "{m}", "reference": {{"kind": "static", "dp_psi": [-12, -8, -4, 0, 4, 8, 12], "hold_s": 2}}}}"#
@@ -71,11 +56,7 @@ fn free_vibration_and_static_tests_identify_table_3_2_within_3_percent() {
             err * 100.0,
             summary.identification.kc_m3.unwrap()
         );
-        assert!(
-            err < 0.03,
-            "{m}: θ/ΔP {slope} vs {}",
-            table.theta_per_dp_rad_per_pa
-        );
+        assert!(err < 0.03, "{m}: θ/ΔP {slope} vs {}", table.theta_per_dp_rad_per_pa);
         assert!(rel_err(summary.identification.kc_m3.unwrap(), preset.pi.kc_m3) < 0.03);
         assert_eq!(summary.identification.static_points.unwrap().len(), 7);
     }
@@ -91,12 +72,7 @@ fn table_4_1_pi_steps_are_stable_to_within_one_encoder_count() {
         let run = simulate(&c);
         assert_eq!(run.status, Status::Completed, "{m}");
         let summary = RunSummary::new(&c, &run.samples, run.status);
-        let sse = summary
-            .metrics
-            .steady_state_error_deg
-            .unwrap()
-            .to_radians()
-            .abs();
+        let sse = summary.metrics.steady_state_error_deg.unwrap().to_radians().abs();
         eprintln!("{m}: {:?}", summary.metrics);
         assert!(sse < ENCODER_COUNT_RAD, "{m}: steady-state error {sse} rad");
         // Stable: the last second stays within a few counts of the reference.
@@ -128,11 +104,7 @@ fn am04_step_is_flow_limited() {
 /// PI + feed-forward (Table 4.2) tracks the report's sines better than PI alone (Table 4.1).
 #[test]
 fn feed_forward_beats_pi_on_the_report_sines() {
-    for (m, period) in [
-        (MuscleId::Rub125, 2.0),
-        (MuscleId::Am02, 2.0),
-        (MuscleId::Am04, 4.0),
-    ] {
+    for (m, period) in [(MuscleId::Rub125, 2.0), (MuscleId::Am02, 2.0), (MuscleId::Am04, 4.0)] {
         let run_with = |controller: &str| {
             let c = config(&format!(
                 r#"{{"muscle": "{m}", "controller": {controller}, "reference": {{"kind": "sine", "amplitude_deg": 5, "period_s": {period}}}, "duration_s": {}}}"#,
@@ -152,14 +124,8 @@ fn feed_forward_beats_pi_on_the_report_sines() {
             ff.rms_error_deg.unwrap(),
             ff.phase_lag_s.unwrap()
         );
-        assert!(
-            ff.rms_error_deg.unwrap() < pi.rms_error_deg.unwrap(),
-            "{m}: {ff:?} vs {pi:?}"
-        );
-        assert!(
-            ff.phase_lag_s.unwrap().abs() < pi.phase_lag_s.unwrap().abs(),
-            "{m}"
-        );
+        assert!(ff.rms_error_deg.unwrap() < pi.rms_error_deg.unwrap(), "{m}: {ff:?} vs {pi:?}");
+        assert!(ff.phase_lag_s.unwrap().abs() < pi.phase_lag_s.unwrap().abs(), "{m}");
     }
 }
 
@@ -176,17 +142,11 @@ fn crossing_an_envelope_trips_to_the_safe_state() {
             r#"{{"muscle": "am-02", "controller": {{"kind": "pi"}}, "reference": {{"kind": "step", "amplitude_deg": 2.9}}, "duration_s": 3, {limits}}}"#
         ));
         let run = simulate(&c);
-        let Status::Tripped { trip } = run.status else {
-            panic!("{limits}: {:?}", run.status)
-        };
+        let Status::Tripped { trip } = run.status else { panic!("{limits}: {:?}", run.status) };
         assert_eq!(trip.reason.as_str(), reason);
         let last = run.samples.last().unwrap();
         let p0 = c.plant.basic_pressure_pa;
-        assert_eq!(
-            (last.p1_cmd_pa, last.p2_cmd_pa),
-            (p0, p0),
-            "safe state commands P0"
-        );
+        assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0), "safe state commands P0");
         assert!(run.samples.len() < c.total_ticks as usize);
         let summary = RunSummary::new(&c, &run.samples, run.status);
         assert_eq!((summary.status, summary.trip), ("tripped", Some(reason)));
@@ -207,14 +167,7 @@ fn the_same_seed_gives_bit_identical_samples() {
     assert_eq!(a.len(), 2000);
     let bits = |s: &[rt_core::experiment::Sample]| -> Vec<u64> {
         s.iter()
-            .flat_map(|x| {
-                [
-                    x.theta_rad.to_bits(),
-                    x.p1_pa.to_bits(),
-                    x.p2_pa.to_bits(),
-                    x.p1_cmd_pa.to_bits(),
-                ]
-            })
+            .flat_map(|x| [x.theta_rad.to_bits(), x.p1_pa.to_bits(), x.p2_pa.to_bits(), x.p1_cmd_pa.to_bits()])
             .collect()
     };
     assert_eq!(bits(&a), bits(&b));
@@ -225,26 +178,11 @@ fn the_same_seed_gives_bit_identical_samples() {
 #[test]
 fn every_reference_kind_runs_and_reports_its_metrics() {
     let cases = [
-        (
-            r#"{"kind": "ramp", "amplitude_deg": 4, "slope_deg_per_s": 8, "delay_s": 0.5}"#,
-            "rms_error_deg",
-        ),
-        (
-            r#"{"kind": "square", "amplitude_deg": 3, "period_s": 2}"#,
-            "max_error_deg",
-        ),
-        (
-            r#"{"kind": "chirp", "amplitude_deg": 2, "f0_hz": 0.2, "f1_hz": 2}"#,
-            "rms_error_deg",
-        ),
-        (
-            r#"{"kind": "sine", "amplitude_deg": 3, "period_s": 1, "offset_deg": 1}"#,
-            "amplitude_ratio",
-        ),
-        (
-            r#"{"kind": "step", "amplitude_deg": -4, "delay_s": 0.2}"#,
-            "overshoot_pct",
-        ),
+        (r#"{"kind": "ramp", "amplitude_deg": 4, "slope_deg_per_s": 8, "delay_s": 0.5}"#, "rms_error_deg"),
+        (r#"{"kind": "square", "amplitude_deg": 3, "period_s": 2}"#, "max_error_deg"),
+        (r#"{"kind": "chirp", "amplitude_deg": 2, "f0_hz": 0.2, "f1_hz": 2}"#, "rms_error_deg"),
+        (r#"{"kind": "sine", "amplitude_deg": 3, "period_s": 1, "offset_deg": 1}"#, "amplitude_ratio"),
+        (r#"{"kind": "step", "amplitude_deg": -4, "delay_s": 0.2}"#, "overshoot_pct"),
     ];
     for (reference, metric) in cases {
         let c = config(&format!(
@@ -254,9 +192,6 @@ fn every_reference_kind_runs_and_reports_its_metrics() {
         assert_eq!(run.samples.len(), 4000);
         let summary = serde_json::to_value(RunSummary::new(&c, &run.samples, run.status)).unwrap();
         assert_eq!(summary["status"], "completed", "{reference}");
-        assert!(
-            summary["metrics"][metric].as_f64().unwrap().is_finite(),
-            "{reference}: {summary}"
-        );
+        assert!(summary["metrics"][metric].as_f64().unwrap().is_finite(), "{reference}: {summary}");
     }
 }

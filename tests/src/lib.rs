@@ -7,9 +7,7 @@ use std::sync::OnceLock;
 
 /// The workspace root (the parent of this crate's folder).
 pub fn workspace_root() -> &'static Path {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("tests/ lives inside the workspace")
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("tests/ lives inside the workspace")
 }
 
 /// Path of a workspace binary, built (once per test process) with the cargo that runs the tests, in
@@ -25,9 +23,8 @@ pub fn binary(name: &str) -> PathBuf {
             .expect("cargo runs");
         assert!(status.success(), "building the workspace binaries failed");
     });
-    let target = std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace_root().join("target"));
+    let target =
+        std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace_root().join("target"));
     let path = target.join("debug").join(name);
     assert!(path.exists(), "{} was not built", path.display());
     path
@@ -37,6 +34,8 @@ pub fn binary(name: &str) -> PathBuf {
 pub struct Core {
     pub child: std::process::Child,
     pub socket: PathBuf,
+    /// The `{"listening": ...}` line the core printed when ready.
+    pub listening: serde_json::Value,
     _dir: tempfile::TempDir,
 }
 
@@ -55,19 +54,19 @@ impl Core {
             .expect("rt-core serve starts");
         let stdout = child.stdout.take().expect("piped stdout");
         let mut line = String::new();
-        std::io::BufReader::new(stdout)
-            .read_line(&mut line)
-            .expect("a listening line");
-        assert!(line.contains("listening"), "unexpected first line: {line}");
-        Core {
-            child,
-            socket,
-            _dir: dir,
-        }
+        std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
+        let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
+        assert!(listening["listening"].is_object(), "unexpected first line: {line}");
+        Core { child, socket, listening, _dir: dir }
     }
 
     pub fn endpoint(&self) -> String {
         format!("unix:{}", self.socket.display())
+    }
+
+    /// The TCP endpoint, when started with `--tcp`.
+    pub fn tcp_endpoint(&self) -> Option<String> {
+        self.listening["listening"]["tcp"].as_str().map(|a| format!("tcp://{a}"))
     }
 
     /// Whether the process is still alive.

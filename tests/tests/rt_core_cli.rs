@@ -13,21 +13,12 @@ fn rt_core(args: &[&str], stdin: &str) -> Output {
         .stderr(Stdio::piped())
         .spawn()
         .expect("rt-core starts");
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.as_bytes())
-        .unwrap();
+    child.stdin.take().unwrap().write_all(stdin.as_bytes()).unwrap();
     child.wait_with_output().unwrap()
 }
 
 fn json(out: &Output) -> serde_json::Value {
-    assert!(
-        out.status.success(),
-        "stderr: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
     serde_json::from_slice(&out.stdout).expect("stdout is JSON")
 }
 
@@ -36,15 +27,7 @@ fn the_shipped_example_simulates_and_writes_its_samples() {
     let example = workspace_root().join("examples/step-rub125.json");
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("samples.csv");
-    let out = rt_core(
-        &[
-            "simulate",
-            example.to_str().unwrap(),
-            "--samples-csv",
-            csv.to_str().unwrap(),
-        ],
-        "",
-    );
+    let out = rt_core(&["simulate", example.to_str().unwrap(), "--samples-csv", csv.to_str().unwrap()], "");
     let result = json(&out);
     assert_eq!(result["status"], "completed");
     assert_eq!(result["trip"], serde_json::Value::Null);
@@ -53,12 +36,7 @@ fn the_shipped_example_simulates_and_writes_its_samples() {
     assert!(overshoot > 0.0 && overshoot < 100.0, "{result}");
     let text = std::fs::read_to_string(&csv).unwrap();
     let mut lines = text.lines();
-    assert!(
-        lines
-            .next()
-            .unwrap()
-            .starts_with("seq,t_s,theta_ref_rad,theta_rad")
-    );
+    assert!(lines.next().unwrap().starts_with("seq,t_s,theta_ref_rad,theta_rad"));
     assert_eq!(lines.count(), 3000);
 }
 
@@ -68,14 +46,9 @@ fn the_shipped_example_simulates_and_writes_its_samples() {
 fn more_pressure_lag_means_more_overshoot() {
     let overshoot = |file: &str| {
         let path = workspace_root().join("examples").join(file);
-        json(&rt_core(&["simulate", path.to_str().unwrap()], ""))["metrics"]["overshoot_pct"]
-            .as_f64()
-            .unwrap()
+        json(&rt_core(&["simulate", path.to_str().unwrap()], ""))["metrics"]["overshoot_pct"].as_f64().unwrap()
     };
-    let (fast, slow) = (
-        overshoot("step-rub125.json"),
-        overshoot("step-rub125-lag-2ms.json"),
-    );
+    let (fast, slow) = (overshoot("step-rub125.json"), overshoot("step-rub125-lag-2ms.json"));
     assert!(slow > 2.0 * fast, "1 ms: {fast} %, 2 ms: {slow} %");
 }
 
@@ -88,11 +61,7 @@ fn stdin_descriptions_and_identification_results() {
     let result = json(&out);
     let kd = result["identification"]["kd_nm_per_rad"].as_f64().unwrap();
     assert!((kd - 12.72).abs() / 12.72 < 0.03, "{result}");
-    assert!(
-        result["identification"]["c_nm_s_per_rad"]
-            .as_f64()
-            .is_some()
-    );
+    assert!(result["identification"]["c_nm_s_per_rad"].as_f64().is_some());
 }
 
 #[test]

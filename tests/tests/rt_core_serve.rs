@@ -14,10 +14,8 @@ fn spec(json: serde_json::Value) -> ExperimentSpec {
 }
 
 fn step(duration_s: f64) -> ExperimentSpec {
-    spec(
-        serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi"},
-        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s}),
-    )
+    spec(serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s}))
 }
 
 /// What one run delivered.
@@ -47,25 +45,15 @@ fn follow(
             last_beat = Instant::now();
         }
         match client.recv_timeout(Duration::from_millis(20)) {
-            Some(CoreMessage::Samples {
-                run: r,
-                first_seq,
-                samples,
-            }) => {
+            Some(CoreMessage::Samples { run: r, first_seq, samples }) => {
                 assert_eq!(Some(r), run.run, "samples of another run");
-                assert_eq!(
-                    first_seq,
-                    run.samples.len() as u64,
-                    "gap in sequence numbers"
-                );
+                assert_eq!(first_seq, run.samples.len() as u64, "gap in sequence numbers");
                 run.samples.extend(samples);
             }
             Some(CoreMessage::Event { event }) => {
                 match event {
                     CoreEvent::ExperimentStarted { run: r, .. } => run.run = Some(r),
-                    CoreEvent::ExperimentEnded {
-                        reason, samples, ..
-                    } => run.ended = Some((reason, samples)),
+                    CoreEvent::ExperimentEnded { reason, samples, .. } => run.ended = Some((reason, samples)),
                     _ => {}
                 }
                 run.events.push(event);
@@ -90,80 +78,38 @@ fn a_2_s_step_delivers_every_sample_in_sequence() {
     let mut client = control(&core);
     assert_eq!(client.rig.name, "sim");
     assert_eq!(client.rig.rate_hz, 1000.0);
-    client
-        .send(&ClientMessage::Start {
-            experiment: step(2.0),
-        })
-        .unwrap();
+    client.send(&ClientMessage::Start { experiment: step(2.0) }).unwrap();
     let run = follow(&mut client, Duration::from_secs(10), true, |_, _| {});
-    assert_eq!(
-        run.ended,
-        Some((EndReason::Completed, 2000)),
-        "errors: {:?}",
-        run.errors
-    );
+    assert_eq!(run.ended, Some((EndReason::Completed, 2000)), "errors: {:?}", run.errors);
     assert_eq!(run.samples.len(), 2000);
-    assert!(
-        run.samples
-            .iter()
-            .enumerate()
-            .all(|(i, s)| s.seq == i as u64)
-    );
+    assert!(run.samples.iter().enumerate().all(|(i, s)| s.seq == i as u64));
     let last = run.samples.last().unwrap();
-    assert!(
-        (last.theta_rad - 5f64.to_radians()).abs() < 0.2 * 5f64.to_radians(),
-        "the link followed the step"
-    );
+    assert!((last.theta_rad - 5f64.to_radians()).abs() < 0.2 * 5f64.to_radians(), "the link followed the step");
 }
 
 #[test]
 fn gains_change_mid_run() {
     let core = Core::start(&[]);
     let mut client = control(&core);
-    let sine = spec(
-        serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi", "kp": 65, "ki": 1000},
-        "reference": {"kind": "sine", "amplitude_deg": 3, "period_s": 1}, "duration_s": 2}),
-    );
-    client
-        .send(&ClientMessage::Start { experiment: sine })
-        .unwrap();
+    let sine = spec(serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi", "kp": 65, "ki": 1000},
+        "reference": {"kind": "sine", "amplitude_deg": 3, "period_s": 1}, "duration_s": 2}));
+    client.send(&ClientMessage::Start { experiment: sine }).unwrap();
     let mut sent = false;
     let run = follow(&mut client, Duration::from_secs(10), true, |c, samples| {
         if !sent && samples.len() >= 500 {
-            let controller = ControllerSpec::Pi {
-                kp: Some(130.0),
-                ki: Some(1000.0),
-            };
+            let controller = ControllerSpec::Pi { kp: Some(130.0), ki: Some(1000.0) };
             c.send(&ClientMessage::SetGains { controller }).unwrap();
             sent = true;
         }
     });
     assert_eq!(run.ended.map(|e| e.0), Some(EndReason::Completed));
-    assert!(
-        run.events
-            .iter()
-            .any(|e| matches!(e, CoreEvent::GainsChanged { .. }))
-    );
+    assert!(run.events.iter().any(|e| matches!(e, CoreEvent::GainsChanged { .. })));
     // Kp = u_p / error: 65 psi/rad early, 130 late.
     let kp_psi = |s: &Sample| s.u_p_pa / s.error_rad / rt_core::units::PA_PER_PSI;
-    let early = run.samples[100..400]
-        .iter()
-        .filter(|s| s.error_rad.abs() > 1e-3)
-        .map(kp_psi)
-        .collect::<Vec<_>>();
-    let late = run.samples[1500..1900]
-        .iter()
-        .filter(|s| s.error_rad.abs() > 1e-3)
-        .map(kp_psi)
-        .collect::<Vec<_>>();
-    assert!(
-        !early.is_empty() && early.iter().all(|k| (k - 65.0).abs() < 1e-6),
-        "{early:?}"
-    );
-    assert!(
-        !late.is_empty() && late.iter().all(|k| (k - 130.0).abs() < 1e-6),
-        "{late:?}"
-    );
+    let early = run.samples[100..400].iter().filter(|s| s.error_rad.abs() > 1e-3).map(kp_psi).collect::<Vec<_>>();
+    let late = run.samples[1500..1900].iter().filter(|s| s.error_rad.abs() > 1e-3).map(kp_psi).collect::<Vec<_>>();
+    assert!(!early.is_empty() && early.iter().all(|k| (k - 65.0).abs() < 1e-6), "{early:?}");
+    assert!(!late.is_empty() && late.iter().all(|k| (k - 130.0).abs() < 1e-6), "{late:?}");
 }
 
 #[test]
@@ -171,11 +117,7 @@ fn estop_commands_p0_at_once_and_latches_until_cleared() {
     let core = Core::start(&[]);
     let mut client = control(&core);
     let p0 = client.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
-    client
-        .send(&ClientMessage::Start {
-            experiment: step(5.0),
-        })
-        .unwrap();
+    client.send(&ClientMessage::Start { experiment: step(5.0) }).unwrap();
     let mut sent_at: Option<usize> = None;
     let run = follow(&mut client, Duration::from_secs(10), true, |c, samples| {
         if sent_at.is_none() && samples.len() >= 300 {
@@ -187,50 +129,18 @@ fn estop_commands_p0_at_once_and_latches_until_cleared() {
     assert_eq!(reason, EndReason::Estop);
     assert!(count < 5000 && count as usize >= sent_at.unwrap());
     let last = run.samples.last().unwrap();
-    assert_eq!(
-        (last.p1_cmd_pa, last.p2_cmd_pa),
-        (p0, p0),
-        "the e-stop tick commands P0"
-    );
-    assert!(
-        run.samples[..run.samples.len() - 1]
-            .iter()
-            .rev()
-            .take(5)
-            .all(|s| s.p1_cmd_pa != p0),
-        "no P0 before it"
-    );
-    assert!(
-        run.events
-            .iter()
-            .any(|e| matches!(e, CoreEvent::Tripped { .. }))
-    );
+    assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0), "the e-stop tick commands P0");
+    assert!(run.samples[..run.samples.len() - 1].iter().rev().take(5).all(|s| s.p1_cmd_pa != p0), "no P0 before it");
+    assert!(run.events.iter().any(|e| matches!(e, CoreEvent::Tripped { .. })));
 
     // Latched: a new start is refused until the trip is cleared.
-    client
-        .send(&ClientMessage::Start {
-            experiment: step(0.5),
-        })
-        .unwrap();
+    client.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
     let refused = follow(&mut client, Duration::from_millis(500), true, |_, _| {});
-    assert!(
-        refused.errors.iter().any(|e| e.contains("tripped")),
-        "{:?}",
-        refused.errors
-    );
+    assert!(refused.errors.iter().any(|e| e.contains("tripped")), "{:?}", refused.errors);
     client.send(&ClientMessage::ClearTrip).unwrap();
-    client
-        .send(&ClientMessage::Start {
-            experiment: step(0.5),
-        })
-        .unwrap();
+    client.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
     let again = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
-    assert!(
-        again
-            .events
-            .iter()
-            .any(|e| matches!(e, CoreEvent::TripCleared))
-    );
+    assert!(again.events.iter().any(|e| matches!(e, CoreEvent::TripCleared)));
     assert_eq!(again.ended, Some((EndReason::Completed, 500)));
 }
 
@@ -239,11 +149,7 @@ fn silence_trips_the_watchdog_within_its_time_plus_one_tick() {
     let core = Core::start(&["--watchdog-ms", "250"]);
     let mut client = control(&core);
     let p0 = client.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
-    client
-        .send(&ClientMessage::Start {
-            experiment: step(5.0),
-        })
-        .unwrap();
+    client.send(&ClientMessage::Start { experiment: step(5.0) }).unwrap();
     let run = follow(&mut client, Duration::from_secs(10), false, |_, _| {});
     let (reason, count) = run.ended.expect("the run ended");
     assert_eq!(reason, EndReason::Watchdog);
@@ -261,9 +167,7 @@ fn garbage_truncated_and_oversized_frames_get_errors_and_the_core_keeps_serving(
         client.send_raw(bytes).unwrap();
         let deadline = Instant::now() + wait;
         while Instant::now() < deadline {
-            if let Some(CoreMessage::Error { message }) =
-                client.recv_timeout(Duration::from_millis(50))
-            {
+            if let Some(CoreMessage::Error { message }) = client.recv_timeout(Duration::from_millis(50)) {
                 assert!(message.contains(needle), "{message}");
                 return;
             }
@@ -275,25 +179,11 @@ fn garbage_truncated_and_oversized_frames_get_errors_and_the_core_keeps_serving(
     let mut oversized = ((MAX_FRAME_BYTES + 1) as u32).to_be_bytes().to_vec();
     oversized.extend(vec![b' '; MAX_FRAME_BYTES + 1]);
     expect_error(&mut client, &oversized, Duration::from_secs(5), "exceeds");
-    expect_error(
-        &mut client,
-        b"\x00\x00\x01\x00{\"type\":",
-        Duration::from_secs(3),
-        "truncated",
-    );
+    expect_error(&mut client, b"\x00\x00\x01\x00{\"type\":", Duration::from_secs(3), "truncated");
     assert!(core.is_running());
-    client
-        .send(&ClientMessage::Start {
-            experiment: step(0.3),
-        })
-        .unwrap();
+    client.send(&ClientMessage::Start { experiment: step(0.3) }).unwrap();
     let run = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
-    assert_eq!(
-        run.ended,
-        Some((EndReason::Completed, 300)),
-        "{:?}",
-        run.errors
-    );
+    assert_eq!(run.ended, Some((EndReason::Completed, 300)), "{:?}", run.errors);
 }
 
 #[test]
@@ -304,25 +194,40 @@ fn a_second_client_observes_read_only() {
     assert_eq!(observer.role, Role::Observer);
     observer.send(&ClientMessage::Estop).unwrap();
     let refused = follow(&mut observer, Duration::from_millis(500), false, |_, _| {});
-    assert!(
-        refused.errors.iter().any(|e| e.contains("read-only")),
-        "{:?}",
-        refused.errors
-    );
+    assert!(refused.errors.iter().any(|e| e.contains("read-only")), "{:?}", refused.errors);
 
-    controller
-        .send(&ClientMessage::Start {
-            experiment: step(0.5),
-        })
-        .unwrap();
-    let watched =
-        std::thread::spawn(move || follow(&mut observer, Duration::from_secs(5), false, |_, _| {}));
+    controller.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    let watched = std::thread::spawn(move || follow(&mut observer, Duration::from_secs(5), false, |_, _| {}));
     let run = follow(&mut controller, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 500)));
     let watched = watched.join().unwrap();
-    assert_eq!(
-        watched.samples.len(),
-        500,
-        "the observer sees every sample too"
-    );
+    assert_eq!(watched.samples.len(), 500, "the observer sees every sample too");
+}
+
+#[test]
+fn tcp_clients_get_the_same_service_and_loop_statistics() {
+    let core = Core::start(&["--tcp", "127.0.0.1:0", "--rate", "2000"]);
+    let endpoint = core.tcp_endpoint().expect("a TCP address");
+    let mut client = Client::connect(&endpoint, "tcp-test").unwrap();
+    assert_eq!(client.role, Role::Control);
+    assert_eq!(client.rig.rate_hz, 2000.0);
+    let mut experiment = step(0.5);
+    experiment.rate_hz = Some(1000.0);
+    client.send(&ClientMessage::Start { experiment }).unwrap();
+    let refused = follow(&mut client, Duration::from_millis(300), true, |_, _| {});
+    assert!(refused.errors.iter().any(|e| e.contains("rate_hz")), "{:?}", refused.errors);
+
+    client.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    let run = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
+    assert_eq!(run.ended, Some((EndReason::Completed, 1000)), "0.5 s at 2 kHz");
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < deadline {
+        if let Some(CoreMessage::Stats { stats, .. }) = client.recv_timeout(Duration::from_millis(100))
+            && stats.ticks > 0
+        {
+            assert!(stats.p50_us <= stats.p99_us && stats.p99_us <= stats.max_us, "{stats:?}");
+            return;
+        }
+    }
+    panic!("no loop statistics within 3 s");
 }

@@ -19,25 +19,12 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 #[test]
 fn every_source_file_starts_with_a_module_doc() {
     let mut files = Vec::new();
-    for dir in [
-        "rt-core/src",
-        "rt-core/tests",
-        "rt-core/benches",
-        "tests/src",
-        "tests/tests",
-    ] {
+    for dir in ["rt-core/src", "rt-core/tests", "rt-core/benches", "tests/src", "tests/tests"] {
         rust_files(&workspace_root().join(dir), &mut files);
     }
     assert!(files.len() > 10);
-    let missing: Vec<_> = files
-        .iter()
-        .filter(|f| {
-            !std::fs::read_to_string(f)
-                .unwrap()
-                .trim_start()
-                .starts_with("//!")
-        })
-        .collect();
+    let missing: Vec<_> =
+        files.iter().filter(|f| !std::fs::read_to_string(f).unwrap().trim_start().starts_with("//!")).collect();
     assert!(missing.is_empty(), "files without a //! doc: {missing:?}");
 }
 
@@ -51,14 +38,7 @@ fn architecture_names_every_rt_core_module_and_workspace_member() {
         let name = match stem {
             "lib" => continue,
             "main" => "main.rs".to_string(),
-            "mod" => f
-                .parent()
-                .unwrap()
-                .file_name()
-                .unwrap()
-                .to_str()
-                .unwrap()
-                .to_string(),
+            "mod" => f.parent().unwrap().file_name().unwrap().to_str().unwrap().to_string(),
             s => s.to_string(),
         };
         assert!(
@@ -67,36 +47,15 @@ fn architecture_names_every_rt_core_module_and_workspace_member() {
         );
     }
     for member in ["rt-core/", "tests/", "server/", "web/", "migrations/"] {
-        assert!(
-            arch.contains(&format!("`{member}`")),
-            "ARCHITECTURE.md does not name {member}"
-        );
+        assert!(arch.contains(&format!("`{member}`")), "ARCHITECTURE.md does not name {member}");
     }
 }
 
 #[test]
 fn rt_core_depends_on_no_async_http_sql_or_mcap_crate() {
     let manifest = std::fs::read_to_string(workspace_root().join("rt-core/Cargo.toml")).unwrap();
-    let deps = manifest
-        .split("[dependencies]")
-        .nth(1)
-        .unwrap()
-        .split("\n[")
-        .next()
-        .unwrap();
-    for forbidden in [
-        "tokio",
-        "axum",
-        "hyper",
-        "sqlx",
-        "mcap",
-        "reqwest",
-        "tower",
-        "async-std",
-    ] {
-        assert!(
-            !deps.lines().any(|l| l.trim_start().starts_with(forbidden)),
-            "rt-core depends on {forbidden}"
-        );
+    let deps = manifest.split("[dependencies]").nth(1).unwrap().split("\n[").next().unwrap();
+    for forbidden in ["tokio", "axum", "hyper", "sqlx", "mcap", "reqwest", "tower", "async-std"] {
+        assert!(!deps.lines().any(|l| l.trim_start().starts_with(forbidden)), "rt-core depends on {forbidden}");
     }
 }

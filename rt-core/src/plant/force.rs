@@ -24,12 +24,7 @@ use crate::muscle::MusclePreset;
 #[serde(tag = "law", rename_all = "snake_case")]
 pub enum ForceLaw {
     /// Eq. 3.29 with coefficients a, b, c, d (SI: F in N, P in Pa).
-    Experimental {
-        a_m2: f64,
-        b_n: f64,
-        c_m2: f64,
-        d_n: f64,
-    },
+    Experimental { a_m2: f64, b_n: f64, c_m2: f64, d_n: f64 },
     /// Eq. 3.27 with A (m²) and B (dimensionless).
     Theoretical { a_m2: f64, b: f64 },
 }
@@ -39,12 +34,7 @@ impl ForceLaw {
     pub fn experimental(preset: &MusclePreset) -> ForceLaw {
         let (ka, kb, p0, eps0) = linearization_targets(preset);
         let a = kb / p0;
-        ForceLaw::Experimental {
-            a_m2: a,
-            b_n: 0.0,
-            c_m2: ka - a * eps0,
-            d_n: 0.0,
-        }
+        ForceLaw::Experimental { a_m2: a, b_n: 0.0, c_m2: ka - a * eps0, d_n: 0.0 }
     }
 
     /// Eq. 3.27's A and B for a preset (see the module docs).
@@ -60,12 +50,7 @@ impl ForceLaw {
     #[inline]
     pub fn force_n(&self, p_pa: f64, eps: f64) -> f64 {
         let f = match *self {
-            ForceLaw::Experimental {
-                a_m2,
-                b_n,
-                c_m2,
-                d_n,
-            } => (a_m2 * p_pa + b_n) * eps + (c_m2 * p_pa + d_n),
+            ForceLaw::Experimental { a_m2, b_n, c_m2, d_n } => (a_m2 * p_pa + b_n) * eps + (c_m2 * p_pa + d_n),
             ForceLaw::Theoretical { a_m2, b } => {
                 let u = 1.0 - eps;
                 a_m2 * (b * u * u - 1.0) * p_pa
@@ -80,12 +65,7 @@ fn linearization_targets(preset: &MusclePreset) -> (f64, f64, f64, f64) {
     let p = &preset.pi;
     let ka = p.kc_m3 / p.r_m;
     let kb = -p.kd_nm_per_rad * p.ln_m / (2.0 * p.r_m * p.r_m);
-    (
-        ka,
-        kb,
-        preset.basic_pressure_pa(),
-        preset.assumptions.operating_contraction,
-    )
+    (ka, kb, preset.basic_pressure_pa(), preset.assumptions.operating_contraction)
 }
 
 #[cfg(test)]
@@ -101,32 +81,18 @@ mod tests {
             let p = preset.pi;
             let p0 = preset.basic_pressure_pa();
             let eps0 = preset.assumptions.operating_contraction;
-            for law in [
-                ForceLaw::experimental(preset),
-                ForceLaw::theoretical(preset),
-            ] {
+            for law in [ForceLaw::experimental(preset), ForceLaw::theoretical(preset)] {
                 let torque = |theta: f64, dp: f64| {
                     let e = p.r_m * theta / p.ln_m;
-                    p.r_m
-                        * (law.force_n(p0 + dp / 2.0, eps0 + e)
-                            - law.force_n(p0 - dp / 2.0, eps0 - e))
+                    p.r_m * (law.force_n(p0 + dp / 2.0, eps0 + e) - law.force_n(p0 - dp / 2.0, eps0 - e))
                 };
                 let h_theta = 1e-6;
                 let h_dp = 1.0;
                 let kd = -(torque(h_theta, 0.0) - torque(-h_theta, 0.0)) / (2.0 * h_theta);
                 let kc = (torque(0.0, h_dp) - torque(0.0, -h_dp)) / (2.0 * h_dp);
-                assert!(
-                    ((kd - p.kd_nm_per_rad) / p.kd_nm_per_rad).abs() < 1e-6,
-                    "{m} {law:?}: Kd {kd}"
-                );
-                assert!(
-                    ((kc - p.kc_m3) / p.kc_m3).abs() < 1e-6,
-                    "{m} {law:?}: Kc {kc}"
-                );
-                assert!(
-                    law.force_n(p0, eps0) > 0.0,
-                    "{m}: muscles are in tension at rest"
-                );
+                assert!(((kd - p.kd_nm_per_rad) / p.kd_nm_per_rad).abs() < 1e-6, "{m} {law:?}: Kd {kd}");
+                assert!(((kc - p.kc_m3) / p.kc_m3).abs() < 1e-6, "{m} {law:?}: Kc {kc}");
+                assert!(law.force_n(p0, eps0) > 0.0, "{m}: muscles are in tension at rest");
             }
             if let ForceLaw::Theoretical { a_m2, .. } = ForceLaw::theoretical(preset) {
                 assert!(a_m2 > 0.0, "{m}");

@@ -71,8 +71,8 @@ impl IoChain {
         let mut rng = Pcg64Mcg::seed_from_u64(options.seed);
         let mut valve_offset_pa = [0.0; 2];
         if options.noise {
-            let offset = Uniform::new_inclusive(-VALVE_ACCURACY_PA, VALVE_ACCURACY_PA)
-                .expect("constant bounds are ordered");
+            let offset =
+                Uniform::new_inclusive(-VALVE_ACCURACY_PA, VALVE_ACCURACY_PA).expect("constant bounds are ordered");
             for o in &mut valve_offset_pa {
                 *o = offset.sample(&mut rng);
             }
@@ -89,22 +89,14 @@ impl IoChain {
     /// The encoder's reading of the true angle.
     #[inline]
     pub fn encoder(&self, theta_rad: f64) -> f64 {
-        if self.quantization {
-            round_nearest(theta_rad * COUNTS_PER_RAD) * ENCODER_COUNT_RAD
-        } else {
-            theta_rad
-        }
+        if self.quantization { round_nearest(theta_rad * COUNTS_PER_RAD) * ENCODER_COUNT_RAD } else { theta_rad }
     }
 
     /// Converts a pressure command to the DAC voltage actually written (V = Kv·P, clamped to 0–10 V).
     #[inline]
     pub fn valve_volts(&self, command_pa: f64) -> f64 {
         let v = (command_pa * VALVE_V_PER_PA).clamp(0.0, VALVE_FULL_SCALE_V);
-        if self.quantization {
-            round_nearest(v * DAC_CODES_PER_V) * DAC_LSB_V
-        } else {
-            v
-        }
+        if self.quantization { round_nearest(v * DAC_CODES_PER_V) * DAC_LSB_V } else { v }
     }
 
     /// The pressure valve `i` (0 or 1) delivers for a command voltage, including its accuracy error.
@@ -132,18 +124,12 @@ mod tests {
     use super::*;
 
     fn chain(quantization: bool, noise: bool) -> IoChain {
-        IoChain::new(IoOptions {
-            quantization,
-            noise,
-            seed: 7,
-        })
+        IoChain::new(IoOptions { quantization, noise, seed: 7 })
     }
 
     #[test]
     fn round_nearest_matches_round_half_even() {
-        for x in [
-            0.0, 0.4, 0.5, 0.6, 1.5, 2.5, -0.4, -0.6, -2.5, 4095.49, -123_456.7,
-        ] {
+        for x in [0.0, 0.4, 0.5, 0.6, 1.5, 2.5, -0.4, -0.6, -2.5, 4095.49, -123_456.7] {
             assert_eq!(round_nearest(x), x.round_ties_even(), "{x}");
         }
     }
@@ -178,11 +164,7 @@ mod tests {
     #[test]
     fn valve_offsets_stay_within_the_accuracy_and_depend_on_the_seed() {
         let a = chain(false, true);
-        let b = IoChain::new(IoOptions {
-            quantization: false,
-            noise: true,
-            seed: 8,
-        });
+        let b = IoChain::new(IoOptions { quantization: false, noise: true, seed: 8 });
         for i in 0..2 {
             assert!(a.valve_offset_pa[i].abs() <= VALVE_ACCURACY_PA);
         }

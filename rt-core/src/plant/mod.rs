@@ -125,17 +125,8 @@ impl SimRig {
         let p0 = config.basic_pressure_pa;
         SimRig {
             dynamics: config.pressure_dynamics(),
-            io: IoChain::new(IoOptions {
-                quantization: config.quantization,
-                noise: config.noise,
-                seed: config.seed,
-            }),
-            state: PlantState {
-                theta_rad: 0.0,
-                omega_rad_s: 0.0,
-                p1_pa: p0,
-                p2_pa: p0,
-            },
+            io: IoChain::new(IoOptions { quantization: config.quantization, noise: config.noise, seed: config.seed }),
+            state: PlantState { theta_rad: 0.0, omega_rad_s: 0.0, p1_pa: p0, p2_pa: p0 },
             valve_pa: [p0, p0],
             decay_cache: (f64::NAN, 0.0, 0.0),
             inv_j: 1.0 / config.j_kg_m2,
@@ -192,22 +183,13 @@ impl Rig for SimRig {
         let max = self.config.max_pressure_pa;
         let v1 = self.io.valve_volts(command.p1_pa.clamp(0.0, max));
         let v2 = self.io.valve_volts(command.p2_pa.clamp(0.0, max));
-        self.valve_pa = [
-            self.io.valve_output_pa(0, v1),
-            self.io.valve_output_pa(1, v2),
-        ];
-        Ok(ValveOutput {
-            v1_volts: v1,
-            v2_volts: v2,
-        })
+        self.valve_pa = [self.io.valve_output_pa(0, v1), self.io.valve_output_pa(1, v2)];
+        Ok(ValveOutput { v1_volts: v1, v2_volts: v2 })
     }
 
     fn safe_command(&self) -> PressureCommand {
         let p0 = self.config.basic_pressure_pa;
-        PressureCommand {
-            p1_pa: p0,
-            p2_pa: p0,
-        }
+        PressureCommand { p1_pa: p0, p2_pa: p0 }
     }
 
     fn advance(&mut self, dt_s: f64) {
@@ -220,14 +202,10 @@ impl Rig for SimRig {
         }
         let (_, full_decay, half_decay) = self.decay_cache;
         let p_start = (s.p1_pa, s.p2_pa);
-        let p_mid = (
-            d.advance_with_decay(s.p1_pa, t1, half, half_decay),
-            d.advance_with_decay(s.p2_pa, t2, half, half_decay),
-        );
-        let p_end = (
-            d.advance_with_decay(s.p1_pa, t1, dt_s, full_decay),
-            d.advance_with_decay(s.p2_pa, t2, dt_s, full_decay),
-        );
+        let p_mid =
+            (d.advance_with_decay(s.p1_pa, t1, half, half_decay), d.advance_with_decay(s.p2_pa, t2, half, half_decay));
+        let p_end =
+            (d.advance_with_decay(s.p1_pa, t1, dt_s, full_decay), d.advance_with_decay(s.p2_pa, t2, dt_s, full_decay));
 
         let (x, v) = (s.theta_rad, s.omega_rad_s);
         let k1x = v;
@@ -256,8 +234,7 @@ impl PlantConfig {
         let rig = SimRig::new(*self);
         let p0 = self.basic_pressure_pa;
         let (h_theta, h_dp) = (1e-6, 1.0);
-        let kd =
-            -(rig.torque_nm(h_theta, p0, p0) - rig.torque_nm(-h_theta, p0, p0)) / (2.0 * h_theta);
+        let kd = -(rig.torque_nm(h_theta, p0, p0) - rig.torque_nm(-h_theta, p0, p0)) / (2.0 * h_theta);
         let kc = (rig.torque_nm(0.0, p0 + h_dp / 2.0, p0 - h_dp / 2.0)
             - rig.torque_nm(0.0, p0 - h_dp / 2.0, p0 + h_dp / 2.0))
             / (2.0 * h_dp);
@@ -288,9 +265,7 @@ mod tests {
         for i in 1..=500 {
             rig.advance(dt);
             let t = i as f64 * dt;
-            let exact = theta0
-                * (-zeta * wn * t).exp()
-                * ((wd * t).cos() + zeta * wn / wd * (wd * t).sin());
+            let exact = theta0 * (-zeta * wn * t).exp() * ((wd * t).cos() + zeta * wn / wd * (wd * t).sin());
             assert!((rig.state().theta_rad - exact).abs() < 1e-6, "t = {t}");
         }
     }
@@ -301,16 +276,10 @@ mod tests {
         for m in MuscleId::ALL {
             let mut nl_cfg = PlantConfig::from_preset(m.preset());
             nl_cfg.quantization = false;
-            let lin_cfg = PlantConfig {
-                model: PlantModel::Linear,
-                ..nl_cfg
-            };
+            let lin_cfg = PlantConfig { model: PlantModel::Linear, ..nl_cfg };
             let (mut lin, mut nl) = (SimRig::new(lin_cfg), SimRig::new(nl_cfg));
             let p0 = lin_cfg.basic_pressure_pa;
-            let cmd = PressureCommand {
-                p1_pa: p0 + 5_000.0,
-                p2_pa: p0 - 5_000.0,
-            };
+            let cmd = PressureCommand { p1_pa: p0 + 5_000.0, p2_pa: p0 - 5_000.0 };
             for _ in 0..2000 {
                 lin.write_valves(cmd).unwrap();
                 nl.write_valves(cmd).unwrap();
@@ -320,10 +289,7 @@ mod tests {
             let (a, b) = (lin.state().theta_rad, nl.state().theta_rad);
             assert!((a - b).abs() < 1e-3 * a.abs(), "{m}: {a} vs {b}");
             let expected = lin_cfg.kc_m3 * 10_000.0 / lin_cfg.kd_nm_per_rad;
-            assert!(
-                (a - expected).abs() < 0.01 * expected,
-                "{m}: {a} vs static {expected}"
-            );
+            assert!((a - expected).abs() < 0.01 * expected, "{m}: {a} vs static {expected}");
         }
     }
 }

@@ -25,11 +25,7 @@ impl PressureDynamics {
 
     /// exp(−h/τ): the fraction of a pressure gap left after `h_s` in the linear (unlimited) regime.
     pub fn decay(&self, h_s: f64) -> f64 {
-        if self.lag_s == 0.0 {
-            0.0
-        } else {
-            (-h_s / self.lag_s).exp()
-        }
+        if self.lag_s == 0.0 { 0.0 } else { (-h_s / self.lag_s).exp() }
     }
 
     /// [`advance`](Self::advance) with `decay_h = self.decay(h_s)` computed once by the caller, which
@@ -77,11 +73,7 @@ mod tests {
                 ((target - p) / d.lag_s).clamp(-d.max_rate_pa_per_s, d.max_rate_pa_per_s)
             };
             let next = p + rate * dt;
-            p = if (target - p) * (target - next) < 0.0 {
-                target
-            } else {
-                next
-            };
+            p = if (target - p) * (target - next) < 0.0 { target } else { next };
         }
         p
     }
@@ -97,25 +89,16 @@ mod tests {
             (0.001, 27_000.0, 5_000.0, 4_000.0, 0.002),
         ];
         for (lag_s, rate, p, target, h) in cases {
-            let d = PressureDynamics {
-                lag_s,
-                max_rate_pa_per_s: rate,
-            };
+            let d = PressureDynamics { lag_s, max_rate_pa_per_s: rate };
             let exact = d.advance(p, target, h);
             let approx = euler(&d, p, target, h);
-            assert!(
-                (exact - approx).abs() < 1.0,
-                "{d:?} {p}->{target} in {h}: {exact} vs {approx}"
-            );
+            assert!((exact - approx).abs() < 1.0, "{d:?} {p}->{target} in {h}: {exact} vs {approx}");
         }
     }
 
     #[test]
     fn flow_limit_bounds_the_rate() {
-        let d = PressureDynamics {
-            lag_s: 0.001,
-            max_rate_pa_per_s: 27_000.0,
-        };
+        let d = PressureDynamics { lag_s: 0.001, max_rate_pa_per_s: 27_000.0 };
         let p = d.advance(0.0, 100_000.0, 0.5);
         assert!((p - 13_500.0).abs() < 1e-9);
     }

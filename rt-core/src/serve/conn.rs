@@ -85,18 +85,14 @@ fn start_connection<S: Stream>(stream: S, hub: Sender<HubInput>) {
     if hub.send(HubInput::Connected { id, out: out_tx }).is_err() {
         return;
     }
-    let _ = thread::Builder::new()
-        .name(format!("conn-{id}-write"))
-        .spawn(move || {
-            for frame in out_rx {
-                if writer.write_all(&frame).is_err() {
-                    break;
-                }
+    let _ = thread::Builder::new().name(format!("conn-{id}-write")).spawn(move || {
+        for frame in out_rx {
+            if writer.write_all(&frame).is_err() {
+                break;
             }
-        });
-    let _ = thread::Builder::new()
-        .name(format!("conn-{id}-read"))
-        .spawn(move || read_loop(id, stream, hub));
+        }
+    });
+    let _ = thread::Builder::new().name(format!("conn-{id}-read")).spawn(move || read_loop(id, stream, hub));
 }
 
 fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
@@ -107,23 +103,13 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
         match stream.read(&mut buf) {
             Ok(0) => break,
             Ok(n) => decoder.push(&buf[..n]),
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
-                ) => {}
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {}
             Err(_) => break,
         }
         while let Some(result) = decoder.next_message::<ClientMessage>() {
             let input = match result {
-                Ok(message) => HubInput::Message {
-                    id,
-                    message: Box::new(message),
-                },
-                Err(e) => HubInput::BadFrame {
-                    id,
-                    message: e.to_string(),
-                },
+                Ok(message) => HubInput::Message { id, message: Box::new(message) },
+                Err(e) => HubInput::BadFrame { id, message: e.to_string() },
             };
             if hub.send(input).is_err() {
                 return;
@@ -131,8 +117,7 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
         }
         if decoder.pending() == 0 {
             incomplete_since = None;
-        } else if incomplete_since.get_or_insert_with(Instant::now).elapsed() >= TRUNCATION_TIMEOUT
-        {
+        } else if incomplete_since.get_or_insert_with(Instant::now).elapsed() >= TRUNCATION_TIMEOUT {
             let message = format!(
                 "truncated frame: {} bytes waited {TRUNCATION_TIMEOUT:?} for the rest; dropped",
                 decoder.pending()

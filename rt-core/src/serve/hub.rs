@@ -9,8 +9,7 @@ use std::time::{Duration, Instant};
 
 use crate::experiment::{Experiment, Sample};
 use crate::protocol::{
-    ClientMessage, CoreEvent, CoreMessage, CoreState, LoopStats, PROTOCOL_VERSION, RigDescription,
-    Role, encode,
+    ClientMessage, CoreEvent, CoreMessage, CoreState, LoopStats, PROTOCOL_VERSION, RigDescription, Role, encode,
 };
 use crate::rig::SensorReading;
 use crate::spec::{ExperimentSpec, Program};
@@ -26,21 +25,10 @@ pub type Frame = Arc<Vec<u8>>;
 
 /// What connections tell the hub.
 pub enum HubInput {
-    Connected {
-        id: ConnId,
-        out: SyncSender<Frame>,
-    },
-    Message {
-        id: ConnId,
-        message: Box<ClientMessage>,
-    },
-    BadFrame {
-        id: ConnId,
-        message: String,
-    },
-    Disconnected {
-        id: ConnId,
-    },
+    Connected { id: ConnId, out: SyncSender<Frame> },
+    Message { id: ConnId, message: Box<ClientMessage> },
+    BadFrame { id: ConnId, message: String },
+    Disconnected { id: ConnId },
     Shutdown,
 }
 
@@ -128,14 +116,7 @@ impl Hub {
     fn handle(&mut self, input: HubInput) {
         match input {
             HubInput::Connected { id, out } => {
-                self.connections.insert(
-                    id,
-                    Connection {
-                        out,
-                        role: None,
-                        dropped_frames: 0,
-                    },
-                );
+                self.connections.insert(id, Connection { out, role: None, dropped_frames: 0 });
             }
             HubInput::Disconnected { id } => {
                 self.connections.remove(&id);
@@ -157,9 +138,7 @@ impl Hub {
         match (role, message) {
             (None, ClientMessage::Hello { protocol, .. }) => {
                 if protocol != PROTOCOL_VERSION {
-                    let message = format!(
-                        "protocol {protocol} not supported; this core speaks {PROTOCOL_VERSION}"
-                    );
+                    let message = format!("protocol {protocol} not supported; this core speaks {PROTOCOL_VERSION}");
                     self.reply(id, CoreMessage::Error { message });
                     return;
                 }
@@ -172,21 +151,12 @@ impl Hub {
                 if let Some(c) = self.connections.get_mut(&id) {
                     c.role = Some(role);
                 }
-                self.reply(
-                    id,
-                    CoreMessage::Hello {
-                        protocol: PROTOCOL_VERSION,
-                        rig: self.rig.clone(),
-                        role,
-                    },
-                );
+                self.reply(id, CoreMessage::Hello { protocol: PROTOCOL_VERSION, rig: self.rig.clone(), role });
                 self.reply(id, self.stats_message(LoopStats::default()));
             }
             (None, _) => self.error(id, "send a hello first"),
             (Some(_), ClientMessage::Hello { .. }) => self.error(id, "already said hello"),
-            (Some(Role::Observer), _) => {
-                self.error(id, "read-only: another client controls this rig")
-            }
+            (Some(Role::Observer), _) => self.error(id, "read-only: another client controls this rig"),
             (Some(Role::Control), message) => self.command(id, message),
         }
     }
@@ -197,12 +167,10 @@ impl Hub {
             ClientMessage::Stop => RtCommand::Stop,
             ClientMessage::Estop => RtCommand::Estop,
             ClientMessage::ClearTrip => RtCommand::ClearTrip,
-            ClientMessage::SetGains { controller } => {
-                match controller.resolve(self.rig.muscle.preset()) {
-                    Ok(gains) => RtCommand::SetGains(gains),
-                    Err(e) => return self.error(id, &e.to_string()),
-                }
-            }
+            ClientMessage::SetGains { controller } => match controller.resolve(self.rig.muscle.preset()) {
+                Ok(gains) => RtCommand::SetGains(gains),
+                Err(e) => return self.error(id, &e.to_string()),
+            },
             ClientMessage::Start { experiment } => match self.build(experiment) {
                 Ok(command) => command,
                 Err(message) => return self.error(id, &message),
@@ -218,17 +186,11 @@ impl Hub {
     /// Validates a start request against this rig and builds the experiment off the real-time thread.
     fn build(&mut self, mut spec: ExperimentSpec) -> Result<RtCommand, String> {
         if spec.muscle != self.rig.muscle {
-            return Err(format!(
-                "this rig has {} muscles, not {}",
-                self.rig.muscle, spec.muscle
-            ));
+            return Err(format!("this rig has {} muscles, not {}", self.rig.muscle, spec.muscle));
         }
         match spec.rate_hz {
             Some(rate) if rate != self.rig.rate_hz => {
-                return Err(format!(
-                    "rate_hz: this rig runs at {} Hz, not {rate}",
-                    self.rig.rate_hz
-                ));
+                return Err(format!("rate_hz: this rig runs at {} Hz, not {rate}", self.rig.rate_hz));
             }
             _ => spec.rate_hz = Some(self.rig.rate_hz),
         }
@@ -239,11 +201,7 @@ impl Hub {
         };
         let run = self.next_run;
         self.next_run += 1;
-        Ok(RtCommand::Start {
-            run,
-            experiment: Box::new(Experiment::new(&config)),
-            place_link_rad,
-        })
+        Ok(RtCommand::Start { run, experiment: Box::new(Experiment::new(&config)), place_link_rad })
     }
 
     fn drain_loop(&mut self) {
@@ -275,12 +233,7 @@ impl Hub {
                 }
                 Telemetry::Accepted { command } => {
                     if let Some(id) = self.controller {
-                        self.reply(
-                            id,
-                            CoreMessage::Ack {
-                                command: command.to_string(),
-                            },
-                        );
+                        self.reply(id, CoreMessage::Ack { command: command.to_string() });
                     }
                 }
             }
@@ -304,19 +257,11 @@ impl Hub {
             return;
         }
         if let Some(last) = self.batch.last() {
-            self.reading = SensorReading {
-                theta_rad: last.theta_rad,
-                p1_pa: last.p1_pa,
-                p2_pa: last.p2_pa,
-            };
+            self.reading = SensorReading { theta_rad: last.theta_rad, p1_pa: last.p1_pa, p2_pa: last.p2_pa };
         }
         let samples = std::mem::replace(&mut self.batch, Vec::with_capacity(MAX_BATCH));
         let first_seq = samples[0].seq;
-        self.broadcast(&CoreMessage::Samples {
-            run: self.batch_run,
-            first_seq,
-            samples,
-        });
+        self.broadcast(&CoreMessage::Samples { run: self.batch_run, first_seq, samples });
     }
 
     fn send_stats(&mut self) {
@@ -343,12 +288,7 @@ impl Hub {
     }
 
     fn error(&mut self, id: ConnId, message: &str) {
-        self.reply(
-            id,
-            CoreMessage::Error {
-                message: message.to_string(),
-            },
-        );
+        self.reply(id, CoreMessage::Error { message: message.to_string() });
     }
 
     fn reply(&mut self, id: ConnId, message: CoreMessage) {
@@ -379,11 +319,7 @@ fn send(connection: &mut Connection, frame: Frame) {
 /// Percentiles of wake-up lateness (µs) over an interval.
 pub fn summarize(late_ns: &mut [u64], ticks: u64, overruns: u64) -> LoopStats {
     if late_ns.is_empty() {
-        return LoopStats {
-            ticks,
-            overruns,
-            ..LoopStats::default()
-        };
+        return LoopStats { ticks, overruns, ..LoopStats::default() };
     }
     late_ns.sort_unstable();
     let pick = |q: f64| {

@@ -48,10 +48,7 @@ pub enum ServeError {
     #[error("rate {0} Hz is outside 100..=10000")]
     Rate(f64),
     #[error("cannot listen on {what}: {source}")]
-    Listen {
-        what: String,
-        source: std::io::Error,
-    },
+    Listen { what: String, source: std::io::Error },
 }
 
 /// Where the core listens once started (the TCP address resolved, for port 0).
@@ -78,10 +75,7 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
 
 /// Starts the core on a simulated rig and serves until the process ends. `on_listening` is called
 /// once the listeners are bound (the binary prints it; tests read it).
-pub fn serve(
-    options: ServeOptions,
-    on_listening: impl FnOnce(&Listening),
-) -> Result<(), ServeError> {
+pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Result<(), ServeError> {
     if !(100.0..=10_000.0).contains(&options.rate_hz) {
         return Err(ServeError::Rate(options.rate_hz));
     }
@@ -92,41 +86,24 @@ pub fn serve(
         Some(path) => {
             let _ = std::fs::remove_file(path);
             Some(
-                UnixListener::bind(path).map_err(|source| ServeError::Listen {
-                    what: path.display().to_string(),
-                    source,
-                })?,
+                UnixListener::bind(path)
+                    .map_err(|source| ServeError::Listen { what: path.display().to_string(), source })?,
             )
         }
         None => None,
     };
     let tcp = match &options.tcp {
-        Some(addr) => Some(
-            TcpListener::bind(addr).map_err(|source| ServeError::Listen {
-                what: addr.clone(),
-                source,
-            })?,
-        ),
+        Some(addr) => {
+            Some(TcpListener::bind(addr).map_err(|source| ServeError::Listen { what: addr.clone(), source })?)
+        }
         None => None,
     };
-    let listening = Listening {
-        unix_socket: options.unix_socket.clone(),
-        tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()),
-    };
+    let listening =
+        Listening { unix_socket: options.unix_socket.clone(), tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()) };
 
     let rig = SimRig::new(PlantConfig::from_preset(options.muscle.preset()));
-    let description = describe_sim(
-        &options.name,
-        options.muscle,
-        options.rate_hz,
-        options.watchdog_s,
-    );
-    let (rt, ends) = RtLoop::new(
-        rig,
-        options.rate_hz,
-        options.watchdog_s,
-        OverrunPolicy::CatchUp,
-    );
+    let description = describe_sim(&options.name, options.muscle, options.rate_hz, options.watchdog_s);
+    let (rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, OverrunPolicy::CatchUp);
     let stop = Arc::new(AtomicBool::new(false));
     let realtime = options.realtime;
     let loop_stop = stop.clone();
@@ -151,10 +128,7 @@ pub fn serve(
     }
     on_listening(&listening);
     let hub = hub::Hub::new(description, ends, hub_rx);
-    let hub_thread = thread::Builder::new()
-        .name("hub".into())
-        .spawn(move || hub.run())
-        .expect("spawning the hub");
+    let hub_thread = thread::Builder::new().name("hub".into()).spawn(move || hub.run()).expect("spawning the hub");
     let _keep_open = hub_tx;
     let _ = hub_thread.join();
     let _ = rt_thread.join();
@@ -183,43 +157,61 @@ pub struct JitterFigures {
 
 impl From<LoopStats> for JitterFigures {
     fn from(s: LoopStats) -> JitterFigures {
-        JitterFigures {
-            p50_us: s.p50_us,
-            p99_us: s.p99_us,
-            p999_us: s.p999_us,
-            max_us: s.max_us,
-            overruns: s.overruns,
-        }
+        JitterFigures { p50_us: s.p50_us, p99_us: s.p99_us, p999_us: s.p999_us, max_us: s.max_us, overruns: s.overruns }
     }
 }
 
-/// Runs the real loop (simulator attached, a step experiment running and its telemetry drained) for
-/// `seconds`, then a bare absolute-deadline sleep loop for as long, and reports both.
+/// Runs the real loop (simulator attached, a sine experiment running, its telemetry drained by another
+/// thread) and a bare absolute-deadline sleep loop at the same rate, alternating one-second segments
+/// of each so both see the same background load, and reports both.
 pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport {
-    use crate::experiment::Experiment;
-    use crate::spec::ExperimentSpec;
-    use rt_loop::RtCommand;
-
     if realtime {
         for warning in clock::try_realtime(80) {
             eprintln!("rt-core: warning: {warning}");
         }
     }
-    let muscle = MuscleId::Rub125;
-    let rig = SimRig::new(PlantConfig::from_preset(muscle.preset()));
+    let segments = seconds.ceil().max(1.0) as usize;
+    let segment_s = seconds / segments as f64;
+    let (mut rt_late, mut bare_late) = (Vec::new(), Vec::new());
+    let (mut rt_overruns, mut bare_overruns) = (0, 0);
+    let mut rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
+    for _ in 0..segments {
+        let (r, late, overruns) = bench_segment(rig, segment_s, rate_hz, realtime);
+        rig = r;
+        rt_late.extend(late);
+        rt_overruns += overruns;
+        let (late, overruns) = bare_segment(segment_s, rate_hz, realtime);
+        bare_late.extend(late);
+        bare_overruns += overruns;
+    }
+    let (rt_ticks, bare_ticks) = (rt_late.len() as u64, bare_late.len() as u64);
+    let rt_stats = hub::summarize(&mut rt_late, rt_ticks, rt_overruns);
+    let bare_stats = hub::summarize(&mut bare_late, bare_ticks, bare_overruns);
+    BenchLoopReport {
+        rate_hz,
+        seconds,
+        p99_ratio: if bare_stats.p99_us > 0.0 { rt_stats.p99_us / bare_stats.p99_us } else { f64::NAN },
+        rt_core: rt_stats.into(),
+        bare: bare_stats.into(),
+    }
+}
+
+/// One segment of the real loop: returns the rig, the wake-up lateness of each tick (ns) and overruns.
+fn bench_segment(rig: SimRig, seconds: f64, rate_hz: f64, realtime: bool) -> (SimRig, Vec<u64>, u64) {
+    use crate::experiment::Experiment;
+    use crate::spec::ExperimentSpec;
+    use rt_loop::RtCommand;
+
     let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, OverrunPolicy::CatchUp);
     let spec: ExperimentSpec = serde_json::from_value(serde_json::json!({
-        "muscle": muscle, "controller": {"kind": "pi_ff"},
+        "muscle": MuscleId::Rub125, "controller": {"kind": "pi_ff"},
         "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2},
         "duration_s": seconds + 5.0, "rate_hz": rate_hz
     }))
     .expect("a valid description");
     let config = spec.resolve().expect("a valid description");
-    let _ = ends.commands.push(RtCommand::Start {
-        run: 1,
-        experiment: Box::new(Experiment::new(&config)),
-        place_link_rad: None,
-    });
+    let experiment = Box::new(Experiment::new(&config));
+    let _ = ends.commands.push(RtCommand::Start { run: 1, experiment, place_link_rad: None });
 
     let stop = Arc::new(AtomicBool::new(false));
     let loop_stop = stop.clone();
@@ -229,63 +221,47 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
             if realtime {
                 let _ = clock::try_realtime(80);
             }
-            rt.run(&loop_stop);
+            rt.run(&loop_stop)
         })
         .expect("spawning the loop thread");
-    let ticks = (seconds * rate_hz) as usize;
+    let ticks = (seconds * rate_hz).round() as usize;
     let mut late = Vec::with_capacity(ticks);
     let mut overruns = 0;
-    let mut samples = 0u64;
     while late.len() < ticks {
         while let Ok(t) = ends.timing.pop() {
             late.push(t.late_ns);
-            overruns += t.overrun as u64;
+            overruns += u64::from(t.overrun);
         }
-        while let Ok(item) = ends.telemetry.pop() {
-            if let rt_loop::Telemetry::Sample { .. } = item {
-                samples += 1;
-            }
-        }
+        while ends.telemetry.pop().is_ok() {}
         thread::sleep(std::time::Duration::from_millis(1));
     }
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let _ = handle.join();
+    let rig = handle.join().expect("the loop thread ends");
     late.truncate(ticks);
-    let rt_stats = hub::summarize(&mut late, ticks as u64, overruns);
-    let _ = samples;
+    (rig, late, overruns)
+}
 
-    let bare_stats = thread::spawn(move || {
+/// One segment of a bare `clock_nanosleep(TIMER_ABSTIME)` loop on a thread of its own.
+fn bare_segment(seconds: f64, rate_hz: f64, realtime: bool) -> (Vec<u64>, u64) {
+    thread::spawn(move || {
         if realtime {
             let _ = clock::try_realtime(80);
         }
         let period = (1e9 / rate_hz).round() as u64;
+        let ticks = (seconds * rate_hz).round() as usize;
         let mut late = Vec::with_capacity(ticks);
         let mut overruns = 0;
         let mut deadline = clock::now_ns() + period;
         for _ in 0..ticks {
             clock::sleep_until_ns(deadline);
             late.push(clock::now_ns().saturating_sub(deadline));
-            if clock::now_ns() > deadline + period {
-                overruns += 1;
-            }
+            overruns += u64::from(clock::now_ns() > deadline + period);
             deadline += period;
         }
-        hub::summarize(&mut late, ticks as u64, overruns)
+        (late, overruns)
     })
     .join()
-    .expect("the bare loop runs");
-
-    BenchLoopReport {
-        rate_hz,
-        seconds,
-        p99_ratio: if bare_stats.p99_us > 0.0 {
-            rt_stats.p99_us / bare_stats.p99_us
-        } else {
-            f64::NAN
-        },
-        rt_core: rt_stats.into(),
-        bare: bare_stats.into(),
-    }
+    .expect("the bare loop runs")
 }
 
 /// The latest reading in the report's units (for status lines).

@@ -127,12 +127,7 @@ pub struct RtLoop<R: Rig> {
 
 impl<R: Rig> RtLoop<R> {
     /// A loop at `rate_hz` over `rig`, with its queues' other ends.
-    pub fn new(
-        rig: R,
-        rate_hz: f64,
-        watchdog_s: f64,
-        policy: OverrunPolicy,
-    ) -> (RtLoop<R>, LoopEnds) {
+    pub fn new(rig: R, rate_hz: f64, watchdog_s: f64, policy: OverrunPolicy) -> (RtLoop<R>, LoopEnds) {
         let (cmd_tx, cmd_rx) = rtrb::RingBuffer::new(COMMAND_CAPACITY);
         let (tele_tx, tele_rx) = rtrb::RingBuffer::new(TELEMETRY_CAPACITY);
         let (timing_tx, timing_rx) = rtrb::RingBuffer::new(TIMING_CAPACITY);
@@ -155,15 +150,7 @@ impl<R: Rig> RtLoop<R> {
             dropped: 0,
             overrun_burst: 0,
         };
-        (
-            rt,
-            LoopEnds {
-                commands: cmd_tx,
-                telemetry: tele_rx,
-                timing: timing_rx,
-                finished: fin_rx,
-            },
-        )
+        (rt, LoopEnds { commands: cmd_tx, telemetry: tele_rx, timing: timing_rx, finished: fin_rx })
     }
 
     /// Runs until `stop` is set or a Shutdown command arrives.
@@ -219,8 +206,7 @@ impl<R: Rig> RtLoop<R> {
             self.emit(Telemetry::Event(CoreEvent::SamplesDropped { count }));
         }
 
-        let watchdog_expired =
-            self.tick.saturating_sub(self.last_heartbeat_tick) > self.watchdog_ticks;
+        let watchdog_expired = self.tick.saturating_sub(self.last_heartbeat_tick) > self.watchdog_ticks;
         if let Some((_, experiment)) = &mut self.active
             && watchdog_expired
             && experiment.is_running()
@@ -231,10 +217,7 @@ impl<R: Rig> RtLoop<R> {
         match self.active.take() {
             Some((run, mut experiment)) => {
                 let outcome = experiment.tick(&mut self.rig);
-                self.emit(Telemetry::Sample {
-                    run,
-                    sample: outcome.sample,
-                });
+                self.emit(Telemetry::Sample { run, sample: outcome.sample });
                 let ended = outcome.ended.or(match experiment.status() {
                     Status::Stopped { .. } => Some(experiment.status()),
                     _ => None,
@@ -264,31 +247,18 @@ impl<R: Rig> RtLoop<R> {
         let (reason, trip) = match status {
             Status::Completed | Status::Running => (EndReason::Completed, None),
             Status::Tripped { trip } => (EndReason::Tripped, Some(trip)),
-            Status::Stopped {
-                reason: StopReason::Stop,
-            } => (EndReason::Stopped, None),
-            Status::Stopped {
-                reason: StopReason::Estop,
-            } => (
-                EndReason::Estop,
-                Some(Trip::without_value(TripReason::Estop, last.t_s)),
-            ),
-            Status::Stopped {
-                reason: StopReason::Watchdog,
-            } => (
-                EndReason::Watchdog,
-                Some(Trip::without_value(TripReason::Watchdog, last.t_s)),
-            ),
+            Status::Stopped { reason: StopReason::Stop } => (EndReason::Stopped, None),
+            Status::Stopped { reason: StopReason::Estop } => {
+                (EndReason::Estop, Some(Trip::without_value(TripReason::Estop, last.t_s)))
+            }
+            Status::Stopped { reason: StopReason::Watchdog } => {
+                (EndReason::Watchdog, Some(Trip::without_value(TripReason::Watchdog, last.t_s)))
+            }
         };
         if let Some(trip) = trip {
             self.latch(trip);
         }
-        self.emit(Telemetry::Event(CoreEvent::ExperimentEnded {
-            run,
-            reason,
-            samples,
-            trip,
-        }));
+        self.emit(Telemetry::Event(CoreEvent::ExperimentEnded { run, reason, samples, trip }));
         // Freed on the I/O side; if that queue is full (it never should be) this tick pays the free.
         let _ = self.finished.push(experiment);
     }
@@ -307,11 +277,7 @@ impl<R: Rig> RtLoop<R> {
     fn handle(&mut self, command: RtCommand) -> bool {
         match command {
             RtCommand::Heartbeat => self.last_heartbeat_tick = self.tick,
-            RtCommand::Start {
-                run,
-                experiment,
-                place_link_rad,
-            } => {
+            RtCommand::Start { run, experiment, place_link_rad } => {
                 if self.active.is_some() {
                     let _ = self.finished.push(experiment);
                     self.refuse("start", Refusal::Running);
@@ -325,10 +291,7 @@ impl<R: Rig> RtLoop<R> {
                     self.last_heartbeat_tick = self.tick;
                     let total_ticks = experiment.total_ticks();
                     self.active = Some((run, experiment));
-                    self.emit(Telemetry::Event(CoreEvent::ExperimentStarted {
-                        run,
-                        total_ticks,
-                    }));
+                    self.emit(Telemetry::Event(CoreEvent::ExperimentStarted { run, total_ticks }));
                 }
             }
             RtCommand::SetGains(gains) => match &mut self.active {
@@ -357,9 +320,7 @@ impl<R: Rig> RtLoop<R> {
                 if self.trip.take().is_some() {
                     self.emit(Telemetry::Event(CoreEvent::TripCleared));
                 } else {
-                    self.emit(Telemetry::Accepted {
-                        command: "clear_trip",
-                    });
+                    self.emit(Telemetry::Accepted { command: "clear_trip" });
                 }
             }
             RtCommand::Shutdown => return false,
