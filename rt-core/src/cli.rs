@@ -1,0 +1,187 @@
+//! The `rt-core` command line: simulate, analyze, presets, serve, bench-loop. It lives in the library
+//! so that `muscle-lab` can spawn its core as `muscle-lab rt-core serve …` from its own executable,
+//! the same command as `rt-core serve …`, with nothing else to build.
+//!
+//! Exit codes: 0 on success, 2 when the description (or the command line) is unusable, 1 when
+//! something else fails (for example the CSV file cannot be written).
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use crate::runner::{self, RunSummary};
+use crate::spec::{ExperimentConfig, ExperimentSpec};
+
+#[derive(Parser)]
+#[command(name = "rt-core", version, about = "Muscle Lab real-time core: simulator, controllers and loop analysis")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run one experiment (JSON description from FILE, or `-` for stdin) and print its result as JSON.
+    Simulate {
+        /// The experiment description, or `-` to read it from stdin.
+        file: String,
+        /// Also write every sample to this CSV file (SI units, one row per tick).
+        #[arg(long, value_name = "PATH")]
+        samples_csv: Option<PathBuf>,
+    },
+    /// Print the loop analysis (poles, stability, margins) of an experiment description as JSON.
+    Analyze {
+        /// The experiment description, or `-` to read it from stdin.
+        file: String,
+    },
+    /// Print the muscle presets (every figure of the report's tables, and the assumptions) as JSON.
+    Presets,
+    /// Drive a rig in real time and serve one controlling client (plus observers) over the wire
+    /// protocol (PROTOCOL.md). Prints one JSON line with the listening addresses once ready.
+    Serve {
+        /// Unix socket to listen on.
+        #[arg(long, value_name = "PATH")]
+        socket: Option<PathBuf>,
+        /// TCP address to listen on (e.g. 127.0.0.1:7400; port 0 picks a free one).
+        #[arg(long, value_name = "ADDR")]
+        tcp: Option<String>,
+        /// The rig's name.
+        #[arg(long, default_value = "sim")]
+        name: String,
+        /// The simulated rig's muscle preset.
+        #[arg(long, default_value = "rub-125")]
+        muscle: String,
+        /// Loop rate, Hz (100 to 10,000).
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Heartbeat timeout during experiments, milliseconds.
+        #[arg(long, default_value_t = 250.0)]
+        watchdog_ms: f64,
+        /// Do not ask for SCHED_FIFO and mlockall.
+        #[arg(long)]
+        no_realtime: bool,
+    },
+    /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate.
+    BenchLoop {
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f64,
+        /// Do not ask for SCHED_FIFO and mlockall.
+        #[arg(long)]
+        no_realtime: bool,
+    },
+}
+
+/// A failure that is the user's to fix (exit code 2).
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct UsageError(String);
+
+/// Runs the command line on `args` (the first item is the program name, as in `std::env::args`).
+pub fn main_with_args<I, T>(args: I) -> ExitCode
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    let cli = match Cli::try_parse_from(args) {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return ExitCode::from(if e.use_stderr() { 2 } else { 0 });
+        }
+    };
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("rt-core: {err:#}");
+            if err.downcast_ref::<UsageError>().is_some() { ExitCode::from(2) } else { ExitCode::FAILURE }
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Simulate { file, samples_csv } => {
+            let config = load(&file)?;
+            let run = runner::simulate(&config);
+            if let Some(path) = samples_csv {
+                write_csv(&path, &run.samples).with_context(|| format!("writing samples to {}", path.display()))?;
+            }
+            print_json(&RunSummary::new(&config, &run.samples, run.status))
+        }
+        Command::Analyze { file } => {
+            let config = load(&file)?;
+            print_json(&crate::analysis::analyze(&config))
+        }
+        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime } => {
+            let muscle = crate::muscle::MuscleId::from_name(&muscle)
+                .ok_or_else(|| UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)")))?;
+            if !(watchdog_ms.is_finite() && (10.0..=60_000.0).contains(&watchdog_ms)) {
+                return Err(UsageError("--watchdog-ms must be between 10 and 60000".into()).into());
+            }
+            let options = crate::serve::ServeOptions {
+                name,
+                muscle,
+                rate_hz: rate,
+                watchdog_s: watchdog_ms / 1000.0,
+                unix_socket: socket,
+                tcp,
+                realtime: !no_realtime,
+            };
+            crate::serve::serve(options, |listening| {
+                let line = serde_json::json!({
+                    "listening": {
+                        "socket": listening.unix_socket.as_ref().map(|p| p.display().to_string()),
+                        "tcp": listening.tcp.map(|a| a.to_string()),
+                    }
+                });
+                println!("{line}");
+            })
+            .map_err(|e| match e {
+                crate::serve::ServeError::Listen { .. } => anyhow::Error::new(e),
+                other => UsageError(other.to_string()).into(),
+            })
+        }
+        Command::BenchLoop { seconds, rate, no_realtime } => {
+            let valid = (0.1..=3600.0).contains(&seconds) && (100.0..=10_000.0).contains(&rate);
+            if !valid {
+                return Err(UsageError("--seconds must be 0.1..=3600 and --rate 100..=10000".into()).into());
+            }
+            print_json(&crate::serve::bench_loop(seconds, rate, !no_realtime))
+        }
+        Command::Presets => {
+            let presets: Vec<_> = crate::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
+            print_json(&presets)
+        }
+    }
+}
+
+fn load(file: &str) -> anyhow::Result<ExperimentConfig> {
+    let text = if file == "-" {
+        let mut s = String::new();
+        std::io::stdin().read_to_string(&mut s).map_err(|e| UsageError(format!("reading stdin: {e}")))?;
+        s
+    } else {
+        std::fs::read_to_string(file).map_err(|e| UsageError(format!("reading {file}: {e}")))?
+    };
+    let spec: ExperimentSpec =
+        serde_json::from_str(&text).map_err(|e| UsageError(format!("{file}: {}", crate::SpecError::from(e))))?;
+    spec.resolve().map_err(|e| UsageError(format!("{file}: {e}")).into())
+}
+
+fn write_csv(path: &Path, samples: &[crate::experiment::Sample]) -> anyhow::Result<()> {
+    let mut writer = csv::Writer::from_path(path)?;
+    for sample in samples {
+        writer.serialize(sample)?;
+    }
+    writer.flush()?;
+    Ok(())
+}
+
+fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(value)?);
+    Ok(())
+}
