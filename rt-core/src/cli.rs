@@ -9,10 +9,10 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::Context;
-use clap::{Parser, Subcommand};
 use crate::runner::{self, RunSummary};
 use crate::spec::{ExperimentConfig, ExperimentSpec};
+use anyhow::Context;
+use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(name = "rt-core", version, about = "Muscle Lab real-time core: simulator, controllers and loop analysis")]

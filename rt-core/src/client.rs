@@ -107,8 +107,18 @@ impl Client {
         self.incoming.recv_timeout(timeout).ok()
     }
 
-    /// Whether the core has closed the connection (no more messages will come).
-    pub fn recv(&self) -> Option<CoreMessage> {
-        self.incoming.recv().ok()
+    /// The next message within `timeout` (`Ok(None)` if none came), or `Err` once the core has closed
+    /// the connection.
+    pub fn poll(&self, timeout: Duration) -> Result<Option<CoreMessage>, Disconnected> {
+        match self.incoming.recv_timeout(timeout) {
+            Ok(m) => Ok(Some(m)),
+            Err(mpsc::RecvTimeoutError::Timeout) => Ok(None),
+            Err(mpsc::RecvTimeoutError::Disconnected) => Err(Disconnected),
+        }
     }
 }
+
+/// The core closed the connection.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("the core closed the connection")]
+pub struct Disconnected;

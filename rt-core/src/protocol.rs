@@ -205,9 +205,19 @@ impl FrameDecoder {
         self.buffer.extend_from_slice(bytes);
     }
 
-    /// Bytes of an incomplete frame held back (a frame that stays incomplete is truncated).
+    /// Bytes received and held back as part of an incomplete frame.
     pub fn pending(&self) -> usize {
-        self.buffer.len() + self.skipping
+        self.buffer.len()
+    }
+
+    /// Bytes of a refused (oversized) frame still to arrive and be discarded.
+    pub fn skipping(&self) -> usize {
+        self.skipping
+    }
+
+    /// Whether a frame has begun but not ended (a frame that stays so is truncated).
+    pub fn mid_frame(&self) -> bool {
+        !self.buffer.is_empty() || self.skipping > 0
     }
 
     /// Drops an incomplete frame, after the connection judged it truncated.
@@ -279,6 +289,10 @@ mod tests {
         decoder.push(&len.to_be_bytes());
         decoder.push(&vec![b'x'; 1000]);
         assert_eq!(decoder.next_frame(), Some(Err(FrameError::Oversized { len: len as usize })));
+        // Found by the fuzzer: bytes still owed are not bytes held.
+        assert_eq!(decoder.pending(), 0);
+        assert_eq!(decoder.skipping(), MAX_FRAME_BYTES + 10 - 1000);
+        assert!(decoder.mid_frame());
         decoder.push(&vec![b'x'; MAX_FRAME_BYTES + 10 - 1000]);
         decoder.push(&encode(&ClientMessage::Heartbeat));
         assert_eq!(decoder.next_message::<ClientMessage>(), Some(Ok(ClientMessage::Heartbeat)));

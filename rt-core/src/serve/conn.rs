@@ -115,12 +115,13 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
                 return;
             }
         }
-        if decoder.pending() == 0 {
+        if !decoder.mid_frame() {
             incomplete_since = None;
         } else if incomplete_since.get_or_insert_with(Instant::now).elapsed() >= TRUNCATION_TIMEOUT {
             let message = format!(
-                "truncated frame: {} bytes waited {TRUNCATION_TIMEOUT:?} for the rest; dropped",
-                decoder.pending()
+                "truncated frame: {} bytes held and {} still owed after {TRUNCATION_TIMEOUT:?}; dropped",
+                decoder.pending(),
+                decoder.skipping()
             );
             decoder.reset();
             incomplete_since = None;

@@ -1,0 +1,395 @@
+//! The REST API under `/api/v1`: rigs, presets, experiments, runs, batches, analysis, comparison.
+//! JSON in and out; every error a problem document (see `error`).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use axum::Json;
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{Path, Query, State, WebSocketUpgrade};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use rt_core::protocol::ClientMessage;
+use rt_core::spec::{ControllerSpec, ExperimentSpec};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use crate::AppState;
+use crate::archive::RunFilter;
+use crate::error::{ApiError, ApiResult};
+use crate::rigs::RigHandle;
+use crate::{live, mcap_export, series, simulate};
+
+/// JSON bodies whose rejections become problem documents.
+pub struct Body(pub Value);
+
+impl<S: Send + Sync> axum::extract::FromRequest<S> for Body {
+    type Rejection = ApiError;
+
+    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, Self::Rejection> {
+        match Json::<Value>::from_request(req, state).await {
+            Ok(Json(v)) => Ok(Body(v)),
+            Err(JsonRejection::BytesRejection(e)) => {
+                Err(ApiError::BadRequest { title: "Body too large or unreadable", detail: e.body_text() })
+            }
+            Err(e) => Err(ApiError::bad_request(e.body_text())),
+        }
+    }
+}
+
+fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
+    state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
+}
+
+pub async fn list_rigs(State(state): State<AppState>) -> Json<Value> {
+    let mut rigs = Vec::new();
+    for rig in state.rigs.values() {
+        rigs.push(rig.describe().await);
+    }
+    Json(json!({ "rigs": rigs }))
+}
+
+pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
+    Ok(Json(rig(&state, &name)?.describe().await))
+}
+
+pub async fn put_gains(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    Body(body): Body,
+) -> ApiResult<Json<Value>> {
+    let rig = rig(&state, &name)?;
+    let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
+        .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
+    let muscle = rig.state.lock().await.description.as_ref().map(|d| d.muscle);
+    let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
+    let gains = controller.resolve(muscle.preset())?;
+    let running = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
+    let Some(run_id) = running else {
+        return Err(ApiError::Conflict {
+            detail: format!("rig {name} runs no experiment to change gains of"),
+            running_run: None,
+        });
+    };
+    rig.send(ClientMessage::SetGains { controller: controller.clone() })?;
+    Ok(Json(json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains})))
+}
+
+pub async fn rig_command(
+    State(state): State<AppState>,
+    Path((name, command)): Path<(String, String)>,
+) -> ApiResult<Json<Value>> {
+    let rig = rig(&state, &name)?;
+    let message = match command.as_str() {
+        "stop" => ClientMessage::Stop,
+        "estop" => ClientMessage::Estop,
+        "clear-trip" => ClientMessage::ClearTrip,
+        other => return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip)"))),
+    };
+    rig.send(message)?;
+    Ok(Json(json!({"rig": name, "command": command, "sent": true})))
+}
+
+pub async fn presets() -> Json<Value> {
+    let presets: Vec<_> = rt_core::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
+    Json(json!({"presets": presets, "sign_convention": rt_core::muscle::SIGN_CONVENTION}))
+}
+
+/// `POST /experiments`: the description of `rt-core simulate` plus `rig` and `mode`.
+pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body) -> ApiResult<Response> {
+    let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    let mode = object.remove("mode").unwrap_or(json!("simulate"));
+    let rig_name = object.remove("rig");
+    let run_id = match mode.as_str() {
+        Some("simulate") => {
+            let (spec, config) = simulate::prepare(&body)?;
+            let run_id = simulate::create(&state.archive, &body, &spec, &config, None).await?;
+            let archive = state.archive.clone();
+            let workers = state.workers.clone();
+            tokio::spawn(async move {
+                let _permit = workers.acquire_owned().await;
+                if let Err(e) = simulate::execute(&archive, run_id, config).await {
+                    tracing::error!("simulated run {run_id} failed: {e:#}");
+                }
+            });
+            run_id
+        }
+        Some("realtime") => {
+            let name = rig_name
+                .as_ref()
+                .and_then(Value::as_str)
+                .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
+            let rig = rig(&state, name)?;
+            if body.get("muscle").is_none()
+                && let Some(d) = rig.state.lock().await.description.as_ref()
+            {
+                body["muscle"] = json!(d.muscle);
+            }
+            let rate = rig.state.lock().await.description.as_ref().map(|d| d.rate_hz);
+            if body.get("rate_hz").is_none()
+                && let Some(rate) = rate
+            {
+                body["rate_hz"] = json!(rate);
+            }
+            let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
+            let config = spec.resolve()?;
+            if let Some(rate) = rate
+                && config.rate_hz != rate
+            {
+                return Err(ApiError::invalid(format!("rig {name} runs at {rate} Hz"), Some("rate_hz".into())));
+            }
+            rig.launch(&state.archive, &body, config).await?
+        }
+        _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
+    };
+    Ok((StatusCode::CREATED, Json(json!({"run_id": run_id}))).into_response())
+}
+
+#[derive(Deserialize)]
+pub struct RunsQuery {
+    muscle: Option<String>,
+    controller: Option<String>,
+    reference: Option<String>,
+    status: Option<String>,
+    tag: Option<String>,
+    text: Option<String>,
+    from: Option<String>,
+    to: Option<String>,
+    rig: Option<String>,
+    batch: Option<i64>,
+    limit: Option<i64>,
+    offset: Option<i64>,
+}
+
+pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<Value>> {
+    let limit = q.limit.unwrap_or(50);
+    let offset = q.offset.unwrap_or(0);
+    if !(1..=1000).contains(&limit) || offset < 0 {
+        return Err(ApiError::invalid("limit must be 1..=1000 and offset ≥ 0", Some("limit".into())));
+    }
+    let filter = RunFilter {
+        muscle: q.muscle,
+        controller: q.controller,
+        reference: q.reference,
+        status: q.status,
+        tag: q.tag,
+        text: q.text,
+        from: q.from,
+        to: q.to,
+        rig: q.rig,
+        batch_id: q.batch,
+        limit,
+        offset,
+    };
+    let (runs, total) = state.archive.runs(&filter).await?;
+    Ok(Json(json!({"runs": runs, "total": total, "limit": limit, "offset": offset})))
+}
+
+async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunRecord> {
+    state.archive.run(id).await?.ok_or_else(|| ApiError::NotFound(format!("no run {id}")))
+}
+
+pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
+    let run = run_or_404(&state, id).await?;
+    let events = state.archive.events(id).await?;
+    let mut value = serde_json::to_value(run).map_err(anyhow::Error::from)?;
+    value["events"] = json!(events);
+    Ok(Json(value))
+}
+
+pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(body): Body) -> ApiResult<Json<Value>> {
+    let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    if let Some(key) = object.keys().find(|k| *k != "notes" && *k != "tags") {
+        return Err(ApiError::invalid(
+            format!("unknown field {key:?}: only notes and tags can change"),
+            Some(key.clone()),
+        ));
+    }
+    let notes = match object.get("notes") {
+        None => None,
+        Some(Value::String(s)) if s.len() <= 100_000 => Some(s.as_str()),
+        Some(_) => {
+            return Err(ApiError::invalid("notes must be a string of at most 100,000 bytes", Some("notes".into())));
+        }
+    };
+    let tags: Option<Vec<String>> = match object.get("tags") {
+        None => None,
+        Some(v) => {
+            let tags: Vec<String> = serde_json::from_value(v.clone())
+                .map_err(|_| ApiError::invalid("tags must be an array of strings", Some("tags".into())))?;
+            if tags.len() > 100 || tags.iter().any(|t| t.is_empty() || t.len() > 100) {
+                return Err(ApiError::invalid("at most 100 tags of 1 to 100 bytes", Some("tags".into())));
+            }
+            Some(tags)
+        }
+    };
+    if !state.archive.update_notes_tags(id, notes, tags.as_deref()).await? {
+        return Err(ApiError::NotFound(format!("no run {id}")));
+    }
+    Ok(Json(serde_json::to_value(run_or_404(&state, id).await?).map_err(anyhow::Error::from)?))
+}
+
+#[derive(Deserialize)]
+pub struct SamplesQuery {
+    format: Option<String>,
+    max_points: Option<usize>,
+    from_s: Option<f64>,
+    to_s: Option<f64>,
+}
+
+pub async fn get_samples(
+    State(state): State<AppState>,
+    Path(id): Path<i64>,
+    Query(q): Query<SamplesQuery>,
+) -> ApiResult<Response> {
+    run_or_404(&state, id).await?;
+    let mut samples = state.archive.samples(id).await?;
+    if q.from_s.is_some() || q.to_s.is_some() {
+        let (from, to) = (q.from_s.unwrap_or(f64::NEG_INFINITY), q.to_s.unwrap_or(f64::INFINITY));
+        samples.retain(|s| s.t_s >= from && s.t_s <= to);
+    }
+    let total = samples.len();
+    if let Some(max) = q.max_points {
+        if max < 4 {
+            return Err(ApiError::invalid("max_points must be at least 4", Some("max_points".into())));
+        }
+        samples = series::downsample(&samples, max);
+    }
+    match q.format.as_deref() {
+        None | Some("json") => {
+            let mut body = series::columns(&samples);
+            body.insert("run_id".into(), json!(id));
+            body.insert("total_samples".into(), json!(total));
+            body.insert("returned".into(), json!(samples.len()));
+            Ok(Json(Value::Object(body)).into_response())
+        }
+        Some("csv") => {
+            let mut csv = String::with_capacity(samples.len() * 200);
+            csv.push_str(&series::SERIES.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(","));
+            csv.push('\n');
+            for s in &samples {
+                let row: Vec<String> = series::SERIES.iter().map(|(_, f)| f(s).to_string()).collect();
+                csv.push_str(&row.join(","));
+                csv.push('\n');
+            }
+            Ok(([(header::CONTENT_TYPE, "text/csv"), (header::CONTENT_DISPOSITION, "attachment")], csv).into_response())
+        }
+        Some(other) => Err(ApiError::invalid(format!("format {other:?}: json or csv"), Some("format".into()))),
+    }
+}
+
+pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
+    let run = run_or_404(&state, id).await?;
+    let events = state.archive.events(id).await?;
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let archive = state.archive.clone();
+    tokio::task::spawn_blocking(move || {
+        if let Err(e) = mcap_export::write_run(archive, run, events, tx) {
+            tracing::warn!("MCAP export of run {id} ended early: {e:#}");
+        }
+    });
+    let stream = futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|item| (item, rx)) });
+    let disposition = format!("attachment; filename=\"run-{id}.mcap\"");
+    Ok((
+        [(header::CONTENT_TYPE, "application/octet-stream".to_string()), (header::CONTENT_DISPOSITION, disposition)],
+        axum::body::Body::from_stream(stream),
+    )
+        .into_response())
+}
+
+pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiResult<Response> {
+    let batch_id = simulate::start_batch(&state.archive, &body, state.workers.clone()).await?;
+    Ok((StatusCode::ACCEPTED, Json(json!({"batch_id": batch_id}))).into_response())
+}
+
+pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
+    let (status, total) = state.archive.batch(id).await?.ok_or_else(|| ApiError::NotFound(format!("no batch {id}")))?;
+    let request: Value = sqlx::query_scalar::<_, String>("SELECT request FROM batches WHERE id = ?")
+        .bind(id)
+        .fetch_one(&state.archive.pool)
+        .await
+        .map(|s| serde_json::from_str(&s).unwrap_or(Value::Null))?;
+    let grid_paths: Vec<String> =
+        request.get("grid").and_then(Value::as_object).map(|g| g.keys().cloned().collect()).unwrap_or_default();
+    let filter = RunFilter { batch_id: Some(id), limit: 10_000, ..RunFilter::default() };
+    let (mut runs, _) = state.archive.runs(&filter).await?;
+    runs.sort_by_key(|r| r.id);
+    let done = runs.iter().filter(|r| !matches!(r.status.as_str(), "queued" | "running")).count();
+    let runs: Vec<Value> = runs
+        .iter()
+        .map(|r| {
+            let params: HashMap<&str, Option<f64>> =
+                grid_paths.iter().map(|p| (p.as_str(), simulate::get_path(&r.spec, p))).collect();
+            json!({"run_id": r.id, "status": r.status, "params": params, "metrics": r.metrics})
+        })
+        .collect();
+    Ok(Json(json!({"batch_id": id, "status": status, "total": total, "done": done, "runs": runs})))
+}
+
+pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
+    let mut body = body;
+    if let Some(o) = body.as_object_mut() {
+        o.remove("rig");
+        o.remove("mode");
+    }
+    let (_, config) = simulate::prepare(&body)?;
+    let analysis =
+        tokio::task::spawn_blocking(move || rt_core::analysis::analyze(&config)).await.map_err(anyhow::Error::from)?;
+    Ok(Json(serde_json::to_value(analysis).map_err(anyhow::Error::from)?))
+}
+
+#[derive(Deserialize)]
+pub struct CompareQuery {
+    runs: Option<String>,
+    max_points: Option<usize>,
+}
+
+pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery>) -> ApiResult<Json<Value>> {
+    let list = q.runs.ok_or_else(|| ApiError::invalid("give runs=a,b,...", Some("runs".into())))?;
+    let ids: Vec<i64> = list
+        .split(',')
+        .map(|s| {
+            s.trim()
+                .parse::<i64>()
+                .map_err(|_| ApiError::invalid(format!("{s:?} is not a run id"), Some("runs".into())))
+        })
+        .collect::<Result<_, _>>()?;
+    if !(1..=12).contains(&ids.len()) {
+        return Err(ApiError::invalid("compare 1 to 12 runs", Some("runs".into())));
+    }
+    let mut loaded = Vec::with_capacity(ids.len());
+    for id in &ids {
+        let run = run_or_404(&state, *id).await?;
+        loaded.push((run, state.archive.samples(*id).await?));
+    }
+    let max_points = q.max_points.unwrap_or(5000).clamp(2, 1_000_000);
+    let out = tokio::task::spawn_blocking(move || {
+        let compared: Vec<series::Compared> = loaded
+            .iter()
+            .map(|(run, samples)| series::Compared { id: run.id, samples, metrics: &run.metrics })
+            .collect();
+        series::compare(&compared, max_points)
+    })
+    .await
+    .map_err(anyhow::Error::from)?;
+    Ok(Json(out))
+}
+
+#[derive(Deserialize)]
+pub struct LiveQuery {
+    fps: Option<f64>,
+}
+
+pub async fn live(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    Query(q): Query<LiveQuery>,
+    ws: WebSocketUpgrade,
+) -> ApiResult<Response> {
+    let rig = rig(&state, &name)?;
+    let fps = q.fps.unwrap_or(30.0);
+    if !(fps.is_finite() && (1.0..=200.0).contains(&fps)) {
+        return Err(ApiError::invalid("fps must be 1..=200", Some("fps".into())));
+    }
+    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps)))
+}

@@ -1,0 +1,476 @@
+//! The SQLite archive: runs, their events, and every sample in chunks.
+//!
+//! A chunk is `count` consecutive samples stored as 14 little-endian f64 columns (the fields of
+//! `rt_core::experiment::Sample` after `seq`, in order), so ingest is one row per ~1000 samples and
+//! a run reads back in a handful of rows. Queries are runtime-checked (`sqlx::query`), so building
+//! needs no database.
+
+use std::path::Path;
+use std::str::FromStr;
+
+use rt_core::experiment::Sample;
+use serde::Serialize;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{QueryBuilder, Row};
+
+/// Columns of a chunk, in storage order.
+pub const COLUMNS: [&str; 14] = [
+    "t_s",
+    "theta_ref_rad",
+    "theta_rad",
+    "error_rad",
+    "p1_cmd_pa",
+    "p2_cmd_pa",
+    "p1_pa",
+    "p2_pa",
+    "v1_volts",
+    "v2_volts",
+    "u_p_pa",
+    "u_i_pa",
+    "u_ff_pa",
+    "seq",
+];
+
+fn fields(s: &Sample) -> [f64; 14] {
+    [
+        s.t_s,
+        s.theta_ref_rad,
+        s.theta_rad,
+        s.error_rad,
+        s.p1_cmd_pa,
+        s.p2_cmd_pa,
+        s.p1_pa,
+        s.p2_pa,
+        s.v1_volts,
+        s.v2_volts,
+        s.u_p_pa,
+        s.u_i_pa,
+        s.u_ff_pa,
+        s.seq as f64,
+    ]
+}
+
+/// Encodes consecutive samples as one chunk.
+pub fn encode_chunk(samples: &[Sample]) -> Vec<u8> {
+    let mut data = Vec::with_capacity(samples.len() * 14 * 8);
+    for column in 0..14 {
+        for s in samples {
+            data.extend_from_slice(&fields(s)[column].to_le_bytes());
+        }
+    }
+    data
+}
+
+/// Decodes a chunk of `count` samples; None if the blob is not that size.
+pub fn decode_chunk(data: &[u8], count: usize) -> Option<Vec<Sample>> {
+    if data.len() != count * 14 * 8 {
+        return None;
+    }
+    let value = |column: usize, i: usize| {
+        let at = (column * count + i) * 8;
+        f64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"))
+    };
+    Some(
+        (0..count)
+            .map(|i| Sample {
+                t_s: value(0, i),
+                theta_ref_rad: value(1, i),
+                theta_rad: value(2, i),
+                error_rad: value(3, i),
+                p1_cmd_pa: value(4, i),
+                p2_cmd_pa: value(5, i),
+                p1_pa: value(6, i),
+                p2_pa: value(7, i),
+                v1_volts: value(8, i),
+                v2_volts: value(9, i),
+                u_p_pa: value(10, i),
+                u_i_pa: value(11, i),
+                u_ff_pa: value(12, i),
+                seq: value(13, i) as u64,
+            })
+            .collect(),
+    )
+}
+
+/// Now, RFC 3339 in UTC.
+pub fn now() -> String {
+    time::OffsetDateTime::now_utc().format(&time::format_description::well_known::Rfc3339).expect("formats")
+}
+
+#[derive(Clone)]
+pub struct Archive {
+    pub pool: SqlitePool,
+}
+
+/// A new run to record.
+pub struct NewRun<'a> {
+    pub rig: Option<&'a str>,
+    pub muscle: &'a str,
+    pub mode: &'a str,
+    pub spec: &'a serde_json::Value,
+    pub controller_kind: Option<&'a str>,
+    pub reference_kind: &'a str,
+    pub rate_hz: f64,
+    pub status: &'a str,
+    pub batch_id: Option<i64>,
+}
+
+/// A run as the API shows it.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunRecord {
+    pub id: i64,
+    pub rig: Option<String>,
+    pub muscle: String,
+    pub mode: String,
+    pub status: String,
+    pub end_reason: Option<String>,
+    pub spec: serde_json::Value,
+    pub controller_kind: Option<String>,
+    pub reference_kind: String,
+    pub software_version: String,
+    pub rate_hz: f64,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub ended_at: Option<String>,
+    pub metrics: serde_json::Value,
+    pub identification: serde_json::Value,
+    pub notes: String,
+    pub tags: Vec<String>,
+    pub sample_count: i64,
+    pub batch_id: Option<i64>,
+}
+
+/// Filters of `GET /runs`.
+#[derive(Debug, Default, Clone)]
+pub struct RunFilter {
+    pub muscle: Option<String>,
+    pub controller: Option<String>,
+    pub reference: Option<String>,
+    pub status: Option<String>,
+    pub tag: Option<String>,
+    pub text: Option<String>,
+    pub from: Option<String>,
+    pub to: Option<String>,
+    pub rig: Option<String>,
+    pub batch_id: Option<i64>,
+    pub limit: i64,
+    pub offset: i64,
+}
+
+impl Archive {
+    /// Opens (creating if needed) the archive in `dir/archive.sqlite`, in WAL mode, and migrates it.
+    pub async fn open(dir: &Path) -> anyhow::Result<Archive> {
+        std::fs::create_dir_all(dir)?;
+        let path = dir.join("archive.sqlite");
+        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))?
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .foreign_keys(true)
+            .busy_timeout(std::time::Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
+        sqlx::migrate!("../migrations").run(&pool).await?;
+        Ok(Archive { pool })
+    }
+
+    /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
+    /// data. Returns how many.
+    pub async fn interrupt_leftovers(&self) -> sqlx::Result<u64> {
+        let done = sqlx::query(
+            "UPDATE runs SET status = 'interrupted', end_reason = 'server restarted', ended_at = ?
+             WHERE status IN ('running', 'queued')",
+        )
+        .bind(now())
+        .execute(&self.pool)
+        .await?;
+        Ok(done.rows_affected())
+    }
+
+    pub async fn create_run(&self, run: NewRun<'_>) -> sqlx::Result<i64> {
+        let now = now();
+        let started = (run.status == "running").then(|| now.clone());
+        let row = sqlx::query(
+            "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
+                               rate_hz, created_at, started_at, status, batch_id)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(run.rig)
+        .bind(run.muscle)
+        .bind(run.mode)
+        .bind(run.spec.to_string())
+        .bind(run.controller_kind)
+        .bind(run.reference_kind)
+        .bind(env!("CARGO_PKG_VERSION"))
+        .bind(run.rate_hz)
+        .bind(&now)
+        .bind(started)
+        .bind(run.status)
+        .bind(run.batch_id)
+        .fetch_one(&self.pool)
+        .await?;
+        row.try_get(0)
+    }
+
+    pub async fn mark_running(&self, id: i64) -> sqlx::Result<()> {
+        sqlx::query("UPDATE runs SET status = 'running', started_at = ? WHERE id = ?")
+            .bind(now())
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    /// Appends samples (consecutive, in order) to a run.
+    pub async fn append_samples(&self, id: i64, samples: &[Sample]) -> sqlx::Result<()> {
+        if samples.is_empty() {
+            return Ok(());
+        }
+        let mut tx = self.pool.begin().await?;
+        for chunk in samples.chunks(1000) {
+            sqlx::query("INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)")
+                .bind(id)
+                .bind(chunk[0].seq as i64)
+                .bind(chunk.len() as i64)
+                .bind(encode_chunk(chunk))
+                .execute(&mut *tx)
+                .await?;
+        }
+        sqlx::query("UPDATE runs SET sample_count = sample_count + ? WHERE id = ?")
+            .bind(samples.len() as i64)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await
+    }
+
+    pub async fn finish_run(
+        &self,
+        id: i64,
+        status: &str,
+        end_reason: Option<&str>,
+        metrics: &serde_json::Value,
+        identification: &serde_json::Value,
+    ) -> sqlx::Result<()> {
+        sqlx::query(
+            "UPDATE runs SET status = ?, end_reason = ?, ended_at = ?, metrics = ?, identification = ? WHERE id = ?",
+        )
+        .bind(status)
+        .bind(end_reason)
+        .bind(now())
+        .bind(metrics.to_string())
+        .bind(identification.to_string())
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    pub async fn add_event(
+        &self,
+        run_id: Option<i64>,
+        rig: Option<&str>,
+        kind: &str,
+        body: &serde_json::Value,
+    ) -> sqlx::Result<()> {
+        sqlx::query("INSERT INTO events (run_id, rig, at, kind, body) VALUES (?, ?, ?, ?, ?)")
+            .bind(run_id)
+            .bind(rig)
+            .bind(now())
+            .bind(kind)
+            .bind(body.to_string())
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    pub async fn events(&self, run_id: i64) -> sqlx::Result<Vec<serde_json::Value>> {
+        let rows = sqlx::query("SELECT at, kind, body FROM events WHERE run_id = ? ORDER BY id")
+            .bind(run_id)
+            .fetch_all(&self.pool)
+            .await?;
+        Ok(rows
+            .iter()
+            .map(|r| {
+                let body: String = r.get(2);
+                serde_json::json!({
+                    "at": r.get::<String, _>(0),
+                    "kind": r.get::<String, _>(1),
+                    "body": serde_json::from_str::<serde_json::Value>(&body).unwrap_or(serde_json::Value::Null),
+                })
+            })
+            .collect())
+    }
+
+    pub async fn run(&self, id: i64) -> sqlx::Result<Option<RunRecord>> {
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?")))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.as_ref().map(run_from_row))
+    }
+
+    pub async fn update_notes_tags(&self, id: i64, notes: Option<&str>, tags: Option<&[String]>) -> sqlx::Result<bool> {
+        let tags = tags.map(|t| serde_json::to_string(t).expect("strings serialize"));
+        let done = sqlx::query("UPDATE runs SET notes = COALESCE(?, notes), tags = COALESCE(?, tags) WHERE id = ?")
+            .bind(notes)
+            .bind(tags)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(done.rows_affected() == 1)
+    }
+
+    /// Runs matching `filter`, newest first, and the total count before pagination.
+    pub async fn runs(&self, filter: &RunFilter) -> sqlx::Result<(Vec<RunRecord>, i64)> {
+        let mut count = QueryBuilder::new("SELECT COUNT(*) FROM runs WHERE 1 = 1");
+        push_filter(&mut count, filter);
+        let total: i64 = count.build().fetch_one(&self.pool).await?.get(0);
+        let mut query = QueryBuilder::new(format!("SELECT {RUN_COLUMNS} FROM runs WHERE 1 = 1"));
+        push_filter(&mut query, filter);
+        query.push(" ORDER BY id DESC LIMIT ").push_bind(filter.limit).push(" OFFSET ").push_bind(filter.offset);
+        let rows = query.build().fetch_all(&self.pool).await?;
+        Ok((rows.iter().map(run_from_row).collect(), total))
+    }
+
+    /// Every sample of a run, in order.
+    pub async fn samples(&self, id: i64) -> sqlx::Result<Vec<Sample>> {
+        let rows = sqlx::query("SELECT count, data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq")
+            .bind(id)
+            .fetch_all(&self.pool)
+            .await?;
+        let mut samples = Vec::new();
+        for row in rows {
+            let count: i64 = row.get(0);
+            let data: Vec<u8> = row.get(1);
+            samples.extend(decode_chunk(&data, count as usize).unwrap_or_default());
+        }
+        Ok(samples)
+    }
+
+    /// The chunk rows of a run in order, for streaming without holding the run in memory.
+    pub async fn sample_chunk_after(&self, id: i64, after_seq: i64) -> sqlx::Result<Option<Vec<Sample>>> {
+        let row = sqlx::query(
+            "SELECT count, data FROM sample_chunks WHERE run_id = ? AND first_seq > ? ORDER BY first_seq LIMIT 1",
+        )
+        .bind(id)
+        .bind(after_seq)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(row.and_then(|row| {
+            let count: i64 = row.get(0);
+            let data: Vec<u8> = row.get(1);
+            decode_chunk(&data, count as usize)
+        }))
+    }
+
+    pub async fn create_batch(&self, total: i64, request: &serde_json::Value) -> sqlx::Result<i64> {
+        let row = sqlx::query(
+            "INSERT INTO batches (created_at, status, total, request) VALUES (?, 'running', ?, ?) RETURNING id",
+        )
+        .bind(now())
+        .bind(total)
+        .bind(request.to_string())
+        .fetch_one(&self.pool)
+        .await?;
+        row.try_get(0)
+    }
+
+    pub async fn finish_batch(&self, id: i64) -> sqlx::Result<()> {
+        sqlx::query("UPDATE batches SET status = 'completed' WHERE id = ?").bind(id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// (status, total) of a batch.
+    pub async fn batch(&self, id: i64) -> sqlx::Result<Option<(String, i64)>> {
+        let row =
+            sqlx::query("SELECT status, total FROM batches WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
+        Ok(row.map(|r| (r.get(0), r.get(1))))
+    }
+}
+
+const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, spec, controller_kind, reference_kind, \
+    software_version, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id";
+
+fn json_column(row: &sqlx::sqlite::SqliteRow, name: &str) -> serde_json::Value {
+    row.get::<Option<String>, _>(name)
+        .and_then(|s| serde_json::from_str(&s).ok())
+        .unwrap_or(serde_json::Value::Object(Default::default()))
+}
+
+fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
+    RunRecord {
+        id: row.get("id"),
+        rig: row.get("rig"),
+        muscle: row.get("muscle"),
+        mode: row.get("mode"),
+        status: row.get("status"),
+        end_reason: row.get("end_reason"),
+        spec: json_column(row, "spec"),
+        controller_kind: row.get("controller_kind"),
+        reference_kind: row.get("reference_kind"),
+        software_version: row.get("software_version"),
+        rate_hz: row.get("rate_hz"),
+        created_at: row.get("created_at"),
+        started_at: row.get("started_at"),
+        ended_at: row.get("ended_at"),
+        metrics: json_column(row, "metrics"),
+        identification: json_column(row, "identification"),
+        notes: row.get("notes"),
+        tags: serde_json::from_str(&row.get::<String, _>("tags")).unwrap_or_default(),
+        sample_count: row.get("sample_count"),
+        batch_id: row.get("batch_id"),
+    }
+}
+
+fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
+    let eq = |q: &mut QueryBuilder<sqlx::Sqlite>, column: &str, value: &Option<String>| {
+        if let Some(v) = value {
+            q.push(format!(" AND {column} = ")).push_bind(v.clone());
+        }
+    };
+    eq(q, "muscle", &f.muscle);
+    eq(q, "controller_kind", &f.controller);
+    eq(q, "reference_kind", &f.reference);
+    eq(q, "status", &f.status);
+    eq(q, "rig", &f.rig);
+    if let Some(tag) = &f.tag {
+        q.push(" AND EXISTS (SELECT 1 FROM json_each(runs.tags) WHERE json_each.value = ")
+            .push_bind(tag.clone())
+            .push(")");
+    }
+    if let Some(text) = &f.text {
+        q.push(" AND notes LIKE ")
+            .push_bind(format!("%{}%", text.replace('%', "\\%").replace('_', "\\_")))
+            .push(" ESCAPE '\\'");
+    }
+    if let Some(from) = &f.from {
+        q.push(" AND created_at >= ").push_bind(from.clone());
+    }
+    if let Some(to) = &f.to {
+        q.push(" AND created_at <= ").push_bind(to.clone());
+    }
+    if let Some(batch) = f.batch_id {
+        q.push(" AND batch_id = ").push_bind(batch);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chunks_round_trip_bit_for_bit() {
+        let samples: Vec<Sample> = (0..37)
+            .map(|i| Sample {
+                seq: 100 + i,
+                t_s: i as f64 * 1e-3,
+                theta_rad: (i as f64).sin(),
+                u_ff_pa: -1.5e-300,
+                ..Sample::default()
+            })
+            .collect();
+        let data = encode_chunk(&samples);
+        assert_eq!(decode_chunk(&data, samples.len()).unwrap(), samples);
+        assert!(decode_chunk(&data, samples.len() + 1).is_none());
+    }
+}

@@ -1,0 +1,93 @@
+//! The server's one error type at the HTTP boundary: every error is an RFC 9457 problem document.
+//! Bad input is a 4xx that says what was wrong and is not logged; an internal fault is a generic 500,
+//! logged once with its cause.
+
+use axum::Json;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use serde_json::json;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    #[error("{detail}")]
+    BadRequest { title: &'static str, detail: String },
+    #[error("{detail}")]
+    Unprocessable { title: &'static str, detail: String, field: Option<String> },
+    #[error("{0}")]
+    NotFound(String),
+    #[error("{detail}")]
+    Conflict { detail: String, running_run: Option<i64> },
+    #[error("{0}")]
+    Unavailable(String),
+    #[error(transparent)]
+    Internal(#[from] anyhow::Error),
+}
+
+impl ApiError {
+    pub fn bad_request(detail: impl Into<String>) -> ApiError {
+        ApiError::BadRequest { title: "Malformed request", detail: detail.into() }
+    }
+
+    pub fn invalid(detail: impl Into<String>, field: Option<String>) -> ApiError {
+        ApiError::Unprocessable { title: "Invalid experiment or parameter", detail: detail.into(), field }
+    }
+}
+
+impl From<sqlx::Error> for ApiError {
+    fn from(e: sqlx::Error) -> ApiError {
+        ApiError::Internal(e.into())
+    }
+}
+
+impl From<rt_core::SpecError> for ApiError {
+    fn from(e: rt_core::SpecError) -> ApiError {
+        match &e {
+            rt_core::SpecError::Json(_) => {
+                ApiError::BadRequest { title: "Malformed experiment description", detail: e.to_string() }
+            }
+            rt_core::SpecError::Invalid { field, .. } => {
+                let field = Some(field.clone());
+                ApiError::Unprocessable { title: "Invalid experiment description", detail: e.to_string(), field }
+            }
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, title, extra) = match &self {
+            ApiError::BadRequest { title, .. } => (StatusCode::BAD_REQUEST, *title, json!({})),
+            ApiError::Unprocessable { title, field, .. } => {
+                (StatusCode::UNPROCESSABLE_ENTITY, *title, json!({ "field": field }))
+            }
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", json!({})),
+            ApiError::Conflict { running_run, .. } => {
+                (StatusCode::CONFLICT, "Conflict", json!({ "running_run": running_run }))
+            }
+            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "Rig unavailable", json!({})),
+            ApiError::Internal(e) => {
+                tracing::error!("internal error: {e:#}");
+                (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", json!({}))
+            }
+        };
+        let detail = match &self {
+            ApiError::Internal(_) => "the server failed; see its log".to_string(),
+            other => other.to_string(),
+        };
+        let mut body = json!({ "type": "about:blank", "title": title, "status": status.as_u16(), "detail": detail });
+        if let (Some(body), Some(extra)) = (body.as_object_mut(), extra.as_object()) {
+            for (k, v) in extra {
+                if !v.is_null() {
+                    body.insert(k.clone(), v.clone());
+                }
+            }
+        }
+        let mut response = (status, Json(body)).into_response();
+        response
+            .headers_mut()
+            .insert(axum::http::header::CONTENT_TYPE, axum::http::HeaderValue::from_static("application/problem+json"));
+        response
+    }
+}
+
+pub type ApiResult<T> = Result<T, ApiError>;

@@ -1,0 +1,125 @@
+//! `muscle-lab`: the console server. It supervises the rigs' real-time cores, archives every run in
+//! SQLite, and serves the REST API, the live WebSocket, MCAP downloads and the web pages.
+//!
+//! Start at [`run`] (what `main` calls) and [`app`] (the router). It knows no physics beyond what
+//! `rt-core` exports.
+
+pub mod api;
+pub mod archive;
+pub mod error;
+pub mod live;
+pub mod mcap_export;
+pub mod rigs;
+pub mod series;
+pub mod simulate;
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use askama::Template;
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::response::{Html, IntoResponse};
+use axum::routing::{get, post, put};
+use tokio::sync::Semaphore;
+
+use crate::archive::Archive;
+use crate::rigs::{RigHandle, RigSource};
+
+/// Largest request body accepted (a batch of descriptions fits easily).
+pub const MAX_BODY_BYTES: usize = 2 * 1024 * 1024;
+
+/// Everything the handlers share.
+#[derive(Clone)]
+pub struct AppState {
+    pub archive: Archive,
+    pub rigs: Arc<BTreeMap<String, Arc<RigHandle>>>,
+    /// Permits for simulated runs: one per core.
+    pub workers: Arc<Semaphore>,
+}
+
+/// The server's configuration, from the command line.
+#[derive(Debug, Clone)]
+pub struct Config {
+    pub data_dir: PathBuf,
+    /// `NAME=tcp://HOST:PORT` rigs; when empty, a simulated RUB-125 rig named `sim` is supervised.
+    pub remote_rigs: Vec<(String, String)>,
+}
+
+#[derive(Template)]
+#[template(path = "index.html")]
+struct IndexPage {
+    version: &'static str,
+    rigs: Vec<String>,
+}
+
+async fn index(State(state): State<AppState>) -> impl IntoResponse {
+    let page = IndexPage { version: env!("CARGO_PKG_VERSION"), rigs: state.rigs.keys().cloned().collect() };
+    match page.render() {
+        Ok(html) => Html(html).into_response(),
+        Err(e) => error::ApiError::Internal(e.into()).into_response(),
+    }
+}
+
+/// The router: pages, static assets and the API.
+pub fn app(state: AppState, static_dir: PathBuf) -> Router {
+    let api = Router::new()
+        .route("/rigs", get(api::list_rigs))
+        .route("/rigs/{rig}", get(api::get_rig))
+        .route("/rigs/{rig}/gains", put(api::put_gains))
+        .route("/rigs/{rig}/live", get(api::live))
+        .route("/rigs/{rig}/{command}", post(api::rig_command))
+        .route("/presets", get(api::presets))
+        .route("/experiments", post(api::post_experiment))
+        .route("/runs", get(api::list_runs))
+        .route("/runs/{id}", get(api::get_run).patch(api::patch_run))
+        .route("/runs/{id}/samples", get(api::get_samples))
+        .route("/runs/{id}/mcap", get(api::get_mcap))
+        .route("/batches", post(api::post_batch))
+        .route("/batches/{id}", get(api::get_batch))
+        .route("/analysis", post(api::post_analysis))
+        .route("/compare", get(api::compare))
+        .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
+    Router::new()
+        .route("/", get(index))
+        .nest("/api/v1", api)
+        .nest_service("/static", tower_http::services::ServeDir::new(static_dir))
+        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(tower_http::trace::TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Opens the archive, starts the rigs' supervisors and serves on `listener` until the process ends.
+pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::Result<()> {
+    let archive = Archive::open(&config.data_dir).await?;
+    let interrupted = archive.interrupt_leftovers().await?;
+    if interrupted > 0 {
+        tracing::warn!("{interrupted} run(s) left running by a previous server are now interrupted");
+    }
+    let mut rigs = BTreeMap::new();
+    if config.remote_rigs.is_empty() {
+        let socket = config.data_dir.join("sim.sock");
+        rigs.insert(
+            "sim".to_string(),
+            RigHandle::new("sim".into(), RigSource::Supervised { socket, muscle: "rub-125".into() }),
+        );
+    }
+    for (name, endpoint) in &config.remote_rigs {
+        rigs.insert(name.clone(), RigHandle::new(name.clone(), RigSource::Remote { endpoint: endpoint.clone() }));
+    }
+    for rig in rigs.values() {
+        tokio::spawn(rigs::supervise(rig.clone(), archive.clone()));
+    }
+    let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let state = AppState { archive, rigs: Arc::new(rigs), workers: Arc::new(Semaphore::new(workers)) };
+    let static_dir = static_dir();
+    tracing::info!("listening on http://{}", listener.local_addr()?);
+    axum::serve(listener, app(state, static_dir)).await?;
+    Ok(())
+}
+
+/// The `web/static` folder of the source tree the binary was built from.
+pub fn static_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../web/static")
+}

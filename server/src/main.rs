@@ -1,0 +1,63 @@
+//! The `muscle-lab` binary: parse the command line, then [`muscle_lab::run`]. `muscle-lab rt-core …`
+//! runs the real-time core's own command line (that is how the server spawns its simulated rig's
+//! core from the same executable).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::Parser;
+
+#[derive(Parser)]
+#[command(name = "muscle-lab", version, about = "Muscle Lab console server")]
+struct Cli {
+    /// Address to listen on.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    bind: String,
+    /// Where the archive and sockets live.
+    #[arg(long, default_value = "./data")]
+    data_dir: PathBuf,
+    /// A core running elsewhere, as NAME=tcp://HOST:PORT (repeatable). Without any, the server runs
+    /// the built-in simulated RUB-125 rig `sim`.
+    #[arg(long = "rig", value_name = "NAME=tcp://HOST:PORT")]
+    rigs: Vec<String>,
+}
+
+fn main() -> ExitCode {
+    let args: Vec<_> = std::env::args_os().collect();
+    if args.get(1).is_some_and(|a| a == "rt-core") {
+        return rt_core::cli::main_with_args(args.into_iter().skip(1));
+    }
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .init();
+    match serve(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("muscle-lab: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn serve(cli: Cli) -> anyhow::Result<()> {
+    let mut remote_rigs = Vec::new();
+    for rig in &cli.rigs {
+        let (name, endpoint) =
+            rig.split_once('=').with_context(|| format!("--rig {rig:?}: expected NAME=tcp://HOST:PORT"))?;
+        anyhow::ensure!(
+            !name.is_empty() && endpoint.starts_with("tcp://"),
+            "--rig {rig:?}: expected NAME=tcp://HOST:PORT"
+        );
+        remote_rigs.push((name.to_string(), endpoint.to_string()));
+    }
+    let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs };
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async {
+        let listener =
+            tokio::net::TcpListener::bind(&cli.bind).await.with_context(|| format!("binding {}", cli.bind))?;
+        println!("{}", serde_json::json!({"listening": listener.local_addr()?.to_string()}));
+        muscle_lab::run(config, listener).await
+    })
+}

@@ -1,0 +1,208 @@
+//! Simulated runs in this process: one run, or a batch of them in parallel on every core. Each run is
+//! archived like a realtime one (mode `simulate`).
+
+use std::sync::Arc;
+
+use rt_core::runner::{self, RunSummary};
+use rt_core::spec::{ExperimentConfig, ExperimentSpec};
+use serde_json::{Value, json};
+use tokio::sync::Semaphore;
+
+use crate::archive::{Archive, NewRun};
+use crate::error::ApiError;
+
+/// Validates a description for simulation: the config, ready to run.
+pub fn prepare(spec_json: &Value) -> Result<(ExperimentSpec, ExperimentConfig), ApiError> {
+    let spec: ExperimentSpec = serde_json::from_value(spec_json.clone()).map_err(rt_core::SpecError::from)?;
+    let config = spec.resolve()?;
+    Ok((spec, config))
+}
+
+/// Records a new simulated run (status `running`) and returns its id.
+pub async fn create(
+    archive: &Archive,
+    spec_json: &Value,
+    spec: &ExperimentSpec,
+    config: &ExperimentConfig,
+    batch_id: Option<i64>,
+) -> Result<i64, ApiError> {
+    Ok(archive
+        .create_run(NewRun {
+            rig: None,
+            muscle: config.muscle.name(),
+            mode: "simulate",
+            spec: spec_json,
+            controller_kind: spec.controller.as_ref().map(|c| c.kind()),
+            reference_kind: spec.reference.kind(),
+            rate_hz: config.rate_hz,
+            status: "running",
+            batch_id,
+        })
+        .await?)
+}
+
+/// Runs a recorded simulated run to its end and archives samples, metrics and status.
+pub async fn execute(archive: &Archive, run_id: i64, config: ExperimentConfig) -> anyhow::Result<Value> {
+    let (samples, summary) = tokio::task::spawn_blocking(move || {
+        let run = runner::simulate(&config);
+        let summary = RunSummary::new(&config, &run.samples, run.status);
+        (run.samples, summary)
+    })
+    .await?;
+    archive.append_samples(run_id, &samples).await?;
+    let metrics = serde_json::to_value(&summary.metrics)?;
+    let identification = serde_json::to_value(&summary.identification)?;
+    let status = if summary.status == "tripped" { "tripped" } else { "completed" };
+    let end_reason = summary.trip.unwrap_or("completed");
+    archive.finish_run(run_id, status, Some(end_reason), &metrics, &identification).await?;
+    Ok(metrics)
+}
+
+/// Sets the number at dotted `path` (e.g. `controller.kp`) in a description.
+pub fn set_path(spec: &mut Value, path: &str, value: f64) -> Result<(), ApiError> {
+    let mut node = spec;
+    let parts: Vec<&str> = path.split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(ApiError::invalid(
+            format!("grid path {path:?} is not a dotted field path"),
+            Some(format!("grid.{path}")),
+        ));
+    }
+    for part in &parts[..parts.len() - 1] {
+        node = node
+            .as_object_mut()
+            .ok_or_else(|| {
+                ApiError::invalid(
+                    format!("grid path {path:?} does not lead into an object"),
+                    Some(format!("grid.{path}")),
+                )
+            })?
+            .entry(part.to_string())
+            .or_insert_with(|| json!({}));
+    }
+    let object = node.as_object_mut().ok_or_else(|| {
+        ApiError::invalid(format!("grid path {path:?} does not lead into an object"), Some(format!("grid.{path}")))
+    })?;
+    object.insert(parts[parts.len() - 1].to_string(), json!(value));
+    Ok(())
+}
+
+/// The number at dotted `path`, if any.
+pub fn get_path(spec: &Value, path: &str) -> Option<f64> {
+    path.split('.').try_fold(spec, |node, part| node.get(part)).and_then(Value::as_f64)
+}
+
+/// Expands a batch request into descriptions: an explicit list, or the cartesian product of a grid
+/// over numeric fields of a base description.
+pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
+    const MAX_RUNS: usize = 10_000;
+    if let Some(list) = request.get("experiments") {
+        let list = list
+            .as_array()
+            .ok_or_else(|| ApiError::invalid("experiments must be an array", Some("experiments".into())))?;
+        if list.is_empty() || list.len() > MAX_RUNS {
+            return Err(ApiError::invalid(
+                format!("experiments must hold 1 to {MAX_RUNS} descriptions"),
+                Some("experiments".into()),
+            ));
+        }
+        return Ok(list.clone());
+    }
+    let (Some(base), Some(grid)) = (request.get("base"), request.get("grid")) else {
+        return Err(ApiError::invalid("give {\"experiments\": [...]} or {\"base\": {...}, \"grid\": {...}}", None));
+    };
+    let grid =
+        grid.as_object().ok_or_else(|| ApiError::invalid("grid must be an object of arrays", Some("grid".into())))?;
+    if grid.is_empty() {
+        return Err(ApiError::invalid("grid must name at least one field", Some("grid".into())));
+    }
+    let mut specs = vec![base.clone()];
+    for (path, values) in grid {
+        let values = values.as_array().filter(|v| !v.is_empty()).ok_or_else(|| {
+            ApiError::invalid(format!("grid.{path} must be a non-empty array of numbers"), Some(format!("grid.{path}")))
+        })?;
+        let mut next = Vec::with_capacity(specs.len() * values.len());
+        for spec in &specs {
+            for value in values {
+                let v = value.as_f64().ok_or_else(|| {
+                    ApiError::invalid(format!("grid.{path} holds a non-number"), Some(format!("grid.{path}")))
+                })?;
+                let mut s = spec.clone();
+                set_path(&mut s, path, v)?;
+                next.push(s);
+            }
+        }
+        specs = next;
+        if specs.len() > MAX_RUNS {
+            return Err(ApiError::invalid(
+                format!("the grid expands to more than {MAX_RUNS} runs"),
+                Some("grid".into()),
+            ));
+        }
+    }
+    Ok(specs)
+}
+
+/// Starts a batch: validates every description first (nothing runs if one is bad), records the batch
+/// and its runs, then simulates them on all cores in the background.
+pub async fn start_batch(archive: &Archive, request: &Value, workers: Arc<Semaphore>) -> Result<i64, ApiError> {
+    let specs = expand(request)?;
+    let mut prepared = Vec::with_capacity(specs.len());
+    for (i, spec_json) in specs.iter().enumerate() {
+        let (spec, config) = prepare(spec_json).map_err(|e| match e {
+            ApiError::Unprocessable { title, detail, field } => {
+                ApiError::Unprocessable { title, detail: format!("experiment {i}: {detail}"), field }
+            }
+            ApiError::BadRequest { title, detail } => {
+                ApiError::BadRequest { title, detail: format!("experiment {i}: {detail}") }
+            }
+            other => other,
+        })?;
+        prepared.push((spec_json.clone(), spec, config));
+    }
+    let batch_id = archive.create_batch(prepared.len() as i64, request).await?;
+    let mut runs = Vec::with_capacity(prepared.len());
+    for (spec_json, spec, config) in prepared {
+        let run_id = create(archive, &spec_json, &spec, &config, Some(batch_id)).await?;
+        runs.push((run_id, config));
+    }
+    let archive = archive.clone();
+    tokio::spawn(async move {
+        let mut tasks = tokio::task::JoinSet::new();
+        for (run_id, config) in runs {
+            let archive = archive.clone();
+            let workers = workers.clone();
+            tasks.spawn(async move {
+                let _permit = workers.acquire_owned().await;
+                if let Err(e) = execute(&archive, run_id, config).await {
+                    tracing::error!("batch run {run_id} failed: {e:#}");
+                    let _ =
+                        archive.finish_run(run_id, "aborted", Some("simulation failed"), &json!({}), &json!({})).await;
+                }
+            });
+        }
+        while tasks.join_next().await.is_some() {}
+        let _ = archive.finish_batch(batch_id).await;
+    });
+    Ok(batch_id)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_grid_expands_to_its_cartesian_product() {
+        let request = json!({"base": {"muscle": "rub-125", "controller": {"kind": "pi"}},
+                             "grid": {"controller.kp": [1, 2, 3], "controller.ki": [10, 20]}});
+        let specs = expand(&request).unwrap();
+        assert_eq!(specs.len(), 6);
+        let pairs: Vec<(f64, f64)> = specs
+            .iter()
+            .map(|s| (get_path(s, "controller.kp").unwrap(), get_path(s, "controller.ki").unwrap()))
+            .collect();
+        assert!(pairs.contains(&(3.0, 10.0)) && pairs.contains(&(1.0, 20.0)));
+        assert!(expand(&json!({"base": {}, "grid": {"a": []}})).is_err());
+        assert!(expand(&json!({"base": {}, "grid": {"a": ["x"]}})).is_err());
+    }
+}
