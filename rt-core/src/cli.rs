@@ -62,6 +62,9 @@ enum Command {
         /// Do not ask for SCHED_FIFO and mlockall.
         #[arg(long)]
         no_realtime: bool,
+        /// Exit, leaving the rig safe, once the process with this id is no longer the parent.
+        #[arg(long, value_name = "PID")]
+        parent_pid: Option<u32>,
     },
     /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate.
     BenchLoop {
@@ -116,7 +119,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let config = load(&file)?;
             print_json(&crate::analysis::analyze(&config))
         }
-        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime } => {
+        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime, parent_pid } => {
             let muscle = crate::muscle::MuscleId::from_name(&muscle)
                 .ok_or_else(|| UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)")))?;
             if !(watchdog_ms.is_finite() && (10.0..=60_000.0).contains(&watchdog_ms)) {
@@ -130,6 +133,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 unix_socket: socket,
                 tcp,
                 realtime: !no_realtime,
+                parent_pid,
             };
             crate::serve::serve(options, |listening| {
                 let line = serde_json::json!({

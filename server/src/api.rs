@@ -29,10 +29,10 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for Body {
     async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, Self::Rejection> {
         match Json::<Value>::from_request(req, state).await {
             Ok(Json(v)) => Ok(Body(v)),
-            Err(JsonRejection::BytesRejection(e)) => {
-                Err(ApiError::BadRequest { title: "Body too large or unreadable", detail: e.body_text() })
+            Err(e @ (JsonRejection::JsonDataError(_) | JsonRejection::JsonSyntaxError(_))) => {
+                Err(ApiError::bad_request(e.body_text()))
             }
-            Err(e) => Err(ApiError::bad_request(e.body_text())),
+            Err(e) => Err(ApiError::Rejected { status: e.status(), detail: e.body_text() }),
         }
     }
 }

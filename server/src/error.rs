@@ -19,6 +19,9 @@ pub enum ApiError {
     Conflict { detail: String, running_run: Option<i64> },
     #[error("{0}")]
     Unavailable(String),
+    /// A rejection with its own 4xx status (body too large: 413, wrong content type: 415, ...).
+    #[error("{detail}")]
+    Rejected { status: StatusCode, detail: String },
     #[error(transparent)]
     Internal(#[from] anyhow::Error),
 }
@@ -65,6 +68,7 @@ impl IntoResponse for ApiError {
                 (StatusCode::CONFLICT, "Conflict", json!({ "running_run": running_run }))
             }
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "Rig unavailable", json!({})),
+            ApiError::Rejected { status, .. } => (*status, "Request refused", json!({})),
             ApiError::Internal(e) => {
                 tracing::error!("internal error: {e:#}");
                 (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", json!({}))

@@ -40,7 +40,17 @@ pub async fn stream(socket: WebSocket, rig: Arc<RigHandle>, fps: f64) {
                         None
                     }
                 }
-                Ok(LiveItem::Event(event)) => Some(json!({"type": "event", "event": event})),
+                Ok(LiveItem::Event(event)) => {
+                    // Samples that came before the event go out before it.
+                    if !batch.is_empty() {
+                        let frame = samples_frame(batch_run, &batch);
+                        batch.clear();
+                        if sink.send(Message::Text(frame.to_string().into())).await.is_err() {
+                            break;
+                        }
+                    }
+                    Some(json!({"type": "event", "event": event}))
+                }
                 Ok(LiveItem::Status(status)) => Some(json!({"type": "status", "rig": status})),
                 Err(RecvError::Lagged(missed)) => {
                     batch.clear();

@@ -221,7 +221,8 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
 async fn spawn_core(name: &str, socket: &PathBuf, muscle: &str) -> anyhow::Result<tokio::process::Child> {
     let exe = std::env::current_exe()?;
     let mut child = tokio::process::Command::new(exe)
-        .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--socket"])
+        .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
+        .arg("--socket")
         .arg(socket)
         .stdout(Stdio::piped())
         .stdin(Stdio::null())

@@ -81,3 +81,61 @@ impl Drop for Core {
         let _ = self.child.wait();
     }
 }
+
+/// A running `muscle-lab` on an ephemeral port with a temporary data folder, killed on drop.
+pub struct Server {
+    pub child: std::process::Child,
+    pub base: String,
+    pub data_dir: PathBuf,
+    _dir: Option<tempfile::TempDir>,
+}
+
+impl Server {
+    /// Starts the real server binary on 127.0.0.1:0 with a fresh data folder.
+    pub fn start() -> Server {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let data_dir = dir.path().to_path_buf();
+        let mut server = Server::start_in(&data_dir);
+        server._dir = Some(dir);
+        server
+    }
+
+    /// Starts the server over an existing data folder (which the caller keeps).
+    pub fn start_in(data_dir: &Path) -> Server {
+        use std::io::BufRead;
+        let mut child = Command::new(binary("muscle-lab"))
+            .args(["--bind", "127.0.0.1:0", "--data-dir"])
+            .arg(data_dir)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::inherit())
+            .spawn()
+            .expect("muscle-lab starts");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let mut line = String::new();
+        std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
+        let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
+        let addr = listening["listening"].as_str().expect("an address").to_string();
+        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), _dir: None }
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    pub fn ws_url(&self, path: &str) -> String {
+        format!("{}{path}", self.base.replacen("http://", "ws://", 1))
+    }
+
+    /// Ends the server process (as a crash would).
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}

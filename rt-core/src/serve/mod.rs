@@ -38,6 +38,9 @@ pub struct ServeOptions {
     pub tcp: Option<String>,
     /// Ask for SCHED_FIFO and mlockall (warn if refused).
     pub realtime: bool,
+    /// Exit (rig left in its safe state) once this process is no longer our parent: a server's own
+    /// simulated core goes when its server goes, even after a SIGKILL.
+    pub parent_pid: Option<u32>,
 }
 
 /// Why the core could not start.
@@ -125,6 +128,20 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
     }
     if let Some(listener) = tcp {
         conn::accept_tcp(listener, hub_tx.clone());
+    }
+    if let Some(parent) = options.parent_pid {
+        let (stop, hub_tx) = (stop.clone(), hub_tx.clone());
+        thread::Builder::new()
+            .name("parent-watch".into())
+            .spawn(move || {
+                // SAFETY: getppid has no preconditions.
+                while unsafe { libc::getppid() } as u32 == parent {
+                    thread::sleep(std::time::Duration::from_millis(200));
+                }
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                let _ = hub_tx.send(hub::HubInput::Shutdown);
+            })
+            .expect("spawning the parent watch");
     }
     on_listening(&listening);
     let hub = hub::Hub::new(description, ends, hub_rx);

@@ -1,0 +1,355 @@
+//! `muscle-lab` as technicians' scripts use it: the real binary on an ephemeral port with a temporary
+//! database and its real rt-core child, driven over HTTP and WebSocket.
+
+use std::time::{Duration, Instant};
+
+use futures_util::StreamExt;
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+use system_tests::Server;
+
+async fn wait_for_rig(client: &reqwest::Client, server: &Server) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let rig: Value = client.get(server.url("/api/v1/rigs/sim")).send().await.unwrap().json().await.unwrap();
+        if rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0 {
+            return rig;
+        }
+        assert!(Instant::now() < deadline, "the sim rig never connected: {rig}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+async fn wait_for_run(client: &reqwest::Client, server: &Server, id: i64, timeout: Duration) -> Value {
+    let deadline = Instant::now() + timeout;
+    loop {
+        let run: Value =
+            client.get(server.url(&format!("/api/v1/runs/{id}"))).send().await.unwrap().json().await.unwrap();
+        if !matches!(run["status"].as_str(), Some("queued" | "running")) {
+            return run;
+        }
+        assert!(Instant::now() < deadline, "run {id} did not end: {run}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn post(client: &reqwest::Client, server: &Server, path: &str, body: Value) -> (StatusCode, Value) {
+    let response = client.post(server.url(path)).json(&body).send().await.unwrap();
+    let status = response.status();
+    (status, response.json().await.unwrap_or(Value::Null))
+}
+
+fn step(duration_s: f64) -> Value {
+    json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+           "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s})
+}
+
+#[tokio::test]
+async fn a_realtime_step_streams_live_and_archives_every_sample() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    wait_for_rig(&client, &server).await;
+    let (mut ws, _) = tokio_tungstenite::connect_async(server.ws_url("/api/v1/rigs/sim/live?fps=30")).await.unwrap();
+    let (status, body) = post(&client, &server, "/api/v1/experiments", step(2.0)).await;
+    assert_eq!(status, StatusCode::CREATED, "{body}");
+    let run_id = body["run_id"].as_i64().unwrap();
+
+    // A second launch during the run is refused, naming the running run.
+    let (status, problem) = post(&client, &server, "/api/v1/experiments", step(1.0)).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    assert_eq!(problem["running_run"], run_id);
+    assert!(problem["detail"].as_str().unwrap().contains(&run_id.to_string()));
+
+    let mut live_samples = 0usize;
+    let mut frames = 0;
+    let mut next_seq = None;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        let Ok(Some(Ok(message))) = tokio::time::timeout(Duration::from_secs(1), ws.next()).await else { continue };
+        let Ok(text) = message.into_text() else { continue };
+        let frame: Value = serde_json::from_str(&text).unwrap();
+        match frame["type"].as_str() {
+            Some("samples") if frame["run_id"] == run_id => {
+                let first = frame["first_seq"].as_u64().unwrap();
+                if let Some(expected) = next_seq {
+                    assert_eq!(first, expected, "live frames skip no sample");
+                }
+                let n = frame["theta_deg"].as_array().unwrap().len();
+                assert_eq!(frame["t_s"].as_array().unwrap().len(), n);
+                assert_eq!(frame["p1_psi"].as_array().unwrap().len(), n);
+                next_seq = Some(first + n as u64);
+                live_samples += n;
+                frames += 1;
+            }
+            Some("event") if frame["event"]["kind"] == "experiment_ended" => break,
+            _ => {}
+        }
+    }
+    assert_eq!(live_samples, 2000, "every sample reaches the live view");
+    assert!(frames >= 30, "batched at about 30 frames/s over 2 s: {frames}");
+
+    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(10)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    assert_eq!(run["sample_count"], 2000);
+    assert_eq!(run["mode"], "realtime");
+    assert!(run["metrics"]["overshoot_pct"].as_f64().is_some(), "{run}");
+    assert!(run["events"].as_array().unwrap().iter().any(|e| e["kind"] == "experiment_ended"));
+
+    let samples: Value =
+        client.get(server.url(&format!("/api/v1/runs/{run_id}/samples"))).send().await.unwrap().json().await.unwrap();
+    assert_eq!(samples["theta_deg"].as_array().unwrap().len(), 2000);
+    let small: Value = client
+        .get(server.url(&format!("/api/v1/runs/{run_id}/samples?max_points=100")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(small["t_s"].as_array().unwrap().len() <= 100);
+    let csv = client
+        .get(server.url(&format!("/api/v1/runs/{run_id}/samples?format=csv")))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(csv.lines().count(), 2001);
+}
+
+#[tokio::test]
+async fn estop_stops_the_run_and_trips_the_rig_until_cleared() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    wait_for_rig(&client, &server).await;
+    let (_, body) = post(&client, &server, "/api/v1/experiments", step(10.0)).await;
+    let run_id = body["run_id"].as_i64().unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (status, _) = post(&client, &server, "/api/v1/rigs/sim/estop", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(5)).await;
+    assert_eq!((run["status"].as_str(), run["end_reason"].as_str()), (Some("stopped"), Some("estop")), "{run}");
+    let count = run["sample_count"].as_i64().unwrap();
+    assert!(count > 300 && count < 10_000, "{count}");
+
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        let rig: Value = client.get(server.url("/api/v1/rigs/sim")).send().await.unwrap().json().await.unwrap();
+        if rig["tripped"] == true {
+            assert_eq!(rig["trip"]["reason"], "estop");
+            break;
+        }
+        assert!(Instant::now() < deadline, "the rig never showed its trip: {rig}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let (status, problem) = post(&client, &server, "/api/v1/experiments", step(1.0)).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    assert!(problem["detail"].as_str().unwrap().contains("tripped"));
+    post(&client, &server, "/api/v1/rigs/sim/clear-trip", json!({})).await;
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        let (status, body) = post(&client, &server, "/api/v1/experiments", step(0.5)).await;
+        if status == StatusCode::CREATED {
+            let run = wait_for_run(&client, &server, body["run_id"].as_i64().unwrap(), Duration::from_secs(5)).await;
+            assert_eq!(run["status"], "completed");
+            break;
+        }
+        assert!(Instant::now() < deadline, "still refused after clear-trip: {body}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+#[tokio::test]
+async fn a_5_by_10_gain_sweep_runs_in_parallel_and_reports_each_run() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let kp: Vec<f64> = (1..=5).map(|i| 20.0 * i as f64).collect();
+    let ki: Vec<f64> = (1..=10).map(|i| 150.0 * i as f64).collect();
+    let request = json!({"base": {"muscle": "am-02", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3},
+                         "grid": {"controller.kp": kp, "controller.ki": ki}});
+    let (status, body) = post(&client, &server, "/api/v1/batches", request).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{body}");
+    let batch_id = body["batch_id"].as_i64().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let batch = loop {
+        let batch: Value =
+            client.get(server.url(&format!("/api/v1/batches/{batch_id}"))).send().await.unwrap().json().await.unwrap();
+        if batch["status"] == "completed" {
+            break batch;
+        }
+        assert!(Instant::now() < deadline, "batch did not finish: {batch}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!((batch["total"].as_i64(), batch["done"].as_i64()), (Some(50), Some(50)));
+    let runs = batch["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 50);
+    let mut grid = std::collections::BTreeSet::new();
+    for run in runs {
+        assert_eq!(run["status"], "completed", "{run}");
+        assert!(run["metrics"]["overshoot_pct"].as_f64().is_some(), "{run}");
+        grid.insert((
+            run["params"]["controller.kp"].as_f64().unwrap() as i64,
+            run["params"]["controller.ki"].as_f64().unwrap() as i64,
+        ));
+    }
+    assert_eq!(grid.len(), 50, "every grid point ran once");
+    let listed: Value = client
+        .get(server.url(&format!("/api/v1/runs?batch={batch_id}&limit=100")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(listed["total"], 50);
+}
+
+#[tokio::test]
+async fn compare_aligns_two_runs_with_deltas_and_differences() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let mut ids = Vec::new();
+    for kind in ["pi", "pi_ff"] {
+        let body = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": kind},
+                          "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 4});
+        let (status, created) = post(&client, &server, "/api/v1/experiments", body).await;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+        let id = created["run_id"].as_i64().unwrap();
+        assert_eq!(wait_for_run(&client, &server, id, Duration::from_secs(10)).await["status"], "completed");
+        ids.push(id);
+    }
+    let url = server.url(&format!("/api/v1/compare?runs={},{}", ids[0], ids[1]));
+    let cmp: Value = client.get(url).send().await.unwrap().json().await.unwrap();
+    let t = cmp["t_s"].as_array().unwrap();
+    assert!(t.len() > 1000 && t[0] == 0.0, "{}", t.len());
+    assert_eq!(cmp["runs"].as_array().unwrap().len(), 2);
+    let diff = cmp["differences"][0]["theta_deg"].as_array().unwrap();
+    assert_eq!(diff.len(), t.len());
+    assert!(diff.iter().any(|d| d.as_f64().unwrap().abs() > 0.1), "the controllers differ");
+    let delta = cmp["metrics"][1]["delta"]["rms_error_deg"].as_f64().unwrap();
+    assert!(delta < 0.0, "feed-forward lowers the RMS error: {delta}");
+    assert_eq!(cmp["metrics"][0]["delta"]["rms_error_deg"], 0.0);
+}
+
+#[tokio::test]
+async fn an_mcap_download_holds_every_sample_and_the_metadata() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let body = json!({"mode": "simulate", "muscle": "am-04", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3});
+    let (_, created) = post(&client, &server, "/api/v1/experiments", body).await;
+    let id = created["run_id"].as_i64().unwrap();
+    wait_for_run(&client, &server, id, Duration::from_secs(10)).await;
+    let bytes = client.get(server.url(&format!("/api/v1/runs/{id}/mcap"))).send().await.unwrap().bytes().await.unwrap();
+    let mut seqs = Vec::new();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        if message.channel.topic == "/muscle_lab/samples" {
+            assert_eq!(message.channel.message_encoding, "json");
+            assert_eq!(message.channel.schema.as_ref().unwrap().encoding, "jsonschema");
+            let sample: Value = serde_json::from_slice(&message.data).unwrap();
+            seqs.push(sample["seq"].as_f64().unwrap() as u64);
+        }
+    }
+    assert_eq!(seqs, (0..3000).collect::<Vec<u64>>());
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary section");
+    assert!(summary.stats.unwrap().message_count >= 3000);
+}
+
+#[tokio::test]
+async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let base = || json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
+    let with = |path: &[&str], value: Value| {
+        let mut b = base();
+        let mut node = &mut b;
+        for p in &path[..path.len() - 1] {
+            node = &mut node[*p];
+        }
+        node[path[path.len() - 1]] = value;
+        b
+    };
+    let cases: Vec<(&str, reqwest::RequestBuilder, u16)> = vec![
+        ("malformed JSON", client.post(server.url("/api/v1/experiments")).header("content-type", "application/json").body("{not json"), 400),
+        ("wrong type", client.post(server.url("/api/v1/experiments")).json(&with(&["duration_s"], json!("long"))), 400),
+        ("unknown muscle", client.post(server.url("/api/v1/experiments")).json(&with(&["muscle"], json!("am-99"))), 400),
+        ("unknown kind", client.post(server.url("/api/v1/experiments")).json(&with(&["reference", "kind"], json!("wobble"))), 400),
+        ("negative gain", client.post(server.url("/api/v1/experiments")).json(&with(&["controller", "kp"], json!(-5))), 422),
+        ("huge gain", client.post(server.url("/api/v1/experiments")).json(&with(&["controller", "ki"], json!(1e12))), 422),
+        ("non-finite number", client.post(server.url("/api/v1/experiments")).header("content-type", "application/json").body(r#"{"mode":"simulate","muscle":"rub-125","controller":{"kind":"pi","kp":1e999},"reference":{"kind":"step","amplitude_deg":5},"duration_s":1}"#), 400),
+        ("duration too long", client.post(server.url("/api/v1/experiments")).json(&with(&["duration_s"], json!(1e6))), 422),
+        ("amplitude outside the envelope", client.post(server.url("/api/v1/experiments")).json(&with(&["reference", "amplitude_deg"], json!(60))), 422),
+        ("bad mode", client.post(server.url("/api/v1/experiments")).json(&with(&["mode"], json!("dream"))), 422),
+        ("unknown rig", client.post(server.url("/api/v1/experiments")).json(&with(&["mode"], json!("realtime")).as_object().map(|o| { let mut o = o.clone(); o.insert("rig".into(), json!("nope")); Value::Object(o) }).unwrap()), 404),
+        ("unknown run", client.get(server.url("/api/v1/runs/999999")), 404),
+        ("bad batch grid", client.post(server.url("/api/v1/batches")).json(&json!({"base": base(), "grid": {"controller.kp": []}})), 422),
+        ("bad compare list", client.get(server.url("/api/v1/compare?runs=1,x")), 422),
+        ("bad gains", client.put(server.url("/api/v1/rigs/sim/gains")).json(&json!({"controller": {"kind": "pi", "kp": f64::MAX}})), 422),
+        ("patching the spec", client.patch(server.url("/api/v1/runs/1")).json(&json!({"spec": {}})), 422),
+        // Last: the server closes a connection whose body it refused to read.
+        ("body too large", client.post(server.url("/api/v1/experiments")).header("content-type", "application/json").body(vec![b' '; 3 * 1024 * 1024]), 413),
+    ];
+    for (name, request, expected) in cases {
+        let response = request.send().await.unwrap();
+        let status = response.status().as_u16();
+        let content_type = response.headers().get("content-type").map(|v| v.to_str().unwrap().to_string());
+        let body: Value = response.json().await.unwrap_or(Value::Null);
+        assert_eq!(status, expected, "{name}: {body}");
+        assert_eq!(content_type.as_deref(), Some("application/problem+json"), "{name}");
+        assert_eq!(body["status"], expected, "{name}: {body}");
+        assert!(body["title"].is_string() && body["detail"].as_str().is_some_and(|d| !d.is_empty()), "{name}: {body}");
+    }
+}
+
+#[tokio::test]
+async fn a_killed_core_aborts_its_run_and_is_restarted() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let rig = wait_for_rig(&client, &server).await;
+    let pid = rig["core_pid"].as_u64().unwrap();
+    let (_, body) = post(&client, &server, "/api/v1/experiments", step(10.0)).await;
+    let run_id = body["run_id"].as_i64().unwrap();
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    std::process::Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
+    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(10)).await;
+    assert_eq!(run["status"], "aborted", "{run}");
+    assert!(run["sample_count"].as_i64().unwrap() > 500, "the samples before the crash are kept: {run}");
+    let rig = wait_for_rig(&client, &server).await;
+    assert_eq!(rig["restarts"], 1);
+    assert_ne!(rig["core_pid"].as_u64().unwrap(), pid);
+    let (status, _) = post(&client, &server, "/api/v1/experiments", step(0.3)).await;
+    assert_eq!(status, StatusCode::CREATED);
+}
+
+#[tokio::test]
+async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start_in(dir.path());
+    let client = reqwest::Client::new();
+    wait_for_rig(&client, &server).await;
+    let (_, body) = post(&client, &server, "/api/v1/experiments", step(30.0)).await;
+    let run_id = body["run_id"].as_i64().unwrap();
+    tokio::time::sleep(Duration::from_millis(2000)).await;
+    server.kill();
+    let server = Server::start_in(dir.path());
+    let run: Value =
+        client.get(server.url(&format!("/api/v1/runs/{run_id}"))).send().await.unwrap().json().await.unwrap();
+    assert_eq!(run["status"], "interrupted", "{run}");
+    let kept = run["sample_count"].as_i64().unwrap();
+    assert!(kept >= 1000, "at most about a second is lost: {kept} of ~2000 samples kept");
+    let patched: Value = client
+        .patch(server.url(&format!("/api/v1/runs/{run_id}")))
+        .json(&json!({"notes": "server crashed during this run", "tags": ["crash", "rub-125"]}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(patched["tags"], json!(["crash", "rub-125"]));
+    let found: Value =
+        client.get(server.url("/api/v1/runs?tag=crash&text=crashed")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(found["total"], 1);
+}
