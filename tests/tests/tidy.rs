@@ -19,7 +19,15 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 #[test]
 fn every_source_file_starts_with_a_module_doc() {
     let mut files = Vec::new();
-    for dir in ["rt-core/src", "rt-core/tests", "rt-core/benches", "tests/src", "tests/tests"] {
+    for dir in [
+        "rt-core/src",
+        "rt-core/tests",
+        "rt-core/benches",
+        "server/src",
+        "tests/src",
+        "tests/tests",
+        "fuzz/fuzz_targets",
+    ] {
         rust_files(&workspace_root().join(dir), &mut files);
     }
     assert!(files.len() > 10);
@@ -33,10 +41,12 @@ fn architecture_names_every_rt_core_module_and_workspace_member() {
     let arch = std::fs::read_to_string(workspace_root().join("ARCHITECTURE.md")).unwrap();
     let mut files = Vec::new();
     rust_files(&workspace_root().join("rt-core/src"), &mut files);
+    rust_files(&workspace_root().join("server/src"), &mut files);
     for f in files {
         let stem = f.file_stem().unwrap().to_str().unwrap();
         let name = match stem {
-            "lib" => continue,
+            "lib" if f.starts_with(workspace_root().join("rt-core")) => continue,
+            "lib" => "lib.rs".to_string(),
             "main" => "main.rs".to_string(),
             "mod" => f.parent().unwrap().file_name().unwrap().to_str().unwrap().to_string(),
             s => s.to_string(),
