@@ -75,6 +75,11 @@ pub struct LoopStats {
     pub p99_us: f64,
     pub p999_us: f64,
     pub max_us: f64,
+    /// Measured period between wake-ups.
+    pub period_p50_us: f64,
+    pub period_p99_us: f64,
+    pub period_p999_us: f64,
+    pub period_max_us: f64,
 }
 
 /// What the core is doing.

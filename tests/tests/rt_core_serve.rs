@@ -226,6 +226,8 @@ fn tcp_clients_get_the_same_service_and_loop_statistics() {
             && stats.ticks > 0
         {
             assert!(stats.p50_us <= stats.p99_us && stats.p99_us <= stats.max_us, "{stats:?}");
+            // Absolute deadlines: the median period is the nominal 500 µs however noisy the machine.
+            assert!((stats.period_p50_us - 500.0).abs() < 100.0, "{stats:?}");
             return;
         }
     }

@@ -56,6 +56,7 @@ pub struct Hub {
     batch_run: u64,
     last_flush: Instant,
     late_ns: Vec<u64>,
+    period_ns: Vec<u64>,
     overruns: u64,
     ticks: u64,
     last_stats: Instant,
@@ -77,6 +78,7 @@ impl Hub {
             batch_run: 0,
             last_flush: Instant::now(),
             late_ns: Vec::new(),
+            period_ns: Vec::new(),
             overruns: 0,
             ticks: 0,
             last_stats: Instant::now(),
@@ -241,6 +243,9 @@ impl Hub {
         while let Ok(timing) = self.ends.timing.pop() {
             self.ticks += 1;
             self.late_ns.push(timing.late_ns);
+            if timing.period_ns > 0 {
+                self.period_ns.push(timing.period_ns);
+            }
             if timing.overrun {
                 self.overruns += 1;
             }
@@ -266,8 +271,13 @@ impl Hub {
 
     fn send_stats(&mut self) {
         self.last_stats = Instant::now();
-        let stats = summarize(&mut self.late_ns, self.ticks, self.overruns);
+        let mut stats = summarize(&mut self.late_ns, self.ticks, self.overruns);
+        if let Some([p50, p99, p999, max]) = percentiles_us(&mut self.period_ns) {
+            (stats.period_p50_us, stats.period_p99_us, stats.period_p999_us, stats.period_max_us) =
+                (p50, p99, p999, max);
+        }
         self.late_ns.clear();
+        self.period_ns.clear();
         self.ticks = 0;
         self.overruns = 0;
         let message = self.stats_message(stats);
@@ -316,22 +326,21 @@ fn send(connection: &mut Connection, frame: Frame) {
     }
 }
 
-/// Percentiles of wake-up lateness (µs) over an interval.
+/// [p50, p99, p99.9, max] of nanosecond durations, in µs; None if there are none.
+pub fn percentiles_us(ns: &mut [u64]) -> Option<[f64; 4]> {
+    if ns.is_empty() {
+        return None;
+    }
+    ns.sort_unstable();
+    let pick = |q: f64| ns[((ns.len() as f64 - 1.0) * q).round() as usize] as f64 / 1000.0;
+    Some([pick(0.50), pick(0.99), pick(0.999), ns[ns.len() - 1] as f64 / 1000.0])
+}
+
+/// Wake-up lateness percentiles (µs) over an interval.
 pub fn summarize(late_ns: &mut [u64], ticks: u64, overruns: u64) -> LoopStats {
-    if late_ns.is_empty() {
-        return LoopStats { ticks, overruns, ..LoopStats::default() };
+    let mut stats = LoopStats { ticks, overruns, ..LoopStats::default() };
+    if let Some([p50, p99, p999, max]) = percentiles_us(late_ns) {
+        (stats.p50_us, stats.p99_us, stats.p999_us, stats.max_us) = (p50, p99, p999, max);
     }
-    late_ns.sort_unstable();
-    let pick = |q: f64| {
-        let i = ((late_ns.len() as f64 - 1.0) * q).round() as usize;
-        late_ns[i] as f64 / 1000.0
-    };
-    LoopStats {
-        ticks,
-        overruns,
-        p50_us: pick(0.50),
-        p99_us: pick(0.99),
-        p999_us: pick(0.999),
-        max_us: late_ns[late_ns.len() - 1] as f64 / 1000.0,
-    }
+    stats
 }

@@ -83,6 +83,8 @@ pub enum Telemetry {
 #[derive(Debug, Clone, Copy)]
 pub struct TickTiming {
     pub late_ns: u64,
+    /// Time since the previous tick woke (0 on the first).
+    pub period_ns: u64,
     pub overrun: bool,
 }
 
@@ -156,16 +158,19 @@ impl<R: Rig> RtLoop<R> {
     /// Runs until `stop` is set or a Shutdown command arrives.
     pub fn run(mut self, stop: &Arc<AtomicBool>) -> R {
         let mut deadline = clock::now_ns() + self.period_ns;
+        let mut last_woke = None;
         while !stop.load(Ordering::Relaxed) {
             clock::sleep_until_ns(deadline);
             let woke = clock::now_ns();
             let late_ns = woke.saturating_sub(deadline);
+            let period_ns = last_woke.map_or(0, |last| woke - last);
+            last_woke = Some(woke);
             if !self.step() {
                 break;
             }
             let done = clock::now_ns();
             let overrun = done > deadline + self.period_ns;
-            let _ = self.timing.push(TickTiming { late_ns, overrun });
+            let _ = self.timing.push(TickTiming { late_ns, period_ns, overrun });
             deadline += self.period_ns;
             if overrun {
                 self.overrun_burst += 1;
