@@ -148,6 +148,9 @@ impl RigHandle {
         }
         let spec: rt_core::spec::ExperimentSpec =
             serde_json::from_value(spec_json.clone()).map_err(|e| ApiError::bad_request(e.to_string()))?;
+        if spec.plant != rt_core::spec::PlantSpec::default() {
+            return Err(ApiError::invalid(rt_core::serve::hub::PLANT_ON_A_RIG, Some("plant".into())));
+        }
         let run_id = archive
             .create_run(NewRun {
                 rig: Some(&self.name),

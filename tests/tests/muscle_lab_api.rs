@@ -261,6 +261,7 @@ async fn an_mcap_download_holds_every_sample_and_the_metadata() {
 async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
     let server = Server::start();
     let client = reqwest::Client::new();
+    wait_for_rig(&client, &server).await;
     let base = || json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
     let with = |path: &[&str], value: Value| {
         let mut b = base();
@@ -287,6 +288,7 @@ async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
         ("bad batch grid", client.post(server.url("/api/v1/batches")).json(&json!({"base": base(), "grid": {"controller.kp": []}})), 422),
         ("bad compare list", client.get(server.url("/api/v1/compare?runs=1,x")), 422),
         ("bad gains", client.put(server.url("/api/v1/rigs/sim/gains")).json(&json!({"controller": {"kind": "pi", "kp": f64::MAX}})), 422),
+        ("a plant block on a real rig", client.post(server.url("/api/v1/experiments")).json(&json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1, "plant": {"pressure_lag_s": 0.01}})), 422),
         ("patching the spec", client.patch(server.url("/api/v1/runs/1")).json(&json!({"spec": {}})), 422),
         // Last: the server closes a connection whose body it refused to read.
         ("body too large", client.post(server.url("/api/v1/experiments")).header("content-type", "application/json").body(vec![b' '; 3 * 1024 * 1024]), 413),

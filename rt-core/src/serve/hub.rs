@@ -12,7 +12,11 @@ use crate::protocol::{
     ClientMessage, CoreEvent, CoreMessage, CoreState, LoopStats, PROTOCOL_VERSION, RigDescription, Role, encode,
 };
 use crate::rig::SensorReading;
-use crate::spec::{ExperimentSpec, Program};
+use crate::spec::{ExperimentSpec, PlantSpec, Program};
+
+/// Why a realtime description may not carry a `plant` block.
+pub const PLANT_ON_A_RIG: &str =
+    "plant: a realtime experiment runs on the rig's own plant; vary the plant in simulate mode";
 use crate::units::{pa_to_psi, rad_to_deg};
 
 use super::rt_loop::{LoopEnds, RtCommand, Telemetry};
@@ -189,6 +193,9 @@ impl Hub {
     fn build(&mut self, mut spec: ExperimentSpec) -> Result<RtCommand, String> {
         if spec.muscle != self.rig.muscle {
             return Err(format!("this rig has {} muscles, not {}", self.rig.muscle, spec.muscle));
+        }
+        if spec.plant != PlantSpec::default() {
+            return Err(PLANT_ON_A_RIG.to_string());
         }
         match spec.rate_hz {
             Some(rate) if rate != self.rig.rate_hz => {
