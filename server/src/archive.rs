@@ -31,7 +31,8 @@ pub const COLUMNS: [&str; 14] = [
     "seq",
 ];
 
-fn fields(s: &Sample) -> [f64; 14] {
+/// A sample's values in [`COLUMNS`] order.
+pub fn fields(s: &Sample) -> [f64; 14] {
     [
         s.t_s,
         s.theta_ref_rad,

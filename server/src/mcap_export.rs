@@ -85,22 +85,7 @@ pub fn write_run(
     let mut sequence = 0u32;
     while let Some(chunk) = handle.block_on(archive.sample_chunk_after(run.id, after))? {
         for s in &chunk {
-            let values = [
-                s.t_s,
-                s.theta_ref_rad,
-                s.theta_rad,
-                s.error_rad,
-                s.p1_cmd_pa,
-                s.p2_cmd_pa,
-                s.p1_pa,
-                s.p2_pa,
-                s.v1_volts,
-                s.v2_volts,
-                s.u_p_pa,
-                s.u_i_pa,
-                s.u_ff_pa,
-                s.seq as f64,
-            ];
+            let values = crate::archive::fields(s);
             let object: serde_json::Map<String, serde_json::Value> =
                 crate::archive::COLUMNS.iter().zip(values).map(|(k, v)| (k.to_string(), json!(v))).collect();
             let data = serde_json::to_vec(&object)?;

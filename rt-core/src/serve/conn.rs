@@ -51,23 +51,28 @@ impl Stream for TcpStream {
 
 /// Accepts Unix connections for ever on a thread of its own.
 pub fn accept_unix(listener: UnixListener, hub: Sender<HubInput>) {
-    thread::Builder::new()
-        .name("accept-unix".into())
-        .spawn(move || {
-            for stream in listener.incoming().flatten() {
-                start_connection(stream, hub.clone());
-            }
-        })
-        .expect("spawning the accept thread");
+    accept_on_thread("accept-unix", move || listener.accept().map(|(s, _)| s), hub);
 }
 
 /// Accepts TCP connections for ever on a thread of its own.
 pub fn accept_tcp(listener: TcpListener, hub: Sender<HubInput>) {
+    accept_on_thread("accept-tcp", move || listener.accept().map(|(s, _)| s), hub);
+}
+
+fn accept_on_thread<S: Stream>(
+    name: &str,
+    mut accept: impl FnMut() -> std::io::Result<S> + Send + 'static,
+    hub: Sender<HubInput>,
+) {
     thread::Builder::new()
-        .name("accept-tcp".into())
+        .name(name.into())
         .spawn(move || {
-            for stream in listener.incoming().flatten() {
-                start_connection(stream, hub.clone());
+            loop {
+                match accept() {
+                    Ok(stream) => start_connection(stream, hub.clone()),
+                    // Out of descriptors and the like: wait rather than spin.
+                    Err(_) => thread::sleep(Duration::from_millis(10)),
+                }
             }
         })
         .expect("spawning the accept thread");
