@@ -233,3 +233,36 @@ fn tcp_clients_get_the_same_service_and_loop_statistics() {
     }
     panic!("no loop statistics within 3 s");
 }
+
+#[test]
+fn the_core_survives_losing_its_server_and_serves_the_next_one() {
+    let mut core = Core::start(&[]);
+    let p0 = {
+        let mut first = control(&core);
+        first.send(&ClientMessage::Start { experiment: step(10.0) }).unwrap();
+        let started = follow(&mut first, Duration::from_millis(500), true, |_, _| {});
+        assert!(started.events.iter().any(|e| matches!(e, CoreEvent::ExperimentStarted { .. })));
+        first.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI
+        // The server goes away mid-run: its connection drops here.
+    };
+    std::thread::sleep(Duration::from_millis(600));
+    assert!(core.is_running(), "the core outlives its server");
+
+    let mut next = Client::connect(&core.endpoint(), "next server").unwrap();
+    assert_eq!(next.role, Role::Control, "control passes to the next client");
+    // The watchdog ended the abandoned run and left the rig safe and tripped.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let state = loop {
+        if let Some(CoreMessage::Stats { state, .. }) = next.recv_timeout(Duration::from_millis(100)) {
+            break state;
+        }
+        assert!(Instant::now() < deadline, "no state from the core");
+    };
+    assert_eq!(state.running, None);
+    assert_eq!(state.trip.map(|t| t.reason.as_str()), Some("watchdog"));
+    assert!((state.p1_psi * rt_core::units::PA_PER_PSI - p0).abs() < 0.2 * rt_core::units::PA_PER_PSI, "{state:?}");
+    next.send(&ClientMessage::ClearTrip).unwrap();
+    next.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    let run = follow(&mut next, Duration::from_secs(5), true, |_, _| {});
+    assert_eq!(run.ended, Some((EndReason::Completed, 500)), "{:?}", run.errors);
+}
