@@ -355,3 +355,36 @@ async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
         client.get(server.url("/api/v1/runs?tag=crash&text=crashed")).send().await.unwrap().json().await.unwrap();
     assert_eq!(found["total"], 1);
 }
+
+#[tokio::test]
+async fn a_live_client_that_reads_nothing_slows_nobody() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    wait_for_rig(&client, &server).await;
+    let url = server.ws_url("/api/v1/rigs/sim/live?fps=200");
+    let (mut fast, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    let (slow, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    let (_, body) = post(&client, &server, "/api/v1/experiments", step(8.0)).await;
+    let run_id = body["run_id"].as_i64().unwrap();
+
+    // The fast client reads everything while the slow one reads nothing.
+    let fast_reader = tokio::spawn(async move {
+        let mut samples = 0u64;
+        while let Ok(Some(Ok(m))) = tokio::time::timeout(Duration::from_secs(5), fast.next()).await {
+            let frame: Value = serde_json::from_str(&m.into_text().unwrap_or_default()).unwrap_or(Value::Null);
+            if frame["type"] == "samples" && frame["run_id"] == run_id {
+                samples += frame["count"].as_u64().unwrap();
+            }
+            if frame["type"] == "event" && frame["event"]["kind"] == "experiment_ended" {
+                break;
+            }
+        }
+        samples
+    });
+    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(20)).await;
+    assert_eq!(run["status"], "completed");
+    assert_eq!(fast_reader.await.unwrap(), 8000, "the fast client got every sample");
+
+    drop(slow);
+    assert_eq!(run["sample_count"], 8000, "and the archive lost nothing");
+}
