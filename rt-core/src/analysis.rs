@@ -56,6 +56,7 @@ use crate::spec::{ExperimentConfig, Program};
 
 /// A closed-loop (or plant) pole as its continuous equivalent s = ln(z)/Ts, rad/s.
 #[derive(Debug, Clone, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Pole {
     pub re: f64,
     pub im: f64,
@@ -63,6 +64,7 @@ pub struct Pole {
 
 /// What the console shows about a loop before launch.
 #[derive(Debug, Clone, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct LoopAnalysis {
     /// Every pole of the sampled loop lies strictly inside the unit circle.
     pub stable: bool,

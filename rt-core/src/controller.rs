@@ -22,6 +22,7 @@ use crate::rig::PressureCommand;
 
 /// Which reference the PI error is taken against in PI + feed-forward.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum ErrorAgainst {
     /// θe = θr − θ.
@@ -33,6 +34,7 @@ pub enum ErrorAgainst {
 
 /// Feed-forward part of the gains, SI.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FeedForward {
     pub kfp_pa_per_rad: f64,
     pub kfv_pa_s_per_rad: f64,
@@ -42,6 +44,7 @@ pub struct FeedForward {
 
 /// Controller gains, SI (Pa/rad, Pa/(rad·s), Pa·s/rad).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Gains {
     pub kp_pa_per_rad: f64,
     pub ki_pa_per_rad_s: f64,

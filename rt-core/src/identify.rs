@@ -22,6 +22,7 @@ use crate::units::{pa_to_psi, rad_to_deg};
 
 /// Identified parameters of a run; those that do not apply are absent.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Identification {
     /// Damped period of the free vibration.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -52,6 +53,7 @@ pub struct Identification {
 
 /// One settled step of a static test.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StaticPoint {
     pub dp_psi: f64,
     pub theta_deg: f64,

@@ -22,6 +22,7 @@ use crate::spec::{ExperimentConfig, Program};
 
 /// Metrics of one run; those that do not apply are absent.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Metrics {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub delay_s: Option<f64>,

@@ -10,6 +10,7 @@ use crate::units::{PA_PER_PSI, deg_to_rad, rad_to_deg};
 
 /// One of the report's muscles. Serialized as its preset name (`"rub-125"`, `"am-02"`, `"am-04"`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub enum MuscleId {
     #[serde(rename = "rub-125")]
     Rub125,

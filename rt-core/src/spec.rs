@@ -24,6 +24,7 @@ use crate::units::{deg_to_rad, psi_to_pa, rad_to_deg};
 
 /// An experiment as users write it (degrees, psi, seconds).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct ExperimentSpec {
     pub muscle: MuscleId,
@@ -46,6 +47,7 @@ pub struct ExperimentSpec {
 
 /// Controller and gains in the report's units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ControllerSpec {
     /// Eq. 4.1: kp in psi/rad, ki in psi/(rad·s).
@@ -74,6 +76,7 @@ pub enum ControllerSpec {
 
 /// The reference or open-loop program, in degrees, psi and seconds.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum ReferenceSpec {
     Step {
@@ -174,6 +177,7 @@ impl ReferenceSpec {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum ForceLawName {
     Experimental,
@@ -182,6 +186,7 @@ pub enum ForceLawName {
 
 /// Simulator overrides. Every field is optional (see the module docs for defaults).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields, default)]
 pub struct PlantSpec {
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -204,6 +209,7 @@ pub struct PlantSpec {
 
 /// Safety envelope overrides; crossing one trips the rig to its safe state.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields, default)]
 pub struct LimitsSpec {
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -41,6 +41,14 @@ fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
     state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/rigs",
+    tag = "rigs",
+    responses(
+        (status = 200, description = "The supervised and remote rigs", body = crate::openapi::RigList)
+    )
+)]
 pub async fn list_rigs(State(state): State<AppState>) -> Json<Value> {
     let mut rigs = Vec::new();
     for rig in state.rigs.values() {
@@ -49,10 +57,37 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<Value> {
     Json(json!({ "rigs": rigs }))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/rigs/{rig}",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "The rig", body = crate::openapi::Rig),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
     Ok(Json(rig(&state, &name)?.describe().await))
 }
 
+#[utoipa::path(
+    put,
+    path = "/api/v1/rigs/{rig}/gains",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = crate::openapi::GainsRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Gains sent to the running experiment", body = crate::openapi::GainsChanged),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The rig runs no experiment", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid controller or gains", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn put_gains(
     State(state): State<AppState>,
     Path(name): Path<String>,
@@ -75,6 +110,17 @@ pub async fn put_gains(
     Ok(Json(json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains})))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/rigs/{rig}/{command}",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop or clear-trip")),
+    responses(
+        (status = 200, description = "Command sent to the core", body = crate::openapi::CommandSent),
+        (status = 404, description = "No such rig or command", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn rig_command(
     State(state): State<AppState>,
     Path((name, command)): Path<(String, String)>,
@@ -90,12 +136,37 @@ pub async fn rig_command(
     Ok(Json(json!({"rig": name, "command": command, "sent": true})))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/presets",
+    tag = "rigs",
+    responses(
+        (status = 200, description = "The muscle presets and the sign convention", body = crate::openapi::Presets)
+    )
+)]
 pub async fn presets() -> Json<Value> {
     let presets: Vec<_> = rt_core::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
     Json(json!({"presets": presets, "sign_convention": rt_core::muscle::SIGN_CONVENTION}))
 }
 
 /// `POST /experiments`: the description of `rt-core simulate` plus `rig` and `mode`.
+#[utoipa::path(
+    post,
+    path = "/api/v1/experiments",
+    tag = "runs",
+    request_body(content = crate::openapi::ExperimentRequest, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Run created (simulated in the background, or launched on the rig)", body = crate::openapi::RunCreated),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description or mode", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body) -> ApiResult<Response> {
     let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
     let mode = object.remove("mode").unwrap_or(json!("simulate"));
@@ -145,7 +216,8 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
     Ok((StatusCode::CREATED, Json(json!({"run_id": run_id}))).into_response())
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct RunsQuery {
     muscle: Option<String>,
     controller: Option<String>,
@@ -161,6 +233,18 @@ pub struct RunsQuery {
     offset: Option<i64>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/runs",
+    tag = "runs",
+    params(RunsQuery),
+    responses(
+        (status = 200, description = "Matching runs, newest first", body = crate::openapi::RunList),
+        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 422, description = "limit outside 1..=1000 or offset negative", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<Value>> {
     let limit = q.limit.unwrap_or(50);
     let offset = q.offset.unwrap_or(0);
@@ -189,6 +273,18 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
     state.archive.run(id).await?.ok_or_else(|| ApiError::NotFound(format!("no run {id}")))
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/runs/{id}",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The run and its events", body = crate::openapi::RunWithEvents),
+        (status = 400, description = "Path id that is not an integer (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
@@ -197,6 +293,21 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
     Ok(Json(value))
 }
 
+#[utoipa::path(
+    patch,
+    path = "/api/v1/runs/{id}",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    request_body(content = crate::openapi::RunPatch, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The updated run", body = crate::archive::RunRecord),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Unknown field, or notes or tags out of bounds", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(body): Body) -> ApiResult<Json<Value>> {
     let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
     if let Some(key) = object.keys().find(|k| *k != "notes" && *k != "tags") {
@@ -229,7 +340,8 @@ pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(
     Ok(Json(serde_json::to_value(run_or_404(&state, id).await?).map_err(anyhow::Error::from)?))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct SamplesQuery {
     format: Option<String>,
     max_points: Option<usize>,
@@ -237,6 +349,19 @@ pub struct SamplesQuery {
     to_s: Option<f64>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/runs/{id}/samples",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id"), SamplesQuery),
+    responses(
+        (status = 200, description = "The run's samples: columns as JSON, or CSV with a header row", content((crate::openapi::SampleColumns = "application/json"), (String = "text/csv"))),
+        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "max_points below 4 or unknown format", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn get_samples(
     State(state): State<AppState>,
     Path(id): Path<i64>,
@@ -278,6 +403,18 @@ pub async fn get_samples(
     }
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/runs/{id}/mcap",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id")),
+    responses(
+        (status = 200, description = "The run as an MCAP file (streamed)", content_type = "application/octet-stream"),
+        (status = 400, description = "Path id that is not an integer (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
@@ -297,11 +434,37 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
         .into_response())
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/batches",
+    tag = "batches",
+    request_body(content = crate::openapi::BatchRequest, content_type = "application/json"),
+    responses(
+        (status = 202, description = "Batch accepted; its runs simulate in the background", body = crate::openapi::BatchCreated),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid list, grid or description (nothing runs)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiResult<Response> {
     let batch_id = simulate::start_batch(&state.archive, &body, state.workers.clone()).await?;
     Ok((StatusCode::ACCEPTED, Json(json!({"batch_id": batch_id}))).into_response())
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/batches/{id}",
+    tag = "batches",
+    params(("id" = i64, Path, description = "Batch id")),
+    responses(
+        (status = 200, description = "The batch and its runs", body = crate::openapi::BatchStatus),
+        (status = 400, description = "Path id that is not an integer (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 404, description = "No such batch", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
     let (status, total) = state.archive.batch(id).await?.ok_or_else(|| ApiError::NotFound(format!("no batch {id}")))?;
     let request: Value = sqlx::query_scalar::<_, String>("SELECT request FROM batches WHERE id = ?")
@@ -326,6 +489,20 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
     Ok(Json(json!({"batch_id": id, "status": status, "total": total, "done": done, "runs": runs})))
 }
 
+#[utoipa::path(
+    post,
+    path = "/api/v1/analysis",
+    tag = "analysis",
+    request_body(content = crate::openapi::ExperimentRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
+    responses(
+        (status = 200, description = "Poles and margins of the loop", body = rt_core::analysis::LoopAnalysis),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
     let mut body = body;
     if let Some(o) = body.as_object_mut() {
@@ -338,12 +515,26 @@ pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
     Ok(Json(serde_json::to_value(analysis).map_err(anyhow::Error::from)?))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct CompareQuery {
     runs: Option<String>,
     max_points: Option<usize>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/compare",
+    tag = "runs",
+    params(CompareQuery),
+    responses(
+        (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = crate::openapi::Comparison),
+        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "runs missing, not ids, or not 1 to 12 of them", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery>) -> ApiResult<Json<Value>> {
     let list = q.runs.ok_or_else(|| ApiError::invalid("give runs=a,b,...", Some("runs".into())))?;
     let ids: Vec<i64> = list
@@ -375,11 +566,24 @@ pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery
     Ok(Json(out))
 }
 
-#[derive(Deserialize)]
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct LiveQuery {
     fps: Option<f64>,
 }
 
+#[utoipa::path(
+    get,
+    path = "/api/v1/rigs/{rig}/live",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name"), LiveQuery),
+    responses(
+        (status = 101, description = "WebSocket upgrade: the rig's live stream"),
+        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "fps outside 1..=200", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
 pub async fn live(
     State(state): State<AppState>,
     Path(name): Path<String>,

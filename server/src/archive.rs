@@ -116,7 +116,7 @@ pub struct NewRun<'a> {
 }
 
 /// A run as the API shows it.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct RunRecord {
     pub id: i64,
     pub rig: Option<String>,

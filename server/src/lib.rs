@@ -9,6 +9,7 @@ pub mod archive;
 pub mod error;
 pub mod live;
 pub mod mcap_export;
+pub mod openapi;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
@@ -80,6 +81,7 @@ pub fn app(state: AppState, static_dir: PathBuf) -> Router {
         .route("/batches/{id}", get(api::get_batch))
         .route("/analysis", post(api::post_analysis))
         .route("/compare", get(api::compare))
+        .route("/openapi.json", get(openapi::openapi_json))
         .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
     Router::new()
         .route("/", get(index))

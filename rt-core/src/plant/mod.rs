@@ -23,6 +23,7 @@ use crate::rig::{PressureCommand, Rig, RigFault, SensorReading, ValveOutput};
 
 /// Which equation of motion the simulator integrates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum PlantModel {
     Linear,

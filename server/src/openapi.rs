@@ -1,0 +1,310 @@
+//! The OpenAPI 3.1 document of the REST API, generated from the code: the handlers' `#[utoipa::path]`
+//! annotations in `api`, rt-core's description and result types (its `openapi` feature), and the
+//! schemas below for the bodies the handlers build as JSON. Served at `GET /api/v1/openapi.json`.
+
+use std::collections::BTreeMap;
+
+use axum::Json;
+use rt_core::analysis::{LoopAnalysis, Pole};
+use rt_core::controller::{ErrorAgainst, FeedForward, Gains};
+use rt_core::identify::{Identification, StaticPoint};
+use rt_core::metrics::Metrics;
+use rt_core::muscle::MuscleId;
+use rt_core::plant::PlantModel;
+use rt_core::spec::{ControllerSpec, ExperimentSpec, ForceLawName, LimitsSpec, PlantSpec, ReferenceSpec};
+use serde::Serialize;
+use serde_json::Value;
+use utoipa::openapi::RefOr;
+use utoipa::openapi::schema::{ObjectBuilder, Ref, Schema, Type};
+use utoipa::{OpenApi, ToSchema};
+
+use crate::archive::RunRecord;
+
+/// The API document.
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "Muscle Lab API",
+        description = "The muscle-lab console server's REST API. Every error is an RFC 9457 problem document (`application/problem+json`)."
+    ),
+    paths(
+        crate::api::list_rigs,
+        crate::api::get_rig,
+        crate::api::put_gains,
+        crate::api::live,
+        crate::api::rig_command,
+        crate::api::presets,
+        crate::api::post_experiment,
+        crate::api::list_runs,
+        crate::api::get_run,
+        crate::api::patch_run,
+        crate::api::get_samples,
+        crate::api::get_mcap,
+        crate::api::post_batch,
+        crate::api::get_batch,
+        crate::api::post_analysis,
+        crate::api::compare,
+        openapi_json,
+    ),
+    components(schemas(
+        Problem,
+        ExperimentRequest,
+        Mode,
+        ExperimentSpec,
+        ControllerSpec,
+        ReferenceSpec,
+        PlantSpec,
+        LimitsSpec,
+        ForceLawName,
+        MuscleId,
+        PlantModel,
+        ErrorAgainst,
+        Gains,
+        FeedForward,
+        Metrics,
+        Identification,
+        StaticPoint,
+        LoopAnalysis,
+        Pole,
+        RunRecord,
+    ))
+)]
+pub struct ApiDoc;
+
+/// The document, built once per request (it is small).
+#[utoipa::path(
+    get,
+    path = "/api/v1/openapi.json",
+    tag = "meta",
+    responses((status = 200, description = "This OpenAPI 3.1 document", body = Object))
+)]
+pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(ApiDoc::openapi())
+}
+
+/// An RFC 9457 problem document, as `error::ApiError` renders every error.
+#[derive(Serialize, ToSchema)]
+pub struct Problem {
+    /// Always `about:blank`.
+    #[serde(rename = "type")]
+    pub type_: String,
+    pub title: String,
+    /// The HTTP status code.
+    pub status: u16,
+    pub detail: String,
+    /// The offending field or parameter (422 only, when known).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+    /// The run that holds the rig (409 only, when one does).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub running_run: Option<i64>,
+}
+
+/// `GET /rigs`.
+#[derive(Serialize, ToSchema)]
+pub struct RigList {
+    pub rigs: Vec<Rig>,
+}
+
+/// A rig as `GET /rigs/{rig}` shows it.
+#[derive(Serialize, ToSchema)]
+pub struct Rig {
+    pub name: String,
+    pub connected: bool,
+    /// `simulator` for the supervised simulated core, else the remote endpoint.
+    pub source: String,
+    pub muscle: Option<MuscleId>,
+    /// The core's description of itself (null until it connects).
+    pub rig: Value,
+    /// Loop timing statistics (null until reported).
+    #[serde(rename = "loop")]
+    pub loop_: Value,
+    /// The core's last reported state (null until reported).
+    pub state: Value,
+    /// The trip that holds the rig in its safe state, if any.
+    pub trip: Value,
+    pub tripped: bool,
+    pub running_run: Option<i64>,
+    pub restarts: u64,
+    pub core_pid: Option<u32>,
+    pub last_error: Option<String>,
+}
+
+/// `PUT /rigs/{rig}/gains`: a controller, bare or as `{"controller": ...}`.
+#[derive(Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum GainsRequest {
+    Wrapped { controller: ControllerSpec },
+    Bare(ControllerSpec),
+}
+
+/// The gains sent to the running experiment.
+#[derive(Serialize, ToSchema)]
+pub struct GainsChanged {
+    pub rig: String,
+    pub run_id: i64,
+    pub controller: ControllerSpec,
+    pub gains_si: Gains,
+}
+
+/// A rig command of `POST /rigs/{rig}/{command}`.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum RigCommand {
+    Stop,
+    Estop,
+    ClearTrip,
+}
+
+/// The command was sent to the core.
+#[derive(Serialize, ToSchema)]
+pub struct CommandSent {
+    pub rig: String,
+    pub command: RigCommand,
+    pub sent: bool,
+}
+
+/// `GET /presets`.
+#[derive(Serialize, ToSchema)]
+pub struct Presets {
+    /// rt-core's muscle presets (the report's tables), one per muscle.
+    pub presets: Vec<Object>,
+    pub sign_convention: String,
+}
+
+/// Where an experiment runs.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Simulate,
+    Realtime,
+}
+
+/// `POST /experiments` (and `POST /analysis`, which ignores `mode` and `rig`): rt-core's
+/// [`ExperimentSpec`] plus `mode` and `rig`. Its schema is `ExperimentSpec`'s with those two
+/// properties added (unknown fields are still refused) and `muscle` optional, since a realtime
+/// experiment takes the rig's muscle (and rate) when it omits them.
+pub struct ExperimentRequest;
+
+impl utoipa::PartialSchema for ExperimentRequest {
+    fn schema() -> RefOr<Schema> {
+        let mut schema = <ExperimentSpec as utoipa::PartialSchema>::schema();
+        if let RefOr::T(Schema::Object(object)) = &mut schema {
+            object.description = Some(
+                "An experiment description (ExperimentSpec) plus where to run it. `muscle` is required for \
+                 `simulate`; for `realtime`, `muscle` and `rate_hz` default to the rig's."
+                    .into(),
+            );
+            object.required.retain(|name| name != "muscle");
+            let mut mode = Ref::from_schema_name(Mode::name());
+            mode.description = "Defaults to `simulate`.".into();
+            object.properties.insert("mode".into(), mode.into());
+            let rig = ObjectBuilder::new().schema_type(Type::String).description(Some("Required for `realtime`."));
+            object.properties.insert("rig".into(), rig.into());
+        }
+        schema
+    }
+}
+
+impl ToSchema for ExperimentRequest {
+    fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
+        schemas.push((ExperimentSpec::name().into(), <ExperimentSpec as utoipa::PartialSchema>::schema()));
+        <ExperimentSpec as ToSchema>::schemas(schemas);
+        schemas.push((Mode::name().into(), <Mode as utoipa::PartialSchema>::schema()));
+    }
+}
+
+/// A run was created.
+#[derive(Serialize, ToSchema)]
+pub struct RunCreated {
+    pub run_id: i64,
+}
+
+/// `GET /runs`.
+#[derive(Serialize, ToSchema)]
+pub struct RunList {
+    pub runs: Vec<RunRecord>,
+    /// Matching runs, before `limit` and `offset`.
+    pub total: i64,
+    pub limit: i64,
+    pub offset: i64,
+}
+
+/// `GET /runs/{id}`: the run and its events.
+#[derive(Serialize, ToSchema)]
+pub struct RunWithEvents {
+    #[serde(flatten)]
+    pub run: RunRecord,
+    /// The run's events, in order: `{at, kind, ...}`.
+    pub events: Vec<Object>,
+}
+
+/// `PATCH /runs/{id}`: only notes and tags can change.
+#[derive(Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RunPatch {
+    /// At most 100,000 bytes.
+    pub notes: Option<String>,
+    /// At most 100 tags of 1 to 100 bytes.
+    pub tags: Option<Vec<String>>,
+}
+
+/// `GET /runs/{id}/samples` as JSON: one array per series (`t_s`, `theta_deg`, `theta_ref_deg`,
+/// `error_deg`, `p1_psi`, `p2_psi`, `p1_cmd_psi`, `p2_cmd_psi`, `v1_volts`, `v2_volts`, `u_p_psi`,
+/// `u_i_psi`, `u_ff_psi`, `seq`).
+#[derive(Serialize, ToSchema)]
+pub struct SampleColumns {
+    pub run_id: i64,
+    /// Samples in the time window, before downsampling.
+    pub total_samples: u64,
+    pub returned: u64,
+    #[serde(flatten)]
+    pub series: BTreeMap<String, Vec<f64>>,
+}
+
+/// `POST /batches`: an explicit list of descriptions, or a grid over numeric fields (dotted paths,
+/// e.g. `controller.kp`) of a base description. At most 10,000 runs.
+#[derive(Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum BatchRequest {
+    List { experiments: Vec<ExperimentSpec> },
+    Grid { base: Box<ExperimentSpec>, grid: BTreeMap<String, Vec<f64>> },
+}
+
+/// A batch was accepted; its runs simulate in the background.
+#[derive(Serialize, ToSchema)]
+pub struct BatchCreated {
+    pub batch_id: i64,
+}
+
+/// `GET /batches/{id}`.
+#[derive(Serialize, ToSchema)]
+pub struct BatchStatus {
+    pub batch_id: i64,
+    pub status: String,
+    pub total: i64,
+    /// Runs neither queued nor running.
+    pub done: u64,
+    pub runs: Vec<BatchRun>,
+}
+
+/// One run of a batch.
+#[derive(Serialize, ToSchema)]
+pub struct BatchRun {
+    pub run_id: i64,
+    pub status: String,
+    /// The run's value of each grid path (a list batch has none).
+    pub params: BTreeMap<String, Option<f64>>,
+    /// The run's metrics, once it has them.
+    pub metrics: Value,
+}
+
+/// `GET /compare`: the runs' plotted series resampled on a common time base, and their differences
+/// from the first run.
+#[derive(Serialize, ToSchema)]
+pub struct Comparison(pub Object);
+
+/// Any JSON object.
+#[derive(Serialize, ToSchema)]
+#[schema(value_type = Object)]
+pub struct Object(pub serde_json::Map<String, Value>);
