@@ -6,7 +6,8 @@ use std::sync::Arc;
 
 use axum::Json;
 use axum::extract::rejection::JsonRejection;
-use axum::extract::{Path, Query, State, WebSocketUpgrade};
+use axum::extract::{State, WebSocketUpgrade};
+use axum::http::request::Parts;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use rt_core::protocol::ClientMessage;
@@ -34,6 +35,42 @@ impl<S: Send + Sync> axum::extract::FromRequest<S> for Body {
             }
             Err(e) => Err(ApiError::Rejected { status: e.status(), detail: e.body_text() }),
         }
+    }
+}
+
+/// `axum::extract::Path` whose rejection (e.g. `/runs/abc`) is a problem document.
+pub struct Path<T>(pub T);
+
+impl<T, S> axum::extract::FromRequestParts<S> for Path<T>
+where
+    T: serde::de::DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        axum::extract::Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Path(v)| Path(v))
+            .map_err(|e| ApiError::Rejected { status: e.status(), detail: e.body_text() })
+    }
+}
+
+/// `axum::extract::Query` whose rejection (e.g. `limit=abc`) is a problem document.
+pub struct Query<T>(pub T);
+
+impl<T, S> axum::extract::FromRequestParts<S> for Query<T>
+where
+    T: serde::de::DeserializeOwned + Send,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        axum::extract::Query::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Query(v)| Query(v))
+            .map_err(|e| ApiError::Rejected { status: e.status(), detail: e.body_text() })
     }
 }
 
@@ -240,7 +277,7 @@ pub struct RunsQuery {
     params(RunsQuery),
     responses(
         (status = 200, description = "Matching runs, newest first", body = crate::openapi::RunList),
-        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "limit outside 1..=1000 or offset negative", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
@@ -280,7 +317,7 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
     params(("id" = i64, Path, description = "Run id")),
     responses(
         (status = 200, description = "The run and its events", body = crate::openapi::RunWithEvents),
-        (status = 400, description = "Path id that is not an integer (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
@@ -356,7 +393,7 @@ pub struct SamplesQuery {
     params(("id" = i64, Path, description = "Run id"), SamplesQuery),
     responses(
         (status = 200, description = "The run's samples: columns as JSON, or CSV with a header row", content((crate::openapi::SampleColumns = "application/json"), (String = "text/csv"))),
-        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "max_points below 4 or unknown format", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
@@ -410,7 +447,7 @@ pub async fn get_samples(
     params(("id" = i64, Path, description = "Run id")),
     responses(
         (status = 200, description = "The run as an MCAP file (streamed)", content_type = "application/octet-stream"),
-        (status = 400, description = "Path id that is not an integer (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
@@ -460,7 +497,7 @@ pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiR
     params(("id" = i64, Path, description = "Batch id")),
     responses(
         (status = 200, description = "The batch and its runs", body = crate::openapi::BatchStatus),
-        (status = 400, description = "Path id that is not an integer (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such batch", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
@@ -529,7 +566,7 @@ pub struct CompareQuery {
     params(CompareQuery),
     responses(
         (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = crate::openapi::Comparison),
-        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "runs missing, not ids, or not 1 to 12 of them", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
@@ -579,7 +616,7 @@ pub struct LiveQuery {
     params(("rig" = String, Path, description = "Rig name"), LiveQuery),
     responses(
         (status = 101, description = "WebSocket upgrade: the rig's live stream"),
-        (status = 400, description = "Query string that does not parse (axum's plain-text rejection)", body = String, content_type = "text/plain"),
+        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "fps outside 1..=200", body = crate::openapi::Problem, content_type = "application/problem+json")
     )

@@ -86,7 +86,7 @@ async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema(
     for (path, item) in paths {
         for (method, op) in item.as_object().unwrap() {
             for (status, response) in op["responses"].as_object().unwrap() {
-                if status.starts_with('4') && status != "400" {
+                if status.starts_with('4') {
                     assert!(
                         response["content"].get("application/problem+json").is_some(),
                         "{method} {path} {status} is not a problem document"
