@@ -386,6 +386,17 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<Sam
     let kind = body["kind"].as_str().unwrap_or("event").to_string();
     let mut run_id = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
     match event {
+        // Keep the trip state current between the core's once-a-second stats.
+        CoreEvent::Tripped { trip } => {
+            if let Some(core) = rig.state.lock().await.core.as_mut() {
+                core.trip = Some(trip);
+            }
+        }
+        CoreEvent::TripCleared => {
+            if let Some(core) = rig.state.lock().await.core.as_mut() {
+                core.trip = None;
+            }
+        }
         CoreEvent::ExperimentStarted { run, .. } => {
             let mut state = rig.state.lock().await;
             if let Some(active) = state.active.as_mut().filter(|a| a.core_run.is_none()) {
