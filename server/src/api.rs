@@ -5,9 +5,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::Json;
-use axum::extract::rejection::JsonRejection;
 use axum::extract::{State, WebSocketUpgrade};
-use axum::http::request::Parts;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use rt_core::protocol::ClientMessage;
@@ -21,58 +19,23 @@ use crate::error::{ApiError, ApiResult};
 use crate::rigs::RigHandle;
 use crate::{live, mcap_export, series, simulate};
 
-/// JSON bodies whose rejections become problem documents.
-pub struct Body(pub Value);
+// The extractors handlers use: axum's, with their rejections turned into problem documents (see
+// the `From` impls in `error`).
 
-impl<S: Send + Sync> axum::extract::FromRequest<S> for Body {
-    type Rejection = ApiError;
+/// A JSON body.
+#[derive(axum::extract::FromRequest)]
+#[from_request(via(Json), rejection(ApiError))]
+pub struct Body<T = Value>(pub T);
 
-    async fn from_request(req: axum::extract::Request, state: &S) -> Result<Self, Self::Rejection> {
-        match Json::<Value>::from_request(req, state).await {
-            Ok(Json(v)) => Ok(Body(v)),
-            Err(e @ (JsonRejection::JsonDataError(_) | JsonRejection::JsonSyntaxError(_))) => {
-                Err(ApiError::bad_request(e.body_text()))
-            }
-            Err(e) => Err(ApiError::Rejected { status: e.status(), detail: e.body_text() }),
-        }
-    }
-}
-
-/// `axum::extract::Path` whose rejection (e.g. `/runs/abc`) is a problem document.
+/// Path parameters (`/runs/abc` is a 400 problem document).
+#[derive(axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Path), rejection(ApiError))]
 pub struct Path<T>(pub T);
 
-impl<T, S> axum::extract::FromRequestParts<S> for Path<T>
-where
-    T: serde::de::DeserializeOwned + Send,
-    S: Send + Sync,
-{
-    type Rejection = ApiError;
-
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
-        axum::extract::Path::<T>::from_request_parts(parts, state)
-            .await
-            .map(|axum::extract::Path(v)| Path(v))
-            .map_err(|e| ApiError::Rejected { status: e.status(), detail: e.body_text() })
-    }
-}
-
-/// `axum::extract::Query` whose rejection (e.g. `limit=abc`) is a problem document.
+/// A query string (`limit=abc` is a 400 problem document).
+#[derive(axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(ApiError))]
 pub struct Query<T>(pub T);
-
-impl<T, S> axum::extract::FromRequestParts<S> for Query<T>
-where
-    T: serde::de::DeserializeOwned + Send,
-    S: Send + Sync,
-{
-    type Rejection = ApiError;
-
-    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
-        axum::extract::Query::<T>::from_request_parts(parts, state)
-            .await
-            .map(|axum::extract::Query(v)| Query(v))
-            .map_err(|e| ApiError::Rejected { status: e.status(), detail: e.body_text() })
-    }
-}
 
 fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
     state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))

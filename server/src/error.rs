@@ -3,6 +3,7 @@
 //! logged once with its cause.
 
 use axum::Json;
+use axum::extract::rejection::{JsonRejection, PathRejection, QueryRejection};
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use serde_json::json;
@@ -33,6 +34,29 @@ impl ApiError {
 
     pub fn invalid(detail: impl Into<String>, field: Option<String>) -> ApiError {
         ApiError::Unprocessable { title: "Invalid experiment or parameter", detail: detail.into(), field }
+    }
+}
+
+impl From<JsonRejection> for ApiError {
+    fn from(e: JsonRejection) -> ApiError {
+        match e {
+            // Not JSON, or JSON of the wrong shape: the client's request is malformed.
+            JsonRejection::JsonSyntaxError(_) | JsonRejection::JsonDataError(_) => ApiError::bad_request(e.body_text()),
+            // Too large (413), wrong content type (415), ...: axum's own status.
+            other => ApiError::Rejected { status: other.status(), detail: other.body_text() },
+        }
+    }
+}
+
+impl From<PathRejection> for ApiError {
+    fn from(e: PathRejection) -> ApiError {
+        ApiError::Rejected { status: e.status(), detail: e.body_text() }
+    }
+}
+
+impl From<QueryRejection> for ApiError {
+    fn from(e: QueryRejection) -> ApiError {
+        ApiError::Rejected { status: e.status(), detail: e.body_text() }
     }
 }
 
