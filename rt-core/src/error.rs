@@ -16,12 +16,4 @@ impl SpecError {
     pub(crate) fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
         SpecError::Invalid { field: field.into(), message: message.into() }
     }
-
-    /// The dotted path of the offending field, when known.
-    pub fn field(&self) -> Option<&str> {
-        match self {
-            SpecError::Invalid { field, .. } => Some(field),
-            SpecError::Json(_) => None,
-        }
-    }
 }

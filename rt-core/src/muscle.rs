@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::units::{PA_PER_PSI, deg_to_rad, rad_to_deg};
+use crate::units::{PA_PER_PSI, rad_to_deg};
 
 /// One of the report's muscles. Serialized as its preset name (`"rub-125"`, `"am-02"`, `"am-04"`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -199,11 +199,6 @@ impl MusclePreset {
     /// steady state without feedback.
     pub fn static_inverse_gain_psi_per_rad(&self) -> f64 {
         self.pi.kd_nm_per_rad / self.pi.kc_m3 / PA_PER_PSI
-    }
-
-    /// Default angle envelope in radians.
-    pub fn default_max_angle_rad(&self) -> f64 {
-        deg_to_rad(self.default_max_angle_deg())
     }
 }
 
@@ -398,6 +393,9 @@ mod tests {
             let fv = m.preset().free_vibration;
             assert!(rel(fv.kd_nm_per_rad, p.kd_nm_per_rad) < 2e-3);
             assert_eq!(fv.c_nm_s_per_rad, p.c_nm_s_per_rad);
+            // Table 4.2's Kfp is 1.1–1.4 × the static inverse gain Kd/Kc: hand-tuned around it.
+            let kfp_ratio = m.preset().feed_forward.kfp_psi_per_rad / m.preset().static_inverse_gain_psi_per_rad();
+            assert!((1.1..1.4).contains(&kfp_ratio), "{m}: Kfp / (Kd/Kc) = {kfp_ratio}");
         }
     }
 

@@ -4,7 +4,7 @@
 
 use std::collections::HashMap;
 use std::sync::Arc;
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::time::{Duration, Instant};
 
 use crate::experiment::{Experiment, Sample};
@@ -39,7 +39,6 @@ pub enum HubInput {
 struct Connection {
     out: SyncSender<Frame>,
     role: Option<Role>,
-    dropped_frames: u64,
 }
 
 /// Frames of samples are flushed at least this often...
@@ -122,7 +121,7 @@ impl Hub {
     fn handle(&mut self, input: HubInput) {
         match input {
             HubInput::Connected { id, out } => {
-                self.connections.insert(id, Connection { out, role: None, dropped_frames: 0 });
+                self.connections.insert(id, Connection { out, role: None });
             }
             HubInput::Disconnected { id } => {
                 self.connections.remove(&id);
@@ -323,14 +322,11 @@ impl Hub {
     }
 }
 
-/// Queues a frame for a connection's writer; a connection too slow to keep up loses frames (counted)
-/// rather than slowing the hub, and with it every other client.
+/// Queues a frame for a connection's writer without waiting: a connection too slow to drain its
+/// 1024 frames (about 10 s at 1 kHz) loses frames rather than slowing the hub, and with it the loop's
+/// telemetry and every other client. A gone connection is removed by its reader.
 fn send(connection: &mut Connection, frame: Frame) {
-    match connection.out.try_send(frame) {
-        Ok(()) => {}
-        Err(TrySendError::Full(_)) => connection.dropped_frames += 1,
-        Err(TrySendError::Disconnected(_)) => {}
-    }
+    let _ = connection.out.try_send(frame);
 }
 
 /// [p50, p99, p99.9, max] of nanosecond durations, in µs; None if there are none.

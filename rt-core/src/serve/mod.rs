@@ -23,7 +23,6 @@ use serde::Serialize;
 use crate::muscle::MuscleId;
 use crate::plant::{PlantConfig, SimRig};
 use crate::protocol::{LoopStats, RigDescription};
-use crate::units::{pa_to_psi, rad_to_deg};
 
 use rt_loop::{OverrunPolicy, RtLoop};
 
@@ -279,9 +278,4 @@ fn bare_segment(seconds: f64, rate_hz: f64, realtime: bool) -> (Vec<u64>, u64) {
     })
     .join()
     .expect("the bare loop runs")
-}
-
-/// The latest reading in the report's units (for status lines).
-pub fn reading_summary(theta_rad: f64, p1_pa: f64, p2_pa: f64) -> (f64, f64, f64) {
-    (rad_to_deg(theta_rad), pa_to_psi(p1_pa), pa_to_psi(p2_pa))
 }
