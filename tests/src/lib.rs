@@ -30,6 +30,21 @@ pub fn binary(name: &str) -> PathBuf {
     path
 }
 
+/// Starts `command` and reads the one JSON line both binaries print once they listen.
+fn spawn_listening(mut command: Command) -> (std::process::Child, serde_json::Value) {
+    use std::io::BufRead;
+    let mut child = command
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::inherit())
+        .spawn()
+        .expect("the binary starts");
+    let stdout = child.stdout.take().expect("piped stdout");
+    let mut line = String::new();
+    std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
+    let listening = serde_json::from_str(&line).unwrap_or_else(|e| panic!("not a JSON listening line ({e}): {line}"));
+    (child, listening)
+}
+
 /// A running `rt-core serve` on a Unix socket in a temporary folder, killed on drop.
 pub struct Core {
     pub child: std::process::Child,
@@ -42,21 +57,12 @@ pub struct Core {
 impl Core {
     /// Starts the real core binary with `args` added, and waits until it listens.
     pub fn start(args: &[&str]) -> Core {
-        use std::io::BufRead;
         let dir = tempfile::tempdir().expect("a temp dir");
         let socket = dir.path().join("core.sock");
-        let mut child = Command::new(binary("rt-core"))
-            .args(["serve", "--socket", socket.to_str().expect("utf-8 path")])
-            .args(args)
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::inherit())
-            .spawn()
-            .expect("rt-core serve starts");
-        let stdout = child.stdout.take().expect("piped stdout");
-        let mut line = String::new();
-        std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
-        let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
-        assert!(listening["listening"].is_object(), "unexpected first line: {line}");
+        let mut command = Command::new(binary("rt-core"));
+        command.args(["serve", "--socket", socket.to_str().expect("utf-8 path")]).args(args);
+        let (child, listening) = spawn_listening(command);
+        assert!(listening["listening"].is_object(), "unexpected first line: {listening}");
         Core { child, socket, listening, _dir: dir }
     }
 
@@ -102,19 +108,9 @@ impl Server {
 
     /// Starts the server over an existing data folder (which the caller keeps).
     pub fn start_in(data_dir: &Path) -> Server {
-        use std::io::BufRead;
-        let mut child = Command::new(binary("muscle-lab"))
-            .args(["--bind", "127.0.0.1:0", "--data-dir"])
-            .arg(data_dir)
-            .env("RUST_LOG", "warn")
-            .stdout(std::process::Stdio::piped())
-            .stderr(std::process::Stdio::inherit())
-            .spawn()
-            .expect("muscle-lab starts");
-        let stdout = child.stdout.take().expect("piped stdout");
-        let mut line = String::new();
-        std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
-        let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
+        let mut command = Command::new(binary("muscle-lab"));
+        command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(data_dir).env("RUST_LOG", "warn");
+        let (child, listening) = spawn_listening(command);
         let addr = listening["listening"].as_str().expect("an address").to_string();
         Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), _dir: None }
     }
@@ -137,5 +133,66 @@ impl Server {
 impl Drop for Server {
     fn drop(&mut self) {
         self.kill();
+    }
+}
+
+/// HTTP helpers for talking to a [`Server`] as a script would.
+impl Server {
+    /// `GET path` and its JSON body (Null if it has none).
+    pub async fn get_json(&self, client: &reqwest::Client, path: &str) -> serde_json::Value {
+        let response = client.get(self.url(path)).send().await.expect("the server answers");
+        response.json().await.unwrap_or(serde_json::Value::Null)
+    }
+
+    /// `POST path` with a JSON body: the status and the JSON answer (Null if none).
+    pub async fn post_json(
+        &self,
+        client: &reqwest::Client,
+        path: &str,
+        body: serde_json::Value,
+    ) -> (reqwest::StatusCode, serde_json::Value) {
+        let response = client.post(self.url(path)).json(&body).send().await.expect("the server answers");
+        let status = response.status();
+        (status, response.json().await.unwrap_or(serde_json::Value::Null))
+    }
+
+    /// Waits until the simulated rig `sim` is connected and its loop reports ticks.
+    pub async fn wait_for_rig(&self, client: &reqwest::Client) -> serde_json::Value {
+        self.poll(client, "/api/v1/rigs/sim", std::time::Duration::from_secs(20), |rig| {
+            rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0
+        })
+        .await
+    }
+
+    /// Waits until run `id` has ended (neither queued nor running) and returns it.
+    pub async fn wait_for_run(
+        &self,
+        client: &reqwest::Client,
+        id: i64,
+        timeout: std::time::Duration,
+    ) -> serde_json::Value {
+        self.poll(client, &format!("/api/v1/runs/{id}"), timeout, |run| {
+            !matches!(run["status"].as_str(), Some("queued" | "running"))
+        })
+        .await
+    }
+
+    /// `GET path` every 50 ms until `done` holds of the answer; panics after `timeout`.
+    pub async fn poll(
+        &self,
+        client: &reqwest::Client,
+        path: &str,
+        timeout: std::time::Duration,
+        done: impl Fn(&serde_json::Value) -> bool,
+    ) -> serde_json::Value {
+        let deadline = std::time::Instant::now() + timeout;
+        loop {
+            let value = self.get_json(client, path).await;
+            if done(&value) {
+                return value;
+            }
+            assert!(std::time::Instant::now() < deadline, "GET {path} never got there: {value}");
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
     }
 }

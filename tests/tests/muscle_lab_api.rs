@@ -8,37 +8,6 @@ use reqwest::StatusCode;
 use serde_json::{Value, json};
 use system_tests::Server;
 
-async fn wait_for_rig(client: &reqwest::Client, server: &Server) -> Value {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let rig: Value = client.get(server.url("/api/v1/rigs/sim")).send().await.unwrap().json().await.unwrap();
-        if rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0 {
-            return rig;
-        }
-        assert!(Instant::now() < deadline, "the sim rig never connected: {rig}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
-
-async fn wait_for_run(client: &reqwest::Client, server: &Server, id: i64, timeout: Duration) -> Value {
-    let deadline = Instant::now() + timeout;
-    loop {
-        let run: Value =
-            client.get(server.url(&format!("/api/v1/runs/{id}"))).send().await.unwrap().json().await.unwrap();
-        if !matches!(run["status"].as_str(), Some("queued" | "running")) {
-            return run;
-        }
-        assert!(Instant::now() < deadline, "run {id} did not end: {run}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-}
-
-async fn post(client: &reqwest::Client, server: &Server, path: &str, body: Value) -> (StatusCode, Value) {
-    let response = client.post(server.url(path)).json(&body).send().await.unwrap();
-    let status = response.status();
-    (status, response.json().await.unwrap_or(Value::Null))
-}
-
 fn step(duration_s: f64) -> Value {
     json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s})
@@ -48,14 +17,14 @@ fn step(duration_s: f64) -> Value {
 async fn a_realtime_step_streams_live_and_archives_every_sample() {
     let server = Server::start();
     let client = reqwest::Client::new();
-    wait_for_rig(&client, &server).await;
+    server.wait_for_rig(&client).await;
     let (mut ws, _) = tokio_tungstenite::connect_async(server.ws_url("/api/v1/rigs/sim/live?fps=30")).await.unwrap();
-    let (status, body) = post(&client, &server, "/api/v1/experiments", step(2.0)).await;
+    let (status, body) = server.post_json(&client, "/api/v1/experiments", step(2.0)).await;
     assert_eq!(status, StatusCode::CREATED, "{body}");
     let run_id = body["run_id"].as_i64().unwrap();
 
     // A second launch during the run is refused, naming the running run.
-    let (status, problem) = post(&client, &server, "/api/v1/experiments", step(1.0)).await;
+    let (status, problem) = server.post_json(&client, "/api/v1/experiments", step(1.0)).await;
     assert_eq!(status, StatusCode::CONFLICT, "{problem}");
     assert_eq!(problem["running_run"], run_id);
     assert!(problem["detail"].as_str().unwrap().contains(&run_id.to_string()));
@@ -88,24 +57,16 @@ async fn a_realtime_step_streams_live_and_archives_every_sample() {
     assert_eq!(live_samples, 2000, "every sample reaches the live view");
     assert!(frames >= 30, "batched at about 30 frames/s over 2 s: {frames}");
 
-    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(10)).await;
+    let run = server.wait_for_run(&client, run_id, Duration::from_secs(10)).await;
     assert_eq!(run["status"], "completed", "{run}");
     assert_eq!(run["sample_count"], 2000);
     assert_eq!(run["mode"], "realtime");
     assert!(run["metrics"]["overshoot_pct"].as_f64().is_some(), "{run}");
     assert!(run["events"].as_array().unwrap().iter().any(|e| e["kind"] == "experiment_ended"));
 
-    let samples: Value =
-        client.get(server.url(&format!("/api/v1/runs/{run_id}/samples"))).send().await.unwrap().json().await.unwrap();
+    let samples: Value = server.get_json(&client, &format!("/api/v1/runs/{run_id}/samples")).await;
     assert_eq!(samples["theta_deg"].as_array().unwrap().len(), 2000);
-    let small: Value = client
-        .get(server.url(&format!("/api/v1/runs/{run_id}/samples?max_points=100")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let small: Value = server.get_json(&client, &format!("/api/v1/runs/{run_id}/samples?max_points=100")).await;
     assert!(small["t_s"].as_array().unwrap().len() <= 100);
     let csv = client
         .get(server.url(&format!("/api/v1/runs/{run_id}/samples?format=csv")))
@@ -122,36 +83,28 @@ async fn a_realtime_step_streams_live_and_archives_every_sample() {
 async fn estop_stops_the_run_and_trips_the_rig_until_cleared() {
     let server = Server::start();
     let client = reqwest::Client::new();
-    wait_for_rig(&client, &server).await;
-    let (_, body) = post(&client, &server, "/api/v1/experiments", step(10.0)).await;
+    server.wait_for_rig(&client).await;
+    let (_, body) = server.post_json(&client, "/api/v1/experiments", step(10.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let (status, _) = post(&client, &server, "/api/v1/rigs/sim/estop", json!({})).await;
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/estop", json!({})).await;
     assert_eq!(status, StatusCode::OK);
-    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(5)).await;
+    let run = server.wait_for_run(&client, run_id, Duration::from_secs(5)).await;
     assert_eq!((run["status"].as_str(), run["end_reason"].as_str()), (Some("stopped"), Some("estop")), "{run}");
     let count = run["sample_count"].as_i64().unwrap();
     assert!(count > 300 && count < 10_000, "{count}");
 
-    let deadline = Instant::now() + Duration::from_secs(3);
-    loop {
-        let rig: Value = client.get(server.url("/api/v1/rigs/sim")).send().await.unwrap().json().await.unwrap();
-        if rig["tripped"] == true {
-            assert_eq!(rig["trip"]["reason"], "estop");
-            break;
-        }
-        assert!(Instant::now() < deadline, "the rig never showed its trip: {rig}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-    let (status, problem) = post(&client, &server, "/api/v1/experiments", step(1.0)).await;
+    let rig = server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(3), |rig| rig["tripped"] == true).await;
+    assert_eq!(rig["trip"]["reason"], "estop");
+    let (status, problem) = server.post_json(&client, "/api/v1/experiments", step(1.0)).await;
     assert_eq!(status, StatusCode::CONFLICT, "{problem}");
     assert!(problem["detail"].as_str().unwrap().contains("tripped"));
-    post(&client, &server, "/api/v1/rigs/sim/clear-trip", json!({})).await;
+    server.post_json(&client, "/api/v1/rigs/sim/clear-trip", json!({})).await;
     let deadline = Instant::now() + Duration::from_secs(3);
     loop {
-        let (status, body) = post(&client, &server, "/api/v1/experiments", step(0.5)).await;
+        let (status, body) = server.post_json(&client, "/api/v1/experiments", step(0.5)).await;
         if status == StatusCode::CREATED {
-            let run = wait_for_run(&client, &server, body["run_id"].as_i64().unwrap(), Duration::from_secs(5)).await;
+            let run = server.wait_for_run(&client, body["run_id"].as_i64().unwrap(), Duration::from_secs(5)).await;
             assert_eq!(run["status"], "completed");
             break;
         }
@@ -168,19 +121,12 @@ async fn a_5_by_10_gain_sweep_runs_in_parallel_and_reports_each_run() {
     let ki: Vec<f64> = (1..=10).map(|i| 150.0 * i as f64).collect();
     let request = json!({"base": {"muscle": "am-02", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3},
                          "grid": {"controller.kp": kp, "controller.ki": ki}});
-    let (status, body) = post(&client, &server, "/api/v1/batches", request).await;
+    let (status, body) = server.post_json(&client, "/api/v1/batches", request).await;
     assert_eq!(status, StatusCode::ACCEPTED, "{body}");
     let batch_id = body["batch_id"].as_i64().unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let batch = loop {
-        let batch: Value =
-            client.get(server.url(&format!("/api/v1/batches/{batch_id}"))).send().await.unwrap().json().await.unwrap();
-        if batch["status"] == "completed" {
-            break batch;
-        }
-        assert!(Instant::now() < deadline, "batch did not finish: {batch}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let batch = server
+        .poll(&client, &format!("/api/v1/batches/{batch_id}"), Duration::from_secs(60), |b| b["status"] == "completed")
+        .await;
     assert_eq!((batch["total"].as_i64(), batch["done"].as_i64()), (Some(50), Some(50)));
     let runs = batch["runs"].as_array().unwrap();
     assert_eq!(runs.len(), 50);
@@ -194,14 +140,7 @@ async fn a_5_by_10_gain_sweep_runs_in_parallel_and_reports_each_run() {
         ));
     }
     assert_eq!(grid.len(), 50, "every grid point ran once");
-    let listed: Value = client
-        .get(server.url(&format!("/api/v1/runs?batch={batch_id}&limit=100")))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let listed: Value = server.get_json(&client, &format!("/api/v1/runs?batch={batch_id}&limit=100")).await;
     assert_eq!(listed["total"], 50);
 }
 
@@ -213,10 +152,10 @@ async fn compare_aligns_two_runs_with_deltas_and_differences() {
     for kind in ["pi", "pi_ff"] {
         let body = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": kind},
                           "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 4});
-        let (status, created) = post(&client, &server, "/api/v1/experiments", body).await;
+        let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
         assert_eq!(status, StatusCode::CREATED, "{created}");
         let id = created["run_id"].as_i64().unwrap();
-        assert_eq!(wait_for_run(&client, &server, id, Duration::from_secs(10)).await["status"], "completed");
+        assert_eq!(server.wait_for_run(&client, id, Duration::from_secs(10)).await["status"], "completed");
         ids.push(id);
     }
     let url = server.url(&format!("/api/v1/compare?runs={},{}", ids[0], ids[1]));
@@ -238,9 +177,9 @@ async fn an_mcap_download_holds_every_sample_and_the_metadata() {
     let client = reqwest::Client::new();
     let body = json!({"mode": "simulate", "muscle": "am-04", "controller": {"kind": "pi"},
                       "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3});
-    let (_, created) = post(&client, &server, "/api/v1/experiments", body).await;
+    let (_, created) = server.post_json(&client, "/api/v1/experiments", body).await;
     let id = created["run_id"].as_i64().unwrap();
-    wait_for_run(&client, &server, id, Duration::from_secs(10)).await;
+    server.wait_for_run(&client, id, Duration::from_secs(10)).await;
     let bytes = client.get(server.url(&format!("/api/v1/runs/{id}/mcap"))).send().await.unwrap().bytes().await.unwrap();
     let mut seqs = Vec::new();
     for message in mcap::MessageStream::new(&bytes).unwrap() {
@@ -261,7 +200,7 @@ async fn an_mcap_download_holds_every_sample_and_the_metadata() {
 async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
     let server = Server::start();
     let client = reqwest::Client::new();
-    wait_for_rig(&client, &server).await;
+    server.wait_for_rig(&client).await;
     let base = || json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
     let with = |path: &[&str], value: Value| {
         let mut b = base();
@@ -312,19 +251,19 @@ async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
 async fn a_killed_core_aborts_its_run_and_is_restarted() {
     let server = Server::start();
     let client = reqwest::Client::new();
-    let rig = wait_for_rig(&client, &server).await;
+    let rig = server.wait_for_rig(&client).await;
     let pid = rig["core_pid"].as_u64().unwrap();
-    let (_, body) = post(&client, &server, "/api/v1/experiments", step(10.0)).await;
+    let (_, body) = server.post_json(&client, "/api/v1/experiments", step(10.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
     tokio::time::sleep(Duration::from_millis(1500)).await;
     std::process::Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
-    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(10)).await;
+    let run = server.wait_for_run(&client, run_id, Duration::from_secs(10)).await;
     assert_eq!(run["status"], "aborted", "{run}");
     assert!(run["sample_count"].as_i64().unwrap() > 500, "the samples before the crash are kept: {run}");
-    let rig = wait_for_rig(&client, &server).await;
+    let rig = server.wait_for_rig(&client).await;
     assert_eq!(rig["restarts"], 1);
     assert_ne!(rig["core_pid"].as_u64().unwrap(), pid);
-    let (status, _) = post(&client, &server, "/api/v1/experiments", step(0.3)).await;
+    let (status, _) = server.post_json(&client, "/api/v1/experiments", step(0.3)).await;
     assert_eq!(status, StatusCode::CREATED);
 }
 
@@ -333,14 +272,13 @@ async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
     let dir = tempfile::tempdir().unwrap();
     let mut server = Server::start_in(dir.path());
     let client = reqwest::Client::new();
-    wait_for_rig(&client, &server).await;
-    let (_, body) = post(&client, &server, "/api/v1/experiments", step(30.0)).await;
+    server.wait_for_rig(&client).await;
+    let (_, body) = server.post_json(&client, "/api/v1/experiments", step(30.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
     tokio::time::sleep(Duration::from_millis(2000)).await;
     server.kill();
     let server = Server::start_in(dir.path());
-    let run: Value =
-        client.get(server.url(&format!("/api/v1/runs/{run_id}"))).send().await.unwrap().json().await.unwrap();
+    let run: Value = server.get_json(&client, &format!("/api/v1/runs/{run_id}")).await;
     assert_eq!(run["status"], "interrupted", "{run}");
     let kept = run["sample_count"].as_i64().unwrap();
     assert!(kept >= 1000, "at most about a second is lost: {kept} of ~2000 samples kept");
@@ -354,8 +292,7 @@ async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
         .await
         .unwrap();
     assert_eq!(patched["tags"], json!(["crash", "rub-125"]));
-    let found: Value =
-        client.get(server.url("/api/v1/runs?tag=crash&text=crashed")).send().await.unwrap().json().await.unwrap();
+    let found: Value = server.get_json(&client, "/api/v1/runs?tag=crash&text=crashed").await;
     assert_eq!(found["total"], 1);
 }
 
@@ -363,11 +300,11 @@ async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
 async fn a_live_client_that_reads_nothing_slows_nobody() {
     let server = Server::start();
     let client = reqwest::Client::new();
-    wait_for_rig(&client, &server).await;
+    server.wait_for_rig(&client).await;
     let url = server.ws_url("/api/v1/rigs/sim/live?fps=200");
     let (mut fast, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
     let (slow, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
-    let (_, body) = post(&client, &server, "/api/v1/experiments", step(8.0)).await;
+    let (_, body) = server.post_json(&client, "/api/v1/experiments", step(8.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
 
     // The fast client reads everything while the slow one reads nothing.
@@ -384,7 +321,7 @@ async fn a_live_client_that_reads_nothing_slows_nobody() {
         }
         samples
     });
-    let run = wait_for_run(&client, &server, run_id, Duration::from_secs(20)).await;
+    let run = server.wait_for_run(&client, run_id, Duration::from_secs(20)).await;
     assert_eq!(run["status"], "completed");
     assert_eq!(fast_reader.await.unwrap(), 8000, "the fast client got every sample");
 
