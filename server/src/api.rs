@@ -1,4 +1,5 @@
-//! The REST API under `/api/v1`: rigs, presets, experiments, runs, batches, analysis, comparison.
+//! The REST API under `/api/v1`: rigs and their saved parameters, presets, experiments, runs, batches,
+//! analysis, comparison.
 //! JSON in and out; every error a problem document (see `error`).
 
 use std::collections::HashMap;
@@ -134,6 +135,110 @@ pub async fn rig_command(
     };
     rig.send(message)?;
     Ok(Json(json!({"rig": name, "command": command, "sent": true})))
+}
+
+/// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is
+/// finite and positive (θ/ΔP in rt-core's sign convention, where it is positive).
+const RIG_PARAMETERS: [(&str, bool); 4] =
+    [("kd_nm_per_rad", true), ("c_nm_s_per_rad", true), ("kc_m3", false), ("theta_per_dp_rad_per_pa", false)];
+
+/// Most source runs a save may name.
+const MAX_SOURCE_RUNS: usize = 100;
+
+/// The parameters object and source run ids of a `PUT /rigs/{rig}/parameters` body, validated (but
+/// for the runs' existence).
+fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
+    let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    if let Some(key) = object.keys().find(|k| *k != "source_runs" && !RIG_PARAMETERS.iter().any(|(n, _)| n == k)) {
+        return Err(ApiError::invalid(
+            format!(
+                "unknown field {key:?}: give kd_nm_per_rad, c_nm_s_per_rad, kc_m3, theta_per_dp_rad_per_pa, source_runs"
+            ),
+            Some(key.clone()),
+        ));
+    }
+    let mut parameters = serde_json::Map::new();
+    for (name, required) in RIG_PARAMETERS {
+        match object.get(name) {
+            None | Some(Value::Null) if !required => {}
+            None | Some(Value::Null) => {
+                return Err(ApiError::invalid(format!("{name} is required"), Some(name.into())));
+            }
+            Some(value) => match value.as_f64() {
+                Some(x) if x.is_finite() && x > 0.0 => {
+                    parameters.insert(name.into(), json!(x));
+                }
+                _ => {
+                    return Err(ApiError::invalid(
+                        format!("{name} must be a finite number > 0, not {value}"),
+                        Some(name.into()),
+                    ));
+                }
+            },
+        }
+    }
+    let source_runs: Vec<i64> = match object.get("source_runs") {
+        None | Some(Value::Null) => Vec::new(),
+        Some(v) => serde_json::from_value(v.clone())
+            .map_err(|_| ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into())))?,
+    };
+    if source_runs.len() > MAX_SOURCE_RUNS {
+        return Err(ApiError::invalid(format!("at most {MAX_SOURCE_RUNS} source runs"), Some("source_runs".into())));
+    }
+    Ok((Value::Object(parameters), source_runs))
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/v1/rigs/{rig}/parameters",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "The parameters saved as the rig's own (parameters and saved_at null, source_runs empty, when none were saved)", body = crate::openapi::SavedRigParameters),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_rig_parameters(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
+    rig(&state, &name)?;
+    Ok(Json(match state.archive.rig_parameters(&name).await? {
+        Some(saved) => serde_json::to_value(saved).map_err(anyhow::Error::from)?,
+        None => json!({"rig": name, "parameters": null, "source_runs": [], "saved_at": null}),
+    }))
+}
+
+/// `PUT /rigs/{rig}/parameters`: the Identify page saves identified Kd, c (and Kc, θ/ΔP) as the
+/// rig's parameters, replacing what was saved before.
+#[utoipa::path(
+    put,
+    path = "/api/v1/rigs/{rig}/parameters",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = crate::openapi::RigParametersRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The saved parameters", body = crate::archive::RigParameters),
+        (status = 400, description = "Malformed JSON body, or not an object", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Unknown field, a parameter missing, not finite or not positive, or a source run that does not exist (field names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn put_rig_parameters(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    Body(body): Body,
+) -> ApiResult<Json<Value>> {
+    rig(&state, &name)?;
+    let (parameters, source_runs) = rig_parameters_from(&body)?;
+    for id in &source_runs {
+        if state.archive.run(*id).await?.is_none() {
+            return Err(ApiError::invalid(format!("source run {id} does not exist"), Some("source_runs".into())));
+        }
+    }
+    let saved = state.archive.save_rig_parameters(&name, &parameters, &source_runs).await?;
+    Ok(Json(serde_json::to_value(saved).map_err(anyhow::Error::from)?))
 }
 
 #[utoipa::path(

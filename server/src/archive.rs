@@ -1,4 +1,5 @@
-//! The SQLite archive: runs, their events, and every sample in chunks.
+//! The SQLite archive: runs, their events, every sample in chunks, and the parameters saved as each
+//! rig's own.
 //!
 //! A chunk is `count` consecutive samples stored as 14 little-endian f64 columns (the fields of
 //! `rt_core::experiment::Sample` after `seq`, in order), so ingest is one row per ~1000 samples and
@@ -139,6 +140,20 @@ pub struct RunRecord {
     pub tags: Vec<String>,
     pub sample_count: i64,
     pub batch_id: Option<i64>,
+}
+
+/// Parameters saved as a rig's own, as the API shows them.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct RigParameters {
+    pub rig: String,
+    /// The parameters by name, SI with the unit in the name (`kd_nm_per_rad`, `c_nm_s_per_rad`, and
+    /// `kc_m3`, `theta_per_dp_rad_per_pa` when saved).
+    #[schema(value_type = Object)]
+    pub parameters: serde_json::Value,
+    /// The runs they were identified from.
+    pub source_runs: Vec<i64>,
+    /// RFC 3339, UTC.
+    pub saved_at: String,
 }
 
 /// Filters of `GET /runs`.
@@ -379,6 +394,47 @@ impl Archive {
     pub async fn finish_batch(&self, id: i64) -> sqlx::Result<()> {
         sqlx::query("UPDATE batches SET status = 'completed' WHERE id = ?").bind(id).execute(&self.pool).await?;
         Ok(())
+    }
+
+    /// Saves `parameters` (a JSON object) as `rig`'s own, replacing what was saved before.
+    pub async fn save_rig_parameters(
+        &self,
+        rig: &str,
+        parameters: &serde_json::Value,
+        source_runs: &[i64],
+    ) -> sqlx::Result<RigParameters> {
+        let saved = RigParameters {
+            rig: rig.to_string(),
+            parameters: parameters.clone(),
+            source_runs: source_runs.to_vec(),
+            saved_at: now(),
+        };
+        sqlx::query(
+            "INSERT INTO rig_parameters (rig, parameters, source_runs, saved_at) VALUES (?, ?, ?, ?)
+             ON CONFLICT (rig) DO UPDATE
+             SET parameters = excluded.parameters, source_runs = excluded.source_runs, saved_at = excluded.saved_at",
+        )
+        .bind(&saved.rig)
+        .bind(saved.parameters.to_string())
+        .bind(serde_json::to_string(&saved.source_runs).expect("ids serialize"))
+        .bind(&saved.saved_at)
+        .execute(&self.pool)
+        .await?;
+        Ok(saved)
+    }
+
+    /// The parameters saved as `rig`'s own, if any.
+    pub async fn rig_parameters(&self, rig: &str) -> sqlx::Result<Option<RigParameters>> {
+        let row = sqlx::query("SELECT rig, parameters, source_runs, saved_at FROM rig_parameters WHERE rig = ?")
+            .bind(rig)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.map(|r| RigParameters {
+            rig: r.get("rig"),
+            parameters: json_column(&r, "parameters"),
+            source_runs: serde_json::from_str(&r.get::<String, _>("source_runs")).unwrap_or_default(),
+            saved_at: r.get("saved_at"),
+        }))
     }
 
     /// (status, total) of a batch.

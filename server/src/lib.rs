@@ -70,6 +70,7 @@ pub fn app(state: AppState, static_dir: PathBuf) -> Router {
         .route("/rigs/{rig}", get(api::get_rig))
         .route("/rigs/{rig}/gains", put(api::put_gains))
         .route("/rigs/{rig}/live", get(api::live))
+        .route("/rigs/{rig}/parameters", get(api::get_rig_parameters).put(api::put_rig_parameters))
         .route("/rigs/{rig}/{command}", post(api::rig_command))
         .route("/presets", get(api::presets))
         .route("/experiments", post(api::post_experiment))

@@ -18,7 +18,7 @@ use utoipa::openapi::RefOr;
 use utoipa::openapi::schema::{ObjectBuilder, Ref, Schema, Type};
 use utoipa::{OpenApi, ToSchema};
 
-use crate::archive::RunRecord;
+use crate::archive::{RigParameters, RunRecord};
 
 /// The API document.
 #[derive(OpenApi)]
@@ -32,6 +32,8 @@ use crate::archive::RunRecord;
         crate::api::get_rig,
         crate::api::put_gains,
         crate::api::live,
+        crate::api::get_rig_parameters,
+        crate::api::put_rig_parameters,
         crate::api::rig_command,
         crate::api::presets,
         crate::api::post_experiment,
@@ -67,6 +69,7 @@ use crate::archive::RunRecord;
         LoopAnalysis,
         Pole,
         RunRecord,
+        RigParameters,
     ))
 )]
 pub struct ApiDoc;
@@ -162,6 +165,34 @@ pub struct CommandSent {
     pub rig: String,
     pub command: RigCommand,
     pub sent: bool,
+}
+
+/// `PUT /rigs/{rig}/parameters`: identified parameters to save as the rig's own. Every number is
+/// finite and > 0; absent or null optional fields are not saved.
+#[derive(Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RigParametersRequest {
+    pub kd_nm_per_rad: f64,
+    pub c_nm_s_per_rad: f64,
+    pub kc_m3: Option<f64>,
+    /// Positive in rt-core's sign convention (Table 3.2 prints it negative).
+    pub theta_per_dp_rad_per_pa: Option<f64>,
+    /// Ids of existing runs the parameters were identified from (at most 100).
+    pub source_runs: Option<Vec<i64>>,
+}
+
+/// `GET /rigs/{rig}/parameters`: a [`RigParameters`], or nulls when nothing was saved for the rig.
+#[derive(Serialize, ToSchema)]
+pub struct SavedRigParameters {
+    pub rig: String,
+    /// Null when nothing was saved.
+    #[schema(required = true)]
+    pub parameters: Option<Object>,
+    /// Empty when nothing was saved.
+    pub source_runs: Vec<i64>,
+    /// RFC 3339, UTC; null when nothing was saved.
+    #[schema(required = true)]
+    pub saved_at: Option<String>,
 }
 
 /// `GET /presets`.

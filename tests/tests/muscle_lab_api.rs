@@ -328,3 +328,87 @@ async fn a_live_client_that_reads_nothing_slows_nobody() {
     drop(slow);
     assert_eq!(run["sample_count"], 8000, "and the archive lost nothing");
 }
+
+/// `PUT path` with a JSON body: the status and the JSON answer (Null if none).
+async fn put_json(server: &Server, client: &reqwest::Client, path: &str, body: Value) -> (StatusCode, Value) {
+    let response = client.put(server.url(path)).json(&body).send().await.unwrap();
+    let status = response.status();
+    (status, response.json().await.unwrap_or(Value::Null))
+}
+
+#[tokio::test]
+async fn identified_parameters_are_saved_as_the_rigs_own() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let path = "/api/v1/rigs/sim/parameters";
+    let none: Value = server.get_json(&client, path).await;
+    assert_eq!(none, json!({"rig": "sim", "parameters": null, "source_runs": [], "saved_at": null}));
+
+    let vibration = json!({"mode": "simulate", "muscle": "rub-125",
+                           "reference": {"kind": "free_vibration", "initial_deg": 10}, "duration_s": 3});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", vibration).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().unwrap();
+    let run = server.wait_for_run(&client, id, Duration::from_secs(10)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    let (kd, c) = (&run["identification"]["kd_nm_per_rad"], &run["identification"]["c_nm_s_per_rad"]);
+    assert!(kd.as_f64().is_some_and(|kd| kd > 0.0) && c.as_f64().is_some_and(|c| c > 0.0), "{run}");
+
+    let (status, saved) =
+        put_json(&server, &client, path, json!({"kd_nm_per_rad": kd, "c_nm_s_per_rad": c, "source_runs": [id]})).await;
+    assert_eq!(status, StatusCode::OK, "{saved}");
+    assert_eq!(saved["parameters"], json!({"kd_nm_per_rad": kd, "c_nm_s_per_rad": c}));
+    assert_eq!((&saved["rig"], &saved["source_runs"]), (&json!("sim"), &json!([id])));
+    assert!(saved["saved_at"].as_str().is_some_and(|t| t.ends_with('Z')), "{saved}");
+    assert_eq!(server.get_json(&client, path).await, saved);
+
+    // A later save replaces the first, optional parameters included.
+    let all = json!({"kd_nm_per_rad": 1.5, "c_nm_s_per_rad": 0.02, "kc_m3": 3e-7, "theta_per_dp_rad_per_pa": 1e-5});
+    let (status, replaced) = put_json(&server, &client, path, all.clone()).await;
+    assert_eq!(status, StatusCode::OK, "{replaced}");
+    assert_eq!((&replaced["parameters"], &replaced["source_runs"]), (&all, &json!([])));
+    assert_eq!(server.get_json(&client, path).await, replaced);
+
+    // A valid body with `changes` applied (a null value removes the field).
+    let with = |changes: Value| {
+        let mut body = json!({"kd_nm_per_rad": 1.5, "c_nm_s_per_rad": 0.02});
+        for (k, v) in changes.as_object().unwrap() {
+            match v {
+                Value::Null => body.as_object_mut().unwrap().remove(k),
+                v => body.as_object_mut().unwrap().insert(k.clone(), v.clone()),
+            };
+        }
+        body
+    };
+    let refused = [
+        ("negative kd", with(json!({"kd_nm_per_rad": -1})), 422, Some("kd_nm_per_rad")),
+        ("zero c", with(json!({"c_nm_s_per_rad": 0})), 422, Some("c_nm_s_per_rad")),
+        ("missing c", with(json!({"c_nm_s_per_rad": null})), 422, Some("c_nm_s_per_rad")),
+        ("kc not a number", with(json!({"kc_m3": "big"})), 422, Some("kc_m3")),
+        ("unknown field", with(json!({"j_kg_m2": 1})), 422, Some("j_kg_m2")),
+        ("unknown source run", with(json!({"source_runs": [id, 999_999]})), 422, Some("source_runs")),
+        ("source runs not ids", with(json!({"source_runs": ["a"]})), 422, Some("source_runs")),
+        ("not an object", json!([1.5, 0.02]), 400, None),
+    ];
+    for (name, body, expected, field) in refused {
+        let (status, problem) = put_json(&server, &client, path, body).await;
+        assert_eq!(status.as_u16(), expected, "{name}: {problem}");
+        assert_eq!(problem["field"].as_str(), field, "{name}: {problem}");
+        if name == "unknown source run" {
+            assert!(problem["detail"].as_str().unwrap().contains("999999"), "{name}: {problem}");
+        }
+    }
+    assert_eq!(server.get_json(&client, path).await, replaced, "refused saves change nothing");
+
+    let response = client.get(server.url("/api/v1/rigs/nope/parameters")).send().await.unwrap();
+    assert_eq!(response.status(), StatusCode::NOT_FOUND);
+    assert_eq!(response.headers()["content-type"], "application/problem+json");
+    let (status, problem) = put_json(&server, &client, "/api/v1/rigs/nope/parameters", json!({})).await;
+    assert_eq!(status, StatusCode::NOT_FOUND, "{problem}");
+
+    // The static segment does not shadow the rig commands beside it.
+    server.wait_for_rig(&client).await;
+    let (status, sent) = server.post_json(&client, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{sent}");
+    assert_eq!(sent, json!({"rig": "sim", "command": "stop", "sent": true}));
+}

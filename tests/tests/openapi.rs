@@ -12,6 +12,7 @@ const ROUTES: &[(&str, &[&str])] = &[
     ("/api/v1/rigs/{rig}", &["get"]),
     ("/api/v1/rigs/{rig}/gains", &["put"]),
     ("/api/v1/rigs/{rig}/live", &["get"]),
+    ("/api/v1/rigs/{rig}/parameters", &["get", "put"]),
     ("/api/v1/rigs/{rig}/{command}", &["post"]),
     ("/api/v1/presets", &["get"]),
     ("/api/v1/experiments", &["post"]),
