@@ -10,6 +10,7 @@ pub mod error;
 pub mod live;
 pub mod mcap_export;
 pub mod openapi;
+pub mod pages;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
@@ -18,10 +19,8 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use askama::Template;
 use axum::Router;
-use axum::extract::{DefaultBodyLimit, State};
-use axum::response::{Html, IntoResponse};
+use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post, put};
 use tokio::sync::Semaphore;
 
@@ -48,21 +47,6 @@ pub struct Config {
     pub remote_rigs: Vec<(String, String)>,
 }
 
-#[derive(Template)]
-#[template(path = "index.html")]
-struct IndexPage {
-    version: &'static str,
-    rigs: Vec<String>,
-}
-
-async fn index(State(state): State<AppState>) -> impl IntoResponse {
-    let page = IndexPage { version: env!("CARGO_PKG_VERSION"), rigs: state.rigs.keys().cloned().collect() };
-    match page.render() {
-        Ok(html) => Html(html).into_response(),
-        Err(e) => error::ApiError::Internal(e.into()).into_response(),
-    }
-}
-
 /// The router: pages, static assets and the API.
 pub fn app(state: AppState, static_dir: PathBuf) -> Router {
     let api = Router::new()
@@ -85,10 +69,10 @@ pub fn app(state: AppState, static_dir: PathBuf) -> Router {
         .route("/openapi.json", get(openapi::openapi_json))
         .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
     Router::new()
-        .route("/", get(index))
+        .merge(pages::router(static_dir))
         .nest("/api/v1", api)
-        .nest_service("/static", tower_http::services::ServeDir::new(static_dir))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(tower_http::compression::CompressionLayer::new())
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
 }

@@ -1,0 +1,361 @@
+//! End-to-end tests of the browser console in a real headless Chromium against the real
+//! `muscle-lab` (and its simulated rig): what a technician does on each page, checked the way they
+//! would see it. Every page is screenshotted into the artifacts folder, and no page may log an
+//! error to the browser's console.
+//!
+//! The tests take turns (one browser and one server at a time), so that the live plot's frame
+//! rate is measured on a machine that is not also running the other tests' browsers.
+
+use std::time::Duration;
+
+use fantoccini::actions::{InputSource, KeyAction, KeyActions, MOUSE_BUTTON_LEFT, MouseActions, PointerAction};
+use fantoccini::key::Key;
+use serde_json::{Value, json};
+use system_tests::Server;
+use system_tests::browser::Browser;
+
+/// One browser test at a time.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+const SHORT: Duration = Duration::from_secs(10);
+const LONG: Duration = Duration::from_secs(60);
+
+/// A server whose rig is connected, a browser, and an HTTP client; `None` when the browser is
+/// missing outside CI.
+async fn setup() -> Option<(Server, Browser, reqwest::Client)> {
+    let server = Server::start();
+    let http = reqwest::Client::new();
+    server.wait_for_rig(&http).await;
+    let browser = Browser::start().await?;
+    Some((server, browser, http))
+}
+
+/// Asserts the page logged no console errors since the last check.
+async fn assert_no_console_errors(browser: &Browser, page: &str) {
+    let errors = browser.console_errors().await;
+    assert!(errors.is_empty(), "the {page} page logged errors: {errors:#?}");
+}
+
+async fn value_of(browser: &Browser, css: &str) -> String {
+    let js = format!("return document.querySelector({css:?}).value");
+    browser.eval(&js).await.as_str().unwrap_or_default().to_string()
+}
+
+async fn simulate(server: &Server, http: &reqwest::Client, body: Value) -> i64 {
+    let (status, created) = server.post_json(http, "/api/v1/experiments", body).await;
+    assert_eq!(status, 201, "{created}");
+    let id = created["run_id"].as_i64().expect("run id");
+    server.wait_for_run(http, id, LONG).await;
+    id
+}
+
+#[tokio::test]
+async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+
+    browser.goto(&server.url("/")).await;
+    browser
+        .wait_until(
+            "the rig shows connected",
+            "document.querySelector('#st-connected').textContent === 'connected'",
+            SHORT,
+        )
+        .await;
+    // The page's own transfer size, on a first visit with an empty cache.
+    let sizes = browser
+        .eval(
+            "const nav = performance.getEntriesByType('navigation')[0];
+             const res = performance.getEntriesByType('resource').filter(r => !['fetch', 'xmlhttprequest'].includes(r.initiatorType));
+             return {html: nav.transferSize, assets: res.reduce((s, r) => s + r.transferSize, 0),
+                     decoded: nav.decodedBodySize + res.reduce((s, r) => s + r.decodedBodySize, 0), files: res.length + 1};",
+        )
+        .await;
+    let transfer = sizes["html"].as_f64().unwrap_or(0.0) + sizes["assets"].as_f64().unwrap_or(0.0);
+    eprintln!(
+        "FIGURE console page transfer: {transfer:.0} bytes in {} files ({} bytes decoded)",
+        sizes["files"], sizes["decoded"]
+    );
+    assert!(transfer > 10_000.0, "the page, uPlot and the scripts were transferred: {sizes}");
+    assert!(transfer < 150_000.0, "the console page stays light: {sizes}");
+
+    // Inline validation, then the report's tables for the rig's muscle (RUB-125).
+    browser.fill("#g-kp", "-5").await;
+    browser
+        .wait_until("Kp is flagged", "document.querySelector('#g-kp-error').textContent.includes('at least 0')", SHORT)
+        .await;
+    assert_eq!(browser.eval("return document.querySelector('#g-kp').getAttribute('aria-invalid')").await, "true");
+    browser.click("#load-table-42").await;
+    assert_eq!(value_of(&browser, "#controller-kind").await, "pi_ff");
+    assert_eq!(value_of(&browser, "#g-kp").await, "100");
+    assert_eq!(value_of(&browser, "#g-kfp").await, "100");
+    assert_eq!(value_of(&browser, "#g-kfv").await, "20");
+    browser.click("#load-table-41").await;
+    assert_eq!(value_of(&browser, "#controller-kind").await, "pi");
+    assert_eq!(value_of(&browser, "#g-kp").await, "65");
+    assert_eq!(value_of(&browser, "#g-ki").await, "1000");
+    assert_eq!(browser.eval("return document.querySelector('#g-kp').getAttribute('aria-invalid')").await, "false");
+    // The stability check beside the gains: Table 4.1 at 1 ms of valve lag has PM 8.8°, GM 5.1 dB.
+    browser
+        .wait_until(
+            "the stability verdict",
+            "document.querySelector('#stability-verdict').dataset.verdict === 'stable'",
+            SHORT,
+        )
+        .await;
+    let pm = browser.text("#an-pm").await;
+    assert!(pm.starts_with("8.8"), "phase margin {pm}");
+    browser.screenshot("console-gains").await;
+
+    // A 5° step for 4 s: the live plot receives data while it runs.
+    browser.fill("#duration", "4").await;
+    browser.click("#start").await;
+    browser
+        .wait_until("run shows as running", "document.querySelector('#st-run').textContent.includes('running')", SHORT)
+        .await;
+    let first = browser
+        .wait_until(
+            "samples arrive",
+            "window.mlLive.samplesReceived > 0 && window.mlLive.pointsPlotted > 0 && window.mlLive.samplesReceived",
+            SHORT,
+        )
+        .await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let live = browser.eval("return window.mlLive").await;
+    eprintln!("FIGURE live plot during a 1 kHz run: {} frames/s (page counter), {live}", live["fps"]);
+    assert!(live["samplesReceived"].as_f64() > first.as_f64(), "the plotted point count grows: {first} then {live}");
+    assert!(live["fps"].as_f64().unwrap_or(0.0) >= 30.0, "the live plot redraws at 30 frames/s or more: {live}");
+    browser.screenshot("console-live").await;
+
+    // When the run ends: its metrics, and a link to it.
+    browser.wait_until("the run's result", "!document.querySelector('#result').hidden && document.querySelector('#result-metrics [data-metric=overshoot_pct]')", LONG).await;
+    let href = browser.eval("return document.querySelector('#result-link').getAttribute('href')").await;
+    let run_id: i64 =
+        href.as_str().and_then(|h| h.strip_prefix("/runs/")).and_then(|s| s.parse().ok()).expect("link to the run");
+    let run = server.get_json(&http, &format!("/api/v1/runs/{run_id}")).await;
+    assert_eq!(run["status"], "completed");
+    assert_eq!(run["spec"]["controller"]["kp"], 65.0, "the loaded gains were used: {run}");
+    browser.screenshot("console-result").await;
+    assert_no_console_errors(&browser, "console").await;
+
+    // The archive lists it with its headline metric.
+    browser.goto(&server.url("/runs")).await;
+    let row = format!("#runs-table tr[data-run='{run_id}']");
+    browser.wait_for(&row, SHORT).await;
+    let text = browser.text(&row).await;
+    assert!(text.contains("Overshoot") && text.contains("rub-125") && text.contains("completed"), "{text}");
+    browser.screenshot("runs").await;
+    assert_no_console_errors(&browser, "runs").await;
+
+    // Its page: description, gains, metrics, plots downsampled, then full resolution when zoomed.
+    browser.goto(&server.url(&format!("/runs/{run_id}"))).await;
+    browser.wait_until("the run's plots", "Number(document.querySelector('#run').dataset.points) > 0", SHORT).await;
+    let gains = browser.text("#run-gains").await;
+    assert!(gains.contains("65 psi/rad"), "{gains}");
+    let metrics = browser.text("#run-metrics").await;
+    assert!(metrics.contains("Overshoot"), "{metrics}");
+    browser.screenshot("run").await;
+    zoom(&browser, "#plot-angle").await;
+    browser.wait_until("zoomed at full resolution", "document.querySelector('#run').dataset.zoomed === 'true' && document.querySelector('#zoom-info').textContent.includes('full resolution')", SHORT).await;
+    browser.screenshot("run-zoomed").await;
+    assert_no_console_errors(&browser, "run").await;
+    browser.close().await;
+}
+
+/// Drags the mouse across the middle fifth of a uPlot plot, as a user zooming in would.
+async fn zoom(browser: &Browser, plot: &str) {
+    let over = browser.wait_for(&format!("{plot} .u-over"), SHORT).await;
+    let width = browser.eval(&format!("return document.querySelector('{plot} .u-over').clientWidth")).await;
+    let fifth = width.as_f64().expect("plot width") / 10.0;
+    let at = |x: f64| PointerAction::MoveToElement { element: over.clone(), duration: None, x, y: 0.0 };
+    let drag = MouseActions::new("mouse".into())
+        .then(at(-fifth))
+        .then(PointerAction::Down { button: MOUSE_BUTTON_LEFT })
+        .then(at(0.0))
+        .then(at(fifth))
+        .then(PointerAction::Up { button: MOUSE_BUTTON_LEFT });
+    browser.client().perform_actions(drag).await.expect("drag to zoom");
+}
+
+#[tokio::test]
+async fn runs_are_tagged_selected_and_compared() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let base = json!({"mode": "simulate", "muscle": "am-02", "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 4});
+    let mut pi = base.clone();
+    pi["controller"] = json!({"kind": "pi"});
+    let mut ff = base.clone();
+    ff["controller"] = json!({"kind": "pi_ff"});
+    let (a, b) = (simulate(&server, &http, pi).await, simulate(&server, &http, ff).await);
+
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_for(&format!("#runs-table tr[data-run='{b}']"), SHORT).await;
+    // Tags edited in place reach the archive, and the tag filter finds the run.
+    browser.fill(&format!("tr[data-run='{a}'] input[data-edit=tags]"), "baseline, pi\n").await;
+    browser
+        .wait_until(
+            "the tags are saved",
+            &format!("document.querySelector(\"tr[data-run='{a}'] input[data-edit=tags]\").dataset.saved === 'true'"),
+            SHORT,
+        )
+        .await;
+    let run = server.get_json(&http, &format!("/api/v1/runs/{a}")).await;
+    assert_eq!(run["tags"], json!(["baseline", "pi"]));
+    browser.fill("#f-tag", "baseline").await;
+    browser.click("#filters button[type=submit]").await;
+    browser.wait_until("the filter applies", &format!("document.querySelectorAll('#runs-table tbody tr').length === 1 && document.querySelector(\"tr[data-run='{a}']\")"), SHORT).await;
+    browser.click("#filters button[type=reset]").await;
+    browser.wait_for(&format!("#runs-table tr[data-run='{b}']"), SHORT).await;
+    // Sorting by a column orders the rows.
+    browser.click("th[data-sort=controller_kind] button").await;
+    let order = browser
+        .eval("return [...document.querySelectorAll('#runs-table tbody tr')].map(r => r.children[5].textContent)")
+        .await;
+    let order: Vec<&str> = order.as_array().expect("rows").iter().filter_map(Value::as_str).collect();
+    let mut sorted = order.clone();
+    sorted.sort();
+    assert_eq!(order, sorted, "rows sorted by controller");
+
+    browser.click(&format!("tr[data-run='{a}'] input[type=checkbox]")).await;
+    browser.click(&format!("tr[data-run='{b}'] input[type=checkbox]")).await;
+    browser.click("#compare-selected").await;
+    browser.wait_until("the comparison", "document.querySelector('#plot-overlay').dataset.runs === '2'", SHORT).await;
+    let url = browser.client().current_url().await.expect("url");
+    assert!(url.as_str().ends_with(&format!("/compare?runs={a},{b}")), "{url}");
+    let rms = browser.text("#compare-metrics tr[data-metric=rms_error_deg]").await;
+    assert!(rms.contains('Δ'), "a delta against the first run: {rms}");
+    let legend = browser.text("#plot-difference").await;
+    assert!(legend.contains(&format!("run {b}")), "the difference signal of run {b}: {legend}");
+    browser.screenshot("compare").await;
+    assert_no_console_errors(&browser, "compare").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn a_three_by_three_sweep_shows_its_heat_map() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, _http)) = setup().await else { return };
+    browser.goto(&server.url("/batches")).await;
+    browser
+        .wait_until(
+            "the grid size",
+            "document.querySelector('#batch-size').textContent.includes('3 × 3 = 9 runs')",
+            SHORT,
+        )
+        .await;
+    browser.click("#start-batch").await;
+    let cells = browser
+        .wait_until(
+            "nine coloured cells",
+            "document.querySelectorAll('#heatmap td a[data-value]').length === 9 && 9",
+            LONG,
+        )
+        .await;
+    assert_eq!(cells, 9);
+    browser
+        .wait_until("the batch completes", "document.querySelector('#batch-status').textContent === 'completed'", LONG)
+        .await;
+    let caption = browser.text("#heatmap-caption").await;
+    assert!(caption.starts_with("Overshoot (%): rows kp, columns ki"), "{caption}");
+    // Overshoot grows with Kp at fixed Ki (the report's Fig. 4.x trend): first row < last row.
+    let column = browser.eval("return [...document.querySelectorAll('#heatmap tbody tr')].map(r => Number(r.children[1].querySelector('a').dataset.value))").await;
+    let column: Vec<f64> = column.as_array().expect("cells").iter().filter_map(Value::as_f64).collect();
+    assert!(column.first() < column.last(), "overshoot rises with Kp: {column:?}");
+    let href = browser.eval("return document.querySelector('#heatmap td a').getAttribute('href')").await;
+    assert!(href.as_str().is_some_and(|h| h.starts_with("/runs/")), "{href}");
+    browser.screenshot("batches").await;
+    assert_no_console_errors(&browser, "batches").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    browser.goto(&server.url("/")).await;
+    browser
+        .wait_until(
+            "the rig shows connected",
+            "document.querySelector('#st-connected').textContent === 'connected'",
+            SHORT,
+        )
+        .await;
+    browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value === '65'", SHORT).await;
+    browser.fill("#duration", "30").await;
+    browser.click("#start").await;
+    browser.wait_until("samples arrive", "window.mlLive.samplesReceived > 100", SHORT).await;
+    browser.click("#estop").await;
+    browser.wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED') && document.body.classList.contains('tripped')", SHORT).await;
+    let trip = browser.text("#st-trip").await;
+    assert!(trip.contains("estop"), "{trip}");
+    let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
+    assert_eq!(rig["tripped"], true, "{rig}");
+    browser
+        .wait_until(
+            "the run ends stopped by the e-stop",
+            "document.querySelector('#result-status').textContent === 'stopped: estop'",
+            SHORT,
+        )
+        .await;
+    let run = server.get_json(&http, "/api/v1/runs?limit=1").await;
+    assert_eq!(
+        (&run["runs"][0]["status"], &run["runs"][0]["end_reason"]),
+        (&json!("stopped"), &json!("estop")),
+        "{run}"
+    );
+    browser.screenshot("console-estop").await;
+
+    browser.click("#clear-trip").await;
+    browser.wait_until("armed again", "document.querySelector('#st-trip').textContent === 'armed'", SHORT).await;
+    // Shift+Esc trips it again, wherever the focus is (here in a gain field).
+    browser.click("#g-ki").await;
+    let keys = KeyActions::new("keyboard".into())
+        .then(KeyAction::Down { value: Key::Shift.into() })
+        .then(KeyAction::Down { value: Key::Escape.into() })
+        .then(KeyAction::Up { value: Key::Escape.into() })
+        .then(KeyAction::Up { value: Key::Shift.into() });
+    browser.client().perform_actions(keys).await.expect("keys");
+    browser
+        .wait_until(
+            "the keyboard trip shows",
+            "document.querySelector('#st-trip').textContent.startsWith('TRIPPED')",
+            SHORT,
+        )
+        .await;
+    assert_no_console_errors(&browser, "console").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    browser.goto(&server.url("/identify")).await;
+    browser.wait_for("#identify-table tr[data-parameter=kd_nm_per_rad]", SHORT).await;
+    browser.click("#run-identification").await;
+    browser.wait_until("both tests identified", "!document.querySelector('#save-parameters').disabled", LONG).await;
+    let identified = |key: &str| {
+        format!(
+            "return Number(document.querySelector('#identify-table tr[data-parameter={key}] .identified').textContent)"
+        )
+    };
+    let kd = browser.eval(&identified("kd_nm_per_rad")).await.as_f64().expect("Kd");
+    let c = browser.eval(&identified("c_nm_s_per_rad")).await.as_f64().expect("c");
+    // Table 3.2, RUB-125: Kd = 82.2 N·m/rad, c = 0.476 N·m·s/rad.
+    assert!((kd - 82.2).abs() / 82.2 < 0.02, "Kd {kd}");
+    assert!((c - 0.476).abs() / 0.476 < 0.05, "c {c}");
+    browser.click("#save-parameters").await;
+    browser
+        .wait_until(
+            "the saved parameters show",
+            "document.querySelector('#saved-parameters').textContent.includes('Rig sim has Kd')",
+            SHORT,
+        )
+        .await;
+    let saved = server.get_json(&http, "/api/v1/rigs/sim/parameters").await;
+    assert!((saved["parameters"]["kd_nm_per_rad"].as_f64().unwrap_or(0.0) - kd).abs() < 0.01, "{saved}");
+    assert_eq!(saved["source_runs"].as_array().map(Vec::len), Some(2), "{saved}");
+    browser.screenshot("identify").await;
+    assert_no_console_errors(&browser, "identify").await;
+    browser.close().await;
+}

@@ -1,0 +1,172 @@
+// Gain sweeps: a grid over any two gains, simulated as a batch; its progress, every run's metrics,
+// and a heat map of one metric over the grid whose cells link to their runs.
+
+import { $, api, el, fmt, toast, readNumber, setInvalid, metricLabel, METRICS, sleep } from './common.js';
+
+const GAINS = {
+  pi: [['controller.kp', 'Kp (psi/rad)'], ['controller.ki', 'Ki (psi/(rad·s))']],
+  pi_ff: [['controller.kp', 'Kp (psi/rad)'], ['controller.ki', 'Ki (psi/(rad·s))'], ['controller.kfp', 'Kfp (psi/rad)'],
+    ['controller.kfv', 'Kfv (psi·s/rad)'], ['controller.lpf_tau_s', 'Filter τ (s)']],
+};
+let polling = 0;
+let latest = null;
+
+function fillGainSelects() {
+  const gains = GAINS[$('#b-controller').value];
+  for (const [select, fallback] of [[$('#b-x-gain'), 0], [$('#b-y-gain'), 1]]) {
+    const previous = select.value;
+    select.replaceChildren(...gains.map(([path, label]) => el('option', { value: path }, label)));
+    select.value = gains.some(([p]) => p === previous) ? previous : gains[fallback][0];
+  }
+  updateSize();
+}
+
+function axis(prefix) {
+  const inputs = ['from', 'to', 'n'].map((k) => $(`#b-${prefix}-${k}`));
+  const [from, to, n] = inputs.map((input) => { const [v, e] = readNumber(input); setInvalid(input, e); return e ? null : v; });
+  if (from === null || to === null || n === null) return null;
+  const steps = Math.round(n);
+  if (steps === 1) return [from];
+  return Array.from({ length: steps }, (_, i) => Number((from + ((to - from) * i) / (steps - 1)).toPrecision(6)));
+}
+
+function updateSize() {
+  const x = axis('x');
+  const y = axis('y');
+  $('#batch-size').textContent = x && y ? `${x.length} × ${y.length} = ${x.length * y.length} runs` : '';
+}
+
+function request() {
+  const x = axis('x');
+  const y = axis('y');
+  const ok = [['amplitude', '#b-amplitude'], ['period', '#b-period'], ['duration', '#b-duration']].map(([, id]) => {
+    const [, e] = readNumber($(id));
+    setInvalid($(id), e);
+    return !e;
+  }).every(Boolean);
+  const xPath = $('#b-x-gain').value;
+  const yPath = $('#b-y-gain').value;
+  if (!x || !y || !ok) return [null, 'Fix the marked fields first.'];
+  if (xPath === yPath) return [null, 'Sweep two different gains.'];
+  const kind = $('#b-reference').value;
+  const reference = { kind, amplitude_deg: Number($('#b-amplitude').value) };
+  if (kind !== 'step') reference.period_s = Number($('#b-period').value);
+  return [{
+    base: { muscle: $('#b-muscle').value, controller: { kind: $('#b-controller').value }, reference, duration_s: Number($('#b-duration').value) },
+    grid: { [xPath]: x, [yPath]: y },
+  }, null];
+}
+
+async function start(event) {
+  event.preventDefault();
+  const [body, problem] = request();
+  $('#batch-error').textContent = problem || '';
+  if (!body) return;
+  try {
+    const { batch_id: id } = await api('/batches', { method: 'POST', body });
+    const [rows, cols] = Object.keys(body.grid);
+    history.replaceState(null, '', `/batches?id=${id}&rows=${rows}&cols=${cols}`);
+    watch(id);
+  } catch (e) {
+    $('#batch-error').textContent = e.message;
+  }
+}
+
+async function watch(id) {
+  const token = ++polling;
+  $('#batch-result').hidden = false;
+  $('#batch-id').textContent = id;
+  for (;;) {
+    let batch;
+    try {
+      batch = await api(`/batches/${id}`);
+    } catch (e) {
+      toast(`Batch ${id}: ${e.message}`, { error: true });
+      return;
+    }
+    if (token !== polling) return;
+    latest = batch;
+    render(batch);
+    if (batch.status !== 'running' && batch.done >= batch.total) return;
+    await sleep(500);
+  }
+}
+
+function metricKeys(batch) {
+  return [...new Set(batch.runs.flatMap((r) => Object.keys(r.metrics || {})))];
+}
+
+/** A grid value as typed: 6 significant digits, no trailing zeros. */
+const num = (v) => (typeof v === 'number' ? String(Number(v.toPrecision(6))) : '–');
+
+function colour(fraction) {
+  // A perceptually ordered ramp (viridis, five stops), low = dark purple, high = yellow.
+  const stops = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
+  const f = Math.min(1, Math.max(0, fraction)) * (stops.length - 1);
+  const i = Math.min(stops.length - 2, Math.floor(f));
+  const t = f - i;
+  const rgb = stops[i].map((c, k) => Math.round(c + (stops[i + 1][k] - c) * t));
+  return [`rgb(${rgb.join(',')})`, f < 2.2];
+}
+
+function render(batch) {
+  $('#batch-status').textContent = batch.status;
+  $('#batch-status').className = `badge ${batch.status}`;
+  $('#batch-progress').max = batch.total;
+  $('#batch-progress').value = batch.done;
+  $('#batch-done').textContent = `${batch.done} of ${batch.total} runs done`;
+  // Rows and columns as the sweep was set up (the URL keeps them); the API's params are unordered.
+  const rows = new URLSearchParams(location.search).get('rows');
+  const paths = Object.keys((batch.runs[0] || {}).params || {}).sort((a, b) => (b === rows) - (a === rows));
+  const select = $('#b-metric');
+  const keys = metricKeys(batch);
+  if (keys.length && select.options.length !== keys.length) {
+    const previous = select.value;
+    select.replaceChildren(...keys.map((k) => el('option', { value: k }, metricLabel(k))));
+    const preferred = ['overshoot_pct', 'rms_error_deg', 'max_error_deg'].find((k) => keys.includes(k));
+    select.value = keys.includes(previous) ? previous : preferred || keys[0];
+  }
+  if (paths.length === 2) heatmap(batch, paths, select.value);
+  runsTable(batch, paths, keys);
+}
+
+function heatmap(batch, [xPath, yPath], metric) {
+  const xs = [...new Set(batch.runs.map((r) => r.params[xPath]))].sort((a, b) => a - b);
+  const ys = [...new Set(batch.runs.map((r) => r.params[yPath]))].sort((a, b) => a - b);
+  const values = batch.runs.map((r) => (r.metrics || {})[metric]).filter((v) => typeof v === 'number');
+  const lo = Math.min(...values);
+  const hi = Math.max(...values);
+  const digits = METRICS[metric] ? METRICS[metric][2] : 3;
+  $('#heatmap-caption').textContent = `${metricLabel(metric)}: rows ${xPath.replace('controller.', '')}, columns ${yPath.replace('controller.', '')}` +
+    (values.length ? ` (${fmt(lo, digits)} to ${fmt(hi, digits)})` : '');
+  $('#heatmap thead').replaceChildren(el('tr', {}, el('th', { scope: 'col' }, `${xPath.replace('controller.', '')} \\ ${yPath.replace('controller.', '')}`),
+    ...ys.map((y) => el('th', { scope: 'col' }, num(y)))));
+  $('#heatmap tbody').replaceChildren(...xs.map((x) => el('tr', {}, el('th', { scope: 'row' }, num(x)), ...ys.map((y) => {
+    const run = batch.runs.find((r) => r.params[xPath] === x && r.params[yPath] === y);
+    if (!run) return el('td', {}, '');
+    const value = (run.metrics || {})[metric];
+    if (typeof value !== 'number') {
+      return el('td', {}, el('a', { href: `/runs/${run.run_id}`, 'data-run': run.run_id, title: `run ${run.run_id}: ${run.status}` }, run.status === 'completed' ? '–' : run.status));
+    }
+    const [background, dark] = colour(hi > lo ? (value - lo) / (hi - lo) : 0.5);
+    return el('td', {}, el('a', { href: `/runs/${run.run_id}`, class: dark ? 'dark' : '', style: `background:${background}`, 'data-run': run.run_id,
+      'data-value': value, title: `run ${run.run_id}: ${xPath} = ${x}, ${yPath} = ${y}, ${metricLabel(metric)} = ${fmt(value, digits)}` }, fmt(value, digits)));
+  }))));
+}
+
+function runsTable(batch, paths, keys) {
+  $('#batch-table thead').replaceChildren(el('tr', {}, el('th', { scope: 'col' }, 'Run'), el('th', { scope: 'col' }, 'Status'),
+    ...paths.map((p) => el('th', { scope: 'col' }, p.replace('controller.', ''))), ...keys.map((k) => el('th', { scope: 'col' }, metricLabel(k)))));
+  $('#batch-table tbody').replaceChildren(...batch.runs.map((r) => el('tr', {},
+    el('td', {}, el('a', { href: `/runs/${r.run_id}` }, r.run_id)), el('td', {}, r.status),
+    ...paths.map((p) => el('td', { class: 'num' }, num(r.params[p]))),
+    ...keys.map((k) => el('td', { class: 'num' }, fmt((r.metrics || {})[k], METRICS[k] ? METRICS[k][2] : 3))))));
+}
+
+$('#b-controller').addEventListener('change', fillGainSelects);
+$('#batch-form').addEventListener('input', updateSize);
+$('#batch-form').addEventListener('submit', start);
+$('#b-metric').addEventListener('change', () => latest && render(latest));
+fillGainSelects();
+const id = new URLSearchParams(location.search).get('id');
+if (id && /^\d+$/.test(id)) watch(Number(id));

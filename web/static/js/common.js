@@ -1,0 +1,156 @@
+// Shared by every page: the REST client, number formatting with units, small DOM helpers and the
+// labels of metrics. Values arrive from the API in the report's units (degrees, psi, seconds).
+
+/** An API error: the problem document's `detail`, and the offending `field` when it names one. */
+export class ApiProblem extends Error {
+  constructor(status, problem) {
+    super(problem.detail || problem.title || `HTTP ${status}`);
+    this.status = status;
+    this.field = problem.field || null;
+    this.problem = problem;
+  }
+}
+
+/** Calls `/api/v1{path}` with an optional JSON body; resolves to the parsed JSON or throws ApiProblem. */
+export async function api(path, { method = 'GET', body } = {}) {
+  const init = { method, headers: {} };
+  if (body !== undefined) {
+    init.headers['content-type'] = 'application/json';
+    init.body = JSON.stringify(body);
+  }
+  const response = await fetch(`/api/v1${path}`, init);
+  const text = await response.text();
+  let json = null;
+  try { json = text ? JSON.parse(text) : null; } catch { json = { detail: text }; }
+  if (!response.ok) throw new ApiProblem(response.status, json || {});
+  return json;
+}
+
+/** A number with `digits` decimals, or an en dash when absent. */
+export function fmt(value, digits = 3) {
+  if (value === null || value === undefined || Number.isNaN(value)) return '–';
+  if (typeof value !== 'number') return String(value);
+  if (value !== 0 && (Math.abs(value) < 10 ** -digits || Math.abs(value) >= 1e6)) return value.toExponential(2);
+  return value.toFixed(digits);
+}
+
+/** Builds an element: `el('a', {href: '/x', class: 'y'}, 'text', child)`. */
+export function el(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [key, value] of Object.entries(attrs)) {
+    if (value === null || value === undefined || value === false) continue;
+    if (key === 'class') node.className = value;
+    else if (key === 'text') node.textContent = value;
+    else if (key.startsWith('on')) node.addEventListener(key.slice(2), value);
+    else node.setAttribute(key, value === true ? '' : value);
+  }
+  for (const child of children) {
+    if (child === null || child === undefined) continue;
+    node.append(child instanceof Node ? child : String(child));
+  }
+  return node;
+}
+
+export const $ = (selector, root = document) => root.querySelector(selector);
+export const $$ = (selector, root = document) => [...root.querySelectorAll(selector)];
+
+/** Shows a short message in the page's status area for a few seconds. */
+export function toast(message, { error = false } = {}) {
+  const box = $('#toast');
+  if (!box) return;
+  const p = el('p', { class: error ? 'error' : '' }, message);
+  box.append(p);
+  setTimeout(() => p.remove(), error ? 8000 : 4000);
+}
+
+/** Metric names of the API → label with unit, and decimals. */
+export const METRICS = {
+  delay_s: ['Delay', 's', 3],
+  rise_time_s: ['Rise time', 's', 3],
+  overshoot_pct: ['Overshoot', '%', 1],
+  settling_time_s: ['Settling time', 's', 3],
+  steady_state_error_deg: ['Steady-state error', '°', 3],
+  max_speed_rad_s: ['Max speed', 'rad/s', 3],
+  max_error_deg: ['Max error', '°', 3],
+  rms_error_deg: ['RMS error', '°', 3],
+  phase_lag_s: ['Phase lag', 's', 3],
+  amplitude_ratio: ['Amplitude ratio', '', 3],
+};
+
+/** Identification results of the API → label with unit. */
+export const IDENTIFICATION = {
+  kd_nm_per_rad: ['Kd', 'N·m/rad', 3],
+  c_nm_s_per_rad: ['c', 'N·m·s/rad', 4],
+  kc_m3: ['Kc', 'm³', 4],
+  theta_per_dp_rad_per_pa: ['θ/ΔP', 'rad/Pa', 4],
+  period_s: ['Period', 's', 4],
+  damping_ratio: ['Damping ratio ζ', '', 4],
+  natural_frequency_hz: ['Natural frequency', 'Hz', 3],
+  kd_report_formula_nm_per_rad: ['Kd (report\'s formula)', 'N·m/rad', 3],
+};
+
+export function metricLabel(key, table = METRICS) {
+  const entry = table[key];
+  if (!entry) return key;
+  return entry[1] ? `${entry[0]} (${entry[1]})` : entry[0];
+}
+
+/** Fills a `<tbody>` with one row per known metric: label, value. */
+export function fillMetrics(tbody, metrics, table = METRICS) {
+  tbody.replaceChildren();
+  const keys = Object.keys(metrics || {});
+  if (!keys.length) {
+    tbody.append(el('tr', {}, el('td', { colspan: 2, class: 'hint' }, 'none for this kind of run')));
+    return;
+  }
+  for (const key of keys) {
+    const digits = table[key] ? table[key][2] : 3;
+    tbody.append(el('tr', { 'data-metric': key }, el('th', { scope: 'row' }, metricLabel(key, table)),
+      el('td', { class: 'num' }, fmt(metrics[key], digits))));
+  }
+}
+
+/** A status badge. */
+export function badge(status) {
+  return el('span', { class: `badge ${status}` }, status);
+}
+
+/** Marks an input invalid (or valid with an empty message), next to its `#{id}-error` span. */
+export function setInvalid(input, message) {
+  input.setAttribute('aria-invalid', message ? 'true' : 'false');
+  const span = document.getElementById(`${input.id}-error`);
+  if (span) span.textContent = message || '';
+  if (message) input.setAttribute('aria-describedby', `${input.id}-error`);
+}
+
+/** Reads a number input; returns [value, error message]. Honours min, max and required. */
+export function readNumber(input) {
+  const raw = input.value.trim();
+  if (raw === '') return [null, input.required ? 'required' : null];
+  const value = Number(raw);
+  if (!Number.isFinite(value)) return [null, 'not a number'];
+  if (input.min !== '' && value < Number(input.min)) return [null, `at least ${input.min}`];
+  if (input.max !== '' && value > Number(input.max)) return [null, `at most ${input.max}`];
+  return [value, null];
+}
+
+/** The muscle presets (Tables 3.1-4.2), fetched once per page. */
+let presetsPromise = null;
+export function presets() {
+  presetsPromise ||= api('/presets').then((body) => Object.fromEntries(body.presets.map((p) => [p.id, p])));
+  return presetsPromise;
+}
+
+/** Sleeps `ms` milliseconds. */
+export const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+/** Polls a run until the archive has finished it (status no longer queued or running). */
+export async function waitForRun(id, { timeoutMs = 600000, everyMs = 300 } = {}) {
+  const deadline = Date.now() + timeoutMs;
+  for (;;) {
+    const run = await api(`/runs/${id}`);
+    if (!['queued', 'running'].includes(run.status)) return run;
+    if (Date.now() > deadline) throw new Error(`run ${id} still ${run.status}`);
+    await sleep(everyMs);
+  }
+}

@@ -1,0 +1,520 @@
+// The console page: rig status, controller editor with the report's gain tables, the stability
+// check, the experiment launcher, E-STOP, and live plots from the rig's WebSocket.
+
+import { $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, waitForRun, badge } from './common.js';
+import { timePlot, LiveWindow } from './plots.js';
+
+/** Reference kinds → their parameters: [name, label, unit, default, {min, max, optional, text}]. */
+const REFERENCES = {
+  step: { duration: 3, params: [['amplitude_deg', 'Amplitude', '°', 5, { angle: true }], ['delay_s', 'Delay', 's', 0, { min: 0 }]] },
+  sine: { duration: 6, params: [['amplitude_deg', 'Amplitude', '°', 5, { angle: true }], ['period_s', 'Period', 's', 2, { min: 0.01 }], ['offset_deg', 'Offset', '°', 0, { angle: true }]] },
+  ramp: { duration: 3, params: [['amplitude_deg', 'Final angle', '°', 5, { angle: true }], ['slope_deg_per_s', 'Slope', '°/s', 10, { min: 0.001 }], ['delay_s', 'Delay', 's', 0, { min: 0 }]] },
+  square: { duration: 6, params: [['amplitude_deg', 'Amplitude', '°', 5, { angle: true }], ['period_s', 'Period', 's', 2, { min: 0.01 }]] },
+  chirp: { duration: 10, params: [['amplitude_deg', 'Amplitude', '°', 3, { angle: true }], ['f0_hz', 'Start frequency', 'Hz', 0.2, { min: 0.001 }], ['f1_hz', 'End frequency', 'Hz', 2, { min: 0.001 }], ['sweep_s', 'Sweep time', 's, blank = duration', '', { min: 0.01, optional: true }]] },
+  free_vibration: { duration: 3, openLoop: true, params: [['initial_deg', 'Release angle', '°', 10, { angle: true }]] },
+  static: { duration: 7, openLoop: true, params: [['dp_psi', 'ΔP steps', 'psi, comma-separated', '-4, -2, 2, 4', { text: true }], ['hold_s', 'Hold per step', 's', 1.5, { min: 0.05 }]] },
+};
+const GAINS = { pi: ['kp', 'ki'], pi_ff: ['kp', 'ki', 'kfp', 'kfv', 'lpf_tau_s'] };
+/** Margins below these ask for confirmation before a launch. */
+const MIN_GAIN_MARGIN_DB = 2;
+const MIN_PHASE_MARGIN_DEG = 5;
+const PLOTTED_POINTS = 2000;
+
+const ui = {
+  rig: null, description: null, preset: null, runId: null, running: false, tripped: false,
+  analysis: null, analysisFor: '', socket: null, reconnectMs: 500,
+};
+/** Live plot figures the page exposes (the E2E tests and the closing note read them). */
+const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0 };
+
+// ---------------------------------------------------------------- status
+
+function showStatus(rig) {
+  if (rig.connected !== undefined) {
+    const dd = $('#st-connected');
+    dd.textContent = rig.connected ? 'connected' : 'disconnected';
+    dd.className = rig.connected ? 'ok' : 'bad';
+  }
+  if (rig.muscle) $('#st-muscle').textContent = rig.muscle.toUpperCase();
+  if (rig.loop && rig.loop.ticks) {
+    const rate = ui.description ? `${fmt(ui.description.rate_hz, 0)} Hz` : '';
+    const jitter = rig.loop.period_p99_us - 1e6 / (ui.description ? ui.description.rate_hz : 1000);
+    $('#st-loop').textContent = `${rate} · jitter p99 ${fmt(jitter, 0)} µs · overruns ${rig.loop.overruns}`;
+  }
+  const state = rig.state;
+  if (state) {
+    $('#st-theta').textContent = `${fmt(state.theta_deg, 2)}°`;
+    $('#st-pressures').textContent = `${fmt(state.p1_psi, 1)} / ${fmt(state.p2_psi, 1)} psi`;
+    setTrip(state.trip);
+  }
+  if ('running_run' in rig) {
+    const was = ui.runId;
+    const now = rig.running_run;
+    if (now) {
+      ui.runId = now;
+      ui.running = true;
+    } else if (ui.running && was) {
+      ui.running = false;
+      showResult(was);
+    }
+    $('#st-run').replaceChildren(now ? el('a', { href: `/runs/${now}` }, `run ${now} running`) : 'none');
+  }
+}
+
+function setTrip(trip) {
+  ui.tripped = !!trip;
+  const dd = $('#st-trip');
+  dd.textContent = trip ? `TRIPPED: ${tripText(trip)}` : 'armed';
+  dd.className = trip ? 'bad' : 'ok';
+  document.body.classList.toggle('tripped', !!trip);
+  $('#clear-trip').hidden = !trip;
+}
+
+function tripText(trip) {
+  const reason = typeof trip.reason === 'string' ? trip.reason : JSON.stringify(trip.reason);
+  return trip.limit ? `${reason} (${fmt(trip.value, 2)} > ${fmt(trip.limit, 2)})` : reason;
+}
+
+async function showResult(runId) {
+  try {
+    const run = await waitForRun(runId);
+    $('#result').hidden = false;
+    const link = $('#result-link');
+    link.href = `/runs/${run.id}`;
+    link.textContent = `run ${run.id}`;
+    const status = badge(run.status);
+    if (run.end_reason && run.end_reason !== run.status) status.textContent = `${run.status}: ${run.end_reason}`;
+    $('#result-status').replaceWith(Object.assign(status, { id: 'result-status' }));
+    const tbody = $('#result-metrics tbody');
+    const open = Object.keys(run.metrics || {}).length === 0 || Object.keys(run.identification || {}).length > 0;
+    fillMetrics(tbody, { ...run.metrics });
+    if (open && Object.keys(run.identification || {}).length) {
+      const extra = el('tbody');
+      fillMetrics(extra, run.identification, IDENTIFICATION);
+      tbody.append(...extra.children);
+    }
+    toast(`Run ${run.id} ${run.status}`);
+  } catch (e) {
+    toast(`Run ${runId}: ${e.message}`, { error: true });
+  }
+}
+
+// ---------------------------------------------------------------- controller and stability
+
+function controllerKind() { return $('#controller-kind').value; }
+
+function showGainFields() {
+  const ff = controllerKind() === 'pi_ff';
+  $$('.field.ff').forEach((f) => { f.hidden = !ff; });
+}
+
+function loadTable(table) {
+  if (!ui.preset) return;
+  if (table === '4.1') {
+    $('#controller-kind').value = 'pi';
+    $('#g-kp').value = ui.preset.pi.kp_psi_per_rad;
+    $('#g-ki').value = ui.preset.pi.ki_psi_per_rad_s;
+  } else {
+    const ff = ui.preset.feed_forward;
+    $('#controller-kind').value = 'pi_ff';
+    $('#g-kp').value = ff.kp_psi_per_rad;
+    $('#g-ki').value = ff.ki_psi_per_rad_s;
+    $('#g-kfp').value = ff.kfp_psi_per_rad;
+    $('#g-kfv').value = ff.kfv_psi_s_per_rad;
+    $('#g-lpf_tau_s').value = ff.lpf_tau_s;
+  }
+  showGainFields();
+  toast(`Table ${table} gains for ${ui.preset.id.toUpperCase()} loaded`);
+  gainsChanged();
+}
+
+/** The controller as the API takes it, or null with the inputs marked when one is invalid. */
+function readController() {
+  const kind = controllerKind();
+  const spec = { kind };
+  let ok = true;
+  for (const name of GAINS[kind]) {
+    const input = $(`#g-${name}`);
+    const [value, error] = readNumber(input);
+    setInvalid(input, error);
+    if (error) ok = false; else spec[name] = value;
+  }
+  if (kind === 'pi_ff') spec.error_against = $('#g-error_against').value;
+  return ok ? spec : null;
+}
+
+function referenceKind() { return $('#ref-kind').value; }
+
+function buildReferenceFields() {
+  const kind = referenceKind();
+  const box = $('#ref-params');
+  box.replaceChildren();
+  const maxAngle = ui.description ? ui.description.max_angle_deg : 20;
+  for (const [name, label, unit, value, opts] of REFERENCES[kind].params) {
+    const id = `r-${name}`;
+    const input = opts.text
+      ? el('input', { id, name, type: 'text', value, required: true })
+      : el('input', { id, name, type: 'number', step: 'any', value, inputmode: 'decimal', required: !opts.optional,
+        min: opts.angle ? -maxAngle : opts.min, max: opts.angle ? maxAngle : opts.max });
+    input.addEventListener('input', experimentChanged);
+    box.append(el('div', { class: 'field' }, el('label', { for: id }, `${label} `, el('span', { class: 'unit' }, unit)),
+      input, el('span', { class: 'invalid', id: `${id}-error`, 'aria-live': 'polite' })));
+  }
+  $('#duration').value = REFERENCES[kind].duration;
+  const open = !!REFERENCES[kind].openLoop;
+  $('#controller-form').classList.toggle('muted', open);
+}
+
+/** The reference as the API takes it, or null with the inputs marked. */
+function readReference() {
+  const kind = referenceKind();
+  const spec = { kind };
+  let ok = true;
+  for (const [name, , , , opts] of REFERENCES[kind].params) {
+    const input = $(`#r-${name}`);
+    if (opts.text) {
+      const values = input.value.split(',').map((s) => s.trim()).filter(Boolean).map(Number);
+      const bad = !values.length || values.some((v) => !Number.isFinite(v));
+      setInvalid(input, bad ? 'numbers separated by commas' : null);
+      if (bad) ok = false; else spec[name] = values;
+      continue;
+    }
+    const [value, error] = readNumber(input);
+    setInvalid(input, error);
+    if (error) ok = false; else if (value !== null) spec[name] = value;
+  }
+  return ok ? spec : null;
+}
+
+function readExperiment() {
+  const reference = readReference();
+  const durationInput = $('#duration');
+  const [duration, error] = readNumber(durationInput);
+  setInvalid(durationInput, error);
+  const open = REFERENCES[referenceKind()].openLoop;
+  const controller = open ? undefined : readController();
+  if (!reference || error || (!open && !controller)) return null;
+  const body = { reference, duration_s: duration };
+  if (controller) body.controller = controller;
+  return body;
+}
+
+let analysisTimer = null;
+let gainsTimer = null;
+
+function gainsChanged() {
+  readController();
+  clearTimeout(analysisTimer);
+  analysisTimer = setTimeout(analyze, 200);
+  if (ui.running) {
+    clearTimeout(gainsTimer);
+    gainsTimer = setTimeout(applyGainsLive, 300);
+  }
+}
+
+function experimentChanged() {
+  readReference();
+  clearTimeout(analysisTimer);
+  analysisTimer = setTimeout(analyze, 200);
+}
+
+async function applyGainsLive() {
+  const controller = readController();
+  if (!controller || !ui.running) return;
+  try {
+    await api(`/rigs/${ui.rig}/gains`, { method: 'PUT', body: { controller } });
+    $('#gains-live').textContent = `Applied to run ${ui.runId} at ${new Date().toLocaleTimeString()} (bumpless).`;
+  } catch (e) {
+    $('#gains-live').textContent = `Not applied: ${e.message}`;
+  }
+}
+
+function analysisBody() {
+  const experiment = readExperiment();
+  if (!experiment || !ui.preset || !experiment.controller) return null;
+  const [lagMs, lagError] = readNumber($('#valve-lag'));
+  if (lagError) return null;
+  const body = { muscle: ui.preset.id, ...experiment, plant: {} };
+  if (lagMs !== null) body.plant.pressure_lag_s = lagMs / 1000;
+  if (ui.description) body.rate_hz = ui.description.rate_hz;
+  return body;
+}
+
+async function analyze() {
+  const verdict = $('#stability-verdict');
+  if (REFERENCES[referenceKind()].openLoop) {
+    ui.analysis = null;
+    verdict.textContent = 'Open loop: no controller to check.';
+    verdict.className = 'verdict';
+    return;
+  }
+  const body = analysisBody();
+  if (!body) {
+    verdict.textContent = 'Fix the marked fields to check stability.';
+    verdict.className = 'verdict warn';
+    ui.analysis = null;
+    return;
+  }
+  const key = JSON.stringify(body);
+  try {
+    const analysis = await api('/analysis', { method: 'POST', body });
+    if (key !== JSON.stringify(analysisBody())) return; // a newer edit is on its way
+    ui.analysis = analysis;
+    ui.analysisFor = key;
+    showAnalysis(analysis);
+  } catch (e) {
+    ui.analysis = null;
+    verdict.textContent = `Cannot analyse: ${e.message}`;
+    verdict.className = 'verdict bad';
+  }
+}
+
+/** 'unstable', 'marginal' or 'stable'. */
+function classify(a) {
+  if (!a.stable) return 'unstable';
+  if ((a.gain_margin_db !== null && a.gain_margin_db < MIN_GAIN_MARGIN_DB)
+    || (a.phase_margin_deg !== null && a.phase_margin_deg < MIN_PHASE_MARGIN_DEG)) return 'marginal';
+  return 'stable';
+}
+
+function showAnalysis(a) {
+  const verdict = $('#stability-verdict');
+  const kind = classify(a);
+  verdict.textContent = {
+    unstable: 'Unstable: the loop diverges with these gains and this valve lag.',
+    marginal: `Nearly unstable: margins below ${MIN_GAIN_MARGIN_DB} dB or ${MIN_PHASE_MARGIN_DEG}°.`,
+    stable: a.phase_margin_deg < 10 ? 'Stable, with a small phase margin (expect overshoot).' : 'Stable.',
+  }[kind];
+  verdict.className = `verdict ${{ unstable: 'bad', marginal: 'warn', stable: 'ok' }[kind]}`;
+  verdict.dataset.verdict = kind;
+  $('#an-gm').textContent = a.gain_margin_db === null ? '∞' : `${fmt(a.gain_margin_db, 1)} dB`;
+  $('#an-pm').textContent = a.phase_margin_deg === null ? '∞' : `${fmt(a.phase_margin_deg, 1)}°`;
+  $('#an-dm').textContent = a.delay_margin_s === null ? '∞' : `${fmt(a.delay_margin_s * 1000, 1)} ms`;
+  $('#an-xo').textContent = a.crossover_hz === null ? '–' : `${fmt(a.crossover_hz, 2)} Hz`;
+  $('#an-poles').replaceChildren(...a.poles.map((p) => el('li', { class: p.re >= 0 ? 'bad' : '' },
+    `${fmt(p.re, 2)} ${p.im < 0 ? '−' : '+'} ${fmt(Math.abs(p.im), 2)}j`)));
+}
+
+// ---------------------------------------------------------------- launch, stop, E-STOP
+
+async function launch(event) {
+  event.preventDefault();
+  $('#launch-error').textContent = '';
+  const experiment = readExperiment();
+  if (!experiment) {
+    $('#launch-error').textContent = 'Fix the marked fields first.';
+    return;
+  }
+  if (!REFERENCES[referenceKind()].openLoop) {
+    if (!ui.analysis || ui.analysisFor !== JSON.stringify(analysisBody())) await analyze();
+    const kind = ui.analysis ? classify(ui.analysis) : 'unknown';
+    if (kind !== 'stable') {
+      const dialog = $('#unstable-dialog');
+      $('#unstable-text').textContent = kind === 'unknown'
+        ? 'The stability check could not run for these gains.'
+        : `${$('#stability-verdict').textContent} Gain margin ${$('#an-gm').textContent}, phase margin ${$('#an-pm').textContent}.`;
+      dialog.returnValue = '';
+      dialog.showModal();
+      const choice = await new Promise((resolve) => dialog.addEventListener('close', () => resolve(dialog.returnValue), { once: true }));
+      if (choice !== 'launch') return;
+    }
+  }
+  try {
+    const body = { rig: ui.rig, mode: 'realtime', ...experiment };
+    const { run_id: runId } = await api('/experiments', { method: 'POST', body });
+    ui.runId = runId;
+    ui.running = true;
+    liveWindow.clear();
+    $('#st-run').replaceChildren(el('a', { href: `/runs/${runId}` }, `run ${runId} running`));
+    toast(`Run ${runId} started`);
+  } catch (e) {
+    $('#launch-error').textContent = e.message;
+    const input = e.field && fieldInput(e.field);
+    if (input) { setInvalid(input, e.message); input.focus(); }
+  }
+}
+
+/** The input a problem's `field` (e.g. `controller.kp`, `reference.period_s`) names. */
+function fieldInput(field) {
+  const [head, tail] = field.split('.');
+  if (head === 'controller' && tail) return $(`#g-${tail}`);
+  if (head === 'reference' && tail) return $(`#r-${tail}`);
+  if (head === 'duration_s') return $('#duration');
+  return null;
+}
+
+async function command(name) {
+  try {
+    await api(`/rigs/${ui.rig}/${name}`, { method: 'POST' });
+    toast(name === 'estop' ? 'E-STOP sent: both muscles to P0' : `${name} sent`);
+  } catch (e) {
+    toast(`${name}: ${e.message}`, { error: true });
+  }
+}
+
+function keyboard(event) {
+  if (event.key !== 'Escape') return;
+  const inField = event.target.closest && event.target.closest('input, select, textarea, dialog');
+  if (event.shiftKey || !inField) {
+    event.preventDefault();
+    command('estop');
+  }
+}
+
+// ---------------------------------------------------------------- live plots
+
+const COLUMNS = ['theta_deg', 'theta_ref_deg', 'error_deg', 'p1_cmd_psi', 'p1_psi', 'p2_cmd_psi', 'p2_psi'];
+const liveWindow = new LiveWindow(COLUMNS.length, 40000);
+let plots = null;
+let dirty = false;
+let lastT = -Infinity;
+let decimation = 1;
+let skip = 0;
+
+function makePlots() {
+  plots = {
+    angle: timePlot($('#plot-angle'), { yLabel: 'angle (°)', height: 210, live: true,
+      series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref', stroke: '#d1495b', dash: [6, 4] }] }),
+    error: timePlot($('#plot-error'), { yLabel: 'error (°)', height: 130, live: true,
+      series: [{ label: 'θ error', stroke: '#6a4c93' }] }),
+    pressure: timePlot($('#plot-pressure'), { yLabel: 'pressure (psi)', height: 170, live: true,
+      series: [{ label: 'P1 cmd', stroke: '#2a9d8f', dash: [5, 3] }, { label: 'P1', stroke: '#2a9d8f', width: 2 },
+        { label: 'P2 cmd', stroke: '#e9a03b', dash: [5, 3] }, { label: 'P2', stroke: '#e9a03b', width: 2 }] }),
+  };
+}
+
+function windowSeconds() { return Number($('#window-s').value); }
+
+function setDecimation() {
+  const rate = ui.description ? ui.description.rate_hz : 1000;
+  decimation = Math.max(1, Math.ceil((rate * windowSeconds()) / PLOTTED_POINTS));
+}
+
+function onSamples(frame) {
+  live.frames += 1;
+  const t = frame.t_s;
+  if (!t || !t.length) return;
+  if (t[0] < lastT) liveWindow.clear(); // a new run restarts its clock
+  const columns = COLUMNS.map((c) => frame[c] || []);
+  const values = new Array(COLUMNS.length);
+  for (let i = 0; i < t.length; i += 1) {
+    live.samplesReceived += 1;
+    skip += 1;
+    if (skip < decimation) continue;
+    skip = 0;
+    for (let c = 0; c < COLUMNS.length; c += 1) values[c] = columns[c][i];
+    liveWindow.push(t[i], values);
+  }
+  lastT = t[t.length - 1];
+  dirty = true;
+}
+
+let fpsWindowStart = performance.now();
+let fpsRedraws = 0;
+
+function draw(now) {
+  if (dirty && plots && !$('#pause-plots').checked) {
+    dirty = false;
+    const [ts, theta, ref, err, p1c, p1, p2c, p2] = liveWindow.view(windowSeconds());
+    plots.angle.setData([ts, theta, ref]);
+    plots.error.setData([ts, err]);
+    plots.pressure.setData([ts, p1c, p1, p2c, p2]);
+    live.redraws += 1;
+    live.pointsPlotted = ts.length;
+    fpsRedraws += 1;
+  }
+  if (now - fpsWindowStart >= 1000) {
+    live.fps = Math.round((fpsRedraws * 1000) / (now - fpsWindowStart));
+    fpsRedraws = 0;
+    fpsWindowStart = now;
+    $('#plot-stats').textContent = `${live.fps} frames/s · ${live.pointsPlotted} points shown · ${live.samplesReceived} samples received`;
+    $('#plot-angle').dataset.points = String(live.samplesReceived);
+  }
+  requestAnimationFrame(draw);
+}
+
+function connect() {
+  if (ui.socket) ui.socket.close();
+  const scheme = location.protocol === 'https:' ? 'wss' : 'ws';
+  const socket = new WebSocket(`${scheme}://${location.host}/api/v1/rigs/${encodeURIComponent(ui.rig)}/live?fps=60`);
+  ui.socket = socket;
+  socket.onopen = () => { ui.reconnectMs = 500; };
+  socket.onmessage = (message) => {
+    const frame = JSON.parse(message.data);
+    if (frame.type === 'samples') onSamples(frame);
+    else if (frame.type === 'status') showStatus(frame.rig);
+    else if (frame.type === 'event') onEvent(frame.event);
+    else if (frame.type === 'gap') live.gaps += frame.dropped_samples;
+  };
+  socket.onclose = () => {
+    if (ui.socket !== socket) return;
+    $('#st-connected').textContent = 'reconnecting…';
+    $('#st-connected').className = 'warn';
+    setTimeout(connect, ui.reconnectMs);
+    ui.reconnectMs = Math.min(ui.reconnectMs * 2, 8000);
+  };
+}
+
+function onEvent(event) {
+  if (event.kind === 'tripped') {
+    setTrip(event.trip || { reason: event.reason || 'trip' });
+    toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
+  } else if (event.kind === 'trip_cleared') {
+    setTrip(null);
+  } else if (event.kind === 'experiment_ended' && ui.running && ui.runId) {
+    ui.running = false;
+    showResult(ui.runId);
+  } else if (event.kind === 'gains_changed') {
+    $('#gains-live').textContent = `The core applied new gains at ${new Date().toLocaleTimeString()}.`;
+  }
+}
+
+// ---------------------------------------------------------------- start
+
+async function selectRig(name) {
+  ui.rig = name;
+  localStorage.setItem('muscle-lab.rig', name);
+  const rig = await api(`/rigs/${encodeURIComponent(name)}`);
+  ui.description = rig.rig;
+  const all = await presets();
+  const preset = all[rig.muscle] || all['rub-125'];
+  const muscleChanged = !ui.preset || ui.preset.id !== preset.id;
+  ui.preset = preset;
+  $('#valve-lag').value = preset.assumptions.pressure_lag_s * 1000;
+  buildReferenceFields();
+  if (muscleChanged) loadTable(controllerKind() === 'pi_ff' ? '4.2' : '4.1');
+  showStatus(rig);
+  setDecimation();
+  connect();
+  analyze();
+}
+
+function start() {
+  makePlots();
+  $('#rig').addEventListener('change', (e) => selectRig(e.target.value));
+  $('#controller-kind').addEventListener('change', () => { showGainFields(); gainsChanged(); });
+  $$('#controller-form input, #controller-form select').forEach((i) => i.addEventListener('input', gainsChanged));
+  $('#valve-lag').addEventListener('input', experimentChanged);
+  $('#ref-kind').addEventListener('change', () => { buildReferenceFields(); experimentChanged(); });
+  $('#duration').addEventListener('input', experimentChanged);
+  $('#load-table-41').addEventListener('click', () => loadTable('4.1'));
+  $('#load-table-42').addEventListener('click', () => loadTable('4.2'));
+  $('#experiment-form').addEventListener('submit', launch);
+  $('#stop').addEventListener('click', () => command('stop'));
+  $('#estop').addEventListener('click', () => command('estop'));
+  $('#clear-trip').addEventListener('click', () => command('clear-trip'));
+  $('#window-s').addEventListener('change', setDecimation);
+  document.addEventListener('keydown', keyboard);
+  showGainFields();
+  buildReferenceFields();
+  const saved = localStorage.getItem('muscle-lab.rig');
+  const options = $$('#rig option').map((o) => o.value);
+  const name = options.includes(saved) ? saved : options[0];
+  if (name) {
+    $('#rig').value = name;
+    selectRig(name).catch((e) => toast(`Rig ${name}: ${e.message}`, { error: true }));
+  }
+  requestAnimationFrame(draw);
+}
+
+start();

@@ -1,0 +1,89 @@
+// Time-series plots on uPlot (the npm package, served at /vendor): a plot factory that follows its
+// container's width, and the ring buffer the console's live plots scroll through.
+
+/** Colours for up to 12 overlaid runs, distinguishable in print and by most colour-blind readers. */
+export const PALETTE = ['#0b5cad', '#d1495b', '#2a9d8f', '#e9a03b', '#6a4c93', '#8c564b',
+  '#1982c4', '#ff595e', '#4d908e', '#b5838d', '#3d405b', '#90be6d'];
+
+/**
+ * A uPlot time plot in `container`. `series`: [{label, stroke, dash, width}]. `yLabel` names the
+ * axis with its unit. Options: `height`, `syncKey` (a shared cursor), `onZoom(min, max)` after a
+ * drag-zoom, `onReset()` on double-click. Returns the uPlot instance.
+ */
+export function timePlot(container, { series, yLabel, height = 190, syncKey, onZoom, live = false }) {
+  const opts = {
+    width: Math.max(300, container.clientWidth),
+    height,
+    legend: { live: !live },
+    cursor: { sync: syncKey ? { key: syncKey } : undefined, drag: { x: !live, y: false } },
+    scales: { x: { time: false } },
+    axes: [
+      { label: 'time (s)', size: 36 },
+      { label: yLabel, size: 56 },
+    ],
+    series: [{ label: 't (s)', value: (u, v) => (v === null ? '–' : v.toFixed(3)) },
+      ...series.map((s) => ({ label: s.label, stroke: s.stroke, dash: s.dash, width: s.width || 1.5,
+        points: { show: false }, value: (u, v) => (v === null || v === undefined ? '–' : v.toFixed(3)) }))],
+    hooks: {},
+  };
+  if (onZoom) {
+    opts.hooks.setSelect = [(u) => {
+      if (u.select.width > 2) {
+        const min = u.posToVal(u.select.left, 'x');
+        const max = u.posToVal(u.select.left + u.select.width, 'x');
+        onZoom(min, max);
+      }
+    }];
+  }
+  const data = [[], ...series.map(() => [])];
+  const plot = new uPlot(opts, data, container);
+  new ResizeObserver(() => {
+    const width = Math.max(300, container.clientWidth);
+    if (Math.abs(width - plot.width) > 1) plot.setSize({ width, height });
+  }).observe(container);
+  return plot;
+}
+
+/**
+ * A fixed-capacity ring buffer of columns (t plus `columns` signals) for a scrolling window.
+ * Appending allocates nothing; `view(windowS)` copies the last `windowS` seconds in time order.
+ */
+export class LiveWindow {
+  constructor(columns, capacity) {
+    this.capacity = capacity;
+    this.t = new Float64Array(capacity);
+    this.cols = Array.from({ length: columns }, () => new Float64Array(capacity));
+    this.head = 0;
+    this.length = 0;
+    this.appended = 0;
+  }
+
+  clear() {
+    this.head = 0;
+    this.length = 0;
+  }
+
+  push(t, values) {
+    this.t[this.head] = t;
+    for (let c = 0; c < this.cols.length; c += 1) this.cols[c][this.head] = values[c];
+    this.head = (this.head + 1) % this.capacity;
+    this.length = Math.min(this.length + 1, this.capacity);
+    this.appended += 1;
+  }
+
+  /** The points within `windowS` seconds of the newest: [t, ...columns] as plain arrays for uPlot. */
+  view(windowS) {
+    const n = this.length;
+    if (!n) return [[], ...this.cols.map(() => [])];
+    const newest = this.t[(this.head - 1 + this.capacity) % this.capacity];
+    let count = 0;
+    while (count < n && this.t[(this.head - 1 - count + 2 * this.capacity) % this.capacity] >= newest - windowS) count += 1;
+    const start = (this.head - count + this.capacity) % this.capacity;
+    const pick = (column) => {
+      const out = new Array(count);
+      for (let i = 0; i < count; i += 1) out[i] = column[(start + i) % this.capacity];
+      return out;
+    };
+    return [pick(this.t), ...this.cols.map(pick)];
+  }
+}

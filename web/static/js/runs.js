@@ -1,0 +1,149 @@
+// The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
+// edited in place, selection for comparison, and export links.
+
+import { $, $$, api, el, fmt, toast, badge, METRICS } from './common.js';
+
+const PAGE = 200;
+const state = { runs: [], total: 0, sortKey: 'id', ascending: false, selected: new Set() };
+
+/** The one metric a row shows, by reference kind. */
+function headline(run) {
+  const m = run.metrics || {};
+  const pick = (key) => (m[key] === undefined ? null : [key, m[key]]);
+  const byKind = {
+    step: ['overshoot_pct', 'rise_time_s'], ramp: ['max_error_deg'], sine: ['rms_error_deg', 'max_error_deg'],
+    square: ['rms_error_deg'], chirp: ['rms_error_deg'], free_vibration: [], static: [],
+  }[run.reference_kind] || Object.keys(m);
+  for (const key of byKind) { const hit = pick(key); if (hit) return hit; }
+  const id = run.identification || {};
+  if (id.kd_nm_per_rad !== undefined) return ['Kd', id.kd_nm_per_rad];
+  if (id.kc_m3 !== undefined) return ['Kc', id.kc_m3];
+  return null;
+}
+
+function sortValue(run, key) {
+  if (key === 'source') return run.rig || run.mode;
+  if (key === 'headline') { const h = headline(run); return h ? h[1] : null; }
+  return run[key];
+}
+
+function query() {
+  const params = new URLSearchParams();
+  for (const input of $$('#filters input, #filters select')) {
+    if (input.value) params.set(input.name, input.type === 'date' && input.name === 'to' ? `${input.value}T23:59:59Z` : input.value);
+  }
+  return params;
+}
+
+async function load({ append = false } = {}) {
+  const params = query();
+  params.set('limit', PAGE);
+  params.set('offset', append ? state.runs.length : 0);
+  history.replaceState(null, '', `?${query()}`);
+  try {
+    const body = await api(`/runs?${params}`);
+    state.runs = append ? state.runs.concat(body.runs) : body.runs;
+    state.total = body.total;
+    render();
+  } catch (e) {
+    toast(`Cannot list runs: ${e.message}`, { error: true });
+  }
+}
+
+function tagsCell(run) {
+  const input = el('input', { type: 'text', value: (run.tags || []).join(', '), 'aria-label': `Tags of run ${run.id}`, 'data-edit': 'tags' });
+  input.addEventListener('change', () => save(run, { tags: input.value.split(',').map((t) => t.trim()).filter(Boolean) }, input));
+  return input;
+}
+
+function notesCell(run) {
+  const input = el('input', { type: 'text', value: run.notes || '', 'aria-label': `Notes of run ${run.id}`, 'data-edit': 'notes' });
+  input.addEventListener('change', () => save(run, { notes: input.value }, input));
+  return input;
+}
+
+async function save(run, patch, input) {
+  try {
+    const updated = await api(`/runs/${run.id}`, { method: 'PATCH', body: patch });
+    Object.assign(run, updated);
+    input.setAttribute('aria-invalid', 'false');
+    input.dataset.saved = 'true';
+    toast(`Run ${run.id} saved`);
+  } catch (e) {
+    input.setAttribute('aria-invalid', 'true');
+    toast(`Run ${run.id}: ${e.message}`, { error: true });
+  }
+}
+
+function render() {
+  const { sortKey, ascending } = state;
+  const rows = [...state.runs].sort((a, b) => {
+    const x = sortValue(a, sortKey);
+    const y = sortValue(b, sortKey);
+    if (x === y) return 0;
+    if (x === null || x === undefined) return 1;
+    if (y === null || y === undefined) return -1;
+    return (x < y ? -1 : 1) * (ascending ? 1 : -1);
+  });
+  for (const th of $$('#runs-table th[data-sort]')) {
+    th.setAttribute('aria-sort', th.dataset.sort === sortKey ? (ascending ? 'ascending' : 'descending') : 'none');
+  }
+  const tbody = $('#runs-table tbody');
+  tbody.replaceChildren(...rows.map((run) => {
+    const check = el('input', { type: 'checkbox', 'aria-label': `Select run ${run.id}`, value: run.id, checked: state.selected.has(run.id) });
+    check.addEventListener('change', () => {
+      if (check.checked) state.selected.add(run.id); else state.selected.delete(run.id);
+      updateCompare();
+    });
+    const h = headline(run);
+    const label = h ? (METRICS[h[0]] ? `${METRICS[h[0]][0]} ${fmt(h[1], METRICS[h[0]][2])} ${METRICS[h[0]][1]}` : `${h[0]} ${fmt(h[1], 4)}`) : '–';
+    return el('tr', { 'data-run': run.id },
+      el('td', {}, check),
+      el('td', { class: 'num' }, el('a', { href: `/runs/${run.id}` }, run.id)),
+      el('td', {}, el('time', { datetime: run.created_at }, new Date(run.created_at).toLocaleString())),
+      el('td', {}, run.rig ? `${run.rig} (${run.mode})` : run.mode),
+      el('td', {}, run.muscle),
+      el('td', {}, run.controller_kind || 'open loop'),
+      el('td', {}, run.reference_kind),
+      el('td', {}, badge(run.status)),
+      el('td', { class: 'headline' }, label),
+      el('td', {}, tagsCell(run)),
+      el('td', {}, notesCell(run)),
+      el('td', {}, el('a', { href: `/api/v1/runs/${run.id}/samples?format=csv`, download: `run-${run.id}.csv` }, 'CSV'), ' ',
+        el('a', { href: `/api/v1/runs/${run.id}/mcap` }, 'MCAP')));
+  }));
+  $('#runs-count').textContent = `${state.runs.length} of ${state.total} runs`;
+  $('#load-more').hidden = state.runs.length >= state.total;
+  updateCompare();
+}
+
+function updateCompare() {
+  const button = $('#compare-selected');
+  const n = state.selected.size;
+  button.disabled = n < 1 || n > 12;
+  button.textContent = n ? `Compare ${n} selected` : 'Compare selected';
+}
+
+function start() {
+  const params = new URLSearchParams(location.search);
+  for (const input of $$('#filters input, #filters select')) {
+    if (params.has(input.name)) input.value = input.name === 'to' ? params.get('to').slice(0, 10) : params.get(input.name);
+  }
+  $('#filters').addEventListener('submit', (e) => { e.preventDefault(); load(); });
+  $('#filters').addEventListener('reset', () => setTimeout(load, 0));
+  for (const th of $$('#runs-table th[data-sort]')) {
+    th.querySelector('button').addEventListener('click', () => {
+      const key = th.dataset.sort;
+      state.ascending = state.sortKey === key ? !state.ascending : key !== 'id' && key !== 'created_at';
+      state.sortKey = key;
+      render();
+    });
+  }
+  $('#compare-selected').addEventListener('click', () => {
+    location.href = `/compare?runs=${[...state.selected].sort((a, b) => a - b).join(',')}`;
+  });
+  $('#load-more').addEventListener('click', () => load({ append: true }));
+  load();
+}
+
+start();
