@@ -30,10 +30,32 @@ async fn setup() -> Option<(Server, Browser, reqwest::Client)> {
     Some((server, browser, http))
 }
 
-/// Asserts the page logged no console errors since the last check.
-async fn assert_no_console_errors(browser: &Browser, page: &str) {
+/// Asserts the page logged no console errors since the last check, and that every input on it
+/// has a label (a `<label for>`, an enclosing `<label>` or an `aria-label`).
+async fn assert_page_is_clean(browser: &Browser, page: &str) {
     let errors = browser.console_errors().await;
     assert!(errors.is_empty(), "the {page} page logged errors: {errors:#?}");
+    let unlabelled = browser
+        .eval(
+            "return [...document.querySelectorAll('input, select, textarea')]
+               .filter(i => !(i.labels && i.labels.length) && !i.getAttribute('aria-label'))
+               .map(i => i.outerHTML.slice(0, 120))",
+        )
+        .await;
+    assert_eq!(unlabelled, json!([]), "inputs without a label on the {page} page");
+}
+
+/// Opens the console and waits until it shows the rig connected with its muscle's Table 4.1 gains.
+async fn open_console(browser: &Browser, server: &Server) {
+    browser.goto(&server.url("/")).await;
+    browser
+        .wait_until(
+            "the rig shows connected",
+            "document.querySelector('#st-connected').textContent === 'connected'",
+            SHORT,
+        )
+        .await;
+    browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value !== ''", SHORT).await;
 }
 
 async fn value_of(browser: &Browser, css: &str) -> String {
@@ -54,14 +76,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let _turn = SERIAL.lock().await;
     let Some((server, browser, http)) = setup().await else { return };
 
-    browser.goto(&server.url("/")).await;
-    browser
-        .wait_until(
-            "the rig shows connected",
-            "document.querySelector('#st-connected').textContent === 'connected'",
-            SHORT,
-        )
-        .await;
+    open_console(&browser, &server).await;
     // The page's own transfer size, on a first visit with an empty cache.
     let sizes = browser
         .eval(
@@ -106,6 +121,26 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let pm = browser.text("#an-pm").await;
     assert!(pm.starts_with("8.8"), "phase margin {pm}");
     browser.screenshot("console-gains").await;
+    // 5 ms of valve lag is past the 2.2 ms delay margin: the check says so, and a launch asks first.
+    browser.fill("#valve-lag", "5").await;
+    browser
+        .wait_until(
+            "the unstable verdict",
+            "document.querySelector('#stability-verdict').dataset.verdict === 'unstable'",
+            SHORT,
+        )
+        .await;
+    browser.click("#start").await;
+    browser.wait_until("the launch asks first", "document.querySelector('#unstable-dialog').open", SHORT).await;
+    browser.screenshot("console-unstable-warning").await;
+    browser.click("#unstable-dialog button[value=cancel]").await;
+    browser.wait_until("the dialog closes", "!document.querySelector('#unstable-dialog').open", SHORT).await;
+    let runs = server.get_json(&http, "/api/v1/runs").await;
+    assert_eq!(runs["total"], 0, "a cancelled launch starts nothing: {runs}");
+    browser.fill("#valve-lag", "1").await;
+    browser
+        .wait_until("stable again", "document.querySelector('#stability-verdict').dataset.verdict === 'stable'", SHORT)
+        .await;
 
     // A 5° step for 4 s: the live plot receives data while it runs.
     browser.fill("#duration", "4").await;
@@ -136,7 +171,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     assert_eq!(run["status"], "completed");
     assert_eq!(run["spec"]["controller"]["kp"], 65.0, "the loaded gains were used: {run}");
     browser.screenshot("console-result").await;
-    assert_no_console_errors(&browser, "console").await;
+    assert_page_is_clean(&browser, "console").await;
 
     // The archive lists it with its headline metric.
     browser.goto(&server.url("/runs")).await;
@@ -145,7 +180,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let text = browser.text(&row).await;
     assert!(text.contains("Overshoot") && text.contains("rub-125") && text.contains("completed"), "{text}");
     browser.screenshot("runs").await;
-    assert_no_console_errors(&browser, "runs").await;
+    assert_page_is_clean(&browser, "runs").await;
 
     // Its page: description, gains, metrics, plots downsampled, then full resolution when zoomed.
     browser.goto(&server.url(&format!("/runs/{run_id}"))).await;
@@ -158,7 +193,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     zoom(&browser, "#plot-angle").await;
     browser.wait_until("zoomed at full resolution", "document.querySelector('#run').dataset.zoomed === 'true' && document.querySelector('#zoom-info').textContent.includes('full resolution')", SHORT).await;
     browser.screenshot("run-zoomed").await;
-    assert_no_console_errors(&browser, "run").await;
+    assert_page_is_clean(&browser, "run").await;
     browser.close().await;
 }
 
@@ -182,11 +217,21 @@ async fn runs_are_tagged_selected_and_compared() {
     let _turn = SERIAL.lock().await;
     let Some((server, browser, http)) = setup().await else { return };
     let base = json!({"mode": "simulate", "muscle": "am-02", "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 4});
-    let mut pi = base.clone();
-    pi["controller"] = json!({"kind": "pi"});
-    let mut ff = base.clone();
-    ff["controller"] = json!({"kind": "pi_ff"});
-    let (a, b) = (simulate(&server, &http, pi).await, simulate(&server, &http, ff).await);
+    // Six runs: PI and PI + FF on the report's AM-02 sine, then PI with four other Kp.
+    let mut ids = Vec::new();
+    for controller in [
+        json!({"kind": "pi"}),
+        json!({"kind": "pi_ff"}),
+        json!({"kind": "pi", "kp": 60}),
+        json!({"kind": "pi", "kp": 90}),
+        json!({"kind": "pi", "kp": 150}),
+        json!({"kind": "pi", "kp": 180}),
+    ] {
+        let mut body = base.clone();
+        body["controller"] = controller;
+        ids.push(simulate(&server, &http, body).await);
+    }
+    let (a, b) = (ids[0], ids[1]);
 
     browser.goto(&server.url("/runs")).await;
     browser.wait_for(&format!("#runs-table tr[data-run='{b}']"), SHORT).await;
@@ -216,18 +261,22 @@ async fn runs_are_tagged_selected_and_compared() {
     sorted.sort();
     assert_eq!(order, sorted, "rows sorted by controller");
 
-    browser.click(&format!("tr[data-run='{a}'] input[type=checkbox]")).await;
-    browser.click(&format!("tr[data-run='{b}'] input[type=checkbox]")).await;
+    for id in &ids {
+        browser.click(&format!("tr[data-run='{id}'] input[type=checkbox]")).await;
+    }
     browser.click("#compare-selected").await;
-    browser.wait_until("the comparison", "document.querySelector('#plot-overlay').dataset.runs === '2'", SHORT).await;
+    browser.wait_until("the comparison", "document.querySelector('#plot-overlay').dataset.runs === '6'", SHORT).await;
     let url = browser.client().current_url().await.expect("url");
-    assert!(url.as_str().ends_with(&format!("/compare?runs={a},{b}")), "{url}");
+    let list: Vec<String> = ids.iter().map(i64::to_string).collect();
+    assert!(url.as_str().ends_with(&format!("/compare?runs={}", list.join(","))), "{url}");
+    let columns = browser.eval("return document.querySelectorAll('#compare-metrics thead th').length").await;
+    assert_eq!(columns, 7, "a metric column and one per run");
     let rms = browser.text("#compare-metrics tr[data-metric=rms_error_deg]").await;
     assert!(rms.contains('Δ'), "a delta against the first run: {rms}");
     let legend = browser.text("#plot-difference").await;
     assert!(legend.contains(&format!("run {b}")), "the difference signal of run {b}: {legend}");
     browser.screenshot("compare").await;
-    assert_no_console_errors(&browser, "compare").await;
+    assert_page_is_clean(&browser, "compare").await;
     browser.close().await;
 }
 
@@ -257,14 +306,14 @@ async fn a_three_by_three_sweep_shows_its_heat_map() {
         .await;
     let caption = browser.text("#heatmap-caption").await;
     assert!(caption.starts_with("Overshoot (%): rows kp, columns ki"), "{caption}");
-    // Overshoot grows with Kp at fixed Ki (the report's Fig. 4.x trend): first row < last row.
+    // Overshoot grows with Kp at a fixed Ki: the first row's is below the last row's.
     let column = browser.eval("return [...document.querySelectorAll('#heatmap tbody tr')].map(r => Number(r.children[1].querySelector('a').dataset.value))").await;
     let column: Vec<f64> = column.as_array().expect("cells").iter().filter_map(Value::as_f64).collect();
     assert!(column.first() < column.last(), "overshoot rises with Kp: {column:?}");
     let href = browser.eval("return document.querySelector('#heatmap td a').getAttribute('href')").await;
     assert!(href.as_str().is_some_and(|h| h.starts_with("/runs/")), "{href}");
     browser.screenshot("batches").await;
-    assert_no_console_errors(&browser, "batches").await;
+    assert_page_is_clean(&browser, "batches").await;
     browser.close().await;
 }
 
@@ -272,18 +321,20 @@ async fn a_three_by_three_sweep_shows_its_heat_map() {
 async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     let _turn = SERIAL.lock().await;
     let Some((server, browser, http)) = setup().await else { return };
-    browser.goto(&server.url("/")).await;
-    browser
-        .wait_until(
-            "the rig shows connected",
-            "document.querySelector('#st-connected').textContent === 'connected'",
-            SHORT,
-        )
-        .await;
+    open_console(&browser, &server).await;
     browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value === '65'", SHORT).await;
     browser.fill("#duration", "30").await;
     browser.click("#start").await;
     browser.wait_until("samples arrive", "window.mlLive.samplesReceived > 100", SHORT).await;
+    // A gain changed during the run reaches the core at once.
+    browser.fill("#g-kp", "70").await;
+    browser
+        .wait_until(
+            "the core applies the new gain",
+            "document.querySelector('#gains-live').textContent.includes('applied by the core')",
+            SHORT,
+        )
+        .await;
     browser.click("#estop").await;
     browser.wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED') && document.body.classList.contains('tripped')", SHORT).await;
     let trip = browser.text("#st-trip").await;
@@ -303,6 +354,10 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
         (&json!("stopped"), &json!("estop")),
         "{run}"
     );
+    let id = run["runs"][0]["id"].as_i64().expect("run id");
+    let events = server.get_json(&http, &format!("/api/v1/runs/{id}")).await["events"].clone();
+    let kinds: Vec<&str> = events.as_array().expect("events").iter().filter_map(|e| e["kind"].as_str()).collect();
+    assert!(kinds.contains(&"gains_changed"), "the live gain change is in the run's events: {kinds:?}");
     browser.screenshot("console-estop").await;
 
     browser.click("#clear-trip").await;
@@ -322,7 +377,7 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
             SHORT,
         )
         .await;
-    assert_no_console_errors(&browser, "console").await;
+    assert_page_is_clean(&browser, "console").await;
     browser.close().await;
 }
 
@@ -356,6 +411,6 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     assert!((saved["parameters"]["kd_nm_per_rad"].as_f64().unwrap_or(0.0) - kd).abs() < 0.01, "{saved}");
     assert_eq!(saved["source_runs"].as_array().map(Vec::len), Some(2), "{saved}");
     browser.screenshot("identify").await;
-    assert_no_console_errors(&browser, "identify").await;
+    assert_page_is_clean(&browser, "identify").await;
     browser.close().await;
 }

@@ -22,7 +22,7 @@ const PLOTTED_POINTS = 2000;
 
 const ui = {
   rig: null, description: null, preset: null, runId: null, running: false, tripped: false,
-  analysis: null, analysisFor: '', socket: null, reconnectMs: 500,
+  analysis: null, analysisFor: '', socket: null, reconnectMs: 500, gainsConfirmedAt: -1,
 };
 /** Live plot figures the page exposes (the E2E tests and the closing note read them). */
 const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0 };
@@ -221,9 +221,11 @@ function experimentChanged() {
 async function applyGainsLive() {
   const controller = readController();
   if (!controller || !ui.running) return;
+  const sentAt = performance.now();
   try {
     await api(`/rigs/${ui.rig}/gains`, { method: 'PUT', body: { controller } });
-    $('#gains-live').textContent = `Applied to run ${ui.runId} at ${new Date().toLocaleTimeString()} (bumpless).`;
+    // The core's confirmation (an event on the live socket) may overtake this answer.
+    if (ui.gainsConfirmedAt < sentAt) $('#gains-live').textContent = `Sent to run ${ui.runId}…`;
   } catch (e) {
     $('#gains-live').textContent = `Not applied: ${e.message}`;
   }
@@ -465,7 +467,8 @@ function onEvent(event) {
     ui.running = false;
     showResult(ui.runId);
   } else if (event.kind === 'gains_changed') {
-    $('#gains-live').textContent = `The core applied new gains at ${new Date().toLocaleTimeString()}.`;
+    ui.gainsConfirmedAt = performance.now();
+    $('#gains-live').textContent = `New gains applied by the core at ${new Date().toLocaleTimeString()} (bumpless).`;
   }
 }
 
