@@ -558,6 +558,33 @@ pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiR
     Ok((StatusCode::ACCEPTED, Json(json!({"batch_id": batch_id}))).into_response())
 }
 
+#[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+pub struct BatchesQuery {
+    /// At most this many, newest first (1..=1000, default 50).
+    limit: Option<i64>,
+}
+
+#[utoipa::path(
+    get,
+    path = "/api/v1/batches",
+    tag = "batches",
+    params(BatchesQuery),
+    responses(
+        (status = 200, description = "Batches, newest first, with their progress and request", body = crate::openapi::BatchList),
+        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "limit outside 1..=1000", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<Value>> {
+    let limit = q.limit.unwrap_or(50);
+    if !(1..=1000).contains(&limit) {
+        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
+    }
+    Ok(Json(json!({"batches": state.archive.batches(limit).await?})))
+}
+
 #[utoipa::path(
     get,
     path = "/api/v1/batches/{id}",
@@ -591,7 +618,8 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
             json!({"run_id": r.id, "status": r.status, "params": params, "metrics": r.metrics})
         })
         .collect();
-    Ok(Json(json!({"batch_id": id, "status": status, "total": total, "done": done, "runs": runs})))
+    let grid = request.get("grid").cloned().unwrap_or(Value::Null);
+    Ok(Json(json!({"batch_id": id, "status": status, "total": total, "done": done, "grid": grid, "runs": runs})))
 }
 
 #[utoipa::path(

@@ -437,12 +437,51 @@ impl Archive {
         }))
     }
 
+    /// The newest batches first: id, created_at, status, total, done (runs neither queued nor
+    /// running) and the request they were made from.
+    pub async fn batches(&self, limit: i64) -> sqlx::Result<Vec<BatchSummary>> {
+        let rows = sqlx::query(
+            "SELECT b.id, b.created_at, b.status, b.total, b.request,
+                    (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
+             FROM batches b ORDER BY b.id DESC LIMIT ?",
+        )
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .iter()
+            .map(|r| BatchSummary {
+                batch_id: r.get("id"),
+                created_at: r.get("created_at"),
+                status: r.get("status"),
+                total: r.get("total"),
+                done: r.get("done"),
+                request: json_column(r, "request"),
+            })
+            .collect())
+    }
+
     /// (status, total) of a batch.
     pub async fn batch(&self, id: i64) -> sqlx::Result<Option<(String, i64)>> {
         let row =
             sqlx::query("SELECT status, total FROM batches WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
         Ok(row.map(|r| (r.get(0), r.get(1))))
     }
+}
+
+/// A batch as `GET /batches` lists it.
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct BatchSummary {
+    pub batch_id: i64,
+    pub created_at: String,
+    /// `running` or `completed`.
+    pub status: String,
+    pub total: i64,
+    /// Runs neither queued nor running.
+    pub done: i64,
+    /// The request the batch was made from: `base` and `grid`, or `experiments`.
+    #[schema(value_type = Object)]
+    pub request: serde_json::Value,
 }
 
 const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, spec, controller_kind, reference_kind, \

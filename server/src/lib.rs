@@ -62,7 +62,7 @@ pub fn app(state: AppState, static_dir: PathBuf) -> Router {
         .route("/runs/{id}", get(api::get_run).patch(api::patch_run))
         .route("/runs/{id}/samples", get(api::get_samples))
         .route("/runs/{id}/mcap", get(api::get_mcap))
-        .route("/batches", post(api::post_batch))
+        .route("/batches", get(api::list_batches).post(api::post_batch))
         .route("/batches/{id}", get(api::get_batch))
         .route("/analysis", post(api::post_analysis))
         .route("/compare", get(api::compare))

@@ -43,6 +43,7 @@ use crate::archive::{RigParameters, RunRecord};
         crate::api::get_samples,
         crate::api::get_mcap,
         crate::api::post_batch,
+        crate::api::list_batches,
         crate::api::get_batch,
         crate::api::post_analysis,
         crate::api::compare,
@@ -308,6 +309,12 @@ pub struct BatchCreated {
     pub batch_id: i64,
 }
 
+/// `GET /batches`.
+#[derive(Serialize, ToSchema)]
+pub struct BatchList {
+    pub batches: Vec<crate::archive::BatchSummary>,
+}
+
 /// `GET /batches/{id}`.
 #[derive(Serialize, ToSchema)]
 pub struct BatchStatus {
@@ -316,6 +323,8 @@ pub struct BatchStatus {
     pub total: i64,
     /// Runs neither queued nor running.
     pub done: u64,
+    /// The grid's values per path (null for a list batch).
+    pub grid: Option<BTreeMap<String, Vec<f64>>>,
     pub runs: Vec<BatchRun>,
 }
 

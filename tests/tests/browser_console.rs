@@ -312,6 +312,13 @@ async fn a_three_by_three_sweep_shows_its_heat_map() {
     assert!(column.first() < column.last(), "overshoot rises with Kp: {column:?}");
     let href = browser.eval("return document.querySelector('#heatmap td a').getAttribute('href')").await;
     assert!(href.as_str().is_some_and(|h| h.starts_with("/runs/")), "{href}");
+    browser
+        .wait_until(
+            "the sweep is listed among the recent ones",
+            "document.querySelector('#recent-batches tbody').textContent.includes('9 / 9 completed')",
+            SHORT,
+        )
+        .await;
     browser.screenshot("batches").await;
     assert_page_is_clean(&browser, "batches").await;
     browser.close().await;

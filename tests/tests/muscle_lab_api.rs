@@ -142,6 +142,17 @@ async fn a_5_by_10_gain_sweep_runs_in_parallel_and_reports_each_run() {
     assert_eq!(grid.len(), 50, "every grid point ran once");
     let listed: Value = server.get_json(&client, &format!("/api/v1/runs?batch={batch_id}&limit=100")).await;
     assert_eq!(listed["total"], 50);
+    assert_eq!(batch["grid"]["controller.kp"], json!(kp), "the grid's values come back");
+    // The list of batches, newest first, with progress and the request.
+    let batches = server.get_json(&client, "/api/v1/batches").await;
+    let first = &batches["batches"][0];
+    assert_eq!(
+        (first["batch_id"].as_i64(), first["total"].as_i64(), first["done"].as_i64()),
+        (Some(batch_id), Some(50), Some(50))
+    );
+    assert_eq!((&first["status"], &first["request"]["base"]["muscle"]), (&json!("completed"), &json!("am-02")));
+    let refused = client.get(server.url("/api/v1/batches?limit=0")).send().await.unwrap();
+    assert_eq!(refused.status(), StatusCode::UNPROCESSABLE_ENTITY);
 }
 
 #[tokio::test]

@@ -20,7 +20,7 @@ const ROUTES: &[(&str, &[&str])] = &[
     ("/api/v1/runs/{id}", &["get", "patch"]),
     ("/api/v1/runs/{id}/samples", &["get"]),
     ("/api/v1/runs/{id}/mcap", &["get"]),
-    ("/api/v1/batches", &["post"]),
+    ("/api/v1/batches", &["get", "post"]),
     ("/api/v1/batches/{id}", &["get"]),
     ("/api/v1/analysis", &["post"]),
     ("/api/v1/compare", &["get"]),
@@ -119,6 +119,6 @@ async fn every_documented_get_without_parameters_is_served_as_documented() {
         assert!(documented["content"].get(media).is_some(), "GET {path} answered {media}, documented {documented}");
         checked += 1;
     }
-    // /rigs, /presets, /runs, /compare, /openapi.json.
-    assert_eq!(checked, 5);
+    // /rigs, /presets, /runs, /batches, /compare, /openapi.json.
+    assert_eq!(checked, 6);
 }

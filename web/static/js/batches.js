@@ -67,6 +67,7 @@ async function start(event) {
     const [rows, cols] = Object.keys(body.grid);
     history.replaceState(null, '', `/batches?id=${id}&rows=${rows}&cols=${cols}`);
     watch(id);
+    recent();
   } catch (e) {
     $('#batch-error').textContent = e.message;
   }
@@ -87,7 +88,7 @@ async function watch(id) {
     if (token !== polling) return;
     latest = batch;
     render(batch);
-    if (batch.status !== 'running' && batch.done >= batch.total) return;
+    if (batch.status !== 'running' && batch.done >= batch.total) { recent(); return; }
     await sleep(500);
   }
 }
@@ -163,6 +164,27 @@ function runsTable(batch, paths, keys) {
     ...keys.map((k) => el('td', { class: 'num' }, fmt((r.metrics || {})[k], METRICS[k] ? METRICS[k][2] : 3))))));
 }
 
+async function recent() {
+  try {
+    const { batches } = await api('/batches?limit=20');
+    $('#recent-batches tbody').replaceChildren(...batches.map((b) => {
+      const base = b.request.base || {};
+      const grid = b.request.grid || {};
+      const paths = Object.keys(grid);
+      const rows = paths.map((p) => `${p.replace('controller.', '')} ×${grid[p].length}`).join(', ');
+      const ref = base.reference ? base.reference.kind : `${(b.request.experiments || []).length} experiments`;
+      const link = paths.length === 2 ? `/batches?id=${b.batch_id}&rows=${paths[0]}&cols=${paths[1]}` : `/batches?id=${b.batch_id}`;
+      return el('tr', {}, el('td', {}, el('a', { href: link }, `batch ${b.batch_id}`)),
+        el('td', {}, new Date(b.created_at).toLocaleString()),
+        el('td', {}, [base.muscle, base.controller && base.controller.kind, ref].filter(Boolean).join(' ')),
+        el('td', {}, rows || 'list'), el('td', {}, `${b.done} / ${b.total} ${b.status}`));
+    }));
+    if (!batches.length) $('#recent-batches tbody').replaceChildren(el('tr', {}, el('td', { colspan: 5, class: 'hint' }, 'no sweeps yet')));
+  } catch (e) {
+    toast(`Cannot list batches: ${e.message}`, { error: true });
+  }
+}
+
 $('#b-controller').addEventListener('change', fillGainSelects);
 $('#batch-form').addEventListener('input', updateSize);
 $('#batch-form').addEventListener('submit', start);
@@ -170,3 +192,4 @@ $('#b-metric').addEventListener('change', () => latest && render(latest));
 fillGainSelects();
 const id = new URLSearchParams(location.search).get('id');
 if (id && /^\d+$/.test(id)) watch(Number(id));
+recent();

@@ -30,7 +30,9 @@ export async function api(path, { method = 'GET', body } = {}) {
 export function fmt(value, digits = 3) {
   if (value === null || value === undefined || Number.isNaN(value)) return '–';
   if (typeof value !== 'number') return String(value);
-  if (value !== 0 && (Math.abs(value) < 10 ** -digits || Math.abs(value) >= 1e6)) return value.toExponential(2);
+  const magnitude = Math.abs(value);
+  if (value !== 0 && (magnitude < 1e-4 || magnitude >= 1e6)) return value.toExponential(Math.max(2, digits - 1));
+  if (value !== 0 && magnitude < 10 ** (2 - digits)) return value.toPrecision(Math.max(3, digits)); // keep 3+ significant digits
   return value.toFixed(digits);
 }
 

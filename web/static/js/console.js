@@ -291,7 +291,7 @@ function showAnalysis(a) {
   verdict.dataset.verdict = kind;
   $('#an-gm').textContent = a.gain_margin_db === null ? '∞' : `${fmt(a.gain_margin_db, 1)} dB`;
   $('#an-pm').textContent = a.phase_margin_deg === null ? '∞' : `${fmt(a.phase_margin_deg, 1)}°`;
-  $('#an-dm').textContent = a.delay_margin_s === null ? '∞' : `${fmt(a.delay_margin_s * 1000, 1)} ms`;
+  $('#an-dm').textContent = !a.stable ? 'none' : a.delay_margin_s === null ? '∞' : `${fmt(a.delay_margin_s * 1000, 1)} ms`;
   $('#an-xo').textContent = a.crossover_hz === null ? '–' : `${fmt(a.crossover_hz, 2)} Hz`;
   $('#an-poles').replaceChildren(...a.poles.map((p) => el('li', { class: p.re >= 0 ? 'bad' : '' },
     `${fmt(p.re, 2)} ${p.im < 0 ? '−' : '+'} ${fmt(Math.abs(p.im), 2)}j`)));
