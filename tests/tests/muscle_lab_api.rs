@@ -423,3 +423,23 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
     assert_eq!(status, StatusCode::OK, "{sent}");
     assert_eq!(sent, json!({"rig": "sim", "command": "stop", "sent": true}));
 }
+
+#[tokio::test]
+async fn a_realtime_free_vibration_on_the_rig_is_released_and_identified() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "reference": {"kind": "free_vibration", "initial_deg": 10}, "duration_s": 3});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let run = server.wait_for_run(&client, created["run_id"].as_i64().unwrap(), Duration::from_secs(20)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    // The core released the link from 10° (the rig's first sample), and Table 3.2's RUB-125 Kd and
+    // c come back from the decay.
+    let samples = server.get_json(&client, &format!("/api/v1/runs/{}/samples?max_points=10", run["id"])).await;
+    assert!((samples["theta_deg"][0].as_f64().unwrap() - 10.0).abs() < 0.1, "{samples}");
+    let kd = run["identification"]["kd_nm_per_rad"].as_f64().unwrap_or(0.0);
+    let c = run["identification"]["c_nm_s_per_rad"].as_f64().unwrap_or(0.0);
+    assert!((kd - 82.2).abs() / 82.2 < 0.02, "Kd {kd}: {run}");
+    assert!((c - 0.476).abs() / 0.476 < 0.05, "c {c}: {run}");
+}

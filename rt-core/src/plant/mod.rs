@@ -193,6 +193,11 @@ impl Rig for SimRig {
         PressureCommand { p1_pa: p0, p2_pa: p0 }
     }
 
+    fn place_link(&mut self, theta_rad: f64) -> bool {
+        self.hold_at(theta_rad);
+        true
+    }
+
     fn advance(&mut self, dt_s: f64) {
         let s = self.state;
         let d = &self.dynamics;
