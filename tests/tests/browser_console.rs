@@ -418,6 +418,19 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     assert!((saved["parameters"]["kd_nm_per_rad"].as_f64().unwrap_or(0.0) - kd).abs() < 0.01, "{saved}");
     assert_eq!(saved["source_runs"].as_array().map(Vec::len), Some(2), "{saved}");
     browser.screenshot("identify").await;
+
+    // The same tests on the rig, in real time.
+    browser.wait_for("#id-target", SHORT).await.select_by_value("rig:sim").await.expect("choose the rig");
+    browser.click("#run-identification").await;
+    browser.wait_until("the rig's tests start", "document.querySelector('#save-parameters').disabled", SHORT).await;
+    browser
+        .wait_until("the rig's tests identified", "!document.querySelector('#save-parameters').disabled", LONG)
+        .await;
+    let kd = browser.eval(&identified("kd_nm_per_rad")).await.as_f64().expect("Kd");
+    assert!((kd - 82.2).abs() / 82.2 < 0.02, "Kd on the rig {kd}");
+    let runs = server.get_json(&http, "/api/v1/runs?rig=sim").await;
+    assert_eq!(runs["total"], 2, "both tests ran on the rig: {runs}");
+    browser.screenshot("identify-rig").await;
     assert_page_is_clean(&browser, "identify").await;
     browser.close().await;
 }
