@@ -325,6 +325,7 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
 #[into_params(parameter_in = Query)]
 pub struct RunsQuery {
     muscle: Option<String>,
+    /// `pi`, `pi_ff`, or `none` for open-loop runs.
     controller: Option<String>,
     reference: Option<String>,
     status: Option<String>,

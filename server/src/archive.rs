@@ -525,7 +525,13 @@ fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
         }
     };
     eq(q, "muscle", &f.muscle);
-    eq(q, "controller_kind", &f.controller);
+    match f.controller.as_deref() {
+        // Open-loop runs (free vibration, static) have no controller.
+        Some("none") => {
+            q.push(" AND controller_kind IS NULL");
+        }
+        _ => eq(q, "controller_kind", &f.controller),
+    }
     eq(q, "reference_kind", &f.reference);
     eq(q, "status", &f.status);
     eq(q, "rig", &f.rig);

@@ -442,4 +442,9 @@ async fn a_realtime_free_vibration_on_the_rig_is_released_and_identified() {
     let c = run["identification"]["c_nm_s_per_rad"].as_f64().unwrap_or(0.0);
     assert!((kd - 82.2).abs() / 82.2 < 0.02, "Kd {kd}: {run}");
     assert!((c - 0.476).abs() / 0.476 < 0.05, "c {c}: {run}");
+    // Open-loop runs are found by controller=none.
+    let open_loop = server.get_json(&client, "/api/v1/runs?controller=none").await;
+    assert_eq!((open_loop["total"].as_i64(), &open_loop["runs"][0]["id"]), (Some(1), &run["id"]), "{open_loop}");
+    let closed_loop = server.get_json(&client, "/api/v1/runs?controller=pi").await;
+    assert_eq!(closed_loop["total"], 0, "{closed_loop}");
 }
