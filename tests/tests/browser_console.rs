@@ -275,6 +275,11 @@ async fn runs_are_tagged_selected_and_compared() {
     assert!(rms.contains('Δ'), "a delta against the first run: {rms}");
     let legend = browser.text("#plot-difference").await;
     assert!(legend.contains(&format!("run {b}")), "the difference signal of run {b}: {legend}");
+    let overlay = browser.text("#plot-overlay").await;
+    assert!(
+        overlay.contains("pi kp 60 sine") && overlay.contains("pi_ff sine"),
+        "legends tell the runs apart: {overlay}"
+    );
     browser.screenshot("compare").await;
     assert_page_is_clean(&browser, "compare").await;
     browser.close().await;

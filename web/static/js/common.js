@@ -32,7 +32,7 @@ export function fmt(value, digits = 3) {
   if (typeof value !== 'number') return String(value);
   const magnitude = Math.abs(value);
   if (value !== 0 && (magnitude < 1e-4 || magnitude >= 1e6)) return value.toExponential(Math.max(2, digits - 1));
-  if (value !== 0 && magnitude < 10 ** (2 - digits)) return value.toPrecision(Math.max(3, digits)); // keep 3+ significant digits
+  if (value !== 0 && magnitude < 0.01) return value.toPrecision(Math.max(3, digits)); // Kc, θ/ΔP: keep their digits
   return value.toFixed(digits);
 }
 

@@ -11,8 +11,11 @@ function ids() {
   return $('#compare-runs').value.split(',').map((s) => s.trim()).filter(Boolean);
 }
 
+/** "run 7: am-02 pi kp 60 sine": what tells the runs apart, gains the description set included. */
 function describe(run) {
-  return `run ${run.id}: ${run.muscle} ${run.controller_kind || 'open loop'} ${run.reference_kind}`;
+  const controller = (run.spec || {}).controller || {};
+  const gains = Object.entries(controller).filter(([k]) => k !== 'kind').map(([k, v]) => `${k} ${v}`).join(' ');
+  return `run ${run.id}: ${run.muscle} ${run.controller_kind || 'open loop'}${gains ? ` ${gains}` : ''} ${run.reference_kind}`;
 }
 
 function replot(container, existing, opts, data) {
