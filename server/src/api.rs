@@ -38,6 +38,15 @@ pub struct Path<T>(pub T);
 #[from_request(via(axum::extract::Query), rejection(ApiError))]
 pub struct Query<T>(pub T);
 
+/// A list's `limit`: 50 unless given, at most 1000.
+fn list_limit(limit: Option<i64>) -> ApiResult<i64> {
+    let limit = limit.unwrap_or(50);
+    if !(1..=1000).contains(&limit) {
+        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
+    }
+    Ok(limit)
+}
+
 fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
     state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
 }
@@ -352,10 +361,10 @@ pub struct RunsQuery {
     )
 )]
 pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<Value>> {
-    let limit = q.limit.unwrap_or(50);
+    let limit = list_limit(q.limit)?;
     let offset = q.offset.unwrap_or(0);
-    if !(1..=1000).contains(&limit) || offset < 0 {
-        return Err(ApiError::invalid("limit must be 1..=1000 and offset ≥ 0", Some("limit".into())));
+    if offset < 0 {
+        return Err(ApiError::invalid("offset must be ≥ 0", Some("offset".into())));
     }
     let filter = RunFilter {
         muscle: q.muscle,
@@ -579,10 +588,7 @@ pub struct BatchesQuery {
     )
 )]
 pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<Value>> {
-    let limit = q.limit.unwrap_or(50);
-    if !(1..=1000).contains(&limit) {
-        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
-    }
+    let limit = list_limit(q.limit)?;
     Ok(Json(json!({"batches": state.archive.batches(limit).await?})))
 }
 

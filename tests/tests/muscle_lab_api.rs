@@ -238,6 +238,7 @@ async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
         ("a run id that is no number", client.get(server.url("/api/v1/runs/abc")), 400),
         ("a limit that is no number", client.get(server.url("/api/v1/runs?limit=abc")), 400),
         ("a limit out of range", client.get(server.url("/api/v1/runs?limit=0")), 422),
+        ("a negative offset", client.get(server.url("/api/v1/runs?offset=-1")), 422),
         ("bad batch grid", client.post(server.url("/api/v1/batches")).json(&json!({"base": base(), "grid": {"controller.kp": []}})), 422),
         ("bad compare list", client.get(server.url("/api/v1/compare?runs=1,x")), 422),
         ("bad gains", client.put(server.url("/api/v1/rigs/sim/gains")).json(&json!({"controller": {"kind": "pi", "kp": f64::MAX}})), 422),
