@@ -58,6 +58,18 @@ async fn open_console(browser: &Browser, server: &Server) {
     browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value !== ''", SHORT).await;
 }
 
+/// Presses `keys` together (down in order, up in reverse), as a keyboard would.
+async fn press(browser: &Browser, keys: &[Key]) {
+    let mut actions = KeyActions::new("keyboard".into());
+    for key in keys {
+        actions = actions.then(KeyAction::Down { value: (*key).into() });
+    }
+    for key in keys.iter().rev() {
+        actions = actions.then(KeyAction::Up { value: (*key).into() });
+    }
+    browser.client().perform_actions(actions).await.expect("keys");
+}
+
 async fn value_of(browser: &Browser, css: &str) -> String {
     let js = format!("return document.querySelector({css:?}).value");
     browser.eval(&js).await.as_str().unwrap_or_default().to_string()
@@ -336,7 +348,14 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     open_console(&browser, &server).await;
     browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value === '65'", SHORT).await;
     browser.fill("#duration", "30").await;
-    browser.click("#start").await;
+    // Keyboard only: Tab from the duration field to Start, and Enter launches.
+    let mut tabs = 0;
+    while browser.eval("return document.activeElement.id").await != "start" {
+        tabs += 1;
+        assert!(tabs < 10, "Start is not reachable with Tab from the duration field");
+        press(&browser, &[Key::Tab]).await;
+    }
+    press(&browser, &[Key::Enter]).await;
     browser.wait_until("samples arrive", "window.mlLive.samplesReceived > 100", SHORT).await;
     // A gain changed during the run reaches the core at once.
     browser.fill("#g-kp", "70").await;
@@ -376,12 +395,7 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     browser.wait_until("armed again", "document.querySelector('#st-trip').textContent === 'armed'", SHORT).await;
     // Shift+Esc trips it again, wherever the focus is (here in a gain field).
     browser.click("#g-ki").await;
-    let keys = KeyActions::new("keyboard".into())
-        .then(KeyAction::Down { value: Key::Shift.into() })
-        .then(KeyAction::Down { value: Key::Escape.into() })
-        .then(KeyAction::Up { value: Key::Escape.into() })
-        .then(KeyAction::Up { value: Key::Shift.into() });
-    browser.client().perform_actions(keys).await.expect("keys");
+    press(&browser, &[Key::Shift, Key::Escape]).await;
     browser
         .wait_until(
             "the keyboard trip shows",
