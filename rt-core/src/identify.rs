@@ -79,12 +79,11 @@ pub struct FreeVibrationFit {
     pub c_nm_s_per_rad: f64,
 }
 
-/// Identifies what the run's program allows, with the preset's J (and Table 4.1's Kd for a static
-/// test on its own).
+/// Identifies what the run's program allows, with the plant's J (and, for a static test on its own,
+/// the plant's Kd: Table 4.1's unless the description gave an identified one).
 pub fn from_run(config: &ExperimentConfig, samples: &[Sample]) -> Identification {
-    let preset = config.preset();
     match &config.program {
-        Program::FreeVibration { .. } => match free_vibration(samples, preset.pi.j_kg_m2) {
+        Program::FreeVibration { .. } => match free_vibration(samples, config.plant.j_kg_m2) {
             Ok(fit) => Identification {
                 period_s: Some(fit.period_s),
                 damping_ratio: Some(fit.damping_ratio),
@@ -98,7 +97,7 @@ pub fn from_run(config: &ExperimentConfig, samples: &[Sample]) -> Identification
         },
         Program::Static { hold_s, .. } => {
             let points = static_points(samples, *hold_s);
-            let kd = preset.pi.kd_nm_per_rad;
+            let kd = config.plant.kd_nm_per_rad;
             let slope = theta_per_dp(&points).ok();
             Identification {
                 theta_per_dp_rad_per_pa: slope,

@@ -32,7 +32,7 @@ pub enum ClientMessage {
     /// Replaces the running experiment's gains between two ticks, bumplessly.
     SetGains { controller: ControllerSpec },
     /// Starts an experiment (the description of `rt-core simulate`) on the rig.
-    Start { experiment: ExperimentSpec },
+    Start { experiment: Box<ExperimentSpec> },
     /// Ends the running experiment; the rig goes to its safe state.
     Stop,
     /// Emergency stop: safe state on the next tick, latched as a trip until cleared.
@@ -41,6 +41,13 @@ pub enum ClientMessage {
     ClearTrip,
     /// Keeps the watchdog fed while an experiment runs.
     Heartbeat,
+}
+
+impl ClientMessage {
+    /// `Start` for a description (boxed: it is much the largest message).
+    pub fn start(experiment: ExperimentSpec) -> ClientMessage {
+        ClientMessage::Start { experiment: Box::new(experiment) }
+    }
 }
 
 /// Whether a connection may command the rig.

@@ -205,6 +205,14 @@ pub struct PlantSpec {
     pub quantization: Option<bool>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub noise: Option<bool>,
+    /// Identified parameters in place of Table 4.1's (e.g. a rig's, from `/identify`): the
+    /// mechanics use them and the nonlinear force laws are re-derived to linearize to them.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kd_nm_per_rad: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub c_nm_s_per_rad: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub kc_m3: Option<f64>,
 }
 
 /// Safety envelope overrides; crossing one trips the rig to its safe state.
@@ -409,8 +417,24 @@ impl ExperimentSpec {
     }
 
     fn resolve_plant(&self, preset: &MusclePreset) -> Result<PlantConfig, SpecError> {
-        let mut plant = PlantConfig::from_preset(preset);
         let p = &self.plant;
+        // Identified parameters replace the table's before anything is derived from them.
+        let mut identified = *preset;
+        for (field, value, target, max) in [
+            ("plant.kd_nm_per_rad", p.kd_nm_per_rad, &mut identified.pi.kd_nm_per_rad, 1e4),
+            ("plant.c_nm_s_per_rad", p.c_nm_s_per_rad, &mut identified.pi.c_nm_s_per_rad, 1e3),
+            ("plant.kc_m3", p.kc_m3, &mut identified.pi.kc_m3, 1.0),
+        ] {
+            if let Some(value) = value {
+                check_finite(field, value)?;
+                if value <= 0.0 || value > max {
+                    return Err(SpecError::invalid(field, format!("{value} must be above 0 and at most {max} (SI)")));
+                }
+                *target = value;
+            }
+        }
+        let preset = &identified;
+        let mut plant = PlantConfig::from_preset(preset);
         if let Some(model) = p.model {
             plant.model = model;
         }
@@ -510,6 +534,24 @@ mod tests {
         assert_eq!(gains.feed_forward.unwrap().error_against, ErrorAgainst::Filtered);
     }
 
+    /// Identified Kd, c and Kc replace Table 4.1's, and the nonlinear plant is re-derived to match
+    /// them: a simulated static test then measures θ/ΔP = Kc/Kd of the overrides, not the table's.
+    #[test]
+    fn identified_parameters_replace_the_tables_and_the_plant_follows_them() {
+        let c = resolve(
+            r#"{"muscle": "rub-125", "reference": {"kind": "static", "dp_psi": [-4, -2, 2, 4], "hold_s": 1.5},
+                "duration_s": 6, "plant": {"kd_nm_per_rad": 100, "c_nm_s_per_rad": 0.6, "kc_m3": 2.5e-4}}"#,
+        )
+        .unwrap();
+        assert_eq!((c.plant.kd_nm_per_rad, c.plant.c_nm_s_per_rad, c.plant.kc_m3), (100.0, 0.6, 2.5e-4));
+        let run = crate::runner::simulate(&c);
+        let slope = crate::identify::from_run(&c, &run.samples).theta_per_dp_rad_per_pa.expect("a static fit");
+        let expected = 2.5e-4 / 100.0;
+        assert!((slope - expected).abs() / expected < 0.02, "θ/ΔP {slope:e}, expected {expected:e}");
+        let table = PlantConfig::from_preset(MuscleId::Rub125.preset());
+        assert!((slope - table.kc_m3 / table.kd_nm_per_rad).abs() / expected > 0.1, "not the table's");
+    }
+
     /// Each bad description is refused with a message naming what is wrong.
     #[test]
     fn bad_descriptions_are_refused_with_the_field_named() {
@@ -528,6 +570,8 @@ mod tests {
             (r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}}"#.into(), "duration_s: is required"),
             (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "plant": {{"pressure_lag_s": "fast"}}}}"#), "invalid type"),
             (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "limits": {{"max_pressure_psi": 10}}}}"#), "limits.max_pressure_psi"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "plant": {{"kd_nm_per_rad": 0}}}}"#), "plant.kd_nm_per_rad: 0 must be above 0"),
+            (format!(r#"{{{base}, "reference": {{"kind": "step", "amplitude_deg": 5}}, "plant": {{"kc_m3": -1e-4}}}}"#), "plant.kc_m3"),
         ];
         for (json, expected) in cases {
             let err = resolve(&json).expect_err(&json).to_string();

@@ -166,7 +166,7 @@ impl RigHandle {
             .await?;
         state.active = Some(ActiveRun { run_id, config, core_run: None });
         drop(state);
-        if let Err(e) = self.send(ClientMessage::Start { experiment: spec }) {
+        if let Err(e) = self.send(ClientMessage::start(spec)) {
             self.state.lock().await.active = None;
             archive.finish_run(run_id, "aborted", Some("rig not connected"), &json!({}), &json!({})).await?;
             return Err(e);

@@ -450,6 +450,30 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     let runs = server.get_json(&http, "/api/v1/runs?rig=sim").await;
     assert_eq!(runs["total"], 2, "both tests ran on the rig: {runs}");
     browser.screenshot("identify-rig").await;
+
+    // The console's stability check uses the rig's saved parameters, by choice. With a much softer
+    // spring saved (Kd 30 N·m/rad), its phase margin differs from Table 4.1's 8.8°.
+    let soft = json!({"kd_nm_per_rad": 30.0, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
+    let saved = http.put(server.url("/api/v1/rigs/sim/parameters")).json(&soft).send().await.expect("PUT");
+    assert_eq!(saved.status(), 200);
+    open_console(&browser, &server).await;
+    browser.wait_for("#identified-row", SHORT).await;
+    let text = browser.text("#identified-row").await;
+    assert!(text.contains("identified Kd 30.00"), "{text}");
+    let with_identified = browser
+        .wait_until("margins with the identified parameters", "document.querySelector('#stability-verdict').dataset.verdict && document.querySelector('#an-pm').textContent", SHORT)
+        .await;
+    assert!(!with_identified.as_str().unwrap_or_default().starts_with("8.8"), "{with_identified}");
+    browser.click("#use-identified").await;
+    browser
+        .wait_until(
+            "Table 4.1's margins again",
+            "document.querySelector('#an-pm').textContent.startsWith('8.8')",
+            SHORT,
+        )
+        .await;
+    browser.screenshot("console-identified").await;
+    assert_page_is_clean(&browser, "console").await;
     assert_page_is_clean(&browser, "identify").await;
     browser.close().await;
 }

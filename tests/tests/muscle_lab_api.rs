@@ -449,3 +449,23 @@ async fn a_realtime_free_vibration_on_the_rig_is_released_and_identified() {
     let closed_loop = server.get_json(&client, "/api/v1/runs?controller=pi").await;
     assert_eq!(closed_loop["total"], 0, "{closed_loop}");
 }
+
+#[tokio::test]
+async fn the_stability_check_takes_identified_parameters_in_place_of_the_tables() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let body = |plant: Value| {
+        json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+               "duration_s": 3, "plant": plant})
+    };
+    let (status, table) = server.post_json(&client, "/api/v1/analysis", body(json!({}))).await;
+    assert_eq!(status, StatusCode::OK, "{table}");
+    let (status, soft) = server.post_json(&client, "/api/v1/analysis", body(json!({"kd_nm_per_rad": 30.0}))).await;
+    assert_eq!(status, StatusCode::OK, "{soft}");
+    let (pm_table, pm_soft) = (table["phase_margin_deg"].as_f64().unwrap(), soft["phase_margin_deg"].as_f64().unwrap());
+    assert!((pm_table - 8.8).abs() < 0.1, "Table 4.1: {table}");
+    assert!((pm_soft - pm_table).abs() > 1.0, "a softer spring moves the margin: {pm_soft} vs {pm_table}");
+    let (status, problem) = server.post_json(&client, "/api/v1/analysis", body(json!({"c_nm_s_per_rad": -1}))).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
+    assert_eq!(problem["field"], "plant.c_nm_s_per_rad", "{problem}");
+}

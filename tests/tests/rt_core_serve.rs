@@ -78,7 +78,7 @@ fn a_2_s_step_delivers_every_sample_in_sequence() {
     let mut client = control(&core);
     assert_eq!(client.rig.name, "sim");
     assert_eq!(client.rig.rate_hz, 1000.0);
-    client.send(&ClientMessage::Start { experiment: step(2.0) }).unwrap();
+    client.send(&ClientMessage::start(step(2.0))).unwrap();
     let run = follow(&mut client, Duration::from_secs(10), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 2000)), "errors: {:?}", run.errors);
     assert_eq!(run.samples.len(), 2000);
@@ -93,7 +93,7 @@ fn gains_change_mid_run() {
     let mut client = control(&core);
     let sine = spec(serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi", "kp": 65, "ki": 1000},
         "reference": {"kind": "sine", "amplitude_deg": 3, "period_s": 1}, "duration_s": 2}));
-    client.send(&ClientMessage::Start { experiment: sine }).unwrap();
+    client.send(&ClientMessage::start(sine)).unwrap();
     let mut sent = false;
     let run = follow(&mut client, Duration::from_secs(10), true, |c, samples| {
         if !sent && samples.len() >= 500 {
@@ -117,7 +117,7 @@ fn estop_commands_p0_at_once_and_latches_until_cleared() {
     let core = Core::start(&[]);
     let mut client = control(&core);
     let p0 = client.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
-    client.send(&ClientMessage::Start { experiment: step(5.0) }).unwrap();
+    client.send(&ClientMessage::start(step(5.0))).unwrap();
     let mut sent_at: Option<usize> = None;
     let run = follow(&mut client, Duration::from_secs(10), true, |c, samples| {
         if sent_at.is_none() && samples.len() >= 300 {
@@ -134,11 +134,11 @@ fn estop_commands_p0_at_once_and_latches_until_cleared() {
     assert!(run.events.iter().any(|e| matches!(e, CoreEvent::Tripped { .. })));
 
     // Latched: a new start is refused until the trip is cleared.
-    client.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    client.send(&ClientMessage::start(step(0.5))).unwrap();
     let refused = follow(&mut client, Duration::from_millis(500), true, |_, _| {});
     assert!(refused.errors.iter().any(|e| e.contains("tripped")), "{:?}", refused.errors);
     client.send(&ClientMessage::ClearTrip).unwrap();
-    client.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    client.send(&ClientMessage::start(step(0.5))).unwrap();
     let again = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
     assert!(again.events.iter().any(|e| matches!(e, CoreEvent::TripCleared)));
     assert_eq!(again.ended, Some((EndReason::Completed, 500)));
@@ -149,7 +149,7 @@ fn silence_trips_the_watchdog_within_its_time_plus_one_tick() {
     let core = Core::start(&["--watchdog-ms", "250"]);
     let mut client = control(&core);
     let p0 = client.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
-    client.send(&ClientMessage::Start { experiment: step(5.0) }).unwrap();
+    client.send(&ClientMessage::start(step(5.0))).unwrap();
     let run = follow(&mut client, Duration::from_secs(10), false, |_, _| {});
     let (reason, count) = run.ended.expect("the run ended");
     assert_eq!(reason, EndReason::Watchdog);
@@ -181,7 +181,7 @@ fn garbage_truncated_and_oversized_frames_get_errors_and_the_core_keeps_serving(
     expect_error(&mut client, &oversized, Duration::from_secs(5), "exceeds");
     expect_error(&mut client, b"\x00\x00\x01\x00{\"type\":", Duration::from_secs(3), "truncated");
     assert!(core.is_running());
-    client.send(&ClientMessage::Start { experiment: step(0.3) }).unwrap();
+    client.send(&ClientMessage::start(step(0.3))).unwrap();
     let run = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 300)), "{:?}", run.errors);
 }
@@ -196,7 +196,7 @@ fn a_second_client_observes_read_only() {
     let refused = follow(&mut observer, Duration::from_millis(500), false, |_, _| {});
     assert!(refused.errors.iter().any(|e| e.contains("read-only")), "{:?}", refused.errors);
 
-    controller.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    controller.send(&ClientMessage::start(step(0.5))).unwrap();
     let watched = std::thread::spawn(move || follow(&mut observer, Duration::from_secs(5), false, |_, _| {}));
     let run = follow(&mut controller, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 500)));
@@ -213,11 +213,11 @@ fn tcp_clients_get_the_same_service_and_loop_statistics() {
     assert_eq!(client.rig.rate_hz, 2000.0);
     let mut experiment = step(0.5);
     experiment.rate_hz = Some(1000.0);
-    client.send(&ClientMessage::Start { experiment }).unwrap();
+    client.send(&ClientMessage::start(experiment)).unwrap();
     let refused = follow(&mut client, Duration::from_millis(300), true, |_, _| {});
     assert!(refused.errors.iter().any(|e| e.contains("rate_hz")), "{:?}", refused.errors);
 
-    client.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    client.send(&ClientMessage::start(step(0.5))).unwrap();
     let run = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 1000)), "0.5 s at 2 kHz");
     let deadline = Instant::now() + Duration::from_secs(3);
@@ -239,7 +239,7 @@ fn the_core_survives_losing_its_server_and_serves_the_next_one() {
     let mut core = Core::start(&[]);
     let p0 = {
         let mut first = control(&core);
-        first.send(&ClientMessage::Start { experiment: step(10.0) }).unwrap();
+        first.send(&ClientMessage::start(step(10.0))).unwrap();
         let started = follow(&mut first, Duration::from_millis(500), true, |_, _| {});
         assert!(started.events.iter().any(|e| matches!(e, CoreEvent::ExperimentStarted { .. })));
         first.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI
@@ -262,7 +262,7 @@ fn the_core_survives_losing_its_server_and_serves_the_next_one() {
     assert_eq!(state.trip.map(|t| t.reason.as_str()), Some("watchdog"));
     assert!((state.p1_psi * rt_core::units::PA_PER_PSI - p0).abs() < 0.2 * rt_core::units::PA_PER_PSI, "{state:?}");
     next.send(&ClientMessage::ClearTrip).unwrap();
-    next.send(&ClientMessage::Start { experiment: step(0.5) }).unwrap();
+    next.send(&ClientMessage::start(step(0.5))).unwrap();
     let run = follow(&mut next, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 500)), "{:?}", run.errors);
 }

@@ -176,7 +176,7 @@ impl Hub {
                 Ok(gains) => RtCommand::SetGains(gains),
                 Err(e) => return self.error(id, &e.to_string()),
             },
-            ClientMessage::Start { experiment } => match self.build(experiment) {
+            ClientMessage::Start { experiment } => match self.build(*experiment) {
                 Ok(command) => command,
                 Err(message) => return self.error(id, &message),
             },

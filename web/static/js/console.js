@@ -22,7 +22,7 @@ const PLOTTED_POINTS = 2000;
 
 const ui = {
   rig: null, description: null, preset: null, runId: null, running: false, tripped: false,
-  analysis: null, analysisFor: '', socket: null, reconnectMs: 500, gainsConfirmedAt: -1,
+  analysis: null, analysisFor: '', socket: null, reconnectMs: 500, gainsConfirmedAt: -1, identified: null,
 };
 /** Live plot figures the page exposes (the E2E tests and the closing note read them). */
 const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0 };
@@ -238,6 +238,11 @@ function analysisBody() {
   if (lagError) return null;
   const body = { muscle: ui.preset.id, ...experiment, plant: {} };
   if (lagMs !== null) body.plant.pressure_lag_s = lagMs / 1000;
+  if (ui.identified && $('#use-identified').checked) {
+    for (const key of ['kd_nm_per_rad', 'c_nm_s_per_rad', 'kc_m3']) {
+      if (ui.identified[key]) body.plant[key] = ui.identified[key];
+    }
+  }
   if (ui.description) body.rate_hz = ui.description.rate_hz;
   return body;
 }
@@ -474,11 +479,24 @@ function onEvent(event) {
 
 // ---------------------------------------------------------------- start
 
+/** The rig's parameters saved from /identify, which the stability check then uses (by choice). */
+async function loadIdentified(name) {
+  const saved = await api(`/rigs/${encodeURIComponent(name)}/parameters`);
+  ui.identified = saved.parameters;
+  $('#identified-row').hidden = !saved.parameters;
+  if (saved.parameters) {
+    const p = saved.parameters;
+    $('#identified-text').textContent = `Use rig ${name}'s identified Kd ${fmt(p.kd_nm_per_rad, 2)} N·m/rad, `
+      + `c ${fmt(p.c_nm_s_per_rad, 3)} N·m·s/rad${p.kc_m3 ? `, Kc ${fmt(p.kc_m3, 4)} m³` : ''} (saved ${new Date(saved.saved_at).toLocaleDateString()})`;
+  }
+}
+
 async function selectRig(name) {
   ui.rig = name;
   localStorage.setItem('muscle-lab.rig', name);
   const rig = await api(`/rigs/${encodeURIComponent(name)}`);
   ui.description = rig.rig;
+  await loadIdentified(name); // before any stability check runs
   const all = await presets();
   const preset = all[rig.muscle] || all['rub-125'];
   const muscleChanged = !ui.preset || ui.preset.id !== preset.id;
@@ -498,6 +516,7 @@ function start() {
   $('#controller-kind').addEventListener('change', () => { showGainFields(); gainsChanged(); });
   $$('#controller-form input, #controller-form select').forEach((i) => i.addEventListener('input', gainsChanged));
   $('#valve-lag').addEventListener('input', experimentChanged);
+  $('#use-identified').addEventListener('change', experimentChanged);
   $('#ref-kind').addEventListener('change', () => { buildReferenceFields(); experimentChanged(); });
   $('#duration').addEventListener('input', experimentChanged);
   $('#load-table-41').addEventListener('click', () => loadTable('4.1'));
