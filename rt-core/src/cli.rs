@@ -5,7 +5,7 @@
 //! Exit codes: 0 on success, 2 when the description (or the command line) is unusable, 1 when
 //! something else fails (for example the CSV file cannot be written).
 
-use std::io::Read;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -142,7 +142,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                         "tcp": listening.tcp.map(|a| a.to_string()),
                     }
                 });
-                println!("{line}");
+                // The parent reads this line; if it is already gone, --parent-pid ends this core.
+                let _ = writeln!(std::io::stdout().lock(), "{line}");
             })
             .map_err(|e| match e {
                 crate::serve::ServeError::Listen { .. } => anyhow::Error::new(e),
@@ -185,7 +186,9 @@ fn write_csv(path: &Path, samples: &[crate::experiment::Sample]) -> anyhow::Resu
     Ok(())
 }
 
+/// Prints a result; a closed stdout (the reader went away) is an error, not a panic.
 fn print_json(value: &impl serde::Serialize) -> anyhow::Result<()> {
-    println!("{}", serde_json::to_string_pretty(value)?);
+    let mut out = std::io::stdout().lock();
+    writeln!(out, "{}", serde_json::to_string_pretty(value)?).context("cannot write to stdout")?;
     Ok(())
 }
