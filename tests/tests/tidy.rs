@@ -1,5 +1,5 @@
-//! Conventions checked by `cargo test` rather than by memory: module docs, the architecture map and
-//! rt-core's dependency invariant.
+//! Conventions checked by `cargo test` rather than by memory: module docs, the architecture map,
+//! rt-core's dependency invariant, and the console's scripts.
 
 use std::path::Path;
 
@@ -67,5 +67,33 @@ fn rt_core_depends_on_no_async_http_sql_or_mcap_crate() {
     let deps = manifest.split("[dependencies]").nth(1).unwrap().split("\n[").next().unwrap();
     for forbidden in ["tokio", "axum", "hyper", "sqlx", "mcap", "reqwest", "tower", "async-std"] {
         assert!(!deps.lines().any(|l| l.trim_start().starts_with(forbidden)), "rt-core depends on {forbidden}");
+    }
+}
+
+/// The console's scripts follow the same rule (a leading `//` comment saying what the file is for),
+/// every page template has a script that exists, and no third-party code sits in `web/static`
+/// (npm brings it: see `web/package.json`).
+#[test]
+fn every_page_script_says_what_it_is_for_and_exists() {
+    let js = workspace_root().join("web/static/js");
+    let mut scripts = Vec::new();
+    for entry in std::fs::read_dir(&js).unwrap() {
+        let path = entry.unwrap().path();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.starts_with("// "), "{} does not start with a comment saying what it is for", path.display());
+        assert!(
+            !text.contains("@license") && !text.contains("uPlot.js"),
+            "{} looks like vendored code",
+            path.display()
+        );
+        scripts.push(path.file_name().unwrap().to_string_lossy().to_string());
+    }
+    assert!(scripts.len() >= 8, "{scripts:?}");
+    for entry in std::fs::read_dir(workspace_root().join("web/templates")).unwrap() {
+        let text = std::fs::read_to_string(entry.unwrap().path()).unwrap();
+        for (i, _) in text.match_indices("src=\"/static/js/") {
+            let name = text[i + 16..].split('"').next().unwrap();
+            assert!(scripts.iter().any(|s| s == name), "a template loads missing /static/js/{name}");
+        }
     }
 }
