@@ -605,18 +605,12 @@ pub async fn list_batches(State(state): State<AppState>, Query(q): Query<Batches
     )
 )]
 pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
-    let (status, total) = state.archive.batch(id).await?.ok_or_else(|| ApiError::NotFound(format!("no batch {id}")))?;
-    let request: Value = sqlx::query_scalar::<_, String>("SELECT request FROM batches WHERE id = ?")
-        .bind(id)
-        .fetch_one(&state.archive.pool)
-        .await
-        .map(|s| serde_json::from_str(&s).unwrap_or(Value::Null))?;
-    let grid_paths: Vec<String> =
-        request.get("grid").and_then(Value::as_object).map(|g| g.keys().cloned().collect()).unwrap_or_default();
+    let batch = state.archive.batch(id).await?.ok_or_else(|| ApiError::NotFound(format!("no batch {id}")))?;
+    let grid = batch.request.get("grid").cloned().unwrap_or(Value::Null);
+    let grid_paths: Vec<String> = grid.as_object().map(|g| g.keys().cloned().collect()).unwrap_or_default();
     let filter = RunFilter { batch_id: Some(id), limit: 10_000, ..RunFilter::default() };
     let (mut runs, _) = state.archive.runs(&filter).await?;
     runs.sort_by_key(|r| r.id);
-    let done = runs.iter().filter(|r| !matches!(r.status.as_str(), "queued" | "running")).count();
     let runs: Vec<Value> = runs
         .iter()
         .map(|r| {
@@ -625,8 +619,9 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
             json!({"run_id": r.id, "status": r.status, "params": params, "metrics": r.metrics})
         })
         .collect();
-    let grid = request.get("grid").cloned().unwrap_or(Value::Null);
-    Ok(Json(json!({"batch_id": id, "status": status, "total": total, "done": done, "grid": grid, "runs": runs})))
+    Ok(Json(
+        json!({"batch_id": id, "status": batch.status, "total": batch.total, "done": batch.done, "grid": grid, "runs": runs}),
+    ))
 }
 
 #[utoipa::path(

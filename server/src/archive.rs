@@ -440,32 +440,32 @@ impl Archive {
     /// The newest batches first: id, created_at, status, total, done (runs neither queued nor
     /// running) and the request they were made from.
     pub async fn batches(&self, limit: i64) -> sqlx::Result<Vec<BatchSummary>> {
-        let rows = sqlx::query(
-            "SELECT b.id, b.created_at, b.status, b.total, b.request,
-                    (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
-             FROM batches b ORDER BY b.id DESC LIMIT ?",
-        )
-        .bind(limit)
-        .fetch_all(&self.pool)
-        .await?;
-        Ok(rows
-            .iter()
-            .map(|r| BatchSummary {
-                batch_id: r.get("id"),
-                created_at: r.get("created_at"),
-                status: r.get("status"),
-                total: r.get("total"),
-                done: r.get("done"),
-                request: json_column(r, "request"),
-            })
-            .collect())
+        let query = format!("{BATCH_SELECT} ORDER BY b.id DESC LIMIT ?");
+        let rows = sqlx::query(sqlx::AssertSqlSafe(query)).bind(limit).fetch_all(&self.pool).await?;
+        Ok(rows.iter().map(batch_from_row).collect())
     }
 
-    /// (status, total) of a batch.
-    pub async fn batch(&self, id: i64) -> sqlx::Result<Option<(String, i64)>> {
-        let row =
-            sqlx::query("SELECT status, total FROM batches WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
-        Ok(row.map(|r| (r.get(0), r.get(1))))
+    /// One batch, as `batches` lists it.
+    pub async fn batch(&self, id: i64) -> sqlx::Result<Option<BatchSummary>> {
+        let query = format!("{BATCH_SELECT} WHERE b.id = ?");
+        let row = sqlx::query(sqlx::AssertSqlSafe(query)).bind(id).fetch_optional(&self.pool).await?;
+        Ok(row.as_ref().map(batch_from_row))
+    }
+}
+
+/// A batch with its progress counted from its runs.
+const BATCH_SELECT: &str = "SELECT b.id, b.created_at, b.status, b.total, b.request,
+    (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
+    FROM batches b";
+
+fn batch_from_row(r: &sqlx::sqlite::SqliteRow) -> BatchSummary {
+    BatchSummary {
+        batch_id: r.get("id"),
+        created_at: r.get("created_at"),
+        status: r.get("status"),
+        total: r.get("total"),
+        done: r.get("done"),
+        request: json_column(r, "request"),
     }
 }
 

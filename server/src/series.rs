@@ -86,8 +86,8 @@ pub struct Compared<'a> {
 }
 
 /// Runs aligned at experiment start on a common time base (the coarsest sample period, over the
-/// shortest run, at most `max_points` points), with difference signals against the first run and a
-/// metrics table with deltas against it.
+/// shortest run, at most `max_points` points), with every signal's difference against the first run
+/// that has samples, and a metrics table with deltas against the first run.
 pub fn compare(runs: &[Compared<'_>], max_points: usize) -> Value {
     let plotted = ["theta_deg", "theta_ref_deg", "error_deg", "p1_psi", "p2_psi", "p1_cmd_psi", "p2_cmd_psi"];
     let usable: Vec<&Compared> = runs.iter().filter(|r| r.samples.len() >= 2).collect();
@@ -99,33 +99,38 @@ pub fn compare(runs: &[Compared<'_>], max_points: usize) -> Value {
         let step = n.div_ceil(max_points.max(2));
         t = (0..n).step_by(step).map(|k| k as f64 * dt).collect();
     }
-    let series_of = |r: &Compared| -> Map<String, Value> {
-        plotted
-            .iter()
-            .map(|name| {
-                let f = SERIES.iter().find(|(n, _)| n == name).expect("a known series").1;
-                (name.to_string(), Value::from(t.iter().map(|&t| interpolate(r.samples, t, f)).collect::<Vec<f64>>()))
-            })
-            .collect()
-    };
-    let series: Vec<(i64, Map<String, Value>)> = usable.iter().map(|r| (r.id, series_of(r))).collect();
-    let first = series.first().map(|(_, s)| s.clone());
-    let differences: Vec<Value> = series
+    // Each usable run's plotted signals on the common time base, in `plotted` order.
+    let columns: Vec<(i64, Vec<Vec<f64>>)> = usable
         .iter()
-        .skip(1)
-        .map(|(id, s)| {
-            let diff = |name: &str| -> Value {
-                let (a, b) = (s[name].as_array(), first.as_ref().and_then(|f| f[name].as_array()));
-                match (a, b) {
-                    (Some(a), Some(b)) => {
-                        a.iter().zip(b).map(|(x, y)| x.as_f64().unwrap_or(0.0) - y.as_f64().unwrap_or(0.0)).collect()
-                    }
-                    _ => Value::Null,
-                }
-            };
-            json!({"run": id, "against": runs[0].id, "theta_deg": diff("theta_deg"), "error_deg": diff("error_deg")})
+        .map(|r| {
+            let resampled = plotted
+                .iter()
+                .map(|name| {
+                    let f = SERIES.iter().find(|(n, _)| n == name).expect("a known series").1;
+                    t.iter().map(|&t| interpolate(r.samples, t, f)).collect()
+                })
+                .collect();
+            (r.id, resampled)
         })
         .collect();
+    let named = |values: &[Vec<f64>]| -> Map<String, Value> {
+        plotted.iter().zip(values).map(|(name, v)| (name.to_string(), json!(v))).collect()
+    };
+    // Every signal minus the first usable run's.
+    let differences: Vec<Value> = match columns.split_first() {
+        None => Vec::new(),
+        Some(((first_id, first), rest)) => rest
+            .iter()
+            .map(|(id, values)| {
+                let diff: Vec<Vec<f64>> =
+                    values.iter().zip(first).map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect()).collect();
+                let mut row = named(&diff);
+                row.insert("run".into(), json!(id));
+                row.insert("against".into(), json!(first_id));
+                Value::Object(row)
+            })
+            .collect(),
+    };
     let base = runs.first().map(|r| r.metrics.clone()).unwrap_or(Value::Null);
     let metrics: Vec<Value> = runs
         .iter()
@@ -144,7 +149,7 @@ pub fn compare(runs: &[Compared<'_>], max_points: usize) -> Value {
         .collect();
     json!({
         "t_s": t,
-        "runs": series.into_iter().map(|(id, s)| json!({"run": id, "series": s})).collect::<Vec<_>>(),
+        "runs": columns.iter().map(|(id, values)| json!({"run": id, "series": named(values)})).collect::<Vec<_>>(),
         "differences": differences,
         "metrics": metrics,
     })
