@@ -1,13 +1,11 @@
 // Gain sweeps: a grid over any two gains, simulated as a batch; its progress, every run's metrics,
 // and a heat map of one metric over the grid whose cells link to their runs.
 
-import { $, api, el, fmt, toast, readNumber, setInvalid, metricLabel, METRICS, sleep } from './common.js';
+import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, LAW_GAINS, GAIN_UNITS, setBadge } from './common.js';
 
-const GAINS = {
-  pi: [['controller.kp', 'Kp (psi/rad)'], ['controller.ki', 'Ki (psi/(rad·s))']],
-  pi_ff: [['controller.kp', 'Kp (psi/rad)'], ['controller.ki', 'Ki (psi/(rad·s))'], ['controller.kfp', 'Kfp (psi/rad)'],
-    ['controller.kfv', 'Kfv (psi·s/rad)'], ['controller.lpf_tau_s', 'Filter τ (s)']],
-};
+/** Each law's sweepable gains: [grid path, label with unit]. */
+const GAINS = Object.fromEntries(Object.entries(LAW_GAINS).map(([law, names]) =>
+  [law, names.map((n) => [`controller.${n}`, `${GAIN_UNITS[n][0]} (${GAIN_UNITS[n][1]})`])]));
 let polling = 0;
 let latest = null;
 
@@ -23,7 +21,7 @@ function fillGainSelects() {
 
 function axis(prefix) {
   const inputs = ['from', 'to', 'n'].map((k) => $(`#b-${prefix}-${k}`));
-  const [from, to, n] = inputs.map((input) => { const [v, e] = readNumber(input); setInvalid(input, e); return e ? null : v; });
+  const [from, to, n] = inputs.map(checked);
   if (from === null || to === null || n === null) return null;
   const steps = Math.round(n);
   if (steps === 1) return [from];
@@ -36,23 +34,26 @@ function updateSize() {
   $('#batch-size').textContent = x && y ? `${x.length} × ${y.length} = ${x.length * y.length} runs` : '';
 }
 
+/** A number input's value, or null with the input marked invalid. */
+function checked(input) {
+  const [value, error] = readNumber(input);
+  setInvalid(input, error);
+  return error ? null : value;
+}
+
 function request() {
   const x = axis('x');
   const y = axis('y');
-  const ok = [['amplitude', '#b-amplitude'], ['period', '#b-period'], ['duration', '#b-duration']].map(([, id]) => {
-    const [, e] = readNumber($(id));
-    setInvalid($(id), e);
-    return !e;
-  }).every(Boolean);
+  const [amplitude, period, duration] = ['#b-amplitude', '#b-period', '#b-duration'].map((id) => checked($(id)));
   const xPath = $('#b-x-gain').value;
   const yPath = $('#b-y-gain').value;
-  if (!x || !y || !ok) return [null, 'Fix the marked fields first.'];
+  if (!x || !y || [amplitude, period, duration].includes(null)) return [null, 'Fix the marked fields first.'];
   if (xPath === yPath) return [null, 'Sweep two different gains.'];
   const kind = $('#b-reference').value;
-  const reference = { kind, amplitude_deg: Number($('#b-amplitude').value) };
-  if (kind !== 'step') reference.period_s = Number($('#b-period').value);
+  const reference = { kind, amplitude_deg: amplitude };
+  if (kind !== 'step') reference.period_s = period;
   return [{
-    base: { muscle: $('#b-muscle').value, controller: { kind: $('#b-controller').value }, reference, duration_s: Number($('#b-duration').value) },
+    base: { muscle: $('#b-muscle').value, controller: { kind: $('#b-controller').value }, reference, duration_s: duration },
     grid: { [xPath]: x, [yPath]: y },
   }, null];
 }
@@ -86,8 +87,11 @@ async function watch(id) {
       return;
     }
     if (token !== polling) return;
-    latest = batch;
-    render(batch);
+    // Rebuild the tables only when something changed.
+    if (JSON.stringify(batch) !== JSON.stringify(latest)) {
+      latest = batch;
+      render(batch);
+    }
     if (batch.status !== 'running' && batch.done >= batch.total) { recent(); return; }
     await sleep(500);
   }
@@ -111,8 +115,7 @@ function colour(fraction) {
 }
 
 function render(batch) {
-  $('#batch-status').textContent = batch.status;
-  $('#batch-status').className = `badge ${batch.status}`;
+  setBadge('batch-status', batch.status);
   $('#batch-progress').max = batch.total;
   $('#batch-progress').value = batch.done;
   $('#batch-done').textContent = `${batch.done} of ${batch.total} runs done`;
@@ -137,9 +140,8 @@ function heatmap(batch, [xPath, yPath], metric) {
   const values = batch.runs.map((r) => (r.metrics || {})[metric]).filter((v) => typeof v === 'number');
   const lo = Math.min(...values);
   const hi = Math.max(...values);
-  const digits = METRICS[metric] ? METRICS[metric][2] : 3;
   $('#heatmap-caption').textContent = `${metricLabel(metric)}: rows ${xPath.replace('controller.', '')}, columns ${yPath.replace('controller.', '')}` +
-    (values.length ? ` (${fmt(lo, digits)} to ${fmt(hi, digits)})` : '');
+    (values.length ? ` (${fmtMetric(metric, lo)} to ${fmtMetric(metric, hi)})` : '');
   $('#heatmap thead').replaceChildren(el('tr', {}, el('th', { scope: 'col' }, `${xPath.replace('controller.', '')} \\ ${yPath.replace('controller.', '')}`),
     ...ys.map((y) => el('th', { scope: 'col' }, num(y)))));
   $('#heatmap tbody').replaceChildren(...xs.map((x) => el('tr', {}, el('th', { scope: 'row' }, num(x)), ...ys.map((y) => {
@@ -151,7 +153,7 @@ function heatmap(batch, [xPath, yPath], metric) {
     }
     const [background, dark] = colour(hi > lo ? (value - lo) / (hi - lo) : 0.5);
     return el('td', {}, el('a', { href: `/runs/${run.run_id}`, class: dark ? 'dark' : '', style: `background:${background}`, 'data-run': run.run_id,
-      'data-value': value, title: `run ${run.run_id}: ${xPath} = ${x}, ${yPath} = ${y}, ${metricLabel(metric)} = ${fmt(value, digits)}` }, fmt(value, digits)));
+      'data-value': value, title: `run ${run.run_id}: ${xPath} = ${x}, ${yPath} = ${y}, ${metricLabel(metric)} = ${fmtMetric(metric, value)}` }, fmtMetric(metric, value)));
   }))));
 }
 
@@ -161,7 +163,7 @@ function runsTable(batch, paths, keys) {
   $('#batch-table tbody').replaceChildren(...batch.runs.map((r) => el('tr', {},
     el('td', {}, el('a', { href: `/runs/${r.run_id}` }, r.run_id)), el('td', {}, r.status),
     ...paths.map((p) => el('td', { class: 'num' }, num(r.params[p]))),
-    ...keys.map((k) => el('td', { class: 'num' }, fmt((r.metrics || {})[k], METRICS[k] ? METRICS[k][2] : 3))))));
+    ...keys.map((k) => el('td', { class: 'num' }, fmtMetric(k, (r.metrics || {})[k]))))));
 }
 
 async function recent() {

@@ -2,7 +2,7 @@
 // labels of metrics. Values arrive from the API in the report's units (degrees, psi, seconds).
 
 /** An API error: the problem document's `detail`, and the offending `field` when it names one. */
-export class ApiProblem extends Error {
+class ApiProblem extends Error {
   constructor(status, problem) {
     super(problem.detail || problem.title || `HTTP ${status}`);
     this.status = status;
@@ -65,6 +65,22 @@ export function toast(message, { error = false } = {}) {
   setTimeout(() => p.remove(), error ? 8000 : 4000);
 }
 
+/** The gains of each control law, in the API's names. */
+export const LAW_GAINS = { pi: ['kp', 'ki'], pi_ff: ['kp', 'ki', 'kfp', 'kfv', 'lpf_tau_s'] };
+
+/** Gain names → label and unit (the report's psi units). */
+export const GAIN_UNITS = {
+  kp: ['Kp', 'psi/rad'], ki: ['Ki', 'psi/(rad·s)'], kfp: ['Kfp', 'psi/rad'], kfv: ['Kfv', 'psi·s/rad'], lpf_tau_s: ['Filter τ', 's'],
+};
+
+/** The report's gains for a law, by gain name: Table 4.1 (`pi`) or 4.2 (`pi_ff`) of a preset. */
+export function tableGains(preset, kind) {
+  const t = kind === 'pi' ? preset.pi : preset.feed_forward;
+  const gains = { kp: t.kp_psi_per_rad, ki: t.ki_psi_per_rad_s };
+  if (kind === 'pi_ff') Object.assign(gains, { kfp: t.kfp_psi_per_rad, kfv: t.kfv_psi_s_per_rad, lpf_tau_s: t.lpf_tau_s });
+  return gains;
+}
+
 /** Metric names of the API → label with unit, and decimals. */
 export const METRICS = {
   delay_s: ['Delay', 's', 3],
@@ -91,6 +107,24 @@ export const IDENTIFICATION = {
   kd_report_formula_nm_per_rad: ['Kd (report\'s formula)', 'N·m/rad', 3],
 };
 
+/** How many decimals a metric is shown with. */
+function metricDigits(key, table = METRICS) {
+  return table[key] ? table[key][2] : 3;
+}
+
+/** A metric's value formatted with its decimals. */
+export const fmtMetric = (key, value, table = METRICS) => fmt(value, metricDigits(key, table));
+
+/** A comma-separated text as a list of trimmed, non-empty items. */
+export const splitList = (text) => text.split(',').map((s) => s.trim()).filter(Boolean);
+
+/** Reads a comma-separated list of numbers; returns [values, error message]. */
+export function readNumberList(input) {
+  const values = splitList(input.value).map(Number);
+  const bad = !values.length || values.some((v) => !Number.isFinite(v));
+  return bad ? [null, 'numbers separated by commas'] : [values, null];
+}
+
 export function metricLabel(key, table = METRICS) {
   const entry = table[key];
   if (!entry) return key;
@@ -106,15 +140,22 @@ export function fillMetrics(tbody, metrics, table = METRICS) {
     return;
   }
   for (const key of keys) {
-    const digits = table[key] ? table[key][2] : 3;
     tbody.append(el('tr', { 'data-metric': key }, el('th', { scope: 'row' }, metricLabel(key, table)),
-      el('td', { class: 'num' }, fmt(metrics[key], digits))));
+      el('td', { class: 'num' }, fmtMetric(key, metrics[key], table))));
   }
 }
 
 /** A status badge. */
 export function badge(status) {
   return el('span', { class: `badge ${status}` }, status);
+}
+
+/** Replaces the badge with id `id` by one for `status`, saying `text`. */
+export function setBadge(id, status, text = status) {
+  const fresh = badge(status);
+  fresh.id = id;
+  fresh.textContent = text;
+  document.getElementById(id).replaceWith(fresh);
 }
 
 /** Marks an input invalid (or valid with an empty message), next to its `#{id}-error` span. */

@@ -1,14 +1,14 @@
 // Comparison of up to 12 runs: the chosen signal overlaid on a common time base (aligned at each
 // experiment's start), each run's difference from the first, and a metrics table with deltas.
 
-import { $, api, el, fmt, toast, metricLabel, METRICS } from './common.js';
+import { $, api, el, toast, metricLabel, fmtMetric, splitList } from './common.js';
 import { timePlot, PALETTE } from './plots.js';
 
 let overlay = null;
 let difference = null;
 
 function ids() {
-  return $('#compare-runs').value.split(',').map((s) => s.trim()).filter(Boolean);
+  return splitList($('#compare-runs').value);
 }
 
 /** "run 7: am-02 pi kp 60 sine": what tells the runs apart, gains the description set included. */
@@ -26,6 +26,9 @@ function replot(container, existing, opts, data) {
   return plot;
 }
 
+/** The last comparison fetched: the id list it was for, the API's answer and the runs by id. */
+let fetched = null;
+
 async function compare() {
   const list = ids();
   $('#compare-error').textContent = '';
@@ -33,42 +36,44 @@ async function compare() {
     $('#compare-error').textContent = 'Give at least one run id (select runs on the Runs page).';
     return;
   }
-  history.replaceState(null, '', `/compare?runs=${list.join(',')}`);
+  const key = list.join(',');
+  history.replaceState(null, '', `/compare?runs=${key}`);
+  if (!fetched || fetched.key !== key) {
+    try {
+      const [body, runs] = await Promise.all([
+        api(`/compare?runs=${key}&max_points=3000`),
+        Promise.all(list.map((id) => api(`/runs/${id}`))),
+      ]);
+      fetched = { key, body, runs: new Map(runs.map((r) => [r.id, r])) };
+    } catch (e) {
+      $('#compare-error').textContent = e.message;
+      return;
+    }
+  }
+  plot(fetched.body, fetched.runs);
+}
+
+/** Draws the chosen signal of every compared run, and its difference from the first. */
+function plot(body, runs) {
   const signal = $('#compare-signal').value;
   const label = $('#compare-signal').selectedOptions[0].textContent;
-  let body;
-  let runs;
-  try {
-    [body, runs] = await Promise.all([
-      api(`/compare?runs=${list.join(',')}&max_points=3000`),
-      Promise.all(list.map((id) => api(`/runs/${id}`))),
-    ]);
-  } catch (e) {
-    $('#compare-error').textContent = e.message;
-    return;
-  }
-  const series = body.runs.map((r, i) => ({ label: describe(runs[i]), stroke: PALETTE[i % PALETTE.length], width: i === 0 ? 2 : 1.5 }));
-  const columns = body.runs.map((r) => r.series[signal]);
+  const compared = body.runs.map((r) => runs.get(r.run)); // the API leaves out runs without samples
+  const series = compared.map((run, i) => ({ label: describe(run), stroke: PALETTE[i % PALETTE.length], width: i === 0 ? 2 : 1.5 }));
   const overlaySeries = [...series];
-  const overlayData = [body.t_s, ...columns];
-  if (signal === 'theta_deg') {
-    overlaySeries.push({ label: `θ ref of run ${runs[0].id}`, stroke: '#57606a', dash: [6, 4], width: 1 });
+  const overlayData = [body.t_s, ...body.runs.map((r) => r.series[signal])];
+  if (signal === 'theta_deg' && body.runs.length) {
+    overlaySeries.push({ label: `θ ref of run ${body.runs[0].run}`, stroke: '#57606a', dash: [6, 4], width: 1 });
     overlayData.push(body.runs[0].series.theta_ref_deg);
   }
   overlay = replot($('#plot-overlay'), overlay, { yLabel: label, height: 280, syncKey: 'compare', series: overlaySeries }, overlayData);
-  $('#first-run').textContent = runs[0].id;
-  const first = columns[0];
-  const diffs = body.runs.slice(1).map((r, i) => {
-    const fromServer = body.differences.find((d) => d.run === r.run);
-    if (fromServer && fromServer[signal]) return fromServer[signal];
-    return columns[i + 1].map((v, k) => (v === null || first[k] === null ? null : v - first[k]));
-  });
+  const first = body.runs.length ? body.runs[0].run : '–';
+  $('#first-run').textContent = first;
   difference = replot($('#plot-difference'), difference, {
     yLabel: `Δ ${label}`, height: 200, syncKey: 'compare',
-    series: series.slice(1).map((s) => ({ ...s, label: `${s.label} − run ${runs[0].id}` })),
-  }, [body.t_s, ...diffs]);
+    series: series.slice(1).map((s) => ({ ...s, label: `${s.label} − run ${first}` })),
+  }, [body.t_s, ...body.differences.map((d) => d[signal])]);
   $('#plot-overlay').dataset.runs = String(body.runs.length);
-  metricsTable(body.metrics, runs);
+  metricsTable(body.metrics, body.metrics.map((m) => runs.get(m.run)));
 }
 
 function metricsTable(metrics, runs) {
@@ -78,19 +83,18 @@ function metricsTable(metrics, runs) {
       el('a', { href: `/runs/${r.id}` }, `run ${r.id}`), el('br'), el('small', {}, `${r.controller_kind || 'open loop'} ${r.reference_kind}`))));
   $('#compare-metrics thead').replaceChildren(head);
   $('#compare-metrics tbody').replaceChildren(...keys.map((key) => {
-    const digits = METRICS[key] ? METRICS[key][2] : 3;
     return el('tr', { 'data-metric': key }, el('th', { scope: 'row' }, metricLabel(key)),
       ...metrics.map((m, i) => {
         const value = (m.metrics || {})[key];
         const delta = (m.delta || {})[key];
         const showDelta = i > 0 && delta !== undefined;
-        return el('td', { class: 'num' }, fmt(value, digits),
-          showDelta ? el('small', { class: 'delta' }, ` (Δ ${delta > 0 ? '+' : ''}${fmt(delta, digits)})`) : null);
+        return el('td', { class: 'num' }, fmtMetric(key, value),
+          showDelta ? el('small', { class: 'delta' }, ` (Δ ${delta > 0 ? '+' : ''}${fmtMetric(key, delta)})`) : null);
       }));
   }));
 }
 
 $('#compare-form').addEventListener('submit', (e) => { e.preventDefault(); compare(); });
-$('#compare-signal').addEventListener('change', compare);
+$('#compare-signal').addEventListener('change', () => fetched && plot(fetched.body, fetched.runs));
 if (ids().length) compare().catch((e) => toast(e.message, { error: true }));
 else $('#compare-error').textContent = 'Give run ids above, or select runs on the Runs page.';

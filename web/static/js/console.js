@@ -1,8 +1,10 @@
 // The console page: rig status, controller editor with the report's gain tables, the stability
 // check, the experiment launcher, E-STOP, and live plots from the rig's WebSocket.
 
-import { $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, waitForRun, badge } from './common.js';
-import { timePlot, LiveWindow } from './plots.js';
+import {
+  $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, readNumberList, waitForRun, setBadge, LAW_GAINS, tableGains,
+} from './common.js';
+import { signalPlots, SIGNAL_PLOTS, LiveWindow } from './plots.js';
 
 /** Reference kinds → their parameters: [name, label, unit, default, {min, max, optional, text}]. */
 const REFERENCES = {
@@ -14,15 +16,16 @@ const REFERENCES = {
   free_vibration: { duration: 3, openLoop: true, params: [['initial_deg', 'Release angle', '°', 10, { angle: true }]] },
   static: { duration: 7, openLoop: true, params: [['dp_psi', 'ΔP steps', 'psi, comma-separated', '-4, -2, 2, 4', { text: true }], ['hold_s', 'Hold per step', 's', 1.5, { min: 0.05 }]] },
 };
-const GAINS = { pi: ['kp', 'ki'], pi_ff: ['kp', 'ki', 'kfp', 'kfv', 'lpf_tau_s'] };
 /** Margins below these ask for confirmation before a launch. */
 const MIN_GAIN_MARGIN_DB = 2;
 const MIN_PHASE_MARGIN_DEG = 5;
 const PLOTTED_POINTS = 2000;
 
 const ui = {
-  rig: null, description: null, preset: null, runId: null, running: false, tripped: false,
-  analysis: null, analysisFor: '', socket: null, reconnectMs: 500, gainsConfirmedAt: -1, identified: null,
+  /** The rig's running run, while there is one. */
+  rig: null, description: null, preset: null, runId: null,
+  /** The last stability check: {key: the request as JSON, result}. */
+  analysis: null, socket: null, reconnectMs: 500, gainsConfirmedAt: -1, identified: null,
 };
 /** Live plot figures the page exposes (the E2E tests and the closing note read them). */
 const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0 };
@@ -48,21 +51,22 @@ function showStatus(rig) {
     setTrip(state.trip);
   }
   if ('running_run' in rig) {
-    const was = ui.runId;
     const now = rig.running_run;
-    if (now) {
-      ui.runId = now;
-      ui.running = true;
-    } else if (ui.running && was) {
-      ui.running = false;
-      showResult(was);
-    }
+    if (now) ui.runId = now;
+    else runEnded();
     $('#st-run').replaceChildren(now ? el('a', { href: `/runs/${now}` }, `run ${now} running`) : 'none');
   }
 }
 
+/** The run this page followed has ended (by the status or by its event, whichever comes first). */
+function runEnded() {
+  if (!ui.runId) return;
+  const ended = ui.runId;
+  ui.runId = null;
+  showResult(ended);
+}
+
 function setTrip(trip) {
-  ui.tripped = !!trip;
   const dd = $('#st-trip');
   dd.textContent = trip ? `TRIPPED: ${tripText(trip)}` : 'armed';
   dd.className = trip ? 'bad' : 'ok';
@@ -82,13 +86,11 @@ async function showResult(runId) {
     const link = $('#result-link');
     link.href = `/runs/${run.id}`;
     link.textContent = `run ${run.id}`;
-    const status = badge(run.status);
-    if (run.end_reason && run.end_reason !== run.status) status.textContent = `${run.status}: ${run.end_reason}`;
-    $('#result-status').replaceWith(Object.assign(status, { id: 'result-status' }));
+    const reason = run.end_reason && run.end_reason !== run.status ? `: ${run.end_reason}` : '';
+    setBadge('result-status', run.status, `${run.status}${reason}`);
     const tbody = $('#result-metrics tbody');
-    const open = Object.keys(run.metrics || {}).length === 0 || Object.keys(run.identification || {}).length > 0;
-    fillMetrics(tbody, { ...run.metrics });
-    if (open && Object.keys(run.identification || {}).length) {
+    fillMetrics(tbody, run.metrics);
+    if (Object.keys(run.identification || {}).length) {
       const extra = el('tbody');
       fillMetrics(extra, run.identification, IDENTIFICATION);
       tbody.append(...extra.children);
@@ -110,19 +112,9 @@ function showGainFields() {
 
 function loadTable(table) {
   if (!ui.preset) return;
-  if (table === '4.1') {
-    $('#controller-kind').value = 'pi';
-    $('#g-kp').value = ui.preset.pi.kp_psi_per_rad;
-    $('#g-ki').value = ui.preset.pi.ki_psi_per_rad_s;
-  } else {
-    const ff = ui.preset.feed_forward;
-    $('#controller-kind').value = 'pi_ff';
-    $('#g-kp').value = ff.kp_psi_per_rad;
-    $('#g-ki').value = ff.ki_psi_per_rad_s;
-    $('#g-kfp').value = ff.kfp_psi_per_rad;
-    $('#g-kfv').value = ff.kfv_psi_s_per_rad;
-    $('#g-lpf_tau_s').value = ff.lpf_tau_s;
-  }
+  const kind = table === '4.1' ? 'pi' : 'pi_ff';
+  $('#controller-kind').value = kind;
+  for (const [name, value] of Object.entries(tableGains(ui.preset, kind))) $(`#g-${name}`).value = value;
   showGainFields();
   toast(`Table ${table} gains for ${ui.preset.id.toUpperCase()} loaded`);
   gainsChanged();
@@ -133,7 +125,7 @@ function readController() {
   const kind = controllerKind();
   const spec = { kind };
   let ok = true;
-  for (const name of GAINS[kind]) {
+  for (const name of LAW_GAINS[kind]) {
     const input = $(`#g-${name}`);
     const [value, error] = readNumber(input);
     setInvalid(input, error);
@@ -173,10 +165,9 @@ function readReference() {
   for (const [name, , , , opts] of REFERENCES[kind].params) {
     const input = $(`#r-${name}`);
     if (opts.text) {
-      const values = input.value.split(',').map((s) => s.trim()).filter(Boolean).map(Number);
-      const bad = !values.length || values.some((v) => !Number.isFinite(v));
-      setInvalid(input, bad ? 'numbers separated by commas' : null);
-      if (bad) ok = false; else spec[name] = values;
+      const [values, error] = readNumberList(input);
+      setInvalid(input, error);
+      if (error) ok = false; else spec[name] = values;
       continue;
     }
     const [value, error] = readNumber(input);
@@ -206,7 +197,7 @@ function gainsChanged() {
   readController();
   clearTimeout(analysisTimer);
   analysisTimer = setTimeout(analyze, 200);
-  if (ui.running) {
+  if (ui.runId) {
     clearTimeout(gainsTimer);
     gainsTimer = setTimeout(applyGainsLive, 300);
   }
@@ -220,7 +211,7 @@ function experimentChanged() {
 
 async function applyGainsLive() {
   const controller = readController();
-  if (!controller || !ui.running) return;
+  if (!controller || !ui.runId) return;
   const sentAt = performance.now();
   try {
     await api(`/rigs/${ui.rig}/gains`, { method: 'PUT', body: { controller } });
@@ -266,8 +257,7 @@ async function analyze() {
   try {
     const analysis = await api('/analysis', { method: 'POST', body });
     if (key !== JSON.stringify(analysisBody())) return; // a newer edit is on its way
-    ui.analysis = analysis;
-    ui.analysisFor = key;
+    ui.analysis = { key, result: analysis };
     showAnalysis(analysis);
   } catch (e) {
     ui.analysis = null;
@@ -313,8 +303,8 @@ async function launch(event) {
     return;
   }
   if (!REFERENCES[referenceKind()].openLoop) {
-    if (!ui.analysis || ui.analysisFor !== JSON.stringify(analysisBody())) await analyze();
-    const kind = ui.analysis ? classify(ui.analysis) : 'unknown';
+    if (!ui.analysis || ui.analysis.key !== JSON.stringify(analysisBody())) await analyze();
+    const kind = ui.analysis ? classify(ui.analysis.result) : 'unknown';
     if (kind !== 'stable') {
       const dialog = $('#unstable-dialog');
       $('#unstable-text').textContent = kind === 'unknown'
@@ -330,7 +320,6 @@ async function launch(event) {
     const body = { rig: ui.rig, mode: 'realtime', ...experiment };
     const { run_id: runId } = await api('/experiments', { method: 'POST', body });
     ui.runId = runId;
-    ui.running = true;
     liveWindow.clear();
     $('#st-run').replaceChildren(el('a', { href: `/runs/${runId}` }, `run ${runId} running`));
     toast(`Run ${runId} started`);
@@ -370,7 +359,9 @@ function keyboard(event) {
 
 // ---------------------------------------------------------------- live plots
 
-const COLUMNS = ['theta_deg', 'theta_ref_deg', 'error_deg', 'p1_cmd_psi', 'p1_psi', 'p2_cmd_psi', 'p2_psi'];
+const LIVE_PLOTS = ['angle', 'error', 'pressure'];
+/** The live window's columns: every live plot's, in order. */
+const COLUMNS = LIVE_PLOTS.flatMap((name) => SIGNAL_PLOTS[name].columns);
 const liveWindow = new LiveWindow(COLUMNS.length, 40000);
 let plots = null;
 let dirty = false;
@@ -379,15 +370,7 @@ let decimation = 1;
 let skip = 0;
 
 function makePlots() {
-  plots = {
-    angle: timePlot($('#plot-angle'), { yLabel: 'angle (°)', height: 210, live: true,
-      series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref', stroke: '#d1495b', dash: [6, 4] }] }),
-    error: timePlot($('#plot-error'), { yLabel: 'error (°)', height: 130, live: true,
-      series: [{ label: 'θ error', stroke: '#6a4c93' }] }),
-    pressure: timePlot($('#plot-pressure'), { yLabel: 'pressure (psi)', height: 170, live: true,
-      series: [{ label: 'P1 cmd', stroke: '#2a9d8f', dash: [5, 3] }, { label: 'P1', stroke: '#2a9d8f', width: 2 },
-        { label: 'P2 cmd', stroke: '#e9a03b', dash: [5, 3] }, { label: 'P2', stroke: '#e9a03b', width: 2 }] }),
-  };
+  plots = signalPlots(LIVE_PLOTS, { live: true });
 }
 
 function windowSeconds() { return Number($('#window-s').value); }
@@ -422,10 +405,12 @@ let fpsRedraws = 0;
 function draw(now) {
   if (dirty && plots && !$('#pause-plots').checked) {
     dirty = false;
-    const [ts, theta, ref, err, p1c, p1, p2c, p2] = liveWindow.view(windowSeconds());
-    plots.angle.setData([ts, theta, ref]);
-    plots.error.setData([ts, err]);
-    plots.pressure.setData([ts, p1c, p1, p2c, p2]);
+    const [ts, ...columns] = liveWindow.view(windowSeconds());
+    let next = 0;
+    for (const { plot, columns: names } of plots) {
+      plot.setData([ts, ...columns.slice(next, next + names.length)]);
+      next += names.length;
+    }
     live.redraws += 1;
     live.pointsPlotted = ts.length;
     fpsRedraws += 1;
@@ -435,7 +420,6 @@ function draw(now) {
     fpsRedraws = 0;
     fpsWindowStart = now;
     $('#plot-stats').textContent = `${live.fps} frames/s · ${live.pointsPlotted} points shown · ${live.samplesReceived} samples received`;
-    $('#plot-angle').dataset.points = String(live.samplesReceived);
   }
   requestAnimationFrame(draw);
 }
@@ -468,9 +452,8 @@ function onEvent(event) {
     toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
   } else if (event.kind === 'trip_cleared') {
     setTrip(null);
-  } else if (event.kind === 'experiment_ended' && ui.running && ui.runId) {
-    ui.running = false;
-    showResult(ui.runId);
+  } else if (event.kind === 'experiment_ended') {
+    runEnded();
   } else if (event.kind === 'gains_changed') {
     ui.gainsConfirmedAt = performance.now();
     $('#gains-live').textContent = `New gains applied by the core at ${new Date().toLocaleTimeString()} (bumpless).`;
@@ -504,16 +487,16 @@ async function selectRig(name) {
   $('#valve-lag').value = preset.assumptions.pressure_lag_s * 1000;
   buildReferenceFields();
   if (muscleChanged) loadTable(controllerKind() === 'pi_ff' ? '4.2' : '4.1');
-  showStatus(rig);
   setDecimation();
   connect();
+  clearTimeout(analysisTimer); // loadTable queued one; check now, once
   analyze();
 }
 
 function start() {
   makePlots();
   $('#rig').addEventListener('change', (e) => selectRig(e.target.value));
-  $('#controller-kind').addEventListener('change', () => { showGainFields(); gainsChanged(); });
+  $('#controller-kind').addEventListener('change', showGainFields); // the form's input listener checks it
   $$('#controller-form input, #controller-form select').forEach((i) => i.addEventListener('input', gainsChanged));
   $('#valve-lag').addEventListener('input', experimentChanged);
   $('#use-identified').addEventListener('change', experimentChanged);

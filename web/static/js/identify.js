@@ -2,14 +2,16 @@
 // on a rig in real time or simulated; the results beside the report's Table 3.2, and saving them
 // as a rig's parameters.
 
-import { $, api, el, fmt, toast, presets, waitForRun, readNumber, setInvalid } from './common.js';
+import {
+  $, api, el, fmt, toast, presets, waitForRun, readNumber, readNumberList, setInvalid, metricLabel, fmtMetric, IDENTIFICATION,
+} from './common.js';
 
 let identified = null;
 
 function pct(a, b) {
   if (a === undefined || b === undefined || !b) return '–';
   const d = ((a - b) / Math.abs(b)) * 100;
-  return `${d > 0 ? '+' : ''}${d.toFixed(2)} %`;
+  return `${d > 0 ? '+' : ''}${fmt(d, 2)} %`;
 }
 
 function runLink(id) { return el('a', { href: `/runs/${id}` }, `run ${id}`); }
@@ -18,18 +20,22 @@ function showTable(preset, free, stat) {
   const table = preset.free_vibration;
   // Table 3.2 prints θ/ΔP negative (its encoder counted the other way); the sign convention here is positive.
   const rows = [
-    ['kd_nm_per_rad', 'Kd (N·m/rad)', free && free.identification.kd_nm_per_rad, table.kd_nm_per_rad, free, 3],
-    ['c_nm_s_per_rad', 'c (N·m·s/rad)', free && free.identification.c_nm_s_per_rad, table.c_nm_s_per_rad, free, 4],
-    ['period_s', 'Period T (s)', free && free.identification.period_s, preset.pi.period_s, free, 4],
-    ['damping_ratio', 'Damping ratio ζ', free && free.identification.damping_ratio, preset.pi.damping_ratio, free, 4],
-    ['theta_per_dp_rad_per_pa', '|θ/ΔP| (rad/Pa)', stat && stat.identification.theta_per_dp_rad_per_pa, Math.abs(table.theta_per_dp_rad_per_pa), stat, 4],
-    ['kc_m3', 'Kc (m³)', stat && stat.identification.kc_m3, preset.pi.kc_m3, stat, 4],
+    ['kd_nm_per_rad', free, table.kd_nm_per_rad],
+    ['c_nm_s_per_rad', free, table.c_nm_s_per_rad],
+    ['period_s', free, preset.pi.period_s],
+    ['damping_ratio', free, preset.pi.damping_ratio],
+    ['theta_per_dp_rad_per_pa', stat, Math.abs(table.theta_per_dp_rad_per_pa)],
+    ['kc_m3', stat, preset.pi.kc_m3],
   ];
-  $('#identify-table tbody').replaceChildren(...rows.map(([key, label, value, reference, run, digits]) =>
-    el('tr', { 'data-parameter': key }, el('th', { scope: 'row' }, label),
-      el('td', { class: 'num identified' }, fmt(value, digits)), el('td', { class: 'num' }, fmt(reference, digits)),
+  $('#identify-table tbody').replaceChildren(...rows.map(([key, run, reference]) => {
+    const value = run ? run.identification[key] : undefined;
+    const label = key === 'theta_per_dp_rad_per_pa' ? '|θ/ΔP| (rad/Pa)' : metricLabel(key, IDENTIFICATION);
+    return el('tr', { 'data-parameter': key }, el('th', { scope: 'row' }, label),
+      el('td', { class: 'num identified' }, fmtMetric(key, value, IDENTIFICATION)),
+      el('td', { class: 'num' }, fmtMetric(key, reference, IDENTIFICATION)),
       el('td', { class: 'num' }, value === undefined || value === null ? '–' : pct(value, reference)),
-      el('td', {}, run ? runLink(run.id) : '–'))));
+      el('td', {}, run ? runLink(run.id) : '–'));
+  }));
 }
 
 async function launch(base, reference, duration) {
@@ -48,10 +54,9 @@ async function identify(event) {
   setInvalid($('#id-initial'), e1);
   const [hold, e2] = readNumber($('#id-hold'));
   setInvalid($('#id-hold'), e2);
-  const steps = $('#id-dp').value.split(',').map((s) => s.trim()).filter(Boolean).map(Number);
-  const badSteps = !steps.length || steps.some((v) => !Number.isFinite(v));
-  setInvalid($('#id-dp'), badSteps ? 'numbers separated by commas' : null);
-  if (e1 || e2 || badSteps) { $('#identify-error').textContent = 'Fix the marked fields first.'; return; }
+  const [steps, e3] = readNumberList($('#id-dp'));
+  setInvalid($('#id-dp'), e3);
+  if (e1 || e2 || e3) { $('#identify-error').textContent = 'Fix the marked fields first.'; return; }
 
   const target = $('#id-target').value;
   let base;

@@ -1,14 +1,39 @@
 // Time-series plots on uPlot (the npm package, served at /vendor): a plot factory that follows its
 // container's width, and the ring buffer the console's live plots scroll through.
 
+import { fmt } from './common.js';
+
 /** Colours for up to 12 overlaid runs, distinguishable in print and by most colour-blind readers. */
 export const PALETTE = ['#0b5cad', '#d1495b', '#2a9d8f', '#e9a03b', '#6a4c93', '#8c564b',
   '#1982c4', '#ff595e', '#4d908e', '#b5838d', '#3d405b', '#90be6d'];
 
 /**
+ * The signal plots the console and the run page share, by the id of their container
+ * (`#plot-{name}`): axis label, height, the sample columns they draw and how.
+ */
+export const SIGNAL_PLOTS = {
+  angle: { yLabel: 'angle (°)', height: 210, columns: ['theta_deg', 'theta_ref_deg'],
+    series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref', stroke: '#d1495b', dash: [6, 4] }] },
+  error: { yLabel: 'error (°)', height: 130, columns: ['error_deg'], series: [{ label: 'θ error', stroke: '#6a4c93' }] },
+  pressure: { yLabel: 'pressure (psi)', height: 170, columns: ['p1_cmd_psi', 'p1_psi', 'p2_cmd_psi', 'p2_psi'],
+    series: [{ label: 'P1 cmd', stroke: '#2a9d8f', dash: [5, 3] }, { label: 'P1', stroke: '#2a9d8f', width: 2 },
+      { label: 'P2 cmd', stroke: '#e9a03b', dash: [5, 3] }, { label: 'P2', stroke: '#e9a03b', width: 2 }] },
+  control: { yLabel: 'control (psi)', height: 160, columns: ['u_p_psi', 'u_i_psi', 'u_ff_psi'],
+    series: [{ label: 'P term', stroke: '#1982c4' }, { label: 'I term', stroke: '#8c564b' }, { label: 'feed-forward', stroke: '#90be6d' }] },
+};
+
+/** Makes the `names` of SIGNAL_PLOTS in their containers: [{plot, columns}], with `options` added. */
+export function signalPlots(names, options = {}) {
+  return names.map((name) => {
+    const { columns, ...spec } = SIGNAL_PLOTS[name];
+    return { plot: timePlot(document.getElementById(`plot-${name}`), { ...spec, ...options }), columns };
+  });
+}
+
+/**
  * A uPlot time plot in `container`. `series`: [{label, stroke, dash, width}]. `yLabel` names the
  * axis with its unit. Options: `height`, `syncKey` (a shared cursor), `onZoom(min, max)` after a
- * drag-zoom, `onReset()` on double-click. Returns the uPlot instance.
+ * drag-zoom. Returns the uPlot instance.
  */
 export function timePlot(container, { series, yLabel, height = 190, syncKey, onZoom, live = false }) {
   const opts = {
@@ -21,9 +46,9 @@ export function timePlot(container, { series, yLabel, height = 190, syncKey, onZ
       { label: 'time (s)', size: 36 },
       { label: yLabel, size: 56 },
     ],
-    series: [{ label: 't (s)', value: (u, v) => (v === null ? '–' : v.toFixed(3)) },
+    series: [{ label: 't (s)', value: (u, v) => fmt(v, 3) },
       ...series.map((s) => ({ label: s.label, stroke: s.stroke, dash: s.dash, width: s.width || 1.5,
-        points: { show: false }, value: (u, v) => (v === null || v === undefined ? '–' : v.toFixed(3)) }))],
+        points: { show: false }, value: (u, v) => fmt(v, 3) }))],
     hooks: {},
   };
   if (onZoom) {
@@ -55,7 +80,6 @@ export class LiveWindow {
     this.cols = Array.from({ length: columns }, () => new Float64Array(capacity));
     this.head = 0;
     this.length = 0;
-    this.appended = 0;
   }
 
   clear() {
@@ -68,7 +92,6 @@ export class LiveWindow {
     for (let c = 0; c < this.cols.length; c += 1) this.cols[c][this.head] = values[c];
     this.head = (this.head + 1) % this.capacity;
     this.length = Math.min(this.length + 1, this.capacity);
-    this.appended += 1;
   }
 
   /** The points within `windowS` seconds of the newest: [t, ...columns] as plain arrays for uPlot. */

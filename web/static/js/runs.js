@@ -1,7 +1,7 @@
 // The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
 // edited in place, selection for comparison, and export links.
 
-import { $, $$, api, el, fmt, toast, badge, METRICS } from './common.js';
+import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList } from './common.js';
 
 const PAGE = 200;
 const state = { runs: [], total: 0, sortKey: 'id', ascending: false, selected: new Set() };
@@ -52,7 +52,7 @@ async function load({ append = false } = {}) {
 
 function tagsCell(run) {
   const input = el('input', { type: 'text', value: (run.tags || []).join(', '), 'aria-label': `Tags of run ${run.id}`, 'data-edit': 'tags' });
-  input.addEventListener('change', () => save(run, { tags: input.value.split(',').map((t) => t.trim()).filter(Boolean) }, input));
+  input.addEventListener('change', () => save(run, { tags: splitList(input.value) }, input));
   return input;
 }
 
@@ -96,7 +96,7 @@ function render() {
       updateCompare();
     });
     const h = headline(run);
-    const label = h ? (METRICS[h[0]] ? `${METRICS[h[0]][0]} ${fmt(h[1], METRICS[h[0]][2])} ${METRICS[h[0]][1]}` : `${h[0]} ${fmt(h[1], 4)}`) : '–';
+    const label = h ? (METRICS[h[0]] ? `${METRICS[h[0]][0]} ${fmtMetric(h[0], h[1])} ${METRICS[h[0]][1]}` : `${h[0]} ${fmt(h[1], 4)}`) : '–';
     return el('tr', { 'data-run': run.id },
       el('td', {}, check),
       el('td', { class: 'num' }, el('a', { href: `/runs/${run.id}` }, run.id)),
