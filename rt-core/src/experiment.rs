@@ -138,7 +138,7 @@ pub enum StopReason {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TickOutcome {
     pub sample: Sample,
-    /// Set on the tick the experiment ended (completed or tripped).
+    /// Set on the tick the experiment ended: completed, tripped, or the first tick after `stop`.
     pub ended: Option<Status>,
 }
 
@@ -220,10 +220,6 @@ impl Experiment {
         }
     }
 
-    fn safe_command(&self) -> PressureCommand {
-        PressureCommand { p1_pa: self.basic_pressure_pa, p2_pa: self.basic_pressure_pa }
-    }
-
     fn check_envelope(&self, r: &SensorReading, t_s: f64) -> Option<Trip> {
         let e = &self.envelope;
         if r.theta_rad.abs() > e.max_angle_rad {
@@ -245,7 +241,8 @@ impl Experiment {
         let mut sample = Sample { seq, t_s, ..Sample::default() };
         let mut ended = None;
 
-        let safe = (self.safe_command(), ControlTerms::default(), 0.0);
+        // The rig's own safe state, not this run's P0: a description cannot move where a trip goes.
+        let safe = (rig.safe_command(), ControlTerms::default(), 0.0);
         let (command, terms, theta_ref) = match (self.status, reading) {
             (Status::Running, Ok(r)) => match self.check_envelope(&r, t_s) {
                 Some(trip) => {
@@ -256,6 +253,10 @@ impl Experiment {
             },
             (Status::Running, Err(_)) => {
                 ended = self.trip(Trip::rig_fault(t_s));
+                safe
+            }
+            (Status::Stopped { .. }, _) => {
+                ended = Some(self.status);
                 safe
             }
             _ => safe,
@@ -384,8 +385,27 @@ mod tests {
             (rig.safe_command().p1_pa, rig.safe_command().p2_pa)
         );
         assert_eq!(experiment.status(), Status::Stopped { reason: StopReason::Estop });
+        assert_eq!(outcome.ended, Some(Status::Stopped { reason: StopReason::Estop }), "that tick reports the end");
         // Latched: later ticks keep the safe command.
         let later = experiment.tick(&mut rig);
         assert_eq!(later.sample.p1_cmd_pa, rig.safe_command().p1_pa);
+    }
+
+    /// A description's own basic pressure drives its program, but a stop goes to the rig's safe state.
+    #[test]
+    fn a_stop_commands_the_rigs_safe_state_not_the_descriptions_p0() {
+        let json = r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                       "duration_s": 1, "basic_pressure_psi": 35}"#;
+        let config = serde_json::from_str::<ExperimentSpec>(json).unwrap().resolve().unwrap();
+        let mut rig = SimRig::new(step_config().plant); // the rig's P0: 30 psi
+        let mut experiment = Experiment::new(&config);
+        experiment.tick(&mut rig);
+        experiment.stop(StopReason::Stop);
+        let outcome = experiment.tick(&mut rig);
+        assert_ne!(config.plant.basic_pressure_pa, rig.safe_command().p1_pa);
+        assert_eq!(
+            (outcome.sample.p1_cmd_pa, outcome.sample.p2_cmd_pa),
+            (rig.safe_command().p1_pa, rig.safe_command().p2_pa)
+        );
     }
 }

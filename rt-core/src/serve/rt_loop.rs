@@ -1,12 +1,13 @@
 //! The fixed-rate loop: one thread that owns the rig and the running experiment, and talks to the rest
-//! of the process only through bounded lock-free SPSC queues (rtrb).
+//! of the process only through bounded lock-free SPSC queues (rtrb) and one atomic stop flag.
 //!
 //! Per tick: take queued commands, check the watchdog, tick the experiment (or hold the safe command
 //! when idle), let the rig's time pass, push the sample and any event, then sleep to the next absolute
-//! deadline. Nothing here allocates, locks, logs or does I/O: experiments arrive built and boxed, and
+//! deadline. Once running, nothing here allocates, locks, logs or does I/O (start-up asks for real-time
+//! scheduling and may warn): experiments arrive built and boxed, and
 //! finished ones leave through a return queue to be freed elsewhere.
 //!
-//! Overrun policy: a tick that wakes after its period has ended counts as an overrun. With the
+//! Overrun policy: a tick that finishes after its period has ended counts as an overrun. With the
 //! simulator ([`OverrunPolicy::CatchUp`]) no tick is skipped, so simulated time never loses a period:
 //! late ticks run back to back until the loop is on schedule again. A hardware rig
 //! ([`OverrunPolicy::Skip`]) skips the missed deadlines and resumes on the next one, because its
@@ -223,11 +224,7 @@ impl<R: Rig> RtLoop<R> {
             Some((run, mut experiment)) => {
                 let outcome = experiment.tick(&mut self.rig);
                 self.emit(Telemetry::Sample { run, sample: outcome.sample });
-                let ended = outcome.ended.or(match experiment.status() {
-                    Status::Stopped { .. } => Some(experiment.status()),
-                    _ => None,
-                });
-                match ended {
+                match outcome.ended {
                     Some(status) => self.finish(run, experiment, status, outcome.sample),
                     None => self.active = Some((run, experiment)),
                 }
