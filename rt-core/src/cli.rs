@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use crate::runner::{self, RunSummary};
-use crate::spec::{ExperimentConfig, ExperimentSpec};
+use crate::spec::{DEFAULT_RATE_HZ, ExperimentConfig, ExperimentSpec, MAX_RATE_HZ, MIN_RATE_HZ};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
@@ -54,7 +54,7 @@ enum Command {
         #[arg(long, default_value = "rub-125")]
         muscle: String,
         /// Loop rate, Hz (100 to 10,000).
-        #[arg(long, default_value_t = 1000.0)]
+        #[arg(long, default_value_t = DEFAULT_RATE_HZ)]
         rate: f64,
         /// Heartbeat timeout during experiments, milliseconds.
         #[arg(long, default_value_t = 250.0)]
@@ -70,7 +70,7 @@ enum Command {
     BenchLoop {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
-        #[arg(long, default_value_t = 1000.0)]
+        #[arg(long, default_value_t = DEFAULT_RATE_HZ)]
         rate: f64,
         /// Do not ask for SCHED_FIFO and mlockall.
         #[arg(long)]
@@ -151,7 +151,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             })
         }
         Command::BenchLoop { seconds, rate, no_realtime } => {
-            let valid = (0.1..=3600.0).contains(&seconds) && (100.0..=10_000.0).contains(&rate);
+            let valid = (0.1..=3600.0).contains(&seconds) && (MIN_RATE_HZ..=MAX_RATE_HZ).contains(&rate);
             if !valid {
                 return Err(UsageError("--seconds must be 0.1..=3600 and --rate 100..=10000".into()).into());
             }

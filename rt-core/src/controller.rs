@@ -109,10 +109,6 @@ impl Controller {
         }
     }
 
-    pub fn gains(&self) -> &Gains {
-        &self.gains
-    }
-
     /// Replaces the gains between two ticks without a step in the output.
     pub fn set_gains(&mut self, gains: Gains) {
         if self.started {

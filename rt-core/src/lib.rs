@@ -3,7 +3,8 @@
 //! It models the report's one-link arm driven by two antagonistic McKibben muscles (muscle presets,
 //! plant models, pneumatics, the I/O chain), runs the report's controllers and experiments tick by tick
 //! on injected time, and turns recorded runs into metrics, identified parameters and loop margins.
-//! It reads no clock, does no I/O and knows nothing of async runtimes, HTTP, SQL or MCAP.
+//! Its pure modules read no clock and do no I/O; `serve` (the real-time process), `client` (its
+//! protocol client) and `cli` are the I/O edge. None of it knows async runtimes, HTTP, SQL or MCAP.
 //!
 //! Start at [`runner::simulate`] for a whole run, or [`experiment::Experiment::tick`] for one tick.
 

@@ -190,11 +190,6 @@ impl MusclePreset {
         self.assumptions.max_pressure_psi + 5.0
     }
 
-    /// Static gain of the linear model in the report's units: θ/ΔP = Kc/Kd (rad/Pa), positive here.
-    pub fn theta_per_dp_rad_per_pa(&self) -> f64 {
-        self.pi.kc_m3 / self.pi.kd_nm_per_rad
-    }
-
     /// The inverse static gain Kd/Kc converted to psi/rad: the feed-forward gain that holds θ in
     /// steady state without feedback.
     pub fn static_inverse_gain_psi_per_rad(&self) -> f64 {

@@ -8,7 +8,7 @@ use crate::identify::{self, Identification};
 use crate::metrics::{self, Metrics};
 use crate::plant::SimRig;
 use crate::rig::Rig;
-use crate::spec::{ExperimentConfig, Program};
+use crate::spec::ExperimentConfig;
 
 /// The recorded run.
 #[derive(Debug, Clone)]
@@ -21,8 +21,8 @@ pub struct RunOutput {
 /// starts with the link held at its initial angle).
 pub fn rig_for(config: &ExperimentConfig) -> SimRig {
     let mut rig = SimRig::new(config.plant);
-    if let Program::FreeVibration { initial_rad } = config.program {
-        rig.hold_at(initial_rad);
+    if let Some(theta) = config.program.start_angle_rad() {
+        rig.place_link(theta);
     }
     rig
 }

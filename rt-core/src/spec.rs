@@ -242,6 +242,17 @@ pub enum Program {
     Static { dp_pa: Vec<f64>, hold_s: f64 },
 }
 
+impl Program {
+    /// Where the link must be placed, at rest, before the first tick: a free-vibration test's
+    /// release angle.
+    pub fn start_angle_rad(&self) -> Option<f64> {
+        match self {
+            Program::FreeVibration { initial_rad } => Some(*initial_rad),
+            _ => None,
+        }
+    }
+}
+
 /// A validated experiment, SI, ready to run.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct ExperimentConfig {
@@ -258,10 +269,6 @@ pub struct ExperimentConfig {
 impl ExperimentConfig {
     pub fn dt_s(&self) -> f64 {
         1.0 / self.rate_hz
-    }
-
-    pub fn preset(&self) -> &'static MusclePreset {
-        self.muscle.preset()
     }
 }
 

@@ -6,12 +6,6 @@
 /// Pascals in one pound-force per square inch (exact to the definition of the psi).
 pub const PA_PER_PSI: f64 = 6_894.757_293_168;
 
-/// Newtons in one pound-force.
-pub const N_PER_LBF: f64 = 4.448_221_615_260_5;
-
-/// Millimetres in one metre.
-pub const MM_PER_M: f64 = 1_000.0;
-
 /// Converts psi (gauge) to pascals.
 #[inline]
 pub fn psi_to_pa(psi: f64) -> f64 {

@@ -6,7 +6,8 @@
 //!
 //! Pressures follow their valves through [`PressureDynamics`] (solved exactly over a tick), the
 //! mechanics are integrated with classical RK4 over the tick, and the controller sees the world through
-//! the [`IoChain`]. The true parameters are Table 4.1's J, c, Kd and Kc.
+//! the [`IoChain`]. The true parameters are Table 4.1's J, c, Kd and Kc, unless the description gives
+//! identified ones (`plant.kd_nm_per_rad`, `c_nm_s_per_rad`, `kc_m3`).
 
 pub mod force;
 pub mod io;
@@ -137,17 +138,13 @@ impl SimRig {
     }
 
     /// Holds the link at `theta_rad`, at rest (the start of a free-vibration test).
-    pub fn hold_at(&mut self, theta_rad: f64) {
+    fn hold_at(&mut self, theta_rad: f64) {
         self.state.theta_rad = theta_rad;
         self.state.omega_rad_s = 0.0;
     }
 
     pub fn state(&self) -> PlantState {
         self.state
-    }
-
-    pub fn config(&self) -> &PlantConfig {
-        &self.config
     }
 
     /// Net torque on the link, N·m, without damping.

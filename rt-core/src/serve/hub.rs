@@ -12,7 +12,7 @@ use crate::protocol::{
     ClientMessage, CoreEvent, CoreMessage, CoreState, LoopStats, PROTOCOL_VERSION, RigDescription, Role, encode,
 };
 use crate::rig::SensorReading;
-use crate::spec::{ExperimentSpec, PlantSpec, Program};
+use crate::spec::{ExperimentSpec, PlantSpec};
 
 /// Why a realtime description may not carry a `plant` block.
 pub const PLANT_ON_A_RIG: &str =
@@ -61,7 +61,6 @@ pub struct Hub {
     late_ns: Vec<u64>,
     period_ns: Vec<u64>,
     overruns: u64,
-    ticks: u64,
     last_stats: Instant,
     running: Option<u64>,
     trip: Option<crate::experiment::Trip>,
@@ -83,7 +82,6 @@ impl Hub {
             late_ns: Vec::new(),
             period_ns: Vec::new(),
             overruns: 0,
-            ticks: 0,
             last_stats: Instant::now(),
             running: None,
             trip: None,
@@ -203,10 +201,7 @@ impl Hub {
             _ => spec.rate_hz = Some(self.rig.rate_hz),
         }
         let config = spec.resolve().map_err(|e| e.to_string())?;
-        let place_link_rad = match config.program {
-            Program::FreeVibration { initial_rad } => Some(initial_rad),
-            _ => None,
-        };
+        let place_link_rad = config.program.start_angle_rad();
         let run = self.next_run;
         self.next_run += 1;
         Ok(RtCommand::Start { run, experiment: Box::new(Experiment::new(&config)), place_link_rad })
@@ -247,7 +242,6 @@ impl Hub {
             }
         }
         while let Ok(timing) = self.ends.timing.pop() {
-            self.ticks += 1;
             self.late_ns.push(timing.late_ns);
             if timing.period_ns > 0 {
                 self.period_ns.push(timing.period_ns);
@@ -277,14 +271,13 @@ impl Hub {
 
     fn send_stats(&mut self) {
         self.last_stats = Instant::now();
-        let mut stats = summarize(&mut self.late_ns, self.ticks, self.overruns);
+        let mut stats = summarize(&mut self.late_ns, self.overruns);
         if let Some([p50, p99, p999, max]) = percentiles_us(&mut self.period_ns) {
             (stats.period_p50_us, stats.period_p99_us, stats.period_p999_us, stats.period_max_us) =
                 (p50, p99, p999, max);
         }
         self.late_ns.clear();
         self.period_ns.clear();
-        self.ticks = 0;
         self.overruns = 0;
         let message = self.stats_message(stats);
         self.broadcast(&message);
@@ -339,9 +332,9 @@ pub fn percentiles_us(ns: &mut [u64]) -> Option<[f64; 4]> {
     Some([pick(0.50), pick(0.99), pick(0.999), ns[ns.len() - 1] as f64 / 1000.0])
 }
 
-/// Wake-up lateness percentiles (µs) over an interval.
-pub fn summarize(late_ns: &mut [u64], ticks: u64, overruns: u64) -> LoopStats {
-    let mut stats = LoopStats { ticks, overruns, ..LoopStats::default() };
+/// Wake-up lateness percentiles (µs) over an interval: one lateness per tick.
+pub fn summarize(late_ns: &mut [u64], overruns: u64) -> LoopStats {
+    let mut stats = LoopStats { ticks: late_ns.len() as u64, overruns, ..LoopStats::default() };
     if let Some([p50, p99, p999, max]) = percentiles_us(late_ns) {
         (stats.p50_us, stats.p99_us, stats.p999_us, stats.max_us) = (p50, p99, p999, max);
     }

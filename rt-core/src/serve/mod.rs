@@ -23,6 +23,7 @@ use serde::Serialize;
 use crate::muscle::MuscleId;
 use crate::plant::{PlantConfig, SimRig};
 use crate::protocol::{LoopStats, RigDescription};
+use crate::spec::{MAX_RATE_HZ, MIN_RATE_HZ};
 
 use rt_loop::{OverrunPolicy, RtLoop};
 
@@ -47,7 +48,7 @@ pub struct ServeOptions {
 pub enum ServeError {
     #[error("no listener: give a Unix socket path, a TCP address, or both")]
     NoListener,
-    #[error("rate {0} Hz is outside 100..=10000")]
+    #[error("rate {0} Hz is outside {MIN_RATE_HZ}..={MAX_RATE_HZ}")]
     Rate(f64),
     #[error("cannot listen on {what}: {source}")]
     Listen { what: String, source: std::io::Error },
@@ -78,7 +79,7 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
 /// Starts the core on a simulated rig and serves until the process ends. `on_listening` is called
 /// once the listeners are bound (the binary prints it; tests read it).
 pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Result<(), ServeError> {
-    if !(100.0..=10_000.0).contains(&options.rate_hz) {
+    if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&options.rate_hz) {
         return Err(ServeError::Rate(options.rate_hz));
     }
     if options.unix_socket.is_none() && options.tcp.is_none() {
@@ -200,9 +201,8 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
         bare_late.extend(late);
         bare_overruns += overruns;
     }
-    let (rt_ticks, bare_ticks) = (rt_late.len() as u64, bare_late.len() as u64);
-    let rt_stats = hub::summarize(&mut rt_late, rt_ticks, rt_overruns);
-    let bare_stats = hub::summarize(&mut bare_late, bare_ticks, bare_overruns);
+    let rt_stats = hub::summarize(&mut rt_late, rt_overruns);
+    let bare_stats = hub::summarize(&mut bare_late, bare_overruns);
     BenchLoopReport {
         rate_hz,
         seconds,
