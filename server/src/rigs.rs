@@ -25,7 +25,7 @@ use crate::error::ApiError;
 /// What live viewers receive.
 #[derive(Debug, Clone)]
 pub enum LiveItem {
-    Samples { run_id: Option<i64>, first_seq: u64, samples: Arc<Vec<Sample>> },
+    Samples { run_id: Option<i64>, samples: Arc<Vec<Sample>> },
     Event(serde_json::Value),
     Status(serde_json::Value),
 }
@@ -295,8 +295,21 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     *rig.commands.lock().expect("not poisoned") = Some(cmd_tx.clone());
     let bridge_thread = std::thread::spawn(move || bridge(client, cmd_rx, msg_tx));
 
+    // Heartbeats on a task of their own: a slow archive write in the loop below must not starve the
+    // core's watchdog and stop a healthy run.
+    let heartbeat = tokio::spawn({
+        let commands = cmd_tx.clone();
+        async move {
+            let mut every = tokio::time::interval(HEARTBEAT_EVERY);
+            loop {
+                every.tick().await;
+                if commands.send(ClientMessage::Heartbeat).is_err() {
+                    return;
+                }
+            }
+        }
+    });
     let mut pending: Vec<Sample> = Vec::new();
-    let mut heartbeat = tokio::time::interval(HEARTBEAT_EVERY);
     let mut flush = tokio::time::interval(FLUSH_EVERY);
     loop {
         tokio::select! {
@@ -304,10 +317,10 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
                 Some(message) => on_message(rig, archive, &mut pending, message).await,
                 None => break,
             },
-            _ = heartbeat.tick() => { let _ = cmd_tx.send(ClientMessage::Heartbeat); }
             _ = flush.tick() => flush_pending(rig, archive, &mut pending).await,
         }
     }
+    heartbeat.abort();
     *rig.commands.lock().expect("not poisoned") = None;
     drop(cmd_tx);
     let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
@@ -336,7 +349,7 @@ async fn flush_pending(rig: &RigHandle, archive: &Archive, pending: &mut Vec<Sam
 
 async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<Sample>, message: CoreMessage) {
     match message {
-        CoreMessage::Samples { run, first_seq, samples } => {
+        CoreMessage::Samples { run, samples, .. } => {
             let run_id = {
                 let state = rig.state.lock().await;
                 state.active.as_ref().filter(|a| a.core_run == Some(run)).map(|a| a.run_id)
@@ -348,7 +361,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<S
                     flush_pending(rig, archive, pending).await;
                 }
             }
-            let _ = rig.live.send(LiveItem::Samples { run_id, first_seq, samples });
+            let _ = rig.live.send(LiveItem::Samples { run_id, samples });
         }
         CoreMessage::Stats { stats, state: core } => {
             let mut state = rig.state.lock().await;
