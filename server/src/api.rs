@@ -10,7 +10,7 @@ use axum::extract::{State, WebSocketUpgrade};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use rt_core::protocol::ClientMessage;
-use rt_core::spec::{ControllerSpec, ExperimentSpec};
+use rt_core::spec::ControllerSpec;
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -106,10 +106,12 @@ pub async fn put_gains(
     let rig = rig(&state, &name)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
         .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
-    let muscle = rig.state.lock().await.description.as_ref().map(|d| d.muscle);
+    let (muscle, running) = {
+        let state = rig.state.lock().await;
+        (state.description.as_ref().map(|d| d.muscle), state.active.as_ref().map(|a| a.run_id))
+    };
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
-    let running = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
     let Some(run_id) = running else {
         return Err(ApiError::Conflict {
             detail: format!("rig {name} runs no experiment to change gains of"),
@@ -289,14 +291,7 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
         Some("simulate") => {
             let (spec, config) = simulate::prepare(&body)?;
             let run_id = simulate::create(&state.archive, &body, &spec, &config, None).await?;
-            let archive = state.archive.clone();
-            let workers = state.workers.clone();
-            tokio::spawn(async move {
-                let _permit = workers.acquire_owned().await;
-                if let Err(e) = simulate::execute(&archive, run_id, config).await {
-                    tracing::error!("simulated run {run_id} failed: {e:#}");
-                }
-            });
+            tokio::spawn(simulate::run_on_worker(state.archive.clone(), state.workers.clone(), run_id, config));
             run_id
         }
         Some("realtime") => {
@@ -305,19 +300,15 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
             let rig = rig(&state, name)?;
-            if body.get("muscle").is_none()
-                && let Some(d) = rig.state.lock().await.description.as_ref()
-            {
-                body["muscle"] = json!(d.muscle);
+            // The rig's muscle and rate unless the description names them (then they must match).
+            let description = rig.state.lock().await.description.clone();
+            let rate = description.as_ref().map(|d| d.rate_hz);
+            if let Some(d) = &description {
+                let object = body.as_object_mut().expect("checked above");
+                object.entry("muscle").or_insert(json!(d.muscle));
+                object.entry("rate_hz").or_insert(json!(d.rate_hz));
             }
-            let rate = rig.state.lock().await.description.as_ref().map(|d| d.rate_hz);
-            if body.get("rate_hz").is_none()
-                && let Some(rate) = rate
-            {
-                body["rate_hz"] = json!(rate);
-            }
-            let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
-            let config = spec.resolve()?;
+            let (_, config) = simulate::prepare(&body)?;
             if let Some(rate) = rate
                 && config.rate_hz != rate
             {

@@ -1,9 +1,10 @@
 //! The SQLite archive: runs, their events, every sample in chunks, and the parameters saved as each
 //! rig's own.
 //!
-//! A chunk is `count` consecutive samples stored as 14 little-endian f64 columns (the fields of
-//! `rt_core::experiment::Sample` after `seq`, in order), so ingest is one row per ~1000 samples and
-//! a run reads back in a handful of rows. Queries are runtime-checked (`sqlx::query`), so building
+//! A chunk is `count` consecutive samples stored as 14 little-endian f64 columns (in [`COLUMNS`]
+//! order: the fields of `rt_core::experiment::Sample` with `seq` last; migration 0001's comment says
+//! "field order", and migrations are never edited), so ingest is one row per ~1000 samples and a
+//! run reads back in a handful of rows. Queries are runtime-checked (`sqlx::query`), so building
 //! needs no database.
 
 use std::path::Path;
@@ -391,11 +392,6 @@ impl Archive {
         row.try_get(0)
     }
 
-    pub async fn finish_batch(&self, id: i64) -> sqlx::Result<()> {
-        sqlx::query("UPDATE batches SET status = 'completed' WHERE id = ?").bind(id).execute(&self.pool).await?;
-        Ok(())
-    }
-
     /// Saves `parameters` (a JSON object) as `rig`'s own, replacing what was saved before.
     pub async fn save_rig_parameters(
         &self,
@@ -440,23 +436,27 @@ impl Archive {
     /// The newest batches first: id, created_at, status, total, done (runs neither queued nor
     /// running) and the request they were made from.
     pub async fn batches(&self, limit: i64) -> sqlx::Result<Vec<BatchSummary>> {
-        let query = format!("{BATCH_SELECT} ORDER BY b.id DESC LIMIT ?");
+        let query = format!("{BATCH_SELECT} ORDER BY id DESC LIMIT ?");
         let rows = sqlx::query(sqlx::AssertSqlSafe(query)).bind(limit).fetch_all(&self.pool).await?;
         Ok(rows.iter().map(batch_from_row).collect())
     }
 
     /// One batch, as `batches` lists it.
     pub async fn batch(&self, id: i64) -> sqlx::Result<Option<BatchSummary>> {
-        let query = format!("{BATCH_SELECT} WHERE b.id = ?");
+        let query = format!("{BATCH_SELECT} WHERE id = ?");
         let row = sqlx::query(sqlx::AssertSqlSafe(query)).bind(id).fetch_optional(&self.pool).await?;
         Ok(row.as_ref().map(batch_from_row))
     }
 }
 
-/// A batch with its progress counted from its runs.
-const BATCH_SELECT: &str = "SELECT b.id, b.created_at, b.status, b.total, b.request,
-    (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
-    FROM batches b";
+/// A batch with its progress counted from its runs, and its status derived from that: `completed`
+/// once every run has ended (also those a restart interrupted). The table's `status` column is
+/// written `running` at creation and no longer read.
+const BATCH_SELECT: &str = "SELECT id, created_at, total, request, done,
+    CASE WHEN done >= total THEN 'completed' ELSE 'running' END AS status
+    FROM (SELECT b.id AS id, b.created_at AS created_at, b.total AS total, b.request AS request,
+          (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
+          FROM batches b) b";
 
 fn batch_from_row(r: &sqlx::sqlite::SqliteRow) -> BatchSummary {
     BatchSummary {

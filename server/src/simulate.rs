@@ -41,8 +41,18 @@ pub async fn create(
         .await?)
 }
 
+/// Runs a recorded simulated run on one of the `workers` (a permit per core), archiving its samples,
+/// metrics and status; a run that fails ends `aborted` rather than staying `running`.
+pub async fn run_on_worker(archive: Archive, workers: Arc<Semaphore>, run_id: i64, config: ExperimentConfig) {
+    let _permit = workers.acquire_owned().await;
+    if let Err(e) = execute(&archive, run_id, config).await {
+        tracing::error!("simulated run {run_id} failed: {e:#}");
+        let _ = archive.finish_run(run_id, "aborted", Some("simulation failed"), &json!({}), &json!({})).await;
+    }
+}
+
 /// Runs a recorded simulated run to its end and archives samples, metrics and status.
-pub async fn execute(archive: &Archive, run_id: i64, config: ExperimentConfig) -> anyhow::Result<Value> {
+async fn execute(archive: &Archive, run_id: i64, config: ExperimentConfig) -> anyhow::Result<()> {
     let (samples, summary) = tokio::task::spawn_blocking(move || {
         let run = runner::simulate(&config);
         let summary = RunSummary::new(&config, &run.samples, run.status);
@@ -55,7 +65,7 @@ pub async fn execute(archive: &Archive, run_id: i64, config: ExperimentConfig) -
     let status = if summary.status == "tripped" { "tripped" } else { "completed" };
     let end_reason = summary.trip.unwrap_or("completed");
     archive.finish_run(run_id, status, Some(end_reason), &metrics, &identification).await?;
-    Ok(metrics)
+    Ok(())
 }
 
 /// Sets the number at dotted `path` (e.g. `controller.kp`) in a description.
@@ -166,24 +176,10 @@ pub async fn start_batch(archive: &Archive, request: &Value, workers: Arc<Semaph
         let run_id = create(archive, &spec_json, &spec, &config, Some(batch_id)).await?;
         runs.push((run_id, config));
     }
-    let archive = archive.clone();
-    tokio::spawn(async move {
-        let mut tasks = tokio::task::JoinSet::new();
-        for (run_id, config) in runs {
-            let archive = archive.clone();
-            let workers = workers.clone();
-            tasks.spawn(async move {
-                let _permit = workers.acquire_owned().await;
-                if let Err(e) = execute(&archive, run_id, config).await {
-                    tracing::error!("batch run {run_id} failed: {e:#}");
-                    let _ =
-                        archive.finish_run(run_id, "aborted", Some("simulation failed"), &json!({}), &json!({})).await;
-                }
-            });
-        }
-        while tasks.join_next().await.is_some() {}
-        let _ = archive.finish_batch(batch_id).await;
-    });
+    // The batch's status follows its runs (see `archive::BATCH_SELECT`): nothing waits for them.
+    for (run_id, config) in runs {
+        tokio::spawn(run_on_worker(archive.clone(), workers.clone(), run_id, config));
+    }
     Ok(batch_id)
 }
 
