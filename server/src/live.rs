@@ -96,7 +96,7 @@ async fn collect(rig: Arc<RigHandle>, fps: f64, tx: mpsc::Sender<String>) {
         let mut frames: Vec<Value> = Vec::new();
         tokio::select! {
             item = live.recv() => match item {
-                Ok(LiveItem::Samples { run_id, samples, .. }) => {
+                Ok(LiveItem::Samples { run_id, samples }) => {
                     if run_id != batch_run && !batch.is_empty() {
                         frames.push(samples_frame(batch_run, &batch));
                         batch.clear();

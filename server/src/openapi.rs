@@ -75,15 +75,16 @@ use crate::archive::{RigParameters, RunRecord};
 )]
 pub struct ApiDoc;
 
-/// The document, built once per request (it is small).
+/// The document, built on the first request and kept (it only changes with the binary).
 #[utoipa::path(
     get,
     path = "/api/v1/openapi.json",
     tag = "meta",
     responses((status = 200, description = "This OpenAPI 3.1 document", body = Object))
 )]
-pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
-    Json(ApiDoc::openapi())
+pub async fn openapi_json() -> Json<&'static utoipa::openapi::OpenApi> {
+    static DOCUMENT: std::sync::LazyLock<utoipa::openapi::OpenApi> = std::sync::LazyLock::new(ApiDoc::openapi);
+    Json(&DOCUMENT)
 }
 
 /// An RFC 9457 problem document, as `error::ApiError` renders every error.

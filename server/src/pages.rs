@@ -27,13 +27,13 @@ pub const NAV: &[(&str, &str, &str)] = &[
     ("/batches", "batches", "Batches"),
 ];
 
-const VERSION: &str = env!("CARGO_PKG_VERSION");
+/// The server's version, shown in every page's header.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
 
 #[derive(Template)]
 #[template(path = "console.html")]
 struct ConsolePage {
     nav: &'static str,
-    version: &'static str,
     rigs: Vec<String>,
 }
 
@@ -41,14 +41,12 @@ struct ConsolePage {
 #[template(path = "runs.html")]
 struct RunsPage {
     nav: &'static str,
-    version: &'static str,
 }
 
 #[derive(Template)]
 #[template(path = "run.html")]
 struct RunPage {
     nav: &'static str,
-    version: &'static str,
     id: i64,
 }
 
@@ -56,7 +54,6 @@ struct RunPage {
 #[template(path = "compare.html")]
 struct ComparePage {
     nav: &'static str,
-    version: &'static str,
     runs: String,
 }
 
@@ -64,7 +61,6 @@ struct ComparePage {
 #[template(path = "identify.html")]
 struct IdentifyPage {
     nav: &'static str,
-    version: &'static str,
     rigs: Vec<String>,
 }
 
@@ -72,14 +68,12 @@ struct IdentifyPage {
 #[template(path = "batches.html")]
 struct BatchesPage {
     nav: &'static str,
-    version: &'static str,
 }
 
 #[derive(Template)]
 #[template(path = "not_found.html")]
 struct NotFoundPage {
     nav: &'static str,
-    version: &'static str,
     detail: String,
 }
 
@@ -95,16 +89,16 @@ fn rig_names(state: &AppState) -> Vec<String> {
 }
 
 async fn console(State(state): State<AppState>) -> Response {
-    render(ConsolePage { nav: "console", version: VERSION, rigs: rig_names(&state) })
+    render(ConsolePage { nav: "console", rigs: rig_names(&state) })
 }
 
 async fn runs() -> Response {
-    render(RunsPage { nav: "runs", version: VERSION })
+    render(RunsPage { nav: "runs" })
 }
 
 async fn run(State(state): State<AppState>, Path(id): Path<i64>) -> Response {
     match state.archive.run(id).await {
-        Ok(Some(_)) => render(RunPage { nav: "runs", version: VERSION, id }),
+        Ok(Some(_)) => render(RunPage { nav: "runs", id }),
         Ok(None) => not_found(format!("There is no run {id} in the archive.")),
         Err(e) => ApiError::from(e).into_response(),
     }
@@ -118,19 +112,19 @@ struct CompareQuery {
 async fn compare(Query(q): Query<CompareQuery>) -> Response {
     // Only ids and commas reach the page; the script reports what the API says of them.
     let runs: String = q.runs.unwrap_or_default().chars().filter(|c| c.is_ascii_digit() || *c == ',').collect();
-    render(ComparePage { nav: "compare", version: VERSION, runs })
+    render(ComparePage { nav: "compare", runs })
 }
 
 async fn identify(State(state): State<AppState>) -> Response {
-    render(IdentifyPage { nav: "identify", version: VERSION, rigs: rig_names(&state) })
+    render(IdentifyPage { nav: "identify", rigs: rig_names(&state) })
 }
 
 async fn batches() -> Response {
-    render(BatchesPage { nav: "batches", version: VERSION })
+    render(BatchesPage { nav: "batches" })
 }
 
 fn not_found(detail: String) -> Response {
-    let mut response = render(NotFoundPage { nav: "", version: VERSION, detail });
+    let mut response = render(NotFoundPage { nav: "", detail });
     *response.status_mut() = StatusCode::NOT_FOUND;
     response
 }

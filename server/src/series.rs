@@ -2,7 +2,7 @@
 //! downsampling that keeps extremes, and comparisons of runs on a common time base.
 
 use rt_core::experiment::Sample;
-use rt_core::units::{PA_PER_PSI, rad_to_deg};
+use rt_core::units::{pa_to_psi, rad_to_deg};
 use serde_json::{Map, Value, json};
 
 /// A named series and how to compute it from a sample.
@@ -14,15 +14,15 @@ pub const SERIES: [Series; 14] = [
     ("theta_deg", |s| rad_to_deg(s.theta_rad)),
     ("theta_ref_deg", |s| rad_to_deg(s.theta_ref_rad)),
     ("error_deg", |s| rad_to_deg(s.error_rad)),
-    ("p1_psi", |s| s.p1_pa / PA_PER_PSI),
-    ("p2_psi", |s| s.p2_pa / PA_PER_PSI),
-    ("p1_cmd_psi", |s| s.p1_cmd_pa / PA_PER_PSI),
-    ("p2_cmd_psi", |s| s.p2_cmd_pa / PA_PER_PSI),
+    ("p1_psi", |s| pa_to_psi(s.p1_pa)),
+    ("p2_psi", |s| pa_to_psi(s.p2_pa)),
+    ("p1_cmd_psi", |s| pa_to_psi(s.p1_cmd_pa)),
+    ("p2_cmd_psi", |s| pa_to_psi(s.p2_cmd_pa)),
     ("v1_volts", |s| s.v1_volts),
     ("v2_volts", |s| s.v2_volts),
-    ("u_p_psi", |s| s.u_p_pa / PA_PER_PSI),
-    ("u_i_psi", |s| s.u_i_pa / PA_PER_PSI),
-    ("u_ff_psi", |s| s.u_ff_pa / PA_PER_PSI),
+    ("u_p_psi", |s| pa_to_psi(s.u_p_pa)),
+    ("u_i_psi", |s| pa_to_psi(s.u_i_pa)),
+    ("u_ff_psi", |s| pa_to_psi(s.u_ff_pa)),
     ("seq", |s| s.seq as f64),
 ];
 
