@@ -161,6 +161,32 @@ impl Server {
         (status, response.json().await.unwrap_or(serde_json::Value::Null))
     }
 
+    /// `PUT path` with a JSON body: the status and the JSON answer (Null if none).
+    pub async fn put_json(
+        &self,
+        client: &reqwest::Client,
+        path: &str,
+        body: serde_json::Value,
+    ) -> (reqwest::StatusCode, serde_json::Value) {
+        let response = client.put(self.url(path)).json(&body).send().await.expect("the server answers");
+        let status = response.status();
+        (status, response.json().await.unwrap_or(serde_json::Value::Null))
+    }
+
+    /// `POST /api/v1/experiments` (which must answer 201), then waits up to `timeout` for the run
+    /// to end and returns it.
+    pub async fn run_to_end(
+        &self,
+        client: &reqwest::Client,
+        body: serde_json::Value,
+        timeout: std::time::Duration,
+    ) -> serde_json::Value {
+        let (status, created) = self.post_json(client, "/api/v1/experiments", body).await;
+        assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+        let id = created["run_id"].as_i64().expect("a run id");
+        self.wait_for_run(client, id, timeout).await
+    }
+
     /// Waits until the simulated rig `sim` is connected and its loop reports ticks.
     pub async fn wait_for_rig(&self, client: &reqwest::Client) -> serde_json::Value {
         self.poll(client, "/api/v1/rigs/sim", std::time::Duration::from_secs(20), |rig| {

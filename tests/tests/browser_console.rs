@@ -70,17 +70,19 @@ async fn press(browser: &Browser, keys: &[Key]) {
     browser.client().perform_actions(actions).await.expect("keys");
 }
 
+/// Waits until the console's stability check says `verdict` (stable, marginal or unstable).
+async fn wait_for_verdict(browser: &Browser, verdict: &str) {
+    let js = format!("document.querySelector('#stability-verdict').dataset.verdict === '{verdict}'");
+    browser.wait_until(&format!("the verdict {verdict}"), &js, SHORT).await;
+}
+
 async fn value_of(browser: &Browser, css: &str) -> String {
     let js = format!("return document.querySelector({css:?}).value");
     browser.eval(&js).await.as_str().unwrap_or_default().to_string()
 }
 
 async fn simulate(server: &Server, http: &reqwest::Client, body: Value) -> i64 {
-    let (status, created) = server.post_json(http, "/api/v1/experiments", body).await;
-    assert_eq!(status, 201, "{created}");
-    let id = created["run_id"].as_i64().expect("run id");
-    server.wait_for_run(http, id, LONG).await;
-    id
+    server.run_to_end(http, body, LONG).await["id"].as_i64().expect("run id")
 }
 
 #[tokio::test]
@@ -123,25 +125,13 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     assert_eq!(value_of(&browser, "#g-ki").await, "1000");
     assert_eq!(browser.eval("return document.querySelector('#g-kp').getAttribute('aria-invalid')").await, "false");
     // The stability check beside the gains: Table 4.1 at 1 ms of valve lag has PM 8.8°, GM 5.1 dB.
-    browser
-        .wait_until(
-            "the stability verdict",
-            "document.querySelector('#stability-verdict').dataset.verdict === 'stable'",
-            SHORT,
-        )
-        .await;
+    wait_for_verdict(&browser, "stable").await;
     let pm = browser.text("#an-pm").await;
     assert!(pm.starts_with("8.8"), "phase margin {pm}");
     browser.screenshot("console-gains").await;
     // 5 ms of valve lag is past the 2.2 ms delay margin: the check says so, and a launch asks first.
     browser.fill("#valve-lag", "5").await;
-    browser
-        .wait_until(
-            "the unstable verdict",
-            "document.querySelector('#stability-verdict').dataset.verdict === 'unstable'",
-            SHORT,
-        )
-        .await;
+    wait_for_verdict(&browser, "unstable").await;
     browser.click("#start").await;
     browser.wait_until("the launch asks first", "document.querySelector('#unstable-dialog').open", SHORT).await;
     browser.screenshot("console-unstable-warning").await;
@@ -150,9 +140,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let runs = server.get_json(&http, "/api/v1/runs").await;
     assert_eq!(runs["total"], 0, "a cancelled launch starts nothing: {runs}");
     browser.fill("#valve-lag", "1").await;
-    browser
-        .wait_until("stable again", "document.querySelector('#stability-verdict').dataset.verdict === 'stable'", SHORT)
-        .await;
+    wait_for_verdict(&browser, "stable").await;
 
     // A 5° step for 4 s: the live plot receives data while it runs.
     browser.fill("#duration", "4").await;
@@ -450,12 +438,13 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     let runs = server.get_json(&http, "/api/v1/runs?rig=sim").await;
     assert_eq!(runs["total"], 2, "both tests ran on the rig: {runs}");
     browser.screenshot("identify-rig").await;
+    assert_page_is_clean(&browser, "identify").await;
 
     // The console's stability check uses the rig's saved parameters, by choice. With a much softer
     // spring saved (Kd 30 N·m/rad), its phase margin differs from Table 4.1's 8.8°.
     let soft = json!({"kd_nm_per_rad": 30.0, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
-    let saved = http.put(server.url("/api/v1/rigs/sim/parameters")).json(&soft).send().await.expect("PUT");
-    assert_eq!(saved.status(), 200);
+    let (status, saved) = server.put_json(&http, "/api/v1/rigs/sim/parameters", soft).await;
+    assert_eq!(status, 200, "{saved}");
     open_console(&browser, &server).await;
     browser.wait_for("#identified-row", SHORT).await;
     let text = browser.text("#identified-row").await;
@@ -474,6 +463,5 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
         .await;
     browser.screenshot("console-identified").await;
     assert_page_is_clean(&browser, "console").await;
-    assert_page_is_clean(&browser, "identify").await;
     browser.close().await;
 }

@@ -163,14 +163,11 @@ async fn compare_aligns_two_runs_with_deltas_and_differences() {
     for kind in ["pi", "pi_ff"] {
         let body = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": kind},
                           "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 4});
-        let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
-        assert_eq!(status, StatusCode::CREATED, "{created}");
-        let id = created["run_id"].as_i64().unwrap();
-        assert_eq!(server.wait_for_run(&client, id, Duration::from_secs(10)).await["status"], "completed");
-        ids.push(id);
+        let run = server.run_to_end(&client, body, Duration::from_secs(10)).await;
+        assert_eq!(run["status"], "completed");
+        ids.push(run["id"].as_i64().unwrap());
     }
-    let url = server.url(&format!("/api/v1/compare?runs={},{}", ids[0], ids[1]));
-    let cmp: Value = client.get(url).send().await.unwrap().json().await.unwrap();
+    let cmp = server.get_json(&client, &format!("/api/v1/compare?runs={},{}", ids[0], ids[1])).await;
     let t = cmp["t_s"].as_array().unwrap();
     assert!(t.len() > 1000 && t[0] == 0.0, "{}", t.len());
     assert_eq!(cmp["runs"].as_array().unwrap().len(), 2);
@@ -342,12 +339,6 @@ async fn a_live_client_that_reads_nothing_slows_nobody() {
 }
 
 /// `PUT path` with a JSON body: the status and the JSON answer (Null if none).
-async fn put_json(server: &Server, client: &reqwest::Client, path: &str, body: Value) -> (StatusCode, Value) {
-    let response = client.put(server.url(path)).json(&body).send().await.unwrap();
-    let status = response.status();
-    (status, response.json().await.unwrap_or(Value::Null))
-}
-
 #[tokio::test]
 async fn identified_parameters_are_saved_as_the_rigs_own() {
     let server = Server::start();
@@ -358,16 +349,14 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
 
     let vibration = json!({"mode": "simulate", "muscle": "rub-125",
                            "reference": {"kind": "free_vibration", "initial_deg": 10}, "duration_s": 3});
-    let (status, created) = server.post_json(&client, "/api/v1/experiments", vibration).await;
-    assert_eq!(status, StatusCode::CREATED, "{created}");
-    let id = created["run_id"].as_i64().unwrap();
-    let run = server.wait_for_run(&client, id, Duration::from_secs(10)).await;
+    let run = server.run_to_end(&client, vibration, Duration::from_secs(10)).await;
+    let id = run["id"].as_i64().unwrap();
     assert_eq!(run["status"], "completed", "{run}");
     let (kd, c) = (&run["identification"]["kd_nm_per_rad"], &run["identification"]["c_nm_s_per_rad"]);
     assert!(kd.as_f64().is_some_and(|kd| kd > 0.0) && c.as_f64().is_some_and(|c| c > 0.0), "{run}");
 
     let (status, saved) =
-        put_json(&server, &client, path, json!({"kd_nm_per_rad": kd, "c_nm_s_per_rad": c, "source_runs": [id]})).await;
+        server.put_json(&client, path, json!({"kd_nm_per_rad": kd, "c_nm_s_per_rad": c, "source_runs": [id]})).await;
     assert_eq!(status, StatusCode::OK, "{saved}");
     assert_eq!(saved["parameters"], json!({"kd_nm_per_rad": kd, "c_nm_s_per_rad": c}));
     assert_eq!((&saved["rig"], &saved["source_runs"]), (&json!("sim"), &json!([id])));
@@ -376,7 +365,7 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
 
     // A later save replaces the first, optional parameters included.
     let all = json!({"kd_nm_per_rad": 1.5, "c_nm_s_per_rad": 0.02, "kc_m3": 3e-7, "theta_per_dp_rad_per_pa": 1e-5});
-    let (status, replaced) = put_json(&server, &client, path, all.clone()).await;
+    let (status, replaced) = server.put_json(&client, path, all.clone()).await;
     assert_eq!(status, StatusCode::OK, "{replaced}");
     assert_eq!((&replaced["parameters"], &replaced["source_runs"]), (&all, &json!([])));
     assert_eq!(server.get_json(&client, path).await, replaced);
@@ -403,7 +392,7 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
         ("not an object", json!([1.5, 0.02]), 400, None),
     ];
     for (name, body, expected, field) in refused {
-        let (status, problem) = put_json(&server, &client, path, body).await;
+        let (status, problem) = server.put_json(&client, path, body).await;
         assert_eq!(status.as_u16(), expected, "{name}: {problem}");
         assert_eq!(problem["field"].as_str(), field, "{name}: {problem}");
         if name == "unknown source run" {
@@ -415,7 +404,7 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
     let response = client.get(server.url("/api/v1/rigs/nope/parameters")).send().await.unwrap();
     assert_eq!(response.status(), StatusCode::NOT_FOUND);
     assert_eq!(response.headers()["content-type"], "application/problem+json");
-    let (status, problem) = put_json(&server, &client, "/api/v1/rigs/nope/parameters", json!({})).await;
+    let (status, problem) = server.put_json(&client, "/api/v1/rigs/nope/parameters", json!({})).await;
     assert_eq!(status, StatusCode::NOT_FOUND, "{problem}");
 
     // The static segment does not shadow the rig commands beside it.
@@ -431,9 +420,7 @@ async fn a_realtime_free_vibration_on_the_rig_is_released_and_identified() {
     let client = reqwest::Client::new();
     server.wait_for_rig(&client).await;
     let body = json!({"rig": "sim", "mode": "realtime", "reference": {"kind": "free_vibration", "initial_deg": 10}, "duration_s": 3});
-    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
-    assert_eq!(status, StatusCode::CREATED, "{created}");
-    let run = server.wait_for_run(&client, created["run_id"].as_i64().unwrap(), Duration::from_secs(20)).await;
+    let run = server.run_to_end(&client, body, Duration::from_secs(20)).await;
     assert_eq!(run["status"], "completed", "{run}");
     // The core released the link from 10° (the rig's first sample), and Table 3.2's RUB-125 Kd and
     // c come back from the decay.

@@ -71,10 +71,10 @@ fn rt_core_depends_on_no_async_http_sql_or_mcap_crate() {
 }
 
 /// The console's scripts follow the same rule (a leading `//` comment saying what the file is for),
-/// every page template has a script that exists, and no third-party code sits in `web/static`
-/// (npm brings it: see `web/package.json`).
+/// every script a template loads exists, and no third-party code sits in `web/static/js` (npm
+/// brings it: see `web/package.json`).
 #[test]
-fn every_page_script_says_what_it_is_for_and_exists() {
+fn every_console_script_says_what_it_is_for_and_every_loaded_one_exists() {
     let js = workspace_root().join("web/static/js");
     let mut scripts = Vec::new();
     for entry in std::fs::read_dir(&js).unwrap() {
