@@ -9,9 +9,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::error::SpecError;
 use crate::experiment::{Sample, Trip};
 use crate::muscle::MuscleId;
-use crate::spec::{ControllerSpec, ExperimentSpec};
+use crate::spec::{ControllerSpec, Envelope, ExperimentSpec};
+use crate::units::{pa_to_psi, rad_to_deg};
 
 /// Version of the protocol; a hello with another version is refused.
 pub const PROTOCOL_VERSION: u32 = 1;
@@ -67,10 +69,28 @@ pub struct RigDescription {
     pub backend: String,
     pub rate_hz: f64,
     pub watchdog_s: f64,
-    /// Default envelope of the rig (experiments may narrow it).
+    /// The rig's safety envelope: experiments may narrow it (`limits`), and a start that would widen
+    /// it is refused.
     pub max_angle_deg: f64,
     pub max_pressure_psi: f64,
     pub basic_pressure_psi: f64,
+}
+
+impl RigDescription {
+    /// Refuses an envelope wider than the rig's: a description may narrow it, never widen it.
+    pub fn check_envelope(&self, envelope: &Envelope) -> Result<(), SpecError> {
+        let angle_deg = rad_to_deg(envelope.max_angle_rad);
+        if angle_deg > self.max_angle_deg + 1e-9 {
+            let message = format!("{angle_deg}° is wider than rig {}'s {}°", self.name, self.max_angle_deg);
+            return Err(SpecError::invalid("limits.max_angle_deg", message));
+        }
+        let pressure_psi = pa_to_psi(envelope.max_pressure_pa);
+        if pressure_psi > self.max_pressure_psi + 1e-9 {
+            let message = format!("{pressure_psi} psi is above rig {}'s {} psi", self.name, self.max_pressure_psi);
+            return Err(SpecError::invalid("limits.max_pressure_psi", message));
+        }
+        Ok(())
+    }
 }
 
 /// Loop timing over the last reporting interval; wake-up latency is |actual − intended wake-up|.

@@ -309,6 +309,9 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
                 object.entry("rate_hz").or_insert(json!(d.rate_hz));
             }
             let (_, config) = simulate::prepare(&body)?;
+            if let Some(d) = &description {
+                d.check_envelope(&config.envelope)?; // the core refuses it too; this says so with a 422
+            }
             if let Some(rate) = rate
                 && config.rate_hz != rate
             {

@@ -236,6 +236,7 @@ async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
         ("a limit that is no number", client.get(server.url("/api/v1/runs?limit=abc")), 400),
         ("a limit out of range", client.get(server.url("/api/v1/runs?limit=0")), 422),
         ("a negative offset", client.get(server.url("/api/v1/runs?offset=-1")), 422),
+        ("limits wider than the rig's envelope", client.post(server.url("/api/v1/experiments")).json(&json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1, "limits": {"max_angle_deg": 30}})), 422),
         ("bad batch grid", client.post(server.url("/api/v1/batches")).json(&json!({"base": base(), "grid": {"controller.kp": []}})), 422),
         ("bad compare list", client.get(server.url("/api/v1/compare?runs=1,x")), 422),
         ("bad gains", client.put(server.url("/api/v1/rigs/sim/gains")).json(&json!({"controller": {"kind": "pi", "kp": f64::MAX}})), 422),

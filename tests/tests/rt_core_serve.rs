@@ -217,6 +217,13 @@ fn tcp_clients_get_the_same_service_and_loop_statistics() {
     let refused = follow(&mut client, Duration::from_millis(300), true, |_, _| {});
     assert!(refused.errors.iter().any(|e| e.contains("rate_hz")), "{:?}", refused.errors);
 
+    // Limits may narrow the rig's envelope but not widen it.
+    let mut wider = step(0.5);
+    wider.limits.max_angle_deg = Some(client.rig.max_angle_deg + 1.0);
+    client.send(&ClientMessage::start(wider)).unwrap();
+    let refused = follow(&mut client, Duration::from_millis(300), true, |_, _| {});
+    assert!(refused.errors.iter().any(|e| e.contains("limits.max_angle_deg")), "{:?}", refused.errors);
+
     client.send(&ClientMessage::start(step(0.5))).unwrap();
     let run = follow(&mut client, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 1000)), "0.5 s at 2 kHz");

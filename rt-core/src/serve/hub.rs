@@ -201,6 +201,7 @@ impl Hub {
             _ => spec.rate_hz = Some(self.rig.rate_hz),
         }
         let config = spec.resolve().map_err(|e| e.to_string())?;
+        self.rig.check_envelope(&config.envelope).map_err(|e| e.to_string())?;
         let place_link_rad = config.program.start_angle_rad();
         let run = self.next_run;
         self.next_run += 1;
