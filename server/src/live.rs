@@ -58,26 +58,33 @@ struct Dropped {
 }
 
 /// Queues a frame without waiting; a full queue drops it (and remembers), and the next frame that
-/// fits is preceded by a `gap` notice. Returns false once the client has gone.
+/// fits is preceded by a `gap` notice. A frame is serialized only once it has a place in the queue.
+/// Returns false once the client has gone.
 fn offer(tx: &mpsc::Sender<String>, dropped: &mut Dropped, frame: &Value) -> bool {
     if dropped.frames > 0 {
-        let gap = json!({"type": "gap", "dropped_frames": dropped.frames, "dropped_samples": dropped.samples});
-        match tx.try_send(gap.to_string()) {
-            Ok(()) => *dropped = Dropped::default(),
-            Err(TrySendError::Full(_)) => {
+        match tx.try_reserve() {
+            Ok(permit) => {
+                let gap = json!({"type": "gap", "dropped_frames": dropped.frames, "dropped_samples": dropped.samples});
+                permit.send(gap.to_string());
+                *dropped = Dropped::default();
+            }
+            Err(TrySendError::Full(())) => {
                 count(dropped, frame);
                 return true;
             }
-            Err(TrySendError::Closed(_)) => return false,
+            Err(TrySendError::Closed(())) => return false,
         }
     }
-    match tx.try_send(frame.to_string()) {
-        Ok(()) => true,
-        Err(TrySendError::Full(_)) => {
+    match tx.try_reserve() {
+        Ok(permit) => {
+            permit.send(frame.to_string());
+            true
+        }
+        Err(TrySendError::Full(())) => {
             count(dropped, frame);
             true
         }
-        Err(TrySendError::Closed(_)) => false,
+        Err(TrySendError::Closed(())) => false,
     }
 }
 

@@ -85,10 +85,7 @@ pub fn write_run(
     let mut sequence = 0u32;
     while let Some(chunk) = handle.block_on(archive.sample_chunk_after(run.id, after))? {
         for s in &chunk {
-            let values = crate::archive::fields(s);
-            let object: serde_json::Map<String, serde_json::Value> =
-                crate::archive::COLUMNS.iter().zip(values).map(|(k, v)| (k.to_string(), json!(v))).collect();
-            let data = serde_json::to_vec(&object)?;
+            let data = serde_json::to_vec(s)?; // the Sample's own fields, as the schema names them
             let time = start + (s.t_s * 1e9).round() as u64;
             writer.write_to_known_channel(
                 &MessageHeader { channel_id: samples_channel, sequence, log_time: time, publish_time: time },
