@@ -70,10 +70,14 @@ async fn press(browser: &Browser, keys: &[Key]) {
     browser.client().perform_actions(actions).await.expect("keys");
 }
 
-/// Waits until the console's stability check says `verdict` (stable, marginal or unstable).
+/// Waits until the console's stability check says `verdict` (stable, marginal or unstable) about
+/// the form as it is now: the verdict echoes the request it answers (`data-key`), so the verdict
+/// on the gains shown before an edit cannot be mistaken for the answer to it.
 async fn wait_for_verdict(browser: &Browser, verdict: &str) {
-    let js = format!("document.querySelector('#stability-verdict').dataset.verdict === '{verdict}'");
-    browser.wait_until(&format!("the verdict {verdict}"), &js, SHORT).await;
+    let js = "(() => { const v = document.querySelector('#stability-verdict');
+                return v.dataset.key === window.mlConsole.analysisKey() && v.dataset.verdict; })()";
+    let now = browser.wait_until("a verdict on the gains shown", js, SHORT).await;
+    assert_eq!(now, verdict, "the stability verdict on the gains shown");
 }
 
 async fn value_of(browser: &Browser, css: &str) -> String {
@@ -449,18 +453,14 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     browser.wait_for("#identified-row", SHORT).await;
     let text = browser.text("#identified-row").await;
     assert!(text.contains("identified Kd 30.00"), "{text}");
-    let with_identified = browser
-        .wait_until("margins with the identified parameters", "document.querySelector('#stability-verdict').dataset.verdict && document.querySelector('#an-pm').textContent", SHORT)
-        .await;
-    assert!(!with_identified.as_str().unwrap_or_default().starts_with("8.8"), "{with_identified}");
+    // A spring that soft leaves the report's gains with too little margin: the check says so.
+    wait_for_verdict(&browser, "marginal").await;
+    let with_identified = browser.text("#an-pm").await;
+    assert!(!with_identified.starts_with("8.8"), "{with_identified}");
     browser.click("#use-identified").await;
-    browser
-        .wait_until(
-            "Table 4.1's margins again",
-            "document.querySelector('#an-pm').textContent.startsWith('8.8')",
-            SHORT,
-        )
-        .await;
+    wait_for_verdict(&browser, "stable").await;
+    let table = browser.text("#an-pm").await;
+    assert!(table.starts_with("8.8"), "Table 4.1's margins again: {table}");
     browser.screenshot("console-identified").await;
     assert_page_is_clean(&browser, "console").await;
     browser.close().await;

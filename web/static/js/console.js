@@ -193,10 +193,20 @@ function readExperiment() {
 let analysisTimer = null;
 let gainsTimer = null;
 
-function gainsChanged() {
-  readController();
+/** The verdict on screen no longer answers the form: say so at once, and check again shortly. */
+function scheduleAnalysis() {
+  const verdict = $('#stability-verdict');
+  verdict.dataset.verdict = 'pending';
+  verdict.dataset.key = '';
+  verdict.className = 'verdict';
+  verdict.textContent = 'Checking these gains…';
   clearTimeout(analysisTimer);
   analysisTimer = setTimeout(analyze, 200);
+}
+
+function gainsChanged() {
+  readController();
+  scheduleAnalysis();
   if (ui.runId) {
     clearTimeout(gainsTimer);
     gainsTimer = setTimeout(applyGainsLive, 300);
@@ -205,8 +215,7 @@ function gainsChanged() {
 
 function experimentChanged() {
   readReference();
-  clearTimeout(analysisTimer);
-  analysisTimer = setTimeout(analyze, 200);
+  scheduleAnalysis();
 }
 
 async function applyGainsLive() {
@@ -240,31 +249,44 @@ function analysisBody() {
 
 async function analyze() {
   const verdict = $('#stability-verdict');
+  const key = analysisKey();
+  const answer = (kind, text, className) => {
+    Object.assign(verdict.dataset, { verdict: kind, key });
+    verdict.textContent = text;
+    verdict.className = className;
+  };
   if (REFERENCES[referenceKind()].openLoop) {
     ui.analysis = null;
-    verdict.textContent = 'Open loop: no controller to check.';
-    verdict.className = 'verdict';
+    answer('open_loop', 'Open loop: no controller to check.', 'verdict');
     return;
   }
   const body = analysisBody();
   if (!body) {
-    verdict.textContent = 'Fix the marked fields to check stability.';
-    verdict.className = 'verdict warn';
     ui.analysis = null;
+    answer('invalid', 'Fix the marked fields to check stability.', 'verdict warn');
     return;
   }
-  const key = JSON.stringify(body);
   try {
     const analysis = await api('/analysis', { method: 'POST', body });
-    if (key !== JSON.stringify(analysisBody())) return; // a newer edit is on its way
+    if (key !== analysisKey()) return; // a newer edit is on its way
     ui.analysis = { key, result: analysis };
     showAnalysis(analysis);
+    verdict.dataset.key = key;
   } catch (e) {
+    if (key !== analysisKey()) return;
     ui.analysis = null;
-    verdict.textContent = `Cannot analyse: ${e.message}`;
-    verdict.className = 'verdict bad';
+    answer('error', `Cannot analyse: ${e.message}`, 'verdict bad');
   }
 }
+
+/**
+ * The form the stability check answers, as text: the verdict carries it (`data-key`), so a reader
+ * (or a test) can tell a verdict on the gains now shown from one on the gains before.
+ */
+function analysisKey() {
+  return REFERENCES[referenceKind()].openLoop ? 'open loop' : JSON.stringify(analysisBody());
+}
+window.mlConsole = { analysisKey };
 
 /** 'unstable', 'marginal' or 'stable'. */
 function classify(a) {
@@ -303,7 +325,7 @@ async function launch(event) {
     return;
   }
   if (!REFERENCES[referenceKind()].openLoop) {
-    if (!ui.analysis || ui.analysis.key !== JSON.stringify(analysisBody())) await analyze();
+    if (!ui.analysis || ui.analysis.key !== analysisKey()) await analyze();
     const kind = ui.analysis ? classify(ui.analysis.result) : 'unknown';
     if (kind !== 'stable') {
       const dialog = $('#unstable-dialog');
