@@ -18,7 +18,7 @@ use crate::AppState;
 use crate::archive::RunFilter;
 use crate::error::{ApiError, ApiResult};
 use crate::rigs::RigHandle;
-use crate::{live, mcap_export, series, simulate};
+use crate::{download, live, mcap_export, series, simulate};
 
 // The extractors handlers use: axum's, with their rejections turned into problem documents (see
 // the `From` impls in `error`).
@@ -452,9 +452,15 @@ pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct SamplesQuery {
+    /// `json` (default: columns) or `csv` (a header row, then one row per sample; streamed, any length).
     format: Option<String>,
+    /// Downsample to at most this many samples, keeping each time bucket's extremes of θ (4..=100000).
+    /// Without it, JSON returns every sample of the span, at most 2,000,000 (422 past that).
+    #[param(minimum = 4, maximum = 100000)]
     max_points: Option<usize>,
+    /// Start of the span, seconds from the run's start (default: its start).
     from_s: Option<f64>,
+    /// End of the span, seconds (default: its end); not before `from_s`.
     to_s: Option<f64>,
 }
 
@@ -467,7 +473,7 @@ pub struct SamplesQuery {
         (status = 200, description = "The run's samples: columns as JSON, or CSV with a header row", content((crate::openapi::SampleColumns = "application/json"), (String = "text/csv"))),
         (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "max_points below 4 or unknown format", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "max_points outside 4..=100000, from_s after to_s, unknown format, or a full-resolution JSON span of more than 2,000,000 samples", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -476,40 +482,65 @@ pub async fn get_samples(
     Path(id): Path<i64>,
     Query(q): Query<SamplesQuery>,
 ) -> ApiResult<Response> {
-    run_or_404(&state, id).await?;
-    let mut samples = state.archive.samples(id).await?;
-    if q.from_s.is_some() || q.to_s.is_some() {
-        let (from, to) = (q.from_s.unwrap_or(f64::NEG_INFINITY), q.to_s.unwrap_or(f64::INFINITY));
-        samples.retain(|s| s.t_s >= from && s.t_s <= to);
+    let run = run_or_404(&state, id).await?;
+    let span = download::Span { from_s: q.from_s.unwrap_or(f64::NEG_INFINITY), to_s: q.to_s.unwrap_or(f64::INFINITY) };
+    if span.from_s.is_nan() || span.to_s.is_nan() || span.from_s > span.to_s {
+        return Err(ApiError::invalid("from_s must not be after to_s", Some("from_s".into())));
     }
-    let total = samples.len();
+    let request = download::SamplesRequest { run_id: id, rate_hz: run.rate_hz, run_samples: run.sample_count, span };
+    let csv = match q.format.as_deref() {
+        None | Some("json") => false,
+        Some("csv") => true,
+        Some(other) => return Err(ApiError::invalid(format!("format {other:?}: json or csv"), Some("format".into()))),
+    };
     if let Some(max) = q.max_points {
-        if max < 4 {
-            return Err(ApiError::invalid("max_points must be at least 4", Some("max_points".into())));
+        if !(4..=download::MAX_POINTS).contains(&max) {
+            return Err(ApiError::invalid(
+                format!("max_points must be 4..={}", download::MAX_POINTS),
+                Some("max_points".into()),
+            ));
         }
-        samples = series::downsample(&samples, max);
+        let (samples, in_span) = download::downsampled(&state.archive, &request, max).await?;
+        if csv {
+            let (tx, body) = download::channel_body();
+            tokio::spawn(download::csv_of(samples, download::BodyWriter::new(tx)));
+            return Ok(csv_response(id, body));
+        }
+        let mut body = series::columns(&samples);
+        body.insert("run_id".into(), json!(id));
+        // `total_samples` counts the span's samples before downsampling (all of the run's without a span).
+        body.insert("total_samples".into(), json!(in_span));
+        body.insert("run_samples".into(), json!(run.sample_count));
+        body.insert("returned".into(), json!(samples.len()));
+        return Ok(Json(Value::Object(body)).into_response());
     }
-    match q.format.as_deref() {
-        None | Some("json") => {
-            let mut body = series::columns(&samples);
-            body.insert("run_id".into(), json!(id));
-            body.insert("total_samples".into(), json!(total));
-            body.insert("returned".into(), json!(samples.len()));
-            Ok(Json(Value::Object(body)).into_response())
-        }
-        Some("csv") => {
-            let mut csv = String::with_capacity(samples.len() * 200);
-            csv.push_str(&series::SERIES.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(","));
-            csv.push('\n');
-            for s in &samples {
-                let row: Vec<String> = series::SERIES.iter().map(|(_, f)| f(s).to_string()).collect();
-                csv.push_str(&row.join(","));
-                csv.push('\n');
-            }
-            Ok(([(header::CONTENT_TYPE, "text/csv"), (header::CONTENT_DISPOSITION, "attachment")], csv).into_response())
-        }
-        Some(other) => Err(ApiError::invalid(format!("format {other:?}: json or csv"), Some("format".into()))),
+    let (tx, body) = download::channel_body();
+    let out = download::BodyWriter::new(tx);
+    let archive = state.archive.clone();
+    if csv {
+        tokio::spawn(download::csv(archive, request, out));
+        return Ok(csv_response(id, body));
     }
+    // Full resolution as JSON: bounded by what the span holds (sample `seq` is at `seq / rate_hz`).
+    let last_s = (run.sample_count.max(1) - 1) as f64 / run.rate_hz;
+    let in_span = ((span.to_s.min(last_s) - span.from_s.max(0.0)) * run.rate_hz).floor() + 1.0;
+    if in_span > download::MAX_JSON_SAMPLES as f64 {
+        return Err(ApiError::Rejected {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            detail: format!(
+                "the span holds about {in_span:.0} samples; JSON at full resolution returns at most {}: \
+                 ask for max_points, a shorter span (from_s, to_s) or format=csv",
+                download::MAX_JSON_SAMPLES
+            ),
+        });
+    }
+    tokio::spawn(download::json_full(archive, request, out));
+    Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
+}
+
+fn csv_response(id: i64, body: axum::body::Body) -> Response {
+    let disposition = format!("attachment; filename=\"run-{id}.csv\"");
+    ([(header::CONTENT_TYPE, "text/csv".to_string()), (header::CONTENT_DISPOSITION, disposition)], body).into_response()
 }
 
 #[utoipa::path(
@@ -527,18 +558,17 @@ pub async fn get_samples(
 pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let (tx, body) = download::channel_body();
     let archive = state.archive.clone();
     tokio::task::spawn_blocking(move || {
-        if let Err(e) = mcap_export::write_run(archive, run, events, tx) {
+        if let Err(e) = mcap_export::write_run(archive, run, events, download::BlockingBodyWriter::new(tx)) {
             tracing::warn!("MCAP export of run {id} ended early: {e:#}");
         }
     });
-    let stream = futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|item| (item, rx)) });
     let disposition = format!("attachment; filename=\"run-{id}.mcap\"");
     Ok((
         [(header::CONTENT_TYPE, "application/octet-stream".to_string()), (header::CONTENT_DISPOSITION, disposition)],
-        axum::body::Body::from_stream(stream),
+        body,
     )
         .into_response())
 }

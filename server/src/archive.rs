@@ -380,6 +380,34 @@ impl Archive {
         }))
     }
 
+    /// The first sequence number from which to read a run so that no sample at or after `seq` is
+    /// missed: the first sequence of the chunk that holds `seq` (0 when none does).
+    pub async fn chunk_start_for(&self, id: i64, seq: u64) -> sqlx::Result<u64> {
+        let row = sqlx::query(
+            "SELECT first_seq FROM sample_chunks WHERE run_id = ? AND first_seq <= ? ORDER BY first_seq DESC LIMIT 1",
+        )
+        .bind(id)
+        .bind(seq as i64)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(row.map_or(0, |row| row.get::<i64, _>(0) as u64))
+    }
+
+    /// The run's first and last archived samples' times, if it has any.
+    pub async fn time_span(&self, id: i64) -> sqlx::Result<Option<(f64, f64)>> {
+        let first = "SELECT count, data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq ASC LIMIT 1";
+        let last = "SELECT count, data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq DESC LIMIT 1";
+        let (Some(first), Some(last)) = (self.one_chunk(first, id).await?, self.one_chunk(last, id).await?) else {
+            return Ok(None);
+        };
+        Ok(first.first().zip(last.last()).map(|(a, b)| (a.t_s, b.t_s)))
+    }
+
+    async fn one_chunk(&self, sql: &'static str, id: i64) -> sqlx::Result<Option<Vec<Sample>>> {
+        let row = sqlx::query(sql).bind(id).fetch_optional(&self.pool).await?;
+        Ok(row.and_then(|row| decode_chunk(&row.get::<Vec<u8>, _>(1), row.get::<i64, _>(0) as usize)))
+    }
+
     pub async fn create_batch(&self, total: i64, request: &serde_json::Value) -> sqlx::Result<i64> {
         let row = sqlx::query(
             "INSERT INTO batches (created_at, status, total, request) VALUES (?, 'running', ?, ?) RETURNING id",

@@ -6,6 +6,7 @@
 
 pub mod api;
 pub mod archive;
+pub mod download;
 pub mod error;
 pub mod live;
 pub mod mcap_export;

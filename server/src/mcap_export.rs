@@ -6,13 +6,12 @@
 use std::collections::BTreeMap;
 use std::io::Write;
 
-use axum::body::Bytes;
 use mcap::records::MessageHeader;
 use mcap::write::{NoSeek, WriteOptions};
 use serde_json::json;
-use tokio::sync::mpsc;
 
 use crate::archive::{Archive, RunRecord};
+use crate::download::BlockingBodyWriter;
 
 /// Topic and schema of the samples channel.
 pub const SAMPLES_TOPIC: &str = "/muscle_lab/samples";
@@ -28,30 +27,6 @@ fn sample_schema() -> serde_json::Value {
            "type": "object", "properties": properties, "required": crate::archive::COLUMNS})
 }
 
-/// A `Write` that sends 64 KiB pieces into a channel (the HTTP body).
-struct ChannelWriter {
-    tx: mpsc::Sender<Result<Bytes, std::io::Error>>,
-    buffer: Vec<u8>,
-}
-
-impl Write for ChannelWriter {
-    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        self.buffer.extend_from_slice(buf);
-        if self.buffer.len() >= 64 * 1024 {
-            self.flush()?;
-        }
-        Ok(buf.len())
-    }
-
-    fn flush(&mut self) -> std::io::Result<()> {
-        if !self.buffer.is_empty() {
-            let piece = Bytes::from(std::mem::take(&mut self.buffer));
-            self.tx.blocking_send(Ok(piece)).map_err(|_| std::io::Error::other("the client went away"))?;
-        }
-        Ok(())
-    }
-}
-
 fn start_ns(run: &RunRecord) -> u64 {
     let started = run.started_at.as_deref().unwrap_or(&run.created_at);
     time::OffsetDateTime::parse(started, &time::format_description::well_known::Rfc3339)
@@ -64,10 +39,10 @@ pub fn write_run(
     archive: Archive,
     run: RunRecord,
     events: Vec<serde_json::Value>,
-    tx: mpsc::Sender<Result<Bytes, std::io::Error>>,
+    body: BlockingBodyWriter,
 ) -> anyhow::Result<()> {
     let handle = tokio::runtime::Handle::current();
-    let sink = NoSeek::new(ChannelWriter { tx, buffer: Vec::with_capacity(128 * 1024) });
+    let sink = NoSeek::new(body);
     let mut writer = WriteOptions::new()
         .profile("")
         .library(concat!("muscle-lab/", env!("CARGO_PKG_VERSION")))

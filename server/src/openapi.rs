@@ -290,6 +290,8 @@ pub struct SampleColumns {
     pub run_id: i64,
     /// Samples in the time window, before downsampling.
     pub total_samples: u64,
+    /// Samples the whole run holds.
+    pub run_samples: u64,
     pub returned: u64,
     #[serde(flatten)]
     pub series: BTreeMap<String, Vec<f64>>,

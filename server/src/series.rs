@@ -34,34 +34,127 @@ pub fn columns(samples: &[Sample]) -> Map<String, Value> {
         .collect()
 }
 
+/// The CSV header row: the [`SERIES`] names.
+pub fn csv_header(out: &mut Vec<u8>) {
+    out.extend_from_slice(SERIES.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(",").as_bytes());
+    out.push(b'\n');
+}
+
+/// One sample as a CSV row in [`SERIES`] order.
+pub fn csv_row(out: &mut Vec<u8>, s: &Sample) {
+    use std::io::Write;
+    for (i, (_, value)) in SERIES.iter().enumerate() {
+        let _ = write!(out, "{}{}", if i > 0 { "," } else { "" }, value(s));
+    }
+    out.push(b'\n');
+}
+
 /// At most `max_points` samples that keep each bucket's extremes of θ (min and max) in time order,
 /// plus the first and last sample, so peaks survive downsampling.
 pub fn downsample(samples: &[Sample], max_points: usize) -> Vec<Sample> {
-    if samples.len() <= max_points || max_points < 4 {
-        return samples.to_vec();
+    let (Some(first), Some(last)) = (samples.first(), samples.last()) else { return Vec::new() };
+    let mut sampler = SpanDownsampler::new(first.t_s, last.t_s, max_points);
+    samples.iter().for_each(|s| sampler.push(*s));
+    sampler.finish()
+}
+
+/// Downsampling on the fly for samples that arrive in time order over a known span: equal time
+/// buckets, each keeping its extremes of θ, plus the first and last sample. Holds at most
+/// `max_points` samples however many pass through, so a span of a long run is downsampled while
+/// it streams from the archive.
+#[derive(Debug)]
+pub struct SpanDownsampler {
+    from_s: f64,
+    bucket_s: f64,
+    buckets: usize,
+    /// Every sample, while no more than `max_points` have come.
+    all: Option<Vec<Sample>>,
+    /// Each closed bucket's extremes.
+    kept: Vec<Sample>,
+    max_points: usize,
+    /// The bucket being filled: its index, and its samples of least and greatest θ.
+    current: Option<(usize, Sample, Sample)>,
+    first: Option<Sample>,
+    last: Option<Sample>,
+    seen: usize,
+}
+
+impl SpanDownsampler {
+    /// For samples between `from_s` and `to_s` (seconds), at most `max_points` (≥ 4) out.
+    pub fn new(from_s: f64, to_s: f64, max_points: usize) -> SpanDownsampler {
+        let max_points = max_points.max(4);
+        let buckets = (max_points - 2) / 2;
+        let bucket_s = ((to_s - from_s) / buckets as f64).max(f64::MIN_POSITIVE);
+        SpanDownsampler {
+            from_s,
+            bucket_s,
+            buckets,
+            all: Some(Vec::new()),
+            kept: Vec::new(),
+            max_points,
+            current: None,
+            first: None,
+            last: None,
+            seen: 0,
+        }
     }
-    let buckets = (max_points - 2) / 2;
-    let size = samples.len().div_ceil(buckets);
-    let mut out = Vec::with_capacity(max_points);
-    out.push(samples[0]);
-    for bucket in samples[1..samples.len() - 1].chunks(size) {
-        let (mut lo, mut hi) = (0, 0);
-        for (i, s) in bucket.iter().enumerate() {
-            if s.theta_rad < bucket[lo].theta_rad {
-                lo = i;
+
+    /// How many samples have passed through.
+    pub fn seen(&self) -> usize {
+        self.seen
+    }
+
+    pub fn push(&mut self, s: Sample) {
+        self.seen += 1;
+        if self.seen > self.max_points {
+            self.all = None;
+        } else if let Some(all) = &mut self.all {
+            all.push(s);
+        }
+        self.first.get_or_insert(s);
+        self.last = Some(s);
+        let bucket = (((s.t_s - self.from_s) / self.bucket_s).floor().max(0.0) as usize).min(self.buckets - 1);
+        match &mut self.current {
+            Some((index, lo, hi)) if *index == bucket => {
+                if s.theta_rad < lo.theta_rad {
+                    *lo = s;
+                }
+                if s.theta_rad > hi.theta_rad {
+                    *hi = s;
+                }
             }
-            if s.theta_rad > bucket[hi].theta_rad {
-                hi = i;
+            _ => {
+                self.close_bucket();
+                self.current = Some((bucket, s, s));
             }
         }
-        let (a, b) = (lo.min(hi), lo.max(hi));
-        out.push(bucket[a]);
-        if b != a {
-            out.push(bucket[b]);
+    }
+
+    fn close_bucket(&mut self) {
+        if let Some((_, lo, hi)) = self.current.take() {
+            let (a, b) = if lo.seq <= hi.seq { (lo, hi) } else { (hi, lo) };
+            self.kept.push(a);
+            if b.seq != a.seq {
+                self.kept.push(b);
+            }
         }
     }
-    out.push(samples[samples.len() - 1]);
-    out
+
+    /// The kept samples in time order: every sample when no more than `max_points` came.
+    pub fn finish(mut self) -> Vec<Sample> {
+        if let Some(all) = self.all.take() {
+            return all;
+        }
+        self.close_bucket();
+        let (Some(first), Some(last)) = (self.first, self.last) else { return Vec::new() };
+        let mut out = Vec::with_capacity(self.kept.len() + 2);
+        out.push(first);
+        out.extend(self.kept.into_iter().filter(|s| s.seq != first.seq && s.seq != last.seq));
+        if last.seq != first.seq {
+            out.push(last);
+        }
+        out
+    }
 }
 
 /// Linear interpolation of `f` over samples (sorted by t) at `t`.
@@ -179,6 +272,33 @@ mod tests {
         assert!(d.len() <= 100);
         assert!(d.iter().any(|x| x.seq == 4321) && d.iter().any(|x| x.seq == 7000));
         assert!(d.windows(2).all(|w| w[0].seq < w[1].seq));
+        assert_eq!((d[0].seq, d[d.len() - 1].seq), (0, 9_999), "the first and last sample");
+        assert_eq!(downsample(&s[..100], 100).len(), 100, "no more than asked for: every sample");
+    }
+
+    #[test]
+    fn downsampling_a_stream_holds_no_more_than_it_returns() {
+        // A sine sampled at 1 kHz for 100 s, fed one sample at a time: each bucket's peak survives.
+        let mut sampler = SpanDownsampler::new(0.0, 99.999, 2000);
+        let mut peak = Sample::default();
+        for i in 0..100_000u64 {
+            let t = i as f64 * 1e-3;
+            let s = Sample {
+                seq: i,
+                t_s: t,
+                theta_rad: (t * 0.37).sin() + if i == 54_321 { 5.0 } else { 0.0 },
+                ..Sample::default()
+            };
+            if s.theta_rad > peak.theta_rad {
+                peak = s;
+            }
+            sampler.push(s);
+        }
+        assert!(sampler.kept.len() <= 2000 && sampler.all.is_none(), "bounded while streaming");
+        let d = sampler.finish();
+        assert!(d.len() <= 2000 && d.len() > 1900, "{}", d.len());
+        assert!(d.iter().any(|s| s.seq == peak.seq), "the spike survives");
+        assert!(d.windows(2).all(|w| w[0].seq < w[1].seq), "in time order");
     }
 
     #[test]

@@ -102,17 +102,20 @@ pub fn get_path(spec: &Value, path: &str) -> Option<f64> {
     path.split('.').try_fold(spec, |node, part| node.get(part)).and_then(Value::as_f64)
 }
 
+/// Most runs one batch may hold.
+pub const MAX_BATCH_RUNS: usize = 10_000;
+
 /// Expands a batch request into descriptions: an explicit list, or the cartesian product of a grid
-/// over numeric fields of a base description.
+/// over numeric fields of a base description. A grid's size is counted before anything is built,
+/// so a small body naming a huge grid is refused at once.
 pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
-    const MAX_RUNS: usize = 10_000;
     if let Some(list) = request.get("experiments") {
         let list = list
             .as_array()
             .ok_or_else(|| ApiError::invalid("experiments must be an array", Some("experiments".into())))?;
-        if list.is_empty() || list.len() > MAX_RUNS {
+        if list.is_empty() || list.len() > MAX_BATCH_RUNS {
             return Err(ApiError::invalid(
-                format!("experiments must hold 1 to {MAX_RUNS} descriptions"),
+                format!("experiments must hold 1 to {MAX_BATCH_RUNS} descriptions, not {}", list.len()),
                 Some("experiments".into()),
             ));
         }
@@ -126,29 +129,39 @@ pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
     if grid.is_empty() {
         return Err(ApiError::invalid("grid must name at least one field", Some("grid".into())));
     }
-    let mut specs = vec![base.clone()];
+    let mut axes = Vec::with_capacity(grid.len());
     for (path, values) in grid {
-        let values = values.as_array().filter(|v| !v.is_empty()).ok_or_else(|| {
-            ApiError::invalid(format!("grid.{path} must be a non-empty array of numbers"), Some(format!("grid.{path}")))
-        })?;
+        let field = || Some(format!("grid.{path}"));
+        let values = values
+            .as_array()
+            .filter(|v| !v.is_empty())
+            .ok_or_else(|| ApiError::invalid(format!("grid.{path} must be a non-empty array of numbers"), field()))?;
+        let numbers = values
+            .iter()
+            .map(|v| v.as_f64().ok_or_else(|| ApiError::invalid(format!("grid.{path} holds a non-number"), field())))
+            .collect::<Result<Vec<f64>, _>>()?;
+        axes.push((path, numbers));
+    }
+    // The product, saturating: 10,000 × 10,000 must not overflow on the way to its refusal.
+    let count = axes.iter().fold(1usize, |n, (_, values)| n.saturating_mul(values.len()));
+    if count > MAX_BATCH_RUNS {
+        let sizes: Vec<String> = axes.iter().map(|(_, v)| v.len().to_string()).collect();
+        return Err(ApiError::invalid(
+            format!("the grid expands to {} = {count} runs; a batch holds at most {MAX_BATCH_RUNS}", sizes.join(" × ")),
+            Some("grid".into()),
+        ));
+    }
+    let mut specs = vec![base.clone()];
+    for (path, values) in axes {
         let mut next = Vec::with_capacity(specs.len() * values.len());
         for spec in &specs {
-            for value in values {
-                let v = value.as_f64().ok_or_else(|| {
-                    ApiError::invalid(format!("grid.{path} holds a non-number"), Some(format!("grid.{path}")))
-                })?;
+            for &value in &values {
                 let mut s = spec.clone();
-                set_path(&mut s, path, v)?;
+                set_path(&mut s, path, value)?;
                 next.push(s);
             }
         }
         specs = next;
-        if specs.len() > MAX_RUNS {
-            return Err(ApiError::invalid(
-                format!("the grid expands to more than {MAX_RUNS} runs"),
-                Some("grid".into()),
-            ));
-        }
     }
     Ok(specs)
 }
@@ -200,5 +213,17 @@ mod tests {
         assert!(pairs.contains(&(3.0, 10.0)) && pairs.contains(&(1.0, 20.0)));
         assert!(expand(&json!({"base": {}, "grid": {"a": []}})).is_err());
         assert!(expand(&json!({"base": {}, "grid": {"a": ["x"]}})).is_err());
+    }
+
+    #[test]
+    fn a_huge_grid_is_refused_by_its_count_before_anything_is_built() {
+        let axis: Vec<f64> = (0..10_000).map(f64::from).collect();
+        let request = json!({"base": {"muscle": "rub-125"}, "grid": {"controller.kp": axis, "controller.ki": axis}});
+        let Err(ApiError::Unprocessable { detail, field, .. }) = expand(&request) else { panic!("refused") };
+        assert!(detail.contains("10000 × 10000 = 100000000 runs") && detail.contains("at most 10000"), "{detail}");
+        assert_eq!(field.as_deref(), Some("grid"));
+        let at_cap =
+            json!({"base": {}, "grid": {"a": (0..100).collect::<Vec<i32>>(), "b": (0..100).collect::<Vec<i32>>()}});
+        assert_eq!(expand(&at_cap).map(|s| s.len()).ok(), Some(10_000));
     }
 }

@@ -1,0 +1,137 @@
+//! The server under what a hostile week of lab use does to it: downloads through compressing
+//! clients read back by independent readers, huge requests, and refusals that must say what
+//! happened. Each test talks to the real `muscle-lab` binary as a client would.
+
+use std::time::Duration;
+
+use reqwest::StatusCode;
+use reqwest::header::{ACCEPT_ENCODING, CONTENT_ENCODING};
+use serde_json::{Value, json};
+use system_tests::Server;
+
+/// Content codings a browser or script may ask for; `identity` is no compression.
+const ENCODINGS: [&str; 4] = ["identity", "gzip", "br", "deflate"];
+
+/// A client that asks for `encoding` alone and decodes it, as a browser does.
+fn decoding_client(encoding: &str) -> reqwest::Client {
+    reqwest::Client::builder()
+        .gzip(encoding == "gzip")
+        .brotli(encoding == "br")
+        .deflate(encoding == "deflate")
+        .build()
+        .expect("a client")
+}
+
+/// The body as sent: the `Content-Encoding` the server chose and the raw bytes, not decoded.
+async fn raw(server: &Server, path: &str, encoding: &str) -> (Option<String>, Vec<u8>) {
+    let client = reqwest::Client::builder().no_gzip().no_brotli().no_deflate().build().expect("a client");
+    let response =
+        client.get(server.url(path)).header(ACCEPT_ENCODING, encoding).send().await.expect("the server answers");
+    assert_eq!(response.status(), StatusCode::OK, "GET {path} with {encoding}");
+    let coding = response.headers().get(CONTENT_ENCODING).and_then(|v| v.to_str().ok()).map(str::to_string);
+    (
+        coding,
+        response.bytes().await.unwrap_or_else(|e| panic!("GET {path} with {encoding} stopped short: {e}")).to_vec(),
+    )
+}
+
+/// The body through a client that asks for `encoding` and decodes it; a body cut short fails.
+async fn decoded(server: &Server, path: &str, encoding: &str) -> Vec<u8> {
+    let response = decoding_client(encoding).get(server.url(path)).send().await.expect("the server answers");
+    assert_eq!(response.status(), StatusCode::OK, "GET {path} with {encoding}");
+    response.bytes().await.unwrap_or_else(|e| panic!("GET {path} with {encoding} stopped short: {e}")).to_vec()
+}
+
+/// Reads an MCAP file with the reference Python reader (`tests/tools/check_mcap.py`); `None` when
+/// Python's `mcap` package is missing outside CI (under `CI` that is a failure).
+fn python_mcap_reader(bytes: &[u8]) -> Option<Value> {
+    let file = tempfile::NamedTempFile::new().expect("a temp file");
+    std::fs::write(file.path(), bytes).expect("write the download");
+    let script = system_tests::workspace_root().join("tests/tools/check_mcap.py");
+    let output = std::process::Command::new("python3").arg(script).arg(file.path()).output();
+    match output {
+        Ok(out) if out.status.success() => Some(serde_json::from_slice(&out.stdout).expect("one JSON line")),
+        other => {
+            let why = match other {
+                Ok(out) => String::from_utf8_lossy(&out.stderr).into_owned(),
+                Err(e) => e.to_string(),
+            };
+            assert!(std::env::var_os("CI").is_none(), "CI needs python3 with the mcap package: {why}");
+            eprintln!("skipping the Python MCAP reader: {why}");
+            None
+        }
+    }
+}
+
+async fn simulated_run(server: &Server, client: &reqwest::Client, duration_s: f64) -> i64 {
+    let body = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s});
+    let run = server.run_to_end(client, body, Duration::from_secs(60)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    run["id"].as_i64().expect("a run id")
+}
+
+#[tokio::test]
+async fn every_download_arrives_whole_under_every_content_coding() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    // 20 s at 1 kHz: an MCAP of several MB, streamed in many pieces.
+    let id = simulated_run(&server, &client, 20.0).await;
+    let mcap_path = format!("/api/v1/runs/{id}/mcap");
+    let csv_path = format!("/api/v1/runs/{id}/samples?format=csv");
+    let json_path = format!("/api/v1/runs/{id}/samples");
+    let reference_mcap = decoded(&server, &mcap_path, "identity").await;
+    for encoding in ENCODINGS {
+        // The server compresses as asked (or not at all for identity)...
+        let (coding, bytes) = raw(&server, &mcap_path, encoding).await;
+        if encoding == "identity" {
+            assert_eq!(coding, None);
+        } else {
+            assert_eq!(coding.as_deref(), Some(encoding), "the MCAP is sent {encoding}-coded");
+            assert!(bytes.len() < reference_mcap.len(), "{encoding} makes it smaller");
+        }
+        // ...and a decoding client gets the whole file: every sample, summary and metadata.
+        let mcap = decoded(&server, &mcap_path, encoding).await;
+        assert_eq!(mcap, reference_mcap, "the MCAP through {encoding} is the identity download");
+        let summary = mcap::Summary::read(&mcap).expect("a readable MCAP").expect("with a summary");
+        assert_eq!(summary.stats.expect("stats").channel_count, 2);
+        if let Some(checked) = python_mcap_reader(&mcap) {
+            assert_eq!(checked["counts"]["/muscle_lab/samples"], 20_000, "{checked}");
+            assert_eq!(
+                (&checked["first_seq"], &checked["last_seq"], &checked["gaps"]),
+                (&json!(0), &json!(19_999), &json!(0))
+            );
+            assert_eq!(checked["metadata"], json!(["experiment", "metrics"]));
+        }
+
+        let csv = String::from_utf8(decoded(&server, &csv_path, encoding).await).expect("UTF-8 CSV");
+        let rows: Vec<&str> = csv.lines().collect();
+        assert_eq!(rows.len(), 20_001, "a header and every sample through {encoding}");
+        assert!(rows[0].starts_with("t_s,theta_deg"), "{}", rows[0]);
+        assert!(rows[20_000].split(',').count() == rows[0].split(',').count(), "the last row is whole");
+
+        let columns: Value = serde_json::from_slice(&decoded(&server, &json_path, encoding).await).expect("JSON");
+        assert_eq!(columns["t_s"].as_array().map(Vec::len), Some(20_000), "every sample through {encoding}");
+        assert_eq!(columns["total_samples"], 20_000);
+    }
+}
+
+#[tokio::test]
+async fn a_small_body_naming_a_huge_grid_is_refused_by_its_count() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let axis: Vec<u32> = (0..10_000).collect();
+    let body = json!({"base": {"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}},
+                      "grid": {"controller.kp": axis, "controller.ki": axis}});
+    let (status, problem) = server.post_json(&client, "/api/v1/batches", body).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
+    assert_eq!(problem["field"], "grid");
+    let detail = problem["detail"].as_str().unwrap_or_default();
+    assert!(
+        detail.contains("100000000 runs") && detail.contains("at most 10000"),
+        "names the count and the cap: {detail}"
+    );
+    // Nothing was recorded, and the server is still answering.
+    let batches = server.get_json(&client, "/api/v1/batches").await;
+    assert_eq!(batches["batches"], json!([]), "{batches}");
+}

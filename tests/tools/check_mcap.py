@@ -1,0 +1,28 @@
+"""Reads an MCAP file with the reference Python reader (the `mcap` package, not the Rust crate that
+wrote it) and prints one JSON line: message counts per topic, the samples' sequence numbers as
+first/last/gaps, and the metadata record names. Used by the system tests as an independent check."""
+
+import json
+import sys
+
+from mcap.reader import make_reader
+
+
+def main(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        counts, seqs = {}, []
+        for schema, channel, message in reader.iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if channel.topic == "/muscle_lab/samples":
+                if schema.encoding != "jsonschema" or channel.message_encoding != "json":
+                    raise SystemExit(f"unexpected encodings {schema.encoding}/{channel.message_encoding}")
+                seqs.append(int(json.loads(message.data)["seq"]))
+        metadata = [m.name for m in reader.iter_metadata()]
+    gaps = sum(1 for a, b in zip(seqs, seqs[1:]) if b != a + 1)
+    print(json.dumps({"counts": counts, "first_seq": seqs[0] if seqs else None,
+                      "last_seq": seqs[-1] if seqs else None, "gaps": gaps, "metadata": metadata}))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
