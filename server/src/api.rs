@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::Json;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::{State, WebSocketUpgrade};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -677,9 +678,15 @@ pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct CompareQuery {
+    /// 1 to 12 run ids, comma-separated.
     runs: Option<String>,
+    /// Points of the common time base (2..=20000, default 5000).
+    #[param(minimum = 2, maximum = 20000)]
     max_points: Option<usize>,
 }
+
+/// Most points of a comparison's time base.
+const MAX_COMPARE_POINTS: usize = 20_000;
 
 #[utoipa::path(
     get,
@@ -690,7 +697,7 @@ pub struct CompareQuery {
         (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = crate::openapi::Comparison),
         (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "runs missing, not ids, or not 1 to 12 of them", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "runs missing, not ids, or not 1 to 12 of them; max_points outside 2..=20000", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -707,22 +714,39 @@ pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery
     if !(1..=12).contains(&ids.len()) {
         return Err(ApiError::invalid("compare 1 to 12 runs", Some("runs".into())));
     }
-    let mut loaded = Vec::with_capacity(ids.len());
+    let max_points = q.max_points.unwrap_or(5000);
+    if !(2..=MAX_COMPARE_POINTS).contains(&max_points) {
+        return Err(ApiError::invalid(
+            format!("max_points must be 2..={MAX_COMPARE_POINTS}"),
+            Some("max_points".into()),
+        ));
+    }
+    // Each run streams once through a resampler onto the common time base, so memory is the
+    // answer's size, whatever the runs' lengths; a client that leaves cancels it between chunks.
+    let mut runs = Vec::with_capacity(ids.len());
     for id in &ids {
         let run = run_or_404(&state, *id).await?;
-        loaded.push((run, state.archive.samples(*id).await?));
+        let span = state.archive.time_span(*id).await?;
+        runs.push((run, span));
     }
-    let max_points = q.max_points.unwrap_or(5000).clamp(2, 1_000_000);
-    let out = tokio::task::spawn_blocking(move || {
-        let compared: Vec<series::Compared> = loaded
-            .iter()
-            .map(|(run, samples)| series::Compared { id: run.id, samples, metrics: &run.metrics })
-            .collect();
-        series::compare(&compared, max_points)
-    })
-    .await
-    .map_err(anyhow::Error::from)?;
-    Ok(Json(out))
+    let usable: Vec<(f64, f64)> =
+        runs.iter().filter_map(|(run, span)| span.filter(|s| s.1 > s.0).map(|s| (s.1, 1.0 / run.rate_hz))).collect();
+    let t = series::time_base(&usable, max_points);
+    let mut compared = Vec::with_capacity(runs.len());
+    for (run, span) in runs {
+        let mut columns = Vec::new();
+        if span.is_some_and(|s| s.1 > s.0) {
+            let mut resampler = series::Resampler::new(&t);
+            let all = download::Span { from_s: f64::NEG_INFINITY, to_s: f64::INFINITY };
+            let mut cursor = download::SpanCursor::new(&state.archive, run.id, run.rate_hz, all).await?;
+            while let Some(chunk) = cursor.next().await? {
+                chunk.iter().for_each(|s| resampler.push(s));
+            }
+            columns = resampler.finish();
+        }
+        compared.push(series::Compared { id: run.id, columns, metrics: run.metrics });
+    }
+    Ok(Json(series::compare(&compared, &t)))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -738,7 +762,7 @@ pub struct LiveQuery {
     params(("rig" = String, Path, description = "Rig name"), LiveQuery),
     responses(
         (status = 101, description = "WebSocket upgrade: the rig's live stream"),
-        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "fps outside 1..=200", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
@@ -747,12 +771,17 @@ pub async fn live(
     State(state): State<AppState>,
     Path(name): Path<String>,
     Query(q): Query<LiveQuery>,
-    ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     let rig = rig(&state, &name)?;
     let fps = q.fps.unwrap_or(30.0);
     if !(fps.is_finite() && (1.0..=200.0).contains(&fps)) {
         return Err(ApiError::invalid("fps must be 1..=200", Some("fps".into())));
     }
+    // A plain GET (or a broken upgrade) gets a problem document saying what this route is.
+    let ws = ws.map_err(|e| ApiError::Rejected {
+        status: e.status(),
+        detail: format!("{}: this route is the rig's live WebSocket (see PROTOCOL.md)", e.body_text()),
+    })?;
     Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps)))
 }

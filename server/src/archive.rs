@@ -100,6 +100,13 @@ pub fn now() -> String {
     time::OffsetDateTime::now_utc().format(&time::format_description::well_known::Rfc3339).expect("formats")
 }
 
+/// The RFC 3339 time `seconds` after `at`.
+fn after_seconds(at: &str, seconds: f64) -> Option<String> {
+    use time::format_description::well_known::Rfc3339;
+    let at = time::OffsetDateTime::parse(at, &Rfc3339).ok()?;
+    (at + time::Duration::seconds_f64(seconds)).format(&Rfc3339).ok()
+}
+
 #[derive(Clone)]
 pub struct Archive {
     pub pool: SqlitePool,
@@ -176,9 +183,15 @@ pub struct RunFilter {
 
 impl Archive {
     /// Opens (creating if needed) the archive in `dir/archive.sqlite`, in WAL mode, and migrates it.
+    /// The folder is made owner-only (0700) and so is the database (0600; SQLite gives its WAL
+    /// and shared-memory files the database's mode): runs and rig parameters are the lab's data.
     pub async fn open(dir: &Path) -> anyhow::Result<Archive> {
+        use std::os::unix::fs::{OpenOptionsExt, PermissionsExt};
         std::fs::create_dir_all(dir)?;
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))?;
         let path = dir.join("archive.sqlite");
+        std::fs::OpenOptions::new().create(true).append(true).mode(0o600).open(&path)?;
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
         let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))?
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
@@ -193,14 +206,23 @@ impl Archive {
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
     /// data. Returns how many.
     pub async fn interrupt_leftovers(&self) -> sqlx::Result<u64> {
-        let done = sqlx::query(
-            "UPDATE runs SET status = 'interrupted', end_reason = 'server restarted', ended_at = ?
-             WHERE status IN ('running', 'queued')",
-        )
-        .bind(now())
-        .execute(&self.pool)
-        .await?;
-        Ok(done.rows_affected())
+        let leftovers =
+            sqlx::query("SELECT id, COALESCE(started_at, created_at) FROM runs WHERE status IN ('running', 'queued')")
+                .fetch_all(&self.pool)
+                .await?;
+        for row in &leftovers {
+            let (id, started): (i64, String) = (row.get(0), row.get(1));
+            // It ended when its last archived sample was taken, not when the server came back.
+            let last_s = self.time_span(id).await?.map_or(0.0, |(_, last)| last);
+            sqlx::query(
+                "UPDATE runs SET status = 'interrupted', end_reason = 'server restarted', ended_at = ? WHERE id = ?",
+            )
+            .bind(after_seconds(&started, last_s).unwrap_or(started))
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        }
+        Ok(leftovers.len() as u64)
     }
 
     pub async fn create_run(&self, run: NewRun<'_>) -> sqlx::Result<i64> {

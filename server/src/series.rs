@@ -157,69 +157,96 @@ impl SpanDownsampler {
     }
 }
 
-/// Linear interpolation of `f` over samples (sorted by t) at `t`.
-fn interpolate(samples: &[Sample], t: f64, f: fn(&Sample) -> f64) -> f64 {
-    let i = samples.partition_point(|s| s.t_s < t);
-    if i == 0 {
-        return f(&samples[0]);
+/// The signals a comparison resamples, in its output order.
+pub const COMPARED: [&str; 7] =
+    ["theta_deg", "theta_ref_deg", "error_deg", "p1_psi", "p2_psi", "p1_cmd_psi", "p2_cmd_psi"];
+
+/// The common time base of runs given as (duration_s, sample period_s): the coarsest period over
+/// the shortest run, thinned to at most `max_points` points.
+pub fn time_base(runs: &[(f64, f64)], max_points: usize) -> Vec<f64> {
+    let duration = runs.iter().map(|r| r.0).fold(f64::INFINITY, f64::min);
+    let dt = runs.iter().map(|r| r.1).fold(0.0, f64::max);
+    if !(duration.is_finite() && dt > 0.0) {
+        return Vec::new();
     }
-    if i >= samples.len() {
-        return f(&samples[samples.len() - 1]);
-    }
-    let (a, b) = (&samples[i - 1], &samples[i]);
-    let w = if b.t_s > a.t_s { (t - a.t_s) / (b.t_s - a.t_s) } else { 0.0 };
-    f(a) + w * (f(b) - f(a))
+    let n = ((duration / dt).floor() as usize + 1).max(2);
+    let step = n.div_ceil(max_points.max(2));
+    (0..n).step_by(step).map(|k| k as f64 * dt).collect()
 }
 
-/// One run to compare.
-pub struct Compared<'a> {
+/// Linear interpolation of the [`COMPARED`] signals onto a time base, from samples that arrive in
+/// time order (so a run streams through it chunk by chunk). Before the first sample a signal holds
+/// its first value; after the last, its last.
+pub struct Resampler<'a> {
+    t: &'a [f64],
+    next: usize,
+    previous: Option<Sample>,
+    columns: Vec<Vec<f64>>,
+    signals: Vec<fn(&Sample) -> f64>,
+}
+
+impl<'a> Resampler<'a> {
+    pub fn new(t: &'a [f64]) -> Resampler<'a> {
+        let signals =
+            COMPARED.iter().map(|name| SERIES.iter().find(|(n, _)| n == name).expect("a known series").1).collect();
+        Resampler { t, next: 0, previous: None, columns: vec![Vec::with_capacity(t.len()); COMPARED.len()], signals }
+    }
+
+    pub fn push(&mut self, s: &Sample) {
+        while self.next < self.t.len() && self.t[self.next] <= s.t_s {
+            let at = self.t[self.next];
+            let (a, w) = match self.previous {
+                Some(a) if s.t_s > a.t_s => (a, (at - a.t_s) / (s.t_s - a.t_s)),
+                _ => (*s, 0.0),
+            };
+            for (column, f) in self.columns.iter_mut().zip(&self.signals) {
+                column.push(f(&a) + w * (f(s) - f(&a)));
+            }
+            self.next += 1;
+        }
+        self.previous = Some(*s);
+    }
+
+    /// One column per [`COMPARED`] signal, each as long as the time base.
+    pub fn finish(mut self) -> Vec<Vec<f64>> {
+        if let Some(last) = self.previous {
+            for (column, f) in self.columns.iter_mut().zip(&self.signals) {
+                column.resize(self.t.len(), f(&last));
+            }
+        }
+        self.columns
+    }
+}
+
+/// One run to compare: its signals on the common time base (empty if it has too few samples).
+pub struct Compared {
     pub id: i64,
-    pub samples: &'a [Sample],
-    pub metrics: &'a Value,
+    pub columns: Vec<Vec<f64>>,
+    pub metrics: Value,
 }
 
-/// Runs aligned at experiment start on a common time base (the coarsest sample period, over the
-/// shortest run, at most `max_points` points), with every signal's difference against the first run
-/// that has samples, and a metrics table with deltas against the first run.
-pub fn compare(runs: &[Compared<'_>], max_points: usize) -> Value {
-    let plotted = ["theta_deg", "theta_ref_deg", "error_deg", "p1_psi", "p2_psi", "p1_cmd_psi", "p2_cmd_psi"];
-    let usable: Vec<&Compared> = runs.iter().filter(|r| r.samples.len() >= 2).collect();
-    let duration = usable.iter().map(|r| r.samples[r.samples.len() - 1].t_s).fold(f64::INFINITY, f64::min);
-    let dt = usable.iter().map(|r| r.samples[1].t_s - r.samples[0].t_s).fold(0.0, f64::max);
-    let mut t = Vec::new();
-    if duration.is_finite() && dt > 0.0 {
-        let n = ((duration / dt).floor() as usize + 1).max(2);
-        let step = n.div_ceil(max_points.max(2));
-        t = (0..n).step_by(step).map(|k| k as f64 * dt).collect();
-    }
-    // Each usable run's plotted signals on the common time base, in `plotted` order.
-    let columns: Vec<(i64, Vec<Vec<f64>>)> = usable
-        .iter()
-        .map(|r| {
-            let resampled = plotted
-                .iter()
-                .map(|name| {
-                    let f = SERIES.iter().find(|(n, _)| n == name).expect("a known series").1;
-                    t.iter().map(|&t| interpolate(r.samples, t, f)).collect()
-                })
-                .collect();
-            (r.id, resampled)
-        })
-        .collect();
+/// Runs aligned at experiment start on the common time base `t`, with every signal's difference
+/// against the first run that has samples, and a metrics table with deltas against the first run.
+pub fn compare(runs: &[Compared], t: &[f64]) -> Value {
+    let usable: Vec<&Compared> = runs.iter().filter(|r| !r.columns.is_empty()).collect();
     let named = |values: &[Vec<f64>]| -> Map<String, Value> {
-        plotted.iter().zip(values).map(|(name, v)| (name.to_string(), json!(v))).collect()
+        COMPARED.iter().zip(values).map(|(name, v)| (name.to_string(), json!(v))).collect()
     };
     // Every signal minus the first usable run's.
-    let differences: Vec<Value> = match columns.split_first() {
+    let differences: Vec<Value> = match usable.split_first() {
         None => Vec::new(),
-        Some(((first_id, first), rest)) => rest
+        Some((first, rest)) => rest
             .iter()
-            .map(|(id, values)| {
-                let diff: Vec<Vec<f64>> =
-                    values.iter().zip(first).map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect()).collect();
+            .map(|run| {
+                let diff: Vec<Vec<f64>> = run
+                    .columns
+                    .iter()
+                    .zip(&first.columns)
+                    .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect())
+                    .collect();
                 let mut row = named(&diff);
-                row.insert("run".into(), json!(id));
-                row.insert("against".into(), json!(first_id));
+                row.insert("run".into(), json!(run.id));
+                row.insert("against".into(), json!(first.id));
                 Value::Object(row)
             })
             .collect(),
@@ -242,7 +269,7 @@ pub fn compare(runs: &[Compared<'_>], max_points: usize) -> Value {
         .collect();
     json!({
         "t_s": t,
-        "runs": columns.iter().map(|(id, values)| json!({"run": id, "series": named(values)})).collect::<Vec<_>>(),
+        "runs": usable.iter().map(|r| json!({"run": r.id, "series": named(&r.columns)})).collect::<Vec<_>>(),
         "differences": differences,
         "metrics": metrics,
     })
@@ -306,9 +333,18 @@ mod tests {
         let a = ramp(1001, 1e-3, 1.0);
         let b = ramp(201, 5e-3, 2.0);
         let (ma, mb) = (json!({"rms_error_deg": 1.0}), json!({"rms_error_deg": 0.25}));
+        let t = time_base(&[(1.0, 1e-3), (1.0, 5e-3)], 10_000);
+        let resampled = |samples: &[Sample]| {
+            let mut r = Resampler::new(&t);
+            samples.iter().for_each(|s| r.push(s));
+            r.finish()
+        };
         let out = compare(
-            &[Compared { id: 1, samples: &a, metrics: &ma }, Compared { id: 2, samples: &b, metrics: &mb }],
-            10_000,
+            &[
+                Compared { id: 1, columns: resampled(&a), metrics: ma },
+                Compared { id: 2, columns: resampled(&b), metrics: mb },
+            ],
+            &t,
         );
         let t = out["t_s"].as_array().unwrap();
         assert_eq!(t.len(), 201, "the coarser 5 ms base over 1 s");

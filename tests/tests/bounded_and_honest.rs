@@ -135,3 +135,59 @@ async fn a_small_body_naming_a_huge_grid_is_refused_by_its_count() {
     let batches = server.get_json(&client, "/api/v1/batches").await;
     assert_eq!(batches["batches"], json!([]), "{batches}");
 }
+
+#[tokio::test]
+async fn the_live_route_answers_plain_requests_and_unknown_rigs_with_problem_documents() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    for (path, status) in [("/api/v1/rigs/sim/live", 400), ("/api/v1/rigs/nope/live", 404)] {
+        let response = client.get(server.url(path)).send().await.expect("an answer");
+        assert_eq!(response.status().as_u16(), status, "GET {path}");
+        let kind = response.headers().get("content-type").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+        assert_eq!(kind, "application/problem+json", "GET {path}");
+        let problem: Value = response.json().await.expect("a JSON body");
+        assert_eq!(problem["status"], status, "{problem}");
+        assert!(problem["detail"].as_str().is_some_and(|d| !d.is_empty()), "{problem}");
+    }
+}
+
+#[tokio::test]
+async fn the_archive_is_readable_by_its_owner_alone() {
+    use std::os::unix::fs::PermissionsExt;
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    simulated_run(&server, &client, 0.5).await;
+    let mode = |path: &std::path::Path| std::fs::metadata(path).expect("exists").permissions().mode() & 0o777;
+    assert_eq!(mode(&server.data_dir), 0o700, "the data folder");
+    for file in ["archive.sqlite", "archive.sqlite-wal", "archive.sqlite-shm"] {
+        assert_eq!(mode(&server.data_dir.join(file)), 0o600, "{file}");
+    }
+}
+
+#[tokio::test]
+async fn an_interrupted_run_ends_when_its_last_sample_was_taken() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let mut server = Server::start_in(dir.path());
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    server.kill();
+    // The server stays down a while: that time is not part of the run.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let server = Server::start_in(dir.path());
+    let run = server.get_json(&client, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(run["status"], "interrupted", "{run}");
+    let parse = |key: &str| {
+        let text = run[key].as_str().unwrap_or_else(|| panic!("{key} in {run}"));
+        time::OffsetDateTime::parse(text, &time::format_description::well_known::Rfc3339).expect("RFC 3339")
+    };
+    let lasted = (parse("ended_at") - parse("started_at")).as_seconds_f64();
+    let sampled = run["sample_count"].as_f64().unwrap_or(0.0) / 1000.0;
+    assert!(sampled > 0.5, "{run}");
+    assert!((lasted - sampled).abs() < 0.3, "ended {lasted:.2} s after its start, its samples span {sampled:.2} s");
+}
