@@ -110,6 +110,8 @@ fn after_seconds(at: &str, seconds: f64) -> Option<String> {
 #[derive(Clone)]
 pub struct Archive {
     pub pool: SqlitePool,
+    /// The data folder the archive lives in (spill files go beside it).
+    pub dir: std::path::PathBuf,
 }
 
 /// A new run to record.
@@ -200,7 +202,7 @@ impl Archive {
             .busy_timeout(std::time::Duration::from_secs(5));
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
-        Ok(Archive { pool })
+        Ok(Archive { pool, dir: dir.to_path_buf() })
     }
 
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their

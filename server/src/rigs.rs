@@ -46,6 +46,9 @@ pub struct ActiveRun {
     pub config: ExperimentConfig,
     /// The core's run number once it has started the experiment.
     pub core_run: Option<u64>,
+    /// Set when the archive would not take this run's samples: the run was stopped and its samples
+    /// go to this file instead.
+    pub spilled_to: Option<PathBuf>,
 }
 
 #[derive(Debug, Default)]
@@ -70,6 +73,9 @@ pub struct RigHandle {
 
 /// Samples are written to the archive at least this often, so a crash loses at most about this much.
 const FLUSH_EVERY: Duration = Duration::from_millis(250);
+/// How long the archive may refuse a run's samples (held and retried meanwhile) before the run is
+/// stopped and its samples spilled to a file.
+const ARCHIVE_GRACE: Duration = Duration::from_secs(2);
 const HEARTBEAT_EVERY: Duration = Duration::from_millis(50);
 
 impl RigHandle {
@@ -164,7 +170,7 @@ impl RigHandle {
                 batch_id: None,
             })
             .await?;
-        state.active = Some(ActiveRun { run_id, config, core_run: None });
+        state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None });
         drop(state);
         if let Err(e) = self.send(ClientMessage::start(spec)) {
             self.state.lock().await.active = None;
@@ -309,7 +315,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
             }
         }
     });
-    let mut pending: Vec<Sample> = Vec::new();
+    let mut pending = Ingest::default();
     let mut flush = tokio::time::interval(FLUSH_EVERY);
     loop {
         tokio::select! {
@@ -317,7 +323,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
                 Some(message) => on_message(rig, archive, &mut pending, message).await,
                 None => break,
             },
-            _ = flush.tick() => flush_pending(rig, archive, &mut pending).await,
+            _ = flush.tick() => pending.flush(rig, archive).await,
         }
     }
     heartbeat.abort();
@@ -325,7 +331,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     drop(cmd_tx);
     let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
 
-    flush_pending(rig, archive, &mut pending).await;
+    pending.flush_last(rig, archive).await;
     let mut state = rig.state.lock().await;
     state.connected = false;
     if let Some(active) = state.active.take() {
@@ -334,20 +340,95 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     }
 }
 
-async fn flush_pending(rig: &RigHandle, archive: &Archive, pending: &mut Vec<Sample>) {
-    if pending.is_empty() {
-        return;
-    }
-    let run_id = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
-    if let Some(run_id) = run_id
-        && let Err(e) = archive.append_samples(run_id, pending).await
-    {
-        tracing::error!("rig {}: archiving samples of run {run_id} failed: {e}", rig.name);
-    }
-    pending.clear();
+/// The running run's samples on their way to the archive. None is ever dropped: when the archive
+/// refuses them they are held and retried; after [`ARCHIVE_GRACE`] of refusals the run is stopped
+/// (safe state), the held samples and every later one of the run go to a CSV file in the data
+/// folder's `spill/`, and the run's events say so.
+#[derive(Default)]
+struct Ingest {
+    samples: Vec<Sample>,
+    /// Since when the archive has refused them.
+    failing_since: Option<std::time::Instant>,
 }
 
-async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<Sample>, message: CoreMessage) {
+impl Ingest {
+    /// Archives the held samples (retrying later if the archive refuses them).
+    async fn flush(&mut self, rig: &RigHandle, archive: &Archive) {
+        self.flush_or_spill(rig, archive, false).await;
+    }
+
+    /// As `flush`, for the last time for this run: what the archive refuses is spilled at once.
+    async fn flush_last(&mut self, rig: &RigHandle, archive: &Archive) {
+        self.flush_or_spill(rig, archive, true).await;
+    }
+
+    async fn flush_or_spill(&mut self, rig: &RigHandle, archive: &Archive, last: bool) {
+        if self.samples.is_empty() {
+            return;
+        }
+        let active = rig.state.lock().await.active.as_ref().map(|a| (a.run_id, a.spilled_to.clone()));
+        let Some((run_id, spilled_to)) = active else {
+            self.samples.clear(); // samples of no archived run (the rig at rest)
+            return;
+        };
+        if let Some(path) = spilled_to {
+            if let Err(e) = spill(&path, &self.samples) {
+                tracing::error!("rig {}: spilling run {run_id}'s samples to {} failed: {e}", rig.name, path.display());
+            }
+            self.samples.clear();
+            return;
+        }
+        let Err(e) = archive.append_samples(run_id, &self.samples).await else {
+            self.samples.clear();
+            self.failing_since = None;
+            return;
+        };
+        let since = *self.failing_since.get_or_insert_with(|| {
+            tracing::error!("rig {}: the archive refuses run {run_id}'s samples ({e}); holding them", rig.name);
+            std::time::Instant::now()
+        });
+        if since.elapsed() < ARCHIVE_GRACE && !last {
+            return;
+        }
+        let path = archive.dir.join("spill").join(format!("run-{run_id}-samples.csv"));
+        let spilled = self.samples.len();
+        let written = spill(&path, &self.samples);
+        self.samples.clear();
+        self.failing_since = None;
+        if let Some(active) = rig.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
+            active.spilled_to = Some(path.clone());
+        }
+        let _ = rig.send(ClientMessage::Stop);
+        let event = json!({"kind": "archive_failed", "error": e.to_string(), "spill_file": path,
+                           "spilled_samples": spilled, "spill_written": written.is_ok()});
+        tracing::error!("rig {}: run {run_id} stopped: the archive refused its samples; {event}", rig.name);
+        let _ = archive.add_event(Some(run_id), Some(&rig.name), "archive_failed", &event).await;
+        let _ = rig.live.send(LiveItem::Event(with_run(event, Some(run_id))));
+    }
+
+    fn failing(&self) -> bool {
+        self.failing_since.is_some()
+    }
+}
+
+/// Appends samples to a CSV spill file (with a header row when it is new).
+fn spill(path: &std::path::Path, samples: &[Sample]) -> std::io::Result<()> {
+    use std::io::Write;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let new = !path.exists();
+    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+    let mut text = Vec::with_capacity(samples.len() * 200);
+    if new {
+        crate::series::csv_header(&mut text);
+    }
+    samples.iter().for_each(|s| crate::series::csv_row(&mut text, s));
+    file.write_all(&text)?;
+    file.sync_all()
+}
+
+async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, message: CoreMessage) {
     match message {
         CoreMessage::Samples { run, samples, .. } => {
             let run_id = {
@@ -356,9 +437,10 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<S
             };
             let samples = Arc::new(samples);
             if run_id.is_some() {
-                pending.extend_from_slice(&samples);
-                if pending.len() >= 5000 {
-                    flush_pending(rig, archive, pending).await;
+                pending.samples.extend_from_slice(&samples);
+                // While the archive refuses samples, retries wait for the flush tick.
+                if pending.samples.len() >= 5000 && !pending.failing() {
+                    pending.flush(rig, archive).await;
                 }
             }
             let _ = rig.live.send(LiveItem::Samples { run_id, samples });
@@ -394,7 +476,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<S
     }
 }
 
-async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<Sample>, event: CoreEvent) {
+async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, event: CoreEvent) {
     let body = serde_json::to_value(event).unwrap_or_default();
     let kind = body["kind"].as_str().unwrap_or("event").to_string();
     let mut run_id = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
@@ -420,13 +502,14 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<Sam
             }
         }
         CoreEvent::ExperimentEnded { run, reason, trip, .. } => {
-            flush_pending(rig, archive, pending).await;
+            pending.flush_last(rig, archive).await;
             let mut state = rig.state.lock().await;
             let active = state.active.take_if(|a| a.core_run == Some(run));
             drop(state);
             if let Some(active) = active {
                 run_id = Some(active.run_id);
                 let (status, end_reason) = match reason {
+                    _ if active.spilled_to.is_some() => ("aborted", "archive_failed"),
                     EndReason::Completed => ("completed", "completed"),
                     EndReason::Stopped => ("stopped", "stop"),
                     EndReason::Estop => ("stopped", "estop"),

@@ -191,3 +191,56 @@ async fn an_interrupted_run_ends_when_its_last_sample_was_taken() {
     assert!(sampled > 0.5, "{run}");
     assert!((lasted - sampled).abs() < 0.3, "ended {lasted:.2} s after its start, its samples span {sampled:.2} s");
 }
+
+/// Makes the archive refuse every new sample chunk from now on (as a full disk would), through
+/// SQLite itself from outside the server.
+fn archive_refuses_samples(data_dir: &std::path::Path) {
+    let sql = "CREATE TRIGGER refuse_samples BEFORE INSERT ON sample_chunks BEGIN SELECT RAISE(ABORT, 'disk full (test)'); END";
+    let status = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import sqlite3, sys; c = sqlite3.connect(sys.argv[1], timeout=10); c.execute(sys.argv[2]); c.commit()",
+        ])
+        .arg(data_dir.join("archive.sqlite"))
+        .arg(sql)
+        .status()
+        .expect("python3 runs");
+    assert!(status.success(), "the trigger is installed");
+}
+
+#[tokio::test]
+async fn samples_the_archive_refuses_are_held_then_spilled_and_the_run_stops_safely() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 20});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    archive_refuses_samples(&server.data_dir);
+    // Held and retried for 2 s, then the run is stopped: long before its 20 s.
+    let run = server.wait_for_run(&client, id, Duration::from_secs(8)).await;
+    assert_eq!((&run["status"], &run["end_reason"]), (&json!("aborted"), &json!("archive_failed")), "{run}");
+    let events = run["events"].as_array().expect("events");
+    let failed = events.iter().find(|e| e["kind"] == "archive_failed").unwrap_or_else(|| panic!("{events:?}"));
+    let spill =
+        failed["body"]["spill_file"].as_str().unwrap_or_else(|| panic!("the event names the spill file: {failed}"));
+    assert!(spill.starts_with(server.data_dir.to_str().expect("a path")), "{spill}");
+    // Not one sample lost: the archive's and the spill file's together are 0, 1, 2, ... to the end.
+    let archived = run["sample_count"].as_u64().expect("a count");
+    let text = std::fs::read_to_string(spill).expect("the spill file");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("a header").split(',').collect();
+    let seq_column = header.iter().position(|c| *c == "seq").expect("a seq column");
+    let spilled: Vec<u64> = lines
+        .map(|l| l.split(',').nth(seq_column).and_then(|v| v.parse::<f64>().ok()).expect("a seq") as u64)
+        .collect();
+    assert!(archived >= 500 && !spilled.is_empty(), "{archived} archived, {} spilled", spilled.len());
+    assert_eq!(spilled[0], archived, "the spill starts where the archive stopped");
+    assert!(spilled.windows(2).all(|w| w[1] == w[0] + 1), "no gap in the spill file");
+    // The run stopped, so the rig is at rest, not tripped.
+    let rig = server.get_json(&client, "/api/v1/rigs/sim").await;
+    assert_eq!((&rig["running_run"], &rig["tripped"]), (&Value::Null, &json!(false)), "{rig}");
+}
