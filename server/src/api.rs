@@ -291,8 +291,10 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
     let run_id = match mode.as_str() {
         Some("simulate") => {
             let (spec, config) = simulate::prepare(&body)?;
+            let ticket = state.simulations.admit(&state.archive, &[&config])?.pop().expect("one ticket a run");
             let run_id = simulate::create(&state.archive, &body, &spec, &config, None).await?;
-            tokio::spawn(simulate::run_on_worker(state.archive.clone(), state.workers.clone(), run_id, config));
+            let queue = state.simulations.clone();
+            tokio::spawn(simulate::run_on_worker(state.archive.clone(), queue, ticket, run_id, config));
             run_id
         }
         Some("realtime") => {
@@ -318,6 +320,8 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
             {
                 return Err(ApiError::invalid(format!("rig {name} runs at {rate} Hz"), Some("rate_hz".into())));
             }
+            simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
+            simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
             rig.launch(&state.archive, &body, config).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
@@ -589,7 +593,7 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
     )
 )]
 pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiResult<Response> {
-    let batch_id = simulate::start_batch(&state.archive, &body, state.workers.clone()).await?;
+    let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations).await?;
     Ok((StatusCode::ACCEPTED, Json(json!({"batch_id": batch_id}))).into_response())
 }
 

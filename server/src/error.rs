@@ -20,6 +20,12 @@ pub enum ApiError {
     Conflict { detail: String, running_run: Option<i64> },
     #[error("{0}")]
     Unavailable(String),
+    /// Too much work queued: 429 with `Retry-After`.
+    #[error("{detail}")]
+    TooBusy { detail: String, retry_after_s: u64 },
+    /// Not enough disk for what was asked: 507.
+    #[error("{0}")]
+    InsufficientStorage(String),
     /// A rejection with its own 4xx status (body too large: 413, wrong content type: 415, ...).
     #[error("{detail}")]
     Rejected { status: StatusCode, detail: String },
@@ -34,6 +40,19 @@ impl ApiError {
 
     pub fn invalid(detail: impl Into<String>, field: Option<String>) -> ApiError {
         ApiError::Unprocessable { title: "Invalid experiment or parameter", detail: detail.into(), field }
+    }
+
+    /// The same error about the `i`th description of a batch (its detail says which).
+    pub fn in_experiment(self, i: usize) -> ApiError {
+        match self {
+            ApiError::Unprocessable { title, detail, field } => {
+                ApiError::Unprocessable { title, detail: format!("experiment {i}: {detail}"), field }
+            }
+            ApiError::BadRequest { title, detail } => {
+                ApiError::BadRequest { title, detail: format!("experiment {i}: {detail}") }
+            }
+            other => other,
+        }
     }
 }
 
@@ -92,6 +111,10 @@ impl IntoResponse for ApiError {
                 (StatusCode::CONFLICT, "Conflict", json!({ "running_run": running_run }))
             }
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "Rig unavailable", json!({})),
+            ApiError::TooBusy { retry_after_s, .. } => {
+                (StatusCode::TOO_MANY_REQUESTS, "Too much work queued", json!({ "retry_after_s": retry_after_s }))
+            }
+            ApiError::InsufficientStorage(_) => (StatusCode::INSUFFICIENT_STORAGE, "Not enough disk", json!({})),
             ApiError::Rejected { status, .. } => (*status, "Request refused", json!({})),
             ApiError::Internal(e) => {
                 tracing::error!("internal error: {e:#}");
@@ -111,9 +134,12 @@ impl IntoResponse for ApiError {
             }
         }
         let mut response = (status, Json(body)).into_response();
-        response
-            .headers_mut()
+        let headers = response.headers_mut();
+        headers
             .insert(axum::http::header::CONTENT_TYPE, axum::http::HeaderValue::from_static("application/problem+json"));
+        if let ApiError::TooBusy { retry_after_s, .. } = &self {
+            headers.insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from(*retry_after_s));
+        }
         response
     }
 }

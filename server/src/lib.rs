@@ -23,7 +23,6 @@ use std::sync::Arc;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post, put};
-use tokio::sync::Semaphore;
 
 use crate::archive::Archive;
 use crate::rigs::{RigHandle, RigSource};
@@ -36,8 +35,8 @@ pub const MAX_BODY_BYTES: usize = 2 * 1024 * 1024;
 pub struct AppState {
     pub archive: Archive,
     pub rigs: Arc<BTreeMap<String, Arc<RigHandle>>>,
-    /// Permits for simulated runs: one per core.
-    pub workers: Arc<Semaphore>,
+    /// The simulation workers (one per core) and their bounded queue.
+    pub simulations: Arc<simulate::SimQueue>,
 }
 
 /// The server's configuration, from the command line.
@@ -46,6 +45,8 @@ pub struct Config {
     pub data_dir: PathBuf,
     /// `NAME=tcp://HOST:PORT` rigs; when empty, a simulated RUB-125 rig named `sim` is supervised.
     pub remote_rigs: Vec<(String, String)>,
+    /// What the server admits.
+    pub limits: simulate::Limits,
 }
 
 /// The router: pages, static assets and the API.
@@ -100,7 +101,8 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
         tokio::spawn(rigs::supervise(rig.clone(), archive.clone()));
     }
     let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let state = AppState { archive, rigs: Arc::new(rigs), workers: Arc::new(Semaphore::new(workers)) };
+    let state =
+        AppState { archive, rigs: Arc::new(rigs), simulations: simulate::SimQueue::new(workers, config.limits) };
     let static_dir = static_dir();
     tracing::info!("listening on http://{}", listener.local_addr()?);
     axum::serve(listener, app(state, static_dir)).await?;

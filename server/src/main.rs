@@ -21,6 +21,15 @@ struct Cli {
     /// the built-in simulated RUB-125 rig `sim`.
     #[arg(long = "rig", value_name = "NAME=tcp://HOST:PORT")]
     rigs: Vec<String>,
+    /// Most simulated runs waiting or running at once (more get 429 with Retry-After).
+    #[arg(long, default_value_t = muscle_lab::simulate::Limits::default().max_queued_runs)]
+    max_queued_runs: u64,
+    /// Most samples the waiting and running simulated runs may add up to.
+    #[arg(long, default_value_t = muscle_lab::simulate::Limits::default().max_queued_samples)]
+    max_queued_samples: u64,
+    /// Disk space (MiB) always left free: runs that would eat into it are refused up front (507).
+    #[arg(long, default_value_t = muscle_lab::simulate::Limits::default().disk_reserve_bytes >> 20)]
+    disk_reserve_mib: u64,
 }
 
 fn main() -> ExitCode {
@@ -52,7 +61,12 @@ fn serve(cli: Cli) -> anyhow::Result<()> {
         );
         remote_rigs.push((name.to_string(), endpoint.to_string()));
     }
-    let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs };
+    let limits = muscle_lab::simulate::Limits {
+        max_queued_runs: cli.max_queued_runs,
+        max_queued_samples: cli.max_queued_samples,
+        disk_reserve_bytes: cli.disk_reserve_mib.saturating_mul(1 << 20),
+    };
+    let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs, limits };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
         let listener =

@@ -1,7 +1,10 @@
 //! Simulated runs in this process: one run, or a batch of them in parallel on every core. Each run is
-//! archived like a realtime one (mode `simulate`).
+//! archived like a realtime one (mode `simulate`). Admission is bounded ([`SimQueue`]): a per-run
+//! sample budget, a cap on queued runs and samples (429 with `Retry-After` past it), and room on
+//! disk for what is accepted.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use rt_core::runner::{self, RunSummary};
 use rt_core::spec::{ExperimentConfig, ExperimentSpec};
@@ -41,10 +44,133 @@ pub async fn create(
         .await?)
 }
 
-/// Runs a recorded simulated run on one of the `workers` (a permit per core), archiving its samples,
-/// metrics and status; a run that fails ends `aborted` rather than staying `running`.
-pub async fn run_on_worker(archive: Archive, workers: Arc<Semaphore>, run_id: i64, config: ExperimentConfig) {
-    let _permit = workers.acquire_owned().await;
+/// Most samples one simulated run may produce (it is held in memory while it runs: ~112 MB).
+pub const MAX_SIMULATED_SAMPLES: u64 = 1_000_000;
+/// Most samples one realtime run may produce (10 hours at 1 kHz; they stream to the archive).
+pub const MAX_REALTIME_SAMPLES: u64 = 36_000_000;
+/// Archive bytes per sample (14 f64 columns plus SQLite's overhead), for the disk-space check.
+pub const BYTES_PER_SAMPLE: u64 = 120;
+
+/// What the server admits (the command line can change these).
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Most simulated runs waiting or running at once.
+    pub max_queued_runs: u64,
+    /// Most samples the waiting and running simulated runs may add up to.
+    pub max_queued_samples: u64,
+    /// Disk space always left free on the archive's disk.
+    pub disk_reserve_bytes: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Limits {
+        Limits { max_queued_runs: 20_000, max_queued_samples: 200_000_000, disk_reserve_bytes: 256 * 1024 * 1024 }
+    }
+}
+
+/// The simulation workers (a permit per core) and what is queued for them.
+pub struct SimQueue {
+    pub limits: Limits,
+    workers: Arc<Semaphore>,
+    worker_count: u64,
+    queued_runs: AtomicU64,
+    queued_samples: AtomicU64,
+}
+
+/// A run's place in the queue, given back when it ends.
+pub struct Ticket {
+    queue: Arc<SimQueue>,
+    samples: u64,
+}
+
+impl Drop for Ticket {
+    fn drop(&mut self) {
+        self.queue.queued_runs.fetch_sub(1, Ordering::AcqRel);
+        self.queue.queued_samples.fetch_sub(self.samples, Ordering::AcqRel);
+    }
+}
+
+impl SimQueue {
+    pub fn new(worker_count: usize, limits: Limits) -> Arc<SimQueue> {
+        Arc::new(SimQueue {
+            limits,
+            workers: Arc::new(Semaphore::new(worker_count)),
+            worker_count: worker_count as u64,
+            queued_runs: AtomicU64::new(0),
+            queued_samples: AtomicU64::new(0),
+        })
+    }
+
+    /// Admits runs of these configs (all or none): each within the sample budget, the queue within
+    /// its caps (429 otherwise), and the archive's disk with room for what the queue will write.
+    pub fn admit(self: &Arc<Self>, archive: &Archive, configs: &[&ExperimentConfig]) -> Result<Vec<Ticket>, ApiError> {
+        for (i, config) in configs.iter().enumerate() {
+            check_budget(config, MAX_SIMULATED_SAMPLES)
+                .map_err(|e| if configs.len() > 1 { e.in_experiment(i) } else { e })?;
+        }
+        let runs = configs.len() as u64;
+        let samples: u64 = configs.iter().map(|c| c.total_ticks).sum();
+        let queued_runs = self.queued_runs.fetch_add(runs, Ordering::AcqRel) + runs;
+        let queued_samples = self.queued_samples.fetch_add(samples, Ordering::AcqRel) + samples;
+        let tickets: Vec<Ticket> =
+            configs.iter().map(|c| Ticket { queue: self.clone(), samples: c.total_ticks }).collect(); // from here, an early return gives the places back
+        let Limits { max_queued_runs, max_queued_samples, .. } = self.limits;
+        if queued_runs > max_queued_runs || queued_samples > max_queued_samples {
+            // The workers run about two million samples a second each.
+            let retry_after_s = (queued_samples / (self.worker_count.max(1) * 2_000_000)).clamp(1, 3600);
+            return Err(ApiError::TooBusy {
+                detail: format!(
+                    "the simulation queue is full ({queued_runs} runs of at most {max_queued_runs}, \
+                     {queued_samples} samples of at most {max_queued_samples}, with these); retry later"
+                ),
+                retry_after_s,
+            });
+        }
+        check_disk(archive, queued_samples, self.limits.disk_reserve_bytes)?;
+        Ok(tickets)
+    }
+}
+
+/// A run's samples within `max` (422 naming duration_s otherwise).
+pub fn check_budget(config: &ExperimentConfig, max: u64) -> Result<(), ApiError> {
+    if config.total_ticks > max {
+        return Err(ApiError::invalid(
+            format!(
+                "{} s at {} Hz is {} samples; a run may have at most {max}: shorten it or lower rate_hz",
+                config.duration_s, config.rate_hz, config.total_ticks
+            ),
+            Some("duration_s".into()),
+        ));
+    }
+    Ok(())
+}
+
+/// Room on the archive's disk for `samples` more samples and the reserve (507 otherwise).
+pub fn check_disk(archive: &Archive, samples: u64, reserve_bytes: u64) -> Result<(), ApiError> {
+    let needed = samples.saturating_mul(BYTES_PER_SAMPLE).saturating_add(reserve_bytes);
+    let free = fs4::available_space(&archive.dir).map_err(|e| anyhow::anyhow!("free space of the data folder: {e}"))?;
+    if free < needed {
+        return Err(ApiError::InsufficientStorage(format!(
+            "the archive's disk has {} MB free; these runs need about {} MB (with {} MB kept free)",
+            free / 1_000_000,
+            needed / 1_000_000,
+            reserve_bytes / 1_000_000
+        )));
+    }
+    Ok(())
+}
+
+/// Runs a recorded simulated run on one of the workers, archiving its samples, metrics and status;
+/// a run that fails ends `aborted` rather than staying `running`.
+pub async fn run_on_worker(
+    archive: Archive,
+    queue: Arc<SimQueue>,
+    ticket: Ticket,
+    run_id: i64,
+    config: ExperimentConfig,
+) {
+    let _ticket = ticket;
+    let _permit = queue.workers.clone().acquire_owned().await;
     if let Err(e) = execute(&archive, run_id, config).await {
         tracing::error!("simulated run {run_id} failed: {e:#}");
         let _ = archive.finish_run(run_id, "aborted", Some("simulation failed"), &json!({}), &json!({})).await;
@@ -168,21 +294,14 @@ pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
 
 /// Starts a batch: validates every description first (nothing runs if one is bad), records the batch
 /// and its runs, then simulates them on all cores in the background.
-pub async fn start_batch(archive: &Archive, request: &Value, workers: Arc<Semaphore>) -> Result<i64, ApiError> {
+pub async fn start_batch(archive: &Archive, request: &Value, queue: &Arc<SimQueue>) -> Result<i64, ApiError> {
     let specs = expand(request)?;
     let mut prepared = Vec::with_capacity(specs.len());
     for (i, spec_json) in specs.iter().enumerate() {
-        let (spec, config) = prepare(spec_json).map_err(|e| match e {
-            ApiError::Unprocessable { title, detail, field } => {
-                ApiError::Unprocessable { title, detail: format!("experiment {i}: {detail}"), field }
-            }
-            ApiError::BadRequest { title, detail } => {
-                ApiError::BadRequest { title, detail: format!("experiment {i}: {detail}") }
-            }
-            other => other,
-        })?;
+        let (spec, config) = prepare(spec_json).map_err(|e| e.in_experiment(i))?;
         prepared.push((spec_json.clone(), spec, config));
     }
+    let tickets = queue.admit(archive, &prepared.iter().map(|p| &p.2).collect::<Vec<_>>())?;
     let batch_id = archive.create_batch(prepared.len() as i64, request).await?;
     let mut runs = Vec::with_capacity(prepared.len());
     for (spec_json, spec, config) in prepared {
@@ -190,8 +309,8 @@ pub async fn start_batch(archive: &Archive, request: &Value, workers: Arc<Semaph
         runs.push((run_id, config));
     }
     // The batch's status follows its runs (see `archive::BATCH_SELECT`): nothing waits for them.
-    for (run_id, config) in runs {
-        tokio::spawn(run_on_worker(archive.clone(), workers.clone(), run_id, config));
+    for ((run_id, config), ticket) in runs.into_iter().zip(tickets) {
+        tokio::spawn(run_on_worker(archive.clone(), queue.clone(), ticket, run_id, config));
     }
     Ok(batch_id)
 }

@@ -111,10 +111,23 @@ impl Server {
         server
     }
 
+    /// Starts the server with extra command-line arguments and a fresh data folder.
+    pub fn start_with(args: &[&str]) -> Server {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let data_dir = dir.path().to_path_buf();
+        let mut server = Server::start_in_with(&data_dir, args);
+        server._dir = Some(dir);
+        server
+    }
+
     /// Starts the server over an existing data folder (which the caller keeps).
     pub fn start_in(data_dir: &Path) -> Server {
+        Server::start_in_with(data_dir, &[])
+    }
+
+    fn start_in_with(data_dir: &Path, args: &[&str]) -> Server {
         let mut command = Command::new(binary("muscle-lab"));
-        command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(data_dir).env("RUST_LOG", "warn");
+        command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");
         let (child, listening) = spawn_listening(command);
         let addr = listening["listening"].as_str().expect("an address").to_string();
         Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), _dir: None }

@@ -244,3 +244,60 @@ async fn samples_the_archive_refuses_are_held_then_spilled_and_the_run_stops_saf
     let rig = server.get_json(&client, "/api/v1/rigs/sim").await;
     assert_eq!((&rig["running_run"], &rig["tripped"]), (&Value::Null, &json!(false)), "{rig}");
 }
+
+fn sweep(runs: usize, duration_s: f64) -> Value {
+    let kp: Vec<f64> = (0..runs).map(|i| 40.0 + i as f64).collect();
+    json!({"base": {"muscle": "am-02", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                    "duration_s": duration_s}, "grid": {"controller.kp": kp}})
+}
+
+#[tokio::test]
+async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
+    let server = Server::start_with(&["--max-queued-runs", "4"]);
+    let client = reqwest::Client::new();
+    // One run may not cost more than its budget: 3600 s at 10 kHz is 36 M samples.
+    let huge = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                      "duration_s": 3600, "rate_hz": 10000});
+    let (status, problem) = server.post_json(&client, "/api/v1/experiments", huge).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
+    assert_eq!(problem["field"], "duration_s");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("36000000 samples"), "{problem}");
+
+    // More than the queue holds is refused whole, with a time to come back.
+    let response = client.post(server.url("/api/v1/batches")).json(&sweep(5, 2.0)).send().await.expect("an answer");
+    assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+    let retry = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    assert!(retry.is_some_and(|s| s >= 1), "Retry-After in seconds: {retry:?}");
+    let problem: Value = response.json().await.expect("a problem document");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("5 runs of at most 4"), "{problem}");
+    assert_eq!(server.get_json(&client, "/api/v1/runs").await["total"], 0, "nothing of it was recorded");
+
+    // What fits is accepted, and its places come back when it ends: the same again fits after.
+    for _ in 0..2 {
+        let (status, created) = server.post_json(&client, "/api/v1/batches", sweep(4, 0.5)).await;
+        assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+        let id = created["batch_id"].as_i64().expect("a batch id");
+        server
+            .poll(&client, &format!("/api/v1/batches/{id}"), Duration::from_secs(30), |b| b["status"] == "completed")
+            .await;
+    }
+}
+
+#[tokio::test]
+async fn runs_that_would_not_fit_on_disk_are_refused_up_front() {
+    // Keep a petabyte free: no disk here has room for anything more.
+    let server = Server::start_with(&["--disk-reserve-mib", "1000000000"]);
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    for body in [
+        json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}),
+        json!({"mode": "realtime", "rig": "sim", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}),
+    ] {
+        let (status, problem) = server.post_json(&client, "/api/v1/experiments", body).await;
+        assert_eq!(status, StatusCode::INSUFFICIENT_STORAGE, "{problem}");
+        assert!(problem["detail"].as_str().unwrap_or_default().contains("MB free"), "{problem}");
+    }
+    let (status, problem) = server.post_json(&client, "/api/v1/batches", sweep(2, 1.0)).await;
+    assert_eq!(status, StatusCode::INSUFFICIENT_STORAGE, "{problem}");
+    assert_eq!(server.get_json(&client, "/api/v1/runs").await["total"], 0, "nothing was recorded");
+}
