@@ -768,7 +768,8 @@ pub struct LiveQuery {
         (status = 101, description = "WebSocket upgrade: the rig's live stream"),
         (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "fps outside 1..=200", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 422, description = "fps outside 1..=200", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Too many live clients already (2000)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn live(
@@ -782,10 +783,11 @@ pub async fn live(
     if !(fps.is_finite() && (1.0..=200.0).contains(&fps)) {
         return Err(ApiError::invalid("fps must be 1..=200", Some("fps".into())));
     }
+    let seat = live::Seat::take()?;
     // A plain GET (or a broken upgrade) gets a problem document saying what this route is.
     let ws = ws.map_err(|e| ApiError::Rejected {
         status: e.status(),
         detail: format!("{}: this route is the rig's live WebSocket (see PROTOCOL.md)", e.body_text()),
     })?;
-    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps)))
+    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat)))
 }

@@ -2,105 +2,175 @@
 //! `samples` (columnar, every sample, batched at the client's `?fps=` rate, default 30) and `gap`
 //! (what this client was too slow to receive).
 //!
-//! Each client has two tasks: a collector that turns the rig's broadcast into frames, and a writer
-//! that sends them. Between them sits a bounded queue of [`CLIENT_QUEUE_FRAMES`]: when a client reads
-//! too slowly the queue fills, frames are dropped and counted, and a `gap` frame tells the client
-//! what it missed once it catches up. The rig's broadcast, the core and other clients never wait.
+//! Frames are made once per rig and rate, not once per client: a [`Fanout`] runs one producer task
+//! per rate in use (fps rounded to whole frames per second) that batches the rig's telemetry,
+//! serializes each frame once, and broadcasts the text (a shared buffer) to every client at that
+//! rate. A client's task only copies references onto its socket. A client that reads too slowly
+//! falls behind the broadcast's buffer of [`CLIENT_QUEUE_FRAMES`], loses frames, and gets a `gap`
+//! frame saying how many frames and samples it missed; the rig's link, the core and the other
+//! clients never wait for it. At most [`MAX_CLIENTS`] clients watch at once (503 past that).
 
+use std::collections::HashMap;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
-use axum::extract::ws::{Message, WebSocket};
+use axum::extract::ws::{Message, Utf8Bytes, WebSocket};
 use futures_util::{SinkExt, StreamExt};
 use rt_core::experiment::Sample;
 use serde_json::{Value, json};
-use tokio::sync::broadcast::error::RecvError;
-use tokio::sync::mpsc::{self, error::TrySendError};
+use tokio::sync::broadcast::{self, error::RecvError};
 
+use crate::error::ApiError;
 use crate::rigs::{LiveItem, RigHandle};
 use crate::series;
 
-/// Frames queued for one client before its frames are dropped.
-pub const CLIENT_QUEUE_FRAMES: usize = 64;
+/// Frames a client may fall behind before it loses some.
+pub const CLIENT_QUEUE_FRAMES: usize = 256;
+/// Most live clients the server serves at once.
+pub const MAX_CLIENTS: usize = 2000;
 
-pub async fn stream(socket: WebSocket, rig: Arc<RigHandle>, fps: f64) {
+/// One serialized frame, with what a client needs to notice what it missed.
+#[derive(Debug)]
+pub struct Frame {
+    pub text: Utf8Bytes,
+    /// For a `samples` frame: its run, first sequence number and count.
+    pub samples: Option<(Option<i64>, u64, u64)>,
+}
+
+/// The rig's live frames at each rate in use, and the number of clients watching.
+#[derive(Default)]
+pub struct Fanout {
+    rates: std::sync::Mutex<HashMap<u32, broadcast::Sender<Arc<Frame>>>>,
+}
+
+/// Live clients across all rigs (the cap is the server's).
+static CLIENTS: AtomicUsize = AtomicUsize::new(0);
+
+/// A client's place among [`MAX_CLIENTS`], given back when it leaves.
+pub struct Seat(());
+
+impl Seat {
+    /// A seat, or 503 when every seat is taken.
+    pub fn take() -> Result<Seat, ApiError> {
+        let before = CLIENTS.fetch_add(1, Ordering::AcqRel);
+        if before >= MAX_CLIENTS {
+            CLIENTS.fetch_sub(1, Ordering::AcqRel);
+            return Err(ApiError::Unavailable(format!(
+                "{MAX_CLIENTS} live clients are watching already; try again later"
+            )));
+        }
+        Ok(Seat(()))
+    }
+}
+
+impl Drop for Seat {
+    fn drop(&mut self) {
+        CLIENTS.fetch_sub(1, Ordering::AcqRel);
+    }
+}
+
+impl Fanout {
+    /// The frames at `fps` (rounded to a whole rate), starting that rate's producer if none runs.
+    fn subscribe(&self, rig: &Arc<RigHandle>, fps: f64) -> broadcast::Receiver<Arc<Frame>> {
+        let rate = (fps.round() as u32).max(1);
+        let mut rates = self.rates.lock().expect("not poisoned");
+        if let Some(tx) = rates.get(&rate) {
+            return tx.subscribe();
+        }
+        let (tx, rx) = broadcast::channel(CLIENT_QUEUE_FRAMES);
+        rates.insert(rate, tx.clone());
+        tokio::spawn(produce(rig.clone(), rate, tx));
+        rx
+    }
+
+    /// Ends the producer of `rate` when nobody listens any more; true if it should stop.
+    fn retire_if_unwatched(&self, rate: u32, tx: &broadcast::Sender<Arc<Frame>>) -> bool {
+        let mut rates = self.rates.lock().expect("not poisoned");
+        if tx.receiver_count() == 0 {
+            rates.remove(&rate);
+            return true;
+        }
+        false
+    }
+}
+
+/// Serves one client until it leaves.
+pub async fn stream(socket: WebSocket, rig: Arc<RigHandle>, fps: f64, seat: Seat) {
+    let _seat = seat;
     let (mut sink, mut incoming) = socket.split();
+    let mut frames = rig.fanout.subscribe(&rig, fps);
     let hello = json!({"type": "status", "rig": rig.describe().await});
     if sink.send(Message::Text(hello.to_string().into())).await.is_err() {
         return;
     }
-    let (tx, mut rx) = mpsc::channel::<String>(CLIENT_QUEUE_FRAMES);
-    let collector = tokio::spawn(collect(rig, fps, tx));
+    let mut missed = Missed::default();
     loop {
         tokio::select! {
-            frame = rx.recv() => match frame {
-                Some(frame) => {
-                    if sink.send(Message::Text(frame.into())).await.is_err() {
-                        break;
+            frame = frames.recv() => {
+                let frame = match frame {
+                    Ok(frame) => frame,
+                    Err(RecvError::Lagged(n)) => {
+                        missed.frames += n;
+                        continue;
                     }
+                    Err(RecvError::Closed) => break,
+                };
+                if let Some(gap) = missed.before(&frame)
+                    && sink.send(Message::Text(gap.into())).await.is_err()
+                {
+                    break;
                 }
-                None => break,
-            },
+                if sink.send(Message::Text(frame.text.clone())).await.is_err() {
+                    break;
+                }
+            }
             message = incoming.next() => match message {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 _ => {}
             },
         }
     }
-    collector.abort();
 }
 
-/// What a client has not received.
+/// What a client has not received: frames it fell behind by, and the samples they held (from the
+/// sequence numbers: the next samples frame of a run says where the client is).
 #[derive(Default)]
-struct Dropped {
+struct Missed {
     frames: u64,
-    samples: u64,
+    /// The run and next sequence number expected.
+    next: Option<(Option<i64>, u64)>,
 }
 
-/// Queues a frame without waiting; a full queue drops it (and remembers), and the next frame that
-/// fits is preceded by a `gap` notice. A frame is serialized only once it has a place in the queue.
-/// Returns false once the client has gone.
-fn offer(tx: &mpsc::Sender<String>, dropped: &mut Dropped, frame: &Value) -> bool {
-    if dropped.frames > 0 {
-        match tx.try_reserve() {
-            Ok(permit) => {
-                let gap = json!({"type": "gap", "dropped_frames": dropped.frames, "dropped_samples": dropped.samples});
-                permit.send(gap.to_string());
-                *dropped = Dropped::default();
+impl Missed {
+    /// The `gap` frame to send before `frame`, if anything was missed.
+    fn before(&mut self, frame: &Frame) -> Option<String> {
+        let mut samples = 0;
+        if let Some((run, first_seq, count)) = frame.samples {
+            if let Some((expected_run, expected)) = self.next
+                && expected_run == run
+            {
+                samples = first_seq.saturating_sub(expected);
             }
-            Err(TrySendError::Full(())) => {
-                count(dropped, frame);
-                return true;
-            }
-            Err(TrySendError::Closed(())) => return false,
+            self.next = Some((run, first_seq + count));
         }
-    }
-    match tx.try_reserve() {
-        Ok(permit) => {
-            permit.send(frame.to_string());
-            true
+        if self.frames == 0 && samples == 0 {
+            return None;
         }
-        Err(TrySendError::Full(())) => {
-            count(dropped, frame);
-            true
-        }
-        Err(TrySendError::Closed(())) => false,
+        let gap = json!({"type": "gap", "dropped_frames": self.frames, "dropped_samples": samples});
+        self.frames = 0;
+        Some(gap.to_string())
     }
 }
 
-fn count(dropped: &mut Dropped, frame: &Value) {
-    dropped.frames += 1;
-    dropped.samples += frame["count"].as_u64().unwrap_or(0);
-}
-
-async fn collect(rig: Arc<RigHandle>, fps: f64, tx: mpsc::Sender<String>) {
+/// The producer of one rate: batches the rig's telemetry and serializes each frame once.
+async fn produce(rig: Arc<RigHandle>, rate: u32, tx: broadcast::Sender<Arc<Frame>>) {
     let mut live = rig.live.subscribe();
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / fps));
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / f64::from(rate)));
     let mut batch: Vec<Sample> = Vec::new();
     let mut batch_run: Option<i64> = None;
-    let mut dropped = Dropped::default();
     loop {
-        let mut frames: Vec<Value> = Vec::new();
+        let mut frames: Vec<Frame> = Vec::new();
         tokio::select! {
             item = live.recv() => match item {
                 Ok(LiveItem::Samples { run_id, samples }) => {
@@ -117,13 +187,12 @@ async fn collect(rig: Arc<RigHandle>, fps: f64, tx: mpsc::Sender<String>) {
                         frames.push(samples_frame(batch_run, &batch));
                         batch.clear();
                     }
-                    frames.push(json!({"type": "event", "event": event}));
+                    frames.push(text_frame(json!({"type": "event", "event": event})));
                 }
-                Ok(LiveItem::Status(status)) => frames.push(json!({"type": "status", "rig": status})),
-                Err(RecvError::Lagged(missed)) => {
-                    dropped.frames += missed;
-                    batch.clear();
-                }
+                Ok(LiveItem::Status(status)) => frames.push(text_frame(json!({"type": "status", "rig": status}))),
+                // The producer fell behind the rig (never expected): clients see the hole in the
+                // sequence numbers as a gap.
+                Err(RecvError::Lagged(_)) => batch.clear(),
                 Err(RecvError::Closed) => return,
             },
             _ = tick.tick() => {
@@ -131,51 +200,68 @@ async fn collect(rig: Arc<RigHandle>, fps: f64, tx: mpsc::Sender<String>) {
                     frames.push(samples_frame(batch_run, &batch));
                     batch.clear();
                 }
+                if rig.fanout.retire_if_unwatched(rate, &tx) {
+                    return;
+                }
             }
         }
-        for frame in &frames {
-            if !offer(&tx, &mut dropped, frame) {
-                return;
-            }
+        for frame in frames {
+            let _ = tx.send(Arc::new(frame)); // no receivers: retired on the next tick
         }
     }
 }
 
-fn samples_frame(run_id: Option<i64>, samples: &[Sample]) -> Value {
-    let mut frame = series::columns(samples);
-    frame.insert("type".into(), json!("samples"));
-    frame.insert("run_id".into(), json!(run_id));
-    frame.insert("first_seq".into(), json!(samples.first().map_or(0, |s| s.seq)));
-    frame.insert("count".into(), json!(samples.len()));
-    Value::Object(frame)
+fn text_frame(value: Value) -> Frame {
+    Frame { text: value.to_string().into(), samples: None }
+}
+
+/// A `samples` frame; its `type`, `run_id`, `first_seq` and `count` come first, so a client can
+/// read them without parsing the columns.
+fn samples_frame(run_id: Option<i64>, samples: &[Sample]) -> Frame {
+    let first_seq = samples.first().map_or(0, |s| s.seq);
+    let count = samples.len() as u64;
+    let head = json!({"type": "samples", "run_id": run_id, "first_seq": first_seq, "count": count}).to_string();
+    let columns = Value::Object(series::columns(samples)).to_string();
+    // Join the two objects: the head without its closing brace, the columns without their opening one.
+    let text = format!("{},{}", &head[..head.len() - 1], &columns[1..]);
+    Frame { text: text.into(), samples: Some((run_id, first_seq, count)) }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn frame(count: u64) -> Value {
-        json!({"type": "samples", "count": count})
+    fn samples(run: i64, first_seq: u64, count: u64) -> Frame {
+        let batch: Vec<Sample> =
+            (first_seq..first_seq + count).map(|seq| Sample { seq, ..Sample::default() }).collect();
+        samples_frame(Some(run), &batch)
     }
 
     #[test]
-    fn a_full_queue_drops_frames_and_the_next_one_that_fits_follows_a_gap_notice() {
-        let (tx, mut rx) = mpsc::channel(2);
-        let mut dropped = Dropped::default();
-        for _ in 0..5 {
-            assert!(offer(&tx, &mut dropped, &frame(10)));
-        }
-        assert_eq!((dropped.frames, dropped.samples), (3, 30));
-        // The client catches up: first the gap notice, then the frame.
-        rx.try_recv().unwrap();
-        rx.try_recv().unwrap();
-        assert!(offer(&tx, &mut dropped, &frame(7)));
-        let gap: Value = serde_json::from_str(&rx.try_recv().unwrap()).unwrap();
+    fn a_samples_frame_is_one_object_with_its_head_first() {
+        let frame = samples(3, 10, 2);
+        let value: Value = serde_json::from_str(frame.text.as_str()).expect("JSON");
+        assert_eq!(
+            (&value["type"], &value["run_id"], &value["first_seq"], &value["count"]),
+            (&json!("samples"), &json!(3), &json!(10), &json!(2))
+        );
+        assert_eq!(value["seq"], json!([10.0, 11.0]));
+        assert!(
+            frame.text.as_str().starts_with(r#"{"count":2,"first_seq":10,"run_id":3,"type":"samples","#),
+            "{}",
+            frame.text.as_str()
+        );
+    }
+
+    #[test]
+    fn a_client_that_fell_behind_is_told_how_many_frames_and_samples_it_missed() {
+        let mut missed = Missed::default();
+        assert_eq!(missed.before(&samples(1, 0, 10)), None, "the first frame");
+        assert_eq!(missed.before(&samples(1, 10, 10)), None, "in sequence");
+        missed.frames = 3;
+        let gap: Value = serde_json::from_str(&missed.before(&samples(1, 50, 10)).expect("a gap")).expect("JSON");
         assert_eq!(gap, json!({"type": "gap", "dropped_frames": 3, "dropped_samples": 30}));
-        let next: Value = serde_json::from_str(&rx.try_recv().unwrap()).unwrap();
-        assert_eq!(next["count"], 7);
-        assert_eq!(dropped.frames, 0);
-        drop(rx);
-        assert!(!offer(&tx, &mut dropped, &frame(1)), "a client that went away ends its collector");
+        assert_eq!(missed.before(&samples(2, 0, 5)), None, "a new run starts afresh");
+        assert_eq!(missed.before(&text_frame(json!({"type": "event"}))), None);
     }
 }

@@ -69,6 +69,8 @@ pub struct RigHandle {
     pub state: Mutex<RigState>,
     commands: std::sync::Mutex<Option<std::sync::mpsc::Sender<ClientMessage>>>,
     pub live: broadcast::Sender<LiveItem>,
+    /// Live frames serialized once per rate for every viewer (see `live`).
+    pub fanout: crate::live::Fanout,
 }
 
 /// Samples are written to the archive at least this often, so a crash loses at most about this much.
@@ -77,6 +79,8 @@ const FLUSH_EVERY: Duration = Duration::from_millis(250);
 /// stopped and its samples spilled to a file.
 const ARCHIVE_GRACE: Duration = Duration::from_secs(2);
 const HEARTBEAT_EVERY: Duration = Duration::from_millis(50);
+/// The bridge stops feeding the core's watchdog when the async side has been stuck this long.
+const STALL_LIMIT: Duration = Duration::from_secs(2);
 
 impl RigHandle {
     pub fn new(name: String, source: RigSource) -> Arc<RigHandle> {
@@ -87,6 +91,7 @@ impl RigHandle {
             state: Mutex::new(RigState::default()),
             commands: std::sync::Mutex::new(None),
             live,
+            fanout: crate::live::Fanout::default(),
         })
     }
 
@@ -259,12 +264,17 @@ async fn connect(endpoint: &str, name: &str) -> anyhow::Result<Client> {
     Err(anyhow::anyhow!("cannot connect to {endpoint}: {}", last.map(|e| e.to_string()).unwrap_or_default()))
 }
 
-/// Moves commands to the blocking client and its messages back, until the core goes away.
+/// Moves commands to the blocking client and its messages back, until the core goes away, and feeds
+/// the core's watchdog every [`HEARTBEAT_EVERY`] from this thread, so the rig's link never waits
+/// behind viewers or archive writes on the async runtime. It stops feeding it when the async side
+/// has not shown life for [`STALL_LIMIT`]: a hung server lets the rig go safe.
 fn bridge(
     mut client: Client,
     commands: std::sync::mpsc::Receiver<ClientMessage>,
     messages: mpsc::UnboundedSender<CoreMessage>,
+    alive: Arc<Liveness>,
 ) {
+    let mut next_heartbeat = std::time::Instant::now();
     loop {
         loop {
             match commands.try_recv() {
@@ -275,6 +285,12 @@ fn bridge(
                 }
                 Err(std::sync::mpsc::TryRecvError::Empty) => break,
                 Err(std::sync::mpsc::TryRecvError::Disconnected) => return,
+            }
+        }
+        if std::time::Instant::now() >= next_heartbeat {
+            next_heartbeat += HEARTBEAT_EVERY;
+            if alive.within(STALL_LIMIT) && client.send(&ClientMessage::Heartbeat).is_err() {
+                return;
             }
         }
         match client.poll(Duration::from_millis(2)) {
@@ -289,6 +305,28 @@ fn bridge(
     }
 }
 
+/// When the async side last handled the core's messages or its flush tick.
+struct Liveness {
+    epoch: std::time::Instant,
+    last_ms: std::sync::atomic::AtomicU64,
+}
+
+impl Liveness {
+    fn new() -> Liveness {
+        Liveness { epoch: std::time::Instant::now(), last_ms: std::sync::atomic::AtomicU64::new(0) }
+    }
+
+    fn beat(&self) {
+        let now = self.epoch.elapsed().as_millis() as u64;
+        self.last_ms.store(now, std::sync::atomic::Ordering::Release);
+    }
+
+    fn within(&self, limit: Duration) -> bool {
+        let last = Duration::from_millis(self.last_ms.load(std::sync::atomic::Ordering::Acquire));
+        self.epoch.elapsed().saturating_sub(last) < limit
+    }
+}
+
 async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Client) {
     let (cmd_tx, cmd_rx) = std::sync::mpsc::channel();
     let (msg_tx, mut msg_rx) = mpsc::unbounded_channel();
@@ -299,21 +337,11 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
         state.last_error = None;
     }
     *rig.commands.lock().expect("not poisoned") = Some(cmd_tx.clone());
-    let bridge_thread = std::thread::spawn(move || bridge(client, cmd_rx, msg_tx));
-
-    // Heartbeats on a task of their own: a slow archive write in the loop below must not starve the
-    // core's watchdog and stop a healthy run.
-    let heartbeat = tokio::spawn({
-        let commands = cmd_tx.clone();
-        async move {
-            let mut every = tokio::time::interval(HEARTBEAT_EVERY);
-            loop {
-                every.tick().await;
-                if commands.send(ClientMessage::Heartbeat).is_err() {
-                    return;
-                }
-            }
-        }
+    let alive = Arc::new(Liveness::new());
+    alive.beat();
+    let bridge_thread = std::thread::spawn({
+        let alive = alive.clone();
+        move || bridge(client, cmd_rx, msg_tx, alive)
     });
     let mut pending = Ingest::default();
     let mut flush = tokio::time::interval(FLUSH_EVERY);
@@ -325,8 +353,8 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
             },
             _ = flush.tick() => pending.flush(rig, archive).await,
         }
+        alive.beat();
     }
-    heartbeat.abort();
     *rig.commands.lock().expect("not poisoned") = None;
     drop(cmd_tx);
     let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
