@@ -16,4 +16,20 @@ impl SpecError {
     pub(crate) fn invalid(field: impl Into<String>, message: impl Into<String>) -> SpecError {
         SpecError::Invalid { field: field.into(), message: message.into() }
     }
+
+    /// The dotted path of the offending field, when the error names one.
+    pub fn field(&self) -> Option<&str> {
+        match self {
+            SpecError::Invalid { field, .. } => Some(field),
+            SpecError::Json(_) => None,
+        }
+    }
+
+    /// The same error with its field placed inside `parent` (`kd_nm_per_rad` → `plant.kd_nm_per_rad`).
+    pub(crate) fn within(self, parent: &str) -> SpecError {
+        match self {
+            SpecError::Invalid { field, message } => SpecError::Invalid { field: format!("{parent}.{field}"), message },
+            json => json,
+        }
+    }
 }

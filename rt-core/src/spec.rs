@@ -272,6 +272,43 @@ impl ExperimentConfig {
     }
 }
 
+/// Identified plant parameters, SI, each optional: what `/identify` measures, what a rig saves as its
+/// own, and what a description's `plant` block may give in place of Table 4.1's. One set of ranges,
+/// [`IdentifiedParameters::validate`], serves all three.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct IdentifiedParameters {
+    pub kd_nm_per_rad: Option<f64>,
+    pub c_nm_s_per_rad: Option<f64>,
+    pub kc_m3: Option<f64>,
+}
+
+impl IdentifiedParameters {
+    /// Largest stiffness Kd accepted, N·m/rad.
+    pub const MAX_KD_NM_PER_RAD: f64 = 1e4;
+    /// Largest damping c accepted, N·m·s/rad.
+    pub const MAX_C_NM_S_PER_RAD: f64 = 1e3;
+    /// Largest torque-per-pressure Kc accepted, m³.
+    pub const MAX_KC_M3: f64 = 1.0;
+
+    /// Refuses a value that is not finite, not above 0 or above its maximum; the error names the
+    /// field as this struct spells it (`kd_nm_per_rad`; a description's errors say `plant.kd_nm_per_rad`).
+    pub fn validate(&self) -> Result<(), SpecError> {
+        for (field, value, max) in [
+            ("kd_nm_per_rad", self.kd_nm_per_rad, Self::MAX_KD_NM_PER_RAD),
+            ("c_nm_s_per_rad", self.c_nm_s_per_rad, Self::MAX_C_NM_S_PER_RAD),
+            ("kc_m3", self.kc_m3, Self::MAX_KC_M3),
+        ] {
+            if let Some(value) = value {
+                check_finite(field, value)?;
+                if value <= 0.0 || value > max {
+                    return Err(SpecError::invalid(field, format!("{value} must be above 0 and at most {max} (SI)")));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Default controller rate (an assumption: the report does not state one).
 pub const DEFAULT_RATE_HZ: f64 = 1000.0;
 pub const MIN_RATE_HZ: f64 = 100.0;
@@ -426,20 +463,13 @@ impl ExperimentSpec {
     fn resolve_plant(&self, preset: &MusclePreset) -> Result<PlantConfig, SpecError> {
         let p = &self.plant;
         // Identified parameters replace the table's before anything is derived from them.
+        let identified_parameters =
+            IdentifiedParameters { kd_nm_per_rad: p.kd_nm_per_rad, c_nm_s_per_rad: p.c_nm_s_per_rad, kc_m3: p.kc_m3 };
+        identified_parameters.validate().map_err(|e| e.within("plant"))?;
         let mut identified = *preset;
-        for (field, value, target, max) in [
-            ("plant.kd_nm_per_rad", p.kd_nm_per_rad, &mut identified.pi.kd_nm_per_rad, 1e4),
-            ("plant.c_nm_s_per_rad", p.c_nm_s_per_rad, &mut identified.pi.c_nm_s_per_rad, 1e3),
-            ("plant.kc_m3", p.kc_m3, &mut identified.pi.kc_m3, 1.0),
-        ] {
-            if let Some(value) = value {
-                check_finite(field, value)?;
-                if value <= 0.0 || value > max {
-                    return Err(SpecError::invalid(field, format!("{value} must be above 0 and at most {max} (SI)")));
-                }
-                *target = value;
-            }
-        }
+        identified.pi.kd_nm_per_rad = p.kd_nm_per_rad.unwrap_or(identified.pi.kd_nm_per_rad);
+        identified.pi.c_nm_s_per_rad = p.c_nm_s_per_rad.unwrap_or(identified.pi.c_nm_s_per_rad);
+        identified.pi.kc_m3 = p.kc_m3.unwrap_or(identified.pi.kc_m3);
         let preset = &identified;
         let mut plant = PlantConfig::from_preset(preset);
         if let Some(model) = p.model {
@@ -557,6 +587,34 @@ mod tests {
         assert!((slope - expected).abs() / expected < 0.02, "θ/ΔP {slope:e}, expected {expected:e}");
         let table = PlantConfig::from_preset(MuscleId::Rub125.preset());
         assert!((slope - table.kc_m3 / table.kd_nm_per_rad).abs() / expected > 0.1, "not the table's");
+    }
+
+    /// The ranges a rig's saved parameters are held to are the description's.
+    #[test]
+    fn identified_parameters_share_the_descriptions_ranges() {
+        let table = MuscleId::Rub125.preset().pi;
+        let ok = IdentifiedParameters {
+            kd_nm_per_rad: Some(table.kd_nm_per_rad),
+            c_nm_s_per_rad: Some(table.c_nm_s_per_rad),
+            kc_m3: None,
+        };
+        assert!(ok.validate().is_ok());
+        assert!(IdentifiedParameters::default().validate().is_ok(), "every field is optional");
+        let stiff = IdentifiedParameters { kd_nm_per_rad: Some(2e4), ..ok };
+        let err = stiff.validate().unwrap_err();
+        assert_eq!(err.field(), Some("kd_nm_per_rad"), "{err}");
+        assert!(err.to_string().contains("at most 10000"), "{err}");
+        for bad in [f64::NAN, f64::INFINITY, 0.0, -1.0, 1e3 + 1.0] {
+            let err = IdentifiedParameters { c_nm_s_per_rad: Some(bad), ..ok }.validate().unwrap_err();
+            assert_eq!(err.field(), Some("c_nm_s_per_rad"), "{bad}: {err}");
+        }
+        let err = IdentifiedParameters { kc_m3: Some(2.0), ..ok }.validate().unwrap_err();
+        assert_eq!(err.field(), Some("kc_m3"));
+        // The description refuses the same value, naming it within its plant block.
+        let json = r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "duration_s": 1,
+            "reference": {"kind": "step", "amplitude_deg": 5}, "plant": {"kd_nm_per_rad": 2e4}}"#;
+        let err = resolve(json).unwrap_err();
+        assert_eq!(err.field(), Some("plant.kd_nm_per_rad"), "{err}");
     }
 
     /// Each bad description is refused with a message naming what is wrong.
