@@ -1,11 +1,12 @@
 //! Fuzz target for the wire-protocol frame decoder, `rt_core::protocol::FrameDecoder`, decoding
-//! `ClientMessage`s (what `rt-core serve` reads from every connection).
+//! `ClientRequest`s (what `rt-core serve` reads from every connection: a `ClientMessage` and its
+//! optional `id`).
 //!
 //! Input layout: byte 0 is a set of flags, byte 1 seeds the chunk sizes, the rest is the body.
 //! - flags bit 0, the mode: 0 = raw, the body is the byte stream as is (length headers, oversized
 //!   frames and skipping, truncation); 1 = framed, the body is split at `0x00` bytes and each piece
 //!   is sent as one frame behind a valid length header, so most inputs reach the JSON parser and
-//!   `ClientMessage`'s serde derive.
+//!   `ClientRequest`'s deserializer and `ClientMessage`'s serde derive.
 //! - flags bits 1–2, the largest chunk: 1, 8 or 64 bytes, or the whole stream in one push.
 //! - flags bit 3: call `reset()` after one chunk (chosen by the seed) mid-stream.
 //!
@@ -28,9 +29,9 @@
 use std::sync::OnceLock;
 
 use libfuzzer_sys::fuzz_target;
-use rt_core::protocol::{ClientMessage, FrameDecoder, FrameError, MAX_FRAME_BYTES, encode};
+use rt_core::protocol::{ClientRequest, FrameDecoder, FrameError, MAX_FRAME_BYTES, encode};
 
-type Item = Result<ClientMessage, FrameError>;
+type Item = Result<ClientRequest, FrameError>;
 
 /// Whether `pending()` may count bytes of an oversized frame that have not arrived yet.
 fn lax_pending() -> bool {
@@ -93,7 +94,7 @@ fn check_reset(decoder: &mut FrameDecoder) {
 }
 
 /// Re-encodes a decoded message and decodes it again.
-fn round_trip(message: &ClientMessage) {
+fn round_trip(message: &ClientRequest) {
     let frame = encode(message);
     let len = u32::from_be_bytes([frame[0], frame[1], frame[2], frame[3]]) as usize;
     assert_eq!(len, frame.len() - 4, "encode wrote a wrong length header");
@@ -103,7 +104,7 @@ fn round_trip(message: &ClientMessage) {
     );
     let mut decoder = FrameDecoder::new();
     decoder.push(&frame);
-    match decoder.next_message::<ClientMessage>() {
+    match decoder.next_message::<ClientRequest>() {
         Some(Ok(back)) => assert_eq!(
             &back,
             message,
@@ -135,7 +136,7 @@ fn feed(stream: &[u8], mut chunks: Chunks, reset_after: Option<usize>) -> Outcom
         decoder.push(chunk);
         pushed += n;
         check_pending(&decoder, pushed, announced, stream);
-        while let Some(item) = decoder.next_message::<ClientMessage>() {
+        while let Some(item) = decoder.next_message::<ClientRequest>() {
             match &item {
                 Ok(message) => round_trip(message),
                 Err(FrameError::Oversized { len }) => {

@@ -9,7 +9,9 @@ use std::sync::mpsc::{self, Receiver};
 use std::thread;
 use std::time::Duration;
 
-use crate::protocol::{ClientMessage, CoreMessage, FrameDecoder, PROTOCOL_VERSION, RigDescription, Role, encode};
+use crate::protocol::{
+    ClientMessage, CoreMessage, FrameDecoder, PROTOCOL_VERSION, RigDescription, Role, encode, encode_request,
+};
 
 /// Why a connection failed.
 #[derive(Debug, thiserror::Error)]
@@ -69,7 +71,12 @@ impl Client {
                 }
                 decoder.push(&buf[..n]);
                 while let Some(frame) = decoder.next_message::<CoreMessage>() {
-                    let message = frame.unwrap_or_else(|e| CoreMessage::Error { message: e.to_string() });
+                    let message = frame.unwrap_or_else(|e| CoreMessage::Error {
+                        code: e.code(),
+                        message: format!("from the core: {e}"),
+                        field: None,
+                        id: None,
+                    });
                     if tx.send(message).is_err() {
                         return;
                     }
@@ -83,16 +90,21 @@ impl Client {
                 Ok(CoreMessage::Hello { rig, role, .. }) => {
                     return Ok(Client { writer, incoming: rx, rig, role });
                 }
-                Ok(CoreMessage::Error { message }) => return Err(ClientError::Refused(message)),
+                Ok(CoreMessage::Error { message, .. }) => return Err(ClientError::Refused(message)),
                 Ok(_) => continue,
                 Err(_) => return Err(ClientError::NoHello),
             }
         }
     }
 
-    /// Sends one message.
+    /// Sends one message (a request without an id).
     pub fn send(&mut self, message: &ClientMessage) -> Result<(), ClientError> {
         self.send_raw(&encode(message))
+    }
+
+    /// Sends one message as request `id`: the core's `ack` or `error` for it carries the same id.
+    pub fn send_request(&mut self, id: u64, message: &ClientMessage) -> Result<(), ClientError> {
+        self.send_raw(&encode_request(Some(id), message))
     }
 
     /// Sends raw bytes (for tests of the core's handling of bad frames).

@@ -12,11 +12,15 @@ use serde::{Deserialize, Serialize};
 use crate::error::SpecError;
 use crate::experiment::{Sample, Trip};
 use crate::muscle::MuscleId;
-use crate::spec::{ControllerSpec, Envelope, ExperimentSpec};
+use crate::spec::{ControllerSpec, Envelope, ExperimentConfig, ExperimentSpec, PlantSpec};
 use crate::units::{pa_to_psi, rad_to_deg};
 
 /// Version of the protocol; a hello with another version is refused.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
+
+/// Why a realtime description may not carry a `plant` block.
+pub const PLANT_ON_A_RIG: &str =
+    "plant: a realtime experiment runs on the rig's own plant; vary the plant in simulate mode";
 
 /// Largest payload accepted, bytes.
 pub const MAX_FRAME_BYTES: usize = 1 << 20;
@@ -50,6 +54,109 @@ impl ClientMessage {
     pub fn start(experiment: ExperimentSpec) -> ClientMessage {
         ClientMessage::Start { experiment: Box::new(experiment) }
     }
+
+    /// The `type` tag, which acks name as their `command`.
+    pub fn command(&self) -> &'static str {
+        match self {
+            ClientMessage::Hello { .. } => "hello",
+            ClientMessage::SetGains { .. } => "set_gains",
+            ClientMessage::Start { .. } => "start",
+            ClientMessage::Stop => "stop",
+            ClientMessage::Estop => "estop",
+            ClientMessage::ClearTrip => "clear_trip",
+            ClientMessage::Heartbeat => "heartbeat",
+        }
+    }
+}
+
+/// One frame from a client: a message and, optionally, the request id its reply (`ack` or `error`)
+/// will carry back. `{"type": "stop", "id": 7}`; a frame without `id` is a request without one.
+/// Deserialized by hand (take `id` out, then decode the rest as a [`ClientMessage`]), so unknown
+/// fields are refused on every message: serde's `deny_unknown_fields` lets them through on
+/// fieldless messages such as `stop`, and would not work at all behind `flatten`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ClientRequest {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub id: Option<u64>,
+    #[serde(flatten)]
+    pub message: ClientMessage,
+}
+
+impl<'de> Deserialize<'de> for ClientRequest {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<ClientRequest, D::Error> {
+        use serde::de::Error;
+        let mut object = serde_json::Map::<String, serde_json::Value>::deserialize(deserializer)?;
+        let id = match object.remove("id") {
+            None | Some(serde_json::Value::Null) => None,
+            Some(id) => Some(u64::deserialize(id).map_err(|e| D::Error::custom(format!("id: {e}")))?),
+        };
+        let extra = object.keys().find(|k| *k != "type").cloned();
+        let message = ClientMessage::deserialize(serde_json::Value::Object(object)).map_err(D::Error::custom)?;
+        let fieldless = matches!(
+            message,
+            ClientMessage::Stop | ClientMessage::Estop | ClientMessage::ClearTrip | ClientMessage::Heartbeat
+        );
+        if let Some(field) = extra.filter(|_| fieldless) {
+            let message = format!("unknown field `{field}`: `{}` has no fields but `id`", message.command());
+            return Err(D::Error::custom(message));
+        }
+        Ok(ClientRequest { id, message })
+    }
+}
+
+/// Encodes `message` as a request frame carrying `id` (without copying the message).
+pub fn encode_request(id: Option<u64>, message: &ClientMessage) -> Vec<u8> {
+    #[derive(Serialize)]
+    struct Borrowed<'a> {
+        #[serde(skip_serializing_if = "Option::is_none")]
+        id: Option<u64>,
+        #[serde(flatten)]
+        message: &'a ClientMessage,
+    }
+    encode(&Borrowed { id, message })
+}
+
+/// The `id` of a payload that did not decode as a request, when it has a readable one, so that even
+/// a malformed request's error names it.
+pub fn salvage_id(payload: &[u8]) -> Option<u64> {
+    #[derive(Deserialize)]
+    struct IdOnly {
+        #[serde(default)]
+        id: Option<u64>,
+    }
+    serde_json::from_slice::<IdOnly>(payload).ok().and_then(|x| x.id)
+}
+
+/// What an `error` reply is about, for programs; every refusal has exactly one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    /// The payload is not JSON or not a known message (unknown type or field, wrong type; a
+    /// description that does not parse is one too).
+    Malformed,
+    /// The frame is longer than [`MAX_FRAME_BYTES`]; its bytes were skipped.
+    Oversized,
+    /// The frame stayed incomplete for 1 s and was dropped.
+    Truncated,
+    /// A command before `hello`, a second `hello`, or a `hello` of another protocol version.
+    Protocol,
+    /// An observer's command: another client controls the rig.
+    ReadOnly,
+    /// The loop's command queue is full (64 commands waiting); nothing was done.
+    QueueFull,
+    /// `start` while a run is going.
+    Busy,
+    /// `start` while a trip is latched: `clear_trip` first.
+    Tripped,
+    /// A description or gains that parse but fail validation (`field` names the culprit).
+    Invalid,
+    /// A description this rig cannot run as written: another muscle, another `rate_hz`, a `plant`
+    /// block, or limits wider than the rig's envelope (`field` names which).
+    WrongRig,
+    /// `set_gains` or `stop` with no run going.
+    NoRun,
+    /// `set_gains` while the running experiment is open loop (free vibration, static).
+    OpenLoop,
 }
 
 /// Whether a connection may command the rig.
@@ -76,7 +183,65 @@ pub struct RigDescription {
     pub basic_pressure_psi: f64,
 }
 
+/// Why [`RigDescription::check_start`] refused a description; the same refusal an `error` reply
+/// carries.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct StartRefusal {
+    /// [`ErrorCode::WrongRig`] or [`ErrorCode::Invalid`].
+    pub code: ErrorCode,
+    /// The offending field's dotted path, when known (`muscle`, `limits.max_angle_deg`).
+    pub field: Option<String>,
+    /// What is wrong, for people; it starts with the field.
+    pub message: String,
+}
+
 impl RigDescription {
+    /// The start rules, in one place: whether this rig may run `spec`, and if so its resolved
+    /// configuration (at the rig's rate when the description names none). Refused with
+    /// [`ErrorCode::WrongRig`] for another muscle, a `plant` block, another `rate_hz` or limits wider
+    /// than the rig's envelope, and [`ErrorCode::Invalid`] for a description that fails validation.
+    /// Whether the rig is free (not running, not tripped) is the core's state, not a rule of the
+    /// description; the core checks it when the start reaches its loop.
+    pub fn check_start(&self, spec: &ExperimentSpec) -> Result<ExperimentConfig, StartRefusal> {
+        let wrong_rig = |field: &str, message: String| StartRefusal {
+            code: ErrorCode::WrongRig,
+            field: Some(field.to_string()),
+            message: format!("{field}: {message}"),
+        };
+        if spec.muscle != self.muscle {
+            return Err(wrong_rig(
+                "muscle",
+                format!("rig {} has {} muscles, not {}", self.name, self.muscle, spec.muscle),
+            ));
+        }
+        if spec.plant != PlantSpec::default() {
+            return Err(StartRefusal {
+                code: ErrorCode::WrongRig,
+                field: Some("plant".into()),
+                message: PLANT_ON_A_RIG.into(),
+            });
+        }
+        if let Some(rate) = spec.rate_hz
+            && rate != self.rate_hz
+        {
+            return Err(wrong_rig("rate_hz", format!("rig {} runs at {} Hz, not {rate}", self.name, self.rate_hz)));
+        }
+        let mut at_rig_rate = spec.clone();
+        at_rig_rate.rate_hz = Some(self.rate_hz);
+        let config = at_rig_rate.resolve().map_err(|e| StartRefusal {
+            code: ErrorCode::Invalid,
+            field: e.field().map(str::to_string),
+            message: e.to_string(),
+        })?;
+        self.check_envelope(&config.envelope).map_err(|e| StartRefusal {
+            code: ErrorCode::WrongRig,
+            field: e.field().map(str::to_string),
+            message: e.to_string(),
+        })?;
+        Ok(config)
+    }
+
     /// Refuses an envelope wider than the rig's: a description may narrow it, never widen it.
     pub fn check_envelope(&self, envelope: &Envelope) -> Result<(), SpecError> {
         let angle_deg = rad_to_deg(envelope.max_angle_rad);
@@ -168,10 +333,13 @@ pub enum CoreEvent {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum CoreMessage {
+    /// The answer to a `hello`, with its request id.
     Hello {
         protocol: u32,
         rig: RigDescription,
         role: Role,
+        #[serde(default)]
+        id: Option<u64>,
     },
     /// Consecutive samples of run `run`, starting at sequence number `first_seq`.
     Samples {
@@ -186,13 +354,25 @@ pub enum CoreMessage {
         stats: LoopStats,
         state: CoreState,
     },
-    /// The command of that type was accepted.
+    /// The command of that type (request `id`) was accepted; for `start`, `run` is the run it
+    /// started.
     Ack {
         command: String,
+        #[serde(default)]
+        id: Option<u64>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        run: Option<u64>,
     },
-    /// A frame or command was refused; the connection stays open.
+    /// A frame or command (request `id`, when it had a readable one) was refused; the connection
+    /// stays open.
     Error {
+        code: ErrorCode,
         message: String,
+        /// The offending field of a description or gains, when known.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        field: Option<String>,
+        #[serde(default)]
+        id: Option<u64>,
     },
 }
 
@@ -212,6 +392,15 @@ pub enum FrameError {
     Oversized { len: usize },
     #[error("malformed frame: {0}")]
     Malformed(String),
+}
+
+impl FrameError {
+    pub fn code(&self) -> ErrorCode {
+        match self {
+            FrameError::Oversized { .. } => ErrorCode::Oversized,
+            FrameError::Malformed(_) => ErrorCode::Malformed,
+        }
+    }
 }
 
 /// Splits a byte stream into frames, whatever sizes the bytes arrive in.
@@ -338,5 +527,149 @@ mod tests {
             decoder.push(payload);
             assert!(matches!(decoder.next_message::<ClientMessage>(), Some(Err(FrameError::Malformed(_)))));
         }
+    }
+
+    fn request(json: serde_json::Value) -> Result<ClientRequest, String> {
+        let payload = serde_json::to_vec(&json).unwrap();
+        let mut decoder = FrameDecoder::new();
+        decoder.push(&(payload.len() as u32).to_be_bytes());
+        decoder.push(&payload);
+        decoder.next_message::<ClientRequest>().expect("a whole frame").map_err(|e| e.to_string())
+    }
+
+    fn step_json() -> serde_json::Value {
+        serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1})
+    }
+
+    #[test]
+    fn requests_carry_an_optional_id_and_unknown_fields_are_still_refused() {
+        let start = request(serde_json::json!({"type": "start", "id": 7, "experiment": step_json()})).unwrap();
+        assert_eq!(start.id, Some(7));
+        assert!(matches!(&start.message, ClientMessage::Start { experiment } if experiment.duration_s == Some(1.0)));
+        let stop = request(serde_json::json!({"type": "stop"})).unwrap();
+        assert_eq!(stop, ClientRequest { id: None, message: ClientMessage::Stop });
+        let hello = request(serde_json::json!({"type": "hello", "protocol": 2, "id": 1})).unwrap();
+        assert_eq!(hello, ClientRequest { id: Some(1), message: ClientMessage::Hello { protocol: 2, client: None } });
+        for kind in ["heartbeat", "estop", "clear_trip"] {
+            assert_eq!(request(serde_json::json!({"type": kind, "id": 9})).unwrap().id, Some(9), "{kind}");
+        }
+        let gains = serde_json::json!({"type": "set_gains", "id": 8, "controller": {"kind": "pi", "kp": 70}});
+        assert!(matches!(
+            request(gains).unwrap(),
+            ClientRequest { id: Some(8), message: ClientMessage::SetGains { .. } }
+        ));
+
+        let mut colourful = step_json();
+        colourful["colour"] = serde_json::json!(1);
+        for (json, needle) in [
+            (serde_json::json!({"type": "stop", "id": 3, "bogus": 1}), "bogus"),
+            (serde_json::json!({"type": "set_gains", "controller": {"kind": "pi"}, "gain": 1}), "gain"),
+            (serde_json::json!({"type": "start", "id": 7, "experiment": colourful}), "colour"),
+            (serde_json::json!({"type": "stop", "id": -1}), "id"),
+            (serde_json::json!({"type": "stop", "id": "seven"}), "id"),
+            (serde_json::json!({"type": "launch", "id": 1}), "launch"),
+            (serde_json::json!({"id": 1}), "type"),
+        ] {
+            let err = request(json.clone()).expect_err(&json.to_string());
+            assert!(err.contains(needle), "{json}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_request_encoded_with_an_id_decodes_to_the_same_request() {
+        for (id, message) in [
+            (Some(7), ClientMessage::start(serde_json::from_value(step_json()).unwrap())),
+            (None, ClientMessage::Estop),
+            (Some(u64::MAX), ClientMessage::Heartbeat),
+        ] {
+            let mut decoder = FrameDecoder::new();
+            decoder.push(&encode_request(id, &message));
+            let got = decoder.next_message::<ClientRequest>().unwrap().unwrap();
+            assert_eq!(got, ClientRequest { id, message: message.clone() });
+            assert_eq!(encode(&got), encode_request(id, &message), "one encoding");
+        }
+        // A v1-style message is a request without an id.
+        let mut decoder = FrameDecoder::new();
+        decoder.push(&encode(&ClientMessage::Stop));
+        assert_eq!(
+            decoder.next_message::<ClientRequest>(),
+            Some(Ok(ClientRequest { id: None, message: ClientMessage::Stop }))
+        );
+    }
+
+    #[test]
+    fn replies_name_their_request_and_errors_carry_a_snake_case_code() {
+        let ack = CoreMessage::Ack { command: "start".into(), id: Some(7), run: Some(3) };
+        assert_eq!(
+            serde_json::to_value(&ack).unwrap(),
+            serde_json::json!({"type": "ack", "command": "start", "id": 7, "run": 3})
+        );
+        let ack = CoreMessage::Ack { command: "stop".into(), id: None, run: None };
+        assert_eq!(
+            serde_json::to_value(&ack).unwrap(),
+            serde_json::json!({"type": "ack", "command": "stop", "id": null})
+        );
+        let error = CoreMessage::Error {
+            code: ErrorCode::WrongRig,
+            message: "muscle: no".into(),
+            field: Some("muscle".into()),
+            id: Some(4),
+        };
+        let json = serde_json::json!({"type": "error", "code": "wrong_rig", "message": "muscle: no", "field": "muscle", "id": 4});
+        assert_eq!(serde_json::to_value(&error).unwrap(), json);
+        assert_eq!(serde_json::from_value::<CoreMessage>(json).unwrap(), error);
+        for (code, name) in [
+            (ErrorCode::ReadOnly, "read_only"),
+            (ErrorCode::QueueFull, "queue_full"),
+            (ErrorCode::NoRun, "no_run"),
+            (ErrorCode::OpenLoop, "open_loop"),
+        ] {
+            assert_eq!(serde_json::to_value(code).unwrap(), serde_json::json!(name));
+        }
+    }
+
+    #[test]
+    fn a_malformed_requests_id_is_salvaged_when_readable() {
+        assert_eq!(salvage_id(br#"{"type": "start", "id": 12, "experiment": {"colour": 1}}"#), Some(12));
+        assert_eq!(salvage_id(br#"{"type": "stop"}"#), None);
+        assert_eq!(salvage_id(br#"{"id": "twelve"}"#), None);
+        assert_eq!(salvage_id(b"not json"), None);
+    }
+
+    fn rig() -> RigDescription {
+        crate::serve::describe_sim("sim", MuscleId::Rub125, 2000.0, 0.25)
+    }
+
+    fn refusal(edit: impl FnOnce(&mut serde_json::Value)) -> StartRefusal {
+        let mut json = step_json();
+        edit(&mut json);
+        rig().check_start(&serde_json::from_value(json).unwrap()).unwrap_err()
+    }
+
+    #[test]
+    fn the_start_rules_refuse_each_wrong_description_with_its_code_and_field() {
+        let config = rig().check_start(&serde_json::from_value(step_json()).unwrap()).unwrap();
+        assert_eq!(config.rate_hz, 2000.0, "the rig's rate when the description names none");
+        assert_eq!(config.total_ticks, 2000);
+
+        let r = refusal(|j| j["muscle"] = "am-04".into());
+        assert_eq!((r.code, r.field.as_deref()), (ErrorCode::WrongRig, Some("muscle")), "{r}");
+        let r = refusal(|j| j["plant"] = serde_json::json!({"noise": true}));
+        assert_eq!(
+            (r.code, r.field.as_deref(), r.message.as_str()),
+            (ErrorCode::WrongRig, Some("plant"), PLANT_ON_A_RIG)
+        );
+        let r = refusal(|j| j["rate_hz"] = 1000.into());
+        assert_eq!((r.code, r.field.as_deref()), (ErrorCode::WrongRig, Some("rate_hz")), "{r}");
+        let r = refusal(|j| j["limits"] = serde_json::json!({"max_angle_deg": rig().max_angle_deg + 1.0}));
+        assert_eq!((r.code, r.field.as_deref()), (ErrorCode::WrongRig, Some("limits.max_angle_deg")), "{r}");
+        let r = refusal(|j| j["reference"]["amplitude_deg"] = 45.into());
+        assert_eq!((r.code, r.field.as_deref()), (ErrorCode::Invalid, Some("reference.amplitude_deg")), "{r}");
+        assert!(r.message.starts_with("reference.amplitude_deg: "), "{r}");
+        // Narrower limits are the description's to choose.
+        let mut narrow = step_json();
+        narrow["limits"] = serde_json::json!({"max_angle_deg": 10});
+        assert!(rig().check_start(&serde_json::from_value(narrow).unwrap()).is_ok());
     }
 }

@@ -375,7 +375,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<S
             let _ = rig.live.send(LiveItem::Status(status));
         }
         CoreMessage::Event { event } => on_event(rig, archive, pending, event).await,
-        CoreMessage::Error { message } => {
+        CoreMessage::Error { message, .. } => {
             let mut state = rig.state.lock().await;
             state.last_error = Some(message.clone());
             // A start the core refused leaves the queued run behind: it ends aborted.

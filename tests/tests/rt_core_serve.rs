@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use rt_core::client::Client;
 use rt_core::experiment::Sample;
-use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason, MAX_FRAME_BYTES, Role};
+use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason, ErrorCode, MAX_FRAME_BYTES, Role};
 use rt_core::spec::{ControllerSpec, ExperimentSpec};
 use system_tests::Core;
 
@@ -58,7 +58,7 @@ fn follow(
                 }
                 run.events.push(event);
             }
-            Some(CoreMessage::Error { message }) => run.errors.push(message),
+            Some(CoreMessage::Error { message, .. }) => run.errors.push(message),
             _ => {}
         }
         during(client, &run.samples);
@@ -70,6 +70,103 @@ fn control(core: &Core) -> Client {
     let client = Client::connect(&core.endpoint(), "test").expect("connects");
     assert_eq!(client.role, Role::Control);
     client
+}
+
+/// The reply (`ack` or `error`) to request `id`, heartbeats going meanwhile; other messages are
+/// passed to `seen`.
+fn answer(client: &mut Client, id: u64, mut seen: impl FnMut(&CoreMessage)) -> CoreMessage {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let mut last_beat = Instant::now();
+    while Instant::now() < deadline {
+        if last_beat.elapsed() >= Duration::from_millis(50) {
+            client.send(&ClientMessage::Heartbeat).unwrap();
+            last_beat = Instant::now();
+        }
+        match client.recv_timeout(Duration::from_millis(20)) {
+            Some(m @ (CoreMessage::Ack { id: Some(i), .. } | CoreMessage::Error { id: Some(i), .. })) if i == id => {
+                return m;
+            }
+            Some(other) => seen(&other),
+            None => {}
+        }
+    }
+    panic!("no answer to request {id}");
+}
+
+/// The code and field of the error answering request `id`.
+fn refusal(client: &mut Client, id: u64, message: &ClientMessage) -> (ErrorCode, Option<String>) {
+    client.send_request(id, message).unwrap();
+    match answer(client, id, |_| {}) {
+        CoreMessage::Error { code, field, message, .. } => {
+            assert!(!message.is_empty());
+            (code, field)
+        }
+        other => panic!("request {id} was not refused: {other:?}"),
+    }
+}
+
+#[test]
+fn every_refusal_names_its_request_and_carries_its_code() {
+    let core = Core::start(&[]);
+    let mut controller = control(&core);
+    let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
+    assert_eq!(refusal(&mut observer, 1, &ClientMessage::Estop), (ErrorCode::ReadOnly, None));
+
+    let gains = ClientMessage::SetGains { controller: ControllerSpec::Pi { kp: Some(70.0), ki: None } };
+    assert_eq!(refusal(&mut controller, 2, &gains), (ErrorCode::NoRun, None));
+    assert_eq!(refusal(&mut controller, 3, &ClientMessage::Stop), (ErrorCode::NoRun, None));
+    let mut am04 = step(1.0);
+    am04.muscle = rt_core::muscle::MuscleId::Am04;
+    assert_eq!(refusal(&mut controller, 4, &ClientMessage::start(am04)), (ErrorCode::WrongRig, Some("muscle".into())));
+    let mut plant = step(1.0);
+    plant.plant.noise = Some(true);
+    assert_eq!(refusal(&mut controller, 5, &ClientMessage::start(plant)), (ErrorCode::WrongRig, Some("plant".into())));
+    let mut far = step(1.0);
+    far.reference = rt_core::spec::ReferenceSpec::Step { amplitude_deg: 45.0, delay_s: 0.0 };
+    let field = Some("reference.amplitude_deg".to_string());
+    assert_eq!(refusal(&mut controller, 6, &ClientMessage::start(far)), (ErrorCode::Invalid, field));
+    let too_fast = ClientMessage::SetGains { controller: ControllerSpec::Pi { kp: Some(-1.0), ki: None } };
+    assert_eq!(refusal(&mut controller, 7, &too_fast), (ErrorCode::Invalid, Some("controller.kp".into())));
+    // Even a request that does not parse is answered by its id when it has a readable one.
+    controller.send_raw(&rt_core::protocol::encode(&serde_json::json!({"type": "stop", "id": 8, "bogus": 1}))).unwrap();
+    assert!(matches!(answer(&mut controller, 8, |_| {}), CoreMessage::Error { code: ErrorCode::Malformed, .. }));
+
+    // An accepted start is acked with its id and the core's run number, which its samples carry.
+    controller.send_request(9, &ClientMessage::start(step(5.0))).unwrap();
+    let CoreMessage::Ack { command, run: Some(run), .. } = answer(&mut controller, 9, |_| {}) else {
+        panic!("start 9 was not acked with a run");
+    };
+    assert_eq!(command, "start");
+    let mut started = None;
+    let mut record = |m: &CoreMessage| {
+        if let CoreMessage::Samples { run, .. }
+        | CoreMessage::Event { event: CoreEvent::ExperimentStarted { run, .. } } = m
+        {
+            started = Some(*run);
+        }
+    };
+    controller.send_request(10, &ClientMessage::start(step(1.0))).unwrap();
+    let busy = answer(&mut controller, 10, &mut record);
+    assert!(matches!(busy, CoreMessage::Error { code: ErrorCode::Busy, .. }), "{busy:?}");
+    controller.send_request(11, &ClientMessage::Estop).unwrap();
+    let ack = answer(&mut controller, 11, &mut record);
+    assert_eq!(ack, CoreMessage::Ack { command: "estop".into(), id: Some(11), run: None });
+    assert_eq!(started, Some(run), "the run the ack named is the one running");
+    let deadline = Instant::now() + Duration::from_secs(2);
+    loop {
+        assert!(Instant::now() < deadline, "the e-stopped run did not end");
+        if let Some(CoreMessage::Event { event: CoreEvent::ExperimentEnded { reason, run: r, .. } }) =
+            controller.recv_timeout(Duration::from_millis(20))
+        {
+            assert_eq!((reason, r), (EndReason::Estop, run));
+            break;
+        }
+    }
+    assert_eq!(refusal(&mut controller, 12, &ClientMessage::start(step(1.0))), (ErrorCode::Tripped, None));
+    controller.send_request(13, &ClientMessage::ClearTrip).unwrap();
+    assert!(matches!(answer(&mut controller, 13, |_| {}), CoreMessage::Ack { id: Some(13), .. }));
+    controller.send_request(14, &ClientMessage::Heartbeat).unwrap();
+    assert!(matches!(answer(&mut controller, 14, |_| {}), CoreMessage::Ack { id: Some(14), .. }));
 }
 
 #[test]
@@ -167,7 +264,7 @@ fn garbage_truncated_and_oversized_frames_get_errors_and_the_core_keeps_serving(
         client.send_raw(bytes).unwrap();
         let deadline = Instant::now() + wait;
         while Instant::now() < deadline {
-            if let Some(CoreMessage::Error { message }) = client.recv_timeout(Duration::from_millis(50)) {
+            if let Some(CoreMessage::Error { message, .. }) = client.recv_timeout(Duration::from_millis(50)) {
                 assert!(message.contains(needle), "{message}");
                 return;
             }

@@ -10,7 +10,7 @@ use std::sync::mpsc::{Sender, sync_channel};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use crate::protocol::{ClientMessage, FrameDecoder};
+use crate::protocol::{ClientRequest, ErrorCode, FrameDecoder, FrameError, salvage_id};
 
 use super::hub::{Frame, HubInput};
 
@@ -111,10 +111,18 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
             Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {}
             Err(_) => break,
         }
-        while let Some(result) = decoder.next_message::<ClientMessage>() {
-            let input = match result {
-                Ok(message) => HubInput::Message { id, message: Box::new(message) },
-                Err(e) => HubInput::BadFrame { id, message: e.to_string() },
+        while let Some(frame) = decoder.next_frame() {
+            let input = match frame {
+                Ok(payload) => match serde_json::from_slice::<ClientRequest>(&payload) {
+                    Ok(request) => HubInput::Message { id, request: Box::new(request) },
+                    Err(e) => HubInput::BadFrame {
+                        id,
+                        code: ErrorCode::Malformed,
+                        request: salvage_id(&payload),
+                        message: FrameError::Malformed(e.to_string()).to_string(),
+                    },
+                },
+                Err(e) => HubInput::BadFrame { id, code: e.code(), request: None, message: e.to_string() },
             };
             if hub.send(input).is_err() {
                 return;
@@ -130,7 +138,7 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
             );
             decoder.reset();
             incomplete_since = None;
-            if hub.send(HubInput::BadFrame { id, message }).is_err() {
+            if hub.send(HubInput::BadFrame { id, code: ErrorCode::Truncated, request: None, message }).is_err() {
                 return;
             }
         }

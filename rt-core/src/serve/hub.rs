@@ -9,17 +9,17 @@ use std::time::{Duration, Instant};
 
 use crate::experiment::{Experiment, Sample};
 use crate::protocol::{
-    ClientMessage, CoreEvent, CoreMessage, CoreState, LoopStats, PROTOCOL_VERSION, RigDescription, Role, encode,
+    ClientMessage, ClientRequest, CoreEvent, CoreMessage, CoreState, ErrorCode, LoopStats, PROTOCOL_VERSION,
+    RigDescription, Role, StartRefusal, encode,
 };
 use crate::rig::SensorReading;
-use crate::spec::{ExperimentSpec, PlantSpec};
-
-/// Why a realtime description may not carry a `plant` block.
-pub const PLANT_ON_A_RIG: &str =
-    "plant: a realtime experiment runs on the rig's own plant; vary the plant in simulate mode";
+use crate::spec::ExperimentSpec;
 use crate::units::{pa_to_psi, rad_to_deg};
 
-use super::rt_loop::{LoopEnds, RtCommand, Telemetry};
+/// Why a realtime description may not carry a `plant` block (now in [`crate::protocol`]).
+pub use crate::protocol::PLANT_ON_A_RIG;
+
+use super::rt_loop::{LoopEnds, RtCommand, RtRequest, Tag, Telemetry};
 
 /// A connection's id, unique for the process's life.
 pub type ConnId = u64;
@@ -29,10 +29,25 @@ pub type Frame = Arc<Vec<u8>>;
 
 /// What connections tell the hub.
 pub enum HubInput {
-    Connected { id: ConnId, out: SyncSender<Frame> },
-    Message { id: ConnId, message: Box<ClientMessage> },
-    BadFrame { id: ConnId, message: String },
-    Disconnected { id: ConnId },
+    Connected {
+        id: ConnId,
+        out: SyncSender<Frame>,
+    },
+    Message {
+        id: ConnId,
+        request: Box<ClientRequest>,
+    },
+    /// A frame that was refused (`code` malformed, oversized or truncated), with the request id it
+    /// carried if one could be read.
+    BadFrame {
+        id: ConnId,
+        code: ErrorCode,
+        request: Option<u64>,
+        message: String,
+    },
+    Disconnected {
+        id: ConnId,
+    },
     Shutdown,
 }
 
@@ -113,7 +128,7 @@ impl Hub {
     }
 
     fn shutdown(&mut self) {
-        let _ = self.ends.commands.push(RtCommand::Shutdown);
+        let _ = self.ends.commands.push(RtRequest::untagged(RtCommand::Shutdown));
     }
 
     fn handle(&mut self, input: HubInput) {
@@ -128,22 +143,24 @@ impl Hub {
                     self.controller = None;
                 }
             }
-            HubInput::BadFrame { id, message } => self.reply(id, CoreMessage::Error { message }),
-            HubInput::Message { id, message } => self.on_message(id, *message),
+            HubInput::BadFrame { id, code, request, message } => {
+                self.reply(id, CoreMessage::Error { code, message, field: None, id: request })
+            }
+            HubInput::Message { id, request } => self.on_message(id, *request),
             HubInput::Shutdown => {}
         }
     }
 
-    fn on_message(&mut self, id: ConnId, message: ClientMessage) {
+    fn on_message(&mut self, id: ConnId, ClientRequest { id: request, message }: ClientRequest) {
         let Some(role) = self.connections.get(&id).map(|c| c.role) else {
             return;
         };
+        let tag = Tag { conn: id, id: request };
         match (role, message) {
             (None, ClientMessage::Hello { protocol, .. }) => {
                 if protocol != PROTOCOL_VERSION {
                     let message = format!("protocol {protocol} not supported; this core speaks {PROTOCOL_VERSION}");
-                    self.reply(id, CoreMessage::Error { message });
-                    return;
+                    return self.refuse(tag, ErrorCode::Protocol, None, message);
                 }
                 let role = if self.controller.is_none() {
                     self.controller = Some(id);
@@ -154,17 +171,26 @@ impl Hub {
                 if let Some(c) = self.connections.get_mut(&id) {
                     c.role = Some(role);
                 }
-                self.reply(id, CoreMessage::Hello { protocol: PROTOCOL_VERSION, rig: self.rig.clone(), role });
+                let hello = CoreMessage::Hello { protocol: PROTOCOL_VERSION, rig: self.rig.clone(), role, id: request };
+                self.reply(id, hello);
                 self.reply(id, self.stats_message(LoopStats::default()));
             }
-            (None, _) => self.error(id, "send a hello first"),
-            (Some(_), ClientMessage::Hello { .. }) => self.error(id, "already said hello"),
-            (Some(Role::Observer), _) => self.error(id, "read-only: another client controls this rig"),
-            (Some(Role::Control), message) => self.command(id, message),
+            (None, _) => self.refuse(tag, ErrorCode::Protocol, None, "send a hello first".into()),
+            (Some(_), ClientMessage::Hello { .. }) => {
+                self.refuse(tag, ErrorCode::Protocol, None, "already said hello".into())
+            }
+            (Some(Role::Observer), message) => {
+                let message = format!("{}: read-only: another client controls this rig", message.command());
+                self.refuse(tag, ErrorCode::ReadOnly, None, message)
+            }
+            (Some(Role::Control), message) => self.command(tag, message),
         }
     }
 
-    fn command(&mut self, id: ConnId, message: ClientMessage) {
+    /// Checks what the hub can (the description against the rig, the gains) and queues the command;
+    /// the loop answers the rest (an ack, or a refusal for a running or tripped rig).
+    fn command(&mut self, tag: Tag, message: ClientMessage) {
+        let name = message.command();
         let command = match message {
             ClientMessage::Heartbeat => RtCommand::Heartbeat,
             ClientMessage::Stop => RtCommand::Stop,
@@ -172,36 +198,33 @@ impl Hub {
             ClientMessage::ClearTrip => RtCommand::ClearTrip,
             ClientMessage::SetGains { controller } => match controller.resolve(self.rig.muscle.preset()) {
                 Ok(gains) => RtCommand::SetGains(gains),
-                Err(e) => return self.error(id, &e.to_string()),
+                Err(e) => {
+                    let field = e.field().map(str::to_string);
+                    return self.refuse(tag, ErrorCode::Invalid, field, format!("set_gains: {e}"));
+                }
             },
-            ClientMessage::Start { experiment } => match self.build(*experiment) {
+            ClientMessage::Start { experiment } => match self.build(&experiment) {
                 Ok(command) => command,
-                Err(message) => return self.error(id, &message),
+                Err(StartRefusal { code, field, message }) => {
+                    return self.refuse(tag, code, field, format!("start: {message}"));
+                }
             },
             ClientMessage::Hello { .. } => unreachable!("handled before"),
         };
-        // The loop reports what it did (an event) or why it refused (an error frame).
-        if self.ends.commands.push(command).is_err() {
-            self.error(id, "the core is busy: command queue full");
+        let heartbeat = matches!(command, RtCommand::Heartbeat);
+        if self.ends.commands.push(RtRequest { tag, command }).is_err() {
+            let message = format!("{name}: the core is busy: command queue full");
+            self.refuse(tag, ErrorCode::QueueFull, None, message);
+        } else if heartbeat && tag.id.is_some() {
+            // The loop does not answer heartbeats; one that asks for an answer gets it here.
+            self.reply(tag.conn, CoreMessage::Ack { command: name.into(), id: tag.id, run: None });
         }
     }
 
-    /// Validates a start request against this rig and builds the experiment off the real-time thread.
-    fn build(&mut self, mut spec: ExperimentSpec) -> Result<RtCommand, String> {
-        if spec.muscle != self.rig.muscle {
-            return Err(format!("this rig has {} muscles, not {}", self.rig.muscle, spec.muscle));
-        }
-        if spec.plant != PlantSpec::default() {
-            return Err(PLANT_ON_A_RIG.to_string());
-        }
-        match spec.rate_hz {
-            Some(rate) if rate != self.rig.rate_hz => {
-                return Err(format!("rate_hz: this rig runs at {} Hz, not {rate}", self.rig.rate_hz));
-            }
-            _ => spec.rate_hz = Some(self.rig.rate_hz),
-        }
-        let config = spec.resolve().map_err(|e| e.to_string())?;
-        self.rig.check_envelope(&config.envelope).map_err(|e| e.to_string())?;
+    /// Checks a start request against this rig ([`RigDescription::check_start`]) and builds the
+    /// experiment off the real-time thread.
+    fn build(&mut self, spec: &ExperimentSpec) -> Result<RtCommand, StartRefusal> {
+        let config = self.rig.check_start(spec)?;
         let place_link_rad = config.program.start_angle_rad();
         let run = self.next_run;
         self.next_run += 1;
@@ -230,15 +253,11 @@ impl Hub {
                     self.broadcast(&CoreMessage::Event { event });
                 }
                 Telemetry::Reading(reading) => self.reading = reading,
-                Telemetry::Refused { command, why } => {
-                    if let Some(id) = self.controller {
-                        self.error(id, &format!("{command}: {}", why.message()));
-                    }
+                Telemetry::Refused { command, why, tag } => {
+                    self.refuse(tag, why.code(), None, format!("{command}: {}", why.message()));
                 }
-                Telemetry::Accepted { command } => {
-                    if let Some(id) = self.controller {
-                        self.reply(id, CoreMessage::Ack { command: command.to_string() });
-                    }
+                Telemetry::Accepted { command, tag, run } => {
+                    self.reply(tag.conn, CoreMessage::Ack { command: command.to_string(), id: tag.id, run });
                 }
             }
         }
@@ -297,8 +316,9 @@ impl Hub {
         }
     }
 
-    fn error(&mut self, id: ConnId, message: &str) {
-        self.reply(id, CoreMessage::Error { message: message.to_string() });
+    /// Refuses the request `tag` with `code`.
+    fn refuse(&mut self, tag: Tag, code: ErrorCode, field: Option<String>, message: String) {
+        self.reply(tag.conn, CoreMessage::Error { code, message, field, id: tag.id });
     }
 
     fn reply(&mut self, id: ConnId, message: CoreMessage) {

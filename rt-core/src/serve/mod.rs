@@ -216,7 +216,7 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
 fn bench_segment(rig: SimRig, seconds: f64, rate_hz: f64, realtime: bool) -> (SimRig, Vec<u64>, u64) {
     use crate::experiment::Experiment;
     use crate::spec::ExperimentSpec;
-    use rt_loop::RtCommand;
+    use rt_loop::{RtCommand, RtRequest};
 
     let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, OverrunPolicy::CatchUp);
     let spec: ExperimentSpec = serde_json::from_value(serde_json::json!({
@@ -227,7 +227,7 @@ fn bench_segment(rig: SimRig, seconds: f64, rate_hz: f64, realtime: bool) -> (Si
     .expect("a valid description");
     let config = spec.resolve().expect("a valid description");
     let experiment = Box::new(Experiment::new(&config));
-    let _ = ends.commands.push(RtCommand::Start { run: 1, experiment, place_link_rad: None });
+    let _ = ends.commands.push(RtRequest::untagged(RtCommand::Start { run: 1, experiment, place_link_rad: None }));
 
     let stop = Arc::new(AtomicBool::new(false));
     let loop_stop = stop.clone();

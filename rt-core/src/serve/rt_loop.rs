@@ -20,10 +20,31 @@ use rtrb::{Consumer, Producer};
 
 use crate::controller::Gains;
 use crate::experiment::{Experiment, Sample, Status, StopReason, Trip, TripReason};
-use crate::protocol::{CoreEvent, EndReason};
+use crate::protocol::{CoreEvent, EndReason, ErrorCode};
 use crate::rig::{Rig, SensorReading};
 
 use super::clock;
+
+/// Who asked for a command: the connection and the request's id, carried through the loop so that
+/// its answer (accepted or refused) goes back to the asker, naming the request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Tag {
+    pub conn: u64,
+    pub id: Option<u64>,
+}
+
+/// A command and who asked for it.
+pub struct RtRequest {
+    pub tag: Tag,
+    pub command: RtCommand,
+}
+
+impl RtRequest {
+    /// A request nobody waits an answer for (the hub's own, a benchmark's).
+    pub fn untagged(command: RtCommand) -> RtRequest {
+        RtRequest { tag: Tag::default(), command }
+    }
+}
 
 /// What the I/O side asks of the loop.
 pub enum RtCommand {
@@ -59,6 +80,15 @@ impl Refusal {
             Refusal::OpenLoop => "the running experiment is open loop and has no gains",
         }
     }
+
+    pub fn code(self) -> ErrorCode {
+        match self {
+            Refusal::Running => ErrorCode::Busy,
+            Refusal::Tripped => ErrorCode::Tripped,
+            Refusal::NotRunning => ErrorCode::NoRun,
+            Refusal::OpenLoop => ErrorCode::OpenLoop,
+        }
+    }
 }
 
 /// What the loop reports.
@@ -74,9 +104,13 @@ pub enum Telemetry {
     Refused {
         command: &'static str,
         why: Refusal,
+        tag: Tag,
     },
+    /// The command was taken; for a start, `run` is the run it started.
     Accepted {
         command: &'static str,
+        tag: Tag,
+        run: Option<u64>,
     },
 }
 
@@ -97,7 +131,7 @@ pub enum OverrunPolicy {
 
 /// The queues' far ends, held by the I/O side.
 pub struct LoopEnds {
-    pub commands: Producer<RtCommand>,
+    pub commands: Producer<RtRequest>,
     pub telemetry: Consumer<Telemetry>,
     pub timing: Consumer<TickTiming>,
     pub finished: Consumer<Box<Experiment>>,
@@ -116,7 +150,7 @@ pub struct RtLoop<R: Rig> {
     policy: OverrunPolicy,
     watchdog_ticks: u64,
     idle_report_ticks: u64,
-    commands: Consumer<RtCommand>,
+    commands: Consumer<RtRequest>,
     telemetry: Producer<Telemetry>,
     timing: Producer<TickTiming>,
     finished: Producer<Box<Experiment>>,
@@ -272,20 +306,25 @@ impl<R: Rig> RtLoop<R> {
         }
     }
 
-    fn refuse(&mut self, command: &'static str, why: Refusal) {
-        self.emit(Telemetry::Refused { command, why });
-    }
-
-    fn handle(&mut self, command: RtCommand) -> bool {
+    /// Answers every command but heartbeats (and the shutdown): accepted, or refused and why.
+    fn handle(&mut self, RtRequest { tag, command }: RtRequest) -> bool {
+        let answer = |command: &'static str, refused: Option<Refusal>, run: Option<u64>| match refused {
+            Some(why) => Telemetry::Refused { command, why, tag },
+            None => Telemetry::Accepted { command, tag, run },
+        };
         match command {
             RtCommand::Heartbeat => self.last_heartbeat_tick = self.tick,
             RtCommand::Start { run, experiment, place_link_rad } => {
-                if self.active.is_some() {
-                    let _ = self.finished.push(experiment);
-                    self.refuse("start", Refusal::Running);
+                let refused = if self.active.is_some() {
+                    Some(Refusal::Running)
                 } else if self.trip.is_some() {
+                    Some(Refusal::Tripped)
+                } else {
+                    None
+                };
+                if refused.is_some() {
                     let _ = self.finished.push(experiment);
-                    self.refuse("start", Refusal::Tripped);
+                    self.emit(answer("start", refused, None));
                 } else {
                     if let Some(theta) = place_link_rad {
                         self.rig.place_link(theta);
@@ -293,6 +332,7 @@ impl<R: Rig> RtLoop<R> {
                     self.last_heartbeat_tick = self.tick;
                     let total_ticks = experiment.total_ticks();
                     self.active = Some((run, experiment));
+                    self.emit(answer("start", None, Some(run)));
                     self.emit(Telemetry::Event(CoreEvent::ExperimentStarted { run, total_ticks }));
                 }
             }
@@ -300,29 +340,35 @@ impl<R: Rig> RtLoop<R> {
                 Some((run, experiment)) => {
                     let run = *run;
                     if experiment.set_gains(gains) {
+                        self.emit(answer("set_gains", None, None));
                         self.emit(Telemetry::Event(CoreEvent::GainsChanged { run }));
                     } else {
-                        self.refuse("set_gains", Refusal::OpenLoop);
+                        self.emit(answer("set_gains", Some(Refusal::OpenLoop), None));
                     }
                 }
-                None => self.refuse("set_gains", Refusal::NotRunning),
+                None => self.emit(answer("set_gains", Some(Refusal::NotRunning), None)),
             },
             RtCommand::Stop => match &mut self.active {
-                Some((_, experiment)) => experiment.stop(StopReason::Stop),
-                None => self.refuse("stop", Refusal::NotRunning),
-            },
-            RtCommand::Estop => match &mut self.active {
-                Some((_, experiment)) => experiment.stop(StopReason::Estop),
-                None => {
-                    let t_s = self.tick as f64 * self.dt_s;
-                    self.latch(Trip::without_value(TripReason::Estop, t_s));
+                Some((_, experiment)) => {
+                    experiment.stop(StopReason::Stop);
+                    self.emit(answer("stop", None, None));
                 }
+                None => self.emit(answer("stop", Some(Refusal::NotRunning), None)),
             },
+            RtCommand::Estop => {
+                match &mut self.active {
+                    Some((_, experiment)) => experiment.stop(StopReason::Estop),
+                    None => {
+                        let t_s = self.tick as f64 * self.dt_s;
+                        self.latch(Trip::without_value(TripReason::Estop, t_s));
+                    }
+                }
+                self.emit(answer("estop", None, None));
+            }
             RtCommand::ClearTrip => {
+                self.emit(answer("clear_trip", None, None));
                 if self.trip.take().is_some() {
                     self.emit(Telemetry::Event(CoreEvent::TripCleared));
-                } else {
-                    self.emit(Telemetry::Accepted { command: "clear_trip" });
                 }
             }
             RtCommand::Shutdown => return false,
