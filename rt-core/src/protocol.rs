@@ -306,11 +306,14 @@ pub enum CoreEvent {
         run: u64,
         total_ticks: u64,
     },
+    /// `overruns` and `worst_lateness_us` (the worst wake-up lateness) are over the run's ticks.
     ExperimentEnded {
         run: u64,
         reason: EndReason,
         samples: u64,
         trip: Option<Trip>,
+        overruns: u64,
+        worst_lateness_us: f64,
     },
     Tripped {
         trip: Trip,
@@ -319,9 +322,11 @@ pub enum CoreEvent {
     GainsChanged {
         run: u64,
     },
-    /// Ticks that woke after their period had already ended, counted over a burst.
+    /// Ticks that finished after their period had ended: `count` since the last such event (at most
+    /// one a second), and the worst wake-up lateness among them.
     OverrunBurst {
         count: u64,
+        worst_lateness_us: f64,
     },
     /// Telemetry could not keep up and this many samples were lost (never expected).
     SamplesDropped {

@@ -180,6 +180,10 @@ fn a_2_s_step_delivers_every_sample_in_sequence() {
     assert_eq!(run.ended, Some((EndReason::Completed, 2000)), "errors: {:?}", run.errors);
     assert_eq!(run.samples.len(), 2000);
     assert!(run.samples.iter().enumerate().all(|(i, s)| s.seq == i as u64));
+    let Some(CoreEvent::ExperimentEnded { overruns, worst_lateness_us, .. }) = run.events.last() else {
+        panic!("the last event ends the run: {:?}", run.events);
+    };
+    assert!(*overruns < 2000 && *worst_lateness_us > 0.0, "the run's timing: {overruns}, {worst_lateness_us} µs");
     let last = run.samples.last().unwrap();
     assert!((last.theta_rad - 5f64.to_radians()).abs() < 0.2 * 5f64.to_radians(), "the link followed the step");
 }

@@ -19,7 +19,7 @@ use crate::units::{pa_to_psi, rad_to_deg};
 /// Why a realtime description may not carry a `plant` block (now in [`crate::protocol`]).
 pub use crate::protocol::PLANT_ON_A_RIG;
 
-use super::rt_loop::{LoopEnds, RtCommand, RtRequest, Tag, Telemetry};
+use super::rt_loop::{LoopEnds, RtCommand, RtRequest, Tag, Telemetry, TickTiming};
 
 /// A connection's id, unique for the process's life.
 pub type ConnId = u64;
@@ -62,6 +62,47 @@ const FLUSH_INTERVAL: Duration = Duration::from_millis(10);
 const MAX_BATCH: usize = 1000;
 /// Loop statistics go out this often.
 const STATS_INTERVAL: Duration = Duration::from_secs(1);
+/// At most one `overrun_burst` event goes out per this interval.
+pub const OVERRUN_REPORT_INTERVAL: Duration = Duration::from_secs(1);
+
+/// Coalesces overrunning ticks into `overrun_burst` events, at most one per
+/// [`OVERRUN_REPORT_INTERVAL`]: the first overrun after a quiet interval is reported at once, later
+/// ones are counted and reported together once the interval since the last event has passed.
+#[derive(Debug, Default)]
+pub struct OverrunReport {
+    count: u64,
+    worst_late_ns: u64,
+    last_event: Option<Instant>,
+}
+
+impl OverrunReport {
+    /// Counts one tick's timing.
+    pub fn record(&mut self, timing: &TickTiming) {
+        if timing.overrun {
+            self.count += 1;
+            self.worst_late_ns = self.worst_late_ns.max(timing.late_ns);
+        }
+    }
+
+    /// The event due at `now`, if any overruns are waiting and the interval since the last has passed.
+    pub fn poll(&mut self, now: Instant) -> Option<CoreEvent> {
+        if self.last_event.is_some_and(|last| now.duration_since(last) < OVERRUN_REPORT_INTERVAL) {
+            return None;
+        }
+        self.take(now)
+    }
+
+    /// The waiting overruns as an event whatever the interval (at shutdown).
+    pub fn take(&mut self, now: Instant) -> Option<CoreEvent> {
+        if self.count == 0 {
+            return None;
+        }
+        self.last_event = Some(now);
+        let count = std::mem::take(&mut self.count);
+        let worst_lateness_us = std::mem::take(&mut self.worst_late_ns) as f64 / 1000.0;
+        Some(CoreEvent::OverrunBurst { count, worst_lateness_us })
+    }
+}
 
 pub struct Hub {
     rig: RigDescription,
@@ -76,6 +117,7 @@ pub struct Hub {
     late_ns: Vec<u64>,
     period_ns: Vec<u64>,
     overruns: u64,
+    overrun_report: OverrunReport,
     last_stats: Instant,
     running: Option<u64>,
     trip: Option<crate::experiment::Trip>,
@@ -97,6 +139,7 @@ impl Hub {
             late_ns: Vec::new(),
             period_ns: Vec::new(),
             overruns: 0,
+            overrun_report: OverrunReport::default(),
             last_stats: Instant::now(),
             running: None,
             trip: None,
@@ -269,6 +312,11 @@ impl Hub {
             if timing.overrun {
                 self.overruns += 1;
             }
+            self.overrun_report.record(&timing);
+        }
+        if let Some(event) = self.overrun_report.poll(Instant::now()) {
+            self.flush();
+            self.broadcast(&CoreMessage::Event { event });
         }
         while self.ends.finished.pop().is_ok() {}
         if !self.batch.is_empty() && self.last_flush.elapsed() >= FLUSH_INTERVAL {
@@ -360,4 +408,81 @@ pub fn summarize(late_ns: &mut [u64], overruns: u64) -> LoopStats {
         (stats.p50_us, stats.p99_us, stats.p999_us, stats.max_us) = (p50, p99, p999, max);
     }
     stats
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick(overrun: bool, late_us: u64) -> TickTiming {
+        TickTiming { late_ns: late_us * 1000, period_ns: 1_000_000, overrun }
+    }
+
+    /// An idle 10 s run that overruns every 30 ms (330 bursts of one) yields one event a second, and
+    /// the events account for every overrun and the worst lateness.
+    #[test]
+    fn overruns_are_coalesced_to_at_most_one_event_a_second() {
+        let t0 = Instant::now();
+        let mut report = OverrunReport::default();
+        let mut events = Vec::new();
+        for ms in 0..10_000u64 {
+            let overrun = ms % 30 == 29;
+            report.record(&tick(overrun, if ms == 5_009 { 900 } else { 40 + ms % 7 }));
+            // The hub polls after every drain (every 2 ms or so); here, every millisecond.
+            if let Some(event) = report.poll(t0 + Duration::from_millis(ms)) {
+                events.push((ms, event));
+            }
+        }
+        assert!(events.len() <= 11, "{} events in 10 s", events.len());
+        assert!(
+            events.windows(2).all(|w| w[1].0 - w[0].0 >= 1000),
+            "{:?}",
+            events.iter().map(|e| e.0).collect::<Vec<_>>()
+        );
+        assert_eq!(events[0].0, 29, "the first overrun is reported at once");
+        let counts: Vec<u64> = events
+            .iter()
+            .map(|(_, e)| match e {
+                CoreEvent::OverrunBurst { count, .. } => *count,
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        let left = report.take(t0 + Duration::from_secs(10)).map_or(0, |e| match e {
+            CoreEvent::OverrunBurst { count, .. } => count,
+            _ => 0,
+        });
+        assert_eq!(counts.iter().sum::<u64>() + left, 333, "every overrun counted once: {counts:?} + {left}");
+        let worst: Vec<f64> = events
+            .iter()
+            .map(|(_, e)| match e {
+                CoreEvent::OverrunBurst { worst_lateness_us, .. } => *worst_lateness_us,
+                _ => unreachable!(),
+            })
+            .collect();
+        assert_eq!(worst.iter().cloned().fold(0.0, f64::max), 900.0, "{worst:?}");
+        assert_eq!(worst.iter().filter(|w| **w == 900.0).count(), 1, "the worst belongs to one interval: {worst:?}");
+        // Ticks that did not overrun are not counted, and nothing waits: no event.
+        report.record(&tick(false, 5_000));
+        assert_eq!(report.poll(t0 + Duration::from_secs(20)), None);
+    }
+
+    /// After a quiet spell, a new overrun is reported at once; within the interval it waits.
+    #[test]
+    fn an_overrun_waits_only_for_the_interval_since_the_last_event() {
+        let t0 = Instant::now();
+        let mut report = OverrunReport::default();
+        assert_eq!(report.poll(t0), None, "nothing to report");
+        report.record(&tick(true, 1200));
+        assert_eq!(report.poll(t0), Some(CoreEvent::OverrunBurst { count: 1, worst_lateness_us: 1200.0 }));
+        report.record(&tick(true, 300));
+        report.record(&tick(true, 700));
+        assert_eq!(report.poll(t0 + Duration::from_millis(999)), None);
+        let due = report.poll(t0 + Duration::from_millis(1000));
+        assert_eq!(due, Some(CoreEvent::OverrunBurst { count: 2, worst_lateness_us: 700.0 }));
+        report.record(&tick(true, 50));
+        assert_eq!(
+            report.poll(t0 + Duration::from_secs(5)),
+            Some(CoreEvent::OverrunBurst { count: 1, worst_lateness_us: 50.0 })
+        );
+    }
 }

@@ -159,7 +159,20 @@ pub struct RtLoop<R: Rig> {
     tick: u64,
     last_heartbeat_tick: u64,
     dropped: u64,
-    overrun_burst: u64,
+    /// The run that ended on this tick, announced once the tick's own timing is counted.
+    ended: Option<Ended>,
+    /// Overruns and worst wake-up lateness of the ticks of the run in progress (or just ended).
+    run_overruns: u64,
+    run_worst_late_ns: u64,
+}
+
+/// How a run ended, before its timing totals are added.
+#[derive(Debug, Clone, Copy)]
+struct Ended {
+    run: u64,
+    reason: EndReason,
+    samples: u64,
+    trip: Option<Trip>,
 }
 
 impl<R: Rig> RtLoop<R> {
@@ -185,7 +198,9 @@ impl<R: Rig> RtLoop<R> {
             tick: 0,
             last_heartbeat_tick: 0,
             dropped: 0,
-            overrun_burst: 0,
+            ended: None,
+            run_overruns: 0,
+            run_worst_late_ns: 0,
         };
         (rt, LoopEnds { commands: cmd_tx, telemetry: tele_rx, timing: timing_rx, finished: fin_rx })
     }
@@ -205,22 +220,32 @@ impl<R: Rig> RtLoop<R> {
             }
             let done = clock::now_ns();
             let overrun = done > deadline + self.period_ns;
+            // The hub reports overruns from these, coalesced (at most one event a second).
             let _ = self.timing.push(TickTiming { late_ns, period_ns, overrun });
+            self.count_run_timing(late_ns, overrun);
             deadline += self.period_ns;
-            if overrun {
-                self.overrun_burst += 1;
-                if self.policy == OverrunPolicy::Skip && done > deadline {
-                    let missed = (done - deadline) / self.period_ns + 1;
-                    deadline += missed * self.period_ns;
-                }
-            } else if self.overrun_burst > 0 {
-                let count = self.overrun_burst;
-                self.overrun_burst = 0;
-                self.emit(Telemetry::Event(CoreEvent::OverrunBurst { count }));
+            if overrun && self.policy == OverrunPolicy::Skip && done > deadline {
+                let missed = (done - deadline) / self.period_ns + 1;
+                deadline += missed * self.period_ns;
             }
         }
         self.rig_to_safe_state();
         self.rig
+    }
+
+    /// Adds a tick's timing to the run's totals, and announces a run that ended on this tick with them.
+    fn count_run_timing(&mut self, late_ns: u64, overrun: bool) {
+        if self.active.is_none() && self.ended.is_none() {
+            return;
+        }
+        self.run_overruns += u64::from(overrun);
+        self.run_worst_late_ns = self.run_worst_late_ns.max(late_ns);
+        if let Some(Ended { run, reason, samples, trip }) = self.ended.take() {
+            let overruns = std::mem::take(&mut self.run_overruns);
+            let worst_lateness_us = std::mem::take(&mut self.run_worst_late_ns) as f64 / 1000.0;
+            let event = CoreEvent::ExperimentEnded { run, reason, samples, trip, overruns, worst_lateness_us };
+            self.emit(Telemetry::Event(event));
+        }
     }
 
     fn rig_to_safe_state(&mut self) {
@@ -235,7 +260,7 @@ impl<R: Rig> RtLoop<R> {
     }
 
     /// One tick. Returns false when told to shut down.
-    pub fn step(&mut self) -> bool {
+    fn step(&mut self) -> bool {
         while let Ok(command) = self.commands.pop() {
             if !self.handle(command) {
                 return false;
@@ -294,7 +319,7 @@ impl<R: Rig> RtLoop<R> {
         if let Some(trip) = trip {
             self.latch(trip);
         }
-        self.emit(Telemetry::Event(CoreEvent::ExperimentEnded { run, reason, samples, trip }));
+        self.ended = Some(Ended { run, reason, samples, trip });
         // Freed on the I/O side; if that queue is full (it never should be) this tick pays the free.
         let _ = self.finished.push(experiment);
     }
