@@ -146,7 +146,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let _ = writeln!(std::io::stdout().lock(), "{line}");
             })
             .map_err(|e| match e {
-                crate::serve::ServeError::Listen { .. } => anyhow::Error::new(e),
+                crate::serve::ServeError::Listen { .. } | crate::serve::ServeError::Panicked => anyhow::Error::new(e),
                 other => UsageError(other.to_string()).into(),
             })
         }

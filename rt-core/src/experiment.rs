@@ -119,7 +119,7 @@ pub enum Status {
     Tripped {
         trip: Trip,
     },
-    /// Ended early on request (stop, e-stop, watchdog); the reason is the caller's.
+    /// Ended early on request (stop, e-stop, watchdog, shutdown); the reason is the caller's.
     Stopped {
         reason: StopReason,
     },
@@ -132,6 +132,8 @@ pub enum StopReason {
     Stop,
     Estop,
     Watchdog,
+    /// The process running the experiment is exiting.
+    Shutdown,
 }
 
 /// What one tick produced.

@@ -157,6 +157,8 @@ pub enum ErrorCode {
     NoRun,
     /// `set_gains` while the running experiment is open loop (free vibration, static).
     OpenLoop,
+    /// `start` while the core is exiting.
+    ShuttingDown,
 }
 
 /// Whether a connection may command the rig.
@@ -296,6 +298,8 @@ pub enum EndReason {
     Estop,
     Watchdog,
     Tripped,
+    /// The core is exiting (signal, its server gone, a fault): the rig was made safe first.
+    Shutdown,
 }
 
 /// Things that happen, in order.

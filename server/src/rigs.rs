@@ -432,6 +432,7 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Vec<Sam
                     EndReason::Estop => ("stopped", "estop"),
                     EndReason::Watchdog => ("tripped", "watchdog"),
                     EndReason::Tripped => ("tripped", trip.map_or("tripped", |t| t.reason.as_str())),
+                    EndReason::Shutdown => ("interrupted", "core shut down"),
                 };
                 let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
                 end_run(rig, archive, &active, status, Some(end_reason)).await;

@@ -374,3 +374,119 @@ fn the_core_survives_losing_its_server_and_serves_the_next_one() {
     let run = follow(&mut next, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 500)), "{:?}", run.errors);
 }
+
+/// SIGTERM or SIGINT mid-run: the run ends with reason `shutdown` on a tick that commands the rig's
+/// safe state (both muscles at P0), every client sees it, and the core exits 0 promptly.
+fn a_signal_ends_the_run_safely_and_tells_every_client(signal: &str) {
+    let mut core = Core::start(&[]);
+    let mut controller = control(&core);
+    let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
+    assert_eq!(observer.role, Role::Observer);
+    let p0 = observer.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
+    controller.send(&ClientMessage::start(step(30.0))).unwrap();
+    // The controller keeps the watchdog fed until the core closes its connection.
+    let heartbeats = std::thread::spawn(move || {
+        loop {
+            if controller.send(&ClientMessage::Heartbeat).is_err() {
+                return;
+            }
+            let until = Instant::now() + Duration::from_millis(50);
+            while Instant::now() < until {
+                if controller.poll(Duration::from_millis(10)).is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    let pid = core.child.id().to_string();
+    let mut signalled = None;
+    let run = follow(&mut observer, Duration::from_secs(10), false, |_, samples| {
+        if signalled.is_none() && samples.len() >= 300 {
+            let status = std::process::Command::new("kill").args([&format!("-{signal}"), &pid]).status().unwrap();
+            assert!(status.success());
+            signalled = Some(Instant::now());
+        }
+    });
+    let signalled = signalled.expect("the run got going");
+    let (reason, count) = run.ended.expect("the observer was told the run ended");
+    assert_eq!(reason, EndReason::Shutdown);
+    assert_eq!(count as usize, run.samples.len(), "every sample of the run arrived first");
+    assert!(count < 30_000);
+    let last = run.samples.last().unwrap();
+    assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0), "the last tick commands the safe state");
+    assert!(run.samples.iter().rev().skip(1).take(5).all(|s| s.p1_cmd_pa != p0), "the run was commanding, not idle");
+    // Then the connection ends cleanly and the process exits 0.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while observer.poll(Duration::from_millis(50)).is_ok() {
+        assert!(Instant::now() < deadline, "the core kept the connection open");
+    }
+    let status = loop {
+        if let Some(status) = core.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the core did not exit");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(status.success(), "{signal}: {status}");
+    assert!(signalled.elapsed() < Duration::from_secs(2), "exited {:?} after the signal", signalled.elapsed());
+    heartbeats.join().unwrap();
+}
+
+#[test]
+fn sigterm_ends_the_run_safely_and_tells_every_client() {
+    a_signal_ends_the_run_safely_and_tells_every_client("TERM");
+}
+
+#[test]
+fn sigint_ends_the_run_safely_and_tells_every_client() {
+    a_signal_ends_the_run_safely_and_tells_every_client("INT");
+}
+
+/// A supervised core (`--parent-pid`) whose server is killed mid-run does the same as on a signal:
+/// the run ends with reason `shutdown` on a tick commanding P0, clients are told, and it goes.
+#[test]
+fn a_supervised_core_whose_server_dies_ends_the_run_safely_first() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("core.sock");
+    // The shell stands in for the server: it is the core's parent, and it is killed with SIGKILL.
+    let script = format!(
+        "'{}' serve --socket '{}' --parent-pid $$ & wait",
+        system_tests::binary("rt-core").display(),
+        socket.display()
+    );
+    let mut server =
+        std::process::Command::new("sh").args(["-c", &script]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert!(line.contains("listening"), "{line}");
+    let endpoint = format!("unix:{}", socket.display());
+    let mut controller = Client::connect(&endpoint, "server").unwrap();
+    let mut observer = Client::connect(&endpoint, "observer").unwrap();
+    let p0 = observer.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
+    controller.send(&ClientMessage::start(step(30.0))).unwrap();
+    let heartbeats = std::thread::spawn(move || {
+        while controller.send(&ClientMessage::Heartbeat).is_ok() && controller.poll(Duration::from_millis(1)).is_ok() {
+            while let Ok(Some(_)) = controller.poll(Duration::ZERO) {}
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    });
+    let mut killed = false;
+    let run = follow(&mut observer, Duration::from_secs(10), false, |_, samples| {
+        if !killed && samples.len() >= 300 {
+            server.kill().unwrap();
+            killed = true;
+        }
+    });
+    let _ = server.kill();
+    server.wait().unwrap();
+    assert!(killed);
+    assert_eq!(run.ended.map(|e| e.0), Some(EndReason::Shutdown), "{:?}", run.events);
+    let last = run.samples.last().unwrap();
+    assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0));
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while observer.poll(Duration::from_millis(50)).is_ok() {
+        assert!(Instant::now() < deadline, "the orphaned core kept serving");
+    }
+    heartbeats.join().unwrap();
+}

@@ -3,9 +3,9 @@
 //! truncated and dropped, so a half-sent frame never stalls a connection.
 
 use std::io::{ErrorKind, Read, Write};
-use std::net::{TcpListener, TcpStream};
+use std::net::{Shutdown, TcpListener, TcpStream};
 use std::os::unix::net::{UnixListener, UnixStream};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Sender, sync_channel};
 use std::thread;
 use std::time::{Duration, Instant};
@@ -21,6 +21,18 @@ const OUT_QUEUE: usize = 1024;
 const READ_POLL: Duration = Duration::from_millis(100);
 
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+/// Writer threads still running (each ends once the hub drops its sender and its queue is written).
+static OPEN_WRITERS: AtomicUsize = AtomicUsize::new(0);
+
+/// Waits until every connection's writer has delivered its queue and ended, or `timeout` has passed
+/// (a client that reads nothing must not hold up an exit). Called at shutdown, after the hub dropped
+/// its senders.
+pub fn wait_for_writers(timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    while OPEN_WRITERS.load(Ordering::Acquire) > 0 && Instant::now() < deadline {
+        thread::sleep(Duration::from_millis(2));
+    }
+}
 
 /// A stream the core can serve: Unix or TCP.
 pub trait Stream: Read + Write + Send + 'static {
@@ -28,6 +40,8 @@ pub trait Stream: Read + Write + Send + 'static {
     where
         Self: Sized;
     fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()>;
+    /// Ends the stream's writing half: the peer reads everything sent, then end of stream.
+    fn shutdown_write(&self);
 }
 
 impl Stream for UnixStream {
@@ -36,6 +50,9 @@ impl Stream for UnixStream {
     }
     fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()> {
         UnixStream::set_read_timeout(self, timeout)
+    }
+    fn shutdown_write(&self) {
+        let _ = self.shutdown(Shutdown::Write);
     }
 }
 
@@ -46,6 +63,9 @@ impl Stream for TcpStream {
     fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()> {
         let _ = self.set_nodelay(true);
         TcpStream::set_read_timeout(self, timeout)
+    }
+    fn shutdown_write(&self) {
+        let _ = self.shutdown(Shutdown::Write);
     }
 }
 
@@ -90,13 +110,20 @@ fn start_connection<S: Stream>(stream: S, hub: Sender<HubInput>) {
     if hub.send(HubInput::Connected { id, out: out_tx }).is_err() {
         return;
     }
-    let _ = thread::Builder::new().name(format!("conn-{id}-write")).spawn(move || {
+    OPEN_WRITERS.fetch_add(1, Ordering::AcqRel);
+    let spawned = thread::Builder::new().name(format!("conn-{id}-write")).spawn(move || {
         for frame in out_rx {
             if writer.write_all(&frame).is_err() {
                 break;
             }
         }
+        let _ = writer.flush();
+        writer.shutdown_write();
+        OPEN_WRITERS.fetch_sub(1, Ordering::AcqRel);
     });
+    if spawned.is_err() {
+        OPEN_WRITERS.fetch_sub(1, Ordering::AcqRel);
+    }
     let _ = thread::Builder::new().name(format!("conn-{id}-read")).spawn(move || read_loop(id, stream, hub));
 }
 

@@ -3,8 +3,10 @@
 //! connections talk to it through a channel, so only one thread ever touches each SPSC queue end.
 
 use std::collections::HashMap;
+use std::panic::{self, AssertUnwindSafe};
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
+use std::thread;
 use std::time::{Duration, Instant};
 
 use crate::experiment::{Experiment, Sample};
@@ -62,6 +64,10 @@ const FLUSH_INTERVAL: Duration = Duration::from_millis(10);
 const MAX_BATCH: usize = 1000;
 /// Loop statistics go out this often.
 const STATS_INTERVAL: Duration = Duration::from_secs(1);
+/// How long a shutdown waits for the loop to end its run and go.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(2);
+/// How long a shutdown then waits for the connections' writers to deliver their queues.
+const WRITERS_GRACE: Duration = Duration::from_secs(1);
 /// At most one `overrun_burst` event goes out per this interval.
 pub const OVERRUN_REPORT_INTERVAL: Duration = Duration::from_secs(1);
 
@@ -147,17 +153,26 @@ impl Hub {
         }
     }
 
-    /// Runs until told to shut down; then tells the loop to stop.
+    /// Serves until told to shut down (or every sender is gone, or the hub panics); then shuts the
+    /// loop down and passes on everything it still reports (the last run's end), and flushes every
+    /// connection ([`Hub::shutdown`]). A panic is resumed afterwards.
     pub fn run(mut self) {
+        let served = panic::catch_unwind(AssertUnwindSafe(|| self.serve()));
+        self.shutdown();
+        if let Err(panic) = served {
+            panic::resume_unwind(panic);
+        }
+    }
+
+    fn serve(&mut self) {
         loop {
             match self.inputs.recv_timeout(Duration::from_millis(2)) {
-                Ok(HubInput::Shutdown) | Err(RecvTimeoutError::Disconnected) => break,
+                Ok(HubInput::Shutdown) | Err(RecvTimeoutError::Disconnected) => return,
                 Ok(input) => self.handle(input),
                 Err(RecvTimeoutError::Timeout) => {}
             }
             while let Ok(input) = self.inputs.try_recv() {
                 if matches!(input, HubInput::Shutdown) {
-                    self.shutdown();
                     return;
                 }
                 self.handle(input);
@@ -167,11 +182,34 @@ impl Hub {
                 self.send_stats();
             }
         }
-        self.shutdown();
     }
 
-    fn shutdown(&mut self) {
-        let _ = self.ends.commands.push(RtRequest::untagged(RtCommand::Shutdown));
+    /// Tells the loop to end and relays what it still sends until it has gone (its running
+    /// experiment ends with reason `shutdown` on a tick that commands the safe state), then sends
+    /// the last statistics, closes every connection and waits, boundedly, for their writers to
+    /// deliver what is queued. Commands that arrive meanwhile are not served.
+    pub fn shutdown(&mut self) {
+        let deadline = Instant::now() + SHUTDOWN_GRACE;
+        let mut asked = false;
+        loop {
+            if !asked {
+                asked = self.ends.commands.push(RtRequest::untagged(RtCommand::Shutdown)).is_ok();
+            }
+            let gone = self.ends.telemetry.is_abandoned();
+            self.drain_loop();
+            if gone || Instant::now() >= deadline {
+                break;
+            }
+            thread::sleep(Duration::from_millis(1));
+        }
+        self.flush();
+        if let Some(event) = self.overrun_report.take(Instant::now()) {
+            self.broadcast(&CoreMessage::Event { event });
+        }
+        self.send_stats();
+        // Dropping the senders ends each writer once it has written its queue.
+        self.connections.clear();
+        super::conn::wait_for_writers(WRITERS_GRACE);
     }
 
     fn handle(&mut self, input: HubInput) {

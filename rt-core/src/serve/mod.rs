@@ -14,9 +14,10 @@ use std::net::TcpListener;
 use std::os::unix::net::UnixListener;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::thread;
+use std::time::Duration;
 
 use serde::Serialize;
 
@@ -38,8 +39,9 @@ pub struct ServeOptions {
     pub tcp: Option<String>,
     /// Ask for SCHED_FIFO and mlockall (warn if refused).
     pub realtime: bool,
-    /// Exit (rig left in its safe state) once this process is no longer our parent: a server's own
-    /// simulated core goes when its server goes, even after a SIGKILL.
+    /// Exit (the run ended with reason `shutdown`, the rig left in its safe state) once this process
+    /// is no longer our parent: a server's own simulated core goes when its server goes, even after a
+    /// SIGKILL.
     pub parent_pid: Option<u32>,
 }
 
@@ -52,6 +54,8 @@ pub enum ServeError {
     Rate(f64),
     #[error("cannot listen on {what}: {source}")]
     Listen { what: String, source: std::io::Error },
+    #[error("a thread panicked; the rig was left in its safe state")]
+    Panicked,
 }
 
 /// Where the core listens once started (the TCP address resolved, for port 0).
@@ -76,8 +80,11 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
     }
 }
 
-/// Starts the core on a simulated rig and serves until the process ends. `on_listening` is called
-/// once the listeners are bound (the binary prints it; tests read it).
+/// Starts the core on a simulated rig and serves until SIGTERM, SIGINT, a panic or (with
+/// `parent_pid`) the parent's death; then ends the running experiment on a tick that commands the
+/// safe state, tells every client (`experiment_ended`, reason `shutdown`), flushes the connections and
+/// returns (`Err(Panicked)` after a panic). `on_listening` is called once the listeners are bound
+/// (the binary prints it; tests read it).
 pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Result<(), ServeError> {
     if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&options.rate_hz) {
         return Err(ServeError::Rate(options.rate_hz));
@@ -129,27 +136,65 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
     if let Some(listener) = tcp {
         conn::accept_tcp(listener, hub_tx.clone());
     }
-    if let Some(parent) = options.parent_pid {
-        let (stop, hub_tx) = (stop.clone(), hub_tx.clone());
-        thread::Builder::new()
-            .name("parent-watch".into())
-            .spawn(move || {
-                // SAFETY: getppid has no preconditions.
-                while unsafe { libc::getppid() } as u32 == parent {
-                    thread::sleep(std::time::Duration::from_millis(200));
-                }
-                stop.store(true, std::sync::atomic::Ordering::Relaxed);
-                let _ = hub_tx.send(hub::HubInput::Shutdown);
-            })
-            .expect("spawning the parent watch");
-    }
+    watch_for_exit(options.parent_pid, stop, hub_tx.clone());
     on_listening(&listening);
     let hub = hub::Hub::new(description, ends, hub_rx);
     let hub_thread = thread::Builder::new().name("hub".into()).spawn(move || hub.run()).expect("spawning the hub");
     let _keep_open = hub_tx;
     let _ = hub_thread.join();
     let _ = rt_thread.join();
+    if PANICKED.load(Ordering::SeqCst) {
+        return Err(ServeError::Panicked);
+    }
     Ok(())
+}
+
+/// Set by SIGTERM, SIGINT or a panic: the exit watch then shuts the core down.
+static EXIT_REQUESTED: AtomicBool = AtomicBool::new(false);
+/// Set by a panic, so that the process exits with an error once the rig is safe.
+static PANICKED: AtomicBool = AtomicBool::new(false);
+/// How often the exit watch looks at the flags and the parent.
+const EXIT_POLL: Duration = Duration::from_millis(20);
+
+extern "C" fn on_exit_signal(_: libc::c_int) {
+    // Async-signal-safe: one atomic store.
+    EXIT_REQUESTED.store(true, Ordering::SeqCst);
+}
+
+/// Every way out ends the same way, the hub's shutdown (the run ends with reason `shutdown` on a tick
+/// commanding the safe state, every client is told and flushed): SIGTERM and SIGINT, a panic in any
+/// thread (the default message is printed first), and the parent's death with `--parent-pid`. A
+/// thread watches for them and tells the hub, and sets `stop`, which the loop obeys by itself should
+/// the hub be gone.
+fn watch_for_exit(parent_pid: Option<u32>, stop: Arc<AtomicBool>, hub: mpsc::Sender<hub::HubInput>) {
+    for signal in [libc::SIGTERM, libc::SIGINT] {
+        // SAFETY: the handler only stores to an atomic; the sigaction is zeroed, then filled in.
+        unsafe {
+            let mut action: libc::sigaction = std::mem::zeroed();
+            action.sa_sigaction = on_exit_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+            action.sa_flags = libc::SA_RESTART;
+            libc::sigemptyset(&mut action.sa_mask);
+            libc::sigaction(signal, &action, std::ptr::null_mut());
+        }
+    }
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        default_hook(info);
+        PANICKED.store(true, Ordering::SeqCst);
+        EXIT_REQUESTED.store(true, Ordering::SeqCst);
+    }));
+    thread::Builder::new()
+        .name("exit-watch".into())
+        .spawn(move || {
+            // SAFETY: getppid has no preconditions.
+            let orphaned = || parent_pid.is_some_and(|parent| unsafe { libc::getppid() } as u32 != parent);
+            while !EXIT_REQUESTED.load(Ordering::SeqCst) && !orphaned() {
+                thread::sleep(EXIT_POLL);
+            }
+            stop.store(true, Ordering::SeqCst);
+            let _ = hub.send(hub::HubInput::Shutdown);
+        })
+        .expect("spawning the exit watch");
 }
 
 /// Jitter of the real loop and of a bare `clock_nanosleep` loop at the same rate.

@@ -58,7 +58,8 @@ pub enum RtCommand {
     Estop,
     ClearTrip,
     Heartbeat,
-    /// Ends the loop (process shutdown); the rig is left in its safe state.
+    /// Ends the loop (process shutdown): the running experiment, if any, ends with reason `shutdown`
+    /// on the next tick, whose sample commands the safe state; then the loop returns.
     Shutdown,
 }
 
@@ -69,6 +70,7 @@ pub enum Refusal {
     Tripped,
     NotRunning,
     OpenLoop,
+    ShuttingDown,
 }
 
 impl Refusal {
@@ -78,6 +80,7 @@ impl Refusal {
             Refusal::Tripped => "the rig is tripped: clear the trip first",
             Refusal::NotRunning => "no experiment is running",
             Refusal::OpenLoop => "the running experiment is open loop and has no gains",
+            Refusal::ShuttingDown => "the core is shutting down",
         }
     }
 
@@ -87,6 +90,7 @@ impl Refusal {
             Refusal::Tripped => ErrorCode::Tripped,
             Refusal::NotRunning => ErrorCode::NoRun,
             Refusal::OpenLoop => ErrorCode::OpenLoop,
+            Refusal::ShuttingDown => ErrorCode::ShuttingDown,
         }
     }
 }
@@ -164,6 +168,8 @@ pub struct RtLoop<R: Rig> {
     /// Overruns and worst wake-up lateness of the ticks of the run in progress (or just ended).
     run_overruns: u64,
     run_worst_late_ns: u64,
+    /// Told to end: the running experiment has been stopped and the loop returns once it has ended.
+    shutting_down: bool,
 }
 
 /// How a run ended, before its timing totals are added.
@@ -201,16 +207,22 @@ impl<R: Rig> RtLoop<R> {
             ended: None,
             run_overruns: 0,
             run_worst_late_ns: 0,
+            shutting_down: false,
         };
         (rt, LoopEnds { commands: cmd_tx, telemetry: tele_rx, timing: timing_rx, finished: fin_rx })
     }
 
-    /// Runs until `stop` is set or a Shutdown command arrives.
+    /// Runs until `stop` is set or a Shutdown command arrives; then a running experiment ends (reason
+    /// `shutdown`) on one last tick that commands the safe state and reports it, like every other
+    /// end of a run, and the loop returns with the rig in its safe state.
     pub fn run(mut self, stop: &Arc<AtomicBool>) -> R {
         let mut deadline = clock::now_ns() + self.period_ns;
         let mut last_woke = None;
-        while !stop.load(Ordering::Relaxed) {
+        loop {
             clock::sleep_until_ns(deadline);
+            if stop.load(Ordering::Relaxed) {
+                self.begin_shutdown();
+            }
             let woke = clock::now_ns();
             let late_ns = woke.saturating_sub(deadline);
             let period_ns = last_woke.map_or(0, |last| woke - last);
@@ -259,12 +271,22 @@ impl<R: Rig> RtLoop<R> {
         }
     }
 
-    /// One tick. Returns false when told to shut down.
+    /// Stops the running experiment (if any) for good: no tick is skipped, so the next one ends it with
+    /// the safe command and its sample and `experiment_ended` go out.
+    fn begin_shutdown(&mut self) {
+        self.shutting_down = true;
+        if let Some((_, experiment)) = &mut self.active {
+            experiment.stop(StopReason::Shutdown);
+        }
+    }
+
+    /// One tick. Returns false, ticking nothing, once shutting down with no experiment left.
     fn step(&mut self) -> bool {
         while let Ok(command) = self.commands.pop() {
-            if !self.handle(command) {
-                return false;
-            }
+            self.handle(command);
+        }
+        if self.shutting_down && self.active.is_none() {
+            return false;
         }
         if self.dropped > 0 && self.telemetry.slots() > 1 {
             let count = std::mem::take(&mut self.dropped);
@@ -315,6 +337,7 @@ impl<R: Rig> RtLoop<R> {
             Status::Stopped { reason: StopReason::Watchdog } => {
                 (EndReason::Watchdog, Some(Trip::without_value(TripReason::Watchdog, last.t_s)))
             }
+            Status::Stopped { reason: StopReason::Shutdown } => (EndReason::Shutdown, None),
         };
         if let Some(trip) = trip {
             self.latch(trip);
@@ -332,7 +355,7 @@ impl<R: Rig> RtLoop<R> {
     }
 
     /// Answers every command but heartbeats (and the shutdown): accepted, or refused and why.
-    fn handle(&mut self, RtRequest { tag, command }: RtRequest) -> bool {
+    fn handle(&mut self, RtRequest { tag, command }: RtRequest) {
         let answer = |command: &'static str, refused: Option<Refusal>, run: Option<u64>| match refused {
             Some(why) => Telemetry::Refused { command, why, tag },
             None => Telemetry::Accepted { command, tag, run },
@@ -340,7 +363,9 @@ impl<R: Rig> RtLoop<R> {
         match command {
             RtCommand::Heartbeat => self.last_heartbeat_tick = self.tick,
             RtCommand::Start { run, experiment, place_link_rad } => {
-                let refused = if self.active.is_some() {
+                let refused = if self.shutting_down {
+                    Some(Refusal::ShuttingDown)
+                } else if self.active.is_some() {
                     Some(Refusal::Running)
                 } else if self.trip.is_some() {
                     Some(Refusal::Tripped)
@@ -396,8 +421,7 @@ impl<R: Rig> RtLoop<R> {
                     self.emit(Telemetry::Event(CoreEvent::TripCleared));
                 }
             }
-            RtCommand::Shutdown => return false,
+            RtCommand::Shutdown => self.begin_shutdown(),
         }
-        true
     }
 }
