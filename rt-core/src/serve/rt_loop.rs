@@ -425,3 +425,93 @@ impl<R: Rig> RtLoop<R> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::muscle::MuscleId;
+    use crate::plant::{PlantConfig, SimRig};
+    use std::time::{Duration, Instant};
+
+    /// Runs a 30 s step on the real loop, ends it by `shutdown` after 100 samples, and returns the
+    /// samples, events and command answers it reported.
+    fn run_then(
+        shutdown: impl FnOnce(&mut LoopEnds, &Arc<AtomicBool>),
+    ) -> (Vec<Sample>, Vec<CoreEvent>, Vec<Telemetry>) {
+        let rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
+        let (rt, mut ends) = RtLoop::new(rig, 1000.0, 60.0, OverrunPolicy::CatchUp);
+        let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+            "muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30
+        }))
+        .unwrap();
+        let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
+        let start = RtCommand::Start { run: 1, experiment, place_link_rad: None };
+        assert!(ends.commands.push(RtRequest::untagged(start)).is_ok());
+        let stop = Arc::new(AtomicBool::new(false));
+        let loop_stop = stop.clone();
+        let handle = std::thread::spawn(move || rt.run(&loop_stop));
+        let (mut samples, mut events, mut answers) = (Vec::new(), Vec::new(), Vec::new());
+        let mut drain = |ends: &mut LoopEnds, samples: &mut Vec<Sample>| {
+            while let Ok(item) = ends.telemetry.pop() {
+                match item {
+                    Telemetry::Sample { sample, .. } => samples.push(sample),
+                    Telemetry::Event(event) => events.push(event),
+                    Telemetry::Reading(_) => {}
+                    answer => answers.push(answer),
+                }
+            }
+        };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let mut shutdown = Some(shutdown);
+        while !ends.telemetry.is_abandoned() {
+            assert!(Instant::now() < deadline, "the loop did not end");
+            drain(&mut ends, &mut samples);
+            if samples.len() >= 100
+                && let Some(shutdown) = shutdown.take()
+            {
+                shutdown(&mut ends, &stop);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        drain(&mut ends, &mut samples);
+        handle.join().expect("the loop returns its rig");
+        (samples, events, answers)
+    }
+
+    /// Told to end, by command or by the stop flag, the loop ends the run with reason `shutdown` on
+    /// one more tick, whose sample commands the rig's safe state, then returns.
+    #[test]
+    fn a_shutdown_ends_the_run_on_a_tick_commanding_the_safe_state() {
+        let safe = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset())).safe_command();
+        let by_command = |ends: &mut LoopEnds, _: &Arc<AtomicBool>| {
+            assert!(ends.commands.push(RtRequest::untagged(RtCommand::Shutdown)).is_ok());
+            // A start behind it is refused, not run.
+            let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+                "muscle": "rub-125", "controller": {"kind": "pi"},
+                "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1
+            }))
+            .unwrap();
+            let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
+            let start = RtCommand::Start { run: 2, experiment, place_link_rad: None };
+            assert!(ends.commands.push(RtRequest { tag: Tag { conn: 3, id: Some(9) }, command: start }).is_ok());
+        };
+        let by_flag = |_: &mut LoopEnds, stop: &Arc<AtomicBool>| stop.store(true, Ordering::Relaxed);
+        for (how, (samples, events, answers)) in [("command", run_then(by_command)), ("flag", run_then(by_flag))] {
+            let last = samples.last().unwrap();
+            assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (safe.p1_pa, safe.p2_pa), "{how}");
+            assert!(samples[samples.len() - 2].p1_cmd_pa != safe.p1_pa, "{how}: commanding until then");
+            let Some(CoreEvent::ExperimentEnded { run: 1, reason, samples: count, .. }) = events.last() else {
+                panic!("{how}: {events:?}");
+            };
+            assert_eq!((*reason, *count), (EndReason::Shutdown, samples.len() as u64), "{how}");
+            assert!(samples.len() < 1000, "{how}: ended promptly, {} samples", samples.len());
+            if how == "command" {
+                let refused = answers.iter().any(|a| {
+                    matches!(a, Telemetry::Refused { why: Refusal::ShuttingDown, tag: Tag { id: Some(9), .. }, .. })
+                });
+                assert!(refused, "{answers:?}");
+            }
+        }
+    }
+}
