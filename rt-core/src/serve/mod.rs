@@ -162,10 +162,11 @@ extern "C" fn on_exit_signal(_: libc::c_int) {
 }
 
 /// Every way out ends the same way, the hub's shutdown (the run ends with reason `shutdown` on a tick
-/// commanding the safe state, every client is told and flushed): SIGTERM and SIGINT, a panic in any
-/// thread (the default message is printed first), and the parent's death with `--parent-pid`. A
-/// thread watches for them and tells the hub, and sets `stop`, which the loop obeys by itself should
-/// the hub be gone.
+/// commanding the safe state, every client is told and flushed): SIGTERM and SIGINT, a panic (the
+/// default message is printed first; a panic of the loop thread itself leaves nothing to command the
+/// rig, but the process still tells its clients and exits), and the parent's death with
+/// `--parent-pid`. A thread watches for them and tells the hub, and sets `stop`, which the loop obeys
+/// by itself should the hub be gone.
 fn watch_for_exit(parent_pid: Option<u32>, stop: Arc<AtomicBool>, hub: mpsc::Sender<hub::HubInput>) {
     for signal in [libc::SIGTERM, libc::SIGINT] {
         // SAFETY: the handler only stores to an atomic; the sigaction is zeroed, then filled in.
