@@ -485,7 +485,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
             let _ = rig.live.send(LiveItem::Status(status));
         }
         CoreMessage::Event { event } => on_event(rig, archive, pending, event).await,
-        CoreMessage::Error { message } => {
+        CoreMessage::Error { message, .. } => {
             let mut state = rig.state.lock().await;
             state.last_error = Some(message.clone());
             // A start the core refused leaves the queued run behind: it ends aborted.
@@ -543,6 +543,7 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                     EndReason::Estop => ("stopped", "estop"),
                     EndReason::Watchdog => ("tripped", "watchdog"),
                     EndReason::Tripped => ("tripped", trip.map_or("tripped", |t| t.reason.as_str())),
+                    EndReason::Shutdown => ("interrupted", "core shut down"),
                 };
                 let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
                 end_run(rig, archive, &active, status, Some(end_reason)).await;

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use rt_core::client::Client;
 use rt_core::experiment::Sample;
-use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason, MAX_FRAME_BYTES, Role};
+use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason, ErrorCode, MAX_FRAME_BYTES, Role};
 use rt_core::spec::{ControllerSpec, ExperimentSpec};
 use system_tests::Core;
 
@@ -58,7 +58,7 @@ fn follow(
                 }
                 run.events.push(event);
             }
-            Some(CoreMessage::Error { message }) => run.errors.push(message),
+            Some(CoreMessage::Error { message, .. }) => run.errors.push(message),
             _ => {}
         }
         during(client, &run.samples);
@@ -72,6 +72,103 @@ fn control(core: &Core) -> Client {
     client
 }
 
+/// The reply (`ack` or `error`) to request `id`, heartbeats going meanwhile; other messages are
+/// passed to `seen`.
+fn answer(client: &mut Client, id: u64, mut seen: impl FnMut(&CoreMessage)) -> CoreMessage {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let mut last_beat = Instant::now();
+    while Instant::now() < deadline {
+        if last_beat.elapsed() >= Duration::from_millis(50) {
+            client.send(&ClientMessage::Heartbeat).unwrap();
+            last_beat = Instant::now();
+        }
+        match client.recv_timeout(Duration::from_millis(20)) {
+            Some(m @ (CoreMessage::Ack { id: Some(i), .. } | CoreMessage::Error { id: Some(i), .. })) if i == id => {
+                return m;
+            }
+            Some(other) => seen(&other),
+            None => {}
+        }
+    }
+    panic!("no answer to request {id}");
+}
+
+/// The code and field of the error answering request `id`.
+fn refusal(client: &mut Client, id: u64, message: &ClientMessage) -> (ErrorCode, Option<String>) {
+    client.send_request(id, message).unwrap();
+    match answer(client, id, |_| {}) {
+        CoreMessage::Error { code, field, message, .. } => {
+            assert!(!message.is_empty());
+            (code, field)
+        }
+        other => panic!("request {id} was not refused: {other:?}"),
+    }
+}
+
+#[test]
+fn every_refusal_names_its_request_and_carries_its_code() {
+    let core = Core::start(&[]);
+    let mut controller = control(&core);
+    let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
+    assert_eq!(refusal(&mut observer, 1, &ClientMessage::Estop), (ErrorCode::ReadOnly, None));
+
+    let gains = ClientMessage::SetGains { controller: ControllerSpec::Pi { kp: Some(70.0), ki: None } };
+    assert_eq!(refusal(&mut controller, 2, &gains), (ErrorCode::NoRun, None));
+    assert_eq!(refusal(&mut controller, 3, &ClientMessage::Stop), (ErrorCode::NoRun, None));
+    let mut am04 = step(1.0);
+    am04.muscle = rt_core::muscle::MuscleId::Am04;
+    assert_eq!(refusal(&mut controller, 4, &ClientMessage::start(am04)), (ErrorCode::WrongRig, Some("muscle".into())));
+    let mut plant = step(1.0);
+    plant.plant.noise = Some(true);
+    assert_eq!(refusal(&mut controller, 5, &ClientMessage::start(plant)), (ErrorCode::WrongRig, Some("plant".into())));
+    let mut far = step(1.0);
+    far.reference = rt_core::spec::ReferenceSpec::Step { amplitude_deg: 45.0, delay_s: 0.0 };
+    let field = Some("reference.amplitude_deg".to_string());
+    assert_eq!(refusal(&mut controller, 6, &ClientMessage::start(far)), (ErrorCode::Invalid, field));
+    let too_fast = ClientMessage::SetGains { controller: ControllerSpec::Pi { kp: Some(-1.0), ki: None } };
+    assert_eq!(refusal(&mut controller, 7, &too_fast), (ErrorCode::Invalid, Some("controller.kp".into())));
+    // Even a request that does not parse is answered by its id when it has a readable one.
+    controller.send_raw(&rt_core::protocol::encode(&serde_json::json!({"type": "stop", "id": 8, "bogus": 1}))).unwrap();
+    assert!(matches!(answer(&mut controller, 8, |_| {}), CoreMessage::Error { code: ErrorCode::Malformed, .. }));
+
+    // An accepted start is acked with its id and the core's run number, which its samples carry.
+    controller.send_request(9, &ClientMessage::start(step(5.0))).unwrap();
+    let CoreMessage::Ack { command, run: Some(run), .. } = answer(&mut controller, 9, |_| {}) else {
+        panic!("start 9 was not acked with a run");
+    };
+    assert_eq!(command, "start");
+    let mut started = None;
+    let mut record = |m: &CoreMessage| {
+        if let CoreMessage::Samples { run, .. }
+        | CoreMessage::Event { event: CoreEvent::ExperimentStarted { run, .. } } = m
+        {
+            started = Some(*run);
+        }
+    };
+    controller.send_request(10, &ClientMessage::start(step(1.0))).unwrap();
+    let busy = answer(&mut controller, 10, &mut record);
+    assert!(matches!(busy, CoreMessage::Error { code: ErrorCode::Busy, .. }), "{busy:?}");
+    controller.send_request(11, &ClientMessage::Estop).unwrap();
+    let ack = answer(&mut controller, 11, &mut record);
+    assert_eq!(ack, CoreMessage::Ack { command: "estop".into(), id: Some(11), run: None });
+    assert_eq!(started, Some(run), "the run the ack named is the one running");
+    let deadline = Instant::now() + Duration::from_secs(2);
+    loop {
+        assert!(Instant::now() < deadline, "the e-stopped run did not end");
+        if let Some(CoreMessage::Event { event: CoreEvent::ExperimentEnded { reason, run: r, .. } }) =
+            controller.recv_timeout(Duration::from_millis(20))
+        {
+            assert_eq!((reason, r), (EndReason::Estop, run));
+            break;
+        }
+    }
+    assert_eq!(refusal(&mut controller, 12, &ClientMessage::start(step(1.0))), (ErrorCode::Tripped, None));
+    controller.send_request(13, &ClientMessage::ClearTrip).unwrap();
+    assert!(matches!(answer(&mut controller, 13, |_| {}), CoreMessage::Ack { id: Some(13), .. }));
+    controller.send_request(14, &ClientMessage::Heartbeat).unwrap();
+    assert!(matches!(answer(&mut controller, 14, |_| {}), CoreMessage::Ack { id: Some(14), .. }));
+}
+
 #[test]
 fn a_2_s_step_delivers_every_sample_in_sequence() {
     let core = Core::start(&[]);
@@ -83,6 +180,10 @@ fn a_2_s_step_delivers_every_sample_in_sequence() {
     assert_eq!(run.ended, Some((EndReason::Completed, 2000)), "errors: {:?}", run.errors);
     assert_eq!(run.samples.len(), 2000);
     assert!(run.samples.iter().enumerate().all(|(i, s)| s.seq == i as u64));
+    let Some(CoreEvent::ExperimentEnded { overruns, worst_lateness_us, .. }) = run.events.last() else {
+        panic!("the last event ends the run: {:?}", run.events);
+    };
+    assert!(*overruns < 2000 && *worst_lateness_us > 0.0, "the run's timing: {overruns}, {worst_lateness_us} µs");
     let last = run.samples.last().unwrap();
     assert!((last.theta_rad - 5f64.to_radians()).abs() < 0.2 * 5f64.to_radians(), "the link followed the step");
 }
@@ -167,7 +268,7 @@ fn garbage_truncated_and_oversized_frames_get_errors_and_the_core_keeps_serving(
         client.send_raw(bytes).unwrap();
         let deadline = Instant::now() + wait;
         while Instant::now() < deadline {
-            if let Some(CoreMessage::Error { message }) = client.recv_timeout(Duration::from_millis(50)) {
+            if let Some(CoreMessage::Error { message, .. }) = client.recv_timeout(Duration::from_millis(50)) {
                 assert!(message.contains(needle), "{message}");
                 return;
             }
@@ -272,4 +373,120 @@ fn the_core_survives_losing_its_server_and_serves_the_next_one() {
     next.send(&ClientMessage::start(step(0.5))).unwrap();
     let run = follow(&mut next, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 500)), "{:?}", run.errors);
+}
+
+/// SIGTERM or SIGINT mid-run: the run ends with reason `shutdown` on a tick that commands the rig's
+/// safe state (both muscles at P0), every client sees it, and the core exits 0 promptly.
+fn a_signal_ends_the_run_safely_and_tells_every_client(signal: &str) {
+    let mut core = Core::start(&[]);
+    let mut controller = control(&core);
+    let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
+    assert_eq!(observer.role, Role::Observer);
+    let p0 = observer.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
+    controller.send(&ClientMessage::start(step(30.0))).unwrap();
+    // The controller keeps the watchdog fed until the core closes its connection.
+    let heartbeats = std::thread::spawn(move || {
+        loop {
+            if controller.send(&ClientMessage::Heartbeat).is_err() {
+                return;
+            }
+            let until = Instant::now() + Duration::from_millis(50);
+            while Instant::now() < until {
+                if controller.poll(Duration::from_millis(10)).is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    let pid = core.child.id().to_string();
+    let mut signalled = None;
+    let run = follow(&mut observer, Duration::from_secs(10), false, |_, samples| {
+        if signalled.is_none() && samples.len() >= 300 {
+            let status = std::process::Command::new("kill").args([&format!("-{signal}"), &pid]).status().unwrap();
+            assert!(status.success());
+            signalled = Some(Instant::now());
+        }
+    });
+    let signalled = signalled.expect("the run got going");
+    let (reason, count) = run.ended.expect("the observer was told the run ended");
+    assert_eq!(reason, EndReason::Shutdown);
+    assert_eq!(count as usize, run.samples.len(), "every sample of the run arrived first");
+    assert!(count < 30_000);
+    let last = run.samples.last().unwrap();
+    assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0), "the last tick commands the safe state");
+    assert!(run.samples.iter().rev().skip(1).take(5).all(|s| s.p1_cmd_pa != p0), "the run was commanding, not idle");
+    // Then the connection ends cleanly and the process exits 0.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while observer.poll(Duration::from_millis(50)).is_ok() {
+        assert!(Instant::now() < deadline, "the core kept the connection open");
+    }
+    let status = loop {
+        if let Some(status) = core.child.try_wait().unwrap() {
+            break status;
+        }
+        assert!(Instant::now() < deadline, "the core did not exit");
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert!(status.success(), "{signal}: {status}");
+    assert!(signalled.elapsed() < Duration::from_secs(2), "exited {:?} after the signal", signalled.elapsed());
+    heartbeats.join().unwrap();
+}
+
+#[test]
+fn sigterm_ends_the_run_safely_and_tells_every_client() {
+    a_signal_ends_the_run_safely_and_tells_every_client("TERM");
+}
+
+#[test]
+fn sigint_ends_the_run_safely_and_tells_every_client() {
+    a_signal_ends_the_run_safely_and_tells_every_client("INT");
+}
+
+/// A supervised core (`--parent-pid`) whose server is killed mid-run does the same as on a signal:
+/// the run ends with reason `shutdown` on a tick commanding P0, clients are told, and it goes.
+#[test]
+fn a_supervised_core_whose_server_dies_ends_the_run_safely_first() {
+    use std::io::BufRead;
+    let dir = tempfile::tempdir().unwrap();
+    let socket = dir.path().join("core.sock");
+    // The shell stands in for the server: it is the core's parent, and it is killed with SIGKILL.
+    let script = format!(
+        "'{}' serve --socket '{}' --parent-pid $$ & wait",
+        system_tests::binary("rt-core").display(),
+        socket.display()
+    );
+    let mut server =
+        std::process::Command::new("sh").args(["-c", &script]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(server.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert!(line.contains("listening"), "{line}");
+    let endpoint = format!("unix:{}", socket.display());
+    let mut controller = Client::connect(&endpoint, "server").unwrap();
+    let mut observer = Client::connect(&endpoint, "observer").unwrap();
+    let p0 = observer.rig.basic_pressure_psi * rt_core::units::PA_PER_PSI;
+    controller.send(&ClientMessage::start(step(30.0))).unwrap();
+    let heartbeats = std::thread::spawn(move || {
+        while controller.send(&ClientMessage::Heartbeat).is_ok() && controller.poll(Duration::from_millis(1)).is_ok() {
+            while let Ok(Some(_)) = controller.poll(Duration::ZERO) {}
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    });
+    let mut killed = false;
+    let run = follow(&mut observer, Duration::from_secs(10), false, |_, samples| {
+        if !killed && samples.len() >= 300 {
+            server.kill().unwrap();
+            killed = true;
+        }
+    });
+    let _ = server.kill();
+    server.wait().unwrap();
+    assert!(killed);
+    assert_eq!(run.ended.map(|e| e.0), Some(EndReason::Shutdown), "{:?}", run.events);
+    let last = run.samples.last().unwrap();
+    assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (p0, p0));
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while observer.poll(Duration::from_millis(50)).is_ok() {
+        assert!(Instant::now() < deadline, "the orphaned core kept serving");
+    }
+    heartbeats.join().unwrap();
 }

@@ -3,14 +3,14 @@
 //! truncated and dropped, so a half-sent frame never stalls a connection.
 
 use std::io::{ErrorKind, Read, Write};
-use std::net::{TcpListener, TcpStream};
+use std::net::{Shutdown, TcpListener, TcpStream};
 use std::os::unix::net::{UnixListener, UnixStream};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{Sender, sync_channel};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use crate::protocol::{ClientMessage, FrameDecoder};
+use crate::protocol::{ClientRequest, ErrorCode, FrameDecoder, FrameError, salvage_id};
 
 use super::hub::{Frame, HubInput};
 
@@ -21,6 +21,18 @@ const OUT_QUEUE: usize = 1024;
 const READ_POLL: Duration = Duration::from_millis(100);
 
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+/// Writer threads still running (each ends once the hub drops its sender and its queue is written).
+static OPEN_WRITERS: AtomicUsize = AtomicUsize::new(0);
+
+/// Waits until every connection's writer has delivered its queue and ended, or `timeout` has passed
+/// (a client that reads nothing must not hold up an exit). Called at shutdown, after the hub dropped
+/// its senders.
+pub fn wait_for_writers(timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    while OPEN_WRITERS.load(Ordering::Acquire) > 0 && Instant::now() < deadline {
+        thread::sleep(Duration::from_millis(2));
+    }
+}
 
 /// A stream the core can serve: Unix or TCP.
 pub trait Stream: Read + Write + Send + 'static {
@@ -28,6 +40,8 @@ pub trait Stream: Read + Write + Send + 'static {
     where
         Self: Sized;
     fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()>;
+    /// Ends the stream's writing half: the peer reads everything sent, then end of stream.
+    fn shutdown_write(&self);
 }
 
 impl Stream for UnixStream {
@@ -36,6 +50,9 @@ impl Stream for UnixStream {
     }
     fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()> {
         UnixStream::set_read_timeout(self, timeout)
+    }
+    fn shutdown_write(&self) {
+        let _ = self.shutdown(Shutdown::Write);
     }
 }
 
@@ -46,6 +63,9 @@ impl Stream for TcpStream {
     fn set_read_timeout(&self, timeout: Option<Duration>) -> std::io::Result<()> {
         let _ = self.set_nodelay(true);
         TcpStream::set_read_timeout(self, timeout)
+    }
+    fn shutdown_write(&self) {
+        let _ = self.shutdown(Shutdown::Write);
     }
 }
 
@@ -90,13 +110,20 @@ fn start_connection<S: Stream>(stream: S, hub: Sender<HubInput>) {
     if hub.send(HubInput::Connected { id, out: out_tx }).is_err() {
         return;
     }
-    let _ = thread::Builder::new().name(format!("conn-{id}-write")).spawn(move || {
+    OPEN_WRITERS.fetch_add(1, Ordering::AcqRel);
+    let spawned = thread::Builder::new().name(format!("conn-{id}-write")).spawn(move || {
         for frame in out_rx {
             if writer.write_all(&frame).is_err() {
                 break;
             }
         }
+        let _ = writer.flush();
+        writer.shutdown_write();
+        OPEN_WRITERS.fetch_sub(1, Ordering::AcqRel);
     });
+    if spawned.is_err() {
+        OPEN_WRITERS.fetch_sub(1, Ordering::AcqRel);
+    }
     let _ = thread::Builder::new().name(format!("conn-{id}-read")).spawn(move || read_loop(id, stream, hub));
 }
 
@@ -111,10 +138,18 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
             Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {}
             Err(_) => break,
         }
-        while let Some(result) = decoder.next_message::<ClientMessage>() {
-            let input = match result {
-                Ok(message) => HubInput::Message { id, message: Box::new(message) },
-                Err(e) => HubInput::BadFrame { id, message: e.to_string() },
+        while let Some(frame) = decoder.next_frame() {
+            let input = match frame {
+                Ok(payload) => match serde_json::from_slice::<ClientRequest>(&payload) {
+                    Ok(request) => HubInput::Message { id, request: Box::new(request) },
+                    Err(e) => HubInput::BadFrame {
+                        id,
+                        code: ErrorCode::Malformed,
+                        request: salvage_id(&payload),
+                        message: FrameError::Malformed(e.to_string()).to_string(),
+                    },
+                },
+                Err(e) => HubInput::BadFrame { id, code: e.code(), request: None, message: e.to_string() },
             };
             if hub.send(input).is_err() {
                 return;
@@ -130,7 +165,7 @@ fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
             );
             decoder.reset();
             incomplete_since = None;
-            if hub.send(HubInput::BadFrame { id, message }).is_err() {
+            if hub.send(HubInput::BadFrame { id, code: ErrorCode::Truncated, request: None, message }).is_err() {
                 return;
             }
         }

@@ -3,23 +3,25 @@
 //! connections talk to it through a channel, so only one thread ever touches each SPSC queue end.
 
 use std::collections::HashMap;
+use std::panic::{self, AssertUnwindSafe};
 use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
+use std::thread;
 use std::time::{Duration, Instant};
 
 use crate::experiment::{Experiment, Sample};
 use crate::protocol::{
-    ClientMessage, CoreEvent, CoreMessage, CoreState, LoopStats, PROTOCOL_VERSION, RigDescription, Role, encode,
+    ClientMessage, ClientRequest, CoreEvent, CoreMessage, CoreState, ErrorCode, LoopStats, PROTOCOL_VERSION,
+    RigDescription, Role, StartRefusal, encode,
 };
 use crate::rig::SensorReading;
-use crate::spec::{ExperimentSpec, PlantSpec};
-
-/// Why a realtime description may not carry a `plant` block.
-pub const PLANT_ON_A_RIG: &str =
-    "plant: a realtime experiment runs on the rig's own plant; vary the plant in simulate mode";
+use crate::spec::ExperimentSpec;
 use crate::units::{pa_to_psi, rad_to_deg};
 
-use super::rt_loop::{LoopEnds, RtCommand, Telemetry};
+/// Why a realtime description may not carry a `plant` block (now in [`crate::protocol`]).
+pub use crate::protocol::PLANT_ON_A_RIG;
+
+use super::rt_loop::{LoopEnds, RtCommand, RtRequest, Tag, Telemetry, TickTiming};
 
 /// A connection's id, unique for the process's life.
 pub type ConnId = u64;
@@ -29,10 +31,25 @@ pub type Frame = Arc<Vec<u8>>;
 
 /// What connections tell the hub.
 pub enum HubInput {
-    Connected { id: ConnId, out: SyncSender<Frame> },
-    Message { id: ConnId, message: Box<ClientMessage> },
-    BadFrame { id: ConnId, message: String },
-    Disconnected { id: ConnId },
+    Connected {
+        id: ConnId,
+        out: SyncSender<Frame>,
+    },
+    Message {
+        id: ConnId,
+        request: Box<ClientRequest>,
+    },
+    /// A frame that was refused (`code` malformed, oversized or truncated), with the request id it
+    /// carried if one could be read.
+    BadFrame {
+        id: ConnId,
+        code: ErrorCode,
+        request: Option<u64>,
+        message: String,
+    },
+    Disconnected {
+        id: ConnId,
+    },
     Shutdown,
 }
 
@@ -47,6 +64,51 @@ const FLUSH_INTERVAL: Duration = Duration::from_millis(10);
 const MAX_BATCH: usize = 1000;
 /// Loop statistics go out this often.
 const STATS_INTERVAL: Duration = Duration::from_secs(1);
+/// How long a shutdown waits for the loop to end its run and go.
+const SHUTDOWN_GRACE: Duration = Duration::from_secs(2);
+/// How long a shutdown then waits for the connections' writers to deliver their queues.
+const WRITERS_GRACE: Duration = Duration::from_secs(1);
+/// At most one `overrun_burst` event goes out per this interval.
+pub const OVERRUN_REPORT_INTERVAL: Duration = Duration::from_secs(1);
+
+/// Coalesces overrunning ticks into `overrun_burst` events, at most one per
+/// [`OVERRUN_REPORT_INTERVAL`]: the first overrun after a quiet interval is reported at once, later
+/// ones are counted and reported together once the interval since the last event has passed.
+#[derive(Debug, Default)]
+pub struct OverrunReport {
+    count: u64,
+    worst_late_ns: u64,
+    last_event: Option<Instant>,
+}
+
+impl OverrunReport {
+    /// Counts one tick's timing.
+    pub fn record(&mut self, timing: &TickTiming) {
+        if timing.overrun {
+            self.count += 1;
+            self.worst_late_ns = self.worst_late_ns.max(timing.late_ns);
+        }
+    }
+
+    /// The event due at `now`, if any overruns are waiting and the interval since the last has passed.
+    pub fn poll(&mut self, now: Instant) -> Option<CoreEvent> {
+        if self.last_event.is_some_and(|last| now.duration_since(last) < OVERRUN_REPORT_INTERVAL) {
+            return None;
+        }
+        self.take(now)
+    }
+
+    /// The waiting overruns as an event whatever the interval (at shutdown).
+    pub fn take(&mut self, now: Instant) -> Option<CoreEvent> {
+        if self.count == 0 {
+            return None;
+        }
+        self.last_event = Some(now);
+        let count = std::mem::take(&mut self.count);
+        let worst_lateness_us = std::mem::take(&mut self.worst_late_ns) as f64 / 1000.0;
+        Some(CoreEvent::OverrunBurst { count, worst_lateness_us })
+    }
+}
 
 pub struct Hub {
     rig: RigDescription,
@@ -61,6 +123,7 @@ pub struct Hub {
     late_ns: Vec<u64>,
     period_ns: Vec<u64>,
     overruns: u64,
+    overrun_report: OverrunReport,
     last_stats: Instant,
     running: Option<u64>,
     trip: Option<crate::experiment::Trip>,
@@ -82,6 +145,7 @@ impl Hub {
             late_ns: Vec::new(),
             period_ns: Vec::new(),
             overruns: 0,
+            overrun_report: OverrunReport::default(),
             last_stats: Instant::now(),
             running: None,
             trip: None,
@@ -89,17 +153,26 @@ impl Hub {
         }
     }
 
-    /// Runs until told to shut down; then tells the loop to stop.
+    /// Serves until told to shut down (or every sender is gone, or the hub panics); then shuts the
+    /// loop down and passes on everything it still reports (the last run's end), and flushes every
+    /// connection ([`Hub::shutdown`]). A panic is resumed afterwards.
     pub fn run(mut self) {
+        let served = panic::catch_unwind(AssertUnwindSafe(|| self.serve()));
+        self.shutdown();
+        if let Err(panic) = served {
+            panic::resume_unwind(panic);
+        }
+    }
+
+    fn serve(&mut self) {
         loop {
             match self.inputs.recv_timeout(Duration::from_millis(2)) {
-                Ok(HubInput::Shutdown) | Err(RecvTimeoutError::Disconnected) => break,
+                Ok(HubInput::Shutdown) | Err(RecvTimeoutError::Disconnected) => return,
                 Ok(input) => self.handle(input),
                 Err(RecvTimeoutError::Timeout) => {}
             }
             while let Ok(input) = self.inputs.try_recv() {
                 if matches!(input, HubInput::Shutdown) {
-                    self.shutdown();
                     return;
                 }
                 self.handle(input);
@@ -109,11 +182,34 @@ impl Hub {
                 self.send_stats();
             }
         }
-        self.shutdown();
     }
 
-    fn shutdown(&mut self) {
-        let _ = self.ends.commands.push(RtCommand::Shutdown);
+    /// Tells the loop to end and relays what it still sends until it has gone (its running
+    /// experiment ends with reason `shutdown` on a tick that commands the safe state), then sends
+    /// the last statistics, closes every connection and waits, boundedly, for their writers to
+    /// deliver what is queued. Commands that arrive meanwhile are not served.
+    pub fn shutdown(&mut self) {
+        let deadline = Instant::now() + SHUTDOWN_GRACE;
+        let mut asked = false;
+        loop {
+            if !asked {
+                asked = self.ends.commands.push(RtRequest::untagged(RtCommand::Shutdown)).is_ok();
+            }
+            let gone = self.ends.telemetry.is_abandoned();
+            self.drain_loop();
+            if gone || Instant::now() >= deadline {
+                break;
+            }
+            thread::sleep(Duration::from_millis(1));
+        }
+        self.flush();
+        if let Some(event) = self.overrun_report.take(Instant::now()) {
+            self.broadcast(&CoreMessage::Event { event });
+        }
+        self.send_stats();
+        // Dropping the senders ends each writer once it has written its queue.
+        self.connections.clear();
+        super::conn::wait_for_writers(WRITERS_GRACE);
     }
 
     fn handle(&mut self, input: HubInput) {
@@ -128,22 +224,24 @@ impl Hub {
                     self.controller = None;
                 }
             }
-            HubInput::BadFrame { id, message } => self.reply(id, CoreMessage::Error { message }),
-            HubInput::Message { id, message } => self.on_message(id, *message),
+            HubInput::BadFrame { id, code, request, message } => {
+                self.reply(id, CoreMessage::Error { code, message, field: None, id: request })
+            }
+            HubInput::Message { id, request } => self.on_message(id, *request),
             HubInput::Shutdown => {}
         }
     }
 
-    fn on_message(&mut self, id: ConnId, message: ClientMessage) {
+    fn on_message(&mut self, id: ConnId, ClientRequest { id: request, message }: ClientRequest) {
         let Some(role) = self.connections.get(&id).map(|c| c.role) else {
             return;
         };
+        let tag = Tag { conn: id, id: request };
         match (role, message) {
             (None, ClientMessage::Hello { protocol, .. }) => {
                 if protocol != PROTOCOL_VERSION {
                     let message = format!("protocol {protocol} not supported; this core speaks {PROTOCOL_VERSION}");
-                    self.reply(id, CoreMessage::Error { message });
-                    return;
+                    return self.refuse(tag, ErrorCode::Protocol, None, message);
                 }
                 let role = if self.controller.is_none() {
                     self.controller = Some(id);
@@ -154,17 +252,26 @@ impl Hub {
                 if let Some(c) = self.connections.get_mut(&id) {
                     c.role = Some(role);
                 }
-                self.reply(id, CoreMessage::Hello { protocol: PROTOCOL_VERSION, rig: self.rig.clone(), role });
+                let hello = CoreMessage::Hello { protocol: PROTOCOL_VERSION, rig: self.rig.clone(), role, id: request };
+                self.reply(id, hello);
                 self.reply(id, self.stats_message(LoopStats::default()));
             }
-            (None, _) => self.error(id, "send a hello first"),
-            (Some(_), ClientMessage::Hello { .. }) => self.error(id, "already said hello"),
-            (Some(Role::Observer), _) => self.error(id, "read-only: another client controls this rig"),
-            (Some(Role::Control), message) => self.command(id, message),
+            (None, _) => self.refuse(tag, ErrorCode::Protocol, None, "send a hello first".into()),
+            (Some(_), ClientMessage::Hello { .. }) => {
+                self.refuse(tag, ErrorCode::Protocol, None, "already said hello".into())
+            }
+            (Some(Role::Observer), message) => {
+                let message = format!("{}: read-only: another client controls this rig", message.command());
+                self.refuse(tag, ErrorCode::ReadOnly, None, message)
+            }
+            (Some(Role::Control), message) => self.command(tag, message),
         }
     }
 
-    fn command(&mut self, id: ConnId, message: ClientMessage) {
+    /// Checks what the hub can (the description against the rig, the gains) and queues the command;
+    /// the loop answers the rest (an ack, or a refusal for a running or tripped rig).
+    fn command(&mut self, tag: Tag, message: ClientMessage) {
+        let name = message.command();
         let command = match message {
             ClientMessage::Heartbeat => RtCommand::Heartbeat,
             ClientMessage::Stop => RtCommand::Stop,
@@ -172,36 +279,33 @@ impl Hub {
             ClientMessage::ClearTrip => RtCommand::ClearTrip,
             ClientMessage::SetGains { controller } => match controller.resolve(self.rig.muscle.preset()) {
                 Ok(gains) => RtCommand::SetGains(gains),
-                Err(e) => return self.error(id, &e.to_string()),
+                Err(e) => {
+                    let field = e.field().map(str::to_string);
+                    return self.refuse(tag, ErrorCode::Invalid, field, format!("set_gains: {e}"));
+                }
             },
-            ClientMessage::Start { experiment } => match self.build(*experiment) {
+            ClientMessage::Start { experiment } => match self.build(&experiment) {
                 Ok(command) => command,
-                Err(message) => return self.error(id, &message),
+                Err(StartRefusal { code, field, message }) => {
+                    return self.refuse(tag, code, field, format!("start: {message}"));
+                }
             },
             ClientMessage::Hello { .. } => unreachable!("handled before"),
         };
-        // The loop reports what it did (an event) or why it refused (an error frame).
-        if self.ends.commands.push(command).is_err() {
-            self.error(id, "the core is busy: command queue full");
+        let heartbeat = matches!(command, RtCommand::Heartbeat);
+        if self.ends.commands.push(RtRequest { tag, command }).is_err() {
+            let message = format!("{name}: the core is busy: command queue full");
+            self.refuse(tag, ErrorCode::QueueFull, None, message);
+        } else if heartbeat && tag.id.is_some() {
+            // The loop does not answer heartbeats; one that asks for an answer gets it here.
+            self.reply(tag.conn, CoreMessage::Ack { command: name.into(), id: tag.id, run: None });
         }
     }
 
-    /// Validates a start request against this rig and builds the experiment off the real-time thread.
-    fn build(&mut self, mut spec: ExperimentSpec) -> Result<RtCommand, String> {
-        if spec.muscle != self.rig.muscle {
-            return Err(format!("this rig has {} muscles, not {}", self.rig.muscle, spec.muscle));
-        }
-        if spec.plant != PlantSpec::default() {
-            return Err(PLANT_ON_A_RIG.to_string());
-        }
-        match spec.rate_hz {
-            Some(rate) if rate != self.rig.rate_hz => {
-                return Err(format!("rate_hz: this rig runs at {} Hz, not {rate}", self.rig.rate_hz));
-            }
-            _ => spec.rate_hz = Some(self.rig.rate_hz),
-        }
-        let config = spec.resolve().map_err(|e| e.to_string())?;
-        self.rig.check_envelope(&config.envelope).map_err(|e| e.to_string())?;
+    /// Checks a start request against this rig ([`RigDescription::check_start`]) and builds the
+    /// experiment off the real-time thread.
+    fn build(&mut self, spec: &ExperimentSpec) -> Result<RtCommand, StartRefusal> {
+        let config = self.rig.check_start(spec)?;
         let place_link_rad = config.program.start_angle_rad();
         let run = self.next_run;
         self.next_run += 1;
@@ -230,15 +334,11 @@ impl Hub {
                     self.broadcast(&CoreMessage::Event { event });
                 }
                 Telemetry::Reading(reading) => self.reading = reading,
-                Telemetry::Refused { command, why } => {
-                    if let Some(id) = self.controller {
-                        self.error(id, &format!("{command}: {}", why.message()));
-                    }
+                Telemetry::Refused { command, why, tag } => {
+                    self.refuse(tag, why.code(), None, format!("{command}: {}", why.message()));
                 }
-                Telemetry::Accepted { command } => {
-                    if let Some(id) = self.controller {
-                        self.reply(id, CoreMessage::Ack { command: command.to_string() });
-                    }
+                Telemetry::Accepted { command, tag, run } => {
+                    self.reply(tag.conn, CoreMessage::Ack { command: command.to_string(), id: tag.id, run });
                 }
             }
         }
@@ -250,6 +350,11 @@ impl Hub {
             if timing.overrun {
                 self.overruns += 1;
             }
+            self.overrun_report.record(&timing);
+        }
+        if let Some(event) = self.overrun_report.poll(Instant::now()) {
+            self.flush();
+            self.broadcast(&CoreMessage::Event { event });
         }
         while self.ends.finished.pop().is_ok() {}
         if !self.batch.is_empty() && self.last_flush.elapsed() >= FLUSH_INTERVAL {
@@ -297,8 +402,9 @@ impl Hub {
         }
     }
 
-    fn error(&mut self, id: ConnId, message: &str) {
-        self.reply(id, CoreMessage::Error { message: message.to_string() });
+    /// Refuses the request `tag` with `code`.
+    fn refuse(&mut self, tag: Tag, code: ErrorCode, field: Option<String>, message: String) {
+        self.reply(tag.conn, CoreMessage::Error { code, message, field, id: tag.id });
     }
 
     fn reply(&mut self, id: ConnId, message: CoreMessage) {
@@ -340,4 +446,81 @@ pub fn summarize(late_ns: &mut [u64], overruns: u64) -> LoopStats {
         (stats.p50_us, stats.p99_us, stats.p999_us, stats.max_us) = (p50, p99, p999, max);
     }
     stats
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tick(overrun: bool, late_us: u64) -> TickTiming {
+        TickTiming { late_ns: late_us * 1000, period_ns: 1_000_000, overrun }
+    }
+
+    /// An idle 10 s run that overruns every 30 ms (330 bursts of one) yields one event a second, and
+    /// the events account for every overrun and the worst lateness.
+    #[test]
+    fn overruns_are_coalesced_to_at_most_one_event_a_second() {
+        let t0 = Instant::now();
+        let mut report = OverrunReport::default();
+        let mut events = Vec::new();
+        for ms in 0..10_000u64 {
+            let overrun = ms % 30 == 29;
+            report.record(&tick(overrun, if ms == 5_009 { 900 } else { 40 + ms % 7 }));
+            // The hub polls after every drain (every 2 ms or so); here, every millisecond.
+            if let Some(event) = report.poll(t0 + Duration::from_millis(ms)) {
+                events.push((ms, event));
+            }
+        }
+        assert!(events.len() <= 11, "{} events in 10 s", events.len());
+        assert!(
+            events.windows(2).all(|w| w[1].0 - w[0].0 >= 1000),
+            "{:?}",
+            events.iter().map(|e| e.0).collect::<Vec<_>>()
+        );
+        assert_eq!(events[0].0, 29, "the first overrun is reported at once");
+        let counts: Vec<u64> = events
+            .iter()
+            .map(|(_, e)| match e {
+                CoreEvent::OverrunBurst { count, .. } => *count,
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        let left = report.take(t0 + Duration::from_secs(10)).map_or(0, |e| match e {
+            CoreEvent::OverrunBurst { count, .. } => count,
+            _ => 0,
+        });
+        assert_eq!(counts.iter().sum::<u64>() + left, 333, "every overrun counted once: {counts:?} + {left}");
+        let worst: Vec<f64> = events
+            .iter()
+            .map(|(_, e)| match e {
+                CoreEvent::OverrunBurst { worst_lateness_us, .. } => *worst_lateness_us,
+                _ => unreachable!(),
+            })
+            .collect();
+        assert_eq!(worst.iter().cloned().fold(0.0, f64::max), 900.0, "{worst:?}");
+        assert_eq!(worst.iter().filter(|w| **w == 900.0).count(), 1, "the worst belongs to one interval: {worst:?}");
+        // Ticks that did not overrun are not counted, and nothing waits: no event.
+        report.record(&tick(false, 5_000));
+        assert_eq!(report.poll(t0 + Duration::from_secs(20)), None);
+    }
+
+    /// After a quiet spell, a new overrun is reported at once; within the interval it waits.
+    #[test]
+    fn an_overrun_waits_only_for_the_interval_since_the_last_event() {
+        let t0 = Instant::now();
+        let mut report = OverrunReport::default();
+        assert_eq!(report.poll(t0), None, "nothing to report");
+        report.record(&tick(true, 1200));
+        assert_eq!(report.poll(t0), Some(CoreEvent::OverrunBurst { count: 1, worst_lateness_us: 1200.0 }));
+        report.record(&tick(true, 300));
+        report.record(&tick(true, 700));
+        assert_eq!(report.poll(t0 + Duration::from_millis(999)), None);
+        let due = report.poll(t0 + Duration::from_millis(1000));
+        assert_eq!(due, Some(CoreEvent::OverrunBurst { count: 2, worst_lateness_us: 700.0 }));
+        report.record(&tick(true, 50));
+        assert_eq!(
+            report.poll(t0 + Duration::from_secs(5)),
+            Some(CoreEvent::OverrunBurst { count: 1, worst_lateness_us: 50.0 })
+        );
+    }
 }

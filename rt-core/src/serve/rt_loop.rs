@@ -20,10 +20,31 @@ use rtrb::{Consumer, Producer};
 
 use crate::controller::Gains;
 use crate::experiment::{Experiment, Sample, Status, StopReason, Trip, TripReason};
-use crate::protocol::{CoreEvent, EndReason};
+use crate::protocol::{CoreEvent, EndReason, ErrorCode};
 use crate::rig::{Rig, SensorReading};
 
 use super::clock;
+
+/// Who asked for a command: the connection and the request's id, carried through the loop so that
+/// its answer (accepted or refused) goes back to the asker, naming the request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Tag {
+    pub conn: u64,
+    pub id: Option<u64>,
+}
+
+/// A command and who asked for it.
+pub struct RtRequest {
+    pub tag: Tag,
+    pub command: RtCommand,
+}
+
+impl RtRequest {
+    /// A request nobody waits an answer for (the hub's own, a benchmark's).
+    pub fn untagged(command: RtCommand) -> RtRequest {
+        RtRequest { tag: Tag::default(), command }
+    }
+}
 
 /// What the I/O side asks of the loop.
 pub enum RtCommand {
@@ -37,7 +58,8 @@ pub enum RtCommand {
     Estop,
     ClearTrip,
     Heartbeat,
-    /// Ends the loop (process shutdown); the rig is left in its safe state.
+    /// Ends the loop (process shutdown): the running experiment, if any, ends with reason `shutdown`
+    /// on the next tick, whose sample commands the safe state; then the loop returns.
     Shutdown,
 }
 
@@ -48,6 +70,7 @@ pub enum Refusal {
     Tripped,
     NotRunning,
     OpenLoop,
+    ShuttingDown,
 }
 
 impl Refusal {
@@ -57,6 +80,17 @@ impl Refusal {
             Refusal::Tripped => "the rig is tripped: clear the trip first",
             Refusal::NotRunning => "no experiment is running",
             Refusal::OpenLoop => "the running experiment is open loop and has no gains",
+            Refusal::ShuttingDown => "the core is shutting down",
+        }
+    }
+
+    pub fn code(self) -> ErrorCode {
+        match self {
+            Refusal::Running => ErrorCode::Busy,
+            Refusal::Tripped => ErrorCode::Tripped,
+            Refusal::NotRunning => ErrorCode::NoRun,
+            Refusal::OpenLoop => ErrorCode::OpenLoop,
+            Refusal::ShuttingDown => ErrorCode::ShuttingDown,
         }
     }
 }
@@ -74,9 +108,13 @@ pub enum Telemetry {
     Refused {
         command: &'static str,
         why: Refusal,
+        tag: Tag,
     },
+    /// The command was taken; for a start, `run` is the run it started.
     Accepted {
         command: &'static str,
+        tag: Tag,
+        run: Option<u64>,
     },
 }
 
@@ -97,7 +135,7 @@ pub enum OverrunPolicy {
 
 /// The queues' far ends, held by the I/O side.
 pub struct LoopEnds {
-    pub commands: Producer<RtCommand>,
+    pub commands: Producer<RtRequest>,
     pub telemetry: Consumer<Telemetry>,
     pub timing: Consumer<TickTiming>,
     pub finished: Consumer<Box<Experiment>>,
@@ -116,7 +154,7 @@ pub struct RtLoop<R: Rig> {
     policy: OverrunPolicy,
     watchdog_ticks: u64,
     idle_report_ticks: u64,
-    commands: Consumer<RtCommand>,
+    commands: Consumer<RtRequest>,
     telemetry: Producer<Telemetry>,
     timing: Producer<TickTiming>,
     finished: Producer<Box<Experiment>>,
@@ -125,7 +163,22 @@ pub struct RtLoop<R: Rig> {
     tick: u64,
     last_heartbeat_tick: u64,
     dropped: u64,
-    overrun_burst: u64,
+    /// The run that ended on this tick, announced once the tick's own timing is counted.
+    ended: Option<Ended>,
+    /// Overruns and worst wake-up lateness of the ticks of the run in progress (or just ended).
+    run_overruns: u64,
+    run_worst_late_ns: u64,
+    /// Told to end: the running experiment has been stopped and the loop returns once it has ended.
+    shutting_down: bool,
+}
+
+/// How a run ended, before its timing totals are added.
+#[derive(Debug, Clone, Copy)]
+struct Ended {
+    run: u64,
+    reason: EndReason,
+    samples: u64,
+    trip: Option<Trip>,
 }
 
 impl<R: Rig> RtLoop<R> {
@@ -151,17 +204,25 @@ impl<R: Rig> RtLoop<R> {
             tick: 0,
             last_heartbeat_tick: 0,
             dropped: 0,
-            overrun_burst: 0,
+            ended: None,
+            run_overruns: 0,
+            run_worst_late_ns: 0,
+            shutting_down: false,
         };
         (rt, LoopEnds { commands: cmd_tx, telemetry: tele_rx, timing: timing_rx, finished: fin_rx })
     }
 
-    /// Runs until `stop` is set or a Shutdown command arrives.
+    /// Runs until `stop` is set or a Shutdown command arrives; then a running experiment ends (reason
+    /// `shutdown`) on one last tick that commands the safe state and reports it, like every other
+    /// end of a run, and the loop returns with the rig in its safe state.
     pub fn run(mut self, stop: &Arc<AtomicBool>) -> R {
         let mut deadline = clock::now_ns() + self.period_ns;
         let mut last_woke = None;
-        while !stop.load(Ordering::Relaxed) {
+        loop {
             clock::sleep_until_ns(deadline);
+            if stop.load(Ordering::Relaxed) {
+                self.begin_shutdown();
+            }
             let woke = clock::now_ns();
             let late_ns = woke.saturating_sub(deadline);
             let period_ns = last_woke.map_or(0, |last| woke - last);
@@ -171,22 +232,32 @@ impl<R: Rig> RtLoop<R> {
             }
             let done = clock::now_ns();
             let overrun = done > deadline + self.period_ns;
+            // The hub reports overruns from these, coalesced (at most one event a second).
             let _ = self.timing.push(TickTiming { late_ns, period_ns, overrun });
+            self.count_run_timing(late_ns, overrun);
             deadline += self.period_ns;
-            if overrun {
-                self.overrun_burst += 1;
-                if self.policy == OverrunPolicy::Skip && done > deadline {
-                    let missed = (done - deadline) / self.period_ns + 1;
-                    deadline += missed * self.period_ns;
-                }
-            } else if self.overrun_burst > 0 {
-                let count = self.overrun_burst;
-                self.overrun_burst = 0;
-                self.emit(Telemetry::Event(CoreEvent::OverrunBurst { count }));
+            if overrun && self.policy == OverrunPolicy::Skip && done > deadline {
+                let missed = (done - deadline) / self.period_ns + 1;
+                deadline += missed * self.period_ns;
             }
         }
         self.rig_to_safe_state();
         self.rig
+    }
+
+    /// Adds a tick's timing to the run's totals, and announces a run that ended on this tick with them.
+    fn count_run_timing(&mut self, late_ns: u64, overrun: bool) {
+        if self.active.is_none() && self.ended.is_none() {
+            return;
+        }
+        self.run_overruns += u64::from(overrun);
+        self.run_worst_late_ns = self.run_worst_late_ns.max(late_ns);
+        if let Some(Ended { run, reason, samples, trip }) = self.ended.take() {
+            let overruns = std::mem::take(&mut self.run_overruns);
+            let worst_lateness_us = std::mem::take(&mut self.run_worst_late_ns) as f64 / 1000.0;
+            let event = CoreEvent::ExperimentEnded { run, reason, samples, trip, overruns, worst_lateness_us };
+            self.emit(Telemetry::Event(event));
+        }
     }
 
     fn rig_to_safe_state(&mut self) {
@@ -200,12 +271,22 @@ impl<R: Rig> RtLoop<R> {
         }
     }
 
-    /// One tick. Returns false when told to shut down.
-    pub fn step(&mut self) -> bool {
+    /// Stops the running experiment (if any) for good: no tick is skipped, so the next one ends it with
+    /// the safe command and its sample and `experiment_ended` go out.
+    fn begin_shutdown(&mut self) {
+        self.shutting_down = true;
+        if let Some((_, experiment)) = &mut self.active {
+            experiment.stop(StopReason::Shutdown);
+        }
+    }
+
+    /// One tick. Returns false, ticking nothing, once shutting down with no experiment left.
+    fn step(&mut self) -> bool {
         while let Ok(command) = self.commands.pop() {
-            if !self.handle(command) {
-                return false;
-            }
+            self.handle(command);
+        }
+        if self.shutting_down && self.active.is_none() {
+            return false;
         }
         if self.dropped > 0 && self.telemetry.slots() > 1 {
             let count = std::mem::take(&mut self.dropped);
@@ -256,11 +337,12 @@ impl<R: Rig> RtLoop<R> {
             Status::Stopped { reason: StopReason::Watchdog } => {
                 (EndReason::Watchdog, Some(Trip::without_value(TripReason::Watchdog, last.t_s)))
             }
+            Status::Stopped { reason: StopReason::Shutdown } => (EndReason::Shutdown, None),
         };
         if let Some(trip) = trip {
             self.latch(trip);
         }
-        self.emit(Telemetry::Event(CoreEvent::ExperimentEnded { run, reason, samples, trip }));
+        self.ended = Some(Ended { run, reason, samples, trip });
         // Freed on the I/O side; if that queue is full (it never should be) this tick pays the free.
         let _ = self.finished.push(experiment);
     }
@@ -272,20 +354,27 @@ impl<R: Rig> RtLoop<R> {
         }
     }
 
-    fn refuse(&mut self, command: &'static str, why: Refusal) {
-        self.emit(Telemetry::Refused { command, why });
-    }
-
-    fn handle(&mut self, command: RtCommand) -> bool {
+    /// Answers every command but heartbeats (and the shutdown): accepted, or refused and why.
+    fn handle(&mut self, RtRequest { tag, command }: RtRequest) {
+        let answer = |command: &'static str, refused: Option<Refusal>, run: Option<u64>| match refused {
+            Some(why) => Telemetry::Refused { command, why, tag },
+            None => Telemetry::Accepted { command, tag, run },
+        };
         match command {
             RtCommand::Heartbeat => self.last_heartbeat_tick = self.tick,
             RtCommand::Start { run, experiment, place_link_rad } => {
-                if self.active.is_some() {
-                    let _ = self.finished.push(experiment);
-                    self.refuse("start", Refusal::Running);
+                let refused = if self.shutting_down {
+                    Some(Refusal::ShuttingDown)
+                } else if self.active.is_some() {
+                    Some(Refusal::Running)
                 } else if self.trip.is_some() {
+                    Some(Refusal::Tripped)
+                } else {
+                    None
+                };
+                if refused.is_some() {
                     let _ = self.finished.push(experiment);
-                    self.refuse("start", Refusal::Tripped);
+                    self.emit(answer("start", refused, None));
                 } else {
                     if let Some(theta) = place_link_rad {
                         self.rig.place_link(theta);
@@ -293,6 +382,7 @@ impl<R: Rig> RtLoop<R> {
                     self.last_heartbeat_tick = self.tick;
                     let total_ticks = experiment.total_ticks();
                     self.active = Some((run, experiment));
+                    self.emit(answer("start", None, Some(run)));
                     self.emit(Telemetry::Event(CoreEvent::ExperimentStarted { run, total_ticks }));
                 }
             }
@@ -300,33 +390,128 @@ impl<R: Rig> RtLoop<R> {
                 Some((run, experiment)) => {
                     let run = *run;
                     if experiment.set_gains(gains) {
+                        self.emit(answer("set_gains", None, None));
                         self.emit(Telemetry::Event(CoreEvent::GainsChanged { run }));
                     } else {
-                        self.refuse("set_gains", Refusal::OpenLoop);
+                        self.emit(answer("set_gains", Some(Refusal::OpenLoop), None));
                     }
                 }
-                None => self.refuse("set_gains", Refusal::NotRunning),
+                None => self.emit(answer("set_gains", Some(Refusal::NotRunning), None)),
             },
             RtCommand::Stop => match &mut self.active {
-                Some((_, experiment)) => experiment.stop(StopReason::Stop),
-                None => self.refuse("stop", Refusal::NotRunning),
-            },
-            RtCommand::Estop => match &mut self.active {
-                Some((_, experiment)) => experiment.stop(StopReason::Estop),
-                None => {
-                    let t_s = self.tick as f64 * self.dt_s;
-                    self.latch(Trip::without_value(TripReason::Estop, t_s));
+                Some((_, experiment)) => {
+                    experiment.stop(StopReason::Stop);
+                    self.emit(answer("stop", None, None));
                 }
+                None => self.emit(answer("stop", Some(Refusal::NotRunning), None)),
             },
+            RtCommand::Estop => {
+                match &mut self.active {
+                    Some((_, experiment)) => experiment.stop(StopReason::Estop),
+                    None => {
+                        let t_s = self.tick as f64 * self.dt_s;
+                        self.latch(Trip::without_value(TripReason::Estop, t_s));
+                    }
+                }
+                self.emit(answer("estop", None, None));
+            }
             RtCommand::ClearTrip => {
+                self.emit(answer("clear_trip", None, None));
                 if self.trip.take().is_some() {
                     self.emit(Telemetry::Event(CoreEvent::TripCleared));
-                } else {
-                    self.emit(Telemetry::Accepted { command: "clear_trip" });
                 }
             }
-            RtCommand::Shutdown => return false,
+            RtCommand::Shutdown => self.begin_shutdown(),
         }
-        true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::muscle::MuscleId;
+    use crate::plant::{PlantConfig, SimRig};
+    use std::time::{Duration, Instant};
+
+    /// Runs a 30 s step on the real loop, ends it by `shutdown` after 100 samples, and returns the
+    /// samples, events and command answers it reported.
+    fn run_then(
+        shutdown: impl FnOnce(&mut LoopEnds, &Arc<AtomicBool>),
+    ) -> (Vec<Sample>, Vec<CoreEvent>, Vec<Telemetry>) {
+        let rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
+        let (rt, mut ends) = RtLoop::new(rig, 1000.0, 60.0, OverrunPolicy::CatchUp);
+        let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+            "muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30
+        }))
+        .unwrap();
+        let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
+        let start = RtCommand::Start { run: 1, experiment, place_link_rad: None };
+        assert!(ends.commands.push(RtRequest::untagged(start)).is_ok());
+        let stop = Arc::new(AtomicBool::new(false));
+        let loop_stop = stop.clone();
+        let handle = std::thread::spawn(move || rt.run(&loop_stop));
+        let (mut samples, mut events, mut answers) = (Vec::new(), Vec::new(), Vec::new());
+        let mut drain = |ends: &mut LoopEnds, samples: &mut Vec<Sample>| {
+            while let Ok(item) = ends.telemetry.pop() {
+                match item {
+                    Telemetry::Sample { sample, .. } => samples.push(sample),
+                    Telemetry::Event(event) => events.push(event),
+                    Telemetry::Reading(_) => {}
+                    answer => answers.push(answer),
+                }
+            }
+        };
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let mut shutdown = Some(shutdown);
+        while !ends.telemetry.is_abandoned() {
+            assert!(Instant::now() < deadline, "the loop did not end");
+            drain(&mut ends, &mut samples);
+            if samples.len() >= 100
+                && let Some(shutdown) = shutdown.take()
+            {
+                shutdown(&mut ends, &stop);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        drain(&mut ends, &mut samples);
+        handle.join().expect("the loop returns its rig");
+        (samples, events, answers)
+    }
+
+    /// Told to end, by command or by the stop flag, the loop ends the run with reason `shutdown` on
+    /// one more tick, whose sample commands the rig's safe state, then returns.
+    #[test]
+    fn a_shutdown_ends_the_run_on_a_tick_commanding_the_safe_state() {
+        let safe = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset())).safe_command();
+        let by_command = |ends: &mut LoopEnds, _: &Arc<AtomicBool>| {
+            assert!(ends.commands.push(RtRequest::untagged(RtCommand::Shutdown)).is_ok());
+            // A start behind it is refused, not run.
+            let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+                "muscle": "rub-125", "controller": {"kind": "pi"},
+                "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1
+            }))
+            .unwrap();
+            let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
+            let start = RtCommand::Start { run: 2, experiment, place_link_rad: None };
+            assert!(ends.commands.push(RtRequest { tag: Tag { conn: 3, id: Some(9) }, command: start }).is_ok());
+        };
+        let by_flag = |_: &mut LoopEnds, stop: &Arc<AtomicBool>| stop.store(true, Ordering::Relaxed);
+        for (how, (samples, events, answers)) in [("command", run_then(by_command)), ("flag", run_then(by_flag))] {
+            let last = samples.last().unwrap();
+            assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (safe.p1_pa, safe.p2_pa), "{how}");
+            assert!(samples[samples.len() - 2].p1_cmd_pa != safe.p1_pa, "{how}: commanding until then");
+            let Some(CoreEvent::ExperimentEnded { run: 1, reason, samples: count, .. }) = events.last() else {
+                panic!("{how}: {events:?}");
+            };
+            assert_eq!((*reason, *count), (EndReason::Shutdown, samples.len() as u64), "{how}");
+            assert!(samples.len() < 1000, "{how}: ended promptly, {} samples", samples.len());
+            if how == "command" {
+                let refused = answers.iter().any(|a| {
+                    matches!(a, Telemetry::Refused { why: Refusal::ShuttingDown, tag: Tag { id: Some(9), .. }, .. })
+                });
+                assert!(refused, "{answers:?}");
+            }
+        }
     }
 }
