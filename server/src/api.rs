@@ -11,7 +11,7 @@ use axum::extract::{State, WebSocketUpgrade};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use rt_core::protocol::ClientMessage;
-use rt_core::spec::ControllerSpec;
+use rt_core::spec::{ControllerSpec, ExperimentSpec};
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -119,8 +119,8 @@ pub async fn put_gains(
             running_run: None,
         });
     };
-    rig.send(ClientMessage::SetGains { controller: controller.clone() })?;
-    Ok(Json(json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains})))
+    rig.request(ClientMessage::SetGains { controller: controller.clone() }).await?;
+    Ok(Json(json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains, "acknowledged": true})))
 }
 
 #[utoipa::path(
@@ -129,9 +129,10 @@ pub async fn put_gains(
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop or clear-trip")),
     responses(
-        (status = 200, description = "Command sent to the core", body = crate::openapi::CommandSent),
+        (status = 200, description = "The core acknowledged the command", body = crate::openapi::CommandSent),
         (status = 404, description = "No such rig or command", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 409, description = "The core refused it: this server only observes the rig (another client controls it), or nothing to stop", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected, or its core did not answer within 2 s", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn rig_command(
@@ -145,8 +146,9 @@ pub async fn rig_command(
         "clear-trip" => ClientMessage::ClearTrip,
         other => return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip)"))),
     };
-    rig.send(message)?;
-    Ok(Json(json!({"rig": name, "command": command, "sent": true})))
+    // The answer says what the core did: its acknowledgement, or why not (409, 503).
+    rig.request(message).await?;
+    Ok(Json(json!({"rig": name, "command": command, "sent": true, "acknowledged": true})))
 }
 
 /// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is
@@ -189,6 +191,14 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
             },
         }
     }
+    // The same ranges every later stability check and description applies (rt-core's, once).
+    let number = |name: &str| parameters.get(name).and_then(Value::as_f64);
+    rt_core::spec::IdentifiedParameters {
+        kd_nm_per_rad: number("kd_nm_per_rad"),
+        c_nm_s_per_rad: number("c_nm_s_per_rad"),
+        kc_m3: number("kc_m3"),
+    }
+    .validate()?;
     let source_runs: Vec<i64> = match object.get("source_runs") {
         None | Some(Value::Null) => Vec::new(),
         Some(v) => serde_json::from_value(v.clone())
@@ -303,26 +313,19 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
             let rig = rig(&state, name)?;
-            // The rig's muscle and rate unless the description names them (then they must match).
             let description = rig.state.lock().await.description.clone();
-            let rate = description.as_ref().map(|d| d.rate_hz);
-            if let Some(d) = &description {
-                let object = body.as_object_mut().expect("checked above");
-                object.entry("muscle").or_insert(json!(d.muscle));
-                object.entry("rate_hz").or_insert(json!(d.rate_hz));
-            }
-            let (_, config) = simulate::prepare(&body)?;
-            if let Some(d) = &description {
-                d.check_envelope(&config.envelope)?; // the core refuses it too; this says so with a 422
-            }
-            if let Some(rate) = rate
-                && config.rate_hz != rate
-            {
-                return Err(ApiError::invalid(format!("rig {name} runs at {rate} Hz"), Some("rate_hz".into())));
-            }
+            let description =
+                description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
+            // The rig's muscle unless the description names one (then the rig's rules check it).
+            let object = body.as_object_mut().expect("checked above");
+            object.entry("muscle").or_insert(json!(description.muscle));
+            object.entry("rate_hz").or_insert(json!(description.rate_hz));
+            let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
+            // The start rules are rt-core's, the very ones the core applies.
+            let config = description.check_start(&spec)?;
             simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
             simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
-            rig.launch(&state.archive, &body, config).await?
+            rig.launch(&state.archive, &body, spec, config).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };

@@ -166,7 +166,10 @@ pub enum RigCommand {
 pub struct CommandSent {
     pub rig: String,
     pub command: RigCommand,
+    /// Always true: the command reached the core.
     pub sent: bool,
+    /// Always true: the core acknowledged it (a refusal is a problem document instead).
+    pub acknowledged: bool,
 }
 
 /// `PUT /rigs/{rig}/parameters`: identified parameters to save as the rig's own. Every number is

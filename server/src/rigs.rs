@@ -6,18 +6,23 @@
 //! channels. A core that dies is restarted (supervised rigs) or reconnected to (remote rigs); a run in
 //! progress at that moment ends `aborted`.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
 use std::process::Stdio;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use rt_core::client::Client;
 use rt_core::experiment::Sample;
-use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, CoreState, EndReason, LoopStats, RigDescription};
-use rt_core::spec::ExperimentConfig;
+use rt_core::protocol::{
+    ClientMessage, CoreEvent, CoreMessage, CoreState, EndReason, ErrorCode, LoopStats, RigDescription, Role,
+    StartRefusal,
+};
+use rt_core::spec::{ExperimentConfig, ExperimentSpec};
 use serde_json::json;
 use tokio::io::AsyncBufReadExt;
-use tokio::sync::{Mutex, broadcast, mpsc};
+use tokio::sync::{Mutex, broadcast, mpsc, oneshot};
 
 use crate::archive::{Archive, NewRun};
 use crate::error::ApiError;
@@ -61,13 +66,18 @@ pub struct RigState {
     pub core_pid: Option<u32>,
     pub active: Option<ActiveRun>,
     pub last_error: Option<String>,
+    /// Whether this server controls the core or only observes it (another client controls it).
+    pub role: Option<Role>,
 }
 
 pub struct RigHandle {
     pub name: String,
     pub source: RigSource,
     pub state: Mutex<RigState>,
-    commands: std::sync::Mutex<Option<std::sync::mpsc::Sender<ClientMessage>>>,
+    commands: std::sync::Mutex<Option<CommandSender>>,
+    /// Requests sent to the core and waiting for its answer, by request id.
+    replies: std::sync::Mutex<HashMap<u64, oneshot::Sender<Reply>>>,
+    next_request: AtomicU64,
     pub live: broadcast::Sender<LiveItem>,
     /// Live frames serialized once per rate for every viewer (see `live`).
     pub fanout: crate::live::Fanout,
@@ -79,6 +89,8 @@ const FLUSH_EVERY: Duration = Duration::from_millis(250);
 /// stopped and its samples spilled to a file.
 const ARCHIVE_GRACE: Duration = Duration::from_secs(2);
 const HEARTBEAT_EVERY: Duration = Duration::from_millis(50);
+/// How often a server that only observes a remote core tries again to take control of it.
+const RECLAIM_EVERY: Duration = Duration::from_secs(2);
 /// The bridge stops feeding the core's watchdog when the async side has been stuck this long.
 const STALL_LIMIT: Duration = Duration::from_secs(2);
 
@@ -90,18 +102,59 @@ impl RigHandle {
             source,
             state: Mutex::new(RigState::default()),
             commands: std::sync::Mutex::new(None),
+            replies: std::sync::Mutex::new(HashMap::new()),
+            next_request: AtomicU64::new(1),
             live,
             fanout: crate::live::Fanout::default(),
         })
     }
 
-    /// Sends a command to the core; 503 if the rig is not connected.
+    /// Sends a command to the core without waiting for its answer; 503 if the rig is not connected.
     pub fn send(&self, message: ClientMessage) -> Result<(), ApiError> {
+        self.send_with_id(None, message)
+    }
+
+    fn send_with_id(&self, id: Option<u64>, message: ClientMessage) -> Result<(), ApiError> {
         let guard = self.commands.lock().expect("not poisoned");
         match guard.as_ref() {
-            Some(tx) if tx.send(message).is_ok() => Ok(()),
+            Some(tx) if tx.send((id, message)).is_ok() => Ok(()),
             _ => Err(ApiError::Unavailable(format!("rig {} is not connected", self.name))),
         }
+    }
+
+    /// Sends a command and waits for the core's answer: its acknowledgement (with the core's run
+    /// number for a start), or the refusal it gave as a problem (409, 422 or 503; see
+    /// [`refusal`]). 503 when the core goes away or does not answer within [`REPLY_WITHIN`].
+    pub async fn request(&self, message: ClientMessage) -> Result<Option<u64>, ApiError> {
+        let id = self.next_request.fetch_add(1, Ordering::Relaxed);
+        let (tx, rx) = oneshot::channel();
+        self.replies.lock().expect("not poisoned").insert(id, tx);
+        let command = message.command();
+        if let Err(e) = self.send_with_id(Some(id), message) {
+            self.replies.lock().expect("not poisoned").remove(&id);
+            return Err(e);
+        }
+        let answer = tokio::time::timeout(REPLY_WITHIN, rx).await;
+        self.replies.lock().expect("not poisoned").remove(&id);
+        match answer {
+            Ok(Ok(Reply::Ack { run })) => Ok(run),
+            Ok(Ok(Reply::Refused { code, message, field })) => Err(refusal(&self.name, code, message, field)),
+            Ok(Err(_)) => Err(ApiError::Unavailable(format!(
+                "rig {}: the core went away before it answered {command}",
+                self.name
+            ))),
+            Err(_) => Err(ApiError::Unavailable(format!(
+                "rig {}: the core did not answer {command} within {} s",
+                self.name,
+                REPLY_WITHIN.as_secs()
+            ))),
+        }
+    }
+
+    /// Hands the core's answer to request `id` to whoever waits for it.
+    fn answer(&self, id: Option<u64>, reply: Reply) -> bool {
+        let waiting = id.and_then(|id| self.replies.lock().expect("not poisoned").remove(&id));
+        waiting.is_some_and(|tx| tx.send(reply).is_ok())
     }
 
     /// The rig as `GET /rigs/{rig}` shows it.
@@ -121,22 +174,30 @@ impl RigHandle {
             "trip": s.core.and_then(|c| c.trip),
             "tripped": s.core.is_some_and(|c| c.trip.is_some()),
             "running_run": s.active.as_ref().map(|a| a.run_id),
+            "role": s.role,
             "restarts": s.restarts,
             "core_pid": s.core_pid,
             "last_error": s.last_error,
         })
     }
 
-    /// Starts an experiment on this rig: one run at a time (409 naming the running run otherwise).
+    /// Starts an experiment on this rig (`config` from `RigDescription::check_start`): one run at a
+    /// time (409 naming the running run otherwise). Answers once the core has accepted the start;
+    /// a start it refuses leaves the run `aborted` with the core's reason, and that refusal is the
+    /// answer.
     pub async fn launch(
         &self,
         archive: &Archive,
         spec_json: &serde_json::Value,
+        spec: ExperimentSpec,
         config: ExperimentConfig,
     ) -> Result<i64, ApiError> {
         let mut state = self.state.lock().await;
         if !state.connected {
             return Err(ApiError::Unavailable(format!("rig {} is not connected", self.name)));
+        }
+        if state.role == Some(Role::Observer) {
+            return Err(self.observing());
         }
         if let Some(active) = &state.active {
             return Err(ApiError::Conflict {
@@ -149,18 +210,6 @@ impl RigHandle {
                 detail: format!("rig {} is tripped ({}): clear the trip first", self.name, trip.reason.as_str()),
                 running_run: None,
             });
-        }
-        let description = state.description.clone().ok_or_else(|| ApiError::Unavailable("rig not ready".into()))?;
-        if config.muscle != description.muscle {
-            return Err(ApiError::invalid(
-                format!("rig {} has {} muscles, not {}", self.name, description.muscle, config.muscle),
-                Some("muscle".into()),
-            ));
-        }
-        let spec: rt_core::spec::ExperimentSpec =
-            serde_json::from_value(spec_json.clone()).map_err(|e| ApiError::bad_request(e.to_string()))?;
-        if spec.plant != rt_core::spec::PlantSpec::default() {
-            return Err(ApiError::invalid(rt_core::serve::hub::PLANT_ON_A_RIG, Some("plant".into())));
         }
         let run_id = archive
             .create_run(NewRun {
@@ -177,12 +226,75 @@ impl RigHandle {
             .await?;
         state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None });
         drop(state);
-        if let Err(e) = self.send(ClientMessage::start(spec)) {
-            self.state.lock().await.active = None;
-            archive.finish_run(run_id, "aborted", Some("rig not connected"), &json!({}), &json!({})).await?;
-            return Err(e);
+        match self.request(ClientMessage::start(spec)).await {
+            Ok(core_run) => {
+                if let Some(active) = self.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
+                    active.core_run = active.core_run.or(core_run);
+                }
+                Ok(run_id)
+            }
+            Err(e) => {
+                let refused = self.state.lock().await.active.take_if(|a| a.run_id == run_id && a.core_run.is_none());
+                if refused.is_some() {
+                    archive.finish_run(run_id, "aborted", Some(&e.to_string()), &json!({}), &json!({})).await?;
+                    // Unanswered rather than refused: make sure nothing runs that nobody archives.
+                    if matches!(e, ApiError::Unavailable(_)) {
+                        let _ = self.send(ClientMessage::Stop);
+                    }
+                }
+                Err(e)
+            }
         }
-        Ok(run_id)
+    }
+
+    /// The 409 for commands while this server only observes the rig.
+    pub fn observing(&self) -> ApiError {
+        ApiError::Conflict {
+            detail: format!(
+                "this server only observes rig {}: another client controls its core; it takes control when that client leaves",
+                self.name
+            ),
+            running_run: None,
+        }
+    }
+}
+
+/// Commands to the bridge thread, with their request id when someone waits for the answer.
+type CommandSender = std::sync::mpsc::Sender<(Option<u64>, ClientMessage)>;
+
+/// What the core answered to a request.
+#[derive(Debug)]
+enum Reply {
+    Ack { run: Option<u64> },
+    Refused { code: ErrorCode, message: String, field: Option<String> },
+}
+
+/// How long a request waits for the core's answer.
+pub const REPLY_WITHIN: Duration = Duration::from_secs(2);
+
+/// The problem document for a refusal by the core (or by `check_start`): 409 for what the rig's
+/// state forbids now, 422 for what the request itself gets wrong, 503 for a core that cannot take
+/// it now, 500 for what would be this server's own bug (a frame it got wrong).
+pub fn refusal(rig: &str, code: ErrorCode, message: String, field: Option<String>) -> ApiError {
+    let detail = format!("rig {rig}: {message}");
+    match code {
+        ErrorCode::ReadOnly | ErrorCode::Busy | ErrorCode::Tripped | ErrorCode::NoRun | ErrorCode::OpenLoop => {
+            ApiError::Conflict { detail, running_run: None }
+        }
+        ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(detail, field),
+        ErrorCode::QueueFull | ErrorCode::ShuttingDown => ApiError::Unavailable(detail),
+        ErrorCode::Malformed | ErrorCode::Oversized | ErrorCode::Truncated | ErrorCode::Protocol => {
+            ApiError::Internal(anyhow::anyhow!("the core refused a frame of ours ({code:?}): {detail}"))
+        }
+    }
+}
+
+impl From<StartRefusal> for ApiError {
+    fn from(e: StartRefusal) -> ApiError {
+        match e.code {
+            ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(e.message, e.field),
+            _ => ApiError::Conflict { detail: e.message, running_run: None },
+        }
     }
 }
 
@@ -270,7 +382,7 @@ async fn connect(endpoint: &str, name: &str) -> anyhow::Result<Client> {
 /// has not shown life for [`STALL_LIMIT`]: a hung server lets the rig go safe.
 fn bridge(
     mut client: Client,
-    commands: std::sync::mpsc::Receiver<ClientMessage>,
+    commands: std::sync::mpsc::Receiver<(Option<u64>, ClientMessage)>,
     messages: mpsc::UnboundedSender<CoreMessage>,
     alive: Arc<Liveness>,
 ) {
@@ -278,8 +390,12 @@ fn bridge(
     loop {
         loop {
             match commands.try_recv() {
-                Ok(command) => {
-                    if client.send(&command).is_err() {
+                Ok((id, command)) => {
+                    let sent = match id {
+                        Some(id) => client.send_request(id, &command),
+                        None => client.send(&command),
+                    };
+                    if sent.is_err() {
                         return;
                     }
                 }
@@ -334,7 +450,12 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
         let mut state = rig.state.lock().await;
         state.connected = true;
         state.description = Some(client.rig.clone());
+        state.role = Some(client.role);
         state.last_error = None;
+    }
+    let observing = client.role == Role::Observer;
+    if observing {
+        tracing::warn!("rig {}: another client controls its core; this server only observes it", rig.name);
     }
     *rig.commands.lock().expect("not poisoned") = Some(cmd_tx.clone());
     let alive = Arc::new(Liveness::new());
@@ -345,6 +466,11 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     });
     let mut pending = Ingest::default();
     let mut flush = tokio::time::interval(FLUSH_EVERY);
+    // Observing a remote core another client controls: say hello again now and then, so this
+    // server takes control as soon as that client leaves.
+    let reclaim = observing && matches!(rig.source, RigSource::Remote { .. });
+    let reclaim_at = tokio::time::sleep(RECLAIM_EVERY);
+    tokio::pin!(reclaim_at);
     loop {
         tokio::select! {
             message = msg_rx.recv() => match message {
@@ -352,6 +478,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
                 None => break,
             },
             _ = flush.tick() => pending.flush(rig, archive).await,
+            _ = &mut reclaim_at, if reclaim => break,
         }
         alive.beat();
     }
@@ -360,8 +487,10 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
 
     pending.flush_last(rig, archive).await;
+    rig.replies.lock().expect("not poisoned").clear(); // their requests answer 503
     let mut state = rig.state.lock().await;
     state.connected = false;
+    state.role = None;
     if let Some(active) = state.active.take() {
         drop(state);
         end_run(rig, archive, &active, "aborted", Some("core connection lost")).await;
@@ -485,22 +614,19 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
             let _ = rig.live.send(LiveItem::Status(status));
         }
         CoreMessage::Event { event } => on_event(rig, archive, pending, event).await,
-        CoreMessage::Error { message, .. } => {
-            let mut state = rig.state.lock().await;
-            state.last_error = Some(message.clone());
-            // A start the core refused leaves the queued run behind: it ends aborted.
-            let refused =
-                state.active.as_ref().filter(|a| a.core_run.is_none() && message.starts_with("start")).cloned();
-            if refused.is_some() {
-                state.active = None;
+        CoreMessage::Error { code, message, field, id } => {
+            rig.state.lock().await.last_error = Some(message.clone());
+            let event = json!({"kind": "error", "code": code, "message": message});
+            // Whoever sent the request acts on the refusal (a refused start ends its run aborted).
+            if !rig.answer(id, Reply::Refused { code, message, field }) {
+                tracing::warn!("rig {}: the core refused an unawaited request: {event}", rig.name);
             }
-            drop(state);
-            if let Some(active) = refused {
-                end_run(rig, archive, &active, "aborted", Some(&message)).await;
-            }
-            let _ = rig.live.send(LiveItem::Event(json!({"kind": "error", "message": message})));
+            let _ = rig.live.send(LiveItem::Event(event));
         }
-        CoreMessage::Hello { .. } | CoreMessage::Ack { .. } => {}
+        CoreMessage::Ack { id, run, .. } => {
+            rig.answer(id, Reply::Ack { run });
+        }
+        CoreMessage::Hello { .. } => {}
     }
 }
 

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use reqwest::StatusCode;
 use reqwest::header::{ACCEPT_ENCODING, CONTENT_ENCODING};
+use rt_core::protocol::{ClientMessage, ClientRequest, CoreMessage, ErrorCode, FrameDecoder, PROTOCOL_VERSION, Role};
 use serde_json::{Value, json};
 use system_tests::Server;
 
@@ -300,4 +301,144 @@ async fn runs_that_would_not_fit_on_disk_are_refused_up_front() {
     let (status, problem) = server.post_json(&client, "/api/v1/batches", sweep(2, 1.0)).await;
     assert_eq!(status, StatusCode::INSUFFICIENT_STORAGE, "{problem}");
     assert_eq!(server.get_json(&client, "/api/v1/runs").await["total"], 0, "nothing was recorded");
+}
+
+#[tokio::test]
+async fn a_command_reply_says_what_the_core_did_and_control_is_reclaimed() {
+    let core = system_tests::Core::start(&["--tcp", "127.0.0.1:0"]);
+    let endpoint = core.tcp_endpoint().expect("a TCP core");
+    // Another client holds control of the core before the server connects.
+    let holder = rt_core::client::Client::connect(&endpoint, "another console").expect("control");
+    assert_eq!(holder.role, rt_core::protocol::Role::Control);
+    let server = Server::start_with(&["--rig", &format!("lab={endpoint}")]);
+    let client = reqwest::Client::new();
+    let rig = server.poll(&client, "/api/v1/rigs/lab", Duration::from_secs(10), |r| r["connected"] == true).await;
+    assert_eq!(rig["role"], "observer", "the console can tell it only observes: {rig}");
+
+    // E-STOP is never gated by role: the core obeys it and the reply says so.
+    let (status, reply) = server.post_json(&client, "/api/v1/rigs/lab/estop", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{reply}");
+    assert_eq!((&reply["sent"], &reply["acknowledged"]), (&json!(true), &json!(true)));
+    server.poll(&client, "/api/v1/rigs/lab", Duration::from_secs(5), |r| r["tripped"] == true).await;
+    // Anything else the core refuses, and the reply is that refusal, not "sent".
+    let (status, problem) = server.post_json(&client, "/api/v1/rigs/lab/clear-trip", json!({})).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("read-only"), "{problem}");
+    let launch = json!({"rig": "lab", "mode": "realtime", "controller": {"kind": "pi"},
+                        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
+    let (status, problem) = server.post_json(&client, "/api/v1/experiments", launch.clone()).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("only observes"), "{problem}");
+
+    // The other client leaves: the server takes control and its commands are obeyed.
+    drop(holder);
+    server.poll(&client, "/api/v1/rigs/lab", Duration::from_secs(10), |r| r["role"] == "control").await;
+    let (status, reply) = server.post_json(&client, "/api/v1/rigs/lab/clear-trip", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{reply}");
+    assert_eq!(reply["acknowledged"], true);
+    let (status, problem) = server.post_json(&client, "/api/v1/rigs/lab/stop", json!({})).await;
+    assert_eq!(status, StatusCode::CONFLICT, "nothing to stop, and the core says so: {problem}");
+    let run = server.run_to_end(&client, launch, Duration::from_secs(10)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+}
+
+/// A stand-in core on TCP that speaks the real protocol (rt-core's codec) and answers every
+/// `start` with the next of `refusals` (`None`: no answer at all), so each refusal path can be
+/// driven end to end. Returns its endpoint.
+fn refusing_core(refusals: Vec<Option<(ErrorCode, Option<&'static str>)>>) -> String {
+    use std::io::{Read, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a port");
+    let endpoint = format!("tcp://{}", listener.local_addr().expect("an address"));
+    std::thread::spawn(move || {
+        let Ok((mut stream, _)) = listener.accept() else { return };
+        let rig = rt_core::serve::describe_sim("fake", rt_core::muscle::MuscleId::Rub125, 1000.0, 0.25);
+        let mut decoder = FrameDecoder::new();
+        let mut refusals = refusals.into_iter();
+        let mut buffer = [0u8; 65536];
+        while let Ok(n @ 1..) = stream.read(&mut buffer) {
+            decoder.push(&buffer[..n]);
+            while let Some(Ok(ClientRequest { id, message })) = decoder.next_message::<ClientRequest>() {
+                let reply = match message {
+                    ClientMessage::Hello { .. } => Some(CoreMessage::Hello {
+                        protocol: PROTOCOL_VERSION,
+                        rig: rig.clone(),
+                        role: Role::Control,
+                        id,
+                    }),
+                    ClientMessage::Start { .. } => refusals.next().flatten().map(|(code, field)| CoreMessage::Error {
+                        code,
+                        message: format!("start: refused by the stand-in core ({code:?})"),
+                        field: field.map(str::to_string),
+                        id,
+                    }),
+                    _ => None,
+                };
+                if let Some(reply) = reply
+                    && stream.write_all(&rt_core::protocol::encode(&reply)).is_err()
+                {
+                    return;
+                }
+            }
+        }
+    });
+    endpoint
+}
+
+#[tokio::test]
+async fn every_start_the_core_refuses_ends_aborted_with_its_reason_at_once() {
+    let cases = [
+        (Some((ErrorCode::Busy, None)), 409),
+        (Some((ErrorCode::Tripped, None)), 409),
+        (Some((ErrorCode::Invalid, Some("reference.amplitude_deg"))), 422),
+        (Some((ErrorCode::WrongRig, Some("muscle"))), 422),
+        (Some((ErrorCode::QueueFull, None)), 503),
+        (Some((ErrorCode::ShuttingDown, None)), 503),
+        (None, 503),
+    ];
+    let endpoint = refusing_core(cases.iter().map(|(refusal, _)| *refusal).collect());
+    let server = Server::start_with(&["--rig", &format!("lab={endpoint}")]);
+    let client = reqwest::Client::new();
+    server.poll(&client, "/api/v1/rigs/lab", Duration::from_secs(10), |r| r["connected"] == true).await;
+    let launch = json!({"rig": "lab", "mode": "realtime", "controller": {"kind": "pi"},
+                        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
+    for (i, (refusal, status)) in cases.into_iter().enumerate() {
+        let asked = std::time::Instant::now();
+        let (got, problem) = server.post_json(&client, "/api/v1/experiments", launch.clone()).await;
+        assert_eq!(got.as_u16(), status, "{refusal:?}: {problem}");
+        if let Some((_, Some(field))) = refusal {
+            assert_eq!(problem["field"], field, "{problem}");
+        }
+        // The run it recorded is already closed, with the core's reason (or the silence).
+        let runs = server.get_json(&client, "/api/v1/runs?limit=1").await;
+        let run = &runs["runs"][0];
+        assert_eq!(runs["total"], i + 1, "{runs}");
+        assert_eq!(run["status"], "aborted", "{refusal:?}: {run}");
+        let reason = run["end_reason"].as_str().unwrap_or_default();
+        match refusal {
+            Some(_) => assert!(reason.contains("refused by the stand-in core"), "{reason}"),
+            None => assert!(reason.contains("did not answer"), "{reason}"),
+        }
+        let waited = asked.elapsed();
+        let limit = if refusal.is_some() { Duration::from_secs(1) } else { Duration::from_secs(3) };
+        assert!(waited < limit, "{refusal:?} answered after {waited:?}");
+        let rig = server.get_json(&client, "/api/v1/rigs/lab").await;
+        assert_eq!(rig["running_run"], Value::Null, "the rig is free again: {rig}");
+    }
+}
+
+#[tokio::test]
+async fn rig_parameters_are_held_to_the_ranges_every_stability_check_applies() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    let stiff = json!({"kd_nm_per_rad": 2e4, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
+    let (status, problem) = server.put_json(&client, "/api/v1/rigs/sim/parameters", stiff).await;
+    assert_eq!((status, &problem["field"]), (StatusCode::UNPROCESSABLE_ENTITY, &json!("kd_nm_per_rad")), "{problem}");
+    // What is saved, a stability check with it accepts.
+    let fine = json!({"kd_nm_per_rad": 9e3, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
+    let (status, saved) = server.put_json(&client, "/api/v1/rigs/sim/parameters", fine.clone()).await;
+    assert_eq!(status, StatusCode::OK, "{saved}");
+    let analysis = json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                          "duration_s": 3, "plant": fine});
+    let (status, answer) = server.post_json(&client, "/api/v1/analysis", analysis).await;
+    assert_eq!(status, StatusCode::OK, "{answer}");
 }

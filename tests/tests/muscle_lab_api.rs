@@ -408,11 +408,12 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
     let (status, problem) = server.put_json(&client, "/api/v1/rigs/nope/parameters", json!({})).await;
     assert_eq!(status, StatusCode::NOT_FOUND, "{problem}");
 
-    // The static segment does not shadow the rig commands beside it.
+    // The static segment does not shadow the rig commands beside it: the stop reaches the core,
+    // which says there is nothing to stop.
     server.wait_for_rig(&client).await;
-    let (status, sent) = server.post_json(&client, "/api/v1/rigs/sim/stop", json!({})).await;
-    assert_eq!(status, StatusCode::OK, "{sent}");
-    assert_eq!(sent, json!({"rig": "sim", "command": "stop", "sent": true}));
+    let (status, problem) = server.post_json(&client, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("stop: no experiment is running"), "{problem}");
 }
 
 #[tokio::test]

@@ -110,7 +110,7 @@ fn every_refusal_names_its_request_and_carries_its_code() {
     let core = Core::start(&[]);
     let mut controller = control(&core);
     let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
-    assert_eq!(refusal(&mut observer, 1, &ClientMessage::Estop), (ErrorCode::ReadOnly, None));
+    assert_eq!(refusal(&mut observer, 1, &ClientMessage::ClearTrip), (ErrorCode::ReadOnly, None));
 
     let gains = ClientMessage::SetGains { controller: ControllerSpec::Pi { kp: Some(70.0), ki: None } };
     assert_eq!(refusal(&mut controller, 2, &gains), (ErrorCode::NoRun, None));
@@ -293,16 +293,29 @@ fn a_second_client_observes_read_only() {
     let mut controller = control(&core);
     let mut observer = Client::connect(&core.endpoint(), "observer").unwrap();
     assert_eq!(observer.role, Role::Observer);
-    observer.send(&ClientMessage::Estop).unwrap();
+    observer.send(&ClientMessage::ClearTrip).unwrap();
     let refused = follow(&mut observer, Duration::from_millis(500), false, |_, _| {});
     assert!(refused.errors.iter().any(|e| e.contains("read-only")), "{:?}", refused.errors);
 
     controller.send(&ClientMessage::start(step(0.5))).unwrap();
-    let watched = std::thread::spawn(move || follow(&mut observer, Duration::from_secs(5), false, |_, _| {}));
+    let watched = std::thread::spawn(move || {
+        let watched = follow(&mut observer, Duration::from_secs(5), false, |_, _| {});
+        (watched, observer)
+    });
     let run = follow(&mut controller, Duration::from_secs(5), true, |_, _| {});
     assert_eq!(run.ended, Some((EndReason::Completed, 500)));
-    let watched = watched.join().unwrap();
+    let (watched, mut observer) = watched.join().unwrap();
     assert_eq!(watched.samples.len(), 500, "the observer sees every sample too");
+
+    // A safety stop is never gated by role: the observer's E-STOP is obeyed and acknowledged.
+    observer.send_request(9, &ClientMessage::Estop).unwrap();
+    match answer(&mut observer, 9, |_| {}) {
+        CoreMessage::Ack { command, .. } => assert_eq!(command, "estop"),
+        other => panic!("the observer's estop was not acknowledged: {other:?}"),
+    }
+    controller.send(&ClientMessage::start(step(0.5))).unwrap();
+    let refused = follow(&mut controller, Duration::from_millis(500), true, |_, _| {});
+    assert!(refused.errors.iter().any(|e| e.contains("trip")), "tripped by the observer: {:?}", refused.errors);
 }
 
 #[test]

@@ -260,6 +260,8 @@ impl Hub {
             (Some(_), ClientMessage::Hello { .. }) => {
                 self.refuse(tag, ErrorCode::Protocol, None, "already said hello".into())
             }
+            // A safety stop is never gated by role: any connected client may press E-STOP.
+            (Some(Role::Observer), ClientMessage::Estop) => self.command(tag, ClientMessage::Estop),
             (Some(Role::Observer), message) => {
                 let message = format!("{}: read-only: another client controls this rig", message.command());
                 self.refuse(tag, ErrorCode::ReadOnly, None, message)

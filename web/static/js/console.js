@@ -38,6 +38,11 @@ function showStatus(rig) {
     dd.textContent = rig.connected ? 'connected' : 'disconnected';
     dd.className = rig.connected ? 'ok' : 'bad';
   }
+  if ('role' in rig) {
+    const observing = rig.role === 'observer';
+    $('#observing').hidden = !observing;
+    if (observing) { $('#st-connected').textContent = 'observing only'; $('#st-connected').className = 'bad'; }
+  }
   if (rig.muscle) $('#st-muscle').textContent = rig.muscle.toUpperCase();
   if (rig.loop && rig.loop.ticks) {
     const rate = ui.description ? `${fmt(ui.description.rate_hz, 0)} Hz` : '';
@@ -364,7 +369,7 @@ function fieldInput(field) {
 async function command(name) {
   try {
     await api(`/rigs/${ui.rig}/${name}`, { method: 'POST' });
-    toast(name === 'estop' ? 'E-STOP sent: both muscles to P0' : `${name} sent`);
+    toast(name === 'estop' ? 'E-STOP acknowledged by the core: both muscles to P0' : `${name}: acknowledged by the core`);
   } catch (e) {
     toast(`${name}: ${e.message}`, { error: true });
   }
