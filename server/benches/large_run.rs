@@ -41,7 +41,7 @@ async fn archive_an_hour(dir: &std::path::Path) -> i64 {
             controller_kind: Some("pi"),
             reference_kind: "sine",
             rate_hz: 1000.0,
-            status: "running",
+            status: muscle_lab::status::RunStatus::Running,
             batch_id: None,
         })
         .await
@@ -65,7 +65,8 @@ async fn archive_an_hour(dir: &std::path::Path) -> i64 {
             .collect();
         archive.append_samples(id, &samples).await.unwrap();
     }
-    archive.finish_run(id, "completed", Some("completed"), &json!({}), &json!({})).await.unwrap();
+    use muscle_lab::status::{RunEnd, RunStatus};
+    archive.finish_run(id, RunStatus::Completed, RunEnd::Completed, None, &json!({}), &json!({})).await.unwrap();
     archive.pool.close().await;
     id
 }

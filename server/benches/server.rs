@@ -181,7 +181,7 @@ async fn ingest() -> Value {
             controller_kind: None,
             reference_kind: "step",
             rate_hz: 1000.0,
-            status: "running",
+            status: muscle_lab::status::RunStatus::Running,
             batch_id: None,
         })
         .await

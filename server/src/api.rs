@@ -19,6 +19,7 @@ use crate::AppState;
 use crate::archive::RunFilter;
 use crate::error::{ApiError, ApiResult};
 use crate::rigs::RigHandle;
+use crate::status::RunStatus;
 use crate::{download, live, mcap_export, series, simulate};
 
 // The extractors handlers use: axum's, with their rejections turned into problem documents (see
@@ -339,6 +340,7 @@ pub struct RunsQuery {
     /// `pi`, `pi_ff`, or `none` for open-loop runs.
     controller: Option<String>,
     reference: Option<String>,
+    /// queued, running, completed, stopped, tripped, aborted or interrupted.
     status: Option<String>,
     tag: Option<String>,
     text: Option<String>,
@@ -372,7 +374,12 @@ pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>
         muscle: q.muscle,
         controller: q.controller,
         reference: q.reference,
-        status: q.status,
+        status: q.status.map(|s| serde_json::from_value::<RunStatus>(json!(s))).transpose().map_err(|_| {
+            ApiError::invalid(
+                "status must be one of queued, running, completed, stopped, tripped, aborted, interrupted",
+                Some("status".into()),
+            )
+        })?,
         tag: q.tag,
         text: q.text,
         from: q.from,

@@ -15,6 +15,8 @@ use serde::Serialize;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{QueryBuilder, Row};
 
+use crate::status::{RunEnd, RunStatus};
+
 /// Columns of a chunk, in storage order.
 pub const COLUMNS: [&str; 14] = [
     "t_s",
@@ -123,7 +125,7 @@ pub struct NewRun<'a> {
     pub controller_kind: Option<&'a str>,
     pub reference_kind: &'a str,
     pub rate_hz: f64,
-    pub status: &'a str,
+    pub status: RunStatus,
     pub batch_id: Option<i64>,
 }
 
@@ -134,8 +136,10 @@ pub struct RunRecord {
     pub rig: Option<String>,
     pub muscle: String,
     pub mode: String,
-    pub status: String,
-    pub end_reason: Option<String>,
+    pub status: RunStatus,
+    pub end_reason: Option<RunEnd>,
+    /// What a person should know about the end: a core's refusal, the error that aborted it.
+    pub end_detail: Option<String>,
     pub spec: serde_json::Value,
     pub controller_kind: Option<String>,
     pub reference_kind: String,
@@ -172,7 +176,7 @@ pub struct RunFilter {
     pub muscle: Option<String>,
     pub controller: Option<String>,
     pub reference: Option<String>,
-    pub status: Option<String>,
+    pub status: Option<RunStatus>,
     pub tag: Option<String>,
     pub text: Option<String>,
     pub from: Option<String>,
@@ -217,7 +221,7 @@ impl Archive {
             // It ended when its last archived sample was taken, not when the server came back.
             let last_s = self.time_span(id).await?.map_or(0.0, |(_, last)| last);
             sqlx::query(
-                "UPDATE runs SET status = 'interrupted', end_reason = 'server restarted', ended_at = ? WHERE id = ?",
+                "UPDATE runs SET status = 'interrupted', end_reason = 'server_restarted', ended_at = ? WHERE id = ?",
             )
             .bind(after_seconds(&started, last_s).unwrap_or(started))
             .bind(id)
@@ -229,7 +233,7 @@ impl Archive {
 
     pub async fn create_run(&self, run: NewRun<'_>) -> sqlx::Result<i64> {
         let now = now();
-        let started = (run.status == "running").then(|| now.clone());
+        let started = (run.status == RunStatus::Running).then(|| now.clone());
         let row = sqlx::query(
             "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
                                rate_hz, created_at, started_at, status, batch_id)
@@ -287,16 +291,19 @@ impl Archive {
     pub async fn finish_run(
         &self,
         id: i64,
-        status: &str,
-        end_reason: Option<&str>,
+        status: RunStatus,
+        end: RunEnd,
+        detail: Option<&str>,
         metrics: &serde_json::Value,
         identification: &serde_json::Value,
     ) -> sqlx::Result<()> {
         sqlx::query(
-            "UPDATE runs SET status = ?, end_reason = ?, ended_at = ?, metrics = ?, identification = ? WHERE id = ?",
+            "UPDATE runs SET status = ?, end_reason = ?, end_detail = ?, ended_at = ?, metrics = ?, identification = ?
+             WHERE id = ?",
         )
         .bind(status)
-        .bind(end_reason)
+        .bind(end)
+        .bind(detail)
         .bind(now())
         .bind(metrics.to_string())
         .bind(identification.to_string())
@@ -536,7 +543,7 @@ pub struct BatchSummary {
     pub request: serde_json::Value,
 }
 
-const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, spec, controller_kind, reference_kind, \
+const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, end_detail, spec, controller_kind, reference_kind, \
     software_version, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id";
 
 fn json_column(row: &sqlx::sqlite::SqliteRow, name: &str) -> serde_json::Value {
@@ -553,6 +560,7 @@ fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
         mode: row.get("mode"),
         status: row.get("status"),
         end_reason: row.get("end_reason"),
+        end_detail: row.get("end_detail"),
         spec: json_column(row, "spec"),
         controller_kind: row.get("controller_kind"),
         reference_kind: row.get("reference_kind"),
@@ -585,7 +593,9 @@ fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
         _ => eq(q, "controller_kind", &f.controller),
     }
     eq(q, "reference_kind", &f.reference);
-    eq(q, "status", &f.status);
+    if let Some(status) = f.status {
+        q.push(" AND status = ").push_bind(status);
+    }
     eq(q, "rig", &f.rig);
     if let Some(tag) = &f.tag {
         q.push(" AND EXISTS (SELECT 1 FROM json_each(runs.tags) WHERE json_each.value = ")

@@ -15,6 +15,7 @@ pub mod pages;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
+pub mod status;
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;

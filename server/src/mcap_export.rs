@@ -92,7 +92,7 @@ pub fn write_run(
             ("description", run.spec.to_string()),
             ("muscle", run.muscle.clone()),
             ("mode", run.mode.clone()),
-            ("status", run.status.clone()),
+            ("status", serde_json::to_value(run.status)?.as_str().unwrap_or_default().to_string()),
             ("software_version", run.software_version.clone()),
         ],
     ))?;

@@ -16,8 +16,7 @@ use std::time::Duration;
 use rt_core::client::Client;
 use rt_core::experiment::Sample;
 use rt_core::protocol::{
-    ClientMessage, CoreEvent, CoreMessage, CoreState, EndReason, ErrorCode, LoopStats, RigDescription, Role,
-    StartRefusal,
+    ClientMessage, CoreEvent, CoreMessage, CoreState, ErrorCode, LoopStats, RigDescription, Role, StartRefusal,
 };
 use rt_core::spec::{ExperimentConfig, ExperimentSpec};
 use serde_json::json;
@@ -26,6 +25,7 @@ use tokio::sync::{Mutex, broadcast, mpsc, oneshot};
 
 use crate::archive::{Archive, NewRun};
 use crate::error::ApiError;
+use crate::status::{RunEnd, RunStatus};
 
 /// What live viewers receive.
 #[derive(Debug, Clone)]
@@ -220,7 +220,7 @@ impl RigHandle {
                 controller_kind: spec.controller.as_ref().map(|c| c.kind()),
                 reference_kind: spec.reference.kind(),
                 rate_hz: config.rate_hz,
-                status: "queued",
+                status: RunStatus::Queued,
                 batch_id: None,
             })
             .await?;
@@ -236,7 +236,10 @@ impl RigHandle {
             Err(e) => {
                 let refused = self.state.lock().await.active.take_if(|a| a.run_id == run_id && a.core_run.is_none());
                 if refused.is_some() {
-                    archive.finish_run(run_id, "aborted", Some(&e.to_string()), &json!({}), &json!({})).await?;
+                    let detail = e.to_string();
+                    archive
+                        .finish_run(run_id, RunStatus::Aborted, RunEnd::Refused, Some(&detail), &json!({}), &json!({}))
+                        .await?;
                     // Unanswered rather than refused: make sure nothing runs that nobody archives.
                     if matches!(e, ApiError::Unavailable(_)) {
                         let _ = self.send(ClientMessage::Stop);
@@ -493,7 +496,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     state.role = None;
     if let Some(active) = state.active.take() {
         drop(state);
-        end_run(rig, archive, &active, "aborted", Some("core connection lost")).await;
+        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost).await;
     }
 }
 
@@ -662,17 +665,12 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
             drop(state);
             if let Some(active) = active {
                 run_id = Some(active.run_id);
-                let (status, end_reason) = match reason {
-                    _ if active.spilled_to.is_some() => ("aborted", "archive_failed"),
-                    EndReason::Completed => ("completed", "completed"),
-                    EndReason::Stopped => ("stopped", "stop"),
-                    EndReason::Estop => ("stopped", "estop"),
-                    EndReason::Watchdog => ("tripped", "watchdog"),
-                    EndReason::Tripped => ("tripped", trip.map_or("tripped", |t| t.reason.as_str())),
-                    EndReason::Shutdown => ("interrupted", "core shut down"),
+                let (status, end) = match active.spilled_to {
+                    Some(_) => (RunStatus::Aborted, RunEnd::ArchiveFailed),
+                    None => crate::status::from_core(reason, trip),
                 };
                 let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
-                end_run(rig, archive, &active, status, Some(end_reason)).await;
+                end_run(rig, archive, &active, status, end).await;
                 let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
                 return;
             }
@@ -691,7 +689,7 @@ fn with_run(mut body: serde_json::Value, run_id: Option<i64>) -> serde_json::Val
 }
 
 /// Closes a run: metrics from the archived samples, then the final status.
-async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status: &str, end_reason: Option<&str>) {
+async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status: RunStatus, end: RunEnd) {
     let samples = archive.samples(active.run_id).await.unwrap_or_default();
     let config = active.config.clone();
     let (metrics, identification) = tokio::task::spawn_blocking(move || {
@@ -701,7 +699,7 @@ async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status:
     })
     .await
     .unwrap_or_default();
-    if let Err(e) = archive.finish_run(active.run_id, status, end_reason, &metrics, &identification).await {
+    if let Err(e) = archive.finish_run(active.run_id, status, end, None, &metrics, &identification).await {
         tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
     }
 }

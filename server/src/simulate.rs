@@ -13,6 +13,7 @@ use tokio::sync::Semaphore;
 
 use crate::archive::{Archive, NewRun};
 use crate::error::ApiError;
+use crate::status::{RunEnd, RunStatus};
 
 /// Validates a description for simulation: the config, ready to run.
 pub fn prepare(spec_json: &Value) -> Result<(ExperimentSpec, ExperimentConfig), ApiError> {
@@ -38,7 +39,7 @@ pub async fn create(
             controller_kind: spec.controller.as_ref().map(|c| c.kind()),
             reference_kind: spec.reference.kind(),
             rate_hz: config.rate_hz,
-            status: "running",
+            status: RunStatus::Running,
             batch_id,
         })
         .await?)
@@ -173,24 +174,29 @@ pub async fn run_on_worker(
     let _permit = queue.workers.clone().acquire_owned().await;
     if let Err(e) = execute(&archive, run_id, config).await {
         tracing::error!("simulated run {run_id} failed: {e:#}");
-        let _ = archive.finish_run(run_id, "aborted", Some("simulation failed"), &json!({}), &json!({})).await;
+        let detail = format!("{e:#}");
+        let _ = archive
+            .finish_run(run_id, RunStatus::Aborted, RunEnd::SimulationFailed, Some(&detail), &json!({}), &json!({}))
+            .await;
     }
 }
 
 /// Runs a recorded simulated run to its end and archives samples, metrics and status.
 async fn execute(archive: &Archive, run_id: i64, config: ExperimentConfig) -> anyhow::Result<()> {
-    let (samples, summary) = tokio::task::spawn_blocking(move || {
+    let (samples, summary, run_status) = tokio::task::spawn_blocking(move || {
         let run = runner::simulate(&config);
         let summary = RunSummary::new(&config, &run.samples, run.status);
-        (run.samples, summary)
+        (run.samples, summary, run.status)
     })
     .await?;
     archive.append_samples(run_id, &samples).await?;
     let metrics = serde_json::to_value(&summary.metrics)?;
     let identification = serde_json::to_value(&summary.identification)?;
-    let status = if summary.status == "tripped" { "tripped" } else { "completed" };
-    let end_reason = summary.trip.unwrap_or("completed");
-    archive.finish_run(run_id, status, Some(end_reason), &metrics, &identification).await?;
+    let (status, end) = match run_status {
+        rt_core::experiment::Status::Tripped { trip } => (RunStatus::Tripped, RunEnd::of_trip(trip.reason)),
+        _ => (RunStatus::Completed, RunEnd::Completed),
+    };
+    archive.finish_run(run_id, status, end, None, &metrics, &identification).await?;
     Ok(())
 }
 

@@ -182,7 +182,7 @@ async fn an_interrupted_run_ends_when_its_last_sample_was_taken() {
     tokio::time::sleep(Duration::from_secs(3)).await;
     let server = Server::start_in(dir.path());
     let run = server.get_json(&client, &format!("/api/v1/runs/{id}")).await;
-    assert_eq!(run["status"], "interrupted", "{run}");
+    assert_eq!((&run["status"], &run["end_reason"]), (&json!("interrupted"), &json!("server_restarted")), "{run}");
     let parse = |key: &str| {
         let text = run[key].as_str().unwrap_or_else(|| panic!("{key} in {run}"));
         time::OffsetDateTime::parse(text, &time::format_description::well_known::Rfc3339).expect("RFC 3339")
@@ -413,7 +413,8 @@ async fn every_start_the_core_refuses_ends_aborted_with_its_reason_at_once() {
         let run = &runs["runs"][0];
         assert_eq!(runs["total"], i + 1, "{runs}");
         assert_eq!(run["status"], "aborted", "{refusal:?}: {run}");
-        let reason = run["end_reason"].as_str().unwrap_or_default();
+        assert_eq!(run["end_reason"], "refused", "{run}");
+        let reason = run["end_detail"].as_str().unwrap_or_default();
         match refusal {
             Some(_) => assert!(reason.contains("refused by the stand-in core"), "{reason}"),
             None => assert!(reason.contains("did not answer"), "{reason}"),
