@@ -108,10 +108,7 @@ pub async fn put_gains(
     let rig = rig(&state, &name)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
         .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
-    let (muscle, running) = {
-        let state = rig.state.lock().await;
-        (state.description.as_ref().map(|d| d.muscle), state.active.as_ref().map(|a| a.run_id))
-    };
+    let (muscle, running) = (rig.description().await.map(|d| d.muscle), rig.running_run().await);
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
     let Some(run_id) = running else {
@@ -314,7 +311,7 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
             let rig = rig(&state, name)?;
-            let description = rig.state.lock().await.description.clone();
+            let description = rig.description().await;
             let description =
                 description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
             // The rig's muscle unless the description names one (then the rig's rules check it).

@@ -443,3 +443,20 @@ async fn rig_parameters_are_held_to_the_ranges_every_stability_check_applies() {
     let (status, answer) = server.post_json(&client, "/api/v1/analysis", analysis).await;
     assert_eq!(status, StatusCode::OK, "{answer}");
 }
+
+#[tokio::test]
+async fn a_realtime_run_is_marked_running_with_its_start_time() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    let running =
+        server.poll(&client, &format!("/api/v1/runs/{id}"), Duration::from_secs(5), |r| r["status"] != "queued").await;
+    assert!(running["started_at"].is_string(), "{running}");
+    let run = server.wait_for_run(&client, id, Duration::from_secs(10)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+}

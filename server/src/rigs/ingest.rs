@@ -1,0 +1,120 @@
+//! A run's samples on their way into the archive (held, retried, spilled; never dropped), and
+//! closing a run with its metrics.
+
+use std::time::Duration;
+
+use rt_core::experiment::Sample;
+use rt_core::protocol::ClientMessage;
+use serde_json::json;
+
+use super::{ActiveRun, LiveItem, RigHandle, with_run};
+use crate::archive::Archive;
+use crate::status::{RunEnd, RunStatus};
+
+/// How long the archive may refuse a run's samples (held and retried meanwhile) before the run is
+/// stopped and its samples spilled to a file.
+const ARCHIVE_GRACE: Duration = Duration::from_secs(2);
+
+/// The running run's samples on their way to the archive. None is ever dropped: when the archive
+/// refuses them they are held and retried; after [`ARCHIVE_GRACE`] of refusals the run is stopped
+/// (safe state), the held samples and every later one of the run go to a CSV file in the data
+/// folder's `spill/`, and the run's events say so.
+#[derive(Default)]
+pub(super) struct Ingest {
+    pub(super) samples: Vec<Sample>,
+    /// Since when the archive has refused them.
+    failing_since: Option<std::time::Instant>,
+}
+
+impl Ingest {
+    /// Archives the held samples (retrying later if the archive refuses them).
+    pub(super) async fn flush(&mut self, rig: &RigHandle, archive: &Archive) {
+        self.flush_or_spill(rig, archive, false).await;
+    }
+
+    /// As `flush`, for the last time for this run: what the archive refuses is spilled at once.
+    pub(super) async fn flush_last(&mut self, rig: &RigHandle, archive: &Archive) {
+        self.flush_or_spill(rig, archive, true).await;
+    }
+
+    async fn flush_or_spill(&mut self, rig: &RigHandle, archive: &Archive, last: bool) {
+        if self.samples.is_empty() {
+            return;
+        }
+        let active = rig.state.lock().await.active.as_ref().map(|a| (a.run_id, a.spilled_to.clone()));
+        let Some((run_id, spilled_to)) = active else {
+            self.samples.clear(); // samples of no archived run (the rig at rest)
+            return;
+        };
+        if let Some(path) = spilled_to {
+            if let Err(e) = spill(&path, &self.samples) {
+                tracing::error!("rig {}: spilling run {run_id}'s samples to {} failed: {e}", rig.name, path.display());
+            }
+            self.samples.clear();
+            return;
+        }
+        let Err(e) = archive.append_samples(run_id, &self.samples).await else {
+            self.samples.clear();
+            self.failing_since = None;
+            return;
+        };
+        let since = *self.failing_since.get_or_insert_with(|| {
+            tracing::error!("rig {}: the archive refuses run {run_id}'s samples ({e}); holding them", rig.name);
+            std::time::Instant::now()
+        });
+        if since.elapsed() < ARCHIVE_GRACE && !last {
+            return;
+        }
+        let path = archive.dir.join("spill").join(format!("run-{run_id}-samples.csv"));
+        let spilled = self.samples.len();
+        let written = spill(&path, &self.samples);
+        self.samples.clear();
+        self.failing_since = None;
+        if let Some(active) = rig.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
+            active.spilled_to = Some(path.clone());
+        }
+        let _ = rig.send(ClientMessage::Stop);
+        let event = json!({"kind": "archive_failed", "error": e.to_string(), "spill_file": path,
+                           "spilled_samples": spilled, "spill_written": written.is_ok()});
+        tracing::error!("rig {}: run {run_id} stopped: the archive refused its samples; {event}", rig.name);
+        let _ = archive.add_event(Some(run_id), Some(&rig.name), "archive_failed", &event).await;
+        let _ = rig.live.send(LiveItem::Event(with_run(event, Some(run_id))));
+    }
+
+    pub(super) fn failing(&self) -> bool {
+        self.failing_since.is_some()
+    }
+}
+
+/// Appends samples to a CSV spill file (with a header row when it is new).
+fn spill(path: &std::path::Path, samples: &[Sample]) -> std::io::Result<()> {
+    use std::io::Write;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let new = !path.exists();
+    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+    let mut text = Vec::with_capacity(samples.len() * 200);
+    if new {
+        crate::series::csv_header(&mut text);
+    }
+    samples.iter().for_each(|s| crate::series::csv_row(&mut text, s));
+    file.write_all(&text)?;
+    file.sync_all()
+}
+
+/// Closes a run: metrics from the archived samples, then the final status.
+pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status: RunStatus, end: RunEnd) {
+    let samples = archive.samples(active.run_id).await.unwrap_or_default();
+    let config = active.config.clone();
+    let (metrics, identification) = tokio::task::spawn_blocking(move || {
+        let metrics = rt_core::metrics::compute(&config, &samples);
+        let identification = rt_core::identify::from_run(&config, &samples);
+        (serde_json::to_value(metrics).unwrap_or_default(), serde_json::to_value(identification).unwrap_or_default())
+    })
+    .await
+    .unwrap_or_default();
+    if let Err(e) = archive.finish_run(active.run_id, status, end, None, &metrics, &identification).await {
+        tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
+    }
+}

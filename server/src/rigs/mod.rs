@@ -1,0 +1,312 @@
+//! Rigs: one [`RigHandle`] per rig, what the handlers call (describe, launch, request a command and
+//! get the core's answer), and its supervisor, which (re)starts the `rt-core serve` child when the
+//! rig is the built-in simulator, connects to the core with `rt_core::client`, archives the
+//! running experiment's samples as they arrive, and hands telemetry to the live fan-out.
+//!
+//! Along its jobs: `supervisor` (the connection's life and the core's messages), `bridge` (the
+//! blocking client's thread, which also feeds the core's watchdog), `ingest` (samples into the
+//! archive, never dropped, and closing a run). The rig's state is this module's: handlers use
+//! `RigHandle`'s methods, never its lock.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use rt_core::experiment::Sample;
+use rt_core::protocol::{ClientMessage, CoreState, ErrorCode, LoopStats, RigDescription, Role, StartRefusal};
+use rt_core::spec::{ExperimentConfig, ExperimentSpec};
+use serde_json::json;
+use tokio::sync::{Mutex, broadcast, oneshot};
+
+use crate::archive::{Archive, NewRun};
+use crate::error::ApiError;
+use crate::status::{RunEnd, RunStatus};
+
+mod bridge;
+mod ingest;
+mod supervisor;
+
+pub use supervisor::supervise;
+
+/// What live viewers receive.
+#[derive(Debug, Clone)]
+pub enum LiveItem {
+    Samples { run_id: Option<i64>, samples: Arc<Vec<Sample>> },
+    Event(serde_json::Value),
+    Status(serde_json::Value),
+}
+
+/// How a rig is reached.
+#[derive(Debug, Clone)]
+pub enum RigSource {
+    /// A simulated rig in a child `rt-core serve` this server starts and restarts.
+    Supervised { socket: PathBuf, muscle: String },
+    /// A core running elsewhere (`--rig NAME=tcp://HOST:PORT`).
+    Remote { endpoint: String },
+}
+
+/// A run the rig is executing (or about to).
+#[derive(Debug, Clone)]
+pub struct ActiveRun {
+    pub run_id: i64,
+    pub config: ExperimentConfig,
+    /// The core's run number once it has started the experiment.
+    pub core_run: Option<u64>,
+    /// Set when the archive would not take this run's samples: the run was stopped and its samples
+    /// go to this file instead.
+    pub spilled_to: Option<PathBuf>,
+}
+
+#[derive(Debug, Default)]
+struct RigState {
+    pub connected: bool,
+    pub description: Option<RigDescription>,
+    pub stats: LoopStats,
+    pub core: Option<CoreState>,
+    pub restarts: u64,
+    pub core_pid: Option<u32>,
+    pub active: Option<ActiveRun>,
+    pub last_error: Option<String>,
+    /// Whether this server controls the core or only observes it (another client controls it).
+    pub role: Option<Role>,
+}
+
+pub struct RigHandle {
+    pub name: String,
+    pub source: RigSource,
+    state: Mutex<RigState>,
+    commands: std::sync::Mutex<Option<CommandSender>>,
+    /// Requests sent to the core and waiting for its answer, by request id.
+    replies: std::sync::Mutex<HashMap<u64, oneshot::Sender<Reply>>>,
+    next_request: AtomicU64,
+    pub live: broadcast::Sender<LiveItem>,
+    /// Live frames serialized once per rate for every viewer (see `live`).
+    pub fanout: crate::live::Fanout,
+}
+
+impl RigHandle {
+    pub fn new(name: String, source: RigSource) -> Arc<RigHandle> {
+        let (live, _) = broadcast::channel(4096);
+        Arc::new(RigHandle {
+            name,
+            source,
+            state: Mutex::new(RigState::default()),
+            commands: std::sync::Mutex::new(None),
+            replies: std::sync::Mutex::new(HashMap::new()),
+            next_request: AtomicU64::new(1),
+            live,
+            fanout: crate::live::Fanout::default(),
+        })
+    }
+
+    /// Sends a command to the core without waiting for its answer; 503 if the rig is not connected.
+    pub fn send(&self, message: ClientMessage) -> Result<(), ApiError> {
+        self.send_with_id(None, message)
+    }
+
+    fn send_with_id(&self, id: Option<u64>, message: ClientMessage) -> Result<(), ApiError> {
+        let guard = self.commands.lock().expect("not poisoned");
+        match guard.as_ref() {
+            Some(tx) if tx.send((id, message)).is_ok() => Ok(()),
+            _ => Err(ApiError::Unavailable(format!("rig {} is not connected", self.name))),
+        }
+    }
+
+    /// Sends a command and waits for the core's answer: its acknowledgement (with the core's run
+    /// number for a start), or the refusal it gave as a problem (409, 422 or 503; see
+    /// [`refusal`]). 503 when the core goes away or does not answer within [`REPLY_WITHIN`].
+    pub async fn request(&self, message: ClientMessage) -> Result<Option<u64>, ApiError> {
+        let id = self.next_request.fetch_add(1, Ordering::Relaxed);
+        let (tx, rx) = oneshot::channel();
+        self.replies.lock().expect("not poisoned").insert(id, tx);
+        let command = message.command();
+        if let Err(e) = self.send_with_id(Some(id), message) {
+            self.replies.lock().expect("not poisoned").remove(&id);
+            return Err(e);
+        }
+        let answer = tokio::time::timeout(REPLY_WITHIN, rx).await;
+        self.replies.lock().expect("not poisoned").remove(&id);
+        match answer {
+            Ok(Ok(Reply::Ack { run })) => Ok(run),
+            Ok(Ok(Reply::Refused { code, message, field })) => Err(refusal(&self.name, code, message, field)),
+            Ok(Err(_)) => Err(ApiError::Unavailable(format!(
+                "rig {}: the core went away before it answered {command}",
+                self.name
+            ))),
+            Err(_) => Err(ApiError::Unavailable(format!(
+                "rig {}: the core did not answer {command} within {} s",
+                self.name,
+                REPLY_WITHIN.as_secs()
+            ))),
+        }
+    }
+
+    /// Hands the core's answer to request `id` to whoever waits for it.
+    fn answer(&self, id: Option<u64>, reply: Reply) -> bool {
+        let waiting = id.and_then(|id| self.replies.lock().expect("not poisoned").remove(&id));
+        waiting.is_some_and(|tx| tx.send(reply).is_ok())
+    }
+
+    /// The core's description of the rig, once connected.
+    pub async fn description(&self) -> Option<RigDescription> {
+        self.state.lock().await.description.clone()
+    }
+
+    /// The archive's id of the run the rig is executing, if any.
+    pub async fn running_run(&self) -> Option<i64> {
+        self.state.lock().await.active.as_ref().map(|a| a.run_id)
+    }
+
+    /// The rig as `GET /rigs/{rig}` shows it.
+    pub async fn describe(&self) -> serde_json::Value {
+        let s = self.state.lock().await;
+        json!({
+            "name": self.name,
+            "connected": s.connected,
+            "source": match &self.source {
+                RigSource::Supervised { .. } => "simulator".to_string(),
+                RigSource::Remote { endpoint } => endpoint.clone(),
+            },
+            "muscle": s.description.as_ref().map(|d| d.muscle),
+            "rig": s.description,
+            "loop": s.stats,
+            "state": s.core,
+            "trip": s.core.and_then(|c| c.trip),
+            "tripped": s.core.is_some_and(|c| c.trip.is_some()),
+            "running_run": s.active.as_ref().map(|a| a.run_id),
+            "role": s.role,
+            "restarts": s.restarts,
+            "core_pid": s.core_pid,
+            "last_error": s.last_error,
+        })
+    }
+
+    /// Starts an experiment on this rig (`config` from `RigDescription::check_start`): one run at a
+    /// time (409 naming the running run otherwise). Answers once the core has accepted the start;
+    /// a start it refuses leaves the run `aborted` with the core's reason, and that refusal is the
+    /// answer.
+    pub async fn launch(
+        &self,
+        archive: &Archive,
+        spec_json: &serde_json::Value,
+        spec: ExperimentSpec,
+        config: ExperimentConfig,
+    ) -> Result<i64, ApiError> {
+        let mut state = self.state.lock().await;
+        if !state.connected {
+            return Err(ApiError::Unavailable(format!("rig {} is not connected", self.name)));
+        }
+        if state.role == Some(Role::Observer) {
+            return Err(self.observing());
+        }
+        if let Some(active) = &state.active {
+            return Err(ApiError::Conflict {
+                detail: format!("rig {} is running run {}", self.name, active.run_id),
+                running_run: Some(active.run_id),
+            });
+        }
+        if let Some(trip) = state.core.and_then(|c| c.trip) {
+            return Err(ApiError::Conflict {
+                detail: format!("rig {} is tripped ({}): clear the trip first", self.name, trip.reason.as_str()),
+                running_run: None,
+            });
+        }
+        let run_id = archive
+            .create_run(NewRun {
+                rig: Some(&self.name),
+                muscle: config.muscle.name(),
+                mode: "realtime",
+                spec: spec_json,
+                controller_kind: spec.controller.as_ref().map(|c| c.kind()),
+                reference_kind: spec.reference.kind(),
+                rate_hz: config.rate_hz,
+                status: RunStatus::Queued,
+                batch_id: None,
+            })
+            .await?;
+        state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None });
+        drop(state);
+        match self.request(ClientMessage::start(spec)).await {
+            Ok(core_run) => {
+                if let Some(active) = self.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
+                    active.core_run = active.core_run.or(core_run);
+                }
+                Ok(run_id)
+            }
+            Err(e) => {
+                let refused = self.state.lock().await.active.take_if(|a| a.run_id == run_id && a.core_run.is_none());
+                if refused.is_some() {
+                    let detail = e.to_string();
+                    archive
+                        .finish_run(run_id, RunStatus::Aborted, RunEnd::Refused, Some(&detail), &json!({}), &json!({}))
+                        .await?;
+                    // Unanswered rather than refused: make sure nothing runs that nobody archives.
+                    if matches!(e, ApiError::Unavailable(_)) {
+                        let _ = self.send(ClientMessage::Stop);
+                    }
+                }
+                Err(e)
+            }
+        }
+    }
+
+    /// The 409 for commands while this server only observes the rig.
+    pub fn observing(&self) -> ApiError {
+        ApiError::Conflict {
+            detail: format!(
+                "this server only observes rig {}: another client controls its core; it takes control when that client leaves",
+                self.name
+            ),
+            running_run: None,
+        }
+    }
+}
+
+/// Commands to the bridge thread, with their request id when someone waits for the answer.
+type CommandSender = std::sync::mpsc::Sender<(Option<u64>, ClientMessage)>;
+
+/// What the core answered to a request.
+#[derive(Debug)]
+enum Reply {
+    Ack { run: Option<u64> },
+    Refused { code: ErrorCode, message: String, field: Option<String> },
+}
+
+/// How long a request waits for the core's answer.
+pub const REPLY_WITHIN: Duration = Duration::from_secs(2);
+
+/// The problem document for a refusal by the core (or by `check_start`): 409 for what the rig's
+/// state forbids now, 422 for what the request itself gets wrong, 503 for a core that cannot take
+/// it now, 500 for what would be this server's own bug (a frame it got wrong).
+pub fn refusal(rig: &str, code: ErrorCode, message: String, field: Option<String>) -> ApiError {
+    let detail = format!("rig {rig}: {message}");
+    match code {
+        ErrorCode::ReadOnly | ErrorCode::Busy | ErrorCode::Tripped | ErrorCode::NoRun | ErrorCode::OpenLoop => {
+            ApiError::Conflict { detail, running_run: None }
+        }
+        ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(detail, field),
+        ErrorCode::QueueFull | ErrorCode::ShuttingDown => ApiError::Unavailable(detail),
+        ErrorCode::Malformed | ErrorCode::Oversized | ErrorCode::Truncated | ErrorCode::Protocol => {
+            ApiError::Internal(anyhow::anyhow!("the core refused a frame of ours ({code:?}): {detail}"))
+        }
+    }
+}
+
+impl From<StartRefusal> for ApiError {
+    fn from(e: StartRefusal) -> ApiError {
+        match e.code {
+            ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(e.message, e.field),
+            _ => ApiError::Conflict { detail: e.message, running_run: None },
+        }
+    }
+}
+
+/// An event as viewers get it: with the archive's run id.
+fn with_run(mut body: serde_json::Value, run_id: Option<i64>) -> serde_json::Value {
+    if let Some(o) = body.as_object_mut() {
+        o.insert("run_id".into(), json!(run_id));
+    }
+    body
+}

@@ -1,0 +1,251 @@
+//! A rig's supervisor: start (supervised rigs) or reach the core, serve the connection until it
+//! drops, and act on the core's messages: samples to the archive and the viewers, events into the
+//! run's record, answers to whoever waits for them.
+
+use std::path::PathBuf;
+use std::process::Stdio;
+use std::sync::Arc;
+use std::time::Duration;
+
+use rt_core::client::Client;
+use rt_core::protocol::{CoreEvent, CoreMessage, Role};
+use serde_json::json;
+use tokio::io::AsyncBufReadExt;
+use tokio::sync::mpsc;
+
+use super::bridge::{Liveness, bridge};
+use super::ingest::{Ingest, end_run};
+use super::{LiveItem, Reply, RigHandle, RigSource, with_run};
+use crate::archive::Archive;
+use crate::status::{RunEnd, RunStatus};
+
+/// Samples are written to the archive at least this often, so a crash loses at most about this much.
+const FLUSH_EVERY: Duration = Duration::from_millis(250);
+/// How often a server that only observes a remote core tries again to take control of it.
+const RECLAIM_EVERY: Duration = Duration::from_secs(2);
+
+/// Runs a rig's supervisor for ever.
+pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
+    loop {
+        let mut child = None;
+        let endpoint = match &rig.source {
+            RigSource::Remote { endpoint } => endpoint.clone(),
+            RigSource::Supervised { socket, muscle } => match spawn_core(&rig.name, socket, muscle).await {
+                Ok(c) => {
+                    rig.state.lock().await.core_pid = c.id();
+                    child = Some(c);
+                    format!("unix:{}", socket.display())
+                }
+                Err(e) => {
+                    tracing::error!("rig {}: cannot start its core: {e:#}", rig.name);
+                    rig.state.lock().await.last_error = Some(format!("cannot start the core: {e:#}"));
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    continue;
+                }
+            },
+        };
+        match connect(&endpoint, &rig.name).await {
+            Ok(client) => {
+                tracing::info!("rig {}: connected to {endpoint}", rig.name);
+                serve_connection(&rig, &archive, client).await;
+                tracing::warn!("rig {}: lost its core", rig.name);
+            }
+            Err(e) => {
+                rig.state.lock().await.last_error = Some(e.to_string());
+            }
+        }
+        if let Some(mut c) = child {
+            let _ = c.kill().await;
+            let mut state = rig.state.lock().await;
+            state.restarts += 1;
+            state.core_pid = None;
+            let restarts = state.restarts;
+            drop(state);
+            let event = json!({"kind": "core_restarted", "restarts": restarts});
+            let _ = archive.add_event(None, Some(&rig.name), "core_restarted", &event).await;
+            let _ = rig.live.send(LiveItem::Event(event));
+            tracing::warn!("rig {}: restarting its core (restart {restarts})", rig.name);
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+async fn spawn_core(name: &str, socket: &PathBuf, muscle: &str) -> anyhow::Result<tokio::process::Child> {
+    let exe = std::env::current_exe()?;
+    let mut child = tokio::process::Command::new(exe)
+        .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
+        .arg("--socket")
+        .arg(socket)
+        .stdout(Stdio::piped())
+        .stdin(Stdio::null())
+        .kill_on_drop(true)
+        .spawn()?;
+    let stdout = child.stdout.take().ok_or_else(|| anyhow::anyhow!("no stdout"))?;
+    let mut lines = tokio::io::BufReader::new(stdout).lines();
+    let line = tokio::time::timeout(Duration::from_secs(10), lines.next_line()).await??;
+    anyhow::ensure!(line.is_some_and(|l| l.contains("listening")), "the core did not start listening");
+    Ok(child)
+}
+
+async fn connect(endpoint: &str, name: &str) -> anyhow::Result<Client> {
+    let endpoint = endpoint.to_string();
+    let name = format!("muscle-lab/{name}");
+    let mut last = None;
+    for _ in 0..20 {
+        let (e, n) = (endpoint.clone(), name.clone());
+        match tokio::task::spawn_blocking(move || Client::connect(&e, &n)).await? {
+            Ok(client) => return Ok(client),
+            Err(e) => last = Some(e),
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    Err(anyhow::anyhow!("cannot connect to {endpoint}: {}", last.map(|e| e.to_string()).unwrap_or_default()))
+}
+
+async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Client) {
+    let (cmd_tx, cmd_rx) = std::sync::mpsc::channel();
+    let (msg_tx, mut msg_rx) = mpsc::unbounded_channel();
+    {
+        let mut state = rig.state.lock().await;
+        state.connected = true;
+        state.description = Some(client.rig.clone());
+        state.role = Some(client.role);
+        state.last_error = None;
+    }
+    let observing = client.role == Role::Observer;
+    if observing {
+        tracing::warn!("rig {}: another client controls its core; this server only observes it", rig.name);
+    }
+    *rig.commands.lock().expect("not poisoned") = Some(cmd_tx.clone());
+    let alive = Arc::new(Liveness::new());
+    alive.beat();
+    let bridge_thread = std::thread::spawn({
+        let alive = alive.clone();
+        move || bridge(client, cmd_rx, msg_tx, alive)
+    });
+    let mut pending = Ingest::default();
+    let mut flush = tokio::time::interval(FLUSH_EVERY);
+    // Observing a remote core another client controls: say hello again now and then, so this
+    // server takes control as soon as that client leaves.
+    let reclaim = observing && matches!(rig.source, RigSource::Remote { .. });
+    let reclaim_at = tokio::time::sleep(RECLAIM_EVERY);
+    tokio::pin!(reclaim_at);
+    loop {
+        tokio::select! {
+            message = msg_rx.recv() => match message {
+                Some(message) => on_message(rig, archive, &mut pending, message).await,
+                None => break,
+            },
+            _ = flush.tick() => pending.flush(rig, archive).await,
+            _ = &mut reclaim_at, if reclaim => break,
+        }
+        alive.beat();
+    }
+    *rig.commands.lock().expect("not poisoned") = None;
+    drop(cmd_tx);
+    let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
+
+    pending.flush_last(rig, archive).await;
+    rig.replies.lock().expect("not poisoned").clear(); // their requests answer 503
+    let mut state = rig.state.lock().await;
+    state.connected = false;
+    state.role = None;
+    if let Some(active) = state.active.take() {
+        drop(state);
+        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost).await;
+    }
+}
+
+async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, message: CoreMessage) {
+    match message {
+        CoreMessage::Samples { run, samples, .. } => {
+            let run_id = {
+                let state = rig.state.lock().await;
+                state.active.as_ref().filter(|a| a.core_run == Some(run)).map(|a| a.run_id)
+            };
+            let samples = Arc::new(samples);
+            if run_id.is_some() {
+                pending.samples.extend_from_slice(&samples);
+                // While the archive refuses samples, retries wait for the flush tick.
+                if pending.samples.len() >= 5000 && !pending.failing() {
+                    pending.flush(rig, archive).await;
+                }
+            }
+            let _ = rig.live.send(LiveItem::Samples { run_id, samples });
+        }
+        CoreMessage::Stats { stats, state: core } => {
+            let mut state = rig.state.lock().await;
+            if stats.ticks > 0 {
+                state.stats = stats;
+            }
+            state.core = Some(core);
+            let status = json!({"rig": rig.name, "connected": true, "loop": state.stats, "state": core,
+                                "running_run": state.active.as_ref().map(|a| a.run_id)});
+            drop(state);
+            let _ = rig.live.send(LiveItem::Status(status));
+        }
+        CoreMessage::Event { event } => on_event(rig, archive, pending, event).await,
+        CoreMessage::Error { code, message, field, id } => {
+            rig.state.lock().await.last_error = Some(message.clone());
+            let event = json!({"kind": "error", "code": code, "message": message});
+            // Whoever sent the request acts on the refusal (a refused start ends its run aborted).
+            if !rig.answer(id, Reply::Refused { code, message, field }) {
+                tracing::warn!("rig {}: the core refused an unawaited request: {event}", rig.name);
+            }
+            let _ = rig.live.send(LiveItem::Event(event));
+        }
+        CoreMessage::Ack { id, run, .. } => {
+            rig.answer(id, Reply::Ack { run });
+        }
+        CoreMessage::Hello { .. } => {}
+    }
+}
+
+async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, event: CoreEvent) {
+    let body = serde_json::to_value(event).unwrap_or_default();
+    let kind = body["kind"].as_str().unwrap_or("event").to_string();
+    let mut run_id = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
+    match event {
+        // Keep the trip state current between the core's once-a-second stats.
+        CoreEvent::Tripped { trip } => {
+            if let Some(core) = rig.state.lock().await.core.as_mut() {
+                core.trip = Some(trip);
+            }
+        }
+        CoreEvent::TripCleared => {
+            if let Some(core) = rig.state.lock().await.core.as_mut() {
+                core.trip = None;
+            }
+        }
+        CoreEvent::ExperimentStarted { run, .. } => {
+            let mut state = rig.state.lock().await;
+            // The start's ack may have named the core's run already.
+            if let Some(active) = state.active.as_mut().filter(|a| a.core_run.is_none_or(|r| r == run)) {
+                active.core_run = Some(run);
+                let id = active.run_id;
+                drop(state);
+                let _ = archive.mark_running(id).await;
+            }
+        }
+        CoreEvent::ExperimentEnded { run, reason, trip, .. } => {
+            pending.flush_last(rig, archive).await;
+            let mut state = rig.state.lock().await;
+            let active = state.active.take_if(|a| a.core_run == Some(run));
+            drop(state);
+            if let Some(active) = active {
+                run_id = Some(active.run_id);
+                let (status, end) = match active.spilled_to {
+                    Some(_) => (RunStatus::Aborted, RunEnd::ArchiveFailed),
+                    None => crate::status::from_core(reason, trip),
+                };
+                let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
+                end_run(rig, archive, &active, status, end).await;
+                let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
+                return;
+            }
+        }
+        _ => {}
+    }
+    let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
+    let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
+}
