@@ -1,0 +1,130 @@
+//! The API's contract, in-process: `app()` with a temporary archive and a rig that is not
+//! connected, driven with `oneshot` requests (no child processes, no ports). What a client sends
+//! and what it gets back: status codes, problem documents, limits. Supervision and faults are the
+//! system tests' (`tests/`), which run the real binaries.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use axum::body::Body;
+use axum::http::{Request, StatusCode, header};
+use muscle_lab::rigs::{RigHandle, RigSource};
+use muscle_lab::simulate::{Limits, SimQueue};
+use muscle_lab::{AppState, app};
+use serde_json::{Value, json};
+use tower::ServiceExt;
+
+/// The router over a fresh archive, with one rig (`sim`) whose core is not connected.
+struct TestApp {
+    router: axum::Router,
+    _dir: tempfile::TempDir,
+}
+
+impl TestApp {
+    async fn new(limits: Limits) -> TestApp {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let archive = muscle_lab::archive::Archive::open(dir.path()).await.expect("an archive");
+        let rig = RigHandle::new("sim".into(), RigSource::Remote { endpoint: "tcp://127.0.0.1:9".into() });
+        let rigs = Arc::new(BTreeMap::from([("sim".to_string(), rig)]));
+        let state = AppState { archive, rigs, simulations: SimQueue::new(1, limits) };
+        TestApp { router: app(state, muscle_lab::static_dir()), _dir: dir }
+    }
+
+    /// The status, content type and JSON body (Null if none) of one request.
+    async fn call(&self, method: &str, path: &str, body: Option<Value>) -> (StatusCode, String, Value) {
+        let mut request = Request::builder().method(method).uri(path);
+        let body = match body {
+            Some(json) => {
+                request = request.header(header::CONTENT_TYPE, "application/json");
+                Body::from(json.to_string())
+            }
+            None => Body::empty(),
+        };
+        let response = self.router.clone().oneshot(request.body(body).expect("a request")).await.expect("an answer");
+        let status = response.status();
+        let kind = response.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+        let bytes = axum::body::to_bytes(response.into_body(), 64 << 20).await.expect("a body");
+        (status, kind, serde_json::from_slice(&bytes).unwrap_or(Value::Null))
+    }
+}
+
+/// Asserts a problem document with this status, and returns it.
+fn problem((status, kind, body): (StatusCode, String, Value), expected: StatusCode) -> Value {
+    assert_eq!(status, expected, "{body}");
+    assert_eq!(kind, "application/problem+json", "{body}");
+    assert_eq!(body["status"], expected.as_u16(), "{body}");
+    assert!(body["title"].is_string() && body["detail"].as_str().is_some_and(|d| !d.is_empty()), "{body}");
+    body
+}
+
+fn step() -> Value {
+    json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1})
+}
+
+#[tokio::test]
+async fn bad_requests_get_problem_documents_naming_what_was_wrong() {
+    let app = TestApp::new(Limits::default()).await;
+    problem(app.call("GET", "/api/v1/nope", None).await, StatusCode::NOT_FOUND);
+    problem(app.call("GET", "/api/v1/runs/abc", None).await, StatusCode::BAD_REQUEST);
+    problem(app.call("GET", "/api/v1/runs/12345", None).await, StatusCode::NOT_FOUND);
+    let p = problem(app.call("GET", "/api/v1/runs?status=finished", None).await, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(p["field"], "status");
+    let p = problem(app.call("GET", "/api/v1/runs?limit=0", None).await, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(p["field"], "limit");
+    problem(app.call("GET", "/api/v1/rigs/nope", None).await, StatusCode::NOT_FOUND);
+    problem(app.call("GET", "/api/v1/rigs/sim/live", None).await, StatusCode::BAD_REQUEST);
+    problem(app.call("POST", "/api/v1/rigs/sim/launch", None).await, StatusCode::NOT_FOUND);
+    let mut bad = step();
+    bad["duration_s"] = json!(-1);
+    let p = problem(app.call("POST", "/api/v1/analysis", Some(bad)).await, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(p["field"], "duration_s");
+    let p =
+        problem(app.call("GET", "/api/v1/compare?runs=1&max_points=1", None).await, StatusCode::UNPROCESSABLE_ENTITY);
+    assert_eq!(p["field"], "max_points");
+}
+
+#[tokio::test]
+async fn a_rig_whose_core_is_away_refuses_commands_with_503_and_saves_nothing() {
+    let app = TestApp::new(Limits::default()).await;
+    for command in ["estop", "stop", "clear-trip"] {
+        problem(app.call("POST", &format!("/api/v1/rigs/sim/{command}"), None).await, StatusCode::SERVICE_UNAVAILABLE);
+    }
+    let mut launch = step();
+    launch["mode"] = json!("realtime");
+    launch["rig"] = json!("sim");
+    problem(app.call("POST", "/api/v1/experiments", Some(launch)).await, StatusCode::SERVICE_UNAVAILABLE);
+    let (status, _, runs) = app.call("GET", "/api/v1/runs", None).await;
+    assert_eq!((status, &runs["total"]), (StatusCode::OK, &json!(0)), "{runs}");
+}
+
+#[tokio::test]
+async fn the_simulation_queue_and_the_batch_grid_are_bounded() {
+    let app = TestApp::new(Limits { max_queued_runs: 3, ..Limits::default() }).await;
+    let axis: Vec<u32> = (0..1000).collect();
+    let grid = json!({"base": step(), "grid": {"controller.kp": axis, "controller.ki": axis}});
+    let p = problem(app.call("POST", "/api/v1/batches", Some(grid)).await, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(p["detail"].as_str().unwrap_or_default().contains("1000 × 1000 = 1000000 runs"), "{p}");
+    let four = json!({"base": step(), "grid": {"controller.kp": [40, 50, 60, 70]}});
+    let p = problem(app.call("POST", "/api/v1/batches", Some(four)).await, StatusCode::TOO_MANY_REQUESTS);
+    assert!(p["retry_after_s"].as_u64().is_some_and(|s| s >= 1), "{p}");
+    let three = json!({"base": step(), "grid": {"controller.kp": [40, 50, 60]}});
+    let (status, _, created) = app.call("POST", "/api/v1/batches", Some(three)).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+}
+
+#[tokio::test]
+async fn sample_requests_are_bounded_before_any_work() {
+    let app = TestApp::new(Limits::default()).await;
+    let mut simulate = step();
+    simulate["mode"] = json!("simulate");
+    let (status, _, created) = app.call("POST", "/api/v1/experiments", Some(simulate)).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    for query in ["max_points=3", "max_points=100001", "from_s=2&to_s=1", "format=xml"] {
+        let p = problem(
+            app.call("GET", &format!("/api/v1/runs/{id}/samples?{query}"), None).await,
+            StatusCode::UNPROCESSABLE_ENTITY,
+        );
+        assert!(p["field"].is_string(), "{query}: {p}");
+    }
+}
