@@ -11,6 +11,9 @@
 //!   coefficients over whole periods after the first.
 //! - Every run: `max_speed_rad_s`, the peak |dθ/dt| from a central difference over ±10 ms, wide enough
 //!   that one encoder count (0.63 mrad) moves it by at most 0.031 rad/s.
+//!
+//! One implementation, streaming: [`MetricsAccumulator`] takes the samples one by one in memory
+//! independent of the run's length; [`compute`] feeds it a slice.
 
 use std::f64::consts::{PI, TAU};
 
@@ -49,99 +52,393 @@ pub struct Metrics {
 /// Half-width of the speed estimator's window, seconds.
 pub const SPEED_WINDOW_S: f64 = 0.010;
 
-/// Computes the metrics that apply to the run's program.
+/// Most θ values a [`MetricsAccumulator`] keeps for a run that ends before its planned length (the
+/// steady-state error is the mean over the last 10 % of what was recorded): 65,536 (512 KiB).
+pub const TAIL_RING_CAP: usize = 1 << 16;
+
+/// Computes the metrics that apply to the run's program: every sample through one
+/// [`MetricsAccumulator`] told the record's length.
 pub fn compute(config: &ExperimentConfig, samples: &[Sample]) -> Metrics {
-    let mut m = Metrics { max_speed_rad_s: max_speed_rad_s(samples, config.dt_s()), ..Metrics::default() };
-    let Program::ClosedLoop { reference, .. } = config.program else {
-        return m;
-    };
-    match reference {
-        Reference::Step { amplitude_rad, delay_s } => step_metrics(&mut m, samples, amplitude_rad, delay_s),
-        Reference::Sine { period_s, .. } => {
-            tracking_error(&mut m, samples, period_s);
-            let (lag, ratio) = phase_and_ratio(samples, period_s).unzip();
-            m.phase_lag_s = lag;
-            m.amplitude_ratio = ratio;
-        }
-        Reference::Square { period_s, .. } => tracking_error(&mut m, samples, period_s),
-        Reference::Ramp { delay_s, .. } => tracking_error(&mut m, samples, delay_s),
-        Reference::Chirp { .. } | Reference::Zero => tracking_error(&mut m, samples, 0.0),
-    }
-    m
+    let mut acc = MetricsAccumulator::with_len(config, samples.len() as u64);
+    samples.iter().for_each(|s| acc.push(s));
+    acc.finish()
 }
 
 /// Peak |dθ/dt| by central differences over ±[`SPEED_WINDOW_S`].
 pub fn max_speed_rad_s(samples: &[Sample], dt_s: f64) -> Option<f64> {
-    let w = ((SPEED_WINDOW_S / dt_s).round() as usize).max(1);
-    if samples.len() <= 2 * w {
-        return None;
-    }
-    let span = 2.0 * w as f64 * dt_s;
-    samples.windows(2 * w + 1).map(|win| ((win[2 * w].theta_rad - win[0].theta_rad) / span).abs()).reduce(f64::max)
-}
-
-fn step_metrics(m: &mut Metrics, samples: &[Sample], amplitude: f64, delay_s: f64) {
-    if amplitude == 0.0 || samples.is_empty() {
-        return;
-    }
-    let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= delay_s).collect();
-    // Work in "fraction of the step" so negative steps read the same.
-    let frac = |s: &Sample| s.theta_rad / amplitude;
-    let first_reaching = |level: f64| after.iter().find(|s| frac(s) >= level).map(|s| s.t_s - delay_s);
-    m.delay_s = first_reaching(0.5);
-    m.rise_time_s = first_reaching(0.1).zip(first_reaching(0.9)).map(|(t10, t90)| t90 - t10);
-    let peak = after.iter().map(|s| frac(s)).fold(f64::NEG_INFINITY, f64::max);
-    if peak.is_finite() {
-        m.overshoot_pct = Some(((peak - 1.0) * 100.0).max(0.0));
-    }
-    let outside = after.iter().rposition(|s| (frac(s) - 1.0).abs() > 0.02);
-    m.settling_time_s = match outside {
-        None => Some(0.0),
-        Some(i) if i + 1 < after.len() => Some(after[i + 1].t_s - delay_s),
-        Some(_) => None,
-    };
-    let tail = &samples[samples.len() - (samples.len() / 10).max(1)..];
-    let mean_theta = tail.iter().map(|s| s.theta_rad).sum::<f64>() / tail.len() as f64;
-    m.steady_state_error_deg = Some((amplitude - mean_theta).to_degrees());
-}
-
-fn tracking_error(m: &mut Metrics, samples: &[Sample], from_s: f64) {
-    let errors: Vec<f64> = samples.iter().filter(|s| s.t_s >= from_s).map(|s| s.error_rad).collect();
-    if errors.is_empty() {
-        return;
-    }
-    let max = errors.iter().fold(0.0f64, |a, e| a.max(e.abs()));
-    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
-    m.max_error_deg = Some(max.to_degrees());
-    m.rms_error_deg = Some(rms.to_degrees());
+    let mut peak = SpeedPeak::new(dt_s);
+    samples.iter().for_each(|s| peak.push(s.theta_rad));
+    peak.peak
 }
 
 /// (phase lag in seconds, amplitude ratio) of θ against θr at 1/period, over whole periods after the
 /// first. None if less than one whole period follows the first.
 pub fn phase_and_ratio(samples: &[Sample], period_s: f64) -> Option<(f64, f64)> {
-    let t_end = samples.last()?.t_s;
-    let periods = ((t_end - period_s) / period_s).floor();
-    if periods < 1.0 {
-        return None;
+    let mut sums = PhaseSums::new(period_s);
+    samples.iter().for_each(|s| sums.push(s));
+    sums.finish()
+}
+
+/// The metrics of a run computed as its samples arrive (in time order), in memory fixed by the
+/// configuration, never by the run's length: the speed window (2 × [`SPEED_WINDOW_S`] of θ), a few
+/// scalars per metric, and for steps a ring of at most [`TAIL_RING_CAP`] θ values.
+///
+/// What depends on the run's end is decided up front from the planned number of samples (the
+/// configuration's `total_ticks`, or the length given to [`MetricsAccumulator::with_len`]): the
+/// steady-state error sums θ from the first sample of the last 10 %. A record of another length is
+/// still exact while its last 10 % fits the ring (any run planned for at most 655,360 samples, and
+/// any shorter record of a longer one); beyond that its steady-state error is the mean θ over the last
+/// [`TAIL_RING_CAP`] samples. The sine's whole periods after the first are kept as sums per
+/// period boundary, so a record cut short anywhere gives the batch formulas' answer.
+///
+/// [`compute`] is this accumulator over a slice: the results are the same, bit for bit.
+#[derive(Debug, Clone)]
+pub struct MetricsAccumulator {
+    speed: SpeedPeak,
+    kind: Kind,
+    pushed: u64,
+}
+
+#[derive(Debug, Clone)]
+enum Kind {
+    /// Open-loop programs: speed only.
+    None,
+    Step(StepState),
+    Tracking(TrackingError, Option<PhaseSums>),
+}
+
+impl MetricsAccumulator {
+    /// An accumulator for a run of the configuration's planned length (`total_ticks` samples).
+    pub fn new(config: &ExperimentConfig) -> MetricsAccumulator {
+        MetricsAccumulator::with_len(config, config.total_ticks)
     }
-    let (t0, t1) = (period_s, period_s + periods * period_s);
-    let w = TAU / period_s;
-    let (mut rc, mut rs, mut yc, mut ys) = (0.0, 0.0, 0.0, 0.0);
-    for s in samples.iter().filter(|s| s.t_s >= t0 && s.t_s < t1) {
-        let (sin, cos) = (w * s.t_s).sin_cos();
-        rc += s.theta_ref_rad * cos;
-        rs += s.theta_ref_rad * sin;
-        yc += s.theta_rad * cos;
-        ys += s.theta_rad * sin;
+
+    /// An accumulator for a record of `len` samples (a run that ended early, read back whole).
+    pub fn with_len(config: &ExperimentConfig, len: u64) -> MetricsAccumulator {
+        let kind = match config.program {
+            Program::ClosedLoop { reference, .. } => match reference {
+                Reference::Step { amplitude_rad, delay_s } => Kind::Step(StepState::new(amplitude_rad, delay_s, len)),
+                Reference::Sine { period_s, .. } => {
+                    Kind::Tracking(TrackingError::new(period_s), Some(PhaseSums::new(period_s)))
+                }
+                Reference::Square { period_s, .. } => Kind::Tracking(TrackingError::new(period_s), None),
+                Reference::Ramp { delay_s, .. } => Kind::Tracking(TrackingError::new(delay_s), None),
+                Reference::Chirp { .. } | Reference::Zero => Kind::Tracking(TrackingError::new(0.0), None),
+            },
+            Program::FreeVibration { .. } | Program::Static { .. } => Kind::None,
+        };
+        MetricsAccumulator { speed: SpeedPeak::new(config.dt_s()), kind, pushed: 0 }
     }
-    let r_amp = rc.hypot(rs);
-    if r_amp == 0.0 {
-        return None;
+
+    /// Takes the run's next sample.
+    pub fn push(&mut self, s: &Sample) {
+        self.speed.push(s.theta_rad);
+        match &mut self.kind {
+            Kind::None => {}
+            Kind::Step(step) => step.push(s, self.pushed),
+            Kind::Tracking(errors, phase) => {
+                errors.push(s);
+                if let Some(phase) = phase {
+                    phase.push(s);
+                }
+            }
+        }
+        self.pushed += 1;
     }
-    let mut lag = rc.atan2(rs) - yc.atan2(ys);
-    // Phase of a·sin + b·cos is atan2(b, a); wrap into (−π, π].
-    lag = (lag + PI).rem_euclid(TAU) - PI;
-    Some((lag / w, yc.hypot(ys) / r_amp))
+
+    /// Samples taken so far.
+    pub fn pushed(&self) -> u64 {
+        self.pushed
+    }
+
+    /// The metrics of the samples taken.
+    pub fn finish(self) -> Metrics {
+        let mut m = Metrics { max_speed_rad_s: self.speed.peak, ..Metrics::default() };
+        match self.kind {
+            Kind::None => {}
+            Kind::Step(step) => step.finish(&mut m, self.pushed),
+            Kind::Tracking(errors, phase) => {
+                errors.finish(&mut m);
+                if let Some(phase) = phase {
+                    let (lag, ratio) = phase.finish().unzip();
+                    m.phase_lag_s = lag;
+                    m.amplitude_ratio = ratio;
+                }
+            }
+        }
+        m
+    }
+}
+
+/// Peak of |θ[k] − θ[k − 2w]| / (2w·dt) over a ring of the last 2w values of θ.
+#[derive(Debug, Clone)]
+struct SpeedPeak {
+    ring: Vec<f64>,
+    span: f64,
+    seen: u64,
+    peak: Option<f64>,
+}
+
+impl SpeedPeak {
+    fn new(dt_s: f64) -> SpeedPeak {
+        let w = ((SPEED_WINDOW_S / dt_s).round() as usize).max(1);
+        SpeedPeak { ring: vec![0.0; 2 * w], span: 2.0 * w as f64 * dt_s, seen: 0, peak: None }
+    }
+
+    fn push(&mut self, theta: f64) {
+        let i = (self.seen % self.ring.len() as u64) as usize;
+        if self.seen >= self.ring.len() as u64 {
+            let v = ((theta - self.ring[i]) / self.span).abs();
+            self.peak = Some(self.peak.map_or(v, |p| p.max(v)));
+        }
+        self.ring[i] = theta;
+        self.seen += 1;
+    }
+}
+
+/// Step metrics: first crossings, peak, the last excursion outside ±2 %, and the mean θ of the last
+/// 10 % of the record.
+#[derive(Debug, Clone)]
+struct StepState {
+    amplitude: f64,
+    delay_s: f64,
+    t10: Option<f64>,
+    t50: Option<f64>,
+    t90: Option<f64>,
+    /// Peak θ in fractions of the step.
+    peak: f64,
+    /// Whether a sample after the step was outside ±2 %, and the time of the first sample inside
+    /// after the last one outside.
+    outside_seen: bool,
+    settled_at: Option<f64>,
+    /// The planned record's length and the sum of θ from its last 10 %.
+    planned_len: u64,
+    tail_from: u64,
+    tail_sum: f64,
+    /// The last θ values, oldest first from `ring_next` once full.
+    ring: Vec<f64>,
+    ring_cap: usize,
+    ring_next: usize,
+}
+
+/// Samples in the last 10 % of a record of `len` (at least one).
+fn tail_len(len: u64) -> u64 {
+    (len / 10).max(1)
+}
+
+impl StepState {
+    fn new(amplitude: f64, delay_s: f64, planned_len: u64) -> StepState {
+        let ring_cap = tail_len(planned_len).min(TAIL_RING_CAP as u64) as usize;
+        StepState {
+            amplitude,
+            delay_s,
+            t10: None,
+            t50: None,
+            t90: None,
+            peak: f64::NEG_INFINITY,
+            outside_seen: false,
+            settled_at: None,
+            planned_len,
+            tail_from: planned_len.saturating_sub(tail_len(planned_len)),
+            // −0.0 is the identity of +, as in `Iterator::sum`.
+            tail_sum: -0.0,
+            ring: Vec::with_capacity(ring_cap),
+            ring_cap,
+            ring_next: 0,
+        }
+    }
+
+    /// Takes sample number `index` (from 0).
+    fn push(&mut self, s: &Sample, index: u64) {
+        if index >= self.tail_from {
+            self.tail_sum += s.theta_rad;
+        }
+        if self.ring.len() < self.ring_cap {
+            self.ring.push(s.theta_rad);
+        } else if self.ring_cap > 0 {
+            self.ring[self.ring_next] = s.theta_rad;
+            self.ring_next = (self.ring_next + 1) % self.ring_cap;
+        }
+        if s.t_s >= self.delay_s {
+            self.push_after_step(s);
+        }
+    }
+
+    fn push_after_step(&mut self, s: &Sample) {
+        // Work in "fraction of the step" so negative steps read the same.
+        let frac = s.theta_rad / self.amplitude;
+        let t = s.t_s - self.delay_s;
+        for (level, first) in [(0.1, &mut self.t10), (0.5, &mut self.t50), (0.9, &mut self.t90)] {
+            if first.is_none() && frac >= level {
+                *first = Some(t);
+            }
+        }
+        self.peak = f64::max(self.peak, frac);
+        if (frac - 1.0).abs() > 0.02 {
+            self.outside_seen = true;
+            self.settled_at = None;
+        } else if self.outside_seen && self.settled_at.is_none() {
+            self.settled_at = Some(t);
+        }
+    }
+
+    /// The mean θ over the last 10 % of a record of `len` samples.
+    fn tail_mean(&self, len: u64) -> f64 {
+        let n = tail_len(len);
+        if len == self.planned_len {
+            return self.tail_sum / n as f64;
+        }
+        // Oldest first; the last `n` of them if the ring holds that many, else all of it.
+        let held = self.ring.len();
+        let take = (n as usize).min(held);
+        let oldest = if held < self.ring_cap { 0 } else { self.ring_next };
+        let skip = held - take;
+        let sum = (0..take).map(|i| self.ring[(oldest + skip + i) % held]).fold(-0.0, |a, b| a + b);
+        sum / take as f64
+    }
+
+    fn finish(&self, m: &mut Metrics, len: u64) {
+        if self.amplitude == 0.0 || len == 0 {
+            return;
+        }
+        m.delay_s = self.t50;
+        m.rise_time_s = self.t10.zip(self.t90).map(|(t10, t90)| t90 - t10);
+        if self.peak.is_finite() {
+            m.overshoot_pct = Some(((self.peak - 1.0) * 100.0).max(0.0));
+        }
+        m.settling_time_s = if self.outside_seen { self.settled_at } else { Some(0.0) };
+        m.steady_state_error_deg = Some((self.amplitude - self.tail_mean(len)).to_degrees());
+    }
+}
+
+/// Max and RMS of the tracking error from `from_s` on.
+#[derive(Debug, Clone)]
+struct TrackingError {
+    from_s: f64,
+    max: f64,
+    sum_sq: f64,
+    n: u64,
+}
+
+impl TrackingError {
+    fn new(from_s: f64) -> TrackingError {
+        TrackingError { from_s, max: 0.0, sum_sq: -0.0, n: 0 }
+    }
+
+    fn push(&mut self, s: &Sample) {
+        if s.t_s >= self.from_s {
+            let e = s.error_rad;
+            self.max = self.max.max(e.abs());
+            self.sum_sq += e * e;
+            self.n += 1;
+        }
+    }
+
+    fn finish(&self, m: &mut Metrics) {
+        if self.n == 0 {
+            return;
+        }
+        m.max_error_deg = Some(self.max.to_degrees());
+        m.rms_error_deg = Some((self.sum_sq / self.n as f64).sqrt().to_degrees());
+    }
+}
+
+/// Fourier sums of θr and θ at 1/period from t = period on, and their values at the two latest
+/// period boundaries crossed, so the sums over whole periods after the first are known wherever the
+/// record ends.
+#[derive(Debug, Clone)]
+struct PhaseSums {
+    period_s: f64,
+    w: f64,
+    /// Sums over period ≤ t (< the next boundary): θr·cos, θr·sin, θ·cos, θ·sin.
+    sums: [f64; 4],
+    /// Whether a sample was added since the newest snapshot.
+    added: bool,
+    /// The next boundary not yet crossed: t = period + k·period.
+    next_k: u64,
+    next_boundary: f64,
+    /// Sums over period ≤ t < period + k·period for k in `k_lo..=k_hi`: newest, then the one before.
+    snapshots: [Option<PeriodSnapshot>; 2],
+    t_end: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct PeriodSnapshot {
+    k_lo: u64,
+    k_hi: u64,
+    sums: [f64; 4],
+}
+
+impl PhaseSums {
+    fn new(period_s: f64) -> PhaseSums {
+        PhaseSums {
+            period_s,
+            w: TAU / period_s,
+            sums: [0.0; 4],
+            added: false,
+            next_k: 1,
+            next_boundary: period_s + period_s,
+            snapshots: [None, None],
+            t_end: None,
+        }
+    }
+
+    fn push(&mut self, s: &Sample) {
+        self.t_end = Some(s.t_s);
+        while s.t_s.is_finite() && s.t_s >= self.next_boundary {
+            match &mut self.snapshots[0] {
+                Some(newest) if !self.added && newest.k_hi + 1 == self.next_k => newest.k_hi = self.next_k,
+                _ => {
+                    self.snapshots[1] = self.snapshots[0];
+                    self.snapshots[0] = Some(PeriodSnapshot { k_lo: self.next_k, k_hi: self.next_k, sums: self.sums });
+                    self.added = false;
+                }
+            }
+            self.next_k += 1;
+            self.next_boundary = self.period_s + self.next_k as f64 * self.period_s;
+        }
+        if s.t_s >= self.period_s {
+            let (sin, cos) = (self.w * s.t_s).sin_cos();
+            self.sums[0] += s.theta_ref_rad * cos;
+            self.sums[1] += s.theta_ref_rad * sin;
+            self.sums[2] += s.theta_rad * cos;
+            self.sums[3] += s.theta_rad * sin;
+            self.added = true;
+        }
+    }
+
+    fn finish(&self) -> Option<(f64, f64)> {
+        let period_s = self.period_s;
+        let periods = ((self.t_end? - period_s) / period_s).floor();
+        if periods < 1.0 {
+            return None;
+        }
+        let k = periods as u64;
+        // Every sample so far is before the next boundary, hence before period + k·period.
+        let [rc, rs, yc, ys] = if k >= self.next_k {
+            self.sums
+        } else {
+            self.snapshots.iter().flatten().find(|snap| (snap.k_lo..=snap.k_hi).contains(&k))?.sums
+        };
+        let r_amp = rc.hypot(rs);
+        if r_amp == 0.0 {
+            return None;
+        }
+        let mut lag = rc.atan2(rs) - yc.atan2(ys);
+        // Phase of a·sin + b·cos is atan2(b, a); wrap into (−π, π].
+        lag = (lag + PI).rem_euclid(TAU) - PI;
+        Some((lag / self.w, yc.hypot(ys) / r_amp))
+    }
+}
+
+/// The step metrics of a whole record (the unit tests' entry point).
+#[cfg(test)]
+fn step_metrics(m: &mut Metrics, samples: &[Sample], amplitude: f64, delay_s: f64) {
+    let mut step = StepState::new(amplitude, delay_s, samples.len() as u64);
+    for (i, s) in samples.iter().enumerate() {
+        step.push(s, i as u64);
+    }
+    step.finish(m, samples.len() as u64);
 }
 
 #[cfg(test)]
@@ -195,5 +492,224 @@ mod tests {
     fn speed_of_a_ramp_is_its_slope() {
         let s = samples_from(1e-3, 1000, |t| (0.0, 0.2 * t));
         assert!((max_speed_rad_s(&s, 1e-3).unwrap() - 0.2).abs() < 1e-9);
+    }
+
+    /// The batch formulas the accumulator replaced, verbatim, to hold it to them.
+    mod batch {
+        use super::super::*;
+
+        pub fn compute(config: &ExperimentConfig, samples: &[Sample]) -> Metrics {
+            let mut m = Metrics { max_speed_rad_s: max_speed_rad_s(samples, config.dt_s()), ..Metrics::default() };
+            let Program::ClosedLoop { reference, .. } = config.program else {
+                return m;
+            };
+            match reference {
+                Reference::Step { amplitude_rad, delay_s } => step_metrics(&mut m, samples, amplitude_rad, delay_s),
+                Reference::Sine { period_s, .. } => {
+                    tracking_error(&mut m, samples, period_s);
+                    let (lag, ratio) = phase_and_ratio(samples, period_s).unzip();
+                    m.phase_lag_s = lag;
+                    m.amplitude_ratio = ratio;
+                }
+                Reference::Square { period_s, .. } => tracking_error(&mut m, samples, period_s),
+                Reference::Ramp { delay_s, .. } => tracking_error(&mut m, samples, delay_s),
+                Reference::Chirp { .. } | Reference::Zero => tracking_error(&mut m, samples, 0.0),
+            }
+            m
+        }
+
+        fn max_speed_rad_s(samples: &[Sample], dt_s: f64) -> Option<f64> {
+            let w = ((SPEED_WINDOW_S / dt_s).round() as usize).max(1);
+            if samples.len() <= 2 * w {
+                return None;
+            }
+            let span = 2.0 * w as f64 * dt_s;
+            samples
+                .windows(2 * w + 1)
+                .map(|win| ((win[2 * w].theta_rad - win[0].theta_rad) / span).abs())
+                .reduce(f64::max)
+        }
+
+        fn step_metrics(m: &mut Metrics, samples: &[Sample], amplitude: f64, delay_s: f64) {
+            if amplitude == 0.0 || samples.is_empty() {
+                return;
+            }
+            let after: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= delay_s).collect();
+            let frac = |s: &Sample| s.theta_rad / amplitude;
+            let first_reaching = |level: f64| after.iter().find(|s| frac(s) >= level).map(|s| s.t_s - delay_s);
+            m.delay_s = first_reaching(0.5);
+            m.rise_time_s = first_reaching(0.1).zip(first_reaching(0.9)).map(|(t10, t90)| t90 - t10);
+            let peak = after.iter().map(|s| frac(s)).fold(f64::NEG_INFINITY, f64::max);
+            if peak.is_finite() {
+                m.overshoot_pct = Some(((peak - 1.0) * 100.0).max(0.0));
+            }
+            let outside = after.iter().rposition(|s| (frac(s) - 1.0).abs() > 0.02);
+            m.settling_time_s = match outside {
+                None => Some(0.0),
+                Some(i) if i + 1 < after.len() => Some(after[i + 1].t_s - delay_s),
+                Some(_) => None,
+            };
+            let tail = &samples[samples.len() - (samples.len() / 10).max(1)..];
+            let mean_theta = tail.iter().map(|s| s.theta_rad).sum::<f64>() / tail.len() as f64;
+            m.steady_state_error_deg = Some((amplitude - mean_theta).to_degrees());
+        }
+
+        fn tracking_error(m: &mut Metrics, samples: &[Sample], from_s: f64) {
+            let errors: Vec<f64> = samples.iter().filter(|s| s.t_s >= from_s).map(|s| s.error_rad).collect();
+            if errors.is_empty() {
+                return;
+            }
+            let max = errors.iter().fold(0.0f64, |a, e| a.max(e.abs()));
+            let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+            m.max_error_deg = Some(max.to_degrees());
+            m.rms_error_deg = Some(rms.to_degrees());
+        }
+
+        fn phase_and_ratio(samples: &[Sample], period_s: f64) -> Option<(f64, f64)> {
+            let t_end = samples.last()?.t_s;
+            let periods = ((t_end - period_s) / period_s).floor();
+            if periods < 1.0 {
+                return None;
+            }
+            let (t0, t1) = (period_s, period_s + periods * period_s);
+            let w = TAU / period_s;
+            let (mut rc, mut rs, mut yc, mut ys) = (0.0, 0.0, 0.0, 0.0);
+            for s in samples.iter().filter(|s| s.t_s >= t0 && s.t_s < t1) {
+                let (sin, cos) = (w * s.t_s).sin_cos();
+                rc += s.theta_ref_rad * cos;
+                rs += s.theta_ref_rad * sin;
+                yc += s.theta_rad * cos;
+                ys += s.theta_rad * sin;
+            }
+            let r_amp = rc.hypot(rs);
+            if r_amp == 0.0 {
+                return None;
+            }
+            let mut lag = rc.atan2(rs) - yc.atan2(ys);
+            lag = (lag + PI).rem_euclid(TAU) - PI;
+            Some((lag / w, yc.hypot(ys) / r_amp))
+        }
+    }
+
+    fn fields(m: &Metrics) -> [(&'static str, Option<f64>); 10] {
+        [
+            ("delay_s", m.delay_s),
+            ("rise_time_s", m.rise_time_s),
+            ("overshoot_pct", m.overshoot_pct),
+            ("settling_time_s", m.settling_time_s),
+            ("steady_state_error_deg", m.steady_state_error_deg),
+            ("max_speed_rad_s", m.max_speed_rad_s),
+            ("max_error_deg", m.max_error_deg),
+            ("rms_error_deg", m.rms_error_deg),
+            ("phase_lag_s", m.phase_lag_s),
+            ("amplitude_ratio", m.amplitude_ratio),
+        ]
+    }
+
+    /// Bit for bit (which is within 1e-12 relative, and more).
+    fn assert_identical(got: &Metrics, want: &Metrics, what: &str) {
+        for ((name, g), (_, w)) in fields(got).into_iter().zip(fields(want)) {
+            assert_eq!(g.map(f64::to_bits), w.map(f64::to_bits), "{what}: {name}: {g:?} vs {w:?}");
+        }
+    }
+
+    fn config(json: &str) -> ExperimentConfig {
+        serde_json::from_str::<crate::spec::ExperimentSpec>(json).expect(json).resolve().expect(json)
+    }
+
+    const RUNS: [&str; 9] = [
+        r#"{"muscle": "rub-125", "controller": {"kind": "pi", "kp": 65, "ki": 1000},
+            "reference": {"kind": "step", "amplitude_deg": 5, "delay_s": 0.2}, "duration_s": 3, "seed": 3,
+            "plant": {"noise": true}}"#,
+        r#"{"muscle": "am-04", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": -4}, "duration_s": 2, "rate_hz": 2000}"#,
+        r#"{"muscle": "am-04", "controller": {"kind": "pi_ff"},
+            "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 1.3}, "duration_s": 6}"#,
+        r#"{"muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "sine", "amplitude_deg": 3, "period_s": 0.5, "offset_deg": 1}, "duration_s": 4,
+            "rate_hz": 500}"#,
+        r#"{"muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "ramp", "amplitude_deg": 6, "slope_deg_per_s": 10, "delay_s": 0.3}, "duration_s": 2}"#,
+        r#"{"muscle": "am-02", "controller": {"kind": "pi"},
+            "reference": {"kind": "square", "amplitude_deg": 3, "period_s": 1}, "duration_s": 3}"#,
+        r#"{"muscle": "rub-125", "controller": {"kind": "pi_ff"},
+            "reference": {"kind": "chirp", "amplitude_deg": 3, "f0_hz": 0.2, "f1_hz": 3}, "duration_s": 4}"#,
+        r#"{"muscle": "rub-125", "reference": {"kind": "free_vibration", "initial_deg": 8}, "duration_s": 2}"#,
+        r#"{"muscle": "am-02", "reference": {"kind": "static", "dp_psi": [-4, 0, 4], "hold_s": 0.5}}"#,
+    ];
+
+    #[test]
+    fn the_accumulator_gives_the_batch_formulas_bit_for_bit_on_simulated_runs_of_every_kind() {
+        for json in RUNS {
+            let c = config(json);
+            let run = crate::runner::simulate(&c);
+            assert_eq!(run.samples.len() as u64, c.total_ticks, "{json}");
+            let want = batch::compute(&c, &run.samples);
+            assert_identical(&compute(&c, &run.samples), &want, json);
+            // Fed one by one, planned from the configuration alone.
+            let mut acc = MetricsAccumulator::new(&c);
+            run.samples.iter().for_each(|s| acc.push(s));
+            assert_eq!(acc.pushed(), c.total_ticks);
+            assert_identical(&acc.finish(), &want, json);
+        }
+    }
+
+    #[test]
+    fn records_cut_short_anywhere_give_the_batch_formulas_answer() {
+        for json in RUNS {
+            let c = config(json);
+            let run = crate::runner::simulate(&c);
+            let n = run.samples.len();
+            let cuts = [0, 1, 2, 19, 20, 21, 22, n / 7, n / 3, n / 2, 2 * n / 3, n - 1001, n - 1000, n - 999, n - 1];
+            for cut in cuts {
+                let record = &run.samples[..cut];
+                let want = batch::compute(&c, record);
+                let what = format!("{json} cut at {cut}");
+                assert_identical(&compute(&c, record), &want, &what);
+                // Without being told the length: the tail ring covers it.
+                let mut acc = MetricsAccumulator::new(&c);
+                record.iter().for_each(|s| acc.push(s));
+                assert_identical(&acc.finish(), &want, &what);
+            }
+        }
+    }
+
+    #[test]
+    fn a_long_record_cut_short_past_the_ring_keeps_its_documented_approximation() {
+        // 1,000,000 planned samples of a synthetic step; cut at 800,000 the last 10 % (80,000) is
+        // more than the ring holds, so the mean is over the last TAIL_RING_CAP samples.
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi"},
+                "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1000}"#,
+        );
+        assert_eq!(c.total_ticks, 1_000_000);
+        let a = 5f64.to_radians();
+        let s = samples_from(c.dt_s(), 800_000, |t| (a, a * (1.0 - (-t).exp()) + 1e-4 * (t / 100.0)));
+        let mut acc = MetricsAccumulator::new(&c);
+        s.iter().for_each(|x| acc.push(x));
+        let got = acc.finish();
+        let want = batch::compute(&c, &s);
+        let held = &s[s.len() - TAIL_RING_CAP..];
+        let mean = held.iter().map(|x| x.theta_rad).sum::<f64>() / held.len() as f64;
+        assert_eq!(got.steady_state_error_deg, Some((a - mean).to_degrees()));
+        assert!((got.steady_state_error_deg.unwrap() - want.steady_state_error_deg.unwrap()).abs() < 1e-3);
+        // Told the length, it is exact.
+        assert_identical(&compute(&c, &s), &want, "with_len");
+        let mut other = want.clone();
+        other.steady_state_error_deg = got.steady_state_error_deg;
+        assert_identical(&got, &other, "everything else");
+    }
+
+    #[test]
+    fn memory_is_fixed_by_the_configuration_not_the_run() {
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi"},
+                "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3600, "rate_hz": 10000}"#,
+        );
+        assert_eq!(c.total_ticks, 36_000_000);
+        let acc = MetricsAccumulator::new(&c);
+        let Kind::Step(step) = &acc.kind else { panic!() };
+        assert_eq!(step.ring.capacity(), TAIL_RING_CAP);
+        assert_eq!(acc.speed.ring.len(), 200);
     }
 }
