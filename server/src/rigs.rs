@@ -690,18 +690,78 @@ fn with_run(mut body: serde_json::Value, run_id: Option<i64>) -> serde_json::Val
     body
 }
 
-/// Closes a run: metrics from the archived samples, then the final status.
+/// Closes a run: metrics from the archived samples in one streaming pass, then the final status.
 async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status: &str, end_reason: Option<&str>) {
-    let samples = archive.samples(active.run_id).await.unwrap_or_default();
-    let config = active.config.clone();
-    let (metrics, identification) = tokio::task::spawn_blocking(move || {
-        let metrics = rt_core::metrics::compute(&config, &samples);
-        let identification = rt_core::identify::from_run(&config, &samples);
-        (serde_json::to_value(metrics).unwrap_or_default(), serde_json::to_value(identification).unwrap_or_default())
-    })
-    .await
-    .unwrap_or_default();
+    let (metrics, identification) = match run_analysis(archive, active.run_id, &active.config).await {
+        Ok(RunAnalysis { metrics, identification, identify_skipped }) => {
+            if let Some(samples) = identify_skipped {
+                tracing::warn!(
+                    "rig {}: run {} has {samples} samples, more than {IDENTIFY_MAX_S} s worth: identification skipped",
+                    rig.name,
+                    active.run_id
+                );
+            }
+            (metrics, identification)
+        }
+        Err(e) => {
+            tracing::error!("rig {}: reading run {}'s samples for its metrics failed: {e}", rig.name, active.run_id);
+            Default::default()
+        }
+    };
+    let metrics = serde_json::to_value(metrics).unwrap_or_default();
+    let identification = serde_json::to_value(identification).unwrap_or_default();
     if let Err(e) = archive.finish_run(active.run_id, status, end_reason, &metrics, &identification).await {
         tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
     }
+}
+
+/// Identification reads a whole record; only free-vibration and static runs of at most this many
+/// seconds are gathered for it (both are short by nature: seconds, or steps × hold).
+pub const IDENTIFY_MAX_S: f64 = 600.0;
+
+/// What the end of a run computes from its archived samples.
+#[derive(Debug, Default)]
+pub struct RunAnalysis {
+    pub metrics: rt_core::metrics::Metrics,
+    pub identification: rt_core::identify::Identification,
+    /// The run's sample count when it was too long to identify.
+    pub identify_skipped: Option<u64>,
+}
+
+/// A run's metrics from one pass over its archived chunks (memory: one chunk and the accumulator,
+/// whatever the run's length) and, for free-vibration and static runs of at most
+/// [`IDENTIFY_MAX_S`], its identification from the samples gathered on the way.
+pub async fn run_analysis(archive: &Archive, run_id: i64, config: &ExperimentConfig) -> sqlx::Result<RunAnalysis> {
+    use rt_core::spec::Program;
+    let recorded = archive.run(run_id).await?.map_or(0, |r| r.sample_count.max(0) as u64);
+    let mut metrics = rt_core::metrics::MetricsAccumulator::with_len(config, recorded);
+    let identifies = matches!(config.program, Program::FreeVibration { .. } | Program::Static { .. });
+    let identify_cap = (IDENTIFY_MAX_S * config.rate_hz).floor() as u64;
+    let mut identify_skipped = (identifies && recorded > identify_cap).then_some(recorded);
+    let mut gathered: Option<Vec<Sample>> =
+        (identifies && identify_skipped.is_none()).then(|| Vec::with_capacity(recorded as usize));
+    let everything = crate::download::Span { from_s: f64::NEG_INFINITY, to_s: f64::INFINITY };
+    let mut cursor = crate::download::SpanCursor::new(archive, run_id, config.rate_hz, everything).await?;
+    while let Some(chunk) = cursor.next().await? {
+        chunk.iter().for_each(|s| metrics.push(s));
+        if let Some(samples) = &mut gathered {
+            if samples.len() + chunk.len() > identify_cap as usize {
+                gathered = None;
+                identify_skipped = Some(recorded.max(identify_cap + 1));
+            } else {
+                samples.extend_from_slice(&chunk);
+            }
+        }
+    }
+    let metrics = metrics.finish();
+    let identification = match gathered {
+        Some(samples) => {
+            let config = config.clone();
+            tokio::task::spawn_blocking(move || rt_core::identify::from_run(&config, &samples))
+                .await
+                .unwrap_or_default()
+        }
+        None => rt_core::identify::Identification::default(),
+    };
+    Ok(RunAnalysis { metrics, identification, identify_skipped })
 }
