@@ -458,3 +458,74 @@ async fn the_stability_check_takes_identified_parameters_in_place_of_the_tables(
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
     assert_eq!(problem["field"], "plant.c_nm_s_per_rad", "{problem}");
 }
+
+/// A run's samples read back as CSV (the report's units) and turned into rt-core samples.
+async fn samples_from_csv(server: &Server, client: &reqwest::Client, run_id: i64) -> Vec<rt_core::experiment::Sample> {
+    let url = server.url(&format!("/api/v1/runs/{run_id}/samples?format=csv"));
+    let csv = client.get(url).send().await.unwrap().text().await.unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("{name}: {header:?}"));
+    let (t, theta, theta_ref, error, seq) =
+        (column("t_s"), column("theta_deg"), column("theta_ref_deg"), column("error_deg"), column("seq"));
+    lines
+        .map(|line| {
+            let v: Vec<f64> = line.split(',').map(|x| x.parse().unwrap()).collect();
+            rt_core::experiment::Sample {
+                seq: v[seq] as u64,
+                t_s: v[t],
+                theta_rad: v[theta].to_radians(),
+                theta_ref_rad: v[theta_ref].to_radians(),
+                error_rad: v[error].to_radians(),
+                ..Default::default()
+            }
+        })
+        .collect()
+}
+
+/// The metrics the server archived at the end of a run equal rt-core's batch `compute` of the
+/// samples read back (within 1e-9: the CSV is in degrees), field for field.
+fn assert_archived_metrics_match(run: &Value, samples: &[rt_core::experiment::Sample]) {
+    let spec: rt_core::spec::ExperimentSpec = serde_json::from_value(run["spec"].clone()).unwrap();
+    let config = spec.resolve().unwrap();
+    let want = serde_json::to_value(rt_core::metrics::compute(&config, samples)).unwrap();
+    let (got, want) = (run["metrics"].as_object().unwrap(), want.as_object().unwrap());
+    assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>(), "{run}");
+    for (name, w) in want {
+        let (g, w) = (got[name].as_f64().unwrap(), w.as_f64().unwrap());
+        assert!((g - w).abs() <= 1e-9 * w.abs().max(1.0), "{name}: archived {g}, recomputed {w}");
+    }
+}
+
+#[tokio::test]
+async fn end_of_run_metrics_are_the_streaming_pass_over_the_archived_samples() {
+    let server = Server::start();
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    // A whole 3 s step: 3 chunks of 1000 samples and more (the archive writes every 250 ms).
+    let run = server.run_to_end(&client, step(3.0), Duration::from_secs(20)).await;
+    assert_eq!((run["status"].as_str(), run["sample_count"].as_i64()), (Some("completed"), Some(3000)), "{run}");
+    let samples = samples_from_csv(&server, &client, run["id"].as_i64().unwrap()).await;
+    assert_eq!(samples.len(), 3000);
+    assert!(samples.windows(2).all(|w| w[1].seq == w[0].seq + 1), "in order, none missing");
+    for name in
+        ["delay_s", "rise_time_s", "overshoot_pct", "settling_time_s", "steady_state_error_deg", "max_speed_rad_s"]
+    {
+        assert!(run["metrics"][name].is_f64(), "{name}: {run}");
+    }
+    assert_archived_metrics_match(&run, &samples);
+
+    // A run stopped early: "the last 10 %" is of what was recorded.
+    let (status, body) = server.post_json(&client, "/api/v1/experiments", step(10.0)).await;
+    assert_eq!(status, StatusCode::CREATED, "{body}");
+    let run_id = body["run_id"].as_i64().unwrap();
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let run = server.wait_for_run(&client, run_id, Duration::from_secs(10)).await;
+    assert_eq!(run["status"], "stopped", "{run}");
+    let samples = samples_from_csv(&server, &client, run_id).await;
+    assert_eq!(samples.len() as i64, run["sample_count"].as_i64().unwrap());
+    assert!(samples.len() > 500 && samples.len() < 10_000, "{}", samples.len());
+    assert_archived_metrics_match(&run, &samples);
+}
