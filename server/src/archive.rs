@@ -380,21 +380,6 @@ impl Archive {
         Ok((rows.iter().map(run_from_row).collect(), total))
     }
 
-    /// Every sample of a run, in order.
-    pub async fn samples(&self, id: i64) -> sqlx::Result<Vec<Sample>> {
-        let rows = sqlx::query("SELECT count, data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq")
-            .bind(id)
-            .fetch_all(&self.pool)
-            .await?;
-        let mut samples = Vec::new();
-        for row in rows {
-            let count: i64 = row.get(0);
-            let data: Vec<u8> = row.get(1);
-            samples.extend(decode_chunk(&data, count as usize).unwrap_or_default());
-        }
-        Ok(samples)
-    }
-
     /// The chunk rows of a run in order, for streaming without holding the run in memory.
     pub async fn sample_chunk_after(&self, id: i64, after_seq: i64) -> sqlx::Result<Option<Vec<Sample>>> {
         let row = sqlx::query(

@@ -28,6 +28,7 @@ mod bridge;
 mod ingest;
 mod supervisor;
 
+pub use ingest::{IDENTIFY_MAX_S, RunAnalysis, run_analysis};
 pub use supervisor::supervise;
 
 /// What live viewers receive.
