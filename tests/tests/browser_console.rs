@@ -465,3 +465,32 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     assert_page_is_clean(&browser, "console").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn the_console_says_loudly_when_it_only_observes_the_rig() {
+    let _turn = SERIAL.lock().await;
+    // A remote core that another client controls before the server connects.
+    let core = system_tests::Core::start(&["--tcp", "127.0.0.1:0"]);
+    let endpoint = core.tcp_endpoint().expect("a TCP core");
+    let holder = rt_core::client::Client::connect(&endpoint, "another console").expect("control");
+    let server = Server::start_with(&["--rig", &format!("sim={endpoint}")]);
+    let http = reqwest::Client::new();
+    server.poll(&http, "/api/v1/rigs/sim", SHORT, |r| r["role"] == "observer").await;
+    let Some(browser) = Browser::start().await else { return };
+    browser.goto(&server.url("/")).await;
+    browser
+        .wait_until(
+            "the observing banner",
+            "!document.querySelector('#observing').hidden && document.querySelector('#st-connected').textContent === 'observing only'",
+            SHORT,
+        )
+        .await;
+    let banner = browser.text("#observing").await;
+    assert!(banner.contains("another client controls") && banner.contains("E-STOP still works"), "{banner}");
+    browser.screenshot("console-observing").await;
+    // The other client leaves: the server takes control, and the banner goes.
+    drop(holder);
+    browser.wait_until("control taken", "document.querySelector('#observing').hidden", Duration::from_secs(20)).await;
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}

@@ -180,7 +180,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
             }
             state.core = Some(core);
             let status = json!({"rig": rig.name, "connected": true, "loop": state.stats, "state": core,
-                                "running_run": state.active.as_ref().map(|a| a.run_id)});
+                                "running_run": state.active.as_ref().map(|a| a.run_id), "role": state.role});
             drop(state);
             let _ = rig.live.send(LiveItem::Status(status));
         }
