@@ -790,7 +790,7 @@ pub async fn live(
     if !(fps.is_finite() && (1.0..=200.0).contains(&fps)) {
         return Err(ApiError::invalid("fps must be 1..=200", Some("fps".into())));
     }
-    let seat = live::Seat::take()?;
+    let seat = state.viewers.take()?;
     // A plain GET (or a broken upgrade) gets a problem document saying what this route is.
     let ws = ws.map_err(|e| ApiError::Rejected {
         status: e.status(),

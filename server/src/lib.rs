@@ -38,6 +38,8 @@ pub struct AppState {
     pub rigs: Arc<BTreeMap<String, Arc<RigHandle>>>,
     /// The simulation workers (one per core) and their bounded queue.
     pub simulations: Arc<simulate::SimQueue>,
+    /// The live WebSocket's places.
+    pub viewers: Arc<live::Seats>,
 }
 
 /// The server's configuration, from the command line.
@@ -102,8 +104,12 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
         tokio::spawn(rigs::supervise(rig.clone(), archive.clone()));
     }
     let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let state =
-        AppState { archive, rigs: Arc::new(rigs), simulations: simulate::SimQueue::new(workers, config.limits) };
+    let state = AppState {
+        archive,
+        rigs: Arc::new(rigs),
+        simulations: simulate::SimQueue::new(workers, config.limits),
+        viewers: live::Seats::new(config.limits.max_viewers),
+    };
     let static_dir = static_dir();
     tracing::info!("listening on http://{}", listener.local_addr()?);
     axum::serve(listener, app(state, static_dir)).await?;

@@ -8,7 +8,7 @@
 //! rate. A client's task only copies references onto its socket. A client that reads too slowly
 //! falls behind the broadcast's buffer of [`CLIENT_QUEUE_FRAMES`], loses frames, and gets a `gap`
 //! frame saying how many frames and samples it missed; the rig's link, the core and the other
-//! clients never wait for it. At most [`MAX_CLIENTS`] clients watch at once (503 past that).
+//! clients never wait for it. At most [`MAX_CLIENTS`] clients watch at once (503 past that; `--max-viewers`).
 
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -27,7 +27,7 @@ use crate::series;
 
 /// Frames a client may fall behind before it loses some.
 pub const CLIENT_QUEUE_FRAMES: usize = 256;
-/// Most live clients the server serves at once.
+/// Most live clients the server serves at once, unless configured otherwise.
 pub const MAX_CLIENTS: usize = 2000;
 
 /// One serialized frame, with what a client needs to notice what it missed.
@@ -44,29 +44,37 @@ pub struct Fanout {
     rates: std::sync::Mutex<HashMap<u32, broadcast::Sender<Arc<Frame>>>>,
 }
 
-/// Live clients across all rigs (the cap is the server's).
-static CLIENTS: AtomicUsize = AtomicUsize::new(0);
+/// The server's live clients across all rigs, and how many it takes.
+pub struct Seats {
+    taken: AtomicUsize,
+    max: usize,
+}
 
-/// A client's place among [`MAX_CLIENTS`], given back when it leaves.
-pub struct Seat(());
+/// A client's place among the [`Seats`], given back when it leaves.
+pub struct Seat(Arc<Seats>);
 
-impl Seat {
+impl Seats {
+    pub fn new(max: usize) -> Arc<Seats> {
+        Arc::new(Seats { taken: AtomicUsize::new(0), max })
+    }
+
     /// A seat, or 503 when every seat is taken.
-    pub fn take() -> Result<Seat, ApiError> {
-        let before = CLIENTS.fetch_add(1, Ordering::AcqRel);
-        if before >= MAX_CLIENTS {
-            CLIENTS.fetch_sub(1, Ordering::AcqRel);
+    pub fn take(self: &Arc<Self>) -> Result<Seat, ApiError> {
+        let before = self.taken.fetch_add(1, Ordering::AcqRel);
+        let seat = Seat(self.clone()); // gives the place back if refused below
+        if before >= self.max {
             return Err(ApiError::Unavailable(format!(
-                "{MAX_CLIENTS} live clients are watching already; try again later"
+                "{} live clients are watching already; try again later",
+                self.max
             )));
         }
-        Ok(Seat(()))
+        Ok(seat)
     }
 }
 
 impl Drop for Seat {
     fn drop(&mut self) {
-        CLIENTS.fetch_sub(1, Ordering::AcqRel);
+        self.0.taken.fetch_sub(1, Ordering::AcqRel);
     }
 }
 

@@ -30,6 +30,9 @@ struct Cli {
     /// Disk space (MiB) always left free: runs that would eat into it are refused up front (507).
     #[arg(long, default_value_t = muscle_lab::simulate::Limits::default().disk_reserve_bytes >> 20)]
     disk_reserve_mib: u64,
+    /// Most live WebSocket clients at once (more get 503).
+    #[arg(long, default_value_t = muscle_lab::live::MAX_CLIENTS)]
+    max_viewers: usize,
 }
 
 fn main() -> ExitCode {
@@ -66,6 +69,7 @@ fn serve(cli: Cli) -> anyhow::Result<()> {
         max_queued_runs: cli.max_queued_runs,
         max_queued_samples: cli.max_queued_samples,
         disk_reserve_bytes: cli.disk_reserve_mib.saturating_mul(1 << 20),
+        max_viewers: cli.max_viewers,
     };
     let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs, limits };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;

@@ -52,7 +52,7 @@ pub const MAX_REALTIME_SAMPLES: u64 = 36_000_000;
 /// Archive bytes per sample (14 f64 columns plus SQLite's overhead), for the disk-space check.
 pub const BYTES_PER_SAMPLE: u64 = 120;
 
-/// What the server admits (the command line can change these).
+/// What the server admits (the command line can change these); see ARCHITECTURE.md's resource limits.
 #[derive(Debug, Clone, Copy)]
 pub struct Limits {
     /// Most simulated runs waiting or running at once.
@@ -61,11 +61,18 @@ pub struct Limits {
     pub max_queued_samples: u64,
     /// Disk space always left free on the archive's disk.
     pub disk_reserve_bytes: u64,
+    /// Most live WebSocket clients at once.
+    pub max_viewers: usize,
 }
 
 impl Default for Limits {
     fn default() -> Limits {
-        Limits { max_queued_runs: 20_000, max_queued_samples: 200_000_000, disk_reserve_bytes: 256 * 1024 * 1024 }
+        Limits {
+            max_queued_runs: 20_000,
+            max_queued_samples: 200_000_000,
+            disk_reserve_bytes: 256 * 1024 * 1024,
+            max_viewers: crate::live::MAX_CLIENTS,
+        }
     }
 }
 

@@ -26,7 +26,8 @@ impl TestApp {
         let archive = muscle_lab::archive::Archive::open(dir.path()).await.expect("an archive");
         let rig = RigHandle::new("sim".into(), RigSource::Remote { endpoint: "tcp://127.0.0.1:9".into() });
         let rigs = Arc::new(BTreeMap::from([("sim".to_string(), rig)]));
-        let state = AppState { archive, rigs, simulations: SimQueue::new(1, limits) };
+        let viewers = muscle_lab::live::Seats::new(limits.max_viewers);
+        let state = AppState { archive, rigs, simulations: SimQueue::new(1, limits), viewers };
         TestApp { router: app(state, muscle_lab::static_dir()), _dir: dir }
     }
 

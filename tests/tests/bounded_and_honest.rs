@@ -460,3 +460,31 @@ async fn a_realtime_run_is_marked_running_with_its_start_time() {
     let run = server.wait_for_run(&client, id, Duration::from_secs(10)).await;
     assert_eq!(run["status"], "completed", "{run}");
 }
+
+#[tokio::test]
+async fn live_viewers_past_the_cap_get_503_and_a_place_frees_when_one_leaves() {
+    let server = Server::start_with(&["--max-viewers", "2"]);
+    let client = reqwest::Client::new();
+    server.wait_for_rig(&client).await;
+    let url = server.ws_url("/api/v1/rigs/sim/live");
+    let first = tokio_tungstenite::connect_async(&url).await.expect("a first viewer").0;
+    let _second = tokio_tungstenite::connect_async(&url).await.expect("a second viewer").0;
+    match tokio_tungstenite::connect_async(&url).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status().as_u16(), 503);
+            let body = response.body().as_deref().map(String::from_utf8_lossy).unwrap_or_default().to_string();
+            assert!(body.contains("2 live clients are watching already"), "{body}");
+        }
+        other => panic!("a third viewer must be refused with 503: {:?}", other.map(|_| ())),
+    }
+    drop(first);
+    // The server notices the close and gives the place back.
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    loop {
+        if tokio_tungstenite::connect_async(&url).await.is_ok() {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "the place never came back");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
