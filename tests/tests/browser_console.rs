@@ -351,14 +351,44 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     }
     press(&browser, &[Key::Enter]).await;
     browser.wait_until("samples arrive", "window.mlLive.samplesReceived > 100", SHORT).await;
-    // A gain changed during the run reaches the core at once.
+    // A gain typed during the run is not sent per keystroke: nothing reaches the core before Apply.
     browser.fill("#g-kp", "70").await;
+    browser
+        .wait_until(
+            "Apply is offered",
+            "!document.querySelector('#apply-gains').hidden && !document.querySelector('#apply-gains').disabled",
+            SHORT,
+        )
+        .await;
+    tokio::time::sleep(Duration::from_millis(1000)).await;
+    let live = server.get_json(&http, "/api/v1/runs?limit=1").await;
+    let running = live["runs"][0]["id"].as_i64().expect("the running run");
+    let events = server.get_json(&http, &format!("/api/v1/runs/{running}")).await["events"].clone();
+    assert!(
+        !events.as_array().expect("events").iter().any(|e| e["kind"] == "gains_changed"),
+        "nothing applied before Apply: {events}"
+    );
+    let hint = browser.text("#gains-live").await;
+    assert!(hint.contains("not applied"), "{hint}");
+    // Enter in the field applies it, and the core confirms.
+    browser.click("#g-kp").await;
+    press(&browser, &[Key::Enter]).await;
     browser
         .wait_until(
             "the core applies the new gain",
             "document.querySelector('#gains-live').textContent.includes('applied by the core')",
             SHORT,
         )
+        .await;
+    // A risky value asks first; declining sends nothing.
+    browser.fill("#g-kp", "650").await;
+    browser.wait_until("Apply is offered", "!document.querySelector('#apply-gains').disabled", SHORT).await;
+    browser.click("#apply-gains").await;
+    browser.wait_until("the change asks first", "document.querySelector('#unstable-dialog').open", SHORT).await;
+    browser.screenshot("console-risky-gain").await;
+    browser.click("#unstable-dialog button[value=cancel]").await;
+    browser
+        .wait_until("declined", "document.querySelector('#gains-live').textContent.includes('Not applied')", SHORT)
         .await;
     browser.click("#estop").await;
     browser.wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED') && document.body.classList.contains('tripped')", SHORT).await;

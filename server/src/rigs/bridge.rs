@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rt_core::client::Client;
-use rt_core::protocol::{ClientMessage, CoreMessage};
+use rt_core::protocol::{ClientMessage, CoreMessage, Role};
 use tokio::sync::mpsc;
 
 const HEARTBEAT_EVERY: Duration = Duration::from_millis(50);
@@ -22,6 +22,7 @@ pub(super) fn bridge(
     messages: mpsc::UnboundedSender<CoreMessage>,
     alive: Arc<Liveness>,
 ) {
+    let controls = client.role == Role::Control;
     let mut next_heartbeat = std::time::Instant::now();
     loop {
         loop {
@@ -41,7 +42,8 @@ pub(super) fn bridge(
         }
         if std::time::Instant::now() >= next_heartbeat {
             next_heartbeat += HEARTBEAT_EVERY;
-            if alive.within(STALL_LIMIT) && client.send(&ClientMessage::Heartbeat).is_err() {
+            // Only the controlling client feeds the watchdog (an observer's heartbeat is refused).
+            if controls && alive.within(STALL_LIMIT) && client.send(&ClientMessage::Heartbeat).is_err() {
                 return;
             }
         }

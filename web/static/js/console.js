@@ -26,6 +26,8 @@ const ui = {
   rig: null, description: null, preset: null, runId: null,
   /** The last stability check: {key: the request as JSON, result}. */
   analysis: null, socket: null, reconnectMs: 500, gainsConfirmedAt: -1, identified: null,
+  /** The running run's gains as JSON (null: not known), so Apply is offered only for a change. */
+  appliedGains: null,
 };
 /** Live plot figures the page exposes (the E2E tests and the closing note read them). */
 const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0 };
@@ -57,8 +59,8 @@ function showStatus(rig) {
   }
   if ('running_run' in rig) {
     const now = rig.running_run;
-    if (now) ui.runId = now;
-    else runEnded();
+    if (!now) runEnded();
+    else if (now !== ui.runId) { ui.runId = now; updateApply(); }
     $('#st-run').replaceChildren(now ? el('a', { href: `/runs/${now}` }, `run ${now} running`) : 'none');
   }
 }
@@ -68,6 +70,8 @@ function runEnded() {
   if (!ui.runId) return;
   const ended = ui.runId;
   ui.runId = null;
+  ui.appliedGains = null;
+  updateApply();
   showResult(ended);
 }
 
@@ -196,7 +200,6 @@ function readExperiment() {
 }
 
 let analysisTimer = null;
-let gainsTimer = null;
 
 /** The verdict on screen no longer answers the form: say so at once, and check again shortly. */
 function scheduleAnalysis() {
@@ -212,10 +215,41 @@ function scheduleAnalysis() {
 function gainsChanged() {
   readController();
   scheduleAnalysis();
-  if (ui.runId) {
-    clearTimeout(gainsTimer);
-    gainsTimer = setTimeout(applyGainsLive, 300);
-  }
+  updateApply();
+}
+
+/** During a run, Apply is offered for valid gains that differ from the run's; nothing is sent per keystroke. */
+function updateApply() {
+  const button = $('#apply-gains');
+  const controller = readController();
+  const changed = !!controller && JSON.stringify(controller) !== ui.appliedGains;
+  button.hidden = !ui.runId;
+  button.disabled = !ui.runId || !changed;
+  if (ui.runId && changed) $('#gains-live').textContent = `Changed: not applied to run ${ui.runId} until you press Apply (or Enter).`;
+}
+
+/** Asks before a risky action; resolves true if the technician confirms. */
+async function askFirst(title, text, confirmLabel) {
+  const dialog = $('#unstable-dialog');
+  $('#unstable-title').textContent = title;
+  $('#unstable-text').textContent = text;
+  $('#launch-anyway').textContent = confirmLabel;
+  dialog.returnValue = '';
+  dialog.showModal();
+  const choice = await new Promise((resolve) => dialog.addEventListener('close', () => resolve(dialog.returnValue), { once: true }));
+  return choice === 'confirm';
+}
+
+/** The stability verdict on the form as it is now ('stable', 'marginal', 'unstable' or 'unknown'). */
+async function verdictNow() {
+  if (!ui.analysis || ui.analysis.key !== analysisKey()) await analyze();
+  return ui.analysis ? classify(ui.analysis.result) : 'unknown';
+}
+
+function verdictText(kind) {
+  return kind === 'unknown'
+    ? 'The stability check could not run for these gains.'
+    : `${$('#stability-verdict').textContent} Gain margin ${$('#an-gm').textContent}, phase margin ${$('#an-pm').textContent}.`;
 }
 
 function experimentChanged() {
@@ -223,14 +257,24 @@ function experimentChanged() {
   scheduleAnalysis();
 }
 
-async function applyGainsLive() {
+async function applyGainsLive(event) {
+  if (event) event.preventDefault();
   const controller = readController();
-  if (!controller || !ui.runId) return;
+  if (!controller || !ui.runId || $('#apply-gains').disabled) return;
+  const runId = ui.runId;
+  const kind = await verdictNow();
+  if (kind !== 'stable'
+    && !await askFirst(`Apply these gains to run ${runId}?`, verdictText(kind), 'Apply anyway')) {
+    $('#gains-live').textContent = `Not applied: run ${runId} keeps its gains.`;
+    return;
+  }
   const sentAt = performance.now();
   try {
     await api(`/rigs/${ui.rig}/gains`, { method: 'PUT', body: { controller } });
+    ui.appliedGains = JSON.stringify(controller);
+    updateApply();
     // The core's confirmation (an event on the live socket) may overtake this answer.
-    if (ui.gainsConfirmedAt < sentAt) $('#gains-live').textContent = `Sent to run ${ui.runId}…`;
+    if (ui.gainsConfirmedAt < sentAt) $('#gains-live').textContent = `Acknowledged by the core for run ${runId}…`;
   } catch (e) {
     $('#gains-live').textContent = `Not applied: ${e.message}`;
   }
@@ -330,23 +374,15 @@ async function launch(event) {
     return;
   }
   if (!REFERENCES[referenceKind()].openLoop) {
-    if (!ui.analysis || ui.analysis.key !== analysisKey()) await analyze();
-    const kind = ui.analysis ? classify(ui.analysis.result) : 'unknown';
-    if (kind !== 'stable') {
-      const dialog = $('#unstable-dialog');
-      $('#unstable-text').textContent = kind === 'unknown'
-        ? 'The stability check could not run for these gains.'
-        : `${$('#stability-verdict').textContent} Gain margin ${$('#an-gm').textContent}, phase margin ${$('#an-pm').textContent}.`;
-      dialog.returnValue = '';
-      dialog.showModal();
-      const choice = await new Promise((resolve) => dialog.addEventListener('close', () => resolve(dialog.returnValue), { once: true }));
-      if (choice !== 'launch') return;
-    }
+    const kind = await verdictNow();
+    if (kind !== 'stable' && !await askFirst('Launch with these gains?', verdictText(kind), 'Launch anyway')) return;
   }
   try {
     const body = { rig: ui.rig, mode: 'realtime', ...experiment };
     const { run_id: runId } = await api('/experiments', { method: 'POST', body });
     ui.runId = runId;
+    ui.appliedGains = experiment.controller ? JSON.stringify(experiment.controller) : null;
+    updateApply();
     liveWindow.clear();
     $('#st-run').replaceChildren(el('a', { href: `/runs/${runId}` }, `run ${runId} running`));
     toast(`Run ${runId} started`);
@@ -532,6 +568,7 @@ function start() {
   $('#load-table-41').addEventListener('click', () => loadTable('4.1'));
   $('#load-table-42').addEventListener('click', () => loadTable('4.2'));
   $('#experiment-form').addEventListener('submit', launch);
+  $('#controller-form').addEventListener('submit', applyGainsLive);
   $('#stop').addEventListener('click', () => command('stop'));
   $('#estop').addEventListener('click', () => command('estop'));
   $('#clear-trip').addEventListener('click', () => command('clear-trip'));
