@@ -108,17 +108,13 @@ pub async fn put_gains(
     let rig = rig(&state, &name)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
         .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
-    let (muscle, running) = (rig.description().await.map(|d| d.muscle), rig.running_run().await);
+    let muscle = rig.description().await.map(|d| d.muscle);
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
-    let Some(run_id) = running else {
-        return Err(ApiError::Conflict {
-            detail: format!("rig {name} runs no experiment to change gains of"),
-            running_run: None,
-        });
-    };
-    rig.request(ClientMessage::SetGains { controller: controller.clone() }).await?;
-    Ok(Json(json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains, "acknowledged": true})))
+    let (run_id, t_s) = rig.apply_gains(&state.archive, controller.clone()).await?;
+    Ok(Json(
+        json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains, "acknowledged": true, "t_s": t_s}),
+    ))
 }
 
 #[utoipa::path(
@@ -409,8 +405,15 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
 pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
+    // Every live gain change the core acknowledged, in order: when (run time) and the gains after it.
+    let gain_history: Vec<Value> = events
+        .iter()
+        .filter(|e| e["kind"] == "gains_applied")
+        .map(|e| json!({"t_s": e["body"]["t_s"], "gains": e["body"]["gains"], "before": e["body"]["before"]}))
+        .collect();
     let mut value = serde_json::to_value(run).map_err(anyhow::Error::from)?;
     value["events"] = json!(events);
+    value["gain_history"] = json!(gain_history);
     Ok(Json(value))
 }
 

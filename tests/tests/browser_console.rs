@@ -413,6 +413,12 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     let events = server.get_json(&http, &format!("/api/v1/runs/{id}")).await["events"].clone();
     let kinds: Vec<&str> = events.as_array().expect("events").iter().filter_map(|e| e["kind"].as_str()).collect();
     assert!(kinds.contains(&"gains_changed"), "the live gain change is in the run's events: {kinds:?}");
+    // The history holds the one applied change (Kp 70), not the declined one, with its run time.
+    let history = server.get_json(&http, &format!("/api/v1/runs/{id}")).await["gain_history"].clone();
+    let changes = history.as_array().expect("a gain history");
+    assert_eq!(changes.len(), 1, "{history}");
+    assert_eq!((&changes[0]["gains"]["kp"], &changes[0]["before"]["kp"]), (&json!(70.0), &json!(65.0)), "{history}");
+    assert!(changes[0]["t_s"].as_f64().is_some_and(|t| t > 0.1), "{history}");
     browser.screenshot("console-estop").await;
 
     browser.click("#clear-trip").await;
@@ -428,6 +434,15 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
         )
         .await;
     assert_page_is_clean(&browser, "console").await;
+    // The run's page lists the change beside the launch gains.
+    browser.goto(&server.url(&format!("/runs/{id}"))).await;
+    browser.wait_for("#gain-history li", SHORT).await;
+    let changes = browser.text("#gain-changes").await;
+    assert!(changes.contains("changed 1 time"), "{changes}");
+    let change = browser.text("#gain-history li").await;
+    assert!(change.contains("Kp 70 psi/rad"), "{change}");
+    browser.screenshot("run-gain-history").await;
+    assert_page_is_clean(&browser, "run").await;
     browser.close().await;
 }
 

@@ -16,7 +16,7 @@ use std::time::Duration;
 
 use rt_core::experiment::Sample;
 use rt_core::protocol::{ClientMessage, CoreState, ErrorCode, LoopStats, RigDescription, Role, StartRefusal};
-use rt_core::spec::{ExperimentConfig, ExperimentSpec};
+use rt_core::spec::{ControllerSpec, ExperimentConfig, ExperimentSpec};
 use serde_json::json;
 use tokio::sync::{Mutex, broadcast, oneshot};
 
@@ -58,6 +58,10 @@ pub struct ActiveRun {
     /// Set when the archive would not take this run's samples: the run was stopped and its samples
     /// go to this file instead.
     pub spilled_to: Option<PathBuf>,
+    /// The gains the run has now, as requested (the launch's, then each applied change).
+    pub gains: Option<ControllerSpec>,
+    /// The run time of the latest sample received, seconds.
+    pub last_t_s: f64,
 }
 
 #[derive(Debug, Default)]
@@ -227,7 +231,8 @@ impl RigHandle {
                 batch_id: None,
             })
             .await?;
-        state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None });
+        let gains = spec.controller.clone();
+        state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None, gains, last_t_s: 0.0 });
         drop(state);
         match self.request(ClientMessage::start(spec)).await {
             Ok(core_run) => {
@@ -251,6 +256,29 @@ impl RigHandle {
                 Err(e)
             }
         }
+    }
+
+    /// Changes the running run's gains: sent to the core, and once it acknowledges them recorded in
+    /// the run's events (`gains_applied`, with the gains before and after and the run time, to the
+    /// latest sample). Returns the run's id and that time. 409 when no run is going.
+    pub async fn apply_gains(&self, archive: &Archive, controller: ControllerSpec) -> Result<(i64, f64), ApiError> {
+        let Some(run_id) = self.running_run().await else {
+            return Err(ApiError::Conflict {
+                detail: format!("rig {} runs no experiment to change gains of", self.name),
+                running_run: None,
+            });
+        };
+        self.request(ClientMessage::SetGains { controller: controller.clone() }).await?;
+        let mut state = self.state.lock().await;
+        let Some(active) = state.active.as_mut().filter(|a| a.run_id == run_id) else {
+            return Ok((run_id, 0.0)); // it ended meanwhile; the core applied them to its last ticks
+        };
+        let before = active.gains.replace(controller.clone());
+        let t_s = active.last_t_s;
+        drop(state);
+        let event = json!({"kind": "gains_applied", "t_s": t_s, "before": before, "gains": controller});
+        archive.add_event(Some(run_id), Some(&self.name), "gains_applied", &event).await?;
+        Ok((run_id, t_s))
     }
 
     /// The 409 for commands while this server only observes the rig.

@@ -160,8 +160,12 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
     match message {
         CoreMessage::Samples { run, samples, .. } => {
             let run_id = {
-                let state = rig.state.lock().await;
-                state.active.as_ref().filter(|a| a.core_run == Some(run)).map(|a| a.run_id)
+                let mut state = rig.state.lock().await;
+                let active = state.active.as_mut().filter(|a| a.core_run == Some(run));
+                active.map(|a| {
+                    a.last_t_s = samples.last().map_or(a.last_t_s, |s| s.t_s);
+                    a.run_id
+                })
             };
             let samples = Arc::new(samples);
             if run_id.is_some() {

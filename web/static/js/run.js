@@ -49,6 +49,18 @@ async function describeGains(run) {
   box.replaceChildren(...rows);
 }
 
+/** Live gain changes during the run: when (run time) and the gains after each. */
+function showGainHistory(history) {
+  const changes = history || [];
+  $('#gain-changes').textContent = changes.length === 0 ? 'Launch gains, never changed.'
+    : `Launch gains above, changed ${changes.length} time${changes.length === 1 ? '' : 's'} during the run:`;
+  $('#gain-history').replaceChildren(...changes.map((change) => {
+    const gains = Object.entries(change.gains || {}).filter(([k]) => k !== 'kind' && GAIN_LABELS[k])
+      .map(([k, v]) => `${GAIN_LABELS[k][0]} ${v}${GAIN_LABELS[k][1] ? ` ${GAIN_LABELS[k][1]}` : ''}`).join(', ');
+    return el('li', { 'data-t': change.t_s }, `t = ${fmt(change.t_s, 3)} s: ${gains}`);
+  }));
+}
+
 function showEvents(events) {
   $('#run-events').replaceChildren(...(events || []).map((e) => {
     const { kind, ...rest } = e.body || {};
@@ -109,6 +121,7 @@ async function start() {
   $('#run-tags').value = (run.tags || []).join(', ');
   $('#run-notes').value = run.notes || '';
   showEvents(run.events);
+  showGainHistory(run.gain_history);
   await loadSamples();
   // A run still in progress (up to an hour on a rig): show it whole once it ends.
   if (['queued', 'running'].includes(run.status)) {
