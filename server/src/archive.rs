@@ -140,6 +140,8 @@ pub struct RunRecord {
     pub end_reason: Option<RunEnd>,
     /// What a person should know about the end: a core's refusal, the error that aborted it.
     pub end_detail: Option<String>,
+    /// How many times its gains were changed during the run (see `gain_history` of `GET /runs/{id}`).
+    pub gain_changes: i64,
     pub spec: serde_json::Value,
     pub controller_kind: Option<String>,
     pub reference_kind: String,
@@ -529,6 +531,7 @@ pub struct BatchSummary {
 }
 
 const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, end_detail, spec, controller_kind, reference_kind, \
+    (SELECT COUNT(*) FROM events e WHERE e.run_id = runs.id AND e.kind = 'gains_applied') AS gain_changes, \
     software_version, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id";
 
 fn json_column(row: &sqlx::sqlite::SqliteRow, name: &str) -> serde_json::Value {
@@ -546,6 +549,7 @@ fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
         status: row.get("status"),
         end_reason: row.get("end_reason"),
         end_detail: row.get("end_detail"),
+        gain_changes: row.get("gain_changes"),
         spec: json_column(row, "spec"),
         controller_kind: row.get("controller_kind"),
         reference_kind: row.get("reference_kind"),

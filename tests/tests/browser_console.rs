@@ -263,6 +263,9 @@ async fn runs_are_tagged_selected_and_compared() {
         .eval("return [...document.querySelectorAll('#runs-table tbody tr')].map(r => r.children[5].textContent)")
         .await;
     let order: Vec<&str> = order.as_array().expect("rows").iter().filter_map(Value::as_str).collect();
+    // Sweep runs are told apart by their gains in the list.
+    let gains = browser.text(&format!("tr[data-run='{}'] .gains-cell", ids[2])).await;
+    assert_eq!(gains, "Kp 60", "the launch gains a run was given");
     let mut sorted = order.clone();
     sorted.sort();
     assert_eq!(order, sorted, "rows sorted by controller");

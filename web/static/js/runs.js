@@ -1,7 +1,7 @@
 // The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
 // edited in place, selection for comparison, and export links.
 
-import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList } from './common.js';
+import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, GAIN_UNITS } from './common.js';
 
 const PAGE = 200;
 const state = { runs: [], total: 0, sortKey: 'id', ascending: false, selected: new Set() };
@@ -48,6 +48,17 @@ async function load({ append = false } = {}) {
   } catch (e) {
     toast(`Cannot list runs: ${e.message}`, { error: true });
   }
+}
+
+/** The launch gains a run was given (those left out are its table's), and how often they changed. */
+function gainsText(run) {
+  const controller = (run.spec || {}).controller;
+  if (!controller) return '–';
+  const given = Object.entries(GAIN_UNITS).filter(([k]) => typeof controller[k] === 'number')
+    .map(([k, [label]]) => `${label} ${controller[k]}`);
+  const table = controller.kind === 'pi' ? 'Table 4.1' : 'Table 4.2';
+  const text = given.length ? given.join(', ') : table;
+  return run.gain_changes ? `${text} · changed ${run.gain_changes}×` : text;
 }
 
 function tagsCell(run) {
@@ -104,6 +115,7 @@ function render() {
       el('td', {}, run.rig ? `${run.rig} (${run.mode})` : run.mode),
       el('td', {}, run.muscle),
       el('td', {}, run.controller_kind || 'open loop'),
+      el('td', { class: 'gains-cell' }, gainsText(run)),
       el('td', {}, run.reference_kind),
       el('td', {}, badge(run.status)),
       el('td', { class: 'headline' }, label),
