@@ -96,7 +96,11 @@ async fn runs() -> Response {
     render(RunsPage { nav: "runs" })
 }
 
-async fn run(State(state): State<AppState>, Path(id): Path<i64>) -> Response {
+async fn run(State(state): State<AppState>, Path(id): Path<String>) -> Response {
+    // A page, not the API: a bad id is an HTML page saying so, not a problem document.
+    let Ok(id) = id.parse::<i64>() else {
+        return not_found(format!("{id:?} is not a run number."));
+    };
     match state.archive.run(id).await {
         Ok(Some(_)) => render(RunPage { nav: "runs", id }),
         Ok(None) => not_found(format!("There is no run {id} in the archive.")),
@@ -155,4 +159,5 @@ pub fn router(static_dir: PathBuf) -> Router<AppState> {
         .route("/vendor/uplot.iife.min.js", get(uplot_js))
         .route("/vendor/uplot.min.css", get(uplot_css))
         .nest_service("/static", tower_http::services::ServeDir::new(static_dir))
+        .fallback(|| async { not_found("There is no such page here.".to_string()) })
 }

@@ -129,3 +129,18 @@ async fn sample_requests_are_bounded_before_any_work() {
         assert!(p["field"].is_string(), "{query}: {p}");
     }
 }
+
+#[tokio::test]
+async fn pages_that_do_not_exist_are_html_pages_saying_so() {
+    let app = TestApp::new(Limits::default()).await;
+    for path in ["/nope", "/runs/abc", "/runs/777"] {
+        let request = Request::builder().uri(path).body(Body::empty()).expect("a request");
+        let response = app.router.clone().oneshot(request).await.expect("an answer");
+        assert_eq!(response.status(), StatusCode::NOT_FOUND, "{path}");
+        let kind = response.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+        assert!(kind.starts_with("text/html"), "{path}: {kind}");
+        let bytes = axum::body::to_bytes(response.into_body(), 1 << 20).await.expect("a body");
+        let page = String::from_utf8_lossy(&bytes);
+        assert!(page.contains("<h1>Not found</h1>") && page.contains("Back to the runs"), "{path}: {page}");
+    }
+}

@@ -118,6 +118,16 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
         .wait_until("Kp is flagged", "document.querySelector('#g-kp-error').textContent.includes('at least 0')", SHORT)
         .await;
     assert_eq!(browser.eval("return document.querySelector('#g-kp').getAttribute('aria-invalid')").await, "true");
+    // A mistyped number is refused, never silently read as another one.
+    browser.fill("#g-kp", "6.5.5").await;
+    let kp = browser
+        .wait_until(
+            "6.5.5 is refused",
+            "document.querySelector('#g-kp-error').textContent !== '' && document.querySelector('#g-kp-error').textContent",
+            SHORT,
+        )
+        .await;
+    assert_eq!(kp, "not a number", "6.5.5 is not read as 6.55");
     browser.click("#load-table-42").await;
     assert_eq!(value_of(&browser, "#controller-kind").await, "pi_ff");
     assert_eq!(value_of(&browser, "#g-kp").await, "100");
@@ -397,6 +407,10 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     browser.wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED') && document.body.classList.contains('tripped')", SHORT).await;
     let trip = browser.text("#st-trip").await;
     assert!(trip.contains("estop"), "{trip}");
+    // A tripped rig says so first: Start is disabled until the trip is cleared.
+    assert_eq!(browser.eval("return document.querySelector('#start').disabled").await, true);
+    let said = browser.text("#launch-error").await;
+    assert!(said.contains("Rig tripped") && said.contains("clear the trip"), "{said}");
     let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
     assert_eq!(rig["tripped"], true, "{rig}");
     browser
@@ -426,6 +440,7 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
 
     browser.click("#clear-trip").await;
     browser.wait_until("armed again", "document.querySelector('#st-trip').textContent === 'armed'", SHORT).await;
+    assert_eq!(browser.eval("return document.querySelector('#start').disabled").await, false, "Start again");
     // Shift+Esc trips it again, wherever the focus is (here in a gain field).
     browser.click("#g-ki").await;
     press(&browser, &[Key::Shift, Key::Escape]).await;

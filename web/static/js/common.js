@@ -132,11 +132,11 @@ export function metricLabel(key, table = METRICS) {
 }
 
 /** Fills a `<tbody>` with one row per known metric: label, value. */
-export function fillMetrics(tbody, metrics, table = METRICS) {
+export function fillMetrics(tbody, metrics, table = METRICS, empty = 'none for this kind of run') {
   tbody.replaceChildren();
   const keys = Object.keys(metrics || {});
   if (!keys.length) {
-    tbody.append(el('tr', {}, el('td', { colspan: 2, class: 'hint' }, 'none for this kind of run')));
+    tbody.append(el('tr', {}, el('td', { colspan: 2, class: 'hint' }, empty)));
     return;
   }
   for (const key of keys) {
@@ -168,6 +168,8 @@ export function setInvalid(input, message) {
 
 /** Reads a number input; returns [value, error message]. Honours min, max and required. */
 export function readNumber(input) {
+  // A number field the browser could not parse ("6.5.5") reads as empty: say so, never guess.
+  if (input.validity && input.validity.badInput) return [null, 'not a number'];
   const raw = input.value.trim();
   if (raw === '') return [null, input.required ? 'required' : null];
   const value = Number(raw);

@@ -81,6 +81,11 @@ function setTrip(trip) {
   dd.className = trip ? 'bad' : 'ok';
   document.body.classList.toggle('tripped', !!trip);
   $('#clear-trip').hidden = !trip;
+  // A tripped rig refuses starts: say so first, rather than asking about gains.
+  ui.tripped = !!trip;
+  $('#start').disabled = !!trip;
+  $('#start').title = trip ? 'The rig is tripped: clear the trip first' : '';
+  $('#launch-error').textContent = trip ? `Rig tripped (${tripText(trip)}): clear the trip before starting.` : '';
 }
 
 function tripText(trip) {
@@ -155,7 +160,7 @@ function buildReferenceFields() {
     const id = `r-${name}`;
     const input = opts.text
       ? el('input', { id, name, type: 'text', value, required: true })
-      : el('input', { id, name, type: 'number', step: 'any', value, inputmode: 'decimal', required: !opts.optional,
+      : el('input', { id, name, type: 'text', value, inputmode: 'decimal', autocomplete: 'off', required: !opts.optional,
         min: opts.angle ? -maxAngle : opts.min, max: opts.angle ? maxAngle : opts.max });
     input.addEventListener('input', experimentChanged);
     box.append(el('div', { class: 'field' }, el('label', { for: id }, `${label} `, el('span', { class: 'unit' }, unit)),
@@ -367,6 +372,7 @@ function showAnalysis(a) {
 
 async function launch(event) {
   event.preventDefault();
+  if (ui.tripped) return; // Start is disabled; Enter in a field must not get past it
   $('#launch-error').textContent = '';
   const experiment = readExperiment();
   if (!experiment) {

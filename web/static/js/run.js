@@ -116,8 +116,10 @@ async function start() {
   setBadge('run-status', run.status);
   describe(run);
   await describeGains(run);
-  fillMetrics($('#run-metrics tbody'), run.metrics);
-  fillMetrics($('#run-identification tbody'), run.identification, IDENTIFICATION);
+  // A run cut short by a fault has none, and says why rather than "none for this kind of run".
+  const cut = ['aborted', 'interrupted'].includes(run.status) ? `not computed: the run was ${run.status}` : undefined;
+  fillMetrics($('#run-metrics tbody'), run.metrics, undefined, cut);
+  fillMetrics($('#run-identification tbody'), run.identification, IDENTIFICATION, cut);
   $('#run-tags').value = (run.tags || []).join(', ');
   $('#run-notes').value = run.notes || '';
   showEvents(run.events);
