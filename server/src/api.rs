@@ -55,7 +55,7 @@ fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs",
+    path = "/rigs",
     tag = "rigs",
     responses(
         (status = 200, description = "The supervised and remote rigs", body = crate::openapi::RigList)
@@ -71,7 +71,7 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<Value> {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs/{rig}",
+    path = "/rigs/{rig}",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     responses(
@@ -85,7 +85,7 @@ pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) ->
 
 #[utoipa::path(
     put,
-    path = "/api/v1/rigs/{rig}/gains",
+    path = "/rigs/{rig}/gains",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     request_body(content = crate::openapi::GainsRequest, content_type = "application/json"),
@@ -126,7 +126,7 @@ pub async fn put_gains(
 
 #[utoipa::path(
     post,
-    path = "/api/v1/rigs/{rig}/{command}",
+    path = "/rigs/{rig}/{command}",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop or clear-trip")),
     responses(
@@ -213,7 +213,7 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs/{rig}/parameters",
+    path = "/rigs/{rig}/parameters",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     responses(
@@ -234,7 +234,7 @@ pub async fn get_rig_parameters(State(state): State<AppState>, Path(name): Path<
 /// rig's parameters, replacing what was saved before.
 #[utoipa::path(
     put,
-    path = "/api/v1/rigs/{rig}/parameters",
+    path = "/rigs/{rig}/parameters",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     request_body(content = crate::openapi::RigParametersRequest, content_type = "application/json"),
@@ -266,7 +266,7 @@ pub async fn put_rig_parameters(
 
 #[utoipa::path(
     get,
-    path = "/api/v1/presets",
+    path = "/presets",
     tag = "rigs",
     responses(
         (status = 200, description = "The muscle presets and the sign convention", body = crate::openapi::Presets)
@@ -280,7 +280,7 @@ pub async fn presets() -> Json<Value> {
 /// `POST /experiments`: the description of `rt-core simulate` plus `rig` and `mode`.
 #[utoipa::path(
     post,
-    path = "/api/v1/experiments",
+    path = "/experiments",
     tag = "runs",
     request_body(content = crate::openapi::ExperimentRequest, content_type = "application/json"),
     responses(
@@ -354,7 +354,7 @@ pub struct RunsQuery {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs",
+    path = "/runs",
     tag = "runs",
     params(RunsQuery),
     responses(
@@ -399,7 +399,7 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs/{id}",
+    path = "/runs/{id}",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     responses(
@@ -419,7 +419,7 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
 
 #[utoipa::path(
     patch,
-    path = "/api/v1/runs/{id}",
+    path = "/runs/{id}",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     request_body(content = crate::openapi::RunPatch, content_type = "application/json"),
@@ -481,7 +481,7 @@ pub struct SamplesQuery {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs/{id}/samples",
+    path = "/runs/{id}/samples",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id"), SamplesQuery),
     responses(
@@ -560,7 +560,7 @@ fn csv_response(id: i64, body: axum::body::Body) -> Response {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs/{id}/mcap",
+    path = "/runs/{id}/mcap",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     responses(
@@ -590,7 +590,7 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
 
 #[utoipa::path(
     post,
-    path = "/api/v1/batches",
+    path = "/batches",
     tag = "batches",
     request_body(content = crate::openapi::BatchRequest, content_type = "application/json"),
     responses(
@@ -616,7 +616,7 @@ pub struct BatchesQuery {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/batches",
+    path = "/batches",
     tag = "batches",
     params(BatchesQuery),
     responses(
@@ -633,7 +633,7 @@ pub async fn list_batches(State(state): State<AppState>, Query(q): Query<Batches
 
 #[utoipa::path(
     get,
-    path = "/api/v1/batches/{id}",
+    path = "/batches/{id}",
     tag = "batches",
     params(("id" = i64, Path, description = "Batch id")),
     responses(
@@ -665,7 +665,7 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
 
 #[utoipa::path(
     post,
-    path = "/api/v1/analysis",
+    path = "/analysis",
     tag = "analysis",
     request_body(content = crate::openapi::ExperimentRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
     responses(
@@ -704,7 +704,7 @@ const MAX_COMPARE_POINTS: usize = 20_000;
 
 #[utoipa::path(
     get,
-    path = "/api/v1/compare",
+    path = "/compare",
     tag = "runs",
     params(CompareQuery),
     responses(
@@ -771,7 +771,7 @@ pub struct LiveQuery {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs/{rig}/live",
+    path = "/rigs/{rig}/live",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name"), LiveQuery),
     responses(

@@ -23,7 +23,9 @@ use std::sync::Arc;
 
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
-use axum::routing::{get, post, put};
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use crate::archive::Archive;
 use crate::rigs::{RigHandle, RigSource};
@@ -50,30 +52,38 @@ pub struct Config {
     pub limits: simulate::Limits,
 }
 
+/// The REST API under `/api/v1`, every route registered once: this one `OpenApiRouter` is both the
+/// axum router `app()` serves and the paths of the OpenAPI document (`openapi::document`), so the
+/// two cannot disagree. Handlers of one path share a `routes!`.
+pub fn api() -> OpenApiRouter<AppState> {
+    let v1 = OpenApiRouter::new()
+        .routes(routes!(api::list_rigs))
+        .routes(routes!(api::get_rig))
+        .routes(routes!(api::put_gains))
+        .routes(routes!(api::live))
+        .routes(routes!(api::get_rig_parameters, api::put_rig_parameters))
+        .routes(routes!(api::rig_command))
+        .routes(routes!(api::presets))
+        .routes(routes!(api::post_experiment))
+        .routes(routes!(api::list_runs))
+        .routes(routes!(api::get_run, api::patch_run))
+        .routes(routes!(api::get_samples))
+        .routes(routes!(api::get_mcap))
+        .routes(routes!(api::list_batches, api::post_batch))
+        .routes(routes!(api::get_batch))
+        .routes(routes!(api::post_analysis))
+        .routes(routes!(api::compare))
+        .routes(routes!(openapi::openapi_json))
+        .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
+    OpenApiRouter::with_openapi(openapi::ApiDoc::openapi()).nest("/api/v1", v1)
+}
+
 /// The router: pages, static assets and the API.
 pub fn app(state: AppState, static_dir: PathBuf) -> Router {
-    let api = Router::new()
-        .route("/rigs", get(api::list_rigs))
-        .route("/rigs/{rig}", get(api::get_rig))
-        .route("/rigs/{rig}/gains", put(api::put_gains))
-        .route("/rigs/{rig}/live", get(api::live))
-        .route("/rigs/{rig}/parameters", get(api::get_rig_parameters).put(api::put_rig_parameters))
-        .route("/rigs/{rig}/{command}", post(api::rig_command))
-        .route("/presets", get(api::presets))
-        .route("/experiments", post(api::post_experiment))
-        .route("/runs", get(api::list_runs))
-        .route("/runs/{id}", get(api::get_run).patch(api::patch_run))
-        .route("/runs/{id}/samples", get(api::get_samples))
-        .route("/runs/{id}/mcap", get(api::get_mcap))
-        .route("/batches", get(api::list_batches).post(api::post_batch))
-        .route("/batches/{id}", get(api::get_batch))
-        .route("/analysis", post(api::post_analysis))
-        .route("/compare", get(api::compare))
-        .route("/openapi.json", get(openapi::openapi_json))
-        .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
+    let (api, _document) = api().split_for_parts();
     Router::new()
         .merge(pages::router(static_dir))
-        .nest("/api/v1", api)
+        .merge(api)
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(tower_http::compression::CompressionLayer::new())
         .layer(tower_http::trace::TraceLayer::new_for_http())

@@ -1,5 +1,6 @@
-//! The OpenAPI 3.1 document of the REST API, generated from the code: the handlers' `#[utoipa::path]`
-//! annotations in `api`, rt-core's description and result types (its `openapi` feature), and the
+//! The OpenAPI 3.1 document of the REST API, generated from the code: the paths of the one
+//! `OpenApiRouter` that `crate::api()` registers the routes in (the handlers' `#[utoipa::path]`
+//! annotations in `api`), rt-core's description and result types (its `openapi` feature), and the
 //! schemas below for the bodies the handlers build as JSON. Served at `GET /api/v1/openapi.json`.
 
 use std::collections::BTreeMap;
@@ -27,28 +28,6 @@ use crate::archive::{RigParameters, RunRecord};
         title = "Muscle Lab API",
         description = "The muscle-lab console server's REST API. Every error is an RFC 9457 problem document (`application/problem+json`)."
     ),
-    paths(
-        crate::api::list_rigs,
-        crate::api::get_rig,
-        crate::api::put_gains,
-        crate::api::live,
-        crate::api::get_rig_parameters,
-        crate::api::put_rig_parameters,
-        crate::api::rig_command,
-        crate::api::presets,
-        crate::api::post_experiment,
-        crate::api::list_runs,
-        crate::api::get_run,
-        crate::api::patch_run,
-        crate::api::get_samples,
-        crate::api::get_mcap,
-        crate::api::post_batch,
-        crate::api::list_batches,
-        crate::api::get_batch,
-        crate::api::post_analysis,
-        crate::api::compare,
-        openapi_json,
-    ),
     components(schemas(
         Problem,
         ExperimentRequest,
@@ -75,16 +54,23 @@ use crate::archive::{RigParameters, RunRecord};
 )]
 pub struct ApiDoc;
 
-/// The document, built on the first request and kept (it only changes with the binary).
+/// The document: `ApiDoc` plus the paths and schemas of every route `crate::api()` registers,
+/// built once (it only changes with the binary).
+pub fn document() -> &'static utoipa::openapi::OpenApi {
+    static DOCUMENT: std::sync::LazyLock<utoipa::openapi::OpenApi> =
+        std::sync::LazyLock::new(|| crate::api().into_openapi());
+    &DOCUMENT
+}
+
+/// Serves [`document`].
 #[utoipa::path(
     get,
-    path = "/api/v1/openapi.json",
+    path = "/openapi.json",
     tag = "meta",
     responses((status = 200, description = "This OpenAPI 3.1 document", body = Object))
 )]
 pub async fn openapi_json() -> Json<&'static utoipa::openapi::OpenApi> {
-    static DOCUMENT: std::sync::LazyLock<utoipa::openapi::OpenApi> = std::sync::LazyLock::new(ApiDoc::openapi);
-    Json(&DOCUMENT)
+    Json(document())
 }
 
 /// An RFC 9457 problem document, as `error::ApiError` renders every error.

@@ -1,31 +1,10 @@
 //! `GET /api/v1/openapi.json`: the real server's OpenAPI 3.1 document describes exactly the routes
-//! the router serves, with their methods, and its schemas are the ones the code uses.
-
-use std::collections::BTreeSet;
+//! the router serves, with their methods, and its schemas are the ones the code uses. There is no
+//! list of routes here: the server registers each route once (one `OpenApiRouter` builds the router
+//! and the document), and this test asks the running router about every documented path and method.
 
 use serde_json::Value;
 use system_tests::Server;
-
-/// Every API route of `app()` in `server/src/lib.rs`, with its methods.
-const ROUTES: &[(&str, &[&str])] = &[
-    ("/api/v1/rigs", &["get"]),
-    ("/api/v1/rigs/{rig}", &["get"]),
-    ("/api/v1/rigs/{rig}/gains", &["put"]),
-    ("/api/v1/rigs/{rig}/live", &["get"]),
-    ("/api/v1/rigs/{rig}/parameters", &["get", "put"]),
-    ("/api/v1/rigs/{rig}/{command}", &["post"]),
-    ("/api/v1/presets", &["get"]),
-    ("/api/v1/experiments", &["post"]),
-    ("/api/v1/runs", &["get"]),
-    ("/api/v1/runs/{id}", &["get", "patch"]),
-    ("/api/v1/runs/{id}/samples", &["get"]),
-    ("/api/v1/runs/{id}/mcap", &["get"]),
-    ("/api/v1/batches", &["get", "post"]),
-    ("/api/v1/batches/{id}", &["get"]),
-    ("/api/v1/analysis", &["post"]),
-    ("/api/v1/compare", &["get"]),
-    ("/api/v1/openapi.json", &["get"]),
-];
 
 const METHODS: &[&str] = &["get", "put", "post", "delete", "options", "head", "patch", "trace"];
 
@@ -57,15 +36,41 @@ async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema(
     assert!(doc["openapi"].as_str().unwrap().starts_with("3.1"), "{}", doc["openapi"]);
 
     let paths = doc["paths"].as_object().expect("paths");
-    let documented: BTreeSet<(String, String)> = paths
-        .iter()
-        .flat_map(|(path, item)| {
-            METHODS.iter().filter(|m| item.get(**m).is_some()).map(move |m| (path.clone(), m.to_string()))
-        })
-        .collect();
-    let served: BTreeSet<(String, String)> =
-        ROUTES.iter().flat_map(|(path, methods)| methods.iter().map(|m| (path.to_string(), m.to_string()))).collect();
-    assert_eq!(documented, served);
+    assert!(paths.len() >= 17, "{} paths", paths.len());
+    // The router answers every documented method of every documented path (whatever its answer, it
+    // is not axum's 405 nor the API's fallback 404), and refuses every other method with 405.
+    for (path, item) in paths {
+        assert!(path.starts_with("/api/v1/"), "{path}");
+        let concrete =
+            path.replace("{rig}", "no-such-rig").replace("{command}", "no-such-command").replace("{id}", "999999");
+        assert!(!concrete.contains('{'), "a path parameter this test does not know: {path}");
+        for method in METHODS {
+            // axum answers HEAD wherever it answers GET; the document lists GET.
+            let documented = item.get(*method).is_some() || (*method == "head" && item.get("get").is_some());
+            let method = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()).unwrap();
+            let response = client.request(method.clone(), server.url(&concrete)).send().await.unwrap();
+            let status = response.status();
+            let body = response.text().await.unwrap();
+            if documented {
+                assert_ne!(
+                    status,
+                    reqwest::StatusCode::METHOD_NOT_ALLOWED,
+                    "{method} {path} is documented, not served"
+                );
+                assert!(!body.contains("no such API route"), "{method} {path} is documented, not routed: {body}");
+            } else {
+                assert_eq!(
+                    status,
+                    reqwest::StatusCode::METHOD_NOT_ALLOWED,
+                    "{method} {path} is served, not documented"
+                );
+            }
+        }
+    }
+    // And a path the document does not have is the API's problem-document 404.
+    let response = client.get(server.url("/api/v1/no-such-route")).send().await.unwrap();
+    assert_eq!(response.status(), reqwest::StatusCode::NOT_FOUND);
+    assert!(response.text().await.unwrap().contains("no such API route"));
 
     let schemas = doc["components"]["schemas"].as_object().expect("component schemas");
     let spec = &schemas["ExperimentSpec"]["properties"];
