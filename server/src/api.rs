@@ -2,7 +2,6 @@
 //! analysis, comparison.
 //! JSON in and out; every error a problem document (see `error`).
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::Json;
@@ -16,8 +15,12 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use crate::AppState;
-use crate::archive::RunFilter;
+use crate::archive::{RigParameters, RunFilter, RunRecord};
 use crate::error::{ApiError, ApiResult};
+use crate::openapi::{
+    BatchCreated, BatchList, BatchRun, BatchStatus, CommandSent, GainsChanged, Presets, RigCommand, RigList,
+    RunCreated, RunList, RunWithEvents, SampleColumns, SavedRigParameters,
+};
 use crate::rigs::RigHandle;
 use crate::status::RunStatus;
 use crate::{download, live, mcap_export, series, simulate};
@@ -61,12 +64,12 @@ fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
         (status = 200, description = "The supervised and remote rigs", body = crate::openapi::RigList)
     )
 )]
-pub async fn list_rigs(State(state): State<AppState>) -> Json<Value> {
+pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
     let mut rigs = Vec::new();
     for rig in state.rigs.values() {
         rigs.push(rig.describe().await);
     }
-    Json(json!({ "rigs": rigs }))
+    Json(RigList { rigs })
 }
 
 #[utoipa::path(
@@ -104,7 +107,7 @@ pub async fn put_gains(
     State(state): State<AppState>,
     Path(name): Path<String>,
     Body(body): Body,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<GainsChanged>> {
     let rig = rig(&state, &name)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
         .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
@@ -121,7 +124,7 @@ pub async fn put_gains(
         });
     };
     rig.request(ClientMessage::SetGains { controller: controller.clone() }).await?;
-    Ok(Json(json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains, "acknowledged": true})))
+    Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true }))
 }
 
 #[utoipa::path(
@@ -139,17 +142,17 @@ pub async fn put_gains(
 pub async fn rig_command(
     State(state): State<AppState>,
     Path((name, command)): Path<(String, String)>,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<CommandSent>> {
     let rig = rig(&state, &name)?;
-    let message = match command.as_str() {
-        "stop" => ClientMessage::Stop,
-        "estop" => ClientMessage::Estop,
-        "clear-trip" => ClientMessage::ClearTrip,
+    let (command, message) = match command.as_str() {
+        "stop" => (RigCommand::Stop, ClientMessage::Stop),
+        "estop" => (RigCommand::Estop, ClientMessage::Estop),
+        "clear-trip" => (RigCommand::ClearTrip, ClientMessage::ClearTrip),
         other => return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip)"))),
     };
     // The answer says what the core did: its acknowledgement, or why not (409, 503).
     rig.request(message).await?;
-    Ok(Json(json!({"rig": name, "command": command, "sent": true, "acknowledged": true})))
+    Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true }))
 }
 
 /// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is
@@ -222,11 +225,19 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn get_rig_parameters(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
+pub async fn get_rig_parameters(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> ApiResult<Json<SavedRigParameters>> {
     rig(&state, &name)?;
     Ok(Json(match state.archive.rig_parameters(&name).await? {
-        Some(saved) => serde_json::to_value(saved).map_err(anyhow::Error::from)?,
-        None => json!({"rig": name, "parameters": null, "source_runs": [], "saved_at": null}),
+        Some(saved) => SavedRigParameters {
+            rig: saved.rig,
+            parameters: Some(saved.parameters),
+            source_runs: saved.source_runs,
+            saved_at: Some(saved.saved_at),
+        },
+        None => SavedRigParameters { rig: name, parameters: None, source_runs: Vec::new(), saved_at: None },
     }))
 }
 
@@ -252,7 +263,7 @@ pub async fn put_rig_parameters(
     State(state): State<AppState>,
     Path(name): Path<String>,
     Body(body): Body,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<RigParameters>> {
     rig(&state, &name)?;
     let (parameters, source_runs) = rig_parameters_from(&body)?;
     for id in &source_runs {
@@ -261,7 +272,7 @@ pub async fn put_rig_parameters(
         }
     }
     let saved = state.archive.save_rig_parameters(&name, &parameters, &source_runs).await?;
-    Ok(Json(serde_json::to_value(saved).map_err(anyhow::Error::from)?))
+    Ok(Json(saved))
 }
 
 #[utoipa::path(
@@ -272,9 +283,9 @@ pub async fn put_rig_parameters(
         (status = 200, description = "The muscle presets and the sign convention", body = crate::openapi::Presets)
     )
 )]
-pub async fn presets() -> Json<Value> {
-    let presets: Vec<_> = rt_core::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
-    Json(json!({"presets": presets, "sign_convention": rt_core::muscle::SIGN_CONVENTION}))
+pub async fn presets() -> Json<Presets> {
+    let presets = rt_core::muscle::MuscleId::ALL.iter().map(|m| *m.preset()).collect();
+    Json(Presets { presets, sign_convention: rt_core::muscle::SIGN_CONVENTION })
 }
 
 /// `POST /experiments`: the description of `rt-core simulate` plus `rig` and `mode`.
@@ -295,7 +306,10 @@ pub async fn presets() -> Json<Value> {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body) -> ApiResult<Response> {
+pub async fn post_experiment(
+    State(state): State<AppState>,
+    Body(mut body): Body,
+) -> ApiResult<(StatusCode, Json<RunCreated>)> {
     let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
     let mode = object.remove("mode").unwrap_or(json!("simulate"));
     let rig_name = object.remove("rig");
@@ -330,7 +344,7 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
-    Ok((StatusCode::CREATED, Json(json!({"run_id": run_id}))).into_response())
+    Ok((StatusCode::CREATED, Json(RunCreated { run_id })))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -364,7 +378,7 @@ pub struct RunsQuery {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<Value>> {
+pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<RunList>> {
     let limit = list_limit(q.limit)?;
     let offset = q.offset.unwrap_or(0);
     if offset < 0 {
@@ -390,7 +404,7 @@ pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>
         offset,
     };
     let (runs, total) = state.archive.runs(&filter).await?;
-    Ok(Json(json!({"runs": runs, "total": total, "limit": limit, "offset": offset})))
+    Ok(Json(RunList { runs, total, limit, offset }))
 }
 
 async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunRecord> {
@@ -409,12 +423,10 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
+pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<RunWithEvents>> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
-    let mut value = serde_json::to_value(run).map_err(anyhow::Error::from)?;
-    value["events"] = json!(events);
-    Ok(Json(value))
+    Ok(Json(RunWithEvents { run, events }))
 }
 
 #[utoipa::path(
@@ -432,7 +444,11 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(body): Body) -> ApiResult<Json<Value>> {
+pub async fn patch_run(
+    State(state): State<AppState>,
+    Path(id): Path<i64>,
+    Body(body): Body,
+) -> ApiResult<Json<RunRecord>> {
     let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
     if let Some(key) = object.keys().find(|k| *k != "notes" && *k != "tags") {
         return Err(ApiError::invalid(
@@ -461,7 +477,7 @@ pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(
     if !state.archive.update_notes_tags(id, notes, tags.as_deref()).await? {
         return Err(ApiError::NotFound(format!("no run {id}")));
     }
-    Ok(Json(serde_json::to_value(run_or_404(&state, id).await?).map_err(anyhow::Error::from)?))
+    Ok(Json(run_or_404(&state, id).await?))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -521,13 +537,17 @@ pub async fn get_samples(
             tokio::spawn(download::csv_of(samples, download::BodyWriter::new(tx)));
             return Ok(csv_response(id, body));
         }
-        let mut body = series::columns(&samples);
-        body.insert("run_id".into(), json!(id));
+        let series =
+            series::SERIES.iter().map(|(name, f)| (name.to_string(), samples.iter().map(f).collect())).collect();
         // `total_samples` counts the span's samples before downsampling (all of the run's without a span).
-        body.insert("total_samples".into(), json!(in_span));
-        body.insert("run_samples".into(), json!(run.sample_count));
-        body.insert("returned".into(), json!(samples.len()));
-        return Ok(Json(Value::Object(body)).into_response());
+        let body = SampleColumns {
+            run_id: id,
+            total_samples: in_span as u64,
+            run_samples: run.sample_count as u64,
+            returned: samples.len() as u64,
+            series,
+        };
+        return Ok(Json(body).into_response());
     }
     let (tx, body) = download::channel_body();
     let out = download::BodyWriter::new(tx);
@@ -602,9 +622,12 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiResult<Response> {
+pub async fn post_batch(
+    State(state): State<AppState>,
+    Body(body): Body,
+) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
     let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations).await?;
-    Ok((StatusCode::ACCEPTED, Json(json!({"batch_id": batch_id}))).into_response())
+    Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id })))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -626,9 +649,9 @@ pub struct BatchesQuery {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<Value>> {
+pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<BatchList>> {
     let limit = list_limit(q.limit)?;
-    Ok(Json(json!({"batches": state.archive.batches(limit).await?})))
+    Ok(Json(BatchList { batches: state.archive.batches(limit).await? }))
 }
 
 #[utoipa::path(
@@ -643,24 +666,21 @@ pub async fn list_batches(State(state): State<AppState>, Query(q): Query<Batches
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
+pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<BatchStatus>> {
     let batch = state.archive.batch(id).await?.ok_or_else(|| ApiError::NotFound(format!("no batch {id}")))?;
     let grid = batch.request.get("grid").cloned().unwrap_or(Value::Null);
     let grid_paths: Vec<String> = grid.as_object().map(|g| g.keys().cloned().collect()).unwrap_or_default();
     let filter = RunFilter { batch_id: Some(id), limit: 10_000, ..RunFilter::default() };
     let (mut runs, _) = state.archive.runs(&filter).await?;
     runs.sort_by_key(|r| r.id);
-    let runs: Vec<Value> = runs
-        .iter()
+    let runs: Vec<BatchRun> = runs
+        .into_iter()
         .map(|r| {
-            let params: HashMap<&str, Option<f64>> =
-                grid_paths.iter().map(|p| (p.as_str(), simulate::get_path(&r.spec, p))).collect();
-            json!({"run_id": r.id, "status": r.status, "params": params, "metrics": r.metrics})
+            let params = grid_paths.iter().map(|p| (p.clone(), simulate::get_path(&r.spec, p))).collect();
+            BatchRun { run_id: r.id, status: r.status, params, metrics: r.metrics }
         })
         .collect();
-    Ok(Json(
-        json!({"batch_id": id, "status": batch.status, "total": batch.total, "done": batch.done, "grid": grid, "runs": runs}),
-    ))
+    Ok(Json(BatchStatus { batch_id: id, status: batch.status, total: batch.total, done: batch.done, grid, runs }))
 }
 
 #[utoipa::path(
@@ -677,7 +697,7 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
+pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<rt_core::analysis::LoopAnalysis>> {
     let mut body = body;
     if let Some(o) = body.as_object_mut() {
         o.remove("rig");
@@ -686,7 +706,7 @@ pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
     let (_, config) = simulate::prepare(&body)?;
     let analysis =
         tokio::task::spawn_blocking(move || rt_core::analysis::analyze(&config)).await.map_err(anyhow::Error::from)?;
-    Ok(Json(serde_json::to_value(analysis).map_err(anyhow::Error::from)?))
+    Ok(Json(analysis))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -708,14 +728,17 @@ const MAX_COMPARE_POINTS: usize = 20_000;
     tag = "runs",
     params(CompareQuery),
     responses(
-        (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = crate::openapi::Comparison),
+        (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = series::Comparison),
         (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "runs missing, not ids, or not 1 to 12 of them; max_points outside 2..=20000", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery>) -> ApiResult<Json<Value>> {
+pub async fn compare(
+    State(state): State<AppState>,
+    Query(q): Query<CompareQuery>,
+) -> ApiResult<Json<series::Comparison>> {
     let list = q.runs.ok_or_else(|| ApiError::invalid("give runs=a,b,...", Some("runs".into())))?;
     let ids: Vec<i64> = list
         .split(',')

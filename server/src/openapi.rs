@@ -94,7 +94,9 @@ pub struct Problem {
 /// `GET /rigs`.
 #[derive(Serialize, ToSchema)]
 pub struct RigList {
-    pub rigs: Vec<Rig>,
+    /// Each as `rigs::RigHandle::describe` shows it.
+    #[schema(value_type = Vec<Rig>)]
+    pub rigs: Vec<Value>,
 }
 
 /// A rig as `GET /rigs/{rig}` shows it.
@@ -116,6 +118,8 @@ pub struct Rig {
     pub trip: Value,
     pub tripped: bool,
     pub running_run: Option<i64>,
+    /// `controller` or `observer` (another client controls the core); null until connected.
+    pub role: Option<String>,
     pub restarts: u64,
     pub core_pid: Option<u32>,
     pub last_error: Option<String>,
@@ -136,6 +140,8 @@ pub struct GainsChanged {
     pub run_id: i64,
     pub controller: ControllerSpec,
     pub gains_si: Gains,
+    /// Always true: the core acknowledged the change (a refusal is a problem document instead).
+    pub acknowledged: bool,
 }
 
 /// A rig command of `POST /rigs/{rig}/{command}`.
@@ -177,8 +183,8 @@ pub struct RigParametersRequest {
 pub struct SavedRigParameters {
     pub rig: String,
     /// Null when nothing was saved.
-    #[schema(required = true)]
-    pub parameters: Option<Object>,
+    #[schema(required = true, value_type = Option<Object>)]
+    pub parameters: Option<Value>,
     /// Empty when nothing was saved.
     pub source_runs: Vec<i64>,
     /// RFC 3339, UTC; null when nothing was saved.
@@ -190,8 +196,9 @@ pub struct SavedRigParameters {
 #[derive(Serialize, ToSchema)]
 pub struct Presets {
     /// rt-core's muscle presets (the report's tables), one per muscle.
-    pub presets: Vec<Object>,
-    pub sign_convention: String,
+    #[schema(value_type = Vec<Object>)]
+    pub presets: Vec<rt_core::muscle::MusclePreset>,
+    pub sign_convention: &'static str,
 }
 
 /// Where an experiment runs.
@@ -258,7 +265,8 @@ pub struct RunWithEvents {
     #[serde(flatten)]
     pub run: RunRecord,
     /// The run's events, in order: `{at, kind, ...}`.
-    pub events: Vec<Object>,
+    #[schema(value_type = Vec<Object>)]
+    pub events: Vec<Value>,
 }
 
 /// `PATCH /runs/{id}`: only notes and tags can change.
@@ -311,12 +319,14 @@ pub struct BatchList {
 #[derive(Serialize, ToSchema)]
 pub struct BatchStatus {
     pub batch_id: i64,
+    /// `running` or `completed`.
     pub status: String,
     pub total: i64,
     /// Runs neither queued nor running.
-    pub done: u64,
+    pub done: i64,
     /// The grid's values per path (null for a list batch).
-    pub grid: Option<BTreeMap<String, Vec<f64>>>,
+    #[schema(value_type = Option<BTreeMap<String, Vec<f64>>>)]
+    pub grid: Value,
     pub runs: Vec<BatchRun>,
 }
 
@@ -324,17 +334,12 @@ pub struct BatchStatus {
 #[derive(Serialize, ToSchema)]
 pub struct BatchRun {
     pub run_id: i64,
-    pub status: String,
+    pub status: crate::status::RunStatus,
     /// The run's value of each grid path (a list batch has none).
     pub params: BTreeMap<String, Option<f64>>,
     /// The run's metrics, once it has them.
     pub metrics: Value,
 }
-
-/// `GET /compare`: the runs' plotted series resampled on a common time base, and their differences
-/// from the first run.
-#[derive(Serialize, ToSchema)]
-pub struct Comparison(pub Object);
 
 /// Any JSON object.
 #[derive(Serialize, ToSchema)]

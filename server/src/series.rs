@@ -3,7 +3,10 @@
 
 use rt_core::experiment::Sample;
 use rt_core::units::{pa_to_psi, rad_to_deg};
-use serde_json::{Map, Value, json};
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+use serde_json::{Map, Value};
 
 /// A named series and how to compute it from a sample.
 pub type Series = (&'static str, fn(&Sample) -> f64);
@@ -225,15 +228,57 @@ pub struct Compared {
     pub metrics: Value,
 }
 
+/// Signals by name (`theta_deg`, `error_deg`, ...), one value per point of the time base.
+pub type NamedSeries = BTreeMap<String, Vec<f64>>;
+
+/// `GET /compare`: the runs' plotted series resampled on a common time base, their differences from
+/// the first run that has samples, and their metrics with deltas against the first run's.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct Comparison {
+    /// The common time base, seconds from each run's start.
+    pub t_s: Vec<f64>,
+    /// The runs that have samples, in the order asked.
+    pub runs: Vec<ComparedRun>,
+    /// Every signal of each later run minus the first's.
+    pub differences: Vec<Difference>,
+    /// Every run asked for, in order.
+    pub metrics: Vec<MetricsDelta>,
+}
+
+/// One run's series on the common time base.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct ComparedRun {
+    pub run: i64,
+    pub series: NamedSeries,
+}
+
+/// A run's signals minus those of the run `against`.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct Difference {
+    pub run: i64,
+    pub against: i64,
+    #[serde(flatten)]
+    pub series: NamedSeries,
+}
+
+/// A run's metrics, and each numeric metric minus the first run's.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct MetricsDelta {
+    pub run: i64,
+    /// The run's metrics (null until it has them).
+    pub metrics: Value,
+    pub delta: BTreeMap<String, f64>,
+}
+
 /// Runs aligned at experiment start on the common time base `t`, with every signal's difference
 /// against the first run that has samples, and a metrics table with deltas against the first run.
-pub fn compare(runs: &[Compared], t: &[f64]) -> Value {
+pub fn compare(runs: &[Compared], t: &[f64]) -> Comparison {
     let usable: Vec<&Compared> = runs.iter().filter(|r| !r.columns.is_empty()).collect();
-    let named = |values: &[Vec<f64>]| -> Map<String, Value> {
-        COMPARED.iter().zip(values).map(|(name, v)| (name.to_string(), json!(v))).collect()
+    let named = |values: &[Vec<f64>]| -> NamedSeries {
+        COMPARED.iter().zip(values).map(|(name, v)| (name.to_string(), v.clone())).collect()
     };
     // Every signal minus the first usable run's.
-    let differences: Vec<Value> = match usable.split_first() {
+    let differences: Vec<Difference> = match usable.split_first() {
         None => Vec::new(),
         Some((first, rest)) => rest
             .iter()
@@ -244,40 +289,36 @@ pub fn compare(runs: &[Compared], t: &[f64]) -> Value {
                     .zip(&first.columns)
                     .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x - y).collect())
                     .collect();
-                let mut row = named(&diff);
-                row.insert("run".into(), json!(run.id));
-                row.insert("against".into(), json!(first.id));
-                Value::Object(row)
+                Difference { run: run.id, against: first.id, series: named(&diff) }
             })
             .collect(),
     };
     let base = runs.first().map(|r| r.metrics.clone()).unwrap_or(Value::Null);
-    let metrics: Vec<Value> = runs
+    let metrics: Vec<MetricsDelta> = runs
         .iter()
         .map(|r| {
-            let deltas: Map<String, Value> = r
+            let delta: BTreeMap<String, f64> = r
                 .metrics
                 .as_object()
                 .map(|m| {
-                    m.iter()
-                        .filter_map(|(k, v)| Some((k.clone(), json!(v.as_f64()? - base.get(k)?.as_f64()?))))
-                        .collect()
+                    m.iter().filter_map(|(k, v)| Some((k.clone(), v.as_f64()? - base.get(k)?.as_f64()?))).collect()
                 })
                 .unwrap_or_default();
-            json!({"run": r.id, "metrics": r.metrics, "delta": deltas})
+            MetricsDelta { run: r.id, metrics: r.metrics.clone(), delta }
         })
         .collect();
-    json!({
-        "t_s": t,
-        "runs": usable.iter().map(|r| json!({"run": r.id, "series": named(&r.columns)})).collect::<Vec<_>>(),
-        "differences": differences,
-        "metrics": metrics,
-    })
+    Comparison {
+        t_s: t.to_vec(),
+        runs: usable.iter().map(|r| ComparedRun { run: r.id, series: named(&r.columns) }).collect(),
+        differences,
+        metrics,
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     fn ramp(n: usize, dt: f64, slope: f64) -> Vec<Sample> {
         (0..n)
@@ -339,13 +380,14 @@ mod tests {
             samples.iter().for_each(|s| r.push(s));
             r.finish()
         };
-        let out = compare(
+        let out = serde_json::to_value(compare(
             &[
                 Compared { id: 1, columns: resampled(&a), metrics: ma },
                 Compared { id: 2, columns: resampled(&b), metrics: mb },
             ],
             &t,
-        );
+        ))
+        .unwrap();
         let t = out["t_s"].as_array().unwrap();
         assert_eq!(t.len(), 201, "the coarser 5 ms base over 1 s");
         let diff = out["differences"][0]["theta_deg"].as_array().unwrap();
