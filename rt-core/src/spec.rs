@@ -32,12 +32,16 @@ pub struct ExperimentSpec {
     pub controller: Option<ControllerSpec>,
     pub reference: ReferenceSpec,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 3600.0))]
     pub duration_s: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 100.0, maximum = 10000.0))]
     pub rate_hz: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// Any integer from 0 (JSON may write it `7.0`).
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "integral_u64")]
     pub seed: Option<u64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1.0, maximum = 100.0))]
     pub basic_pressure_psi: Option<f64>,
     #[serde(default)]
     pub plant: PlantSpec,
@@ -53,21 +57,28 @@ pub enum ControllerSpec {
     /// Eq. 4.1: kp in psi/rad, ki in psi/(rad·s).
     Pi {
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 100000.0))]
         kp: Option<f64>,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 100000.0))]
         ki: Option<f64>,
     },
     /// §4.2: kfp in psi/rad, kfv in psi·s/rad, plus PI.
     PiFf {
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 100000.0))]
         kp: Option<f64>,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 100000.0))]
         ki: Option<f64>,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 100000.0))]
         kfp: Option<f64>,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 100000.0))]
         kfv: Option<f64>,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.001, maximum = 10.0))]
         lpf_tau_s: Option<f64>,
         #[serde(default)]
         error_against: ErrorAgainst,
@@ -82,39 +93,47 @@ pub enum ReferenceSpec {
     Step {
         amplitude_deg: f64,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
         delay_s: f64,
     },
     Sine {
         amplitude_deg: f64,
+        #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 3600.0))]
         period_s: f64,
         #[serde(default)]
         offset_deg: f64,
     },
     Ramp {
         amplitude_deg: f64,
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.001, maximum = 1000.0))]
         slope_deg_per_s: f64,
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
         delay_s: f64,
     },
     Square {
         amplitude_deg: f64,
+        #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 3600.0))]
         period_s: f64,
     },
     Chirp {
         amplitude_deg: f64,
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 1000.0))]
         f0_hz: f64,
+        #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 1000.0))]
         f1_hz: f64,
         /// Defaults to the whole duration.
         #[serde(default)]
+        #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 3600.0))]
         sweep_s: Option<f64>,
     },
     /// §3.3.2: both muscles at P0, the link released from `initial_deg`.
-    FreeVibration {
-        initial_deg: f64,
-    },
+    FreeVibration { initial_deg: f64 },
     /// Eq. 3.54–3.56: a staircase of pressure differences, each held `hold_s`.
     Static {
+        #[cfg_attr(feature = "openapi", schema(min_items = 1, max_items = 1000))]
         dp_psi: Vec<f64>,
+        #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 600.0))]
         hold_s: f64,
     },
 }
@@ -194,12 +213,15 @@ pub struct PlantSpec {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub force_law: Option<ForceLawName>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0, maximum = 1.0))]
     pub pressure_lag_s: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.001, maximum = 100000.0))]
     pub max_pressure_rate_psi_per_s: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub flow_limit: Option<bool>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1.0, maximum = 100.0))]
     pub max_pressure_psi: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub quantization: Option<bool>,
@@ -208,10 +230,13 @@ pub struct PlantSpec {
     /// Identified parameters in place of Table 4.1's (e.g. a rig's, from `/identify`): the
     /// mechanics use them and the nonlinear force laws are re-derived to linearize to them.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 10000.0))]
     pub kd_nm_per_rad: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 1000.0))]
     pub c_nm_s_per_rad: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 1.0))]
     pub kc_m3: Option<f64>,
 }
 
@@ -221,8 +246,10 @@ pub struct PlantSpec {
 #[serde(deny_unknown_fields, default)]
 pub struct LimitsSpec {
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.1))]
     pub max_angle_deg: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 1.0, maximum = 145.0))]
     pub max_pressure_psi: Option<f64>,
 }
 
@@ -524,6 +551,22 @@ impl ExperimentSpec {
             ));
         }
         Ok(Envelope { max_angle_rad: deg_to_rad(max_angle_deg), max_pressure_pa: psi_to_pa(max_pressure_psi) })
+    }
+}
+
+/// An optional u64 that JSON may write as an integral number (`7` or `7.0`, as JSON Schema's
+/// `integer` allows).
+fn integral_u64<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<u64>, D::Error> {
+    use serde::de::Error;
+    match Option::<serde_json::Number>::deserialize(deserializer)? {
+        None => Ok(None),
+        Some(n) => match n.as_u64() {
+            Some(v) => Ok(Some(v)),
+            None => match n.as_f64() {
+                Some(x) if x.fract() == 0.0 && (0.0..1.8e19).contains(&x) => Ok(Some(x as u64)),
+                _ => Err(D::Error::custom(format!("invalid seed {n}, expected an integer from 0"))),
+            },
+        },
     }
 }
 

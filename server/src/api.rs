@@ -160,6 +160,14 @@ pub async fn rig_command(
 const RIG_PARAMETERS: [(&str, bool); 4] =
     [("kd_nm_per_rad", true), ("c_nm_s_per_rad", true), ("kc_m3", false), ("theta_per_dp_rad_per_pa", false)];
 
+/// An integral JSON number (`3` or `3.0`) that fits an i64.
+fn integral_i64(value: &Value) -> Option<i64> {
+    value.as_i64().or_else(|| {
+        let x = value.as_f64()?;
+        (x.fract() == 0.0 && x.abs() < 9.0e15).then_some(x as i64)
+    })
+}
+
 /// Most source runs a save may name.
 const MAX_SOURCE_RUNS: usize = 100;
 
@@ -205,8 +213,12 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
     .validate()?;
     let source_runs: Vec<i64> = match object.get("source_runs") {
         None | Some(Value::Null) => Vec::new(),
-        Some(v) => serde_json::from_value(v.clone())
-            .map_err(|_| ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into())))?,
+        Some(v) => {
+            let not_ids = || ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into()));
+            let items = v.as_array().ok_or_else(not_ids)?;
+            // A JSON integer may be written 3.0: any integral number that fits is an id.
+            items.iter().map(|id| integral_i64(id).ok_or_else(not_ids)).collect::<ApiResult<_>>()?
+        }
     };
     if source_runs.len() > MAX_SOURCE_RUNS {
         return Err(ApiError::invalid(format!("at most {MAX_SOURCE_RUNS} source runs"), Some("source_runs".into())));
@@ -355,6 +367,7 @@ pub struct RunsQuery {
     controller: Option<String>,
     reference: Option<String>,
     /// queued, running, completed, stopped, tripped, aborted or interrupted.
+    #[param(value_type = Option<RunStatus>)]
     status: Option<String>,
     tag: Option<String>,
     text: Option<String>,
@@ -362,7 +375,11 @@ pub struct RunsQuery {
     to: Option<String>,
     rig: Option<String>,
     batch: Option<i64>,
+    /// At most this many, newest first (1..=1000, default 50).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<i64>,
+    /// Skip this many (default 0).
+    #[param(minimum = 0)]
     offset: Option<i64>,
 }
 
@@ -437,6 +454,7 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
     request_body(content = crate::openapi::RunPatch, content_type = "application/json"),
     responses(
         (status = 200, description = "The updated run", body = crate::archive::RunRecord),
+        (status = 400, description = "Malformed JSON body, or not an object, or a path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -456,20 +474,24 @@ pub async fn patch_run(
             Some(key.clone()),
         ));
     }
+    // null is no change, like an absent field.
     let notes = match object.get("notes") {
-        None => None,
-        Some(Value::String(s)) if s.len() <= 100_000 => Some(s.as_str()),
+        None | Some(Value::Null) => None,
+        Some(Value::String(s)) if s.chars().count() <= 100_000 => Some(s.as_str()),
         Some(_) => {
-            return Err(ApiError::invalid("notes must be a string of at most 100,000 bytes", Some("notes".into())));
+            return Err(ApiError::invalid(
+                "notes must be a string of at most 100,000 characters",
+                Some("notes".into()),
+            ));
         }
     };
     let tags: Option<Vec<String>> = match object.get("tags") {
-        None => None,
+        None | Some(Value::Null) => None,
         Some(v) => {
             let tags: Vec<String> = serde_json::from_value(v.clone())
                 .map_err(|_| ApiError::invalid("tags must be an array of strings", Some("tags".into())))?;
-            if tags.len() > 100 || tags.iter().any(|t| t.is_empty() || t.len() > 100) {
-                return Err(ApiError::invalid("at most 100 tags of 1 to 100 bytes", Some("tags".into())));
+            if tags.len() > 100 || tags.iter().any(|t| t.is_empty() || t.chars().count() > 100) {
+                return Err(ApiError::invalid("at most 100 tags of 1 to 100 characters", Some("tags".into())));
             }
             Some(tags)
         }
@@ -484,6 +506,7 @@ pub async fn patch_run(
 #[into_params(parameter_in = Query)]
 pub struct SamplesQuery {
     /// `json` (default: columns) or `csv` (a header row, then one row per sample; streamed, any length).
+    #[param(value_type = Option<crate::openapi::SampleFormat>)]
     format: Option<String>,
     /// Downsample to at most this many samples, keeping each time bucket's extremes of θ (4..=100000).
     /// Without it, JSON returns every sample of the span, at most 2,000,000 (422 past that).
@@ -634,6 +657,7 @@ pub async fn post_batch(
 #[into_params(parameter_in = Query)]
 pub struct BatchesQuery {
     /// At most this many, newest first (1..=1000, default 50).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<i64>,
 }
 
@@ -687,7 +711,7 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
     post,
     path = "/analysis",
     tag = "analysis",
-    request_body(content = crate::openapi::ExperimentRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
+    request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
     responses(
         (status = 200, description = "Poles and margins of the loop", body = rt_core::analysis::LoopAnalysis),
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -713,6 +737,7 @@ pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<rt_core::analysis
 #[into_params(parameter_in = Query)]
 pub struct CompareQuery {
     /// 1 to 12 run ids, comma-separated.
+    #[param(required = true, pattern = r"^[0-9]{1,18}(,[0-9]{1,18}){0,11}$")]
     runs: Option<String>,
     /// Points of the common time base (2..=20000, default 5000).
     #[param(minimum = 2, maximum = 20000)]
@@ -789,6 +814,8 @@ pub async fn compare(
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct LiveQuery {
+    /// Frames a second (1..=200, default 30).
+    #[param(minimum = 1, maximum = 200)]
     fps: Option<f64>,
 }
 

@@ -16,7 +16,7 @@ use rt_core::spec::{ControllerSpec, ExperimentSpec, ForceLawName, LimitsSpec, Pl
 use serde::Serialize;
 use serde_json::Value;
 use utoipa::openapi::RefOr;
-use utoipa::openapi::schema::{ObjectBuilder, Ref, Schema, Type};
+use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, ObjectBuilder, Schema, SchemaType, Type};
 use utoipa::{OpenApi, ToSchema};
 
 use crate::archive::{RigParameters, RunRecord};
@@ -31,7 +31,9 @@ use crate::archive::{RigParameters, RunRecord};
     components(schemas(
         Problem,
         ExperimentRequest,
+        AnalysisRequest,
         Mode,
+        SampleFormat,
         ExperimentSpec,
         ControllerSpec,
         ReferenceSpec,
@@ -56,10 +58,64 @@ pub struct ApiDoc;
 
 /// The document: `ApiDoc` plus the paths and schemas of every route `crate::api()` registers,
 /// built once (it only changes with the binary).
-pub fn document() -> &'static utoipa::openapi::OpenApi {
-    static DOCUMENT: std::sync::LazyLock<utoipa::openapi::OpenApi> =
-        std::sync::LazyLock::new(|| crate::api().into_openapi());
+pub fn document() -> &'static Value {
+    static DOCUMENT: std::sync::LazyLock<Value> = std::sync::LazyLock::new(|| {
+        let mut document = crate::api().into_openapi();
+        close_tagged_variants(&mut document);
+        let mut document = serde_json::to_value(document).expect("the document serializes");
+        add_links(&mut document);
+        document
+    });
     &DOCUMENT
+}
+
+/// rt-core's internally tagged enums refuse unknown fields (`deny_unknown_fields`), which utoipa
+/// does not state for their variants: say so, so that a schema-valid variant is one serde accepts.
+fn close_tagged_variants(document: &mut utoipa::openapi::OpenApi) {
+    let Some(components) = document.components.as_mut() else { return };
+    for name in [ControllerSpec::name(), ReferenceSpec::name()] {
+        if let Some(RefOr::T(Schema::OneOf(one_of))) = components.schemas.get_mut(name.as_ref()) {
+            for variant in &mut one_of.items {
+                if let RefOr::T(Schema::Object(object)) = variant {
+                    object.additional_properties = Some(Box::new(AdditionalProperties::FreeForm(false)));
+                }
+            }
+        }
+    }
+}
+
+/// OpenAPI links from where an id is made to where it is used (clients, and fuzzers' stateful
+/// phases, follow them): a created run to the run's routes, a created batch to its status, the rig
+/// list to a rig's routes. Written into the JSON, since utoipa 5 spells a link's `operationId`
+/// `operation_id`.
+fn add_links(document: &mut Value) {
+    type Links<'a> = (&'a str, &'a str, &'a str, &'a [&'a str], &'a str, &'a str);
+    let links: [Links; 3] = [
+        (
+            "/api/v1/experiments",
+            "post",
+            "201",
+            &["get_run", "patch_run", "get_samples", "get_mcap"],
+            "id",
+            "$response.body#/run_id",
+        ),
+        ("/api/v1/batches", "post", "202", &["get_batch"], "id", "$response.body#/batch_id"),
+        (
+            "/api/v1/rigs",
+            "get",
+            "200",
+            &["get_rig", "get_rig_parameters", "put_rig_parameters", "put_gains", "rig_command"],
+            "rig",
+            "$response.body#/rigs/0/name",
+        ),
+    ];
+    for (path, method, status, targets, parameter, value) in links {
+        let response = &mut document["paths"][path][method]["responses"][status];
+        assert!(response.is_object(), "no response {status} of {method} {path} to link from");
+        for target in targets {
+            response["links"][*target] = serde_json::json!({"operationId": target, "parameters": {parameter: value}});
+        }
+    }
 }
 
 /// Serves [`document`].
@@ -69,7 +125,7 @@ pub fn document() -> &'static utoipa::openapi::OpenApi {
     tag = "meta",
     responses((status = 200, description = "This OpenAPI 3.1 document", body = Object))
 )]
-pub async fn openapi_json() -> Json<&'static utoipa::openapi::OpenApi> {
+pub async fn openapi_json() -> Json<&'static Value> {
     Json(document())
 }
 
@@ -169,12 +225,20 @@ pub struct CommandSent {
 #[derive(Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RigParametersRequest {
+    /// N·m/rad, above 0 and at most 10,000.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0e4)]
     pub kd_nm_per_rad: f64,
+    /// N·m·s/rad, above 0 and at most 1,000.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0e3)]
     pub c_nm_s_per_rad: f64,
+    /// m³, above 0 and at most 1.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub kc_m3: Option<f64>,
     /// Positive in rt-core's sign convention (Table 3.2 prints it negative).
+    #[schema(exclusive_minimum = 0.0)]
     pub theta_per_dp_rad_per_pa: Option<f64>,
     /// Ids of existing runs the parameters were identified from (at most 100).
+    #[schema(max_items = 100)]
     pub source_runs: Option<Vec<i64>>,
 }
 
@@ -209,29 +273,50 @@ pub enum Mode {
     Realtime,
 }
 
-/// `POST /experiments` (and `POST /analysis`, which ignores `mode` and `rig`): rt-core's
-/// [`ExperimentSpec`] plus `mode` and `rig`. Its schema is `ExperimentSpec`'s with those two
-/// properties added (unknown fields are still refused) and `muscle` optional, since a realtime
-/// experiment takes the rig's muscle (and rate) when it omits them.
+/// `POST /experiments`: rt-core's [`ExperimentSpec`] plus `mode` and `rig`. Its schema is one of
+/// two: a simulation (`mode` absent or `simulate`, `muscle` required) or a realtime run (`mode`
+/// `realtime`, `rig` required, `muscle` and `rate_hz` defaulting to the rig's); both have
+/// `ExperimentSpec`'s properties, and unknown fields are still refused.
 pub struct ExperimentRequest;
+
+/// `ExperimentSpec`'s object schema with `mode` and `rig` added: `mode` one of `modes` (required
+/// when `mode_required`), `rig` required when `rig_required`, `muscle` required when
+/// `muscle_required`.
+fn spec_with_mode(modes: &[&str], mode_required: bool, rig_required: bool, muscle_required: bool) -> RefOr<Schema> {
+    let mut schema = <ExperimentSpec as utoipa::PartialSchema>::schema();
+    if let RefOr::T(Schema::Object(object)) = &mut schema {
+        if !muscle_required {
+            object.required.retain(|name| name != "muscle");
+        }
+        let mode = ObjectBuilder::new()
+            .schema_type(Type::String)
+            .enum_values(Some(modes.iter().copied()))
+            .description(Some("Where the experiment runs; `simulate` unless given."));
+        object.properties.insert("mode".into(), mode.into());
+        let rig = ObjectBuilder::new().schema_type(Type::String).description(Some("The rig a realtime run uses."));
+        object.properties.insert("rig".into(), rig.into());
+        if mode_required {
+            object.required.push("mode".into());
+        }
+        if rig_required {
+            object.required.push("rig".into());
+        }
+    }
+    schema
+}
 
 impl utoipa::PartialSchema for ExperimentRequest {
     fn schema() -> RefOr<Schema> {
-        let mut schema = <ExperimentSpec as utoipa::PartialSchema>::schema();
-        if let RefOr::T(Schema::Object(object)) = &mut schema {
-            object.description = Some(
-                "An experiment description (ExperimentSpec) plus where to run it. `muscle` is required for \
-                 `simulate`; for `realtime`, `muscle` and `rate_hz` default to the rig's."
-                    .into(),
-            );
-            object.required.retain(|name| name != "muscle");
-            let mut mode = Ref::from_schema_name(Mode::name());
-            mode.description = "Defaults to `simulate`.".into();
-            object.properties.insert("mode".into(), mode.into());
-            let rig = ObjectBuilder::new().schema_type(Type::String).description(Some("Required for `realtime`."));
-            object.properties.insert("rig".into(), rig.into());
-        }
-        schema
+        let simulate = spec_with_mode(&["simulate"], false, false, true);
+        let realtime = spec_with_mode(&["realtime"], true, true, false);
+        utoipa::openapi::schema::OneOfBuilder::new()
+            .item(simulate)
+            .item(realtime)
+            .description(Some(
+                "An experiment description (ExperimentSpec) plus where to run it: simulated (`muscle` required), \
+                 or realtime on `rig` (`muscle` and `rate_hz` default to the rig's).",
+            ))
+            .into()
     }
 }
 
@@ -239,7 +324,22 @@ impl ToSchema for ExperimentRequest {
     fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
         schemas.push((ExperimentSpec::name().into(), <ExperimentSpec as utoipa::PartialSchema>::schema()));
         <ExperimentSpec as ToSchema>::schemas(schemas);
-        schemas.push((Mode::name().into(), <Mode as utoipa::PartialSchema>::schema()));
+    }
+}
+
+/// `POST /analysis`: an [`ExperimentSpec`] (`muscle` required); `mode` and `rig` are accepted and
+/// ignored.
+pub struct AnalysisRequest;
+
+impl utoipa::PartialSchema for AnalysisRequest {
+    fn schema() -> RefOr<Schema> {
+        spec_with_mode(&["simulate", "realtime"], false, false, true)
+    }
+}
+
+impl ToSchema for AnalysisRequest {
+    fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
+        <ExperimentRequest as ToSchema>::schemas(schemas);
     }
 }
 
@@ -273,10 +373,31 @@ pub struct RunWithEvents {
 #[derive(Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RunPatch {
-    /// At most 100,000 bytes.
+    /// At most 100,000 characters.
+    #[schema(max_length = 100_000)]
     pub notes: Option<String>,
-    /// At most 100 tags of 1 to 100 bytes.
+    /// At most 100 tags of 1 to 100 characters.
+    #[schema(schema_with = tags_schema)]
     pub tags: Option<Vec<String>>,
+}
+
+/// `RunPatch::tags`: null, or at most 100 tags of 1 to 100 characters.
+fn tags_schema() -> Schema {
+    let tag = ObjectBuilder::new().schema_type(Type::String).min_length(Some(1)).max_length(Some(100));
+    ArrayBuilder::new()
+        .schema_type(SchemaType::from_iter([Type::Array, Type::Null]))
+        .items(tag)
+        .max_items(Some(100))
+        .description(Some("At most 100 tags of 1 to 100 characters."))
+        .into()
+}
+
+/// The format of `GET /runs/{id}/samples`.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleFormat {
+    Json,
+    Csv,
 }
 
 /// `GET /runs/{id}/samples` as JSON: one array per series (`t_s`, `theta_deg`, `theta_ref_deg`,

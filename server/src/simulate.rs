@@ -302,9 +302,20 @@ pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
 /// and its runs, then simulates them on all cores in the background.
 pub async fn start_batch(archive: &Archive, request: &Value, queue: &Arc<SimQueue>) -> Result<i64, ApiError> {
     let specs = expand(request)?;
+    let grid = request.get("experiments").is_none();
     let mut prepared = Vec::with_capacity(specs.len());
     for (i, spec_json) in specs.iter().enumerate() {
-        let (spec, config) = prepare(spec_json).map_err(|e| e.in_experiment(i))?;
+        let (spec, config) = prepare(spec_json)
+            .map_err(|e| match e {
+                // A grid's path that names no field of a description is the grid's fault: its base with
+                // that path set does not parse (the base alone is a description the schema states).
+                ApiError::BadRequest { detail, .. } if grid => ApiError::invalid(
+                    format!("the base with the grid's values set is not a description: {detail}"),
+                    Some("grid".into()),
+                ),
+                e => e,
+            })
+            .map_err(|e| e.in_experiment(i))?;
         prepared.push((spec_json.clone(), spec, config));
     }
     let tickets = queue.admit(archive, &prepared.iter().map(|p| &p.2).collect::<Vec<_>>())?;

@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Fuzzes the real server against its own OpenAPI document with schemathesis (every check, the
+# coverage, fuzzing and stateful phases), after creating real runs and a batch so that ids in paths
+# hit real resources. Fails when schemathesis finds anything. Run from the repository root after
+# `cargo build -p muscle-lab`; configuration and its reasons in .ci/schemathesis.toml.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+EXAMPLES="${SCHEMATHESIS_MAX_EXAMPLES:-100}"
+data_dir="$(mktemp -d)"
+out="$data_dir/server.out"
+target/debug/muscle-lab --bind 127.0.0.1:0 --data-dir "$data_dir" >"$out" 2>"$data_dir/server.log" &
+server=$!
+trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
+for _ in $(seq 100); do [ -s "$out" ] && break; sleep 0.1; done
+addr="$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["listening"])' "$out")"
+base="http://$addr/api/v1"
+
+# Real runs and a batch first, so the path ids schemathesis tries include real ones.
+experiment='{"mode":"simulate","muscle":"rub-125","controller":{"kind":"pi"},"reference":{"kind":"step","amplitude_deg":5},"duration_s":1}'
+for _ in 1 2 3; do
+  curl -sf -X POST -H 'content-type: application/json' -d "$experiment" "$base/experiments" >/dev/null
+done
+curl -sf -X POST -H 'content-type: application/json' \
+  -d '{"base":{"muscle":"rub-125","controller":{"kind":"pi"},"reference":{"kind":"step","amplitude_deg":5},"duration_s":1},"grid":{"controller.kp":[1,2]}}' \
+  "$base/batches" >/dev/null
+
+set -x
+schemathesis --config-file .ci/schemathesis.toml run "$base/openapi.json" \
+  --checks all --phases coverage,fuzzing,stateful --max-examples "$EXAMPLES" \
+  --request-timeout 30 --no-color
