@@ -11,7 +11,7 @@ data_dir="$(mktemp -d)"
 out="$data_dir/server.out"
 target/debug/muscle-lab --bind 127.0.0.1:0 --data-dir "$data_dir" >"$out" 2>"$data_dir/server.log" &
 server=$!
-trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true' EXIT
+trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true; rm -rf "$data_dir"' EXIT
 for _ in $(seq 100); do [ -s "$out" ] && break; sleep 0.1; done
 addr="$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["listening"])' "$out")"
 base="http://$addr/api/v1"
