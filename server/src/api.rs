@@ -2,7 +2,6 @@
 //! analysis, comparison.
 //! JSON in and out; every error a problem document (see `error`).
 
-use std::collections::HashMap;
 use std::sync::Arc;
 
 use axum::Json;
@@ -16,8 +15,12 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use crate::AppState;
-use crate::archive::RunFilter;
+use crate::archive::{RigParameters, RunFilter, RunRecord};
 use crate::error::{ApiError, ApiResult};
+use crate::openapi::{
+    BatchCreated, BatchList, BatchRun, BatchStatus, CommandSent, GainChange, GainsChanged, Presets, RigCommand,
+    RigList, RunCreated, RunList, RunWithEvents, SampleColumns, SavedRigParameters,
+};
 use crate::rigs::RigHandle;
 use crate::status::RunStatus;
 use crate::{download, live, mcap_export, series, simulate};
@@ -55,23 +58,23 @@ fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs",
+    path = "/rigs",
     tag = "rigs",
     responses(
         (status = 200, description = "The supervised and remote rigs", body = crate::openapi::RigList)
     )
 )]
-pub async fn list_rigs(State(state): State<AppState>) -> Json<Value> {
+pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
     let mut rigs = Vec::new();
     for rig in state.rigs.values() {
         rigs.push(rig.describe().await);
     }
-    Json(json!({ "rigs": rigs }))
+    Json(RigList { rigs })
 }
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs/{rig}",
+    path = "/rigs/{rig}",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     responses(
@@ -85,7 +88,7 @@ pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) ->
 
 #[utoipa::path(
     put,
-    path = "/api/v1/rigs/{rig}/gains",
+    path = "/rigs/{rig}/gains",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     request_body(content = crate::openapi::GainsRequest, content_type = "application/json"),
@@ -104,7 +107,7 @@ pub async fn put_gains(
     State(state): State<AppState>,
     Path(name): Path<String>,
     Body(body): Body,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<GainsChanged>> {
     let rig = rig(&state, &name)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
         .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
@@ -112,14 +115,12 @@ pub async fn put_gains(
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
     let (run_id, t_s) = rig.apply_gains(&state.archive, controller.clone()).await?;
-    Ok(Json(
-        json!({"rig": name, "run_id": run_id, "controller": controller, "gains_si": gains, "acknowledged": true, "t_s": t_s}),
-    ))
+    Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s }))
 }
 
 #[utoipa::path(
     post,
-    path = "/api/v1/rigs/{rig}/{command}",
+    path = "/rigs/{rig}/{command}",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop or clear-trip")),
     responses(
@@ -132,23 +133,31 @@ pub async fn put_gains(
 pub async fn rig_command(
     State(state): State<AppState>,
     Path((name, command)): Path<(String, String)>,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<CommandSent>> {
     let rig = rig(&state, &name)?;
-    let message = match command.as_str() {
-        "stop" => ClientMessage::Stop,
-        "estop" => ClientMessage::Estop,
-        "clear-trip" => ClientMessage::ClearTrip,
+    let (command, message) = match command.as_str() {
+        "stop" => (RigCommand::Stop, ClientMessage::Stop),
+        "estop" => (RigCommand::Estop, ClientMessage::Estop),
+        "clear-trip" => (RigCommand::ClearTrip, ClientMessage::ClearTrip),
         other => return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip)"))),
     };
     // The answer says what the core did: its acknowledgement, or why not (409, 503).
     rig.request(message).await?;
-    Ok(Json(json!({"rig": name, "command": command, "sent": true, "acknowledged": true})))
+    Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true }))
 }
 
 /// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is
 /// finite and positive (θ/ΔP in rt-core's sign convention, where it is positive).
 const RIG_PARAMETERS: [(&str, bool); 4] =
     [("kd_nm_per_rad", true), ("c_nm_s_per_rad", true), ("kc_m3", false), ("theta_per_dp_rad_per_pa", false)];
+
+/// An integral JSON number (`3` or `3.0`) that fits an i64.
+fn integral_i64(value: &Value) -> Option<i64> {
+    value.as_i64().or_else(|| {
+        let x = value.as_f64()?;
+        (x.fract() == 0.0 && x.abs() < 9.0e15).then_some(x as i64)
+    })
+}
 
 /// Most source runs a save may name.
 const MAX_SOURCE_RUNS: usize = 100;
@@ -195,8 +204,12 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
     .validate()?;
     let source_runs: Vec<i64> = match object.get("source_runs") {
         None | Some(Value::Null) => Vec::new(),
-        Some(v) => serde_json::from_value(v.clone())
-            .map_err(|_| ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into())))?,
+        Some(v) => {
+            let not_ids = || ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into()));
+            let items = v.as_array().ok_or_else(not_ids)?;
+            // A JSON integer may be written 3.0: any integral number that fits is an id.
+            items.iter().map(|id| integral_i64(id).ok_or_else(not_ids)).collect::<ApiResult<_>>()?
+        }
     };
     if source_runs.len() > MAX_SOURCE_RUNS {
         return Err(ApiError::invalid(format!("at most {MAX_SOURCE_RUNS} source runs"), Some("source_runs".into())));
@@ -206,7 +219,7 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs/{rig}/parameters",
+    path = "/rigs/{rig}/parameters",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     responses(
@@ -215,11 +228,19 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn get_rig_parameters(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
+pub async fn get_rig_parameters(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> ApiResult<Json<SavedRigParameters>> {
     rig(&state, &name)?;
     Ok(Json(match state.archive.rig_parameters(&name).await? {
-        Some(saved) => serde_json::to_value(saved).map_err(anyhow::Error::from)?,
-        None => json!({"rig": name, "parameters": null, "source_runs": [], "saved_at": null}),
+        Some(saved) => SavedRigParameters {
+            rig: saved.rig,
+            parameters: Some(saved.parameters),
+            source_runs: saved.source_runs,
+            saved_at: Some(saved.saved_at),
+        },
+        None => SavedRigParameters { rig: name, parameters: None, source_runs: Vec::new(), saved_at: None },
     }))
 }
 
@@ -227,7 +248,7 @@ pub async fn get_rig_parameters(State(state): State<AppState>, Path(name): Path<
 /// rig's parameters, replacing what was saved before.
 #[utoipa::path(
     put,
-    path = "/api/v1/rigs/{rig}/parameters",
+    path = "/rigs/{rig}/parameters",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     request_body(content = crate::openapi::RigParametersRequest, content_type = "application/json"),
@@ -245,7 +266,7 @@ pub async fn put_rig_parameters(
     State(state): State<AppState>,
     Path(name): Path<String>,
     Body(body): Body,
-) -> ApiResult<Json<Value>> {
+) -> ApiResult<Json<RigParameters>> {
     rig(&state, &name)?;
     let (parameters, source_runs) = rig_parameters_from(&body)?;
     for id in &source_runs {
@@ -254,26 +275,26 @@ pub async fn put_rig_parameters(
         }
     }
     let saved = state.archive.save_rig_parameters(&name, &parameters, &source_runs).await?;
-    Ok(Json(serde_json::to_value(saved).map_err(anyhow::Error::from)?))
+    Ok(Json(saved))
 }
 
 #[utoipa::path(
     get,
-    path = "/api/v1/presets",
+    path = "/presets",
     tag = "rigs",
     responses(
         (status = 200, description = "The muscle presets and the sign convention", body = crate::openapi::Presets)
     )
 )]
-pub async fn presets() -> Json<Value> {
-    let presets: Vec<_> = rt_core::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
-    Json(json!({"presets": presets, "sign_convention": rt_core::muscle::SIGN_CONVENTION}))
+pub async fn presets() -> Json<Presets> {
+    let presets = rt_core::muscle::MuscleId::ALL.iter().map(|m| *m.preset()).collect();
+    Json(Presets { presets, sign_convention: rt_core::muscle::SIGN_CONVENTION })
 }
 
 /// `POST /experiments`: the description of `rt-core simulate` plus `rig` and `mode`.
 #[utoipa::path(
     post,
-    path = "/api/v1/experiments",
+    path = "/experiments",
     tag = "runs",
     request_body(content = crate::openapi::ExperimentRequest, content_type = "application/json"),
     responses(
@@ -288,7 +309,10 @@ pub async fn presets() -> Json<Value> {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body) -> ApiResult<Response> {
+pub async fn post_experiment(
+    State(state): State<AppState>,
+    Body(mut body): Body,
+) -> ApiResult<(StatusCode, Json<RunCreated>)> {
     let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
     let mode = object.remove("mode").unwrap_or(json!("simulate"));
     let rig_name = object.remove("rig");
@@ -323,7 +347,7 @@ pub async fn post_experiment(State(state): State<AppState>, Body(mut body): Body
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
-    Ok((StatusCode::CREATED, Json(json!({"run_id": run_id}))).into_response())
+    Ok((StatusCode::CREATED, Json(RunCreated { run_id })))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -334,6 +358,7 @@ pub struct RunsQuery {
     controller: Option<String>,
     reference: Option<String>,
     /// queued, running, completed, stopped, tripped, aborted or interrupted.
+    #[param(value_type = Option<RunStatus>)]
     status: Option<String>,
     tag: Option<String>,
     text: Option<String>,
@@ -341,13 +366,17 @@ pub struct RunsQuery {
     to: Option<String>,
     rig: Option<String>,
     batch: Option<i64>,
+    /// At most this many, newest first (1..=1000, default 50).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<i64>,
+    /// Skip this many (default 0).
+    #[param(minimum = 0)]
     offset: Option<i64>,
 }
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs",
+    path = "/runs",
     tag = "runs",
     params(RunsQuery),
     responses(
@@ -357,7 +386,7 @@ pub struct RunsQuery {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<Value>> {
+pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<RunList>> {
     let limit = list_limit(q.limit)?;
     let offset = q.offset.unwrap_or(0);
     if offset < 0 {
@@ -383,7 +412,7 @@ pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>
         offset,
     };
     let (runs, total) = state.archive.runs(&filter).await?;
-    Ok(Json(json!({"runs": runs, "total": total, "limit": limit, "offset": offset})))
+    Ok(Json(RunList { runs, total, limit, offset }))
 }
 
 async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunRecord> {
@@ -392,7 +421,7 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs/{id}",
+    path = "/runs/{id}",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     responses(
@@ -402,29 +431,31 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
+pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<RunWithEvents>> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
     // Every live gain change the core acknowledged, in order: when (run time) and the gains after it.
-    let gain_history: Vec<Value> = events
+    let gain_history = events
         .iter()
         .filter(|e| e["kind"] == "gains_applied")
-        .map(|e| json!({"t_s": e["body"]["t_s"], "gains": e["body"]["gains"], "before": e["body"]["before"]}))
+        .map(|e| GainChange {
+            t_s: e["body"]["t_s"].as_f64().unwrap_or(0.0),
+            gains: e["body"]["gains"].clone(),
+            before: e["body"]["before"].clone(),
+        })
         .collect();
-    let mut value = serde_json::to_value(run).map_err(anyhow::Error::from)?;
-    value["events"] = json!(events);
-    value["gain_history"] = json!(gain_history);
-    Ok(Json(value))
+    Ok(Json(RunWithEvents { run, events, gain_history }))
 }
 
 #[utoipa::path(
     patch,
-    path = "/api/v1/runs/{id}",
+    path = "/runs/{id}",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     request_body(content = crate::openapi::RunPatch, content_type = "application/json"),
     responses(
         (status = 200, description = "The updated run", body = crate::archive::RunRecord),
+        (status = 400, description = "Malformed JSON body, or not an object, or a path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -432,7 +463,11 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(body): Body) -> ApiResult<Json<Value>> {
+pub async fn patch_run(
+    State(state): State<AppState>,
+    Path(id): Path<i64>,
+    Body(body): Body,
+) -> ApiResult<Json<RunRecord>> {
     let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
     if let Some(key) = object.keys().find(|k| *k != "notes" && *k != "tags") {
         return Err(ApiError::invalid(
@@ -440,20 +475,24 @@ pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(
             Some(key.clone()),
         ));
     }
+    // null is no change, like an absent field.
     let notes = match object.get("notes") {
-        None => None,
-        Some(Value::String(s)) if s.len() <= 100_000 => Some(s.as_str()),
+        None | Some(Value::Null) => None,
+        Some(Value::String(s)) if s.chars().count() <= 100_000 => Some(s.as_str()),
         Some(_) => {
-            return Err(ApiError::invalid("notes must be a string of at most 100,000 bytes", Some("notes".into())));
+            return Err(ApiError::invalid(
+                "notes must be a string of at most 100,000 characters",
+                Some("notes".into()),
+            ));
         }
     };
     let tags: Option<Vec<String>> = match object.get("tags") {
-        None => None,
+        None | Some(Value::Null) => None,
         Some(v) => {
             let tags: Vec<String> = serde_json::from_value(v.clone())
                 .map_err(|_| ApiError::invalid("tags must be an array of strings", Some("tags".into())))?;
-            if tags.len() > 100 || tags.iter().any(|t| t.is_empty() || t.len() > 100) {
-                return Err(ApiError::invalid("at most 100 tags of 1 to 100 bytes", Some("tags".into())));
+            if tags.len() > 100 || tags.iter().any(|t| t.is_empty() || t.chars().count() > 100) {
+                return Err(ApiError::invalid("at most 100 tags of 1 to 100 characters", Some("tags".into())));
             }
             Some(tags)
         }
@@ -461,13 +500,14 @@ pub async fn patch_run(State(state): State<AppState>, Path(id): Path<i64>, Body(
     if !state.archive.update_notes_tags(id, notes, tags.as_deref()).await? {
         return Err(ApiError::NotFound(format!("no run {id}")));
     }
-    Ok(Json(serde_json::to_value(run_or_404(&state, id).await?).map_err(anyhow::Error::from)?))
+    Ok(Json(run_or_404(&state, id).await?))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct SamplesQuery {
     /// `json` (default: columns) or `csv` (a header row, then one row per sample; streamed, any length).
+    #[param(value_type = Option<crate::openapi::SampleFormat>)]
     format: Option<String>,
     /// Downsample to at most this many samples, keeping each time bucket's extremes of θ (4..=100000).
     /// Without it, JSON returns every sample of the span, at most 2,000,000 (422 past that).
@@ -481,7 +521,7 @@ pub struct SamplesQuery {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs/{id}/samples",
+    path = "/runs/{id}/samples",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id"), SamplesQuery),
     responses(
@@ -521,13 +561,17 @@ pub async fn get_samples(
             tokio::spawn(download::csv_of(samples, download::BodyWriter::new(tx)));
             return Ok(csv_response(id, body));
         }
-        let mut body = series::columns(&samples);
-        body.insert("run_id".into(), json!(id));
+        let series =
+            series::SERIES.iter().map(|(name, f)| (name.to_string(), samples.iter().map(f).collect())).collect();
         // `total_samples` counts the span's samples before downsampling (all of the run's without a span).
-        body.insert("total_samples".into(), json!(in_span));
-        body.insert("run_samples".into(), json!(run.sample_count));
-        body.insert("returned".into(), json!(samples.len()));
-        return Ok(Json(Value::Object(body)).into_response());
+        let body = SampleColumns {
+            run_id: id,
+            total_samples: in_span as u64,
+            run_samples: run.sample_count as u64,
+            returned: samples.len() as u64,
+            series,
+        };
+        return Ok(Json(body).into_response());
     }
     let (tx, body) = download::channel_body();
     let out = download::BodyWriter::new(tx);
@@ -560,7 +604,7 @@ fn csv_response(id: i64, body: axum::body::Body) -> Response {
 
 #[utoipa::path(
     get,
-    path = "/api/v1/runs/{id}/mcap",
+    path = "/runs/{id}/mcap",
     tag = "runs",
     params(("id" = i64, Path, description = "Run id")),
     responses(
@@ -590,7 +634,7 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
 
 #[utoipa::path(
     post,
-    path = "/api/v1/batches",
+    path = "/batches",
     tag = "batches",
     request_body(content = crate::openapi::BatchRequest, content_type = "application/json"),
     responses(
@@ -602,21 +646,25 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_batch(State(state): State<AppState>, Body(body): Body) -> ApiResult<Response> {
+pub async fn post_batch(
+    State(state): State<AppState>,
+    Body(body): Body,
+) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
     let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations).await?;
-    Ok((StatusCode::ACCEPTED, Json(json!({"batch_id": batch_id}))).into_response())
+    Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id })))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct BatchesQuery {
     /// At most this many, newest first (1..=1000, default 50).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<i64>,
 }
 
 #[utoipa::path(
     get,
-    path = "/api/v1/batches",
+    path = "/batches",
     tag = "batches",
     params(BatchesQuery),
     responses(
@@ -626,14 +674,14 @@ pub struct BatchesQuery {
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<Value>> {
+pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<BatchList>> {
     let limit = list_limit(q.limit)?;
-    Ok(Json(json!({"batches": state.archive.batches(limit).await?})))
+    Ok(Json(BatchList { batches: state.archive.batches(limit).await? }))
 }
 
 #[utoipa::path(
     get,
-    path = "/api/v1/batches/{id}",
+    path = "/batches/{id}",
     tag = "batches",
     params(("id" = i64, Path, description = "Batch id")),
     responses(
@@ -643,31 +691,28 @@ pub async fn list_batches(State(state): State<AppState>, Query(q): Query<Batches
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<Value>> {
+pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<BatchStatus>> {
     let batch = state.archive.batch(id).await?.ok_or_else(|| ApiError::NotFound(format!("no batch {id}")))?;
     let grid = batch.request.get("grid").cloned().unwrap_or(Value::Null);
     let grid_paths: Vec<String> = grid.as_object().map(|g| g.keys().cloned().collect()).unwrap_or_default();
     let filter = RunFilter { batch_id: Some(id), limit: 10_000, ..RunFilter::default() };
     let (mut runs, _) = state.archive.runs(&filter).await?;
     runs.sort_by_key(|r| r.id);
-    let runs: Vec<Value> = runs
-        .iter()
+    let runs: Vec<BatchRun> = runs
+        .into_iter()
         .map(|r| {
-            let params: HashMap<&str, Option<f64>> =
-                grid_paths.iter().map(|p| (p.as_str(), simulate::get_path(&r.spec, p))).collect();
-            json!({"run_id": r.id, "status": r.status, "params": params, "metrics": r.metrics})
+            let params = grid_paths.iter().map(|p| (p.clone(), simulate::get_path(&r.spec, p))).collect();
+            BatchRun { run_id: r.id, status: r.status, params, metrics: r.metrics }
         })
         .collect();
-    Ok(Json(
-        json!({"batch_id": id, "status": batch.status, "total": batch.total, "done": batch.done, "grid": grid, "runs": runs}),
-    ))
+    Ok(Json(BatchStatus { batch_id: id, status: batch.status, total: batch.total, done: batch.done, grid, runs }))
 }
 
 #[utoipa::path(
     post,
-    path = "/api/v1/analysis",
+    path = "/analysis",
     tag = "analysis",
-    request_body(content = crate::openapi::ExperimentRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
+    request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
     responses(
         (status = 200, description = "Poles and margins of the loop", body = rt_core::analysis::LoopAnalysis),
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -677,7 +722,7 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
+pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<rt_core::analysis::LoopAnalysis>> {
     let mut body = body;
     if let Some(o) = body.as_object_mut() {
         o.remove("rig");
@@ -686,13 +731,14 @@ pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<Value>> {
     let (_, config) = simulate::prepare(&body)?;
     let analysis =
         tokio::task::spawn_blocking(move || rt_core::analysis::analyze(&config)).await.map_err(anyhow::Error::from)?;
-    Ok(Json(serde_json::to_value(analysis).map_err(anyhow::Error::from)?))
+    Ok(Json(analysis))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct CompareQuery {
     /// 1 to 12 run ids, comma-separated.
+    #[param(required = true, pattern = r"^[0-9]{1,18}(,[0-9]{1,18}){0,11}$")]
     runs: Option<String>,
     /// Points of the common time base (2..=20000, default 5000).
     #[param(minimum = 2, maximum = 20000)]
@@ -704,18 +750,21 @@ const MAX_COMPARE_POINTS: usize = 20_000;
 
 #[utoipa::path(
     get,
-    path = "/api/v1/compare",
+    path = "/compare",
     tag = "runs",
     params(CompareQuery),
     responses(
-        (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = crate::openapi::Comparison),
+        (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = series::Comparison),
         (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "runs missing, not ids, or not 1 to 12 of them; max_points outside 2..=20000", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery>) -> ApiResult<Json<Value>> {
+pub async fn compare(
+    State(state): State<AppState>,
+    Query(q): Query<CompareQuery>,
+) -> ApiResult<Json<series::Comparison>> {
     let list = q.runs.ok_or_else(|| ApiError::invalid("give runs=a,b,...", Some("runs".into())))?;
     let ids: Vec<i64> = list
         .split(',')
@@ -766,12 +815,14 @@ pub async fn compare(State(state): State<AppState>, Query(q): Query<CompareQuery
 #[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
 pub struct LiveQuery {
+    /// Frames a second (1..=200, default 30).
+    #[param(minimum = 1, maximum = 200)]
     fps: Option<f64>,
 }
 
 #[utoipa::path(
     get,
-    path = "/api/v1/rigs/{rig}/live",
+    path = "/rigs/{rig}/live",
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name"), LiveQuery),
     responses(

@@ -1,5 +1,6 @@
-//! The OpenAPI 3.1 document of the REST API, generated from the code: the handlers' `#[utoipa::path]`
-//! annotations in `api`, rt-core's description and result types (its `openapi` feature), and the
+//! The OpenAPI 3.1 document of the REST API, generated from the code: the paths of the one
+//! `OpenApiRouter` that `crate::api()` registers the routes in (the handlers' `#[utoipa::path]`
+//! annotations in `api`), rt-core's description and result types (its `openapi` feature), and the
 //! schemas below for the bodies the handlers build as JSON. Served at `GET /api/v1/openapi.json`.
 
 use std::collections::BTreeMap;
@@ -15,7 +16,7 @@ use rt_core::spec::{ControllerSpec, ExperimentSpec, ForceLawName, LimitsSpec, Pl
 use serde::Serialize;
 use serde_json::Value;
 use utoipa::openapi::RefOr;
-use utoipa::openapi::schema::{ObjectBuilder, Ref, Schema, Type};
+use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, ObjectBuilder, Schema, SchemaType, Type};
 use utoipa::{OpenApi, ToSchema};
 
 use crate::archive::{RigParameters, RunRecord};
@@ -27,32 +28,12 @@ use crate::archive::{RigParameters, RunRecord};
         title = "Muscle Lab API",
         description = "The muscle-lab console server's REST API. Every error is an RFC 9457 problem document (`application/problem+json`)."
     ),
-    paths(
-        crate::api::list_rigs,
-        crate::api::get_rig,
-        crate::api::put_gains,
-        crate::api::live,
-        crate::api::get_rig_parameters,
-        crate::api::put_rig_parameters,
-        crate::api::rig_command,
-        crate::api::presets,
-        crate::api::post_experiment,
-        crate::api::list_runs,
-        crate::api::get_run,
-        crate::api::patch_run,
-        crate::api::get_samples,
-        crate::api::get_mcap,
-        crate::api::post_batch,
-        crate::api::list_batches,
-        crate::api::get_batch,
-        crate::api::post_analysis,
-        crate::api::compare,
-        openapi_json,
-    ),
     components(schemas(
         Problem,
         ExperimentRequest,
+        AnalysisRequest,
         Mode,
+        SampleFormat,
         ExperimentSpec,
         ControllerSpec,
         ReferenceSpec,
@@ -75,16 +56,77 @@ use crate::archive::{RigParameters, RunRecord};
 )]
 pub struct ApiDoc;
 
-/// The document, built on the first request and kept (it only changes with the binary).
+/// The document: `ApiDoc` plus the paths and schemas of every route `crate::api()` registers,
+/// built once (it only changes with the binary).
+pub fn document() -> &'static Value {
+    static DOCUMENT: std::sync::LazyLock<Value> = std::sync::LazyLock::new(|| {
+        let mut document = crate::api().into_openapi();
+        close_tagged_variants(&mut document);
+        let mut document = serde_json::to_value(document).expect("the document serializes");
+        add_links(&mut document);
+        document
+    });
+    &DOCUMENT
+}
+
+/// rt-core's internally tagged enums refuse unknown fields (`deny_unknown_fields`), which utoipa
+/// does not state for their variants: say so, so that a schema-valid variant is one serde accepts.
+fn close_tagged_variants(document: &mut utoipa::openapi::OpenApi) {
+    let Some(components) = document.components.as_mut() else { return };
+    for name in [ControllerSpec::name(), ReferenceSpec::name()] {
+        if let Some(RefOr::T(Schema::OneOf(one_of))) = components.schemas.get_mut(name.as_ref()) {
+            for variant in &mut one_of.items {
+                if let RefOr::T(Schema::Object(object)) = variant {
+                    object.additional_properties = Some(Box::new(AdditionalProperties::FreeForm(false)));
+                }
+            }
+        }
+    }
+}
+
+/// OpenAPI links from where an id is made to where it is used (clients, and fuzzers' stateful
+/// phases, follow them): a created run to the run's routes, a created batch to its status, the rig
+/// list to a rig's routes. Written into the JSON, since utoipa 5 spells a link's `operationId`
+/// `operation_id`.
+fn add_links(document: &mut Value) {
+    type Links<'a> = (&'a str, &'a str, &'a str, &'a [&'a str], &'a str, &'a str);
+    let links: [Links; 3] = [
+        (
+            "/api/v1/experiments",
+            "post",
+            "201",
+            &["get_run", "patch_run", "get_samples", "get_mcap"],
+            "id",
+            "$response.body#/run_id",
+        ),
+        ("/api/v1/batches", "post", "202", &["get_batch"], "id", "$response.body#/batch_id"),
+        (
+            "/api/v1/rigs",
+            "get",
+            "200",
+            &["get_rig", "get_rig_parameters", "put_rig_parameters", "put_gains", "rig_command"],
+            "rig",
+            "$response.body#/rigs/0/name",
+        ),
+    ];
+    for (path, method, status, targets, parameter, value) in links {
+        let response = &mut document["paths"][path][method]["responses"][status];
+        assert!(response.is_object(), "no response {status} of {method} {path} to link from");
+        for target in targets {
+            response["links"][*target] = serde_json::json!({"operationId": target, "parameters": {parameter: value}});
+        }
+    }
+}
+
+/// Serves [`document`].
 #[utoipa::path(
     get,
-    path = "/api/v1/openapi.json",
+    path = "/openapi.json",
     tag = "meta",
     responses((status = 200, description = "This OpenAPI 3.1 document", body = Object))
 )]
-pub async fn openapi_json() -> Json<&'static utoipa::openapi::OpenApi> {
-    static DOCUMENT: std::sync::LazyLock<utoipa::openapi::OpenApi> = std::sync::LazyLock::new(ApiDoc::openapi);
-    Json(&DOCUMENT)
+pub async fn openapi_json() -> Json<&'static Value> {
+    Json(document())
 }
 
 /// An RFC 9457 problem document, as `error::ApiError` renders every error.
@@ -108,7 +150,9 @@ pub struct Problem {
 /// `GET /rigs`.
 #[derive(Serialize, ToSchema)]
 pub struct RigList {
-    pub rigs: Vec<Rig>,
+    /// Each as `rigs::RigHandle::describe` shows it.
+    #[schema(value_type = Vec<Rig>)]
+    pub rigs: Vec<Value>,
 }
 
 /// A rig as `GET /rigs/{rig}` shows it.
@@ -130,6 +174,8 @@ pub struct Rig {
     pub trip: Value,
     pub tripped: bool,
     pub running_run: Option<i64>,
+    /// `controller` or `observer` (another client controls the core); null until connected.
+    pub role: Option<String>,
     pub restarts: u64,
     pub core_pid: Option<u32>,
     pub last_error: Option<String>,
@@ -150,6 +196,10 @@ pub struct GainsChanged {
     pub run_id: i64,
     pub controller: ControllerSpec,
     pub gains_si: Gains,
+    /// Always true: the core acknowledged the change (a refusal is a problem document instead).
+    pub acknowledged: bool,
+    /// The run time, seconds, of the latest sample when the core acknowledged it.
+    pub t_s: f64,
 }
 
 /// A rig command of `POST /rigs/{rig}/{command}`.
@@ -177,12 +227,20 @@ pub struct CommandSent {
 #[derive(Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RigParametersRequest {
+    /// N·m/rad, above 0 and at most 10,000.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0e4)]
     pub kd_nm_per_rad: f64,
+    /// N·m·s/rad, above 0 and at most 1,000.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0e3)]
     pub c_nm_s_per_rad: f64,
+    /// m³, above 0 and at most 1.
+    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
     pub kc_m3: Option<f64>,
     /// Positive in rt-core's sign convention (Table 3.2 prints it negative).
+    #[schema(exclusive_minimum = 0.0)]
     pub theta_per_dp_rad_per_pa: Option<f64>,
     /// Ids of existing runs the parameters were identified from (at most 100).
+    #[schema(max_items = 100)]
     pub source_runs: Option<Vec<i64>>,
 }
 
@@ -191,8 +249,8 @@ pub struct RigParametersRequest {
 pub struct SavedRigParameters {
     pub rig: String,
     /// Null when nothing was saved.
-    #[schema(required = true)]
-    pub parameters: Option<Object>,
+    #[schema(required = true, value_type = Option<Object>)]
+    pub parameters: Option<Value>,
     /// Empty when nothing was saved.
     pub source_runs: Vec<i64>,
     /// RFC 3339, UTC; null when nothing was saved.
@@ -204,8 +262,9 @@ pub struct SavedRigParameters {
 #[derive(Serialize, ToSchema)]
 pub struct Presets {
     /// rt-core's muscle presets (the report's tables), one per muscle.
-    pub presets: Vec<Object>,
-    pub sign_convention: String,
+    #[schema(value_type = Vec<Object>)]
+    pub presets: Vec<rt_core::muscle::MusclePreset>,
+    pub sign_convention: &'static str,
 }
 
 /// Where an experiment runs.
@@ -216,29 +275,50 @@ pub enum Mode {
     Realtime,
 }
 
-/// `POST /experiments` (and `POST /analysis`, which ignores `mode` and `rig`): rt-core's
-/// [`ExperimentSpec`] plus `mode` and `rig`. Its schema is `ExperimentSpec`'s with those two
-/// properties added (unknown fields are still refused) and `muscle` optional, since a realtime
-/// experiment takes the rig's muscle (and rate) when it omits them.
+/// `POST /experiments`: rt-core's [`ExperimentSpec`] plus `mode` and `rig`. Its schema is one of
+/// two: a simulation (`mode` absent or `simulate`, `muscle` required) or a realtime run (`mode`
+/// `realtime`, `rig` required, `muscle` and `rate_hz` defaulting to the rig's); both have
+/// `ExperimentSpec`'s properties, and unknown fields are still refused.
 pub struct ExperimentRequest;
+
+/// `ExperimentSpec`'s object schema with `mode` and `rig` added: `mode` one of `modes` (required
+/// when `mode_required`), `rig` required when `rig_required`, `muscle` required when
+/// `muscle_required`.
+fn spec_with_mode(modes: &[&str], mode_required: bool, rig_required: bool, muscle_required: bool) -> RefOr<Schema> {
+    let mut schema = <ExperimentSpec as utoipa::PartialSchema>::schema();
+    if let RefOr::T(Schema::Object(object)) = &mut schema {
+        if !muscle_required {
+            object.required.retain(|name| name != "muscle");
+        }
+        let mode = ObjectBuilder::new()
+            .schema_type(Type::String)
+            .enum_values(Some(modes.iter().copied()))
+            .description(Some("Where the experiment runs; `simulate` unless given."));
+        object.properties.insert("mode".into(), mode.into());
+        let rig = ObjectBuilder::new().schema_type(Type::String).description(Some("The rig a realtime run uses."));
+        object.properties.insert("rig".into(), rig.into());
+        if mode_required {
+            object.required.push("mode".into());
+        }
+        if rig_required {
+            object.required.push("rig".into());
+        }
+    }
+    schema
+}
 
 impl utoipa::PartialSchema for ExperimentRequest {
     fn schema() -> RefOr<Schema> {
-        let mut schema = <ExperimentSpec as utoipa::PartialSchema>::schema();
-        if let RefOr::T(Schema::Object(object)) = &mut schema {
-            object.description = Some(
-                "An experiment description (ExperimentSpec) plus where to run it. `muscle` is required for \
-                 `simulate`; for `realtime`, `muscle` and `rate_hz` default to the rig's."
-                    .into(),
-            );
-            object.required.retain(|name| name != "muscle");
-            let mut mode = Ref::from_schema_name(Mode::name());
-            mode.description = "Defaults to `simulate`.".into();
-            object.properties.insert("mode".into(), mode.into());
-            let rig = ObjectBuilder::new().schema_type(Type::String).description(Some("Required for `realtime`."));
-            object.properties.insert("rig".into(), rig.into());
-        }
-        schema
+        let simulate = spec_with_mode(&["simulate"], false, false, true);
+        let realtime = spec_with_mode(&["realtime"], true, true, false);
+        utoipa::openapi::schema::OneOfBuilder::new()
+            .item(simulate)
+            .item(realtime)
+            .description(Some(
+                "An experiment description (ExperimentSpec) plus where to run it: simulated (`muscle` required), \
+                 or realtime on `rig` (`muscle` and `rate_hz` default to the rig's).",
+            ))
+            .into()
     }
 }
 
@@ -246,7 +326,22 @@ impl ToSchema for ExperimentRequest {
     fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
         schemas.push((ExperimentSpec::name().into(), <ExperimentSpec as utoipa::PartialSchema>::schema()));
         <ExperimentSpec as ToSchema>::schemas(schemas);
-        schemas.push((Mode::name().into(), <Mode as utoipa::PartialSchema>::schema()));
+    }
+}
+
+/// `POST /analysis`: an [`ExperimentSpec`] (`muscle` required); `mode` and `rig` are accepted and
+/// ignored.
+pub struct AnalysisRequest;
+
+impl utoipa::PartialSchema for AnalysisRequest {
+    fn schema() -> RefOr<Schema> {
+        spec_with_mode(&["simulate", "realtime"], false, false, true)
+    }
+}
+
+impl ToSchema for AnalysisRequest {
+    fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
+        <ExperimentRequest as ToSchema>::schemas(schemas);
     }
 }
 
@@ -272,17 +367,54 @@ pub struct RunWithEvents {
     #[serde(flatten)]
     pub run: RunRecord,
     /// The run's events, in order: `{at, kind, ...}`.
-    pub events: Vec<Object>,
+    #[schema(value_type = Vec<Object>)]
+    pub events: Vec<Value>,
+    /// Every live gain change the core acknowledged, in order.
+    pub gain_history: Vec<GainChange>,
+}
+
+/// One live gain change of a run.
+#[derive(Serialize, ToSchema)]
+pub struct GainChange {
+    /// The run time, seconds, of the latest sample when the core acknowledged it.
+    pub t_s: f64,
+    /// The controller after the change, as requested.
+    #[schema(value_type = Object)]
+    pub gains: Value,
+    /// The controller before it (the launch's, or the previous change's).
+    #[schema(value_type = Object)]
+    pub before: Value,
 }
 
 /// `PATCH /runs/{id}`: only notes and tags can change.
 #[derive(Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RunPatch {
-    /// At most 100,000 bytes.
+    /// At most 100,000 characters.
+    #[schema(max_length = 100_000)]
     pub notes: Option<String>,
-    /// At most 100 tags of 1 to 100 bytes.
+    /// At most 100 tags of 1 to 100 characters.
+    #[schema(schema_with = tags_schema)]
     pub tags: Option<Vec<String>>,
+}
+
+/// `RunPatch::tags`: null, or at most 100 tags of 1 to 100 characters.
+fn tags_schema() -> Schema {
+    let tag = ObjectBuilder::new().schema_type(Type::String).min_length(Some(1)).max_length(Some(100));
+    ArrayBuilder::new()
+        .schema_type(SchemaType::from_iter([Type::Array, Type::Null]))
+        .items(tag)
+        .max_items(Some(100))
+        .description(Some("At most 100 tags of 1 to 100 characters."))
+        .into()
+}
+
+/// The format of `GET /runs/{id}/samples`.
+#[derive(Serialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleFormat {
+    Json,
+    Csv,
 }
 
 /// `GET /runs/{id}/samples` as JSON: one array per series (`t_s`, `theta_deg`, `theta_ref_deg`,
@@ -325,12 +457,14 @@ pub struct BatchList {
 #[derive(Serialize, ToSchema)]
 pub struct BatchStatus {
     pub batch_id: i64,
+    /// `running` or `completed`.
     pub status: String,
     pub total: i64,
     /// Runs neither queued nor running.
-    pub done: u64,
+    pub done: i64,
     /// The grid's values per path (null for a list batch).
-    pub grid: Option<BTreeMap<String, Vec<f64>>>,
+    #[schema(value_type = Option<BTreeMap<String, Vec<f64>>>)]
+    pub grid: Value,
     pub runs: Vec<BatchRun>,
 }
 
@@ -338,17 +472,12 @@ pub struct BatchStatus {
 #[derive(Serialize, ToSchema)]
 pub struct BatchRun {
     pub run_id: i64,
-    pub status: String,
+    pub status: crate::status::RunStatus,
     /// The run's value of each grid path (a list batch has none).
     pub params: BTreeMap<String, Option<f64>>,
     /// The run's metrics, once it has them.
     pub metrics: Value,
 }
-
-/// `GET /compare`: the runs' plotted series resampled on a common time base, and their differences
-/// from the first run.
-#[derive(Serialize, ToSchema)]
-pub struct Comparison(pub Object);
 
 /// Any JSON object.
 #[derive(Serialize, ToSchema)]
