@@ -9,7 +9,9 @@ cd "$(dirname "$0")/.."
 EXAMPLES="${SCHEMATHESIS_MAX_EXAMPLES:-100}"
 data_dir="$(mktemp -d)"
 out="$data_dir/server.out"
-target/debug/muscle-lab --bind 127.0.0.1:0 --data-dir "$data_dir" >"$out" 2>"$data_dir/server.log" &
+# Tight admission limits: fuzzed batches must not write gigabytes (they then get 429, documented).
+target/debug/muscle-lab --bind 127.0.0.1:0 --data-dir "$data_dir" --max-queued-runs 500 --max-queued-samples 3000000 \
+  >"$out" 2>"$data_dir/server.log" &
 server=$!
 trap 'kill "$server" 2>/dev/null || true; wait "$server" 2>/dev/null || true; rm -rf "$data_dir"' EXIT
 for _ in $(seq 100); do [ -s "$out" ] && break; sleep 0.1; done

@@ -304,8 +304,10 @@ pub async fn presets() -> Json<Presets> {
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid experiment description or mode", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected, or its core refused or did not answer the start", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The archive's disk has no room for the run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -643,6 +645,8 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid list, grid or description (nothing runs)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full (Retry-After says when to try again; a batch is admitted whole or not at all)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The archive's disk has no room for the batch", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
