@@ -38,6 +38,7 @@ pub struct Sample {
 
 /// Why a trip happened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum TripReason {
     /// |θ| crossed the envelope's angle limit.
@@ -157,10 +158,13 @@ pub struct Experiment {
     static_dp_pa: Vec<f64>,
     envelope: Envelope,
     basic_pressure_pa: f64,
+    max_pressure_pa: f64,
     dt_s: f64,
     total_ticks: u64,
     next_tick: u64,
     status: Status,
+    /// Whether the last tick's command was at a limit (see [`Experiment::saturated`]).
+    saturated: bool,
 }
 
 impl Experiment {
@@ -183,10 +187,12 @@ impl Experiment {
             static_dp_pa,
             envelope: config.envelope,
             basic_pressure_pa: p0,
+            max_pressure_pa: config.plant.max_pressure_pa,
             dt_s,
             total_ticks: config.total_ticks,
             next_tick: 0,
             status: Status::Running,
+            saturated: false,
         }
     }
 
@@ -197,6 +203,13 @@ impl Experiment {
     /// Number of ticks the experiment lasts if nothing ends it early.
     pub fn total_ticks(&self) -> u64 {
         self.total_ticks
+    }
+
+    /// Whether the last tick's command was at a limit: the controller's output saturated (its δPr
+    /// clamped so both commands stay in [0, Pmax]), or a static step commanding a pressure at or past
+    /// 0 or Pmax. False for the safe command and free vibration.
+    pub fn saturated(&self) -> bool {
+        self.saturated
     }
 
     pub fn is_running(&self) -> bool {
@@ -242,6 +255,7 @@ impl Experiment {
         let reading = rig.read_sensors();
         let mut sample = Sample { seq, t_s, ..Sample::default() };
         let mut ended = None;
+        self.saturated = false;
 
         // The rig's own safe state, not this run's P0: a description cannot move where a trip goes.
         let safe = (rig.safe_command(), ControlTerms::default(), 0.0);
@@ -305,6 +319,7 @@ impl Experiment {
             Mode::ClosedLoop { controller, reference } => {
                 let theta_ref = reference.at(t_s);
                 let out = controller.update(theta_ref, r.theta_rad);
+                self.saturated = out.saturated;
                 (out.command, out.terms, theta_ref)
             }
             Mode::FreeVibration => (PressureCommand { p1_pa: p0, p2_pa: p0 }, ControlTerms::default(), 0.0),
@@ -312,7 +327,10 @@ impl Experiment {
                 let last = self.static_dp_pa.len().saturating_sub(1);
                 let step = ((t_s / *hold_s + 1e-9) as usize).min(last);
                 let dp = self.static_dp_pa.get(step).copied().unwrap_or(0.0);
-                (PressureCommand { p1_pa: p0 + dp / 2.0, p2_pa: p0 - dp / 2.0 }, ControlTerms::default(), 0.0)
+                let command = PressureCommand { p1_pa: p0 + dp / 2.0, p2_pa: p0 - dp / 2.0 };
+                let (lo, hi) = (command.p1_pa.min(command.p2_pa), command.p1_pa.max(command.p2_pa));
+                self.saturated = lo <= 0.0 || hi >= self.max_pressure_pa;
+                (command, ControlTerms::default(), 0.0)
             }
         }
     }

@@ -119,6 +119,8 @@ pub struct SimRig {
     /// 1/J and r/Ln, precomputed: divisions dominate the RK4 otherwise.
     inv_j: f64,
     r_over_ln: f64,
+    /// Whether the flow limit bound either muscle at the start of the last `advance`.
+    flow_limited: bool,
 }
 
 impl SimRig {
@@ -133,6 +135,7 @@ impl SimRig {
             decay_cache: (f64::NAN, 0.0, 0.0),
             inv_j: 1.0 / config.j_kg_m2,
             r_over_ln: config.r_m / config.ln_m,
+            flow_limited: false,
             config,
         }
     }
@@ -145,6 +148,13 @@ impl SimRig {
 
     pub fn state(&self) -> PlantState {
         self.state
+    }
+
+    /// Whether the valves' flow limit bound either muscle's pressure over the last
+    /// [`advance`](Rig::advance) (its gap to the valve was wider than the lag closes within the rate
+    /// limit when the tick began). False before the first advance and without a flow limit.
+    pub fn flow_limited(&self) -> bool {
+        self.flow_limited
     }
 
     /// Net torque on the link, N·m, without damping.
@@ -204,6 +214,7 @@ impl Rig for SimRig {
             self.decay_cache = (dt_s, d.decay(dt_s), d.decay(half));
         }
         let (_, full_decay, half_decay) = self.decay_cache;
+        self.flow_limited = d.rate_limited(s.p1_pa, t1) || d.rate_limited(s.p2_pa, t2);
         let p_start = (s.p1_pa, s.p2_pa);
         let p_mid =
             (d.advance_with_decay(s.p1_pa, t1, half, half_decay), d.advance_with_decay(s.p2_pa, t2, half, half_decay));

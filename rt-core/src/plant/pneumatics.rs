@@ -28,6 +28,13 @@ impl PressureDynamics {
         if self.lag_s == 0.0 { 0.0 } else { (-h_s / self.lag_s).exp() }
     }
 
+    /// Whether the flow limit binds for a muscle at `p_pa` whose valve holds `target_pa`: the gap is
+    /// wider than the lag alone would close under the rate limit (always, for a gap, with no lag).
+    #[inline]
+    pub fn rate_limited(&self, p_pa: f64, target_pa: f64) -> bool {
+        (target_pa - p_pa).abs() > self.max_rate_pa_per_s * self.lag_s
+    }
+
     /// [`advance`](Self::advance) with `decay_h = self.decay(h_s)` computed once by the caller, which
     /// spares an `exp` per call on the simulator's hot path.
     #[inline]
@@ -101,5 +108,10 @@ mod tests {
         let d = PressureDynamics { lag_s: 0.001, max_rate_pa_per_s: 27_000.0 };
         let p = d.advance(0.0, 100_000.0, 0.5);
         assert!((p - 13_500.0).abs() < 1e-9);
+        assert!(d.rate_limited(0.0, 100_000.0) && !d.rate_limited(0.0, 20.0));
+        let unlimited = PressureDynamics { lag_s: 0.001, max_rate_pa_per_s: f64::INFINITY };
+        assert!(!unlimited.rate_limited(0.0, 1e9));
+        let no_lag = PressureDynamics { lag_s: 0.0, ..unlimited };
+        assert!(!no_lag.rate_limited(0.0, 1e9), "no limit at all");
     }
 }
