@@ -5,6 +5,12 @@
 //!   `overshoot_pct` (peak beyond the amplitude, % of it), `settling_time_s` (from the step until θ
 //!   stays within ±2 % of the amplitude; absent if it never does), `steady_state_error_deg` (θr minus
 //!   the mean θ over the last 10 % of the run).
+//! - Steps, honestly: `settled` (θ stays within the settling band, ±2 % of the step with a floor of
+//!   [`SETTLING_BAND_FLOOR_COUNTS`] encoder counts, over the whole last 10 % of the record, and no
+//!   sustained oscillation) and `sustained_oscillation` (amplitude and frequency, when the last third
+//!   still swings beyond that band at a consistent frequency without dying away; see
+//!   [`SwingDetector`], the code the pre-flight prediction shares, so a prediction and the archived
+//!   run's badge cannot disagree).
 //! - Tracking (sine, square, ramp, chirp): `max_error_deg` and `rms_error_deg` after the first period
 //!   (sine, square), after the delay (ramp) or over the whole run (chirp); for sines also
 //!   `phase_lag_s` and `amplitude_ratio` of θ against θr at the reference frequency, from their Fourier
@@ -47,6 +53,193 @@ pub struct Metrics {
     pub phase_lag_s: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub amplitude_ratio: Option<f64>,
+    /// Steps: θ within the settling band over the whole last 10 % of the record and no sustained
+    /// oscillation.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub settled: Option<bool>,
+    /// Steps: the last third still swings beyond the settling band at a consistent frequency.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sustained_oscillation: Option<Oscillation>,
+}
+
+/// A sustained oscillation: half its peak-to-peak and its dominant frequency.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Oscillation {
+    /// Half the peak-to-peak of the swing over the window, degrees.
+    pub amplitude_deg: f64,
+    /// Dominant frequency from the swing's up-crossings of its centre, Hz.
+    pub frequency_hz: f64,
+}
+
+/// Half-width of the settling band as a fraction of the step (or reference amplitude): ±2 %.
+pub const SETTLING_BAND_FRACTION: f64 = 0.02;
+/// Floor of the settling band's half-width in encoder counts (3 × 0.036° = 0.108°): a quantized
+/// reading dithers by a count about any rest, and a 2 % band of a small step is narrower than that.
+pub const SETTLING_BAND_FLOOR_COUNTS: f64 = 3.0;
+/// A swing whose peak-to-peak over the window's second half is more than this many times the first
+/// half's is growing; less than its inverse, dying away.
+pub const SWING_GROWTH_RATIO: f64 = 1.5;
+/// The two halves of the window must each show at least this many up-crossings ...
+pub const MIN_UP_CROSSINGS_PER_HALF: u64 = 2;
+/// ... and their frequencies must agree within this fraction of the whole window's.
+pub const FREQUENCY_TOLERANCE: f64 = 0.25;
+
+/// The settling band's half-width for a step (or reference) of `amplitude_rad`.
+pub fn settling_band_rad(amplitude_rad: f64) -> f64 {
+    (SETTLING_BAND_FRACTION * amplitude_rad.abs()).max(SETTLING_BAND_FLOOR_COUNTS * crate::muscle::ENCODER_COUNT_RAD)
+}
+
+/// First sample index of the window a [`SwingDetector`] watches in a record of `len`: the last third.
+pub fn swing_window_from(len: u64) -> u64 {
+    len - len / 3
+}
+
+/// What a [`SwingDetector`] saw over its window.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Swing {
+    /// Half the peak-to-peak over the window, in the signal's unit (rad).
+    pub amplitude: f64,
+    /// The dominant frequency, Hz, if the up-crossings give a consistent one (see
+    /// [`SwingDetector`]).
+    pub frequency_hz: Option<f64>,
+    /// Peak-to-peak over the window's second half over that of its first (1 when both are 0).
+    pub growth: f64,
+    /// The band the swing is judged against (half-width).
+    pub band: f64,
+    /// Every value in the window was finite.
+    pub finite: bool,
+}
+
+impl Swing {
+    /// The swing cannot fit in the band, wherever its mean lies.
+    pub fn beyond_band(&self) -> bool {
+        !self.finite || self.amplitude > self.band
+    }
+
+    pub fn growing(&self) -> bool {
+        !self.finite || self.growth > SWING_GROWTH_RATIO
+    }
+
+    pub fn dying_away(&self) -> bool {
+        self.finite && self.growth < 1.0 / SWING_GROWTH_RATIO
+    }
+
+    /// Beyond the band at a consistent frequency and not dying away.
+    pub fn sustained(&self) -> Option<Oscillation> {
+        if !self.finite || !self.beyond_band() || self.dying_away() {
+            return None;
+        }
+        self.frequency_hz.map(|f| Oscillation { amplitude_deg: self.amplitude.to_degrees(), frequency_hz: f })
+    }
+}
+
+/// Watches one signal over the last third of a record of planned length (indices
+/// [`swing_window_from`]`(len)..len`) in fixed memory: its extremes over each half of the window, and
+/// its up-crossings of the window's running centre (the midpoint of the extremes so far) with a
+/// hysteresis of half the band, so a one-count dither never counts. The frequency is
+/// (up-crossings − 1) / (time from the first to the last); it is *consistent* when each half of
+/// the window has at least [`MIN_UP_CROSSINGS_PER_HALF`] up-crossings and the halves' frequencies
+/// agree within [`FREQUENCY_TOLERANCE`] of the whole's. A record cut short before its planned end
+/// reports the part of the window it reached.
+#[derive(Debug, Clone)]
+pub struct SwingDetector {
+    band: f64,
+    from: u64,
+    mid: u64,
+    min: [f64; 2],
+    max: [f64; 2],
+    /// +1 above the centre + hysteresis, −1 below the centre − hysteresis, 0 not yet either.
+    side: i8,
+    /// Up-crossings per half: (count, first time, last time).
+    ups: [(u64, f64, f64); 2],
+    seen: u64,
+    finite: bool,
+}
+
+impl SwingDetector {
+    /// A detector judging against a band of half-width `band` over the last third of `planned_len`.
+    pub fn new(band: f64, planned_len: u64) -> SwingDetector {
+        let from = swing_window_from(planned_len);
+        SwingDetector {
+            band,
+            from,
+            mid: from + (planned_len - from) / 2,
+            min: [f64::INFINITY; 2],
+            max: [f64::NEG_INFINITY; 2],
+            side: 0,
+            ups: [(0, 0.0, 0.0); 2],
+            seen: 0,
+            finite: true,
+        }
+    }
+
+    /// Takes the signal's value `x` at sample `index` (time `t_s`).
+    #[inline]
+    pub fn push(&mut self, index: u64, t_s: f64, x: f64) {
+        if index < self.from {
+            return;
+        }
+        if !x.is_finite() {
+            self.finite = false;
+            return;
+        }
+        self.seen += 1;
+        let half = usize::from(index >= self.mid);
+        self.min[half] = self.min[half].min(x);
+        self.max[half] = self.max[half].max(x);
+        let centre = 0.5 * (self.min[0].min(self.min[1]) + self.max[0].max(self.max[1]));
+        let hysteresis = 0.5 * self.band;
+        if x > centre + hysteresis {
+            if self.side < 0 {
+                let ups = &mut self.ups[half];
+                if ups.0 == 0 {
+                    ups.1 = t_s;
+                }
+                ups.0 += 1;
+                ups.2 = t_s;
+            }
+            self.side = 1;
+        } else if x < centre - hysteresis {
+            self.side = -1;
+        }
+    }
+
+    /// What the window showed; `None` if no sample reached it.
+    pub fn finish(&self) -> Option<Swing> {
+        if self.seen == 0 {
+            return (!self.finite).then_some(Swing {
+                amplitude: f64::INFINITY,
+                frequency_hz: None,
+                growth: f64::INFINITY,
+                band: self.band,
+                finite: false,
+            });
+        }
+        let lo = self.min[0].min(self.min[1]);
+        let hi = self.max[0].max(self.max[1]);
+        let pp = |h: usize| if self.max[h] >= self.min[h] { self.max[h] - self.min[h] } else { 0.0 };
+        let growth = match (pp(0), pp(1)) {
+            (a, b) if a == 0.0 && b == 0.0 => 1.0,
+            (a, b) => b / a,
+        };
+        let [(n0, first0, last0), (n1, first1, last1)] = self.ups;
+        let rate = |n: u64, first: f64, last: f64| (n >= 2 && last > first).then(|| (n - 1) as f64 / (last - first));
+        let first = if n0 > 0 { first0 } else { first1 };
+        let last = if n1 > 0 { last1 } else { last0 };
+        let whole = rate(n0 + n1, first, last);
+        let frequency_hz = match (whole, rate(n0, first0, last0), rate(n1, first1, last1)) {
+            (Some(f), Some(f0), Some(f1))
+                if n0 >= MIN_UP_CROSSINGS_PER_HALF
+                    && n1 >= MIN_UP_CROSSINGS_PER_HALF
+                    && (f0 - f1).abs() <= FREQUENCY_TOLERANCE * f =>
+            {
+                Some(f)
+            }
+            _ => None,
+        };
+        Some(Swing { amplitude: 0.5 * (hi - lo), frequency_hz, growth, band: self.band, finite: self.finite })
+    }
 }
 
 /// Half-width of the speed estimator's window, seconds.
@@ -151,6 +344,15 @@ impl MetricsAccumulator {
         self.pushed
     }
 
+    /// For steps, the swing of θ over the last third so far (what `settled` and
+    /// `sustained_oscillation` are decided from); `None` for other programs or before the window.
+    pub fn step_swing(&self) -> Option<Swing> {
+        match &self.kind {
+            Kind::Step(step) => step.swing(),
+            _ => None,
+        }
+    }
+
     /// The metrics of the samples taken.
     pub fn finish(self) -> Metrics {
         let mut m = Metrics { max_speed_rad_s: self.speed.peak, ..Metrics::default() };
@@ -219,6 +421,11 @@ struct StepState {
     ring: Vec<f64>,
     ring_cap: usize,
     ring_next: usize,
+    /// The settling band (with its floor), the index of the last sample outside it (before the step
+    /// counts as outside), and the swing of the last third.
+    band: f64,
+    last_outside: Option<u64>,
+    swing: SwingDetector,
 }
 
 /// Samples in the last 10 % of a record of `len` (at least one).
@@ -245,6 +452,9 @@ impl StepState {
             ring: Vec::with_capacity(ring_cap),
             ring_cap,
             ring_next: 0,
+            band: settling_band_rad(amplitude),
+            last_outside: None,
+            swing: SwingDetector::new(settling_band_rad(amplitude), planned_len),
         }
     }
 
@@ -259,9 +469,25 @@ impl StepState {
             self.ring[self.ring_next] = s.theta_rad;
             self.ring_next = (self.ring_next + 1) % self.ring_cap;
         }
+        if s.t_s < self.delay_s || !((s.theta_rad - self.amplitude).abs() <= self.band) {
+            self.last_outside = Some(index);
+        }
+        self.swing.push(index, s.t_s, s.theta_rad);
         if s.t_s >= self.delay_s {
             self.push_after_step(s);
         }
+    }
+
+    /// (settled, sustained oscillation) of a record of `len` samples.
+    fn verdict(&self, len: u64) -> (bool, Option<Oscillation>) {
+        let sustained = self.swing.finish().and_then(|w| w.sustained());
+        let tail_inside = self.last_outside.is_none_or(|i| i < len - tail_len(len));
+        (tail_inside && sustained.is_none(), sustained)
+    }
+
+    /// The swing of the last third (what the prediction classifies on).
+    fn swing(&self) -> Option<Swing> {
+        self.swing.finish()
     }
 
     fn push_after_step(&mut self, s: &Sample) {
@@ -308,6 +534,9 @@ impl StepState {
         }
         m.settling_time_s = if self.outside_seen { self.settled_at } else { Some(0.0) };
         m.steady_state_error_deg = Some((self.amplitude - self.tail_mean(len)).to_degrees());
+        let (settled, sustained) = self.verdict(len);
+        m.settled = Some(settled);
+        m.sustained_oscillation = sustained;
     }
 }
 
