@@ -469,7 +469,9 @@ impl StepState {
             self.ring[self.ring_next] = s.theta_rad;
             self.ring_next = (self.ring_next + 1) % self.ring_cap;
         }
-        if s.t_s < self.delay_s || !((s.theta_rad - self.amplitude).abs() <= self.band) {
+        // NaN counts as outside.
+        let inside = (s.theta_rad - self.amplitude).abs() <= self.band;
+        if s.t_s < self.delay_s || !inside {
             self.last_outside = Some(index);
         }
         self.swing.push(index, s.t_s, s.theta_rad);
