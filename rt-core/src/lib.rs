@@ -18,6 +18,7 @@ pub mod identify;
 pub mod metrics;
 pub mod muscle;
 pub mod plant;
+pub mod predict;
 pub mod protocol;
 pub mod reference;
 pub mod rig;

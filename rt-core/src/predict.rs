@@ -1,0 +1,546 @@
+//! Pre-flight prediction: a dry run of the exact experiment on the simulator, classified, and the one
+//! verdict the console shows from it and the linear loop analysis together. Pure and deterministic:
+//! no I/O, no clock; the same configuration gives the same prediction, bit for bit.
+//!
+//! # Why a dry run
+//!
+//! [`crate::analysis`] linearizes the loop, so it cannot see the valves' flow limit or the pressure
+//! saturation. Table 4.2's gains on RUB-125 have margins of 9 dB and 12.8° there, yet a 5° step
+//! limit-cycles between 0° and ~10.5° at ~9 Hz: the flow limit acts as a rate limiter whose phase
+//! lag closes the loop's small phase margin at large swings. Only running the nonlinear loop shows it.
+//!
+//! # The dry run ([`dry_run_config`])
+//!
+//! The given configuration (the user's description with the rig's identified parameters and lag) with
+//! these forced, everything else (gains, reference, duration, rate, lag, identified Kd/c/Kc, force
+//! law, P0, quantization, envelope, seed) kept:
+//! - `plant.model` nonlinear (the linear model drops the force law's large-signal shape);
+//! - the flow limit on: a description that switched it off gets the preset's assumed rate;
+//! - `plant.noise` off (a prediction must not depend on one draw of the noise);
+//! - the valves' saturation at `plant.max_pressure_pa` and the safety envelope are always part of the
+//!   run (the controller and [`crate::experiment::Experiment`] apply them).
+//!
+//! Its cost is the simulator's plus the classifiers' (a few scalars per tick), so linear in the
+//! duration; memory is fixed (the metrics accumulator, [`TRACE_MAX_POINTS`] of trace).
+//!
+//! # Classification ([`Outcome`]), in this order
+//!
+//! 1. `trips` {limit, t_s}: the run crossed the envelope (angle or pressure), with the trip reason.
+//! 2. Steps, on θ, from the metrics' own detection ([`crate::metrics::SwingDetector`], so the
+//!    prediction and the archived run's `settled` / `sustained_oscillation` cannot disagree). The
+//!    settling band is ±2 % of the step with a floor of 3 encoder counts (0.108°):
+//!    - `diverges`: θ not finite, or the swing over the last third is beyond the band and its
+//!      peak-to-peak over the third's second half is more than 1.5× the first half's;
+//!    - `sustained_oscillation` {amplitude_deg, frequency_hz}: over the last third, half the
+//!      peak-to-peak of θ exceeds the band (so θ cannot stay in the band wherever its mean is), the
+//!      up-crossings of the swing's centre (hysteresis half the band) give a consistent frequency
+//!      (≥ 2 up-crossings in each half of the third, the halves' frequencies within 25 % of the
+//!      whole's) and the swing is not dying away (second half's peak-to-peak ≥ 1/1.5 of the first's);
+//!    - `settles` if the metrics say `settled` (θ in the band over the whole last 10 %);
+//!    - `slow` otherwise: no sustained oscillation, but not within the band at the end.
+//! 3. Sine, square, ramp, chirp, on the tracking error e = θr − θ through a second-order high-pass at
+//!    5× the reference's frequency (1/period; the chirp's highest; none for a ramp), judged by the same
+//!    detector against ±2 % of the reference's amplitude (same floor): `diverges` as above;
+//!    `sustained_oscillation` when the detector finds one at ≥ 3× the reference's frequency (a
+//!    square's ringing that lasts through its half-periods counts); else it tracks (`settles`).
+//! 4. Free vibration and static (open loop): only `trips` or saturation are judged; else `settles`.
+//!
+//! Then a run that would be `settles` is `saturated` {fraction} when more than
+//! [`SATURATED_FRACTION`] of its ticks had a command at a limit ([`Experiment::saturated`]) or the flow
+//! limit binding ([`crate::plant::SimRig::flow_limited`]). Every prediction also carries that `saturated_fraction`.
+//!
+//! # The verdict ([`verdict`])
+//!
+//! `unsafe` when the linear loop is unstable (`unstable_linear`) or the dry run does not settle onto
+//! the reference (`sustained_oscillation`, `diverges`, `trips_envelope`); `caution` for a small
+//! margin (`small_gain_margin` below [`SMALL_GAIN_MARGIN_DB`], `small_phase_margin` below
+//! [`SMALL_PHASE_MARGIN_DEG`], judged on a stable linear loop), a saturated fraction above
+//! [`SATURATED_FRACTION`] (`saturated`, whatever the class) or `slow`; `ok` otherwise. Reason names are
+//! a contract (requests acknowledge them by name): extend, never rename.
+
+use serde::{Deserialize, Serialize};
+
+use crate::analysis::LoopAnalysis;
+use crate::experiment::{Experiment, Sample, Status, TripReason};
+use crate::metrics::{Metrics, MetricsAccumulator, Swing, SwingDetector, settling_band_rad};
+use crate::plant::PlantModel;
+use crate::reference::Reference;
+use crate::rig::Rig;
+use crate::runner::rig_for;
+use crate::spec::{ExperimentConfig, Program};
+use crate::units::psi_to_pa;
+
+/// Beyond this fraction of ticks at a limit a settling run is `saturated`, and the verdict cautions.
+pub const SATURATED_FRACTION: f64 = 0.25;
+/// A gain margin below this (dB) on a stable linear loop cautions.
+pub const SMALL_GAIN_MARGIN_DB: f64 = 2.0;
+/// A phase margin below this (degrees) on a stable linear loop cautions.
+pub const SMALL_PHASE_MARGIN_DEG: f64 = 5.0;
+/// Most points of a prediction's trace.
+pub const TRACE_MAX_POINTS: usize = 500;
+/// Tracking: the error's high-pass corner, in multiples of the reference's frequency.
+pub const TRACKING_HIGH_PASS_MULTIPLE: f64 = 5.0;
+/// Tracking: an oscillation counts at or above this multiple of the reference's frequency.
+pub const TRACKING_OSCILLATION_MULTIPLE: f64 = 3.0;
+
+/// What the dry run did.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(tag = "class", rename_all = "snake_case")]
+pub enum Outcome {
+    /// Steps: within the settling band at the end and staying there; tracking: no oscillation;
+    /// open loop: completed inside the envelope.
+    Settles,
+    /// Still swinging beyond the band over the last third at a consistent frequency.
+    SustainedOscillation { amplitude_deg: f64, frequency_hz: f64 },
+    /// The swing grows through the last third (or θ stopped being finite).
+    Diverges,
+    /// The envelope tripped the run.
+    Trips { limit: TripReason, t_s: f64 },
+    /// Would settle, but more than [`SATURATED_FRACTION`] of the ticks were at a limit.
+    Saturated { fraction: f64 },
+    /// A step that neither oscillates nor is within the band at the end.
+    Slow,
+}
+
+/// θ and θr of the dry run, downsampled to at most [`TRACE_MAX_POINTS`], keeping each bucket's
+/// extremes of θ in time order.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Trace {
+    pub t_s: Vec<f64>,
+    pub theta_deg: Vec<f64>,
+    pub theta_ref_deg: Vec<f64>,
+}
+
+/// A prediction: the class (flattened: `"class"` and its fields), the fraction of ticks at a limit,
+/// the dry run's metrics and its trace.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Prediction {
+    #[serde(flatten)]
+    pub outcome: Outcome,
+    /// Fraction of ticks with a command at a limit or the flow limit binding, 0..=1.
+    pub saturated_fraction: f64,
+    pub metrics: Metrics,
+    pub trace: Trace,
+}
+
+/// The configuration the dry run uses (see the module docs for what is forced).
+pub fn dry_run_config(config: &ExperimentConfig) -> ExperimentConfig {
+    let mut dry = config.clone();
+    dry.plant.model = PlantModel::Nonlinear;
+    dry.plant.noise = false;
+    if dry.plant.pressure.max_rate_pa_per_s.is_none() {
+        dry.plant.pressure.max_rate_pa_per_s =
+            Some(psi_to_pa(config.muscle.preset().assumptions.max_pressure_rate_psi_per_s));
+    }
+    dry
+}
+
+/// Dry-runs the experiment and classifies it.
+pub fn predict(config: &ExperimentConfig) -> Prediction {
+    let dry = dry_run_config(config);
+    let mut rig = rig_for(&dry);
+    let mut experiment = Experiment::new(&dry);
+    let mut metrics = MetricsAccumulator::new(&dry);
+    let mut tracking = TrackingSwing::new(&dry);
+    let mut trace = TraceBuilder::new(dry.total_ticks);
+    let dt = dry.dt_s();
+    let mut limited = 0u64;
+    let mut index = 0u64;
+    let status = loop {
+        let outcome = experiment.tick(&mut rig);
+        let s = &outcome.sample;
+        metrics.push(s);
+        if let Some(t) = &mut tracking {
+            t.push(index, s);
+        }
+        trace.push(s);
+        index += 1;
+        let command_limited = experiment.saturated();
+        if let Some(status) = outcome.ended {
+            limited += u64::from(command_limited);
+            break status;
+        }
+        rig.advance(dt);
+        limited += u64::from(command_limited || rig.flow_limited());
+    };
+    let saturated_fraction = limited as f64 / index.max(1) as f64;
+    let step_swing = metrics.step_swing();
+    let metrics = metrics.finish();
+    let outcome = match status {
+        Status::Tripped { trip } => Outcome::Trips { limit: trip.reason, t_s: trip.t_s },
+        _ => match &dry.program {
+            Program::ClosedLoop { reference: Reference::Step { .. }, .. } => classify_step(&metrics, step_swing),
+            Program::ClosedLoop { .. } => tracking.map_or(Outcome::Settles, |t| t.classify()),
+            Program::FreeVibration { .. } | Program::Static { .. } => Outcome::Settles,
+        },
+    };
+    let outcome = match outcome {
+        Outcome::Settles if saturated_fraction > SATURATED_FRACTION => {
+            Outcome::Saturated { fraction: saturated_fraction }
+        }
+        other => other,
+    };
+    Prediction { outcome, saturated_fraction, metrics, trace: trace.finish() }
+}
+
+/// A step's class from its metrics (`settled`, `sustained_oscillation`) and the swing they came from.
+fn classify_step(metrics: &Metrics, swing: Option<Swing>) -> Outcome {
+    let growing = swing.is_some_and(|w| w.beyond_band() && w.growing());
+    match metrics.sustained_oscillation {
+        _ if swing.is_some_and(|w| !w.finite) || growing => Outcome::Diverges,
+        Some(o) => Outcome::SustainedOscillation { amplitude_deg: o.amplitude_deg, frequency_hz: o.frequency_hz },
+        None if metrics.settled == Some(true) => Outcome::Settles,
+        None => Outcome::Slow,
+    }
+}
+
+/// The tracking error through a second-order high-pass, into a [`SwingDetector`].
+struct TrackingSwing {
+    detector: SwingDetector,
+    reference_hz: f64,
+    /// Each first-order stage's coefficient τ/(τ + dt), 1 for no high-pass; its last input and output.
+    a: f64,
+    stages: [(f64, f64); 2],
+    started: bool,
+}
+
+impl TrackingSwing {
+    fn new(config: &ExperimentConfig) -> Option<TrackingSwing> {
+        let Program::ClosedLoop { reference, .. } = config.program else {
+            return None;
+        };
+        let (amplitude, reference_hz) = match reference {
+            Reference::Sine { amplitude_rad, period_s, .. } | Reference::Square { amplitude_rad, period_s } => {
+                (amplitude_rad, 1.0 / period_s)
+            }
+            Reference::Chirp { amplitude_rad, f0_hz, f1_hz, .. } => (amplitude_rad, f0_hz.max(f1_hz)),
+            Reference::Ramp { amplitude_rad, .. } => (amplitude_rad, 0.0),
+            Reference::Step { .. } | Reference::Zero => return None,
+        };
+        let a = if reference_hz > 0.0 {
+            let tau = 1.0 / (std::f64::consts::TAU * TRACKING_HIGH_PASS_MULTIPLE * reference_hz);
+            tau / (tau + config.dt_s())
+        } else {
+            1.0
+        };
+        Some(TrackingSwing {
+            detector: SwingDetector::new(settling_band_rad(amplitude), config.total_ticks),
+            reference_hz,
+            a,
+            stages: [(0.0, 0.0); 2],
+            started: false,
+        })
+    }
+
+    fn push(&mut self, index: u64, s: &Sample) {
+        let mut x = s.error_rad;
+        if self.a < 1.0 {
+            if !self.started {
+                self.stages = [(x, 0.0), (0.0, 0.0)];
+                self.started = true;
+            }
+            for (last_in, last_out) in &mut self.stages {
+                let y = self.a * (*last_out + x - *last_in);
+                (*last_in, *last_out) = (x, y);
+                x = y;
+            }
+        }
+        self.detector.push(index, s.t_s, x);
+    }
+
+    fn classify(&self) -> Outcome {
+        let Some(swing) = self.detector.finish() else {
+            return Outcome::Settles;
+        };
+        if !swing.finite || (swing.beyond_band() && swing.growing()) {
+            return Outcome::Diverges;
+        }
+        match swing.sustained() {
+            Some(o) if o.frequency_hz >= TRACKING_OSCILLATION_MULTIPLE * self.reference_hz => {
+                Outcome::SustainedOscillation { amplitude_deg: o.amplitude_deg, frequency_hz: o.frequency_hz }
+            }
+            _ => Outcome::Settles,
+        }
+    }
+}
+
+/// Buckets of ⌈len / (max/2)⌉ samples, each giving its lowest and highest θ in time order.
+struct TraceBuilder {
+    bucket: u64,
+    in_bucket: u64,
+    lo: Option<Sample>,
+    hi: Option<Sample>,
+    trace: Trace,
+}
+
+impl TraceBuilder {
+    fn new(planned_len: u64) -> TraceBuilder {
+        let buckets = (TRACE_MAX_POINTS / 2) as u64;
+        let bucket = planned_len.div_ceil(buckets).max(1);
+        let cap = TRACE_MAX_POINTS.min(2 * planned_len as usize);
+        TraceBuilder {
+            bucket,
+            in_bucket: 0,
+            lo: None,
+            hi: None,
+            trace: Trace {
+                t_s: Vec::with_capacity(cap),
+                theta_deg: Vec::with_capacity(cap),
+                theta_ref_deg: Vec::with_capacity(cap),
+            },
+        }
+    }
+
+    fn push(&mut self, s: &Sample) {
+        if self.lo.is_none_or(|lo| s.theta_rad < lo.theta_rad) {
+            self.lo = Some(*s);
+        }
+        if self.hi.is_none_or(|hi| s.theta_rad > hi.theta_rad) {
+            self.hi = Some(*s);
+        }
+        self.in_bucket += 1;
+        if self.in_bucket == self.bucket {
+            self.flush();
+        }
+    }
+
+    fn flush(&mut self) {
+        let (Some(lo), Some(hi)) = (self.lo.take(), self.hi.take()) else {
+            return;
+        };
+        self.in_bucket = 0;
+        let (first, second) = if lo.seq <= hi.seq { (lo, hi) } else { (hi, lo) };
+        self.emit(&first);
+        if second.seq != first.seq {
+            self.emit(&second);
+        }
+    }
+
+    fn emit(&mut self, s: &Sample) {
+        if self.trace.t_s.len() < TRACE_MAX_POINTS {
+            self.trace.t_s.push(s.t_s);
+            self.trace.theta_deg.push(s.theta_rad.to_degrees());
+            self.trace.theta_ref_deg.push(s.theta_ref_rad.to_degrees());
+        }
+    }
+
+    fn finish(mut self) -> Trace {
+        self.flush();
+        self.trace
+    }
+}
+
+/// The console's one answer before launch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Level {
+    Ok,
+    Caution,
+    Unsafe,
+}
+
+/// Why a verdict is what it is. The snake_case names are a contract: requests acknowledge reasons
+/// by them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Reason {
+    /// The linearized loop is unstable.
+    UnstableLinear,
+    /// The dry run still swings beyond the settling band at its end.
+    SustainedOscillation,
+    /// The dry run's swing grows.
+    Diverges,
+    /// The dry run trips the envelope.
+    TripsEnvelope,
+    /// More than [`SATURATED_FRACTION`] of the dry run's ticks were at a limit.
+    Saturated,
+    /// The dry run's step is not within the band at its end (without oscillating).
+    Slow,
+    /// Gain margin below [`SMALL_GAIN_MARGIN_DB`].
+    SmallGainMargin,
+    /// Phase margin below [`SMALL_PHASE_MARGIN_DEG`].
+    SmallPhaseMargin,
+}
+
+impl Reason {
+    pub const ALL: [Reason; 8] = [
+        Reason::UnstableLinear,
+        Reason::SustainedOscillation,
+        Reason::Diverges,
+        Reason::TripsEnvelope,
+        Reason::Saturated,
+        Reason::Slow,
+        Reason::SmallGainMargin,
+        Reason::SmallPhaseMargin,
+    ];
+
+    /// The reason's name on the wire.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Reason::UnstableLinear => "unstable_linear",
+            Reason::SustainedOscillation => "sustained_oscillation",
+            Reason::Diverges => "diverges",
+            Reason::TripsEnvelope => "trips_envelope",
+            Reason::Saturated => "saturated",
+            Reason::Slow => "slow",
+            Reason::SmallGainMargin => "small_gain_margin",
+            Reason::SmallPhaseMargin => "small_phase_margin",
+        }
+    }
+
+    /// Looks a reason up by its wire name.
+    pub fn from_name(name: &str) -> Option<Reason> {
+        Reason::ALL.into_iter().find(|r| r.as_str() == name)
+    }
+
+    /// The level this reason alone calls for.
+    pub fn level(self) -> Level {
+        match self {
+            Reason::UnstableLinear | Reason::SustainedOscillation | Reason::Diverges | Reason::TripsEnvelope => {
+                Level::Unsafe
+            }
+            Reason::Saturated | Reason::Slow | Reason::SmallGainMargin | Reason::SmallPhaseMargin => Level::Caution,
+        }
+    }
+}
+
+/// The verdict and every reason for it, in [`Reason::ALL`]'s order.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Verdict {
+    pub verdict: Level,
+    pub reasons: Vec<Reason>,
+}
+
+/// Combines the linear loop's analysis and the dry run's prediction into one verdict (rules in the
+/// module docs).
+pub fn verdict(analysis: &LoopAnalysis, prediction: &Prediction) -> Verdict {
+    let mut reasons = Vec::new();
+    if !analysis.stable {
+        reasons.push(Reason::UnstableLinear);
+    }
+    match prediction.outcome {
+        Outcome::SustainedOscillation { .. } => reasons.push(Reason::SustainedOscillation),
+        Outcome::Diverges => reasons.push(Reason::Diverges),
+        Outcome::Trips { .. } => reasons.push(Reason::TripsEnvelope),
+        Outcome::Slow => reasons.push(Reason::Slow),
+        Outcome::Settles | Outcome::Saturated { .. } => {}
+    }
+    if prediction.saturated_fraction > SATURATED_FRACTION {
+        reasons.push(Reason::Saturated);
+    }
+    if analysis.stable {
+        if analysis.gain_margin_db.is_some_and(|gm| gm < SMALL_GAIN_MARGIN_DB) {
+            reasons.push(Reason::SmallGainMargin);
+        }
+        if analysis.phase_margin_deg.is_some_and(|pm| pm < SMALL_PHASE_MARGIN_DEG) {
+            reasons.push(Reason::SmallPhaseMargin);
+        }
+    }
+    reasons.sort();
+    let verdict = reasons.iter().map(|r| r.level()).max().unwrap_or(Level::Ok);
+    Verdict { verdict, reasons }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::analysis::analyze;
+    use crate::spec::ExperimentSpec;
+
+    fn config(json: &str) -> ExperimentConfig {
+        serde_json::from_str::<ExperimentSpec>(json).expect(json).resolve().expect(json)
+    }
+
+    #[test]
+    fn the_dry_run_forces_the_nonlinear_flow_limited_noiseless_plant_and_keeps_the_rest() {
+        let c = config(
+            r#"{"muscle": "am-02", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 3},
+                "duration_s": 2, "seed": 9, "plant": {"model": "linear", "flow_limit": false, "noise": true,
+                "pressure_lag_s": 0.004, "kd_nm_per_rad": 30}}"#,
+        );
+        let dry = dry_run_config(&c);
+        assert_eq!(dry.plant.model, PlantModel::Nonlinear);
+        assert!(!dry.plant.noise);
+        let rate = psi_to_pa(crate::muscle::MuscleId::Am02.preset().assumptions.max_pressure_rate_psi_per_s);
+        assert_eq!(dry.plant.pressure.max_rate_pa_per_s, Some(rate));
+        assert_eq!((dry.plant.pressure.lag_s, dry.plant.kd_nm_per_rad, dry.plant.seed), (0.004, 30.0, 9));
+        assert_eq!((&dry.program, dry.envelope, dry.total_ticks), (&c.program, c.envelope, c.total_ticks));
+    }
+
+    #[test]
+    fn the_trace_keeps_extremes_within_its_cap() {
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi_ff"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                "duration_s": 3}"#,
+        );
+        let p = predict(&c);
+        let t = &p.trace;
+        assert!(t.t_s.len() <= TRACE_MAX_POINTS && t.t_s.len() > TRACE_MAX_POINTS - 10, "{}", t.t_s.len());
+        assert!(t.t_s.windows(2).all(|w| w[0] < w[1]), "time order");
+        assert_eq!((t.theta_deg.len(), t.theta_ref_deg.len()), (t.t_s.len(), t.t_s.len()));
+        let run = crate::runner::simulate(&dry_run_config(&c));
+        let max = run.samples.iter().map(|s| s.theta_rad.to_degrees()).fold(f64::MIN, f64::max);
+        let min = run.samples.iter().map(|s| s.theta_rad.to_degrees()).fold(f64::MAX, f64::min);
+        assert_eq!(t.theta_deg.iter().copied().fold(f64::MIN, f64::max), max);
+        assert_eq!(t.theta_deg.iter().copied().fold(f64::MAX, f64::min), min);
+        // A short run is kept whole.
+        let short = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 1},
+                "duration_s": 0.2}"#,
+        );
+        assert_eq!(predict(&short).trace.t_s.len(), 200);
+    }
+
+    #[test]
+    fn reasons_have_stable_names_and_round_trip() {
+        for r in Reason::ALL {
+            assert_eq!(serde_json::to_value(r).unwrap(), serde_json::Value::from(r.as_str()));
+            assert_eq!(Reason::from_name(r.as_str()), Some(r));
+            assert_eq!(serde_json::from_value::<Reason>(r.as_str().into()).unwrap(), r);
+        }
+    }
+
+    #[test]
+    fn the_json_shape_flattens_the_class() {
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi_ff"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                "duration_s": 4}"#,
+        );
+        let p = predict(&c);
+        let v = serde_json::to_value(&p).unwrap();
+        assert_eq!(v["class"], "sustained_oscillation", "{}", v["class"]);
+        assert!(v["amplitude_deg"].is_f64() && v["frequency_hz"].is_f64() && v["saturated_fraction"].is_f64());
+        assert!(v["metrics"]["sustained_oscillation"]["frequency_hz"].is_f64());
+        assert_eq!(v["metrics"]["settled"], false);
+        assert!(v["trace"]["t_s"].is_array() && v["trace"]["theta_ref_deg"].is_array());
+        let verdict = verdict(&analyze(&c), &p);
+        let v = serde_json::to_value(&verdict).unwrap();
+        assert_eq!(v["verdict"], "unsafe");
+        assert!(v["reasons"].as_array().unwrap().contains(&"sustained_oscillation".into()), "{v}");
+    }
+
+    #[test]
+    fn open_loop_programs_settle_or_trip() {
+        let free = config(
+            r#"{"muscle": "rub-125", "reference": {"kind": "free_vibration", "initial_deg": 8}, "duration_s": 2}"#,
+        );
+        assert_eq!(predict(&free).outcome, Outcome::Settles);
+        let narrow = config(
+            r#"{"muscle": "rub-125", "reference": {"kind": "static", "dp_psi": [16], "hold_s": 1},
+                "limits": {"max_angle_deg": 1}}"#,
+        );
+        let p = predict(&narrow);
+        assert!(
+            matches!(p.outcome, Outcome::Trips { limit: TripReason::AngleLimit, t_s } if t_s > 0.0),
+            "{:?}",
+            p.outcome
+        );
+        assert_eq!(verdict(&analyze(&narrow), &p).verdict, Level::Unsafe);
+    }
+}
