@@ -2,6 +2,10 @@
 //! 4.2 step on RUB-125, which limit-cycles: the classifiers see every swing), with the simulator
 //! alone on the same experiment for the ratio. Target: at most 20 ms per prediction.
 //!
+//! Measured (2 shared cores, `-- --warm-up-time 1 --measurement-time 3`, together with the `simulate`
+//! bench): prediction 0.98 ms, its dry run alone 0.70 ms (×1.4); `simulate`'s full-I/O run 1.08 ms
+//! with samples, 0.99 ms streamed (the prediction costs ×0.9 of it).
+//!
 //! `cargo bench -p rt-core --bench predict`
 
 use std::hint::black_box;
