@@ -23,7 +23,7 @@ use crate::openapi::{
 };
 use crate::rigs::RigHandle;
 use crate::status::RunStatus;
-use crate::{download, live, mcap_export, series, simulate};
+use crate::{download, live, mcap_export, preflight, series, simulate};
 
 // The extractors handlers use: axum's, with their rejections turned into problem documents (see
 // the `From` impls in `error`).
@@ -109,12 +109,29 @@ pub async fn put_gains(
     Body(body): Body,
 ) -> ApiResult<Json<GainsChanged>> {
     let rig = rig(&state, &name)?;
+    let mut body = body;
+    let assumptions = preflight::Assumptions::take_from(&mut body)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
         .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
     let muscle = rig.description().await.map(|d| d.muscle);
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
+    let Some(running) = rig.running_run().await else {
+        return Err(ApiError::Conflict {
+            detail: format!("rig {name} runs no experiment to change gains of"),
+            running_run: None,
+        });
+    };
+    // The same pre-flight check as a launch: the running experiment with these gains, from its start.
+    let run = run_or_404(&state, running).await?;
+    let mut with_gains = run.spec.clone();
+    with_gains["controller"] = serde_json::to_value(&controller).map_err(anyhow::Error::from)?;
+    let model = preflight::on_rig_model(&state.archive, &name, &with_gains, &assumptions).await?;
+    let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
+    checked.enforce("the gain change", &assumptions.acknowledge)?;
     let (run_id, t_s) = rig.apply_gains(&state.archive, controller.clone()).await?;
+    let event = checked.event("gains", &assumptions.acknowledge);
+    state.archive.add_event(Some(run_id), Some(&name), "preflight", &event).await?;
     Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s }))
 }
 
@@ -333,6 +350,7 @@ pub async fn post_experiment(
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
             let rig = rig(&state, name)?;
+            let assumptions = preflight::Assumptions::take_from(&mut body)?;
             let description = rig.description().await;
             let description =
                 description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
@@ -345,7 +363,12 @@ pub async fn post_experiment(
             let config = description.check_start(&spec)?;
             simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
             simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
-            rig.launch(&state.archive, &body, spec, config).await?
+            // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
+            let model = preflight::on_rig_model(&state.archive, name, &body, &assumptions).await?;
+            let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
+            checked.enforce("the launch", &assumptions.acknowledge)?;
+            let event = checked.event("launch", &assumptions.acknowledge);
+            rig.launch(&state.archive, &body, spec, config, Some(event)).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
@@ -718,7 +741,7 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
     tag = "analysis",
     request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
     responses(
-        (status = 200, description = "Poles and margins of the loop", body = rt_core::analysis::LoopAnalysis),
+        (status = 200, description = "The pre-flight check: poles and margins of the linearized loop, a dry run of the experiment on the nonlinear simulator (class, metrics, trace), and the one verdict (ok, caution, unsafe) with its reasons; thresholds: a gain margin below 2 dB or a phase margin below 5 degrees, or more than 25 % of ticks saturated, or a step not settled, is caution; an unstable linear loop, a sustained oscillation, divergence or an envelope trip is unsafe", body = crate::preflight::Preflight),
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -726,16 +749,15 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<rt_core::analysis::LoopAnalysis>> {
+pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<preflight::Preflight>> {
     let mut body = body;
     if let Some(o) = body.as_object_mut() {
         o.remove("rig");
         o.remove("mode");
+        o.remove("acknowledge");
     }
     let (_, config) = simulate::prepare(&body)?;
-    let analysis =
-        tokio::task::spawn_blocking(move || rt_core::analysis::analyze(&config)).await.map_err(anyhow::Error::from)?;
-    Ok(Json(analysis))
+    Ok(Json(preflight::Preflight::of(config).await?))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]

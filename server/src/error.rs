@@ -16,6 +16,9 @@ pub enum ApiError {
     Unprocessable { title: &'static str, detail: String, field: Option<String> },
     #[error("{0}")]
     NotFound(String),
+    /// The pre-flight check says unsafe and the request did not acknowledge why: 422 with the check.
+    #[error("{detail}")]
+    Unsafe { detail: String, preflight: Box<serde_json::Value> },
     #[error("{detail}")]
     Conflict { detail: String, running_run: Option<i64> },
     #[error("{0}")]
@@ -107,6 +110,11 @@ impl IntoResponse for ApiError {
                 (StatusCode::UNPROCESSABLE_ENTITY, *title, json!({ "field": field }))
             }
             ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", json!({})),
+            ApiError::Unsafe { preflight, .. } => (
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "Unsafe by the pre-flight check",
+                json!({"field": "acknowledge", "preflight": preflight}),
+            ),
             ApiError::Conflict { running_run, .. } => {
                 (StatusCode::CONFLICT, "Conflict", json!({ "running_run": running_run }))
             }

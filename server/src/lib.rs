@@ -12,6 +12,7 @@ pub mod live;
 pub mod mcap_export;
 pub mod openapi;
 pub mod pages;
+pub mod preflight;
 pub mod rigs;
 pub mod series;
 pub mod simulate;

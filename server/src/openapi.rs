@@ -181,12 +181,26 @@ pub struct Rig {
     pub last_error: Option<String>,
 }
 
-/// `PUT /rigs/{rig}/gains`: a controller, bare or as `{"controller": ...}`.
+/// `PUT /rigs/{rig}/gains`: a controller, bare or as `{"controller": ...}` with what the pre-flight
+/// check may assume (an unsafe change is refused unless `acknowledge` names its reasons).
 #[derive(Serialize, ToSchema)]
 #[serde(untagged)]
 pub enum GainsRequest {
-    Wrapped { controller: ControllerSpec },
+    Wrapped {
+        controller: ControllerSpec,
+        /// Reasons of an unsafe pre-flight verdict the operator accepts (e.g. `sustained_oscillation`).
+        acknowledge: Option<Vec<rt_core::predict::Reason>>,
+        model: Option<AssumedModel>,
+    },
     Bare(ControllerSpec),
+}
+
+/// What the pre-flight check assumes of the rig beyond its saved parameters.
+#[derive(Serialize, ToSchema)]
+pub struct AssumedModel {
+    /// The valves' first-order lag, seconds (0 to 1; default the preset's assumption).
+    #[schema(minimum = 0.0, maximum = 1.0)]
+    pub pressure_lag_s: Option<f64>,
 }
 
 /// The gains sent to the running experiment.
@@ -302,6 +316,13 @@ fn spec_with_mode(modes: &[&str], mode_required: bool, rig_required: bool, muscl
         }
         if rig_required {
             object.required.push("rig".into());
+            // What the pre-flight check of a realtime launch may be told.
+            let reason = <rt_core::predict::Reason as utoipa::PartialSchema>::schema();
+            let acknowledge = utoipa::openapi::schema::ArrayBuilder::new().items(reason).description(Some(
+                "Reasons of an unsafe pre-flight verdict the operator accepts; without them an unsafe launch is a 422.",
+            ));
+            object.properties.insert("acknowledge".into(), acknowledge.into());
+            object.properties.insert("model".into(), <AssumedModel as utoipa::PartialSchema>::schema());
         }
     }
     schema

@@ -106,8 +106,8 @@ fn spill(path: &std::path::Path, samples: &[Sample]) -> std::io::Result<()> {
 
 /// Closes a run: metrics from the archived samples in one streaming pass, then the final status.
 pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status: RunStatus, end: RunEnd) {
-    let (metrics, identification) = match run_analysis(archive, active.run_id, &active.config).await {
-        Ok(RunAnalysis { metrics, identification, identify_skipped }) => {
+    let (metrics, identification, model_error) = match run_analysis(archive, active.run_id, &active.config).await {
+        Ok(RunAnalysis { metrics, identification, identify_skipped, model_error_rms_deg }) => {
             if let Some(samples) = identify_skipped {
                 tracing::warn!(
                     "rig {}: run {} has {samples} samples, more than {IDENTIFY_MAX_S} s worth: identification skipped",
@@ -115,14 +115,17 @@ pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveR
                     active.run_id
                 );
             }
-            (metrics, identification)
+            (metrics, identification, model_error_rms_deg)
         }
         Err(e) => {
             tracing::error!("rig {}: reading run {}'s samples for its metrics failed: {e}", rig.name, active.run_id);
             Default::default()
         }
     };
-    let metrics = serde_json::to_value(metrics).unwrap_or_default();
+    let mut metrics = serde_json::to_value(metrics).unwrap_or_default();
+    if let (Some(error), Some(m)) = (model_error, metrics.as_object_mut()) {
+        m.insert("model_error_rms_deg".into(), json!(error));
+    }
     let identification = serde_json::to_value(identification).unwrap_or_default();
     if let Err(e) = archive.finish_run(active.run_id, status, end, None, &metrics, &identification).await {
         tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
@@ -140,6 +143,9 @@ pub struct RunAnalysis {
     pub identification: rt_core::identify::Identification,
     /// The run's sample count when it was too long to identify.
     pub identify_skipped: Option<u64>,
+    /// RMS of measured minus predicted θ, degrees, over the launch's pre-flight trace (its points are
+    /// ticks of the dry run): how far the rig departs from its model.
+    pub model_error_rms_deg: Option<f64>,
 }
 
 /// A run's metrics from one pass over its archived chunks (memory: one chunk and the accumulator,
@@ -154,10 +160,18 @@ pub async fn run_analysis(archive: &Archive, run_id: i64, config: &ExperimentCon
     let mut identify_skipped = (identifies && recorded > identify_cap).then_some(recorded);
     let mut gathered: Option<Vec<Sample>> =
         (identifies && identify_skipped.is_none()).then(|| Vec::with_capacity(recorded as usize));
+    let predicted = predicted_theta_by_tick(archive, run_id, config.rate_hz).await?;
+    let (mut error_squares, mut error_points) = (0.0, 0usize);
     let everything = crate::download::Span { from_s: f64::NEG_INFINITY, to_s: f64::INFINITY };
     let mut cursor = crate::download::SpanCursor::new(archive, run_id, config.rate_hz, everything).await?;
     while let Some(chunk) = cursor.next().await? {
         chunk.iter().for_each(|s| metrics.push(s));
+        for s in &chunk {
+            if let Some(theta_deg) = predicted.get(&s.seq) {
+                error_squares += (rt_core::units::rad_to_deg(s.theta_rad) - theta_deg).powi(2);
+                error_points += 1;
+            }
+        }
         if let Some(samples) = &mut gathered {
             if samples.len() + chunk.len() > identify_cap as usize {
                 gathered = None;
@@ -177,5 +191,24 @@ pub async fn run_analysis(archive: &Archive, run_id: i64, config: &ExperimentCon
         }
         None => rt_core::identify::Identification::default(),
     };
-    Ok(RunAnalysis { metrics, identification, identify_skipped })
+    let model_error_rms_deg = (error_points > 0).then(|| (error_squares / error_points as f64).sqrt());
+    Ok(RunAnalysis { metrics, identification, identify_skipped, model_error_rms_deg })
+}
+
+/// The launch's predicted θ (degrees) by tick, from its `preflight` event's trace (≤ 500 points).
+async fn predicted_theta_by_tick(
+    archive: &Archive,
+    run_id: i64,
+    rate_hz: f64,
+) -> sqlx::Result<std::collections::HashMap<u64, f64>> {
+    let events = archive.events(run_id).await?;
+    let launch = events.iter().find(|e| e["kind"] == "preflight" && e["body"]["for"] == "launch");
+    let Some(trace) = launch.map(|e| &e["body"]["trace"]) else { return Ok(Default::default()) };
+    let (Some(t), Some(theta)) = (trace["t_s"].as_array(), trace["theta_deg"].as_array()) else {
+        return Ok(Default::default());
+    };
+    Ok(t.iter()
+        .zip(theta)
+        .filter_map(|(t, theta)| Some(((t.as_f64()? * rate_hz).round() as u64, theta.as_f64()?)))
+        .collect())
 }

@@ -188,7 +188,8 @@ impl RigHandle {
         })
     }
 
-    /// Starts an experiment on this rig (`config` from `RigDescription::check_start`): one run at a
+    /// Starts an experiment on this rig (`config` from `RigDescription::check_start`, `preflight` the
+    /// event of the check that cleared it): one run at a
     /// time (409 naming the running run otherwise). Answers once the core has accepted the start;
     /// a start it refuses leaves the run `aborted` with the core's reason, and that refusal is the
     /// answer.
@@ -198,6 +199,7 @@ impl RigHandle {
         spec_json: &serde_json::Value,
         spec: ExperimentSpec,
         config: ExperimentConfig,
+        preflight: Option<serde_json::Value>,
     ) -> Result<i64, ApiError> {
         let mut state = self.state.lock().await;
         if !state.connected {
@@ -231,6 +233,11 @@ impl RigHandle {
                 batch_id: None,
             })
             .await?;
+        // The check that cleared the launch, recorded before the core starts (the end of the run
+        // compares what the rig did with its prediction).
+        if let Some(event) = &preflight {
+            archive.add_event(Some(run_id), Some(&self.name), "preflight", event).await?;
+        }
         let gains = spec.controller.clone();
         state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None, gains, last_t_s: 0.0 });
         drop(state);
