@@ -47,9 +47,14 @@ async fn an_unsafe_launch_is_refused_unless_acknowledged_and_the_verdict_is_reco
     let server = Server::start();
     let client = reqwest::Client::new();
     server.wait_for_rig(&client).await;
-    let (status, problem) = server.post_json(&client, "/api/v1/experiments", realtime(json!({"kind": "pi_ff"}), 2.0)).await;
+    let (status, problem) =
+        server.post_json(&client, "/api/v1/experiments", realtime(json!({"kind": "pi_ff"}), 2.0)).await;
     assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
-    assert_eq!((&problem["field"], &problem["preflight"]["verdict"]), (&json!("acknowledge"), &json!("unsafe")), "{problem}");
+    assert_eq!(
+        (&problem["field"], &problem["preflight"]["verdict"]),
+        (&json!("acknowledge"), &json!("unsafe")),
+        "{problem}"
+    );
     assert!(problem["detail"].as_str().unwrap_or_default().contains("sustained_oscillation"), "{problem}");
     assert_eq!(server.get_json(&client, "/api/v1/runs").await["total"], 0, "nothing launched");
 
@@ -61,7 +66,10 @@ async fn an_unsafe_launch_is_refused_unless_acknowledged_and_the_verdict_is_reco
     let run = server.wait_for_run(&client, id, Duration::from_secs(15)).await;
     let preflight = run["events"].as_array().expect("events").iter().find(|e| e["kind"] == "preflight").cloned();
     let preflight = preflight.unwrap_or_else(|| panic!("the verdict is in the run's events: {}", run["events"]));
-    assert_eq!((&preflight["body"]["verdict"], &preflight["body"]["acknowledged"]), (&json!("unsafe"), &json!(["sustained_oscillation"])));
+    assert_eq!(
+        (&preflight["body"]["verdict"], &preflight["body"]["acknowledged"]),
+        (&json!("unsafe"), &json!(["sustained_oscillation"]))
+    );
     // The rig did what the check said: it never settled.
     assert_eq!(run["metrics"]["settled"], false, "{}", run["metrics"]);
     // An unknown reason is a clear 422.
@@ -76,7 +84,8 @@ async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
     let server = Server::start();
     let client = reqwest::Client::new();
     server.wait_for_rig(&client).await;
-    let (status, created) = server.post_json(&client, "/api/v1/experiments", realtime(json!({"kind": "pi"}), 20.0)).await;
+    let (status, created) =
+        server.post_json(&client, "/api/v1/experiments", realtime(json!({"kind": "pi"}), 20.0)).await;
     assert_eq!(status, StatusCode::CREATED, "Table 4.1 is ok: {created}");
     let id = created["run_id"].as_i64().expect("a run id");
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -91,7 +100,10 @@ async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
         .as_array()
         .expect("reasons")
         .iter()
-        .filter(|r| ["unstable_linear", "sustained_oscillation", "diverges", "trips_envelope"].contains(&r.as_str().unwrap_or("")))
+        .filter(|r| {
+            ["unstable_linear", "sustained_oscillation", "diverges", "trips_envelope"]
+                .contains(&r.as_str().unwrap_or(""))
+        })
         .cloned()
         .collect();
     let mut acknowledged = risky;
@@ -102,7 +114,8 @@ async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
     assert!(status == StatusCode::OK || status == StatusCode::CONFLICT, "the run stops (or tripped already)");
     let run = server.wait_for_run(&client, id, Duration::from_secs(10)).await;
     assert_eq!(run["gain_history"].as_array().map(Vec::len), Some(1), "{}", run["gain_history"]);
-    let checks: Vec<&Value> = run["events"].as_array().expect("events").iter().filter(|e| e["kind"] == "preflight").collect();
+    let checks: Vec<&Value> =
+        run["events"].as_array().expect("events").iter().filter(|e| e["kind"] == "preflight").collect();
     assert_eq!(checks.len(), 2, "the launch's check and the gain change's: {checks:?}");
     assert_eq!(checks[1]["body"]["for"], "gains");
 }

@@ -16,9 +16,6 @@ const REFERENCES = {
   free_vibration: { duration: 3, openLoop: true, params: [['initial_deg', 'Release angle', '°', 10, { angle: true }]] },
   static: { duration: 7, openLoop: true, params: [['dp_psi', 'ΔP steps', 'psi, comma-separated', '-4, -2, 2, 4', { text: true }], ['hold_s', 'Hold per step', 's', 1.5, { min: 0.05 }]] },
 };
-/** Margins below these ask for confirmation before a launch. */
-const MIN_GAIN_MARGIN_DB = 2;
-const MIN_PHASE_MARGIN_DEG = 5;
 const PLOTTED_POINTS = 2000;
 
 const ui = {
@@ -245,7 +242,7 @@ async function askFirst(title, text, confirmLabel) {
   return choice === 'confirm';
 }
 
-/** The stability verdict on the form as it is now ('stable', 'marginal', 'unstable' or 'unknown'). */
+/** The verdict on the form as it is now ('ok', 'caution', 'unsafe' or 'unknown'). */
 async function verdictNow() {
   if (!ui.analysis || ui.analysis.key !== analysisKey()) await analyze();
   return ui.analysis ? classify(ui.analysis.result) : 'unknown';
@@ -268,14 +265,14 @@ async function applyGainsLive(event) {
   if (!controller || !ui.runId || $('#apply-gains').disabled) return;
   const runId = ui.runId;
   const kind = await verdictNow();
-  if (kind !== 'stable'
+  if (kind !== 'ok'
     && !await askFirst(`Apply these gains to run ${runId}?`, verdictText(kind), 'Apply anyway')) {
     $('#gains-live').textContent = `Not applied: run ${runId} keeps its gains.`;
     return;
   }
   const sentAt = performance.now();
   try {
-    await api(`/rigs/${ui.rig}/gains`, { method: 'PUT', body: { controller } });
+    await api(`/rigs/${ui.rig}/gains`, { method: 'PUT', body: { controller, ...checkTerms() } });
     ui.appliedGains = JSON.stringify(controller);
     updateApply();
     // The core's confirmation (an event on the live socket) may overtake this answer.
@@ -342,23 +339,42 @@ function analysisKey() {
 }
 window.mlConsole = { analysisKey };
 
-/** 'unstable', 'marginal' or 'stable'. */
+/** The server's verdict on the form: 'ok', 'caution' or 'unsafe' (its thresholds, the same it enforces). */
 function classify(a) {
-  if (!a.stable) return 'unstable';
-  if ((a.gain_margin_db !== null && a.gain_margin_db < MIN_GAIN_MARGIN_DB)
-    || (a.phase_margin_deg !== null && a.phase_margin_deg < MIN_PHASE_MARGIN_DEG)) return 'marginal';
-  return 'stable';
+  return a.verdict;
+}
+
+/** What each reason means, for the verdict line. */
+const REASONS = {
+  unstable_linear: 'the linearized loop is unstable',
+  sustained_oscillation: 'the dry run keeps oscillating',
+  diverges: 'the dry run diverges',
+  trips_envelope: 'the dry run trips the safety envelope',
+  saturated: 'the valves saturate much of the time',
+  slow: 'it does not settle within the duration',
+  small_gain_margin: 'the gain margin is small',
+  small_phase_margin: 'the phase margin is small',
+};
+
+function predictionText(p) {
+  if (!p) return '';
+  if (p.class === 'sustained_oscillation') return ` The dry run oscillates ${fmt(p.amplitude_deg, 2)}° at ${fmt(p.frequency_hz, 1)} Hz.`;
+  if (p.class === 'trips') return ` The dry run trips (${p.limit}) at ${fmt(p.t_s, 2)} s.`;
+  if (p.class === 'diverges') return ' The dry run diverges.';
+  if (p.class === 'slow') return ' The dry run does not settle within the duration.';
+  return '';
 }
 
 function showAnalysis(a) {
   const verdict = $('#stability-verdict');
   const kind = classify(a);
+  const why = (a.reasons || []).map((r) => REASONS[r] || r).join('; ');
   verdict.textContent = {
-    unstable: 'Unstable: the loop diverges with these gains and this valve lag.',
-    marginal: `Nearly unstable: margins below ${MIN_GAIN_MARGIN_DB} dB or ${MIN_PHASE_MARGIN_DEG}°.`,
-    stable: a.phase_margin_deg < 10 ? 'Stable, with a small phase margin (expect overshoot).' : 'Stable.',
+    unsafe: `Unsafe: ${why}.${predictionText(a.prediction)}`,
+    caution: `Caution: ${why}.${predictionText(a.prediction)}`,
+    ok: 'OK: the margins are fine and the dry run settles onto the reference.',
   }[kind];
-  verdict.className = `verdict ${{ unstable: 'bad', marginal: 'warn', stable: 'ok' }[kind]}`;
+  verdict.className = `verdict ${{ unsafe: 'bad', caution: 'warn', ok: 'ok' }[kind]}`;
   verdict.dataset.verdict = kind;
   $('#an-gm').textContent = a.gain_margin_db === null ? '∞' : `${fmt(a.gain_margin_db, 1)} dB`;
   $('#an-pm').textContent = a.phase_margin_deg === null ? '∞' : `${fmt(a.phase_margin_deg, 1)}°`;
@@ -366,6 +382,14 @@ function showAnalysis(a) {
   $('#an-xo').textContent = a.crossover_hz === null ? '–' : `${fmt(a.crossover_hz, 2)} Hz`;
   $('#an-poles').replaceChildren(...a.poles.map((p) => el('li', { class: p.re >= 0 ? 'bad' : '' },
     `${fmt(p.re, 2)} ${p.im < 0 ? '−' : '+'} ${fmt(Math.abs(p.im), 2)}j`)));
+}
+
+/** What a confirmed request tells the server's check: the reasons accepted and the valve lag assumed. */
+function checkTerms() {
+  const [lagMs] = readNumber($('#valve-lag'));
+  const terms = { acknowledge: ui.analysis ? ui.analysis.result.reasons : [] };
+  if (lagMs !== null) terms.model = { pressure_lag_s: lagMs / 1000 };
+  return terms;
 }
 
 // ---------------------------------------------------------------- launch, stop, E-STOP
@@ -381,10 +405,10 @@ async function launch(event) {
   }
   if (!REFERENCES[referenceKind()].openLoop) {
     const kind = await verdictNow();
-    if (kind !== 'stable' && !await askFirst('Launch with these gains?', verdictText(kind), 'Launch anyway')) return;
+    if (kind !== 'ok' && !await askFirst('Launch with these gains?', verdictText(kind), 'Launch anyway')) return;
   }
   try {
-    const body = { rig: ui.rig, mode: 'realtime', ...experiment };
+    const body = { rig: ui.rig, mode: 'realtime', ...experiment, ...(experiment.controller ? checkTerms() : {}) };
     const { run_id: runId } = await api('/experiments', { method: 'POST', body });
     ui.runId = runId;
     ui.appliedGains = experiment.controller ? JSON.stringify(experiment.controller) : null;
