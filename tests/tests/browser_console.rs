@@ -565,3 +565,34 @@ async fn the_console_says_loudly_when_it_only_observes_the_rig() {
     assert_page_is_clean(&browser, "console").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn a_run_that_did_not_settle_never_shows_a_green_badge() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let body = |controller: Value| {
+        json!({"mode": "simulate", "muscle": "rub-125", "controller": controller,
+               "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 5})
+    };
+    // Table 4.2 on RUB-125 limit-cycles; Table 4.1 settles.
+    let oscillating = simulate(&server, &http, body(json!({"kind": "pi_ff"}))).await;
+    let settled = simulate(&server, &http, body(json!({"kind": "pi"}))).await;
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_for(&format!("#runs-table tr[data-run='{oscillating}']"), SHORT).await;
+    let row = |id: i64, css: &str| format!("return !!document.querySelector(\"tr[data-run='{id}'] {css}\")");
+    assert_eq!(browser.eval(&row(oscillating, ".badge.oscillating")).await, true, "a red oscillating badge");
+    assert_eq!(browser.eval(&row(oscillating, ".badge.completed")).await, false, "and not the green completed one");
+    assert_eq!(browser.eval(&row(settled, ".badge.completed")).await, true, "the settled run is green");
+    assert_eq!(browser.eval(&row(settled, ".badge.oscillating, .badge.unsettled")).await, false);
+    browser.screenshot("runs-settling-badges").await;
+    assert_page_is_clean(&browser, "runs").await;
+    browser.goto(&server.url(&format!("/runs/{oscillating}"))).await;
+    browser.wait_for("#run-settling .badge.oscillating", SHORT).await;
+    let metrics = browser.text("#run-metrics").await;
+    assert!(metrics.contains("Sustained oscillation") && metrics.contains("Hz"), "{metrics}");
+    assert_page_is_clean(&browser, "run").await;
+    browser.goto(&server.url(&format!("/compare?runs={settled},{oscillating}"))).await;
+    browser.wait_for("#compare-metrics thead .badge.oscillating", SHORT).await;
+    assert_page_is_clean(&browser, "compare").await;
+    browser.close().await;
+}

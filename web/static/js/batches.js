@@ -1,7 +1,7 @@
 // Gain sweeps: a grid over any two gains, simulated as a batch; its progress, every run's metrics,
 // and a heat map of one metric over the grid whose cells link to their runs.
 
-import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, LAW_GAINS, GAIN_UNITS, setBadge } from './common.js';
+import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, LAW_GAINS, GAIN_UNITS, setBadge, settling } from './common.js';
 
 /** Each law's sweepable gains: [grid path, label with unit]. */
 const GAINS = Object.fromEntries(Object.entries(LAW_GAINS).map(([law, names]) =>
@@ -152,8 +152,12 @@ function heatmap(batch, [xPath, yPath], metric) {
       return el('td', {}, el('a', { href: `/runs/${run.run_id}`, 'data-run': run.run_id, title: `run ${run.run_id}: ${run.status}` }, run.status === 'completed' ? '–' : run.status));
     }
     const [background, dark] = colour(hi > lo ? (value - lo) / (hi - lo) : 0.5);
-    return el('td', {}, el('a', { href: `/runs/${run.run_id}`, class: dark ? 'dark' : '', style: `background:${background}`, 'data-run': run.run_id,
-      'data-value': value, title: `run ${run.run_id}: ${xPath} = ${x}, ${yPath} = ${y}, ${metricLabel(metric)} = ${fmtMetric(metric, value)}` }, fmtMetric(metric, value)));
+    // A run that did not settle is marked (amber dashes, or red for one still oscillating).
+    const how = settling(run.metrics);
+    const marked = how === 'oscillating' || how === 'unsettled' ? ` ${how}` : '';
+    const note = marked ? (how === 'oscillating' ? ' — still oscillating' : ' — did not settle') : '';
+    return el('td', {}, el('a', { href: `/runs/${run.run_id}`, class: `${dark ? 'dark' : ''}${marked}`, style: `background:${background}`, 'data-run': run.run_id,
+      'data-value': value, 'data-settling': how || '', title: `run ${run.run_id}: ${xPath} = ${x}, ${yPath} = ${y}, ${metricLabel(metric)} = ${fmtMetric(metric, value)}${note}` }, fmtMetric(metric, value)));
   }))));
 }
 

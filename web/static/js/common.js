@@ -83,6 +83,8 @@ export function tableGains(preset, kind) {
 
 /** Metric names of the API → label with unit, and decimals. */
 export const METRICS = {
+  settled: ['Settled', ''],
+  sustained_oscillation: ['Sustained oscillation', ''],
   delay_s: ['Delay', 's', 3],
   rise_time_s: ['Rise time', 's', 3],
   overshoot_pct: ['Overshoot', '%', 1],
@@ -93,6 +95,7 @@ export const METRICS = {
   rms_error_deg: ['RMS error', '°', 3],
   phase_lag_s: ['Phase lag', 's', 3],
   amplitude_ratio: ['Amplitude ratio', '', 3],
+  model_error_rms_deg: ['Model error (RMS, vs prediction)', '°', 3],
 };
 
 /** Identification results of the API → label with unit. */
@@ -113,7 +116,33 @@ function metricDigits(key, table = METRICS) {
 }
 
 /** A metric's value formatted with its decimals. */
-export const fmtMetric = (key, value, table = METRICS) => fmt(value, metricDigits(key, table));
+export const fmtMetric = (key, value, table = METRICS) => {
+  if (typeof value === 'boolean') return value ? 'yes' : 'no';
+  if (value && typeof value === 'object' && 'frequency_hz' in value) {
+    return `${fmt(value.amplitude_deg, 2)}° at ${fmt(value.frequency_hz, 1)} Hz`;
+  }
+  return fmt(value, metricDigits(key, table));
+};
+
+/**
+ * How a step run settled, from its metrics: null when it does not apply, else 'settled',
+ * 'unsettled' (did not settle within the run) or 'oscillating' (still swinging at its end).
+ */
+export function settling(metrics) {
+  if (!metrics) return null;
+  if (metrics.sustained_oscillation) return 'oscillating';
+  if (metrics.settled === false) return 'unsettled';
+  if (metrics.settled === true) return 'settled';
+  return null;
+}
+
+/** A red "oscillating" or amber "did not settle" badge for a run whose step did not settle, else null. */
+export function settleBadge(metrics) {
+  const how = settling(metrics);
+  if (how === 'oscillating') return el('span', { class: 'badge oscillating', title: `still oscillating: ${fmtMetric('sustained_oscillation', metrics.sustained_oscillation)}` }, 'oscillating');
+  if (how === 'unsettled') return el('span', { class: 'badge unsettled' }, 'did not settle');
+  return null;
+}
 
 /** A comma-separated text as a list of trimmed, non-empty items. */
 export const splitList = (text) => text.split(',').map((s) => s.trim()).filter(Boolean);
@@ -145,14 +174,15 @@ export function fillMetrics(tbody, metrics, table = METRICS, empty = 'none for t
   }
 }
 
-/** A status badge. */
-export function badge(status) {
-  return el('span', { class: `badge ${status}` }, status);
+/** A status badge; a completed run that did not settle never gets the green one. */
+export function badge(status, metrics) {
+  const unsettled = status === 'completed' && ['unsettled', 'oscillating'].includes(settling(metrics));
+  return el('span', { class: `badge ${unsettled ? 'completed-unsettled' : status}` }, status);
 }
 
 /** Replaces the badge with id `id` by one for `status`, saying `text`. */
-export function setBadge(id, status, text = status) {
-  const fresh = badge(status);
+export function setBadge(id, status, text = status, metrics = undefined) {
+  const fresh = badge(status, metrics);
   fresh.id = id;
   fresh.textContent = text;
   document.getElementById(id).replaceWith(fresh);

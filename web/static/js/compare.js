@@ -1,7 +1,7 @@
 // Comparison of up to 12 runs: the chosen signal overlaid on a common time base (aligned at each
 // experiment's start), each run's difference from the first, and a metrics table with deltas.
 
-import { $, api, el, toast, metricLabel, fmtMetric, splitList } from './common.js';
+import { $, api, el, toast, metricLabel, fmtMetric, splitList, settleBadge } from './common.js';
 import { timePlot, PALETTE } from './plots.js';
 
 let overlay = null;
@@ -80,7 +80,7 @@ function metricsTable(metrics, runs) {
   const keys = [...new Set(metrics.flatMap((m) => Object.keys(m.metrics || {})))];
   const head = el('tr', {}, el('th', { scope: 'col' }, 'Metric'),
     ...runs.map((r, i) => el('th', { scope: 'col' }, el('span', { class: 'swatch', style: `color:${PALETTE[i % PALETTE.length]}` }, '■ '),
-      el('a', { href: `/runs/${r.id}` }, `run ${r.id}`), el('br'), el('small', {}, `${r.controller_kind || 'open loop'} ${r.reference_kind}`))));
+      el('a', { href: `/runs/${r.id}` }, `run ${r.id}`), ' ', settleBadge(r.metrics) || '', el('br'), el('small', {}, `${r.controller_kind || 'open loop'} ${r.reference_kind}`))));
   $('#compare-metrics thead').replaceChildren(head);
   $('#compare-metrics tbody').replaceChildren(...keys.map((key) => {
     return el('tr', { 'data-metric': key }, el('th', { scope: 'row' }, metricLabel(key)),

@@ -1,7 +1,7 @@
 // One archived run: its description, gains, metrics, notes, events, and plots of the whole run
 // that the server downsamples; zooming in fetches the span again at full resolution.
 
-import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, GAIN_UNITS, tableGains, splitList, waitForRun } from './common.js';
+import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, GAIN_UNITS, tableGains, splitList, waitForRun, settleBadge } from './common.js';
 import { signalPlots } from './plots.js';
 
 const runId = Number($('#run').dataset.runId);
@@ -113,7 +113,9 @@ async function start() {
   $('#reset-zoom').addEventListener('click', () => loadSamples());
   for (const { plot } of plots) plot.over.addEventListener('dblclick', () => loadSamples());
   const run = await api(`/runs/${runId}`);
-  setBadge('run-status', run.status);
+  setBadge('run-status', run.status, run.status, run.metrics);
+  const settle = settleBadge(run.metrics);
+  $('#run-settling').replaceChildren(...(settle ? [settle] : []));
   describe(run);
   await describeGains(run);
   // A run cut short by a fault has none, and says why rather than "none for this kind of run".

@@ -1,7 +1,7 @@
 // The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
 // edited in place, selection for comparison, and export links.
 
-import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, GAIN_UNITS } from './common.js';
+import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, GAIN_UNITS, settleBadge } from './common.js';
 
 const PAGE = 200;
 const state = { runs: [], total: 0, sortKey: 'id', ascending: false, selected: new Set() };
@@ -117,7 +117,7 @@ function render() {
       el('td', {}, run.controller_kind || 'open loop'),
       el('td', { class: 'gains-cell' }, gainsText(run)),
       el('td', {}, run.reference_kind),
-      el('td', {}, badge(run.status)),
+      el('td', { class: 'status-cell' }, badge(run.status, run.metrics), ' ', settleBadge(run.metrics) || ''),
       el('td', { class: 'headline' }, label),
       el('td', {}, tagsCell(run)),
       el('td', {}, notesCell(run)),
