@@ -181,6 +181,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     // The frame rate is a figure (it depends on the machine's load), not a pass mark: the plot must
     // keep redrawing as data arrives.
     assert!(live["redraws"].as_f64().unwrap_or(0.0) >= 5.0, "the live plot redraws as data arrives: {live}");
+    assert!(live["predictedPoints"].as_f64().unwrap_or(0.0) > 10.0, "the predicted θ is drawn from the first frames: {live}");
     browser.screenshot("console-live").await;
 
     // When the run ends: its metrics, and a link to it.
@@ -208,6 +209,10 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     browser.wait_until("the run's plots", "Number(document.querySelector('#run').dataset.points) > 0", SHORT).await;
     let gains = browser.text("#run-gains").await;
     assert!(gains.contains("65 psi/rad"), "{gains}");
+    let predicted = browser.eval("return Number(document.querySelector('#run').dataset.predicted)").await;
+    assert!(predicted.as_f64().unwrap_or(0.0) > 100.0, "measured against predicted on the run page: {predicted}");
+    let model_error = browser.text("#run-metrics tr[data-metric=model_error_rms_deg]").await;
+    assert!(model_error.contains("Model error"), "{model_error}");
     let metrics = browser.text("#run-metrics").await;
     assert!(metrics.contains("Overshoot"), "{metrics}");
     browser.screenshot("run").await;

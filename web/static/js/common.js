@@ -83,13 +83,13 @@ export function tableGains(preset, kind) {
 
 /** Metric names of the API → label with unit, and decimals. */
 export const METRICS = {
-  settled: ['Settled', ''],
-  sustained_oscillation: ['Sustained oscillation', ''],
   delay_s: ['Delay', 's', 3],
   rise_time_s: ['Rise time', 's', 3],
   overshoot_pct: ['Overshoot', '%', 1],
   settling_time_s: ['Settling time', 's', 3],
   steady_state_error_deg: ['Steady-state error', '°', 3],
+  settled: ['Settled', ''],
+  sustained_oscillation: ['Sustained oscillation', ''],
   max_speed_rad_s: ['Max speed', 'rad/s', 3],
   max_error_deg: ['Max error', '°', 3],
   rms_error_deg: ['RMS error', '°', 3],
@@ -168,7 +168,10 @@ export function fillMetrics(tbody, metrics, table = METRICS, empty = 'none for t
     tbody.append(el('tr', {}, el('td', { colspan: 2, class: 'hint' }, empty)));
     return;
   }
-  for (const key of keys) {
+  // In the table's order (the report's: delay, rise, overshoot, settling, steady-state error, then
+  // tracking), then anything the table does not know.
+  const ordered = [...Object.keys(table).filter((k) => keys.includes(k)), ...keys.filter((k) => !(k in table))];
+  for (const key of ordered) {
     tbody.append(el('tr', { 'data-metric': key }, el('th', { scope: 'row' }, metricLabel(key, table)),
       el('td', { class: 'num' }, fmtMetric(key, metrics[key], table))));
   }

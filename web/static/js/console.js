@@ -4,7 +4,7 @@
 import {
   $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, readNumberList, waitForRun, setBadge, LAW_GAINS, tableGains,
 } from './common.js';
-import { signalPlots, SIGNAL_PLOTS, LiveWindow } from './plots.js';
+import { signalPlots, SIGNAL_PLOTS, LiveWindow, PREDICTED, predictedAt } from './plots.js';
 
 /** Reference kinds → their parameters: [name, label, unit, default, {min, max, optional, text}]. */
 const REFERENCES = {
@@ -27,7 +27,7 @@ const ui = {
   appliedGains: null,
 };
 /** Live plot figures the page exposes (the E2E tests and the closing note read them). */
-const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0 };
+const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0, predictedPoints: 0 };
 
 // ---------------------------------------------------------------- status
 
@@ -411,6 +411,7 @@ async function launch(event) {
     const body = { rig: ui.rig, mode: 'realtime', ...experiment, ...(experiment.controller ? checkTerms() : {}) };
     const { run_id: runId } = await api('/experiments', { method: 'POST', body });
     ui.runId = runId;
+    ui.predicted = ui.analysis && ui.analysis.result.prediction ? ui.analysis.result.prediction.trace : null;
     ui.appliedGains = experiment.controller ? JSON.stringify(experiment.controller) : null;
     updateApply();
     liveWindow.clear();
@@ -499,6 +500,10 @@ function draw(now) {
   if (dirty && plots && !$('#pause-plots').checked) {
     dirty = false;
     const [ts, ...columns] = liveWindow.view(windowSeconds());
+    // The launch's predicted θ, dashed, from the first frame (the frames carry no such column).
+    const predicted = predictedAt(ui.predicted, ts);
+    columns[COLUMNS.indexOf(PREDICTED)] = predicted;
+    live.predictedPoints = predicted.reduce((n, v) => n + (v === null ? 0 : 1), 0);
     let next = 0;
     for (const { plot, columns: names } of plots) {
       plot.setData([ts, ...columns.slice(next, next + names.length)]);

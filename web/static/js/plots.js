@@ -12,8 +12,9 @@ export const PALETTE = ['#0b5cad', '#d1495b', '#2a9d8f', '#e9a03b', '#6a4c93', '
  * (`#plot-{name}`): axis label, height, the sample columns they draw and how.
  */
 export const SIGNAL_PLOTS = {
-  angle: { yLabel: 'angle (°)', height: 210, columns: ['theta_deg', 'theta_ref_deg'],
-    series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref', stroke: '#d1495b', dash: [6, 4] }] },
+  angle: { yLabel: 'angle (°)', height: 210, columns: ['theta_deg', 'theta_ref_deg', 'theta_pred_deg'],
+    series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref', stroke: '#d1495b', dash: [6, 4] },
+      { label: 'θ predicted', stroke: '#555555', dash: [2, 3] }] },
   error: { yLabel: 'error (°)', height: 130, columns: ['error_deg'], series: [{ label: 'θ error', stroke: '#6a4c93' }] },
   pressure: { yLabel: 'pressure (psi)', height: 170, columns: ['p1_cmd_psi', 'p1_psi', 'p2_cmd_psi', 'p2_psi'],
     series: [{ label: 'P1 cmd', stroke: '#2a9d8f', dash: [5, 3] }, { label: 'P1', stroke: '#2a9d8f', width: 2 },
@@ -21,6 +22,28 @@ export const SIGNAL_PLOTS = {
   control: { yLabel: 'control (psi)', height: 160, columns: ['u_p_psi', 'u_i_psi', 'u_ff_psi'],
     series: [{ label: 'P term', stroke: '#1982c4' }, { label: 'I term', stroke: '#8c564b' }, { label: 'feed-forward', stroke: '#90be6d' }] },
 };
+
+/** The column no sample carries: the pre-flight check's predicted θ, drawn from its trace. */
+export const PREDICTED = 'theta_pred_deg';
+
+/**
+ * The predicted θ of a pre-flight trace ({t_s, theta_deg}, in time order) at each time of `ts`
+ * (in time order), linearly interpolated; null outside the trace (uPlot draws nothing there).
+ */
+export function predictedAt(trace, ts) {
+  const out = new Array(ts.length).fill(null);
+  if (!trace || !trace.t_s || trace.t_s.length < 2) return out;
+  const [tt, yy] = [trace.t_s, trace.theta_deg];
+  let j = 0;
+  for (let i = 0; i < ts.length; i += 1) {
+    const t = ts[i];
+    if (t < tt[0] || t > tt[tt.length - 1]) continue;
+    while (j < tt.length - 2 && tt[j + 1] < t) j += 1;
+    const span = tt[j + 1] - tt[j];
+    out[i] = span > 0 ? yy[j] + ((t - tt[j]) / span) * (yy[j + 1] - yy[j]) : yy[j];
+  }
+  return out;
+}
 
 /** Makes the `names` of SIGNAL_PLOTS in their containers: [{plot, columns}], with `options` added. */
 export function signalPlots(names, options = {}) {

@@ -2,11 +2,13 @@
 // that the server downsamples; zooming in fetches the span again at full resolution.
 
 import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, GAIN_UNITS, tableGains, splitList, waitForRun, settleBadge } from './common.js';
-import { signalPlots } from './plots.js';
+import { signalPlots, PREDICTED, predictedAt } from './plots.js';
 
 const runId = Number($('#run').dataset.runId);
 const MAX_POINTS = 2000;
 let plots = [];
+/** The launch's pre-flight trace, drawn dashed over the measured angle. */
+let predicted = null;
 let busy = false;
 
 const GAIN_LABELS = { ...GAIN_UNITS, error_against: ['Error against', ''] };
@@ -65,7 +67,15 @@ function showEvents(events) {
   $('#run-events').replaceChildren(...(events || []).map((e) => {
     const { kind, ...rest } = e.body || {};
     delete rest.run;
-    const detail = Object.keys(rest).length ? ` ${JSON.stringify(rest)}` : '';
+    let detail = '';
+    if (e.kind === 'preflight') {
+      // The check that cleared it, in words (its trace is drawn on the angle plot).
+      const acknowledged = (rest.acknowledged || []).length ? `, acknowledged: ${rest.acknowledged.join(', ')}` : '';
+      detail = ` for the ${rest.for === 'gains' ? 'gain change' : 'launch'}: ${rest.verdict}${(rest.reasons || []).length ? ` (${rest.reasons.join(', ')})` : ''}${acknowledged}`;
+    } else {
+      delete rest.trace;
+      detail = Object.keys(rest).length ? ` ${JSON.stringify(rest)}` : '';
+    }
     return el('li', {}, el('time', { datetime: e.at }, new Date(e.at).toLocaleTimeString()), ` ${e.kind}${detail}`);
   }));
   if (!(events || []).length) $('#run-events').replaceChildren(el('li', { class: 'hint' }, 'no events'));
@@ -82,6 +92,8 @@ async function loadSamples(from, to) {
     const params = new URLSearchParams({ max_points: MAX_POINTS });
     if (from !== undefined) { params.set('from_s', from); params.set('to_s', to); }
     const body = await api(`/runs/${runId}/samples?${params}`);
+    body[PREDICTED] = predictedAt(predicted, body.t_s);
+    $('#run').dataset.predicted = String(body[PREDICTED].filter((v) => v !== null).length);
     for (const { plot, columns } of plots) plot.setData([body.t_s, ...columns.map((c) => body[c])]);
     const full = body.returned === body.total_samples;
     $('#zoom-info').textContent = from === undefined
@@ -125,6 +137,8 @@ async function start() {
   $('#run-tags').value = (run.tags || []).join(', ');
   $('#run-notes').value = run.notes || '';
   showEvents(run.events);
+  const check = (run.events || []).find((e) => e.kind === 'preflight' && e.body && e.body.for === 'launch');
+  predicted = check ? check.body.trace : null;
   showGainHistory(run.gain_history);
   await loadSamples();
   // A run still in progress (up to an hour on a rig): show it whole once it ends.
