@@ -181,7 +181,10 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     // The frame rate is a figure (it depends on the machine's load), not a pass mark: the plot must
     // keep redrawing as data arrives.
     assert!(live["redraws"].as_f64().unwrap_or(0.0) >= 5.0, "the live plot redraws as data arrives: {live}");
-    assert!(live["predictedPoints"].as_f64().unwrap_or(0.0) > 10.0, "the predicted θ is drawn from the first frames: {live}");
+    assert!(
+        live["predictedPoints"].as_f64().unwrap_or(0.0) > 10.0,
+        "the predicted θ is drawn from the first frames: {live}"
+    );
     browser.screenshot("console-live").await;
 
     // When the run ends: its metrics, and a link to it.
@@ -469,6 +472,9 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     assert!(changes.contains("changed 1 time"), "{changes}");
     let change = browser.text("#gain-history li").await;
     assert!(change.contains("Kp 60 psi/rad"), "{change}");
+    // The change and the e-stop's trip are marked on the plots.
+    let marks = browser.eval("return Number(document.querySelector('#run').dataset.markers)").await;
+    assert_eq!(marks, 2, "a gain change and the trip marked on the plots");
     browser.screenshot("run-gain-history").await;
     assert_page_is_clean(&browser, "run").await;
     browser.close().await;

@@ -58,7 +58,7 @@ export function signalPlots(names, options = {}) {
  * axis with its unit. Options: `height`, `syncKey` (a shared cursor), `onZoom(min, max)` after a
  * drag-zoom. Returns the uPlot instance.
  */
-export function timePlot(container, { series, yLabel, height = 190, syncKey, onZoom, live = false }) {
+export function timePlot(container, { series, yLabel, height = 190, syncKey, onZoom, live = false, markers }) {
   const opts = {
     width: Math.max(300, container.clientWidth),
     height,
@@ -74,6 +74,27 @@ export function timePlot(container, { series, yLabel, height = 190, syncKey, onZ
         points: { show: false }, value: (u, v) => fmt(v, 3) }))],
     hooks: {},
   };
+  if (markers) {
+    // Vertical lines at the times `markers()` gives ({t_s, label}): gain changes, trips, stops.
+    opts.hooks.draw = [(u) => {
+      const { ctx, bbox } = u;
+      ctx.save();
+      ctx.strokeStyle = '#6a4c93';
+      ctx.fillStyle = '#6a4c93';
+      ctx.setLineDash([4, 3]);
+      ctx.font = `${Math.round(11 * devicePixelRatio)}px sans-serif`;
+      for (const { t_s: t, label } of markers()) {
+        const x = Math.round(u.valToPos(t, 'x', true));
+        if (x < bbox.left || x > bbox.left + bbox.width) continue;
+        ctx.beginPath();
+        ctx.moveTo(x, bbox.top);
+        ctx.lineTo(x, bbox.top + bbox.height);
+        ctx.stroke();
+        ctx.fillText(label, x + 3, bbox.top + 12 * devicePixelRatio);
+      }
+      ctx.restore();
+    }];
+  }
   if (onZoom) {
     opts.hooks.setSelect = [(u) => {
       if (u.select.width > 2) {

@@ -9,6 +9,8 @@ const MAX_POINTS = 2000;
 let plots = [];
 /** The launch's pre-flight trace, drawn dashed over the measured angle. */
 let predicted = null;
+/** Marks on every plot: {t_s, label} of each gain change and the run's trip. */
+let markers = [];
 let busy = false;
 
 const GAIN_LABELS = { ...GAIN_UNITS, error_against: ['Error against', ''] };
@@ -82,7 +84,8 @@ function showEvents(events) {
 }
 
 function makePlots() {
-  plots = signalPlots(['angle', 'error', 'pressure', 'control'], { syncKey: `run-${runId}`, onZoom: (min, max) => loadSamples(min, max) });
+  plots = signalPlots(['angle', 'error', 'pressure', 'control'],
+    { syncKey: `run-${runId}`, onZoom: (min, max) => loadSamples(min, max), markers: () => markers });
 }
 
 async function loadSamples(from, to) {
@@ -140,6 +143,10 @@ async function start() {
   const check = (run.events || []).find((e) => e.kind === 'preflight' && e.body && e.body.for === 'launch');
   predicted = check ? check.body.trace : null;
   showGainHistory(run.gain_history);
+  markers = (run.gain_history || []).map((change, i) => ({ t_s: change.t_s, label: `gains ${i + 1}` }));
+  const ended = (run.events || []).find((e) => e.kind === 'experiment_ended' && e.body && e.body.trip);
+  if (ended) markers.push({ t_s: ended.body.trip.t_s, label: `trip: ${ended.body.trip.reason}` });
+  $('#run').dataset.markers = String(markers.length);
   await loadSamples();
   // A run still in progress (up to an hour on a rig): show it whole once it ends.
   if (['queued', 'running'].includes(run.status)) {
