@@ -125,6 +125,21 @@ impl Server {
         Server::start_in_with(data_dir, &[])
     }
 
+    /// Starts the server over an existing data folder on a given address (a restart where the
+    /// browser expects it).
+    pub fn start_bound(data_dir: &Path, addr: &str) -> Server {
+        let mut command = Command::new(binary("muscle-lab"));
+        command.args(["--bind", addr, "--data-dir"]).arg(data_dir).env("RUST_LOG", "warn");
+        let (child, listening) = spawn_listening(command);
+        let addr = listening["listening"].as_str().expect("an address").to_string();
+        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), _dir: None }
+    }
+
+    /// The address it listens on (`127.0.0.1:PORT`).
+    pub fn addr(&self) -> &str {
+        self.base.trim_start_matches("http://")
+    }
+
     fn start_in_with(data_dir: &Path, args: &[&str]) -> Server {
         let mut command = Command::new(binary("muscle-lab"));
         command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");

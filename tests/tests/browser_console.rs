@@ -607,3 +607,54 @@ async fn a_run_that_did_not_settle_never_shows_a_green_badge() {
     assert_page_is_clean(&browser, "compare").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn when_the_server_goes_away_the_console_says_so_and_an_estop_it_cannot_deliver_alarms() {
+    let _turn = SERIAL.lock().await;
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let mut server = Server::start_in(dir.path());
+    let http = reqwest::Client::new();
+    server.wait_for_rig(&http).await;
+    let Some(browser) = Browser::start().await else { return };
+    open_console(&browser, &server).await;
+    let addr = server.addr().to_string();
+    // The server dies (as a crash would) while the console is open.
+    server.kill();
+    let lost = std::time::Instant::now();
+    browser
+        .wait_until(
+            "the link-lost banner",
+            "!document.querySelector('#link-lost').hidden && document.querySelector('#st-theta').dataset.stale === 'true'",
+            SHORT,
+        )
+        .await;
+    let noticed = lost.elapsed();
+    eprintln!("FIGURE console noticed the lost link after {} ms", noticed.as_millis());
+    assert!(noticed < Duration::from_millis(2000), "the page says so at once: {noticed:?}");
+    let banner = browser.text("#link-lost").await;
+    assert!(banner.contains("stale") && banner.contains("watchdog"), "{banner}");
+    browser.screenshot("console-link-lost").await;
+    // An E-STOP that cannot be delivered raises a blocking alarm, not a toast.
+    browser.click("#estop").await;
+    browser.wait_until("the E-STOP alarm", "document.querySelector('#estop-failed').open", SHORT).await;
+    let alarm = browser.text("#estop-failed").await;
+    assert!(alarm.contains("hardware emergency stop"), "{alarm}");
+    browser.screenshot("console-estop-not-delivered").await;
+    browser.click("#estop-failed button").await;
+    // The server comes back on the same address: the console recovers by itself.
+    let server = Server::start_bound(dir.path(), &addr);
+    browser
+        .wait_until(
+            "live again",
+            "document.querySelector('#link-lost').hidden && document.querySelector('#st-connected').textContent === 'connected'",
+            Duration::from_secs(20),
+        )
+        .await;
+    let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
+    assert_eq!(rig["connected"], true, "{rig}");
+    // While the server was gone the browser logged its refused connections, and nothing else.
+    let during = browser.console_errors().await;
+    assert!(during.iter().all(|e| e.contains("ERR_CONNECTION_REFUSED")), "{during:#?}");
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}

@@ -438,7 +438,14 @@ async function command(name) {
     await api(`/rigs/${ui.rig}/${name}`, { method: 'POST' });
     toast(name === 'estop' ? 'E-STOP acknowledged by the core: both muscles to P0' : `${name}: acknowledged by the core`);
   } catch (e) {
-    toast(`${name}: ${e.message}`, { error: true });
+    if (name === 'estop') {
+      // Not delivered, or not acknowledged: the technician must know at once, and act.
+      // fetch rejects with a TypeError when nothing answered at all.
+      $('#estop-failed-reason').textContent = e instanceof TypeError ? 'the server did not answer (the link is lost)' : e.message;
+      $('#estop-failed').showModal();
+    } else {
+      toast(`${name}: ${e.message}`, { error: true });
+    }
   }
 }
 
@@ -529,6 +536,8 @@ function connect() {
   ui.socket = socket;
   socket.onopen = () => { ui.reconnectMs = 500; };
   socket.onmessage = (message) => {
+    ui.lastFrameAt = performance.now();
+    setLinkLost(false);
     const frame = JSON.parse(message.data);
     if (frame.type === 'samples') onSamples(frame);
     else if (frame.type === 'status') showStatus(frame.rig);
@@ -537,11 +546,30 @@ function connect() {
   };
   socket.onclose = () => {
     if (ui.socket !== socket) return;
+    setLinkLost(true);
     $('#st-connected').textContent = 'reconnecting…';
     $('#st-connected').className = 'warn';
     setTimeout(connect, ui.reconnectMs);
     ui.reconnectMs = Math.min(ui.reconnectMs * 2, 8000);
   };
+}
+
+/** Status frames come every second: this much silence means the link is gone even if no close came. */
+const SILENCE_MS = 2500;
+
+/**
+ * The link to the server is lost (or back): every live value greys out and reads stale, and a
+ * banner says so, and that the rig's core makes the rig safe on its own watchdog.
+ */
+function setLinkLost(lost) {
+  if (document.body.classList.contains('link-lost') === lost) return;
+  document.body.classList.toggle('link-lost', lost);
+  $('#link-lost').hidden = !lost;
+  for (const dd of $$('#rig-status dd')) dd.dataset.stale = lost ? 'true' : 'false';
+}
+
+function watchSilence() {
+  if (ui.lastFrameAt && performance.now() - ui.lastFrameAt > SILENCE_MS) setLinkLost(true);
 }
 
 function onEvent(event) {
@@ -618,6 +646,7 @@ function start() {
     $('#rig').value = name;
     selectRig(name).catch((e) => toast(`Rig ${name}: ${e.message}`, { error: true }));
   }
+  setInterval(watchSilence, 250);
   requestAnimationFrame(draw);
 }
 
