@@ -658,3 +658,49 @@ async fn when_the_server_goes_away_the_console_says_so_and_an_estop_it_cannot_de
     assert_page_is_clean(&browser, "console").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn every_page_fits_a_phone_and_a_wide_screen_with_estop_in_view() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let id = simulate(
+        &server,
+        &http,
+        json!({"mode": "simulate", "muscle": "am-02", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2}),
+    )
+    .await;
+    for (width, height, name) in [(390u32, 844u32, "phone"), (1920, 1080, "wide")] {
+        browser.client().set_window_size(width, height).await.expect("resize the window");
+        for (path, page) in [
+            ("/".to_string(), "console"),
+            ("/runs".to_string(), "runs"),
+            (format!("/runs/{id}"), "run"),
+            ("/batches".to_string(), "batches"),
+            ("/identify".to_string(), "identify"),
+        ] {
+            browser.goto(&server.url(&path)).await;
+            browser.wait_for("main", SHORT).await;
+            tokio::time::sleep(Duration::from_millis(400)).await;
+            let overflow = browser
+                .eval("return document.documentElement.scrollWidth - document.documentElement.clientWidth")
+                .await;
+            assert!(overflow.as_f64().unwrap_or(1.0) <= 0.0, "{page} scrolls sideways by {overflow} px at {width} px");
+            browser.screenshot(&format!("{page}-{name}")).await;
+        }
+        // On the console E-STOP stays in view wherever the page is scrolled.
+        browser.goto(&server.url("/")).await;
+        browser.wait_for("#estop", SHORT).await;
+        for scroll in ["0", "document.body.scrollHeight / 2", "document.body.scrollHeight"] {
+            let visible = browser
+                .eval(&format!(
+                    "window.scrollTo(0, {scroll}); const r = document.querySelector('#estop').getBoundingClientRect();
+                     return r.top >= 0 && r.bottom <= window.innerHeight && r.left >= 0 && r.right <= window.innerWidth"
+                ))
+                .await;
+            assert_eq!(visible, true, "E-STOP in view at {width} px scrolled to {scroll}");
+        }
+        assert_page_is_clean(&browser, "console").await;
+    }
+    browser.close().await;
+}
