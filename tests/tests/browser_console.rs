@@ -222,6 +222,27 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     zoom(&browser, "#plot-angle").await;
     browser.wait_until("zoomed at full resolution", "document.querySelector('#run').dataset.zoomed === 'true' && document.querySelector('#zoom-info').textContent.includes('full resolution')", SHORT).await;
     browser.screenshot("run-zoomed").await;
+    // A scope, not a picture: fixed y-limits, and exports of what a plot shows.
+    browser.fill("#plot-angle-tools-min", "-1").await;
+    browser.fill("#plot-angle-tools-max", "8\n").await;
+    browser.click("#plot-angle-tools-min").await; // change fires when the max field loses focus
+    browser
+        .wait_until("fixed y limits", "document.querySelector('#plot-angle').dataset.ylimits === '-1,8'", SHORT)
+        .await;
+    browser
+        .eval(
+            "window.downloads = []; HTMLAnchorElement.prototype.click = function () {
+               window.downloads.push({name: this.download, href: this.href.slice(0, 40)}); }",
+        )
+        .await;
+    browser.click("#plot-angle-tools button:nth-of-type(1)").await;
+    browser.click("#plot-angle-tools button:nth-of-type(2)").await;
+    let downloads = browser.eval("return window.downloads").await;
+    assert_eq!(downloads[0]["name"], format!("run-{run_id}-angle.png"), "{downloads}");
+    assert!(downloads[0]["href"].as_str().is_some_and(|h| h.starts_with("data:image/png")), "{downloads}");
+    let csv = downloads[1]["name"].as_str().unwrap_or_default();
+    assert!(csv.starts_with(&format!("run-{run_id}-angle-")) && csv.ends_with("s.csv"), "{downloads}");
+    assert!(downloads[1]["href"].as_str().is_some_and(|h| h.starts_with("data:text/csv")), "{downloads}");
     assert_page_is_clean(&browser, "run").await;
     browser.close().await;
 }
@@ -341,6 +362,8 @@ async fn a_three_by_three_sweep_shows_its_heat_map() {
     browser
         .wait_until("the batch completes", "document.querySelector('#batch-status').textContent === 'completed'", LONG)
         .await;
+    let scale = browser.text("#heatmap-scale").await;
+    assert!(scale.contains("Overshoot"), "a colour scale with its ends: {scale}");
     let caption = browser.text("#heatmap-caption").await;
     assert!(caption.starts_with("Overshoot (%): rows kp, columns ki"), "{caption}");
     // Overshoot grows with Kp at a fixed Ki: the first row's is below the last row's.

@@ -142,6 +142,10 @@ function heatmap(batch, [xPath, yPath], metric) {
   const hi = Math.max(...values);
   $('#heatmap-caption').textContent = `${metricLabel(metric)}: rows ${xPath.replace('controller.', '')}, columns ${yPath.replace('controller.', '')}` +
     (values.length ? ` (${fmtMetric(metric, lo)} to ${fmtMetric(metric, hi)})` : '');
+  // The colour scale: what the darkest and brightest cells stand for.
+  $('#heatmap-scale').replaceChildren(...(values.length
+    ? [el('span', { class: 'lo' }, fmtMetric(metric, lo)), el('span', { class: 'bar', role: 'img', 'aria-label': `colour scale from ${fmtMetric(metric, lo)} (dark) to ${fmtMetric(metric, hi)} (bright)` }), el('span', { class: 'hi' }, fmtMetric(metric, hi)), el('span', { class: 'unit' }, metricLabel(metric))]
+    : []));
   $('#heatmap thead').replaceChildren(el('tr', {}, el('th', { scope: 'col' }, `${xPath.replace('controller.', '')} \\ ${yPath.replace('controller.', '')}`),
     ...ys.map((y) => el('th', { scope: 'col' }, num(y)))));
   $('#heatmap tbody').replaceChildren(...xs.map((x) => el('tr', {}, el('th', { scope: 'row' }, num(x)), ...ys.map((y) => {

@@ -4,7 +4,7 @@
 import {
   $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, readNumberList, waitForRun, setBadge, LAW_GAINS, tableGains,
 } from './common.js';
-import { signalPlots, SIGNAL_PLOTS, LiveWindow, PREDICTED, predictedAt } from './plots.js';
+import { signalPlots, SIGNAL_PLOTS, LiveWindow, PREDICTED, predictedAt, addScopeTools } from './plots.js';
 
 /** Reference kinds → their parameters: [name, label, unit, default, {min, max, optional, text}]. */
 const REFERENCES = {
@@ -472,6 +472,7 @@ let skip = 0;
 
 function makePlots() {
   plots = signalPlots(LIVE_PLOTS, { live: true });
+  LIVE_PLOTS.forEach((name, i) => addScopeTools(document.getElementById(`plot-${name}`), plots[i].plot, name, 'live'));
 }
 
 function windowSeconds() { return Number($('#window-s').value); }

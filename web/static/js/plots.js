@@ -62,9 +62,14 @@ export function timePlot(container, { series, yLabel, height = 190, syncKey, onZ
   const opts = {
     width: Math.max(300, container.clientWidth),
     height,
-    legend: { live: !live },
+    // The legend reads every signal out at the cursor, live plots too.
+    legend: { live: true },
     cursor: { sync: syncKey ? { key: syncKey } : undefined, drag: { x: !live, y: false } },
-    scales: { x: { time: false } },
+    scales: {
+      x: { time: false },
+      // Automatic unless the scope tools fixed the limits (`plot.yLimits`).
+      y: { range: (u, min, max) => u.yLimits || uPlot.rangeNum(min, max, 0.1, true) },
+    },
     axes: [
       { label: 'time (s)', size: 36 },
       { label: yLabel, size: 56 },
@@ -153,4 +158,61 @@ export class LiveWindow {
     };
     return [pick(this.t), ...this.cols.map(pick)];
   }
+}
+
+/**
+ * Scope tools under a plot: fixed or automatic y-limits, and exports of what it shows: the plot as
+ * PNG and its visible span as CSV, named `{prefix}-{name}`.
+ */
+export function addScopeTools(container, plot, name, prefix) {
+  const id = `${container.id}-tools`;
+  const input = (what) => {
+    const box = document.createElement('input');
+    Object.assign(box, { type: 'text', inputMode: 'decimal', id: `${id}-${what}`, size: 6, placeholder: 'auto' });
+    box.setAttribute('aria-label', `${name}: y ${what}`);
+    return box;
+  };
+  const [low, high] = [input('min'), input('max')];
+  const apply = () => {
+    const [a, b] = [Number(low.value), Number(high.value)];
+    const fixed = low.value.trim() !== '' && high.value.trim() !== '' && Number.isFinite(a) && Number.isFinite(b) && a < b;
+    plot.yLimits = fixed ? [a, b] : null;
+    container.dataset.ylimits = fixed ? `${a},${b}` : 'auto';
+    plot.setData(plot.data);
+  };
+  low.addEventListener('change', apply);
+  high.addEventListener('change', apply);
+  const png = document.createElement('button');
+  Object.assign(png, { type: 'button', className: 'secondary', textContent: 'PNG' });
+  png.title = `Save the ${name} plot as an image`;
+  png.addEventListener('click', () => download(plot.ctx.canvas.toDataURL('image/png'), `${prefix}-${name}.png`));
+  const csv = document.createElement('button');
+  Object.assign(csv, { type: 'button', className: 'secondary', textContent: 'CSV' });
+  csv.title = `Save the visible span of the ${name} plot as CSV`;
+  csv.addEventListener('click', () => {
+    const { min, max } = plot.scales.x;
+    const header = plot.series.map((s) => `"${s.label}"`).join(',');
+    const rows = [];
+    for (let i = 0; i < plot.data[0].length; i += 1) {
+      const t = plot.data[0][i];
+      if (t >= min && t <= max) rows.push(plot.data.map((column) => column[i] ?? '').join(','));
+    }
+    const text = `${header}\n${rows.join('\n')}\n`;
+    download(`data:text/csv;charset=utf-8,${encodeURIComponent(text)}`, `${prefix}-${name}-${fmt(min, 3)}-${fmt(max, 3)}s.csv`);
+  });
+  const label = document.createElement('span');
+  label.className = 'unit';
+  label.textContent = 'y limits';
+  const tools = document.createElement('div');
+  Object.assign(tools, { id, className: 'scope-tools' });
+  tools.append(label, low, '–', high, png, csv);
+  container.after(tools);
+}
+
+function download(href, filename) {
+  const a = document.createElement('a');
+  Object.assign(a, { href, download: filename });
+  document.body.append(a);
+  a.click();
+  a.remove();
 }

@@ -2,7 +2,7 @@
 // that the server downsamples; zooming in fetches the span again at full resolution.
 
 import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, GAIN_UNITS, tableGains, splitList, waitForRun, settleBadge } from './common.js';
-import { signalPlots, PREDICTED, predictedAt } from './plots.js';
+import { signalPlots, PREDICTED, predictedAt, addScopeTools } from './plots.js';
 
 const runId = Number($('#run').dataset.runId);
 const MAX_POINTS = 2000;
@@ -86,6 +86,9 @@ function showEvents(events) {
 function makePlots() {
   plots = signalPlots(['angle', 'error', 'pressure', 'control'],
     { syncKey: `run-${runId}`, onZoom: (min, max) => loadSamples(min, max), markers: () => markers });
+  for (const [i, name] of ['angle', 'error', 'pressure', 'control'].entries()) {
+    addScopeTools(document.getElementById(`plot-${name}`), plots[i].plot, name, `run-${runId}`);
+  }
 }
 
 async function loadSamples(from, to) {
