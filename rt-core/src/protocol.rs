@@ -363,6 +363,14 @@ pub enum CoreMessage {
         stats: LoopStats,
         state: CoreState,
     },
+    /// The rig's sensors while no experiment runs, 20 times a second: core time (`t_s`, seconds
+    /// since it started), angle and pressures (SI). The rig holds its safe command meanwhile.
+    Reading {
+        t_s: f64,
+        theta_rad: f64,
+        p1_pa: f64,
+        p2_pa: f64,
+    },
     /// The command of that type (request `id`) was accepted; for `start`, `run` is the run it
     /// started.
     Ack {

@@ -112,6 +112,11 @@ pub async fn stream(socket: WebSocket, rig: Arc<RigHandle>, fps: f64, seat: Seat
     if sink.send(Message::Text(hello.to_string().into())).await.is_err() {
         return;
     }
+    // The recent past first, so a reload shows the rig as it just was rather than a blank plot.
+    let (run_id, recent) = rig.recent();
+    if !recent.is_empty() && sink.send(Message::Text(samples_frame(run_id, &recent).text)).await.is_err() {
+        return;
+    }
     let mut missed = Missed::default();
     loop {
         tokio::select! {
@@ -154,7 +159,8 @@ impl Missed {
     /// The `gap` frame to send before `frame`, if anything was missed.
     fn before(&mut self, frame: &Frame) -> Option<String> {
         let mut samples = 0;
-        if let Some((run, first_seq, count)) = frame.samples {
+        // Runs number their samples densely; the rig at rest (no run) reports every 50th tick.
+        if let Some((run @ Some(_), first_seq, count)) = frame.samples {
             if let Some((expected_run, expected)) = self.next
                 && expected_run == run
             {

@@ -727,3 +727,28 @@ async fn every_page_fits_a_phone_and_a_wide_screen_with_estop_in_view() {
     }
     browser.close().await;
 }
+
+#[tokio::test]
+async fn the_live_plots_show_the_rig_at_rest_and_a_reload_its_last_seconds() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, _http)) = setup().await else { return };
+    open_console(&browser, &server).await;
+    // No run: the core still streams the rig at rest, and the plots draw it.
+    browser
+        .wait_until(
+            "the rig at rest on the plots",
+            "window.mlLive.samplesReceived >= 20 && window.mlLive.pointsPlotted >= 20",
+            SHORT,
+        )
+        .await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    // A reload shows the last seconds at once (from the server's recent history), not a blank.
+    browser.goto(&server.url("/")).await;
+    let first = browser
+        .wait_until("the recent past on reload", "window.mlLive.frames > 0 && window.mlLive.samplesReceived", SHORT)
+        .await;
+    assert!(first.as_f64().unwrap_or(0.0) >= 40.0, "seconds of history in the first frames: {first}");
+    browser.screenshot("console-at-rest").await;
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}

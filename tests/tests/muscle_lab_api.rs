@@ -490,10 +490,17 @@ fn assert_archived_metrics_match(run: &Value, samples: &[rt_core::experiment::Sa
     let config = spec.resolve().unwrap();
     let want = serde_json::to_value(rt_core::metrics::compute(&config, samples)).unwrap();
     let (got, want) = (run["metrics"].as_object().unwrap(), want.as_object().unwrap());
-    assert_eq!(got.keys().collect::<Vec<_>>(), want.keys().collect::<Vec<_>>(), "{run}");
+    // rt-core's metrics, plus the server's comparison with the launch's prediction.
+    let rt_core_keys: Vec<&String> = got.keys().filter(|k| *k != "model_error_rms_deg").collect();
+    assert_eq!(rt_core_keys, want.keys().collect::<Vec<_>>(), "{run}");
+    assert!(got.contains_key("model_error_rms_deg"), "a realtime run is compared with its prediction: {run}");
     for (name, w) in want {
-        let (g, w) = (got[name].as_f64().unwrap(), w.as_f64().unwrap());
-        assert!((g - w).abs() <= 1e-9 * w.abs().max(1.0), "{name}: archived {g}, recomputed {w}");
+        match (got[name].as_f64(), w.as_f64()) {
+            (Some(g), Some(w)) => {
+                assert!((g - w).abs() <= 1e-9 * w.abs().max(1.0), "{name}: archived {g}, recomputed {w}")
+            }
+            _ => assert_eq!(&got[name], w, "{name}"),
+        }
     }
 }
 

@@ -335,7 +335,18 @@ impl Hub {
                     }
                     self.broadcast(&CoreMessage::Event { event });
                 }
-                Telemetry::Reading(reading) => self.reading = reading,
+                Telemetry::Reading { tick, reading } => {
+                    self.reading = reading;
+                    // The rig at rest, for viewers' plots (20 Hz; samples stream only during runs).
+                    let t_s = tick as f64 / self.rig.rate_hz;
+                    let message = CoreMessage::Reading {
+                        t_s,
+                        theta_rad: reading.theta_rad,
+                        p1_pa: reading.p1_pa,
+                        p2_pa: reading.p2_pa,
+                    };
+                    self.broadcast(&message);
+                }
                 Telemetry::Refused { command, why, tag } => {
                     self.refuse(tag, why.code(), None, format!("{command}: {}", why.message()));
                 }

@@ -103,8 +103,11 @@ pub enum Telemetry {
         sample: Sample,
     },
     Event(CoreEvent),
-    /// A sensor reading while idle (every `idle_report_ticks`).
-    Reading(SensorReading),
+    /// A sensor reading while idle (every `idle_report_ticks`), at that tick.
+    Reading {
+        tick: u64,
+        reading: SensorReading,
+    },
     Refused {
         command: &'static str,
         why: Refusal,
@@ -316,7 +319,7 @@ impl<R: Rig> RtLoop<R> {
                 if self.tick.is_multiple_of(self.idle_report_ticks)
                     && let Ok(reading) = reading
                 {
-                    self.emit(Telemetry::Reading(reading));
+                    self.emit(Telemetry::Reading { tick: self.tick, reading });
                 }
             }
         }
@@ -457,7 +460,7 @@ mod tests {
                 match item {
                     Telemetry::Sample { sample, .. } => samples.push(sample),
                     Telemetry::Event(event) => events.push(event),
-                    Telemetry::Reading(_) => {}
+                    Telemetry::Reading { .. } => {}
                     answer => answers.push(answer),
                 }
             }

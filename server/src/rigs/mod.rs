@@ -89,6 +89,18 @@ pub struct RigHandle {
     pub live: broadcast::Sender<LiveItem>,
     /// Live frames serialized once per rate for every viewer (see `live`).
     pub fanout: crate::live::Fanout,
+    /// The last [`RECENT_S`] of what viewers were sent (the running run's, or the rig at rest), so a
+    /// viewer that connects (a reload) sees the rig's recent past at once.
+    recent: std::sync::Mutex<Recent>,
+}
+
+/// Seconds of recent telemetry a new viewer gets.
+pub const RECENT_S: f64 = 10.0;
+
+#[derive(Default)]
+struct Recent {
+    run_id: Option<i64>,
+    samples: std::collections::VecDeque<Sample>,
 }
 
 impl RigHandle {
@@ -103,6 +115,7 @@ impl RigHandle {
             next_request: AtomicU64::new(1),
             live,
             fanout: crate::live::Fanout::default(),
+            recent: std::sync::Mutex::new(Recent::default()),
         })
     }
 
@@ -152,6 +165,27 @@ impl RigHandle {
     fn answer(&self, id: Option<u64>, reply: Reply) -> bool {
         let waiting = id.and_then(|id| self.replies.lock().expect("not poisoned").remove(&id));
         waiting.is_some_and(|tx| tx.send(reply).is_ok())
+    }
+
+    /// Keeps what viewers were just sent: the last [`RECENT_S`] of one run (or of the rig at rest).
+    pub fn remember(&self, run_id: Option<i64>, samples: &[Sample]) {
+        let mut recent = self.recent.lock().expect("not poisoned");
+        let restarted = samples.first().zip(recent.samples.back()).is_some_and(|(new, old)| new.t_s < old.t_s);
+        if recent.run_id != run_id || restarted {
+            recent.samples.clear();
+            recent.run_id = run_id;
+        }
+        recent.samples.extend(samples.iter().copied());
+        let newest = recent.samples.back().map_or(0.0, |s| s.t_s);
+        while recent.samples.front().is_some_and(|s| s.t_s < newest - RECENT_S) {
+            recent.samples.pop_front();
+        }
+    }
+
+    /// The last [`RECENT_S`] viewers were sent, and whose run it was.
+    pub fn recent(&self) -> (Option<i64>, Vec<Sample>) {
+        let recent = self.recent.lock().expect("not poisoned");
+        (recent.run_id, recent.samples.iter().copied().collect())
     }
 
     /// The core's description of the rig, once connected.

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rt_core::client::Client;
+use rt_core::experiment::Sample;
 use rt_core::protocol::{CoreEvent, CoreMessage, Role};
 use serde_json::json;
 use tokio::io::AsyncBufReadExt;
@@ -175,6 +176,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
                     pending.flush(rig, archive).await;
                 }
             }
+            rig.remember(run_id, &samples);
             let _ = rig.live.send(LiveItem::Samples { run_id, samples });
         }
         CoreMessage::Stats { stats, state: core } => {
@@ -200,6 +202,23 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
         }
         CoreMessage::Ack { id, run, .. } => {
             rig.answer(id, Reply::Ack { run });
+        }
+        CoreMessage::Reading { t_s, theta_rad, p1_pa, p2_pa } => {
+            // The rig at rest, as a sample of no run (it holds the safe command: P0 on both).
+            let p0_pa = rig.description().await.map_or(0.0, |d| rt_core::units::psi_to_pa(d.basic_pressure_psi));
+            let sample = Sample {
+                seq: (t_s * 1e3).round() as u64,
+                t_s,
+                theta_rad,
+                p1_pa,
+                p2_pa,
+                p1_cmd_pa: p0_pa,
+                p2_cmd_pa: p0_pa,
+                ..Sample::default()
+            };
+            let samples = Arc::new(vec![sample]);
+            rig.remember(None, &samples);
+            let _ = rig.live.send(LiveItem::Samples { run_id: None, samples });
         }
         CoreMessage::Hello { .. } => {}
     }
