@@ -443,6 +443,7 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     browser.wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED') && document.body.classList.contains('tripped')", SHORT).await;
     let trip = browser.text("#st-trip").await;
     assert!(trip.contains("estop"), "{trip}");
+    browser.wait_until("marks on the live plots", "window.mlLive.markers >= 3 && window.mlLive.markers", SHORT).await; // the gain change, the trip and the end
     // A tripped rig says so first: Start is disabled until the trip is cleared.
     assert_eq!(browser.eval("return document.querySelector('#start').disabled").await, true);
     let said = browser.text("#launch-error").await;
@@ -750,5 +751,50 @@ async fn the_live_plots_show_the_rig_at_rest_and_a_reload_its_last_seconds() {
     assert!(first.as_f64().unwrap_or(0.0) >= 40.0, "seconds of history in the first frames: {first}");
     browser.screenshot("console-at-rest").await;
     assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn the_details_that_cost_trust() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    // An empty archive says how to start a run.
+    browser.goto(&server.url("/runs")).await;
+    let empty = browser.text("#runs-empty").await;
+    assert!(empty.contains("No runs yet") && empty.contains("Console"), "{empty}");
+    // A realtime run records its loop's overruns in its metrics.
+    let run = server
+        .run_to_end(
+            &http,
+            json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                                  "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}),
+            LONG,
+        )
+        .await;
+    assert!(run["metrics"]["overruns"].is_u64(), "{}", run["metrics"]);
+    browser.goto(&server.url(&format!("/runs/{}", run["id"]))).await;
+    browser.wait_for("#run-metrics tr[data-metric=overruns]", SHORT).await;
+    // Compare says whether a delta is better or worse.
+    let body = |kp: u32| {
+        json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi", "kp": kp},
+                                "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3})
+    };
+    let (a, b) = (simulate(&server, &http, body(40)).await, simulate(&server, &http, body(80)).await);
+    browser.goto(&server.url(&format!("/compare?runs={a},{b}"))).await;
+    browser.wait_for("#compare-metrics tr[data-metric=overshoot_pct] .delta", SHORT).await;
+    let overshoot = browser.text("#compare-metrics tr[data-metric=overshoot_pct]").await;
+    assert!(overshoot.contains("worse"), "Kp 80 overshoots more than Kp 40: {overshoot}");
+    assert_page_is_clean(&browser, "compare").await;
+    // Sweep runs say which batch they belong to.
+    let (status, created) = server
+        .post_json(&http, "/api/v1/batches", json!({"base": {"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}, "grid": {"controller.kp": [30, 40]}}))
+        .await;
+    assert_eq!(status, reqwest::StatusCode::ACCEPTED, "{created}");
+    let batch = created["batch_id"].as_i64().expect("a batch id");
+    server.poll(&http, &format!("/api/v1/batches/{batch}"), LONG, |b| b["status"] == "completed").await;
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_until("the batch column", &format!("[...document.querySelectorAll('#runs-table tbody td a')].filter(a => a.textContent === 'batch {batch}').length === 2"), SHORT).await;
+    browser.screenshot("runs-details").await;
+    assert_page_is_clean(&browser, "runs").await;
     browser.close().await;
 }

@@ -491,7 +491,8 @@ fn assert_archived_metrics_match(run: &Value, samples: &[rt_core::experiment::Sa
     let want = serde_json::to_value(rt_core::metrics::compute(&config, samples)).unwrap();
     let (got, want) = (run["metrics"].as_object().unwrap(), want.as_object().unwrap());
     // rt-core's metrics, plus the server's comparison with the launch's prediction.
-    let rt_core_keys: Vec<&String> = got.keys().filter(|k| *k != "model_error_rms_deg").collect();
+    let server_keys = ["model_error_rms_deg", "overruns", "worst_lateness_us"];
+    let rt_core_keys: Vec<&String> = got.keys().filter(|k| !server_keys.contains(&k.as_str())).collect();
     assert_eq!(rt_core_keys, want.keys().collect::<Vec<_>>(), "{run}");
     assert!(got.contains_key("model_error_rms_deg"), "a realtime run is compared with its prediction: {run}");
     for (name, w) in want {

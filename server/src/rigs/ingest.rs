@@ -105,7 +105,16 @@ fn spill(path: &std::path::Path, samples: &[Sample]) -> std::io::Result<()> {
 }
 
 /// Closes a run: metrics from the archived samples in one streaming pass, then the final status.
-pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, status: RunStatus, end: RunEnd) {
+/// `timing` is the core's account of the run's loop (`overruns`, `worst_lateness_us`), kept with
+/// its metrics so a run that suffered late ticks says so.
+pub(super) async fn end_run(
+    rig: &RigHandle,
+    archive: &Archive,
+    active: &ActiveRun,
+    status: RunStatus,
+    end: RunEnd,
+    timing: Option<serde_json::Value>,
+) {
     let (metrics, identification, model_error) = match run_analysis(archive, active.run_id, &active.config).await {
         Ok(RunAnalysis { metrics, identification, identify_skipped, model_error_rms_deg }) => {
             if let Some(samples) = identify_skipped {
@@ -125,6 +134,9 @@ pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveR
     let mut metrics = serde_json::to_value(metrics).unwrap_or_default();
     if let (Some(error), Some(m)) = (model_error, metrics.as_object_mut()) {
         m.insert("model_error_rms_deg".into(), json!(error));
+    }
+    if let (Some(serde_json::Value::Object(timing)), Some(m)) = (timing, metrics.as_object_mut()) {
+        m.extend(timing.into_iter().filter(|(_, v)| !v.is_null()));
     }
     let identification = serde_json::to_value(identification).unwrap_or_default();
     if let Err(e) = archive.finish_run(active.run_id, status, end, None, &metrics, &identification).await {

@@ -153,7 +153,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     state.role = None;
     if let Some(active) = state.active.take() {
         drop(state);
-        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost).await;
+        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost, None).await;
     }
 }
 
@@ -250,7 +250,7 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                 let _ = archive.mark_running(id).await;
             }
         }
-        CoreEvent::ExperimentEnded { run, reason, trip, .. } => {
+        CoreEvent::ExperimentEnded { run, reason, trip, overruns, worst_lateness_us, .. } => {
             pending.flush_last(rig, archive).await;
             let mut state = rig.state.lock().await;
             let active = state.active.take_if(|a| a.core_run == Some(run));
@@ -262,7 +262,8 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                     None => crate::status::from_core(reason, trip),
                 };
                 let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
-                end_run(rig, archive, &active, status, end).await;
+                let timing = json!({"overruns": overruns, "worst_lateness_us": worst_lateness_us});
+                end_run(rig, archive, &active, status, end, Some(timing)).await;
                 let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
                 return;
             }

@@ -96,6 +96,8 @@ export const METRICS = {
   phase_lag_s: ['Phase lag', 's', 3],
   amplitude_ratio: ['Amplitude ratio', '', 3],
   model_error_rms_deg: ['Model error (RMS, vs prediction)', '°', 3],
+  overruns: ['Loop overruns', '', 0],
+  worst_lateness_us: ['Worst tick lateness', 'µs', 0],
 };
 
 /** Identification results of the API → label with unit. */

@@ -18,6 +18,18 @@ function describe(run) {
   return `run ${run.id}: ${run.muscle} ${run.controller_kind || 'open loop'}${gains ? ` ${gains}` : ''} ${run.reference_kind}`;
 }
 
+/** Metrics where smaller (in size) is better; the amplitude ratio is best at 1. */
+const SMALLER_IS_BETTER = ['delay_s', 'rise_time_s', 'overshoot_pct', 'settling_time_s', 'steady_state_error_deg',
+  'max_error_deg', 'rms_error_deg', 'phase_lag_s', 'model_error_rms_deg'];
+
+/** 'better' or 'worse' than the first run's value, for the metrics where that is clear. */
+function judge(key, value, base) {
+  if (typeof value !== 'number' || typeof base !== 'number' || value === base) return null;
+  const size = key === 'amplitude_ratio' ? (v) => Math.abs(1 - v) : SMALLER_IS_BETTER.includes(key) ? Math.abs : null;
+  if (!size) return null;
+  return size(value) < size(base) ? 'better' : 'worse';
+}
+
 function replot(container, existing, opts, data) {
   if (existing) existing.destroy();
   container.replaceChildren();
@@ -88,8 +100,9 @@ function metricsTable(metrics, runs) {
         const value = (m.metrics || {})[key];
         const delta = (m.delta || {})[key];
         const showDelta = i > 0 && delta !== undefined;
+        const judged = showDelta ? judge(key, value, value - delta) : null;
         return el('td', { class: 'num' }, fmtMetric(key, value),
-          showDelta ? el('small', { class: 'delta' }, ` (Δ ${delta > 0 ? '+' : ''}${fmtMetric(key, delta)})`) : null);
+          showDelta ? el('small', { class: `delta ${judged || ''}` }, ` (Δ ${delta > 0 ? '+' : ''}${fmtMetric(key, delta)}${judged ? `, ${judged}` : ''})`) : null);
       }));
   }));
 }

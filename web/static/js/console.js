@@ -46,7 +46,11 @@ function showStatus(rig) {
   if (rig.loop && rig.loop.ticks) {
     const rate = ui.description ? `${fmt(ui.description.rate_hz, 0)} Hz` : '';
     const jitter = rig.loop.period_p99_us - 1e6 / (ui.description ? ui.description.rate_hz : 1000);
-    $('#st-loop').textContent = `${rate} · jitter p99 ${fmt(jitter, 0)} µs · overruns ${rig.loop.overruns}`;
+    const periodUs = 1e6 / (ui.description ? ui.description.rate_hz : 1000);
+    // Wake-ups late by more than a tenth of the period are worth a warning: the loop is starved.
+    const late = rig.loop.p99_us > 0.1 * periodUs;
+    $('#st-loop').textContent = `${rate} · jitter p99 ${fmt(jitter, 0)} µs · overruns ${rig.loop.overruns}${late ? ` · ⚠ late wake-ups (p99 ${fmt(rig.loop.p99_us, 0)} µs)` : ''}`;
+    $('#st-loop').className = late ? 'warn' : '';
   }
   const state = rig.state;
   if (state) {
@@ -470,8 +474,16 @@ let lastT = -Infinity;
 let decimation = 1;
 let skip = 0;
 
+/** Marks on the live plots, in run time: gain changes, trips, the end ({t_s, label}). */
+let liveMarkers = [];
+
+function mark(label, t) {
+  liveMarkers.push({ t_s: Number.isFinite(t) ? t : lastT, label });
+  dirty = true;
+}
+
 function makePlots() {
-  plots = signalPlots(LIVE_PLOTS, { live: true });
+  plots = signalPlots(LIVE_PLOTS, { live: true, markers: () => liveMarkers });
   LIVE_PLOTS.forEach((name, i) => addScopeTools(document.getElementById(`plot-${name}`), plots[i].plot, name, 'live'));
 }
 
@@ -486,7 +498,7 @@ function onSamples(frame) {
   live.frames += 1;
   const t = frame.t_s;
   if (!t || !t.length) return;
-  if (t[0] < lastT) liveWindow.clear(); // a new run restarts its clock
+  if (t[0] < lastT) { liveWindow.clear(); liveMarkers = []; } // a new run restarts its clock
   const columns = COLUMNS.map((c) => frame[c] || []);
   const values = new Array(COLUMNS.length);
   for (let i = 0; i < t.length; i += 1) {
@@ -575,13 +587,17 @@ function watchSilence() {
 
 function onEvent(event) {
   if (event.kind === 'tripped') {
+    mark(`trip: ${(event.trip || {}).reason || 'trip'}`, (event.trip || {}).t_s);
     setTrip(event.trip || { reason: event.reason || 'trip' });
     toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
   } else if (event.kind === 'trip_cleared') {
     setTrip(null);
   } else if (event.kind === 'experiment_ended') {
+    mark(`end: ${event.reason}`);
+    live.markers = liveMarkers.length;
     runEnded();
   } else if (event.kind === 'gains_changed') {
+    mark('gains');
     ui.gainsConfirmedAt = performance.now();
     $('#gains-live').textContent = `New gains applied by the core at ${new Date().toLocaleTimeString()} (bumpless).`;
   }

@@ -4,8 +4,8 @@
 import { fmt } from './common.js';
 
 /** Colours for up to 12 overlaid runs, distinguishable in print and by most colour-blind readers. */
-export const PALETTE = ['#0b5cad', '#d1495b', '#2a9d8f', '#e9a03b', '#6a4c93', '#8c564b',
-  '#1982c4', '#ff595e', '#4d908e', '#b5838d', '#3d405b', '#90be6d'];
+export const PALETTE = ['#0b5cad', '#c0392b', '#1f7a70', '#b35900', '#6a4c93', '#8c564b',
+  '#1670a8', '#d62828', '#3f7775', '#8e5a65', '#3d405b', '#3d7a1f'];
 
 /**
  * The signal plots the console and the run page share, by the id of their container
@@ -13,14 +13,15 @@ export const PALETTE = ['#0b5cad', '#d1495b', '#2a9d8f', '#e9a03b', '#6a4c93', '
  */
 export const SIGNAL_PLOTS = {
   angle: { yLabel: 'angle (°)', height: 210, columns: ['theta_deg', 'theta_ref_deg', 'theta_pred_deg'],
-    series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref', stroke: '#d1495b', dash: [6, 4] },
+    series: [{ label: 'θ', stroke: '#0b5cad', width: 2 }, { label: 'θ ref (dashed)', stroke: '#c0392b', dash: [6, 4] },
       { label: 'θ predicted', stroke: '#555555', dash: [2, 3] }] },
   error: { yLabel: 'error (°)', height: 130, columns: ['error_deg'], series: [{ label: 'θ error', stroke: '#6a4c93' }] },
   pressure: { yLabel: 'pressure (psi)', height: 170, columns: ['p1_cmd_psi', 'p1_psi', 'p2_cmd_psi', 'p2_psi'],
-    series: [{ label: 'P1 cmd', stroke: '#2a9d8f', dash: [5, 3] }, { label: 'P1', stroke: '#2a9d8f', width: 2 },
-      { label: 'P2 cmd', stroke: '#e9a03b', dash: [5, 3] }, { label: 'P2', stroke: '#e9a03b', width: 2 }] },
+    // Every colour at least 3:1 against white; a command is dashed, and its label says so.
+    series: [{ label: 'P1 cmd (dashed)', stroke: '#1f7a70', dash: [5, 3] }, { label: 'P1', stroke: '#1f7a70', width: 2 },
+      { label: 'P2 cmd (dashed)', stroke: '#b35900', dash: [5, 3] }, { label: 'P2', stroke: '#b35900', width: 2 }] },
   control: { yLabel: 'control (psi)', height: 160, columns: ['u_p_psi', 'u_i_psi', 'u_ff_psi'],
-    series: [{ label: 'P term', stroke: '#1982c4' }, { label: 'I term', stroke: '#8c564b' }, { label: 'feed-forward', stroke: '#90be6d' }] },
+    series: [{ label: 'P term', stroke: '#1982c4' }, { label: 'I term', stroke: '#8c564b' }, { label: 'feed-forward', stroke: '#3d7a1f' }] },
 };
 
 /** The column no sample carries: the pre-flight check's predicted θ, drawn from its trace. */

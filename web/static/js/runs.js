@@ -116,6 +116,7 @@ function render() {
       el('td', {}, run.muscle),
       el('td', {}, run.controller_kind || 'open loop'),
       el('td', { class: 'gains-cell' }, gainsText(run)),
+      el('td', { class: 'num' }, run.batch_id ? el('a', { href: `/batches?id=${run.batch_id}` }, `batch ${run.batch_id}`) : '–'),
       el('td', {}, run.reference_kind),
       el('td', { class: 'status-cell' }, badge(run.status, run.metrics), ' ', settleBadge(run.metrics) || ''),
       el('td', { class: 'headline' }, label),
@@ -124,6 +125,13 @@ function render() {
       el('td', {}, el('a', { href: `/api/v1/runs/${run.id}/samples?format=csv`, download: `run-${run.id}.csv` }, 'CSV'), ' ',
         el('a', { href: `/api/v1/runs/${run.id}/mcap` }, 'MCAP')));
   }));
+  if (!rows.length) {
+    // An empty archive says how to fill it; an empty filter says so.
+    const filtered = $$('#filters input, #filters select').some((i) => i.value !== '');
+    const text = filtered ? 'No run matches these filters.'
+      : 'No runs yet. Start one from the Console (a step on the simulated rig takes 3 s), or POST /api/v1/experiments.';
+    tbody.replaceChildren(el('tr', {}, el('td', { colspan: 20, class: 'hint', id: 'runs-empty' }, text)));
+  }
   $('#runs-count').textContent = `${state.runs.length} of ${state.total} runs`;
   $('#load-more').hidden = state.runs.length >= state.total;
   updateCompare();
