@@ -105,6 +105,19 @@ async fn every_download_arrives_whole_under_every_content_coding() {
             assert_eq!(checked["metadata"], json!(["experiment", "metrics"]));
         }
 
+        if encoding == "identity" {
+            // Every download is named after its run.
+            for (path, name) in [(&csv_path, format!("run-{id}.csv")), (&mcap_path, format!("run-{id}.mcap"))] {
+                let response = client.get(server.url(path)).send().await.expect("an answer");
+                let disposition = response
+                    .headers()
+                    .get("content-disposition")
+                    .and_then(|v| v.to_str().ok())
+                    .unwrap_or("")
+                    .to_string();
+                assert!(disposition.contains(&name), "{path}: {disposition}");
+            }
+        }
         let csv = String::from_utf8(decoded(&server, &csv_path, encoding).await).expect("UTF-8 CSV");
         let rows: Vec<&str> = csv.lines().collect();
         assert_eq!(rows.len(), 20_001, "a header and every sample through {encoding}");

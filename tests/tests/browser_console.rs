@@ -148,6 +148,19 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let pm = browser.text("#an-pm").await;
     assert!(pm.starts_with("8.8"), "phase margin {pm}");
     browser.screenshot("console-gains").await;
+    // With no saved parameters their checkbox is not shown (a hidden row once showed it).
+    let shown = browser.eval("return getComputedStyle(document.querySelector('#identified-row')).display").await;
+    assert_eq!(shown, "none");
+    // Every plotted colour stands out from the white page (at least 3:1).
+    let contrasts = browser
+        .eval(
+            "const lum = (c) => { const [r, g, b] = c.match(/\\d+/g).slice(0, 3).map(Number).map((v) => v / 255)
+                 .map((v) => v <= 0.03928 ? v / 12.92 : ((v + 0.055) / 1.055) ** 2.4); return 0.2126 * r + 0.7152 * g + 0.0722 * b; };
+             return [...document.querySelectorAll('.u-legend .u-marker')].map((m) => 1.05 / (lum(getComputedStyle(m).borderColor) + 0.05));",
+        )
+        .await;
+    let contrasts: Vec<f64> = contrasts.as_array().expect("legend markers").iter().filter_map(Value::as_f64).collect();
+    assert!(!contrasts.is_empty() && contrasts.iter().all(|c| *c >= 3.0), "contrast against white: {contrasts:?}");
     // 5 ms of valve lag is past the 2.2 ms delay margin: the check says so, and a launch asks first.
     browser.fill("#valve-lag", "5").await;
     wait_for_verdict(&browser, "unsafe").await;
@@ -218,6 +231,14 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     assert!(model_error.contains("Model error"), "{model_error}");
     let metrics = browser.text("#run-metrics").await;
     assert!(metrics.contains("Overshoot"), "{metrics}");
+    let order =
+        browser.eval("return [...document.querySelectorAll('#run-metrics tr')].map((r) => r.dataset.metric)").await;
+    assert_eq!(order[0], "delay_s", "metrics in the report's order (delay, rise, overshoot, …): {order}");
+    let events = browser.text("#run-events").await;
+    assert!(
+        events.contains("t = 0.") && events.contains("pre-flight check for the launch"),
+        "events in words at run time: {events}"
+    );
     browser.screenshot("run").await;
     zoom(&browser, "#plot-angle").await;
     browser.wait_until("zoomed at full resolution", "document.querySelector('#run').dataset.zoomed === 'true' && document.querySelector('#zoom-info').textContent.includes('full resolution')", SHORT).await;
@@ -330,7 +351,7 @@ async fn runs_are_tagged_selected_and_compared() {
     assert!(legend.contains(&format!("run {b}")), "the difference signal of run {b}: {legend}");
     let overlay = browser.text("#plot-overlay").await;
     assert!(
-        overlay.contains("pi kp 60 sine") && overlay.contains("pi_ff sine"),
+        overlay.contains(&format!("run {} · pi kp 60", ids[2])) && overlay.contains(&format!("run {b} · pi_ff")),
         "legends tell the runs apart: {overlay}"
     );
     browser.screenshot("compare").await;

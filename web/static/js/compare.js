@@ -12,10 +12,19 @@ function ids() {
 }
 
 /** "run 7: am-02 pi kp 60 sine": what tells the runs apart, gains the description set included. */
+/** A short label for a run: its id, law and up to two of the gains it set (all of them on hover). */
 function describe(run) {
   const controller = (run.spec || {}).controller || {};
-  const gains = Object.entries(controller).filter(([k]) => k !== 'kind').map(([k, v]) => `${k} ${v}`).join(' ');
-  return `run ${run.id}: ${run.muscle} ${run.controller_kind || 'open loop'}${gains ? ` ${gains}` : ''} ${run.reference_kind}`;
+  const gains = Object.entries(controller).filter(([k, v]) => k !== 'kind' && typeof v === 'number').map(([k, v]) => `${k} ${v}`);
+  const short = gains.slice(0, 2).join(' ') + (gains.length > 2 ? ' …' : '');
+  return `run ${run.id} · ${run.controller_kind || 'open loop'}${short ? ` ${short}` : ''}`;
+}
+
+/** Everything that tells a run apart, for its hover title. */
+function fullDescription(run) {
+  const controller = (run.spec || {}).controller || {};
+  const gains = Object.entries(controller).filter(([k]) => k !== 'kind').map(([k, v]) => `${k} ${v}`).join(', ');
+  return `run ${run.id}: ${run.muscle}, ${run.controller_kind || 'open loop'}${gains ? ` (${gains})` : ''}, ${run.reference_kind}`;
 }
 
 /** Metrics where smaller (in size) is better; the amplitude ratio is best at 1. */
@@ -92,7 +101,7 @@ function metricsTable(metrics, runs) {
   const keys = [...new Set(metrics.flatMap((m) => Object.keys(m.metrics || {})))];
   const head = el('tr', {}, el('th', { scope: 'col' }, 'Metric'),
     ...runs.map((r, i) => el('th', { scope: 'col' }, el('span', { class: 'swatch', style: `color:${PALETTE[i % PALETTE.length]}` }, '■ '),
-      el('a', { href: `/runs/${r.id}` }, `run ${r.id}`), ' ', settleBadge(r.metrics) || '', el('br'), el('small', {}, `${r.controller_kind || 'open loop'} ${r.reference_kind}`))));
+      el('a', { href: `/runs/${r.id}`, title: fullDescription(r) }, `run ${r.id}`), ' ', settleBadge(r.metrics) || '', el('br'), el('small', {}, `${r.controller_kind || 'open loop'} ${r.reference_kind}`))));
   $('#compare-metrics thead').replaceChildren(head);
   $('#compare-metrics tbody').replaceChildren(...keys.map((key) => {
     return el('tr', { 'data-metric': key }, el('th', { scope: 'row' }, metricLabel(key)),

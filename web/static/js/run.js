@@ -65,20 +65,38 @@ function showGainHistory(history) {
   }));
 }
 
-function showEvents(events) {
-  $('#run-events').replaceChildren(...(events || []).map((e) => {
-    const { kind, ...rest } = e.body || {};
-    delete rest.run;
-    let detail = '';
-    if (e.kind === 'preflight') {
-      // The check that cleared it, in words (its trace is drawn on the angle plot).
-      const acknowledged = (rest.acknowledged || []).length ? `, acknowledged: ${rest.acknowledged.join(', ')}` : '';
-      detail = ` for the ${rest.for === 'gains' ? 'gain change' : 'launch'}: ${rest.verdict}${(rest.reasons || []).length ? ` (${rest.reasons.join(', ')})` : ''}${acknowledged}`;
-    } else {
-      delete rest.trace;
-      detail = Object.keys(rest).length ? ` ${JSON.stringify(rest)}` : '';
+/** An event in words. */
+function eventText(kind, b) {
+  switch (kind) {
+    case 'preflight': {
+      const acknowledged = (b.acknowledged || []).length ? `, acknowledged: ${b.acknowledged.join(', ')}` : '';
+      return `pre-flight check for the ${b.for === 'gains' ? 'gain change' : 'launch'}: ${b.verdict}${(b.reasons || []).length ? ` (${b.reasons.join(', ')})` : ''}${acknowledged}`;
     }
-    return el('li', {}, el('time', { datetime: e.at }, new Date(e.at).toLocaleTimeString()), ` ${e.kind}${detail}`);
+    case 'experiment_started': return `started: ${b.total_ticks} ticks planned`;
+    case 'experiment_ended': return `ended: ${b.reason}, ${b.samples} samples${b.overruns ? `, ${b.overruns} late ticks (worst ${fmt(b.worst_lateness_us, 0)} µs)` : ''}`;
+    case 'gains_applied': {
+      const gains = Object.entries(b.gains || {}).filter(([k]) => GAIN_LABELS[k]).map(([k, v]) => `${GAIN_LABELS[k][0]} ${v}`).join(', ');
+      return `gains changed to ${gains} at t = ${fmt(b.t_s, 3)} s`;
+    }
+    case 'gains_changed': return 'the core applied the new gains (bumpless)';
+    case 'overrun_burst': return `${b.count} late tick${b.count === 1 ? '' : 's'} (worst ${fmt(b.worst_lateness_us, 0)} µs)`;
+    case 'tripped': return `TRIPPED: ${(b.trip || {}).reason || 'trip'}`;
+    case 'archive_failed': return `archive failed (${b.error}): ${b.spilled_samples} samples spilled to ${b.spill_file}`;
+    default: {
+      const { run, trace, ...rest } = b;
+      return Object.keys(rest).length ? `${kind} ${JSON.stringify(rest)}` : kind;
+    }
+  }
+}
+
+/** The run's events in words, timed from its start (wall-clock time on hover). */
+function showEvents(events, startedAt) {
+  const start = startedAt ? Date.parse(startedAt) : null;
+  $('#run-events').replaceChildren(...(events || []).map((e) => {
+    const { kind, ...body } = e.body || {};
+    const at = Date.parse(e.at);
+    const when = start !== null && Number.isFinite(at) ? `t = ${fmt((at - start) / 1000, 2)} s` : new Date(e.at).toLocaleTimeString();
+    return el('li', { 'data-kind': e.kind }, el('time', { datetime: e.at, title: new Date(e.at).toLocaleString() }, when), ` ${eventText(e.kind, body)}`);
   }));
   if (!(events || []).length) $('#run-events').replaceChildren(el('li', { class: 'hint' }, 'no events'));
 }
@@ -142,7 +160,7 @@ async function start() {
   fillMetrics($('#run-identification tbody'), run.identification, IDENTIFICATION, cut);
   $('#run-tags').value = (run.tags || []).join(', ');
   $('#run-notes').value = run.notes || '';
-  showEvents(run.events);
+  showEvents(run.events, run.started_at);
   const check = (run.events || []).find((e) => e.kind === 'preflight' && e.body && e.body.for === 'launch');
   predicted = check ? check.body.trace : null;
   showGainHistory(run.gain_history);
