@@ -819,3 +819,54 @@ async fn the_details_that_cost_trust() {
     assert_page_is_clean(&browser, "runs").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn a_starved_loop_is_flagged_and_every_signal_reads_out_at_the_cursor() {
+    let _turn = SERIAL.lock().await;
+    // A remote core at 10 kHz: wake-ups late by a tenth of its 100 µs period are the rule on this
+    // machine kind (`rt-core bench-loop --rate 10000`: p50 33 µs, p99 200–280 µs).
+    let core = system_tests::Core::start(&["--tcp", "127.0.0.1:0", "--rate", "10000"]);
+    let endpoint = core.tcp_endpoint().expect("a TCP core");
+    let server = Server::start_with(&["--rig", &format!("sim={endpoint}")]);
+    let http = reqwest::Client::new();
+    server.poll(&http, "/api/v1/rigs/sim", SHORT, |r| r["connected"] == true).await;
+    let Some(browser) = Browser::start().await else { return };
+    browser.goto(&server.url("/")).await;
+    let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
+    browser
+        .wait_until(
+            "the loop chip's lateness warning",
+            "document.querySelector('#st-loop').classList.contains('warn') && document.querySelector('#st-loop').textContent",
+            Duration::from_secs(15),
+        )
+        .await;
+    let chip = browser.text("#st-loop").await;
+    assert!(chip.contains("late wake-ups"), "{chip} ({})", rig["loop"]);
+    // The legend reads every signal out where the cursor is, and a click hides a signal.
+    browser.wait_until("the rig at rest on the plots", "window.mlLive.pointsPlotted >= 20", SHORT).await;
+    let over = browser.wait_for("#plot-angle .u-over", SHORT).await;
+    let hover = MouseActions::new("mouse".into()).then(PointerAction::MoveToElement {
+        element: over,
+        duration: None,
+        x: 0.0,
+        y: 0.0,
+    });
+    browser.client().perform_actions(hover).await.expect("hover the plot");
+    let values = browser
+        .eval("return [...document.querySelectorAll('#plot-angle .u-legend .u-value')].map((v) => v.textContent)")
+        .await;
+    let values: Vec<&str> = values.as_array().expect("legend values").iter().filter_map(Value::as_str).collect();
+    assert!(
+        values.len() >= 3 && values.iter().skip(1).take(2).all(|v| !v.is_empty() && *v != "--"),
+        "read-outs: {values:?}"
+    );
+    browser.click("#plot-angle .u-legend .u-series:nth-child(3)").await;
+    let hidden = browser
+        .eval(
+            "return document.querySelector('#plot-angle .u-legend .u-series:nth-child(3)').classList.contains('u-off')",
+        )
+        .await;
+    assert_eq!(hidden, true, "a click on a legend entry hides its signal");
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}

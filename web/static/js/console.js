@@ -501,10 +501,12 @@ function onSamples(frame) {
   if (t[0] < lastT) { liveWindow.clear(); liveMarkers = []; } // a new run restarts its clock
   const columns = COLUMNS.map((c) => frame[c] || []);
   const values = new Array(COLUMNS.length);
+  // The rig at rest comes 20 times a second: every reading is drawn; a run's ticks are thinned.
+  const thin = frame.run_id === null || frame.run_id === undefined ? 1 : decimation;
   for (let i = 0; i < t.length; i += 1) {
     live.samplesReceived += 1;
     skip += 1;
-    if (skip < decimation) continue;
+    if (skip < thin) continue;
     skip = 0;
     for (let c = 0; c < COLUMNS.length; c += 1) values[c] = columns[c][i];
     liveWindow.push(t[i], values);
