@@ -7,11 +7,11 @@
 //!
 //! `cargo bench -p muscle-lab --bench large_run`
 
-use std::io::BufRead;
-use std::process::{Command, Stdio};
 use std::time::Instant;
 
 use futures_util::StreamExt;
+
+mod common;
 use serde_json::{Value, json};
 
 const HOUR_SAMPLES: u64 = 3_600_000;
@@ -94,19 +94,10 @@ async fn main() {
     let started = Instant::now();
     let id = archive_an_hour(dir.path()).await;
     let archived_s = started.elapsed().as_secs_f64();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
-        .args(["--bind", "127.0.0.1:0", "--data-dir"])
-        .arg(dir.path())
-        .env("RUST_LOG", "error")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let listening: Value = serde_json::from_str(&line).unwrap();
-    let base = format!("http://{}", listening["listening"].as_str().unwrap());
+    let server = common::BenchServer::start(dir.path(), &[]);
+    let base = server.base.clone();
     let client = reqwest::Client::new();
-    let pid = child.id();
+    let pid = server.pid();
     // Idle: after the server has answered a first request and settled.
     let _ = client.get(format!("{base}/api/v1/runs/{id}")).send().await.unwrap().bytes().await;
     tokio::time::sleep(std::time::Duration::from_secs(1)).await;
@@ -122,8 +113,7 @@ async fn main() {
     ] {
         figures.push(measure(&client, &base, pid, idle_kb, &path).await);
     }
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(server);
     let report = json!({"run_samples": HOUR_SAMPLES, "archived_in_s": archived_s,
                         "idle_rss_mb": idle_kb as f64 / 1024.0, "requests": figures});
     println!("{}", serde_json::to_string_pretty(&report).unwrap());

@@ -6,11 +6,11 @@
 //!
 //! `cargo bench -p muscle-lab --bench load` (`VIEWERS=… SIMULATIONS=…` change the counts)
 
-use std::io::BufRead;
-use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
+
+mod common;
 use serde_json::{Value, json};
 
 fn count_env(name: &str, default: usize) -> usize {
@@ -65,18 +65,9 @@ async fn main() {
     let viewers = count_env("VIEWERS", 1000);
     let simulations = count_env("SIMULATIONS", 200);
     let dir = tempfile::tempdir().unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
-        .args(["--bind", "127.0.0.1:0", "--data-dir"])
-        .arg(dir.path())
-        .env("RUST_LOG", "error")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let listening: Value = serde_json::from_str(&line).unwrap();
-    let base = format!("http://{}", listening["listening"].as_str().unwrap());
-    let pid = child.id();
+    let server = common::BenchServer::start(dir.path(), &[]);
+    let base = server.base.clone();
+    let pid = server.pid();
     let client = reqwest::Client::new();
     let get = |path: String| {
         let client = client.clone();
@@ -168,7 +159,6 @@ async fn main() {
         "server_idle_rss_mb": idle_kb as f64 / 1024.0,
         "server_peak_rss_mb": peak_kb as f64 / 1024.0,
     });
-    let _ = child.kill();
-    let _ = child.wait();
+    drop(server);
     println!("{}", serde_json::to_string_pretty(&report).unwrap());
 }

@@ -7,39 +7,24 @@
 //!
 //! `cargo bench -p muscle-lab --bench server`
 
-use std::io::BufRead;
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use futures_util::StreamExt;
 use serde_json::{Value, json};
 
+mod common;
+
 struct Server {
-    child: Child,
+    /// Kept for its drop, which ends the server.
+    _inner: common::BenchServer,
     base: String,
     _dir: tempfile::TempDir,
 }
 
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
 fn start() -> Server {
     let dir = tempfile::tempdir().unwrap();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
-        .args(["--bind", "127.0.0.1:0", "--data-dir"])
-        .arg(dir.path())
-        .env("RUST_LOG", "error")
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let listening: Value = serde_json::from_str(&line).unwrap();
-    Server { child, base: format!("http://{}", listening["listening"].as_str().unwrap()), _dir: dir }
+    let inner = common::BenchServer::start(dir.path(), &[]);
+    Server { base: inner.base.clone(), _inner: inner, _dir: dir }
 }
 
 async fn json(client: &reqwest::Client, url: String) -> Value {

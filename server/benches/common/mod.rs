@@ -1,0 +1,46 @@
+//! What the server benchmarks share: the real `muscle-lab` (release) started over a data folder
+//! on an ephemeral port, killed on drop.
+
+// Each bench compiles this module on its own and uses a part of it.
+#![allow(dead_code)]
+
+use std::io::BufRead;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+/// A running server and its base URL.
+pub struct BenchServer {
+    pub child: Child,
+    pub base: String,
+}
+
+impl BenchServer {
+    /// Starts the server over `data_dir` with `args` added, and waits until it listens.
+    pub fn start(data_dir: &Path, args: &[&str]) -> BenchServer {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
+            .args(["--bind", "127.0.0.1:0", "--data-dir"])
+            .arg(data_dir)
+            .args(args)
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("the server starts");
+        let mut line = String::new();
+        let stdout = child.stdout.take().expect("piped stdout");
+        std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
+        let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
+        let base = format!("http://{}", listening["listening"].as_str().expect("an address"));
+        BenchServer { child, base }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for BenchServer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
