@@ -48,8 +48,10 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
         match connect(&endpoint, &rig.name).await {
             Ok(client) => {
                 tracing::info!("rig {}: connected to {endpoint}", rig.name);
-                serve_connection(&rig, &archive, client).await;
-                tracing::warn!("rig {}: lost its core", rig.name);
+                match serve_connection(&rig, &archive, client).await {
+                    Ended::Lost => tracing::warn!("rig {}: lost its core", rig.name),
+                    Ended::Reclaim => tracing::debug!("rig {}: saying hello again to take control", rig.name),
+                }
             }
             Err(e) => {
                 rig.state.lock().await.last_error = Some(e.to_string());
@@ -103,7 +105,15 @@ async fn connect(endpoint: &str, name: &str) -> anyhow::Result<Client> {
     Err(anyhow::anyhow!("cannot connect to {endpoint}: {}", last.map(|e| e.to_string()).unwrap_or_default()))
 }
 
-async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Client) {
+/// Why a connection ended.
+enum Ended {
+    /// The core went away (or the bridge did).
+    Lost,
+    /// This server only observed; it leaves to say hello again and take control if it is free.
+    Reclaim,
+}
+
+async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Client) -> Ended {
     let (cmd_tx, cmd_rx) = std::sync::mpsc::channel();
     let (msg_tx, mut msg_rx) = mpsc::unbounded_channel();
     {
@@ -131,17 +141,17 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     let reclaim = observing && matches!(rig.source, RigSource::Remote { .. });
     let reclaim_at = tokio::time::sleep(RECLAIM_EVERY);
     tokio::pin!(reclaim_at);
-    loop {
+    let ended = loop {
         tokio::select! {
             message = msg_rx.recv() => match message {
                 Some(message) => on_message(rig, archive, &mut pending, message).await,
-                None => break,
+                None => break Ended::Lost,
             },
             _ = flush.tick() => pending.flush(rig, archive).await,
-            _ = &mut reclaim_at, if reclaim => break,
+            _ = &mut reclaim_at, if reclaim => break Ended::Reclaim,
         }
         alive.beat();
-    }
+    };
     *rig.commands.lock().expect("not poisoned") = None;
     drop(cmd_tx);
     let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
@@ -155,6 +165,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
         drop(state);
         end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost, None).await;
     }
+    ended
 }
 
 async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, message: CoreMessage) {
