@@ -172,46 +172,68 @@ pub async fn csv_of(samples: Vec<Sample>, mut out: BodyWriter) {
     let _ = out.send().await;
 }
 
+/// Why a streamed body stopped early.
+enum Stopped {
+    /// The client left: nothing more to do.
+    Gone,
+    /// The archive failed: the body ends with an error, so the client sees a broken download.
+    Archive(sqlx::Error),
+}
+
+impl From<ClientGone> for Stopped {
+    fn from(_: ClientGone) -> Stopped {
+        Stopped::Gone
+    }
+}
+
+impl From<sqlx::Error> for Stopped {
+    fn from(e: sqlx::Error) -> Stopped {
+        Stopped::Archive(e)
+    }
+}
+
+/// Ends a body that stopped early the way its cause calls for.
+async fn end(result: Result<(), Stopped>, out: BodyWriter) {
+    if let Err(Stopped::Archive(e)) = result {
+        out.fail(format!("the archive failed mid-download: {e}")).await;
+    }
+}
+
 /// Streams the span as CSV with a header row, in the report's units (one pass).
 pub async fn csv(archive: Archive, request: SamplesRequest, mut out: BodyWriter) {
-    series::csv_header(out.buffer());
-    let result: Result<(), String> = async {
-        let mut cursor =
-            SpanCursor::new(&archive, request.run_id, request.rate_hz, request.span).await.map_err(text)?;
-        while let Some(chunk) = cursor.next().await.map_err(text)? {
-            for s in &chunk {
-                series::csv_row(out.buffer(), s);
-            }
-            out.maybe_send().await.map_err(|_| "gone".to_string())?;
+    let result = async {
+        series::csv_header(out.buffer());
+        let mut cursor = SpanCursor::new(&archive, request.run_id, request.rate_hz, request.span).await?;
+        while let Some(chunk) = cursor.next().await? {
+            chunk.iter().for_each(|s| series::csv_row(out.buffer(), s));
+            out.maybe_send().await?;
         }
-        out.send().await.map_err(|_| "gone".to_string())
+        Ok(out.send().await?)
     }
     .await;
-    if let Err(e) = result {
-        out.fail(e).await;
-    }
+    end(result, out).await;
 }
 
 /// Streams the span at full resolution as columnar JSON: one pass over the span per column, so
 /// memory stays one chunk whatever the span's length.
 pub async fn json_full(archive: Archive, request: SamplesRequest, mut out: BodyWriter) {
-    let result: Result<(), String> = async {
+    let result = async {
         let mut returned = 0u64;
         out.buffer().push(b'{');
         for (column, (name, value)) in series::SERIES.iter().enumerate() {
-            write!(out.buffer(), "\"{name}\":[").map_err(text)?;
-            let mut cursor =
-                SpanCursor::new(&archive, request.run_id, request.rate_hz, request.span).await.map_err(text)?;
+            out.buffer().extend_from_slice(format!("\"{name}\":[").as_bytes());
+            let mut cursor = SpanCursor::new(&archive, request.run_id, request.rate_hz, request.span).await?;
             let mut count = 0u64;
-            while let Some(chunk) = cursor.next().await.map_err(text)? {
+            while let Some(chunk) = cursor.next().await? {
                 for s in &chunk {
                     if count > 0 {
                         out.buffer().push(b',');
                     }
-                    serde_json::to_writer(&mut *out.buffer(), &value(s)).map_err(text)?;
+                    // Writing a number into a Vec cannot fail.
+                    let _ = serde_json::to_writer(&mut *out.buffer(), &value(s));
                     count += 1;
                 }
-                out.maybe_send().await.map_err(|_| "gone".to_string())?;
+                out.maybe_send().await?;
             }
             out.buffer().extend_from_slice(b"],");
             if column == 0 {
@@ -223,12 +245,10 @@ pub async fn json_full(archive: Archive, request: SamplesRequest, mut out: BodyW
         // The object's remaining members: the tail's text without its opening brace.
         let tail = tail.to_string();
         out.buffer().extend_from_slice(&tail.as_bytes()[1..]);
-        out.send().await.map_err(|_| "gone".to_string())
+        Ok(out.send().await?)
     }
     .await;
-    if let Err(e) = result {
-        out.fail(e).await;
-    }
+    end(result, out).await;
 }
 
 /// The span downsampled to at most `max_points` samples in one pass, keeping each time bucket's
@@ -247,8 +267,4 @@ pub async fn downsampled(
     }
     let seen = sampler.seen();
     Ok((sampler.finish(), seen))
-}
-
-fn text(e: impl std::fmt::Display) -> String {
-    e.to_string()
 }
