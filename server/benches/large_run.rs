@@ -32,20 +32,7 @@ fn reset_peak(pid: u32) {
 async fn archive_an_hour(dir: &std::path::Path) -> i64 {
     let archive = muscle_lab::archive::Archive::open(dir).await.unwrap();
     let spec = json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 3600});
-    let id = archive
-        .create_run(muscle_lab::archive::NewRun {
-            rig: None,
-            muscle: "rub-125",
-            mode: "simulate",
-            spec: &spec,
-            controller_kind: Some("pi"),
-            reference_kind: "sine",
-            rate_hz: 1000.0,
-            status: muscle_lab::status::RunStatus::Running,
-            batch_id: None,
-        })
-        .await
-        .unwrap();
+    let id = common::record_run(&archive, &spec).await;
     let batch = 100_000u64;
     for start in (0..HOUR_SAMPLES).step_by(batch as usize) {
         let samples: Vec<rt_core::experiment::Sample> = (start..start + batch)

@@ -157,20 +157,7 @@ async fn ingest() -> Value {
     let dir = tempfile::tempdir().unwrap();
     let archive = muscle_lab::archive::Archive::open(dir.path()).await.unwrap();
     let spec = json!({});
-    let id = archive
-        .create_run(muscle_lab::archive::NewRun {
-            rig: None,
-            muscle: "rub-125",
-            mode: "simulate",
-            spec: &spec,
-            controller_kind: None,
-            reference_kind: "step",
-            rate_hz: 1000.0,
-            status: muscle_lab::status::RunStatus::Running,
-            batch_id: None,
-        })
-        .await
-        .unwrap();
+    let id = common::record_run(&archive, &spec).await;
     let total = 1_000_000usize;
     let batch = 250;
     let start = Instant::now();

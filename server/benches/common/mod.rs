@@ -44,3 +44,21 @@ impl Drop for BenchServer {
         let _ = self.child.wait();
     }
 }
+
+/// Records a running simulated RUB-125 run at 1 kHz described by `spec`, to fill with samples.
+pub async fn record_run(archive: &muscle_lab::archive::Archive, spec: &serde_json::Value) -> i64 {
+    archive
+        .create_run(muscle_lab::archive::NewRun {
+            rig: None,
+            muscle: "rub-125",
+            mode: "simulate",
+            spec,
+            controller_kind: spec["controller"]["kind"].as_str(),
+            reference_kind: spec["reference"]["kind"].as_str().unwrap_or("step"),
+            rate_hz: 1000.0,
+            status: muscle_lab::status::RunStatus::Running,
+            batch_id: None,
+        })
+        .await
+        .expect("a run is recorded")
+}
