@@ -83,7 +83,7 @@ async fn main() {
     let archived_s = started.elapsed().as_secs_f64();
     let server = common::BenchServer::start(dir.path(), &[]);
     let base = server.base.clone();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let pid = server.pid();
     // Idle: after the server has answered a first request and settled.
     let _ = client.get(format!("{base}/api/v1/runs/{id}")).send().await.unwrap().bytes().await;

@@ -39,9 +39,11 @@ struct Viewer {
     saw_end: bool,
 }
 
-async fn watch(url: String, run_id: std::sync::Arc<tokio::sync::OnceCell<i64>>) -> Viewer {
+async fn watch(url: String, token: String, run_id: std::sync::Arc<tokio::sync::OnceCell<i64>>) -> Viewer {
     let mut viewer = Viewer::default();
-    let Ok((mut ws, _)) = tokio_tungstenite::connect_async(&url).await else { return viewer };
+    let Ok((mut ws, _)) = tokio_tungstenite::connect_async(common::ws_request(&url, &token)).await else {
+        return viewer;
+    };
     while let Ok(Some(Ok(message))) = tokio::time::timeout(Duration::from_secs(20), ws.next()).await {
         let Ok(text) = message.into_text() else { continue };
         if text.starts_with("{\"count\":") {
@@ -68,7 +70,7 @@ async fn main() {
     let server = common::BenchServer::start(dir.path(), &[]);
     let base = server.base.clone();
     let pid = server.pid();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let get = |path: String| {
         let client = client.clone();
         let base = base.clone();
@@ -84,7 +86,7 @@ async fn main() {
     let ws_url = format!("{}/api/v1/rigs/sim/live?fps=30", base.replacen("http", "ws", 1));
     let mut watching = Vec::with_capacity(viewers);
     for _ in 0..viewers {
-        watching.push(tokio::spawn(watch(ws_url.clone(), run_id.clone())));
+        watching.push(tokio::spawn(watch(ws_url.clone(), server.token.clone(), run_id.clone())));
     }
     tokio::time::sleep(Duration::from_secs(3)).await;
 

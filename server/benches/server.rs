@@ -18,13 +18,14 @@ struct Server {
     /// Kept for its drop, which ends the server.
     _inner: common::BenchServer,
     base: String,
+    token: String,
     _dir: tempfile::TempDir,
 }
 
 fn start() -> Server {
     let dir = tempfile::tempdir().unwrap();
     let inner = common::BenchServer::start(dir.path(), &[]);
-    Server { base: inner.base.clone(), _inner: inner, _dir: dir }
+    Server { base: inner.base.clone(), token: inner.token.clone(), _inner: inner, _dir: dir }
 }
 
 async fn json(client: &reqwest::Client, url: String) -> Value {
@@ -75,7 +76,7 @@ async fn fan_out(client: &reqwest::Client, s: &Server, clients: usize) -> Value 
     let ws_url = format!("{}/api/v1/rigs/sim/live", s.base.replacen("http", "ws", 1));
     let mut sockets = Vec::new();
     for _ in 0..clients {
-        sockets.push(tokio_tungstenite::connect_async(&ws_url).await.unwrap().0);
+        sockets.push(tokio_tungstenite::connect_async(common::ws_request(&ws_url, &s.token)).await.unwrap().0);
     }
     let duration = 5.0;
     let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi_ff"},
@@ -179,8 +180,8 @@ async fn ingest() -> Value {
 
 #[tokio::main]
 async fn main() {
-    let client = reqwest::Client::new();
     let server = start();
+    let client = common::client(&server.token);
     wait_rig(&client, &server).await;
     let mut report = serde_json::Map::new();
     report.insert("archive_ingest".into(), ingest().await);

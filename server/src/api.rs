@@ -16,6 +16,8 @@ use serde_json::{Value, json};
 
 use crate::AppState;
 use crate::archive::{RigParameters, RunFilter, RunRecord};
+use crate::auth::lease::LeaseKind;
+use crate::auth::routes::Caller;
 use crate::error::{ApiError, ApiResult};
 use crate::openapi::{
     BatchCreated, BatchList, BatchRun, BatchStatus, CommandSent, GainChange, GainsChanged, Presets, RigCommand,
@@ -67,7 +69,7 @@ fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
 pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
     let mut rigs = Vec::new();
     for rig in state.rigs.values() {
-        rigs.push(rig.describe().await);
+        rigs.push(describe(&state, rig).await);
     }
     Json(RigList { rigs })
 }
@@ -83,7 +85,15 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
     )
 )]
 pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
-    Ok(Json(rig(&state, &name)?.describe().await))
+    let rig = rig(&state, &name)?;
+    Ok(Json(describe(&state, &rig).await))
+}
+
+/// A rig as the API shows it: the supervisor's view and who holds its lease.
+async fn describe(state: &AppState, rig: &RigHandle) -> Value {
+    let mut described = rig.describe().await;
+    described["lease"] = json!(state.leases.current(&rig.name));
+    described
 }
 
 #[utoipa::path(
@@ -105,10 +115,12 @@ pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) ->
 )]
 pub async fn put_gains(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Path(name): Path<String>,
     Body(body): Body,
 ) -> ApiResult<Json<GainsChanged>> {
     let rig = rig(&state, &name)?;
+    state.leases.claim(&name, &caller, LeaseKind::Request)?;
     let mut body = body;
     let assumptions = preflight::Assumptions::take_from(&mut body)?;
     let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
@@ -149,6 +161,7 @@ pub async fn put_gains(
 )]
 pub async fn rig_command(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Path((name, command)): Path<(String, String)>,
 ) -> ApiResult<Json<CommandSent>> {
     let rig = rig(&state, &name)?;
@@ -158,6 +171,10 @@ pub async fn rig_command(
         "clear-trip" => (RigCommand::ClearTrip, ClientMessage::ClearTrip),
         other => return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip)"))),
     };
+    // E-STOP is never gated, by role or by lease; a stop or clear-trip is the lease holder's.
+    if command != RigCommand::Estop {
+        state.leases.claim(&name, &caller, LeaseKind::Request)?;
+    }
     // The answer says what the core did: its acknowledgement, or why not (409, 503).
     rig.request(message).await?;
     Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true }))
@@ -330,6 +347,7 @@ pub async fn presets() -> Json<Presets> {
 )]
 pub async fn post_experiment(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Body(mut body): Body,
 ) -> ApiResult<(StatusCode, Json<RunCreated>)> {
     let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
@@ -339,7 +357,7 @@ pub async fn post_experiment(
         Some("simulate") => {
             let (spec, config) = simulate::prepare(&body)?;
             let ticket = state.simulations.admit(&state.archive, &[&config])?.pop().expect("one ticket a run");
-            let run_id = simulate::create(&state.archive, &body, &spec, &config, None).await?;
+            let run_id = simulate::create(&state.archive, &body, &spec, &config, None, &caller.name).await?;
             let queue = state.simulations.clone();
             tokio::spawn(simulate::run_on_worker(state.archive.clone(), queue, ticket, run_id, config));
             run_id
@@ -350,6 +368,8 @@ pub async fn post_experiment(
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
             let rig = rig(&state, name)?;
+            // One operator per rig: the launch takes the rig's lease, or is refused naming its holder.
+            state.leases.claim(name, &caller, LeaseKind::Request)?;
             let assumptions = preflight::Assumptions::take_from(&mut body)?;
             let description = rig.description().await;
             let description =
@@ -368,7 +388,7 @@ pub async fn post_experiment(
             let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
             checked.enforce("the launch", &assumptions.acknowledge)?;
             let event = checked.event("launch", &assumptions.acknowledge);
-            rig.launch(&state.archive, &body, spec, config, Some(event)).await?
+            rig.launch(&state.archive, &body, spec, config, Some(event), &caller.name).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
@@ -675,9 +695,10 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
 )]
 pub async fn post_batch(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Body(body): Body,
 ) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
-    let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations).await?;
+    let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations, &caller.name).await?;
     Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id })))
 }
 

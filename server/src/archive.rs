@@ -127,6 +127,8 @@ pub struct NewRun<'a> {
     pub rate_hz: f64,
     pub status: RunStatus,
     pub batch_id: Option<i64>,
+    /// Who launched it (a user name, or `token:NAME`).
+    pub launched_by: Option<&'a str>,
 }
 
 /// A run as the API shows it.
@@ -156,6 +158,8 @@ pub struct RunRecord {
     pub tags: Vec<String>,
     pub sample_count: i64,
     pub batch_id: Option<i64>,
+    /// Who launched it: a user name, or `token:NAME` (null for runs from before accounts).
+    pub launched_by: Option<String>,
 }
 
 /// Parameters saved as a rig's own, as the API shows them.
@@ -208,6 +212,7 @@ impl Archive {
             .busy_timeout(std::time::Duration::from_secs(5));
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
+        crate::auth::migrate_sessions(&pool).await?;
         Ok(Archive { pool, dir: dir.to_path_buf() })
     }
 
@@ -238,8 +243,8 @@ impl Archive {
         let started = (run.status == RunStatus::Running).then(|| now.clone());
         let row = sqlx::query(
             "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
-                               rate_hz, created_at, started_at, status, batch_id)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                               rate_hz, created_at, started_at, status, batch_id, launched_by)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
         .bind(run.rig)
         .bind(run.muscle)
@@ -253,6 +258,7 @@ impl Archive {
         .bind(started)
         .bind(run.status)
         .bind(run.batch_id)
+        .bind(run.launched_by)
         .fetch_one(&self.pool)
         .await?;
         row.try_get(0)
@@ -532,7 +538,7 @@ pub struct BatchSummary {
 
 const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, end_detail, spec, controller_kind, reference_kind, \
     (SELECT COUNT(*) FROM events e WHERE e.run_id = runs.id AND e.kind = 'gains_applied') AS gain_changes, \
-    software_version, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id";
+    software_version, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id, launched_by";
 
 fn json_column(row: &sqlx::sqlite::SqliteRow, name: &str) -> serde_json::Value {
     row.get::<Option<String>, _>(name)
@@ -549,6 +555,7 @@ fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
         status: row.get("status"),
         end_reason: row.get("end_reason"),
         end_detail: row.get("end_detail"),
+        launched_by: row.get("launched_by"),
         gain_changes: row.get("gain_changes"),
         spec: json_column(row, "spec"),
         controller_kind: row.get("controller_kind"),

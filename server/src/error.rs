@@ -21,6 +21,15 @@ pub enum ApiError {
     Unsafe { detail: String, preflight: Box<serde_json::Value> },
     #[error("{detail}")]
     Conflict { detail: String, running_run: Option<i64> },
+    /// Nobody signed in, or a token that is unknown, revoked or expired: 401.
+    #[error("{0}")]
+    Unauthorized(String),
+    /// Signed in with too little role, or a cross-site request: 403.
+    #[error("{0}")]
+    Forbidden(String),
+    /// Another user holds the rig's lease: 409 naming them in `holder`.
+    #[error("{detail}")]
+    Held { detail: String, holder: String },
     #[error("{0}")]
     Unavailable(String),
     /// Too much work queued: 429 with `Retry-After`.
@@ -118,6 +127,11 @@ impl IntoResponse for ApiError {
             ApiError::Conflict { running_run, .. } => {
                 (StatusCode::CONFLICT, "Conflict", json!({ "running_run": running_run }))
             }
+            ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, "Not signed in", json!({})),
+            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "Forbidden", json!({})),
+            ApiError::Held { holder, .. } => {
+                (StatusCode::CONFLICT, "The rig is controlled by another user", json!({ "holder": holder }))
+            }
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "Rig unavailable", json!({})),
             ApiError::TooBusy { retry_after_s, .. } => {
                 (StatusCode::TOO_MANY_REQUESTS, "Too much work queued", json!({ "retry_after_s": retry_after_s }))
@@ -145,6 +159,12 @@ impl IntoResponse for ApiError {
         let headers = response.headers_mut();
         headers
             .insert(axum::http::header::CONTENT_TYPE, axum::http::HeaderValue::from_static("application/problem+json"));
+        if let ApiError::Unauthorized(_) = &self {
+            headers.insert(
+                axum::http::header::WWW_AUTHENTICATE,
+                axum::http::HeaderValue::from_static("Bearer realm=\"muscle-lab\""),
+            );
+        }
         if let ApiError::TooBusy { retry_after_s, .. } = &self {
             headers.insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from(*retry_after_s));
         }

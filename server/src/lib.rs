@@ -6,6 +6,7 @@
 
 pub mod api;
 pub mod archive;
+pub mod auth;
 pub mod download;
 pub mod error;
 pub mod live;
@@ -22,6 +23,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use anyhow::Context;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use utoipa::OpenApi;
@@ -43,16 +45,62 @@ pub struct AppState {
     pub simulations: Arc<simulate::SimQueue>,
     /// The live WebSocket's places.
     pub viewers: Arc<live::Seats>,
+    /// Users, tokens and sign-in codes.
+    pub accounts: auth::Accounts,
+    /// Who controls each rig.
+    pub leases: Arc<auth::lease::Leases>,
+    /// The names and origins this server answers to.
+    pub security: Arc<auth::guard::Security>,
+}
+
+impl AppState {
+    /// The state over `archive` and `rigs`, with `workers` simulation workers.
+    pub fn new(
+        archive: Archive,
+        rigs: BTreeMap<String, Arc<RigHandle>>,
+        workers: usize,
+        limits: simulate::Limits,
+        security: auth::guard::Security,
+        lease_timeout: std::time::Duration,
+    ) -> AppState {
+        AppState {
+            accounts: auth::Accounts::new(archive.pool.clone()),
+            archive,
+            rigs: Arc::new(rigs),
+            simulations: simulate::SimQueue::new(workers, limits),
+            viewers: live::Seats::new(limits.max_viewers),
+            leases: Arc::new(auth::lease::Leases::new(lease_timeout)),
+            security: Arc::new(security),
+        }
+    }
 }
 
 /// The server's configuration, from the command line.
-#[derive(Debug, Clone)]
+#[derive(Clone)]
 pub struct Config {
     pub data_dir: PathBuf,
     /// `NAME=tcp://HOST:PORT` rigs; when empty, a simulated RUB-125 rig named `sim` is supervised.
     pub remote_rigs: Vec<(String, String)>,
     /// What the server admits.
     pub limits: simulate::Limits,
+    /// The URLs people reach the server at (`--public-url`): their hosts and origins are accepted
+    /// beside the loopback names.
+    pub public_urls: Vec<url::Url>,
+    /// Serve HTTPS with this (from `--tls-cert` and `--tls-key`, see [`load_tls`]); cookies are then
+    /// `Secure`.
+    pub tls: Option<axum_server::tls_rustls::RustlsConfig>,
+    /// Silence after which a rig's lease lapses.
+    pub lease_timeout: std::time::Duration,
+}
+
+/// Reads a PEM certificate chain and private key for HTTPS.
+pub async fn load_tls(
+    cert: &std::path::Path,
+    key: &std::path::Path,
+) -> anyhow::Result<axum_server::tls_rustls::RustlsConfig> {
+    axum_server::tls_rustls::RustlsConfig::from_pem_file(cert, key)
+        .await
+        .with_context(|| format!("reading --tls-cert {} and --tls-key {}", cert.display(), key.display()))
 }
 
 /// The REST API under `/api/v1`, every route registered once: this one `OpenApiRouter` is both the
@@ -76,18 +124,36 @@ pub fn api() -> OpenApiRouter<AppState> {
         .routes(routes!(api::get_batch))
         .routes(routes!(api::post_analysis))
         .routes(routes!(api::compare))
+        .routes(routes!(auth::routes::get_lease, auth::routes::take_lease, auth::routes::release_lease))
+        .routes(routes!(auth::routes::sign_in, auth::routes::who_am_i, auth::routes::sign_out))
+        .routes(routes!(auth::routes::list_users, auth::routes::add_user))
+        .routes(routes!(auth::routes::change_user))
+        .routes(routes!(auth::routes::list_tokens, auth::routes::create_token))
+        .routes(routes!(auth::routes::revoke_token))
+        .routes(routes!(auth::routes::list_audit))
         .routes(routes!(openapi::openapi_json))
         .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
     OpenApiRouter::with_openapi(openapi::ApiDoc::openapi()).nest("/api/v1", v1)
 }
 
-/// The router: pages, static assets and the API.
+/// The router: pages, static assets and the API, behind the guards of `auth::guard` (Host and
+/// Origin on everything, sign-in on pages, the access policy and audit log on the API) and the
+/// session cookie (HttpOnly, SameSite=Strict, Secure under TLS; sessions in the archive's SQLite).
 pub fn app(state: AppState, static_dir: PathBuf) -> Router {
+    use axum::middleware::from_fn_with_state;
     let (api, _document) = api().split_for_parts();
+    let sessions = tower_sessions::SessionManagerLayer::new(auth::session_store(&state.archive.pool))
+        .with_name("muscle_lab_session")
+        .with_http_only(true)
+        .with_same_site(tower_sessions::cookie::SameSite::Strict)
+        .with_secure(state.security.tls)
+        .with_expiry(tower_sessions::Expiry::OnInactivity(time::Duration::hours(12)));
     Router::new()
-        .merge(pages::router(static_dir))
-        .merge(api)
+        .merge(pages::router(static_dir).route_layer(from_fn_with_state(state.clone(), auth::guard::page_guard)))
+        .merge(api.route_layer(from_fn_with_state(state.clone(), auth::guard::access_guard)))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(sessions)
+        .layer(from_fn_with_state(state.clone(), auth::guard::transport_guard))
         .layer(tower_http::compression::CompressionLayer::new())
         .layer(tower_http::trace::TraceLayer::new_for_http())
         .with_state(state)
@@ -115,16 +181,46 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
         tokio::spawn(rigs::supervise(rig.clone(), archive.clone()));
     }
     let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let state = AppState {
-        archive,
-        rigs: Arc::new(rigs),
-        simulations: simulate::SimQueue::new(workers, config.limits),
-        viewers: live::Seats::new(config.limits.max_viewers),
-    };
+    let address = listener.local_addr()?;
+    let security = auth::guard::Security::new(address.port(), config.tls.is_some(), &config.public_urls);
+    tokio::spawn(auth::delete_expired_sessions(archive.pool.clone()));
+    let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
+    let accounts = state.accounts.clone();
+    let base = base_url(&config, address);
+    // A fresh data folder: an admin, and a one-time sign-in link for them (as Jupyter prints its token).
+    if let Some(url) = auth::bootstrap_admin(&accounts, &base).await? {
+        print_line(&serde_json::json!({"sign_in_url": url, "user": "admin"}).to_string());
+        tracing::info!("first start: sign in as admin at {url} (one-time link, valid 24 h)");
+    }
     let static_dir = static_dir();
-    tracing::info!("listening on http://{}", listener.local_addr()?);
-    axum::serve(listener, app(state, static_dir)).await?;
+    tracing::info!("listening on {base}");
+    let app = app(state, static_dir).into_make_service_with_connect_info::<std::net::SocketAddr>();
+    match &config.tls {
+        Some(tls) => axum_server::from_tcp_rustls(listener.into_std()?, tls.clone())?.serve(app).await?,
+        None => axum::serve(listener, app).await?,
+    }
     Ok(())
+}
+
+/// Where people reach this server: the first `--public-url`, else the address it listens on.
+fn base_url(config: &Config, address: std::net::SocketAddr) -> String {
+    if let Some(url) = config.public_urls.first() {
+        return url.as_str().trim_end_matches('/').to_string();
+    }
+    let scheme = if config.tls.is_some() { "https" } else { "http" };
+    let host = if address.ip().is_unspecified() { "localhost".to_string() } else { address.to_string() };
+    if address.ip().is_unspecified() {
+        format!("{scheme}://{host}:{}", address.port())
+    } else {
+        format!("{scheme}://{host}")
+    }
+}
+
+/// One line on stdout, where scripts read it; a closed stdout is not the server's problem.
+pub fn print_line(line: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    let _ = writeln!(out, "{line}").and_then(|()| out.flush());
 }
 
 /// The `web/static` folder of the source tree the binary was built from.

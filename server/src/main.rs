@@ -1,21 +1,26 @@
-//! The `muscle-lab` binary: parse the command line, then [`muscle_lab::run`]. `muscle-lab rt-core …`
-//! runs the real-time core's own command line (that is how the server spawns its simulated rig's
-//! core from the same executable).
+//! The `muscle-lab` binary: parse the command line, then serve ([`muscle_lab::run`]) or administer
+//! the data folder's accounts (`user add`, `token create`, ...). `muscle-lab rt-core …` runs the
+//! real-time core's own command line (that is how the server spawns its simulated rig's core from
+//! the same executable).
 
+use std::io::{BufRead, IsTerminal};
+use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use clap::Parser;
+use clap::{Parser, Subcommand};
+use muscle_lab::auth::{Accounts, Role, audit};
+use muscle_lab::print_line;
 
 #[derive(Parser)]
 #[command(name = "muscle-lab", version, about = "Muscle Lab console server")]
 struct Cli {
-    /// Address to listen on.
+    /// Address to listen on. Anything but a loopback address needs TLS (or --insecure-http).
     #[arg(long, default_value = "127.0.0.1:8080")]
     bind: String,
     /// Where the archive and sockets live.
-    #[arg(long, default_value = "./data")]
+    #[arg(long, default_value = "./data", global = true)]
     data_dir: PathBuf,
     /// A core running elsewhere, as NAME=tcp://HOST:PORT (repeatable). Without any, the server runs
     /// the built-in simulated RUB-125 rig `sim`.
@@ -33,6 +38,72 @@ struct Cli {
     /// Most live WebSocket clients at once (more get 503).
     #[arg(long, default_value_t = muscle_lab::live::MAX_CLIENTS)]
     max_viewers: usize,
+    /// A URL people reach this server at (repeatable), e.g. https://rig1.lab.example:8443: its host
+    /// is accepted in `Host` and its origin in `Origin`, beside the loopback names.
+    #[arg(long = "public-url", value_name = "URL")]
+    public_urls: Vec<url::Url>,
+    /// PEM certificate chain: serve HTTPS (with --tls-key).
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Serve plain HTTP on a non-loopback address anyway (passwords and tokens then cross the
+    /// network in the clear).
+    #[arg(long)]
+    insecure_http: bool,
+    /// Seconds of silence after which a rig's lease lapses.
+    #[arg(long, default_value_t = 30.0)]
+    lease_timeout_s: f64,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Users of the console.
+    User {
+        #[command(subcommand)]
+        action: UserAction,
+    },
+    /// API tokens for scripts.
+    Token {
+        #[command(subcommand)]
+        action: TokenAction,
+    },
+}
+
+#[derive(Subcommand)]
+enum UserAction {
+    /// Adds a user; the password is prompted for, or read as one line from standard input.
+    Add {
+        name: String,
+        #[arg(long, value_enum)]
+        role: Role,
+    },
+    /// Lists the users as JSON lines.
+    List,
+}
+
+#[derive(Subcommand)]
+enum TokenAction {
+    /// Creates a token and prints `{"token": "..."}` (the only time the secret is shown).
+    Create {
+        #[arg(long)]
+        name: String,
+        #[arg(long, value_enum)]
+        role: Role,
+        /// Days until it expires; without, it lasts until revoked.
+        #[arg(long)]
+        expires_days: Option<u32>,
+        /// The user it acts as (never above their role); without, it acts as `token:NAME`.
+        #[arg(long)]
+        user: Option<String>,
+    },
+    /// Lists the tokens as JSON lines (never their secrets).
+    List,
+    /// Revokes a token at once.
+    Revoke { id: i64 },
 }
 
 fn main() -> ExitCode {
@@ -45,7 +116,16 @@ fn main() -> ExitCode {
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
-    match serve(cli) {
+    let result = tokio::runtime::Runtime::new().context("starting the async runtime").and_then(|runtime| {
+        runtime.block_on(async {
+            match cli.command {
+                Some(Command::User { ref action }) => user(&cli.data_dir, action).await,
+                Some(Command::Token { ref action }) => token(&cli.data_dir, action).await,
+                None => serve(cli).await,
+            }
+        })
+    });
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("muscle-lab: {e:#}");
@@ -54,7 +134,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn serve(cli: Cli) -> anyhow::Result<()> {
+async fn serve(cli: Cli) -> anyhow::Result<()> {
     let mut remote_rigs = Vec::new();
     for rig in &cli.rigs {
         let (name, endpoint) =
@@ -65,18 +145,136 @@ fn serve(cli: Cli) -> anyhow::Result<()> {
         );
         remote_rigs.push((name.to_string(), endpoint.to_string()));
     }
+    anyhow::ensure!(
+        cli.lease_timeout_s.is_finite() && (0.1..=3600.0).contains(&cli.lease_timeout_s),
+        "--lease-timeout-s must be 0.1..=3600"
+    );
+    let tls = match (&cli.tls_cert, &cli.tls_key) {
+        (Some(cert), Some(key)) => Some(muscle_lab::load_tls(cert, key).await?),
+        _ => None,
+    };
     let limits = muscle_lab::simulate::Limits {
         max_queued_runs: cli.max_queued_runs,
         max_queued_samples: cli.max_queued_samples,
         disk_reserve_bytes: cli.disk_reserve_mib.saturating_mul(1 << 20),
         max_viewers: cli.max_viewers,
     };
-    let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs, limits };
-    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-    runtime.block_on(async {
-        let listener =
-            tokio::net::TcpListener::bind(&cli.bind).await.with_context(|| format!("binding {}", cli.bind))?;
-        println!("{}", serde_json::json!({"listening": listener.local_addr()?.to_string()}));
-        muscle_lab::run(config, listener).await
-    })
+    let listener = tokio::net::TcpListener::bind(&cli.bind).await.with_context(|| format!("binding {}", cli.bind))?;
+    let address: SocketAddr = listener.local_addr()?;
+    // Passwords, cookies and tokens must not cross a network in the clear unless asked for.
+    anyhow::ensure!(
+        address.ip().is_loopback() || tls.is_some() || cli.insecure_http,
+        "refusing to serve plain HTTP on {address}, which is not a loopback address: give --tls-cert and \
+         --tls-key, or --insecure-http to accept the risk"
+    );
+    let config = muscle_lab::Config {
+        data_dir: cli.data_dir,
+        remote_rigs,
+        limits,
+        public_urls: cli.public_urls,
+        tls,
+        lease_timeout: std::time::Duration::from_secs_f64(cli.lease_timeout_s),
+    };
+    print_line(&serde_json::json!({"listening": address.to_string()}).to_string());
+    muscle_lab::run(config, listener).await
+}
+
+async fn open(data_dir: &std::path::Path) -> anyhow::Result<(muscle_lab::archive::Archive, Accounts)> {
+    let archive = muscle_lab::archive::Archive::open(data_dir)
+        .await
+        .with_context(|| format!("opening the archive in {}", data_dir.display()))?;
+    let accounts = Accounts::new(archive.pool.clone());
+    Ok((archive, accounts))
+}
+
+/// The audit row of an administration command (who: the operating system's user).
+async fn audit_cli(archive: &muscle_lab::archive::Archive, action: &str, request: serde_json::Value, status: u16) {
+    let entry = audit::Entry {
+        actor: std::env::var("USER").ok().map(|u| format!("os:{u}")),
+        via: "command line".into(),
+        action: action.into(),
+        request: Some(request.to_string()),
+        status,
+        ..audit::Entry::default()
+    };
+    if let Err(e) = audit::record(&archive.pool, &entry).await {
+        eprintln!("muscle-lab: writing the audit log failed: {e}");
+    }
+}
+
+fn read_password() -> anyhow::Result<String> {
+    let stdin = std::io::stdin();
+    if stdin.is_terminal() {
+        // Prompted without echo; piped standard input is read as one line.
+        return rpassword::prompt_password("Password (at least 8 characters): ").context("reading the password");
+    }
+    let mut line = String::new();
+    stdin.lock().read_line(&mut line).context("reading the password from standard input")?;
+    Ok(line.trim_end_matches(['\n', '\r']).to_string())
+}
+
+async fn user(data_dir: &std::path::Path, action: &UserAction) -> anyhow::Result<()> {
+    let (archive, accounts) = open(data_dir).await?;
+    match action {
+        UserAction::Add { name, role } => {
+            let password = read_password()?;
+            let request = serde_json::json!({"name": name, "role": role});
+            match accounts.add_user(name, *role, Some(&password)).await {
+                Ok(user) => {
+                    audit_cli(&archive, "user_add", request, 201).await;
+                    print_line(&serde_json::to_string(&user)?);
+                    Ok(())
+                }
+                Err(e) => {
+                    audit_cli(&archive, "user_add", request, 422).await;
+                    Err(e.into())
+                }
+            }
+        }
+        UserAction::List => {
+            for user in accounts.users().await? {
+                print_line(&serde_json::to_string(&user)?);
+            }
+            Ok(())
+        }
+    }
+}
+
+async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Result<()> {
+    let (archive, accounts) = open(data_dir).await?;
+    match action {
+        TokenAction::Create { name, role, expires_days, user } => {
+            let request = serde_json::json!({"name": name, "role": role, "expires_days": expires_days, "user": user});
+            match accounts.create_token(name, *role, user.as_deref(), *expires_days).await {
+                Ok((_, token)) => {
+                    audit_cli(&archive, "token_create", request, 201).await;
+                    print_line(&serde_json::json!({ "token": token }).to_string());
+                    Ok(())
+                }
+                Err(e) => {
+                    audit_cli(&archive, "token_create", request, 422).await;
+                    Err(e.into())
+                }
+            }
+        }
+        TokenAction::List => {
+            for token in accounts.tokens().await? {
+                print_line(&serde_json::to_string(&token)?);
+            }
+            Ok(())
+        }
+        TokenAction::Revoke { id } => {
+            let revoked = accounts.revoke_token(*id).await?;
+            audit_cli(
+                &archive,
+                "token_revoke",
+                serde_json::json!({"id": id}),
+                if revoked.is_some() { 200 } else { 404 },
+            )
+            .await;
+            let revoked = revoked.with_context(|| format!("no token {id}"))?;
+            print_line(&serde_json::to_string(&revoked)?);
+            Ok(())
+        }
+    }
 }

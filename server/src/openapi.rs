@@ -64,6 +64,7 @@ pub fn document() -> &'static Value {
         close_tagged_variants(&mut document);
         let mut document = serde_json::to_value(document).expect("the document serializes");
         add_links(&mut document);
+        add_security(&mut document);
         document
     });
     &DOCUMENT
@@ -114,6 +115,46 @@ fn add_links(document: &mut Value) {
         assert!(response.is_object(), "no response {status} of {method} {path} to link from");
         for target in targets {
             response["links"][*target] = serde_json::json!({"operationId": target, "parameters": {parameter: value}});
+        }
+    }
+}
+
+/// Who may call each operation, from the one access policy (`auth::policy`): the security schemes
+/// (a bearer token, or the session cookie), each operation's `security` (the scopes are the role it
+/// needs) and its 401 and 403 answers.
+fn add_security(document: &mut Value) {
+    use crate::auth::policy::{Need, RULES};
+    document["components"]["securitySchemes"] = serde_json::json!({
+        "bearer": {"type": "http", "scheme": "bearer", "description": "An API token (`muscle-lab token create`, or the Admin page)"},
+        "session": {"type": "apiKey", "in": "cookie", "name": "muscle_lab_session", "description": "The console's session after signing in"}
+    });
+    let problem = |description: &str| serde_json::json!({"description": description, "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/Problem"}}}});
+    for rule in RULES {
+        let operation = &mut document["paths"][rule.path][rule.method.to_lowercase()];
+        if !operation.is_object() {
+            continue; // the policy test reports it
+        }
+        let roles: Vec<&str> = match rule.need {
+            Need::Public => {
+                operation["security"] = serde_json::json!([]);
+                continue;
+            }
+            Need::Role(role) => vec![role.as_str()],
+            Need::RigCommand => vec!["viewer (estop)", "operator (stop, clear-trip)"],
+        };
+        operation["security"] = serde_json::json!([{"bearer": roles}, {"session": roles}]);
+        let responses = &mut operation["responses"];
+        if responses.get("401").is_none() {
+            responses["401"] = problem("Not signed in, or a token that is unknown, revoked or expired");
+        }
+        if responses.get("403").is_none() {
+            responses["403"] = problem("A role too low for this, or a cross-site request");
+        }
+        let changes_rig = matches!(rule.audit, Some("launch" | "gains" | "rig_command"));
+        if changes_rig {
+            let conflict = &mut responses["409"]["description"];
+            let text = conflict.as_str().unwrap_or("Conflict").to_string();
+            *conflict = Value::String(format!("{text}; or another user controls the rig (holder names them)"));
         }
     }
 }
@@ -179,6 +220,8 @@ pub struct Rig {
     pub restarts: u64,
     pub core_pid: Option<u32>,
     pub last_error: Option<String>,
+    /// Who controls the rig (null when nobody holds its lease).
+    pub lease: Option<crate::auth::lease::LeaseView>,
 }
 
 /// `PUT /rigs/{rig}/gains`: a controller, bare or as `{"controller": ...}` with what the pre-flight
@@ -217,7 +260,7 @@ pub struct GainsChanged {
 }
 
 /// A rig command of `POST /rigs/{rig}/{command}`.
-#[derive(Serialize, ToSchema)]
+#[derive(Serialize, ToSchema, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
 pub enum RigCommand {
     Stop,

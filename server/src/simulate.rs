@@ -29,6 +29,7 @@ pub async fn create(
     spec: &ExperimentSpec,
     config: &ExperimentConfig,
     batch_id: Option<i64>,
+    launched_by: &str,
 ) -> Result<i64, ApiError> {
     Ok(archive
         .create_run(NewRun {
@@ -41,6 +42,7 @@ pub async fn create(
             rate_hz: config.rate_hz,
             status: RunStatus::Running,
             batch_id,
+            launched_by: Some(launched_by),
         })
         .await?)
 }
@@ -307,7 +309,12 @@ pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
 
 /// Starts a batch: validates every description first (nothing runs if one is bad), records the batch
 /// and its runs, then simulates them on all cores in the background.
-pub async fn start_batch(archive: &Archive, request: &Value, queue: &Arc<SimQueue>) -> Result<i64, ApiError> {
+pub async fn start_batch(
+    archive: &Archive,
+    request: &Value,
+    queue: &Arc<SimQueue>,
+    launched_by: &str,
+) -> Result<i64, ApiError> {
     let specs = expand(request)?;
     let grid = request.get("experiments").is_none();
     let mut prepared = Vec::with_capacity(specs.len());
@@ -329,7 +336,7 @@ pub async fn start_batch(archive: &Archive, request: &Value, queue: &Arc<SimQueu
     let batch_id = archive.create_batch(prepared.len() as i64, request).await?;
     let mut runs = Vec::with_capacity(prepared.len());
     for (spec_json, spec, config) in prepared {
-        let run_id = create(archive, &spec_json, &spec, &config, Some(batch_id)).await?;
+        let run_id = create(archive, &spec_json, &spec, &config, Some(batch_id), launched_by).await?;
         runs.push((run_id, config));
     }
     // The batch's status follows its runs (see `archive::BATCH_SELECT`): nothing waits for them.

@@ -4,12 +4,12 @@
 //! system tests' (`tests/`), which run the real binaries.
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
 
 use axum::body::Body;
 use axum::http::{Request, StatusCode, header};
+use muscle_lab::auth::Role;
 use muscle_lab::rigs::{RigHandle, RigSource};
-use muscle_lab::simulate::{Limits, SimQueue};
+use muscle_lab::simulate::Limits;
 use muscle_lab::{AppState, app};
 use serde_json::{Value, json};
 use tower::ServiceExt;
@@ -17,6 +17,8 @@ use tower::ServiceExt;
 /// The router over a fresh archive, with one rig (`sim`) whose core is not connected.
 struct TestApp {
     router: axum::Router,
+    /// An admin token every request carries.
+    token: String,
     _dir: tempfile::TempDir,
 }
 
@@ -25,15 +27,21 @@ impl TestApp {
         let dir = tempfile::tempdir().expect("a temp dir");
         let archive = muscle_lab::archive::Archive::open(dir.path()).await.expect("an archive");
         let rig = RigHandle::new("sim".into(), RigSource::Remote { endpoint: "tcp://127.0.0.1:9".into() });
-        let rigs = Arc::new(BTreeMap::from([("sim".to_string(), rig)]));
-        let viewers = muscle_lab::live::Seats::new(limits.max_viewers);
-        let state = AppState { archive, rigs, simulations: SimQueue::new(1, limits), viewers };
-        TestApp { router: app(state, muscle_lab::static_dir()), _dir: dir }
+        let rigs = BTreeMap::from([("sim".to_string(), rig)]);
+        let security = muscle_lab::auth::guard::Security::new(80, false, &[]);
+        let state = AppState::new(archive, rigs, 1, limits, security, std::time::Duration::from_secs(30));
+        let (_, token) =
+            state.accounts.create_token("contract", Role::Admin, None, None).await.expect("an admin token");
+        TestApp { router: app(state, muscle_lab::static_dir()), token, _dir: dir }
     }
 
     /// The status, content type and JSON body (Null if none) of one request.
     async fn call(&self, method: &str, path: &str, body: Option<Value>) -> (StatusCode, String, Value) {
-        let mut request = Request::builder().method(method).uri(path);
+        let mut request = Request::builder()
+            .method(method)
+            .uri(path)
+            .header(header::HOST, "localhost")
+            .header(header::AUTHORIZATION, format!("Bearer {}", self.token));
         let body = match body {
             Some(json) => {
                 request = request.header(header::CONTENT_TYPE, "application/json");
@@ -134,7 +142,12 @@ async fn sample_requests_are_bounded_before_any_work() {
 async fn pages_that_do_not_exist_are_html_pages_saying_so() {
     let app = TestApp::new(Limits::default()).await;
     for path in ["/nope", "/runs/abc", "/runs/777"] {
-        let request = Request::builder().uri(path).body(Body::empty()).expect("a request");
+        let request = Request::builder()
+            .uri(path)
+            .header(header::HOST, "localhost")
+            .header(header::AUTHORIZATION, format!("Bearer {}", app.token))
+            .body(Body::empty())
+            .expect("a request");
         let response = app.router.clone().oneshot(request).await.expect("an answer");
         assert_eq!(response.status(), StatusCode::NOT_FOUND, "{path}");
         let kind = response.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();

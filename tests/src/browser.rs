@@ -108,6 +108,14 @@ impl Browser {
     }
 
     /// The underlying WebDriver client, for whatever the helpers here do not cover.
+    /// Signs in as the server's first admin with the one-time link it printed, as a technician
+    /// does on a fresh install; the session cookie then carries every page.
+    pub async fn sign_in(&self, server: &crate::Server) {
+        self.goto(&server.sign_in_url()).await;
+        let signed_in = "location.pathname === '/' && !!document.querySelector('#who')";
+        self.wait_until("signed in by the one-time link", signed_in, Duration::from_secs(10)).await;
+    }
+
     pub fn client(&self) -> &Client {
         &self.client
     }

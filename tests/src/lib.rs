@@ -35,8 +35,12 @@ pub fn binary(name: &str) -> PathBuf {
     path
 }
 
-/// Starts `command` and reads the one JSON line both binaries print once they listen.
-fn spawn_listening(mut command: Command) -> (std::process::Child, serde_json::Value) {
+/// The JSON lines a process printed on stdout after its first, as they arrive.
+type Lines = std::sync::Arc<(std::sync::Mutex<Vec<serde_json::Value>>, std::sync::Condvar)>;
+
+/// Starts `command` and reads the one JSON line both binaries print once they listen; a thread
+/// keeps reading what follows (the server's one-time sign-in link) into `Lines`.
+fn spawn_listening(mut command: Command) -> (std::process::Child, serde_json::Value, Lines) {
     use std::io::BufRead;
     let mut child = command
         .stdout(std::process::Stdio::piped())
@@ -44,10 +48,49 @@ fn spawn_listening(mut command: Command) -> (std::process::Child, serde_json::Va
         .spawn()
         .expect("the binary starts");
     let stdout = child.stdout.take().expect("piped stdout");
+    let mut reader = std::io::BufReader::new(stdout);
     let mut line = String::new();
-    std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
+    reader.read_line(&mut line).expect("a listening line");
     let listening = serde_json::from_str(&line).unwrap_or_else(|e| panic!("not a JSON listening line ({e}): {line}"));
-    (child, listening)
+    let lines: Lines = Default::default();
+    let sink = lines.clone();
+    std::thread::spawn(move || {
+        for line in reader.lines().map_while(Result::ok) {
+            if let Ok(value) = serde_json::from_str(&line) {
+                sink.0.lock().expect("lines").push(value);
+                sink.1.notify_all();
+            }
+        }
+    });
+    (child, listening, lines)
+}
+
+/// Creates an API token in `data_dir` with the real command line (`muscle-lab token create`) and
+/// returns its secret.
+pub fn create_token(data_dir: &Path, name: &str, role: &str) -> String {
+    let output = Command::new(binary("muscle-lab"))
+        .arg("--data-dir")
+        .arg(data_dir)
+        .args(["token", "create", "--name", name, "--role", role])
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("muscle-lab token create runs");
+    assert!(output.status.success(), "token create failed: {}", String::from_utf8_lossy(&output.stderr));
+    let line: serde_json::Value = serde_json::from_slice(&output.stdout).expect("one JSON line");
+    line["token"].as_str().expect("a token").to_string()
+}
+
+/// A reqwest client that sends `Authorization: Bearer <token>` on every request.
+pub fn client_with_token(token: &str) -> reqwest::Client {
+    client_builder_with_token(token).build().expect("a client")
+}
+
+/// A reqwest client builder with `Authorization: Bearer <token>` set, for tests that configure more.
+pub fn client_builder_with_token(token: &str) -> reqwest::ClientBuilder {
+    let mut headers = reqwest::header::HeaderMap::new();
+    let value = format!("Bearer {token}").parse().expect("a header value");
+    headers.insert(reqwest::header::AUTHORIZATION, value);
+    reqwest::Client::builder().default_headers(headers)
 }
 
 /// A running `rt-core serve` on a Unix socket in a temporary folder, killed on drop.
@@ -66,7 +109,7 @@ impl Core {
         let socket = dir.path().join("core.sock");
         let mut command = Command::new(binary("rt-core"));
         command.args(["serve", "--socket", socket.to_str().expect("utf-8 path")]).args(args);
-        let (child, listening) = spawn_listening(command);
+        let (child, listening, _) = spawn_listening(command);
         assert!(listening["listening"].is_object(), "unexpected first line: {listening}");
         Core { child, socket, listening, _dir: dir }
     }
@@ -93,11 +136,16 @@ impl Drop for Core {
     }
 }
 
-/// A running `muscle-lab` on an ephemeral port with a temporary data folder, killed on drop.
+/// A running `muscle-lab` on an ephemeral port with a temporary data folder, killed on drop. It
+/// holds an admin API token made with `muscle-lab token create` before it started; `client()`
+/// sends it.
 pub struct Server {
     pub child: std::process::Child,
     pub base: String,
     pub data_dir: PathBuf,
+    /// An admin token for this server's data folder.
+    pub token: String,
+    lines: Lines,
     _dir: Option<tempfile::TempDir>,
 }
 
@@ -128,11 +176,48 @@ impl Server {
     /// Starts the server over an existing data folder on a given address (a restart where the
     /// browser expects it).
     pub fn start_bound(data_dir: &Path, addr: &str) -> Server {
+        Server::spawn(data_dir, addr, &[])
+    }
+
+    fn spawn(data_dir: &Path, addr: &str, args: &[&str]) -> Server {
+        let token = create_token(data_dir, "tests-admin", "admin");
         let mut command = Command::new(binary("muscle-lab"));
-        command.args(["--bind", addr, "--data-dir"]).arg(data_dir).env("RUST_LOG", "warn");
-        let (child, listening) = spawn_listening(command);
+        command.args(["--bind", addr, "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");
+        let (child, listening, lines) = spawn_listening(command);
         let addr = listening["listening"].as_str().expect("an address").to_string();
-        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), _dir: None }
+        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), token, lines, _dir: None }
+    }
+
+    /// A client that acts as this server's admin token.
+    pub fn client(&self) -> reqwest::Client {
+        client_with_token(&self.token)
+    }
+
+    /// A new token of `role` for this server (made with the real command line).
+    pub fn token(&self, name: &str, role: &str) -> String {
+        create_token(&self.data_dir, name, role)
+    }
+
+    /// The one-time sign-in link the server printed on its first start (waits up to 10 s for it).
+    pub fn sign_in_url(&self) -> String {
+        let (lines, arrived) = &*self.lines;
+        let lines = lines.lock().expect("lines");
+        let (lines, _) = arrived
+            .wait_timeout_while(lines, std::time::Duration::from_secs(10), |l| {
+                !l.iter().any(|v| v["sign_in_url"].is_string())
+            })
+            .expect("lines");
+        let line = lines.iter().find(|v| v["sign_in_url"].is_string()).expect("the server printed a sign-in link");
+        line["sign_in_url"].as_str().expect("a string").to_string()
+    }
+
+    /// A WebSocket handshake request for `path` carrying the admin token.
+    pub fn ws_request(&self, path: &str) -> tokio_tungstenite::tungstenite::handshake::client::Request {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut request = self.ws_url(path).into_client_request().expect("a WebSocket URL");
+        let value = format!("Bearer {}", self.token).parse().expect("a header value");
+        request.headers_mut().insert("authorization", value);
+        request
     }
 
     /// The address it listens on (`127.0.0.1:PORT`).
@@ -141,11 +226,7 @@ impl Server {
     }
 
     fn start_in_with(data_dir: &Path, args: &[&str]) -> Server {
-        let mut command = Command::new(binary("muscle-lab"));
-        command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");
-        let (child, listening) = spawn_listening(command);
-        let addr = listening["listening"].as_str().expect("an address").to_string();
-        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), _dir: None }
+        Server::spawn(data_dir, "127.0.0.1:0", args)
     }
 
     pub fn url(&self, path: &str) -> String {

@@ -14,8 +14,8 @@ use system_tests::Server;
 const ENCODINGS: [&str; 4] = ["identity", "gzip", "br", "deflate"];
 
 /// A client that asks for `encoding` alone and decodes it, as a browser does.
-fn decoding_client(encoding: &str) -> reqwest::Client {
-    reqwest::Client::builder()
+fn decoding_client(server: &Server, encoding: &str) -> reqwest::Client {
+    system_tests::client_builder_with_token(&server.token)
         .gzip(encoding == "gzip")
         .brotli(encoding == "br")
         .deflate(encoding == "deflate")
@@ -25,7 +25,12 @@ fn decoding_client(encoding: &str) -> reqwest::Client {
 
 /// The body as sent: the `Content-Encoding` the server chose and the raw bytes, not decoded.
 async fn raw(server: &Server, path: &str, encoding: &str) -> (Option<String>, Vec<u8>) {
-    let client = reqwest::Client::builder().no_gzip().no_brotli().no_deflate().build().expect("a client");
+    let client = system_tests::client_builder_with_token(&server.token)
+        .no_gzip()
+        .no_brotli()
+        .no_deflate()
+        .build()
+        .expect("a client");
     let response =
         client.get(server.url(path)).header(ACCEPT_ENCODING, encoding).send().await.expect("the server answers");
     assert_eq!(response.status(), StatusCode::OK, "GET {path} with {encoding}");
@@ -38,7 +43,7 @@ async fn raw(server: &Server, path: &str, encoding: &str) -> (Option<String>, Ve
 
 /// The body through a client that asks for `encoding` and decodes it; a body cut short fails.
 async fn decoded(server: &Server, path: &str, encoding: &str) -> Vec<u8> {
-    let response = decoding_client(encoding).get(server.url(path)).send().await.expect("the server answers");
+    let response = decoding_client(server, encoding).get(server.url(path)).send().await.expect("the server answers");
     assert_eq!(response.status(), StatusCode::OK, "GET {path} with {encoding}");
     response.bytes().await.unwrap_or_else(|e| panic!("GET {path} with {encoding} stopped short: {e}")).to_vec()
 }
@@ -75,7 +80,7 @@ async fn simulated_run(server: &Server, client: &reqwest::Client, duration_s: f6
 #[tokio::test]
 async fn every_download_arrives_whole_under_every_content_coding() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     // 20 s at 1 kHz: an MCAP of several MB, streamed in many pieces.
     let id = simulated_run(&server, &client, 20.0).await;
     let mcap_path = format!("/api/v1/runs/{id}/mcap");
@@ -133,7 +138,7 @@ async fn every_download_arrives_whole_under_every_content_coding() {
 #[tokio::test]
 async fn a_small_body_naming_a_huge_grid_is_refused_by_its_count() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let axis: Vec<u32> = (0..10_000).collect();
     let body = json!({"base": {"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}},
                       "grid": {"controller.kp": axis, "controller.ki": axis}});
@@ -153,7 +158,7 @@ async fn a_small_body_naming_a_huge_grid_is_refused_by_its_count() {
 #[tokio::test]
 async fn the_live_route_answers_plain_requests_and_unknown_rigs_with_problem_documents() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     for (path, status) in [("/api/v1/rigs/sim/live", 400), ("/api/v1/rigs/nope/live", 404)] {
         let response = client.get(server.url(path)).send().await.expect("an answer");
         assert_eq!(response.status().as_u16(), status, "GET {path}");
@@ -169,7 +174,7 @@ async fn the_live_route_answers_plain_requests_and_unknown_rigs_with_problem_doc
 async fn the_archive_is_readable_by_its_owner_alone() {
     use std::os::unix::fs::PermissionsExt;
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     simulated_run(&server, &client, 0.5).await;
     let mode = |path: &std::path::Path| std::fs::metadata(path).expect("exists").permissions().mode() & 0o777;
     assert_eq!(mode(&server.data_dir), 0o700, "the data folder");
@@ -182,7 +187,7 @@ async fn the_archive_is_readable_by_its_owner_alone() {
 async fn an_interrupted_run_ends_when_its_last_sample_was_taken() {
     let dir = tempfile::tempdir().expect("a temp dir");
     let mut server = Server::start_in(dir.path());
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
                       "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
@@ -225,7 +230,7 @@ fn archive_refuses_samples(data_dir: &std::path::Path) {
 #[tokio::test]
 async fn samples_the_archive_refuses_are_held_then_spilled_and_the_run_stops_safely() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
                       "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 20});
@@ -268,7 +273,7 @@ fn sweep(runs: usize, duration_s: f64) -> Value {
 #[tokio::test]
 async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
     let server = Server::start_with(&["--max-queued-runs", "4"]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     // One run may not cost more than its budget: 3600 s at 10 kHz is 36 M samples.
     let huge = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
                       "duration_s": 3600, "rate_hz": 10000});
@@ -301,7 +306,7 @@ async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
 async fn runs_that_would_not_fit_on_disk_are_refused_up_front() {
     // Keep a petabyte free: no disk here has room for anything more.
     let server = Server::start_with(&["--disk-reserve-mib", "1000000000"]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     for body in [
         json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}),
@@ -324,7 +329,7 @@ async fn a_command_reply_says_what_the_core_did_and_control_is_reclaimed() {
     let holder = rt_core::client::Client::connect(&endpoint, "another console").expect("control");
     assert_eq!(holder.role, rt_core::protocol::Role::Control);
     let server = Server::start_with(&["--rig", &format!("lab={endpoint}")]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     let rig = server.poll(&client, "/api/v1/rigs/lab", Duration::from_secs(10), |r| r["connected"] == true).await;
     assert_eq!(rig["role"], "observer", "the console can tell it only observes: {rig}");
 
@@ -410,7 +415,7 @@ async fn every_start_the_core_refuses_ends_aborted_with_its_reason_at_once() {
     ];
     let endpoint = refusing_core(cases.iter().map(|(refusal, _)| *refusal).collect());
     let server = Server::start_with(&["--rig", &format!("lab={endpoint}")]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.poll(&client, "/api/v1/rigs/lab", Duration::from_secs(10), |r| r["connected"] == true).await;
     let launch = json!({"rig": "lab", "mode": "realtime", "controller": {"kind": "pi"},
                         "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
@@ -443,7 +448,7 @@ async fn every_start_the_core_refuses_ends_aborted_with_its_reason_at_once() {
 #[tokio::test]
 async fn rig_parameters_are_held_to_the_ranges_every_stability_check_applies() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let stiff = json!({"kd_nm_per_rad": 2e4, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
     let (status, problem) = server.put_json(&client, "/api/v1/rigs/sim/parameters", stiff).await;
     assert_eq!((status, &problem["field"]), (StatusCode::UNPROCESSABLE_ENTITY, &json!("kd_nm_per_rad")), "{problem}");
@@ -460,7 +465,7 @@ async fn rig_parameters_are_held_to_the_ranges_every_stability_check_applies() {
 #[tokio::test]
 async fn a_realtime_run_is_marked_running_with_its_start_time() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
                       "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
@@ -477,12 +482,12 @@ async fn a_realtime_run_is_marked_running_with_its_start_time() {
 #[tokio::test]
 async fn live_viewers_past_the_cap_get_503_and_a_place_frees_when_one_leaves() {
     let server = Server::start_with(&["--max-viewers", "2"]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
-    let url = server.ws_url("/api/v1/rigs/sim/live");
-    let first = tokio_tungstenite::connect_async(&url).await.expect("a first viewer").0;
-    let _second = tokio_tungstenite::connect_async(&url).await.expect("a second viewer").0;
-    match tokio_tungstenite::connect_async(&url).await {
+    let ws_path = "/api/v1/rigs/sim/live";
+    let first = tokio_tungstenite::connect_async(server.ws_request(ws_path)).await.expect("a first viewer").0;
+    let _second = tokio_tungstenite::connect_async(server.ws_request(ws_path)).await.expect("a second viewer").0;
+    match tokio_tungstenite::connect_async(server.ws_request(ws_path)).await {
         Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
             assert_eq!(response.status().as_u16(), 503);
             let body = response.body().as_deref().map(String::from_utf8_lossy).unwrap_or_default().to_string();
@@ -494,7 +499,7 @@ async fn live_viewers_past_the_cap_get_503_and_a_place_frees_when_one_leaves() {
     // The server notices the close and gives the place back.
     let deadline = std::time::Instant::now() + Duration::from_secs(5);
     loop {
-        if tokio_tungstenite::connect_async(&url).await.is_ok() {
+        if tokio_tungstenite::connect_async(server.ws_request(ws_path)).await.is_ok() {
             break;
         }
         assert!(std::time::Instant::now() < deadline, "the place never came back");

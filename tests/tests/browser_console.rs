@@ -24,9 +24,10 @@ const LONG: Duration = Duration::from_secs(60);
 /// missing outside CI.
 async fn setup() -> Option<(Server, Browser, reqwest::Client)> {
     let server = Server::start();
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.wait_for_rig(&http).await;
     let browser = Browser::start().await?;
+    browser.sign_in(&server).await;
     Some((server, browser, http))
 }
 
@@ -99,8 +100,9 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let _turn = SERIAL.lock().await;
     let Some((server, browser, http)) = setup().await else { return };
 
-    open_console(&browser, &server).await;
-    // The page's own transfer size, on a first visit with an empty cache.
+    // The page's own transfer size, on a first visit with an empty cache: the console the one-time
+    // sign-in link landed on.
+    browser.wait_until("the first console page loaded", "document.readyState === 'complete'", SHORT).await;
     let sizes = browser
         .eval(
             "const nav = performance.getEntriesByType('navigation')[0];
@@ -116,6 +118,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     );
     assert!(transfer > 10_000.0, "the page, uPlot and the scripts were transferred: {sizes}");
     assert!(transfer < 150_000.0, "the console page stays light: {sizes}");
+    open_console(&browser, &server).await;
 
     // Inline validation, then the report's tables for the rig's muscle (RUB-125).
     browser.fill("#g-kp", "-5").await;
@@ -601,9 +604,10 @@ async fn the_console_says_loudly_when_it_only_observes_the_rig() {
     let endpoint = core.tcp_endpoint().expect("a TCP core");
     let holder = rt_core::client::Client::connect(&endpoint, "another console").expect("control");
     let server = Server::start_with(&["--rig", &format!("sim={endpoint}")]);
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.poll(&http, "/api/v1/rigs/sim", SHORT, |r| r["role"] == "observer").await;
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     browser.goto(&server.url("/")).await;
     browser
         .wait_until(
@@ -658,9 +662,10 @@ async fn when_the_server_goes_away_the_console_says_so_and_an_estop_it_cannot_de
     let _turn = SERIAL.lock().await;
     let dir = tempfile::tempdir().expect("a temp dir");
     let mut server = Server::start_in(dir.path());
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.wait_for_rig(&http).await;
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     open_console(&browser, &server).await;
     let addr = server.addr().to_string();
     // The server dies (as a crash would) while the console is open.
@@ -828,9 +833,10 @@ async fn a_starved_loop_is_flagged_and_every_signal_reads_out_at_the_cursor() {
     let core = system_tests::Core::start(&["--tcp", "127.0.0.1:0", "--rate", "10000"]);
     let endpoint = core.tcp_endpoint().expect("a TCP core");
     let server = Server::start_with(&["--rig", &format!("sim={endpoint}")]);
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.poll(&http, "/api/v1/rigs/sim", SHORT, |r| r["connected"] == true).await;
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     browser.goto(&server.url("/")).await;
     let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
     browser

@@ -11,6 +11,7 @@ async fn the_browser_harness_loads_the_console_and_captures_console_errors() {
     let started = Instant::now();
     let server = Server::start();
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     eprintln!("browser ready after {:?}", started.elapsed());
 
     browser.goto(&server.url("/")).await;

@@ -16,9 +16,10 @@ fn step(duration_s: f64) -> Value {
 #[tokio::test]
 async fn a_realtime_step_streams_live_and_archives_every_sample() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
-    let (mut ws, _) = tokio_tungstenite::connect_async(server.ws_url("/api/v1/rigs/sim/live?fps=30")).await.unwrap();
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(server.ws_request("/api/v1/rigs/sim/live?fps=30")).await.unwrap();
     let (status, body) = server.post_json(&client, "/api/v1/experiments", step(2.0)).await;
     assert_eq!(status, StatusCode::CREATED, "{body}");
     let run_id = body["run_id"].as_i64().unwrap();
@@ -82,7 +83,7 @@ async fn a_realtime_step_streams_live_and_archives_every_sample() {
 #[tokio::test]
 async fn estop_stops_the_run_and_trips_the_rig_until_cleared() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let (_, body) = server.post_json(&client, "/api/v1/experiments", step(10.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
@@ -116,7 +117,7 @@ async fn estop_stops_the_run_and_trips_the_rig_until_cleared() {
 #[tokio::test]
 async fn a_5_by_10_gain_sweep_runs_in_parallel_and_reports_each_run() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let kp: Vec<f64> = (1..=5).map(|i| 20.0 * i as f64).collect();
     let ki: Vec<f64> = (1..=10).map(|i| 150.0 * i as f64).collect();
     let request = json!({"base": {"muscle": "am-02", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3},
@@ -158,7 +159,7 @@ async fn a_5_by_10_gain_sweep_runs_in_parallel_and_reports_each_run() {
 #[tokio::test]
 async fn compare_aligns_two_runs_with_deltas_and_differences() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let mut ids = Vec::new();
     for kind in ["pi", "pi_ff"] {
         let body = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": kind},
@@ -182,7 +183,7 @@ async fn compare_aligns_two_runs_with_deltas_and_differences() {
 #[tokio::test]
 async fn an_mcap_download_holds_every_sample_and_the_metadata() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let body = json!({"mode": "simulate", "muscle": "am-04", "controller": {"kind": "pi"},
                       "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3});
     let (_, created) = server.post_json(&client, "/api/v1/experiments", body).await;
@@ -207,7 +208,7 @@ async fn an_mcap_download_holds_every_sample_and_the_metadata() {
 #[tokio::test]
 async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let base = || json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
     let with = |path: &[&str], value: Value| {
@@ -260,7 +261,7 @@ async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
 #[tokio::test]
 async fn a_killed_core_aborts_its_run_and_is_restarted() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let rig = server.wait_for_rig(&client).await;
     let pid = rig["core_pid"].as_u64().unwrap();
     let (_, body) = server.post_json(&client, "/api/v1/experiments", step(10.0)).await;
@@ -281,7 +282,7 @@ async fn a_killed_core_aborts_its_run_and_is_restarted() {
 async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
     let dir = tempfile::tempdir().unwrap();
     let mut server = Server::start_in(dir.path());
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let (_, body) = server.post_json(&client, "/api/v1/experiments", step(30.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
@@ -309,11 +310,11 @@ async fn a_restart_over_a_running_run_marks_it_interrupted_with_its_data() {
 #[tokio::test]
 async fn a_live_client_that_reads_nothing_slows_nobody() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
-    let url = server.ws_url("/api/v1/rigs/sim/live?fps=200");
-    let (mut fast, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
-    let (slow, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    let ws_path = "/api/v1/rigs/sim/live?fps=200";
+    let (mut fast, _) = tokio_tungstenite::connect_async(server.ws_request(ws_path)).await.unwrap();
+    let (slow, _) = tokio_tungstenite::connect_async(server.ws_request(ws_path)).await.unwrap();
     let (_, body) = server.post_json(&client, "/api/v1/experiments", step(8.0)).await;
     let run_id = body["run_id"].as_i64().unwrap();
 
@@ -343,7 +344,7 @@ async fn a_live_client_that_reads_nothing_slows_nobody() {
 #[tokio::test]
 async fn identified_parameters_are_saved_as_the_rigs_own() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let path = "/api/v1/rigs/sim/parameters";
     let none: Value = server.get_json(&client, path).await;
     assert_eq!(none, json!({"rig": "sim", "parameters": null, "source_runs": [], "saved_at": null}));
@@ -419,7 +420,7 @@ async fn identified_parameters_are_saved_as_the_rigs_own() {
 #[tokio::test]
 async fn a_realtime_free_vibration_on_the_rig_is_released_and_identified() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let body = json!({"rig": "sim", "mode": "realtime", "reference": {"kind": "free_vibration", "initial_deg": 10}, "duration_s": 3});
     let run = server.run_to_end(&client, body, Duration::from_secs(20)).await;
@@ -442,7 +443,7 @@ async fn a_realtime_free_vibration_on_the_rig_is_released_and_identified() {
 #[tokio::test]
 async fn the_stability_check_takes_identified_parameters_in_place_of_the_tables() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let body = |plant: Value| {
         json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
                "duration_s": 3, "plant": plant})
@@ -508,7 +509,7 @@ fn assert_archived_metrics_match(run: &Value, samples: &[rt_core::experiment::Sa
 #[tokio::test]
 async fn end_of_run_metrics_are_the_streaming_pass_over_the_archived_samples() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     // A whole 3 s step: 3 chunks of 1000 samples and more (the archive writes every 250 ms).
     let run = server.run_to_end(&client, step(3.0), Duration::from_secs(20)).await;

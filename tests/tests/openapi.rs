@@ -31,7 +31,7 @@ fn refs<'a>(value: &'a Value, out: &mut Vec<&'a str>) {
 #[tokio::test]
 async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let doc = document(&client, &server).await;
     assert!(doc["openapi"].as_str().unwrap().starts_with("3.1"), "{}", doc["openapi"]);
 
@@ -41,8 +41,11 @@ async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema(
     // is not axum's 405 nor the API's fallback 404), and refuses every other method with 405.
     for (path, item) in paths {
         assert!(path.starts_with("/api/v1/"), "{path}");
-        let concrete =
-            path.replace("{rig}", "no-such-rig").replace("{command}", "no-such-command").replace("{id}", "999999");
+        let concrete = path
+            .replace("{rig}", "no-such-rig")
+            .replace("{command}", "no-such-command")
+            .replace("{id}", "999999")
+            .replace("{name}", "no-such-user");
         assert!(!concrete.contains('{'), "a path parameter this test does not know: {path}");
         for method in METHODS {
             // axum answers HEAD wherever it answers GET; the document lists GET.
@@ -106,7 +109,7 @@ async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema(
 #[tokio::test]
 async fn every_documented_get_without_parameters_is_served_as_documented() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     let doc = document(&client, &server).await;
     let mut checked = 0;
     for (path, item) in doc["paths"].as_object().unwrap() {
@@ -124,6 +127,6 @@ async fn every_documented_get_without_parameters_is_served_as_documented() {
         assert!(documented["content"].get(media).is_some(), "GET {path} answered {media}, documented {documented}");
         checked += 1;
     }
-    // /rigs, /presets, /runs, /batches, /compare, /openapi.json.
-    assert_eq!(checked, 6);
+    // /rigs, /presets, /runs, /batches, /compare, /openapi.json, /session, /users, /tokens, /audit.
+    assert_eq!(checked, 10);
 }

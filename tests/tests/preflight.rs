@@ -20,7 +20,7 @@ fn realtime(controller: Value, duration_s: f64) -> Value {
 #[tokio::test]
 async fn the_verdict_sees_the_limit_cycle_the_margins_miss() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     // Table 4.2 on RUB-125: the linear loop has 9 dB and 12.8°, but the step limit-cycles.
     let (status, check) = server.post_json(&client, "/api/v1/analysis", step(json!({"kind": "pi_ff"}))).await;
     assert_eq!(status, StatusCode::OK, "{check}");
@@ -45,7 +45,7 @@ async fn the_verdict_sees_the_limit_cycle_the_margins_miss() {
 #[tokio::test]
 async fn an_unsafe_launch_is_refused_unless_acknowledged_and_the_verdict_is_recorded() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let (status, problem) =
         server.post_json(&client, "/api/v1/experiments", realtime(json!({"kind": "pi_ff"}), 2.0)).await;
@@ -82,7 +82,7 @@ async fn an_unsafe_launch_is_refused_unless_acknowledged_and_the_verdict_is_reco
 #[tokio::test]
 async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let (status, created) =
         server.post_json(&client, "/api/v1/experiments", realtime(json!({"kind": "pi"}), 20.0)).await;
@@ -123,7 +123,7 @@ async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
 #[tokio::test]
 async fn the_prediction_of_a_step_matches_what_the_rig_then_does() {
     let server = Server::start();
-    let client = reqwest::Client::new();
+    let client = server.client();
     server.wait_for_rig(&client).await;
     let run = server.run_to_end(&client, realtime(json!({"kind": "pi"}), 3.0), Duration::from_secs(20)).await;
     assert_eq!(run["status"], "completed", "{run}");

@@ -8,15 +8,45 @@ use std::io::BufRead;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 
-/// A running server and its base URL.
+/// A running server, its base URL and an admin token for it.
 pub struct BenchServer {
     pub child: Child,
     pub base: String,
+    pub token: String,
+}
+
+/// An admin token for `data_dir`, made with `muscle-lab token create`.
+fn create_token(data_dir: &Path) -> String {
+    let output = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
+        .arg("--data-dir")
+        .arg(data_dir)
+        .args(["token", "create", "--name", "bench", "--role", "admin"])
+        .env("RUST_LOG", "error")
+        .output()
+        .expect("token create runs");
+    let line: serde_json::Value = serde_json::from_slice(&output.stdout).expect("a JSON token line");
+    line["token"].as_str().expect("a token").to_string()
+}
+
+/// A client sending `Authorization: Bearer <token>`.
+pub fn client(token: &str) -> reqwest::Client {
+    let mut headers = reqwest::header::HeaderMap::new();
+    headers.insert(reqwest::header::AUTHORIZATION, format!("Bearer {token}").parse().expect("a header"));
+    reqwest::Client::builder().default_headers(headers).build().expect("a client")
+}
+
+/// A WebSocket handshake for `url` carrying the token.
+pub fn ws_request(url: &str, token: &str) -> tokio_tungstenite::tungstenite::handshake::client::Request {
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut request = url.into_client_request().expect("a WebSocket URL");
+    request.headers_mut().insert("authorization", format!("Bearer {token}").parse().expect("a header"));
+    request
 }
 
 impl BenchServer {
     /// Starts the server over `data_dir` with `args` added, and waits until it listens.
     pub fn start(data_dir: &Path, args: &[&str]) -> BenchServer {
+        let token = create_token(data_dir);
         let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
             .args(["--bind", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
@@ -30,7 +60,11 @@ impl BenchServer {
         std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
         let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
         let base = format!("http://{}", listening["listening"].as_str().expect("an address"));
-        BenchServer { child, base }
+        BenchServer { child, base, token }
+    }
+
+    pub fn client(&self) -> reqwest::Client {
+        client(&self.token)
     }
 
     pub fn pid(&self) -> u32 {
@@ -58,6 +92,7 @@ pub async fn record_run(archive: &muscle_lab::archive::Archive, spec: &serde_jso
             rate_hz: 1000.0,
             status: muscle_lab::status::RunStatus::Running,
             batch_id: None,
+            launched_by: None,
         })
         .await
         .expect("a run is recorded")

@@ -234,6 +234,7 @@ impl RigHandle {
         spec: ExperimentSpec,
         config: ExperimentConfig,
         preflight: Option<serde_json::Value>,
+        launched_by: &str,
     ) -> Result<i64, ApiError> {
         let mut state = self.state.lock().await;
         if !state.connected {
@@ -265,6 +266,7 @@ impl RigHandle {
                 rate_hz: config.rate_hz,
                 status: RunStatus::Queued,
                 batch_id: None,
+                launched_by: Some(launched_by),
             })
             .await?;
         // The check that cleared the launch, recorded before the core starts (the end of the run

@@ -22,8 +22,25 @@ export async function api(path, { method = 'GET', body } = {}) {
   const text = await response.text();
   let json = null;
   try { json = text ? JSON.parse(text) : null; } catch { json = { detail: text }; }
+  if (response.status === 401 && location.pathname !== '/login') {
+    // The session ended (signed out elsewhere, expired, or the user was disabled): sign in again.
+    location.assign(`/login?next=${encodeURIComponent(location.pathname + location.search)}`);
+  }
   if (!response.ok) throw new ApiProblem(response.status, json || {});
   return json;
+}
+
+/** Who is signed in: {name, role}, from the navigation bar (null on the sign-in page). */
+export function me() {
+  const who = document.getElementById('who');
+  return who ? { name: who.dataset.user, role: who.dataset.role } : null;
+}
+
+/** Whether the signed-in user has at least `role` (viewer < operator < admin). */
+export function mayAct(role) {
+  const order = ['viewer', 'operator', 'admin'];
+  const who = me();
+  return !!who && order.indexOf(who.role) >= order.indexOf(role);
 }
 
 /** A number with `digits` decimals, or an en dash when absent. */

@@ -2,7 +2,7 @@
 // check, the experiment launcher, E-STOP, and live plots from the rig's WebSocket.
 
 import {
-  $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, readNumberList, waitForRun, setBadge, LAW_GAINS, tableGains,
+  $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, readNumberList, waitForRun, setBadge, LAW_GAINS, tableGains, me, mayAct,
 } from './common.js';
 import { signalPlots, SIGNAL_PLOTS, LiveWindow, PREDICTED, predictedAt, addScopeTools } from './plots.js';
 
@@ -84,7 +84,7 @@ function setTrip(trip) {
   $('#clear-trip').hidden = !trip;
   // A tripped rig refuses starts: say so first, rather than asking about gains.
   ui.tripped = !!trip;
-  $('#start').disabled = !!trip;
+  $('#start').disabled = !!trip || !mayAct('operator');
   $('#start').title = trip ? 'The rig is tripped: clear the trip first' : '';
   $('#launch-error').textContent = trip ? `Rig tripped (${tripText(trip)}): clear the trip before starting.` : '';
 }
@@ -230,7 +230,7 @@ function updateApply() {
   const controller = readController();
   const changed = !!controller && JSON.stringify(controller) !== ui.appliedGains;
   button.hidden = !ui.runId;
-  button.disabled = !ui.runId || !changed;
+  button.disabled = !ui.runId || !changed || !mayAct('operator');
   if (ui.runId && changed) $('#gains-live').textContent = `Changed: not applied to run ${ui.runId} until you press Apply (or Enter).`;
 }
 
@@ -421,6 +421,7 @@ async function launch(event) {
     liveWindow.clear();
     $('#st-run').replaceChildren(el('a', { href: `/runs/${runId}` }, `run ${runId} running`));
     toast(`Run ${runId} started`);
+    watchControl();
   } catch (e) {
     $('#launch-error').textContent = e.message;
     const input = e.field && fieldInput(e.field);
@@ -441,6 +442,7 @@ async function command(name) {
   try {
     await api(`/rigs/${ui.rig}/${name}`, { method: 'POST' });
     toast(name === 'estop' ? 'E-STOP acknowledged by the core: both muscles to P0' : `${name}: acknowledged by the core`);
+    if (name !== 'estop') watchControl();
   } catch (e) {
     if (name === 'estop') {
       // Not delivered, or not acknowledged: the technician must know at once, and act.
@@ -634,12 +636,68 @@ async function selectRig(name) {
   if (muscleChanged) loadTable(controllerKind() === 'pi_ff' ? '4.2' : '4.1');
   setDecimation();
   connect();
+  watchControl();
   clearTimeout(analysisTimer); // loadTable queued one; check now, once
   analyze();
 }
 
+// ---------------------------------------------------------------- who controls the rig
+
+/** The rig's lease as last seen ({holder, ...} or null), and the server's silence timeout. */
+const control = { lease: null, timeoutS: 30, timer: null };
+
+function holdsRig() { return !!control.lease && control.lease.holder === (me() || {}).name; }
+
+function showControl() {
+  const lease = control.lease;
+  const mine = holdsRig();
+  $('#st-control').textContent = !lease ? 'free: your first action takes it' : mine ? 'you' : `${lease.holder} (since ${new Date(lease.since).toLocaleTimeString()})`;
+  $('#held').hidden = !lease || mine;
+  if (lease && !mine) $('#held-by').textContent = lease.holder;
+  $('#release-control').hidden = !mine;
+  $('#take-over').hidden = !lease || mine || !mayAct('admin');
+  const others = !!lease && !mine;
+  for (const id of ['#start', '#stop', '#clear-trip']) $(id).classList.toggle('held', others);
+}
+
+/** The console's heartbeat: while this user holds the rig it renews the lease; it shows who does. */
+async function watchControl() {
+  clearTimeout(control.timer);
+  if (!ui.rig) return;
+  try {
+    const state = await api(`/rigs/${encodeURIComponent(ui.rig)}/lease`);
+    control.timeoutS = state.timeout_s;
+    control.lease = state.lease;
+    if (holdsRig() && mayAct('operator')) control.lease = await api(`/rigs/${encodeURIComponent(ui.rig)}/lease`, { method: 'POST' });
+  } catch (e) {
+    if (e.status === 409) control.lease = { holder: e.problem.holder, since: new Date().toISOString() };
+  }
+  showControl();
+  control.timer = setTimeout(watchControl, Math.min(10, Math.max(0.5, control.timeoutS / 3)) * 1000);
+}
+
+async function releaseControl() {
+  try { await api(`/rigs/${encodeURIComponent(ui.rig)}/lease`, { method: 'DELETE' }); toast(`Released rig ${ui.rig}`); } catch (e) { toast(e.message, { error: true }); }
+  watchControl();
+}
+
+async function takeOver() {
+  const holder = control.lease ? control.lease.holder : 'nobody';
+  if (!await askFirst('Take over the rig?', `${holder} controls rig ${ui.rig}. Taking over is recorded in the audit log.`, 'Take over')) return;
+  try { await api(`/rigs/${encodeURIComponent(ui.rig)}/lease`, { method: 'POST', body: { take_over: true } }); toast(`You control rig ${ui.rig}`); } catch (e) { toast(e.message, { error: true }); }
+  watchControl();
+}
+
 function start() {
   makePlots();
+  $('#release-control').addEventListener('click', releaseControl);
+  $('#take-over').addEventListener('click', takeOver);
+  // Leaving the page gives the rig back at once (else it lapses after the silence).
+  window.addEventListener('pagehide', () => {
+    if (holdsRig()) fetch(`/api/v1/rigs/${encodeURIComponent(ui.rig)}/lease`, { method: 'DELETE', keepalive: true });
+  });
+  $('#viewer-only').hidden = mayAct('operator');
+  if (!mayAct('operator')) for (const id of ['#start', '#stop', '#apply-gains', '#clear-trip']) $(id).disabled = true;
   $('#rig').addEventListener('change', (e) => selectRig(e.target.value));
   $('#controller-kind').addEventListener('change', showGainFields); // the form's input listener checks it
   $$('#controller-form input, #controller-form select').forEach((i) => i.addEventListener('input', gainsChanged));

@@ -1,0 +1,376 @@
+//! The middleware between the network and the handlers.
+//!
+//! - [`transport_guard`] (every request): the `Host` must be one of this server's names (DNS
+//!   rebinding), and a state-changing request or a WebSocket upgrade that a browser sends from
+//!   another origin is refused (cross-site request forgery).
+//! - [`access_guard`] (every `/api/v1` route, after routing): who is asking (a bearer token or the
+//!   session cookie), whether the route's [`policy`](super::policy) lets their role, and, for every
+//!   audited route, the audit row — written before the reply leaves, whatever the outcome.
+//! - [`page_guard`] (the pages): sends whoever is not signed in to `/login`.
+
+use std::collections::BTreeSet;
+use std::net::SocketAddr;
+
+use axum::body::Body;
+use axum::extract::{ConnectInfo, MatchedPath, RawPathParams, Request, State};
+use axum::http::{HeaderMap, Method, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Redirect, Response};
+use tower_sessions::Session;
+
+use super::audit::{self, Entry};
+use super::policy::{self, Need};
+use super::{Principal, Role, SESSION_USER_ID, Via};
+use crate::AppState;
+use crate::error::ApiError;
+
+/// The names and origins this server answers to.
+#[derive(Debug, Clone)]
+pub struct Security {
+    /// Host names (lowercase, no port) accepted in `Host`.
+    pub hosts: BTreeSet<String>,
+    /// Origins (`scheme://host[:port]`) a browser may send state-changing requests from.
+    pub origins: BTreeSet<String>,
+    /// Served over TLS: cookies are `Secure`.
+    pub tls: bool,
+}
+
+/// Loopback names: always accepted.
+pub const LOOPBACK_NAMES: [&str; 3] = ["localhost", "127.0.0.1", "[::1]"];
+
+impl Security {
+    /// Loopback names on `port`, plus the origins of the `--public-url`s.
+    pub fn new(port: u16, tls: bool, public_urls: &[url::Url]) -> Security {
+        let scheme = if tls { "https" } else { "http" };
+        let default_port = if tls { 443 } else { 80 };
+        let mut hosts = BTreeSet::new();
+        let mut origins = BTreeSet::new();
+        for name in LOOPBACK_NAMES {
+            hosts.insert(name.to_string());
+            origins.insert(if port == default_port {
+                format!("{scheme}://{name}")
+            } else {
+                format!("{scheme}://{name}:{port}")
+            });
+        }
+        for url in public_urls {
+            if let Some(host) = url.host_str() {
+                hosts.insert(host.to_ascii_lowercase());
+                origins.insert(url.origin().ascii_serialization());
+            }
+        }
+        Security { hosts, origins, tls }
+    }
+}
+
+/// The host name of a `Host` header value (`[::1]:8080` → `[::1]`, `Lab.example:80` → `lab.example`).
+fn host_name(value: &str) -> String {
+    let value = value.trim().to_ascii_lowercase();
+    if value.starts_with('[') {
+        return value.split_inclusive(']').next().unwrap_or_default().to_string();
+    }
+    value.split(':').next().unwrap_or_default().to_string()
+}
+
+fn is_websocket_upgrade(headers: &HeaderMap) -> bool {
+    headers.get(header::UPGRADE).and_then(|v| v.to_str().ok()).is_some_and(|v| v.eq_ignore_ascii_case("websocket"))
+}
+
+/// Why a request's `Host` or `Origin` is refused, if it is.
+pub fn transport_refusal(security: &Security, method: &Method, headers: &HeaderMap) -> Option<ApiError> {
+    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok()).map(host_name);
+    match host {
+        Some(host) if security.hosts.contains(&host) => {}
+        Some(host) => {
+            return Some(ApiError::Rejected {
+                status: StatusCode::MISDIRECTED_REQUEST,
+                detail: format!(
+                    "Host {host:?} is not a name of this server (loopback names, and those of --public-url)"
+                ),
+            });
+        }
+        None => return Some(ApiError::bad_request("the request has no Host header")),
+    }
+    let changes = !matches!(*method, Method::GET | Method::HEAD | Method::OPTIONS) || is_websocket_upgrade(headers);
+    if !changes {
+        return None;
+    }
+    if let Some(origin) = headers.get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("(not text)").to_ascii_lowercase();
+        if !security.origins.contains(&origin) {
+            return Some(ApiError::Forbidden(format!(
+                "cross-origin request refused: Origin {origin:?} is not this server's (see --public-url)"
+            )));
+        }
+    } else if headers
+        .get("sec-fetch-site")
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v == "cross-site" || v == "same-site")
+    {
+        return Some(ApiError::Forbidden("cross-site request refused".into()));
+    }
+    None
+}
+
+/// Host and Origin checks, before anything else.
+pub async fn transport_guard(State(state): State<AppState>, request: Request, next: Next) -> Response {
+    if let Some(refusal) = transport_refusal(&state.security, request.method(), request.headers()) {
+        return refusal.into_response();
+    }
+    next.run(request).await
+}
+
+/// Who the request is from: a bearer token (a bad one is a 401 whatever else the request carries),
+/// else the session's user, else nobody.
+pub async fn principal_of(
+    state: &AppState,
+    headers: &HeaderMap,
+    session: Option<&Session>,
+) -> Result<Option<Principal>, ApiError> {
+    if let Some(authorization) = headers.get(header::AUTHORIZATION) {
+        let token = authorization
+            .to_str()
+            .ok()
+            .and_then(|v| v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")))
+            .map(str::trim)
+            .ok_or_else(|| ApiError::Unauthorized("Authorization must be \"Bearer <token>\"".into()))?;
+        return state.accounts.token_principal(token).await.map(Some);
+    }
+    let Some(session) = session else { return Ok(None) };
+    let user_id: Option<i64> =
+        session.get(SESSION_USER_ID).await.map_err(|e| ApiError::Internal(anyhow::anyhow!("session store: {e}")))?;
+    let Some(user_id) = user_id else { return Ok(None) };
+    match state.accounts.user_by_id(user_id).await? {
+        Some(user) if !user.disabled => Ok(Some(Principal { name: user.name, role: user.role, via: Via::Session })),
+        // A disabled or deleted user's sessions end at their next request.
+        _ => {
+            let _ = session.flush().await;
+            Ok(None)
+        }
+    }
+}
+
+/// What a handler adds to its request's audit row (put in the response's extensions).
+#[derive(Debug, Clone, Default)]
+pub struct AuditNote {
+    /// The actor when nobody is signed in yet (the name a sign-in tried).
+    pub actor: Option<String>,
+    /// A more precise action than the route's (`lease_takeover`).
+    pub action: Option<&'static str>,
+    /// What happened, in words (`took the lease from alice`).
+    pub message: Option<String>,
+}
+
+fn remote_of(request: &Request) -> Option<String> {
+    request.extensions().get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip().to_string())
+}
+
+/// The client's address, when the server knows it (not in in-process tests).
+pub struct Remote(pub Option<String>);
+
+impl<S: Send + Sync> axum::extract::FromRequestParts<S> for Remote {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut axum::http::request::Parts, _: &S) -> Result<Remote, Self::Rejection> {
+        Ok(Remote(parts.extensions.get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip().to_string())))
+    }
+}
+
+/// Authentication, authorization and the audit row of every `/api/v1` route.
+pub async fn access_guard(
+    State(state): State<AppState>,
+    params: RawPathParams,
+    request: Request,
+    next: Next,
+) -> Response {
+    let method = request.method().as_str().to_string();
+    let Some(matched) = request.extensions().get::<MatchedPath>().map(|m| m.as_str().to_string()) else {
+        return next.run(request).await;
+    };
+    // HEAD is GET without the body (axum answers it wherever it answers GET).
+    let rule_method = if method == "HEAD" { "GET" } else { method.as_str() };
+    let Some(rule) = policy::rule_for(rule_method, &matched) else {
+        // A method the path does not have: 405, said here so that nothing without a rule runs (the
+        // policy test keeps every routed method covered).
+        let allowed: Vec<&str> = policy::RULES.iter().filter(|r| r.path == matched).map(|r| r.method).collect();
+        if allowed.is_empty() {
+            return ApiError::Internal(anyhow::anyhow!("no access rule for {method} {matched}")).into_response();
+        }
+        let mut response = ApiError::Rejected {
+            status: StatusCode::METHOD_NOT_ALLOWED,
+            detail: format!("{matched} answers {}", allowed.join(", ")),
+        }
+        .into_response();
+        if let Ok(value) = allowed.join(", ").parse() {
+            response.headers_mut().insert(header::ALLOW, value);
+        }
+        return response;
+    };
+    let param = |name: &str| params.iter().find(|(k, _)| *k == name).map(|(_, v)| v.to_string());
+    let command = param("command");
+    let session = request.extensions().get::<Session>().cloned();
+    let needed = rule.need.role(command.as_deref());
+    let (principal, allowed) = match principal_of(&state, request.headers(), session.as_ref()).await {
+        Err(refusal) => (None, Err(refusal)),
+        Ok(principal) => {
+            let allowed = match (&principal, needed) {
+                (_, None) => Ok(()),
+                (None, Some(_)) => Err(ApiError::Unauthorized(
+                    "sign in, or send Authorization: Bearer <token> (muscle-lab token create)".into(),
+                )),
+                (Some(p), Some(needed)) if p.role >= needed => Ok(()),
+                (Some(p), Some(needed)) => Err(ApiError::Forbidden(format!(
+                    "{} is {} {}; {method} {matched} needs {}",
+                    p.name,
+                    article(p.role),
+                    p.role.as_str(),
+                    needed.as_str()
+                ))),
+            };
+            (principal, allowed)
+        }
+    };
+    let Some(action) = rule.audit else {
+        return match allowed {
+            Ok(()) => next.run(with_principal(request, principal)).await,
+            Err(refusal) => refusal.into_response(),
+        };
+    };
+    let action = if rule.need == Need::RigCommand { command.clone().unwrap_or_default() } else { action.to_string() };
+    let remote = remote_of(&request);
+    let path = request.uri().path().to_string();
+    // The body, read here to log what was asked (the extractors' own limit is the same).
+    let (parts, body) = request.into_parts();
+    let bytes = match axum::body::to_bytes(body, crate::MAX_BODY_BYTES).await {
+        Ok(bytes) => bytes,
+        Err(_) => {
+            let refusal = ApiError::Rejected {
+                status: StatusCode::PAYLOAD_TOO_LARGE,
+                detail: format!("the body is larger than {} bytes", crate::MAX_BODY_BYTES),
+            };
+            return refusal.into_response();
+        }
+    };
+    let summary = audit::summarize_request(&bytes);
+    let request = Request::from_parts(parts, Body::from(bytes));
+    let response = match allowed {
+        Ok(()) => next.run(with_principal(request, principal.clone())).await,
+        Err(refusal) => refusal.into_response(),
+    };
+    let note = response.extensions().get::<AuditNote>().cloned().unwrap_or_default();
+    let status = response.status();
+    // The reply's detail when it is a refusal or a failure (problem documents are small).
+    let (response, message) = if status.is_client_error() || status.is_server_error() {
+        let (parts, body) = response.into_parts();
+        let bytes = axum::body::to_bytes(body, 64 * 1024).await.unwrap_or_default();
+        let detail = serde_json::from_slice::<serde_json::Value>(&bytes)
+            .ok()
+            .and_then(|v| v.get("detail").and_then(|d| d.as_str()).map(str::to_string));
+        (Response::from_parts(parts, Body::from(bytes)), detail)
+    } else {
+        (response, None)
+    };
+    let entry = Entry {
+        actor: principal.as_ref().map(|p| p.name.clone()).or(note.actor),
+        role: principal.as_ref().map(|p| p.role.as_str().to_string()),
+        via: match &principal {
+            Some(p) if p.via == Via::Token => "token",
+            Some(_) => "session",
+            None => "none",
+        }
+        .into(),
+        remote,
+        action: note.action.map(str::to_string).unwrap_or(action),
+        rig: param("rig"),
+        method: Some(method),
+        path: Some(path),
+        request: summary,
+        status: status.as_u16(),
+        message: note.message.or(message),
+    };
+    if let Err(e) = audit::record(&state.archive.pool, &entry).await {
+        // The action happened; an unwritable log must not hide that, but it must be seen.
+        tracing::error!("writing the audit log failed: {e}; entry {entry:?}");
+    }
+    response
+}
+
+fn article(role: Role) -> &'static str {
+    if role == Role::Admin || role == Role::Operator { "an" } else { "a" }
+}
+
+fn with_principal(mut request: Request, principal: Option<Principal>) -> Request {
+    if let Some(principal) = principal {
+        request.extensions_mut().insert(principal);
+    }
+    request
+}
+
+/// The pages a visitor may see before signing in.
+fn page_is_public(path: &str) -> bool {
+    path == "/login" || path == "/sign-in" || path.starts_with("/static/") || path.starts_with("/vendor/")
+}
+
+/// Sends a visitor who is not signed in to `/login?next=…`; puts the principal in the request for
+/// the page's navigation bar.
+pub async fn page_guard(State(state): State<AppState>, mut request: Request, next: Next) -> Response {
+    if page_is_public(request.uri().path()) {
+        return next.run(request).await;
+    }
+    let session = request.extensions().get::<Session>().cloned();
+    match principal_of(&state, request.headers(), session.as_ref()).await {
+        Ok(Some(principal)) => {
+            request.extensions_mut().insert(principal);
+            next.run(request).await
+        }
+        Ok(None) => {
+            let next_path = request.uri().path_and_query().map(|p| p.as_str()).unwrap_or("/");
+            let target = url::form_urlencoded::Serializer::new(String::new()).append_pair("next", next_path).finish();
+            Redirect::to(&format!("/login?{target}")).into_response()
+        }
+        Err(e) => e.into_response(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn headers(pairs: &[(&'static str, &'static str)]) -> HeaderMap {
+        let mut map = HeaderMap::new();
+        for (k, v) in pairs {
+            map.insert(*k, v.parse().unwrap());
+        }
+        map
+    }
+
+    #[test]
+    fn host_names_lose_their_port_and_case() {
+        assert_eq!(host_name("LocalHost:8080"), "localhost");
+        assert_eq!(host_name("[::1]:8080"), "[::1]");
+        assert_eq!(host_name("127.0.0.1"), "127.0.0.1");
+    }
+
+    #[test]
+    fn foreign_hosts_and_cross_site_writes_are_refused() {
+        let url = url::Url::parse("https://lab.example.org").unwrap();
+        let security = Security::new(8080, false, &[url]);
+        let ok = headers(&[("host", "127.0.0.1:8080")]);
+        assert!(transport_refusal(&security, &Method::POST, &ok).is_none(), "scripts send no Origin");
+        assert!(transport_refusal(&security, &Method::GET, &headers(&[("host", "lab.example.org")])).is_none());
+        let rebinding = headers(&[("host", "evil.example:8080")]);
+        assert!(transport_refusal(&security, &Method::GET, &rebinding).is_some());
+        let forged = headers(&[("host", "127.0.0.1:8080"), ("origin", "http://evil.example")]);
+        assert!(transport_refusal(&security, &Method::POST, &forged).is_some());
+        assert!(transport_refusal(&security, &Method::GET, &forged).is_none(), "reads are not state changes");
+        let upgrade =
+            headers(&[("host", "127.0.0.1:8080"), ("origin", "http://evil.example"), ("upgrade", "websocket")]);
+        assert!(transport_refusal(&security, &Method::GET, &upgrade).is_some());
+        let same = headers(&[("host", "localhost:8080"), ("origin", "http://localhost:8080")]);
+        assert!(transport_refusal(&security, &Method::POST, &same).is_none());
+        let public = headers(&[("host", "lab.example.org"), ("origin", "https://lab.example.org")]);
+        assert!(transport_refusal(&security, &Method::POST, &public).is_none());
+        let other_port = headers(&[("host", "localhost:8080"), ("origin", "http://localhost:3000")]);
+        assert!(transport_refusal(&security, &Method::POST, &other_port).is_some());
+    }
+}

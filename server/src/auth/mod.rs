@@ -1,0 +1,520 @@
+//! Who may touch the rig: accounts with roles, API tokens for scripts, one-time sign-in codes, and
+//! the principal every `/api/v1` request acts as.
+//!
+//! Passwords are argon2id PHC strings; tokens and sign-in codes are 256-bit secrets from the OS,
+//! stored only as SHA-256 (they are random, so a fast hash is enough). The submodules: `policy` (which
+//! role each route needs, the one table the guard and the OpenAPI document read), `guard` (the
+//! middleware that enforces it, checks Host and Origin, and writes the audit log), `audit`, `lease`
+//! (one operator per rig) and `routes` (sessions, users, tokens, audit, leases).
+
+pub mod audit;
+pub mod guard;
+pub mod lease;
+pub mod policy;
+pub mod routes;
+
+use argon2::{Argon2, PasswordHasher, PasswordVerifier};
+use serde::{Deserialize, Serialize};
+use sha2::Digest;
+use sqlx::{Row, SqlitePool};
+
+use crate::error::ApiError;
+
+/// The session key holding the signed-in user's id.
+pub const SESSION_USER_ID: &str = "user_id";
+
+/// What a user or token may do; each role may do everything the ones before it may.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, utoipa::ToSchema, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// Reads everything, watches live, and presses E-STOP (a safety stop is never gated by role).
+    Viewer,
+    /// Launches, changes gains, stops, clears trips, edits runs' notes and tags, holds a rig's lease.
+    Operator,
+    /// Users, tokens, the audit log, rig parameters, taking over a lease.
+    Admin,
+}
+
+impl Role {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Viewer => "viewer",
+            Role::Operator => "operator",
+            Role::Admin => "admin",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Role> {
+        match s {
+            "viewer" => Some(Role::Viewer),
+            "operator" => Some(Role::Operator),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+}
+
+/// How a request proved who it is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Via {
+    Session,
+    Token,
+}
+
+/// Who a request acts as: a signed-in user, or an API token (named `token:NAME` unless a user
+/// created it, when it acts as that user with at most the token's role).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct Principal {
+    pub name: String,
+    pub role: Role,
+    pub via: Via,
+}
+
+/// A user as the API shows it (never the password hash).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct User {
+    pub id: i64,
+    pub name: String,
+    pub role: Role,
+    pub disabled: bool,
+    /// Whether a password is set (the first admin signs in with a one-time code until one is).
+    pub has_password: bool,
+    pub created_at: String,
+}
+
+/// An API token as the API lists it (never the secret).
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct TokenInfo {
+    pub id: i64,
+    pub name: String,
+    pub role: Role,
+    /// The user who created it; null when made on the command line.
+    pub owner: Option<String>,
+    pub created_at: String,
+    pub expires_at: Option<String>,
+    pub last_used_at: Option<String>,
+    pub revoked_at: Option<String>,
+}
+
+/// Errors of account administration (the command line and the admin API share them).
+#[derive(Debug, thiserror::Error)]
+pub enum AccountError {
+    #[error("user name {0:?} must be 1 to 64 letters, digits, '.', '_' or '-'")]
+    BadName(String),
+    #[error("a password must have at least 8 characters")]
+    WeakPassword,
+    #[error("there is already a user named {0:?}")]
+    Exists(String),
+    #[error("no user named {0:?}")]
+    NoSuchUser(String),
+    #[error("token name must be 1 to 64 characters")]
+    BadTokenName,
+    #[error("expires_days must be 1..=3650")]
+    BadExpiry,
+    #[error("the last admin cannot be demoted or disabled")]
+    LastAdmin,
+    #[error("hashing the password failed: {0}")]
+    Hash(String),
+    #[error(transparent)]
+    Db(#[from] sqlx::Error),
+}
+
+impl From<AccountError> for ApiError {
+    fn from(e: AccountError) -> ApiError {
+        match e {
+            AccountError::Db(e) => ApiError::from(e),
+            AccountError::Hash(e) => ApiError::Internal(anyhow::anyhow!("hashing a password: {e}")),
+            AccountError::Exists(_) | AccountError::LastAdmin => {
+                ApiError::Conflict { detail: e.to_string(), running_run: None }
+            }
+            AccountError::NoSuchUser(name) => ApiError::invalid(format!("no user named {name:?}"), Some("user".into())),
+            AccountError::BadName(_) => ApiError::invalid(e.to_string(), Some("name".into())),
+            AccountError::WeakPassword => ApiError::invalid(e.to_string(), Some("password".into())),
+            AccountError::BadTokenName => ApiError::invalid(e.to_string(), Some("name".into())),
+            AccountError::BadExpiry => ApiError::invalid(e.to_string(), Some("expires_days".into())),
+        }
+    }
+}
+
+/// A time as the account tables store it: RFC 3339 in UTC to the second, always the same length,
+/// so SQL compares them as text.
+pub fn timestamp(at: time::OffsetDateTime) -> String {
+    let at = at.to_offset(time::UtcOffset::UTC);
+    format!(
+        "{:04}-{:02}-{:02}T{:02}:{:02}:{:02}Z",
+        at.year(),
+        u8::from(at.month()),
+        at.day(),
+        at.hour(),
+        at.minute(),
+        at.second()
+    )
+}
+
+fn now_ts() -> String {
+    timestamp(time::OffsetDateTime::now_utc())
+}
+
+/// A fresh 256-bit secret as 64 hex digits, from the OS random source.
+fn secret_hex() -> Result<String, AccountError> {
+    let mut bytes = [0u8; 32];
+    getrandom::fill(&mut bytes).map_err(|e| AccountError::Hash(format!("the OS random source failed: {e}")))?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+fn sha256_hex(secret: &str) -> String {
+    sha2::Sha256::digest(secret.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// An argon2id hash compared against when the user does not exist, so that a wrong name takes as
+/// long as a wrong password.
+static DUMMY_HASH: std::sync::LazyLock<String> = std::sync::LazyLock::new(|| {
+    Argon2::default().hash_password(b"not anybody's password").map(|h| h.to_string()).unwrap_or_default()
+});
+
+fn valid_name(name: &str) -> bool {
+    (1..=64).contains(&name.len()) && name.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+}
+
+fn hash_password(password: &str) -> Result<String, AccountError> {
+    if password.chars().count() < 8 {
+        return Err(AccountError::WeakPassword);
+    }
+    Argon2::default()
+        .hash_password(password.as_bytes())
+        .map(|h| h.to_string())
+        .map_err(|e| AccountError::Hash(e.to_string()))
+}
+
+fn user_from(row: &sqlx::sqlite::SqliteRow) -> User {
+    User {
+        id: row.get("id"),
+        name: row.get("name"),
+        role: Role::parse(row.get::<&str, _>("role")).unwrap_or(Role::Viewer),
+        disabled: row.get::<i64, _>("disabled") != 0,
+        has_password: row.get::<Option<String>, _>("password_hash").is_some(),
+        created_at: row.get("created_at"),
+    }
+}
+
+fn token_from(row: &sqlx::sqlite::SqliteRow) -> TokenInfo {
+    TokenInfo {
+        id: row.get("id"),
+        name: row.get("name"),
+        role: Role::parse(row.get::<&str, _>("role")).unwrap_or(Role::Viewer),
+        owner: row.get("owner"),
+        created_at: row.get("created_at"),
+        expires_at: row.get("expires_at"),
+        last_used_at: row.get("last_used_at"),
+        revoked_at: row.get("revoked_at"),
+    }
+}
+
+/// A change to a user (`PATCH /users/{name}`).
+#[derive(Debug, Default, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UserChange {
+    pub role: Option<Role>,
+    /// At least 8 characters.
+    #[schema(min_length = 8)]
+    pub password: Option<String>,
+    pub disabled: Option<bool>,
+}
+
+/// The account tables, on the archive's database.
+#[derive(Clone)]
+pub struct Accounts {
+    pool: SqlitePool,
+}
+
+impl Accounts {
+    pub fn new(pool: SqlitePool) -> Accounts {
+        Accounts { pool }
+    }
+
+    pub async fn user_count(&self) -> sqlx::Result<i64> {
+        sqlx::query("SELECT COUNT(*) FROM users").fetch_one(&self.pool).await.map(|r| r.get(0))
+    }
+
+    /// Adds a user; without a password it can sign in only with a one-time code.
+    pub async fn add_user(&self, name: &str, role: Role, password: Option<&str>) -> Result<User, AccountError> {
+        if !valid_name(name) {
+            return Err(AccountError::BadName(name.to_string()));
+        }
+        let hash = match password {
+            Some(p) => Some(spawn_hash(p.to_string()).await?),
+            None => None,
+        };
+        let row = sqlx::query(
+            "INSERT INTO users (name, role, password_hash, created_at) VALUES (?, ?, ?, ?)
+             ON CONFLICT (name) DO NOTHING RETURNING *",
+        )
+        .bind(name)
+        .bind(role.as_str())
+        .bind(hash)
+        .bind(now_ts())
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|r| user_from(&r)).ok_or_else(|| AccountError::Exists(name.to_string()))
+    }
+
+    pub async fn users(&self) -> sqlx::Result<Vec<User>> {
+        let rows = sqlx::query("SELECT * FROM users ORDER BY name").fetch_all(&self.pool).await?;
+        Ok(rows.iter().map(user_from).collect())
+    }
+
+    pub async fn user_by_id(&self, id: i64) -> sqlx::Result<Option<User>> {
+        let row = sqlx::query("SELECT * FROM users WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
+        Ok(row.as_ref().map(user_from))
+    }
+
+    pub async fn user_by_name(&self, name: &str) -> sqlx::Result<Option<User>> {
+        let row = sqlx::query("SELECT * FROM users WHERE name = ?").bind(name).fetch_optional(&self.pool).await?;
+        Ok(row.as_ref().map(user_from))
+    }
+
+    /// Changes a user's role, password or disabled flag; the last enabled admin stays one.
+    pub async fn change_user(&self, name: &str, change: &UserChange) -> Result<User, AccountError> {
+        let user = self.user_by_name(name).await?.ok_or_else(|| AccountError::NoSuchUser(name.to_string()))?;
+        let demoted = change.role.is_some_and(|r| r != Role::Admin) || change.disabled == Some(true);
+        if user.role == Role::Admin && !user.disabled && demoted {
+            let admins: i64 = sqlx::query("SELECT COUNT(*) FROM users WHERE role = 'admin' AND disabled = 0")
+                .fetch_one(&self.pool)
+                .await?
+                .get(0);
+            if admins <= 1 {
+                return Err(AccountError::LastAdmin);
+            }
+        }
+        let hash = match &change.password {
+            Some(p) => Some(spawn_hash(p.clone()).await?),
+            None => None,
+        };
+        let row = sqlx::query(
+            "UPDATE users SET role = COALESCE(?, role), password_hash = COALESCE(?, password_hash),
+             disabled = COALESCE(?, disabled) WHERE id = ? RETURNING *",
+        )
+        .bind(change.role.map(Role::as_str))
+        .bind(hash)
+        .bind(change.disabled.map(i64::from))
+        .bind(user.id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(user_from(&row))
+    }
+
+    /// The user if `password` is theirs (and they are not disabled). Takes as long for a name that
+    /// does not exist.
+    pub async fn check_password(&self, name: &str, password: &str) -> sqlx::Result<Option<User>> {
+        let row = sqlx::query("SELECT * FROM users WHERE name = ?").bind(name).fetch_optional(&self.pool).await?;
+        let stored = row.as_ref().and_then(|r| r.get::<Option<String>, _>("password_hash"));
+        let hash = stored.clone().unwrap_or_else(|| DUMMY_HASH.clone());
+        let password = password.to_string();
+        let matches = tokio::task::spawn_blocking(move || {
+            Argon2::default().verify_password(password.as_bytes(), hash.as_str()).is_ok()
+        })
+        .await
+        .unwrap_or(false);
+        let user = row.as_ref().map(user_from);
+        Ok(user.filter(|u| matches && stored.is_some() && !u.disabled))
+    }
+
+    /// Creates an API token; the secret is returned once and stored only as its hash.
+    pub async fn create_token(
+        &self,
+        name: &str,
+        role: Role,
+        owner: Option<&str>,
+        expires_days: Option<u32>,
+    ) -> Result<(TokenInfo, String), AccountError> {
+        if name.trim().is_empty() || name.chars().count() > 64 {
+            return Err(AccountError::BadTokenName);
+        }
+        if expires_days.is_some_and(|d| !(1..=3650).contains(&d)) {
+            return Err(AccountError::BadExpiry);
+        }
+        if let Some(owner) = owner
+            && self.user_by_name(owner).await?.is_none()
+        {
+            return Err(AccountError::NoSuchUser(owner.to_string()));
+        }
+        let secret = format!("mlt_{}", secret_hex()?);
+        let expires_at =
+            expires_days.map(|d| timestamp(time::OffsetDateTime::now_utc() + time::Duration::days(i64::from(d))));
+        let row = sqlx::query(
+            "INSERT INTO api_tokens (name, role, secret_sha256, owner, created_at, expires_at)
+             VALUES (?, ?, ?, ?, ?, ?) RETURNING *",
+        )
+        .bind(name)
+        .bind(role.as_str())
+        .bind(sha256_hex(&secret))
+        .bind(owner)
+        .bind(now_ts())
+        .bind(expires_at)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok((token_from(&row), secret))
+    }
+
+    pub async fn tokens(&self) -> sqlx::Result<Vec<TokenInfo>> {
+        let rows = sqlx::query("SELECT * FROM api_tokens ORDER BY id").fetch_all(&self.pool).await?;
+        Ok(rows.iter().map(token_from).collect())
+    }
+
+    /// Revokes a token at once; `None` if there is no such token.
+    pub async fn revoke_token(&self, id: i64) -> sqlx::Result<Option<TokenInfo>> {
+        let row = sqlx::query("UPDATE api_tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ? RETURNING *")
+            .bind(now_ts())
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.as_ref().map(token_from))
+    }
+
+    /// Who a bearer token acts as, or why it is refused (401).
+    pub async fn token_principal(&self, secret: &str) -> Result<Principal, ApiError> {
+        let row = sqlx::query(
+            "SELECT t.*, u.role AS owner_role, u.disabled AS owner_disabled FROM api_tokens t
+             LEFT JOIN users u ON u.name = t.owner WHERE t.secret_sha256 = ?",
+        )
+        .bind(sha256_hex(secret))
+        .fetch_optional(&self.pool)
+        .await?;
+        let Some(row) = row else {
+            return Err(ApiError::Unauthorized("the bearer token is not one this server issued".into()));
+        };
+        let token = token_from(&row);
+        let now = now_ts();
+        if token.revoked_at.is_some() {
+            return Err(ApiError::Unauthorized(format!("token {:?} was revoked", token.name)));
+        }
+        if token.expires_at.as_deref().is_some_and(|e| e <= now.as_str()) {
+            return Err(ApiError::Unauthorized(format!("token {:?} has expired", token.name)));
+        }
+        let mut role = token.role;
+        let name = match &token.owner {
+            Some(owner) => {
+                // A user's token never outlives the user's own rights.
+                if row.get::<Option<i64>, _>("owner_disabled").unwrap_or(1) != 0 {
+                    return Err(ApiError::Unauthorized(format!("token {:?}: its user is disabled", token.name)));
+                }
+                let owner_role = row.get::<Option<String>, _>("owner_role").as_deref().and_then(Role::parse);
+                role = role.min(owner_role.unwrap_or(Role::Viewer));
+                owner.clone()
+            }
+            None => format!("token:{}", token.name),
+        };
+        // Last use to the minute: one write a minute per token, not one a request.
+        let stale = token.last_used_at.as_deref().is_none_or(|t| t[..16] != now[..16]);
+        if stale {
+            sqlx::query("UPDATE api_tokens SET last_used_at = ? WHERE id = ?")
+                .bind(&now)
+                .bind(token.id)
+                .execute(&self.pool)
+                .await?;
+        }
+        Ok(Principal { name, role, via: Via::Token })
+    }
+
+    /// A one-time sign-in code for `user_id`, valid for `ttl`.
+    pub async fn create_sign_in_code(&self, user_id: i64, ttl: time::Duration) -> Result<String, AccountError> {
+        let code = secret_hex()?;
+        sqlx::query("INSERT INTO sign_in_codes (code_sha256, user_id, expires_at) VALUES (?, ?, ?)")
+            .bind(sha256_hex(&code))
+            .bind(user_id)
+            .bind(timestamp(time::OffsetDateTime::now_utc() + ttl))
+            .execute(&self.pool)
+            .await?;
+        Ok(code)
+    }
+
+    /// Uses up a sign-in code: the user it signs in, if it is valid, unused and unexpired.
+    pub async fn redeem_sign_in_code(&self, code: &str) -> sqlx::Result<Option<User>> {
+        let now = now_ts();
+        let row = sqlx::query(
+            "UPDATE sign_in_codes SET used_at = ? WHERE code_sha256 = ? AND used_at IS NULL AND expires_at > ?
+             RETURNING user_id",
+        )
+        .bind(&now)
+        .bind(sha256_hex(code))
+        .bind(&now)
+        .fetch_optional(&self.pool)
+        .await?;
+        match row {
+            Some(row) => Ok(self.user_by_id(row.get(0)).await?.filter(|u| !u.disabled)),
+            None => Ok(None),
+        }
+    }
+}
+
+/// The session store: the archive's database, table `tower_sessions`.
+pub fn session_store(pool: &SqlitePool) -> tower_sessions_sqlx_store::SqliteStore {
+    tower_sessions_sqlx_store::SqliteStore::new(pool.clone())
+}
+
+/// Creates the session table (the store's own migration), beside the archive's.
+pub async fn migrate_sessions(pool: &SqlitePool) -> sqlx::Result<()> {
+    session_store(pool).migrate().await
+}
+
+/// Deletes expired sessions every hour, for as long as the server runs.
+pub async fn delete_expired_sessions(pool: SqlitePool) {
+    use tower_sessions::ExpiredDeletion;
+    if let Err(e) = session_store(&pool).continuously_delete_expired(std::time::Duration::from_secs(3600)).await {
+        tracing::warn!("deleting expired sessions stopped: {e}");
+    }
+}
+
+/// On a data folder with no users: creates `admin` (no password yet) and returns a one-time
+/// sign-in link for them, valid 24 h.
+pub async fn bootstrap_admin(accounts: &Accounts, base_url: &str) -> Result<Option<String>, AccountError> {
+    if accounts.user_count().await? > 0 {
+        return Ok(None);
+    }
+    let admin = accounts.add_user("admin", Role::Admin, None).await?;
+    let code = accounts.create_sign_in_code(admin.id, time::Duration::hours(24)).await?;
+    Ok(Some(format!("{base_url}/sign-in?code={code}")))
+}
+
+/// Argon2id is deliberately slow: off the async threads.
+async fn spawn_hash(password: String) -> Result<String, AccountError> {
+    tokio::task::spawn_blocking(move || hash_password(&password))
+        .await
+        .map_err(|e| AccountError::Hash(e.to_string()))?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timestamps_sort_as_text() {
+        let a = time::Date::from_calendar_date(2026, time::Month::December, 16)
+            .unwrap()
+            .with_hms(9, 5, 3)
+            .unwrap()
+            .assume_utc();
+        let b = a + time::Duration::seconds(7);
+        assert_eq!(timestamp(a), "2026-12-16T09:05:03Z");
+        assert!(timestamp(a) < timestamp(b));
+    }
+
+    #[test]
+    fn roles_are_ordered_by_what_they_may_do() {
+        assert!(Role::Viewer < Role::Operator && Role::Operator < Role::Admin);
+        assert_eq!(Role::parse("operator"), Some(Role::Operator));
+        assert_eq!(Role::parse("root"), None);
+    }
+
+    #[test]
+    fn passwords_hash_as_argon2id_and_verify() {
+        let hash = hash_password("correct horse").unwrap();
+        assert!(hash.starts_with("$argon2id$"), "{hash}");
+        assert!(Argon2::default().verify_password(b"correct horse", hash.as_str()).is_ok());
+        assert!(Argon2::default().verify_password(b"wrong horse", hash.as_str()).is_err());
+        assert!(matches!(hash_password("short"), Err(AccountError::WeakPassword)));
+    }
+}

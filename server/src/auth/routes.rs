@@ -1,0 +1,420 @@
+//! The REST routes of accounts: signing in and out, users, API tokens, the audit log and rigs'
+//! leases. Who may call each is in `policy`; the guard has already checked it when these run.
+
+use axum::Json;
+use axum::extract::{FromRequestParts, State};
+use axum::http::StatusCode;
+use axum::http::request::Parts;
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use tower_sessions::Session;
+
+use super::audit::{self, Filter, Record};
+use super::guard::AuditNote;
+use super::lease::{LeaseKind, LeaseView};
+use super::{Principal, Role, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
+use crate::AppState;
+use crate::api::{Body, Path, Query};
+use crate::error::{ApiError, ApiResult};
+
+/// The principal the guard put in the request (a 401 if it did not, which the policy prevents).
+pub struct Caller(pub Principal);
+
+impl<S: Send + Sync> FromRequestParts<S> for Caller {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Caller, ApiError> {
+        parts
+            .extensions
+            .get::<Principal>()
+            .cloned()
+            .map(Caller)
+            .ok_or_else(|| ApiError::Unauthorized("sign in, or send Authorization: Bearer <token>".into()))
+    }
+}
+
+fn session_of(parts: &Parts) -> Result<Session, ApiError> {
+    parts.extensions.get::<Session>().cloned().ok_or_else(|| ApiError::Internal(anyhow::anyhow!("no session layer")))
+}
+
+/// The session of a request (every request has one; a cookie is set only once it holds something).
+pub struct Sessions(pub Session);
+
+impl<S: Send + Sync> FromRequestParts<S> for Sessions {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Sessions, ApiError> {
+        session_of(parts).map(Sessions)
+    }
+}
+
+fn session_error(e: tower_sessions::session::Error) -> ApiError {
+    ApiError::Internal(anyhow::anyhow!("session store: {e}"))
+}
+
+fn with_note(response: impl IntoResponse, note: AuditNote) -> Response {
+    let mut response = response.into_response();
+    response.extensions_mut().insert(note);
+    response
+}
+
+/// `POST /session`: a user name and password.
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SignIn {
+    pub user: String,
+    pub password: String,
+}
+
+/// Who is signed in (or which token is used).
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct Me {
+    pub name: String,
+    pub role: Role,
+    pub via: Via,
+}
+
+#[utoipa::path(
+    post,
+    path = "/session",
+    tag = "accounts",
+    request_body(content = SignIn, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Signed in: the session cookie is set (HttpOnly, SameSite=Strict)", body = Me),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Wrong user name or password", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn sign_in(State(state): State<AppState>, Sessions(session): Sessions, Body(body): Body<SignIn>) -> Response {
+    let note = AuditNote { actor: Some(body.user.clone()), ..AuditNote::default() };
+    let result = async {
+        let user = state.accounts.check_password(&body.user, &body.password).await?;
+        let user = user.ok_or_else(|| ApiError::Unauthorized("wrong user name or password".into()))?;
+        // A new session id on every sign-in (no fixation).
+        session.cycle_id().await.map_err(session_error)?;
+        session.insert(SESSION_USER_ID, user.id).await.map_err(session_error)?;
+        Ok::<_, ApiError>(Json(Me { name: user.name, role: user.role, via: Via::Session }))
+    }
+    .await;
+    with_note(result, note)
+}
+
+#[utoipa::path(
+    get,
+    path = "/session",
+    tag = "accounts",
+    responses((status = 200, description = "Who this request acts as", body = Me))
+)]
+pub async fn who_am_i(Caller(caller): Caller) -> Json<Me> {
+    Json(Me { name: caller.name, role: caller.role, via: caller.via })
+}
+
+#[utoipa::path(
+    delete,
+    path = "/session",
+    tag = "accounts",
+    responses((status = 200, description = "Signed out: the session is gone", body = Object))
+)]
+pub async fn sign_out(Sessions(session): Sessions, Caller(caller): Caller) -> ApiResult<Json<serde_json::Value>> {
+    let had_session = caller.via == Via::Session;
+    if had_session {
+        session.flush().await.map_err(session_error)?;
+    }
+    Ok(Json(serde_json::json!({ "signed_out": had_session })))
+}
+
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct UserList {
+    pub users: Vec<User>,
+}
+
+/// `POST /users`.
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewUser {
+    /// 1 to 64 letters, digits, `.`, `_` or `-`.
+    #[schema(pattern = "^[A-Za-z0-9._-]{1,64}$")]
+    pub name: String,
+    pub role: Role,
+    /// At least 8 characters.
+    #[schema(min_length = 8)]
+    pub password: String,
+}
+
+#[utoipa::path(
+    get,
+    path = "/users",
+    tag = "accounts",
+    responses((status = 200, description = "Every user", body = UserList))
+)]
+pub async fn list_users(State(state): State<AppState>) -> ApiResult<Json<UserList>> {
+    Ok(Json(UserList { users: state.accounts.users().await? }))
+}
+
+#[utoipa::path(
+    post,
+    path = "/users",
+    tag = "accounts",
+    request_body(content = NewUser, content_type = "application/json"),
+    responses(
+        (status = 201, description = "The user", body = User),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "A user of that name exists", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A bad name or a short password", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) -> ApiResult<(StatusCode, Json<User>)> {
+    let user = state.accounts.add_user(&body.name, body.role, Some(&body.password)).await?;
+    Ok((StatusCode::CREATED, Json(user)))
+}
+
+#[utoipa::path(
+    patch,
+    path = "/users/{name}",
+    tag = "accounts",
+    params(("name" = String, Path, description = "User name")),
+    request_body(content = UserChange, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The changed user", body = User),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such user", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The last admin cannot be demoted or disabled", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A short password", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn change_user(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    Body(change): Body<UserChange>,
+) -> ApiResult<Json<User>> {
+    state.accounts.change_user(&name, &change).await.map(Json).map_err(|e| match e {
+        super::AccountError::NoSuchUser(name) => ApiError::NotFound(format!("no user named {name:?}")),
+        e => e.into(),
+    })
+}
+
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct TokenList {
+    pub tokens: Vec<TokenInfo>,
+}
+
+/// `POST /tokens`.
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewToken {
+    /// 1 to 64 characters (not all blank), for people to tell tokens apart.
+    #[schema(min_length = 1, max_length = 64, pattern = "\\S")]
+    pub name: String,
+    pub role: Role,
+    /// Days until it expires (1..=3650); without, it lasts until revoked.
+    #[schema(minimum = 1, maximum = 3650, value_type = Option<u32>)]
+    #[serde(default, deserialize_with = "whole_days")]
+    pub expires_days: Option<u32>,
+    /// The user it acts as (never above their role; disabled with them). Without, it acts as
+    /// `token:NAME`.
+    pub user: Option<String>,
+}
+
+/// A whole number of days, written `30` or `30.0` (as JSON allows); out of range is the handler's
+/// 422.
+fn whole_days<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<u32>, D::Error> {
+    let Some(days) = Option::<f64>::deserialize(deserializer)? else { return Ok(None) };
+    if days.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&days) {
+        return Err(serde::de::Error::custom(format!("expires_days must be a whole number of days, not {days}")));
+    }
+    Ok(Some(days as u32))
+}
+
+/// A new token: `token` is the secret, shown this once.
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct TokenCreated {
+    pub token: String,
+    #[serde(flatten)]
+    pub info: TokenInfo,
+}
+
+#[utoipa::path(
+    get,
+    path = "/tokens",
+    tag = "accounts",
+    responses((status = 200, description = "Every API token (never their secrets)", body = TokenList))
+)]
+pub async fn list_tokens(State(state): State<AppState>) -> ApiResult<Json<TokenList>> {
+    Ok(Json(TokenList { tokens: state.accounts.tokens().await? }))
+}
+
+#[utoipa::path(
+    post,
+    path = "/tokens",
+    tag = "accounts",
+    request_body(content = NewToken, content_type = "application/json"),
+    responses(
+        (status = 201, description = "The token; its secret is shown only now", body = TokenCreated),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A bad name or expiry", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn create_token(
+    State(state): State<AppState>,
+    Body(body): Body<NewToken>,
+) -> ApiResult<(StatusCode, Json<TokenCreated>)> {
+    let (info, token) =
+        state.accounts.create_token(&body.name, body.role, body.user.as_deref(), body.expires_days).await?;
+    Ok((StatusCode::CREATED, Json(TokenCreated { token, info })))
+}
+
+#[utoipa::path(
+    delete,
+    path = "/tokens/{id}",
+    tag = "accounts",
+    params(("id" = i64, Path, description = "Token id")),
+    responses(
+        (status = 200, description = "Revoked: it is refused from now on", body = TokenInfo),
+        (status = 400, description = "An id that is not a number", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such token", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn revoke_token(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<TokenInfo>> {
+    let token = state.accounts.revoke_token(id).await?;
+    token.map(Json).ok_or_else(|| ApiError::NotFound(format!("no token {id}")))
+}
+
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct AuditList {
+    pub entries: Vec<Record>,
+}
+
+#[utoipa::path(
+    get,
+    path = "/audit",
+    tag = "accounts",
+    params(Filter),
+    responses(
+        (status = 200, description = "Audit entries, newest first", body = AuditList),
+        (status = 400, description = "A query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "limit outside 1..=1000, or an unknown outcome", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn list_audit(State(state): State<AppState>, Query(filter): Query<Filter>) -> ApiResult<Json<AuditList>> {
+    let filter = filter.without_empty();
+    let limit = filter.limit.unwrap_or(100);
+    if !(1..=1000).contains(&limit) {
+        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
+    }
+    if filter.outcome.as_deref().is_some_and(|o| !matches!(o, "ok" | "refused" | "failed")) {
+        return Err(ApiError::invalid("outcome must be ok, refused or failed", Some("outcome".into())));
+    }
+    Ok(Json(AuditList { entries: audit::query(&state.archive.pool, &filter, limit).await? }))
+}
+
+/// A rig's lease: null when nobody holds it.
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct LeaseState {
+    pub rig: String,
+    pub lease: Option<LeaseView>,
+    /// Seconds of silence after which a lease lapses.
+    pub timeout_s: f64,
+}
+
+/// `POST /rigs/{rig}/lease`.
+#[derive(Deserialize, Default, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LeaseRequest {
+    /// An admin takes the rig from whoever holds it (recorded in the audit log).
+    #[serde(default)]
+    pub take_over: bool,
+}
+
+fn known_rig(state: &AppState, name: &str) -> ApiResult<()> {
+    state.rigs.contains_key(name).then_some(()).ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
+}
+
+#[utoipa::path(
+    get,
+    path = "/rigs/{rig}/lease",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "Who controls the rig", body = LeaseState),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<LeaseState>> {
+    known_rig(&state, &rig)?;
+    let timeout_s = state.leases.timeout().as_secs_f64();
+    Ok(Json(LeaseState { lease: state.leases.current(&rig), rig, timeout_s }))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/lease",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = LeaseRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The caller controls the rig (taken, renewed or taken over)", body = LeaseView),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "take_over without being an admin", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Another user controls the rig (holder names them)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn take_lease(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(rig): Path<String>,
+    body: axum::body::Bytes,
+) -> ApiResult<Response> {
+    known_rig(&state, &rig)?;
+    // The console's heartbeat sends no body; a body is a `LeaseRequest`.
+    let request: LeaseRequest = if body.iter().all(u8::is_ascii_whitespace) {
+        LeaseRequest::default()
+    } else {
+        serde_json::from_slice(&body).map_err(|e| ApiError::bad_request(format!("invalid lease request: {e}")))?
+    };
+    if !request.take_over {
+        return Ok(Json(state.leases.claim(&rig, &caller, LeaseKind::Console)?).into_response());
+    }
+    if caller.role < Role::Admin {
+        return Err(ApiError::Forbidden(format!("{} is not an admin; only an admin takes a lease over", caller.name)));
+    }
+    let taken = state.leases.take_over(&rig, &caller);
+    let message = taken.from.as_ref().map(|from| format!("took rig {rig} over from {from}"));
+    let note = AuditNote { action: Some("lease_takeover"), message, ..AuditNote::default() };
+    if let Some(from) = &taken.from {
+        let event = serde_json::json!({"by": caller.name, "from": from});
+        state.archive.add_event(None, Some(&rig), "lease_takeover", &event).await?;
+    }
+    Ok(with_note(Json(taken.lease), note))
+}
+
+#[utoipa::path(
+    delete,
+    path = "/rigs/{rig}/lease",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "Released (or nothing was held)", body = Object),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Another user controls the rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn release_lease(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(rig): Path<String>,
+) -> ApiResult<Json<serde_json::Value>> {
+    known_rig(&state, &rig)?;
+    let released = state.leases.release(&rig, &caller)?;
+    Ok(Json(serde_json::json!({ "rig": rig, "released": released })))
+}

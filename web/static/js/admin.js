@@ -1,0 +1,77 @@
+// Users and API tokens (admins only): list, add, change role, disable, set a password; create and
+// revoke tokens. Every change goes through the REST API, which writes the audit log.
+
+import { $, api, el, toast } from './common.js';
+
+const ROLES = ['viewer', 'operator', 'admin'];
+
+function roleSelect(current, onChange) {
+  const select = el('select', { 'aria-label': 'Role', onchange: (e) => onChange(e.target.value) },
+    ...ROLES.map((r) => el('option', { value: r, selected: r === current }, r)));
+  return select;
+}
+
+async function change(name, body, what) {
+  try {
+    await api(`/users/${encodeURIComponent(name)}`, { method: 'PATCH', body });
+    toast(`${name}: ${what}`);
+  } catch (e) {
+    toast(`${name}: ${e.message}`, { error: true });
+  }
+  await loadUsers();
+}
+
+async function loadUsers() {
+  const { users } = await api('/users');
+  $('#users-table tbody').replaceChildren(...users.map((u) => el('tr', { 'data-user': u.name },
+    el('td', {}, u.name),
+    el('td', {}, roleSelect(u.role, (role) => change(u.name, { role }, `now ${role}`))),
+    el('td', {}, u.has_password ? 'set' : 'none (one-time link only)'),
+    el('td', {}, u.disabled ? 'disabled' : 'active'),
+    el('td', {},
+      el('button', { type: 'button', class: 'secondary', onclick: () => change(u.name, { disabled: !u.disabled }, u.disabled ? 'enabled' : 'disabled') },
+        u.disabled ? 'Enable' : 'Disable'),
+      el('button', { type: 'button', class: 'secondary', onclick: () => {
+        const password = prompt(`New password for ${u.name} (at least 8 characters)`);
+        if (password) change(u.name, { password }, 'password set');
+      } }, 'Set password')))));
+}
+
+async function loadTokens() {
+  const { tokens } = await api('/tokens');
+  $('#tokens-table tbody').replaceChildren(...tokens.map((t) => el('tr', { 'data-token': t.id },
+    el('td', {}, t.id), el('td', {}, t.name), el('td', {}, t.role), el('td', {}, t.owner || '(command line)'),
+    el('td', {}, t.expires_at || 'never'), el('td', {}, t.last_used_at || '–'),
+    el('td', {}, t.revoked_at ? `revoked ${t.revoked_at}` : 'active'),
+    el('td', {}, t.revoked_at ? '' : el('button', { type: 'button', class: 'secondary', onclick: async () => {
+      try { await api(`/tokens/${t.id}`, { method: 'DELETE' }); toast(`Token ${t.name} revoked`); } catch (e) { toast(e.message, { error: true }); }
+      await loadTokens();
+    } }, 'Revoke')))));
+}
+
+$('#user-form').addEventListener('submit', async (event) => {
+  event.preventDefault();
+  try {
+    await api('/users', { method: 'POST', body: { name: $('#u-name').value, role: $('#u-role').value, password: $('#u-password').value } });
+    toast(`User ${$('#u-name').value} added`);
+    event.target.reset();
+  } catch (e) { toast(e.message, { error: true }); }
+  await loadUsers();
+});
+
+$('#token-form').addEventListener('submit', async (event) => {
+  event.preventDefault();
+  const days = $('#t-days').value;
+  try {
+    const user = $('#t-user').value.trim();
+    const body = { name: $('#t-name').value, role: $('#t-role').value, ...(days ? { expires_days: Number(days) } : {}), ...(user ? { user } : {}) };
+    const created = await api('/tokens', { method: 'POST', body });
+    $('#token-value').textContent = created.token;
+    $('#token-secret').hidden = false;
+    event.target.reset();
+  } catch (e) { toast(e.message, { error: true }); }
+  await loadTokens();
+});
+
+loadUsers();
+loadTokens();
