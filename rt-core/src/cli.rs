@@ -65,6 +65,11 @@ enum Command {
         /// Exit, leaving the rig safe, once the process with this id is no longer the parent.
         #[arg(long, value_name = "PID")]
         parent_pid: Option<u32>,
+        /// A file holding the shared secret every client must say in its hello (a TCP core is then
+        /// not open to whoever connects first). The muscle-lab server keeps its own in
+        /// `DATA_DIR/core.token`.
+        #[arg(long, value_name = "PATH")]
+        token_file: Option<PathBuf>,
     },
     /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate.
     BenchLoop {
@@ -119,7 +124,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let config = load(&file)?;
             print_json(&crate::analysis::analyze(&config))
         }
-        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime, parent_pid } => {
+        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime, parent_pid, token_file } => {
+            let token = match token_file {
+                Some(path) => {
+                    let secret = std::fs::read_to_string(&path)
+                        .map_err(|e| UsageError(format!("--token-file {}: {e}", path.display())))?;
+                    let secret = secret.trim().to_string();
+                    if secret.len() < 16 {
+                        return Err(UsageError(format!(
+                            "--token-file {}: the secret must have at least 16 characters",
+                            path.display()
+                        ))
+                        .into());
+                    }
+                    Some(secret)
+                }
+                None => None,
+            };
             let muscle = crate::muscle::MuscleId::from_name(&muscle)
                 .ok_or_else(|| UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)")))?;
             if !(watchdog_ms.is_finite() && (10.0..=60_000.0).contains(&watchdog_ms)) {
@@ -134,6 +155,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 tcp,
                 realtime: !no_realtime,
                 parent_pid,
+                token,
             };
             crate::serve::serve(options, |listening| {
                 let line = serde_json::json!({

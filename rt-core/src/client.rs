@@ -39,12 +39,18 @@ pub struct Client {
 impl Client {
     /// Connects to `unix:PATH` (or a bare path) or `tcp://HOST:PORT` and says hello as `name`.
     pub fn connect(endpoint: &str, name: &str) -> Result<Client, ClientError> {
+        Client::connect_with_token(endpoint, name, None)
+    }
+
+    /// [`Client::connect`], with the core's shared secret in the hello (for a core started with
+    /// `serve --token-file`).
+    pub fn connect_with_token(endpoint: &str, name: &str, token: Option<&str>) -> Result<Client, ClientError> {
         let connect_err = |source| ClientError::Connect { endpoint: endpoint.to_string(), source };
         if let Some(addr) = endpoint.strip_prefix("tcp://") {
             let stream = TcpStream::connect(addr).map_err(connect_err)?;
             let _ = stream.set_nodelay(true);
             let reader = stream.try_clone()?;
-            Client::handshake(Box::new(stream), Box::new(reader), name)
+            Client::handshake(Box::new(stream), Box::new(reader), name, token)
         } else {
             let path = endpoint.strip_prefix("unix:").unwrap_or(endpoint);
             if path.is_empty() || path.contains("://") {
@@ -52,7 +58,7 @@ impl Client {
             }
             let stream = UnixStream::connect(path).map_err(connect_err)?;
             let reader = stream.try_clone()?;
-            Client::handshake(Box::new(stream), Box::new(reader), name)
+            Client::handshake(Box::new(stream), Box::new(reader), name, token)
         }
     }
 
@@ -60,6 +66,7 @@ impl Client {
         mut writer: Box<dyn Write + Send>,
         mut reader: Box<dyn Read + Send>,
         name: &str,
+        token: Option<&str>,
     ) -> Result<Client, ClientError> {
         let (tx, rx) = mpsc::channel();
         thread::Builder::new().name("rt-client-read".into()).spawn(move || {
@@ -83,8 +90,12 @@ impl Client {
                 }
             }
         })?;
-        writer
-            .write_all(&encode(&ClientMessage::Hello { protocol: PROTOCOL_VERSION, client: Some(name.to_string()) }))?;
+        let hello = ClientMessage::Hello {
+            protocol: PROTOCOL_VERSION,
+            client: Some(name.to_string()),
+            token: token.map(str::to_string),
+        };
+        writer.write_all(&encode(&hello))?;
         loop {
             match rx.recv_timeout(Duration::from_secs(5)) {
                 Ok(CoreMessage::Hello { rig, role, .. }) => {

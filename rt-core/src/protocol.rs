@@ -34,6 +34,10 @@ pub enum ClientMessage {
         protocol: u32,
         #[serde(default)]
         client: Option<String>,
+        /// The core's shared secret, when it was started with `--token-file`: a hello without it
+        /// (or with another) is refused with `unauthorized`.
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        token: Option<String>,
     },
     /// Replaces the running experiment's gains between two ticks, bumplessly.
     SetGains { controller: ControllerSpec },
@@ -159,6 +163,8 @@ pub enum ErrorCode {
     OpenLoop,
     /// `start` while the core is exiting.
     ShuttingDown,
+    /// A hello without the core's shared secret (`serve --token-file`), or with another one.
+    Unauthorized,
 }
 
 /// Whether a connection may command the rig.
@@ -501,7 +507,7 @@ mod tests {
     #[test]
     fn frames_round_trip_whatever_the_chunking() {
         let messages = vec![
-            ClientMessage::Hello { protocol: PROTOCOL_VERSION, client: Some("test".into()) },
+            ClientMessage::Hello { protocol: PROTOCOL_VERSION, client: Some("test".into()), token: None },
             ClientMessage::Heartbeat,
             ClientMessage::Estop,
         ];
@@ -567,7 +573,10 @@ mod tests {
         let stop = request(serde_json::json!({"type": "stop"})).unwrap();
         assert_eq!(stop, ClientRequest { id: None, message: ClientMessage::Stop });
         let hello = request(serde_json::json!({"type": "hello", "protocol": 2, "id": 1})).unwrap();
-        assert_eq!(hello, ClientRequest { id: Some(1), message: ClientMessage::Hello { protocol: 2, client: None } });
+        assert_eq!(
+            hello,
+            ClientRequest { id: Some(1), message: ClientMessage::Hello { protocol: 2, client: None, token: None } }
+        );
         for kind in ["heartbeat", "estop", "clear_trip"] {
             assert_eq!(request(serde_json::json!({"type": kind, "id": 9})).unwrap().id, Some(9), "{kind}");
         }
@@ -641,6 +650,7 @@ mod tests {
             (ErrorCode::QueueFull, "queue_full"),
             (ErrorCode::NoRun, "no_run"),
             (ErrorCode::OpenLoop, "open_loop"),
+            (ErrorCode::Unauthorized, "unauthorized"),
         ] {
             assert_eq!(serde_json::to_value(code).unwrap(), serde_json::json!(name));
         }

@@ -177,8 +177,9 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
     for (name, endpoint) in &config.remote_rigs {
         rigs.insert(name.clone(), RigHandle::new(name.clone(), RigSource::Remote { endpoint: endpoint.clone() }));
     }
+    let core_secret = rigs::CoreSecret::load_or_create(&config.data_dir)?;
     for rig in rigs.values() {
-        tokio::spawn(rigs::supervise(rig.clone(), archive.clone()));
+        tokio::spawn(rigs::supervise(rig.clone(), archive.clone(), core_secret.clone()));
     }
     let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
     let address = listener.local_addr()?;

@@ -215,7 +215,7 @@ pub struct Rig {
     pub trip: Value,
     pub tripped: bool,
     pub running_run: Option<i64>,
-    /// `controller` or `observer` (another client controls the core); null until connected.
+    /// `control` or `observer` (another client controls the core); null until connected.
     pub role: Option<String>,
     pub restarts: u64,
     pub core_pid: Option<u32>,

@@ -503,3 +503,37 @@ fn a_supervised_core_whose_server_dies_ends_the_run_safely_first() {
     }
     heartbeats.join().unwrap();
 }
+
+#[test]
+fn a_core_with_a_token_file_refuses_every_hello_without_its_secret() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let file = dir.path().join("core.token");
+    std::fs::write(&file, "0123456789abcdef0123456789abcdef\n").expect("the secret is written");
+    let core = Core::start(&["--tcp", "127.0.0.1:0", "--token-file", file.to_str().expect("utf-8")]);
+    let tcp = core.tcp_endpoint().expect("a TCP endpoint");
+    // Whoever connects first does not get control without the secret: not without one, not with another.
+    for token in [None, Some("0123456789abcdef0123456789abcdeX")] {
+        match Client::connect_with_token(&tcp, "stranger", token) {
+            Err(rt_core::client::ClientError::Refused(message)) => {
+                assert!(message.contains("shared secret"), "{message}")
+            }
+            Err(e) => panic!("{token:?}: refused for another reason: {e}"),
+            Ok(client) => panic!("{token:?}: a hello without the secret got {:?}", client.role),
+        }
+    }
+    let client =
+        Client::connect_with_token(&tcp, "server", Some("0123456789abcdef0123456789abcdef")).expect("connects");
+    assert_eq!(client.role, Role::Control, "the secret's holder controls the rig");
+    // A secret too short to be one is refused at start, naming the flag.
+    std::fs::write(&file, "short").expect("written");
+    let output = std::process::Command::new(system_tests::binary("rt-core"))
+        .args(["serve", "--tcp", "127.0.0.1:0", "--token-file", file.to_str().expect("utf-8")])
+        .output()
+        .expect("rt-core runs");
+    assert!(!output.status.success());
+    assert!(
+        String::from_utf8_lossy(&output.stderr).contains("--token-file"),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}

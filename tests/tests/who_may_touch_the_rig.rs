@@ -473,3 +473,23 @@ fn a_network_address_without_tls_is_refused_unless_asked_for() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("--tls-cert") && stderr.contains("--insecure-http"), "{stderr}");
 }
+
+#[tokio::test]
+async fn the_servers_own_core_answers_only_the_holder_of_the_data_folders_secret() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let secret_file = server.data_dir.join("core.token");
+    use std::os::unix::fs::PermissionsExt;
+    let mode = std::fs::metadata(&secret_file).expect("core.token exists").permissions().mode();
+    assert_eq!(mode & 0o077, 0, "core.token is the server user's alone: {mode:o}");
+    let socket = format!("unix:{}", server.data_dir.join("sim.sock").display());
+    match rt_core::client::Client::connect(&socket, "intruder") {
+        Err(rt_core::client::ClientError::Refused(message)) => assert!(message.contains("shared secret"), "{message}"),
+        Err(e) => panic!("refused for another reason: {e}"),
+        Ok(client) => panic!("a hello without the secret got {:?}", client.role),
+    }
+    // The server itself is connected and in control.
+    let rig = server.get_json(&admin, "/api/v1/rigs/sim").await;
+    assert_eq!((rig["connected"].as_bool(), rig["role"].as_str()), (Some(true), Some("control")), "{rig}");
+}

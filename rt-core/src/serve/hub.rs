@@ -128,6 +128,8 @@ pub struct Hub {
     running: Option<u64>,
     trip: Option<crate::experiment::Trip>,
     reading: SensorReading,
+    /// The shared secret a hello must carry (`serve --token-file`), if any.
+    token: Option<String>,
 }
 
 impl Hub {
@@ -150,7 +152,14 @@ impl Hub {
             running: None,
             trip: None,
             reading: SensorReading::default(),
+            token: None,
         }
+    }
+
+    /// Refuses every hello that does not carry `token` (none: any hello is welcome).
+    pub fn require_token(mut self, token: Option<String>) -> Hub {
+        self.token = token;
+        self
     }
 
     /// Serves until told to shut down (or every sender is gone, or the hub panics); then shuts the
@@ -238,10 +247,17 @@ impl Hub {
         };
         let tag = Tag { conn: id, id: request };
         match (role, message) {
-            (None, ClientMessage::Hello { protocol, .. }) => {
+            (None, ClientMessage::Hello { protocol, token, .. }) => {
                 if protocol != PROTOCOL_VERSION {
                     let message = format!("protocol {protocol} not supported; this core speaks {PROTOCOL_VERSION}");
                     return self.refuse(tag, ErrorCode::Protocol, None, message);
+                }
+                if let Some(expected) = &self.token
+                    && !secrets_match(expected, token.as_deref().unwrap_or(""))
+                {
+                    let message =
+                        "this core needs its shared secret (the file of --token-file) in the hello's token".into();
+                    return self.refuse(tag, ErrorCode::Unauthorized, None, message);
                 }
                 let role = if self.controller.is_none() {
                     self.controller = Some(id);
@@ -459,6 +475,12 @@ pub fn summarize(late_ns: &mut [u64], overruns: u64) -> LoopStats {
         (stats.p50_us, stats.p99_us, stats.p999_us, stats.max_us) = (p50, p99, p999, max);
     }
     stats
+}
+
+/// Compares secrets in time that does not depend on where they differ.
+fn secrets_match(expected: &str, given: &str) -> bool {
+    let (a, b) = (expected.as_bytes(), given.as_bytes());
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 #[cfg(test)]

@@ -43,6 +43,8 @@ pub struct ServeOptions {
     /// is no longer our parent: a server's own simulated core goes when its server goes, even after a
     /// SIGKILL.
     pub parent_pid: Option<u32>,
+    /// The shared secret every client's hello must carry (from `--token-file`); `None` admits any.
+    pub token: Option<String>,
 }
 
 /// Why the core could not start.
@@ -138,7 +140,7 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
     }
     watch_for_exit(options.parent_pid, stop, hub_tx.clone());
     on_listening(&listening);
-    let hub = hub::Hub::new(description, ends, hub_rx);
+    let hub = hub::Hub::new(description, ends, hub_rx).require_token(options.token.clone());
     let hub_thread = thread::Builder::new().name("hub".into()).spawn(move || hub.run()).expect("spawning the hub");
     let _keep_open = hub_tx;
     let _ = hub_thread.join();

@@ -40,7 +40,6 @@ pub struct Record {
     pub method: Option<String>,
     pub path: Option<String>,
     /// What was asked (the JSON body, passwords removed).
-    #[schema(value_type = Object)]
     pub request: Option<serde_json::Value>,
     pub status: i64,
     /// `ok` (2xx), `refused` (4xx) or `failed` (5xx).

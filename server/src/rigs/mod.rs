@@ -29,7 +29,7 @@ mod ingest;
 mod supervisor;
 
 pub use ingest::{IDENTIFY_MAX_S, RunAnalysis, run_analysis};
-pub use supervisor::supervise;
+pub use supervisor::{CoreSecret, supervise};
 
 /// What live viewers receive.
 #[derive(Debug, Clone)]
@@ -359,7 +359,7 @@ pub fn refusal(rig: &str, code: ErrorCode, message: String, field: Option<String
             ApiError::Conflict { detail, running_run: None }
         }
         ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(detail, field),
-        ErrorCode::QueueFull | ErrorCode::ShuttingDown => ApiError::Unavailable(detail),
+        ErrorCode::QueueFull | ErrorCode::ShuttingDown | ErrorCode::Unauthorized => ApiError::Unavailable(detail),
         ErrorCode::Malformed | ErrorCode::Oversized | ErrorCode::Truncated | ErrorCode::Protocol => {
             ApiError::Internal(anyhow::anyhow!("the core refused a frame of ours ({code:?}): {detail}"))
         }

@@ -25,13 +25,46 @@ const FLUSH_EVERY: Duration = Duration::from_millis(250);
 /// How often a server that only observes a remote core tries again to take control of it.
 const RECLAIM_EVERY: Duration = Duration::from_secs(2);
 
+/// The shared secret of the core link: `core.token` in the data folder (made on first start,
+/// readable by this user only). The supervised core is started with `--token-file` on it; a core
+/// elsewhere is started with a copy of it, and every hello says it.
+#[derive(Clone)]
+pub struct CoreSecret {
+    pub file: PathBuf,
+    pub secret: Arc<str>,
+}
+
+impl CoreSecret {
+    /// Reads `DIR/core.token`, creating it (0600) with a fresh secret if it is not there.
+    pub fn load_or_create(data_dir: &std::path::Path) -> anyhow::Result<CoreSecret> {
+        use anyhow::Context;
+        let file = data_dir.join("core.token");
+        if !file.exists() {
+            let mut bytes = [0u8; 32];
+            getrandom::fill(&mut bytes).map_err(|e| anyhow::anyhow!("the OS random source: {e}"))?;
+            let secret: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+            use std::io::Write;
+            use std::os::unix::fs::OpenOptionsExt;
+            let mut out = std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .mode(0o600)
+                .open(&file)
+                .with_context(|| format!("creating {}", file.display()))?;
+            writeln!(out, "{secret}").with_context(|| format!("writing {}", file.display()))?;
+        }
+        let secret = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+        Ok(CoreSecret { file, secret: secret.trim().into() })
+    }
+}
+
 /// Runs a rig's supervisor for ever.
-pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
+pub async fn supervise(rig: Arc<RigHandle>, archive: Archive, secret: CoreSecret) {
     loop {
         let mut child = None;
         let endpoint = match &rig.source {
             RigSource::Remote { endpoint } => endpoint.clone(),
-            RigSource::Supervised { socket, muscle } => match spawn_core(&rig.name, socket, muscle).await {
+            RigSource::Supervised { socket, muscle } => match spawn_core(&rig.name, socket, muscle, &secret).await {
                 Ok(c) => {
                     rig.state.lock().await.core_pid = c.id();
                     child = Some(c);
@@ -45,7 +78,7 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
                 }
             },
         };
-        match connect(&endpoint, &rig.name).await {
+        match connect(&endpoint, &rig.name, &secret).await {
             Ok(client) => {
                 tracing::info!("rig {}: connected to {endpoint}", rig.name);
                 match serve_connection(&rig, &archive, client).await {
@@ -73,12 +106,19 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
     }
 }
 
-async fn spawn_core(name: &str, socket: &PathBuf, muscle: &str) -> anyhow::Result<tokio::process::Child> {
+async fn spawn_core(
+    name: &str,
+    socket: &PathBuf,
+    muscle: &str,
+    secret: &CoreSecret,
+) -> anyhow::Result<tokio::process::Child> {
     let exe = std::env::current_exe()?;
     let mut child = tokio::process::Command::new(exe)
         .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
         .arg("--socket")
         .arg(socket)
+        .arg("--token-file")
+        .arg(&secret.file)
         .stdout(Stdio::piped())
         .stdin(Stdio::null())
         .kill_on_drop(true)
@@ -90,13 +130,13 @@ async fn spawn_core(name: &str, socket: &PathBuf, muscle: &str) -> anyhow::Resul
     Ok(child)
 }
 
-async fn connect(endpoint: &str, name: &str) -> anyhow::Result<Client> {
+async fn connect(endpoint: &str, name: &str, secret: &CoreSecret) -> anyhow::Result<Client> {
     let endpoint = endpoint.to_string();
     let name = format!("muscle-lab/{name}");
     let mut last = None;
     for _ in 0..20 {
-        let (e, n) = (endpoint.clone(), name.clone());
-        match tokio::task::spawn_blocking(move || Client::connect(&e, &n)).await? {
+        let (e, n, s) = (endpoint.clone(), name.clone(), secret.secret.clone());
+        match tokio::task::spawn_blocking(move || Client::connect_with_token(&e, &n, Some(&s))).await? {
             Ok(client) => return Ok(client),
             Err(e) => last = Some(e),
         }
