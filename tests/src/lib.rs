@@ -229,6 +229,12 @@ impl Server {
         Server::spawn(data_dir, "127.0.0.1:0", args)
     }
 
+    /// Starts the server over an existing data folder (which the caller keeps) with extra arguments.
+    /// `base` stays `http://…`; a test of `--tls-cert` makes its own `https://` URLs.
+    pub fn start_in_with_args(data_dir: &Path, args: &[&str]) -> Server {
+        Server::spawn(data_dir, "127.0.0.1:0", args)
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("{}{path}", self.base)
     }

@@ -876,3 +876,76 @@ async fn a_starved_loop_is_flagged_and_every_signal_reads_out_at_the_cursor() {
     assert_page_is_clean(&browser, "console").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn a_technician_signs_in_with_a_password_and_sees_who_controls_the_rig() {
+    let _turn = SERIAL.lock().await;
+    let server = Server::start();
+    let http = server.client();
+    server.wait_for_rig(&http).await;
+    for (name, role) in [("tech", "operator"), ("alice", "operator")] {
+        let user = json!({"name": name, "role": role, "password": format!("{name}-lab-day")});
+        assert_eq!(server.post_json(&http, "/api/v1/users", user).await.0, reqwest::StatusCode::CREATED);
+    }
+    let Some(browser) = Browser::start().await else { return };
+    // Not signed in: the console sends the technician to sign in, and back.
+    browser.goto(&server.url("/")).await;
+    browser.wait_for("#login-form", SHORT).await;
+    browser.fill("#login-user", "tech").await;
+    browser.fill("#login-password", "wrong password").await;
+    browser.click("#login-submit").await;
+    browser.wait_until("the refusal", "!document.querySelector('#login-error').hidden", SHORT).await;
+    assert!(browser.text("#login-error").await.contains("Wrong user name or password"));
+    browser.fill("#login-password", "tech-lab-day").await;
+    browser.click("#login-submit").await;
+    browser
+        .wait_until(
+            "signed in",
+            "location.pathname === '/' && document.querySelector('#who')?.dataset.user === 'tech'",
+            SHORT,
+        )
+        .await;
+    assert!(browser.text("#who").await.contains("operator"), "the nav shows who you are");
+    browser
+        .wait_until("the rig free", "document.querySelector('#st-control').textContent.startsWith('free')", SHORT)
+        .await;
+    // Alice's script takes the rig with a launch: the console says who has it.
+    let (status, token) = server
+        .post_json(&http, "/api/v1/tokens", json!({"name": "alice's", "role": "operator", "user": "alice"}))
+        .await;
+    assert_eq!(status, reqwest::StatusCode::CREATED);
+    let alice = system_tests::client_with_token(token["token"].as_str().expect("a token"));
+    let run = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&alice, "/api/v1/experiments", run).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    browser
+        .wait_until(
+            "alice's lease shown",
+            "!document.querySelector('#held').hidden && document.querySelector('#held-by').textContent === 'alice'",
+            SHORT,
+        )
+        .await;
+    browser.screenshot("console-held-by-another").await;
+    // Stop is hers: refused, saying so. E-STOP is everyone's.
+    browser.click("#stop").await;
+    browser.wait_until("the refusal", "document.querySelector('#toast').textContent.includes('alice')", SHORT).await;
+    browser.click("#estop").await;
+    browser
+        .wait_until("the E-STOP", "document.querySelector('#toast').textContent.includes('E-STOP acknowledged')", SHORT)
+        .await;
+    let ended = server.wait_for_run(&http, created["run_id"].as_i64().expect("a run"), LONG).await;
+    assert_eq!(ended["end_reason"], "estop", "{}", ended["end_reason"]);
+    // The browser logged the two refusals it was given (the wrong password, the held Stop), nothing else.
+    let errors = browser.console_errors().await;
+    assert!(
+        errors.iter().all(|e| (e.contains("/api/v1/session") && e.contains("401")) || (e.contains("/stop") && e.contains("409"))),
+        "{errors:#?}"
+    );
+    // Signing out ends the session: the console is behind the sign-in page again.
+    browser.click("#sign-out").await;
+    browser.wait_until("signed out", "location.pathname === '/login'", SHORT).await;
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_until("sent to sign in", "location.pathname === '/login'", SHORT).await;
+    assert_page_is_clean(&browser, "sign-in").await;
+    browser.close().await;
+}

@@ -493,3 +493,47 @@ async fn the_servers_own_core_answers_only_the_holder_of_the_data_folders_secret
     let rig = server.get_json(&admin, "/api/v1/rigs/sim").await;
     assert_eq!((rig["connected"].as_bool(), rig["role"].as_str()), (Some(true), Some("control")), "{rig}");
 }
+
+/// `muscle-lab --tls-cert --tls-key` serves HTTPS (rustls), with Secure cookies; checked with the
+/// `openssl` and `curl` command-line tools as an independent client.
+#[test]
+fn with_a_certificate_it_serves_https_and_its_cookies_are_secure() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let (cert, key) = (dir.path().join("cert.pem"), dir.path().join("key.pem"));
+    let made = std::process::Command::new("openssl")
+        .args(["req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2", "-subj", "/CN=localhost"])
+        .args(["-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1", "-keyout"])
+        .arg(&key)
+        .arg("-out")
+        .arg(&cert)
+        .output()
+        .expect("openssl runs (Debian's openssl package)");
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
+    let data = tempfile::tempdir().expect("a data dir");
+    let (cert_arg, key_arg) = (cert.to_str().expect("utf-8"), key.to_str().expect("utf-8"));
+    let server = Server::start_in_with_args(data.path(), &["--tls-cert", cert_arg, "--tls-key", key_arg]);
+    let link = server.sign_in_url();
+    assert!(link.starts_with("https://"), "the printed link is https: {link}");
+    let https = server.base.replacen("http://", "https://", 1);
+    let curl = |args: &[&str]| {
+        let out = std::process::Command::new("curl")
+            .args(["-s", "--cacert", cert_arg, "-H", &format!("Authorization: Bearer {}", server.token)])
+            .args(args)
+            .output()
+            .expect("curl runs");
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let rigs = curl(&[&format!("{https}/api/v1/rigs")]);
+    assert!(rigs.contains("\"rigs\""), "over TLS: {rigs}");
+    let link = link.replacen("127.0.0.1", "localhost", 1);
+    let headers = curl(&["-D", "-", "-o", "/dev/null", &link]);
+    let cookie = headers.lines().find(|l| l.to_ascii_lowercase().starts_with("set-cookie")).unwrap_or_default();
+    assert!(
+        cookie.contains("Secure") && cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
+        "{headers}"
+    );
+    // Plain HTTP to the TLS port gets nowhere.
+    let plain =
+        std::process::Command::new("curl").args(["-s", "-m", "5", &format!("{}/api/v1/rigs", server.base)]).output();
+    assert!(plain.map(|o| !String::from_utf8_lossy(&o.stdout).contains("\"rigs\"")).unwrap_or(true));
+}

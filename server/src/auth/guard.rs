@@ -77,8 +77,14 @@ fn is_websocket_upgrade(headers: &HeaderMap) -> bool {
 }
 
 /// Why a request's `Host` or `Origin` is refused, if it is.
-pub fn transport_refusal(security: &Security, method: &Method, headers: &HeaderMap) -> Option<ApiError> {
-    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok()).map(host_name);
+pub fn transport_refusal(
+    security: &Security,
+    method: &Method,
+    authority: Option<&str>,
+    headers: &HeaderMap,
+) -> Option<ApiError> {
+    // HTTP/2 (over TLS) names the host in the `:authority` pseudo-header, which is the URI's.
+    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok()).or(authority).map(host_name);
     match host {
         Some(host) if security.hosts.contains(&host) => {}
         Some(host) => {
@@ -114,7 +120,8 @@ pub fn transport_refusal(security: &Security, method: &Method, headers: &HeaderM
 
 /// Host and Origin checks, before anything else.
 pub async fn transport_guard(State(state): State<AppState>, request: Request, next: Next) -> Response {
-    if let Some(refusal) = transport_refusal(&state.security, request.method(), request.headers()) {
+    let authority = request.uri().authority().map(|a| a.as_str());
+    if let Some(refusal) = transport_refusal(&state.security, request.method(), authority, request.headers()) {
         return refusal.into_response();
     }
     next.run(request).await
@@ -356,21 +363,24 @@ mod tests {
         let url = url::Url::parse("https://lab.example.org").unwrap();
         let security = Security::new(8080, false, &[url]);
         let ok = headers(&[("host", "127.0.0.1:8080")]);
-        assert!(transport_refusal(&security, &Method::POST, &ok).is_none(), "scripts send no Origin");
-        assert!(transport_refusal(&security, &Method::GET, &headers(&[("host", "lab.example.org")])).is_none());
+        assert!(transport_refusal(&security, &Method::POST, None, &ok).is_none(), "scripts send no Origin");
+        assert!(transport_refusal(&security, &Method::GET, None, &headers(&[("host", "lab.example.org")])).is_none());
         let rebinding = headers(&[("host", "evil.example:8080")]);
-        assert!(transport_refusal(&security, &Method::GET, &rebinding).is_some());
+        assert!(transport_refusal(&security, &Method::GET, None, &rebinding).is_some());
         let forged = headers(&[("host", "127.0.0.1:8080"), ("origin", "http://evil.example")]);
-        assert!(transport_refusal(&security, &Method::POST, &forged).is_some());
-        assert!(transport_refusal(&security, &Method::GET, &forged).is_none(), "reads are not state changes");
+        assert!(transport_refusal(&security, &Method::POST, None, &forged).is_some());
+        assert!(transport_refusal(&security, &Method::GET, None, &forged).is_none(), "reads are not state changes");
         let upgrade =
             headers(&[("host", "127.0.0.1:8080"), ("origin", "http://evil.example"), ("upgrade", "websocket")]);
-        assert!(transport_refusal(&security, &Method::GET, &upgrade).is_some());
+        assert!(transport_refusal(&security, &Method::GET, None, &upgrade).is_some());
+        let h2 = HeaderMap::new();
+        assert!(transport_refusal(&security, &Method::GET, Some("localhost:8080"), &h2).is_none(), "HTTP/2");
+        assert!(transport_refusal(&security, &Method::GET, Some("evil.example"), &h2).is_some(), "HTTP/2");
         let same = headers(&[("host", "localhost:8080"), ("origin", "http://localhost:8080")]);
-        assert!(transport_refusal(&security, &Method::POST, &same).is_none());
+        assert!(transport_refusal(&security, &Method::POST, None, &same).is_none());
         let public = headers(&[("host", "lab.example.org"), ("origin", "https://lab.example.org")]);
-        assert!(transport_refusal(&security, &Method::POST, &public).is_none());
+        assert!(transport_refusal(&security, &Method::POST, None, &public).is_none());
         let other_port = headers(&[("host", "localhost:8080"), ("origin", "http://localhost:3000")]);
-        assert!(transport_refusal(&security, &Method::POST, &other_port).is_some());
+        assert!(transport_refusal(&security, &Method::POST, None, &other_port).is_some());
     }
 }
