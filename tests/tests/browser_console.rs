@@ -728,14 +728,33 @@ async fn every_page_fits_a_phone_and_a_wide_screen_with_estop_in_view() {
             (format!("/runs/{id}"), "run"),
             ("/batches".to_string(), "batches"),
             ("/identify".to_string(), "identify"),
+            ("/admin".to_string(), "admin"),
+            ("/audit".to_string(), "audit"),
         ] {
             browser.goto(&server.url(&path)).await;
-            browser.wait_for("main", SHORT).await;
+            // The page with its data (the admin pages fill their tables after loading).
+            let ready = match page {
+                "admin" => "#users-table tbody tr",
+                "audit" => "#audit-table tbody tr",
+                _ => "main",
+            };
+            browser.wait_for(ready, SHORT).await;
             tokio::time::sleep(Duration::from_millis(400)).await;
             let overflow = browser
                 .eval("return document.documentElement.scrollWidth - document.documentElement.clientWidth")
                 .await;
-            assert!(overflow.as_f64().unwrap_or(1.0) <= 0.0, "{page} scrolls sideways by {overflow} px at {width} px");
+            if overflow.as_f64().unwrap_or(1.0) > 0.0 {
+                let culprits = browser
+                    .eval(
+                        "return [...document.querySelectorAll('body *')]
+                           .filter(e => !(e.parentElement && e.parentElement.closest('.table-wrap')) && e.getBoundingClientRect().right > innerWidth + 1)
+                           .map(e => e.tagName + '#' + e.id + '.' + e.className + ' ' + Math.round(e.getBoundingClientRect().right)).slice(0, 8)
+                           .concat([`inner ${innerWidth} client ${document.documentElement.clientWidth} body ${document.body.scrollWidth} main ${document.querySelector('main').scrollWidth}`],
+                             [...document.querySelectorAll('main > *, body > *')].map(e => e.tagName + '#' + e.id + ' sw ' + e.scrollWidth + ' cw ' + e.clientWidth))",
+                    )
+                    .await;
+                panic!("{page} scrolls sideways by {overflow} px at {width} px: {culprits}");
+            }
             browser.screenshot(&format!("{page}-{name}")).await;
         }
         // On the console E-STOP stays in view wherever the page is scrolled.

@@ -92,6 +92,27 @@ async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema(
         let name = r.strip_prefix("#/components/schemas/").unwrap_or_else(|| panic!("unexpected $ref {r}"));
         assert!(schemas.contains_key(name), "dangling $ref {r}");
     }
+    // A query parameter is a string, number, boolean or enum: never an object (a schema named like
+    // another one, e.g. an `Outcome`, once made `?outcome=` an object of rt-core's prediction).
+    for (path, item) in paths {
+        for (method, op) in item.as_object().unwrap() {
+            for parameter in op["parameters"].as_array().into_iter().flatten() {
+                let mut schema = &parameter["schema"];
+                if let Some(one_of) = schema["oneOf"].as_array() {
+                    schema = one_of.iter().find(|s| s["type"] != "null").unwrap_or(schema);
+                }
+                if let Some(r) = schema["$ref"].as_str() {
+                    schema = &schemas[r.trim_start_matches("#/components/schemas/")];
+                }
+                let kind = schema["type"].to_string();
+                assert!(
+                    !kind.contains("object") && !kind.contains("array") || parameter["in"] != "query",
+                    "{method} {path} ?{}: {schema}",
+                    parameter["name"]
+                );
+            }
+        }
+    }
     for (path, item) in paths {
         for (method, op) in item.as_object().unwrap() {
             for (status, response) in op["responses"].as_object().unwrap() {

@@ -43,6 +43,7 @@ pub struct Record {
     pub request: Option<serde_json::Value>,
     pub status: i64,
     /// `ok` (2xx), `refused` (4xx) or `failed` (5xx).
+    #[schema(value_type = AuditOutcome)]
     pub outcome: String,
     pub message: Option<String>,
 }
@@ -50,26 +51,27 @@ pub struct Record {
 /// `GET /audit` filters.
 #[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
 pub struct Filter {
     pub actor: Option<String>,
     pub action: Option<String>,
     pub rig: Option<String>,
     /// ok, refused or failed.
-    #[param(value_type = Option<Outcome>)]
+    #[param(value_type = Option<AuditOutcome>)]
     pub outcome: Option<String>,
-    /// From this time (RFC 3339), inclusive.
+    /// From this time (RFC 3339, or a date), inclusive.
     pub from: Option<String>,
-    /// Until this time (RFC 3339), exclusive.
+    /// Until this time (RFC 3339, or a date), exclusive.
     pub to: Option<String>,
     /// At most this many, newest first (1..=1000, default 100).
     #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<i64>,
 }
 
-/// What came of a request.
+/// What came of a request (named apart from rt-core's prediction `Outcome` in the document).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
-pub enum Outcome {
+pub enum AuditOutcome {
     Ok,
     Refused,
     Failed,

@@ -300,7 +300,7 @@ pub struct AuditList {
     responses(
         (status = 200, description = "Audit entries, newest first", body = AuditList),
         (status = 400, description = "A query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "limit outside 1..=1000, or an unknown outcome", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 422, description = "limit outside 1..=1000, or from/to that is not an RFC 3339 time or a date", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn list_audit(State(state): State<AppState>, Query(filter): Query<Filter>) -> ApiResult<Json<AuditList>> {
@@ -312,7 +312,21 @@ pub async fn list_audit(State(state): State<AppState>, Query(filter): Query<Filt
     if filter.outcome.as_deref().is_some_and(|o| !matches!(o, "ok" | "refused" | "failed")) {
         return Err(ApiError::invalid("outcome must be ok, refused or failed", Some("outcome".into())));
     }
+    for (name, value) in [("from", &filter.from), ("to", &filter.to)] {
+        if let Some(value) = value
+            && !is_time(value)
+        {
+            let detail = format!("{name} must be an RFC 3339 time or a date (2026-12-16), not {value:?}");
+            return Err(ApiError::invalid(detail, Some(name.into())));
+        }
+    }
     Ok(Json(AuditList { entries: audit::query(&state.archive.pool, &filter, limit).await? }))
+}
+
+fn is_time(value: &str) -> bool {
+    use time::format_description::well_known::Rfc3339;
+    let parses = |v: &str| time::OffsetDateTime::parse(v, &Rfc3339).is_ok();
+    parses(value) || (value.len() == 10 && parses(&format!("{value}T00:00:00Z")))
 }
 
 /// A rig's lease: null when nobody holds it.

@@ -28,6 +28,7 @@ function describe(run) {
     ['Created', new Date(run.created_at).toLocaleString()],
     ['Ended', run.ended_at ? `${new Date(run.ended_at).toLocaleString()} (${run.end_reason || run.status})` : '–'],
     ['Software', run.software_version],
+    ['Launched by', run.launched_by || '–'],
   ];
   if (run.batch_id) rows.push(['Batch', el('a', { href: `/batches?id=${run.batch_id}` }, `batch ${run.batch_id}`)]);
   if (spec.plant) rows.push(['Plant', JSON.stringify(spec.plant)]);
