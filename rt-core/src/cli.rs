@@ -65,6 +65,11 @@ enum Command {
         /// Exit, leaving the rig safe, once the process with this id is no longer the parent.
         #[arg(long, value_name = "PID")]
         parent_pid: Option<u32>,
+        /// Drive the hardware rig this TOML file describes (name, muscle, rate, watchdog, envelope, safe
+        /// outputs, channel map and calibration, `[daq]` board) instead of the simulator; the file's
+        /// name, muscle, rate and watchdog replace --name, --muscle, --rate and --watchdog-ms.
+        #[arg(long, value_name = "FILE")]
+        rig_file: Option<PathBuf>,
     },
     /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate.
     BenchLoop {
@@ -119,7 +124,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let config = load(&file)?;
             print_json(&crate::analysis::analyze(&config))
         }
-        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime, parent_pid } => {
+        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime, parent_pid, rig_file } => {
+            let rig = match &rig_file {
+                Some(path) => Some(load_rig_file(path)?),
+                None => None,
+            };
             let muscle = crate::muscle::MuscleId::from_name(&muscle)
                 .ok_or_else(|| UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)")))?;
             if !(watchdog_ms.is_finite() && (10.0..=60_000.0).contains(&watchdog_ms)) {
@@ -135,7 +144,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 realtime: !no_realtime,
                 parent_pid,
             };
-            crate::serve::serve(options, |listening| {
+            let print_listening = |listening: &crate::serve::Listening| {
                 let line = serde_json::json!({
                     "listening": {
                         "socket": listening.unix_socket.as_ref().map(|p| p.display().to_string()),
@@ -144,8 +153,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 });
                 // The parent reads this line; if it is already gone, --parent-pid ends this core.
                 let _ = writeln!(std::io::stdout().lock(), "{line}");
-            })
-            .map_err(|e| match e {
+            };
+            let served = match (&rig, &rig_file) {
+                (Some(config), Some(path)) => {
+                    let base = path.parent().unwrap_or(Path::new("."));
+                    crate::serve::serve_rig_file(options, config, base, print_listening)
+                }
+                _ => crate::serve::serve(options, print_listening),
+            };
+            served.map_err(|e| match e {
                 crate::serve::ServeError::Listen { .. } | crate::serve::ServeError::Panicked => anyhow::Error::new(e),
                 other => UsageError(other.to_string()).into(),
             })
@@ -175,6 +191,12 @@ fn load(file: &str) -> anyhow::Result<ExperimentConfig> {
     let spec: ExperimentSpec =
         serde_json::from_str(&text).map_err(|e| UsageError(format!("{file}: {}", crate::SpecError::from(e))))?;
     spec.resolve().map_err(|e| UsageError(format!("{file}: {e}")).into())
+}
+
+/// Reads and validates a rig file; a refusal is a usage error whose message names the key.
+fn load_rig_file(path: &Path) -> anyhow::Result<crate::rigfile::RigConfig> {
+    let text = std::fs::read_to_string(path).map_err(|e| UsageError(format!("reading {}: {e}", path.display())))?;
+    crate::rigfile::parse(&text).map_err(|e| UsageError(format!("{}: {e}", path.display())).into())
 }
 
 fn write_csv(path: &Path, samples: &[crate::experiment::Sample]) -> anyhow::Result<()> {

@@ -33,3 +33,25 @@ impl SpecError {
         }
     }
 }
+
+/// Why a rig file was refused. Every message names the offending key by its dotted path
+/// (`envelope.max_pressure_psi`) and starts with `rig file:`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RigFileError {
+    /// Not TOML, a wrong type, an unknown key or kind (toml's own message, which names the key).
+    #[error("rig file: {0}")]
+    Toml(String),
+    /// Well-formed but unsafe or inconsistent: out of range, wider than the preset, a channel twice.
+    #[error("rig file: {message}")]
+    Invalid { key: String, message: String },
+}
+
+impl RigFileError {
+    /// The dotted key the error is about, when it names one.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            RigFileError::Invalid { key, .. } => Some(key),
+            RigFileError::Toml(_) => None,
+        }
+    }
+}

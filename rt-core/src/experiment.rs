@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::controller::{ControlTerms, Controller, Gains};
 use crate::reference::Reference;
-use crate::rig::{PressureCommand, Rig, SensorReading};
+use crate::rig::{PressureCommand, Rig, RigFault, SensorReading};
 use crate::spec::{Envelope, ExperimentConfig, Program};
 
 /// Everything recorded at one tick. Angles in radians, pressures in pascals, voltages in volts.
@@ -51,6 +51,8 @@ pub enum TripReason {
     Estop,
     /// The controlling server stopped sending heartbeats during an experiment.
     Watchdog,
+    /// A hardware rig's board failed a read or write, or a sensor read outside its physical range.
+    DaqError,
 }
 
 impl TripReason {
@@ -61,6 +63,7 @@ impl TripReason {
             TripReason::RigFault => "rig_fault",
             TripReason::Estop => "estop",
             TripReason::Watchdog => "watchdog",
+            TripReason::DaqError => "daq_error",
         }
     }
 }
@@ -80,8 +83,10 @@ impl Trip {
         Trip { reason, t_s, value: 0.0, limit: 0.0 }
     }
 
-    fn rig_fault(t_s: f64) -> Trip {
-        Trip::without_value(TripReason::RigFault, t_s)
+    /// The trip a rig's fault gives: `daq_error` for a hardware board's, `rig_fault` otherwise.
+    fn of_fault(fault: RigFault, t_s: f64) -> Trip {
+        let reason = if fault == RigFault::Daq { TripReason::DaqError } else { TripReason::RigFault };
+        Trip::without_value(reason, t_s)
     }
 }
 
@@ -103,6 +108,7 @@ impl std::fmt::Display for Trip {
                 self.t_s
             ),
             TripReason::RigFault => write!(f, "rig I/O fault at t = {:.4} s", self.t_s),
+            TripReason::DaqError => write!(f, "DAQ read or write failed at t = {:.4} s", self.t_s),
             TripReason::Estop => write!(f, "emergency stop at t = {:.4} s", self.t_s),
             TripReason::Watchdog => {
                 write!(f, "heartbeats stopped; watchdog at t = {:.4} s", self.t_s)
@@ -267,8 +273,8 @@ impl Experiment {
                 }
                 None => self.command(&r, t_s),
             },
-            (Status::Running, Err(_)) => {
-                ended = self.trip(Trip::rig_fault(t_s));
+            (Status::Running, Err(fault)) => {
+                ended = self.trip(Trip::of_fault(fault, t_s));
                 safe
             }
             (Status::Stopped { .. }, _) => {
@@ -279,9 +285,9 @@ impl Experiment {
         };
 
         let reading = reading.unwrap_or_default();
-        let volts = rig.write_valves(command).unwrap_or_else(|_| {
+        let volts = rig.write_valves(command).unwrap_or_else(|fault| {
             if self.is_running() {
-                ended = self.trip(Trip::rig_fault(t_s));
+                ended = self.trip(Trip::of_fault(fault, t_s));
             }
             Default::default()
         });

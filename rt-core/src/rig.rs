@@ -39,6 +39,10 @@ pub enum RigFault {
     SensorRead,
     #[error("valve write failed")]
     ValveWrite,
+    /// The data-acquisition board failed a read or write, or a sensor read outside its physical
+    /// range (a hardware rig); a run trips with reason `daq_error`.
+    #[error("DAQ error")]
+    Daq,
 }
 
 /// A one-link, two-muscle rig: the simulator or real hardware.

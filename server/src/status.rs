@@ -69,6 +69,8 @@ impl RunEnd {
             TripReason::RigFault => RunEnd::RigFault,
             TripReason::Estop => RunEnd::Estop,
             TripReason::Watchdog => RunEnd::Watchdog,
+            // The archive's end reasons have no `daq_error` yet; the trip event keeps the core's words.
+            TripReason::DaqError => RunEnd::RigFault,
         }
     }
 }

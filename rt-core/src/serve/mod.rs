@@ -24,6 +24,8 @@ use serde::Serialize;
 use crate::muscle::MuscleId;
 use crate::plant::{PlantConfig, SimRig};
 use crate::protocol::{LoopStats, RigDescription};
+use crate::rig::Rig;
+use crate::rigfile::RigConfig;
 use crate::spec::{MAX_RATE_HZ, MIN_RATE_HZ};
 
 use rt_loop::{OverrunPolicy, RtLoop};
@@ -56,6 +58,9 @@ pub enum ServeError {
     Listen { what: String, source: std::io::Error },
     #[error("a thread panicked; the rig was left in its safe state")]
     Panicked,
+    /// The hardware rig refused to start (a board, channel or sensor check failed).
+    #[error("the rig cannot start: {0}")]
+    Rig(crate::daq::DaqError),
 }
 
 /// Where the core listens once started (the TCP address resolved, for port 0).
@@ -80,18 +85,81 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
     }
 }
 
+/// The rig description a hardware rig from a rig file announces (its backend is the board's kind).
+pub fn describe_hardware(config: &RigConfig) -> RigDescription {
+    RigDescription {
+        name: config.name.clone(),
+        muscle: config.muscle,
+        backend: config.backend().into(),
+        rate_hz: config.rate_hz,
+        watchdog_s: config.watchdog_s,
+        max_angle_deg: config.max_angle_deg,
+        max_pressure_psi: config.max_pressure_psi,
+        basic_pressure_psi: crate::units::pa_to_psi(
+            0.5 * (config.calibration.safe.p1_pa + config.calibration.safe.p2_pa),
+        ),
+    }
+}
+
+/// The options a rig file gives (name, muscle, rate, watchdog), with the listeners and process
+/// settings of the command line.
+pub fn options_for(config: &RigConfig, listeners: ServeOptions) -> ServeOptions {
+    ServeOptions {
+        name: config.name.clone(),
+        muscle: config.muscle,
+        rate_hz: config.rate_hz,
+        watchdog_s: config.watchdog_s,
+        ..listeners
+    }
+}
+
 /// Starts the core on a simulated rig and serves until SIGTERM, SIGINT, a panic or (with
 /// `parent_pid`) the parent's death; then ends the running experiment on a tick that commands the
 /// safe state, tells every client (`experiment_ended`, reason `shutdown`), flushes the connections and
 /// returns (`Err(Panicked)` after a panic). `on_listening` is called once the listeners are bound
 /// (the binary prints it; tests read it).
 pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Result<(), ServeError> {
+    check_options(&options)?;
+    let rig = SimRig::new(PlantConfig::from_preset(options.muscle.preset()));
+    let description = describe_sim(&options.name, options.muscle, options.rate_hz, options.watchdog_s);
+    run_core(options, rig, description, OverrunPolicy::CatchUp, on_listening)
+}
+
+/// Like [`serve`], on the hardware rig a rig file describes (`rt-core serve --rig-file FILE`): the
+/// board is opened and checked first (safe outputs written, every channel read once; a failed read or
+/// a sensor outside its physical range refuses the start, naming the key), then the loop runs it with
+/// [`OverrunPolicy::Skip`]. The safe outputs are written again when the loop ends and when the rig is
+/// dropped, on every way out. `base_dir` is the rig file's folder (for relative paths in it).
+pub fn serve_rig_file(
+    options: ServeOptions,
+    config: &RigConfig,
+    base_dir: &std::path::Path,
+    on_listening: impl FnOnce(&Listening),
+) -> Result<(), ServeError> {
+    let options = options_for(config, options);
+    check_options(&options)?;
+    let rig = crate::daq::open(config, base_dir).map_err(ServeError::Rig)?;
+    run_core(options, rig, describe_hardware(config), OverrunPolicy::Skip, on_listening)
+}
+
+fn check_options(options: &ServeOptions) -> Result<(), ServeError> {
     if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&options.rate_hz) {
         return Err(ServeError::Rate(options.rate_hz));
     }
     if options.unix_socket.is_none() && options.tcp.is_none() {
         return Err(ServeError::NoListener);
     }
+    Ok(())
+}
+
+/// Binds the listeners, runs the loop over `rig` and the hub until the exit watch says stop.
+fn run_core<R: Rig + Send + 'static>(
+    options: ServeOptions,
+    rig: R,
+    description: RigDescription,
+    policy: OverrunPolicy,
+    on_listening: impl FnOnce(&Listening),
+) -> Result<(), ServeError> {
     let unix = match &options.unix_socket {
         Some(path) => {
             let _ = std::fs::remove_file(path);
@@ -111,9 +179,7 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
     let listening =
         Listening { unix_socket: options.unix_socket.clone(), tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()) };
 
-    let rig = SimRig::new(PlantConfig::from_preset(options.muscle.preset()));
-    let description = describe_sim(&options.name, options.muscle, options.rate_hz, options.watchdog_s);
-    let (rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, OverrunPolicy::CatchUp);
+    let (rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, policy);
     let stop = Arc::new(AtomicBool::new(false));
     let realtime = options.realtime;
     let loop_stop = stop.clone();
@@ -125,7 +191,9 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
                     eprintln!("rt-core: warning: {warning}");
                 }
             }
-            rt.run(&loop_stop);
+            // The rig comes back in its safe state and is dropped here (a hardware rig writes its
+            // safe outputs once more and flushes its board's log).
+            drop(rt.run(&loop_stop));
         })
         .expect("spawning the loop thread");
 

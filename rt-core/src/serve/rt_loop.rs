@@ -242,6 +242,9 @@ impl<R: Rig> RtLoop<R> {
             if overrun && self.policy == OverrunPolicy::Skip && done > deadline {
                 let missed = (done - deadline) / self.period_ns + 1;
                 deadline += missed * self.period_ns;
+                // The rig's world ran on over the skipped periods (a no-op on real hardware; a
+                // virtual board's simulator integrates them).
+                self.rig.advance(missed as f64 * self.dt_s);
             }
         }
         self.rig_to_safe_state();
