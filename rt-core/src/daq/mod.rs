@@ -369,4 +369,43 @@ mod tests {
         // 3 V (30 psi at Kv = 0.1) is within half a step.
         assert!((ao.volts(ao.code(3.0)) - 3.0).abs() <= ao.lsb_v() / 2.0);
     }
+
+    /// A read error during a run trips it with reason `daq_error`, on a tick that commands the safe
+    /// outputs; the run was controlling until then.
+    #[test]
+    fn a_read_error_during_a_run_trips_it_daq_error_and_commands_the_safe_outputs() {
+        use crate::experiment::{Experiment, Status, TripReason};
+        let text = include_str!("../../../examples/rigs/virtual-rub-125.toml").replacen(
+            "kind = \"virtual\"",
+            "kind = \"virtual\"\nfail_reads_after_s = 0.3",
+            1,
+        );
+        let config = crate::rigfile::parse(&text).unwrap();
+        let mut rig = open(&config, Path::new(".")).unwrap();
+        let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+            "muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2
+        }))
+        .unwrap();
+        let mut experiment = Experiment::new(&spec.resolve().unwrap());
+        let mut samples = Vec::new();
+        loop {
+            let outcome = experiment.tick(&mut rig);
+            samples.push(outcome.sample);
+            rig.advance(1e-3);
+            if outcome.ended.is_some() {
+                break;
+            }
+        }
+        let Status::Tripped { trip } = experiment.status() else { panic!("{:?}", experiment.status()) };
+        assert_eq!(trip.reason, TripReason::DaqError);
+        assert_eq!(trip.reason.as_str(), "daq_error");
+        assert!((trip.t_s - 0.3).abs() < 2e-3, "{}", trip.t_s);
+        let safe = config.calibration.safe;
+        let last = samples.last().unwrap();
+        assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (safe.p1_pa, safe.p2_pa));
+        assert!(samples[samples.len() - 2].p1_cmd_pa != safe.p1_pa, "controlling until then");
+        // 3 V is 30 psi at Kv = 0.1 V/psi, within one DAC step.
+        assert!((last.v1_volts - 3.0).abs() < 20.0 / 4096.0, "{}", last.v1_volts);
+    }
 }

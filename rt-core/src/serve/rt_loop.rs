@@ -520,4 +520,84 @@ mod tests {
             }
         }
     }
+
+    /// A simulator whose 100th sensor read takes 10 periods, counting the time it is let pass.
+    struct SlowOnce {
+        inner: SimRig,
+        reads: u64,
+        advanced_s: f64,
+    }
+
+    impl Rig for SlowOnce {
+        fn read_sensors(&mut self) -> Result<SensorReading, crate::rig::RigFault> {
+            self.reads += 1;
+            if self.reads == 101 {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            self.inner.read_sensors()
+        }
+        fn write_valves(
+            &mut self,
+            command: crate::rig::PressureCommand,
+        ) -> Result<crate::rig::ValveOutput, crate::rig::RigFault> {
+            self.inner.write_valves(command)
+        }
+        fn safe_command(&self) -> crate::rig::PressureCommand {
+            self.inner.safe_command()
+        }
+        fn advance(&mut self, dt_s: f64) {
+            self.advanced_s += dt_s;
+            self.inner.advance(dt_s);
+        }
+    }
+
+    /// Runs 300 idle ticks at 1 kHz over [`SlowOnce`]; returns the ticks' timings and the time the
+    /// rig was let pass.
+    fn run_slow_once(policy: OverrunPolicy) -> (Vec<TickTiming>, f64) {
+        let rig = SlowOnce {
+            inner: SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset())),
+            reads: 0,
+            advanced_s: 0.0,
+        };
+        let (rt, mut ends) = RtLoop::new(rig, 1000.0, 60.0, policy);
+        let stop = Arc::new(AtomicBool::new(false));
+        let loop_stop = stop.clone();
+        let handle = std::thread::spawn(move || rt.run(&loop_stop));
+        let mut timings = Vec::new();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while timings.len() < 300 {
+            assert!(Instant::now() < deadline, "the loop did not tick");
+            while let Ok(t) = ends.timing.pop() {
+                timings.push(t);
+            }
+            while ends.telemetry.pop().is_ok() {}
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        stop.store(true, Ordering::Relaxed);
+        let rig = handle.join().expect("the loop returns its rig");
+        while let Ok(t) = ends.timing.pop() {
+            timings.push(t);
+        }
+        (timings, rig.advanced_s)
+    }
+
+    /// Skip (hardware): after an overrun the loop resumes on the next deadline, one period apart, and
+    /// the rig is let pass the skipped periods too. CatchUp (simulator): the late ticks run back to
+    /// back and the rig's time is exactly the ticks' periods.
+    #[test]
+    fn skip_resumes_on_the_next_deadline_and_catch_up_runs_late_ticks_back_to_back() {
+        let (skip, skip_advanced_s) = run_slow_once(OverrunPolicy::Skip);
+        let (catch_up, catch_up_advanced_s) = run_slow_once(OverrunPolicy::CatchUp);
+        for (name, t) in [("skip", &skip), ("catch_up", &catch_up)] {
+            assert!(t[100].overrun, "{name}: the slow tick overran");
+            assert!(t[101].period_ns >= 9_000_000, "{name}: {:?}", t[101]);
+        }
+        let gaps = |t: &[TickTiming]| t[102..106].iter().map(|t| t.period_ns).collect::<Vec<_>>();
+        assert!(gaps(&skip).iter().all(|&p| p >= 200_000), "skip keeps the period: {:?}", gaps(&skip));
+        assert!(gaps(&catch_up).iter().all(|&p| p < 200_000), "catch-up runs back to back: {:?}", gaps(&catch_up));
+        let ticks_s = |t: &[TickTiming]| t.len() as f64 * 1e-3;
+        assert!((catch_up_advanced_s - ticks_s(&catch_up)).abs() < 1e-9, "no simulated period lost");
+        let skipped_s = skip_advanced_s - ticks_s(&skip);
+        assert!(skipped_s >= 0.008, "the skipped periods passed on the rig: {skipped_s} s");
+    }
 }
