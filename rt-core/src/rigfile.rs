@@ -563,7 +563,7 @@ mod tests {
         let (key, message) = refusal(&with(VIRTUAL, "max_pressure_psi = 55", "max_pressure_psi = 80"));
         assert_eq!(key, "envelope.max_pressure_psi");
         assert_eq!(message, "envelope.max_pressure_psi = 80 is wider than the RUB-125 preset's 55 psi");
-        let (key, _) = refusal(&with(VIRTUAL, "max_angle_deg = 20", "max_angle_deg = 90"));
+        let (key, _) = refusal(&with(VIRTUAL, "max_angle_deg = 21", "max_angle_deg = 90"));
         assert_eq!(key, "envelope.max_angle_deg");
     }
 

@@ -1,0 +1,305 @@
+//! The whole hardware path end to end without the board: `rt-core serve --rig-file` on the virtual
+//! board (channel map, calibration, the Skip policy, safe outputs, read errors), driven through
+//! `rt_core::client` like the server drives it, with the board's output log showing what reached
+//! the valves.
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use rt_core::client::Client;
+use rt_core::experiment::{Sample, TripReason};
+use rt_core::muscle::ENCODER_COUNT_RAD;
+use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason};
+use rt_core::spec::ExperimentSpec;
+
+const EXAMPLE: &str = include_str!("../../examples/rigs/virtual-rub-125.toml");
+/// One step of the valves' 12-bit ±10 V outputs.
+const DAC_LSB_V: f64 = 20.0 / 4096.0;
+/// The example's safe outputs: 30 psi at Kv = 0.1 V/psi.
+const SAFE_V: f64 = 3.0;
+
+/// A running core, ended (SIGKILL) on drop if still there.
+struct Core {
+    child: Child,
+    socket: PathBuf,
+}
+
+impl Core {
+    fn start(dir: &Path, tag: &str, args: &[&str]) -> Core {
+        let socket = dir.join(format!("{tag}.sock"));
+        let mut child = Command::new(env!("CARGO_BIN_EXE_rt-core"))
+            .args(["serve", "--socket", socket.to_str().expect("utf-8 path")])
+            .args(args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("rt-core starts");
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line).expect("a line");
+        assert!(line.contains("listening"), "unexpected first line: {line:?}");
+        Core { child, socket }
+    }
+
+    fn client(&self) -> Client {
+        Client::connect(&format!("unix:{}", self.socket.display()), "test").expect("connects")
+    }
+
+    fn signal(&mut self, signal: libc::c_int) {
+        // SAFETY: kill on our own child's pid.
+        assert_eq!(unsafe { libc::kill(self.child.id() as libc::pid_t, signal) }, 0);
+    }
+
+    /// Waits for the process to exit and returns its exit code.
+    fn wait_exit(&mut self) -> Option<i32> {
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return status.code();
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        panic!("the core did not exit");
+    }
+}
+
+impl Drop for Core {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The example rig file with its board's log in `dir` and `extra` settings added to `[daq]`.
+fn rig_file(dir: &Path, extra: &str) -> (PathBuf, PathBuf) {
+    let log = dir.join("valves.csv");
+    let daq = format!("kind = \"virtual\"\nlog_csv = {:?}\n{extra}", log.display().to_string());
+    let text = EXAMPLE.replacen("kind = \"virtual\"", &daq, 1);
+    let path = dir.join("rig.toml");
+    std::fs::write(&path, text).unwrap();
+    (path, log)
+}
+
+fn step(duration_s: f64) -> ExperimentSpec {
+    serde_json::from_value(serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s, "rate_hz": 1000}))
+    .expect("a valid description")
+}
+
+#[derive(Default)]
+struct Run {
+    samples: Vec<Sample>,
+    ended: Option<(EndReason, u64, Option<TripReason>, u64)>,
+}
+
+/// Starts `spec` and follows it to its end (heartbeats while `heartbeat` says so), calling `during`
+/// with the samples so far.
+fn follow(
+    client: &mut Client,
+    spec: ExperimentSpec,
+    mut heartbeat: impl FnMut(&[Sample]) -> bool,
+    mut during: impl FnMut(&mut Client, &[Sample]),
+) -> Run {
+    client.send(&ClientMessage::start(spec)).unwrap();
+    let mut run = Run::default();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let mut last_beat = Instant::now();
+    while run.ended.is_none() {
+        assert!(Instant::now() < deadline, "the run did not end");
+        if heartbeat(&run.samples) && last_beat.elapsed() >= Duration::from_millis(50) {
+            let _ = client.send(&ClientMessage::Heartbeat);
+            last_beat = Instant::now();
+        }
+        match client.recv_timeout(Duration::from_millis(20)) {
+            Some(CoreMessage::Samples { first_seq, samples, .. }) => {
+                assert_eq!(first_seq, run.samples.len() as u64, "gap in sequence numbers");
+                run.samples.extend(samples);
+            }
+            Some(CoreMessage::Event { event: CoreEvent::ExperimentEnded { reason, samples, trip, overruns, .. } }) => {
+                run.ended = Some((reason, samples, trip.map(|t| t.reason), overruns))
+            }
+            Some(CoreMessage::Error { message, .. }) => panic!("refused: {message}"),
+            _ => {}
+        }
+        during(client, &run.samples);
+    }
+    run
+}
+
+/// The board's log: (t_s, channel, volts) rows.
+fn log_rows(log: &Path) -> Vec<(f64, u32, f64)> {
+    let text = std::fs::read_to_string(log).expect("the board's log");
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("t_s,channel,volts"));
+    lines
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].parse().unwrap(), f[1].parse().unwrap(), f[2].parse().unwrap())
+        })
+        .collect()
+}
+
+/// The last value written to each valve is the safe output, and the run had commanded something
+/// else before (so the log shows the end, not a rig that never moved).
+fn assert_safe_last(log: &Path, what: &str) {
+    let rows = log_rows(log);
+    for channel in [0, 1] {
+        let written: Vec<f64> = rows.iter().filter(|r| r.1 == channel).map(|r| r.2).collect();
+        let last = *written.last().unwrap_or_else(|| panic!("{what}: nothing written to channel {channel}"));
+        assert!((last - SAFE_V).abs() <= DAC_LSB_V / 2.0, "{what}: channel {channel} ended at {last} V");
+        let moved = written.iter().any(|v| (v - SAFE_V).abs() > 0.05);
+        assert!(moved, "{what}: channel {channel} was never commanded away from the safe output");
+    }
+}
+
+/// Lets the board's log writer catch up (it drains every 5 ms).
+fn settle() {
+    std::thread::sleep(Duration::from_millis(200));
+}
+
+#[test]
+fn a_step_on_the_virtual_board_agrees_with_the_simulated_rig_within_one_encoder_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rig, _) = rig_file(dir.path(), "");
+    // The simulated rig catches up after an overrun (no simulated period is lost), so its run is the
+    // reference whatever the load.
+    let sim = Core::start(dir.path(), "sim", &[]);
+    let sim_run = follow(&mut sim.client(), step(1.0), |_| true, |_, _| {});
+    assert_eq!(sim_run.ended.map(|e| (e.0, e.1)), Some((EndReason::Completed, 1000)));
+    // The board skips an overrun's missed periods while its world runs on, so a run with an overrun
+    // is another experiment: under load, try again a few times.
+    let mut attempts = 0;
+    let board_run = loop {
+        attempts += 1;
+        let board = Core::start(dir.path(), "board", &["--rig-file", rig.to_str().unwrap()]);
+        let run = follow(&mut board.client(), step(1.0), |_| true, |_, _| {});
+        let (reason, samples, _, overruns) = run.ended.unwrap();
+        assert_eq!((reason, samples), (EndReason::Completed, 1000));
+        assert_eq!(run.samples.len(), 1000, "every sample");
+        if overruns == 0 {
+            break run;
+        }
+        eprintln!("attempt {attempts}: {overruns} overrun(s) on the board's loop");
+        assert!(attempts < 8, "the board's loop overran in every one of {attempts} attempts");
+    };
+    let mut worst = 0.0f64;
+    for (s, b) in sim_run.samples.iter().zip(&board_run.samples) {
+        worst = worst.max((s.theta_rad - b.theta_rad).abs());
+    }
+    eprintln!("worst θ difference: {worst:e} rad ({:.3} encoder counts)", worst / ENCODER_COUNT_RAD);
+    assert!(worst <= ENCODER_COUNT_RAD + 1e-12, "worst θ difference {worst} rad");
+    // The step did move the link (5° is 87 counts).
+    let last = board_run.samples.last().unwrap();
+    assert!((last.theta_rad.to_degrees() - 5.0).abs() < 1.0, "{}", last.theta_rad.to_degrees());
+}
+
+#[test]
+fn safe_outputs_are_the_last_values_in_the_boards_log_after_the_end_of_a_run_an_estop_and_a_lost_client() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rig, log) = rig_file(dir.path(), "");
+    let core = Core::start(dir.path(), "board", &["--rig-file", rig.to_str().unwrap()]);
+    let mut client = core.client();
+
+    let run = follow(&mut client, step(0.5), |_| true, |_, _| {});
+    assert_eq!(run.ended.unwrap().0, EndReason::Completed);
+    settle();
+    assert_safe_last(&log, "end of run");
+
+    let mut sent = false;
+    let run = follow(
+        &mut client,
+        step(10.0),
+        |_| true,
+        |client, samples| {
+            if samples.len() > 300 && !sent {
+                client.send(&ClientMessage::Estop).unwrap();
+                sent = true;
+            }
+        },
+    );
+    assert_eq!(run.ended.unwrap().0, EndReason::Estop);
+    settle();
+    assert_safe_last(&log, "e-stop");
+    client.send(&ClientMessage::ClearTrip).unwrap();
+
+    // The client stops its heartbeats and goes: the watchdog (250 ms) ends the run.
+    let run = follow(&mut client, step(10.0), |samples| samples.len() < 300, |_, _| {});
+    assert_eq!(run.ended.unwrap().0, EndReason::Watchdog);
+    drop(client);
+    settle();
+    assert_safe_last(&log, "client gone");
+}
+
+#[test]
+fn a_read_error_during_a_run_trips_it_daq_error_with_the_safe_outputs_last() {
+    let dir = tempfile::tempdir().unwrap();
+    // The loop ticks from start-up, so the board's clock is ahead of the run by the set-up time.
+    let (rig, log) = rig_file(dir.path(), "fail_reads_after_s = 2.0");
+    let core = Core::start(dir.path(), "board", &["--rig-file", rig.to_str().unwrap()]);
+    let run = follow(&mut core.client(), step(10.0), |_| true, |_, _| {});
+    let (reason, samples, trip, _) = run.ended.unwrap();
+    assert_eq!((reason, trip), (EndReason::Tripped, Some(TripReason::DaqError)));
+    assert!(samples > 10 && samples < 2100, "{samples}");
+    settle();
+    assert_safe_last(&log, "daq_error trip");
+}
+
+#[test]
+fn sigterm_and_sigint_of_the_core_leave_the_safe_outputs_last_in_the_boards_log() {
+    for (signal, name) in [(libc::SIGTERM, "SIGTERM"), (libc::SIGINT, "SIGINT")] {
+        let dir = tempfile::tempdir().unwrap();
+        let (rig, log) = rig_file(dir.path(), "");
+        let mut core = Core::start(dir.path(), "board", &["--rig-file", rig.to_str().unwrap()]);
+        let mut client = core.client();
+        client.send(&ClientMessage::start(step(10.0))).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let mut samples = 0;
+        while samples < 300 {
+            assert!(Instant::now() < deadline, "{name}: no samples");
+            let _ = client.send(&ClientMessage::Heartbeat);
+            if let Some(CoreMessage::Samples { samples: s, .. }) = client.recv_timeout(Duration::from_millis(20)) {
+                samples += s.len();
+            }
+        }
+        core.signal(signal);
+        let mut ended = None;
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while ended.is_none() && Instant::now() < deadline {
+            if let Some(CoreMessage::Event { event: CoreEvent::ExperimentEnded { reason, .. } }) =
+                client.recv_timeout(Duration::from_millis(20))
+            {
+                ended = Some(reason);
+            }
+        }
+        assert_eq!(ended, Some(EndReason::Shutdown), "{name}");
+        assert_eq!(core.wait_exit(), Some(0), "{name}");
+        assert_safe_last(&log, name);
+    }
+}
+
+#[test]
+fn a_bad_rig_file_is_refused_at_start_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    for (from, to, key) in [
+        ("max_pressure_psi = 55", "max_pressure_psi = 80", "envelope.max_pressure_psi = 80 is wider than the RUB-125"),
+        ("kind = \"virtual\"", "kind = \"virtual\"\nunplugged = [\"sensors.p2\"]", "sensors.p2: reads 0.000 V"),
+        ("kind = \"virtual\"", "kind = \"virtual\"\nfail_reads_after_s = 0", "encoder: reading the counter"),
+        ("counts_per_rev = 10000", "counts_per_rev = \"many\"", "counts_per_rev"),
+    ] {
+        let path = dir.path().join("bad.toml");
+        std::fs::write(&path, EXAMPLE.replacen(from, to, 1)).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_rt-core"))
+            .args(["serve", "--socket"])
+            .arg(dir.path().join("bad.sock"))
+            .arg("--rig-file")
+            .arg(&path)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{to}: {stderr}");
+        assert!(stderr.contains(key), "{to}: {stderr}");
+        assert!(out.stdout.is_empty(), "{to}: it never listened");
+    }
+}
