@@ -47,6 +47,14 @@ pub enum ClientMessage {
     ClearTrip,
     /// Keeps the watchdog fed while an experiment runs.
     Heartbeat,
+    /// The zero procedure (hardware rigs; refused while a run is going): with the link at its rest
+    /// position and both muscles at `rest_pressure_psi` (default: the rig's safe outputs, which it
+    /// holds at rest), record the encoder's count as θ = 0 and the sensors' offsets. Acked with what
+    /// was measured (`zero`), and announced to every client as a `zeroed` event.
+    Zero {
+        #[serde(default)]
+        rest_pressure_psi: Option<f64>,
+    },
 }
 
 impl ClientMessage {
@@ -65,6 +73,7 @@ impl ClientMessage {
             ClientMessage::Estop => "estop",
             ClientMessage::ClearTrip => "clear_trip",
             ClientMessage::Heartbeat => "heartbeat",
+            ClientMessage::Zero { .. } => "zero",
         }
     }
 }
@@ -159,6 +168,8 @@ pub enum ErrorCode {
     OpenLoop,
     /// `start` while the core is exiting.
     ShuttingDown,
+    /// A hardware rig's board failed a read (a `zero`), or a sensor read outside its physical range.
+    DaqError,
 }
 
 /// Whether a connection may command the rig.
@@ -306,6 +317,10 @@ pub enum EndReason {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum CoreEvent {
+    /// A zero procedure was recorded (what it measured and now uses).
+    Zeroed {
+        zero: crate::rig::ZeroResult,
+    },
     ExperimentStarted {
         run: u64,
         total_ticks: u64,
@@ -372,13 +387,15 @@ pub enum CoreMessage {
         p2_pa: f64,
     },
     /// The command of that type (request `id`) was accepted; for `start`, `run` is the run it
-    /// started.
+    /// started; for `zero`, `zero` is what was measured.
     Ack {
         command: String,
         #[serde(default)]
         id: Option<u64>,
         #[serde(default, skip_serializing_if = "Option::is_none")]
         run: Option<u64>,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        zero: Option<crate::rig::ZeroResult>,
     },
     /// A frame or command (request `id`, when it had a readable one) was refused; the connection
     /// stays open.
@@ -616,13 +633,27 @@ mod tests {
     }
 
     #[test]
+    fn zero_requests_parse_with_or_without_a_rest_pressure() {
+        let parse = |json: serde_json::Value| serde_json::from_value::<ClientRequest>(json).unwrap();
+        assert_eq!(
+            parse(serde_json::json!({"type": "zero", "id": 3})),
+            ClientRequest { id: Some(3), message: ClientMessage::Zero { rest_pressure_psi: None } }
+        );
+        assert_eq!(
+            parse(serde_json::json!({"type": "zero", "rest_pressure_psi": 0})).message,
+            ClientMessage::Zero { rest_pressure_psi: Some(0.0) }
+        );
+        assert!(serde_json::from_value::<ClientRequest>(serde_json::json!({"type": "zero", "psi": 1})).is_err());
+    }
+
+    #[test]
     fn replies_name_their_request_and_errors_carry_a_snake_case_code() {
-        let ack = CoreMessage::Ack { command: "start".into(), id: Some(7), run: Some(3) };
+        let ack = CoreMessage::Ack { command: "start".into(), id: Some(7), run: Some(3), zero: None };
         assert_eq!(
             serde_json::to_value(&ack).unwrap(),
             serde_json::json!({"type": "ack", "command": "start", "id": 7, "run": 3})
         );
-        let ack = CoreMessage::Ack { command: "stop".into(), id: None, run: None };
+        let ack = CoreMessage::Ack { command: "stop".into(), id: None, run: None, zero: None };
         assert_eq!(
             serde_json::to_value(&ack).unwrap(),
             serde_json::json!({"type": "ack", "command": "stop", "id": null})
@@ -641,6 +672,7 @@ mod tests {
             (ErrorCode::QueueFull, "queue_full"),
             (ErrorCode::NoRun, "no_run"),
             (ErrorCode::OpenLoop, "open_loop"),
+            (ErrorCode::DaqError, "daq_error"),
         ] {
             assert_eq!(serde_json::to_value(code).unwrap(), serde_json::json!(name));
         }

@@ -45,6 +45,45 @@ pub enum RigFault {
     Daq,
 }
 
+/// What a zero procedure measured at rest and now uses: the encoder count that is θ = 0, and each
+/// sensor's offset so that it reads the rest pressure. Copy, so it can cross the real-time path.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ZeroResult {
+    /// The encoder's count at rest: θ = 0 from now on (the rig file's `encoder.zero_counts`).
+    pub zero_counts: i64,
+    /// What θ read at rest before, degrees.
+    pub theta_before_deg: f64,
+    /// The pressures the muscles were at (the rest pressure), psi.
+    pub rest_p1_psi: f64,
+    pub rest_p2_psi: f64,
+    /// The sensors' voltages at rest.
+    pub p1_v: f64,
+    pub p2_v: f64,
+    /// What the sensors read at rest before, psi.
+    pub p1_before_psi: f64,
+    pub p2_before_psi: f64,
+    /// The sensors' new offsets (the rig file's `sensors.pN.offset_psi`), psi.
+    pub p1_offset_psi: f64,
+    pub p2_offset_psi: f64,
+}
+
+/// Why a rig did not zero.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ZeroError {
+    /// A simulated rig has no encoder zero or sensor offsets to record.
+    #[error("this rig has no zero procedure (it is simulated)")]
+    Unsupported,
+    /// A read failed, or a sensor read outside its physical range.
+    #[error("a channel read failed or a sensor read outside its physical range")]
+    Fault,
+    /// A sensor's offset would move by more than its zero-point tolerance: the muscles are not at
+    /// the rest pressure given, or the sensor is faulty.
+    #[error(
+        "a sensor's offset would move by more than its zero-point tolerance (7.25 psi): is it at the rest pressure?"
+    )]
+    OffsetTooLarge,
+}
+
 /// A one-link, two-muscle rig: the simulator or real hardware.
 pub trait Rig {
     /// Samples the encoder and both pressure sensors.
@@ -69,5 +108,14 @@ pub trait Rig {
     fn place_link(&mut self, theta_rad: f64) -> bool {
         let _ = theta_rad;
         false
+    }
+
+    /// The zero procedure, with the link at its rest position and the muscles at `rest` (gauge
+    /// pressures): takes the encoder's count as θ = 0 and sets the sensors' offsets so they read
+    /// `rest`, from now on. Called on the real-time thread between runs: no allocation. A simulator
+    /// has nothing to zero (the default).
+    fn zero(&mut self, rest: PressureCommand) -> Result<ZeroResult, ZeroError> {
+        let _ = rest;
+        Err(ZeroError::Unsupported)
     }
 }

@@ -152,6 +152,13 @@ pub enum DaqSection {
         /// `"sensors.p2"` (they read 0 V).
         #[serde(default)]
         unplugged: Vec<String>,
+        /// The counter's count with the link at rest (an incremental encoder counts from wherever it
+        /// was at power-on); the zero procedure finds it.
+        #[serde(default)]
+        counter_at_rest: i64,
+        /// Each sensor's zero-point error, volts (the DP2-4 allows 5 % of its span).
+        #[serde(default)]
+        sensor_zero_error_v: [f64; 2],
     },
     /// Linux comedi through libcomedi (rt-core built with the `comedi` feature).
     Comedi {
@@ -464,7 +471,10 @@ impl RigFile {
         }
 
         match &self.daq {
-            DaqSection::Virtual { fail_reads_after_s, unplugged, .. } => {
+            DaqSection::Virtual { fail_reads_after_s, unplugged, sensor_zero_error_v, .. } => {
+                if let Some(bad) = sensor_zero_error_v.iter().find(|v| !(v.is_finite() && v.abs() <= 0.5)) {
+                    return Err(invalid("daq.sensor_zero_error_v", format!("has {bad}; each must be within ±0.5 V")));
+                }
                 if let Some(t) = fail_reads_after_s
                     && !(t.is_finite() && *t >= 0.0)
                 {

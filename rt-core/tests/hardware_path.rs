@@ -303,3 +303,77 @@ fn a_bad_rig_file_is_refused_at_start_naming_the_key() {
         assert!(out.stdout.is_empty(), "{to}: it never listened");
     }
 }
+
+/// The reply (`ack` or `error`) to request `id`, other messages passed to `seen`.
+fn answer(client: &mut Client, id: u64, mut seen: impl FnMut(&CoreMessage)) -> CoreMessage {
+    let deadline = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < deadline {
+        let _ = client.send(&ClientMessage::Heartbeat);
+        match client.recv_timeout(Duration::from_millis(20)) {
+            Some(m @ (CoreMessage::Ack { id: Some(i), .. } | CoreMessage::Error { id: Some(i), .. })) if i == id => {
+                return m;
+            }
+            Some(other) => seen(&other),
+            None => {}
+        }
+    }
+    panic!("no answer to request {id}");
+}
+
+#[test]
+fn the_zero_procedure_is_answered_with_what_it_measured_and_refused_while_running() {
+    use rt_core::protocol::ErrorCode;
+    let dir = tempfile::tempdir().unwrap();
+    let (rig, _) = rig_file(dir.path(), "counter_at_rest = -321\nsensor_zero_error_v = [0.03, -0.02]");
+    let core = Core::start(dir.path(), "board", &["--rig-file", rig.to_str().unwrap()]);
+    let mut client = core.client();
+    let observer = core.client();
+    assert_eq!(observer.role, rt_core::protocol::Role::Observer);
+
+    let out_of_range = ClientMessage::Zero { rest_pressure_psi: Some(500.0) };
+    client.send_request(1, &out_of_range).unwrap();
+    let CoreMessage::Error { code: ErrorCode::Invalid, field: Some(field), .. } = answer(&mut client, 1, |_| {}) else {
+        panic!("an out-of-range rest pressure was not refused");
+    };
+    assert_eq!(field, "rest_pressure_psi");
+
+    client.send_request(2, &ClientMessage::Zero { rest_pressure_psi: None }).unwrap();
+    let CoreMessage::Ack { command, zero: Some(zero), .. } = answer(&mut client, 2, |_| {}) else {
+        panic!("zero was not acked with its measurement");
+    };
+    assert_eq!(command, "zero");
+    assert_eq!(zero.zero_counts, -321);
+    assert!((zero.rest_p1_psi - 30.0).abs() < 1e-9 && (zero.rest_p2_psi - 30.0).abs() < 1e-9);
+    // 0.03 V of zero error is 1.09 psi: the new offset takes it out.
+    assert!((zero.p1_before_psi - 31.09).abs() < 0.1, "{zero:?}");
+    assert!((zero.p1_offset_psi - (-36.259434433 - 1.088)).abs() < 0.1, "{zero:?}");
+    // Observers are told, and the rig at rest now reads θ = 0 and the rest pressure.
+    let deadline = Instant::now() + Duration::from_secs(3);
+    let (mut zeroed, mut reading) = (false, None);
+    while (!zeroed || reading.is_none()) && Instant::now() < deadline {
+        match observer.recv_timeout(Duration::from_millis(20)) {
+            Some(CoreMessage::Event { event: CoreEvent::Zeroed { zero: z } }) => zeroed = z == zero,
+            Some(CoreMessage::Reading { theta_rad, p1_pa, .. }) if zeroed => reading = Some((theta_rad, p1_pa)),
+            _ => {}
+        }
+    }
+    assert!(zeroed, "observers got the zeroed event");
+    let (theta_rad, p1_pa) = reading.expect("a reading after the zero");
+    assert_eq!(theta_rad, 0.0);
+    assert!((p1_pa / 6894.757 - 30.0).abs() < 0.1, "{}", p1_pa / 6894.757);
+
+    // Refused while a run is going, by the running-run code.
+    client.send_request(3, &ClientMessage::start(step(5.0))).unwrap();
+    assert!(matches!(answer(&mut client, 3, |_| {}), CoreMessage::Ack { run: Some(_), .. }));
+    client.send_request(4, &ClientMessage::Zero { rest_pressure_psi: None }).unwrap();
+    let CoreMessage::Error { code, message, .. } = answer(&mut client, 4, |_| {}) else { panic!("zero while running") };
+    assert_eq!(code, ErrorCode::Busy, "{message}");
+    client.send(&ClientMessage::Stop).unwrap();
+
+    // The simulated rig has nothing to zero.
+    let sim = Core::start(dir.path(), "sim", &[]);
+    let mut sim_client = sim.client();
+    sim_client.send_request(5, &ClientMessage::Zero { rest_pressure_psi: None }).unwrap();
+    let CoreMessage::Error { code, .. } = answer(&mut sim_client, 5, |_| {}) else { panic!("the simulator zeroed") };
+    assert_eq!(code, ErrorCode::WrongRig);
+}

@@ -150,7 +150,7 @@ fn every_refusal_names_its_request_and_carries_its_code() {
     assert!(matches!(busy, CoreMessage::Error { code: ErrorCode::Busy, .. }), "{busy:?}");
     controller.send_request(11, &ClientMessage::Estop).unwrap();
     let ack = answer(&mut controller, 11, &mut record);
-    assert_eq!(ack, CoreMessage::Ack { command: "estop".into(), id: Some(11), run: None });
+    assert_eq!(ack, CoreMessage::Ack { command: "estop".into(), id: Some(11), run: None, zero: None });
     assert_eq!(started, Some(run), "the run the ack named is the one running");
     let deadline = Instant::now() + Duration::from_secs(2);
     loop {

@@ -16,8 +16,9 @@ pub mod comedi;
 
 use std::path::Path;
 
-use crate::rig::{PressureCommand, Rig, RigFault, SensorReading, ValveOutput};
+use crate::rig::{PressureCommand, Rig, RigFault, SensorReading, ValveOutput, ZeroError, ZeroResult};
 use crate::rigfile::{Calibration, ChannelAddr, DaqSection, RigConfig};
+use crate::units::pa_to_psi;
 
 /// One analog range of a board channel: codes `0..=max_code` span `min_v..max_v`, one code being
 /// (max − min)/(max_code + 1) volts (the converter's true step: the top code is one step below
@@ -309,7 +310,46 @@ impl<D: Daq> Rig for HardwareRig<D> {
     fn place_link(&mut self, theta_rad: f64) -> bool {
         self.daq.place_link(theta_rad)
     }
+
+    fn zero(&mut self, rest: PressureCommand) -> Result<ZeroResult, ZeroError> {
+        let counts = self.daq.read_counter(self.cal.encoder.channel).map_err(|_| ZeroError::Fault)?;
+        let rest_pa = [rest.p1_pa, rest.p2_pa];
+        let mut volts = [0.0; 2];
+        let mut before_pa = [0.0; 2];
+        let mut offset_pa = [0.0; 2];
+        for i in 0..2 {
+            let s = self.cal.sensors[i];
+            let code = self.daq.read_analog(s.channel, &self.sensor_ranges[i]).map_err(|_| ZeroError::Fault)?;
+            volts[i] = self.sensor_ranges[i].volts(code);
+            if !s.is_valid(volts[i]) {
+                return Err(ZeroError::Fault);
+            }
+            before_pa[i] = s.pressure_pa(volts[i]);
+            offset_pa[i] = rest_pa[i] - s.pa_per_v * volts[i];
+            if (offset_pa[i] - s.offset_pa).abs() > MAX_ZERO_SHIFT_PA {
+                return Err(ZeroError::OffsetTooLarge);
+            }
+        }
+        let theta_before_deg = self.cal.encoder.theta_rad(counts).to_degrees();
+        self.set_zero(counts, offset_pa);
+        Ok(ZeroResult {
+            zero_counts: counts,
+            theta_before_deg,
+            rest_p1_psi: pa_to_psi(rest_pa[0]),
+            rest_p2_psi: pa_to_psi(rest_pa[1]),
+            p1_v: volts[0],
+            p2_v: volts[1],
+            p1_before_psi: pa_to_psi(before_pa[0]),
+            p2_before_psi: pa_to_psi(before_pa[1]),
+            p1_offset_psi: pa_to_psi(offset_pa[0]),
+            p2_offset_psi: pa_to_psi(offset_pa[1]),
+        })
+    }
 }
+
+/// The most a zero may move a sensor's offset: the DP2-4's zero-point tolerance, 5 % of its
+/// 0–1 MPa span (7.25 psi).
+pub const MAX_ZERO_SHIFT_PA: f64 = 0.05 * 1.0e6;
 
 impl<D: Daq> Drop for HardwareRig<D> {
     fn drop(&mut self) {
@@ -323,13 +363,15 @@ impl<D: Daq> Drop for HardwareRig<D> {
 /// settings (`log_csv`) are taken from `base_dir`, the rig file's folder.
 pub fn open(config: &RigConfig, base_dir: &Path) -> Result<HardwareRig<Box<dyn Daq>>, DaqError> {
     let daq: Box<dyn Daq> = match &config.daq {
-        DaqSection::Virtual { log_csv, fail_reads_after_s, unplugged } => {
+        DaqSection::Virtual { log_csv, fail_reads_after_s, unplugged, counter_at_rest, sensor_zero_error_v } => {
             let log_csv = log_csv.as_ref().map(|p| base_dir.join(p));
             let board = virtual_board::VirtualBoard::new(virtual_board::VirtualOptions {
                 config,
                 log_csv: log_csv.as_deref(),
                 fail_reads_after_s: *fail_reads_after_s,
                 unplugged,
+                counter_at_rest: *counter_at_rest,
+                sensor_zero_error_v: *sensor_zero_error_v,
             })?;
             Box::new(board)
         }

@@ -12,8 +12,8 @@
 //! ([`Daq::elapse`], in steps of at most one period, also over skipped periods).
 //!
 //! Test settings: `fail_reads_after_s` (every read fails from that board time on), `unplugged`
-//! (`encoder`: its reads fail; a sensor: reads 0 V), and `log_csv` (every output write, see
-//! [`super::csv_log`]).
+//! (`encoder`: its reads fail; a sensor: reads 0 V), `counter_at_rest` and `sensor_zero_error_v`
+//! (what a zero procedure finds), and `log_csv` (every output write, see [`super::csv_log`]).
 
 use std::path::Path;
 
@@ -48,6 +48,8 @@ pub struct VirtualOptions<'a> {
     pub log_csv: Option<&'a Path>,
     pub fail_reads_after_s: Option<f64>,
     pub unplugged: &'a [String],
+    pub counter_at_rest: i64,
+    pub sensor_zero_error_v: [f64; 2],
 }
 
 pub struct VirtualBoard {
@@ -58,6 +60,8 @@ pub struct VirtualBoard {
     encoder_unplugged: bool,
     sensor_unplugged: [bool; 2],
     fail_reads_after_s: f64,
+    counter_at_rest: i64,
+    sensor_zero_error_v: [f64; 2],
     period_s: f64,
     t_s: f64,
     valve_v: [f64; 2],
@@ -93,6 +97,8 @@ impl VirtualBoard {
             encoder_unplugged: is("encoder"),
             sensor_unplugged: [is("sensors.p1"), is("sensors.p2")],
             fail_reads_after_s: options.fail_reads_after_s.unwrap_or(f64::INFINITY),
+            counter_at_rest: options.counter_at_rest,
+            sensor_zero_error_v: options.sensor_zero_error_v,
             period_s: 1.0 / c.rate_hz,
             t_s: 0.0,
             valve_v: [p0_v; 2],
@@ -158,7 +164,7 @@ impl Daq for VirtualBoard {
         if self.reads_fail() || self.encoder_unplugged || channel != self.encoder {
             return Err(DaqFault::Read);
         }
-        let counts = (self.sim.state().theta_rad / ENCODER_COUNT_RAD).round() as i64;
+        let counts = (self.sim.state().theta_rad / ENCODER_COUNT_RAD).round() as i64 + self.counter_at_rest;
         // The 24-bit counter as comedi reports it, sign-extended.
         let raw = counts.rem_euclid(COUNTER_MODULUS);
         Ok(if raw >= COUNTER_MODULUS / 2 { raw - COUNTER_MODULUS } else { raw })
@@ -170,9 +176,9 @@ impl Daq for VirtualBoard {
         }
         let state = self.sim.state();
         let volts = if channel == self.sensors[0] && !self.sensor_unplugged[0] {
-            SENSOR_V_AT_ZERO + state.p1_pa * SENSOR_V_PER_PA
+            SENSOR_V_AT_ZERO + self.sensor_zero_error_v[0] + state.p1_pa * SENSOR_V_PER_PA
         } else if channel == self.sensors[1] && !self.sensor_unplugged[1] {
-            SENSOR_V_AT_ZERO + state.p2_pa * SENSOR_V_PER_PA
+            SENSOR_V_AT_ZERO + self.sensor_zero_error_v[1] + state.p2_pa * SENSOR_V_PER_PA
         } else {
             0.0
         };
@@ -219,15 +225,17 @@ mod tests {
 
     fn make(text: &str) -> (RigConfig, VirtualBoard) {
         let config = crate::rigfile::parse(text).unwrap();
-        let unplugged = match &config.daq {
-            crate::rigfile::DaqSection::Virtual { unplugged, .. } => unplugged.clone(),
-            _ => unreachable!("a virtual example"),
+        let crate::rigfile::DaqSection::Virtual { unplugged, counter_at_rest, sensor_zero_error_v, .. } = &config.daq
+        else {
+            unreachable!("a virtual example")
         };
         let board = VirtualBoard::new(VirtualOptions {
             config: &config,
             log_csv: None,
             fail_reads_after_s: None,
-            unplugged: &unplugged,
+            unplugged,
+            counter_at_rest: *counter_at_rest,
+            sensor_zero_error_v: *sensor_zero_error_v,
         })
         .unwrap();
         (config, board)
@@ -289,5 +297,34 @@ mod tests {
         let (config, board) = make(&text);
         let Err(e) = HardwareRig::open(board, config.calibration) else { panic!("opened") };
         assert_eq!(e.key, "sensors.p1.range_v", "{e}");
+    }
+
+    /// The zero procedure takes the rest count as θ = 0 and sets the offsets so the sensors read
+    /// the rest pressure; one far from the sensors' tolerance is refused and changes nothing.
+    #[test]
+    fn the_zero_procedure_records_the_rest_count_and_the_sensor_offsets() {
+        let text = VIRTUAL.replacen(
+            "kind = \"virtual\"",
+            "kind = \"virtual\"\ncounter_at_rest = 1234\nsensor_zero_error_v = [0.05, -0.04]",
+            1,
+        );
+        let (config, board) = make(&text);
+        let mut rig = HardwareRig::open(board, config.calibration).unwrap();
+        let before = rig.read_sensors().unwrap();
+        assert!((before.theta_rad - 1234.0 * ENCODER_COUNT_RAD).abs() < 1e-9, "{before:?}");
+        let p0 = config.calibration.safe.p1_pa;
+        // 0.05 V is 1.8 psi (12.5 kPa) of zero error.
+        assert!((before.p1_pa - p0 - 12_500.0).abs() < 700.0, "{before:?}");
+        let far = PressureCommand { p1_pa: 0.0, p2_pa: 0.0 };
+        assert_eq!(rig.zero(far), Err(crate::rig::ZeroError::OffsetTooLarge));
+        assert_eq!(rig.read_sensors().unwrap(), before, "a refused zero changes nothing");
+        let zero = rig.zero(rig.safe_command()).unwrap();
+        assert_eq!(zero.zero_counts, 1234);
+        assert!((zero.theta_before_deg - (1234.0 * ENCODER_COUNT_RAD).to_degrees()).abs() < 1e-9);
+        assert!((zero.p1_v - 1.87).abs() < 0.01, "{zero:?}");
+        let after = rig.read_sensors().unwrap();
+        assert_eq!(after.theta_rad, 0.0);
+        assert!((after.p1_pa - p0).abs() < 1e-6 && (after.p2_pa - p0).abs() < 1e-6, "{after:?}");
+        assert_eq!(rig.calibration().encoder.zero_counts, 1234);
     }
 }

@@ -292,6 +292,20 @@ impl Hub {
                     return self.refuse(tag, code, field, format!("start: {message}"));
                 }
             },
+            ClientMessage::Zero { rest_pressure_psi } => match rest_pressure_psi {
+                Some(psi) if !(psi.is_finite() && (0.0..=self.rig.max_pressure_psi).contains(&psi)) => {
+                    let message = format!(
+                        "zero: rest_pressure_psi = {psi} is outside 0..={} psi (the rig's envelope)",
+                        self.rig.max_pressure_psi
+                    );
+                    return self.refuse(tag, ErrorCode::Invalid, Some("rest_pressure_psi".into()), message);
+                }
+                Some(psi) => {
+                    let pa = crate::units::psi_to_pa(psi);
+                    RtCommand::Zero { rest: Some(crate::rig::PressureCommand { p1_pa: pa, p2_pa: pa }) }
+                }
+                None => RtCommand::Zero { rest: None },
+            },
             ClientMessage::Hello { .. } => unreachable!("handled before"),
         };
         let heartbeat = matches!(command, RtCommand::Heartbeat);
@@ -300,7 +314,7 @@ impl Hub {
             self.refuse(tag, ErrorCode::QueueFull, None, message);
         } else if heartbeat && tag.id.is_some() {
             // The loop does not answer heartbeats; one that asks for an answer gets it here.
-            self.reply(tag.conn, CoreMessage::Ack { command: name.into(), id: tag.id, run: None });
+            self.reply(tag.conn, CoreMessage::Ack { command: name.into(), id: tag.id, run: None, zero: None });
         }
     }
 
@@ -351,7 +365,30 @@ impl Hub {
                     self.refuse(tag, why.code(), None, format!("{command}: {}", why.message()));
                 }
                 Telemetry::Accepted { command, tag, run } => {
-                    self.reply(tag.conn, CoreMessage::Ack { command: command.to_string(), id: tag.id, run });
+                    let ack = CoreMessage::Ack { command: command.to_string(), id: tag.id, run, zero: None };
+                    self.reply(tag.conn, ack);
+                }
+                Telemetry::Zeroed { tag, zero } => {
+                    self.flush();
+                    // Recorded: in the core's log, to the asker, and to every client as an event.
+                    eprintln!(
+                        "rt-core: zero recorded: encoder.zero_counts = {}, sensors.p1.offset_psi = {:.4}, \
+                         sensors.p2.offset_psi = {:.4} (at rest: θ read {:.3}°, p1 {:.3} psi at {:.4} V, p2 {:.3} psi \
+                         at {:.4} V; rest pressures {} / {} psi)",
+                        zero.zero_counts,
+                        zero.p1_offset_psi,
+                        zero.p2_offset_psi,
+                        zero.theta_before_deg,
+                        zero.p1_before_psi,
+                        zero.p1_v,
+                        zero.p2_before_psi,
+                        zero.p2_v,
+                        zero.rest_p1_psi,
+                        zero.rest_p2_psi
+                    );
+                    let ack = CoreMessage::Ack { command: "zero".into(), id: tag.id, run: None, zero: Some(zero) };
+                    self.reply(tag.conn, ack);
+                    self.broadcast(&CoreMessage::Event { event: CoreEvent::Zeroed { zero } });
                 }
             }
         }

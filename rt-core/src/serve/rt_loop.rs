@@ -21,7 +21,7 @@ use rtrb::{Consumer, Producer};
 use crate::controller::Gains;
 use crate::experiment::{Experiment, Sample, Status, StopReason, Trip, TripReason};
 use crate::protocol::{CoreEvent, EndReason, ErrorCode};
-use crate::rig::{Rig, SensorReading};
+use crate::rig::{PressureCommand, Rig, SensorReading, ZeroError, ZeroResult};
 
 use super::clock;
 
@@ -58,6 +58,11 @@ pub enum RtCommand {
     Estop,
     ClearTrip,
     Heartbeat,
+    /// The zero procedure at these rest pressures, or at the rig's safe command, which it holds at
+    /// rest (refused while a run is going).
+    Zero {
+        rest: Option<PressureCommand>,
+    },
     /// Ends the loop (process shutdown): the running experiment, if any, ends with reason `shutdown`
     /// on the next tick, whose sample commands the safe state; then the loop returns.
     Shutdown,
@@ -71,6 +76,9 @@ pub enum Refusal {
     NotRunning,
     OpenLoop,
     ShuttingDown,
+    NoZero,
+    ZeroFault,
+    ZeroOffset,
 }
 
 impl Refusal {
@@ -81,6 +89,12 @@ impl Refusal {
             Refusal::NotRunning => "no experiment is running",
             Refusal::OpenLoop => "the running experiment is open loop and has no gains",
             Refusal::ShuttingDown => "the core is shutting down",
+            Refusal::NoZero => "this rig has no zero procedure (it is simulated)",
+            Refusal::ZeroFault => "a channel read failed or a sensor read outside its physical range",
+            Refusal::ZeroOffset => {
+                "a sensor's offset would move by more than its zero-point tolerance (7.25 psi): are the muscles at \
+                 the rest pressure?"
+            }
         }
     }
 
@@ -91,6 +105,9 @@ impl Refusal {
             Refusal::NotRunning => ErrorCode::NoRun,
             Refusal::OpenLoop => ErrorCode::OpenLoop,
             Refusal::ShuttingDown => ErrorCode::ShuttingDown,
+            Refusal::NoZero => ErrorCode::WrongRig,
+            Refusal::ZeroFault => ErrorCode::DaqError,
+            Refusal::ZeroOffset => ErrorCode::Invalid,
         }
     }
 }
@@ -112,6 +129,11 @@ pub enum Telemetry {
         command: &'static str,
         why: Refusal,
         tag: Tag,
+    },
+    /// The zero procedure `tag` asked for was recorded.
+    Zeroed {
+        tag: Tag,
+        zero: ZeroResult,
     },
     /// The command was taken; for a start, `run` is the run it started.
     Accepted {
@@ -425,6 +447,27 @@ impl<R: Rig> RtLoop<R> {
                 self.emit(answer("clear_trip", None, None));
                 if self.trip.take().is_some() {
                     self.emit(Telemetry::Event(CoreEvent::TripCleared));
+                }
+            }
+            RtCommand::Zero { rest } => {
+                let refused = if self.shutting_down {
+                    Some(Refusal::ShuttingDown)
+                } else if self.active.is_some() {
+                    Some(Refusal::Running)
+                } else {
+                    let rest = rest.unwrap_or_else(|| self.rig.safe_command());
+                    match self.rig.zero(rest) {
+                        Ok(zero) => {
+                            self.emit(Telemetry::Zeroed { tag, zero });
+                            None
+                        }
+                        Err(ZeroError::Unsupported) => Some(Refusal::NoZero),
+                        Err(ZeroError::Fault) => Some(Refusal::ZeroFault),
+                        Err(ZeroError::OffsetTooLarge) => Some(Refusal::ZeroOffset),
+                    }
+                };
+                if refused.is_some() {
+                    self.emit(answer("zero", refused, None));
                 }
             }
             RtCommand::Shutdown => self.begin_shutdown(),

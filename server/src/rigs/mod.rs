@@ -357,7 +357,7 @@ pub fn refusal(rig: &str, code: ErrorCode, message: String, field: Option<String
             ApiError::Conflict { detail, running_run: None }
         }
         ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(detail, field),
-        ErrorCode::QueueFull | ErrorCode::ShuttingDown => ApiError::Unavailable(detail),
+        ErrorCode::QueueFull | ErrorCode::ShuttingDown | ErrorCode::DaqError => ApiError::Unavailable(detail),
         ErrorCode::Malformed | ErrorCode::Oversized | ErrorCode::Truncated | ErrorCode::Protocol => {
             ApiError::Internal(anyhow::anyhow!("the core refused a frame of ours ({code:?}): {detail}"))
         }
