@@ -51,6 +51,9 @@ pub struct Config {
     pub data_dir: PathBuf,
     /// `NAME=tcp://HOST:PORT` rigs; when empty, a simulated RUB-125 rig named `sim` is supervised.
     pub remote_rigs: Vec<(String, String)>,
+    /// Hardware rigs from rig files (`--rig-file FILE`): (the file's rig name, muscle, path), each
+    /// supervised as a core `rt-core serve --rig-file FILE`.
+    pub rig_files: Vec<(String, String, PathBuf)>,
     /// What the server admits.
     pub limits: simulate::Limits,
 }
@@ -105,8 +108,13 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
         let socket = config.data_dir.join("sim.sock");
         rigs.insert(
             "sim".to_string(),
-            RigHandle::new("sim".into(), RigSource::Supervised { socket, muscle: "rub-125".into() }),
+            RigHandle::new("sim".into(), RigSource::Supervised { socket, muscle: "rub-125".into(), rig_file: None }),
         );
+    }
+    for (name, muscle, path) in &config.rig_files {
+        let socket = config.data_dir.join(format!("rig-{name}.sock"));
+        let source = RigSource::Supervised { socket, muscle: muscle.clone(), rig_file: Some(path.clone()) };
+        rigs.insert(name.clone(), RigHandle::new(name.clone(), source));
     }
     for (name, endpoint) in &config.remote_rigs {
         rigs.insert(name.clone(), RigHandle::new(name.clone(), RigSource::Remote { endpoint: endpoint.clone() }));

@@ -21,6 +21,11 @@ struct Cli {
     /// the built-in simulated RUB-125 rig `sim`.
     #[arg(long = "rig", value_name = "NAME=tcp://HOST:PORT")]
     rigs: Vec<String>,
+    /// A hardware rig described by a rig file (TOML; repeatable; see HARDWARE.md): the server
+    /// supervises a core `rt-core serve --rig-file FILE` for it, named by the file, beside the
+    /// simulated rig and the `--rig`s. A malformed or unsafe file is refused here, naming the key.
+    #[arg(long = "rig-file", value_name = "FILE")]
+    rig_files: Vec<PathBuf>,
     /// Most simulated runs waiting or running at once (more get 429 with Retry-After).
     #[arg(long, default_value_t = muscle_lab::simulate::Limits::default().max_queued_runs)]
     max_queued_runs: u64,
@@ -65,13 +70,29 @@ fn serve(cli: Cli) -> anyhow::Result<()> {
         );
         remote_rigs.push((name.to_string(), endpoint.to_string()));
     }
+    let mut rig_files: Vec<(String, String, PathBuf)> = Vec::new();
+    for path in &cli.rig_files {
+        let text = std::fs::read_to_string(path).with_context(|| format!("--rig-file {}", path.display()))?;
+        let rig = rt_core::rigfile::parse(&text).with_context(|| format!("--rig-file {}", path.display()))?;
+        let taken = (remote_rigs.is_empty() && rig.name == "sim")
+            || remote_rigs.iter().any(|(n, _)| *n == rig.name)
+            || rig_files.iter().any(|(n, ..)| *n == rig.name);
+        anyhow::ensure!(
+            !taken,
+            "--rig-file {}: rig name {:?} is already taken by another rig",
+            path.display(),
+            rig.name
+        );
+        let path = path.canonicalize().with_context(|| format!("--rig-file {}", path.display()))?;
+        rig_files.push((rig.name, rig.muscle.name().to_string(), path));
+    }
     let limits = muscle_lab::simulate::Limits {
         max_queued_runs: cli.max_queued_runs,
         max_queued_samples: cli.max_queued_samples,
         disk_reserve_bytes: cli.disk_reserve_mib.saturating_mul(1 << 20),
         max_viewers: cli.max_viewers,
     };
-    let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs, limits };
+    let config = muscle_lab::Config { data_dir: cli.data_dir, remote_rigs, rig_files, limits };
     let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
     runtime.block_on(async {
         let listener =

@@ -42,8 +42,9 @@ pub enum LiveItem {
 /// How a rig is reached.
 #[derive(Debug, Clone)]
 pub enum RigSource {
-    /// A simulated rig in a child `rt-core serve` this server starts and restarts.
-    Supervised { socket: PathBuf, muscle: String },
+    /// A child `rt-core serve` this server starts and restarts: the simulated rig, or with
+    /// `rig_file` the hardware rig that file describes (`--rig-file FILE`).
+    Supervised { socket: PathBuf, muscle: String, rig_file: Option<PathBuf> },
     /// A core running elsewhere (`--rig NAME=tcp://HOST:PORT`).
     Remote { endpoint: String },
 }
@@ -205,6 +206,7 @@ impl RigHandle {
             "name": self.name,
             "connected": s.connected,
             "source": match &self.source {
+                RigSource::Supervised { rig_file: Some(path), .. } => format!("rig file {}", path.display()),
                 RigSource::Supervised { .. } => "simulator".to_string(),
                 RigSource::Remote { endpoint } => endpoint.clone(),
             },

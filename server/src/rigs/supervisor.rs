@@ -31,19 +31,21 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
         let mut child = None;
         let endpoint = match &rig.source {
             RigSource::Remote { endpoint } => endpoint.clone(),
-            RigSource::Supervised { socket, muscle } => match spawn_core(&rig.name, socket, muscle).await {
-                Ok(c) => {
-                    rig.state.lock().await.core_pid = c.id();
-                    child = Some(c);
-                    format!("unix:{}", socket.display())
+            RigSource::Supervised { socket, muscle, rig_file } => {
+                match spawn_core(&rig.name, socket, muscle, rig_file).await {
+                    Ok(c) => {
+                        rig.state.lock().await.core_pid = c.id();
+                        child = Some(c);
+                        format!("unix:{}", socket.display())
+                    }
+                    Err(e) => {
+                        tracing::error!("rig {}: cannot start its core: {e:#}", rig.name);
+                        rig.state.lock().await.last_error = Some(format!("cannot start the core: {e:#}"));
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                        continue;
+                    }
                 }
-                Err(e) => {
-                    tracing::error!("rig {}: cannot start its core: {e:#}", rig.name);
-                    rig.state.lock().await.last_error = Some(format!("cannot start the core: {e:#}"));
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    continue;
-                }
-            },
+            }
         };
         match connect(&endpoint, &rig.name).await {
             Ok(client) => {
@@ -73,16 +75,23 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive) {
     }
 }
 
-async fn spawn_core(name: &str, socket: &PathBuf, muscle: &str) -> anyhow::Result<tokio::process::Child> {
+async fn spawn_core(
+    name: &str,
+    socket: &PathBuf,
+    muscle: &str,
+    rig_file: &Option<PathBuf>,
+) -> anyhow::Result<tokio::process::Child> {
     let exe = std::env::current_exe()?;
-    let mut child = tokio::process::Command::new(exe)
+    let mut command = tokio::process::Command::new(exe);
+    command
         .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
         .arg("--socket")
-        .arg(socket)
-        .stdout(Stdio::piped())
-        .stdin(Stdio::null())
-        .kill_on_drop(true)
-        .spawn()?;
+        .arg(socket);
+    // A hardware rig: the file gives its name, muscle, rate and board (`rt-core serve --rig-file`).
+    if let Some(path) = rig_file {
+        command.arg("--rig-file").arg(path);
+    }
+    let mut child = command.stdout(Stdio::piped()).stdin(Stdio::null()).kill_on_drop(true).spawn()?;
     let stdout = child.stdout.take().ok_or_else(|| anyhow::anyhow!("no stdout"))?;
     let mut lines = tokio::io::BufReader::new(stdout).lines();
     let line = tokio::time::timeout(Duration::from_secs(10), lines.next_line()).await??;
