@@ -71,7 +71,18 @@ enum Command {
         #[arg(long, value_name = "FILE")]
         rig_file: Option<PathBuf>,
     },
-    /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate.
+    /// Run the zero procedure on a hardware rig's core (the link at rest, the muscles at the rest
+    /// pressure) as its controlling client, and print what was measured as JSON.
+    Zero {
+        /// The core: `unix:PATH` (or a path) or `tcp://HOST:PORT`.
+        endpoint: String,
+        /// The muscles' pressure at rest, psi (default: the rig's safe outputs, which it holds).
+        #[arg(long, value_name = "PSI")]
+        rest_pressure_psi: Option<f64>,
+    },
+    /// Measure the real loop's wake-up jitter against a bare clock_nanosleep loop at the same rate;
+    /// with --rig-file, the loop's lateness on that rig file's hardware rig against the simulated rig,
+    /// in one run, at the file's rate.
     BenchLoop {
         #[arg(long, default_value_t = 5.0)]
         seconds: f64,
@@ -80,6 +91,9 @@ enum Command {
         /// Do not ask for SCHED_FIFO and mlockall.
         #[arg(long)]
         no_realtime: bool,
+        /// Compare the hardware rig this file describes (e.g. the virtual board) with the simulated rig.
+        #[arg(long, value_name = "FILE")]
+        rig_file: Option<PathBuf>,
     },
 }
 
@@ -166,12 +180,23 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 other => UsageError(other.to_string()).into(),
             })
         }
-        Command::BenchLoop { seconds, rate, no_realtime } => {
+        Command::BenchLoop { seconds, rate, no_realtime, rig_file } => {
             let valid = (0.1..=3600.0).contains(&seconds) && (MIN_RATE_HZ..=MAX_RATE_HZ).contains(&rate);
             if !valid {
                 return Err(UsageError("--seconds must be 0.1..=3600 and --rate 100..=10000".into()).into());
             }
+            if let Some(path) = rig_file {
+                let config = load_rig_file(&path)?;
+                let base = path.parent().unwrap_or(Path::new("."));
+                let report = crate::serve::bench_rig(&config, base, seconds, !no_realtime)
+                    .map_err(|e| UsageError(e.to_string()))?;
+                return print_json(&report);
+            }
             print_json(&crate::serve::bench_loop(seconds, rate, !no_realtime))
+        }
+        Command::Zero { endpoint, rest_pressure_psi } => {
+            let zero = zero(&endpoint, rest_pressure_psi)?;
+            print_json(&zero)
         }
         Command::Presets => {
             let presets: Vec<_> = crate::muscle::MuscleId::ALL.iter().map(|m| m.preset()).collect();
@@ -191,6 +216,25 @@ fn load(file: &str) -> anyhow::Result<ExperimentConfig> {
     let spec: ExperimentSpec =
         serde_json::from_str(&text).map_err(|e| UsageError(format!("{file}: {}", crate::SpecError::from(e))))?;
     spec.resolve().map_err(|e| UsageError(format!("{file}: {e}")).into())
+}
+
+/// Connects as the controlling client, sends `zero` and waits for its answer.
+fn zero(endpoint: &str, rest_pressure_psi: Option<f64>) -> anyhow::Result<crate::rig::ZeroResult> {
+    use crate::protocol::{ClientMessage, CoreMessage, Role};
+    let mut client = crate::client::Client::connect(endpoint, "rt-core zero")?;
+    if client.role != Role::Control {
+        anyhow::bail!("another client controls the core at {endpoint} (a server?): zero needs control");
+    }
+    client.send_request(1, &ClientMessage::Zero { rest_pressure_psi })?;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(3);
+    while std::time::Instant::now() < deadline {
+        match client.recv_timeout(std::time::Duration::from_millis(50)) {
+            Some(CoreMessage::Ack { id: Some(1), zero: Some(zero), .. }) => return Ok(zero),
+            Some(CoreMessage::Error { id: Some(1), message, .. }) => anyhow::bail!("the core refused: {message}"),
+            _ => {}
+        }
+    }
+    anyhow::bail!("the core did not answer the zero request within 3 s")
 }
 
 /// Reads and validates a rig file; a refusal is a usage error whose message names the key.

@@ -307,7 +307,7 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
     let (mut rt_overruns, mut bare_overruns) = (0, 0);
     let mut rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
     for _ in 0..segments {
-        let (r, late, overruns) = bench_segment(rig, segment_s, rate_hz, realtime);
+        let (r, late, overruns) = bench_segment(rig, segment_s, rate_hz, realtime, OverrunPolicy::CatchUp);
         rig = r;
         rt_late.extend(late);
         rt_overruns += overruns;
@@ -326,13 +326,76 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
     }
 }
 
+/// The loop's wake-up lateness on a rig file's hardware rig and on the simulated rig, measured in one
+/// run (alternating one-second segments, so both see the same background load).
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchRigReport {
+    pub rate_hz: f64,
+    pub seconds: f64,
+    /// The rig file's board (`virtual`, `comedi`).
+    pub backend: String,
+    pub hardware: JitterFigures,
+    pub simulated: JitterFigures,
+    /// hardware p99 / simulated p99.
+    pub p99_ratio: f64,
+}
+
+/// Runs the real loop (a sine experiment running, telemetry drained) alternately on the hardware rig
+/// of `config` (Skip policy) and on the simulated rig of its muscle (CatchUp), one-second segments
+/// each, at the rig file's rate, and reports both lateness distributions.
+pub fn bench_rig(
+    config: &RigConfig,
+    base_dir: &std::path::Path,
+    seconds: f64,
+    realtime: bool,
+) -> Result<BenchRigReport, ServeError> {
+    if realtime {
+        for warning in clock::try_realtime(80) {
+            eprintln!("rt-core: warning: {warning}");
+        }
+    }
+    let rate_hz = config.rate_hz;
+    let segments = seconds.ceil().max(1.0) as usize;
+    let segment_s = seconds / segments as f64;
+    let mut hardware = crate::daq::open(config, base_dir).map_err(ServeError::Rig)?;
+    let mut sim = SimRig::new(PlantConfig::from_preset(config.muscle.preset()));
+    let (mut hw_late, mut sim_late) = (Vec::new(), Vec::new());
+    let (mut hw_overruns, mut sim_overruns) = (0, 0);
+    for _ in 0..segments {
+        let (r, late, overruns) = bench_segment(hardware, segment_s, rate_hz, realtime, OverrunPolicy::Skip);
+        hardware = r;
+        hw_late.extend(late);
+        hw_overruns += overruns;
+        let (r, late, overruns) = bench_segment(sim, segment_s, rate_hz, realtime, OverrunPolicy::CatchUp);
+        sim = r;
+        sim_late.extend(late);
+        sim_overruns += overruns;
+    }
+    let hw = hub::summarize(&mut hw_late, hw_overruns);
+    let simulated = hub::summarize(&mut sim_late, sim_overruns);
+    Ok(BenchRigReport {
+        rate_hz,
+        seconds,
+        backend: config.backend().to_string(),
+        p99_ratio: if simulated.p99_us > 0.0 { hw.p99_us / simulated.p99_us } else { f64::NAN },
+        hardware: hw.into(),
+        simulated: simulated.into(),
+    })
+}
+
 /// One segment of the real loop: returns the rig, the wake-up lateness of each tick (ns) and overruns.
-fn bench_segment(rig: SimRig, seconds: f64, rate_hz: f64, realtime: bool) -> (SimRig, Vec<u64>, u64) {
+fn bench_segment<R: Rig + Send + 'static>(
+    rig: R,
+    seconds: f64,
+    rate_hz: f64,
+    realtime: bool,
+    policy: OverrunPolicy,
+) -> (R, Vec<u64>, u64) {
     use crate::experiment::Experiment;
     use crate::spec::ExperimentSpec;
     use rt_loop::{RtCommand, RtRequest};
 
-    let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, OverrunPolicy::CatchUp);
+    let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, policy);
     let spec: ExperimentSpec = serde_json::from_value(serde_json::json!({
         "muscle": MuscleId::Rub125, "controller": {"kind": "pi_ff"},
         "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2},
