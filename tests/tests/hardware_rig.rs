@@ -48,6 +48,60 @@ async fn a_step_through_a_rig_file_on_the_virtual_board_delivers_every_sample() 
     assert!((last - 5.0).abs() < 1.0, "the step reached 5°: {last}");
 }
 
+/// Killing the server (SIGKILL) mid-run: its rig file's core sees its parent gone, ends the run on a
+/// tick commanding the safe outputs and exits; the board's log ends with them.
+#[tokio::test]
+async fn killing_the_server_leaves_the_safe_outputs_last_in_the_boards_log() {
+    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("valves.csv");
+    let daq = format!("kind = \"virtual\"\nlog_csv = {:?}", log.display().to_string());
+    let file = dir.path().join("rig.toml");
+    std::fs::write(&file, example.replacen("kind = \"virtual\"", &daq, 1)).unwrap();
+    let mut server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let client = reqwest::Client::new();
+    let rig = server
+        .poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| {
+            rig["connected"] == true && rig["core_pid"].as_u64().is_some()
+        })
+        .await;
+    let core_pid = rig["core_pid"].as_u64().expect("the core's pid");
+    let body = json!({"rig": RIG, "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    server
+        .poll(&client, &format!("/api/v1/runs/{id}"), Duration::from_secs(10), |run| {
+            run["sample_count"].as_u64().unwrap_or(0) > 300
+        })
+        .await;
+    server.kill();
+
+    let core = std::path::PathBuf::from(format!("/proc/{core_pid}"));
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while core.exists() && std::fs::read_to_string(core.join("stat")).is_ok_and(|s| !s.contains(") Z ")) {
+        assert!(std::time::Instant::now() < deadline, "the core outlived its server");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let text = std::fs::read_to_string(&log).expect("the board's log");
+    let rows: Vec<(u32, f64)> = text
+        .lines()
+        .skip(1)
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1].parse().unwrap(), f[2].parse().unwrap())
+        })
+        .collect();
+    for channel in [0, 1] {
+        let written: Vec<f64> = rows.iter().filter(|r| r.0 == channel).map(|r| r.1).collect();
+        let last = *written.last().expect("writes to the valve");
+        assert!((last - 3.0).abs() <= 10.0 / 4096.0, "channel {channel} ended at {last} V, not the safe 3 V");
+        assert!(written.iter().any(|v| (v - 3.0).abs() > 0.05), "channel {channel} never left the safe output");
+    }
+}
+
 #[test]
 fn a_bad_rig_file_stops_the_server_with_a_message_naming_the_key() {
     let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
