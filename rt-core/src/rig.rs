@@ -1,8 +1,8 @@
 //! The boundary between the control code and a rig: what an experiment reads and writes each tick.
 //!
-//! The simulator ([`crate::plant::SimRig`]) implements [`Rig`]; a hardware backend (the report's NI
-//! PCI-6024E board with the encoder on a counter) implements the same trait, so controllers and
-//! experiments never know which one they drive. Implementations must not allocate or block in
+//! The simulator ([`crate::plant::SimRig`]) implements [`Rig`]; so does [`crate::daq::HardwareRig`]
+//! on any data-acquisition board (the report's NI PCI-6024E through comedi, or the virtual board), so
+//! controllers and experiments never know which one they drive. Implementations must not allocate or block in
 //! `read_sensors`/`write_valves`: they are called on the real-time path.
 
 use serde::{Deserialize, Serialize};
