@@ -70,6 +70,11 @@ enum Command {
         /// name, muscle, rate and watchdog replace --name, --muscle, --rate and --watchdog-ms.
         #[arg(long, value_name = "FILE")]
         rig_file: Option<PathBuf>,
+        /// A file holding the shared secret every client must say in its hello (a TCP core is then
+        /// not open to whoever connects first). The muscle-lab server keeps its own in
+        /// `DATA_DIR/core.token`.
+        #[arg(long, value_name = "PATH")]
+        token_file: Option<PathBuf>,
     },
     /// Run the zero procedure on a hardware rig's core (the link at rest, the muscles at the rest
     /// pressure) as its controlling client, and print what was measured as JSON.
@@ -138,9 +143,36 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let config = load(&file)?;
             print_json(&crate::analysis::analyze(&config))
         }
-        Command::Serve { socket, tcp, name, muscle, rate, watchdog_ms, no_realtime, parent_pid, rig_file } => {
+        Command::Serve {
+            socket,
+            tcp,
+            name,
+            muscle,
+            rate,
+            watchdog_ms,
+            no_realtime,
+            parent_pid,
+            rig_file,
+            token_file,
+        } => {
             let rig = match &rig_file {
                 Some(path) => Some(load_rig_file(path)?),
+                None => None,
+            };
+            let token = match token_file {
+                Some(path) => {
+                    let secret = std::fs::read_to_string(&path)
+                        .map_err(|e| UsageError(format!("--token-file {}: {e}", path.display())))?;
+                    let secret = secret.trim().to_string();
+                    if secret.len() < 16 {
+                        return Err(UsageError(format!(
+                            "--token-file {}: the secret must have at least 16 characters",
+                            path.display()
+                        ))
+                        .into());
+                    }
+                    Some(secret)
+                }
                 None => None,
             };
             let muscle = crate::muscle::MuscleId::from_name(&muscle)
@@ -157,6 +189,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 tcp,
                 realtime: !no_realtime,
                 parent_pid,
+                token,
             };
             let print_listening = |listening: &crate::serve::Listening| {
                 let line = serde_json::json!({

@@ -24,9 +24,10 @@ const LONG: Duration = Duration::from_secs(60);
 /// missing outside CI.
 async fn setup() -> Option<(Server, Browser, reqwest::Client)> {
     let server = Server::start();
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.wait_for_rig(&http).await;
     let browser = Browser::start().await?;
+    browser.sign_in(&server).await;
     Some((server, browser, http))
 }
 
@@ -99,8 +100,9 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let _turn = SERIAL.lock().await;
     let Some((server, browser, http)) = setup().await else { return };
 
-    open_console(&browser, &server).await;
-    // The page's own transfer size, on a first visit with an empty cache.
+    // The page's own transfer size, on a first visit with an empty cache: the console the one-time
+    // sign-in link landed on.
+    browser.wait_until("the first console page loaded", "document.readyState === 'complete'", SHORT).await;
     let sizes = browser
         .eval(
             "const nav = performance.getEntriesByType('navigation')[0];
@@ -116,6 +118,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     );
     assert!(transfer > 10_000.0, "the page, uPlot and the scripts were transferred: {sizes}");
     assert!(transfer < 150_000.0, "the console page stays light: {sizes}");
+    open_console(&browser, &server).await;
 
     // Inline validation, then the report's tables for the rig's muscle (RUB-125).
     browser.fill("#g-kp", "-5").await;
@@ -601,9 +604,10 @@ async fn the_console_says_loudly_when_it_only_observes_the_rig() {
     let endpoint = core.tcp_endpoint().expect("a TCP core");
     let holder = rt_core::client::Client::connect(&endpoint, "another console").expect("control");
     let server = Server::start_with(&["--rig", &format!("sim={endpoint}")]);
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.poll(&http, "/api/v1/rigs/sim", SHORT, |r| r["role"] == "observer").await;
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     browser.goto(&server.url("/")).await;
     browser
         .wait_until(
@@ -658,9 +662,10 @@ async fn when_the_server_goes_away_the_console_says_so_and_an_estop_it_cannot_de
     let _turn = SERIAL.lock().await;
     let dir = tempfile::tempdir().expect("a temp dir");
     let mut server = Server::start_in(dir.path());
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.wait_for_rig(&http).await;
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     open_console(&browser, &server).await;
     let addr = server.addr().to_string();
     // The server dies (as a crash would) while the console is open.
@@ -828,9 +833,10 @@ async fn a_starved_loop_is_flagged_and_every_signal_reads_out_at_the_cursor() {
     let core = system_tests::Core::start(&["--tcp", "127.0.0.1:0", "--rate", "10000"]);
     let endpoint = core.tcp_endpoint().expect("a TCP core");
     let server = Server::start_with(&["--rig", &format!("sim={endpoint}")]);
-    let http = reqwest::Client::new();
+    let http = server.client();
     server.poll(&http, "/api/v1/rigs/sim", SHORT, |r| r["connected"] == true).await;
     let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
     browser.goto(&server.url("/")).await;
     let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
     browser
@@ -868,5 +874,78 @@ async fn a_starved_loop_is_flagged_and_every_signal_reads_out_at_the_cursor() {
         .await;
     assert_eq!(hidden, true, "a click on a legend entry hides its signal");
     assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn a_technician_signs_in_with_a_password_and_sees_who_controls_the_rig() {
+    let _turn = SERIAL.lock().await;
+    let server = Server::start();
+    let http = server.client();
+    server.wait_for_rig(&http).await;
+    for (name, role) in [("tech", "operator"), ("alice", "operator")] {
+        let user = json!({"name": name, "role": role, "password": format!("{name}-lab-day")});
+        assert_eq!(server.post_json(&http, "/api/v1/users", user).await.0, reqwest::StatusCode::CREATED);
+    }
+    let Some(browser) = Browser::start().await else { return };
+    // Not signed in: the console sends the technician to sign in, and back.
+    browser.goto(&server.url("/")).await;
+    browser.wait_for("#login-form", SHORT).await;
+    browser.fill("#login-user", "tech").await;
+    browser.fill("#login-password", "wrong password").await;
+    browser.click("#login-submit").await;
+    browser.wait_until("the refusal", "!document.querySelector('#login-error').hidden", SHORT).await;
+    assert!(browser.text("#login-error").await.contains("Wrong user name or password"));
+    browser.fill("#login-password", "tech-lab-day").await;
+    browser.click("#login-submit").await;
+    browser
+        .wait_until(
+            "signed in",
+            "location.pathname === '/' && document.querySelector('#who')?.dataset.user === 'tech'",
+            SHORT,
+        )
+        .await;
+    assert!(browser.text("#who").await.contains("operator"), "the nav shows who you are");
+    browser
+        .wait_until("the rig free", "document.querySelector('#st-control').textContent.startsWith('free')", SHORT)
+        .await;
+    // Alice's script takes the rig with a launch: the console says who has it.
+    let (status, token) = server
+        .post_json(&http, "/api/v1/tokens", json!({"name": "alice's", "role": "operator", "user": "alice"}))
+        .await;
+    assert_eq!(status, reqwest::StatusCode::CREATED);
+    let alice = system_tests::client_with_token(token["token"].as_str().expect("a token"));
+    let run = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&alice, "/api/v1/experiments", run).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    browser
+        .wait_until(
+            "alice's lease shown",
+            "!document.querySelector('#held').hidden && document.querySelector('#held-by').textContent === 'alice'",
+            SHORT,
+        )
+        .await;
+    browser.screenshot("console-held-by-another").await;
+    // Stop is hers: refused, saying so. E-STOP is everyone's.
+    browser.click("#stop").await;
+    browser.wait_until("the refusal", "document.querySelector('#toast').textContent.includes('alice')", SHORT).await;
+    browser.click("#estop").await;
+    browser
+        .wait_until("the E-STOP", "document.querySelector('#toast').textContent.includes('E-STOP acknowledged')", SHORT)
+        .await;
+    let ended = server.wait_for_run(&http, created["run_id"].as_i64().expect("a run"), LONG).await;
+    assert_eq!(ended["end_reason"], "estop", "{}", ended["end_reason"]);
+    // The browser logged the two refusals it was given (the wrong password, the held Stop), nothing else.
+    let errors = browser.console_errors().await;
+    assert!(
+        errors.iter().all(|e| (e.contains("/api/v1/session") && e.contains("401")) || (e.contains("/stop") && e.contains("409"))),
+        "{errors:#?}"
+    );
+    // Signing out ends the session: the console is behind the sign-in page again.
+    browser.click("#sign-out").await;
+    browser.wait_until("signed out", "location.pathname === '/login'", SHORT).await;
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_until("sent to sign in", "location.pathname === '/login'", SHORT).await;
+    assert_page_is_clean(&browser, "sign-in").await;
     browser.close().await;
 }

@@ -15,7 +15,7 @@ const RIG: &str = "virtual-rub-125";
 async fn a_step_through_a_rig_file_on_the_virtual_board_delivers_every_sample() {
     let file = workspace_root().join("examples/rigs/virtual-rub-125.toml");
     let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     let rig = server
         .poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| {
             rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0
@@ -59,7 +59,7 @@ async fn killing_the_server_leaves_the_safe_outputs_last_in_the_boards_log() {
     let file = dir.path().join("rig.toml");
     std::fs::write(&file, example.replacen("kind = \"virtual\"", &daq, 1)).unwrap();
     let mut server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
-    let client = reqwest::Client::new();
+    let client = server.client();
     let rig = server
         .poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| {
             rig["connected"] == true && rig["core_pid"].as_u64().is_some()

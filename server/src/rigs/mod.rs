@@ -29,7 +29,7 @@ mod ingest;
 mod supervisor;
 
 pub use ingest::{IDENTIFY_MAX_S, RunAnalysis, run_analysis};
-pub use supervisor::supervise;
+pub use supervisor::{CoreSecret, supervise};
 
 /// What live viewers receive.
 #[derive(Debug, Clone)]
@@ -236,6 +236,7 @@ impl RigHandle {
         spec: ExperimentSpec,
         config: ExperimentConfig,
         preflight: Option<serde_json::Value>,
+        launched_by: &str,
     ) -> Result<i64, ApiError> {
         let mut state = self.state.lock().await;
         if !state.connected {
@@ -267,6 +268,7 @@ impl RigHandle {
                 rate_hz: config.rate_hz,
                 status: RunStatus::Queued,
                 batch_id: None,
+                launched_by: Some(launched_by),
             })
             .await?;
         // The check that cleared the launch, recorded before the core starts (the end of the run
@@ -359,7 +361,9 @@ pub fn refusal(rig: &str, code: ErrorCode, message: String, field: Option<String
             ApiError::Conflict { detail, running_run: None }
         }
         ErrorCode::Invalid | ErrorCode::WrongRig => ApiError::invalid(detail, field),
-        ErrorCode::QueueFull | ErrorCode::ShuttingDown | ErrorCode::DaqError => ApiError::Unavailable(detail),
+        ErrorCode::QueueFull | ErrorCode::ShuttingDown | ErrorCode::Unauthorized | ErrorCode::DaqError => {
+            ApiError::Unavailable(detail)
+        }
         ErrorCode::Malformed | ErrorCode::Oversized | ErrorCode::Truncated | ErrorCode::Protocol => {
             ApiError::Internal(anyhow::anyhow!("the core refused a frame of ours ({code:?}): {detail}"))
         }
