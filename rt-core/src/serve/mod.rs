@@ -24,6 +24,8 @@ use serde::Serialize;
 use crate::muscle::MuscleId;
 use crate::plant::{PlantConfig, SimRig};
 use crate::protocol::{LoopStats, RigDescription};
+use crate::rig::Rig;
+use crate::rigfile::RigConfig;
 use crate::spec::{MAX_RATE_HZ, MIN_RATE_HZ};
 
 use rt_loop::{OverrunPolicy, RtLoop};
@@ -58,6 +60,9 @@ pub enum ServeError {
     Listen { what: String, source: std::io::Error },
     #[error("a thread panicked; the rig was left in its safe state")]
     Panicked,
+    /// The hardware rig refused to start (a board, channel or sensor check failed).
+    #[error("the rig cannot start: {0}")]
+    Rig(crate::daq::DaqError),
 }
 
 /// Where the core listens once started (the TCP address resolved, for port 0).
@@ -82,18 +87,81 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
     }
 }
 
+/// The rig description a hardware rig from a rig file announces (its backend is the board's kind).
+pub fn describe_hardware(config: &RigConfig) -> RigDescription {
+    RigDescription {
+        name: config.name.clone(),
+        muscle: config.muscle,
+        backend: config.backend().into(),
+        rate_hz: config.rate_hz,
+        watchdog_s: config.watchdog_s,
+        max_angle_deg: config.max_angle_deg,
+        max_pressure_psi: config.max_pressure_psi,
+        basic_pressure_psi: crate::units::pa_to_psi(
+            0.5 * (config.calibration.safe.p1_pa + config.calibration.safe.p2_pa),
+        ),
+    }
+}
+
+/// The options a rig file gives (name, muscle, rate, watchdog), with the listeners and process
+/// settings of the command line.
+pub fn options_for(config: &RigConfig, listeners: ServeOptions) -> ServeOptions {
+    ServeOptions {
+        name: config.name.clone(),
+        muscle: config.muscle,
+        rate_hz: config.rate_hz,
+        watchdog_s: config.watchdog_s,
+        ..listeners
+    }
+}
+
 /// Starts the core on a simulated rig and serves until SIGTERM, SIGINT, a panic or (with
 /// `parent_pid`) the parent's death; then ends the running experiment on a tick that commands the
 /// safe state, tells every client (`experiment_ended`, reason `shutdown`), flushes the connections and
 /// returns (`Err(Panicked)` after a panic). `on_listening` is called once the listeners are bound
 /// (the binary prints it; tests read it).
 pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Result<(), ServeError> {
+    check_options(&options)?;
+    let rig = SimRig::new(PlantConfig::from_preset(options.muscle.preset()));
+    let description = describe_sim(&options.name, options.muscle, options.rate_hz, options.watchdog_s);
+    run_core(options, rig, description, OverrunPolicy::CatchUp, on_listening)
+}
+
+/// Like [`serve`], on the hardware rig a rig file describes (`rt-core serve --rig-file FILE`): the
+/// board is opened and checked first (safe outputs written, every channel read once; a failed read or
+/// a sensor outside its physical range refuses the start, naming the key), then the loop runs it with
+/// [`OverrunPolicy::Skip`]. The safe outputs are written again when the loop ends and when the rig is
+/// dropped, on every way out. `base_dir` is the rig file's folder (for relative paths in it).
+pub fn serve_rig_file(
+    options: ServeOptions,
+    config: &RigConfig,
+    base_dir: &std::path::Path,
+    on_listening: impl FnOnce(&Listening),
+) -> Result<(), ServeError> {
+    let options = options_for(config, options);
+    check_options(&options)?;
+    let rig = crate::daq::open(config, base_dir).map_err(ServeError::Rig)?;
+    run_core(options, rig, describe_hardware(config), OverrunPolicy::Skip, on_listening)
+}
+
+fn check_options(options: &ServeOptions) -> Result<(), ServeError> {
     if !(MIN_RATE_HZ..=MAX_RATE_HZ).contains(&options.rate_hz) {
         return Err(ServeError::Rate(options.rate_hz));
     }
     if options.unix_socket.is_none() && options.tcp.is_none() {
         return Err(ServeError::NoListener);
     }
+    Ok(())
+}
+
+/// Binds the listeners, runs the loop over `rig` and the hub until the exit watch says stop.
+fn run_core<R: Rig + Send + 'static>(
+    options: ServeOptions,
+    rig: R,
+    description: RigDescription,
+    policy: OverrunPolicy,
+    on_listening: impl FnOnce(&Listening),
+) -> Result<(), ServeError> {
     let unix = match &options.unix_socket {
         Some(path) => {
             let _ = std::fs::remove_file(path);
@@ -113,9 +181,7 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
     let listening =
         Listening { unix_socket: options.unix_socket.clone(), tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()) };
 
-    let rig = SimRig::new(PlantConfig::from_preset(options.muscle.preset()));
-    let description = describe_sim(&options.name, options.muscle, options.rate_hz, options.watchdog_s);
-    let (rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, OverrunPolicy::CatchUp);
+    let (rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, policy);
     let stop = Arc::new(AtomicBool::new(false));
     let realtime = options.realtime;
     let loop_stop = stop.clone();
@@ -127,7 +193,9 @@ pub fn serve(options: ServeOptions, on_listening: impl FnOnce(&Listening)) -> Re
                     eprintln!("rt-core: warning: {warning}");
                 }
             }
-            rt.run(&loop_stop);
+            // The rig comes back in its safe state and is dropped here (a hardware rig writes its
+            // safe outputs once more and flushes its board's log).
+            drop(rt.run(&loop_stop));
         })
         .expect("spawning the loop thread");
 
@@ -241,7 +309,7 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
     let (mut rt_overruns, mut bare_overruns) = (0, 0);
     let mut rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
     for _ in 0..segments {
-        let (r, late, overruns) = bench_segment(rig, segment_s, rate_hz, realtime);
+        let (r, late, overruns) = bench_segment(rig, segment_s, rate_hz, realtime, OverrunPolicy::CatchUp);
         rig = r;
         rt_late.extend(late);
         rt_overruns += overruns;
@@ -260,13 +328,76 @@ pub fn bench_loop(seconds: f64, rate_hz: f64, realtime: bool) -> BenchLoopReport
     }
 }
 
+/// The loop's wake-up lateness on a rig file's hardware rig and on the simulated rig, measured in one
+/// run (alternating one-second segments, so both see the same background load).
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchRigReport {
+    pub rate_hz: f64,
+    pub seconds: f64,
+    /// The rig file's board (`virtual`, `comedi`).
+    pub backend: String,
+    pub hardware: JitterFigures,
+    pub simulated: JitterFigures,
+    /// hardware p99 / simulated p99.
+    pub p99_ratio: f64,
+}
+
+/// Runs the real loop (a sine experiment running, telemetry drained) alternately on the hardware rig
+/// of `config` (Skip policy) and on the simulated rig of its muscle (CatchUp), one-second segments
+/// each, at the rig file's rate, and reports both lateness distributions.
+pub fn bench_rig(
+    config: &RigConfig,
+    base_dir: &std::path::Path,
+    seconds: f64,
+    realtime: bool,
+) -> Result<BenchRigReport, ServeError> {
+    if realtime {
+        for warning in clock::try_realtime(80) {
+            eprintln!("rt-core: warning: {warning}");
+        }
+    }
+    let rate_hz = config.rate_hz;
+    let segments = seconds.ceil().max(1.0) as usize;
+    let segment_s = seconds / segments as f64;
+    let mut hardware = crate::daq::open(config, base_dir).map_err(ServeError::Rig)?;
+    let mut sim = SimRig::new(PlantConfig::from_preset(config.muscle.preset()));
+    let (mut hw_late, mut sim_late) = (Vec::new(), Vec::new());
+    let (mut hw_overruns, mut sim_overruns) = (0, 0);
+    for _ in 0..segments {
+        let (r, late, overruns) = bench_segment(hardware, segment_s, rate_hz, realtime, OverrunPolicy::Skip);
+        hardware = r;
+        hw_late.extend(late);
+        hw_overruns += overruns;
+        let (r, late, overruns) = bench_segment(sim, segment_s, rate_hz, realtime, OverrunPolicy::CatchUp);
+        sim = r;
+        sim_late.extend(late);
+        sim_overruns += overruns;
+    }
+    let hw = hub::summarize(&mut hw_late, hw_overruns);
+    let simulated = hub::summarize(&mut sim_late, sim_overruns);
+    Ok(BenchRigReport {
+        rate_hz,
+        seconds,
+        backend: config.backend().to_string(),
+        p99_ratio: if simulated.p99_us > 0.0 { hw.p99_us / simulated.p99_us } else { f64::NAN },
+        hardware: hw.into(),
+        simulated: simulated.into(),
+    })
+}
+
 /// One segment of the real loop: returns the rig, the wake-up lateness of each tick (ns) and overruns.
-fn bench_segment(rig: SimRig, seconds: f64, rate_hz: f64, realtime: bool) -> (SimRig, Vec<u64>, u64) {
+fn bench_segment<R: Rig + Send + 'static>(
+    rig: R,
+    seconds: f64,
+    rate_hz: f64,
+    realtime: bool,
+    policy: OverrunPolicy,
+) -> (R, Vec<u64>, u64) {
     use crate::experiment::Experiment;
     use crate::spec::ExperimentSpec;
     use rt_loop::{RtCommand, RtRequest};
 
-    let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, OverrunPolicy::CatchUp);
+    let (rt, mut ends) = RtLoop::new(rig, rate_hz, seconds + 10.0, policy);
     let spec: ExperimentSpec = serde_json::from_value(serde_json::json!({
         "muscle": MuscleId::Rub125, "controller": {"kind": "pi_ff"},
         "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2},

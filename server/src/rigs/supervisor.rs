@@ -64,19 +64,21 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive, secret: CoreSecret
         let mut child = None;
         let endpoint = match &rig.source {
             RigSource::Remote { endpoint } => endpoint.clone(),
-            RigSource::Supervised { socket, muscle } => match spawn_core(&rig.name, socket, muscle, &secret).await {
-                Ok(c) => {
-                    rig.state.lock().await.core_pid = c.id();
-                    child = Some(c);
-                    format!("unix:{}", socket.display())
+            RigSource::Supervised { socket, muscle, rig_file } => {
+                match spawn_core(&rig.name, socket, muscle, rig_file, &secret).await {
+                    Ok(c) => {
+                        rig.state.lock().await.core_pid = c.id();
+                        child = Some(c);
+                        format!("unix:{}", socket.display())
+                    }
+                    Err(e) => {
+                        tracing::error!("rig {}: cannot start its core: {e:#}", rig.name);
+                        rig.state.lock().await.last_error = Some(format!("cannot start the core: {e:#}"));
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                        continue;
+                    }
                 }
-                Err(e) => {
-                    tracing::error!("rig {}: cannot start its core: {e:#}", rig.name);
-                    rig.state.lock().await.last_error = Some(format!("cannot start the core: {e:#}"));
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    continue;
-                }
-            },
+            }
         };
         match connect(&endpoint, &rig.name, &secret).await {
             Ok(client) => {
@@ -110,19 +112,22 @@ async fn spawn_core(
     name: &str,
     socket: &PathBuf,
     muscle: &str,
+    rig_file: &Option<PathBuf>,
     secret: &CoreSecret,
 ) -> anyhow::Result<tokio::process::Child> {
     let exe = std::env::current_exe()?;
-    let mut child = tokio::process::Command::new(exe)
+    let mut command = tokio::process::Command::new(exe);
+    command
         .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
         .arg("--socket")
         .arg(socket)
         .arg("--token-file")
-        .arg(&secret.file)
-        .stdout(Stdio::piped())
-        .stdin(Stdio::null())
-        .kill_on_drop(true)
-        .spawn()?;
+        .arg(&secret.file);
+    // A hardware rig: the file gives its name, muscle, rate and board (`rt-core serve --rig-file`).
+    if let Some(path) = rig_file {
+        command.arg("--rig-file").arg(path);
+    }
+    let mut child = command.stdout(Stdio::piped()).stdin(Stdio::null()).kill_on_drop(true).spawn()?;
     let stdout = child.stdout.take().ok_or_else(|| anyhow::anyhow!("no stdout"))?;
     let mut lines = tokio::io::BufReader::new(stdout).lines();
     let line = tokio::time::timeout(Duration::from_secs(10), lines.next_line()).await??;

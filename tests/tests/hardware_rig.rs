@@ -1,0 +1,133 @@
+//! A hardware rig as a technician runs it: `muscle-lab --rig-file examples/rigs/virtual-rub-125.toml`
+//! supervises `rt-core serve --rig-file` for the rig file (the virtual board: the whole hardware path
+//! without the board), beside the simulated rig, and a bad rig file stops the server at start with a
+//! message naming the key.
+
+use std::process::Command;
+use std::time::Duration;
+
+use serde_json::{Value, json};
+use system_tests::{Server, binary, workspace_root};
+
+const RIG: &str = "virtual-rub-125";
+
+#[tokio::test]
+async fn a_step_through_a_rig_file_on_the_virtual_board_delivers_every_sample() {
+    let file = workspace_root().join("examples/rigs/virtual-rub-125.toml");
+    let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let client = server.client();
+    let rig = server
+        .poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| {
+            rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0
+        })
+        .await;
+    assert_eq!(rig["rig"]["backend"], "virtual", "{rig}");
+    assert_eq!(rig["rig"]["rate_hz"], 1000.0, "{rig}");
+    assert!(rig["source"].as_str().is_some_and(|s| s.starts_with("rig file ")), "{rig}");
+    // Beside the simulated rig.
+    server.wait_for_rig(&client).await;
+
+    let body = json!({"rig": RIG, "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2});
+    let run = server.run_to_end(&client, body, Duration::from_secs(20)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    let duration_s = 2.0;
+    let rate_hz = 1000.0;
+    assert_eq!(run["sample_count"], duration_s * rate_hz, "sample count = duration × rate: {run}");
+
+    let id = run["id"].as_i64().or_else(|| run["run_id"].as_i64()).expect("a run id");
+    let samples: Value = server.get_json(&client, &format!("/api/v1/runs/{id}/samples")).await;
+    let t_s: Vec<f64> = samples["t_s"].as_array().expect("t_s").iter().map(|t| t.as_f64().unwrap()).collect();
+    assert_eq!(t_s.len(), 2000);
+    assert_eq!(t_s[0], 0.0);
+    for pair in t_s.windows(2) {
+        assert!((pair[1] - pair[0] - 1.0 / rate_hz).abs() < 1e-9, "a gap in the sequence: {pair:?}");
+    }
+    let theta_deg = samples["theta_deg"].as_array().expect("theta_deg");
+    let last = theta_deg.last().and_then(Value::as_f64).expect("a last angle");
+    assert!((last - 5.0).abs() < 1.0, "the step reached 5°: {last}");
+}
+
+/// Killing the server (SIGKILL) mid-run: its rig file's core sees its parent gone, ends the run on a
+/// tick commanding the safe outputs and exits; the board's log ends with them.
+#[tokio::test]
+async fn killing_the_server_leaves_the_safe_outputs_last_in_the_boards_log() {
+    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("valves.csv");
+    let daq = format!("kind = \"virtual\"\nlog_csv = {:?}", log.display().to_string());
+    let file = dir.path().join("rig.toml");
+    std::fs::write(&file, example.replacen("kind = \"virtual\"", &daq, 1)).unwrap();
+    let mut server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let client = server.client();
+    let rig = server
+        .poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| {
+            rig["connected"] == true && rig["core_pid"].as_u64().is_some()
+        })
+        .await;
+    let core_pid = rig["core_pid"].as_u64().expect("the core's pid");
+    let body = json!({"rig": RIG, "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    server
+        .poll(&client, &format!("/api/v1/runs/{id}"), Duration::from_secs(10), |run| {
+            run["sample_count"].as_u64().unwrap_or(0) > 300
+        })
+        .await;
+    server.kill();
+
+    let core = std::path::PathBuf::from(format!("/proc/{core_pid}"));
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while core.exists() && std::fs::read_to_string(core.join("stat")).is_ok_and(|s| !s.contains(") Z ")) {
+        assert!(std::time::Instant::now() < deadline, "the core outlived its server");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let text = std::fs::read_to_string(&log).expect("the board's log");
+    let rows: Vec<(u32, f64)> = text
+        .lines()
+        .skip(1)
+        .filter(|l| !l.starts_with('#'))
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1].parse().unwrap(), f[2].parse().unwrap())
+        })
+        .collect();
+    for channel in [0, 1] {
+        let written: Vec<f64> = rows.iter().filter(|r| r.0 == channel).map(|r| r.1).collect();
+        let last = *written.last().expect("writes to the valve");
+        assert!((last - 3.0).abs() <= 10.0 / 4096.0, "channel {channel} ended at {last} V, not the safe 3 V");
+        assert!(written.iter().any(|v| (v - 3.0).abs() > 0.05), "channel {channel} never left the safe output");
+    }
+}
+
+#[test]
+fn a_bad_rig_file_stops_the_server_with_a_message_naming_the_key() {
+    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for (from, to, expected) in [
+        (
+            "max_pressure_psi = 55",
+            "max_pressure_psi = 80",
+            "rig file: envelope.max_pressure_psi = 80 is wider than the RUB-125 preset's 55 psi",
+        ),
+        ("direction = 1", "direction = 3", "rig file: encoder.direction = 3 must be 1 or -1"),
+        ("[daq]", "[daq]\nspeed = 3", "speed"),
+    ] {
+        let path = dir.path().join("bad.toml");
+        std::fs::write(&path, example.replacen(from, to, 1)).unwrap();
+        let out = Command::new(binary("muscle-lab"))
+            .args(["--bind", "127.0.0.1:0", "--data-dir"])
+            .arg(dir.path())
+            .arg("--rig-file")
+            .arg(&path)
+            .output()
+            .expect("muscle-lab runs");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{to}: started anyway");
+        assert!(stderr.contains(expected), "{to}: {stderr}");
+        assert!(stderr.contains("--rig-file"), "{to}: {stderr}");
+        assert!(!String::from_utf8_lossy(&out.stdout).contains("listening"), "{to}: it never listened");
+    }
+}
