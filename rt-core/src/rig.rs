@@ -48,6 +48,7 @@ pub enum RigFault {
 /// What a zero procedure measured at rest and now uses: the encoder count that is θ = 0, and each
 /// sensor's offset so that it reads the rest pressure. Copy, so it can cross the real-time path.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ZeroResult {
     /// The encoder's count at rest: θ = 0 from now on (the rig file's `encoder.zero_counts`).
     pub zero_counts: i64,

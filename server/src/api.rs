@@ -151,11 +151,14 @@ pub async fn put_gains(
     post,
     path = "/rigs/{rig}/{command}",
     tag = "rigs",
-    params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop or clear-trip")),
+    params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop, clear-trip or zero")),
+    request_body(content = Option<crate::openapi::ZeroRequest>, content_type = "application/json", description = "Only `zero` reads a body (optional); the other commands ignore theirs"),
     responses(
-        (status = 200, description = "The core acknowledged the command", body = crate::openapi::CommandSent),
+        (status = 200, description = "The core acknowledged the command (for zero, with what it measured)", body = crate::openapi::CommandSent),
+        (status = 400, description = "A zero body that is not a ZeroRequest", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig or command", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The core refused it: this server only observes the rig (another client controls it), or nothing to stop", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The core refused it: this server only observes the rig (another client controls it), nothing to stop, or a run is going (zero)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "zero on a simulated rig, or a rest pressure out of range", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected, or its core did not answer within 2 s", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -163,21 +166,44 @@ pub async fn rig_command(
     State(state): State<AppState>,
     Caller(caller): Caller,
     Path((name, command)): Path<(String, String)>,
+    body: axum::body::Bytes,
 ) -> ApiResult<Json<CommandSent>> {
     let rig = rig(&state, &name)?;
     let (command, message) = match command.as_str() {
         "stop" => (RigCommand::Stop, ClientMessage::Stop),
         "estop" => (RigCommand::Estop, ClientMessage::Estop),
         "clear-trip" => (RigCommand::ClearTrip, ClientMessage::ClearTrip),
-        other => return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip)"))),
+        "zero" => (RigCommand::Zero, ClientMessage::Zero { rest_pressure_psi: zero_request(&body)? }),
+        other => {
+            return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip, zero)")));
+        }
     };
     // E-STOP is never gated, by role or by lease; a stop or clear-trip is the lease holder's.
     if command != RigCommand::Estop {
         state.leases.claim(&name, &caller, LeaseKind::Request)?;
     }
     // The answer says what the core did: its acknowledgement, or why not (409, 503).
-    rig.request(message).await?;
-    Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true }))
+    let acked = rig.request_acked(message).await?;
+    Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true, zero: acked.zero }))
+}
+
+/// `zero`'s optional body: `{"rest_pressure_psi": P}` (default: the rig's safe outputs). Other
+/// commands ignore their body, as forms send one.
+fn zero_request(body: &[u8]) -> ApiResult<Option<f64>> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(None);
+    }
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Zero {
+        rest_pressure_psi: Option<f64>,
+    }
+    let zero: Zero =
+        serde_json::from_slice(body).map_err(|e| ApiError::bad_request(format!("invalid zero request: {e}")))?;
+    if zero.rest_pressure_psi.is_some_and(|p| !(p.is_finite() && (0.0..=150.0).contains(&p))) {
+        return Err(ApiError::invalid("rest_pressure_psi must be 0..=150", Some("rest_pressure_psi".into())));
+    }
+    Ok(zero.rest_pressure_psi)
 }
 
 /// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is

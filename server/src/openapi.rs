@@ -266,6 +266,17 @@ pub enum RigCommand {
     Stop,
     Estop,
     ClearTrip,
+    /// A hardware rig's zero procedure: the arm at its rest position, both muscles at the rest
+    /// pressure; refused while a run is going and on the simulator.
+    Zero,
+}
+
+/// `POST /rigs/{rig}/zero`'s optional body.
+#[derive(Serialize, ToSchema)]
+pub struct ZeroRequest {
+    /// The pressure both muscles are at during the procedure, psi (default: the rig's safe outputs).
+    #[schema(minimum = 0, maximum = 150)]
+    pub rest_pressure_psi: Option<f64>,
 }
 
 /// The command was sent to the core.
@@ -277,6 +288,9 @@ pub struct CommandSent {
     pub sent: bool,
     /// Always true: the core acknowledged it (a refusal is a problem document instead).
     pub acknowledged: bool,
+    /// For `zero`: what the core measured at rest and uses from now on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub zero: Option<rt_core::rig::ZeroResult>,
 }
 
 /// `PUT /rigs/{rig}/parameters`: identified parameters to save as the rig's own. Every number is

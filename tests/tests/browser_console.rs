@@ -968,3 +968,37 @@ async fn a_technician_signs_in_with_a_password_and_sees_who_controls_the_rig() {
     assert_page_is_clean(&browser, "sign-in").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn a_hardware_rig_is_zeroed_from_the_console() {
+    let _turn = SERIAL.lock().await;
+    let file = system_tests::workspace_root().join("examples/rigs/virtual-rub-125.toml");
+    let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let http = server.client();
+    server
+        .poll(&http, "/api/v1/rigs/virtual-rub-125", LONG, |rig| {
+            rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0
+        })
+        .await;
+    let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
+    // The simulated rig has nothing to zero: no button.
+    browser.wait_for("#rig", SHORT).await;
+    browser.eval("document.querySelector('#rig').value = 'sim'; document.querySelector('#rig').dispatchEvent(new Event('change')); return true").await;
+    browser.wait_until("the simulator selected", "document.querySelector('#zero-rig').hidden === true", SHORT).await;
+    browser
+        .eval("document.querySelector('#rig').value = 'virtual-rub-125'; document.querySelector('#rig').dispatchEvent(new Event('change')); return true")
+        .await;
+    browser.wait_until("the Zero button", "document.querySelector('#zero-rig').hidden === false", SHORT).await;
+    browser.click("#zero-rig").await;
+    browser.wait_until("the question", "document.querySelector('#unstable-dialog').open", SHORT).await;
+    assert!(browser.text("#unstable-text").await.contains("rest position"));
+    browser.click("#launch-anyway").await;
+    browser.wait_until("the measurement shown", "!document.querySelector('#zero-result').hidden", SHORT).await;
+    let shown = browser.text("#zero-result").await;
+    assert!(shown.contains("Zeroed") && shown.contains("encoder count"), "{shown}");
+    let audit = server.get_json(&http, "/api/v1/audit?action=zero").await;
+    assert_eq!(audit["entries"][0]["actor"], "admin", "the console's user is recorded: {audit}");
+    browser.screenshot("console-zeroed").await;
+    browser.close().await;
+}

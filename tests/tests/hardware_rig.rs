@@ -131,3 +131,33 @@ fn a_bad_rig_file_stops_the_server_with_a_message_naming_the_key() {
         assert!(!String::from_utf8_lossy(&out.stdout).contains("listening"), "{to}: it never listened");
     }
 }
+
+/// The zero procedure from the console's API: the arm at rest, the core measures the encoder count
+/// and the sensors' offsets, answers with them, records a `zeroed` event and the audit log the
+/// request; the simulated rig has nothing to zero and says so.
+#[tokio::test]
+async fn the_zero_procedure_answers_what_it_measured_and_is_recorded() {
+    let file = workspace_root().join("examples/rigs/virtual-rub-125.toml");
+    let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let client = server.client();
+    server
+        .poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| {
+            rig["connected"] == true && rig["loop"]["ticks"].as_u64().unwrap_or(0) > 0
+        })
+        .await;
+    let (status, reply) = server.post_json(&client, &format!("/api/v1/rigs/{RIG}/zero"), json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{reply}");
+    assert_eq!((reply["command"].as_str(), reply["acknowledged"].as_bool()), (Some("zero"), Some(true)), "{reply}");
+    let zero = &reply["zero"];
+    assert!(zero["zero_counts"].is_i64() && zero["p1_offset_psi"].is_f64(), "what was measured: {reply}");
+    // At rest the arm is at θ ≈ 0 and both sensors read about the rest pressure (the safe outputs).
+    assert!(zero["theta_before_deg"].as_f64().is_some_and(|t| t.abs() < 0.5), "{zero}");
+    let audit = server.get_json(&client, "/api/v1/audit?action=zero").await;
+    assert_eq!(audit["entries"][0]["outcome"], "ok", "{audit}");
+    let (status, refused) = server.post_json(&client, "/api/v1/rigs/sim/zero", json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "the simulator has no zero: {refused}");
+    let (status, refused) =
+        server.post_json(&client, &format!("/api/v1/rigs/{RIG}/zero"), json!({"rest_pressure_psi": -3})).await;
+    assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "{refused}");
+    assert_eq!(refused["field"], "rest_pressure_psi", "{refused}");
+}

@@ -137,6 +137,11 @@ impl RigHandle {
     /// number for a start), or the refusal it gave as a problem (409, 422 or 503; see
     /// [`refusal`]). 503 when the core goes away or does not answer within [`REPLY_WITHIN`].
     pub async fn request(&self, message: ClientMessage) -> Result<Option<u64>, ApiError> {
+        self.request_acked(message).await.map(|acked| acked.run)
+    }
+
+    /// [`RigHandle::request`], with everything the core's acknowledgement carries.
+    pub async fn request_acked(&self, message: ClientMessage) -> Result<Acked, ApiError> {
         let id = self.next_request.fetch_add(1, Ordering::Relaxed);
         let (tx, rx) = oneshot::channel();
         self.replies.lock().expect("not poisoned").insert(id, tx);
@@ -148,7 +153,7 @@ impl RigHandle {
         let answer = tokio::time::timeout(REPLY_WITHIN, rx).await;
         self.replies.lock().expect("not poisoned").remove(&id);
         match answer {
-            Ok(Ok(Reply::Ack { run })) => Ok(run),
+            Ok(Ok(Reply::Ack { run, zero })) => Ok(Acked { run, zero }),
             Ok(Ok(Reply::Refused { code, message, field })) => Err(refusal(&self.name, code, message, field)),
             Ok(Err(_)) => Err(ApiError::Unavailable(format!(
                 "rig {}: the core went away before it answered {command}",
@@ -341,10 +346,17 @@ impl RigHandle {
 /// Commands to the bridge thread, with their request id when someone waits for the answer.
 type CommandSender = std::sync::mpsc::Sender<(Option<u64>, ClientMessage)>;
 
+/// What the core's acknowledgement of a request said: the run it started, what a zero measured.
+#[derive(Debug, Clone, Copy)]
+pub struct Acked {
+    pub run: Option<u64>,
+    pub zero: Option<rt_core::rig::ZeroResult>,
+}
+
 /// What the core answered to a request.
 #[derive(Debug)]
 enum Reply {
-    Ack { run: Option<u64> },
+    Ack { run: Option<u64>, zero: Option<rt_core::rig::ZeroResult> },
     Refused { code: ErrorCode, message: String, field: Option<String> },
 }
 

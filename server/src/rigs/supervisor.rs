@@ -256,8 +256,8 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
             }
             let _ = rig.live.send(LiveItem::Event(event));
         }
-        CoreMessage::Ack { id, run, .. } => {
-            rig.answer(id, Reply::Ack { run });
+        CoreMessage::Ack { id, run, zero, .. } => {
+            rig.answer(id, Reply::Ack { run, zero });
         }
         CoreMessage::Reading { t_s, theta_rad, p1_pa, p2_pa } => {
             // The rig at rest, as a sample of no run (it holds the safe command: P0 on both).

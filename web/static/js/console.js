@@ -626,6 +626,8 @@ async function selectRig(name) {
   localStorage.setItem('muscle-lab.rig', name);
   const rig = await api(`/rigs/${encodeURIComponent(name)}`);
   ui.description = rig.rig;
+  // The zero procedure is a hardware rig's (the simulator has no encoder zero or sensor offsets).
+  $('#zero-rig').hidden = !rig.rig || rig.rig.backend === 'simulator' || !mayAct('operator');
   await loadIdentified(name); // before any stability check runs
   const all = await presets();
   const preset = all[rig.muscle] || all['rub-125'];
@@ -676,6 +678,26 @@ async function watchControl() {
   control.timer = setTimeout(watchControl, Math.min(10, Math.max(0.5, control.timeoutS / 3)) * 1000);
 }
 
+// ---------------------------------------------------------------- zero procedure (hardware rigs)
+
+async function zeroRig() {
+  const text = `Put rig ${ui.rig}'s arm at its rest position and let both muscles settle at rest pressure. `
+    + 'The encoder count there becomes θ = 0 and each sensor\'s offset is set so that it reads the rest pressure. '
+    + 'The rig records the measurement.';
+  if (!await askFirst('Zero the rig?', text, 'Zero now')) return;
+  try {
+    const { zero } = await api(`/rigs/${encodeURIComponent(ui.rig)}/zero`, { method: 'POST' });
+    const line = `Zeroed: θ read ${fmt(zero.theta_before_deg, 3)}° at rest (now 0°, encoder count ${zero.zero_counts}); `
+      + `P1 ${fmt(zero.p1_before_psi, 2)} → ${fmt(zero.rest_p1_psi, 2)} psi, P2 ${fmt(zero.p2_before_psi, 2)} → ${fmt(zero.rest_p2_psi, 2)} psi.`;
+    $('#zero-result').textContent = line;
+    $('#zero-result').hidden = false;
+    toast('Zero recorded');
+    watchControl();
+  } catch (e) {
+    toast(`Zero: ${e.message}`, { error: true });
+  }
+}
+
 async function releaseControl() {
   try { await api(`/rigs/${encodeURIComponent(ui.rig)}/lease`, { method: 'DELETE' }); toast(`Released rig ${ui.rig}`); } catch (e) { toast(e.message, { error: true }); }
   watchControl();
@@ -691,6 +713,7 @@ async function takeOver() {
 function start() {
   makePlots();
   $('#release-control').addEventListener('click', releaseControl);
+  $('#zero-rig').addEventListener('click', zeroRig);
   $('#take-over').addEventListener('click', takeOver);
   // Leaving the page gives the rig back at once (else it lapses after the silence).
   window.addEventListener('pagehide', () => {
