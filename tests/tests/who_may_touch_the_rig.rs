@@ -67,8 +67,9 @@ async fn every_route_of_the_router_refuses_strangers_and_too_little_role() {
     for (path, item) in document["paths"].as_object().expect("paths") {
         for (method, operation) in item.as_object().expect("an item") {
             let method = method.to_uppercase();
-            // `{command}` is three routes to the guard: E-STOP is a viewer's, stop and clear-trip not.
-            let commands: &[&str] = if path.contains("{command}") { &["estop", "stop", "clear-trip"] } else { &[""] };
+            // `{command}` is four routes to the guard: E-STOP is a viewer's, stop, clear-trip and zero not.
+            let commands: &[&str] =
+                if path.contains("{command}") { &["estop", "stop", "clear-trip", "zero"] } else { &[""] };
             for command in commands {
                 let concrete = path
                     .replace("{rig}", "no-such-rig")
@@ -77,7 +78,7 @@ async fn every_route_of_the_router_refuses_strangers_and_too_little_role() {
                     .replace("{name}", "no-such-user");
                 let need = match *command {
                     "estop" => Some("viewer"),
-                    "stop" | "clear-trip" => Some("operator"),
+                    "stop" | "clear-trip" | "zero" => Some("operator"),
                     _ => needed(&method, path),
                 };
                 // The document says the same as the policy the issue states.
