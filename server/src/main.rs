@@ -224,6 +224,17 @@ async fn audit_cli(archive: &muscle_lab::archive::Archive, action: &str, request
     }
 }
 
+/// `result`, with its audit row: 201 when it worked, 422 when the account rules refused it.
+async fn audited<T>(
+    archive: &muscle_lab::archive::Archive,
+    action: &str,
+    request: serde_json::Value,
+    result: Result<T, muscle_lab::auth::AccountError>,
+) -> anyhow::Result<T> {
+    audit_cli(archive, action, request, if result.is_ok() { 201 } else { 422 }).await;
+    Ok(result?)
+}
+
 fn read_password() -> anyhow::Result<String> {
     let stdin = std::io::stdin();
     if stdin.is_terminal() {
@@ -241,17 +252,10 @@ async fn user(data_dir: &std::path::Path, action: &UserAction) -> anyhow::Result
         UserAction::Add { name, role } => {
             let password = read_password()?;
             let request = serde_json::json!({"name": name, "role": role});
-            match accounts.add_user(name, *role, Some(&password)).await {
-                Ok(user) => {
-                    audit_cli(&archive, "user_add", request, 201).await;
-                    print_line(&serde_json::to_string(&user)?);
-                    Ok(())
-                }
-                Err(e) => {
-                    audit_cli(&archive, "user_add", request, 422).await;
-                    Err(e.into())
-                }
-            }
+            let user =
+                audited(&archive, "user_add", request, accounts.add_user(name, *role, Some(&password)).await).await?;
+            print_line(&serde_json::to_string(&user)?);
+            Ok(())
         }
         UserAction::List => {
             for user in accounts.users().await? {
@@ -267,17 +271,10 @@ async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Resu
     match action {
         TokenAction::Create { name, role, expires_days, user } => {
             let request = serde_json::json!({"name": name, "role": role, "expires_days": expires_days, "user": user});
-            match accounts.create_token(name, *role, user.as_deref(), *expires_days).await {
-                Ok((_, token)) => {
-                    audit_cli(&archive, "token_create", request, 201).await;
-                    print_line(&serde_json::json!({ "token": token }).to_string());
-                    Ok(())
-                }
-                Err(e) => {
-                    audit_cli(&archive, "token_create", request, 422).await;
-                    Err(e.into())
-                }
-            }
+            let created = accounts.create_token(name, *role, user.as_deref(), *expires_days).await;
+            let (_, token) = audited(&archive, "token_create", request, created).await?;
+            print_line(&serde_json::json!({ "token": token }).to_string());
+            Ok(())
         }
         TokenAction::List => {
             for token in accounts.tokens().await? {
