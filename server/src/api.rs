@@ -219,6 +219,20 @@ fn integral_i64(value: &Value) -> Option<i64> {
     })
 }
 
+/// A whole number written `3` or `3.0` (as JSON allows), for optional fields.
+pub fn whole_number<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<u32>, D::Error> {
+    let Some(x) = Option::<f64>::deserialize(deserializer)? else { return Ok(None) };
+    if x.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&x) {
+        return Err(serde::de::Error::custom(format!("expected a whole number, not {x}")));
+    }
+    Ok(Some(x as u32))
+}
+
+/// [`whole_number`] for a required field.
+pub fn whole_number_required<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<u32, D::Error> {
+    whole_number(deserializer)?.ok_or_else(|| serde::de::Error::custom("expected a whole number"))
+}
+
 /// Most source runs a save may name.
 const MAX_SOURCE_RUNS: usize = 100;
 
@@ -393,32 +407,53 @@ pub async fn post_experiment(
                 .as_ref()
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
-            let rig = rig(&state, name)?;
-            // One operator per rig: the launch takes the rig's lease, or is refused naming its holder.
-            state.leases.claim(name, &caller, LeaseKind::Request)?;
-            let assumptions = preflight::Assumptions::take_from(&mut body)?;
-            let description = rig.description().await;
-            let description =
-                description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
-            // The rig's muscle unless the description names one (then the rig's rules check it).
-            let object = body.as_object_mut().expect("checked above");
-            object.entry("muscle").or_insert(json!(description.muscle));
-            object.entry("rate_hz").or_insert(json!(description.rate_hz));
-            let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
-            // The start rules are rt-core's, the very ones the core applies.
-            let config = description.check_start(&spec)?;
-            simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
-            simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
-            // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
-            let model = preflight::on_rig_model(&state.archive, name, &body, &assumptions).await?;
-            let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
-            checked.enforce("the launch", &assumptions.acknowledge)?;
-            let event = checked.event("launch", &assumptions.acknowledge);
-            rig.launch(&state.archive, &body, spec, config, Some(event), &caller.name).await?
+            if let Some(item) = state.queues.running_item(name) {
+                return Err(ApiError::Conflict {
+                    detail: format!(
+                        "rig {name} is running its queue (item {item}): add this to the queue, or pause it"
+                    ),
+                    running_run: None,
+                });
+            }
+            launch_realtime(&state, name, body, &caller, None).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
     Ok((StatusCode::CREATED, Json(RunCreated { run_id })))
+}
+
+/// Launches a realtime experiment on rig `name` as `caller` (the description without `mode` and
+/// `rig`): the rig's lease, the start rules, the run's budget, the disk and the pre-flight check,
+/// then the core's start. The console's launch and the rig's queue both come here.
+pub async fn launch_realtime(
+    state: &AppState,
+    name: &str,
+    mut body: Value,
+    caller: &crate::auth::Principal,
+    queue_item: Option<i64>,
+) -> ApiResult<i64> {
+    let rig = rig(state, name)?;
+    // One operator per rig: the launch takes the rig's lease, or is refused naming its holder.
+    state.leases.claim(name, caller, LeaseKind::Request)?;
+    let assumptions = preflight::Assumptions::take_from(&mut body)?;
+    let description = rig.description().await;
+    let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
+    // The rig's muscle unless the description names one (then the rig's rules check it).
+    let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    object.entry("muscle").or_insert(json!(description.muscle));
+    object.entry("rate_hz").or_insert(json!(description.rate_hz));
+    let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
+    // The start rules are rt-core's, the very ones the core applies.
+    let config = description.check_start(&spec)?;
+    simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
+    simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
+    // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
+    let model = preflight::on_rig_model(&state.archive, name, &body, &assumptions).await?;
+    let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
+    checked.enforce("the launch", &assumptions.acknowledge)?;
+    let event = checked.event("launch", &assumptions.acknowledge);
+    let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item };
+    rig.launch(&state.archive, &body, spec, config, origin).await
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]

@@ -129,6 +129,8 @@ pub struct NewRun<'a> {
     pub batch_id: Option<i64>,
     /// Who launched it (a user name, or `token:NAME`).
     pub launched_by: Option<&'a str>,
+    /// The queue item it was launched for.
+    pub queue_item: Option<i64>,
 }
 
 /// A run as the API shows it.
@@ -243,8 +245,8 @@ impl Archive {
         let started = (run.status == RunStatus::Running).then(|| now.clone());
         let row = sqlx::query(
             "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
-                               rate_hz, created_at, started_at, status, batch_id, launched_by)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                               rate_hz, created_at, started_at, status, batch_id, launched_by, queue_item)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
         .bind(run.rig)
         .bind(run.muscle)
@@ -259,6 +261,7 @@ impl Archive {
         .bind(run.status)
         .bind(run.batch_id)
         .bind(run.launched_by)
+        .bind(run.queue_item)
         .fetch_one(&self.pool)
         .await?;
         row.try_get(0)

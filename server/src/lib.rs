@@ -14,6 +14,7 @@ pub mod mcap_export;
 pub mod openapi;
 pub mod pages;
 pub mod preflight;
+pub mod queue;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
@@ -51,6 +52,8 @@ pub struct AppState {
     pub leases: Arc<auth::lease::Leases>,
     /// The names and origins this server answers to.
     pub security: Arc<auth::guard::Security>,
+    /// Each rig's experiment queue.
+    pub queues: Arc<queue::Queues>,
 }
 
 impl AppState {
@@ -65,6 +68,7 @@ impl AppState {
     ) -> AppState {
         AppState {
             accounts: auth::Accounts::new(archive.pool.clone()),
+            queues: Arc::new(queue::Queues::new(archive.pool.clone())),
             archive,
             rigs: Arc::new(rigs),
             simulations: simulate::SimQueue::new(workers, limits),
@@ -134,6 +138,11 @@ pub fn api() -> OpenApiRouter<AppState> {
         .routes(routes!(auth::routes::list_tokens, auth::routes::create_token))
         .routes(routes!(auth::routes::revoke_token))
         .routes(routes!(auth::routes::list_audit))
+        .routes(routes!(queue::get_queue, queue::add_item))
+        .routes(routes!(queue::move_item, queue::remove_item))
+        .routes(routes!(queue::pause_queue))
+        .routes(routes!(queue::resume_queue))
+        .routes(routes!(queue::abort_queue))
         .routes(routes!(openapi::openapi_json))
         .fallback(|| async { error::ApiError::NotFound("no such API route".into()) });
     OpenApiRouter::with_openapi(openapi::ApiDoc::openapi()).nest("/api/v1", v1)
@@ -195,6 +204,11 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
     tokio::spawn(auth::delete_expired_sessions(archive.pool.clone()));
     let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
     let accounts = state.accounts.clone();
+    // Queues come back paused after a restart; one worker per rig runs them.
+    state.queues.recover().await?;
+    for name in state.rigs.keys() {
+        tokio::spawn(queue::worker(state.clone(), name.clone()));
+    }
     let base = base_url(&config, address);
     // A fresh data folder: an admin, and a one-time sign-in link for them (as Jupyter prints its token).
     if let Some(url) = auth::bootstrap_admin(&accounts, &base).await? {

@@ -43,6 +43,7 @@ pub async fn create(
             status: RunStatus::Running,
             batch_id,
             launched_by: Some(launched_by),
+            queue_item: None,
         })
         .await?)
 }

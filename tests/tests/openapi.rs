@@ -45,7 +45,8 @@ async fn the_document_lists_exactly_the_served_routes_and_the_experiment_schema(
             .replace("{rig}", "no-such-rig")
             .replace("{command}", "no-such-command")
             .replace("{id}", "999999")
-            .replace("{name}", "no-such-user");
+            .replace("{name}", "no-such-user")
+            .replace("{item_id}", "999999");
         assert!(!concrete.contains('{'), "a path parameter this test does not know: {path}");
         for method in METHODS {
             // axum answers HEAD wherever it answers GET; the document lists GET.

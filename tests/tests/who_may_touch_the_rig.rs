@@ -75,6 +75,7 @@ async fn every_route_of_the_router_refuses_strangers_and_too_little_role() {
                     .replace("{rig}", "no-such-rig")
                     .replace("{command}", command)
                     .replace("{id}", "999999")
+                    .replace("{item_id}", "999999")
                     .replace("{name}", "no-such-user");
                 let need = match *command {
                     "estop" => Some("viewer"),

@@ -93,6 +93,7 @@ pub async fn record_run(archive: &muscle_lab::archive::Archive, spec: &serde_jso
             status: muscle_lab::status::RunStatus::Running,
             batch_id: None,
             launched_by: None,
+            queue_item: None,
         })
         .await
         .expect("a run is recorded")

@@ -78,14 +78,15 @@ pub enum AuditOutcome {
 }
 
 impl Filter {
-    /// The filter with empty fields (`?actor=`) taken as absent, as a form sends them.
+    /// The filter with empty text fields (`?actor=`) taken as absent, as a form sends them
+    /// (`outcome` is one of three words; empty is not one).
     pub fn without_empty(self) -> Filter {
         let some = |s: Option<String>| s.filter(|s| !s.is_empty());
         Filter {
             actor: some(self.actor),
             action: some(self.action),
             rig: some(self.rig),
-            outcome: some(self.outcome),
+            outcome: self.outcome,
             from: some(self.from),
             to: some(self.to),
             limit: self.limit,

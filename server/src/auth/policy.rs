@@ -83,6 +83,13 @@ pub const RULES: &[Rule] = &[
     rule("POST", "/api/v1/tokens", ADMIN, Some("token_create")),
     rule("DELETE", "/api/v1/tokens/{id}", ADMIN, Some("token_revoke")),
     rule("GET", "/api/v1/audit", ADMIN, None),
+    rule("GET", "/api/v1/rigs/{rig}/queue", VIEWER, None),
+    rule("POST", "/api/v1/rigs/{rig}/queue", OPERATOR, Some("queue_add")),
+    rule("PATCH", "/api/v1/rigs/{rig}/queue/{item_id}", OPERATOR, Some("queue_move")),
+    rule("DELETE", "/api/v1/rigs/{rig}/queue/{item_id}", OPERATOR, Some("queue_remove")),
+    rule("POST", "/api/v1/rigs/{rig}/queue/pause", OPERATOR, Some("queue_pause")),
+    rule("POST", "/api/v1/rigs/{rig}/queue/resume", OPERATOR, Some("queue_resume")),
+    rule("POST", "/api/v1/rigs/{rig}/queue/abort", OPERATOR, Some("queue_abort")),
 ];
 
 /// The rule of a matched route.

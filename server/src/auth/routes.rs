@@ -214,21 +214,11 @@ pub struct NewToken {
     pub role: Role,
     /// Days until it expires (1..=3650); without, it lasts until revoked.
     #[schema(minimum = 1, maximum = 3650, value_type = Option<u32>)]
-    #[serde(default, deserialize_with = "whole_days")]
+    #[serde(default, deserialize_with = "crate::api::whole_number")]
     pub expires_days: Option<u32>,
     /// The user it acts as (never above their role; disabled with them). Without, it acts as
     /// `token:NAME`.
     pub user: Option<String>,
-}
-
-/// A whole number of days, written `30` or `30.0` (as JSON allows); out of range is the handler's
-/// 422.
-fn whole_days<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<u32>, D::Error> {
-    let Some(days) = Option::<f64>::deserialize(deserializer)? else { return Ok(None) };
-    if days.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&days) {
-        return Err(serde::de::Error::custom(format!("expires_days must be a whole number of days, not {days}")));
-    }
-    Ok(Some(days as u32))
 }
 
 /// A new token: `token` is the secret, shown this once.

@@ -229,8 +229,8 @@ impl RigHandle {
         })
     }
 
-    /// Starts an experiment on this rig (`config` from `RigDescription::check_start`, `preflight` the
-    /// event of the check that cleared it): one run at a
+    /// Starts an experiment on this rig (`config` from `RigDescription::check_start`; `origin` says
+    /// who launched it, why, and the check that cleared it): one run at a
     /// time (409 naming the running run otherwise). Answers once the core has accepted the start;
     /// a start it refuses leaves the run `aborted` with the core's reason, and that refusal is the
     /// answer.
@@ -240,9 +240,9 @@ impl RigHandle {
         spec_json: &serde_json::Value,
         spec: ExperimentSpec,
         config: ExperimentConfig,
-        preflight: Option<serde_json::Value>,
-        launched_by: &str,
+        origin: LaunchOrigin<'_>,
     ) -> Result<i64, ApiError> {
+        let LaunchOrigin { preflight, launched_by, queue_item } = origin;
         let mut state = self.state.lock().await;
         if !state.connected {
             return Err(ApiError::Unavailable(format!("rig {} is not connected", self.name)));
@@ -274,6 +274,7 @@ impl RigHandle {
                 status: RunStatus::Queued,
                 batch_id: None,
                 launched_by: Some(launched_by),
+                queue_item,
             })
             .await?;
         // The check that cleared the launch, recorded before the core starts (the end of the run
@@ -345,6 +346,14 @@ impl RigHandle {
 
 /// Commands to the bridge thread, with their request id when someone waits for the answer.
 type CommandSender = std::sync::mpsc::Sender<(Option<u64>, ClientMessage)>;
+
+/// Where a launch comes from: the pre-flight event that cleared it, who launched it, and the queue
+/// item it runs for.
+pub struct LaunchOrigin<'a> {
+    pub preflight: Option<serde_json::Value>,
+    pub launched_by: &'a str,
+    pub queue_item: Option<i64>,
+}
 
 /// What the core's acknowledgement of a request said: the run it started, what a zero measured.
 #[derive(Debug, Clone, Copy)]

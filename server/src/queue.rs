@@ -1,0 +1,765 @@
+//! Each rig's experiment queue: items (one realtime experiment, or a sweep, repeated) kept in the
+//! archive, run one experiment after another by one worker per rig, as the user who queued them.
+//!
+//! Unattended means careful: the queue pauses (saying why, and recording a `queue_paused` event) on
+//! any run that does not complete and settle, and on a launch the server refuses; after a restart
+//! it comes back paused. It never resumes by itself. Between runs the rig rests `rest_s`.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::StatusCode;
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use sqlx::{Row, SqlitePool};
+use tokio::sync::Notify;
+
+use crate::AppState;
+use crate::api::{Body, Path};
+use crate::auth::routes::Caller;
+use crate::auth::{Principal, Role, Via};
+use crate::error::{ApiError, ApiResult};
+use crate::status::RunStatus;
+
+/// Most experiments one queue item may expand to (repeats included).
+pub const MAX_ITEM_EXPERIMENTS: usize = 10_000;
+/// How often the worker looks at a running run (the idle time between runs is about this).
+const POLL: Duration = Duration::from_millis(50);
+
+/// The queues of every rig: the worker's wake-ups and which item each is running.
+pub struct Queues {
+    pool: SqlitePool,
+    wake: Mutex<HashMap<String, Arc<Notify>>>,
+    running: Mutex<HashMap<String, i64>>,
+}
+
+/// A queue's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum QueueState {
+    Idle,
+    Running,
+    Paused,
+}
+
+/// One item as `GET /rigs/{rig}/queue` shows it.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct QueueItem {
+    pub item_id: i64,
+    /// queued, running, done, failed, skipped or removed.
+    pub status: String,
+    /// 1, 2, … among the items still to run; null for finished ones.
+    pub position: Option<usize>,
+    pub run_ids: Vec<i64>,
+    /// How many experiments it expands to, and how many have been launched.
+    pub experiments: usize,
+    pub launched: usize,
+    /// Seconds its remaining experiments take, rests included.
+    pub estimated_s: f64,
+    pub rest_s: f64,
+    pub tag: Option<String>,
+    pub owner: String,
+    pub created_at: String,
+    pub ended_at: Option<String>,
+    pub detail: Option<String>,
+}
+
+/// `GET /rigs/{rig}/queue`.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct QueueView {
+    pub rig: String,
+    pub state: QueueState,
+    pub paused_reason: Option<String>,
+    /// The items still to run in order, then the last 100 finished ones, newest first.
+    pub items: Vec<QueueItem>,
+    /// Seconds until the queue is through, if it runs without pausing.
+    pub estimated_s: f64,
+}
+
+/// `POST /rigs/{rig}/queue`: `experiment` (a realtime description, without `rig` and `mode`) or
+/// `sweep` (`{"base", "grid"}` or `{"experiments"}`, as `POST /batches`).
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NewItem {
+    #[schema(value_type = Option<Object>)]
+    pub experiment: Option<Value>,
+    #[schema(value_type = Option<Object>)]
+    pub sweep: Option<Value>,
+    /// Run it this many times (1..=100, default 1).
+    #[schema(minimum = 1, maximum = 100, value_type = Option<u32>)]
+    #[serde(default, deserialize_with = "crate::api::whole_number")]
+    pub repeat: Option<u32>,
+    /// Seconds the rig rests (safe state) after each of its runs (0..=600, default 0).
+    #[schema(minimum = 0, maximum = 600)]
+    pub rest_s: Option<f64>,
+    pub tag: Option<String>,
+}
+
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct ItemCreated {
+    pub item_id: i64,
+    pub experiments: usize,
+    pub estimated_s: f64,
+}
+
+/// `PATCH /rigs/{rig}/queue/{item_id}`: its new place among the items still to run (1 is next).
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MoveItem {
+    #[schema(minimum = 1, value_type = u32)]
+    #[serde(deserialize_with = "crate::api::whole_number_required")]
+    pub position: u32,
+}
+
+struct Item {
+    id: i64,
+    status: String,
+    experiments: Vec<Value>,
+    next_index: usize,
+    run_ids: Vec<i64>,
+    rest_s: f64,
+    tag: Option<String>,
+    owner: String,
+    owner_role: String,
+    created_at: String,
+    ended_at: Option<String>,
+    detail: Option<String>,
+}
+
+fn item_from(row: &sqlx::sqlite::SqliteRow) -> Item {
+    let json = |name: &str| serde_json::from_str::<Value>(row.get::<&str, _>(name)).unwrap_or(Value::Null);
+    Item {
+        id: row.get("id"),
+        status: row.get("status"),
+        experiments: json("experiments").as_array().cloned().unwrap_or_default(),
+        next_index: row.get::<i64, _>("next_index").max(0) as usize,
+        run_ids: serde_json::from_value(json("run_ids")).unwrap_or_default(),
+        rest_s: row.get("rest_s"),
+        tag: row.get("tag"),
+        owner: row.get("owner"),
+        owner_role: row.get("owner_role"),
+        created_at: row.get("created_at"),
+        ended_at: row.get("ended_at"),
+        detail: row.get("detail"),
+    }
+}
+
+fn duration_of(experiment: &Value) -> f64 {
+    experiment["duration_s"].as_f64().unwrap_or(0.0)
+}
+
+impl Item {
+    /// Seconds its experiments still take, the one running now counted whole.
+    fn remaining_s(&self) -> f64 {
+        let from = if self.status == "running" { self.next_index.saturating_sub(1) } else { self.next_index };
+        self.experiments.iter().skip(from).map(|e| duration_of(e) + self.rest_s).sum()
+    }
+
+    fn view(&self, position: Option<usize>) -> QueueItem {
+        QueueItem {
+            item_id: self.id,
+            status: self.status.clone(),
+            position,
+            run_ids: self.run_ids.clone(),
+            experiments: self.experiments.len(),
+            launched: self.next_index,
+            estimated_s: if position.is_some() { self.remaining_s() } else { 0.0 },
+            rest_s: self.rest_s,
+            tag: self.tag.clone(),
+            owner: self.owner.clone(),
+            created_at: self.created_at.clone(),
+            ended_at: self.ended_at.clone(),
+            detail: self.detail.clone(),
+        }
+    }
+}
+
+impl Queues {
+    pub fn new(pool: SqlitePool) -> Queues {
+        Queues { pool, wake: Mutex::new(HashMap::new()), running: Mutex::new(HashMap::new()) }
+    }
+
+    fn wake(&self, rig: &str) -> Arc<Notify> {
+        self.wake.lock().unwrap_or_else(|e| e.into_inner()).entry(rig.to_string()).or_default().clone()
+    }
+
+    /// The item the rig's queue is running now, if any.
+    pub fn running_item(&self, rig: &str) -> Option<i64> {
+        self.running.lock().unwrap_or_else(|e| e.into_inner()).get(rig).copied()
+    }
+
+    fn set_running(&self, rig: &str, item: Option<i64>) {
+        let mut running = self.running.lock().unwrap_or_else(|e| e.into_inner());
+        match item {
+            Some(id) => running.insert(rig.to_string(), id),
+            None => running.remove(rig),
+        };
+    }
+
+    /// After a restart: items that were running are queued again, with every run launched for them
+    /// (the archive's `queue_item`, so one launched just before the crash counts too; interrupted,
+    /// it is not run again), and every queue that was running comes back paused.
+    pub async fn recover(&self) -> sqlx::Result<()> {
+        sqlx::query(
+            "UPDATE queue_items SET
+               run_ids = (SELECT json_group_array(id) FROM (SELECT id FROM runs WHERE queue_item = queue_items.id ORDER BY id)),
+               next_index = (SELECT COUNT(*) FROM runs WHERE queue_item = queue_items.id)
+             WHERE status = 'running'",
+        )
+        .execute(&self.pool)
+        .await?;
+        sqlx::query(
+            "UPDATE queue_items SET status = 'queued',
+             detail = 'its run ' || COALESCE(json_extract(run_ids, '$[#-1]'), '?') || ' was interrupted by a server restart'
+             WHERE status = 'running'",
+        )
+        .execute(&self.pool)
+        .await?;
+        sqlx::query(
+            "UPDATE queue_state SET state = 'paused', paused_reason = 'the server restarted: check the rig, then resume'
+             WHERE state = 'running'",
+        )
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn state(&self, rig: &str) -> sqlx::Result<(QueueState, Option<String>)> {
+        let row = sqlx::query("SELECT state, paused_reason FROM queue_state WHERE rig = ?")
+            .bind(rig)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(match row {
+            Some(row) => {
+                let state = match row.get::<&str, _>("state") {
+                    "running" => QueueState::Running,
+                    "paused" => QueueState::Paused,
+                    _ => QueueState::Idle,
+                };
+                (state, row.get("paused_reason"))
+            }
+            None => (QueueState::Idle, None),
+        })
+    }
+
+    async fn set_state(&self, rig: &str, state: QueueState, reason: Option<&str>) -> sqlx::Result<()> {
+        let name = match state {
+            QueueState::Idle => "idle",
+            QueueState::Running => "running",
+            QueueState::Paused => "paused",
+        };
+        sqlx::query(
+            "INSERT INTO queue_state (rig, state, paused_reason) VALUES (?, ?, ?)
+             ON CONFLICT (rig) DO UPDATE SET state = excluded.state, paused_reason = excluded.paused_reason",
+        )
+        .bind(rig)
+        .bind(name)
+        .bind(reason)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn pending(&self, rig: &str) -> sqlx::Result<Vec<Item>> {
+        let rows = sqlx::query(
+            "SELECT * FROM queue_items WHERE rig = ? AND status IN ('queued', 'running') ORDER BY position, id",
+        )
+        .bind(rig)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.iter().map(item_from).collect())
+    }
+
+    async fn item(&self, rig: &str, id: i64) -> sqlx::Result<Option<Item>> {
+        let row = sqlx::query("SELECT * FROM queue_items WHERE rig = ? AND id = ?")
+            .bind(rig)
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.as_ref().map(item_from))
+    }
+
+    async fn finish(&self, id: i64, status: &str, detail: Option<&str>) -> sqlx::Result<()> {
+        sqlx::query("UPDATE queue_items SET status = ?, ended_at = ?, detail = COALESCE(?, detail) WHERE id = ?")
+            .bind(status)
+            .bind(crate::archive::now())
+            .bind(detail)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    async fn set_item_status(&self, id: i64, status: &str) -> sqlx::Result<()> {
+        sqlx::query("UPDATE queue_items SET status = ? WHERE id = ?").bind(status).bind(id).execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Records a launched run: it counts as launched whatever its end, so a restart never runs it twice.
+    async fn launched(&self, item: &Item, run_id: i64) -> sqlx::Result<()> {
+        let mut run_ids = item.run_ids.clone();
+        run_ids.push(run_id);
+        sqlx::query("UPDATE queue_items SET next_index = next_index + 1, run_ids = ? WHERE id = ?")
+            .bind(serde_json::to_string(&run_ids).unwrap_or_else(|_| "[]".into()))
+            .bind(item.id)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    pub async fn view(&self, rig: &str) -> sqlx::Result<QueueView> {
+        let (state, paused_reason) = self.state(rig).await?;
+        let pending = self.pending(rig).await?;
+        let estimated_s = pending.iter().map(Item::remaining_s).sum();
+        let mut items: Vec<QueueItem> = pending.iter().enumerate().map(|(i, item)| item.view(Some(i + 1))).collect();
+        let done = sqlx::query(
+            "SELECT * FROM queue_items WHERE rig = ? AND status NOT IN ('queued', 'running') ORDER BY id DESC LIMIT 100",
+        )
+        .bind(rig)
+        .fetch_all(&self.pool)
+        .await?;
+        items.extend(done.iter().map(|row| item_from(row).view(None)));
+        Ok(QueueView { rig: rig.to_string(), state, paused_reason, items, estimated_s })
+    }
+
+    /// Pauses the queue (after the run going now), saying why; a `queue_paused` event records it.
+    async fn pause(&self, state: &AppState, rig: &str, reason: &str) -> sqlx::Result<()> {
+        self.set_state(rig, QueueState::Paused, Some(reason)).await?;
+        let event = json!({"kind": "queue_paused", "reason": reason});
+        state.archive.add_event(None, Some(rig), "queue_paused", &event).await?;
+        tracing::warn!("rig {rig}: queue paused: {reason}");
+        Ok(())
+    }
+}
+
+/// What the worker does next.
+enum Step {
+    Wait,
+    Run { item: Box<Item>, experiment: Value },
+}
+
+async fn next_step(state: &AppState, rig: &str) -> sqlx::Result<Step> {
+    let queues = &state.queues;
+    if queues.state(rig).await?.0 != QueueState::Running {
+        return Ok(Step::Wait);
+    }
+    for item in queues.pending(rig).await? {
+        match item.experiments.get(item.next_index).cloned() {
+            Some(experiment) => return Ok(Step::Run { item: Box::new(item), experiment }),
+            // Done only if every run of it went well; a run's trouble is in its detail.
+            None => queues.finish(item.id, if item.detail.is_some() { "failed" } else { "done" }, None).await?,
+        }
+    }
+    queues.set_state(rig, QueueState::Idle, None).await?;
+    Ok(Step::Wait)
+}
+
+/// Why a run should pause an unattended queue, if it should.
+fn trouble(run: &crate::archive::RunRecord) -> Option<String> {
+    if run.status != RunStatus::Completed {
+        let words = |v: Value| v.as_str().unwrap_or("?").to_string();
+        let status = words(serde_json::to_value(run.status).unwrap_or_default());
+        let end = run.end_reason.map(|e| format!(" ({})", words(serde_json::to_value(e).unwrap_or_default())));
+        return Some(format!("run {} ended {status}{}", run.id, end.unwrap_or_default()));
+    }
+    if run.metrics.get("settled") == Some(&Value::Bool(false)) {
+        return Some(format!("run {} did not settle", run.id));
+    }
+    None
+}
+
+/// One rig's queue worker, for as long as the server runs.
+pub async fn worker(state: AppState, rig: String) {
+    let wake = state.queues.wake(&rig);
+    loop {
+        let step = match next_step(&state, &rig).await {
+            Ok(step) => step,
+            Err(e) => {
+                tracing::error!("rig {rig}: queue: {e}");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+        };
+        let Step::Run { item, experiment } = step else {
+            // Woken by every change; a second's timeout is only a safety net.
+            let _ = tokio::time::timeout(Duration::from_secs(1), wake.notified()).await;
+            continue;
+        };
+        if let Err(e) = run_one(&state, &rig, item, experiment).await {
+            tracing::error!("rig {rig}: queue: {e}");
+        }
+    }
+}
+
+async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value) -> sqlx::Result<()> {
+    let queues = &state.queues;
+    queues.set_item_status(item.id, "running").await?;
+    queues.set_running(rig, Some(item.id));
+    let owner = Principal {
+        name: item.owner.clone(),
+        role: Role::parse(&item.owner_role).unwrap_or(Role::Operator),
+        via: Via::Token,
+    };
+    let launched = crate::api::launch_realtime(state, rig, experiment, &owner, Some(item.id)).await;
+    let run_id = match launched {
+        Ok(run_id) => run_id,
+        Err(e) => {
+            queues.set_running(rig, None);
+            let reason = format!("item {}: the launch was refused: {e}", item.id);
+            queues.finish(item.id, "failed", Some(&reason)).await?;
+            return queues.pause(state, rig, &reason).await;
+        }
+    };
+    queues.launched(&item, run_id).await?;
+    if let Some(tag) = &item.tag {
+        let _ = state.archive.update_notes_tags(run_id, None, Some(std::slice::from_ref(tag))).await;
+    }
+    // Wait for the run's end, keeping the owner's lease while it runs.
+    let run = loop {
+        tokio::time::sleep(POLL).await;
+        let _ = state.leases.claim(rig, &owner, crate::auth::lease::LeaseKind::Request);
+        match state.archive.run(run_id).await? {
+            Some(run) if !matches!(run.status, RunStatus::Queued | RunStatus::Running) => break run,
+            Some(_) => {}
+            None => return Err(sqlx::Error::Protocol(format!("run {run_id} vanished from the archive"))),
+        }
+    };
+    queues.set_running(rig, None);
+    let last = item.next_index + 1 >= item.experiments.len();
+    if let Some(reason) = trouble(&run) {
+        queues.set_item_status(item.id, "queued").await?;
+        sqlx::query("UPDATE queue_items SET detail = ? WHERE id = ?")
+            .bind(&reason)
+            .bind(item.id)
+            .execute(&queues.pool)
+            .await?;
+        if last {
+            queues.finish(item.id, "failed", Some(&reason)).await?;
+        }
+        // An abort or a pause already said why; do not overwrite it.
+        if queues.state(rig).await?.0 == QueueState::Running {
+            queues.pause(state, rig, &format!("{reason}: check the rig, then resume")).await?;
+        }
+        return Ok(());
+    }
+    if last {
+        queues.finish(item.id, if item.detail.is_some() { "failed" } else { "done" }, None).await?;
+    } else {
+        queues.set_item_status(item.id, "queued").await?;
+    }
+    // The rig returns to rest in its safe state, then rests `rest_s`, before the next run.
+    let waited = wait_for_rest(state, rig).await;
+    if item.rest_s > 0.0 {
+        tokio::time::sleep(Duration::from_secs_f64(item.rest_s)).await;
+    }
+    let event = json!({"kind": "queue_rested", "item": item.id, "after_run": run_id,
+                       "returned_to_rest_s": waited.as_secs_f64(), "rest_s": item.rest_s});
+    state.archive.add_event(Some(run_id), Some(rig), "queue_rested", &event).await?;
+    Ok(())
+}
+
+/// Within this of θ = 0, and moving less than this between two readings, the arm is at rest.
+const REST_DEG: f64 = 0.3;
+const STILL_DEG: f64 = 0.05;
+/// The longest the queue waits for the arm to come to rest.
+const REST_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Waits until the arm is back at rest (the rig holds its safe state after a run): how long it took.
+async fn wait_for_rest(state: &AppState, rig: &str) -> Duration {
+    let started = std::time::Instant::now();
+    let Some(handle) = state.rigs.get(rig) else { return Duration::ZERO };
+    let mut previous: Option<f64> = None;
+    let mut still = 0;
+    while started.elapsed() < REST_TIMEOUT {
+        let theta = handle.describe().await["state"]["theta_deg"].as_f64();
+        if let (Some(theta), Some(before)) = (theta, previous)
+            && theta.abs() < REST_DEG
+            && (theta - before).abs() < STILL_DEG
+        {
+            still += 1;
+            if still >= 3 {
+                break;
+            }
+        } else {
+            still = 0;
+        }
+        previous = theta;
+        tokio::time::sleep(POLL).await;
+    }
+    started.elapsed()
+}
+
+// ---------------------------------------------------------------- the REST routes
+
+fn known_rig(state: &AppState, rig: &str) -> ApiResult<()> {
+    state.rigs.contains_key(rig).then_some(()).ok_or_else(|| ApiError::NotFound(format!("no rig named {rig:?}")))
+}
+
+/// The realtime descriptions an item expands to, each checked against the rig's start rules.
+async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<Vec<Value>> {
+    let base = match (&item.experiment, &item.sweep) {
+        (Some(experiment), None) => vec![experiment.clone()],
+        (None, Some(sweep)) => crate::simulate::expand(sweep)?,
+        _ => return Err(ApiError::invalid("give exactly one of experiment and sweep", Some("experiment".into()))),
+    };
+    let repeat = item.repeat.unwrap_or(1);
+    if !(1..=100).contains(&repeat) {
+        return Err(ApiError::invalid("repeat must be 1..=100", Some("repeat".into())));
+    }
+    let total = base.len() * repeat as usize;
+    if total > MAX_ITEM_EXPERIMENTS {
+        return Err(ApiError::invalid(
+            format!(
+                "{} experiments × repeat {repeat} = {total}: an item holds at most {MAX_ITEM_EXPERIMENTS}",
+                base.len()
+            ),
+            Some("repeat".into()),
+        ));
+    }
+    let handle = state.rigs.get(rig).ok_or_else(|| ApiError::NotFound(format!("no rig named {rig:?}")))?;
+    let description = handle.description().await;
+    let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {rig} is not connected")))?;
+    let mut checked = Vec::with_capacity(base.len());
+    for (i, experiment) in base.into_iter().enumerate() {
+        let mut experiment = experiment;
+        let object = experiment.as_object_mut().ok_or_else(|| {
+            ApiError::invalid(format!("experiment {i} must be a JSON object"), Some("experiment".into()))
+        })?;
+        object.remove("mode");
+        object.remove("rig");
+        object.entry("muscle").or_insert(json!(description.muscle));
+        object.entry("rate_hz").or_insert(json!(description.rate_hz));
+        let mut spec_json = experiment.clone();
+        crate::preflight::Assumptions::take_from(&mut spec_json).map_err(|e| e.in_experiment(i))?;
+        // The item's schema leaves descriptions free-form: one that does not parse is a 422 naming it.
+        let spec: rt_core::spec::ExperimentSpec = serde_json::from_value(spec_json).map_err(|e| {
+            ApiError::invalid(format!("experiment {i}: not a description: {e}"), Some("experiment".into()))
+        })?;
+        let config = description.check_start(&spec).map_err(|e| ApiError::from(e).in_experiment(i))?;
+        crate::simulate::check_budget(&config, crate::simulate::MAX_REALTIME_SAMPLES)
+            .map_err(|e| e.in_experiment(i))?;
+        checked.push(experiment);
+    }
+    let mut all = Vec::with_capacity(total);
+    for _ in 0..repeat {
+        all.extend(checked.iter().cloned());
+    }
+    Ok(all)
+}
+
+#[utoipa::path(
+    get,
+    path = "/rigs/{rig}/queue",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "The rig's queue: its state, the items still to run, then the finished ones", body = QueueView),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
+    known_rig(&state, &rig)?;
+    Ok(Json(state.queues.view(&rig).await?))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/queue",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = NewItem, content_type = "application/json"),
+    responses(
+        (status = 201, description = "Queued; it runs when the queue is running and its turn comes", body = ItemCreated),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A description the rig cannot run, or too many experiments", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn add_item(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(rig): Path<String>,
+    Body(item): Body<NewItem>,
+) -> ApiResult<(StatusCode, Json<ItemCreated>)> {
+    known_rig(&state, &rig)?;
+    let rest_s = item.rest_s.unwrap_or(0.0);
+    if !(rest_s.is_finite() && (0.0..=600.0).contains(&rest_s)) {
+        return Err(ApiError::invalid("rest_s must be 0..=600", Some("rest_s".into())));
+    }
+    let experiments = expand_item(&state, &rig, &item).await?;
+    let request = json!({"experiment": item.experiment, "sweep": item.sweep, "repeat": item.repeat, "rest_s": item.rest_s, "tag": item.tag});
+    let row = sqlx::query(
+        "INSERT INTO queue_items (rig, position, status, request, experiments, rest_s, tag, owner, owner_role, created_at)
+         VALUES (?, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = ?), 'queued', ?, ?, ?, ?, ?, ?, ?)
+         RETURNING id",
+    )
+    .bind(&rig)
+    .bind(&rig)
+    .bind(request.to_string())
+    .bind(Value::Array(experiments.clone()).to_string())
+    .bind(rest_s)
+    .bind(&item.tag)
+    .bind(&caller.name)
+    .bind(caller.role.as_str())
+    .bind(crate::archive::now())
+    .fetch_one(&state.archive.pool)
+    .await?;
+    let estimated_s = experiments.iter().map(|e| duration_of(e) + rest_s).sum();
+    // An idle queue starts on its own; a paused one waits for a resume.
+    if state.queues.state(&rig).await?.0 == QueueState::Idle {
+        state.queues.set_state(&rig, QueueState::Running, None).await?;
+    }
+    state.queues.wake(&rig).notify_one();
+    Ok((StatusCode::CREATED, Json(ItemCreated { item_id: row.get(0), experiments: experiments.len(), estimated_s })))
+}
+
+#[utoipa::path(
+    patch,
+    path = "/rigs/{rig}/queue/{item_id}",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name"), ("item_id" = i64, Path, description = "Queue item")),
+    request_body(content = MoveItem, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Moved: the queue as it is now", body = QueueView),
+        (status = 400, description = "Malformed JSON body or item id", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig or item", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The item is running or finished", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn move_item(
+    State(state): State<AppState>,
+    Path((rig, item_id)): Path<(String, i64)>,
+    Body(moved): Body<MoveItem>,
+) -> ApiResult<Json<QueueView>> {
+    known_rig(&state, &rig)?;
+    let item =
+        state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
+    if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
+        return Err(ApiError::Conflict {
+            detail: format!("item {item_id} is {}: it cannot move", item.status),
+            running_run: None,
+        });
+    }
+    let mut order: Vec<i64> =
+        state.queues.pending(&rig).await?.iter().map(|i| i.id).filter(|id| *id != item_id).collect();
+    if moved.position < 1 {
+        return Err(ApiError::invalid("position must be 1 or more (1 is next)", Some("position".into())));
+    }
+    let at = (moved.position as usize).clamp(1, order.len() + 1) - 1;
+    // The running item stays first.
+    let at = match state.queues.running_item(&rig) {
+        Some(running) if order.first() == Some(&running) => at.max(1),
+        _ => at,
+    };
+    order.insert(at.min(order.len()), item_id);
+    let mut tx = state.archive.pool.begin().await?;
+    for (i, id) in order.iter().enumerate() {
+        sqlx::query("UPDATE queue_items SET position = ? WHERE id = ?")
+            .bind(i as f64 + 1.0)
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
+    }
+    tx.commit().await?;
+    Ok(Json(state.queues.view(&rig).await?))
+}
+
+#[utoipa::path(
+    delete,
+    path = "/rigs/{rig}/queue/{item_id}",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name"), ("item_id" = i64, Path, description = "Queue item")),
+    responses(
+        (status = 200, description = "Removed: the queue as it is now", body = QueueView),
+        (status = 400, description = "An item id that is not a number", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig or item", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The item is running (abort the queue) or finished", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn remove_item(
+    State(state): State<AppState>,
+    Path((rig, item_id)): Path<(String, i64)>,
+) -> ApiResult<Json<QueueView>> {
+    known_rig(&state, &rig)?;
+    let item =
+        state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
+    if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
+        let detail =
+            format!("item {item_id} is {}: only a queued item is removed (abort stops a running one)", item.status);
+        return Err(ApiError::Conflict { detail, running_run: None });
+    }
+    state.queues.finish(item_id, "removed", None).await?;
+    Ok(Json(state.queues.view(&rig).await?))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/queue/pause",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "Paused: no new run starts (the one going now finishes)", body = QueueView),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn pause_queue(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(rig): Path<String>,
+) -> ApiResult<Json<QueueView>> {
+    known_rig(&state, &rig)?;
+    state.queues.pause(&state, &rig, &format!("paused by {}", caller.name)).await?;
+    Ok(Json(state.queues.view(&rig).await?))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/queue/resume",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "Running: the next item's next experiment starts", body = QueueView),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn resume_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
+    known_rig(&state, &rig)?;
+    state.queues.set_state(&rig, QueueState::Running, None).await?;
+    state.queues.wake(&rig).notify_one();
+    Ok(Json(state.queues.view(&rig).await?))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/queue/abort",
+    tag = "queue",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "Paused, and the queue's run going now stopped (safe state)", body = QueueView),
+        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig's core did not answer the stop", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn abort_queue(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(rig): Path<String>,
+) -> ApiResult<Json<QueueView>> {
+    known_rig(&state, &rig)?;
+    state.queues.pause(&state, &rig, &format!("aborted by {}", caller.name)).await?;
+    if state.queues.running_item(&rig).is_some()
+        && let Some(handle) = state.rigs.get(&rig)
+        && handle.running_run().await.is_some()
+    {
+        handle.request(rt_core::protocol::ClientMessage::Stop).await?;
+    }
+    Ok(Json(state.queues.view(&rig).await?))
+}

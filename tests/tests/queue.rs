@@ -1,0 +1,163 @@
+//! Each rig's experiment queue, unattended as a lab script leaves it: five realtime experiments and
+//! a 2 × 2 realtime sweep queued, the server killed in the middle and started again (the queue
+//! comes back paused, the run it was doing interrupted), resumed, and every run archived once in
+//! order; an E-STOP mid-queue pauses it; a console launch while it runs is refused naming it.
+
+use std::time::{Duration, Instant};
+
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+use system_tests::Server;
+
+fn step(amplitude_deg: f64) -> Value {
+    json!({"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": amplitude_deg}, "duration_s": 2.5})
+}
+
+async fn queue(server: &Server, client: &reqwest::Client) -> Value {
+    server.get_json(client, "/api/v1/rigs/sim/queue").await
+}
+
+fn time_s(at: &Value) -> f64 {
+    let at = at.as_str().expect("a time");
+    let parsed = time::OffsetDateTime::parse(at, &time::format_description::well_known::Rfc3339).expect("RFC 3339");
+    parsed.unix_timestamp_nanos() as f64 / 1e9
+}
+
+#[tokio::test]
+async fn a_queue_survives_a_restart_paused_and_archives_every_run_once_in_order() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let mut server = Server::start_in(dir.path());
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let mut items = Vec::new();
+    for amplitude in [5.0, 6.0, 7.0, 8.0, 9.0] {
+        let (status, created) =
+            server.post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": step(amplitude)})).await;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+        items.push(created["item_id"].as_i64().expect("an item"));
+    }
+    let sweep = json!({"sweep": {"base": step(5.0), "grid": {"reference.amplitude_deg": [5, 7], "duration_s": [2.5, 3]}}, "tag": "sweep"});
+    let (status, created) = server.post_json(&client, "/api/v1/rigs/sim/queue", sweep).await;
+    assert_eq!((status, created["experiments"].as_u64()), (StatusCode::CREATED, Some(4)), "{created}");
+    items.push(created["item_id"].as_i64().expect("an item"));
+    let listed = queue(&server, &client).await;
+    assert_eq!(listed["state"], "running", "an idle queue starts when given work: {listed}");
+    assert!(listed["estimated_s"].as_f64().is_some_and(|s| s >= 23.0), "an ETA: {listed}");
+    // A console launch while the queue runs is refused, naming it.
+    let (status, refused) = server
+        .post_json(&client, "/api/v1/experiments", json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}))
+        .await;
+    assert_eq!(status, StatusCode::CONFLICT, "{refused}");
+    assert!(refused["detail"].as_str().unwrap_or("").contains("queue"), "{refused}");
+
+    // Kill the server during the third run.
+    server
+        .poll(&client, "/api/v1/rigs/sim/queue", Duration::from_secs(60), |q| {
+            q["items"][0]["item_id"] == items[2] && q["items"][0]["status"] == "running"
+        })
+        .await;
+    server.kill();
+    let server = Server::start_in(dir.path());
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let after = queue(&server, &client).await;
+    assert_eq!(after["state"], "paused", "it never resumes by itself: {after}");
+    assert!(after["paused_reason"].as_str().unwrap_or("").contains("restarted"), "{after}");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert_eq!(queue(&server, &client).await["state"], "paused");
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/queue/resume", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let started = Instant::now();
+    let done = server.poll(&client, "/api/v1/rigs/sim/queue", Duration::from_secs(120), |q| q["state"] == "idle").await;
+    eprintln!("FIGURE queue: the rest ran in {:.1} s after the resume", started.elapsed().as_secs_f64());
+
+    // Every item is done, each run archived once, in the queue's order.
+    let by_id = |id: i64| done["items"].as_array().expect("items").iter().find(|i| i["item_id"] == id).cloned();
+    let mut run_ids = Vec::new();
+    for id in &items {
+        let item = by_id(*id).unwrap_or_else(|| panic!("item {id} in the history: {done}"));
+        if *id == items[2] {
+            // Its run was interrupted by the restart: the history says so.
+            assert_eq!(item["status"], "failed", "{item}");
+            assert!(item["detail"].as_str().unwrap_or("").contains("interrupted"), "{item}");
+        } else {
+            assert_eq!(item["status"], "done", "{item}");
+        }
+        run_ids.extend(item["run_ids"].as_array().expect("run ids").iter().map(|r| r.as_i64().expect("an id")));
+    }
+    assert_eq!(run_ids.len(), 9, "five experiments and a 2 × 2 sweep: {run_ids:?}");
+    assert!(run_ids.windows(2).all(|w| w[0] < w[1]), "in order, none twice: {run_ids:?}");
+    let runs = server.get_json(&client, "/api/v1/runs?limit=100").await;
+    let archived: Vec<i64> =
+        runs["runs"].as_array().expect("runs").iter().map(|r| r["id"].as_i64().expect("id")).collect();
+    assert_eq!(archived.len(), 9, "nothing ran twice or outside the queue: {archived:?}");
+    let mut gaps = Vec::new();
+    let mut previous: Option<Value> = None;
+    for id in &run_ids {
+        let run = server.get_json(&client, &format!("/api/v1/runs/{id}")).await;
+        let expected = if *id == run_ids[2] { "interrupted" } else { "completed" };
+        assert_eq!(run["status"], expected, "run {id}: {}", run["status"]);
+        assert_eq!(run["launched_by"], "token:tests-admin", "queued work runs as its owner");
+        if let Some(prev) = &previous
+            && expected == "completed"
+            && prev["status"] == "completed"
+        {
+            // The gap less the arm's own return to rest (the queue waits for it): the queue's overhead.
+            let rested = prev["events"].as_array().into_iter().flatten().find(|e| e["kind"] == "queue_rested");
+            let returned = rested.and_then(|e| e["body"]["returned_to_rest_s"].as_f64()).unwrap_or(0.0);
+            let gap = time_s(&run["started_at"]) - time_s(&prev["ended_at"]);
+            gaps.push((gap, gap - returned));
+        }
+        previous = Some(run);
+    }
+    let sweep_run = server.get_json(&client, &format!("/api/v1/runs/{}", run_ids[8])).await;
+    assert_eq!(sweep_run["tags"], json!(["sweep"]), "{}", sweep_run["tags"]);
+    let worst = |pick: fn(&(f64, f64)) -> f64| gaps.iter().map(pick).fold(0.0, f64::max);
+    let mean = |pick: fn(&(f64, f64)) -> f64| gaps.iter().map(pick).sum::<f64>() / gaps.len() as f64;
+    eprintln!(
+        "FIGURE queue idle time between runs (rest_s 0): mean {:.3} s, worst {:.3} s, of which the queue's own overhead \
+         (less the arm's return to rest) mean {:.3} s, worst {:.3} s, over {} gaps",
+        mean(|g| g.0),
+        worst(|g| g.0),
+        mean(|g| g.1),
+        worst(|g| g.1),
+        gaps.len()
+    );
+    assert!(worst(|g| g.1) < 0.5, "the queue adds under 0.5 s to the arm's return to rest: {gaps:?}");
+}
+
+#[tokio::test]
+async fn an_estop_mid_queue_pauses_it_and_nothing_more_runs_until_resumed() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let long =
+        json!({"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 20});
+    let (status, created) =
+        server.post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": long, "repeat": 3})).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(20), |r| r["running_run"].is_i64()).await;
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/estop", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let paused =
+        server.poll(&client, "/api/v1/rigs/sim/queue", Duration::from_secs(20), |q| q["state"] == "paused").await;
+    assert!(paused["paused_reason"].as_str().unwrap_or("").contains("estop"), "{paused}");
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let still = queue(&server, &client).await;
+    assert_eq!(still["items"][0]["launched"], 1, "nothing more ran: {still}");
+    assert_eq!(server.get_json(&client, "/api/v1/rigs/sim").await["running_run"], Value::Null);
+    // Removing, moving and pausing answer with the queue; abort stops a running one.
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/clear-trip", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/queue/resume", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(20), |r| r["running_run"].is_i64()).await;
+    let (status, aborted) = server.post_json(&client, "/api/v1/rigs/sim/queue/abort", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{aborted}");
+    assert!(aborted["paused_reason"].as_str().unwrap_or("").contains("aborted"), "{aborted}");
+    server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"].is_null()).await;
+    let after = queue(&server, &client).await;
+    assert_eq!((after["state"].as_str(), after["items"][0]["launched"].as_i64()), (Some("paused"), Some(2)), "{after}");
+    let audit = server.get_json(&client, "/api/v1/audit?action=queue_abort").await;
+    assert_eq!(audit["entries"][0]["outcome"], "ok", "{audit}");
+}
