@@ -415,7 +415,7 @@ pub async fn post_experiment(
                     running_run: None,
                 });
             }
-            launch_realtime(&state, name, body, &caller, None).await?
+            launch_realtime(&state, name, body, &caller, None, None).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
@@ -431,6 +431,7 @@ pub async fn launch_realtime(
     mut body: Value,
     caller: &crate::auth::Principal,
     queue_item: Option<i64>,
+    batch_id: Option<i64>,
 ) -> ApiResult<i64> {
     let rig = rig(state, name)?;
     // One operator per rig: the launch takes the rig's lease, or is refused naming its holder.
@@ -452,7 +453,7 @@ pub async fn launch_realtime(
     let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);
-    let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item };
+    let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };
     rig.launch(&state.archive, &body, spec, config, origin).await
 }
 
@@ -744,7 +745,9 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
     tag = "batches",
     request_body(content = crate::openapi::BatchRequest, content_type = "application/json"),
     responses(
-        (status = 202, description = "Batch accepted; its runs simulate in the background", body = crate::openapi::BatchCreated),
+        (status = 202, description = "Batch accepted; its runs simulate in the background, or (mode realtime) run from the rig's queue", body = crate::openapi::BatchCreated),
+        (status = 404, description = "A realtime batch's rig does not exist", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "A realtime batch's rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -759,8 +762,54 @@ pub async fn post_batch(
     Caller(caller): Caller,
     Body(body): Body,
 ) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
+    if body.get("mode").and_then(Value::as_str) == Some("realtime") {
+        return realtime_batch(&state, &caller, body).await;
+    }
+    if body.get("mode").is_some_and(|m| m != "simulate") {
+        return Err(ApiError::invalid("mode must be \"simulate\" or \"realtime\"", Some("mode".into())));
+    }
     let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations, &caller.name).await?;
-    Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id })))
+    Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id, queue_item: None })))
+}
+
+/// A realtime sweep: the batch's experiments queued on its rig as one item (with `repeat`, `rest_s`
+/// and `tag` as the queue takes them); its runs belong to the batch as they are launched.
+async fn realtime_batch(
+    state: &AppState,
+    caller: &crate::auth::Principal,
+    body: Value,
+) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
+    let name = body
+        .get("rig")
+        .and_then(Value::as_str)
+        .ok_or_else(|| ApiError::invalid("a realtime batch needs \"rig\"", Some("rig".into())))?
+        .to_string();
+    rig(state, &name)?;
+    let mut sweep = body.clone();
+    let object = sweep.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    let take = |object: &mut serde_json::Map<String, Value>, key: &str| object.remove(key);
+    for key in ["mode", "rig"] {
+        take(object, key);
+    }
+    let item = crate::queue::NewItem {
+        experiment: None,
+        repeat: take(object, "repeat")
+            .map(|r| {
+                r.as_u64()
+                    .and_then(|r| u32::try_from(r).ok())
+                    .ok_or_else(|| ApiError::invalid("repeat must be 1..=100", Some("repeat".into())))
+            })
+            .transpose()?,
+        rest_s: take(object, "rest_s")
+            .map(|r| r.as_f64().ok_or_else(|| ApiError::invalid("rest_s must be a number", Some("rest_s".into()))))
+            .transpose()?,
+        tag: take(object, "tag").and_then(|t| t.as_str().map(str::to_string)),
+        sweep: Some(sweep),
+    };
+    let (created, batch_id) = crate::queue::enqueue(state, &name, &item, caller, Some(&body)).await?;
+    let batch_id =
+        batch_id.ok_or_else(|| ApiError::Internal(anyhow::anyhow!("a realtime batch without a batch id")))?;
+    Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id, queue_item: Some(created.item_id) })))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]

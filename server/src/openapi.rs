@@ -515,14 +515,39 @@ pub struct SampleColumns {
 #[derive(Serialize, ToSchema)]
 #[serde(untagged)]
 pub enum BatchRequest {
-    List { experiments: Vec<ExperimentSpec> },
-    Grid { base: Box<ExperimentSpec>, grid: BTreeMap<String, Vec<f64>> },
+    List {
+        experiments: Vec<ExperimentSpec>,
+        #[serde(flatten)]
+        realtime: BatchOptions,
+    },
+    Grid {
+        base: Box<ExperimentSpec>,
+        grid: BTreeMap<String, Vec<f64>>,
+        #[serde(flatten)]
+        realtime: BatchOptions,
+    },
+}
+
+/// Where a batch runs: simulated on every core (`mode` absent or `simulate`), or queued on a rig
+/// (`mode` `realtime` with `rig`, and the queue's `repeat`, `rest_s` and `tag`).
+#[derive(Serialize, ToSchema)]
+pub struct BatchOptions {
+    pub mode: Option<Mode>,
+    pub rig: Option<String>,
+    #[schema(minimum = 1, maximum = 100)]
+    pub repeat: Option<u32>,
+    #[schema(minimum = 0, maximum = 600)]
+    pub rest_s: Option<f64>,
+    pub tag: Option<String>,
 }
 
 /// A batch was accepted; its runs simulate in the background.
 #[derive(Serialize, ToSchema)]
 pub struct BatchCreated {
     pub batch_id: i64,
+    /// A realtime batch: the rig's queue item that runs it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub queue_item: Option<i64>,
 }
 
 /// `GET /batches`.

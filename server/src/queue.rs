@@ -127,6 +127,7 @@ struct Item {
     created_at: String,
     ended_at: Option<String>,
     detail: Option<String>,
+    batch_id: Option<i64>,
 }
 
 fn item_from(row: &sqlx::sqlite::SqliteRow) -> Item {
@@ -144,6 +145,7 @@ fn item_from(row: &sqlx::sqlite::SqliteRow) -> Item {
         created_at: row.get("created_at"),
         ended_at: row.get("ended_at"),
         detail: row.get("detail"),
+        batch_id: row.get("batch_id"),
     }
 }
 
@@ -403,7 +405,7 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
         role: Role::parse(&item.owner_role).unwrap_or(Role::Operator),
         via: Via::Token,
     };
-    let launched = crate::api::launch_realtime(state, rig, experiment, &owner, Some(item.id)).await;
+    let launched = crate::api::launch_realtime(state, rig, experiment, &owner, Some(item.id), item.batch_id).await;
     let run_id = match launched {
         Ok(run_id) => run_id,
         Err(e) => {
@@ -578,6 +580,7 @@ pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "A description the rig cannot run, or too many experiments", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The rig's queue holds 1000 items already (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -588,19 +591,51 @@ pub async fn add_item(
     Body(item): Body<NewItem>,
 ) -> ApiResult<(StatusCode, Json<ItemCreated>)> {
     known_rig(&state, &rig)?;
+    let (created, _) = enqueue(&state, &rig, &item, &caller, None).await?;
+    Ok((StatusCode::CREATED, Json(created)))
+}
+
+/// Most items waiting in one rig's queue (more get 429).
+pub const MAX_PENDING_ITEMS: i64 = 1000;
+
+/// Validates and queues `item` on `rig` as `caller`; with `batch`, as a realtime batch (the batch is
+/// recorded with this request and its runs carry its id). The item, and the batch's id.
+pub async fn enqueue(
+    state: &AppState,
+    rig: &str,
+    item: &NewItem,
+    caller: &Principal,
+    batch: Option<&Value>,
+) -> ApiResult<(ItemCreated, Option<i64>)> {
     let rest_s = item.rest_s.unwrap_or(0.0);
     if !(rest_s.is_finite() && (0.0..=600.0).contains(&rest_s)) {
         return Err(ApiError::invalid("rest_s must be 0..=600", Some("rest_s".into())));
     }
-    let experiments = expand_item(&state, &rig, &item).await?;
+    let pending: i64 =
+        sqlx::query("SELECT COUNT(*) FROM queue_items WHERE rig = ? AND status IN ('queued', 'running')")
+            .bind(rig)
+            .fetch_one(&state.archive.pool)
+            .await?
+            .get(0);
+    if pending >= MAX_PENDING_ITEMS {
+        return Err(ApiError::TooBusy {
+            detail: format!("rig {rig}'s queue holds {pending} items, the most it takes"),
+            retry_after_s: 60,
+        });
+    }
+    let experiments = expand_item(state, rig, item).await?;
+    let batch_id = match batch {
+        Some(request) => Some(state.archive.create_batch(experiments.len() as i64, request).await?),
+        None => None,
+    };
     let request = json!({"experiment": item.experiment, "sweep": item.sweep, "repeat": item.repeat, "rest_s": item.rest_s, "tag": item.tag});
     let row = sqlx::query(
-        "INSERT INTO queue_items (rig, position, status, request, experiments, rest_s, tag, owner, owner_role, created_at)
-         VALUES (?, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = ?), 'queued', ?, ?, ?, ?, ?, ?, ?)
+        "INSERT INTO queue_items (rig, position, status, request, experiments, rest_s, tag, owner, owner_role, created_at, batch_id)
+         VALUES (?, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = ?), 'queued', ?, ?, ?, ?, ?, ?, ?, ?)
          RETURNING id",
     )
-    .bind(&rig)
-    .bind(&rig)
+    .bind(rig)
+    .bind(rig)
     .bind(request.to_string())
     .bind(Value::Array(experiments.clone()).to_string())
     .bind(rest_s)
@@ -608,15 +643,16 @@ pub async fn add_item(
     .bind(&caller.name)
     .bind(caller.role.as_str())
     .bind(crate::archive::now())
+    .bind(batch_id)
     .fetch_one(&state.archive.pool)
     .await?;
     let estimated_s = experiments.iter().map(|e| duration_of(e) + rest_s).sum();
     // An idle queue starts on its own; a paused one waits for a resume.
-    if state.queues.state(&rig).await?.0 == QueueState::Idle {
-        state.queues.set_state(&rig, QueueState::Running, None).await?;
+    if state.queues.state(rig).await?.0 == QueueState::Idle {
+        state.queues.set_state(rig, QueueState::Running, None).await?;
     }
-    state.queues.wake(&rig).notify_one();
-    Ok((StatusCode::CREATED, Json(ItemCreated { item_id: row.get(0), experiments: experiments.len(), estimated_s })))
+    state.queues.wake(rig).notify_one();
+    Ok((ItemCreated { item_id: row.get(0), experiments: experiments.len(), estimated_s }, batch_id))
 }
 
 #[utoipa::path(

@@ -161,3 +161,37 @@ async fn an_estop_mid_queue_pauses_it_and_nothing_more_runs_until_resumed() {
     let audit = server.get_json(&client, "/api/v1/audit?action=queue_abort").await;
     assert_eq!(audit["entries"][0]["outcome"], "ok", "{audit}");
 }
+
+#[tokio::test]
+async fn a_realtime_batch_is_queued_on_its_rig_and_shown_as_a_batch() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let sweep = json!({"mode": "realtime", "rig": "sim", "base": step(5.0),
+                       "grid": {"reference.amplitude_deg": [5, 7], "duration_s": [2.5, 3]}, "tag": "rt-sweep"});
+    let (status, created) = server.post_json(&client, "/api/v1/batches", sweep).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    let (batch, item) =
+        (created["batch_id"].as_i64().expect("a batch"), created["queue_item"].as_i64().expect("an item"));
+    let listed = queue(&server, &client).await;
+    assert_eq!(listed["items"][0]["item_id"], item, "{listed}");
+    let done = server
+        .poll(&client, &format!("/api/v1/batches/{batch}"), Duration::from_secs(90), |b| b["status"] == "completed")
+        .await;
+    assert_eq!((done["total"].as_i64(), done["done"].as_i64()), (Some(4), Some(4)), "{done}");
+    let runs = done["runs"].as_array().expect("the batch's runs");
+    assert_eq!(runs.len(), 4, "{done}");
+    // The same request simulated is still a simulated batch; a realtime one needs its rig.
+    let (status, _) = server
+        .post_json(&client, "/api/v1/batches", json!({"mode": "simulate", "base": {"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}, "grid": {"controller.kp": [40, 60]}}))
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED);
+    let (status, refused) = server
+        .post_json(
+            &client,
+            "/api/v1/batches",
+            json!({"mode": "realtime", "base": step(5.0), "grid": {"duration_s": [2, 3]}}),
+        )
+        .await;
+    assert_eq!((status, refused["field"].as_str()), (StatusCode::UNPROCESSABLE_ENTITY, Some("rig")), "{refused}");
+}

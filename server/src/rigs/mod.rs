@@ -242,7 +242,7 @@ impl RigHandle {
         config: ExperimentConfig,
         origin: LaunchOrigin<'_>,
     ) -> Result<i64, ApiError> {
-        let LaunchOrigin { preflight, launched_by, queue_item } = origin;
+        let LaunchOrigin { preflight, launched_by, queue_item, batch_id } = origin;
         let mut state = self.state.lock().await;
         if !state.connected {
             return Err(ApiError::Unavailable(format!("rig {} is not connected", self.name)));
@@ -272,7 +272,7 @@ impl RigHandle {
                 reference_kind: spec.reference.kind(),
                 rate_hz: config.rate_hz,
                 status: RunStatus::Queued,
-                batch_id: None,
+                batch_id,
                 launched_by: Some(launched_by),
                 queue_item,
             })
@@ -353,6 +353,8 @@ pub struct LaunchOrigin<'a> {
     pub preflight: Option<serde_json::Value>,
     pub launched_by: &'a str,
     pub queue_item: Option<i64>,
+    /// The realtime batch it belongs to.
+    pub batch_id: Option<i64>,
 }
 
 /// What the core's acknowledgement of a request said: the run it started, what a zero measured.
