@@ -26,6 +26,7 @@ pub const NAV: &[(&str, &str, &str, bool)] = &[
     ("/compare", "compare", "Compare", false),
     ("/identify", "identify", "Identify", false),
     ("/batches", "batches", "Batches", false),
+    ("/queue", "queue", "Queue", false),
     ("/admin", "admin", "Admin", true),
     ("/audit", "audit", "Audit", true),
 ];
@@ -94,6 +95,14 @@ struct IdentifyPage {
 struct BatchesPage {
     nav: &'static str,
     who: Who,
+}
+
+#[derive(Template)]
+#[template(path = "queue.html")]
+struct QueuePage {
+    nav: &'static str,
+    who: Who,
+    rigs: Vec<String>,
 }
 
 #[derive(Template)]
@@ -183,6 +192,10 @@ async fn identify(State(state): State<AppState>, who: Who) -> Response {
 
 async fn batches(who: Who) -> Response {
     render(BatchesPage { nav: "batches", who })
+}
+
+async fn queue(State(state): State<AppState>, who: Who) -> Response {
+    render(QueuePage { nav: "queue", who, rigs: rig_names(&state) })
 }
 
 async fn admin(who: Who) -> Response {
@@ -296,6 +309,7 @@ pub fn router(static_dir: PathBuf) -> Router<AppState> {
         .route("/compare", get(compare))
         .route("/identify", get(identify))
         .route("/batches", get(batches))
+        .route("/queue", get(queue))
         .route("/admin", get(admin))
         .route("/audit", get(audit))
         .route("/login", get(login))

@@ -728,6 +728,7 @@ async fn every_page_fits_a_phone_and_a_wide_screen_with_estop_in_view() {
             (format!("/runs/{id}"), "run"),
             ("/batches".to_string(), "batches"),
             ("/identify".to_string(), "identify"),
+            ("/queue".to_string(), "queue"),
             ("/admin".to_string(), "admin"),
             ("/audit".to_string(), "audit"),
         ] {
@@ -1000,5 +1001,38 @@ async fn a_hardware_rig_is_zeroed_from_the_console() {
     let audit = server.get_json(&http, "/api/v1/audit?action=zero").await;
     assert_eq!(audit["entries"][0]["actor"], "admin", "the console's user is recorded: {audit}");
     browser.screenshot("console-zeroed").await;
+    browser.close().await;
+}
+
+#[tokio::test]
+async fn the_console_queues_an_experiment_and_shows_the_queue_run_it() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    open_console(&browser, &server).await;
+    browser
+        .wait_until("the queue panel", "document.querySelector('#queue-panel').dataset.state === 'idle'", SHORT)
+        .await;
+    browser.click("#queue-add").await;
+    browser
+        .wait_until("queued", "document.querySelector('#toast').textContent.includes('Queued as item')", SHORT)
+        .await;
+    // It runs on its own (an idle queue starts when given work) and the panel follows it to the end.
+    browser
+        .wait_until(
+            "the item done, with its run",
+            "[...document.querySelectorAll('#queue-panel tbody tr')].some(r => r.classList.contains('done') && r.querySelector('a[href^=\"/runs/\"]'))",
+            LONG,
+        )
+        .await;
+    let queue = server.get_json(&http, "/api/v1/rigs/sim/queue").await;
+    assert_eq!(queue["items"][0]["status"], "done", "{queue}");
+    // The /queue page shows the same, and pausing there is what the API says.
+    browser.goto(&server.url("/queue")).await;
+    browser.wait_for("#queue-panel tbody tr.done", SHORT).await;
+    browser.click("#queue-panel .queue-pause").await;
+    browser.wait_until("paused", "document.querySelector('#queue-panel').dataset.state === 'paused'", SHORT).await;
+    assert_eq!(server.get_json(&http, "/api/v1/rigs/sim/queue").await["state"], "paused");
+    browser.screenshot("queue-page").await;
+    assert_page_is_clean(&browser, "queue").await;
     browser.close().await;
 }

@@ -4,6 +4,7 @@
 import {
   $, $$, api, el, fmt, toast, presets, fillMetrics, IDENTIFICATION, setInvalid, readNumber, readNumberList, waitForRun, setBadge, LAW_GAINS, tableGains, me, mayAct,
 } from './common.js';
+import { mountQueue } from './queue.js';
 import { signalPlots, SIGNAL_PLOTS, LiveWindow, PREDICTED, predictedAt, addScopeTools } from './plots.js';
 
 /** Reference kinds → their parameters: [name, label, unit, default, {min, max, optional, text}]. */
@@ -714,6 +715,16 @@ function start() {
   makePlots();
   $('#release-control').addEventListener('click', releaseControl);
   $('#zero-rig').addEventListener('click', zeroRig);
+  const refreshQueue = mountQueue($('#queue-panel'), () => ui.rig);
+  $('#queue-add').addEventListener('click', async () => {
+    const experiment = readExperiment();
+    if (!experiment) { $('#launch-error').textContent = 'Fix the marked fields first.'; return; }
+    try {
+      const { item_id: item, estimated_s: s } = await api(`/rigs/${encodeURIComponent(ui.rig)}/queue`, { method: 'POST', body: { experiment: { ...experiment, ...(experiment.controller ? checkTerms() : {}) } } });
+      toast(`Queued as item ${item} (${fmt(s, 0)} s)`);
+    } catch (e) { $('#launch-error').textContent = e.message; }
+    refreshQueue();
+  });
   $('#take-over').addEventListener('click', takeOver);
   // Leaving the page gives the rig back at once (else it lapses after the silence).
   window.addEventListener('pagehide', () => {
