@@ -1,0 +1,220 @@
+"""A Python client for the Muscle Lab console server (`muscle-lab`).
+
+Talks to the REST API under ``/api/v1`` and the live WebSocket as any client does, with an API
+token (``muscle-lab token create``). Quantities keep the API's units: degrees, psi, seconds.
+
+    from muscle_lab import Client
+    lab = Client()                      # MUSCLE_LAB_URL, MUSCLE_LAB_TOKEN
+    run = lab.simulate({"muscle": "rub-125", "controller": {"kind": "pi"},
+                        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3})
+    print(run["metrics"]["overshoot_pct"])
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any, AsyncIterator, Iterable
+
+import httpx
+
+__all__ = ["Client", "MuscleLabError"]
+
+Json = dict[str, Any]
+
+
+class MuscleLabError(Exception):
+    """A refusal from the server: its HTTP status and problem document (``detail``, ``field``)."""
+
+    def __init__(self, status: int, problem: Json):
+        self.status = status
+        self.problem = problem
+        self.field = problem.get("field")
+        super().__init__(f"HTTP {status}: {problem.get('detail') or problem.get('title') or problem}")
+
+
+class Client:
+    """One server. ``url`` and ``token`` default to ``MUSCLE_LAB_URL`` and ``MUSCLE_LAB_TOKEN``."""
+
+    def __init__(self, url: str | None = None, token: str | None = None, timeout_s: float = 60.0):
+        self.url = (url or os.environ.get("MUSCLE_LAB_URL") or "http://127.0.0.1:8080").rstrip("/")
+        self.token = token if token is not None else os.environ.get("MUSCLE_LAB_TOKEN")
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        self.http = httpx.Client(base_url=f"{self.url}/api/v1", headers=headers, timeout=timeout_s)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ plumbing
+
+    def request(self, method: str, path: str, body: Any = None, **params: Any) -> Any:
+        """``method path`` with a JSON body; the JSON answer, or :class:`MuscleLabError`."""
+        query = {k: v for k, v in params.items() if v is not None}
+        response = self.http.request(method, path, json=body, params=query)
+        if response.status_code >= 400:
+            try:
+                problem = response.json()
+            except ValueError:
+                problem = {"detail": response.text}
+            raise MuscleLabError(response.status_code, problem)
+        return response.json() if response.content else None
+
+    def get(self, path: str, **params: Any) -> Any:
+        return self.request("GET", path, **params)
+
+    def post(self, path: str, body: Any = None) -> Any:
+        return self.request("POST", path, body if body is not None else {})
+
+    # ------------------------------------------------------------------ rigs and presets
+
+    def presets(self) -> list[Json]:
+        """The report's muscles, their parameters and gain tables."""
+        return self.get("/presets")["presets"]
+
+    def rigs(self) -> list[Json]:
+        return self.get("/rigs")["rigs"]
+
+    def rig(self, name: str) -> Json:
+        return self.get(f"/rigs/{name}")
+
+    def estop(self, rig: str) -> Json:
+        """Both muscles to their safe pressure on the next tick; latched until :meth:`clear_trip`."""
+        return self.post(f"/rigs/{rig}/estop")
+
+    def stop(self, rig: str) -> Json:
+        return self.post(f"/rigs/{rig}/stop")
+
+    def clear_trip(self, rig: str) -> Json:
+        return self.post(f"/rigs/{rig}/clear-trip")
+
+    # ------------------------------------------------------------------ runs
+
+    def run(self, run_id: int) -> Json:
+        """A run with its status, metrics and events."""
+        return self.get(f"/runs/{run_id}")
+
+    def runs(self, **filters: Any) -> list[Json]:
+        """Archived runs, newest first (``muscle=``, ``status=``, ``tag=``, ``batch=``, ``limit=`` …)."""
+        return self.get("/runs", **filters)["runs"]
+
+    def wait_for_run(self, run_id: int, timeout_s: float = 600.0, poll_s: float = 0.2) -> Json:
+        """Waits until the run is neither queued nor running, and returns it."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            run = self.run(run_id)
+            if run["status"] not in ("queued", "running"):
+                return run
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"run {run_id} still {run['status']} after {timeout_s} s")
+            time.sleep(poll_s)
+
+    def simulate(self, description: Json, wait: bool = True) -> Json:
+        """Simulates ``description`` (rt-core's experiment description) on the server."""
+        created = self.post("/experiments", {**description, "mode": "simulate"})
+        return self.wait_for_run(created["run_id"]) if wait else created
+
+    def launch(self, rig: str, description: Json, wait: bool = True, acknowledge: Iterable[str] = ()) -> Json:
+        """Runs ``description`` on ``rig`` in real time (taking the rig's lease); waits for its end."""
+        body = {**description, "mode": "realtime", "rig": rig}
+        if acknowledge:
+            body["acknowledge"] = list(acknowledge)
+        created = self.post("/experiments", body)
+        return self.wait_for_run(created["run_id"]) if wait else created
+
+    def analysis(self, description: Json) -> Json:
+        """The pre-flight check: margins, the dry run's prediction, and the verdict with its reasons."""
+        return self.post("/analysis", description)
+
+    def samples(self, run_id: int, max_points: int | None = None, as_: str = "lists") -> Any:
+        """A run's samples in columns (``t_s``, ``theta_deg``, ``p1_psi`` …): as lists, ``"numpy"``
+        arrays, or a ``"pandas"`` DataFrame."""
+        columns = self.get(f"/runs/{run_id}/samples", max_points=max_points)
+        series = {k: v for k, v in columns.items() if isinstance(v, list)}
+        if as_ == "numpy":
+            import numpy as np
+
+            return {k: np.asarray(v, dtype=float) for k, v in series.items()}
+        if as_ == "pandas":
+            import pandas as pd
+
+            return pd.DataFrame(series)
+        return series
+
+    def download_csv(self, run_id: int, path: str) -> str:
+        return self._download(f"/runs/{run_id}/samples", path, format="csv")
+
+    def download_mcap(self, run_id: int, path: str) -> str:
+        return self._download(f"/runs/{run_id}/mcap", path)
+
+    def _download(self, route: str, path: str, **params: Any) -> str:
+        with self.http.stream("GET", route, params=params) as response:
+            if response.status_code >= 400:
+                response.read()
+                raise MuscleLabError(response.status_code, response.json())
+            with open(path, "wb") as out:
+                for chunk in response.iter_bytes():
+                    out.write(chunk)
+        return path
+
+    # ------------------------------------------------------------------ batches, queues, sweeps
+
+    def batch(self, batch_id: int) -> Json:
+        return self.get(f"/batches/{batch_id}")
+
+    def sweep(self, base: Json, grid: dict[str, list[float]], rig: str | None = None, wait: bool = True,
+              timeout_s: float = 3600.0, **queue_options: Any) -> Json:
+        """A gain sweep: simulated on every core, or (with ``rig``) queued there in real time.
+        Waits for the batch to complete and returns its status with every run's metrics."""
+        body: Json = {"base": base, "grid": grid}
+        if rig is not None:
+            body.update({"mode": "realtime", "rig": rig, **queue_options})
+        created = self.post("/batches", body)
+        if not wait:
+            return created
+        deadline = time.monotonic() + timeout_s
+        while True:
+            batch = self.batch(created["batch_id"])
+            if batch["status"] == "completed":
+                return batch
+            if rig is not None and self.queue(rig)["state"] == "paused":
+                raise MuscleLabError(409, {"detail": f"rig {rig}'s queue paused: {self.queue(rig)['paused_reason']}"})
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"batch {created['batch_id']} not done after {timeout_s} s")
+            time.sleep(0.5)
+
+    def queue(self, rig: str) -> Json:
+        """The rig's queue: ``state``, ``paused_reason``, ``items`` and ``estimated_s``."""
+        return self.get(f"/rigs/{rig}/queue")
+
+    def enqueue(self, rig: str, experiment: Json | None = None, sweep: Json | None = None, **options: Any) -> Json:
+        """Queues one realtime experiment or a sweep (``repeat``, ``rest_s``, ``tag``)."""
+        body: Json = {k: v for k, v in {"experiment": experiment, "sweep": sweep, **options}.items() if v is not None}
+        return self.post(f"/rigs/{rig}/queue", body)
+
+    def pause(self, rig: str) -> Json:
+        return self.post(f"/rigs/{rig}/queue/pause")
+
+    def resume(self, rig: str) -> Json:
+        return self.post(f"/rigs/{rig}/queue/resume")
+
+    def abort(self, rig: str) -> Json:
+        return self.post(f"/rigs/{rig}/queue/abort")
+
+    # ------------------------------------------------------------------ live
+
+    async def live(self, rig: str, fps: float = 30) -> AsyncIterator[Json]:
+        """The rig's live frames (``samples``, ``status``, ``event``, ``gap``) as they come."""
+        import websockets
+
+        url = self.url.replace("http", "ws", 1) + f"/api/v1/rigs/{rig}/live?fps={fps}"
+        headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
+        async with websockets.connect(url, additional_headers=headers) as socket:
+            async for message in socket:
+                yield json.loads(message)
