@@ -1036,3 +1036,30 @@ async fn the_console_queues_an_experiment_and_shows_the_queue_run_it() {
     assert_page_is_clean(&browser, "queue").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn a_realtime_sweep_shows_its_heat_map_like_a_simulated_one() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let sweep = json!({"mode": "realtime", "rig": "sim",
+                       "base": {"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2.5},
+                       "grid": {"reference.amplitude_deg": [5, 7], "duration_s": [2.5, 3]}});
+    let (status, created) = server.post_json(&http, "/api/v1/batches", sweep).await;
+    assert_eq!(status, reqwest::StatusCode::ACCEPTED, "{created}");
+    let id = created["batch_id"].as_i64().expect("a batch");
+    browser.goto(&server.url(&format!("/batches?id={id}&rows=reference.amplitude_deg&cols=duration_s"))).await;
+    let cells = browser
+        .wait_until(
+            "four coloured cells",
+            "document.querySelectorAll('#heatmap td a[data-value]').length === 4 && 4",
+            LONG,
+        )
+        .await;
+    assert_eq!(cells, 4);
+    browser
+        .wait_until("the batch completes", "document.querySelector('#batch-status').textContent === 'completed'", LONG)
+        .await;
+    browser.screenshot("batch-realtime-heatmap").await;
+    assert_page_is_clean(&browser, "batches").await;
+    browser.close().await;
+}
