@@ -25,7 +25,7 @@ use crate::openapi::{
 };
 use crate::rigs::RigHandle;
 use crate::status::RunStatus;
-use crate::{download, live, mcap_export, preflight, series, simulate};
+use crate::{download, live, mcap_export, preflight, replay, series, simulate};
 
 // The extractors handlers use: axum's, with their rejections turned into problem documents (see
 // the `From` impls in `error`).
@@ -1008,4 +1008,32 @@ pub async fn live(
         detail: format!("{}: this route is the rig's live WebSocket (see PROTOCOL.md)", e.body_text()),
     })?;
     Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat)))
+}
+
+#[utoipa::path(
+    get,
+    path = "/runs/{id}/replay",
+    tag = "runs",
+    params(("id" = i64, Path, description = "Run id"), replay::ReplayQuery),
+    responses(
+        (status = 101, description = "WebSocket upgrade: the run played back in the live view's frames (see server/src/replay.rs)"),
+        (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn replay_run(
+    State(state): State<AppState>,
+    Path(id): Path<i64>,
+    Query(q): Query<replay::ReplayQuery>,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> ApiResult<Response> {
+    let run = run_or_404(&state, id).await?;
+    let options = q.check()?;
+    let ws = ws.map_err(|e| ApiError::Rejected {
+        status: e.status(),
+        detail: format!("{}: this route replays the run over a WebSocket", e.body_text()),
+    })?;
+    let archive = state.archive.clone();
+    Ok(ws.on_upgrade(move |socket| replay::stream(socket, archive, run, options)))
 }

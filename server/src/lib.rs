@@ -15,6 +15,7 @@ pub mod openapi;
 pub mod pages;
 pub mod preflight;
 pub mod queue;
+pub mod replay;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
@@ -127,6 +128,7 @@ pub fn api() -> OpenApiRouter<AppState> {
         .routes(routes!(api::get_run, api::patch_run))
         .routes(routes!(api::get_samples))
         .routes(routes!(api::get_mcap))
+        .routes(routes!(api::replay_run))
         .routes(routes!(api::list_batches, api::post_batch))
         .routes(routes!(api::get_batch))
         .routes(routes!(api::post_analysis))

@@ -1063,3 +1063,35 @@ async fn a_realtime_sweep_shows_its_heat_map_like_a_simulated_one() {
     assert_page_is_clean(&browser, "batches").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn a_run_replays_in_the_console_labelled_as_a_replay() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let id = simulate(
+        &server,
+        &http,
+        json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"},
+               "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3}),
+    )
+    .await;
+    browser.goto(&server.url(&format!("/runs/{id}"))).await;
+    browser.wait_for("#replay-link", SHORT).await;
+    browser.click("#replay-link").await;
+    browser.wait_until("the replay banner", "!document.querySelector('#replay-banner').hidden", SHORT).await;
+    assert!(browser.text("#replay-banner").await.contains("REPLAY"), "it says so");
+    browser
+        .wait_until(
+            "the run played on the plots",
+            "window.mlLive.samplesReceived >= 1500 && window.mlLive.pointsPlotted > 0",
+            LONG,
+        )
+        .await;
+    browser.click("#replay-toggle").await;
+    browser.wait_until("paused", "document.querySelector('#replay-banner').dataset.state === 'paused'", SHORT).await;
+    browser.screenshot("console-replay").await;
+    // The rig itself stays live beside the replay.
+    assert_eq!(browser.text("#st-connected").await, "connected");
+    assert_page_is_clean(&browser, "console (replay)").await;
+    browser.close().await;
+}

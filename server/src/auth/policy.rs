@@ -70,6 +70,7 @@ pub const RULES: &[Rule] = &[
     rule("PATCH", "/api/v1/runs/{id}", OPERATOR, Some("run_edit")),
     rule("GET", "/api/v1/runs/{id}/samples", VIEWER, None),
     rule("GET", "/api/v1/runs/{id}/mcap", VIEWER, None),
+    rule("GET", "/api/v1/runs/{id}/replay", VIEWER, None),
     rule("GET", "/api/v1/batches", VIEWER, None),
     rule("POST", "/api/v1/batches", OPERATOR, Some("batch")),
     rule("GET", "/api/v1/batches/{id}", VIEWER, None),

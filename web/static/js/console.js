@@ -547,6 +547,51 @@ function draw(now) {
   requestAnimationFrame(draw);
 }
 
+// ---------------------------------------------------------------- replay of an archived run
+
+/** `/?replay=ID`: the plots play run ID back from the archive (labelled so), the rig stays live. */
+const replay = { id: Number(new URLSearchParams(location.search).get('replay')) || null, socket: null, paused: false, duration: 0 };
+
+function replaySend(message) {
+  if (replay.socket && replay.socket.readyState === WebSocket.OPEN) replay.socket.send(JSON.stringify(message));
+}
+
+async function startReplay() {
+  if (!replay.id) return;
+  $('#replay-banner').hidden = false;
+  $('#replay-run').textContent = `run ${replay.id}`;
+  $('#replay-run').href = `/runs/${replay.id}`;
+  document.body.classList.add('replaying');
+  // The run's prediction and its events (trips, gain changes) on the plots, as when it ran.
+  try {
+    const run = await api(`/runs/${replay.id}`);
+    const check = (run.events || []).find((e) => e.kind === 'preflight' && e.body && e.body.trace);
+    ui.predicted = check ? check.body.trace : null;
+    for (const e of run.events || []) if (e.body && Number.isFinite(e.body.t_s)) mark(e.kind.replace('_', ' '), e.body.t_s);
+  } catch (e) { toast(`Run ${replay.id}: ${e.message}`, { error: true }); }
+  const scheme = location.protocol === 'https:' ? 'wss' : 'ws';
+  const speed = $('#replay-speed').value;
+  const socket = new WebSocket(`${scheme}://${location.host}/api/v1/runs/${replay.id}/replay?speed=${speed}&loop=true`);
+  replay.socket = socket;
+  socket.onmessage = (message) => {
+    const frame = JSON.parse(message.data);
+    if (frame.type === 'samples') { onSamples(frame); $('#replay-seek').value = frame.t_s[frame.t_s.length - 1]; }
+    else if (frame.type === 'replay') {
+      replay.duration = frame.duration_s;
+      $('#replay-seek').max = frame.duration_s;
+      replay.paused = frame.state === 'paused';
+      $('#replay-toggle').textContent = replay.paused ? 'Play' : 'Pause';
+      $('#replay-state').textContent = `${frame.state} at ${frame.speed}×`;
+      $('#replay-banner').dataset.state = frame.state;
+      if (frame.state === 'looped' || frame.position_s < lastT) { liveWindow.clear(); lastT = -Infinity; }
+    } else if (frame.type === 'error') toast(frame.detail, { error: true });
+  };
+  socket.onclose = () => { $('#replay-state').textContent = 'ended'; };
+  $('#replay-toggle').addEventListener('click', () => replaySend({ type: replay.paused ? 'play' : 'pause' }));
+  $('#replay-speed').addEventListener('change', (e) => replaySend({ type: 'speed', speed: Number(e.target.value) }));
+  $('#replay-seek').addEventListener('change', (e) => { liveWindow.clear(); lastT = -Infinity; replaySend({ type: 'seek', t_s: Number(e.target.value) }); });
+}
+
 function connect() {
   if (ui.socket) ui.socket.close();
   const scheme = location.protocol === 'https:' ? 'wss' : 'ws';
@@ -557,7 +602,7 @@ function connect() {
     ui.lastFrameAt = performance.now();
     setLinkLost(false);
     const frame = JSON.parse(message.data);
-    if (frame.type === 'samples') onSamples(frame);
+    if (frame.type === 'samples') { if (!replay.id) onSamples(frame); } // a replay draws the archive instead
     else if (frame.type === 'status') showStatus(frame.rig);
     else if (frame.type === 'event') onEvent(frame.event);
     else if (frame.type === 'gap') live.gaps += frame.dropped_samples;
@@ -758,6 +803,7 @@ function start() {
     selectRig(name).catch((e) => toast(`Rig ${name}: ${e.message}`, { error: true }));
   }
   setInterval(watchSilence, 250);
+  startReplay();
   requestAnimationFrame(draw);
 }
 
