@@ -1,5 +1,7 @@
 //! MCAP recordings of archived runs: `json` messages with `jsonschema` schemas, log times in
-//! nanoseconds since the Unix epoch (run start + t), the description and metrics as metadata. Written
+//! nanoseconds since the Unix epoch (run start + t), the description, metrics and gains as metadata,
+//! and the run's events twice: as they are (`/muscle_lab/events`) and as `foxglove.Log` messages
+//! (`/muscle_lab/log`), which Foxglove's Log panel shows beside the plots. Written
 //! without seeking into a channel, chunk by chunk from the archive, so a long run is never held in
 //! memory.
 
@@ -16,6 +18,45 @@ use crate::download::BlockingBodyWriter;
 /// Topic and schema of the samples channel.
 pub const SAMPLES_TOPIC: &str = "/muscle_lab/samples";
 pub const EVENTS_TOPIC: &str = "/muscle_lab/events";
+/// The events as `foxglove.Log` messages.
+pub const LOG_TOPIC: &str = "/muscle_lab/log";
+
+/// Foxglove's `foxglove.Log` schema (its published JSON Schema, trimmed to what we write).
+fn log_schema() -> serde_json::Value {
+    json!({
+        "title": "foxglove.Log", "description": "A log message", "type": "object",
+        "properties": {
+            "timestamp": {"type": "object", "title": "time", "properties": {
+                "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}},
+            "level": {"title": "foxglove.LogLevel", "description": "Log level",
+                      "oneOf": [{"title": "UNKNOWN", "const": 0}, {"title": "DEBUG", "const": 1}, {"title": "INFO", "const": 2},
+                                {"title": "WARNING", "const": 3}, {"title": "ERROR", "const": 4}, {"title": "FATAL", "const": 5}]},
+            "message": {"type": "string"}, "name": {"type": "string"}, "file": {"type": "string"},
+            "line": {"type": "integer", "minimum": 0}
+        }
+    })
+}
+
+/// An event as a `foxglove.Log` message at `time_ns`: trips, refusals and failures are warnings.
+fn log_message(event: &serde_json::Value, time_ns: u64) -> serde_json::Value {
+    let kind = event["kind"].as_str().unwrap_or("event");
+    let body = &event["body"];
+    let warning =
+        matches!(kind, "tripped" | "archive_failed" | "queue_paused" | "error" | "core_restarted" | "overrun_burst");
+    let detail = match kind {
+        "gains_applied" => format!("gains changed at {:.3} s: {}", body["t_s"].as_f64().unwrap_or(0.0), body["gains"]),
+        "tripped" => format!("tripped: {}", body["trip"]),
+        "experiment_ended" => format!("ended: {}", body["reason"].as_str().unwrap_or("?")),
+        "preflight" => format!("pre-flight verdict {}", body["verdict"].as_str().unwrap_or("?")),
+        _ => body.to_string(),
+    };
+    json!({
+        "timestamp": {"sec": time_ns / 1_000_000_000, "nsec": time_ns % 1_000_000_000},
+        "level": if warning { 3 } else { 2 },
+        "message": format!("{kind}: {detail}"),
+        "name": "muscle_lab", "file": "", "line": 0
+    })
+}
 
 fn sample_schema() -> serde_json::Value {
     let number = json!({"type": "number"});
@@ -54,6 +95,8 @@ pub fn write_run(
     let event_schema = serde_json::to_vec(&json!({"title": "muscle_lab.Event", "type": "object"}))?;
     let event_schema_id = writer.add_schema("muscle_lab.Event", "jsonschema", &event_schema)?;
     let events_channel = writer.add_channel(event_schema_id, EVENTS_TOPIC, "json", &BTreeMap::new())?;
+    let log_schema_id = writer.add_schema("foxglove.Log", "jsonschema", &serde_json::to_vec(&log_schema())?)?;
+    let log_channel = writer.add_channel(log_schema_id, LOG_TOPIC, "json", &BTreeMap::new())?;
 
     let start = start_ns(&run);
     let mut after = -1i64;
@@ -80,7 +123,18 @@ pub fn write_run(
             &MessageHeader { channel_id: events_channel, sequence: i as u32, log_time: time, publish_time: time },
             &data,
         )?;
+        let log = serde_json::to_vec(&log_message(event, time))?;
+        writer.write_to_known_channel(
+            &MessageHeader { channel_id: log_channel, sequence: i as u32, log_time: time, publish_time: time },
+            &log,
+        )?;
     }
+    // The gains the run started with and every change, for a layout to show what changed when.
+    let changes: Vec<serde_json::Value> = events
+        .iter()
+        .filter(|e| e["kind"] == "gains_applied")
+        .map(|e| json!({"t_s": e["body"]["t_s"], "gains": e["body"]["gains"]}))
+        .collect();
     let metadata = |name: &str, pairs: Vec<(&str, String)>| mcap::records::Metadata {
         name: name.to_string(),
         metadata: pairs.into_iter().map(|(k, v)| (k.to_string(), v)).collect(),
@@ -99,6 +153,13 @@ pub fn write_run(
     writer.write_metadata(&metadata(
         "metrics",
         vec![("metrics", run.metrics.to_string()), ("identification", run.identification.to_string())],
+    ))?;
+    writer.write_metadata(&metadata(
+        "gains",
+        vec![
+            ("initial", run.spec["controller"].to_string()),
+            ("changes", serde_json::Value::Array(changes).to_string()),
+        ],
     ))?;
     writer.finish()?;
     let mut sink = writer.into_inner();

@@ -100,14 +100,17 @@ async fn every_download_arrives_whole_under_every_content_coding() {
         let mcap = decoded(&server, &mcap_path, encoding).await;
         assert_eq!(mcap, reference_mcap, "the MCAP through {encoding} is the identity download");
         let summary = mcap::Summary::read(&mcap).expect("a readable MCAP").expect("with a summary");
-        assert_eq!(summary.stats.expect("stats").channel_count, 2);
+        assert_eq!(summary.stats.expect("stats").channel_count, 3, "samples, events and their foxglove.Log twin");
         if let Some(checked) = python_mcap_reader(&mcap) {
             assert_eq!(checked["counts"]["/muscle_lab/samples"], 20_000, "{checked}");
             assert_eq!(
                 (&checked["first_seq"], &checked["last_seq"], &checked["gaps"]),
                 (&json!(0), &json!(19_999), &json!(0))
             );
-            assert_eq!(checked["metadata"], json!(["experiment", "metrics"]));
+            assert_eq!(checked["metadata"], json!(["experiment", "metrics", "gains"]));
+            let initial: Value =
+                serde_json::from_str(checked["gains"]["initial"].as_str().expect("gains")).expect("JSON");
+            assert_eq!(initial["kind"], "pi", "{checked}");
         }
 
         if encoding == "identity" {
@@ -505,4 +508,39 @@ async fn live_viewers_past_the_cap_get_503_and_a_place_frees_when_one_leaves() {
         assert!(std::time::Instant::now() < deadline, "the place never came back");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+}
+
+/// A realtime run with a gain change and an E-STOP: its MCAP carries the events as `foxglove.Log`
+/// messages (the trip a warning) and the gains, initial and changed, as metadata, read back by the
+/// reference Python reader.
+#[tokio::test]
+async fn an_mcap_shows_foxglove_what_changed_when() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 20});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run");
+    server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"] == id).await;
+    let (status, changed) =
+        server.put_json(&client, "/api/v1/rigs/sim/gains", json!({"kind": "pi", "kp": 50, "ki": 900})).await;
+    assert_eq!(status, StatusCode::OK, "{changed}");
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/estop", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let run = server.wait_for_run(&client, id, Duration::from_secs(20)).await;
+    let events = run["events"].as_array().map_or(0, Vec::len);
+    let mcap = client.get(server.url(&format!("/api/v1/runs/{id}/mcap"))).send().await.expect("an answer");
+    let bytes = mcap.bytes().await.expect("the file").to_vec();
+    let Some(checked) = python_mcap_reader(&bytes) else { return };
+    assert_eq!(checked["schemas"]["/muscle_lab/log"], "foxglove.Log", "{checked}");
+    assert_eq!(checked["counts"]["/muscle_lab/log"], events, "one log line an event: {checked}");
+    assert!(
+        checked["log_levels"].as_array().is_some_and(|l| l.contains(&json!(3)) && l.contains(&json!(2))),
+        "{checked}"
+    );
+    let changes: Value = serde_json::from_str(checked["gains"]["changes"].as_str().expect("changes")).expect("JSON");
+    assert_eq!(changes.as_array().map(Vec::len), Some(1), "{changes}");
+    assert_eq!(changes[0]["gains"]["kp"], 50.0, "{changes}");
 }
