@@ -54,7 +54,8 @@ fn list_limit(limit: Option<i64>) -> ApiResult<i64> {
     Ok(limit)
 }
 
-fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
+/// The rig named `name`, or a 404 problem saying so (every route with `{rig}` comes here).
+pub(crate) fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
     state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
 }
 

@@ -476,7 +476,7 @@ async fn wait_for_rest(state: &AppState, rig: &str) -> Duration {
     let mut previous: Option<f64> = None;
     let mut still = 0;
     while started.elapsed() < REST_TIMEOUT {
-        let theta = handle.describe().await["state"]["theta_deg"].as_f64();
+        let theta = handle.core_state().await.map(|c| c.theta_deg);
         if let (Some(theta), Some(before)) = (theta, previous)
             && theta.abs() < REST_DEG
             && (theta - before).abs() < STILL_DEG
@@ -495,10 +495,6 @@ async fn wait_for_rest(state: &AppState, rig: &str) -> Duration {
 }
 
 // ---------------------------------------------------------------- the REST routes
-
-fn known_rig(state: &AppState, rig: &str) -> ApiResult<()> {
-    state.rigs.contains_key(rig).then_some(()).ok_or_else(|| ApiError::NotFound(format!("no rig named {rig:?}")))
-}
 
 /// The realtime descriptions an item expands to, each checked against the rig's start rules.
 async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<Vec<Value>> {
@@ -521,7 +517,7 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
             Some("repeat".into()),
         ));
     }
-    let handle = state.rigs.get(rig).ok_or_else(|| ApiError::NotFound(format!("no rig named {rig:?}")))?;
+    let handle = crate::api::rig(state, rig)?;
     let description = handle.description().await;
     let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {rig} is not connected")))?;
     let mut checked = Vec::with_capacity(base.len());
@@ -563,7 +559,7 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
     )
 )]
 pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     Ok(Json(state.queues.view(&rig).await?))
 }
 
@@ -590,7 +586,7 @@ pub async fn add_item(
     Path(rig): Path<String>,
     Body(item): Body<NewItem>,
 ) -> ApiResult<(StatusCode, Json<ItemCreated>)> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     let (created, _) = enqueue(&state, &rig, &item, &caller, None).await?;
     Ok((StatusCode::CREATED, Json(created)))
 }
@@ -675,7 +671,7 @@ pub async fn move_item(
     Path((rig, item_id)): Path<(String, i64)>,
     Body(moved): Body<MoveItem>,
 ) -> ApiResult<Json<QueueView>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
     if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
@@ -724,7 +720,7 @@ pub async fn remove_item(
     State(state): State<AppState>,
     Path((rig, item_id)): Path<(String, i64)>,
 ) -> ApiResult<Json<QueueView>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
     if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
@@ -751,7 +747,7 @@ pub async fn pause_queue(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     state.queues.pause(&state, &rig, &format!("paused by {}", caller.name)).await?;
     Ok(Json(state.queues.view(&rig).await?))
 }
@@ -767,7 +763,7 @@ pub async fn pause_queue(
     )
 )]
 pub async fn resume_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     state.queues.set_state(&rig, QueueState::Running, None).await?;
     state.queues.wake(&rig).notify_one();
     Ok(Json(state.queues.view(&rig).await?))
@@ -789,7 +785,7 @@ pub async fn abort_queue(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     state.queues.pause(&state, &rig, &format!("aborted by {}", caller.name)).await?;
     if state.queues.running_item(&rig).is_some()
         && let Some(handle) = state.rigs.get(&rig)

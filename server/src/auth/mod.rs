@@ -158,8 +158,9 @@ fn now_ts() -> String {
     timestamp(time::OffsetDateTime::now_utc())
 }
 
-/// A fresh 256-bit secret as 64 hex digits, from the OS random source.
-fn secret_hex() -> Result<String, AccountError> {
+/// A fresh 256-bit secret as 64 hex digits, from the OS random source (tokens, sign-in codes, the
+/// core link's `core.token`).
+pub fn secret_hex() -> Result<String, AccountError> {
     let mut bytes = [0u8; 32];
     getrandom::fill(&mut bytes).map_err(|e| AccountError::Hash(format!("the OS random source failed: {e}")))?;
     Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())

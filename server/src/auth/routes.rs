@@ -337,10 +337,6 @@ pub struct LeaseRequest {
     pub take_over: bool,
 }
 
-fn known_rig(state: &AppState, name: &str) -> ApiResult<()> {
-    state.rigs.contains_key(name).then_some(()).ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
-}
-
 #[utoipa::path(
     get,
     path = "/rigs/{rig}/lease",
@@ -352,7 +348,7 @@ fn known_rig(state: &AppState, name: &str) -> ApiResult<()> {
     )
 )]
 pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<LeaseState>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     let timeout_s = state.leases.timeout().as_secs_f64();
     Ok(Json(LeaseState { lease: state.leases.current(&rig), rig, timeout_s }))
 }
@@ -379,7 +375,7 @@ pub async fn take_lease(
     Path(rig): Path<String>,
     body: axum::body::Bytes,
 ) -> ApiResult<Response> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     // The console's heartbeat sends no body; a body is a `LeaseRequest`.
     let request: LeaseRequest = if body.iter().all(u8::is_ascii_whitespace) {
         LeaseRequest::default()
@@ -418,7 +414,7 @@ pub async fn release_lease(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    known_rig(&state, &rig)?;
+    crate::api::rig(&state, &rig)?;
     let released = state.leases.release(&rig, &caller)?;
     Ok(Json(serde_json::json!({ "rig": rig, "released": released })))
 }

@@ -199,6 +199,11 @@ impl RigHandle {
         self.state.lock().await.description.clone()
     }
 
+    /// The core's last reported state (θ, pressures, trip), if it has reported.
+    pub async fn core_state(&self) -> Option<CoreState> {
+        self.state.lock().await.core
+    }
+
     /// The archive's id of the run the rig is executing, if any.
     pub async fn running_run(&self) -> Option<i64> {
         self.state.lock().await.active.as_ref().map(|a| a.run_id)

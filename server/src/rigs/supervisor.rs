@@ -40,9 +40,7 @@ impl CoreSecret {
         use anyhow::Context;
         let file = data_dir.join("core.token");
         if !file.exists() {
-            let mut bytes = [0u8; 32];
-            getrandom::fill(&mut bytes).map_err(|e| anyhow::anyhow!("the OS random source: {e}"))?;
-            let secret: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+            let secret = crate::auth::secret_hex()?;
             use std::io::Write;
             use std::os::unix::fs::OpenOptionsExt;
             let mut out = std::fs::OpenOptions::new()

@@ -776,7 +776,7 @@ function start() {
     if (holdsRig()) fetch(`/api/v1/rigs/${encodeURIComponent(ui.rig)}/lease`, { method: 'DELETE', keepalive: true });
   });
   $('#viewer-only').hidden = mayAct('operator');
-  if (!mayAct('operator')) for (const id of ['#start', '#stop', '#apply-gains', '#clear-trip']) $(id).disabled = true;
+  if (!mayAct('operator')) for (const id of ['#start', '#stop', '#apply-gains', '#clear-trip', '#queue-add']) $(id).disabled = true;
   $('#rig').addEventListener('change', (e) => selectRig(e.target.value));
   $('#controller-kind').addEventListener('change', showGainFields); // the form's input listener checks it
   $$('#controller-form input, #controller-form select').forEach((i) => i.addEventListener('input', gainsChanged));
