@@ -203,7 +203,11 @@ impl Queues {
 
     /// After a restart: items that were running are queued again, with every run launched for them
     /// (the archive's `queue_item`, so one launched just before the crash counts too; interrupted,
-    /// it is not run again), and every queue that was running comes back paused.
+    /// it is not run again), and every queue that was running comes back paused. The item is marked
+    /// as having lost a run only when its last run really was interrupted: a run that completed just
+    /// before the crash, before the queue could record it, counts as done.
+    ///
+    /// Call after [`crate::archive::Archive::interrupt_leftovers`], which settles the runs' statuses.
     pub async fn recover(&self) -> sqlx::Result<()> {
         sqlx::query(
             "UPDATE queue_items SET
@@ -214,12 +218,14 @@ impl Queues {
         .execute(&self.pool)
         .await?;
         sqlx::query(
-            "UPDATE queue_items SET status = 'queued',
-             detail = 'its run ' || COALESCE(json_extract(run_ids, '$[#-1]'), '?') || ' was interrupted by a server restart'
-             WHERE status = 'running'",
+            "UPDATE queue_items SET
+               detail = 'its run ' || json_extract(run_ids, '$[#-1]') || ' was interrupted by a server restart'
+             WHERE status = 'running'
+               AND (SELECT status FROM runs WHERE id = json_extract(queue_items.run_ids, '$[#-1]')) = 'interrupted'",
         )
         .execute(&self.pool)
         .await?;
+        sqlx::query("UPDATE queue_items SET status = 'queued' WHERE status = 'running'").execute(&self.pool).await?;
         sqlx::query(
             "UPDATE queue_state SET state = 'paused', paused_reason = 'the server restarted: check the rig, then resume'
              WHERE state = 'running'",
@@ -794,4 +800,67 @@ pub async fn abort_queue(
         handle.request(rt_core::protocol::ClientMessage::Stop).await?;
     }
     Ok(Json(state.queues.view(&rig).await?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::archive::{Archive, NewRun};
+    use crate::status::RunStatus;
+
+    /// An item the queue was running when the server died, with one run launched for it whose
+    /// status is `run_status` when the archive comes back (before `interrupt_leftovers`).
+    async fn crashed_item(archive: &Archive, run_status: RunStatus) -> i64 {
+        let item: i64 = sqlx::query_scalar(
+            "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
+             VALUES ('sim', 1, 'running', '{}', '[{}, {}]', 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
+        )
+        .fetch_one(&archive.pool)
+        .await
+        .expect("an item");
+        let spec = json!({});
+        let run = NewRun {
+            rig: Some("sim"),
+            muscle: "rub-125",
+            mode: "realtime",
+            spec: &spec,
+            controller_kind: Some("pi"),
+            reference_kind: "step",
+            rate_hz: 1000.0,
+            status: run_status,
+            batch_id: None,
+            launched_by: Some("tech"),
+            queue_item: Some(item),
+        };
+        archive.create_run(run).await.expect("a run");
+        item
+    }
+
+    async fn item_after_recovery(run_status: RunStatus) -> (String, Option<String>, i64) {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let archive = Archive::open(dir.path()).await.expect("an archive");
+        let item = crashed_item(&archive, run_status).await;
+        archive.interrupt_leftovers().await.expect("leftovers settled");
+        Queues::new(archive.pool.clone()).recover().await.expect("recovered");
+        let row = sqlx::query("SELECT status, detail, next_index FROM queue_items WHERE id = ?")
+            .bind(item)
+            .fetch_one(&archive.pool)
+            .await
+            .expect("the item");
+        (row.get("status"), row.get("detail"), row.get("next_index"))
+    }
+
+    #[tokio::test]
+    async fn a_run_cut_by_the_crash_is_reported_interrupted_and_not_repeated() {
+        let (status, detail, next_index) = item_after_recovery(RunStatus::Running).await;
+        assert_eq!((status.as_str(), next_index), ("queued", 1));
+        assert!(detail.as_deref().is_some_and(|d| d.contains("interrupted")), "{detail:?}");
+    }
+
+    #[tokio::test]
+    async fn a_run_that_completed_just_before_the_crash_is_not_called_interrupted() {
+        let (status, detail, next_index) = item_after_recovery(RunStatus::Completed).await;
+        assert_eq!((status.as_str(), next_index), ("queued", 1));
+        assert_eq!(detail, None, "the run completed: nothing went wrong with it");
+    }
 }

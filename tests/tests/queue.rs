@@ -30,9 +30,14 @@ async fn a_queue_survives_a_restart_paused_and_archives_every_run_once_in_order(
     let client = server.client();
     server.wait_for_rig(&client).await;
     let mut items = Vec::new();
-    for amplitude in [5.0, 6.0, 7.0, 8.0, 9.0] {
+    for (i, amplitude) in [5.0, 6.0, 7.0, 8.0, 9.0].into_iter().enumerate() {
+        let mut experiment = step(amplitude);
+        if i == 2 {
+            // Long enough that the kill below lands inside it, not just after it.
+            experiment["duration_s"] = json!(8);
+        }
         let (status, created) =
-            server.post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": step(amplitude)})).await;
+            server.post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": experiment})).await;
         assert_eq!(status, StatusCode::CREATED, "{created}");
         items.push(created["item_id"].as_i64().expect("an item"));
     }
@@ -50,12 +55,15 @@ async fn a_queue_survives_a_restart_paused_and_archives_every_run_once_in_order(
     assert_eq!(status, StatusCode::CONFLICT, "{refused}");
     assert!(refused["detail"].as_str().unwrap_or("").contains("queue"), "{refused}");
 
-    // Kill the server during the third run.
-    server
+    // Kill the server during the third run: once its run is on the rig, well before its 8 s end.
+    let third = server
         .poll(&client, "/api/v1/rigs/sim/queue", Duration::from_secs(60), |q| {
-            q["items"][0]["item_id"] == items[2] && q["items"][0]["status"] == "running"
+            q["items"][0]["item_id"] == items[2] && q["items"][0]["run_ids"].as_array().is_some_and(|r| !r.is_empty())
         })
         .await;
+    let third_run = third["items"][0]["run_ids"][0].clone();
+    server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"] == third_run).await;
+    tokio::time::sleep(Duration::from_secs(1)).await;
     server.kill();
     let server = Server::start_in(dir.path());
     let client = server.client();
