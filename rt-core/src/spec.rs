@@ -147,6 +147,28 @@ impl ControllerSpec {
         }
     }
 
+    /// The same controller with every omitted gain filled in from the preset's tables (4.1 for
+    /// `pi`, 4.2 for `pi_ff`), still in the report's psi units: the gains a run actually has.
+    pub fn with_preset_defaults(&self, preset: &MusclePreset) -> ControllerSpec {
+        match self {
+            ControllerSpec::Pi { kp, ki } => ControllerSpec::Pi {
+                kp: Some(kp.unwrap_or(preset.pi.kp_psi_per_rad)),
+                ki: Some(ki.unwrap_or(preset.pi.ki_psi_per_rad_s)),
+            },
+            ControllerSpec::PiFf { kp, ki, kfp, kfv, lpf_tau_s, error_against } => {
+                let ff = preset.feed_forward;
+                ControllerSpec::PiFf {
+                    kp: Some(kp.unwrap_or(ff.kp_psi_per_rad)),
+                    ki: Some(ki.unwrap_or(ff.ki_psi_per_rad_s)),
+                    kfp: Some(kfp.unwrap_or(ff.kfp_psi_per_rad)),
+                    kfv: Some(kfv.unwrap_or(ff.kfv_psi_s_per_rad)),
+                    lpf_tau_s: Some(lpf_tau_s.unwrap_or(ff.lpf_tau_s)),
+                    error_against: *error_against,
+                }
+            }
+        }
+    }
+
     /// Validates the gains and converts them to SI; omitted gains take the preset's tables (4.1 for
     /// `pi`, 4.2 for `pi_ff`).
     pub fn resolve(&self, preset: &MusclePreset) -> Result<Gains, SpecError> {
@@ -612,6 +634,23 @@ mod tests {
         let Program::ClosedLoop { gains, .. } = c.program else { panic!() };
         assert!((gains.kp_pa_per_rad / crate::units::PA_PER_PSI - 1500.0).abs() < 1e-9);
         assert_eq!(gains.feed_forward.unwrap().error_against, ErrorAgainst::Filtered);
+    }
+
+    #[test]
+    fn filled_in_gains_are_the_ones_resolve_uses() {
+        let preset = MuscleId::Am04.preset();
+        let given = ControllerSpec::PiFf {
+            kp: Some(900.0),
+            ki: None,
+            kfp: None,
+            kfv: None,
+            lpf_tau_s: None,
+            error_against: ErrorAgainst::Filtered,
+        };
+        let filled = given.with_preset_defaults(preset);
+        let ControllerSpec::PiFf { kp, ki, .. } = filled else { panic!("still pi_ff") };
+        assert_eq!((kp, ki), (Some(900.0), Some(preset.feed_forward.ki_psi_per_rad_s)));
+        assert_eq!(filled.resolve(preset).unwrap(), given.resolve(preset).unwrap());
     }
 
     /// Identified Kd, c and Kc replace Table 4.1's, and the nonlinear plant is re-derived to match

@@ -9,6 +9,7 @@ pub mod archive;
 pub mod auth;
 pub mod download;
 pub mod error;
+pub mod foxglove;
 pub mod live;
 pub mod mcap_export;
 pub mod openapi;
@@ -173,8 +174,13 @@ pub fn app(state: AppState, static_dir: PathBuf) -> Router {
         .with_state(state)
 }
 
-/// Opens the archive, starts the rigs' supervisors and serves on `listener` until the process ends.
-pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::Result<()> {
+/// Opens the archive, starts the rigs' supervisors and serves on `listener` (and the Foxglove
+/// endpoint on `foxglove`, if given) until the process ends.
+pub async fn run(
+    config: Config,
+    listener: tokio::net::TcpListener,
+    foxglove: Option<tokio::net::TcpListener>,
+) -> anyhow::Result<()> {
     let archive = Archive::open(&config.data_dir).await?;
     let interrupted = archive.interrupt_leftovers().await?;
     if interrupted > 0 {
@@ -219,7 +225,16 @@ pub async fn run(config: Config, listener: tokio::net::TcpListener) -> anyhow::R
     }
     let static_dir = static_dir();
     tracing::info!("listening on {base}");
-    let app = app(state, static_dir).into_make_service_with_connect_info::<std::net::SocketAddr>();
+    let router = app(state.clone(), static_dir);
+    if let Some(listener) = foxglove {
+        let (state, router, tls) = (state.clone(), router.clone(), config.tls.clone());
+        tokio::spawn(async move {
+            if let Err(e) = foxglove::serve(state, router, listener, tls).await {
+                tracing::error!("the Foxglove endpoint stopped: {e:#}");
+            }
+        });
+    }
+    let app = router.into_make_service_with_connect_info::<std::net::SocketAddr>();
     match &config.tls {
         Some(tls) => axum_server::from_tcp_rustls(listener.into_std()?, tls.clone())?.serve(app).await?,
         None => axum::serve(listener, app).await?,

@@ -57,6 +57,11 @@ struct Cli {
     /// network in the clear).
     #[arg(long)]
     insecure_http: bool,
+    /// Also serve the rigs over the Foxglove WebSocket protocol on this address (Foxglove's usual
+    /// port is 8765), for Foxglove, Lichtblick and PlotJuggler: ws://ADDR/?token=API_TOKEN[&rig=NAME].
+    /// The same rule as --bind: a non-loopback address needs TLS (or --insecure-http).
+    #[arg(long, value_name = "ADDR")]
+    foxglove: Option<String>,
     /// Seconds of silence after which a rig's lease lapses.
     #[arg(long, default_value_t = 30.0)]
     lease_timeout_s: f64,
@@ -197,8 +202,27 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         tls,
         lease_timeout: std::time::Duration::from_secs_f64(cli.lease_timeout_s),
     };
-    print_line(&serde_json::json!({"listening": address.to_string()}).to_string());
-    muscle_lab::run(config, listener).await
+    let foxglove = match &cli.foxglove {
+        Some(bind) => {
+            let listener =
+                tokio::net::TcpListener::bind(bind).await.with_context(|| format!("binding --foxglove {bind}"))?;
+            let address = listener.local_addr()?;
+            anyhow::ensure!(
+                address.ip().is_loopback() || config.tls.is_some() || cli.insecure_http,
+                "refusing to serve the Foxglove endpoint in the clear on {address}, which is not a loopback \
+                 address: give --tls-cert and --tls-key, or --insecure-http to accept the risk"
+            );
+            Some(listener)
+        }
+        None => None,
+    };
+    let mut listening = serde_json::json!({"listening": address.to_string()});
+    if let Some(listener) = &foxglove {
+        let scheme = if config.tls.is_some() { "wss" } else { "ws" };
+        listening["foxglove"] = serde_json::json!(format!("{scheme}://{}", listener.local_addr()?));
+    }
+    print_line(&listening.to_string());
+    muscle_lab::run(config, listener, foxglove).await
 }
 
 async fn open(data_dir: &std::path::Path) -> anyhow::Result<(muscle_lab::archive::Archive, Accounts)> {

@@ -22,7 +22,7 @@ pub const EVENTS_TOPIC: &str = "/muscle_lab/events";
 pub const LOG_TOPIC: &str = "/muscle_lab/log";
 
 /// Foxglove's `foxglove.Log` schema (its published JSON Schema, trimmed to what we write).
-fn log_schema() -> serde_json::Value {
+pub(crate) fn log_schema() -> serde_json::Value {
     json!({
         "title": "foxglove.Log", "description": "A log message", "type": "object",
         "properties": {
@@ -38,7 +38,7 @@ fn log_schema() -> serde_json::Value {
 }
 
 /// An event as a `foxglove.Log` message at `time_ns`: trips, refusals and failures are warnings.
-fn log_message(event: &serde_json::Value, time_ns: u64) -> serde_json::Value {
+pub(crate) fn log_message(event: &serde_json::Value, time_ns: u64) -> serde_json::Value {
     let kind = event["kind"].as_str().unwrap_or("event");
     let body = &event["body"];
     let warning =
@@ -58,7 +58,7 @@ fn log_message(event: &serde_json::Value, time_ns: u64) -> serde_json::Value {
     })
 }
 
-fn sample_schema() -> serde_json::Value {
+pub(crate) fn sample_schema() -> serde_json::Value {
     let number = json!({"type": "number"});
     let mut properties = serde_json::Map::new();
     for name in crate::archive::COLUMNS {
@@ -68,7 +68,7 @@ fn sample_schema() -> serde_json::Value {
            "type": "object", "properties": properties, "required": crate::archive::COLUMNS})
 }
 
-fn start_ns(run: &RunRecord) -> u64 {
+pub(crate) fn start_ns(run: &RunRecord) -> u64 {
     let started = run.started_at.as_deref().unwrap_or(&run.created_at);
     time::OffsetDateTime::parse(started, &time::format_description::well_known::Rfc3339)
         .map(|t| t.unix_timestamp_nanos().max(0) as u64)

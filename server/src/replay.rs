@@ -71,7 +71,7 @@ enum Control {
 }
 
 /// The run's samples in order, read chunk by chunk as playback needs them.
-struct Cursor {
+pub(crate) struct Cursor {
     archive: Archive,
     run_id: i64,
     after_seq: i64,
@@ -80,12 +80,17 @@ struct Cursor {
 }
 
 impl Cursor {
-    fn new(archive: Archive, run_id: i64) -> Cursor {
+    pub(crate) fn new(archive: Archive, run_id: i64) -> Cursor {
         Cursor { archive, run_id, after_seq: -1, buffer: VecDeque::new(), exhausted: false }
     }
 
+    /// Whether every sample has been taken.
+    pub(crate) fn finished(&self) -> bool {
+        self.exhausted && self.buffer.is_empty()
+    }
+
     /// Starts again at run time `t_s` (the chunk holding it, then skipping what comes before).
-    async fn seek(&mut self, t_s: f64, rate_hz: f64) -> sqlx::Result<()> {
+    pub(crate) async fn seek(&mut self, t_s: f64, rate_hz: f64) -> sqlx::Result<()> {
         let seq = (t_s * rate_hz).max(0.0) as u64;
         let start = self.archive.chunk_start_for(self.run_id, seq).await?;
         self.after_seq = start as i64 - 1;
@@ -114,7 +119,7 @@ impl Cursor {
     }
 
     /// The samples up to run time `t_s`, in order.
-    async fn until(&mut self, t_s: f64) -> sqlx::Result<Vec<Sample>> {
+    pub(crate) async fn until(&mut self, t_s: f64) -> sqlx::Result<Vec<Sample>> {
         let mut out = Vec::new();
         while let Some(next) = self.peek().await? {
             if next.t_s > t_s + 1e-9 {

@@ -145,6 +145,8 @@ pub struct Server {
     pub data_dir: PathBuf,
     /// An admin token for this server's data folder.
     pub token: String,
+    /// The Foxglove endpoint's URL (`ws://127.0.0.1:PORT`), when started with `--foxglove`.
+    pub foxglove: Option<String>,
     lines: Lines,
     _dir: Option<tempfile::TempDir>,
 }
@@ -185,7 +187,16 @@ impl Server {
         command.args(["--bind", addr, "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");
         let (child, listening, lines) = spawn_listening(command);
         let addr = listening["listening"].as_str().expect("an address").to_string();
-        Server { child, base: format!("http://{addr}"), data_dir: data_dir.to_path_buf(), token, lines, _dir: None }
+        let foxglove = listening["foxglove"].as_str().map(str::to_string);
+        Server {
+            child,
+            base: format!("http://{addr}"),
+            data_dir: data_dir.to_path_buf(),
+            token,
+            foxglove,
+            lines,
+            _dir: None,
+        }
     }
 
     /// A client that acts as this server's admin token.

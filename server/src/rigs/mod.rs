@@ -209,6 +209,14 @@ impl RigHandle {
         self.state.lock().await.active.as_ref().map(|a| a.run_id)
     }
 
+    /// The running run and its gains now (as requested: the launch's, then each applied change);
+    /// `None` when no closed-loop run is going.
+    pub async fn running_gains(&self) -> Option<(i64, ControllerSpec)> {
+        let s = self.state.lock().await;
+        let active = s.active.as_ref()?;
+        Some((active.run_id, active.gains.clone()?))
+    }
+
     /// The rig as `GET /rigs/{rig}` shows it.
     pub async fn describe(&self) -> serde_json::Value {
         let s = self.state.lock().await;
