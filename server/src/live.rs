@@ -187,7 +187,7 @@ async fn produce(rig: Arc<RigHandle>, rate: u32, tx: broadcast::Sender<Arc<Frame
         let mut frames: Vec<Frame> = Vec::new();
         tokio::select! {
             item = live.recv() => match item {
-                Ok(LiveItem::Samples { run_id, samples }) => {
+                Ok(LiveItem::Samples { run_id, samples, .. }) => {
                     if run_id != batch_run && !batch.is_empty() {
                         frames.push(samples_frame(batch_run, &batch));
                         batch.clear();

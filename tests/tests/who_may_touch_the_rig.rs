@@ -513,7 +513,10 @@ fn with_a_certificate_it_serves_https_and_its_cookies_are_secure() {
     assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
     let data = tempfile::tempdir().expect("a data dir");
     let (cert_arg, key_arg) = (cert.to_str().expect("utf-8"), key.to_str().expect("utf-8"));
-    let server = Server::start_in_with_args(data.path(), &["--tls-cert", cert_arg, "--tls-key", key_arg]);
+    let server = Server::start_in_with_args(
+        data.path(),
+        &["--tls-cert", cert_arg, "--tls-key", key_arg, "--foxglove", "127.0.0.1:0"],
+    );
     let link = server.sign_in_url();
     assert!(link.starts_with("https://"), "the printed link is https: {link}");
     let https = server.base.replacen("http://", "https://", 1);
@@ -534,6 +537,11 @@ fn with_a_certificate_it_serves_https_and_its_cookies_are_secure() {
         cookie.contains("Secure") && cookie.contains("HttpOnly") && cookie.contains("SameSite=Strict"),
         "{headers}"
     );
+    // The Foxglove endpoint is served over TLS too (wss://): its own problem documents come back.
+    let foxglove = server.foxglove.clone().expect("--foxglove");
+    assert!(foxglove.starts_with("wss://"), "{foxglove}");
+    let answer = curl(&[&format!("{}/?token={}", foxglove.replacen("wss://", "https://", 1), server.token)]);
+    assert!(answer.contains("foxglove.sdk.v1 or foxglove.websocket.v1"), "over TLS: {answer}");
     // Plain HTTP to the TLS port gets nowhere.
     let plain =
         std::process::Command::new("curl").args(["-s", "-m", "5", &format!("{}/api/v1/rigs", server.base)]).output();

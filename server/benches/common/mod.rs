@@ -13,6 +13,8 @@ pub struct BenchServer {
     pub child: Child,
     pub base: String,
     pub token: String,
+    /// The server's `{"listening": …}` line (with `foxglove` when started with `--foxglove`).
+    pub listening: serde_json::Value,
 }
 
 /// An admin token for `data_dir`, made with `muscle-lab token create`.
@@ -60,7 +62,7 @@ impl BenchServer {
         std::io::BufReader::new(stdout).read_line(&mut line).expect("a listening line");
         let listening: serde_json::Value = serde_json::from_str(&line).expect("a JSON listening line");
         let base = format!("http://{}", listening["listening"].as_str().expect("an address"));
-        BenchServer { child, base, token }
+        BenchServer { child, base, token, listening }
     }
 
     pub fn client(&self) -> reqwest::Client {

@@ -86,7 +86,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                     let log_time = start_ns + (sample.t_s * 1e9).round() as u64;
                     for &(subscription, _) in subscriptions.iter().filter(|s| s.1 == SAMPLES) {
                         protocol::message_data(&mut buffer, subscription, log_time, &payload);
-                        ok &= sink.feed(Message::Binary(buffer.clone().into())).await.is_ok();
+                        ok &= sink.feed(Message::Binary(std::mem::take(&mut buffer).into())).await.is_ok();
                     }
                 }
                 let now_ns = start_ns + (now_s.max(0.0) * 1e9) as u64;

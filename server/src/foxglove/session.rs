@@ -173,7 +173,7 @@ pub async fn live(socket: WebSocket, live: Live) {
         tokio::select! {
             item = feed.recv() => {
                 let sent = match item {
-                    Ok(LiveItem::Samples { run_id, samples }) => {
+                    Ok(LiveItem::Samples { run_id, samples, json }) => {
                         let to: Vec<u32> = subscriptions.iter().filter(|s| s.1 == SAMPLES).map(|s| s.0).collect();
                         if to.is_empty() || samples.is_empty() {
                             continue;
@@ -192,12 +192,12 @@ pub async fn live(socket: WebSocket, live: Live) {
                         }
                         let start_ns = anchor.as_ref().map_or(0, |a| a.start_ns);
                         let mut ok = true;
-                        for sample in samples.iter() {
-                            let payload = serde_json::to_vec(sample).unwrap_or_default();
+                        let encoded = crate::rigs::samples_json(&samples, &json);
+                        for (sample, payload) in samples.iter().zip(encoded) {
                             let log_time = start_ns + (sample.t_s * 1e9).round() as u64;
                             for &subscription in &to {
-                                protocol::message_data(&mut buffer, subscription, log_time, &payload);
-                                if sink.feed(Message::Binary(buffer.clone().into())).await.is_err() {
+                                protocol::message_data(&mut buffer, subscription, log_time, payload);
+                                if sink.feed(Message::Binary(std::mem::take(&mut buffer).into())).await.is_err() {
                                     ok = false;
                                 }
                             }
@@ -293,7 +293,7 @@ pub async fn send_on(
     let mut buffer = Vec::new();
     for &(subscription, _) in subscriptions.iter().filter(|s| s.1 == channel) {
         protocol::message_data(&mut buffer, subscription, log_time, payload);
-        if sink.send(Message::Binary(buffer.clone().into())).await.is_err() {
+        if sink.send(Message::Binary(std::mem::take(&mut buffer).into())).await.is_err() {
             return false;
         }
     }

@@ -34,9 +34,26 @@ pub use supervisor::{CoreSecret, supervise};
 /// What live viewers receive.
 #[derive(Debug, Clone)]
 pub enum LiveItem {
-    Samples { run_id: Option<i64>, samples: Arc<Vec<Sample>> },
+    /// A batch of samples; `json` is each sample's JSON (the MCAP export's message), made once by
+    /// the first Foxglove connection that needs it, for all of them.
+    Samples {
+        run_id: Option<i64>,
+        samples: Arc<Vec<Sample>>,
+        json: Arc<std::sync::OnceLock<Vec<Vec<u8>>>>,
+    },
     Event(serde_json::Value),
     Status(serde_json::Value),
+}
+
+impl LiveItem {
+    pub fn samples(run_id: Option<i64>, samples: Arc<Vec<Sample>>) -> LiveItem {
+        LiveItem::Samples { run_id, samples, json: Arc::default() }
+    }
+}
+
+/// Each sample of a batch as JSON, encoded once for every Foxglove connection.
+pub fn samples_json<'a>(samples: &[Sample], json: &'a std::sync::OnceLock<Vec<Vec<u8>>>) -> &'a [Vec<u8>] {
+    json.get_or_init(|| samples.iter().map(|s| serde_json::to_vec(s).unwrap_or_default()).collect())
 }
 
 /// How a rig is reached.

@@ -231,7 +231,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
                 }
             }
             rig.remember(run_id, &samples);
-            let _ = rig.live.send(LiveItem::Samples { run_id, samples });
+            let _ = rig.live.send(LiveItem::samples(run_id, samples));
         }
         CoreMessage::Stats { stats, state: core } => {
             let mut state = rig.state.lock().await;
@@ -272,7 +272,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
             };
             let samples = Arc::new(vec![sample]);
             rig.remember(None, &samples);
-            let _ = rig.live.send(LiveItem::Samples { run_id: None, samples });
+            let _ = rig.live.send(LiveItem::samples(None, samples));
         }
         CoreMessage::Hello { .. } => {}
     }
