@@ -1008,6 +1008,7 @@ pub async fn live(
         status: e.status(),
         detail: format!("{}: this route is the rig's live WebSocket (see PROTOCOL.md)", e.body_text()),
     })?;
+    let ws = ws.max_message_size(live::CONTROL_MESSAGE_BYTES).max_frame_size(live::CONTROL_MESSAGE_BYTES);
     Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat)))
 }
 
@@ -1020,7 +1021,8 @@ pub async fn live(
         (status = 101, description = "WebSocket upgrade: the run played back in the live view's frames (see server/src/replay.rs)"),
         (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn replay_run(
@@ -1035,6 +1037,12 @@ pub async fn replay_run(
         status: e.status(),
         detail: format!("{}: this route replays the run over a WebSocket", e.body_text()),
     })?;
+    // A replay is a viewer like any other: it takes one of the `--max-viewers` places.
+    let seat = state.viewers.take()?;
+    let ws = ws.max_message_size(live::CONTROL_MESSAGE_BYTES).max_frame_size(live::CONTROL_MESSAGE_BYTES);
     let archive = state.archive.clone();
-    Ok(ws.on_upgrade(move |socket| replay::stream(socket, archive, run, options)))
+    Ok(ws.on_upgrade(move |socket| async move {
+        replay::stream(socket, archive, run, options).await;
+        drop(seat);
+    }))
 }

@@ -27,6 +27,8 @@ use crate::series;
 
 /// Frames a client may fall behind before it loses some.
 pub const CLIENT_QUEUE_FRAMES: usize = 256;
+/// Largest message a live or replay client may send: its controls are a few bytes.
+pub const CONTROL_MESSAGE_BYTES: usize = 64 * 1024;
 /// Most live clients the server serves at once, unless configured otherwise.
 pub const MAX_CLIENTS: usize = 2000;
 

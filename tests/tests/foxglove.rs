@@ -484,6 +484,42 @@ async fn refusals_say_what_was_wrong() {
     }
 }
 
+/// What a hostile client can ask for is bounded: no second copy of a channel, no parameter names
+/// that are not parameters, no message larger than a REST body.
+#[tokio::test]
+async fn a_hostile_client_is_bounded() {
+    let server = start_server();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let token = server.token("foxglove-hostile", "viewer");
+    let mut fox = SdkClient::connect(&endpoint(&server, &token, "")).await;
+    let samples = fox.channel("/muscle_lab/samples");
+    fox.send(
+        json!({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": samples}, {"id": 2, "channelId": samples}]}),
+    )
+    .await;
+    let refused = fox.text_op("status").await;
+    assert!(refused["message"].as_str().unwrap_or("").contains("subscribed already, as 1"), "{refused}");
+    let junk: Vec<String> = (0..10_000).map(|i| format!("/junk/{i}")).collect();
+    fox.send(json!({"op": "subscribeParameterUpdates", "parameterNames": junk})).await;
+    let warned = fox.text_op("status").await;
+    assert!(warned["message"].as_str().unwrap_or("").starts_with("10000 names are no parameter"), "{warned}");
+    // A 3 MiB message is more than any request may be: the server closes the connection.
+    let huge = json!({"op": "getParameters", "parameterNames": ["x".repeat(3 << 20)]});
+    let _ = fox.socket.send(Message::Text(huge.to_string().into())).await;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let closed = loop {
+        match tokio::time::timeout(Duration::from_secs(10), fox.socket.next()).await {
+            Ok(None | Some(Err(_)) | Some(Ok(Message::Close(_)))) => break true,
+            Ok(Some(Ok(_))) if Instant::now() < deadline => continue,
+            _ => break false,
+        }
+    };
+    assert!(closed, "the connection ends");
+    // And the server is fine.
+    assert!(server.get_json(&client, "/api/v1/rigs/sim").await["connected"] == true);
+}
+
 #[test]
 fn a_foxglove_endpoint_on_a_network_address_without_tls_is_refused() {
     let output = Command::new(system_tests::binary("muscle-lab"))

@@ -134,3 +134,24 @@ async fn replay_refuses_what_it_cannot_play() {
         assert!(body["detail"].is_string(), "{path}: {body}");
     }
 }
+
+/// A replay is a viewer: past `--max-viewers`, live or replay, the next one gets 503.
+#[tokio::test]
+async fn replays_count_among_the_viewers() {
+    let server = Server::start_with(&["--max-viewers", "1"]);
+    let client = server.client();
+    let id = simulated_run(&server, &client, 1.0).await;
+    let (mut first, _) =
+        tokio_tungstenite::connect_async(server.ws_request(&format!("/api/v1/runs/{id}/replay?loop=true")))
+            .await
+            .expect("the one place");
+    assert!(next_json(&mut first).await.is_some_and(|f| f["type"] == "replay"));
+    let refused = tokio_tungstenite::connect_async(server.ws_request(&format!("/api/v1/runs/{id}/replay"))).await;
+    match refused {
+        Err(tokio_tungstenite::tungstenite::Error::Http(response)) => {
+            assert_eq!(response.status().as_u16(), 503);
+        }
+        other => panic!("a second viewer is refused: {other:?}"),
+    }
+    let _ = first.close(None).await;
+}

@@ -122,7 +122,9 @@ async fn accept(
     let api = Api { router: endpoint.api.clone(), token, peer };
     let state = endpoint.state.clone();
     let sdk = subprotocol == protocol::SDK_V1;
-    let upgrade = upgrade.protocols([subprotocol]);
+    // A message is at most what a REST body may be (a service call's experiment description).
+    let upgrade =
+        upgrade.protocols([subprotocol]).max_message_size(crate::MAX_BODY_BYTES).max_frame_size(crate::MAX_BODY_BYTES);
     if let Some(run_id) = query.replay {
         let run = state.archive.run(run_id).await?.ok_or_else(|| ApiError::NotFound(format!("no run {run_id}")))?;
         let options =
@@ -215,6 +217,12 @@ pub fn gain_parameters(
         }
     }
     out
+}
+
+/// Whether `name` is a parameter some run may have (the fields of `ControllerSpec`).
+pub fn known_parameter(name: &str) -> bool {
+    const FIELDS: [&str; 7] = ["kind", "kp", "ki", "kfp", "kfv", "lpf_tau_s", "error_against"];
+    name == RUNNING_RUN || name.strip_prefix(GAINS_PREFIX).is_some_and(|f| FIELDS.contains(&f))
 }
 
 /// The controller with `changes` applied, as `PUT /rigs/{rig}/gains` takes it; or why not.

@@ -28,6 +28,10 @@ pub const STATUS: u32 = 2;
 pub const EVENTS: u32 = 3;
 pub const LOG: u32 = 4;
 
+/// Parameter sets and service calls a connection may have waiting for the API at once (E-STOP is
+/// never held back by this).
+const CALLS_IN_FLIGHT: usize = 4;
+
 /// Service ids and names.
 const SERVICES: [(u32, &str); 3] = [(1, "estop"), (2, "stop"), (3, "start")];
 
@@ -166,6 +170,7 @@ pub async fn live(socket: WebSocket, live: Live) {
     let mut watched_parameters: BTreeSet<String> = BTreeSet::new();
     let mut last_parameters = current_parameters(&rig).await;
     let (answers, mut answered) = mpsc::channel::<Vec<Message>>(64);
+    let calls = Arc::new(tokio::sync::Semaphore::new(CALLS_IN_FLIGHT));
     let mut anchor: Option<Anchor> = None;
     let mut buffer = Vec::new();
     let mut parameter_check = tokio::time::interval(Duration::from_millis(250));
@@ -256,12 +261,12 @@ pub async fn live(socket: WebSocket, live: Live) {
             message = incoming.next() => {
                 let reply = match message {
                     Some(Ok(Message::Text(text))) => match serde_json::from_str::<ClientOp>(text.as_str()) {
-                        Ok(op) => on_op(op, &rig, &api, &answers, &mut subscriptions, &mut watched_parameters).await,
+                        Ok(op) => on_op(op, &rig, &api, (&answers, &calls), &mut subscriptions, &mut watched_parameters).await,
                         Err(e) => Some(protocol::status(protocol::ERROR, &format!("a message this server does not take: {e}"))),
                     },
                     Some(Ok(Message::Binary(data))) => match ClientBinary::parse(&data) {
                         Ok(ClientBinary::ServiceCall { service_id, call_id, encoding, payload }) => {
-                            call_service(&rig, &api, &principal, &answers, service_id, call_id, &encoding, &payload)
+                            call_service(&rig, &api, &principal, (&answers, &calls), service_id, call_id, &encoding, &payload)
                         }
                         Ok(ClientBinary::Playback(_)) => Some(protocol::status(
                             protocol::ERROR,
@@ -300,19 +305,27 @@ pub async fn send_on(
     true
 }
 
-/// Subscribing and unsubscribing (shared with playback); the error to report, if any.
+/// Subscribing and unsubscribing (shared with playback); the error to report, if any. One
+/// subscription a channel: a second would only send every message twice (and a client asking for
+/// thousands would make the server send thousands of copies).
 pub fn on_subscription(op: &ClientOp, valid: &[u32], subscriptions: &mut Vec<(u32, u32)>) -> Option<String> {
     match op {
         ClientOp::Subscribe { subscriptions: wanted } => {
-            let mut unknown = Vec::new();
+            let mut refused = Vec::new();
             for s in wanted {
                 if !valid.contains(&s.channel_id) {
-                    unknown.push(s.channel_id);
-                } else if !subscriptions.iter().any(|(id, _)| *id == s.id) {
+                    refused.push(format!("no channel {}", s.channel_id));
+                } else if let Some((id, _)) = subscriptions.iter().find(|(_, c)| *c == s.channel_id) {
+                    if *id != s.id {
+                        refused.push(format!("channel {} is subscribed already, as {id}", s.channel_id));
+                    }
+                } else if subscriptions.iter().any(|(id, _)| *id == s.id) {
+                    refused.push(format!("subscription id {} is in use", s.id));
+                } else {
                     subscriptions.push((s.id, s.channel_id));
                 }
             }
-            (!unknown.is_empty()).then(|| protocol::status(protocol::ERROR, &format!("no channel {unknown:?}")))
+            (!refused.is_empty()).then(|| protocol::status(protocol::ERROR, &refused.join("; ")))
         }
         ClientOp::Unsubscribe { subscription_ids } => {
             subscriptions.retain(|(id, _)| !subscription_ids.contains(id));
@@ -322,11 +335,18 @@ pub fn on_subscription(op: &ClientOp, valid: &[u32], subscriptions: &mut Vec<(u3
     }
 }
 
+/// Where API calls answer, and the places for them.
+type Calls<'a> = (&'a mpsc::Sender<Vec<Message>>, &'a Arc<tokio::sync::Semaphore>);
+
+fn too_many_calls() -> String {
+    format!("{CALLS_IN_FLIGHT} requests of this connection are waiting for their answers already: wait for one")
+}
+
 async fn on_op(
     op: ClientOp,
     rig: &Arc<RigHandle>,
     api: &Api,
-    answers: &mpsc::Sender<Vec<Message>>,
+    (answers, calls): Calls<'_>,
     subscriptions: &mut Vec<(u32, u32)>,
     watched: &mut BTreeSet<String>,
 ) -> Option<String> {
@@ -344,16 +364,27 @@ async fn on_op(
             } else {
                 parameter_names
             };
-            watched.extend(names);
-            None
+            // Only names a run can have: a client cannot grow this set without end.
+            let (known, unknown): (Vec<String>, Vec<String>) =
+                names.into_iter().partition(|n| super::known_parameter(n));
+            watched.extend(known);
+            unknown.first().map(|first| {
+                let first: String = first.chars().take(80).collect();
+                let message = format!("{} names are no parameter of this server (such as {first:?})", unknown.len());
+                protocol::status(protocol::WARNING, &message)
+            })
         }
         ClientOp::UnsubscribeParameterUpdates { parameter_names } => {
             watched.retain(|n| !parameter_names.contains(n));
             None
         }
         ClientOp::SetParameters { parameters, id } => {
+            let Ok(permit) = calls.clone().try_acquire_owned() else {
+                return Some(protocol::status(protocol::ERROR, &format!("gains not changed: {}", too_many_calls())));
+            };
             let (rig, api, answers) = (rig.clone(), api.clone(), answers.clone());
             tokio::spawn(async move {
+                let _permit = permit;
                 let names: Vec<String> = parameters.iter().map(|p| p.name.clone()).collect();
                 let current = current_parameters(&rig).await;
                 let mut replies = Vec::new();
@@ -385,7 +416,7 @@ fn call_service(
     rig: &Arc<RigHandle>,
     api: &Api,
     principal: &Principal,
-    answers: &mpsc::Sender<Vec<Message>>,
+    (answers, calls): Calls<'_>,
     service_id: u32,
     call_id: u32,
     encoding: &str,
@@ -428,8 +459,14 @@ fn call_service(
         }
         command => (format!("/api/v1/rigs/{}/{command}", rig.name), json!({})),
     };
+    let permit = match calls.clone().try_acquire_owned() {
+        Ok(permit) => Some(permit),
+        Err(_) if name == "estop" => None,
+        Err(_) => return Some(failure(too_many_calls())),
+    };
     let (api, answers) = (api.clone(), answers.clone());
     tokio::spawn(async move {
+        let _permit = permit;
         let answer = api.call(Method::POST, &path, Some(&body)).await;
         let message = if answer.status.is_success() {
             let payload = answer.body.to_string().into_bytes();
