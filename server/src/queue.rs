@@ -582,7 +582,7 @@ pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "A description the rig cannot run, or too many experiments", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The rig's queue holds 1000 items already (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The rig's queue holds 1000 items, or 10,000 waiting experiments, already (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -599,6 +599,9 @@ pub async fn add_item(
 
 /// Most items waiting in one rig's queue (more get 429).
 pub const MAX_PENDING_ITEMS: i64 = 1000;
+/// Most experiments waiting in one rig's queue, all items together (more get 429): a day and more
+/// of 10 s runs, and a bound on what the queue's page and worker read (every waiting description).
+pub const MAX_PENDING_EXPERIMENTS: i64 = 10_000;
 
 /// Validates and queues `item` on `rig` as `caller`; with `batch`, as a realtime batch (the batch is
 /// recorded with this request and its runs carry its id). The item, and the batch's id.
@@ -626,6 +629,23 @@ pub async fn enqueue(
         });
     }
     let experiments = expand_item(state, rig, item).await?;
+    let waiting: i64 = sqlx::query(
+        "SELECT COALESCE(SUM(json_array_length(experiments) - next_index), 0) FROM queue_items
+         WHERE rig = ? AND status IN ('queued', 'running')",
+    )
+    .bind(rig)
+    .fetch_one(&state.archive.pool)
+    .await?
+    .get(0);
+    if waiting + experiments.len() as i64 > MAX_PENDING_EXPERIMENTS {
+        return Err(ApiError::TooBusy {
+            detail: format!(
+                "rig {rig}'s queue has {waiting} experiments waiting; {} more would pass the {MAX_PENDING_EXPERIMENTS} it takes",
+                experiments.len()
+            ),
+            retry_after_s: 60,
+        });
+    }
     let batch_id = match batch {
         Some(request) => Some(state.archive.create_batch(experiments.len() as i64, request).await?),
         None => None,

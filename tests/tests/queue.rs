@@ -203,3 +203,63 @@ async fn a_realtime_batch_is_queued_on_its_rig_and_shown_as_a_batch() {
         .await;
     assert_eq!((status, refused["field"].as_str()), (StatusCode::UNPROCESSABLE_ENTITY, Some("rig")), "{refused}");
 }
+
+/// The largest item a rig's queue takes (10,000 experiments), and the fullest queue (1,000 items,
+/// or 10,000 waiting experiments): taken, listed, and past them a clear 429 or 422, never a queue
+/// that cannot be read.
+#[tokio::test]
+async fn the_largest_item_and_the_fullest_queue_are_taken_and_past_them_refused() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let (status, paused) = server.post_json(&client, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert_eq!((status, &paused["state"]), (StatusCode::OK, &json!("paused")), "{paused}");
+    let amplitudes: Vec<f64> = (0..100).map(|i| 1.0 + f64::from(i) * 0.05).collect();
+    let largest = json!({"sweep": {"base": step(5.0), "grid": {"reference.amplitude_deg": amplitudes}}, "repeat": 100});
+    let started = Instant::now();
+    let (status, created) = server.post_json(&client, "/api/v1/rigs/sim/queue", largest.clone()).await;
+    let queued_s = started.elapsed().as_secs_f64();
+    assert_eq!((status, created["experiments"].as_u64()), (StatusCode::CREATED, Some(10_000)), "{created}");
+    let big = created["item_id"].as_i64().expect("an item");
+    let started = Instant::now();
+    let listed = queue(&server, &client).await;
+    let listed_s = started.elapsed().as_secs_f64();
+    assert_eq!(listed["items"][0]["experiments"], 10_000, "{}", listed["items"][0]);
+    eprintln!(
+        "FIGURE queue: a 10,000-experiment item queued in {queued_s:.2} s, the queue listed in {listed_s:.3} s (debug build)"
+    );
+    // One experiment more than a rig's queue holds: 429, saying so.
+    let response = client
+        .post(server.url("/api/v1/rigs/sim/queue"))
+        .json(&json!({"experiment": step(5.0)}))
+        .send()
+        .await
+        .expect("an answer");
+    assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(response.headers().contains_key("retry-after"));
+    let refused: Value = response.json().await.expect("a problem");
+    assert!(refused["detail"].as_str().unwrap_or("").contains("10000 experiments waiting"), "{refused}");
+    // An item larger than any item may be: 422 naming repeat.
+    let mut larger = largest;
+    larger["repeat"] = json!(101);
+    let (status, refused) = server.post_json(&client, "/api/v1/rigs/sim/queue", larger).await;
+    assert_eq!((status, &refused["field"]), (StatusCode::UNPROCESSABLE_ENTITY, &json!("repeat")), "{refused}");
+    let removed = client.delete(server.url(&format!("/api/v1/rigs/sim/queue/{big}"))).send().await.expect("an answer");
+    assert_eq!(removed.status(), StatusCode::OK);
+
+    // A thousand items, then the thousand-and-first is refused.
+    let started = Instant::now();
+    for i in 0..1000 {
+        let (status, created) = server
+            .post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": step(5.0), "tag": format!("n{i}")}))
+            .await;
+        assert_eq!(status, StatusCode::CREATED, "item {i}: {created}");
+    }
+    eprintln!("FIGURE queue: 1,000 items queued one by one in {:.1} s (debug build)", started.elapsed().as_secs_f64());
+    let (status, refused) = server.post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": step(5.0)})).await;
+    assert_eq!(status, StatusCode::TOO_MANY_REQUESTS, "{refused}");
+    assert!(refused["detail"].as_str().unwrap_or("").contains("1000 items"), "{refused}");
+    let full = queue(&server, &client).await;
+    assert_eq!(full["state"], "paused", "nothing ran: {}", full["state"]);
+    assert_eq!(full["items"].as_array().map(|i| i.iter().filter(|i| i["status"] == "queued").count()), Some(1000));
+}
