@@ -69,7 +69,9 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
     let mut ended = false;
     // The clock starts at the client's first subscription, so that nothing plays to nobody.
     let mut started = false;
-    let mut next_event = events.partition_point(|e| e.0 < start_ns + (position_s * 1e9) as u64);
+    // The first event at or after run time `t_s`.
+    let event_at = |t_s: f64| events.partition_point(|e| e.0 < start_ns + (t_s * 1e9) as u64);
+    let mut next_event = event_at(position_s);
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / FPS));
     loop {
         tokio::select! {
@@ -106,7 +108,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                             return;
                         }
                         (position_s, since) = (options.from_s, Instant::now());
-                        next_event = events.partition_point(|e| e.0 < start_ns + (position_s * 1e9) as u64);
+                        next_event = event_at(position_s);
                         continue;
                     }
                     ended = true;
@@ -149,7 +151,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                                 if cursor.seek(position_s, run.rate_hz).await.is_err() {
                                     return;
                                 }
-                                next_event = events.partition_point(|e| e.0 < start_ns + (position_s * 1e9) as u64);
+                                next_event = event_at(position_s);
                                 ended = false;
                             }
                             if request.play && ended {
@@ -158,7 +160,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                                 if cursor.seek(position_s, run.rate_hz).await.is_err() {
                                     return;
                                 }
-                                next_event = events.partition_point(|e| e.0 < start_ns + (position_s * 1e9) as u64);
+                                next_event = event_at(position_s);
                                 ended = false;
                             }
                             paused = !request.play;
