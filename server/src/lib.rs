@@ -56,6 +56,8 @@ pub struct AppState {
     pub security: Arc<auth::guard::Security>,
     /// Each rig's experiment queue.
     pub queues: Arc<queue::Queues>,
+    /// Sign-in attempts per user name and client address.
+    pub sign_ins: Arc<auth::throttle::SignInThrottle>,
 }
 
 impl AppState {
@@ -77,6 +79,7 @@ impl AppState {
             viewers: live::Seats::new(limits.max_viewers),
             leases: Arc::new(auth::lease::Leases::new(lease_timeout)),
             security: Arc::new(security),
+            sign_ins: Arc::default(),
         }
     }
 }

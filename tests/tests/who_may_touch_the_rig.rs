@@ -547,3 +547,46 @@ fn with_a_certificate_it_serves_https_and_its_cookies_are_secure() {
         std::process::Command::new("curl").args(["-s", "-m", "5", &format!("{}/api/v1/rigs", server.base)]).output();
     assert!(plain.map(|o| !String::from_utf8_lossy(&o.stdout).contains("\"rigs\"")).unwrap_or(true));
 }
+
+/// A password guesser is held to ten tries a minute for a user name: the eleventh is a 429 with
+/// Retry-After, even with the right password, before any password is checked; other users are not
+/// affected, and every attempt is in the audit log.
+#[tokio::test]
+async fn password_guessing_is_throttled_per_user_name() {
+    let server = Server::start();
+    let admin = server.client();
+    for name in ["vera", "walt"] {
+        let body = json!({"name": name, "role": "viewer", "password": format!("{name}-secret-1")});
+        let (status, created) = server.post_json(&admin, "/api/v1/users", body).await;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+    }
+    let guesser = reqwest::Client::new();
+    let started = std::time::Instant::now();
+    for i in 0..10 {
+        let (status, _) = server
+            .post_json(&guesser, "/api/v1/session", json!({"user": "vera", "password": format!("guess {i}")}))
+            .await;
+        assert_eq!(status, StatusCode::UNAUTHORIZED, "guess {i}");
+    }
+    eprintln!("FIGURE sign-in: 10 wrong passwords took {:.2} s", started.elapsed().as_secs_f64());
+    let response = guesser
+        .post(server.url("/api/v1/session"))
+        .json(&json!({"user": "vera", "password": "vera-secret-1"}))
+        .send()
+        .await
+        .expect("an answer");
+    assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+    let retry: u64 = response.headers()["retry-after"].to_str().ok().and_then(|r| r.parse().ok()).expect("Retry-After");
+    assert!((1..=7).contains(&retry), "a token every 6 s: {retry}");
+    let body: Value = response.json().await.expect("a problem");
+    assert!(body["detail"].as_str().unwrap_or("").contains("too many sign-in attempts for \"vera\""), "{body}");
+    let (status, me) = server
+        .post_json(&reqwest::Client::new(), "/api/v1/session", json!({"user": "walt", "password": "walt-secret-1"}))
+        .await;
+    assert_eq!((status, &me["name"]), (StatusCode::OK, &json!("walt")), "{me}");
+    let audit = server.get_json(&admin, "/api/v1/audit?actor=vera&limit=100").await;
+    let statuses: Vec<i64> =
+        audit["entries"].as_array().into_iter().flatten().filter_map(|e| e["status"].as_i64()).collect();
+    assert_eq!(statuses.iter().filter(|s| **s == 401).count(), 10, "{audit}");
+    assert_eq!(statuses.iter().filter(|s| **s == 429).count(), 1, "{audit}");
+}

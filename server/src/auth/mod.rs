@@ -12,6 +12,7 @@ pub mod guard;
 pub mod lease;
 pub mod policy;
 pub mod routes;
+pub mod throttle;
 
 use argon2::{Argon2, PasswordHasher, PasswordVerifier};
 use serde::{Deserialize, Serialize};

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use tower_sessions::Session;
 
 use super::audit::{self, Filter, Record};
-use super::guard::AuditNote;
+use super::guard::{AuditNote, Remote};
 use super::lease::{LeaseKind, LeaseView};
 use super::{Principal, Role, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
 use crate::AppState;
@@ -84,12 +84,20 @@ pub struct Me {
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 401, description = "Wrong user name or password", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "Too many attempts a minute for this user name (10) or from this address (30); Retry-After says when to try again", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn sign_in(State(state): State<AppState>, Sessions(session): Sessions, Body(body): Body<SignIn>) -> Response {
+pub async fn sign_in(
+    State(state): State<AppState>,
+    Sessions(session): Sessions,
+    Remote(address): Remote,
+    Body(body): Body<SignIn>,
+) -> Response {
     let note = AuditNote { actor: Some(body.user.clone()), ..AuditNote::default() };
     let result = async {
+        // Before any password is checked: a guesser is held to a few tries a minute.
+        state.sign_ins.attempt(&body.user, address.as_deref())?;
         let user = state.accounts.check_password(&body.user, &body.password).await?;
         let user = user.ok_or_else(|| ApiError::Unauthorized("wrong user name or password".into()))?;
         // A new session id on every sign-in (no fixation).
