@@ -505,10 +505,15 @@ impl Archive {
 }
 
 /// A batch with its progress counted from its runs, and its status derived from that: `completed`
-/// once every run has ended (also those a restart interrupted). The table's `status` column is
-/// written `running` at creation and no longer read.
+/// once every run has ended (also those a restart interrupted); `incomplete` when its queue item
+/// was removed or failed before all its runs, so that no more will come. The table's `status`
+/// column is written `running` at creation and no longer read.
 const BATCH_SELECT: &str = "SELECT id, created_at, total, request, done,
-    CASE WHEN done >= total THEN 'completed' ELSE 'running' END AS status
+    CASE WHEN done >= total THEN 'completed'
+         WHEN NOT EXISTS (SELECT 1 FROM runs r WHERE r.batch_id = b.id AND r.status IN ('queued', 'running'))
+              AND EXISTS (SELECT 1 FROM queue_items q WHERE q.batch_id = b.id AND q.status IN ('removed', 'failed', 'skipped'))
+         THEN 'incomplete'
+         ELSE 'running' END AS status
     FROM (SELECT b.id AS id, b.created_at AS created_at, b.total AS total, b.request AS request,
           (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
           FROM batches b) b";
@@ -529,7 +534,8 @@ fn batch_from_row(r: &sqlx::sqlite::SqliteRow) -> BatchSummary {
 pub struct BatchSummary {
     pub batch_id: i64,
     pub created_at: String,
-    /// `running` or `completed`.
+    /// `running`, `completed`, or `incomplete` (a realtime batch whose queue item was removed or
+    /// failed before all its runs: no more will come).
     pub status: String,
     pub total: i64,
     /// Runs neither queued nor running.

@@ -560,7 +560,8 @@ pub struct BatchList {
 #[derive(Serialize, ToSchema)]
 pub struct BatchStatus {
     pub batch_id: i64,
-    /// `running` or `completed`.
+    /// `running`, `completed`, or `incomplete` (a realtime batch whose queue item was removed or
+    /// failed before all its runs: no more will come).
     pub status: String,
     pub total: i64,
     /// Runs neither queued nor running.

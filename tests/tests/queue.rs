@@ -263,3 +263,36 @@ async fn the_largest_item_and_the_fullest_queue_are_taken_and_past_them_refused(
     assert_eq!(full["state"], "paused", "nothing ran: {}", full["state"]);
     assert_eq!(full["items"].as_array().map(|i| i.iter().filter(|i| i["status"] == "queued").count()), Some(1000));
 }
+
+/// A realtime batch whose queue item is removed before all its runs says so (`incomplete`) instead
+/// of `running` for ever, so a script waiting on it stops.
+#[tokio::test]
+async fn a_realtime_batch_whose_item_is_removed_ends_incomplete() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
+    let (status, created) = server
+        .post_json(
+            &client,
+            "/api/v1/batches",
+            json!({"mode": "realtime", "rig": "sim", "base": step(5.0), "grid": {"duration_s": [2, 3]}}),
+        )
+        .await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    let (batch, item) =
+        (created["batch_id"].as_i64().expect("a batch"), created["queue_item"].as_i64().expect("an item"));
+    let waiting = server.get_json(&client, &format!("/api/v1/batches/{batch}")).await;
+    assert_eq!((&waiting["status"], &waiting["done"]), (&json!("running"), &json!(0)), "{waiting}");
+    let removed = client.delete(server.url(&format!("/api/v1/rigs/sim/queue/{item}"))).send().await.expect("an answer");
+    assert_eq!(removed.status(), StatusCode::OK);
+    let ended = server.get_json(&client, &format!("/api/v1/batches/{batch}")).await;
+    assert_eq!(
+        (&ended["status"], &ended["done"], &ended["total"]),
+        (&json!("incomplete"), &json!(0), &json!(2)),
+        "{ended}"
+    );
+    let listed = server.get_json(&client, "/api/v1/batches").await;
+    assert_eq!(listed["batches"][0]["status"], "incomplete", "{listed}");
+}

@@ -178,15 +178,24 @@ class Client:
         created = self.post("/batches", body)
         if not wait:
             return created
+        return self.wait_for_batch(created["batch_id"], rig=rig, timeout_s=timeout_s)
+
+    def wait_for_batch(self, batch_id: int, rig: str | None = None, timeout_s: float = 3600.0) -> Json:
+        """Waits until the batch has completed and returns its status with every run's metrics.
+        Raises ``MuscleLabError`` (409) if it ends incomplete (its queue item was removed or failed)
+        or, for a realtime batch on ``rig``, if that rig's queue pauses."""
         deadline = time.monotonic() + timeout_s
         while True:
-            batch = self.batch(created["batch_id"])
+            batch = self.batch(batch_id)
             if batch["status"] == "completed":
                 return batch
+            if batch["status"] == "incomplete":
+                raise MuscleLabError(409, {"detail": f"batch {batch_id} is incomplete: its queue item was removed or "
+                                                     "failed before all its runs", "batch": batch})
             if rig is not None and self.queue(rig)["state"] == "paused":
                 raise MuscleLabError(409, {"detail": f"rig {rig}'s queue paused: {self.queue(rig)['paused_reason']}"})
             if time.monotonic() > deadline:
-                raise TimeoutError(f"batch {created['batch_id']} not done after {timeout_s} s")
+                raise TimeoutError(f"batch {batch_id} not done after {timeout_s} s")
             time.sleep(0.5)
 
     def queue(self, rig: str) -> Json:
@@ -197,6 +206,10 @@ class Client:
         """Queues one realtime experiment or a sweep (``repeat``, ``rest_s``, ``tag``)."""
         body: Json = {k: v for k, v in {"experiment": experiment, "sweep": sweep, **options}.items() if v is not None}
         return self.post(f"/rigs/{rig}/queue", body)
+
+    def remove(self, rig: str, item_id: int) -> Json:
+        """Removes a queued item (a running one is stopped with :meth:`abort`)."""
+        return self.request("DELETE", f"/rigs/{rig}/queue/{item_id}")
 
     def pause(self, rig: str) -> Json:
         return self.post(f"/rigs/{rig}/queue/pause")

@@ -64,6 +64,20 @@ def test_realtime_runs_from_the_queue_and_a_realtime_sweep(lab):
     assert [lab.run(r)["tags"] for r in done["run_ids"]] == [["py"], ["py"]]
 
 
+def test_waiting_on_a_realtime_batch_whose_item_is_removed_says_so(lab):
+    step = {k: v for k, v in STEP.items() if k != "muscle"}
+    lab.pause("sim")
+    try:
+        created = lab.sweep(step, {"duration_s": [2, 3]}, rig="sim", wait=False)
+        lab.remove("sim", created["queue_item"])
+        with pytest.raises(MuscleLabError) as refused:
+            lab.wait_for_batch(created["batch_id"], timeout_s=30)
+        assert refused.value.status == 409 and "incomplete" in str(refused.value), refused.value
+        assert refused.value.problem["batch"]["status"] == "incomplete"
+    finally:
+        lab.resume("sim")
+
+
 def test_live_frames_arrive(lab):
     async def first_samples():
         async for frame in lab.live("sim"):

@@ -92,7 +92,8 @@ async function watch(id) {
       latest = batch;
       render(batch);
     }
-    if (batch.status !== 'running' && batch.done >= batch.total) { recent(); return; }
+    // completed, or incomplete (its queue item was removed or failed): no more runs will come.
+    if (batch.status !== 'running') { recent(); return; }
     await sleep(500);
   }
 }
