@@ -200,6 +200,11 @@ pub struct RigDescription {
     pub max_angle_deg: f64,
     pub max_pressure_psi: f64,
     pub basic_pressure_psi: f64,
+    /// The plant parameters the rig file gives (SI; each absent one is Table 4.1's): what the
+    /// rig's plant is believed to be, for a pre-flight model, until the server has saved its own.
+    /// Empty for the simulator, whose plant is the preset's. Older cores do not send it.
+    #[serde(default)]
+    pub identified: crate::spec::IdentifiedParameters,
 }
 
 /// Why [`RigDescription::check_start`] refused a description; the same refusal an `error` reply

@@ -324,10 +324,13 @@ impl ExperimentConfig {
 /// Identified plant parameters, SI, each optional: what `/identify` measures, what a rig saves as its
 /// own, and what a description's `plant` block may give in place of Table 4.1's. One set of ranges,
 /// [`IdentifiedParameters::validate`], serves all three.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct IdentifiedParameters {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kd_nm_per_rad: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub c_nm_s_per_rad: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     pub kc_m3: Option<f64>,
 }
 

@@ -139,7 +139,8 @@ pub async fn put_gains(
     let run = run_or_404(&state, running).await?;
     let mut with_gains = run.spec.clone();
     with_gains["controller"] = serde_json::to_value(&controller).map_err(anyhow::Error::from)?;
-    let model = preflight::on_rig_model(&state.archive, &name, &with_gains, &assumptions).await?;
+    let rig_file = rig.description().await.map(|d| d.identified);
+    let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
     let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
     checked.enforce("the gain change", &assumptions.acknowledge)?;
     let (run_id, t_s) = rig.apply_gains(&state.archive, controller.clone()).await?;
@@ -298,7 +299,7 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
     tag = "rigs",
     params(("rig" = String, Path, description = "Rig name")),
     responses(
-        (status = 200, description = "The parameters saved as the rig's own (parameters and saved_at null, source_runs empty, when none were saved)", body = crate::openapi::SavedRigParameters),
+        (status = 200, description = "The parameters saved as the rig's own (parameters and saved_at null, source_runs empty, when none were saved), and those its rig file gives", body = crate::openapi::SavedRigParameters),
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
@@ -307,15 +308,19 @@ pub async fn get_rig_parameters(
     State(state): State<AppState>,
     Path(name): Path<String>,
 ) -> ApiResult<Json<SavedRigParameters>> {
-    rig(&state, &name)?;
+    let handle = rig(&state, &name)?;
+    // What the rig file gives, for what nothing was saved for (the pre-flight model's fallback).
+    let identified = handle.description().await.map(|d| d.identified).unwrap_or_default();
+    let rig_file = (identified != Default::default()).then(|| serde_json::to_value(identified).unwrap_or_default());
     Ok(Json(match state.archive.rig_parameters(&name).await? {
         Some(saved) => SavedRigParameters {
             rig: saved.rig,
             parameters: Some(saved.parameters),
             source_runs: saved.source_runs,
             saved_at: Some(saved.saved_at),
+            rig_file,
         },
-        None => SavedRigParameters { rig: name, parameters: None, source_runs: Vec::new(), saved_at: None },
+        None => SavedRigParameters { rig: name, parameters: None, source_runs: Vec::new(), saved_at: None, rig_file },
     }))
 }
 
@@ -450,7 +455,8 @@ pub async fn launch_realtime(
     simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
     simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
     // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
-    let model = preflight::on_rig_model(&state.archive, name, &body, &assumptions).await?;
+    let model =
+        preflight::on_rig_model(&state.archive, name, Some(&description.identified), &body, &assumptions).await?;
     let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);

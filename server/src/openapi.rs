@@ -327,6 +327,11 @@ pub struct SavedRigParameters {
     /// RFC 3339, UTC; null when nothing was saved.
     #[schema(required = true)]
     pub saved_at: Option<String>,
+    /// The identified parameters the rig's file gives (SI: kd_nm_per_rad, c_nm_s_per_rad, kc_m3),
+    /// which the pre-flight model uses for any parameter not saved; null for the simulator or a
+    /// file without them.
+    #[schema(required = true, value_type = Option<Object>)]
+    pub rig_file: Option<Value>,
 }
 
 /// `GET /presets`.

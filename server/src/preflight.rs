@@ -131,16 +131,21 @@ impl Assumptions {
     }
 }
 
-/// The rig's model of a description meant for it: the description with a `plant` block holding the
-/// rig's saved parameters (if any) and the assumed lag, ready for `simulate::prepare`.
+/// The rig's model of a description meant for it: the description with a `plant` block holding,
+/// parameter by parameter, the rig's saved ones, else those its rig file gives (`rig_file`, from the
+/// core's description), else none (Table 4.1's), and the assumed lag, ready for `simulate::prepare`.
 pub async fn on_rig_model(
     archive: &Archive,
     rig: &str,
+    rig_file: Option<&rt_core::spec::IdentifiedParameters>,
     spec_json: &Value,
     assumptions: &Assumptions,
 ) -> Result<Value, ApiError> {
     let mut model = spec_json.clone();
     let mut plant = serde_json::Map::new();
+    if let Some(file) = rig_file.and_then(|f| serde_json::to_value(f).ok()).and_then(|v| v.as_object().cloned()) {
+        plant.extend(file);
+    }
     if let Some(saved) = archive.rig_parameters(rig).await? {
         for key in ["kd_nm_per_rad", "c_nm_s_per_rad", "kc_m3"] {
             if let Some(v) = saved.parameters.get(key).filter(|v| v.is_number()) {

@@ -161,3 +161,58 @@ async fn the_zero_procedure_answers_what_it_measured_and_is_recorded() {
     assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "{refused}");
     assert_eq!(refused["field"], "rest_pressure_psi", "{refused}");
 }
+
+/// A rig file's identified parameters are the rig's model until the server has saved its own: the
+/// pre-flight check of a launch on it predicts with them (so its verdict is about the plant the
+/// rig runs), and `GET /rigs/{rig}/parameters` shows them for the console's own check.
+#[tokio::test]
+async fn a_rig_files_identified_parameters_are_the_preflight_model() {
+    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
+    let stiffer = example.replacen(
+        "# [muscle.identified]\n# kd_nm_per_rad = 99.5",
+        "[muscle.identified]\nkd_nm_per_rad = 160",
+        1,
+    );
+    assert_ne!(stiffer, example, "the example still has its commented identified section");
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("rig.toml");
+    std::fs::write(&file, stiffer).unwrap();
+    let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let client = server.client();
+    server.poll(&client, &format!("/api/v1/rigs/{RIG}"), Duration::from_secs(20), |rig| rig["connected"] == true).await;
+    let parameters = server.get_json(&client, &format!("/api/v1/rigs/{RIG}/parameters")).await;
+    assert_eq!((&parameters["parameters"], &parameters["rig_file"]), (&Value::Null, &json!({"kd_nm_per_rad": 160.0})));
+    server.wait_for_rig(&client).await;
+    let sim = server.get_json(&client, "/api/v1/rigs/sim/parameters").await;
+    assert_eq!(sim["rig_file"], Value::Null, "the simulator has no rig file: {sim}");
+
+    let description =
+        json!({"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2});
+    let mut launch = description.clone();
+    launch["rig"] = json!(RIG);
+    launch["mode"] = json!("realtime");
+    let run = server.run_to_end(&client, launch, Duration::from_secs(30)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    let checked =
+        run["events"].as_array().into_iter().flatten().find(|e| e["kind"] == "preflight").expect("a pre-flight event");
+    let predicted = |plant: Value| {
+        let mut body = description.clone();
+        body["muscle"] = json!("rub-125");
+        body["rate_hz"] = json!(1000);
+        body["plant"] = plant;
+        let (server, client) = (&server, &client);
+        async move {
+            let (status, analysis) = server.post_json(client, "/api/v1/analysis", body).await;
+            assert_eq!(status, reqwest::StatusCode::OK, "{analysis}");
+            let mut prediction = analysis["prediction"].clone();
+            prediction.as_object_mut().expect("a prediction").remove("trace");
+            prediction
+        }
+    };
+    let body = checked["body"].clone();
+    let event = if body.is_object() && body.get("prediction").is_some() { body } else { checked.clone() };
+    assert_eq!(event["prediction"], predicted(json!({"kd_nm_per_rad": 160})).await, "predicted with the rig file's Kd");
+    assert_ne!(event["prediction"], predicted(json!({})).await, "not with Table 4.1's");
+    let error = run["metrics"]["model_error_rms_deg"].as_f64().expect("a model error");
+    eprintln!("FIGURE pre-flight on a rig file's Kd 160: the run's θ against the prediction, RMS {error:.3}°");
+}

@@ -84,6 +84,7 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
         max_angle_deg: preset.default_max_angle_deg(),
         max_pressure_psi: preset.default_max_pressure_psi(),
         basic_pressure_psi: preset.assumptions.basic_pressure_psi,
+        identified: Default::default(),
     }
 }
 
@@ -100,6 +101,7 @@ pub fn describe_hardware(config: &RigConfig) -> RigDescription {
         basic_pressure_psi: crate::units::pa_to_psi(
             0.5 * (config.calibration.safe.p1_pa + config.calibration.safe.p2_pa),
         ),
+        identified: config.identified,
     }
 }
 

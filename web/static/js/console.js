@@ -655,15 +655,19 @@ function onEvent(event) {
 
 // ---------------------------------------------------------------- start
 
-/** The rig's parameters saved from /identify, which the stability check then uses (by choice). */
+/** The rig's parameters saved from /identify, each else its rig file's, which the stability check
+ * then uses (by choice), as the server's pre-flight model does. */
 async function loadIdentified(name) {
   const saved = await api(`/rigs/${encodeURIComponent(name)}/parameters`);
-  ui.identified = saved.parameters;
-  $('#identified-row').hidden = !saved.parameters;
-  if (saved.parameters) {
-    const p = saved.parameters;
-    $('#identified-text').textContent = `Use rig ${name}'s identified Kd ${fmt(p.kd_nm_per_rad, 2)} N·m/rad, `
-      + `c ${fmt(p.c_nm_s_per_rad, 3)} N·m·s/rad${p.kc_m3 ? `, Kc ${fmt(p.kc_m3, 4)} m³` : ''} (saved ${new Date(saved.saved_at).toLocaleDateString()})`;
+  const p = saved.parameters || saved.rig_file ? { ...(saved.rig_file || {}), ...(saved.parameters || {}) } : null;
+  ui.identified = p;
+  $('#identified-row').hidden = !p;
+  if (p) {
+    const source = saved.parameters ? `saved ${new Date(saved.saved_at).toLocaleDateString()}` : 'from its rig file';
+    const kd = p.kd_nm_per_rad ? `Kd ${fmt(p.kd_nm_per_rad, 2)} N·m/rad` : 'Table 4.1\'s Kd';
+    const c = p.c_nm_s_per_rad ? `c ${fmt(p.c_nm_s_per_rad, 3)} N·m·s/rad` : 'Table 4.1\'s c';
+    $('#identified-text').textContent = `Use rig ${name}'s identified ${kd}, ${c}`
+      + `${p.kc_m3 ? `, Kc ${fmt(p.kc_m3, 4)} m³` : ''} (${source})`;
   }
 }
 
