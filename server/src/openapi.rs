@@ -328,9 +328,10 @@ pub struct SavedRigParameters {
     #[schema(required = true)]
     pub saved_at: Option<String>,
     /// The identified parameters the rig's file gives (SI: kd_nm_per_rad, c_nm_s_per_rad, kc_m3),
-    /// which the pre-flight model uses for any parameter not saved; null for the simulator or a
+    /// which the pre-flight model uses for any parameter not saved; absent for the simulator or a
     /// file without them.
-    #[schema(required = true, value_type = Option<Object>)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<Object>)]
     pub rig_file: Option<Value>,
 }
 

@@ -184,7 +184,7 @@ async fn a_rig_files_identified_parameters_are_the_preflight_model() {
     assert_eq!((&parameters["parameters"], &parameters["rig_file"]), (&Value::Null, &json!({"kd_nm_per_rad": 160.0})));
     server.wait_for_rig(&client).await;
     let sim = server.get_json(&client, "/api/v1/rigs/sim/parameters").await;
-    assert_eq!(sim["rig_file"], Value::Null, "the simulator has no rig file: {sim}");
+    assert!(sim.get("rig_file").is_none(), "the simulator has no rig file: {sim}");
 
     let description =
         json!({"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2});
