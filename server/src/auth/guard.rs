@@ -127,6 +127,17 @@ pub async fn transport_guard(State(state): State<AppState>, request: Request, ne
     next.run(request).await
 }
 
+/// The `Authorization: Bearer` token, if the header is there; a 401 if it is there but not that.
+pub fn bearer_token(headers: &HeaderMap) -> Result<Option<&str>, ApiError> {
+    let Some(authorization) = headers.get(header::AUTHORIZATION) else { return Ok(None) };
+    authorization
+        .to_str()
+        .ok()
+        .and_then(|v| v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")))
+        .map(|t| Some(t.trim()))
+        .ok_or_else(|| ApiError::Unauthorized("Authorization must be \"Bearer <token>\"".into()))
+}
+
 /// Who the request is from: a bearer token (a bad one is a 401 whatever else the request carries),
 /// else the session's user, else nobody.
 pub async fn principal_of(
@@ -134,13 +145,7 @@ pub async fn principal_of(
     headers: &HeaderMap,
     session: Option<&Session>,
 ) -> Result<Option<Principal>, ApiError> {
-    if let Some(authorization) = headers.get(header::AUTHORIZATION) {
-        let token = authorization
-            .to_str()
-            .ok()
-            .and_then(|v| v.strip_prefix("Bearer ").or_else(|| v.strip_prefix("bearer ")))
-            .map(str::trim)
-            .ok_or_else(|| ApiError::Unauthorized("Authorization must be \"Bearer <token>\"".into()))?;
+    if let Some(token) = bearer_token(headers)? {
         return state.accounts.token_principal(token).await.map(Some);
     }
     let Some(session) = session else { return Ok(None) };

@@ -26,7 +26,7 @@ use axum::body::Body;
 use axum::extract::ws::WebSocketUpgrade;
 use axum::extract::{ConnectInfo, Query, State};
 use axum::http::{HeaderMap, Method, Request, StatusCode, header};
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use rt_core::spec::ControllerSpec;
 use serde::Deserialize;
 use serde_json::{Value, json};
@@ -87,28 +87,11 @@ async fn connect(
     query: Result<Query<ConnectQuery>, axum::extract::rejection::QueryRejection>,
     headers: HeaderMap,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
-) -> Response {
-    match accept(endpoint, peer, query, headers, upgrade).await {
-        Ok(response) => response,
-        Err(e) => e.into_response(),
-    }
-}
-
-async fn accept(
-    endpoint: Arc<Endpoint>,
-    peer: SocketAddr,
-    query: Result<Query<ConnectQuery>, axum::extract::rejection::QueryRejection>,
-    headers: HeaderMap,
-    upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let Query(query) = query.map_err(|e| {
         ApiError::bad_request(format!("{}: the URL takes token, rig, replay, speed, from_s and loop", e.body_text()))
     })?;
-    let bearer = headers
-        .get(header::AUTHORIZATION)
-        .and_then(|v| v.to_str().ok())
-        .and_then(|v| v.strip_prefix("Bearer "))
-        .map(str::to_string);
+    let bearer = crate::auth::guard::bearer_token(&headers)?.map(str::to_string);
     let token = query.token.clone().or(bearer).ok_or_else(|| {
         ApiError::Unauthorized("connect with ?token=<API token> in the URL (muscle-lab token create)".into())
     })?;
@@ -117,7 +100,10 @@ async fn accept(
     let subprotocol = protocol::choose_subprotocol(offered).ok_or_else(|| {
         ApiError::bad_request(format!("offer the WebSocket subprotocol {}", protocol::SUBPROTOCOLS.join(" or ")))
     })?;
-    let upgrade = upgrade.map_err(|e| ApiError::bad_request(format!("a Foxglove WebSocket connection: {e}")))?;
+    let upgrade = upgrade.map_err(|e| ApiError::Rejected {
+        status: e.status(),
+        detail: format!("{}: this is the Foxglove WebSocket endpoint", e.body_text()),
+    })?;
     let seat = endpoint.state.viewers.take()?;
     let api = Api { router: endpoint.api.clone(), token, peer };
     let state = endpoint.state.clone();
