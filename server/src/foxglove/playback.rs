@@ -13,7 +13,7 @@ use futures_util::{SinkExt, StreamExt};
 use serde_json::{Value, json};
 
 use super::protocol::{self, ClientBinary, ClientOp, PlaybackStatus};
-use super::session::{EVENTS, LOG, SAMPLES, channels, on_subscription, send_on};
+use super::session::{EVENTS, LOG, SAMPLES, channels, feed_samples, on_subscription, send_on};
 use crate::AppState;
 use crate::archive::RunRecord;
 use crate::mcap_export;
@@ -81,16 +81,8 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                 }
                 let now_s = position_s + since.elapsed().as_secs_f64() * speed;
                 let Ok(samples) = cursor.until(now_s).await else { return };
-                let mut ok = true;
-                let mut buffer = Vec::new();
-                for sample in &samples {
-                    let payload = serde_json::to_vec(sample).unwrap_or_default();
-                    let log_time = start_ns + (sample.t_s * 1e9).round() as u64;
-                    for &(subscription, _) in subscriptions.iter().filter(|s| s.1 == SAMPLES) {
-                        protocol::message_data(&mut buffer, subscription, log_time, &payload);
-                        ok &= sink.feed(Message::Binary(std::mem::take(&mut buffer).into())).await.is_ok();
-                    }
-                }
+                let payloads: Vec<Vec<u8>> = samples.iter().map(|s| serde_json::to_vec(s).unwrap_or_default()).collect();
+                let mut ok = feed_samples(&mut sink, &subscriptions, start_ns, &samples, &payloads).await;
                 let now_ns = start_ns + (now_s.max(0.0) * 1e9) as u64;
                 while ok && next_event < events.len() && (events[next_event].0 <= now_ns || cursor.finished()) {
                     let (at, event) = &events[next_event];

@@ -195,13 +195,13 @@ impl ClientBinary {
 }
 
 /// A message on a subscription: opcode 1, subscription id, log time (ns since the Unix epoch), payload.
-pub fn message_data(out: &mut Vec<u8>, subscription: u32, log_time_ns: u64, payload: &[u8]) {
-    out.clear();
-    out.reserve(13 + payload.len());
+pub fn message_data(subscription: u32, log_time_ns: u64, payload: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(13 + payload.len());
     out.push(MESSAGE_DATA);
     out.extend_from_slice(&subscription.to_le_bytes());
     out.extend_from_slice(&log_time_ns.to_le_bytes());
     out.extend_from_slice(payload);
+    out
 }
 
 /// A service's answer: opcode 3, service id, call id, encoding, payload.
@@ -300,8 +300,7 @@ mod tests {
 
     #[test]
     fn message_data_is_opcode_subscription_time_payload() {
-        let mut out = Vec::new();
-        message_data(&mut out, 5, 0x0102_0304_0506_0708, b"{}");
+        let out = message_data(5, 0x0102_0304_0506_0708, b"{}");
         assert_eq!(out, [1, 5, 0, 0, 0, 8, 7, 6, 5, 4, 3, 2, 1, b'{', b'}']);
         let state = playback_state(PlaybackStatus::Ended, 10, 1.0, true, "");
         assert_eq!((state[0], state[1], state.len()), (5, 3, 19));

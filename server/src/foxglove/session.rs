@@ -21,6 +21,7 @@ use crate::AppState;
 use crate::auth::Principal;
 use crate::mcap_export;
 use crate::rigs::{LiveItem, RigHandle};
+use rt_core::experiment::Sample;
 
 /// Channel ids (the same on every connection).
 pub const SAMPLES: u32 = 1;
@@ -172,15 +173,13 @@ pub async fn live(socket: WebSocket, live: Live) {
     let (answers, mut answered) = mpsc::channel::<Vec<Message>>(64);
     let calls = Arc::new(tokio::sync::Semaphore::new(CALLS_IN_FLIGHT));
     let mut anchor: Option<Anchor> = None;
-    let mut buffer = Vec::new();
     let mut parameter_check = tokio::time::interval(Duration::from_millis(250));
     loop {
         tokio::select! {
             item = feed.recv() => {
                 let sent = match item {
                     Ok(LiveItem::Samples { run_id, samples, json }) => {
-                        let to: Vec<u32> = subscriptions.iter().filter(|s| s.1 == SAMPLES).map(|s| s.0).collect();
-                        if to.is_empty() || samples.is_empty() {
+                        if samples.is_empty() || !subscriptions.iter().any(|s| s.1 == SAMPLES) {
                             continue;
                         }
                         if anchor.as_ref().is_none_or(|a| a.run_id != run_id) {
@@ -196,18 +195,9 @@ pub async fn live(socket: WebSocket, live: Live) {
                             anchor = Some(Anchor { run_id, start_ns });
                         }
                         let start_ns = anchor.as_ref().map_or(0, |a| a.start_ns);
-                        let mut ok = true;
                         let encoded = crate::rigs::samples_json(&samples, &json);
-                        for (sample, payload) in samples.iter().zip(encoded) {
-                            let log_time = start_ns + (sample.t_s * 1e9).round() as u64;
-                            for &subscription in &to {
-                                protocol::message_data(&mut buffer, subscription, log_time, payload);
-                                if sink.feed(Message::Binary(std::mem::take(&mut buffer).into())).await.is_err() {
-                                    ok = false;
-                                }
-                            }
-                        }
-                        ok && sink.flush().await.is_ok()
+                        feed_samples(&mut sink, &subscriptions, start_ns, &samples, encoded).await
+                            && sink.flush().await.is_ok()
                     }
                     Ok(LiveItem::Status(status)) => {
                         let payload = status.to_string().into_bytes();
@@ -287,6 +277,17 @@ pub async fn live(socket: WebSocket, live: Live) {
     }
 }
 
+/// Queues `payload` (unflushed) on every subscription of `channel`; false when the socket is gone.
+async fn feed_on(sink: &mut Sink, subscriptions: &[(u32, u32)], channel: u32, log_time: u64, payload: &[u8]) -> bool {
+    for &(subscription, _) in subscriptions.iter().filter(|s| s.1 == channel) {
+        let frame = protocol::message_data(subscription, log_time, payload);
+        if sink.feed(Message::Binary(frame.into())).await.is_err() {
+            return false;
+        }
+    }
+    true
+}
+
 /// Sends `payload` to every subscription of `channel`; false when the socket is gone.
 pub async fn send_on(
     sink: &mut Sink,
@@ -295,10 +296,21 @@ pub async fn send_on(
     log_time: u64,
     payload: &[u8],
 ) -> bool {
-    let mut buffer = Vec::new();
-    for &(subscription, _) in subscriptions.iter().filter(|s| s.1 == channel) {
-        protocol::message_data(&mut buffer, subscription, log_time, payload);
-        if sink.send(Message::Binary(std::mem::take(&mut buffer).into())).await.is_err() {
+    feed_on(sink, subscriptions, channel, log_time, payload).await && sink.flush().await.is_ok()
+}
+
+/// Queues (unflushed) each sample, as its JSON `payloads`, on the samples channel's subscriptions,
+/// at log time `start_ns` + t: the MCAP export's times. Live and playback share it.
+pub async fn feed_samples(
+    sink: &mut Sink,
+    subscriptions: &[(u32, u32)],
+    start_ns: u64,
+    samples: &[Sample],
+    payloads: &[Vec<u8>],
+) -> bool {
+    for (sample, payload) in samples.iter().zip(payloads) {
+        let log_time = start_ns + (sample.t_s * 1e9).round() as u64;
+        if !feed_on(sink, subscriptions, SAMPLES, log_time, payload).await {
             return false;
         }
     }
