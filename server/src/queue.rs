@@ -616,12 +616,15 @@ pub async fn enqueue(
     if !(rest_s.is_finite() && (0.0..=600.0).contains(&rest_s)) {
         return Err(ApiError::invalid("rest_s must be 0..=600", Some("rest_s".into())));
     }
-    let pending: i64 =
-        sqlx::query("SELECT COUNT(*) FROM queue_items WHERE rig = ? AND status IN ('queued', 'running')")
-            .bind(rig)
-            .fetch_one(&state.archive.pool)
-            .await?
-            .get(0);
+    // What waits already: items, and the experiments they have still to launch.
+    let row = sqlx::query(
+        "SELECT COUNT(*), COALESCE(SUM(json_array_length(experiments) - next_index), 0) FROM queue_items
+         WHERE rig = ? AND status IN ('queued', 'running')",
+    )
+    .bind(rig)
+    .fetch_one(&state.archive.pool)
+    .await?;
+    let (pending, waiting): (i64, i64) = (row.get(0), row.get(1));
     if pending >= MAX_PENDING_ITEMS {
         return Err(ApiError::TooBusy {
             detail: format!("rig {rig}'s queue holds {pending} items, the most it takes"),
@@ -629,14 +632,6 @@ pub async fn enqueue(
         });
     }
     let experiments = expand_item(state, rig, item).await?;
-    let waiting: i64 = sqlx::query(
-        "SELECT COALESCE(SUM(json_array_length(experiments) - next_index), 0) FROM queue_items
-         WHERE rig = ? AND status IN ('queued', 'running')",
-    )
-    .bind(rig)
-    .fetch_one(&state.archive.pool)
-    .await?
-    .get(0);
     if waiting + experiments.len() as i64 > MAX_PENDING_EXPERIMENTS {
         return Err(ApiError::TooBusy {
             detail: format!(
