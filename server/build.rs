@@ -1,8 +1,8 @@
 //! Build script: installs the browser libraries pinned by `web/package-lock.json` (`npm ci`) when
-//! they are missing or older than the lockfile, and copies the files the pages load into `OUT_DIR`,
-//! where `pages` embeds them. So `cargo run` is all a fresh machine needs, and the binary serves
-//! the exact versions of the lockfile. Also rebuilds when a migration is added, so `sqlx::migrate!`
-//! embeds it.
+//! they are missing or older than the lockfile, and copies the files the pages load into
+//! `OUT_DIR/vendor`, where `assets` embeds them beside `web/static`. So `cargo run` is all a fresh
+//! machine needs, and the binary serves the exact versions of the lockfile. Also rebuilds when a
+//! migration or a file of `web/static` is added, so `sqlx::migrate!` and `rust-embed` embed it.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -21,7 +21,11 @@ fn main() {
     if !installed.exists() || modified(&installed) < modified(&lockfile) || missing_any(&web) {
         npm_ci(&web);
     }
-    let out = PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets it"));
+    println!("cargo:rerun-if-changed=../web/static");
+    let out = PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets it")).join("vendor");
+    if let Err(e) = std::fs::create_dir_all(&out) {
+        panic!("cannot create {}: {e}", out.display());
+    }
     for (from, to) in VENDORED {
         let from = web.join("node_modules").join(from);
         println!("cargo:rerun-if-changed={}", from.display());

@@ -15,7 +15,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "rt-core", version, about = "Muscle Lab real-time core: simulator, controllers and loop analysis")]
+#[command(name = "rt-core", version = crate::build_info::LONG_VERSION, about = "Muscle Lab real-time core: simulator, controllers and loop analysis")]
 struct Cli {
     #[command(subcommand)]
     command: Command,

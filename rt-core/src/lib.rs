@@ -9,6 +9,7 @@
 //! Start at [`runner::simulate`] for a whole run, or [`experiment::Experiment::tick`] for one tick.
 
 pub mod analysis;
+pub mod build_info;
 pub mod cli;
 pub mod client;
 pub mod controller;

@@ -205,6 +205,14 @@ pub struct RigDescription {
     /// Empty for the simulator, whose plant is the preset's. Older cores do not send it.
     #[serde(default)]
     pub identified: crate::spec::IdentifiedParameters,
+    /// The core's build, `0.1.0 (commit …)` ([`crate::build_info::LONG_VERSION`]); older cores do
+    /// not send it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub core_version: Option<String>,
+    /// The SHA-256 of the rig file the core drives (hex), so a run says exactly which file; none
+    /// for the simulator.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rig_file_sha256: Option<String>,
 }
 
 /// Why [`RigDescription::check_start`] refused a description; the same refusal an `error` reply

@@ -272,6 +272,8 @@ pub struct RigConfig {
     pub max_pressure_psi: f64,
     pub calibration: Calibration,
     pub daq: DaqSection,
+    /// The SHA-256 of the file's text (hex), which the core announces and every run records.
+    pub file_sha256: String,
 }
 
 impl RigConfig {
@@ -308,7 +310,9 @@ fn ordered(key: &str, [lo, hi]: [f64; 2]) -> Result<(f64, f64), RigFileError> {
 /// Parses and validates a rig file's text.
 pub fn parse(text: &str) -> Result<RigConfig, RigFileError> {
     let file: RigFile = toml::from_str(text).map_err(|e| RigFileError::Toml(e.to_string()))?;
-    file.validate()
+    let mut config = file.validate()?;
+    config.file_sha256 = crate::build_info::sha256_hex(text.as_bytes());
+    Ok(config)
 }
 
 impl RigFile {
@@ -515,6 +519,8 @@ impl RigFile {
                 safe: PressureCommand { p1_pa: safe[0], p2_pa: safe[1] },
             },
             daq: self.daq.clone(),
+            // `parse` has the text; a config validated from a `RigFile` value alone has none.
+            file_sha256: String::new(),
         })
     }
 }

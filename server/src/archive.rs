@@ -131,6 +131,9 @@ pub struct NewRun<'a> {
     pub launched_by: Option<&'a str>,
     /// The queue item it was launched for.
     pub queue_item: Option<i64>,
+    /// The core's build and its rig file's SHA-256, from the core's hello (realtime runs).
+    pub core_version: Option<&'a str>,
+    pub rig_file_sha256: Option<&'a str>,
 }
 
 /// A run as the API shows it.
@@ -149,7 +152,16 @@ pub struct RunRecord {
     pub spec: serde_json::Value,
     pub controller_kind: Option<String>,
     pub reference_kind: String,
+    /// The server's version (`0.1.0`) ...
     pub software_version: String,
+    /// ... and the git commit it was built from (`unknown` if built outside a checkout; null for
+    /// runs archived before 0.1.0 recorded it).
+    pub git_commit: Option<String>,
+    /// The build of the core that ran it, `0.1.0 (commit …)` (realtime runs; for a simulated run,
+    /// the server's own).
+    pub core_version: Option<String>,
+    /// The SHA-256 (hex) of the rig file the core drove (hardware rigs; null for the simulator).
+    pub rig_file_sha256: Option<String>,
     pub rate_hz: f64,
     pub created_at: String,
     pub started_at: Option<String>,
@@ -245,8 +257,9 @@ impl Archive {
         let started = (run.status == RunStatus::Running).then(|| now.clone());
         let row = sqlx::query(
             "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
-                               rate_hz, created_at, started_at, status, batch_id, launched_by, queue_item)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                               rate_hz, created_at, started_at, status, batch_id, launched_by, queue_item,
+                               git_commit, core_version, rig_file_sha256)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
         )
         .bind(run.rig)
         .bind(run.muscle)
@@ -254,7 +267,7 @@ impl Archive {
         .bind(run.spec.to_string())
         .bind(run.controller_kind)
         .bind(run.reference_kind)
-        .bind(env!("CARGO_PKG_VERSION"))
+        .bind(rt_core::build_info::VERSION)
         .bind(run.rate_hz)
         .bind(&now)
         .bind(started)
@@ -262,6 +275,9 @@ impl Archive {
         .bind(run.batch_id)
         .bind(run.launched_by)
         .bind(run.queue_item)
+        .bind(rt_core::build_info::GIT_COMMIT)
+        .bind(run.core_version.unwrap_or(rt_core::build_info::LONG_VERSION))
+        .bind(run.rig_file_sha256)
         .fetch_one(&self.pool)
         .await?;
         row.try_get(0)
@@ -547,7 +563,7 @@ pub struct BatchSummary {
 
 const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, end_detail, spec, controller_kind, reference_kind, \
     (SELECT COUNT(*) FROM events e WHERE e.run_id = runs.id AND e.kind = 'gains_applied') AS gain_changes, \
-    software_version, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id, launched_by";
+    software_version, git_commit, core_version, rig_file_sha256, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id, launched_by";
 
 fn json_column(row: &sqlx::sqlite::SqliteRow, name: &str) -> serde_json::Value {
     row.get::<Option<String>, _>(name)
@@ -570,6 +586,9 @@ fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
         controller_kind: row.get("controller_kind"),
         reference_kind: row.get("reference_kind"),
         software_version: row.get("software_version"),
+        git_commit: row.get("git_commit"),
+        core_version: row.get("core_version"),
+        rig_file_sha256: row.get("rig_file_sha256"),
         rate_hz: row.get("rate_hz"),
         created_at: row.get("created_at"),
         started_at: row.get("started_at"),

@@ -6,6 +6,7 @@
 
 pub mod api;
 pub mod archive;
+pub mod assets;
 pub mod auth;
 pub mod download;
 pub mod error;
@@ -103,6 +104,9 @@ pub struct Config {
     pub tls: Option<axum_server::tls_rustls::RustlsConfig>,
     /// Silence after which a rig's lease lapses.
     pub lease_timeout: std::time::Duration,
+    /// The core the supervised rigs run (`--core-bin`): none for this executable's own
+    /// (`muscle-lab rt-core serve`), so an installed `muscle-lab` needs nothing beside it.
+    pub core_bin: Option<PathBuf>,
 }
 
 /// Reads a PEM certificate chain and private key for HTTPS.
@@ -157,7 +161,7 @@ pub fn api() -> OpenApiRouter<AppState> {
 /// The router: pages, static assets and the API, behind the guards of `auth::guard` (Host and
 /// Origin on everything, sign-in on pages, the access policy and audit log on the API) and the
 /// session cookie (HttpOnly, SameSite=Strict, Secure under TLS; sessions in the archive's SQLite).
-pub fn app(state: AppState, static_dir: PathBuf) -> Router {
+pub fn app(state: AppState) -> Router {
     use axum::middleware::from_fn_with_state;
     let (api, _document) = api().split_for_parts();
     let sessions = tower_sessions::SessionManagerLayer::new(auth::session_store(&state.archive.pool))
@@ -167,7 +171,7 @@ pub fn app(state: AppState, static_dir: PathBuf) -> Router {
         .with_secure(state.security.tls)
         .with_expiry(tower_sessions::Expiry::OnInactivity(time::Duration::hours(12)));
     Router::new()
-        .merge(pages::router(static_dir).route_layer(from_fn_with_state(state.clone(), auth::guard::page_guard)))
+        .merge(pages::router().route_layer(from_fn_with_state(state.clone(), auth::guard::page_guard)))
         .merge(api.route_layer(from_fn_with_state(state.clone(), auth::guard::access_guard)))
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(sessions)
@@ -194,12 +198,25 @@ pub async fn run(
         let socket = config.data_dir.join("sim.sock");
         rigs.insert(
             "sim".to_string(),
-            RigHandle::new("sim".into(), RigSource::Supervised { socket, muscle: "rub-125".into(), rig_file: None }),
+            RigHandle::new(
+                "sim".into(),
+                RigSource::Supervised {
+                    socket,
+                    muscle: "rub-125".into(),
+                    rig_file: None,
+                    core_bin: config.core_bin.clone(),
+                },
+            ),
         );
     }
     for (name, muscle, path) in &config.rig_files {
         let socket = config.data_dir.join(format!("rig-{name}.sock"));
-        let source = RigSource::Supervised { socket, muscle: muscle.clone(), rig_file: Some(path.clone()) };
+        let source = RigSource::Supervised {
+            socket,
+            muscle: muscle.clone(),
+            rig_file: Some(path.clone()),
+            core_bin: config.core_bin.clone(),
+        };
         rigs.insert(name.clone(), RigHandle::new(name.clone(), source));
     }
     for (name, endpoint) in &config.remote_rigs {
@@ -226,9 +243,8 @@ pub async fn run(
         print_line(&serde_json::json!({"sign_in_url": url, "user": "admin"}).to_string());
         tracing::info!("first start: sign in as admin at {url} (one-time link, valid 24 h)");
     }
-    let static_dir = static_dir();
     tracing::info!("listening on {base}");
-    let router = app(state.clone(), static_dir);
+    let router = app(state.clone());
     if let Some(listener) = foxglove {
         let (state, router, tls) = (state.clone(), router.clone(), config.tls.clone());
         tokio::spawn(async move {
@@ -264,9 +280,4 @@ pub fn print_line(line: &str) {
     use std::io::Write;
     let mut out = std::io::stdout().lock();
     let _ = writeln!(out, "{line}").and_then(|()| out.flush());
-}
-
-/// The `web/static` folder of the source tree the binary was built from.
-pub fn static_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../web/static")
 }

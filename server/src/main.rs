@@ -14,7 +14,7 @@ use muscle_lab::auth::{Accounts, Role, audit};
 use muscle_lab::print_line;
 
 #[derive(Parser)]
-#[command(name = "muscle-lab", version, about = "Muscle Lab console server")]
+#[command(name = "muscle-lab", version = rt_core::build_info::LONG_VERSION, about = "Muscle Lab console server")]
 struct Cli {
     /// Address to listen on. Anything but a loopback address needs TLS (or --insecure-http).
     #[arg(long, default_value = "127.0.0.1:8080")]
@@ -65,6 +65,11 @@ struct Cli {
     /// Seconds of silence after which a rig's lease lapses.
     #[arg(long, default_value_t = 30.0)]
     lease_timeout_s: f64,
+    /// The `rt-core` executable to run the supervised rigs' cores with (a path, or a name looked up
+    /// on PATH), e.g. one built with the comedi backend. Without it the server runs the core built
+    /// into itself (`muscle-lab rt-core serve`), so it needs nothing beside it.
+    #[arg(long, value_name = "PATH")]
+    core_bin: Option<PathBuf>,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -144,6 +149,24 @@ fn main() -> ExitCode {
     }
 }
 
+/// `--core-bin`: refused at start unless it runs and says it is an `rt-core` of the same version,
+/// so a wrong path is one clear error here rather than a rig that keeps failing to start.
+fn check_core_bin(bin: &std::path::Path) -> anyhow::Result<PathBuf> {
+    let out = std::process::Command::new(bin)
+        .arg("--version")
+        .output()
+        .with_context(|| format!("--core-bin {}: cannot run it", bin.display()))?;
+    let said = String::from_utf8_lossy(&out.stdout);
+    let expected = format!("rt-core {}", rt_core::build_info::VERSION);
+    anyhow::ensure!(
+        out.status.success() && said.starts_with(&expected),
+        "--core-bin {}: expected an `{expected} …`, it says {:?}",
+        bin.display(),
+        said.lines().next().unwrap_or_default()
+    );
+    Ok(bin.to_path_buf())
+}
+
 async fn serve(cli: Cli) -> anyhow::Result<()> {
     let mut remote_rigs = Vec::new();
     for rig in &cli.rigs {
@@ -193,6 +216,10 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         "refusing to serve plain HTTP on {address}, which is not a loopback address: give --tls-cert and \
          --tls-key, or --insecure-http to accept the risk"
     );
+    let core_bin = match &cli.core_bin {
+        Some(bin) => Some(check_core_bin(bin)?),
+        None => None,
+    };
     let config = muscle_lab::Config {
         data_dir: cli.data_dir,
         remote_rigs,
@@ -201,6 +228,7 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         public_urls: cli.public_urls,
         tls,
         lease_timeout: std::time::Duration::from_secs_f64(cli.lease_timeout_s),
+        core_bin,
     };
     let foxglove = match &cli.foxglove {
         Some(bind) => {

@@ -148,6 +148,9 @@ pub fn write_run(
             ("mode", run.mode.clone()),
             ("status", serde_json::to_value(run.status)?.as_str().unwrap_or_default().to_string()),
             ("software_version", run.software_version.clone()),
+            ("git_commit", run.git_commit.clone().unwrap_or_default()),
+            ("core_version", run.core_version.clone().unwrap_or_default()),
+            ("rig_file_sha256", run.rig_file_sha256.clone().unwrap_or_default()),
         ],
     ))?;
     writer.write_metadata(&metadata(

@@ -1,15 +1,13 @@
-//! The browser console's pages: askama templates from `web/templates`, the console's own static
-//! files from `web/static`, and the npm libraries of `web/package-lock.json` that `build.rs` embeds.
+//! The browser console's pages: askama templates from `web/templates`, compiled in, and the routes
+//! of the console's embedded files (`crate::assets`).
 //!
 //! Pages carry only what the server knows cheaply (rig names, a run id); the scripts in
 //! `web/static/js` fetch the rest from the REST API and the live WebSocket, as any client would.
 
-use std::path::PathBuf;
-
 use askama::Template;
 use axum::Router;
 use axum::extract::{Query, State};
-use axum::http::{StatusCode, header};
+use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::get;
 use serde::Deserialize;
@@ -286,22 +284,8 @@ fn not_found(who: Who, detail: String) -> Response {
     response
 }
 
-/// An npm library file embedded at build time, cached by browsers for a day (it changes only with
-/// the lockfile, and then with the server's version).
-fn vendored(content_type: &'static str, body: &'static [u8]) -> Response {
-    ([(header::CONTENT_TYPE, content_type), (header::CACHE_CONTROL, "public, max-age=86400")], body).into_response()
-}
-
-async fn uplot_js() -> Response {
-    vendored("text/javascript", include_bytes!(concat!(env!("OUT_DIR"), "/uplot.iife.min.js")))
-}
-
-async fn uplot_css() -> Response {
-    vendored("text/css", include_bytes!(concat!(env!("OUT_DIR"), "/uplot.min.css")))
-}
-
-/// The pages, `/static` and `/vendor`.
-pub fn router(static_dir: PathBuf) -> Router<AppState> {
+/// The pages and the console's embedded files (`assets`).
+pub fn router() -> Router<AppState> {
     Router::new()
         .route("/", get(console))
         .route("/runs", get(runs))
@@ -314,8 +298,8 @@ pub fn router(static_dir: PathBuf) -> Router<AppState> {
         .route("/audit", get(audit))
         .route("/login", get(login))
         .route("/sign-in", get(sign_in_link))
-        .route("/vendor/uplot.iife.min.js", get(uplot_js))
-        .route("/vendor/uplot.min.css", get(uplot_css))
-        .nest_service("/static", tower_http::services::ServeDir::new(static_dir))
+        .route("/assets/{bundle}/{*path}", get(crate::assets::hashed))
+        .route("/static/{*path}", get(crate::assets::unhashed_static))
+        .route("/vendor/{*path}", get(crate::assets::unhashed_vendor))
         .fallback(|who: Who| async { not_found(who, "There is no such page here.".to_string()) })
 }

@@ -846,6 +846,8 @@ mod tests {
             batch_id: None,
             launched_by: Some("tech"),
             queue_item: Some(item),
+            core_version: None,
+            rig_file_sha256: None,
         };
         archive.create_run(run).await.expect("a run");
         item

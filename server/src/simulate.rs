@@ -44,6 +44,8 @@ pub async fn create(
             batch_id,
             launched_by: Some(launched_by),
             queue_item: None,
+            core_version: None,
+            rig_file_sha256: None,
         })
         .await?)
 }

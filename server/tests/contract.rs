@@ -32,7 +32,7 @@ impl TestApp {
         let state = AppState::new(archive, rigs, 1, limits, security, std::time::Duration::from_secs(30));
         let (_, token) =
             state.accounts.create_token("contract", Role::Admin, None, None).await.expect("an admin token");
-        TestApp { router: app(state, muscle_lab::static_dir()), token, _dir: dir }
+        TestApp { router: app(state), token, _dir: dir }
     }
 
     /// The status, content type and JSON body (Null if none) of one request.

@@ -68,7 +68,12 @@ fn spawn_listening(mut command: Command) -> (std::process::Child, serde_json::Va
 /// Creates an API token in `data_dir` with the real command line (`muscle-lab token create`) and
 /// returns its secret.
 pub fn create_token(data_dir: &Path, name: &str, role: &str) -> String {
-    let output = Command::new(binary("muscle-lab"))
+    create_token_with(&binary("muscle-lab"), data_dir, name, role)
+}
+
+/// [`create_token`] with a given `muscle-lab` executable (an installed one).
+pub fn create_token_with(muscle_lab: &Path, data_dir: &Path, name: &str, role: &str) -> String {
+    let output = Command::new(muscle_lab)
         .arg("--data-dir")
         .arg(data_dir)
         .args(["token", "create", "--name", name, "--role", role])
@@ -185,6 +190,13 @@ impl Server {
         let token = create_token(data_dir, "tests-admin", "admin");
         let mut command = Command::new(binary("muscle-lab"));
         command.args(["--bind", addr, "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");
+        Server::from_command(command, data_dir, token)
+    }
+
+    /// Starts a server from `command`, a whole `muscle-lab … --bind … --data-dir DATA_DIR` command
+    /// line (an installed binary, or one run in another mount namespace), whose admin token is
+    /// `token`.
+    pub fn from_command(command: Command, data_dir: &Path, token: String) -> Server {
         let (child, listening, lines) = spawn_listening(command);
         let addr = listening["listening"].as_str().expect("an address").to_string();
         let foxglove = listening["foxglove"].as_str().map(str::to_string);

@@ -91,9 +91,14 @@ fn every_console_script_says_what_it_is_for_and_every_loaded_one_exists() {
     assert!(scripts.len() >= 8, "{scripts:?}");
     for entry in std::fs::read_dir(workspace_root().join("web/templates")).unwrap() {
         let text = std::fs::read_to_string(entry.unwrap().path()).unwrap();
-        for (i, _) in text.match_indices("src=\"/static/js/") {
-            let name = text[i + 16..].split('"').next().unwrap();
-            assert!(scripts.iter().any(|s| s == name), "a template loads missing /static/js/{name}");
+        // Pages load the embedded bundle (`muscle_lab::assets`), never a path of the build tree.
+        assert!(!text.contains("\"/static/") && !text.contains("\"/vendor/"), "a template loads an unhashed path");
+        const PREFIX: &str = "src=\"{{ crate::assets::base() }}/js/";
+        for (i, _) in text.match_indices(PREFIX) {
+            let name = text[i + PREFIX.len()..].split('"').next().unwrap();
+            assert!(scripts.iter().any(|s| s == name), "a template loads missing js/{name}");
         }
+        let loads = text.match_indices(PREFIX).count();
+        assert!(loads > 0 || !text.contains("<script type=\"module\""), "a template loads a script another way");
     }
 }

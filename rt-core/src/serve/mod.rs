@@ -85,6 +85,8 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
         max_pressure_psi: preset.default_max_pressure_psi(),
         basic_pressure_psi: preset.assumptions.basic_pressure_psi,
         identified: Default::default(),
+        core_version: Some(crate::build_info::LONG_VERSION.into()),
+        rig_file_sha256: None,
     }
 }
 
@@ -102,6 +104,8 @@ pub fn describe_hardware(config: &RigConfig) -> RigDescription {
             0.5 * (config.calibration.safe.p1_pa + config.calibration.safe.p2_pa),
         ),
         identified: config.identified,
+        core_version: Some(crate::build_info::LONG_VERSION.into()),
+        rig_file_sha256: Some(config.file_sha256.clone()),
     }
 }
 

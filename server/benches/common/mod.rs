@@ -96,6 +96,8 @@ pub async fn record_run(archive: &muscle_lab::archive::Archive, spec: &serde_jso
             batch_id: None,
             launched_by: None,
             queue_item: None,
+            core_version: None,
+            rig_file_sha256: None,
         })
         .await
         .expect("a run is recorded")

@@ -320,7 +320,11 @@ fn with_principal(mut request: Request, principal: Option<Principal>) -> Request
 
 /// The pages a visitor may see before signing in.
 fn page_is_public(path: &str) -> bool {
-    path == "/login" || path == "/sign-in" || path.starts_with("/static/") || path.starts_with("/vendor/")
+    path == "/login"
+        || path == "/sign-in"
+        || path.starts_with("/assets/")
+        || path.starts_with("/static/")
+        || path.starts_with("/vendor/")
 }
 
 /// Sends a visitor who is not signed in to `/login?next=…`; puts the principal in the request for

@@ -60,8 +60,9 @@ pub fn samples_json<'a>(samples: &[Sample], json: &'a std::sync::OnceLock<Vec<Ve
 #[derive(Debug, Clone)]
 pub enum RigSource {
     /// A child `rt-core serve` this server starts and restarts: the simulated rig, or with
-    /// `rig_file` the hardware rig that file describes (`--rig-file FILE`).
-    Supervised { socket: PathBuf, muscle: String, rig_file: Option<PathBuf> },
+    /// `rig_file` the hardware rig that file describes (`--rig-file FILE`). The core is this very
+    /// executable (`muscle-lab rt-core serve …`) unless `core_bin` names another (`--core-bin`).
+    Supervised { socket: PathBuf, muscle: String, rig_file: Option<PathBuf>, core_bin: Option<PathBuf> },
     /// A core running elsewhere (`--rig NAME=tcp://HOST:PORT`).
     Remote { endpoint: String },
 }
@@ -305,6 +306,8 @@ impl RigHandle {
                 batch_id,
                 launched_by: Some(launched_by),
                 queue_item,
+                core_version: state.description.as_ref().and_then(|d| d.core_version.as_deref()),
+                rig_file_sha256: state.description.as_ref().and_then(|d| d.rig_file_sha256.as_deref()),
             })
             .await?;
         // The check that cleared the launch, recorded before the core starts (the end of the run

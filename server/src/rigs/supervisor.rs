@@ -62,8 +62,8 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive, secret: CoreSecret
         let mut child = None;
         let endpoint = match &rig.source {
             RigSource::Remote { endpoint } => endpoint.clone(),
-            RigSource::Supervised { socket, muscle, rig_file } => {
-                match spawn_core(&rig.name, socket, muscle, rig_file, &secret).await {
+            RigSource::Supervised { socket, muscle, rig_file, core_bin } => {
+                match spawn_core(&rig.name, socket, muscle, rig_file, core_bin, &secret).await {
                     Ok(c) => {
                         rig.state.lock().await.core_pid = c.id();
                         child = Some(c);
@@ -111,12 +111,19 @@ async fn spawn_core(
     socket: &PathBuf,
     muscle: &str,
     rig_file: &Option<PathBuf>,
+    core_bin: &Option<PathBuf>,
     secret: &CoreSecret,
 ) -> anyhow::Result<tokio::process::Child> {
-    let exe = std::env::current_exe()?;
-    let mut command = tokio::process::Command::new(exe);
+    let mut command = match core_bin {
+        Some(bin) => tokio::process::Command::new(bin),
+        None => {
+            let mut own = tokio::process::Command::new(std::env::current_exe()?);
+            own.arg("rt-core");
+            own
+        }
+    };
     command
-        .args(["rt-core", "serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
+        .args(["serve", "--name", name, "--muscle", muscle, "--parent-pid", &std::process::id().to_string()])
         .arg("--socket")
         .arg(socket)
         .arg("--token-file")

@@ -27,10 +27,12 @@ function describe(run) {
     ['Samples', run.sample_count],
     ['Created', new Date(run.created_at).toLocaleString()],
     ['Ended', run.ended_at ? `${new Date(run.ended_at).toLocaleString()} (${run.end_reason || run.status})` : '–'],
-    ['Software', run.software_version],
+    ['Software', run.git_commit ? `${run.software_version} (commit ${run.git_commit.slice(0, 12)})` : run.software_version],
     ['Launched by', run.launched_by || '–'],
   ];
   if (run.batch_id) rows.push(['Batch', el('a', { href: `/batches?id=${run.batch_id}` }, `batch ${run.batch_id}`)]);
+  if (run.core_version && run.mode === 'realtime') rows.push(['Core', run.core_version]);
+  if (run.rig_file_sha256) rows.push(['Rig file', `SHA-256 ${run.rig_file_sha256}`]);
   if (spec.plant) rows.push(['Plant', JSON.stringify(spec.plant)]);
   $('#run-description').replaceChildren(...rows.flatMap(([k, v]) => [el('dt', {}, k), el('dd', {}, v)]));
   $('#run-spec').textContent = JSON.stringify(spec, null, 2);
