@@ -68,7 +68,8 @@ impl TripReason {
     }
 }
 
-/// A latched trip: the reason, when, and the measured value against its limit (SI).
+/// A latched trip: the reason, when, and the measured value against its limit (SI). A watchdog
+/// trip's value is how long the heartbeats had been silent, and its limit the watchdog, seconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Trip {
     pub reason: TripReason,
@@ -110,9 +111,14 @@ impl std::fmt::Display for Trip {
             TripReason::RigFault => write!(f, "rig I/O fault at t = {:.4} s", self.t_s),
             TripReason::DaqError => write!(f, "DAQ read or write failed at t = {:.4} s", self.t_s),
             TripReason::Estop => write!(f, "emergency stop at t = {:.4} s", self.t_s),
-            TripReason::Watchdog => {
-                write!(f, "heartbeats stopped; watchdog at t = {:.4} s", self.t_s)
-            }
+            TripReason::Watchdog if self.limit > 0.0 => write!(
+                f,
+                "no heartbeat from the controlling client for {:.0} ms (watchdog {:.0} ms) at t = {:.4} s",
+                self.value * 1e3,
+                self.limit * 1e3,
+                self.t_s
+            ),
+            TripReason::Watchdog => write!(f, "heartbeats stopped; watchdog at t = {:.4} s", self.t_s),
         }
     }
 }

@@ -9,9 +9,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use rt_core::client::Client;
-use rt_core::experiment::{Sample, TripReason};
+use rt_core::experiment::{Experiment, Sample, TripReason};
 use rt_core::muscle::ENCODER_COUNT_RAD;
+use rt_core::plant::{PlantConfig, SimRig};
 use rt_core::protocol::{ClientMessage, CoreEvent, CoreMessage, EndReason};
+use rt_core::rig::Rig;
+use rt_core::spec::ExperimentConfig;
 use rt_core::spec::ExperimentSpec;
 
 const EXAMPLE: &str = include_str!("../../examples/rigs/virtual-rub-125.toml");
@@ -159,39 +162,51 @@ fn settle() {
     std::thread::sleep(Duration::from_millis(200));
 }
 
+/// Ticks `experiment` on `rig` to its end, one period at a time (the loop's tick, in lockstep).
+fn run_in_lockstep<R: Rig>(rig: &mut R, config: &ExperimentConfig) -> Vec<Sample> {
+    let mut experiment = Experiment::new(config);
+    let mut samples = Vec::new();
+    loop {
+        let outcome = experiment.tick(rig);
+        samples.push(outcome.sample);
+        rig.advance(1.0 / config.rate_hz);
+        if outcome.ended.is_some() {
+            return samples;
+        }
+    }
+}
+
+/// The hardware path (channel map, calibration, the converters' codes and counts, the safe outputs)
+/// against the simulated rig, in lockstep: both are ticked by the same experiment code one period
+/// at a time, so the comparison is of the program, whatever the host's load. (How the two loops
+/// keep time when served is a benchmark: `rt-core bench-loop --rig-file FILE`.)
 #[test]
 fn a_step_on_the_virtual_board_agrees_with_the_simulated_rig_within_one_encoder_count() {
     let dir = tempfile::tempdir().unwrap();
     let (rig, _) = rig_file(dir.path(), "");
-    // The simulated rig catches up after an overrun (no simulated period is lost), so its run is the
-    // reference whatever the load.
-    let sim = Core::start(dir.path(), "sim", &[]);
-    let sim_run = follow(&mut sim.client(), step(1.0), |_| true, |_, _| {});
-    assert_eq!(sim_run.ended.map(|e| (e.0, e.1)), Some((EndReason::Completed, 1000)));
-    // The board skips an overrun's missed periods while its world runs on, so a run with an overrun
-    // is another experiment: under load, try again a few times.
-    let mut attempts = 0;
-    let board_run = loop {
-        attempts += 1;
-        let board = Core::start(dir.path(), "board", &["--rig-file", rig.to_str().unwrap()]);
-        let run = follow(&mut board.client(), step(1.0), |_| true, |_, _| {});
-        let (reason, samples, _, overruns) = run.ended.unwrap();
-        assert_eq!((reason, samples), (EndReason::Completed, 1000));
-        assert_eq!(run.samples.len(), 1000, "every sample");
-        if overruns == 0 {
-            break run;
-        }
-        eprintln!("attempt {attempts}: {overruns} overrun(s) on the board's loop");
-        assert!(attempts < 8, "the board's loop overran in every one of {attempts} attempts");
-    };
+    let rig_config = rt_core::rigfile::parse(&std::fs::read_to_string(&rig).unwrap()).unwrap();
+    // Each core's own start rule turns the description into its configuration, as when served.
+    let board_description = rt_core::serve::describe_hardware(&rig_config);
+    let sim_description =
+        rt_core::serve::describe_sim("sim", rig_config.muscle, rig_config.rate_hz, rig_config.watchdog_s);
+    let board_config = board_description.check_start(&step(1.0)).expect("the board takes the step");
+    let sim_config = sim_description.check_start(&step(1.0)).expect("the simulator takes the step");
+
+    let mut board = rt_core::daq::open(&rig_config, dir.path()).expect("the virtual board opens");
+    let mut sim = SimRig::new(PlantConfig::from_preset(rig_config.muscle.preset()));
+    let board_run = run_in_lockstep(&mut board, &board_config);
+    let sim_run = run_in_lockstep(&mut sim, &sim_config);
+    assert_eq!((board_run.len(), sim_run.len()), (1000, 1000), "every sample of a 1 s step at 1 kHz");
+
     let mut worst = 0.0f64;
-    for (s, b) in sim_run.samples.iter().zip(&board_run.samples) {
+    for (s, b) in sim_run.iter().zip(&board_run) {
+        assert_eq!(s.seq, b.seq);
         worst = worst.max((s.theta_rad - b.theta_rad).abs());
     }
     eprintln!("worst θ difference: {worst:e} rad ({:.3} encoder counts)", worst / ENCODER_COUNT_RAD);
     assert!(worst <= ENCODER_COUNT_RAD + 1e-12, "worst θ difference {worst} rad");
     // The step did move the link (5° is 87 counts).
-    let last = board_run.samples.last().unwrap();
+    let last = board_run.last().unwrap();
     assert!((last.theta_rad.to_degrees() - 5.0).abs() < 1.0, "{}", last.theta_rad.to_degrees());
 }
 

@@ -325,6 +325,27 @@ impl Server {
         self.wait_for_run(client, id, timeout).await
     }
 
+    /// How run `run` ended, in words, for an assertion's message: its status and end, and when the
+    /// core's watchdog ended it, which side went silent and for how long (from its events), so a
+    /// test that fails on a busy machine says why.
+    pub async fn explain(&self, client: &reqwest::Client, run: &serde_json::Value) -> String {
+        let Some(id) = run["id"].as_i64().or(run["run_id"].as_i64()) else { return format!("{run}") };
+        let run = self.get_json(client, &format!("/api/v1/runs/{id}")).await;
+        let ended = run["events"].as_array().and_then(|events| {
+            events.iter().find(|e| e["kind"] == "experiment_ended").map(|e| {
+                let silent = e["silent_side"].as_str().map(|s| format!(", silent side {s}: {}", e["detail"]));
+                format!("core's end: {} {}{}", e["reason"], e["trip"], silent.unwrap_or_default())
+            })
+        });
+        format!(
+            "run {id} is {} (end {}, {}){}",
+            run["status"],
+            run["end_reason"],
+            run["end_detail"],
+            ended.map(|e| format!("; {e}")).unwrap_or_default()
+        )
+    }
+
     /// Waits until the simulated rig `sim` is connected and its loop reports ticks.
     pub async fn wait_for_rig(&self, client: &reqwest::Client) -> serde_json::Value {
         self.poll(client, "/api/v1/rigs/sim", std::time::Duration::from_secs(20), |rig| {

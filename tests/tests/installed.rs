@@ -189,3 +189,58 @@ async fn core_bin_runs_the_rigs_with_an_rt_core_found_on_path_and_refuses_a_wron
     assert_eq!(exe.file_name().unwrap(), "rt-core", "{}", exe.display());
     assert!(rig["rig"]["core_version"].as_str().unwrap().starts_with(env!("CARGO_PKG_VERSION")), "{rig}");
 }
+
+/// Every `--flag` of a command line, for checking it against `muscle-lab --help`.
+fn flags(line: &str) -> Vec<String> {
+    line.split(|c: char| c.is_whitespace() || c == '"' || c == ',' || c == '[' || c == ']')
+        .filter(|w| w.starts_with("--"))
+        .map(|w| w.split('=').next().unwrap_or(w).to_string())
+        .collect()
+}
+
+#[test]
+fn the_service_unit_and_the_containerfile_start_the_server_with_flags_it_has() {
+    let help = Command::new(binary("muscle-lab")).arg("--help").output().unwrap();
+    let help = String::from_utf8_lossy(&help.stdout).to_string();
+    let unit = std::fs::read_to_string(workspace_root().join("deploy/muscle-lab.service")).unwrap();
+    let exec = unit.lines().find(|l| l.starts_with("ExecStart=")).expect("an ExecStart");
+    let containerfile = std::fs::read_to_string(workspace_root().join("Containerfile")).unwrap();
+    let entry: String = containerfile
+        .lines()
+        .filter(|l| l.starts_with("ENTRYPOINT") || l.starts_with("CMD"))
+        .collect::<Vec<_>>()
+        .join(" ");
+    for flag in flags(exec).into_iter().chain(flags(&entry)) {
+        assert!(help.contains(&format!("{flag} ")) || help.contains(&format!("{flag}\n")), "muscle-lab has no {flag}");
+    }
+    // What a rig PC relies on: its own user, its state directory, hardening, real-time limits.
+    for setting in [
+        "User=muscle-lab",
+        "StateDirectory=muscle-lab",
+        "ProtectSystem=strict",
+        "NoNewPrivileges=yes",
+        "LimitRTPRIO=",
+        "LimitMEMLOCK=",
+        "Restart=on-failure",
+        "--data-dir /var/lib/muscle-lab",
+    ] {
+        assert!(unit.contains(setting), "the unit lacks {setting}");
+    }
+    assert!(containerfile.contains("USER muscle-lab") && containerfile.contains("VOLUME /data"));
+    for path in ["server", "rt-core"] {
+        assert!(containerfile.contains(&format!("--path {path} ")), "the image installs {path}");
+    }
+    // systemd itself accepts the unit (with ExecStart pointing at a real binary).
+    let Ok(out) = Command::new("systemd-analyze").arg("--version").output() else {
+        eprintln!("NOTE: no systemd-analyze; the unit was checked by its text only");
+        return;
+    };
+    assert!(out.status.success());
+    let dir = tempfile::tempdir().unwrap();
+    let local = unit.replace("/usr/local/bin/muscle-lab", binary("muscle-lab").to_str().unwrap());
+    let path = dir.path().join("muscle-lab.service");
+    std::fs::write(&path, local).unwrap();
+    let out = Command::new("systemd-analyze").arg("verify").arg(&path).output().unwrap();
+    let said = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success() && !said.contains("muscle-lab.service"), "systemd-analyze verify: {said}");
+}

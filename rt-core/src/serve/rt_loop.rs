@@ -177,7 +177,10 @@ pub struct RtLoop<R: Rig> {
     period_ns: u64,
     dt_s: f64,
     policy: OverrunPolicy,
-    watchdog_ticks: u64,
+    /// Heartbeat silence (monotonic clock, ns) after which a running experiment is stopped. Wall
+    /// time, not ticks: after a stall the catch-up ticks run back to back, and a tick count would
+    /// call the heartbeats that arrived during the stall late.
+    watchdog_ns: u64,
     idle_report_ticks: u64,
     commands: Consumer<RtRequest>,
     telemetry: Producer<Telemetry>,
@@ -186,7 +189,12 @@ pub struct RtLoop<R: Rig> {
     active: Option<(u64, Box<Experiment>)>,
     trip: Option<Trip>,
     tick: u64,
-    last_heartbeat_tick: u64,
+    /// When this tick woke (monotonic clock, ns), and when the last heartbeat (or the start) was
+    /// taken from the queue.
+    now_ns: u64,
+    last_heartbeat_ns: u64,
+    /// How long the heartbeats had been silent when the watchdog stopped the running experiment.
+    watchdog_silence_s: f64,
     dropped: u64,
     /// The run that ended on this tick, announced once the tick's own timing is counted.
     ended: Option<Ended>,
@@ -218,7 +226,7 @@ impl<R: Rig> RtLoop<R> {
             period_ns: (1e9 / rate_hz).round() as u64,
             dt_s: 1.0 / rate_hz,
             policy,
-            watchdog_ticks: (watchdog_s * rate_hz).round().max(1.0) as u64,
+            watchdog_ns: (watchdog_s * 1e9).round().max(1.0) as u64,
             idle_report_ticks: (rate_hz / 20.0).round().max(1.0) as u64,
             commands: cmd_rx,
             telemetry: tele_tx,
@@ -227,7 +235,9 @@ impl<R: Rig> RtLoop<R> {
             active: None,
             trip: None,
             tick: 0,
-            last_heartbeat_tick: 0,
+            now_ns: 0,
+            last_heartbeat_ns: 0,
+            watchdog_silence_s: 0.0,
             dropped: 0,
             ended: None,
             run_overruns: 0,
@@ -252,7 +262,7 @@ impl<R: Rig> RtLoop<R> {
             let late_ns = woke.saturating_sub(deadline);
             let period_ns = last_woke.map_or(0, |last| woke - last);
             last_woke = Some(woke);
-            if !self.step() {
+            if !self.step(woke) {
                 break;
             }
             let done = clock::now_ns();
@@ -308,8 +318,10 @@ impl<R: Rig> RtLoop<R> {
         }
     }
 
-    /// One tick. Returns false, ticking nothing, once shutting down with no experiment left.
-    fn step(&mut self) -> bool {
+    /// One tick at `now_ns` (the monotonic clock when it woke). Returns false, ticking nothing,
+    /// once shutting down with no experiment left.
+    fn step(&mut self, now_ns: u64) -> bool {
+        self.now_ns = now_ns;
         while let Ok(command) = self.commands.pop() {
             self.handle(command);
         }
@@ -321,12 +333,13 @@ impl<R: Rig> RtLoop<R> {
             self.emit(Telemetry::Event(CoreEvent::SamplesDropped { count }));
         }
 
-        let watchdog_expired = self.tick.saturating_sub(self.last_heartbeat_tick) > self.watchdog_ticks;
+        let silence_ns = now_ns.saturating_sub(self.last_heartbeat_ns);
         if let Some((_, experiment)) = &mut self.active
-            && watchdog_expired
+            && silence_ns > self.watchdog_ns
             && experiment.is_running()
         {
             experiment.stop(StopReason::Watchdog);
+            self.watchdog_silence_s = silence_ns as f64 * 1e-9;
         }
 
         match self.active.take() {
@@ -363,7 +376,14 @@ impl<R: Rig> RtLoop<R> {
                 (EndReason::Estop, Some(Trip::without_value(TripReason::Estop, last.t_s)))
             }
             Status::Stopped { reason: StopReason::Watchdog } => {
-                (EndReason::Watchdog, Some(Trip::without_value(TripReason::Watchdog, last.t_s)))
+                // The trip says how long the link was silent, against the watchdog's limit.
+                let trip = Trip {
+                    reason: TripReason::Watchdog,
+                    t_s: last.t_s,
+                    value: self.watchdog_silence_s,
+                    limit: self.watchdog_ns as f64 * 1e-9,
+                };
+                (EndReason::Watchdog, Some(trip))
             }
             Status::Stopped { reason: StopReason::Shutdown } => (EndReason::Shutdown, None),
         };
@@ -389,7 +409,7 @@ impl<R: Rig> RtLoop<R> {
             None => Telemetry::Accepted { command, tag, run },
         };
         match command {
-            RtCommand::Heartbeat => self.last_heartbeat_tick = self.tick,
+            RtCommand::Heartbeat => self.last_heartbeat_ns = self.now_ns,
             RtCommand::Start { run, experiment, place_link_rad } => {
                 let refused = if self.shutting_down {
                     Some(Refusal::ShuttingDown)
@@ -407,7 +427,7 @@ impl<R: Rig> RtLoop<R> {
                     if let Some(theta) = place_link_rad {
                         self.rig.place_link(theta);
                     }
-                    self.last_heartbeat_tick = self.tick;
+                    self.last_heartbeat_ns = self.now_ns;
                     let total_ticks = experiment.total_ticks();
                     self.active = Some((run, experiment));
                     self.emit(answer("start", None, Some(run)));
@@ -526,6 +546,49 @@ mod tests {
         drain(&mut ends, &mut samples);
         handle.join().expect("the loop returns its rig");
         (samples, events, answers)
+    }
+
+    /// The watchdog counts wall time, not ticks: heartbeats that arrived while the loop was stalled
+    /// count when it catches up (its late ticks run back to back), and a real silence trips it
+    /// with how long it lasted. Driven tick by tick with the time given, so it holds on any host.
+    #[test]
+    fn the_watchdog_measures_silence_by_the_clock_so_catching_up_after_a_stall_does_not_trip() {
+        const MS: u64 = 1_000_000;
+        let rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
+        let (mut rt, mut ends) = RtLoop::new(rig, 1000.0, 0.25, OverrunPolicy::CatchUp);
+        let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+            "muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30
+        }))
+        .unwrap();
+        let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
+        let start = RtCommand::Start { run: 1, experiment, place_link_rad: None };
+        assert!(ends.commands.push(RtRequest::untagged(start)).is_ok());
+        let mut now = 1000 * MS;
+        for _ in 0..100 {
+            assert!(rt.step(now));
+            now += MS;
+        }
+        // A 400 ms stall; the client's heartbeats (every 50 ms) wait in the queue meanwhile.
+        now += 400 * MS;
+        for _ in 0..8 {
+            assert!(ends.commands.push(RtRequest::untagged(RtCommand::Heartbeat)).is_ok());
+        }
+        // The 400 missed ticks run back to back at the same instant: no trip.
+        for _ in 0..400 {
+            assert!(rt.step(now));
+        }
+        assert!(rt.active.is_some(), "the run goes on after the catch-up");
+        // Then the heartbeats really stop: it trips once 250 ms have passed, saying how long.
+        for _ in 0..300 {
+            now += MS;
+            assert!(rt.step(now));
+        }
+        assert!(rt.active.is_none(), "the watchdog ended the run");
+        let trip = rt.trip.expect("latched");
+        assert_eq!(trip.reason, TripReason::Watchdog);
+        assert!((trip.value - 0.251).abs() < 0.002 && trip.limit == 0.25, "{trip:?}");
+        assert!(trip.to_string().contains("no heartbeat from the controlling client for 251 ms"), "{trip}");
     }
 
     /// Told to end, by command or by the stop flag, the loop ends the run with reason `shutdown` on

@@ -114,6 +114,7 @@ pub(super) async fn end_run(
     status: RunStatus,
     end: RunEnd,
     timing: Option<serde_json::Value>,
+    detail: Option<&str>,
 ) {
     let (metrics, identification, model_error) = match run_analysis(archive, active.run_id, &active.config).await {
         Ok(RunAnalysis { metrics, identification, identify_skipped, model_error_rms_deg }) => {
@@ -139,7 +140,7 @@ pub(super) async fn end_run(
         m.extend(timing.into_iter().filter(|(_, v)| !v.is_null()));
     }
     let identification = serde_json::to_value(identification).unwrap_or_default();
-    if let Err(e) = archive.finish_run(active.run_id, status, end, None, &metrics, &identification).await {
+    if let Err(e) = archive.finish_run(active.run_id, status, end, detail, &metrics, &identification).await {
         tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
     }
 }

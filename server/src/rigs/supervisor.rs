@@ -9,12 +9,12 @@ use std::time::Duration;
 
 use rt_core::client::Client;
 use rt_core::experiment::Sample;
-use rt_core::protocol::{CoreEvent, CoreMessage, Role};
+use rt_core::protocol::{CoreEvent, CoreMessage, EndReason, Role};
 use serde_json::json;
 use tokio::io::AsyncBufReadExt;
 use tokio::sync::mpsc;
 
-use super::bridge::{Liveness, bridge};
+use super::bridge::{Liveness, RUNTIME_TICK, bridge};
 use super::ingest::{Ingest, end_run};
 use super::{LiveItem, Reply, RigHandle, RigSource, with_run};
 use crate::archive::Archive;
@@ -179,7 +179,20 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     }
     *rig.commands.lock().expect("not poisoned") = Some(cmd_tx.clone());
     let alive = Arc::new(Liveness::new());
-    alive.beat();
+    alive.runtime_beat();
+    alive.supervisor_beat();
+    // The runtime's pulse, apart from this loop: archive writes here may wait on a busy disk
+    // without that counting as a hung server (the bridge allows the supervisor longer).
+    let ticker = tokio::spawn({
+        let alive = alive.clone();
+        async move {
+            let mut tick = tokio::time::interval(RUNTIME_TICK);
+            loop {
+                tick.tick().await;
+                alive.runtime_beat();
+            }
+        }
+    });
     let bridge_thread = std::thread::spawn({
         let alive = alive.clone();
         move || bridge(client, cmd_rx, msg_tx, alive)
@@ -194,14 +207,15 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     let ended = loop {
         tokio::select! {
             message = msg_rx.recv() => match message {
-                Some(message) => on_message(rig, archive, &mut pending, message).await,
+                Some(message) => on_message(rig, archive, &mut pending, &alive, message).await,
                 None => break Ended::Lost,
             },
             _ = flush.tick() => pending.flush(rig, archive).await,
             _ = &mut reclaim_at, if reclaim => break Ended::Reclaim,
         }
-        alive.beat();
+        alive.supervisor_beat();
     };
+    ticker.abort();
     *rig.commands.lock().expect("not poisoned") = None;
     drop(cmd_tx);
     let _ = tokio::task::spawn_blocking(move || bridge_thread.join()).await;
@@ -213,12 +227,18 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     state.role = None;
     if let Some(active) = state.active.take() {
         drop(state);
-        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost, None).await;
+        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost, None, None).await;
     }
     ended
 }
 
-async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, message: CoreMessage) {
+async fn on_message(
+    rig: &Arc<RigHandle>,
+    archive: &Archive,
+    pending: &mut Ingest,
+    alive: &Liveness,
+    message: CoreMessage,
+) {
     match message {
         CoreMessage::Samples { run, samples, .. } => {
             let run_id = {
@@ -251,7 +271,7 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
             drop(state);
             let _ = rig.live.send(LiveItem::Status(status));
         }
-        CoreMessage::Event { event } => on_event(rig, archive, pending, event).await,
+        CoreMessage::Event { event } => on_event(rig, archive, pending, alive, event).await,
         CoreMessage::Error { code, message, field, id } => {
             rig.state.lock().await.last_error = Some(message.clone());
             let event = json!({"kind": "error", "code": code, "message": message});
@@ -285,8 +305,8 @@ async fn on_message(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Inges
     }
 }
 
-async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, event: CoreEvent) {
-    let body = serde_json::to_value(event).unwrap_or_default();
+async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest, alive: &Liveness, event: CoreEvent) {
+    let mut body = serde_json::to_value(event).unwrap_or_default();
     let kind = body["kind"].as_str().unwrap_or("event").to_string();
     let mut run_id = rig.state.lock().await.active.as_ref().map(|a| a.run_id);
     match event {
@@ -322,10 +342,22 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                     Some(_) => (RunStatus::Aborted, RunEnd::ArchiveFailed),
                     None => crate::status::from_core(reason, trip),
                 };
-                let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
+                let detail = (reason == EndReason::Watchdog).then(|| {
+                    let (side, detail) = watchdog_cause(alive, trip);
+                    tracing::warn!("rig {}: run {} ended by the core's watchdog: {detail}", rig.name, active.run_id);
+                    body["silent_side"] = json!(side);
+                    body["detail"] = json!(detail);
+                    detail
+                });
                 let timing = json!({"overruns": overruns, "worst_lateness_us": worst_lateness_us});
-                end_run(rig, archive, &active, status, end, Some(timing)).await;
-                let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
+                // Closing the run reads its samples for the metrics: off this loop, which must keep
+                // taking the core's messages (the next run may already be starting).
+                let (rig, archive) = (rig.clone(), archive.clone());
+                tokio::spawn(async move {
+                    let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
+                    end_run(&rig, &archive, &active, status, end, Some(timing), detail.as_deref()).await;
+                    let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
+                });
                 return;
             }
         }
@@ -333,4 +365,25 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
     }
     let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
     let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
+}
+
+/// Which side went silent when the core's watchdog ended a run, and how long, in words: this
+/// server, if it withheld the heartbeats because its async side was stuck, else the link or the
+/// core's I/O side (the core heard nothing for the trip's `value`).
+fn watchdog_cause(alive: &Liveness, trip: Option<rt_core::experiment::Trip>) -> (&'static str, String) {
+    if let Some(stall) = alive.recent_stall(Duration::from_secs(5)) {
+        return ("server", stall.describe());
+    }
+    match trip.filter(|t| t.limit > 0.0) {
+        Some(t) => (
+            "core",
+            format!(
+                "core: no heartbeat reached its loop for {:.0} ms (watchdog {:.0} ms) though this server sent them \
+                 every 50 ms: the link or the core's I/O side was slow",
+                t.value * 1e3,
+                t.limit * 1e3
+            ),
+        ),
+        None => ("core", "core: no heartbeat reached its loop within its watchdog".into()),
+    }
 }
