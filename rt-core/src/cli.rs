@@ -75,6 +75,28 @@ enum Command {
         /// `DATA_DIR/core.token`.
         #[arg(long, value_name = "PATH")]
         token_file: Option<PathBuf>,
+        /// Keep the trip latch in this file across restarts: a trip stays until `clear_trip`, and
+        /// a start after a core that did not end cleanly (a crash, a kill, its server gone) is
+        /// tripped `core_restarted`. The muscle-lab server gives its cores `DATA_DIR/NAME.latch`.
+        #[arg(long, value_name = "PATH")]
+        latch_file: Option<PathBuf>,
+    },
+    /// E-STOP a core directly, with no server in between (the rig PC's own way to stop when the
+    /// web side is unreachable): the core trips on its next tick and stays latched until a clear.
+    /// Prints `{"rig": …, "acknowledged": true, "latency_ms": …}`; exit code 1 if not acknowledged.
+    Estop {
+        /// The core's Unix socket (the server's is `DATA_DIR/sim.sock`, `DATA_DIR/rig-NAME.sock`).
+        #[arg(long, value_name = "PATH", required_unless_present = "tcp")]
+        socket: Option<PathBuf>,
+        /// Or its TCP address, HOST:PORT.
+        #[arg(long, value_name = "ADDR", conflicts_with = "socket")]
+        tcp: Option<String>,
+        /// The core's shared secret (the server's is `DATA_DIR/core.token`).
+        #[arg(long, value_name = "PATH")]
+        token_file: Option<PathBuf>,
+        /// How long to wait for the acknowledgement, milliseconds.
+        #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
     },
     /// Run the zero procedure on a hardware rig's core (the link at rest, the muscles at the rest
     /// pressure) as its controlling client, and print what was measured as JSON.
@@ -154,25 +176,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             parent_pid,
             rig_file,
             token_file,
+            latch_file,
         } => {
             let rig = match &rig_file {
                 Some(path) => Some(load_rig_file(path)?),
                 None => None,
             };
             let token = match token_file {
-                Some(path) => {
-                    let secret = std::fs::read_to_string(&path)
-                        .map_err(|e| UsageError(format!("--token-file {}: {e}", path.display())))?;
-                    let secret = secret.trim().to_string();
-                    if secret.len() < 16 {
-                        return Err(UsageError(format!(
-                            "--token-file {}: the secret must have at least 16 characters",
-                            path.display()
-                        ))
-                        .into());
-                    }
-                    Some(secret)
-                }
+                Some(path) => Some(read_secret(&path)?),
                 None => None,
             };
             let muscle = crate::muscle::MuscleId::from_name(&muscle)
@@ -190,6 +201,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 realtime: !no_realtime,
                 parent_pid,
                 token,
+                latch_file,
             };
             let print_listening = |listening: &crate::serve::Listening| {
                 let line = serde_json::json!({
@@ -226,6 +238,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 return print_json(&report);
             }
             print_json(&crate::serve::bench_loop(seconds, rate, !no_realtime))
+        }
+        Command::Estop { socket, tcp, token_file, timeout_ms } => {
+            let endpoint = match (socket, tcp) {
+                (Some(path), _) => format!("unix:{}", path.display()),
+                (None, Some(addr)) => format!("tcp://{addr}"),
+                (None, None) => return Err(UsageError("give --socket PATH or --tcp ADDR".into()).into()),
+            };
+            let token = match token_file {
+                Some(path) => Some(read_secret(&path)?),
+                None => None,
+            };
+            let ack = crate::client::estop(&endpoint, token.as_deref(), std::time::Duration::from_millis(timeout_ms))
+                .with_context(|| format!("E-STOP of the core at {endpoint}"))?;
+            print_json(&ack)
         }
         Command::Zero { endpoint, rest_pressure_psi } => {
             let zero = zero(&endpoint, rest_pressure_psi)?;
@@ -268,6 +294,21 @@ fn zero(endpoint: &str, rest_pressure_psi: Option<f64>) -> anyhow::Result<crate:
         }
     }
     anyhow::bail!("the core did not answer the zero request within 3 s")
+}
+
+/// A core's shared secret from `--token-file` (at least 16 characters).
+fn read_secret(path: &Path) -> anyhow::Result<String> {
+    let secret =
+        std::fs::read_to_string(path).map_err(|e| UsageError(format!("--token-file {}: {e}", path.display())))?;
+    let secret = secret.trim().to_string();
+    if secret.len() < 16 {
+        return Err(UsageError(format!(
+            "--token-file {}: the secret must have at least 16 characters",
+            path.display()
+        ))
+        .into());
+    }
+    Ok(secret)
 }
 
 /// Reads and validates a rig file; a refusal is a usage error whose message names the key.

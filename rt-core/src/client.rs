@@ -26,6 +26,47 @@ pub enum ClientError {
     NoHello,
     #[error("the core refused the hello: {0}")]
     Refused(String),
+    #[error("the core refused the E-STOP: {0}")]
+    EstopRefused(String),
+    #[error("the core did not acknowledge the E-STOP within {0:?}")]
+    NoAck(Duration),
+}
+
+/// What an E-STOP sent straight to a core ([`estop`]) came to.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EstopAck {
+    pub rig: String,
+    pub acknowledged: bool,
+    /// From connecting to the core's acknowledgement, milliseconds.
+    pub latency_ms: f64,
+    /// Whether this client was an observer (another client, the server, controls the core; an
+    /// observer may always E-STOP).
+    pub observer: bool,
+}
+
+/// E-STOPs the core at `endpoint` directly, with no server in between, and waits up to `timeout`
+/// for its acknowledgement: for the technician at the rig PC when the web side is unreachable
+/// (`rt-core estop`, `muscle-lab estop`). The core trips on its next tick and stays latched.
+pub fn estop(endpoint: &str, token: Option<&str>, timeout: Duration) -> Result<EstopAck, ClientError> {
+    let began = std::time::Instant::now();
+    let mut client = Client::connect_with_token(endpoint, "estop", token)?;
+    client.send_request(1, &ClientMessage::Estop)?;
+    let deadline = began + timeout;
+    while let Some(left) = deadline.checked_duration_since(std::time::Instant::now()) {
+        match client.recv_timeout(left.min(Duration::from_millis(50))) {
+            Some(CoreMessage::Ack { id: Some(1), .. }) => {
+                return Ok(EstopAck {
+                    rig: client.rig.name.clone(),
+                    acknowledged: true,
+                    latency_ms: began.elapsed().as_secs_f64() * 1e3,
+                    observer: client.role == Role::Observer,
+                });
+            }
+            Some(CoreMessage::Error { id: Some(1), message, .. }) => return Err(ClientError::EstopRefused(message)),
+            _ => {}
+        }
+    }
+    Err(ClientError::NoAck(timeout))
 }
 
 /// An open connection to a core.

@@ -53,6 +53,9 @@ pub enum TripReason {
     Watchdog,
     /// A hardware rig's board failed a read or write, or a sensor read outside its physical range.
     DaqError,
+    /// The core started after one that did not end cleanly (a crash, a kill, its server gone):
+    /// latched at start until someone clears it (`serve --latch-file`).
+    CoreRestarted,
 }
 
 impl TripReason {
@@ -64,6 +67,7 @@ impl TripReason {
             TripReason::Estop => "estop",
             TripReason::Watchdog => "watchdog",
             TripReason::DaqError => "daq_error",
+            TripReason::CoreRestarted => "core_restarted",
         }
     }
 }
@@ -111,6 +115,9 @@ impl std::fmt::Display for Trip {
             TripReason::RigFault => write!(f, "rig I/O fault at t = {:.4} s", self.t_s),
             TripReason::DaqError => write!(f, "DAQ read or write failed at t = {:.4} s", self.t_s),
             TripReason::Estop => write!(f, "emergency stop at t = {:.4} s", self.t_s),
+            TripReason::CoreRestarted => {
+                write!(f, "the core restarted after one that did not end cleanly; clear the trip once checked")
+            }
             TripReason::Watchdog if self.limit > 0.0 => write!(
                 f,
                 "no heartbeat from the controlling client for {:.0} ms (watchdog {:.0} ms) at t = {:.4} s",

@@ -283,6 +283,21 @@ impl Archive {
         row.try_get(0)
     }
 
+    /// Realtime runs the archive still calls running (a clean stop waits for them to close).
+    pub async fn running_realtime_runs(&self) -> sqlx::Result<i64> {
+        sqlx::query_scalar("SELECT COUNT(*) FROM runs WHERE mode = 'realtime' AND status IN ('queued', 'running')")
+            .fetch_one(&self.pool)
+            .await
+    }
+
+    /// Moves everything in the write-ahead log into the database file and closes the pool: what
+    /// a clean stop leaves is `archive.sqlite` alone, whatever happens to the `-wal` file after.
+    pub async fn checkpoint_and_close(&self) -> sqlx::Result<()> {
+        sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&self.pool).await?;
+        self.pool.close().await;
+        Ok(())
+    }
+
     pub async fn mark_running(&self, id: i64) -> sqlx::Result<()> {
         sqlx::query("UPDATE runs SET status = 'running', started_at = ? WHERE id = ?")
             .bind(now())

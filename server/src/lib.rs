@@ -8,6 +8,7 @@ pub mod api;
 pub mod archive;
 pub mod assets;
 pub mod auth;
+pub mod coalesce;
 pub mod download;
 pub mod error;
 pub mod foxglove;
@@ -59,6 +60,8 @@ pub struct AppState {
     pub queues: Arc<queue::Queues>,
     /// Sign-in attempts per user name and client address.
     pub sign_ins: Arc<auth::throttle::SignInThrottle>,
+    /// Refused unauthenticated requests, summarised into the audit log per address and minute.
+    pub unauthenticated: Arc<auth::audit::Unauthenticated>,
 }
 
 impl AppState {
@@ -81,6 +84,7 @@ impl AppState {
             leases: Arc::new(auth::lease::Leases::new(lease_timeout)),
             security: Arc::new(security),
             sign_ins: Arc::default(),
+            unauthenticated: Arc::default(),
         }
     }
 }
@@ -232,6 +236,7 @@ pub async fn run(
     tokio::spawn(auth::delete_expired_sessions(archive.pool.clone()));
     let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
     let accounts = state.accounts.clone();
+    tokio::spawn(auth::audit::summarise_unauthenticated(state.archive.pool.clone(), state.unauthenticated.clone()));
     // Queues come back paused after a restart; one worker per rig runs them.
     state.queues.recover().await?;
     for name in state.rigs.keys() {
@@ -254,11 +259,47 @@ pub async fn run(
         });
     }
     let app = router.into_make_service_with_connect_info::<std::net::SocketAddr>();
-    match &config.tls {
-        Some(tls) => axum_server::from_tcp_rustls(listener.into_std()?, tls.clone())?.serve(app).await?,
-        None => axum::serve(listener, app).await?,
+    let served = async {
+        match &config.tls {
+            Some(tls) => axum_server::from_tcp_rustls(listener.into_std()?, tls.clone())?.serve(app).await?,
+            None => axum::serve(listener, app).await?,
+        }
+        anyhow::Ok(())
+    };
+    tokio::select! {
+        result = served => result?,
+        signal = stop_signal() => tracing::info!("{signal}: stopping the rigs' cores cleanly"),
     }
+    stop(&state).await;
     Ok(())
+}
+
+/// SIGTERM or SIGINT, whichever comes first, by name.
+async fn stop_signal() -> &'static str {
+    use tokio::signal::unix::{SignalKind, signal};
+    match (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) {
+        (Ok(mut term), Ok(mut int)) => tokio::select! {
+            _ = term.recv() => "SIGTERM",
+            _ = int.recv() => "SIGINT",
+        },
+        _ => std::future::pending().await,
+    }
+}
+
+/// A clean stop: every supervised core ends cleanly (its run ends on a tick commanding the safe
+/// state, its latch file records a clean stop, so the next start is armed unless tripped), the
+/// runs they end are closed, and the archive's write-ahead log is checkpointed into the database
+/// file, so a stopped server's data folder holds everything in `archive.sqlite` itself.
+async fn stop(state: &AppState) {
+    let cores = state.rigs.values().map(|rig| rig.stop_core(std::time::Duration::from_secs(5)));
+    futures_util::future::join_all(cores).await;
+    let deadline = tokio::time::Instant::now() + std::time::Duration::from_secs(5);
+    while tokio::time::Instant::now() < deadline && state.archive.running_realtime_runs().await.unwrap_or(0) > 0 {
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    if let Err(e) = state.archive.checkpoint_and_close().await {
+        tracing::error!("checkpointing the archive at stop failed: {e}");
+    }
 }
 
 /// Where people reach this server: the first `--public-url`, else the address it listens on.

@@ -86,6 +86,14 @@ enum Command {
         #[command(subcommand)]
         action: TokenAction,
     },
+    /// E-STOP a rig this server supervises by talking straight to its core over the local socket
+    /// in the data folder (no HTTP, no archive): for the technician at the rig PC when the web
+    /// side is unreachable. Prints `{"rig": …, "acknowledged": true, "latency_ms": …}`.
+    Estop {
+        /// The rig: `sim`, or a `--rig-file` rig's name.
+        #[arg(default_value = "sim")]
+        rig: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -127,6 +135,19 @@ fn main() -> ExitCode {
         return rt_core::cli::main_with_args(args.into_iter().skip(1));
     }
     let cli = Cli::parse();
+    // E-STOP first, before a runtime, a log or the archive: it needs nothing but the core.
+    if let Some(Command::Estop { rig }) = &cli.command {
+        return match estop(&cli.data_dir, rig) {
+            Ok(ack) => {
+                print_line(&serde_json::to_string(&ack).unwrap_or_default());
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("muscle-lab: {e:#}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
@@ -136,6 +157,7 @@ fn main() -> ExitCode {
             match cli.command {
                 Some(Command::User { ref action }) => user(&cli.data_dir, action).await,
                 Some(Command::Token { ref action }) => token(&cli.data_dir, action).await,
+                Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
                 None => serve(cli).await,
             }
         })
@@ -147,6 +169,23 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// `muscle-lab estop RIG`: the core's socket and secret are the data folder's (`sim.sock` or
+/// `rig-NAME.sock`, `core.token`), as the server made them.
+fn estop(data_dir: &std::path::Path, rig: &str) -> anyhow::Result<rt_core::client::EstopAck> {
+    let socket = data_dir.join(if rig == "sim" { "sim.sock".to_string() } else { format!("rig-{rig}.sock") });
+    anyhow::ensure!(
+        socket.exists(),
+        "no core socket {} for rig {rig:?}: is the server running on this data folder, and is {rig:?} one of its \
+         supervised rigs? (a remote core: rt-core estop --tcp HOST:PORT --token-file FILE)",
+        socket.display()
+    );
+    let secret = std::fs::read_to_string(data_dir.join("core.token"))
+        .with_context(|| format!("reading {}", data_dir.join("core.token").display()))?;
+    let endpoint = format!("unix:{}", socket.display());
+    rt_core::client::estop(&endpoint, Some(secret.trim()), std::time::Duration::from_secs(2))
+        .with_context(|| format!("E-STOP of rig {rig:?} at {endpoint}"))
 }
 
 /// `--core-bin`: refused at start unless it runs and says it is an `rt-core` of the same version,

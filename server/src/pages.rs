@@ -255,7 +255,8 @@ async fn sign_in_link(
         ..Default::default()
     };
     let Some(user) = user else {
-        let _ = crate::auth::audit::record(&state.archive.pool, &entry(None, 401)).await;
+        crate::auth::audit::record_unauthenticated(&state.archive.pool, &state.unauthenticated, &entry(None, 401))
+            .await;
         let detail = "This sign-in link has been used or has expired. Sign in with your password, or ask an admin.";
         return message_page(Who(None), StatusCode::UNAUTHORIZED, "Sign-in link not valid", detail);
     };

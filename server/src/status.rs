@@ -71,6 +71,8 @@ impl RunEnd {
             TripReason::Watchdog => RunEnd::Watchdog,
             // The archive's end reasons have no `daq_error` yet; the trip event keeps the core's words.
             TripReason::DaqError => RunEnd::RigFault,
+            // Latched at a core's start, so it never ends a run; listed for completeness.
+            TripReason::CoreRestarted => RunEnd::Tripped,
         }
     }
 }

@@ -259,7 +259,7 @@ async fn bad_input_gets_a_problem_document_with_a_4xx_status() {
 }
 
 #[tokio::test]
-async fn a_killed_core_aborts_its_run_and_is_restarted() {
+async fn a_killed_core_aborts_its_run_and_is_restarted_tripped_until_cleared() {
     let server = Server::start();
     let client = server.client();
     let rig = server.wait_for_rig(&client).await;
@@ -274,6 +274,13 @@ async fn a_killed_core_aborts_its_run_and_is_restarted() {
     let rig = server.wait_for_rig(&client).await;
     assert_eq!(rig["restarts"], 1);
     assert_ne!(rig["core_pid"].as_u64().unwrap(), pid);
+    // The respawned core comes back tripped: nothing runs until someone has looked.
+    assert_eq!((&rig["tripped"], &rig["state"]["trip"]["reason"]), (&json!(true), &json!("core_restarted")), "{rig}");
+    let (status, refused) = server.post_json(&client, "/api/v1/experiments", step(0.3)).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{refused}");
+    assert!(refused["detail"].as_str().unwrap_or("").contains("core_restarted"), "{refused}");
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/clear-trip", json!({})).await;
+    assert_eq!(status, StatusCode::OK);
     let (status, _) = server.post_json(&client, "/api/v1/experiments", step(0.3)).await;
     assert_eq!(status, StatusCode::CREATED);
 }

@@ -130,6 +130,8 @@ pub struct Hub {
     reading: SensorReading,
     /// The shared secret a hello must carry (`serve --token-file`), if any.
     token: Option<String>,
+    /// Where the trip latch is kept across restarts (`serve --latch-file`), if anywhere.
+    latch: Option<Arc<super::latch::LatchFile>>,
 }
 
 impl Hub {
@@ -153,7 +155,20 @@ impl Hub {
             trip: None,
             reading: SensorReading::default(),
             token: None,
+            latch: None,
         }
+    }
+
+    /// Keeps the trip latch in `latch` from now on; the loop starts latched with `trip` (the
+    /// file's, see [`super::latch`]).
+    pub fn keep_latch(
+        mut self,
+        latch: Option<Arc<super::latch::LatchFile>>,
+        trip: Option<crate::experiment::Trip>,
+    ) -> Hub {
+        self.latch = latch;
+        self.trip = trip;
+        self
     }
 
     /// Refuses every hello that does not carry `token` (none: any hello is welcome).
@@ -359,8 +374,18 @@ impl Hub {
                     match event {
                         CoreEvent::ExperimentStarted { run, .. } => self.running = Some(run),
                         CoreEvent::ExperimentEnded { .. } => self.running = None,
-                        CoreEvent::Tripped { trip } => self.trip = Some(trip),
-                        CoreEvent::TripCleared => self.trip = None,
+                        CoreEvent::Tripped { trip } => {
+                            self.trip = Some(trip);
+                            if let Some(latch) = &self.latch {
+                                latch.record(Some(trip));
+                            }
+                        }
+                        CoreEvent::TripCleared => {
+                            self.trip = None;
+                            if let Some(latch) = &self.latch {
+                                latch.record(None);
+                            }
+                        }
                         _ => {}
                     }
                     self.broadcast(&CoreMessage::Event { event });

@@ -8,6 +8,7 @@
 pub mod clock;
 pub mod conn;
 pub mod hub;
+pub mod latch;
 pub mod rt_loop;
 
 use std::net::TcpListener;
@@ -47,6 +48,9 @@ pub struct ServeOptions {
     pub parent_pid: Option<u32>,
     /// The shared secret every client's hello must carry (from `--token-file`); `None` admits any.
     pub token: Option<String>,
+    /// Where the trip latch is kept across restarts (`--latch-file`, see [`latch`]); `None` keeps
+    /// it in memory only, and every start is armed.
+    pub latch_file: Option<PathBuf>,
 }
 
 /// Why the core could not start.
@@ -63,6 +67,8 @@ pub enum ServeError {
     /// The hardware rig refused to start (a board, channel or sensor check failed).
     #[error("the rig cannot start: {0}")]
     Rig(crate::daq::DaqError),
+    #[error("cannot keep the trip latch in {path}: {source}")]
+    Latch { path: String, source: std::io::Error },
 }
 
 /// Where the core listens once started (the TCP address resolved, for port 0).
@@ -187,7 +193,21 @@ fn run_core<R: Rig + Send + 'static>(
     let listening =
         Listening { unix_socket: options.unix_socket.clone(), tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()) };
 
-    let (rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, policy);
+    let (latch, start_trip) = match &options.latch_file {
+        Some(path) => {
+            let (latch, trip, warning) = latch::LatchFile::open(path)
+                .map_err(|source| ServeError::Latch { path: path.display().to_string(), source })?;
+            if let Some(warning) = warning {
+                eprintln!("rt-core: warning: {warning}");
+            }
+            (Some(Arc::new(latch)), trip)
+        }
+        None => (None, None),
+    };
+    let (mut rt, ends) = RtLoop::new(rig, options.rate_hz, options.watchdog_s, policy);
+    if let Some(trip) = start_trip {
+        rt.start_tripped(trip);
+    }
     let stop = Arc::new(AtomicBool::new(false));
     let realtime = options.realtime;
     let loop_stop = stop.clone();
@@ -214,13 +234,22 @@ fn run_core<R: Rig + Send + 'static>(
     }
     watch_for_exit(options.parent_pid, stop, hub_tx.clone());
     on_listening(&listening);
-    let hub = hub::Hub::new(description, ends, hub_rx).require_token(options.token.clone());
+    let hub = hub::Hub::new(description, ends, hub_rx)
+        .require_token(options.token.clone())
+        .keep_latch(latch.clone(), start_trip);
     let hub_thread = thread::Builder::new().name("hub".into()).spawn(move || hub.run()).expect("spawning the hub");
     let _keep_open = hub_tx;
     let _ = hub_thread.join();
     let _ = rt_thread.join();
     if PANICKED.load(Ordering::SeqCst) {
         return Err(ServeError::Panicked);
+    }
+    // Only a stop someone asked for (SIGTERM, SIGINT) is clean; the parent's death is not, and
+    // the next start comes back tripped `core_restarted`.
+    if let Some(latch) = &latch
+        && SIGNALLED.load(Ordering::SeqCst)
+    {
+        latch.clean_exit();
     }
     Ok(())
 }
@@ -229,11 +258,14 @@ fn run_core<R: Rig + Send + 'static>(
 static EXIT_REQUESTED: AtomicBool = AtomicBool::new(false);
 /// Set by a panic, so that the process exits with an error once the rig is safe.
 static PANICKED: AtomicBool = AtomicBool::new(false);
+/// Set by SIGTERM or SIGINT: an exit someone asked for.
+static SIGNALLED: AtomicBool = AtomicBool::new(false);
 /// How often the exit watch looks at the flags and the parent.
 const EXIT_POLL: Duration = Duration::from_millis(20);
 
 extern "C" fn on_exit_signal(_: libc::c_int) {
-    // Async-signal-safe: one atomic store.
+    // Async-signal-safe: atomic stores.
+    SIGNALLED.store(true, Ordering::SeqCst);
     EXIT_REQUESTED.store(true, Ordering::SeqCst);
 }
 

@@ -247,6 +247,12 @@ impl<R: Rig> RtLoop<R> {
         (rt, LoopEnds { commands: cmd_tx, telemetry: tele_rx, timing: timing_rx, finished: fin_rx })
     }
 
+    /// Starts with `trip` latched (a trip kept across restarts, or `core_restarted`): nothing runs
+    /// until a `clear_trip`.
+    pub fn start_tripped(&mut self, trip: Trip) {
+        self.trip = Some(trip);
+    }
+
     /// Runs until `stop` is set or a Shutdown command arrives; then a running experiment ends (reason
     /// `shutdown`) on one last tick that commands the safe state and reports it, like every other
     /// end of a run, and the loop returns with the rig in its safe state.

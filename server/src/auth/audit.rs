@@ -8,6 +8,9 @@ use sqlx::{QueryBuilder, Row, SqlitePool};
 
 /// Longest request summary kept (bytes of JSON).
 pub const MAX_REQUEST_BYTES: usize = 4096;
+/// Longest name, address, action, rig, method, path or message kept in a row (bytes; longer ones
+/// are cut, marked `…`): whatever a client sends, a row stays small.
+pub const MAX_FIELD_BYTES: usize = 256;
 
 /// One row to append.
 #[derive(Debug, Clone, Default)]
@@ -24,6 +27,38 @@ pub struct Entry {
     pub request: Option<String>,
     pub status: u16,
     pub message: Option<String>,
+}
+
+impl Entry {
+    /// The entry with every field cut to its bound.
+    pub fn bounded(&self) -> Entry {
+        let field = |s: &Option<String>| s.as_deref().map(|s| crate::coalesce::truncated(s, MAX_FIELD_BYTES));
+        Entry {
+            actor: field(&self.actor),
+            role: field(&self.role),
+            via: crate::coalesce::truncated(&self.via, MAX_FIELD_BYTES),
+            remote: field(&self.remote),
+            action: crate::coalesce::truncated(&self.action, MAX_FIELD_BYTES),
+            rig: field(&self.rig),
+            method: field(&self.method),
+            path: field(&self.path),
+            request: self.request.as_deref().map(|s| crate::coalesce::truncated(s, MAX_REQUEST_BYTES)),
+            status: self.status,
+            message: field(&self.message),
+        }
+    }
+
+    /// The entry in a few words, for a log line (bounded).
+    pub fn brief(&self) -> String {
+        let e = self.bounded();
+        format!(
+            "{} {} by {} → {}",
+            e.action,
+            e.path.unwrap_or_default(),
+            e.actor.unwrap_or_else(|| "-".into()),
+            e.status
+        )
+    }
 }
 
 /// A row as `GET /audit` shows it.
@@ -135,7 +170,9 @@ fn redact(value: &mut serde_json::Value) {
     }
 }
 
+/// Appends `entry`, every field bounded ([`MAX_FIELD_BYTES`], [`MAX_REQUEST_BYTES`]).
 pub async fn record(pool: &SqlitePool, entry: &Entry) -> sqlx::Result<()> {
+    let entry = entry.bounded();
     sqlx::query(
         "INSERT INTO audit (at, actor, role, via, remote, action, rig, method, path, request, status, outcome, message)
          VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
@@ -213,5 +250,150 @@ mod tests {
         let big = serde_json::json!({"notes": "x".repeat(10_000)}).to_string();
         assert!(summarize_request(big.as_bytes()).unwrap().contains("truncated"));
         assert_eq!(summarize_request(b""), None);
+    }
+}
+
+/// Addresses whose refused unauthenticated requests are counted apart; past these, the rest share
+/// one count (`(other addresses)`), so the table's memory is bounded whoever sends.
+pub const MAX_SUMMARISED_ADDRESSES: usize = 4096;
+
+/// Refused requests of nobody signed in (a bad token, a failed or throttled sign-in), summarised:
+/// the first from an address in a minute is written as it comes; the rest of that minute are
+/// counted, and one row says how many once the minute is over. An attacker without an account
+/// thus adds at most two small rows a minute per address to the log.
+#[derive(Default)]
+pub struct Unauthenticated {
+    windows: std::sync::Mutex<std::collections::HashMap<String, Window>>,
+}
+
+struct Window {
+    minute: i64,
+    left_out: u64,
+    /// The first entry of the window (bounded), the model of its summary row.
+    first: Entry,
+}
+
+/// The current minute since the Unix epoch.
+pub fn unix_minute() -> i64 {
+    time::OffsetDateTime::now_utc().unix_timestamp().div_euclid(60)
+}
+
+impl Unauthenticated {
+    /// Counts `entry` (a refused unauthenticated request) at `minute`: whether to write it now,
+    /// and the summary of its address's last window if that is over.
+    pub fn admit(&self, entry: &Entry, minute: i64) -> (bool, Option<Entry>) {
+        let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
+        let mut key = entry.remote.clone().unwrap_or_default();
+        if !windows.contains_key(&key) && windows.len() >= MAX_SUMMARISED_ADDRESSES {
+            key = "(other addresses)".into();
+        }
+        let fresh = || Window { minute, left_out: 0, first: entry.bounded() };
+        match windows.get_mut(&key) {
+            Some(window) if window.minute == minute => {
+                window.left_out += 1;
+                (false, None)
+            }
+            Some(window) => {
+                let ended = std::mem::replace(window, fresh());
+                (true, summary(ended))
+            }
+            None => {
+                windows.insert(key, fresh());
+                (true, None)
+            }
+        }
+    }
+
+    /// The summaries of every window over by `minute`, which are then forgotten.
+    pub fn finished(&self, minute: i64) -> Vec<Entry> {
+        let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
+        let over: Vec<String> = windows.iter().filter(|(_, w)| w.minute < minute).map(|(k, _)| k.clone()).collect();
+        over.into_iter().filter_map(|k| windows.remove(&k)).filter_map(summary).collect()
+    }
+}
+
+/// The row saying how many were left out of a window, if any were.
+fn summary(window: Window) -> Option<Entry> {
+    (window.left_out > 0).then(|| Entry {
+        actor: None,
+        role: None,
+        message: Some(format!(
+            "{} more refused requests like this from {} in the minute from {} (not written one by one)",
+            window.left_out,
+            window.first.remote.as_deref().unwrap_or("an unknown address"),
+            time::OffsetDateTime::from_unix_timestamp(window.minute * 60)
+                .ok()
+                .and_then(|t| t.format(&time::format_description::well_known::Rfc3339).ok())
+                .unwrap_or_default()
+        )),
+        action: "refused_unauthenticated".into(),
+        request: None,
+        ..window.first
+    })
+}
+
+/// Appends a refused unauthenticated request's row through `limiter` (see [`Unauthenticated`]);
+/// a failure to write is logged (coalesced) and never changes the answer.
+pub async fn record_unauthenticated(pool: &SqlitePool, limiter: &Unauthenticated, entry: &Entry) {
+    let (now, summary) = limiter.admit(entry, unix_minute());
+    for entry in summary.iter().chain(now.then_some(entry)) {
+        if let Err(e) = record(pool, entry).await {
+            crate::coalesce::error("writing the audit log failed", || format!("{e}; entry {}", entry.brief()));
+        }
+    }
+}
+
+/// Writes the summaries of finished windows every minute, for ever.
+pub async fn summarise_unauthenticated(pool: SqlitePool, limiter: std::sync::Arc<Unauthenticated>) {
+    let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
+    loop {
+        every.tick().await;
+        for entry in limiter.finished(unix_minute()) {
+            if let Err(e) = record(&pool, &entry).await {
+                crate::coalesce::error("writing the audit log failed", || format!("{e}; entry {}", entry.brief()));
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod bounds {
+    use super::*;
+
+    #[test]
+    fn a_2_mib_user_name_is_kept_as_256_bytes() {
+        let entry = Entry { actor: Some("a".repeat(2 << 20)), path: Some("/x".repeat(40_000)), ..Default::default() };
+        let bounded = entry.bounded();
+        assert!(bounded.actor.unwrap().len() <= MAX_FIELD_BYTES);
+        assert!(bounded.path.unwrap().len() <= MAX_FIELD_BYTES);
+    }
+
+    #[test]
+    fn refused_requests_of_one_address_make_one_row_a_minute_and_a_summary() {
+        let limiter = Unauthenticated::default();
+        let entry = |remote: &str| Entry {
+            remote: Some(remote.into()),
+            action: "sign_in".into(),
+            status: 401,
+            ..Default::default()
+        };
+        let (now, summary) = limiter.admit(&entry("10.0.0.1"), 100);
+        assert!(now && summary.is_none());
+        for _ in 0..999 {
+            assert!(!limiter.admit(&entry("10.0.0.1"), 100).0);
+        }
+        assert!(limiter.admit(&entry("10.0.0.2"), 100).0, "another address is apart");
+        // The next minute: written again, with the summary of the last.
+        let (now, summary) = limiter.admit(&entry("10.0.0.1"), 101);
+        assert!(now);
+        let summary = summary.expect("a summary");
+        assert!(summary.message.unwrap().starts_with("999 more refused requests like this from 10.0.0.1"));
+        // Windows over are summarised by the minute's task (only those with something left out).
+        assert!(limiter.finished(102).is_empty());
+        // Past the address cap, new addresses share one window.
+        for i in 0..(MAX_SUMMARISED_ADDRESSES + 10) {
+            limiter.admit(&entry(&format!("10.1.{}.{}", i / 256, i % 256)), 200);
+        }
+        assert!(limiter.windows.lock().unwrap().len() <= MAX_SUMMARISED_ADDRESSES + 1);
     }
 }

@@ -300,9 +300,12 @@ pub async fn access_guard(
         status: status.as_u16(),
         message: note.message.or(message),
     };
-    if let Err(e) = audit::record(&state.archive.pool, &entry).await {
-        // The action happened; an unwritable log must not hide that, but it must be seen.
-        tracing::error!("writing the audit log failed: {e}; entry {entry:?}");
+    // The action happened (or was refused) already: an unwritable log must not change the answer,
+    // but it must be seen (once a second at most: a flood on a full disk would flood the log).
+    if principal.is_none() && status.is_client_error() {
+        audit::record_unauthenticated(&state.archive.pool, &state.unauthenticated, &entry).await;
+    } else if let Err(e) = audit::record(&state.archive.pool, &entry).await {
+        crate::coalesce::error("writing the audit log failed", || format!("{e}; entry {}", entry.brief()));
     }
     response
 }

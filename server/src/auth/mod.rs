@@ -409,14 +409,18 @@ impl Accounts {
             }
             None => format!("token:{}", token.name),
         };
-        // Last use to the minute: one write a minute per token, not one a request.
-        let stale = token.last_used_at.as_deref().is_none_or(|t| t[..16] != now[..16]);
+        // Last use to the minute: one write a minute per token, not one a request. Bookkeeping, so
+        // it runs apart from the request: a full disk must not turn an E-STOP into a 500.
+        let stale = token.last_used_at.as_deref().is_none_or(|t| t.get(..16) != now.get(..16));
         if stale {
-            sqlx::query("UPDATE api_tokens SET last_used_at = ? WHERE id = ?")
-                .bind(&now)
-                .bind(token.id)
-                .execute(&self.pool)
-                .await?;
+            let pool = self.pool.clone();
+            tokio::spawn(async move {
+                let touched =
+                    sqlx::query("UPDATE api_tokens SET last_used_at = ? WHERE id = ?").bind(&now).bind(token.id);
+                if let Err(e) = touched.execute(&pool).await {
+                    crate::coalesce::error("noting a token's last use failed", || e.to_string());
+                }
+            });
         }
         Ok(Principal { name, role, via: Via::Token })
     }

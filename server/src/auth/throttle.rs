@@ -14,12 +14,28 @@ use crate::error::ApiError;
 pub const PER_USER_PER_MINUTE: u32 = 10;
 /// Attempts a minute (and in a burst) from one client address.
 pub const PER_ADDRESS_PER_MINUTE: u32 = 30;
-/// Keys kept before the idle ones are dropped (user names are the caller's to choose).
-const MAX_KEYS: usize = 10_000;
+/// Keys kept before the idle ones are dropped (user names are the caller's to choose); past it
+/// even after that, new names share one bucket, so memory is bounded whatever is sent.
+pub const MAX_KEYS: usize = 10_000;
+
+/// A limiter's key: 16 bytes of the SHA-256 of the name or address, so a 2 MiB user name costs
+/// what a short one does.
+type Key = [u8; 16];
+
+/// The key that names and addresses share once a limiter holds [`MAX_KEYS`].
+const OVERFLOW: Key = [0xff; 16];
+
+fn key_of(text: &str) -> Key {
+    use sha2::Digest;
+    let digest = sha2::Sha256::digest(text.as_bytes());
+    let mut key = [0; 16];
+    key.copy_from_slice(&digest[..16]);
+    key
+}
 
 pub struct SignInThrottle {
-    users: DefaultKeyedRateLimiter<String>,
-    addresses: DefaultKeyedRateLimiter<String>,
+    users: DefaultKeyedRateLimiter<Key>,
+    addresses: DefaultKeyedRateLimiter<Key>,
     clock: DefaultClock,
 }
 
@@ -45,11 +61,15 @@ impl SignInThrottle {
                 limiter.retain_recent();
             }
         }
-        let over = |limiter: &DefaultKeyedRateLimiter<String>, key: &str| {
-            limiter.check_key(&key.to_string()).err().map(|n| n.wait_time_from(self.clock.now()))
+        let over = |limiter: &DefaultKeyedRateLimiter<Key>, text: &str| {
+            // Still full after the idle keys went: a flood of names (or addresses) is under way,
+            // and they all share one bucket until it is over.
+            let key = if limiter.len() > MAX_KEYS { OVERFLOW } else { key_of(text) };
+            limiter.check_key(&key).err().map(|n| n.wait_time_from(self.clock.now()))
         };
-        let wait =
-            over(&self.users, user).map(|w| (w, format!("too many sign-in attempts for {user:?}"))).or_else(|| {
+        let wait = over(&self.users, user)
+            .map(|w| (w, format!("too many sign-in attempts for {:?}", crate::coalesce::truncated(user, 64))))
+            .or_else(|| {
                 let address = address?;
                 over(&self.addresses, address).map(|w| (w, format!("too many sign-in attempts from {address}")))
             });
@@ -79,6 +99,21 @@ mod tests {
             "{refused:?}"
         );
         assert!(throttle.attempt("bob", Some("10.0.0.1")).is_ok());
+    }
+
+    #[test]
+    fn a_flood_of_huge_names_keeps_a_bounded_table_of_fixed_size_keys() {
+        let throttle = SignInThrottle::default();
+        let huge = "n".repeat(1 << 20);
+        for i in 0..(MAX_KEYS + 500) {
+            // Each from its own address, so the per-address quota does not stop the flood first.
+            let name = if i % 1000 == 0 { format!("{i}{huge}") } else { format!("{i}{}", &huge[..4096]) };
+            let _ = throttle.attempt(&name, Some(&format!("10.{}.{}.1", i / 256, i % 256)));
+        }
+        assert!(throttle.users.len() <= MAX_KEYS + 2, "{}", throttle.users.len());
+        // The refusal quotes the name cut short.
+        let refused = (0..20).find_map(|_| throttle.attempt(&huge, None).err()).expect("refused at last");
+        assert!(format!("{refused:?}").len() < 1024);
     }
 
     #[test]

@@ -111,6 +111,9 @@ pub struct RigHandle {
     /// The last [`RECENT_S`] of what viewers were sent (the running run's, or the rig at rest), so a
     /// viewer that connects (a reload) sees the rig's recent past at once.
     recent: std::sync::Mutex<Recent>,
+    /// Set when the server stops: the supervisor starts no new core and tells its core to end
+    /// cleanly (SIGTERM), so the core's latch file records a clean stop.
+    pub stopping: std::sync::atomic::AtomicBool,
 }
 
 /// Seconds of recent telemetry a new viewer gets.
@@ -135,7 +138,27 @@ impl RigHandle {
             live,
             fanout: crate::live::Fanout::default(),
             recent: std::sync::Mutex::new(Recent::default()),
+            stopping: std::sync::atomic::AtomicBool::new(false),
         })
+    }
+
+    /// The server is stopping: ends a supervised core cleanly (SIGTERM: its run ends on a tick
+    /// commanding the safe state, its latch file says it stopped cleanly) and waits up to `within`
+    /// for it to exit. A remote core is left as it is.
+    pub async fn stop_core(&self, within: std::time::Duration) {
+        self.stopping.store(true, std::sync::atomic::Ordering::SeqCst);
+        let Some(pid) = self.state.lock().await.core_pid else { return };
+        // SAFETY: kill on our own child's pid with a standard signal.
+        unsafe { libc::kill(pid as libc::pid_t, libc::SIGTERM) };
+        let deadline = tokio::time::Instant::now() + within;
+        while tokio::time::Instant::now() < deadline && std::path::Path::new(&format!("/proc/{pid}/stat")).exists() {
+            // A zombie until the supervisor reaps it: ended all the same.
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            if stat.split(") ").nth(1).is_some_and(|rest| rest.starts_with('Z')) {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
     }
 
     /// Sends a command to the core without waiting for its answer; 503 if the rig is not connected.

@@ -59,6 +59,9 @@ impl CoreSecret {
 /// Runs a rig's supervisor for ever.
 pub async fn supervise(rig: Arc<RigHandle>, archive: Archive, secret: CoreSecret) {
     loop {
+        if rig.stopping.load(std::sync::atomic::Ordering::SeqCst) {
+            return;
+        }
         let mut child = None;
         let endpoint = match &rig.source {
             RigSource::Remote { endpoint } => endpoint.clone(),
@@ -91,6 +94,10 @@ pub async fn supervise(rig: Arc<RigHandle>, archive: Archive, secret: CoreSecret
             }
         }
         if let Some(mut c) = child {
+            if rig.stopping.load(std::sync::atomic::Ordering::SeqCst) {
+                let _ = c.wait().await;
+                return;
+            }
             let _ = c.kill().await;
             let mut state = rig.state.lock().await;
             state.restarts += 1;
@@ -127,7 +134,10 @@ async fn spawn_core(
         .arg("--socket")
         .arg(socket)
         .arg("--token-file")
-        .arg(&secret.file);
+        .arg(&secret.file)
+        // The trip latch outlives the core: a respawned core comes back tripped, never armed.
+        .arg("--latch-file")
+        .arg(socket.with_extension("latch"));
     // A hardware rig: the file gives its name, muscle, rate and board (`rt-core serve --rig-file`).
     if let Some(path) = rig_file {
         command.arg("--rig-file").arg(path);
