@@ -12,6 +12,7 @@ pub mod coalesce;
 pub mod download;
 pub mod error;
 pub mod foxglove;
+pub mod listen;
 pub mod live;
 pub mod mcap_export;
 pub mod openapi;
@@ -108,6 +109,8 @@ pub struct Config {
     pub tls: Option<axum_server::tls_rustls::RustlsConfig>,
     /// Silence after which a rig's lease lapses.
     pub lease_timeout: std::time::Duration,
+    /// What each HTTP connection may take (timeouts, per address, in all).
+    pub connections: listen::ConnLimits,
     /// The core the supervised rigs run (`--core-bin`): none for this executable's own
     /// (`muscle-lab rt-core serve`), so an installed `muscle-lab` needs nothing beside it.
     pub core_bin: Option<PathBuf>,
@@ -258,14 +261,7 @@ pub async fn run(
             }
         });
     }
-    let app = router.into_make_service_with_connect_info::<std::net::SocketAddr>();
-    let served = async {
-        match &config.tls {
-            Some(tls) => axum_server::from_tcp_rustls(listener.into_std()?, tls.clone())?.serve(app).await?,
-            None => axum::serve(listener, app).await?,
-        }
-        anyhow::Ok(())
-    };
+    let served = listen::serve(listener, router, config.tls.clone(), config.connections);
     tokio::select! {
         result = served => result?,
         signal = stop_signal() => tracing::info!("{signal}: stopping the rigs' cores cleanly"),

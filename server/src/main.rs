@@ -65,6 +65,11 @@ struct Cli {
     /// Seconds of silence after which a rig's lease lapses.
     #[arg(long, default_value_t = 30.0)]
     lease_timeout_s: f64,
+    /// Most HTTP connections one client address may hold at once (more are refused at accept; a
+    /// request's headers must also arrive within 10 s, and all connections together stay under
+    /// the file-descriptor limit less a reserve).
+    #[arg(long, default_value_t = muscle_lab::listen::DEFAULT_PER_ADDRESS)]
+    max_connections_per_address: usize,
     /// The `rt-core` executable to run the supervised rigs' cores with (a path, or a name looked up
     /// on PATH), e.g. one built with the comedi backend. Without it the server runs the core built
     /// into itself (`muscle-lab rt-core serve`), so it needs nothing beside it.
@@ -268,6 +273,7 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         tls,
         lease_timeout: std::time::Duration::from_secs_f64(cli.lease_timeout_s),
         core_bin,
+        connections: muscle_lab::listen::ConnLimits::for_this_process(cli.max_connections_per_address.max(1)),
     };
     let foxglove = match &cli.foxglove {
         Some(bind) => {

@@ -257,10 +257,14 @@ mod tests {
 /// one count (`(other addresses)`), so the table's memory is bounded whoever sends.
 pub const MAX_SUMMARISED_ADDRESSES: usize = 4096;
 
+/// Refused unauthenticated requests an address may add to the log one by one in a minute (so an
+/// admin sees exactly what a guesser tried, within the sign-in throttle's ten a minute a name).
+pub const INDIVIDUAL_PER_MINUTE: u64 = 20;
+
 /// Refused requests of nobody signed in (a bad token, a failed or throttled sign-in), summarised:
-/// the first from an address in a minute is written as it comes; the rest of that minute are
-/// counted, and one row says how many once the minute is over. An attacker without an account
-/// thus adds at most two small rows a minute per address to the log.
+/// the first [`INDIVIDUAL_PER_MINUTE`] from an address in a minute are written as they come; the
+/// rest of that minute are counted, and one row says how many once the minute is over. An
+/// attacker without an account thus adds at most 21 small rows a minute per address to the log.
 #[derive(Default)]
 pub struct Unauthenticated {
     windows: std::sync::Mutex<std::collections::HashMap<String, Window>>,
@@ -268,6 +272,7 @@ pub struct Unauthenticated {
 
 struct Window {
     minute: i64,
+    written: u64,
     left_out: u64,
     /// The first entry of the window (bounded), the model of its summary row.
     first: Entry,
@@ -287,8 +292,12 @@ impl Unauthenticated {
         if !windows.contains_key(&key) && windows.len() >= MAX_SUMMARISED_ADDRESSES {
             key = "(other addresses)".into();
         }
-        let fresh = || Window { minute, left_out: 0, first: entry.bounded() };
+        let fresh = || Window { minute, written: 1, left_out: 0, first: entry.bounded() };
         match windows.get_mut(&key) {
+            Some(window) if window.minute == minute && window.written < INDIVIDUAL_PER_MINUTE => {
+                window.written += 1;
+                (true, None)
+            }
             Some(window) if window.minute == minute => {
                 window.left_out += 1;
                 (false, None)
@@ -369,7 +378,7 @@ mod bounds {
     }
 
     #[test]
-    fn refused_requests_of_one_address_make_one_row_a_minute_and_a_summary() {
+    fn refused_requests_of_one_address_make_at_most_21_rows_a_minute() {
         let limiter = Unauthenticated::default();
         let entry = |remote: &str| Entry {
             remote: Some(remote.into()),
@@ -379,6 +388,9 @@ mod bounds {
         };
         let (now, summary) = limiter.admit(&entry("10.0.0.1"), 100);
         assert!(now && summary.is_none());
+        for _ in 1..INDIVIDUAL_PER_MINUTE {
+            assert!(limiter.admit(&entry("10.0.0.1"), 100).0, "the first ones are written one by one");
+        }
         for _ in 0..999 {
             assert!(!limiter.admit(&entry("10.0.0.1"), 100).0);
         }
