@@ -135,6 +135,11 @@ enum TokenAction {
 }
 
 fn main() -> ExitCode {
+    // glibc raises its mmap threshold after large frees, and then keeps large request buffers in
+    // each thread's arena; a fixed threshold returns them to the system when freed, so a flood of
+    // large requests does not leave the server's memory high.
+    // SAFETY: mallopt is safe to call at any time; it only tunes the allocator.
+    unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, 256 * 1024) };
     let args: Vec<_> = std::env::args_os().collect();
     if args.get(1).is_some_and(|a| a == "rt-core") {
         return rt_core::cli::main_with_args(args.into_iter().skip(1));

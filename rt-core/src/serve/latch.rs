@@ -4,8 +4,9 @@
 //! its server gone) comes back tripped `core_restarted`, so nothing runs until someone has looked.
 //!
 //! Written by the hub thread (never the real-time loop) when a trip latches or clears, and at a
-//! clean exit (SIGTERM, SIGINT): a temporary file, fsync, rename, so a power cut leaves the old
-//! state or the new one, never half of either.
+//! clean exit (SIGTERM, SIGINT). The file is one block ([`LATCH_BYTES`]) allocated when the core
+//! starts and overwritten in place (then fsync), so a trip is kept even once the disk is full;
+//! a write torn by a power cut does not parse, and an unreadable file starts the core tripped.
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -22,6 +23,9 @@ pub struct LatchState {
     /// The latched trip, if any.
     pub trip: Option<Trip>,
 }
+
+/// The latch file's size: its JSON, padded with spaces (a trip is about 100 bytes).
+pub const LATCH_BYTES: usize = 512;
 
 /// The latch file of a running core.
 pub struct LatchFile {
@@ -56,6 +60,9 @@ impl LatchFile {
             Err(e) => Err(format!("latch file {}: {e}", path.display())),
         };
         let (trip, warning) = trip_at_start(saved);
+        // Its block, allocated now, while there is room.
+        let file = std::fs::OpenOptions::new().write(true).create(true).truncate(false).open(path)?;
+        file.set_len(LATCH_BYTES as u64)?;
         let latch = LatchFile { path: path.to_path_buf(), state: Mutex::new(LatchState { running: true, trip }) };
         latch.write()?;
         Ok((latch, trip, warning))
@@ -78,19 +85,16 @@ impl LatchFile {
     }
 
     fn write(&self) -> std::io::Result<()> {
-        use std::io::Write;
+        use std::os::unix::fs::FileExt;
         let state = *self.state.lock().unwrap_or_else(|e| e.into_inner());
-        let bytes = serde_json::to_vec(&state).map_err(std::io::Error::other)?;
-        let tmp = self.path.with_extension("latch.tmp");
-        let mut file = std::fs::File::create(&tmp)?;
-        file.write_all(&bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&tmp, &self.path)?;
-        if let Some(dir) = self.path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            // The rename itself is durable once the folder is synced.
-            std::fs::File::open(dir)?.sync_all()?;
+        let mut bytes = serde_json::to_vec(&state).map_err(std::io::Error::other)?;
+        if bytes.len() > LATCH_BYTES {
+            return Err(std::io::Error::other("the latch state is larger than its block"));
         }
-        Ok(())
+        bytes.resize(LATCH_BYTES, b' ');
+        let file = std::fs::OpenOptions::new().write(true).open(&self.path)?;
+        file.write_all_at(&bytes, 0)?;
+        file.sync_data()
     }
 }
 
@@ -121,6 +125,8 @@ mod tests {
         latch.clean_exit();
         let (_, trip, _) = LatchFile::open(&path).unwrap();
         assert_eq!(trip, None);
+        // Overwritten in place: one block, whatever was written.
+        assert_eq!(std::fs::metadata(&path).unwrap().len(), LATCH_BYTES as u64);
         // A damaged file fails safe.
         std::fs::write(&path, b"{not json").unwrap();
         let (_, trip, warning) = LatchFile::open(&path).unwrap();

@@ -143,6 +143,10 @@ pub fn summarize_request(body: &[u8]) -> Option<String> {
     if body.is_empty() {
         return None;
     }
+    // Far too large to keep: not worth parsing only to drop it.
+    if body.len() > 16 * MAX_REQUEST_BYTES {
+        return Some(serde_json::json!({"bytes": body.len(), "truncated": true}).to_string());
+    }
     let Ok(mut value) = serde_json::from_slice::<serde_json::Value>(body) else {
         return Some(serde_json::json!({"bytes": body.len(), "json": false}).to_string());
     };

@@ -98,6 +98,10 @@ pub async fn sign_in(
     let result = async {
         // Before any password is checked: a guesser is held to a few tries a minute.
         state.sign_ins.attempt(&body.user, address.as_deref())?;
+        // No user has a longer name (1 to 64 characters): no account to look up or hash to check.
+        if body.user.chars().count() > 64 {
+            return Err(ApiError::Unauthorized("wrong user name or password".into()));
+        }
         let user = state.accounts.check_password(&body.user, &body.password).await?;
         let user = user.ok_or_else(|| ApiError::Unauthorized("wrong user name or password".into()))?;
         // A new session id on every sign-in (no fixation).

@@ -18,6 +18,8 @@ pub(super) const RUNTIME_TICK: Duration = Duration::from_millis(100);
 /// them to the archive, whose writes may wait on a busy disk for a while: only a wedged one stops
 /// the rig).
 pub(super) const SUPERVISOR_STALL_LIMIT: Duration = Duration::from_secs(10);
+/// A gap between two turns of the bridge's loop this long means this process did not run.
+const PROCESS_GAP: Duration = Duration::from_millis(200);
 
 /// Moves commands to the blocking client and its messages back, until the core goes away, and feeds
 /// the core's watchdog every [`HEARTBEAT_EVERY`] from this thread, so the rig's link never waits
@@ -32,7 +34,19 @@ pub(super) fn bridge(
 ) {
     let controls = client.role == Role::Control;
     let mut next_heartbeat = std::time::Instant::now();
+    let mut last_turn = std::time::Instant::now();
+    // This loop turns every few milliseconds; a long gap means the whole process did not run
+    // (stopped, or starved of CPU), heartbeats included. Checked before a message goes on too, so
+    // the record of it is there when the supervisor reads the core's news of a watchdog trip.
+    let mut check_gap = |alive: &Liveness| {
+        let now = std::time::Instant::now();
+        if now.duration_since(last_turn) >= PROCESS_GAP {
+            alive.process_gap(now.duration_since(last_turn));
+        }
+        last_turn = now;
+    };
     loop {
+        check_gap(&alive);
         loop {
             match commands.try_recv() {
                 Ok((id, command)) => {
@@ -57,6 +71,7 @@ pub(super) fn bridge(
         }
         match client.poll(Duration::from_millis(2)) {
             Ok(Some(message)) => {
+                check_gap(&alive);
                 if messages.send(message).is_err() {
                     return;
                 }
@@ -74,6 +89,8 @@ pub(super) enum Stuck {
     Runtime,
     /// The rig's supervisor took no message from the core (waiting on the archive).
     Supervisor,
+    /// The whole process did not run (stopped, or starved of CPU): no heartbeat could go out.
+    Process,
 }
 
 /// An episode during which the bridge withheld the core's heartbeats.
@@ -91,11 +108,22 @@ pub(super) struct Stall {
 impl Stall {
     /// `server: async runtime stalled 2.3 s (heartbeats withheld)`, for events and logs.
     pub fn describe(&self) -> String {
-        let what = match self.stuck {
-            Stuck::Runtime => "async runtime ran nothing for",
-            Stuck::Supervisor => "rig's supervisor took no core message for",
-        };
-        format!("server: its {what} {:.1} s, so it withheld the core's heartbeats", self.for_s)
+        match self.stuck {
+            Stuck::Runtime => {
+                format!(
+                    "server: its async runtime ran nothing for {:.1} s, so it withheld the core's heartbeats",
+                    self.for_s
+                )
+            }
+            Stuck::Supervisor => format!(
+                "server: the rig's supervisor took no core message for {:.1} s, so it withheld the core's heartbeats",
+                self.for_s
+            ),
+            Stuck::Process => format!(
+                "server: the process did not run for {:.1} s (stopped, or starved of CPU), heartbeats and all",
+                self.for_s
+            ),
+        }
     }
 }
 
@@ -173,6 +201,13 @@ impl Liveness {
                 false
             }
         }
+    }
+
+    /// The whole process was not running for `gap` (seen by the bridge when it ran again).
+    fn process_gap(&self, gap: Duration) {
+        let episode = Stall { stuck: Stuck::Process, for_s: gap.as_secs_f64(), at: self.now(), ongoing: false };
+        tracing::error!("{}", episode.describe());
+        *self.stall.lock().unwrap_or_else(|e| e.into_inner()) = Some(episode);
     }
 
     /// The stall episode seen within `within` of now, if any (why a watchdog trip happened).
