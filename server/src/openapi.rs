@@ -201,6 +201,12 @@ pub struct RigList {
 pub struct Rig {
     pub name: String,
     pub connected: bool,
+    /// Milliseconds since the server last heard from the core (null before it ever has): the age
+    /// of `state`, `loop` and `trip`.
+    pub state_age_ms: Option<u64>,
+    /// The core has been silent past its watchdog while connected (frozen, or a link that carries
+    /// nothing): what this shows of it is old.
+    pub stale: bool,
     /// `simulator` for the supervised simulated core, else the remote endpoint.
     pub source: String,
     pub muscle: Option<MuscleId>,

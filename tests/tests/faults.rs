@@ -367,3 +367,35 @@ async fn a_frozen_server_lets_the_core_go_safe_saying_so_and_the_local_estop_sti
     clear(&rig).await;
     estop_every_way(&rig, "after a frozen server").await;
 }
+
+#[tokio::test]
+async fn a_frozen_core_reads_stale_with_its_age_and_the_estop_sent_meanwhile_trips_it_when_it_runs() {
+    let data = tempfile::tempdir().unwrap();
+    let rig = rig_in(data.path(), &[]).await;
+    let fresh = rig.server.get_json(&rig.admin, "/api/v1/rigs/sim").await;
+    assert_eq!(fresh["stale"], false, "{fresh}");
+    assert!(fresh["state_age_ms"].as_u64().is_some_and(|a| a < 5_000), "{fresh}");
+    let pid = fresh["core_pid"].as_u64().expect("a core pid").to_string();
+    Command::new("kill").args(["-STOP", &pid]).status().unwrap();
+    let stale = rig.server.poll(&rig.admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["stale"] == true).await;
+    assert_eq!(stale["connected"], true, "{stale}");
+    assert!(stale["state_age_ms"].as_u64().is_some_and(|a| a > 250), "older than the watchdog: {stale}");
+    // An E-STOP now cannot be acknowledged by a frozen core: the answer says so (503), never "sent".
+    let began = Instant::now();
+    let response = system_tests::client_with_token(&rig.token)
+        .post(rig.server.url("/api/v1/rigs/sim/estop"))
+        .send()
+        .await
+        .unwrap();
+    eprintln!(
+        "FIGURE E-STOP latency, frozen core (SIGSTOP), token REST: {} after {:.0} ms",
+        response.status(),
+        began.elapsed().as_secs_f64() * 1e3
+    );
+    assert_eq!(response.status(), 503);
+    Command::new("kill").args(["-CONT", &pid]).status().unwrap();
+    // Once it runs again it takes the E-STOP it was sent, and reads fresh.
+    let back = rig.server.poll(&rig.admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["tripped"] == true).await;
+    assert_eq!(back["state"]["trip"]["reason"], "estop", "{back}");
+    rig.server.poll(&rig.admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["stale"] == false).await;
+}

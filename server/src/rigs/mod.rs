@@ -111,6 +111,9 @@ pub struct RigHandle {
     /// The last [`RECENT_S`] of what viewers were sent (the running run's, or the rig at rest), so a
     /// viewer that connects (a reload) sees the rig's recent past at once.
     recent: std::sync::Mutex<Recent>,
+    /// When the supervisor last took a message from the core, ms after `epoch` (0: never).
+    heard_ms: AtomicU64,
+    epoch: std::time::Instant,
     /// Set when the server stops: the supervisor starts no new core and tells its core to end
     /// cleanly (SIGTERM), so the core's latch file records a clean stop.
     pub stopping: std::sync::atomic::AtomicBool,
@@ -139,7 +142,28 @@ impl RigHandle {
             fanout: crate::live::Fanout::default(),
             recent: std::sync::Mutex::new(Recent::default()),
             stopping: std::sync::atomic::AtomicBool::new(false),
+            heard_ms: AtomicU64::new(0),
+            epoch: std::time::Instant::now(),
         })
+    }
+
+    /// A message from the core has just been taken.
+    pub(crate) fn heard(&self) {
+        let ms = self.epoch.elapsed().as_millis().max(1) as u64;
+        self.heard_ms.store(ms, std::sync::atomic::Ordering::Release);
+    }
+
+    /// How old the state this server holds of the core is (since its last message), if it has one.
+    pub fn state_age(&self) -> Option<std::time::Duration> {
+        let ms = self.heard_ms.load(std::sync::atomic::Ordering::Acquire);
+        (ms > 0).then(|| self.epoch.elapsed().saturating_sub(std::time::Duration::from_millis(ms)))
+    }
+
+    /// Whether the core has been silent past its watchdog (its state here is then old): a frozen
+    /// core, or a link that carries nothing.
+    fn stale(&self, connected: bool, description: Option<&RigDescription>) -> bool {
+        let watchdog_s = description.map_or(0.25, |d| d.watchdog_s);
+        connected && self.state_age().is_some_and(|age| age.as_secs_f64() > watchdog_s.max(0.25))
     }
 
     /// The server is stopping: ends a supervised core cleanly (SIGTERM: its run ends on a tick
@@ -258,12 +282,24 @@ impl RigHandle {
         Some((active.run_id, active.gains.clone()?))
     }
 
+    /// The status viewers get while the core is silent past its watchdog (none while it speaks).
+    pub(crate) async fn stale_status(&self) -> Option<serde_json::Value> {
+        let s = self.state.lock().await;
+        self.stale(s.connected, s.description.as_ref()).then(|| {
+            json!({"rig": self.name, "connected": true, "stale": true,
+                   "state_age_ms": self.state_age().map(|a| a.as_millis() as u64)})
+        })
+    }
+
     /// The rig as `GET /rigs/{rig}` shows it.
     pub async fn describe(&self) -> serde_json::Value {
         let s = self.state.lock().await;
         json!({
             "name": self.name,
             "connected": s.connected,
+            // How old this state is, and whether the core has been silent past its watchdog.
+            "state_age_ms": self.state_age().map(|a| a.as_millis() as u64),
+            "stale": self.stale(s.connected, s.description.as_ref()),
             "source": match &self.source {
                 RigSource::Supervised { rig_file: Some(path), .. } => format!("rig file {}", path.display()),
                 RigSource::Supervised { .. } => "simulator".to_string(),

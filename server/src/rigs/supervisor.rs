@@ -220,7 +220,14 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
                 Some(message) => on_message(rig, archive, &mut pending, &alive, message).await,
                 None => break Ended::Lost,
             },
-            _ = flush.tick() => pending.flush(rig, archive).await,
+            _ = flush.tick() => {
+                pending.flush(rig, archive).await;
+                // A core silent past its watchdog (frozen, or a link carrying nothing): viewers are
+                // told its state is old, every flush tick until it speaks again.
+                if let Some(status) = rig.stale_status().await {
+                    let _ = rig.live.send(LiveItem::Status(status));
+                }
+            }
             _ = &mut reclaim_at, if reclaim => break Ended::Reclaim,
         }
         alive.supervisor_beat();
@@ -249,6 +256,7 @@ async fn on_message(
     alive: &Liveness,
     message: CoreMessage,
 ) {
+    rig.heard();
     match message {
         CoreMessage::Samples { run, samples, .. } => {
             let run_id = {
@@ -277,7 +285,8 @@ async fn on_message(
             }
             state.core = Some(core);
             let status = json!({"rig": rig.name, "connected": true, "loop": state.stats, "state": core,
-                                "running_run": state.active.as_ref().map(|a| a.run_id), "role": state.role});
+                                "running_run": state.active.as_ref().map(|a| a.run_id), "role": state.role,
+                                "stale": false, "state_age_ms": 0});
             drop(state);
             let _ = rig.live.send(LiveItem::Status(status));
         }

@@ -34,9 +34,14 @@ const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, 
 
 function showStatus(rig) {
   if (rig.connected !== undefined) {
+    // A core silent past its watchdog is connected but its values are old: say so, and how old.
+    const stale = rig.connected && rig.stale === true;
     const dd = $('#st-connected');
-    dd.textContent = rig.connected ? 'connected' : 'disconnected';
-    dd.className = rig.connected ? 'ok' : 'bad';
+    dd.textContent = !rig.connected ? 'disconnected'
+      : stale ? `core silent ${fmt((rig.state_age_ms || 0) / 1000, 1)} s (values stale)` : 'connected';
+    dd.className = rig.connected && !stale ? 'ok' : 'bad';
+    document.body.classList.toggle('core-stale', stale);
+    if (stale) return;
   }
   if ('role' in rig) {
     const observing = rig.role === 'observer';
