@@ -1099,3 +1099,47 @@ async fn a_run_replays_in_the_console_labelled_as_a_replay() {
     assert_page_is_clean(&browser, "console (replay)").await;
     browser.close().await;
 }
+
+/// The E-STOP button is at one fixed place at both widths whatever banner shows, and a click on it
+/// while the confirmation of a risky gain change is open stops the rig, closes the dialog and
+/// applies nothing.
+#[tokio::test]
+async fn estop_is_fixed_in_place_and_works_while_a_confirmation_is_open() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let where_is = "const r = document.querySelector('#estop').getBoundingClientRect(); \
+                    return [Math.round(innerWidth - r.right), Math.round(innerHeight - r.bottom)]";
+    for (width, height) in [(1440, 900), (390, 844)] {
+        browser.client().set_window_size(width, height).await.expect("resize the window");
+        open_console(&browser, &server).await;
+        let plain = browser.eval(where_is).await;
+        // A banner appears (the rig held by another user): the button does not move.
+        browser.eval("document.querySelector('#held').hidden = false; return 1").await;
+        let with_banner = browser.eval(where_is).await;
+        assert_eq!(plain, with_banner, "at {width} px the E-STOP moved when a banner appeared");
+        browser.eval("document.querySelector('#held').hidden = true; return 1").await;
+    }
+    browser.client().set_window_size(1440, 900).await.expect("resize the window");
+    open_console(&browser, &server).await;
+    browser.fill("#duration", "30").await;
+    browser.click("#start").await;
+    browser.wait_until("samples arrive", "window.mlLive.samplesReceived > 100", SHORT).await;
+    browser.fill("#g-kp", "650").await;
+    browser.wait_until("Apply is offered", "!document.querySelector('#apply-gains').disabled", SHORT).await;
+    browser.click("#apply-gains").await;
+    browser.wait_until("the change asks first", "document.querySelector('#unstable-dialog').open", SHORT).await;
+    browser.screenshot("console-estop-over-dialog").await;
+    // A real click at the button's place (WebDriver refuses clicks on elements under others).
+    browser.click("#estop").await;
+    browser
+        .wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED')", SHORT)
+        .await;
+    assert_eq!(browser.eval("return document.querySelector('#unstable-dialog').open").await, false, "closed");
+    let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
+    assert_eq!(rig["state"]["trip"]["reason"], "estop", "{rig}");
+    let run = server.get_json(&http, "/api/v1/runs?limit=1").await["runs"][0].clone();
+    let id = run["id"].as_i64().expect("the run");
+    let history = server.get_json(&http, &format!("/api/v1/runs/{id}")).await["gain_history"].clone();
+    assert_eq!(history, json!([]), "the declined change was not applied");
+    assert_page_is_clean(&browser, "console").await;
+}

@@ -240,16 +240,29 @@ function updateApply() {
   if (ui.runId && changed) $('#gains-live').textContent = `Changed: not applied to run ${ui.runId} until you press Apply (or Enter).`;
 }
 
-/** Asks before a risky action; resolves true if the technician confirms. */
+/**
+ * Asks before a risky action; resolves true if the technician confirms. The dialog is not modal
+ * (a modal one makes the rest of the page inert, E-STOP included): a backdrop below it and below
+ * E-STOP catches every other click, Esc cancels, and E-STOP closes it as "estop".
+ */
 async function askFirst(title, text, confirmLabel) {
   const dialog = $('#unstable-dialog');
   $('#unstable-title').textContent = title;
   $('#unstable-text').textContent = text;
   $('#launch-anyway').textContent = confirmLabel;
   dialog.returnValue = '';
-  dialog.showModal();
+  $('#dialog-backdrop').hidden = false;
+  dialog.show();
+  dialog.querySelector('[autofocus]')?.focus();
   const choice = await new Promise((resolve) => dialog.addEventListener('close', () => resolve(dialog.returnValue), { once: true }));
+  $('#dialog-backdrop').hidden = true;
   return choice === 'confirm';
+}
+
+/** Closes every open confirmation as declined (an E-STOP was pressed). */
+function closeDialogs(why) {
+  for (const dialog of document.querySelectorAll('dialog.confirm[open]')) dialog.close(why);
+  $('#dialog-backdrop').hidden = true;
 }
 
 /** The verdict on the form as it is now ('ok', 'caution', 'unsafe' or 'unknown'). */
@@ -463,11 +476,22 @@ async function command(name) {
 
 function keyboard(event) {
   if (event.key !== 'Escape') return;
+  const inDialog = event.target.closest && event.target.closest('dialog.confirm[open]');
   const inField = event.target.closest && event.target.closest('input, select, textarea, dialog');
   if (event.shiftKey || !inField) {
     event.preventDefault();
-    command('estop');
+    estop();
+  } else if (inDialog) {
+    // Esc in a confirmation cancels it, as in a modal one.
+    event.preventDefault();
+    inDialog.close('cancel');
   }
+}
+
+/** E-STOP: first of all the command; any confirmation open is closed, declined. */
+function estop() {
+  command('estop');
+  closeDialogs('estop');
 }
 
 // ---------------------------------------------------------------- live plots
@@ -798,7 +822,7 @@ function start() {
   $('#experiment-form').addEventListener('submit', launch);
   $('#controller-form').addEventListener('submit', applyGainsLive);
   $('#stop').addEventListener('click', () => command('stop'));
-  $('#estop').addEventListener('click', () => command('estop'));
+  $('#estop').addEventListener('click', estop);
   $('#clear-trip').addEventListener('click', () => command('clear-trip'));
   $('#window-s').addEventListener('change', setDecimation);
   document.addEventListener('keydown', keyboard);
