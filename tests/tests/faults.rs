@@ -283,12 +283,24 @@ async fn a_flood_of_sign_ins_with_1_mib_user_names_stores_little_and_keeps_estop
     let stranger = reqwest::Client::new();
     let name = "x".repeat(1 << 20);
     let began = Instant::now();
-    for i in 0..1000 {
-        let body = json!({"user": format!("{i}{name}"), "password": "guess"});
-        let response = stranger.post(rig.server.url("/api/v1/session")).json(&body).send().await.expect("an answer");
-        assert!(matches!(response.status().as_u16(), 401 | 429), "{}", response.status());
-        let detail: Value = response.json().await.unwrap_or(Value::Null);
-        assert!(detail.to_string().len() < 4096, "the answer quotes the name cut short");
+    // Eight at a time, as a flood comes.
+    let url = rig.server.url("/api/v1/session");
+    let answers = futures_util::stream::iter(0..1000)
+        .map(|i| {
+            let body = serde_json::to_vec(&json!({"user": format!("{i}{name}"), "password": "guess"})).unwrap();
+            let request = stranger.post(&url).header("content-type", "application/json").body(body);
+            async move {
+                let response = request.send().await.expect("an answer");
+                let status = response.status().as_u16();
+                (status, response.bytes().await.map(|b| b.len()).unwrap_or(0))
+            }
+        })
+        .buffer_unordered(8)
+        .collect::<Vec<_>>()
+        .await;
+    for (status, len) in answers {
+        assert!(matches!(status, 401 | 429), "{status}");
+        assert!(len < 4096, "the answer quotes the name cut short: {len} bytes");
     }
     let grown = rss_bytes(pid).saturating_sub(before);
     eprintln!(
