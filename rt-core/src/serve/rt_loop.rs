@@ -508,13 +508,10 @@ mod tests {
     use crate::plant::{PlantConfig, SimRig};
     use std::time::{Duration, Instant};
 
-    /// Runs a 30 s step on the real loop, ends it by `shutdown` after 100 samples, and returns the
-    /// samples, events and command answers it reported.
-    fn run_then(
-        shutdown: impl FnOnce(&mut LoopEnds, &Arc<AtomicBool>),
-    ) -> (Vec<Sample>, Vec<CoreEvent>, Vec<Telemetry>) {
+    /// A 1 kHz loop on the simulated RUB-125 with a 30 s step queued to start, at this watchdog.
+    fn loop_running_a_step(watchdog_s: f64) -> (RtLoop<SimRig>, LoopEnds) {
         let rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
-        let (rt, mut ends) = RtLoop::new(rig, 1000.0, 60.0, OverrunPolicy::CatchUp);
+        let (rt, mut ends) = RtLoop::new(rig, 1000.0, watchdog_s, OverrunPolicy::CatchUp);
         let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
             "muscle": "rub-125", "controller": {"kind": "pi"},
             "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30
@@ -523,6 +520,15 @@ mod tests {
         let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
         let start = RtCommand::Start { run: 1, experiment, place_link_rad: None };
         assert!(ends.commands.push(RtRequest::untagged(start)).is_ok());
+        (rt, ends)
+    }
+
+    /// Runs a 30 s step on the real loop, ends it by `shutdown` after 100 samples, and returns the
+    /// samples, events and command answers it reported.
+    fn run_then(
+        shutdown: impl FnOnce(&mut LoopEnds, &Arc<AtomicBool>),
+    ) -> (Vec<Sample>, Vec<CoreEvent>, Vec<Telemetry>) {
+        let (rt, mut ends) = loop_running_a_step(60.0);
         let stop = Arc::new(AtomicBool::new(false));
         let loop_stop = stop.clone();
         let handle = std::thread::spawn(move || rt.run(&loop_stop));
@@ -560,16 +566,7 @@ mod tests {
     #[test]
     fn the_watchdog_measures_silence_by_the_clock_so_catching_up_after_a_stall_does_not_trip() {
         const MS: u64 = 1_000_000;
-        let rig = SimRig::new(PlantConfig::from_preset(MuscleId::Rub125.preset()));
-        let (mut rt, mut ends) = RtLoop::new(rig, 1000.0, 0.25, OverrunPolicy::CatchUp);
-        let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
-            "muscle": "rub-125", "controller": {"kind": "pi"},
-            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30
-        }))
-        .unwrap();
-        let experiment = Box::new(Experiment::new(&spec.resolve().unwrap()));
-        let start = RtCommand::Start { run: 1, experiment, place_link_rad: None };
-        assert!(ends.commands.push(RtRequest::untagged(start)).is_ok());
+        let (mut rt, mut ends) = loop_running_a_step(0.25);
         let mut now = 1000 * MS;
         for _ in 0..100 {
             assert!(rt.step(now));
