@@ -200,8 +200,10 @@ fn zero_request(body: &[u8]) -> ApiResult<Option<f64>> {
     struct Zero {
         rest_pressure_psi: Option<f64>,
     }
-    let zero: Zero =
+    // `null` is no request, as the document allows.
+    let zero: Option<Zero> =
         serde_json::from_slice(body).map_err(|e| ApiError::bad_request(format!("invalid zero request: {e}")))?;
+    let Some(zero) = zero else { return Ok(None) };
     if zero.rest_pressure_psi.is_some_and(|p| !(p.is_finite() && (0.0..=150.0).contains(&p))) {
         return Err(ApiError::invalid("rest_pressure_psi must be 0..=150", Some("rest_pressure_psi".into())));
     }

@@ -156,6 +156,9 @@ async fn the_zero_procedure_answers_what_it_measured_and_is_recorded() {
     assert_eq!(audit["entries"][0]["outcome"], "ok", "{audit}");
     let (status, refused) = server.post_json(&client, "/api/v1/rigs/sim/zero", json!({})).await;
     assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "the simulator has no zero: {refused}");
+    // A JSON `null` body is no request (the document allows it; schemathesis sent it).
+    let (status, refused) = server.post_json(&client, "/api/v1/rigs/sim/zero", Value::Null).await;
+    assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "null is no request, not malformed: {refused}");
     let (status, refused) =
         server.post_json(&client, &format!("/api/v1/rigs/{RIG}/zero"), json!({"rest_pressure_psi": -3})).await;
     assert_eq!(status, reqwest::StatusCode::UNPROCESSABLE_ENTITY, "{refused}");
