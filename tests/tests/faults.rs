@@ -391,7 +391,8 @@ async fn a_frozen_core_reads_stale_with_its_age_and_the_estop_sent_meanwhile_tri
     Command::new("kill").args(["-STOP", &pid]).status().unwrap();
     let stale = rig.server.poll(&rig.admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["stale"] == true).await;
     assert_eq!(stale["connected"], true, "{stale}");
-    assert!(stale["state_age_ms"].as_u64().is_some_and(|a| a > 250), "older than the watchdog: {stale}");
+    // Stale is "silent for more than the 250 ms watchdog"; the age is in whole milliseconds.
+    assert!(stale["state_age_ms"].as_u64().is_some_and(|a| a >= 250), "older than the watchdog: {stale}");
     // An E-STOP now cannot be acknowledged by a frozen core: the answer says so (503), never "sent".
     let began = Instant::now();
     let response = system_tests::client_with_token(&rig.token)
