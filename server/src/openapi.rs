@@ -277,8 +277,9 @@ pub enum RigCommand {
     Zero,
 }
 
-/// `POST /rigs/{rig}/zero`'s optional body.
+/// `POST /rigs/{rig}/zero`'s optional body (unknown fields are refused, as the server does).
 #[derive(Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
 pub struct ZeroRequest {
     /// The pressure both muscles are at during the procedure, psi (default: the rig's safe outputs).
     #[schema(minimum = 0, maximum = 150)]

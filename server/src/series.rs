@@ -267,6 +267,8 @@ pub struct MetricsDelta {
     pub run: i64,
     /// The run's metrics (null until it has them).
     pub metrics: Value,
+    /// Each numeric metric minus the first run's, by name (inline: a map of numbers, not of series).
+    #[schema(inline)]
     pub delta: BTreeMap<String, f64>,
 }
 
