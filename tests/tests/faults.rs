@@ -1,9 +1,11 @@
 //! E-STOP under the faults a lab has: a full disk, a thousand half-open sockets, a flood of
-//! sign-ins with huge user names, a core killed after an E-STOP, a frozen server. For each, an
-//! E-STOP from every path a person or a script has (an API token, a signed-in session, a
-//! Foxglove client's service, the local command line) must reach the core, be acknowledged and
-//! trip it. The latency of each (request to the core's acknowledgement) is printed as a `FIGURE`
-//! line: a figure of the machine, not a pass mark.
+//! sign-ins with huge user names, a core killed after an E-STOP, a frozen server, a frozen core.
+//! For each, an E-STOP from every path a person or a script has (an API token, a signed-in
+//! session, a Foxglove client's service, the local command line, and the console's button clicked
+//! in headless Chromium) must reach the core, be acknowledged and trip it. The latency of each
+//! (request, or click, to the core's acknowledgement) is printed as a `FIGURE` line: a figure of
+//! the machine, not a pass mark. (The console's button under an open dialog is
+//! `browser_console.rs`'s `estop_is_fixed_in_place_and_works_while_a_confirmation_is_open`.)
 
 use std::path::Path;
 use std::process::Command;
@@ -11,6 +13,7 @@ use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
 use serde_json::{Value, json};
+use system_tests::browser::Browser;
 use system_tests::{Server, binary};
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
@@ -22,13 +25,44 @@ mod muscle_lab_bounds {
     pub const INDIVIDUAL_PER_MINUTE: u64 = 20;
 }
 
-/// A server with a Foxglove endpoint, a technician with a password, and an operator token.
+/// A server with a Foxglove endpoint, a technician with a password, an operator token, and the
+/// console open in a browser.
 struct Rig {
     server: Server,
     admin: reqwest::Client,
     /// A signed-in browser's session (a cookie), the technician's.
     session: reqwest::Client,
     token: String,
+    /// The console, signed in by the first start's link, open on the rig (None only where
+    /// Chromium is missing outside CI: `Browser::start` says so).
+    console: Option<Browser>,
+}
+
+/// Records, in the page, when the E-STOP button is clicked and when the console's E-STOP request
+/// gets its answer (and which), so the console's own round trip is what is measured.
+const TIME_THE_CONSOLES_ESTOP: &str = r#"
+    if (!window.__estopTimed) {
+      window.__estopTimed = true;
+      document.querySelector('#estop').addEventListener('click', () => { window.__estopClicked = performance.now(); }, true);
+      const send = window.fetch.bind(window);
+      window.fetch = async (input, init) => {
+        const answer = await send(input, init);
+        if (String(input.url ?? input).endsWith('/estop')) {
+          window.__estopAnswered = { ms: performance.now() - window.__estopClicked, status: answer.status };
+        }
+        return answer;
+      };
+    }
+    window.__estopAnswered = null;
+    return true"#;
+
+/// Opens the console, signed in, and waits until it shows the rig connected.
+async fn open_console(server: &Server) -> Option<Browser> {
+    let browser = Browser::start().await?;
+    browser.sign_in(server).await;
+    let connected = "document.querySelector('#st-connected').textContent === 'connected'";
+    browser.wait_until("the console shows the rig connected", connected, Duration::from_secs(20)).await;
+    Some(browser)
 }
 
 async fn rig_in(data_dir: &Path, extra: &[&str]) -> Rig {
@@ -46,7 +80,8 @@ async fn rig_in(data_dir: &Path, extra: &[&str]) -> Rig {
         server.post_json(&session, "/api/v1/session", json!({"user": "tech", "password": PASSWORD})).await;
     assert!(status.is_success(), "{me}");
     let token = server.token("fault-operator", "operator");
-    Rig { server, admin, session, token }
+    let console = open_console(&server).await;
+    Rig { server, admin, session, token, console }
 }
 
 /// Clears the rig's trip (as the admin, who may take the lease) and waits until it reads armed.
@@ -125,16 +160,33 @@ fn estop_cli(data_dir: &Path) -> Duration {
     latency
 }
 
+/// Clicks the console's E-STOP button (a real click, at its place on the page): the time from the
+/// click to the answer the console got, which must be the core's acknowledgement, shown as such.
+async fn estop_button(console: &Browser) -> Duration {
+    console.eval(TIME_THE_CONSOLES_ESTOP).await;
+    console.click("#estop").await;
+    let answered =
+        console.wait_until("the console's E-STOP is answered", "window.__estopAnswered", Duration::from_secs(10)).await;
+    assert_eq!(answered["status"], 200, "console: {answered}");
+    let failed = console.eval("return document.querySelector('#estop-failed').open").await;
+    assert_eq!(failed, false, "console: an acknowledged E-STOP raises no alarm");
+    Duration::from_secs_f64(answered["ms"].as_f64().expect("a time") / 1e3)
+}
+
 /// E-STOPs the rig by every path in turn under `fault`, clearing the trip between them; prints
 /// each latency as a figure.
 async fn estop_every_way(rig: &Rig, fault: &str) {
     let token = system_tests::client_with_token(&rig.token);
-    for path in ["token REST", "session REST", "Foxglove", "local CLI"] {
+    for path in ["token REST", "session REST", "Foxglove", "local CLI", "console button"] {
         let latency = match path {
             "token REST" => estop_rest(rig, &token, path).await,
             "session REST" => estop_rest(rig, &rig.session, path).await,
             "Foxglove" => estop_foxglove(rig).await,
-            _ => estop_cli(&rig.server.data_dir),
+            "local CLI" => estop_cli(&rig.server.data_dir),
+            _ => match &rig.console {
+                Some(console) => estop_button(console).await,
+                None => continue,
+            },
         };
         assert_tripped_by_estop(rig, path, fault).await;
         eprintln!("FIGURE E-STOP latency, {fault}, {path}: {:.1} ms", latency.as_secs_f64() * 1e3);
@@ -406,6 +458,28 @@ async fn a_frozen_core_reads_stale_with_its_age_and_the_estop_sent_meanwhile_tri
         began.elapsed().as_secs_f64() * 1e3
     );
     assert_eq!(response.status(), 503);
+    // The console's button meets the same frozen core: it must not claim a stop, but raise its
+    // blocking alarm with the reason.
+    if let Some(console) = &rig.console {
+        console.eval(TIME_THE_CONSOLES_ESTOP).await;
+        console.click("#estop").await;
+        let answered = console
+            .wait_until("the console's E-STOP is answered", "window.__estopAnswered", Duration::from_secs(15))
+            .await;
+        eprintln!(
+            "FIGURE E-STOP latency, frozen core (SIGSTOP), console button: {} after {:.0} ms",
+            answered["status"],
+            answered["ms"].as_f64().unwrap_or(f64::NAN)
+        );
+        assert_eq!(answered["status"], 503, "console: {answered}");
+        console
+            .wait_until(
+                "the unconfirmed E-STOP alarm",
+                "document.querySelector('#estop-failed').open",
+                Duration::from_secs(5),
+            )
+            .await;
+    }
     Command::new("kill").args(["-CONT", &pid]).status().unwrap();
     // Once it runs again it takes the E-STOP it was sent, and reads fresh.
     let back = rig.server.poll(&rig.admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["tripped"] == true).await;
