@@ -20,9 +20,11 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 const PASSWORD: &str = "fault-tolerant-1";
 
-/// The audit log's bound, as `muscle_lab::auth::audit::INDIVIDUAL_PER_MINUTE` states it.
+/// The server's bounds, as `muscle_lab::auth::audit::INDIVIDUAL_PER_MINUTE` and
+/// `muscle_lab::MAX_BODY_BYTES` state them.
 mod muscle_lab_bounds {
     pub const INDIVIDUAL_PER_MINUTE: u64 = 20;
+    pub const MAX_BODY_BYTES: usize = 2 * 1024 * 1024;
 }
 
 /// A server with a Foxglove endpoint, a technician with a password, an operator token, and the
@@ -325,38 +327,30 @@ fn rss_bytes(pid: u32) -> u64 {
     kib * 1024
 }
 
-#[tokio::test]
-async fn a_flood_of_sign_ins_with_1_mib_user_names_stores_little_and_keeps_estop_working() {
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_of_sign_ins_with_1_and_2_mib_user_names_stores_little_and_keeps_estop_working() {
     let data = tempfile::tempdir().unwrap();
     let rig = rig_in(data.path(), &[]).await;
     let pid = rig.server.child.id();
     let before = rss_bytes(pid);
     let audit_before = std::fs::metadata(data.path().join("archive.sqlite")).map(|m| m.len()).unwrap_or(0);
-    let stranger = reqwest::Client::new();
-    let name = "x".repeat(1 << 20);
+    let answered = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let began = Instant::now();
-    // Eight at a time, as a flood comes.
-    let url = rig.server.url("/api/v1/session");
-    let answers = futures_util::stream::iter(0..1000)
-        .map(|i| {
-            let body = serde_json::to_vec(&json!({"user": format!("{i}{name}"), "password": "guess"})).unwrap();
-            let request = stranger.post(&url).header("content-type", "application/json").body(body);
-            async move {
-                let response = request.send().await.expect("an answer");
-                let status = response.status().as_u16();
-                (status, response.bytes().await.map(|b| b.len()).unwrap_or(0))
-            }
-        })
-        .buffer_unordered(8)
-        .collect::<Vec<_>>()
-        .await;
-    for (status, len) in answers {
+    let flood = tokio::spawn(sign_in_flood(rig.server.url("/api/v1/session"), answered.clone()));
+    // Every E-STOP path while the flood is under way.
+    while answered.load(std::sync::atomic::Ordering::Relaxed) < 100 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    estop_every_way(&rig, "sign-in flood").await;
+    let during = answered.load(std::sync::atomic::Ordering::Relaxed);
+    assert!(during < 1000, "the E-STOPs were sent during the flood (it had {during} of 1,000 answers)");
+    for (status, len) in flood.await.expect("the flood") {
         assert!(matches!(status, 401 | 429), "{status}");
         assert!(len < 4096, "the answer quotes the name cut short: {len} bytes");
     }
     let grown = rss_bytes(pid).saturating_sub(before);
     eprintln!(
-        "FIGURE 1,000 sign-ins with 1 MiB names in {:.1} s: server RSS grew {:.1} MB",
+        "FIGURE 1,000 sign-ins with 1 and 2 MiB names in {:.1} s: server RSS grew {:.1} MB",
         began.elapsed().as_secs_f64(),
         grown as f64 / 1e6
     );
@@ -377,7 +371,32 @@ async fn a_flood_of_sign_ins_with_1_mib_user_names_stores_little_and_keeps_estop
         audit_before as f64 / 1e6
     );
     assert!(stored < audit_before + 20_000_000, "the flood did not fill the disk: {stored} bytes");
-    estop_every_way(&rig, "sign-in flood").await;
+}
+
+/// 1,000 sign-ins by a stranger, eight at a time as a flood comes, with 1 MiB user names and every
+/// fourth as long as the body limit lets a name be (2 MiB less the rest of the body), the attack's
+/// size: each answer's status and length, counting them in `answered` as they come.
+async fn sign_in_flood(url: String, answered: std::sync::Arc<std::sync::atomic::AtomicUsize>) -> Vec<(u16, usize)> {
+    let stranger = reqwest::Client::new();
+    let mib = "x".repeat(1 << 20);
+    let two_mib = "x".repeat(muscle_lab_bounds::MAX_BODY_BYTES - 100);
+    futures_util::stream::iter(0..1000)
+        .map(|i| {
+            let name = if i % 4 == 0 { &two_mib } else { &mib };
+            let body = serde_json::to_vec(&json!({"user": format!("{i}{name}"), "password": "guess"})).unwrap();
+            let request = stranger.post(&url).header("content-type", "application/json").body(body);
+            let answered = answered.clone();
+            async move {
+                let response = request.send().await.expect("an answer");
+                let status = response.status().as_u16();
+                let len = response.bytes().await.map(|b| b.len()).unwrap_or(0);
+                answered.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                (status, len)
+            }
+        })
+        .buffer_unordered(8)
+        .collect::<Vec<_>>()
+        .await
 }
 
 #[tokio::test]
