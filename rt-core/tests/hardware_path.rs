@@ -78,7 +78,11 @@ impl Drop for Core {
 fn rig_file(dir: &Path, extra: &str) -> (PathBuf, PathBuf) {
     let log = dir.join("valves.csv");
     let daq = format!("kind = \"virtual\"\nlog_csv = {:?}\n{extra}", log.display().to_string());
-    let text = EXAMPLE.replacen("kind = \"virtual\"", &daq, 1);
+    // A watchdog of 2 s: this test's client beats from the thread that reads the samples, which a
+    // busy machine may starve for longer than the example's 250 ms; no test here is about how
+    // soon the watchdog acts, only that it does.
+    let text = EXAMPLE.replacen("kind = \"virtual\"", &daq, 1).replacen("watchdog_ms = 250", "watchdog_ms = 2000", 1);
+    assert!(text.contains("watchdog_ms = 2000"), "the example's watchdog line");
     let path = dir.join("rig.toml");
     std::fs::write(&path, text).unwrap();
     (path, log)
@@ -239,7 +243,7 @@ fn safe_outputs_are_the_last_values_in_the_boards_log_after_the_end_of_a_run_an_
     assert_safe_last(&log, "e-stop");
     client.send(&ClientMessage::ClearTrip).unwrap();
 
-    // The client stops its heartbeats and goes: the watchdog (250 ms) ends the run.
+    // The client stops its heartbeats and goes: the watchdog (2 s here) ends the run.
     let run = follow(&mut client, step(10.0), |samples| samples.len() < 300, |_, _| {});
     assert_eq!(run.ended.unwrap().0, EndReason::Watchdog);
     drop(client);

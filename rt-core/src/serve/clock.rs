@@ -1,4 +1,5 @@
-//! The monotonic clock, absolute-deadline sleeping and real-time scheduling for the loop thread.
+//! The monotonic clock, absolute-deadline sleeping, real-time scheduling for the loop thread, and a
+//! raised share of the CPU for the threads that carry heartbeats.
 
 /// Nanoseconds on CLOCK_MONOTONIC.
 #[inline]
@@ -44,4 +45,39 @@ pub fn try_realtime(priority: i32) -> Vec<String> {
         }
     }
     warnings
+}
+
+/// The nice value of the threads that carry heartbeats and commands to the loop (a core's
+/// connection readers and hub, a server's bridge to its core): on a host loaded with other work
+/// they are scheduled ahead of it, so a busy machine does not starve the watchdog's heartbeats
+/// into a false trip. They do little work, so they take little from anyone.
+pub const HEARTBEAT_PATH_NICE: i32 = -10;
+
+/// Gives the calling thread [`HEARTBEAT_PATH_NICE`]. Returns whether that was allowed (it needs
+/// CAP_SYS_NICE, as SCHED_FIFO does; without it the thread keeps the normal share, as before).
+pub fn favour_heartbeat_thread() -> bool {
+    // SAFETY: gettid has no preconditions; setpriority on the calling thread's own id.
+    unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, HEARTBEAT_PATH_NICE) == 0 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn own_nice() -> i32 {
+        // SAFETY: gettid has no preconditions; getpriority of the calling thread's own id.
+        unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
+    }
+
+    #[test]
+    fn a_favoured_thread_has_the_heartbeat_paths_nice_value_when_allowed() {
+        let before = own_nice();
+        let (allowed, nice) = std::thread::spawn(|| (favour_heartbeat_thread(), own_nice())).join().unwrap();
+        if allowed {
+            assert_eq!(nice, HEARTBEAT_PATH_NICE);
+        } else {
+            assert_eq!(nice, before, "refused: the thread keeps its share");
+        }
+        assert_eq!(own_nice(), before, "only the favoured thread changes");
+    }
 }

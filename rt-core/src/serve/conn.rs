@@ -128,6 +128,8 @@ fn start_connection<S: Stream>(stream: S, hub: Sender<HubInput>) {
 }
 
 fn read_loop<S: Stream>(id: u64, mut stream: S, hub: Sender<HubInput>) {
+    // Heartbeats come in here.
+    super::clock::favour_heartbeat_thread();
     let mut decoder = FrameDecoder::new();
     let mut buf = vec![0u8; 64 * 1024];
     let mut incomplete_since: Option<Instant> = None;

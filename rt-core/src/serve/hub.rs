@@ -181,6 +181,8 @@ impl Hub {
     /// loop down and passes on everything it still reports (the last run's end), and flushes every
     /// connection ([`Hub::shutdown`]). A panic is resumed afterwards.
     pub fn run(mut self) {
+        // Heartbeats pass through here to the loop.
+        super::clock::favour_heartbeat_thread();
         let served = panic::catch_unwind(AssertUnwindSafe(|| self.serve()));
         self.shutdown();
         if let Err(panic) = served {

@@ -32,6 +32,8 @@ pub(super) fn bridge(
     messages: mpsc::UnboundedSender<CoreMessage>,
     alive: Arc<Liveness>,
 ) {
+    // The heartbeats' thread: scheduled ahead of other work on a busy host, where allowed.
+    rt_core::serve::clock::favour_heartbeat_thread();
     let controls = client.role == Role::Control;
     let mut next_heartbeat = std::time::Instant::now();
     let mut last_turn = std::time::Instant::now();

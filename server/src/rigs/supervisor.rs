@@ -203,10 +203,19 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
             }
         }
     });
-    let bridge_thread = std::thread::spawn({
+    let bridge_thread = std::thread::Builder::new().name("rig-bridge".into()).spawn({
         let alive = alive.clone();
         move || bridge(client, cmd_rx, msg_tx, alive)
     });
+    let bridge_thread = match bridge_thread {
+        Ok(thread) => thread,
+        Err(e) => {
+            // Out of threads: as if the core went away; the supervisor reconnects.
+            tracing::error!("rig {}: cannot start the thread that talks to its core: {e}", rig.name);
+            ticker.abort();
+            return Ended::Lost;
+        }
+    };
     let mut pending = Ingest::default();
     let mut flush = tokio::time::interval(FLUSH_EVERY);
     // Observing a remote core another client controls: say hello again now and then, so this
