@@ -176,8 +176,57 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("muscle-lab: {e:#}");
-            ExitCode::FAILURE
+            if e.downcast_ref::<DataDirInUse>().is_some() { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
+    }
+}
+
+/// Another server serves this data folder (exit code 2).
+#[derive(Debug, thiserror::Error)]
+#[error("data folder {dir} is in use by pid {pid} (another muscle-lab serves it; stop that one first)")]
+struct DataDirInUse {
+    dir: String,
+    pid: String,
+}
+
+/// Takes the data folder's lock (`DATA_DIR/lock`, an exclusive advisory lock the kernel drops when
+/// the process ends, however it ends) and writes this process's pid into it for the next one to
+/// name. The command-line tools (`user`, `token`, `estop`) work beside a running server and take
+/// no lock.
+fn lock_data_dir(dir: &std::path::Path) -> anyhow::Result<std::fs::File> {
+    use std::io::{Read, Seek, Write};
+    std::fs::create_dir_all(dir).with_context(|| format!("creating the data folder {}", dir.display()))?;
+    let path = dir.join("lock");
+    let mut file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("opening {}", path.display()))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut pid = String::new();
+            let _ = file.read_to_string(&mut pid);
+            let pid = pid.trim();
+            let pid = if pid.is_empty() { "unknown".to_string() } else { pid_named(pid) };
+            return Err(DataDirInUse { dir: dir.display().to_string(), pid }.into());
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("locking {}", path.display()));
+        }
+    }
+    file.set_len(0).and_then(|()| file.rewind()).with_context(|| format!("writing {}", path.display()))?;
+    writeln!(file, "{}", std::process::id()).with_context(|| format!("writing {}", path.display()))?;
+    Ok(file)
+}
+
+/// The pid a lock file names, if it is one (a file anyone could write is quoted with care).
+fn pid_named(text: &str) -> String {
+    match text.parse::<u32>() {
+        Ok(pid) => pid.to_string(),
+        Err(_) => "unknown".to_string(),
     }
 }
 
@@ -217,6 +266,9 @@ fn check_core_bin(bin: &std::path::Path) -> anyhow::Result<PathBuf> {
 }
 
 async fn serve(cli: Cli) -> anyhow::Result<()> {
+    // Held until the server exits: a second server on this folder would interrupt this one's runs,
+    // replace its cores' sockets and run a second queue worker over the same rows.
+    let _folder = lock_data_dir(&cli.data_dir)?;
     let mut remote_rigs = Vec::new();
     for rig in &cli.rigs {
         let (name, endpoint) =
