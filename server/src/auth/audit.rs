@@ -1,7 +1,11 @@
-//! The audit log: one append-only row (triggers refuse UPDATE and DELETE) for every sign-in and every
-//! request that changes something, with who, when, from where, what was asked, and what came of it.
-//! The guard writes the rows of API requests before their reply leaves; the sign-in link and the
-//! command line write their own.
+//! The audit log: one append-only row (triggers refuse UPDATE, and DELETE of any row not older
+//! than the retention cutoff) for every sign-in and every request that changes something, with who,
+//! when, from where, what was asked, and what came of it. The guard writes the rows of API requests
+//! before their reply leaves; the sign-in link and the command line write their own.
+//!
+//! Retention (`--audit-retention-days N`, default keep all) is the server's own: [`prune`] moves the
+//! cutoff (`audit_retention`, migration 0008, which refuses one within the last day) to N days ago and
+//! deletes the older rows in bounded batches, at start and every hour ([`prune_every_hour`]).
 
 use serde::{Deserialize, Serialize};
 use sqlx::{QueryBuilder, Row, SqlitePool};
@@ -17,7 +21,7 @@ pub const MAX_FIELD_BYTES: usize = 256;
 pub struct Entry {
     pub actor: Option<String>,
     pub role: Option<String>,
-    /// `session`, `token`, `sign-in code`, `command line` or `none`.
+    /// `session`, `token`, `sign-in code`, `command line`, `server` (its own bookkeeping) or `none`.
     pub via: String,
     pub remote: Option<String>,
     pub action: String,
@@ -242,6 +246,97 @@ pub async fn query(pool: &SqlitePool, filter: &Filter, limit: i64) -> sqlx::Resu
         .collect())
 }
 
+/// Most rows one DELETE of [`prune`] takes, so it holds the archive's write lock only briefly and
+/// the audit row of an E-STOP (written before its reply) never waits long behind it.
+pub const PRUNE_BATCH_ROWS: i64 = 2_000;
+
+/// Pause between two batches of [`prune`], so other writers get the lock in between.
+pub const PRUNE_PAUSE: std::time::Duration = std::time::Duration::from_millis(20);
+
+/// How often the server prunes (and once at start).
+pub const PRUNE_EVERY: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// The cutoff of a retention of `days` days at `now`: RFC 3339 in UTC, whole seconds.
+pub fn retention_cutoff(now: time::OffsetDateTime, days: u32) -> String {
+    let cutoff = now.to_offset(time::UtcOffset::UTC) - time::Duration::days(i64::from(days.max(1)));
+    cutoff
+        .replace_nanosecond(0)
+        .unwrap_or(cutoff)
+        .format(&time::format_description::well_known::Rfc3339)
+        .expect("formats")
+}
+
+/// What one [`prune`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Pruned {
+    pub deleted: u64,
+    /// The cutoff: every row older than it is gone.
+    pub before: String,
+}
+
+/// Keeps `days` days of audit log: sets the cutoff to `days` days ago (the archive refuses one
+/// within the last day), deletes the rows older than it, at most [`PRUNE_BATCH_ROWS`] a statement
+/// with a [`PRUNE_PAUSE`] between, and, when it deleted any, appends one `audit_pruned` row (via
+/// `server`) saying how many and before when.
+pub async fn prune(pool: &SqlitePool, days: u32) -> sqlx::Result<Pruned> {
+    let before = retention_cutoff(time::OffsetDateTime::now_utc(), days);
+    sqlx::query(
+        "INSERT INTO audit_retention (id, keep_after) VALUES (1, ?)
+         ON CONFLICT (id) DO UPDATE SET keep_after = excluded.keep_after",
+    )
+    .bind(&before)
+    .execute(pool)
+    .await?;
+    let mut deleted = 0;
+    loop {
+        // The text range walks the `at` index in order (bounded work a batch); julianday is the
+        // trigger's own test, so no row is picked that it would refuse (which would undo the batch).
+        let batch = sqlx::query(
+            "DELETE FROM audit WHERE id IN (
+                 SELECT id FROM audit WHERE at < ?1 AND julianday(at) < julianday(?1) ORDER BY at LIMIT ?2)",
+        )
+        .bind(&before)
+        .bind(PRUNE_BATCH_ROWS)
+        .execute(pool)
+        .await?
+        .rows_affected();
+        deleted += batch;
+        if batch < PRUNE_BATCH_ROWS as u64 {
+            break;
+        }
+        tokio::time::sleep(PRUNE_PAUSE).await;
+    }
+    if deleted > 0 {
+        let entry = Entry {
+            via: "server".into(),
+            action: "audit_pruned".into(),
+            request: Some(serde_json::json!({"deleted": deleted, "before": before}).to_string()),
+            status: 200,
+            message: Some(format!("{deleted} audit rows older than {before} deleted (--audit-retention-days {days})")),
+            ..Default::default()
+        };
+        record(pool, &entry).await?;
+    }
+    Ok(Pruned { deleted, before })
+}
+
+/// [`prune`] at start and then every [`PRUNE_EVERY`], for ever; a failure is logged (coalesced)
+/// and tried again next time. It runs on a task of its own, so no command ever waits for it.
+pub async fn prune_every_hour(pool: SqlitePool, days: u32) {
+    let mut every = tokio::time::interval(PRUNE_EVERY);
+    every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        every.tick().await;
+        match prune(&pool, days).await {
+            Ok(Pruned { deleted: 0, .. }) => {}
+            Ok(Pruned { deleted, before }) => {
+                tracing::info!("audit retention: deleted {deleted} rows older than {before}")
+            }
+            Err(e) => crate::coalesce::error("pruning the audit log failed", || format!("{e}; tried again in an hour")),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -411,5 +506,134 @@ mod bounds {
             limiter.admit(&entry(&format!("10.1.{}.{}", i / 256, i % 256)), 200);
         }
         assert!(limiter.windows.lock().unwrap().len() <= MAX_SUMMARISED_ADDRESSES + 1);
+    }
+}
+
+#[cfg(test)]
+mod retention {
+    use super::*;
+
+    async fn archive() -> (tempfile::TempDir, SqlitePool) {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let archive = crate::archive::Archive::open(dir.path()).await.expect("an archive");
+        (dir, archive.pool)
+    }
+
+    /// A row dated `days_ago` days ago (and `hours_ago` hours more); its id.
+    async fn row(pool: &SqlitePool, action: &str, days_ago: i64, hours_ago: i64) -> i64 {
+        let at = time::OffsetDateTime::now_utc() - time::Duration::days(days_ago) - time::Duration::hours(hours_ago);
+        let at = at.format(&time::format_description::well_known::Rfc3339).expect("formats");
+        sqlx::query(
+            "INSERT INTO audit (at, via, action, status, outcome) VALUES (?, 'none', ?, 200, 'ok') RETURNING id",
+        )
+        .bind(at)
+        .bind(action)
+        .fetch_one(pool)
+        .await
+        .expect("inserted")
+        .get(0)
+    }
+
+    async fn delete(pool: &SqlitePool, id: i64) -> Result<u64, String> {
+        sqlx::query("DELETE FROM audit WHERE id = ?")
+            .bind(id)
+            .execute(pool)
+            .await
+            .map(|done| done.rows_affected())
+            .map_err(|e| e.to_string())
+    }
+
+    async fn set_cutoff(pool: &SqlitePool, at: time::OffsetDateTime) -> Result<(), String> {
+        let at = at.format(&time::format_description::well_known::Rfc3339).expect("formats");
+        sqlx::query("UPDATE audit_retention SET keep_after = ? WHERE id = 1")
+            .bind(at)
+            .execute(pool)
+            .await
+            .map(drop)
+            .map_err(|e| e.to_string())
+    }
+
+    #[tokio::test]
+    async fn only_rows_older_than_the_cutoff_may_be_deleted_and_the_cutoff_spares_the_last_day() {
+        let (_dir, pool) = archive().await;
+        let old = row(&pool, "old", 40, 0).await;
+        let recent = row(&pool, "recent", 2, 0).await;
+        let now = time::OffsetDateTime::now_utc();
+
+        // Keep all (a fresh archive's cutoff): nothing may go, however old.
+        let refused = delete(&pool, old).await.expect_err("refused");
+        assert!(refused.contains("only rows older than the retention cutoff may be deleted"), "{refused}");
+
+        set_cutoff(&pool, now - time::Duration::days(30)).await.expect("30 days ago is a cutoff");
+        assert_eq!(delete(&pool, old).await, Ok(1), "the 40-day row is older than the cutoff");
+        let refused = delete(&pool, recent).await.expect_err("refused");
+        assert!(refused.contains("append-only"), "{refused}");
+
+        // No cutoff reaches into the last day, nor is it anything but a time.
+        for cutoff in [now - time::Duration::hours(23), now, now + time::Duration::days(1)] {
+            let refused = set_cutoff(&pool, cutoff).await.expect_err("refused");
+            assert!(refused.contains("at least one day ago"), "{cutoff}: {refused}");
+        }
+        let refused = sqlx::query("UPDATE audit_retention SET keep_after = 'soon'").execute(&pool).await;
+        assert!(refused.is_err(), "a cutoff that is not a time");
+        set_cutoff(&pool, now - time::Duration::hours(25)).await.expect("25 hours ago is a cutoff");
+        assert_eq!(delete(&pool, recent).await, Ok(1), "2 days old, older than the cutoff");
+
+        // A row is never changed, cutoff or not.
+        let kept = row(&pool, "kept", 3, 0).await;
+        let refused = sqlx::query("UPDATE audit SET action = 'forged' WHERE id = ?").bind(kept).execute(&pool).await;
+        assert!(refused.expect_err("refused").to_string().contains("append-only"));
+    }
+
+    #[tokio::test]
+    async fn prune_deletes_in_batches_what_is_older_than_its_days_and_says_so() {
+        let (_dir, pool) = archive().await;
+        let total = PRUNE_BATCH_ROWS + 5;
+        sqlx::query(
+            "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < ?)
+             INSERT INTO audit (at, via, action, status, outcome)
+             SELECT strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '-40 days', '-' || i || ' seconds'), 'none', 'old', 200, 'ok' FROM n",
+        )
+        .bind(total)
+        .execute(&pool)
+        .await
+        .expect("old rows");
+        let recent = row(&pool, "recent", 2, 0).await;
+        let yesterday = row(&pool, "yesterday", 1, 1).await;
+
+        let pruned = prune(&pool, 30).await.expect("pruned");
+        assert_eq!(pruned.deleted, total as u64, "{pruned:?}");
+        let left: Vec<(i64, String)> =
+            sqlx::query_as("SELECT id, action FROM audit ORDER BY id").fetch_all(&pool).await.expect("rows");
+        assert_eq!(left[..2], [(recent, "recent".into()), (yesterday, "yesterday".into())], "{left:?}");
+        let said = query(&pool, &Filter { action: Some("audit_pruned".into()), ..Default::default() }, 10)
+            .await
+            .expect("the log");
+        assert_eq!(said.len(), 1, "{said:?}");
+        assert_eq!(said[0].via, "server");
+        assert_eq!(said[0].request, Some(serde_json::json!({"deleted": total, "before": pruned.before})));
+
+        // Nothing older left: nothing deleted, nothing said.
+        assert_eq!(prune(&pool, 30).await.expect("pruned").deleted, 0);
+        assert_eq!(
+            prune(&pool, 1).await.expect("pruned").deleted,
+            2,
+            "a day's retention: the 2-day row and the 25 h one"
+        );
+        let left: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM audit WHERE action = 'audit_pruned'")
+            .fetch_one(&pool)
+            .await
+            .expect("a count");
+        assert_eq!(left, 2, "one row for each prune that deleted any");
+    }
+
+    #[test]
+    fn the_cutoff_is_whole_seconds_days_ago_in_utc() {
+        let now = time::OffsetDateTime::parse(
+            "2026-12-18T01:21:36.123456789+02:00",
+            &time::format_description::well_known::Rfc3339,
+        )
+        .expect("parses");
+        assert_eq!(retention_cutoff(now, 30), "2026-11-17T23:21:36Z");
     }
 }
