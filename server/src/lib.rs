@@ -114,6 +114,9 @@ pub struct Config {
     /// The core the supervised rigs run (`--core-bin`): none for this executable's own
     /// (`muscle-lab rt-core serve`), so an installed `muscle-lab` needs nothing beside it.
     pub core_bin: Option<PathBuf>,
+    /// Days of audit log kept (`--audit-retention-days`, at least 1): the server deletes older rows at
+    /// start and every hour (`auth::audit::prune`). None keeps every row.
+    pub audit_retention_days: Option<u32>,
 }
 
 /// Reads a PEM certificate chain and private key for HTTPS.
@@ -240,6 +243,9 @@ pub async fn run(
     let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
     let accounts = state.accounts.clone();
     tokio::spawn(auth::audit::summarise_unauthenticated(state.archive.pool.clone(), state.unauthenticated.clone()));
+    if let Some(days) = config.audit_retention_days {
+        tokio::spawn(auth::audit::prune_every_hour(state.archive.pool.clone(), days));
+    }
     // Queues come back paused after a restart; one worker per rig runs them.
     state.queues.recover().await?;
     for name in state.rigs.keys() {

@@ -300,7 +300,7 @@ pub struct AuditList {
     tag = "accounts",
     params(Filter),
     responses(
-        (status = 200, description = "Audit entries, newest first", body = AuditList),
+        (status = 200, description = "Audit entries, newest first. Rows are never changed; a server started with --audit-retention-days deletes those older than that itself, each pruning an `audit_pruned` entry", body = AuditList),
         (status = 400, description = "A query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "limit outside 1..=1000, or from/to that is not an RFC 3339 time or a date", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
