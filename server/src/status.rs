@@ -15,9 +15,10 @@ pub enum RunStatus {
     Queued,
     Running,
     Completed,
-    /// Ended early by Stop or E-STOP.
+    /// Ended early by the Stop command.
     Stopped,
-    /// Ended by a safety trip (envelope, watchdog).
+    /// Ended by a safety stop: the E-STOP, the watchdog, an envelope limit, a rig fault
+    /// (`end_reason` says which).
     Tripped,
     /// Ended by a fault of the system: the core refused or lost it, the archive failed.
     Aborted,
@@ -82,7 +83,7 @@ pub fn from_core(reason: EndReason, trip: Option<Trip>) -> (RunStatus, RunEnd) {
     match reason {
         EndReason::Completed => (RunStatus::Completed, RunEnd::Completed),
         EndReason::Stopped => (RunStatus::Stopped, RunEnd::Stop),
-        EndReason::Estop => (RunStatus::Stopped, RunEnd::Estop),
+        EndReason::Estop => (RunStatus::Tripped, RunEnd::Estop),
         EndReason::Watchdog => (RunStatus::Tripped, RunEnd::Watchdog),
         EndReason::Tripped => (RunStatus::Tripped, trip.map_or(RunEnd::Tripped, |t| RunEnd::of_trip(t.reason))),
         EndReason::Shutdown => (RunStatus::Interrupted, RunEnd::CoreShutdown),
@@ -105,7 +106,8 @@ mod tests {
     fn every_core_end_maps_to_one_archived_end() {
         let trip = Trip::without_value(TripReason::PressureLimit, 1.0);
         assert_eq!(from_core(EndReason::Tripped, Some(trip)), (RunStatus::Tripped, RunEnd::PressureLimit));
-        assert_eq!(from_core(EndReason::Estop, None), (RunStatus::Stopped, RunEnd::Estop));
+        assert_eq!(from_core(EndReason::Estop, None), (RunStatus::Tripped, RunEnd::Estop));
+        assert_eq!(from_core(EndReason::Stopped, None), (RunStatus::Stopped, RunEnd::Stop));
         assert_eq!(from_core(EndReason::Shutdown, None), (RunStatus::Interrupted, RunEnd::CoreShutdown));
         assert!(!RunStatus::Running.ended() && RunStatus::Aborted.ended());
     }

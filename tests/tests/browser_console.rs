@@ -479,15 +479,15 @@ async fn estop_trips_the_rig_from_the_button_and_the_keyboard() {
     assert_eq!(rig["tripped"], true, "{rig}");
     browser
         .wait_until(
-            "the run ends stopped by the e-stop",
-            "document.querySelector('#result-status').textContent === 'stopped: estop'",
+            "the run ends tripped by the e-stop",
+            "document.querySelector('#result-status').textContent === 'tripped: estop'",
             SHORT,
         )
         .await;
     let run = server.get_json(&http, "/api/v1/runs?limit=1").await;
     assert_eq!(
         (&run["runs"][0]["status"], &run["runs"][0]["end_reason"]),
-        (&json!("stopped"), &json!("estop")),
+        (&json!("tripped"), &json!("estop")),
         "{run}"
     );
     let id = run["runs"][0]["id"].as_i64().expect("run id");

@@ -91,7 +91,7 @@ async fn estop_stops_the_run_and_trips_the_rig_until_cleared() {
     let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/estop", json!({})).await;
     assert_eq!(status, StatusCode::OK);
     let run = server.wait_for_run(&client, run_id, Duration::from_secs(5)).await;
-    assert_eq!((run["status"].as_str(), run["end_reason"].as_str()), (Some("stopped"), Some("estop")), "{run}");
+    assert_eq!((run["status"].as_str(), run["end_reason"].as_str()), (Some("tripped"), Some("estop")), "{run}");
     let count = run["sample_count"].as_i64().unwrap();
     assert!(count > 300 && count < 10_000, "{count}");
 

@@ -54,3 +54,25 @@ async fn an_archive_written_by_the_previous_release_opens_migrated_with_every_ru
     assert_eq!(new["id"], 3, "{new}");
     assert!(new["git_commit"].is_string() && new["core_version"].is_string(), "{new}");
 }
+
+/// The previous releases archived an E-STOPped run as `stopped`, like a normal Stop; migration
+/// 0009 makes it `tripped` (end reason `estop`), so `?status=tripped` finds every safety stop.
+#[tokio::test]
+async fn an_estopped_run_the_previous_release_called_stopped_reads_tripped_after_the_upgrade() {
+    let data = tempfile::tempdir().unwrap();
+    let archive = data.path().join("archive.sqlite");
+    std::fs::copy(workspace_root().join("tests/fixtures/archive-0.1.0.sqlite"), &archive).unwrap();
+    // As 0.1.0 recorded an E-STOP: run 1 ended `stopped` / `estop`.
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", archive.display())).await.expect("the fixture opens");
+    sqlx::query("UPDATE runs SET status = 'stopped', end_reason = 'estop' WHERE id = 1").execute(&pool).await.unwrap();
+    pool.close().await;
+    let server = Server::start_in(data.path());
+    let old = client_with_token(FIXTURE_TOKEN);
+    let run = server.get_json(&old, "/api/v1/runs/1").await;
+    assert_eq!((run["status"].as_str(), run["end_reason"].as_str()), (Some("tripped"), Some("estop")), "{run}");
+    let tripped = server.get_json(&old, "/api/v1/runs?status=tripped").await;
+    let ids: Vec<i64> = tripped["runs"].as_array().unwrap().iter().filter_map(|r| r["id"].as_i64()).collect();
+    assert_eq!(ids, vec![1], "{tripped}");
+    // A run that completed stays completed.
+    assert_eq!(server.get_json(&old, "/api/v1/runs/2").await["status"], "completed");
+}
