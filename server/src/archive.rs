@@ -290,6 +290,14 @@ impl Archive {
             .await
     }
 
+    /// Makes every commit so far survive a power cut. With `synchronous = NORMAL` in WAL mode a
+    /// commit is safe from a crash of this process at once, but reaches the disk only when the WAL
+    /// is synced, which SQLite does at a checkpoint; a closed run is checkpointed so that its
+    /// record is on the disk. PASSIVE: it never waits for readers or writers.
+    pub async fn make_durable(&self) -> sqlx::Result<()> {
+        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(&self.pool).await.map(|_| ())
+    }
+
     /// Moves everything in the write-ahead log into the database file and closes the pool: what
     /// a clean stop leaves is `archive.sqlite` alone, whatever happens to the `-wal` file after.
     pub async fn checkpoint_and_close(&self) -> sqlx::Result<()> {

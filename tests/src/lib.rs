@@ -266,6 +266,20 @@ impl Server {
         format!("{}{path}", self.base.replacen("http://", "ws://", 1))
     }
 
+    /// Stops the server as an operator or systemd does (SIGTERM) and waits up to `within` for it
+    /// to exit; its exit status (panics if it is still running then).
+    pub fn terminate(&mut self, within: std::time::Duration) -> std::process::ExitStatus {
+        let _ = Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
+        let deadline = std::time::Instant::now() + within;
+        loop {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return status;
+            }
+            assert!(std::time::Instant::now() < deadline, "the server did not exit within {within:?} of SIGTERM");
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
+    }
+
     /// Ends the server process (as a crash would).
     pub fn kill(&mut self) {
         let _ = self.child.kill();

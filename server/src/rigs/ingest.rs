@@ -143,6 +143,10 @@ pub(super) async fn end_run(
     if let Err(e) = archive.finish_run(active.run_id, status, end, detail, &metrics, &identification).await {
         tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
     }
+    if let Err(e) = archive.make_durable().await {
+        let run = active.run_id;
+        crate::coalesce::error("archive checkpoint", || format!("after closing run {run}: {e}"));
+    }
 }
 
 /// Identification reads a whole record; only free-vibration and static runs of at most this many
