@@ -143,10 +143,13 @@ pub async fn put_gains(
     let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
     let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
     checked.enforce("the gain change", &assumptions.acknowledge)?;
-    let (run_id, t_s) = rig.apply_gains(&state.archive, controller.clone()).await?;
+    // The core has acknowledged the change: from here on the reply is a success, and what the
+    // archive does not take yet is held, retried and named in `warnings`.
+    let (run_id, t_s, warning) = rig.apply_gains(&state.archive, controller.clone()).await?;
     let event = checked.event("gains", &assumptions.acknowledge);
-    state.archive.add_event(Some(run_id), Some(&name), "preflight", &event).await?;
-    Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s }))
+    let preflight_warning = rig.record_event(&state.archive, Some(run_id), "preflight", event).await;
+    let warnings = warning.into_iter().chain(preflight_warning).collect();
+    Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s, warnings }))
 }
 
 #[utoipa::path(

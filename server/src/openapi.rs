@@ -263,6 +263,10 @@ pub struct GainsChanged {
     pub acknowledged: bool,
     /// The run time, seconds, of the latest sample when the core acknowledged it.
     pub t_s: f64,
+    /// What the server could not record yet (the archive refused it: a full disk): held and
+    /// retried until it is in the run's record. Empty when everything was recorded. The change
+    /// itself was applied either way.
+    pub warnings: Vec<String>,
 }
 
 /// A rig command of `POST /rigs/{rig}/{command}`.

@@ -139,3 +139,52 @@ async fn a_closed_run_is_in_the_database_file_itself_not_only_in_the_wal() {
     };
     assert_eq!(found, ("completed".to_string(), samples));
 }
+
+/// A gain change the core acknowledged is a success even when the archive refuses its record
+/// (here a trigger stands for a full disk): the reply says so in `warnings`, and the change
+/// reaches the run's `gain_history` once the archive takes writes again.
+#[tokio::test]
+async fn an_acknowledged_gain_change_the_archive_refuses_answers_200_and_reaches_the_gain_history_later() {
+    let data = tempfile::tempdir().unwrap();
+    let server = Server::start_in_with_args(data.path(), &[]);
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&admin, "/api/v1/experiments", body).await;
+    assert!(status.is_success(), "{created}");
+    let run_id = created["run_id"].as_i64().unwrap();
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"] == run_id).await;
+
+    let url = format!("sqlite://{}", data.path().join("archive.sqlite").display());
+    let archive = sqlx::SqlitePool::connect(&url).await.expect("the archive opens beside the server");
+    sqlx::query(
+        "CREATE TRIGGER full_disk BEFORE INSERT ON events WHEN NEW.kind IN ('gains_applied', 'preflight')
+         BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END",
+    )
+    .execute(&archive)
+    .await
+    .unwrap();
+    let (status, changed) =
+        server.put_json(&admin, "/api/v1/rigs/sim/gains", json!({"kind": "pi", "kp": 60, "ki": 900})).await;
+    assert_eq!((status.as_u16(), &changed["acknowledged"]), (200, &json!(true)), "{changed}");
+    let warnings = changed["warnings"].as_array().cloned().unwrap_or_default();
+    assert_eq!(warnings.len(), 2, "the change's record and its pre-flight check wait: {changed}");
+    assert!(warnings[0].as_str().unwrap().contains("disk is full"), "{changed}");
+    let run = server.get_json(&admin, &format!("/api/v1/runs/{run_id}")).await;
+    assert_eq!(run["gain_history"], json!([]), "not recorded yet: {run}");
+
+    sqlx::query("DROP TRIGGER full_disk").execute(&archive).await.unwrap();
+    let run = server
+        .poll(&admin, &format!("/api/v1/runs/{run_id}"), Duration::from_secs(10), |r| {
+            r["gain_history"].as_array().is_some_and(|h| !h.is_empty())
+        })
+        .await;
+    let change = &run["gain_history"][0];
+    assert_eq!((&change["gains"]["kp"], &change["gains"]["ki"]), (&json!(60.0), &json!(900.0)), "{run}");
+    // The launch's pre-flight check and the change's, which waited with it.
+    let checks = run["events"].as_array().unwrap().iter().filter(|e| e["kind"] == "preflight").count();
+    assert_eq!(checks, 2, "{run}");
+    let (status, _) = server.post_json(&admin, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert!(status.is_success());
+}

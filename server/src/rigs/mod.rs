@@ -117,7 +117,22 @@ pub struct RigHandle {
     /// Set when the server stops: the supervisor starts no new core and tells its core to end
     /// cleanly (SIGTERM), so the core's latch file records a clean stop.
     pub stopping: std::sync::atomic::AtomicBool,
+    /// Events of what the core did that the archive refused (a full disk), oldest first: held and
+    /// retried on every flush tick until they are in ([`RigHandle::record_event`]).
+    unrecorded: std::sync::Mutex<std::collections::VecDeque<Unrecorded>>,
 }
+
+/// An event waiting for the archive.
+#[derive(Debug, Clone)]
+struct Unrecorded {
+    run_id: Option<i64>,
+    kind: String,
+    body: serde_json::Value,
+}
+
+/// The most events held for the archive a rig keeps (bounded memory); past it the oldest is logged
+/// in full and let go.
+pub const MAX_UNRECORDED: usize = 10_000;
 
 /// Seconds of recent telemetry a new viewer gets.
 pub const RECENT_S: f64 = 10.0;
@@ -144,7 +159,56 @@ impl RigHandle {
             stopping: std::sync::atomic::AtomicBool::new(false),
             heard_ms: AtomicU64::new(0),
             epoch: std::time::Instant::now(),
+            unrecorded: std::sync::Mutex::new(std::collections::VecDeque::new()),
         })
+    }
+
+    /// Records an event of what the core did: in the archive now or, when the archive refuses it
+    /// (or older ones still wait), held and retried until it is in, in order. The action already
+    /// happened, so this never fails the request; it returns the warning for the reply instead.
+    pub async fn record_event(
+        &self,
+        archive: &Archive,
+        run_id: Option<i64>,
+        kind: &str,
+        body: serde_json::Value,
+    ) -> Option<String> {
+        let waiting = !self.unrecorded.lock().expect("not poisoned").is_empty();
+        let why = if waiting {
+            "older events still wait for the archive".to_string()
+        } else {
+            match archive.add_event(run_id, Some(&self.name), kind, &body).await {
+                Ok(()) => return None,
+                Err(e) => e.to_string(),
+            }
+        };
+        let mut held = self.unrecorded.lock().expect("not poisoned");
+        if held.len() >= MAX_UNRECORDED
+            && let Some(dropped) = held.pop_front()
+        {
+            tracing::error!("rig {}: the archive refused this event for too long, let go: {dropped:?}", self.name);
+        }
+        held.push_back(Unrecorded { run_id, kind: kind.to_string(), body });
+        Some(format!("the archive did not take the {kind} event yet ({why}); it is held and retried until it does"))
+    }
+
+    /// Retries the held events, oldest first, until the archive refuses one again.
+    pub(crate) async fn retry_unrecorded(&self, archive: &Archive) {
+        loop {
+            let Some(next) = self.unrecorded.lock().expect("not poisoned").front().cloned() else { return };
+            if let Err(e) = archive.add_event(next.run_id, Some(&self.name), &next.kind, &next.body).await {
+                crate::coalesce::error("held events", || {
+                    format!("rig {}: the archive still refuses them: {e}", self.name)
+                });
+                return;
+            }
+            self.unrecorded.lock().expect("not poisoned").pop_front();
+        }
+    }
+
+    /// How many events wait for the archive.
+    pub fn unrecorded_events(&self) -> usize {
+        self.unrecorded.lock().expect("not poisoned").len()
     }
 
     /// A message from the core has just been taken.
@@ -403,8 +467,13 @@ impl RigHandle {
 
     /// Changes the running run's gains: sent to the core, and once it acknowledges them recorded in
     /// the run's events (`gains_applied`, with the gains before and after and the run time, to the
-    /// latest sample). Returns the run's id and that time. 409 when no run is going.
-    pub async fn apply_gains(&self, archive: &Archive, controller: ControllerSpec) -> Result<(i64, f64), ApiError> {
+    /// latest sample). Returns the run's id, that time, and a warning if the archive did not take
+    /// the record yet (held and retried: the core applied the gains). 409 when no run is going.
+    pub async fn apply_gains(
+        &self,
+        archive: &Archive,
+        controller: ControllerSpec,
+    ) -> Result<(i64, f64, Option<String>), ApiError> {
         let Some(run_id) = self.running_run().await else {
             return Err(ApiError::Conflict {
                 detail: format!("rig {} runs no experiment to change gains of", self.name),
@@ -414,14 +483,14 @@ impl RigHandle {
         self.request(ClientMessage::SetGains { controller: controller.clone() }).await?;
         let mut state = self.state.lock().await;
         let Some(active) = state.active.as_mut().filter(|a| a.run_id == run_id) else {
-            return Ok((run_id, 0.0)); // it ended meanwhile; the core applied them to its last ticks
+            return Ok((run_id, 0.0, None)); // it ended meanwhile; the core applied them to its last ticks
         };
         let before = active.gains.replace(controller.clone());
         let t_s = active.last_t_s;
         drop(state);
         let event = json!({"kind": "gains_applied", "t_s": t_s, "before": before, "gains": controller});
-        archive.add_event(Some(run_id), Some(&self.name), "gains_applied", &event).await?;
-        Ok((run_id, t_s))
+        let warning = self.record_event(archive, Some(run_id), "gains_applied", event).await;
+        Ok((run_id, t_s, warning))
     }
 
     /// The 409 for commands while this server only observes the rig.

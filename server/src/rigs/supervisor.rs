@@ -231,6 +231,7 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
             },
             _ = flush.tick() => {
                 pending.flush(rig, archive).await;
+                rig.retry_unrecorded(archive).await;
                 // A core silent past its watchdog (frozen, or a link carrying nothing): viewers are
                 // told its state is old, every flush tick until it speaks again.
                 if let Some(status) = rig.stale_status().await {
