@@ -56,6 +56,9 @@ pub enum TripReason {
     /// The core started after one that did not end cleanly (a crash, a kill, its server gone):
     /// latched at start until someone clears it (`serve --latch-file`).
     CoreRestarted,
+    /// A hardware rig's E-STOP chain (`[estop_input]`) opened: a button was pressed, a wire cut, or
+    /// the input could not be read.
+    HardwareEstop,
 }
 
 impl TripReason {
@@ -68,6 +71,7 @@ impl TripReason {
             TripReason::Watchdog => "watchdog",
             TripReason::DaqError => "daq_error",
             TripReason::CoreRestarted => "core_restarted",
+            TripReason::HardwareEstop => "hardware_estop",
         }
     }
 }
@@ -115,6 +119,7 @@ impl std::fmt::Display for Trip {
             TripReason::RigFault => write!(f, "rig I/O fault at t = {:.4} s", self.t_s),
             TripReason::DaqError => write!(f, "DAQ read or write failed at t = {:.4} s", self.t_s),
             TripReason::Estop => write!(f, "emergency stop at t = {:.4} s", self.t_s),
+            TripReason::HardwareEstop => write!(f, "the hardware E-STOP chain opened at t = {:.4} s", self.t_s),
             TripReason::CoreRestarted => {
                 write!(f, "the core restarted after one that did not end cleanly; clear the trip once checked")
             }
@@ -139,7 +144,8 @@ pub enum Status {
     Tripped {
         trip: Trip,
     },
-    /// Ended early on request (stop, e-stop, watchdog, shutdown); the reason is the caller's.
+    /// Ended early on request (stop, e-stop, watchdog, shutdown, the hardware E-STOP chain); the
+    /// reason is the caller's.
     Stopped {
         reason: StopReason,
     },
@@ -154,6 +160,11 @@ pub enum StopReason {
     Watchdog,
     /// The process running the experiment is exiting.
     Shutdown,
+    /// A hardware rig's E-STOP chain opened.
+    HardwareEstop,
+    /// A hardware rig's board failed outside the experiment's own reads and writes (the valves'
+    /// power enable).
+    DaqError,
 }
 
 /// What one tick produced.

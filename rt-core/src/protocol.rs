@@ -213,6 +213,22 @@ pub struct RigDescription {
     /// for the simulator.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rig_file_sha256: Option<String>,
+    /// Which hardware safety lines the rig file wires (absent when none is, and from older cores).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub safety_lines: Option<SafetyLinesWired>,
+}
+
+/// A hardware rig's safety lines, as its hello announces them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct SafetyLinesWired {
+    /// The E-STOP chain on a digital input (`[estop_input]`): the state reports `estop_input`.
+    #[serde(default)]
+    pub estop_input: bool,
+    /// The valves' power enable, a charge pump on a digital output (`[enable_output]`): the state
+    /// reports `valve_power`.
+    #[serde(default)]
+    pub enable_output: bool,
 }
 
 /// Why [`RigDescription::check_start`] refused a description; the same refusal an `error` reply
@@ -317,6 +333,25 @@ pub struct CoreState {
     pub theta_deg: f64,
     pub p1_psi: f64,
     pub p2_psi: f64,
+    /// The hardware E-STOP chain, `closed` or `open`; absent when the rig has none (and from older
+    /// cores).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub estop_input: Option<crate::rig::ChainState>,
+    /// Whether the core drives the valves' power enable (`enabled`: the charge pump runs, armed) or
+    /// holds it low (`off`); absent when the rig has no enable line (and from older cores).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub valve_power: Option<ValvePower>,
+}
+
+/// The valves' power as the core drives it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum ValvePower {
+    /// The charge pump runs: the watchdog relay holds the valves' power on.
+    Enabled,
+    /// The enable line is held low: the relay drops the valves' power.
+    Off,
 }
 
 /// Why an experiment ended.
@@ -369,6 +404,16 @@ pub enum CoreEvent {
     /// Telemetry could not keep up and this many samples were lost (never expected).
     SamplesDropped {
         count: u64,
+    },
+    /// The hardware E-STOP chain changed (and its first reading): `open` true when a button is
+    /// pressed or the input failed a read.
+    EstopInput {
+        open: bool,
+    },
+    /// The core started (`enabled`) or stopped driving the valves' power enable (and its first
+    /// state).
+    ValvePower {
+        enabled: bool,
     },
 }
 
@@ -743,5 +788,44 @@ mod tests {
         let mut narrow = step_json();
         narrow["limits"] = serde_json::json!({"max_angle_deg": 10});
         assert!(rig().check_start(&serde_json::from_value(narrow).unwrap()).is_ok());
+    }
+
+    /// The safety lines' state and events: snake_case, absent when not wired, and a state or hello
+    /// without them (an older core's, the simulator's) still parses.
+    #[test]
+    fn the_safety_lines_are_optional_on_the_wire() {
+        use crate::rig::ChainState;
+        let mut state = CoreState {
+            running: None,
+            trip: None,
+            theta_deg: 0.0,
+            p1_psi: 30.0,
+            p2_psi: 30.0,
+            estop_input: None,
+            valve_power: None,
+        };
+        let bare = serde_json::to_value(state).unwrap();
+        assert!(bare.get("estop_input").is_none() && bare.get("valve_power").is_none(), "{bare}");
+        assert_eq!(serde_json::from_value::<CoreState>(bare).unwrap(), state);
+        state.estop_input = Some(ChainState::Open);
+        state.valve_power = Some(ValvePower::Off);
+        let wired = serde_json::to_value(state).unwrap();
+        assert_eq!(
+            (&wired["estop_input"], &wired["valve_power"]),
+            (&serde_json::json!("open"), &serde_json::json!("off"))
+        );
+        assert_eq!(serde_json::from_value::<CoreState>(wired).unwrap(), state);
+        for (event, json) in [
+            (CoreEvent::EstopInput { open: true }, serde_json::json!({"kind": "estop_input", "open": true})),
+            (CoreEvent::ValvePower { enabled: false }, serde_json::json!({"kind": "valve_power", "enabled": false})),
+        ] {
+            assert_eq!(serde_json::to_value(event).unwrap(), json);
+            assert_eq!(serde_json::from_value::<CoreEvent>(json).unwrap(), event);
+        }
+        let mut hello = serde_json::to_value(rig()).unwrap();
+        assert!(hello.get("safety_lines").is_none(), "the simulator has none: {hello}");
+        hello["safety_lines"] = serde_json::json!({"estop_input": true});
+        let described = serde_json::from_value::<RigDescription>(hello).unwrap();
+        assert_eq!(described.safety_lines, Some(SafetyLinesWired { estop_input: true, enable_output: false }));
     }
 }

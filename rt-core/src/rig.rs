@@ -45,6 +45,16 @@ pub enum RigFault {
     Daq,
 }
 
+/// The hardware E-STOP chain as its input reads it: closed while every button is released, open
+/// once one is pressed (or a wire is cut). Serialized `"closed"` / `"open"` (the core's state).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum ChainState {
+    Closed,
+    Open,
+}
+
 /// What a zero procedure measured at rest and now uses: the encoder count that is θ = 0, and each
 /// sensor's offset so that it reads the rest pressure. Copy, so it can cross the real-time path.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -118,5 +128,21 @@ pub trait Rig {
     fn zero(&mut self, rest: PressureCommand) -> Result<ZeroResult, ZeroError> {
         let _ = rest;
         Err(ZeroError::Unsupported)
+    }
+
+    /// Reads the rig's hardware E-STOP chain, every tick (the real-time path: no allocation).
+    /// `None` when the rig has none wired (the simulator; a rig file without `[estop_input]`); a
+    /// failed read is an error, which the loop treats as an open chain.
+    fn estop_chain(&mut self) -> Option<Result<ChainState, RigFault>> {
+        None
+    }
+
+    /// Drives the valves' power enable once a tick: while `armed` the charge pump toggles (every
+    /// `toggle_every_ticks` calls), otherwise the line is held low and an external watchdog relay
+    /// drops the valves' power. `None` when the rig has no enable line wired (nothing done); a
+    /// failed write is an error.
+    fn drive_enable(&mut self, armed: bool) -> Option<Result<(), RigFault>> {
+        let _ = armed;
+        None
     }
 }

@@ -6,7 +6,9 @@
 //! calibration: the encoder on a counter (counts per revolution, direction, zero), the two pressure
 //! sensors on analog inputs (range, volts → psi gain and offset, the volts a working sensor can read),
 //! the two valve commands on analog outputs (psi → volts, the report's Kv = 0.1 V/psi), and the
-//! `[daq]` board with its own settings. Every refusal names the key (`envelope.max_pressure_psi`).
+//! `[daq]` board with its own settings, and the optional hardware safety lines of a real rig: the
+//! E-STOP chain on a digital input (`[estop_input]`) and the valves' power-relay charge pump on a
+//! digital output (`[enable_output]`). Every refusal names the key (`envelope.max_pressure_psi`).
 //! Pure: parsing text, no file or clock (the caller reads the file).
 
 use std::path::PathBuf;
@@ -36,6 +38,12 @@ pub struct RigFile {
     pub encoder: EncoderSection,
     pub sensors: Pair<SensorSection>,
     pub valves: Pair<ValveSection>,
+    /// The rig's hardware E-STOP chain on a digital input (optional).
+    #[serde(default)]
+    pub estop_input: Option<EstopInputSection>,
+    /// The charge pump that holds the valves' power relay on (optional).
+    #[serde(default)]
+    pub enable_output: Option<EnableOutputSection>,
     pub daq: DaqSection,
 }
 
@@ -136,6 +144,44 @@ pub struct ValveSection {
     pub max_psi: Option<f64>,
 }
 
+/// The hardware E-STOP chain: normally closed buttons in series into a digital input, which reads
+/// `closed_level` while every button is released. Any other reading (or a failed read) is an open
+/// chain: a running experiment ends on that tick and the trip `hardware_estop` latches.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstopInputSection {
+    pub subdevice: u32,
+    pub channel: u32,
+    /// `"high"` (default: the chain pulls the line up to +5 V, a pull-down holds it low once open)
+    /// or `"low"`.
+    #[serde(default = "default_closed_level")]
+    pub closed_level: String,
+}
+
+fn default_closed_level() -> String {
+    "high".into()
+}
+
+/// The valves' power enable: a digital output the core toggles (a charge pump) while it runs and is
+/// armed, into an external retriggerable watchdog relay that drops the valves' power when the
+/// toggling stops (the core tripped, hung or gone). Held low otherwise.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnableOutputSection {
+    pub subdevice: u32,
+    pub channel: u32,
+    /// The charge pump's half-period in loop ticks (default 1: a 500 Hz square wave at 1 kHz).
+    #[serde(default = "default_toggle_every_ticks")]
+    pub toggle_every_ticks: u32,
+}
+
+fn default_toggle_every_ticks() -> u32 {
+    1
+}
+
+/// The most ticks between two edges of the charge pump.
+pub const MAX_TOGGLE_EVERY_TICKS: u32 = 1000;
+
 /// The board and its own settings.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
@@ -159,6 +205,15 @@ pub enum DaqSection {
         /// Each sensor's zero-point error, volts (the DP2-4 allows 5 % of its span).
         #[serde(default)]
         sensor_zero_error_v: [f64; 2],
+        /// The E-STOP chain is open from the first to the second board time, seconds (a button
+        /// pressed, then released; a test's setting). Needs an `[estop_input]`.
+        #[serde(default)]
+        estop_open_between_s: Option<[f64; 2]>,
+        /// The simulated watchdog relay on the enable line keeps the valves powered for this long
+        /// after the line's last edge, board time (default 20 ms). With no `[enable_output]` the
+        /// valves are always powered.
+        #[serde(default = "default_relay_hold_ms")]
+        relay_hold_ms: f64,
     },
     /// Linux comedi through libcomedi (rt-core built with the `comedi` feature).
     Comedi {
@@ -182,6 +237,10 @@ fn default_comedi_device() -> PathBuf {
 
 fn default_aref() -> String {
     "diff".into()
+}
+
+fn default_relay_hold_ms() -> f64 {
+    20.0
 }
 
 /// A board channel: subdevice and channel number.
@@ -260,6 +319,27 @@ pub struct Calibration {
     pub safe: PressureCommand,
 }
 
+/// The E-STOP chain's input: the level it reads while the chain is closed (every button released).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EstopLine {
+    pub channel: ChannelAddr,
+    pub closed_level: bool,
+}
+
+/// The valves' power enable: the charge pump's line and half-period in ticks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EnableLine {
+    pub channel: ChannelAddr,
+    pub toggle_every_ticks: u32,
+}
+
+/// A real rig's hardware safety lines; each is optional (none: the rig has no such wiring).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SafetyLines {
+    pub estop: Option<EstopLine>,
+    pub enable: Option<EnableLine>,
+}
+
 /// A validated rig file, SI.
 #[derive(Debug, Clone)]
 pub struct RigConfig {
@@ -271,6 +351,8 @@ pub struct RigConfig {
     pub max_angle_deg: f64,
     pub max_pressure_psi: f64,
     pub calibration: Calibration,
+    /// The E-STOP chain's input and the valves' power enable, where wired.
+    pub safety: SafetyLines,
     pub daq: DaqSection,
     /// The SHA-256 of the file's text (hex), which the core announces and every run records.
     pub file_sha256: String,
@@ -474,8 +556,45 @@ impl RigFile {
             ));
         }
 
+        let safety = self.safety_lines(rate_hz, &encoder, &sensors, &valves)?;
+
         match &self.daq {
-            DaqSection::Virtual { fail_reads_after_s, unplugged, sensor_zero_error_v, .. } => {
+            DaqSection::Virtual {
+                fail_reads_after_s,
+                unplugged,
+                sensor_zero_error_v,
+                estop_open_between_s,
+                relay_hold_ms,
+                ..
+            } => {
+                if let Some(between) = estop_open_between_s {
+                    let (open_s, _) = ordered("daq.estop_open_between_s", *between)?;
+                    if open_s < 0.0 {
+                        return Err(invalid("daq.estop_open_between_s", format!("= {between:?} must start from 0 s")));
+                    }
+                    if safety.estop.is_none() {
+                        return Err(invalid(
+                            "daq.estop_open_between_s",
+                            "needs an [estop_input]: the board can only open a chain the rig has",
+                        ));
+                    }
+                }
+                let hold_ms = finite("daq.relay_hold_ms", *relay_hold_ms)?;
+                if !(1.0..=1000.0).contains(&hold_ms) {
+                    return Err(invalid("daq.relay_hold_ms", format!("= {hold_ms} is outside 1..=1000 ms")));
+                }
+                if let Some(enable) = safety.enable {
+                    let half_period_ms = f64::from(enable.toggle_every_ticks) * 1000.0 / rate_hz;
+                    if half_period_ms >= hold_ms {
+                        return Err(invalid(
+                            "daq.relay_hold_ms",
+                            format!(
+                                "= {hold_ms} is not longer than the charge pump's half-period ({half_period_ms} ms: \
+                                 enable_output.toggle_every_ticks at rate_hz): the relay would drop between edges"
+                            ),
+                        ));
+                    }
+                }
                 if let Some(bad) = sensor_zero_error_v.iter().find(|v| !(v.is_finite() && v.abs() <= 0.5)) {
                     return Err(invalid("daq.sensor_zero_error_v", format!("has {bad}; each must be within ±0.5 V")));
                 }
@@ -518,10 +637,94 @@ impl RigFile {
                 valves,
                 safe: PressureCommand { p1_pa: safe[0], p2_pa: safe[1] },
             },
+            safety,
             daq: self.daq.clone(),
             // `parse` has the text; a config validated from a `RigFile` value alone has none.
             file_sha256: String::new(),
         })
+    }
+
+    /// The `[estop_input]` and `[enable_output]` sections: levels and half-period checked, and
+    /// neither on the other's line nor on one the encoder, the sensors or the valves use.
+    fn safety_lines(
+        &self,
+        rate_hz: f64,
+        encoder: &EncoderCal,
+        sensors: &[SensorCal; 2],
+        valves: &[ValveCal; 2],
+    ) -> Result<SafetyLines, RigFileError> {
+        let estop = match &self.estop_input {
+            Some(e) => {
+                let closed_level = match e.closed_level.as_str() {
+                    "high" => true,
+                    "low" => false,
+                    other => {
+                        return Err(invalid(
+                            "estop_input.closed_level",
+                            format!("= {other:?} must be \"high\" or \"low\""),
+                        ));
+                    }
+                };
+                Some(EstopLine { channel: ChannelAddr { subdevice: e.subdevice, channel: e.channel }, closed_level })
+            }
+            None => None,
+        };
+        let enable = match &self.enable_output {
+            Some(e) => {
+                if !(1..=MAX_TOGGLE_EVERY_TICKS).contains(&e.toggle_every_ticks) {
+                    return Err(invalid(
+                        "enable_output.toggle_every_ticks",
+                        format!("= {} is outside 1..={MAX_TOGGLE_EVERY_TICKS}", e.toggle_every_ticks),
+                    ));
+                }
+                let half_period_s = f64::from(e.toggle_every_ticks) / rate_hz;
+                if half_period_s > 0.1 {
+                    return Err(invalid(
+                        "enable_output.toggle_every_ticks",
+                        format!(
+                            "= {} is {} ms between edges at {rate_hz} Hz: at most 100 ms, so a watchdog relay can \
+                             tell a hung core quickly",
+                            e.toggle_every_ticks,
+                            half_period_s * 1e3
+                        ),
+                    ));
+                }
+                Some(EnableLine {
+                    channel: ChannelAddr { subdevice: e.subdevice, channel: e.channel },
+                    toggle_every_ticks: e.toggle_every_ticks,
+                })
+            }
+            None => None,
+        };
+        if let (Some(estop), Some(enable)) = (estop, enable)
+            && estop.channel == enable.channel
+        {
+            return Err(invalid(
+                "enable_output.channel",
+                format!("is {}, the same line as estop_input", enable.channel),
+            ));
+        }
+        // The lines the rig's other channels use. On the E Series (the PCI-6024E, and the virtual
+        // board that behaves like it) an encoder on counter N also takes DIO line 6 + N (subdevice 2)
+        // as its up/down input: the encoder's channel B.
+        let mut used = vec![
+            ("encoder", encoder.channel),
+            ("sensors.p1", sensors[0].channel),
+            ("sensors.p2", sensors[1].channel),
+            ("valves.p1", valves[0].channel),
+            ("valves.p2", valves[1].channel),
+        ];
+        if matches!(self.daq, DaqSection::Virtual { .. } | DaqSection::Comedi { .. }) && encoder.channel.channel < 2 {
+            let b = ChannelAddr { subdevice: 2, channel: 6 + encoder.channel.channel };
+            used.push(("encoder (its channel B, the counter's up/down line)", b));
+        }
+        for (key, line) in [("estop_input", estop.map(|e| e.channel)), ("enable_output", enable.map(|e| e.channel))] {
+            let Some(line) = line else { continue };
+            if let Some((user, _)) = used.iter().find(|(_, c)| *c == line) {
+                return Err(invalid(format!("{key}.channel"), format!("is {line}, which {user} uses")));
+            }
+        }
+        Ok(SafetyLines { estop, enable })
     }
 }
 
@@ -614,5 +817,70 @@ mod tests {
         assert!(message.contains("ni-daqmx") && message.contains("kind"), "{message}");
         let (_, message) = refusal(&with(VIRTUAL, "[encoder]", "[encodr]"));
         assert!(message.contains("encodr"), "{message}");
+    }
+
+    /// Both safety lines, on DIO0 and DIO1 of the 6024E's digital subdevice, before `[daq]`.
+    const SAFETY_LINES: &str =
+        "[estop_input]\nsubdevice = 2\nchannel = 0\n\n[enable_output]\nsubdevice = 2\nchannel = 1\n\n[daq]";
+
+    #[test]
+    fn the_safety_lines_are_optional_and_default_to_a_high_chain_and_a_pump_every_tick() {
+        assert_eq!(parse(VIRTUAL).unwrap().safety, SafetyLines::default(), "none in the virtual example");
+        let rig = parse(&with(VIRTUAL, "[daq]", SAFETY_LINES)).unwrap();
+        let dio = |channel| ChannelAddr { subdevice: 2, channel };
+        assert_eq!(rig.safety.estop, Some(EstopLine { channel: dio(0), closed_level: true }));
+        assert_eq!(rig.safety.enable, Some(EnableLine { channel: dio(1), toggle_every_ticks: 1 }));
+        let low = with(
+            &with(VIRTUAL, "[daq]", SAFETY_LINES),
+            "channel = 0\n\n[enable",
+            "channel = 0\nclosed_level = \"low\"\n\n[enable",
+        );
+        assert_eq!(parse(&low).unwrap().safety.estop.map(|e| e.closed_level), Some(false));
+        // The comedi example wires both (HARDWARE.md).
+        let comedi = parse(COMEDI).unwrap().safety;
+        assert_eq!((comedi.estop.map(|e| e.channel), comedi.enable.map(|e| e.channel)), (Some(dio(0)), Some(dio(1))));
+    }
+
+    #[test]
+    fn a_safety_line_on_another_channels_line_or_out_of_range_is_refused_naming_its_key() {
+        let wired = with(VIRTUAL, "[daq]", SAFETY_LINES);
+        for (from, to, key) in [
+            ("channel = 0\n\n[enable", "channel = 0\nclosed_level = \"on\"\n\n[enable", "estop_input.closed_level"),
+            (
+                "channel = 1\n\n[daq]",
+                "channel = 1\ntoggle_every_ticks = 0\n\n[daq]",
+                "enable_output.toggle_every_ticks",
+            ),
+            (
+                "channel = 1\n\n[daq]",
+                "channel = 1\ntoggle_every_ticks = 500\n\n[daq]",
+                "enable_output.toggle_every_ticks",
+            ),
+            // The same line twice.
+            ("channel = 1\n\n[daq]", "channel = 0\n\n[daq]", "enable_output.channel"),
+            // On valve 1's analog output, and on the encoder's channel B (DIO6: counter 0's up/down).
+            ("subdevice = 2\nchannel = 0\n\n[enable", "subdevice = 1\nchannel = 0\n\n[enable", "estop_input.channel"),
+            ("channel = 1\n\n[daq]", "channel = 6\n\n[daq]", "enable_output.channel"),
+            // The virtual board's settings.
+            ("kind = \"virtual\"", "kind = \"virtual\"\nrelay_hold_ms = 0.5", "daq.relay_hold_ms"),
+            ("kind = \"virtual\"", "kind = \"virtual\"\nestop_open_between_s = [2.0, 1.0]", "daq.estop_open_between_s"),
+        ] {
+            let (got, message) = refusal(&with(&wired, from, to));
+            assert_eq!(got, key, "{to}: {message}");
+            assert!(message.starts_with(key), "{message}");
+        }
+        let (_, message) = refusal(&with(&wired, "channel = 1\n\n[daq]", "channel = 0\n\n[daq]"));
+        assert_eq!(message, "enable_output.channel is subdevice 2 channel 0, the same line as estop_input");
+        let (_, message) = refusal(&with(&wired, "channel = 1\n\n[daq]", "channel = 6\n\n[daq]"));
+        assert!(message.contains("channel B"), "{message}");
+        // A relay that holds no longer than the pump's half-period would drop between edges.
+        let slow = with(&wired, "channel = 1\n\n[daq]", "channel = 1\ntoggle_every_ticks = 20\n\n[daq]");
+        assert_eq!(refusal(&slow).0, "daq.relay_hold_ms");
+        assert!(parse(&with(&slow, "kind = \"virtual\"", "kind = \"virtual\"\nrelay_hold_ms = 50")).is_ok());
+        // The board can only open a chain the rig has.
+        let unwired = with(VIRTUAL, "kind = \"virtual\"", "kind = \"virtual\"\nestop_open_between_s = [1.0, 2.0]");
+        assert_eq!(refusal(&unwired).0, "daq.estop_open_between_s");
+        let (_, message) = refusal(&with(&wired, "[estop_input]\nsubdevice", "[estop_input]\npin = 3\nsubdevice"));
+        assert!(message.contains("pin"), "{message}");
     }
 }

@@ -69,6 +69,8 @@ impl RunEnd {
             TripReason::PressureLimit => RunEnd::PressureLimit,
             TripReason::RigFault => RunEnd::RigFault,
             TripReason::Estop => RunEnd::Estop,
+            // The rig's own E-STOP button: an E-STOP like the console's (the trip says which).
+            TripReason::HardwareEstop => RunEnd::Estop,
             TripReason::Watchdog => RunEnd::Watchdog,
             // The archive's end reasons have no `daq_error` yet; the trip event keeps the core's words.
             TripReason::DaqError => RunEnd::RigFault,
@@ -108,6 +110,9 @@ mod tests {
         assert_eq!(from_core(EndReason::Tripped, Some(trip)), (RunStatus::Tripped, RunEnd::PressureLimit));
         assert_eq!(from_core(EndReason::Estop, None), (RunStatus::Tripped, RunEnd::Estop));
         assert_eq!(from_core(EndReason::Stopped, None), (RunStatus::Stopped, RunEnd::Stop));
+        let hardware = Trip::without_value(TripReason::HardwareEstop, 0.4);
+        assert_eq!(from_core(EndReason::Estop, Some(hardware)), (RunStatus::Tripped, RunEnd::Estop));
+        assert_eq!(RunEnd::of_trip(TripReason::HardwareEstop), RunEnd::Estop);
         assert_eq!(from_core(EndReason::Shutdown, None), (RunStatus::Interrupted, RunEnd::CoreShutdown));
         assert!(!RunStatus::Running.ended() && RunStatus::Aborted.ended());
     }

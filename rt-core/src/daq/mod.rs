@@ -16,8 +16,8 @@ pub mod comedi;
 
 use std::path::Path;
 
-use crate::rig::{PressureCommand, Rig, RigFault, SensorReading, ValveOutput, ZeroError, ZeroResult};
-use crate::rigfile::{Calibration, ChannelAddr, DaqSection, RigConfig};
+use crate::rig::{ChainState, PressureCommand, Rig, RigFault, SensorReading, ValveOutput, ZeroError, ZeroResult};
+use crate::rigfile::{Calibration, ChannelAddr, DaqSection, RigConfig, SafetyLines};
 use crate::units::pa_to_psi;
 
 /// One analog range of a board channel: codes `0..=max_code` span `min_v..max_v`, one code being
@@ -82,9 +82,10 @@ impl DaqError {
     }
 }
 
-/// A data-acquisition board: raw codes and ranges, nothing else. The set-up methods run before the
-/// loop; `read_counter`, `read_analog`, `write_analog` and `elapse` run on the real-time path and must
-/// not allocate, lock or block beyond the board's own I/O.
+/// A data-acquisition board: raw codes, ranges and digital levels, nothing else. The set-up methods
+/// run before the loop; `read_counter`, `read_analog`, `write_analog`, `read_digital`,
+/// `write_digital` and `elapse` run on the real-time path and must not allocate, lock or block
+/// beyond the board's own I/O.
 pub trait Daq: Send {
     /// The rig file's `daq.kind` of this board.
     fn kind(&self) -> &'static str;
@@ -108,6 +109,25 @@ pub trait Daq: Send {
 
     /// Writes an analog output.
     fn write_analog(&mut self, channel: ChannelAddr, range: &AnalogRange, code: u32) -> Result<(), DaqFault>;
+
+    /// Sets a digital line up as an input or an output (the rig's E-STOP chain and valve power
+    /// enable). A board without digital lines refuses, naming its kind.
+    fn configure_digital(&mut self, channel: ChannelAddr, direction: Direction) -> Result<(), DaqError> {
+        let _ = direction;
+        Err(DaqError::new("channel", format!("{channel}: a {} board has no digital lines", self.kind())))
+    }
+
+    /// The level of a digital input (true: high).
+    fn read_digital(&mut self, channel: ChannelAddr) -> Result<bool, DaqFault> {
+        let _ = channel;
+        Err(DaqFault::Read)
+    }
+
+    /// Sets a digital output's level (true: high).
+    fn write_digital(&mut self, channel: ChannelAddr, high: bool) -> Result<(), DaqFault> {
+        let _ = (channel, high);
+        Err(DaqFault::Write)
+    }
 
     /// Lets `dt_s` of the board's world pass: a real board's moves by itself (nothing to do), the
     /// virtual board's simulator integrates.
@@ -144,6 +164,17 @@ impl<D: Daq + ?Sized> Daq for Box<D> {
     fn write_analog(&mut self, channel: ChannelAddr, range: &AnalogRange, code: u32) -> Result<(), DaqFault> {
         (**self).write_analog(channel, range, code)
     }
+    fn configure_digital(&mut self, channel: ChannelAddr, direction: Direction) -> Result<(), DaqError> {
+        (**self).configure_digital(channel, direction)
+    }
+    #[inline]
+    fn read_digital(&mut self, channel: ChannelAddr) -> Result<bool, DaqFault> {
+        (**self).read_digital(channel)
+    }
+    #[inline]
+    fn write_digital(&mut self, channel: ChannelAddr, high: bool) -> Result<(), DaqFault> {
+        (**self).write_digital(channel, high)
+    }
     fn elapse(&mut self, dt_s: f64) {
         (**self).elapse(dt_s)
     }
@@ -164,21 +195,34 @@ const SENSOR_KEYS: [&str; 2] = ["sensors.p1", "sensors.p2"];
 const VALVE_KEYS: [&str; 2] = ["valves.p1", "valves.p2"];
 
 /// A rig on a [`Daq`] board: θ from the counter, pressures from the analog inputs, commands to the
-/// analog outputs, all through the rig file's calibration. Its safe outputs are written when it opens,
-/// whenever the loop holds the safe state, when the loop ends and when it is dropped (also while a
-/// panic unwinds the loop thread).
+/// analog outputs, all through the rig file's calibration; and, where the rig file wires them, the
+/// E-STOP chain on a digital input and the valves' power enable (a charge pump) on a digital output.
+/// Its safe outputs are written, and its enable line is set low, when it opens, when the loop ends
+/// and when it is dropped (also while a panic unwinds the loop thread); the safe outputs also
+/// whenever the loop holds the safe state.
 pub struct HardwareRig<D: Daq> {
     daq: D,
     cal: Calibration,
+    safety: SafetyLines,
     sensor_ranges: [AnalogRange; 2],
     valve_ranges: [AnalogRange; 2],
+    /// The enable line's level as last written, and the armed calls since its last edge.
+    enable_high: bool,
+    enable_calls: u32,
 }
 
 impl<D: Daq> HardwareRig<D> {
+    /// Opens the rig on `daq` without safety lines ([`HardwareRig::open_with_safety`]).
+    pub fn open(daq: D, cal: Calibration) -> Result<HardwareRig<D>, DaqError> {
+        HardwareRig::open_with_safety(daq, cal, SafetyLines::default())
+    }
+
     /// Opens the rig on `daq`: resolves the channels' ranges, writes the safe outputs, sets the
-    /// counter up, and refuses to start when a channel read fails or a sensor reads outside its
-    /// physical range (naming the rig file's key).
-    pub fn open(mut daq: D, cal: Calibration) -> Result<HardwareRig<D>, DaqError> {
+    /// enable line (if any) up as an output, low, and the E-STOP chain's (if any) as an input, sets
+    /// the counter up, and refuses to start when a channel read fails or a sensor reads outside its
+    /// physical range (naming the rig file's key). An open chain does not refuse the start: the loop
+    /// trips on its first tick.
+    pub fn open_with_safety(mut daq: D, cal: Calibration, safety: SafetyLines) -> Result<HardwareRig<D>, DaqError> {
         let mut valve_ranges = [AnalogRange { index: 0, min_v: 0.0, max_v: 1.0, max_code: 1 }; 2];
         for i in 0..2 {
             let range = daq
@@ -193,11 +237,26 @@ impl<D: Daq> HardwareRig<D> {
                 .map_err(|e| DaqError::new(format!("{}.range_v", SENSOR_KEYS[i]), e.message))?;
             sensor_ranges[i] = range;
         }
-        let mut rig = HardwareRig { daq, cal, sensor_ranges, valve_ranges };
+        let mut rig =
+            HardwareRig { daq, cal, safety, sensor_ranges, valve_ranges, enable_high: false, enable_calls: 0 };
         let safe = rig.cal.safe;
         for (i, p) in [safe.p1_pa, safe.p2_pa].into_iter().enumerate() {
             rig.write_valve(i, p)
                 .map_err(|_| DaqError::new(VALVE_KEYS[i], format!("writing {} failed", rig.cal.valves[i].channel)))?;
+        }
+        if let Some(enable) = safety.enable {
+            let key = "enable_output";
+            rig.daq.configure_digital(enable.channel, Direction::Output).map_err(|e| DaqError::new(key, e.message))?;
+            rig.daq
+                .write_digital(enable.channel, false)
+                .map_err(|_| DaqError::new(key, format!("writing {} failed", enable.channel)))?;
+        }
+        if let Some(estop) = safety.estop {
+            let key = "estop_input";
+            rig.daq.configure_digital(estop.channel, Direction::Input).map_err(|e| DaqError::new(key, e.message))?;
+            rig.daq
+                .read_digital(estop.channel)
+                .map_err(|_| DaqError::new(key, format!("reading {} failed", estop.channel)))?;
         }
         let encoder = rig.cal.encoder.channel;
         rig.daq.configure_encoder(encoder).map_err(|e| DaqError::new("encoder", e.message))?;
@@ -253,6 +312,19 @@ impl<D: Daq> HardwareRig<D> {
 
     pub fn daq(&self) -> &D {
         &self.daq
+    }
+
+    /// The safety lines the rig drives.
+    pub fn safety(&self) -> SafetyLines {
+        self.safety
+    }
+
+    /// Sets the enable line low (the valves' power relay drops), if there is one.
+    fn enable_low(&mut self) -> Result<(), DaqFault> {
+        let Some(enable) = self.safety.enable else { return Ok(()) };
+        self.enable_calls = 0;
+        self.enable_high = false;
+        self.daq.write_digital(enable.channel, false)
     }
 
     /// Writes valve `i`'s command; returns the volts the written code stands for.
@@ -311,6 +383,36 @@ impl<D: Daq> Rig for HardwareRig<D> {
         self.daq.place_link(theta_rad)
     }
 
+    #[inline]
+    fn estop_chain(&mut self) -> Option<Result<ChainState, RigFault>> {
+        let estop = self.safety.estop?;
+        Some(match self.daq.read_digital(estop.channel) {
+            Ok(level) if level == estop.closed_level => Ok(ChainState::Closed),
+            Ok(_) => Ok(ChainState::Open),
+            Err(_) => Err(RigFault::Daq),
+        })
+    }
+
+    #[inline]
+    fn drive_enable(&mut self, armed: bool) -> Option<Result<(), RigFault>> {
+        let enable = self.safety.enable?;
+        if !armed {
+            // Held low: written on the edge only (the line keeps its level).
+            if !self.enable_high {
+                self.enable_calls = 0;
+                return Some(Ok(()));
+            }
+            return Some(self.enable_low().map_err(|_| RigFault::Daq));
+        }
+        self.enable_calls += 1;
+        if self.enable_calls < enable.toggle_every_ticks {
+            return Some(Ok(()));
+        }
+        self.enable_calls = 0;
+        self.enable_high = !self.enable_high;
+        Some(self.daq.write_digital(enable.channel, self.enable_high).map_err(|_| RigFault::Daq))
+    }
+
     fn zero(&mut self, rest: PressureCommand) -> Result<ZeroResult, ZeroError> {
         let counts = self.daq.read_counter(self.cal.encoder.channel).map_err(|_| ZeroError::Fault)?;
         let rest_pa = [rest.p1_pa, rest.p2_pa];
@@ -356,6 +458,7 @@ impl<D: Daq> Drop for HardwareRig<D> {
         let safe = self.cal.safe;
         let _ = self.write_valve(0, safe.p1_pa);
         let _ = self.write_valve(1, safe.p2_pa);
+        let _ = self.enable_low();
     }
 }
 
@@ -363,7 +466,15 @@ impl<D: Daq> Drop for HardwareRig<D> {
 /// settings (`log_csv`) are taken from `base_dir`, the rig file's folder.
 pub fn open(config: &RigConfig, base_dir: &Path) -> Result<HardwareRig<Box<dyn Daq>>, DaqError> {
     let daq: Box<dyn Daq> = match &config.daq {
-        DaqSection::Virtual { log_csv, fail_reads_after_s, unplugged, counter_at_rest, sensor_zero_error_v } => {
+        DaqSection::Virtual {
+            log_csv,
+            fail_reads_after_s,
+            unplugged,
+            counter_at_rest,
+            sensor_zero_error_v,
+            estop_open_between_s,
+            relay_hold_ms,
+        } => {
             let log_csv = log_csv.as_ref().map(|p| base_dir.join(p));
             let board = virtual_board::VirtualBoard::new(virtual_board::VirtualOptions {
                 config,
@@ -372,6 +483,8 @@ pub fn open(config: &RigConfig, base_dir: &Path) -> Result<HardwareRig<Box<dyn D
                 unplugged,
                 counter_at_rest: *counter_at_rest,
                 sensor_zero_error_v: *sensor_zero_error_v,
+                estop_open_between_s: *estop_open_between_s,
+                relay_hold_s: *relay_hold_ms / 1000.0,
             })?;
             Box::new(board)
         }
@@ -390,7 +503,7 @@ pub fn open(config: &RigConfig, base_dir: &Path) -> Result<HardwareRig<Box<dyn D
             return Err(DaqError::new("daq.kind", "= \"modbus-tcp\" is not implemented yet"));
         }
     };
-    HardwareRig::open(daq, config.calibration)
+    HardwareRig::open_with_safety(daq, config.calibration, config.safety)
 }
 
 #[cfg(test)]

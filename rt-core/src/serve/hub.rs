@@ -128,6 +128,9 @@ pub struct Hub {
     running: Option<u64>,
     trip: Option<crate::experiment::Trip>,
     reading: SensorReading,
+    /// The hardware safety lines as the loop last reported them (None: not wired, or not yet read).
+    estop_input: Option<crate::rig::ChainState>,
+    valve_power: Option<crate::protocol::ValvePower>,
     /// The shared secret a hello must carry (`serve --token-file`), if any.
     token: Option<String>,
     /// Where the trip latch is kept across restarts (`serve --latch-file`), if anywhere.
@@ -154,6 +157,8 @@ impl Hub {
             running: None,
             trip: None,
             reading: SensorReading::default(),
+            estop_input: None,
+            valve_power: None,
             token: None,
             latch: None,
         }
@@ -388,6 +393,14 @@ impl Hub {
                                 latch.record(None);
                             }
                         }
+                        CoreEvent::EstopInput { open } => {
+                            use crate::rig::ChainState;
+                            self.estop_input = Some(if open { ChainState::Open } else { ChainState::Closed });
+                        }
+                        CoreEvent::ValvePower { enabled } => {
+                            use crate::protocol::ValvePower;
+                            self.valve_power = Some(if enabled { ValvePower::Enabled } else { ValvePower::Off });
+                        }
                         _ => {}
                     }
                     self.broadcast(&CoreMessage::Event { event });
@@ -491,6 +504,8 @@ impl Hub {
                 theta_deg: rad_to_deg(self.reading.theta_rad),
                 p1_psi: pa_to_psi(self.reading.p1_pa),
                 p2_psi: pa_to_psi(self.reading.p2_pa),
+                estop_input: self.estop_input,
+                valve_power: self.valve_power,
             },
         }
     }

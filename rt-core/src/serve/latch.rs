@@ -133,4 +133,20 @@ mod tests {
         assert_eq!(trip.map(|t| t.reason), Some(TripReason::CoreRestarted));
         assert!(warning.unwrap().contains("unreadable"));
     }
+
+    /// A trip of the hardware E-STOP chain is kept like any other: written, read back the same.
+    #[test]
+    fn a_hardware_estop_trip_round_trips_through_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("rig.latch");
+        let (latch, _, _) = LatchFile::open(&path).unwrap();
+        let trip = Trip::without_value(TripReason::HardwareEstop, 12.345);
+        latch.record(Some(trip));
+        latch.clean_exit();
+        drop(latch);
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert!(text.contains("\"hardware_estop\""), "{text}");
+        let (_, again, warning) = LatchFile::open(&path).unwrap();
+        assert_eq!((again, warning), (Some(trip), None));
+    }
 }

@@ -93,6 +93,7 @@ pub fn describe_sim(name: &str, muscle: MuscleId, rate_hz: f64, watchdog_s: f64)
         identified: Default::default(),
         core_version: Some(crate::build_info::LONG_VERSION.into()),
         rig_file_sha256: None,
+        safety_lines: None,
     }
 }
 
@@ -112,6 +113,12 @@ pub fn describe_hardware(config: &RigConfig) -> RigDescription {
         identified: config.identified,
         core_version: Some(crate::build_info::LONG_VERSION.into()),
         rig_file_sha256: Some(config.file_sha256.clone()),
+        safety_lines: (config.safety.estop.is_some() || config.safety.enable.is_some()).then_some(
+            crate::protocol::SafetyLinesWired {
+                estop_input: config.safety.estop.is_some(),
+                enable_output: config.safety.enable.is_some(),
+            },
+        ),
     }
 }
 

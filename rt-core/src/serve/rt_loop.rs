@@ -1,9 +1,12 @@
 //! The fixed-rate loop: one thread that owns the rig and the running experiment, and talks to the rest
 //! of the process only through bounded lock-free SPSC queues (rtrb) and one atomic stop flag.
 //!
-//! Per tick: take queued commands, check the watchdog, tick the experiment (or hold the safe command
-//! when idle), let the rig's time pass, push the sample and any event, then sleep to the next absolute
-//! deadline. Once running, nothing here allocates, locks, logs or does I/O (start-up asks for real-time
+//! Per tick: read the hardware E-STOP chain (a rig that has one), take queued commands, check the
+//! watchdog, tick the experiment (or hold the safe command when idle), drive the valves' power enable
+//! (a rig that has one: its charge pump runs only while the loop runs and no trip is latched), let
+//! the rig's time pass, push the sample and any event, then sleep to the next absolute deadline. An
+//! open chain ends a running experiment on that very tick (its sample commands the safe outputs),
+//! latches the trip `hardware_estop` and refuses `clear_trip` until the chain closes again. Once running, nothing here allocates, locks, logs or does I/O (start-up asks for real-time
 //! scheduling and may warn): experiments arrive built and boxed, and
 //! finished ones leave through a return queue to be freed elsewhere.
 //!
@@ -21,7 +24,7 @@ use rtrb::{Consumer, Producer};
 use crate::controller::Gains;
 use crate::experiment::{Experiment, Sample, Status, StopReason, Trip, TripReason};
 use crate::protocol::{CoreEvent, EndReason, ErrorCode};
-use crate::rig::{PressureCommand, Rig, SensorReading, ZeroError, ZeroResult};
+use crate::rig::{ChainState, PressureCommand, Rig, SensorReading, ZeroError, ZeroResult};
 
 use super::clock;
 
@@ -79,6 +82,8 @@ pub enum Refusal {
     NoZero,
     ZeroFault,
     ZeroOffset,
+    /// `clear_trip` while the hardware E-STOP chain is open.
+    EstopOpen,
 }
 
 impl Refusal {
@@ -95,6 +100,7 @@ impl Refusal {
                 "a sensor's offset would move by more than its zero-point tolerance (7.25 psi): are the muscles at \
                  the rest pressure?"
             }
+            Refusal::EstopOpen => "the hardware E-STOP chain is open: release the E-STOP button first",
         }
     }
 
@@ -108,6 +114,7 @@ impl Refusal {
             Refusal::NoZero => ErrorCode::WrongRig,
             Refusal::ZeroFault => ErrorCode::DaqError,
             Refusal::ZeroOffset => ErrorCode::Invalid,
+            Refusal::EstopOpen => ErrorCode::Tripped,
         }
     }
 }
@@ -203,6 +210,12 @@ pub struct RtLoop<R: Rig> {
     run_worst_late_ns: u64,
     /// Told to end: the running experiment has been stopped and the loop returns once it has ended.
     shutting_down: bool,
+    /// The hardware E-STOP chain as read this tick (false for a rig without one), and as last
+    /// reported (`estop_input` events go out on its edges).
+    chain_open: bool,
+    chain_reported: Option<bool>,
+    /// The valves' power enable as last reported (`valve_power` events on its edges).
+    enable_reported: Option<bool>,
 }
 
 /// How a run ended, before its timing totals are added.
@@ -243,6 +256,9 @@ impl<R: Rig> RtLoop<R> {
             run_overruns: 0,
             run_worst_late_ns: 0,
             shutting_down: false,
+            chain_open: false,
+            chain_reported: None,
+            enable_reported: None,
         };
         (rt, LoopEnds { commands: cmd_tx, telemetry: tele_rx, timing: timing_rx, finished: fin_rx })
     }
@@ -286,6 +302,8 @@ impl<R: Rig> RtLoop<R> {
             }
         }
         self.rig_to_safe_state();
+        // The valves' power relay drops: nothing drives the charge pump any more.
+        let _ = self.rig.drive_enable(false);
         self.rig
     }
 
@@ -328,6 +346,8 @@ impl<R: Rig> RtLoop<R> {
     /// once shutting down with no experiment left.
     fn step(&mut self, now_ns: u64) -> bool {
         self.now_ns = now_ns;
+        // First, so that a start or a clear_trip taken on this tick sees the chain as it is now.
+        self.check_estop_chain();
         while let Ok(command) = self.commands.pop() {
             self.handle(command);
         }
@@ -367,9 +387,54 @@ impl<R: Rig> RtLoop<R> {
                 }
             }
         }
+        self.drive_enable();
         self.rig.advance(self.dt_s);
         self.tick += 1;
         true
+    }
+
+    /// Reads the hardware E-STOP chain (if the rig has one). Open, or a failed read: a running
+    /// experiment is stopped so that this tick ends it with the safe command, and at rest the trip
+    /// `hardware_estop` latches.
+    fn check_estop_chain(&mut self) {
+        let Some(chain) = self.rig.estop_chain() else { return };
+        let open = !matches!(chain, Ok(ChainState::Closed));
+        self.chain_open = open;
+        if self.chain_reported != Some(open) {
+            self.chain_reported = Some(open);
+            self.emit(Telemetry::Event(CoreEvent::EstopInput { open }));
+        }
+        if !open {
+            return;
+        }
+        match &mut self.active {
+            Some((_, experiment)) => experiment.stop(StopReason::HardwareEstop),
+            None => {
+                let t_s = self.tick as f64 * self.dt_s;
+                self.latch(Trip::without_value(TripReason::HardwareEstop, t_s));
+            }
+        }
+    }
+
+    /// Drives the valves' power enable (if the rig has one): its charge pump runs while the loop
+    /// runs with no trip latched, and is held low otherwise. A failed write ends a running
+    /// experiment (`daq_error`, on the next tick) or latches `daq_error` at rest.
+    fn drive_enable(&mut self) {
+        let armed = self.trip.is_none() && !self.shutting_down;
+        let Some(driven) = self.rig.drive_enable(armed) else { return };
+        if self.enable_reported != Some(armed) {
+            self.enable_reported = Some(armed);
+            self.emit(Telemetry::Event(CoreEvent::ValvePower { enabled: armed }));
+        }
+        if driven.is_err() {
+            match &mut self.active {
+                Some((_, experiment)) => experiment.stop(StopReason::DaqError),
+                None => {
+                    let t_s = self.tick as f64 * self.dt_s;
+                    self.latch(Trip::without_value(TripReason::DaqError, t_s));
+                }
+            }
+        }
     }
 
     fn finish(&mut self, run: u64, experiment: Box<Experiment>, status: Status, last: Sample) {
@@ -392,6 +457,13 @@ impl<R: Rig> RtLoop<R> {
                 (EndReason::Watchdog, Some(trip))
             }
             Status::Stopped { reason: StopReason::Shutdown } => (EndReason::Shutdown, None),
+            // The hardware E-STOP ends a run as the console's does, with its own trip reason.
+            Status::Stopped { reason: StopReason::HardwareEstop } => {
+                (EndReason::Estop, Some(Trip::without_value(TripReason::HardwareEstop, last.t_s)))
+            }
+            Status::Stopped { reason: StopReason::DaqError } => {
+                (EndReason::Tripped, Some(Trip::without_value(TripReason::DaqError, last.t_s)))
+            }
         };
         if let Some(trip) = trip {
             self.latch(trip);
@@ -421,7 +493,7 @@ impl<R: Rig> RtLoop<R> {
                     Some(Refusal::ShuttingDown)
                 } else if self.active.is_some() {
                     Some(Refusal::Running)
-                } else if self.trip.is_some() {
+                } else if self.trip.is_some() || self.chain_open {
                     Some(Refusal::Tripped)
                 } else {
                     None
@@ -468,6 +540,9 @@ impl<R: Rig> RtLoop<R> {
                     }
                 }
                 self.emit(answer("estop", None, None));
+            }
+            RtCommand::ClearTrip if self.chain_open => {
+                self.emit(answer("clear_trip", Some(Refusal::EstopOpen), None));
             }
             RtCommand::ClearTrip => {
                 self.emit(answer("clear_trip", None, None));
@@ -708,5 +783,183 @@ mod tests {
         assert!((catch_up_advanced_s - ticks_s(&catch_up)).abs() < 1e-9, "no simulated period lost");
         let skipped_s = skip_advanced_s - ticks_s(&skip);
         assert!(skipped_s >= 0.008, "the skipped periods passed on the rig: {skipped_s} s");
+    }
+
+    /// Steps `rt` once at `now` and announces a run that ended on it (as `run` does after each
+    /// tick), collecting what the loop reported into `out`.
+    fn step_and_collect<R: Rig>(rt: &mut RtLoop<R>, ends: &mut LoopEnds, now: u64, out: &mut Vec<Telemetry>) {
+        assert!(rt.step(now));
+        rt.count_run_timing(0, false);
+        while let Ok(item) = ends.telemetry.pop() {
+            out.push(item);
+        }
+    }
+
+    fn events(out: &[Telemetry]) -> Vec<CoreEvent> {
+        out.iter().filter_map(|t| if let Telemetry::Event(e) = t { Some(*e) } else { None }).collect()
+    }
+
+    /// A 1 kHz loop over the virtual board with both safety lines wired and the chain open between
+    /// these board times.
+    fn loop_on_safety_lines(
+        open_between_s: [f64; 2],
+    ) -> (RtLoop<crate::daq::HardwareRig<crate::daq::virtual_board::VirtualBoard>>, LoopEnds, crate::rigfile::RigConfig)
+    {
+        use crate::daq::virtual_board::{test_rig, with_safety_lines};
+        let example = include_str!("../../../examples/rigs/virtual-rub-125.toml");
+        let [a, b] = open_between_s;
+        let (config, rig) = test_rig(&with_safety_lines(example, &format!("estop_open_between_s = [{a}, {b}]")), None);
+        let (rt, ends) = RtLoop::new(rig, 1000.0, 60.0, OverrunPolicy::Skip);
+        (rt, ends, config)
+    }
+
+    /// The hardware E-STOP chain opening ends a running step on the very tick it is read open, with
+    /// the safe outputs, reason `estop` and trip `hardware_estop`; the enable line toggled every tick
+    /// until then and is held low after, so the valves lose power and the muscles vent; clear_trip
+    /// (and start) are refused while the chain is open and clear_trip works once it has closed.
+    #[test]
+    fn an_open_estop_chain_ends_the_run_on_that_tick_and_holds_the_trip_until_it_closes() {
+        const MS: u64 = 1_000_000;
+        // Half a tick past 300 ms and 600 ms of board time, away from the ticks' rounding.
+        let (mut rt, mut ends, config) = loop_on_safety_lines([0.3005, 0.6005]);
+        let safe = config.calibration.safe;
+        let spec: crate::spec::ExperimentSpec = serde_json::from_value(serde_json::json!({
+            "muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30
+        }))
+        .unwrap();
+        let step_experiment = || Box::new(Experiment::new(&spec.resolve().unwrap()));
+        let start = RtCommand::Start { run: 1, experiment: step_experiment(), place_link_rad: None };
+        assert!(ends.commands.push(RtRequest::untagged(start)).is_ok());
+        let mut now = 1000 * MS;
+        let mut out = Vec::new();
+        let mut enable = Vec::new();
+        for _ in 0..400 {
+            step_and_collect(&mut rt, &mut ends, now, &mut out);
+            now += MS;
+            enable.push(rt.rig.daq().digital_output(1));
+        }
+        let samples: Vec<Sample> = out
+            .iter()
+            .filter_map(|t| if let Telemetry::Sample { sample, .. } = t { Some(*sample) } else { None })
+            .collect();
+        // Read open on the tick at board time 0.301 s: the run's sample 301, its last.
+        assert_eq!(samples.len(), 302, "the run ended on the tick the chain read open");
+        let last = samples.last().unwrap();
+        assert_eq!((last.p1_cmd_pa, last.p2_cmd_pa), (safe.p1_pa, safe.p2_pa), "its sample commands the safe outputs");
+        assert!(samples[300].p1_cmd_pa != safe.p1_pa, "controlling until then");
+        let seen = events(&out);
+        let ended = seen.iter().find_map(|e| match e {
+            CoreEvent::ExperimentEnded { run: 1, reason, samples, trip, .. } => Some((*reason, *samples, *trip)),
+            _ => None,
+        });
+        let Some((EndReason::Estop, 302, Some(trip))) = ended else { panic!("{seen:?}") };
+        assert_eq!((trip.reason, trip.reason.as_str()), (TripReason::HardwareEstop, "hardware_estop"));
+        assert_eq!(trip.to_string(), "the hardware E-STOP chain opened at t = 0.3010 s");
+        assert_eq!(rt.trip.map(|t| t.reason), Some(TripReason::HardwareEstop), "latched");
+        // The edges, in order: the first readings, then the chain opening and the power going off.
+        let edges: Vec<&CoreEvent> = seen
+            .iter()
+            .filter(|e| {
+                matches!(e, CoreEvent::EstopInput { .. } | CoreEvent::ValvePower { .. } | CoreEvent::Tripped { .. })
+            })
+            .collect();
+        assert!(
+            matches!(
+                edges[..],
+                [
+                    CoreEvent::EstopInput { open: false },
+                    CoreEvent::ValvePower { enabled: true },
+                    CoreEvent::EstopInput { open: true },
+                    CoreEvent::Tripped { .. },
+                    CoreEvent::ValvePower { enabled: false },
+                ]
+            ),
+            "{edges:?}"
+        );
+        // The charge pump: an edge on every tick while armed (ticks 0..=300, the first one high),
+        // then held low.
+        assert!(enable[..301].iter().enumerate().all(|(k, high)| *high == (k % 2 == 0)), "{:?}", &enable[..301]);
+        assert!(enable[301..].iter().all(|high| !high), "held low once tripped");
+        assert!(!rt.rig.daq().valves_powered(), "the watchdog relay dropped the valves' power");
+
+        // While the chain is open: clear_trip is refused, and so is a start.
+        out.clear();
+        let tag = |id| Tag { conn: 1, id: Some(id) };
+        assert!(ends.commands.push(RtRequest { tag: tag(1), command: RtCommand::ClearTrip }).is_ok());
+        let start = RtCommand::Start { run: 2, experiment: step_experiment(), place_link_rad: None };
+        assert!(ends.commands.push(RtRequest { tag: tag(2), command: start }).is_ok());
+        step_and_collect(&mut rt, &mut ends, now, &mut out);
+        now += MS;
+        let refused: Vec<(&str, Refusal, Option<u64>)> = out
+            .iter()
+            .filter_map(|t| match t {
+                Telemetry::Refused { command, why, tag } => Some((*command, *why, tag.id)),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(refused, [("clear_trip", Refusal::EstopOpen, Some(1)), ("start", Refusal::Tripped, Some(2))]);
+        assert_eq!(Refusal::EstopOpen.code(), ErrorCode::Tripped);
+        assert_eq!(Refusal::EstopOpen.message(), "the hardware E-STOP chain is open: release the E-STOP button first");
+        assert!(rt.trip.is_some() && rt.active.is_none());
+
+        // Released at 0.6005 s: the chain reads closed, the trip stays until cleared. (By 1.1 s the
+        // muscles, without power since about 0.32 s, have vented: the valves' flow limit takes
+        // about 0.65 s from 30 psi.)
+        out.clear();
+        for _ in 0..700 {
+            step_and_collect(&mut rt, &mut ends, now, &mut out);
+            now += MS;
+        }
+        assert!(events(&out).contains(&CoreEvent::EstopInput { open: false }), "{:?}", events(&out));
+        assert_eq!(rt.trip.map(|t| t.reason), Some(TripReason::HardwareEstop), "a closed chain clears nothing");
+        assert!(!rt.rig.daq().digital_output(1), "still held low");
+        let vented = rt.rig.daq().sim().state();
+        assert!(vented.p1_pa < 0.1 * safe.p1_pa && vented.p2_pa < 0.1 * safe.p2_pa, "the muscles vented: {vented:?}");
+
+        out.clear();
+        assert!(ends.commands.push(RtRequest { tag: tag(3), command: RtCommand::ClearTrip }).is_ok());
+        let mut enable = Vec::new();
+        for _ in 0..10 {
+            step_and_collect(&mut rt, &mut ends, now, &mut out);
+            now += MS;
+            enable.push(rt.rig.daq().digital_output(1));
+        }
+        assert!(matches!(out[..], [Telemetry::Accepted { command: "clear_trip", .. }, ..]), "{out:?}");
+        assert_eq!(rt.trip, None);
+        let seen = events(&out);
+        assert!(
+            seen.contains(&CoreEvent::TripCleared) && seen.contains(&CoreEvent::ValvePower { enabled: true }),
+            "{seen:?}"
+        );
+        assert!(enable.windows(2).all(|w| w[0] != w[1]), "the charge pump runs again: {enable:?}");
+        assert!(rt.rig.daq().valves_powered());
+    }
+
+    /// At rest, an open chain latches `hardware_estop` at once (one `tripped` event), and the loop's
+    /// end holds the enable line low.
+    #[test]
+    fn an_open_estop_chain_at_rest_latches_the_trip() {
+        const MS: u64 = 1_000_000;
+        let (mut rt, mut ends, _) = loop_on_safety_lines([0.0505, 0.2]);
+        let mut out = Vec::new();
+        for k in 0..100 {
+            step_and_collect(&mut rt, &mut ends, (1000 + k) * MS, &mut out);
+        }
+        let trip = rt.trip.expect("latched");
+        assert_eq!(trip.reason, TripReason::HardwareEstop);
+        assert!((trip.t_s - 0.051).abs() < 1e-9, "on the tick it read open: {trip:?}");
+        let trips = events(&out).iter().filter(|e| matches!(e, CoreEvent::Tripped { .. })).count();
+        assert_eq!(trips, 1);
+        assert!(!rt.rig.daq().digital_output(1));
+        // The loop's end, from an armed pump, leaves the line low.
+        let (rt, _ends, _) = loop_on_safety_lines([10.0, 11.0]);
+        let stop = Arc::new(AtomicBool::new(false));
+        let loop_stop = stop.clone();
+        let handle = std::thread::spawn(move || rt.run(&loop_stop));
+        std::thread::sleep(Duration::from_millis(30));
+        stop.store(true, Ordering::Relaxed);
+        let rig = handle.join().expect("the loop returns its rig");
+        assert!(!rig.daq().digital_output(1), "low when the loop ends");
     }
 }
