@@ -1,11 +1,13 @@
 //! The comedi backend (feature `comedi`): a [`Daq`] on Linux comedi through libcomedi, for the
-//! report's NI PCI-6024E (`ni_pcimio`): analog inputs on the ±5 V range, both analog outputs, and the
+//! report's NI PCI-6024E (`ni_pcimio`): analog inputs on the ±5 V range, both analog outputs, the
 //! encoder on a general-purpose counter set to X4 quadrature with hardware up/down counting (see
-//! HARDWARE.md for the wiring and the E-series counter's caveat).
+//! HARDWARE.md for the wiring and the E-series counter's caveat), and the hardware safety lines on
+//! the digital I/O subdevice (2: DIO0–7), the E-STOP chain as an input and the valves' power
+//! enable as an output (`comedi_dio_config`, `comedi_dio_read`, `comedi_dio_write`).
 //!
 //! The few libcomedi functions used are declared here by hand; `build.rs` links `libcomedi` only when
-//! the feature is on. Reads and writes are `comedi_data_read`/`comedi_data_write`: one ioctl each,
-//! no allocation, no lock in this process.
+//! the feature is on. Reads and writes are `comedi_data_read`/`comedi_data_write` and
+//! `comedi_dio_read`/`comedi_dio_write`: one ioctl each, no allocation, no lock in this process.
 
 use std::ffi::{CStr, CString, c_char, c_double, c_int, c_uint};
 use std::path::Path;
@@ -68,6 +70,11 @@ unsafe extern "C" {
     ) -> c_int;
     fn comedi_set_counter_mode(it: *mut ComediT, subd: c_uint, chan: c_uint, mode_bits: c_uint) -> c_int;
     fn comedi_arm(it: *mut ComediT, subdevice: c_uint, source: c_uint) -> c_int;
+    fn comedi_get_subdevice_type(it: *mut ComediT, subdevice: c_uint) -> c_int;
+    fn comedi_get_n_channels(it: *mut ComediT, subdevice: c_uint) -> c_int;
+    fn comedi_dio_config(it: *mut ComediT, subd: c_uint, chan: c_uint, dir: c_uint) -> c_int;
+    fn comedi_dio_read(it: *mut ComediT, subd: c_uint, chan: c_uint, bit: *mut c_uint) -> c_int;
+    fn comedi_dio_write(it: *mut ComediT, subd: c_uint, chan: c_uint, bit: c_uint) -> c_int;
 }
 
 // From comedi.h.
@@ -79,6 +86,12 @@ const NI_GPCT_DISABLED_GATE_SELECT: c_uint = 0x8000;
 const NI_GPCT_COUNTING_MODE_QUADRATURE_X4_BITS: c_uint = 0x3 << 16;
 const NI_GPCT_COUNTING_DIRECTION_HW_UP_DOWN_BITS: c_uint = 0x2 << 24;
 const NI_GPCT_ARM_IMMEDIATE: c_uint = 0x0;
+const COMEDI_INPUT: c_uint = 0;
+const COMEDI_OUTPUT: c_uint = 1;
+/// `enum comedi_subdevice_type`: digital input, digital output, digital input/output.
+const COMEDI_SUBD_DI: c_int = 3;
+const COMEDI_SUBD_DO: c_int = 4;
+const COMEDI_SUBD_DIO: c_int = 5;
 /// The NI counters are 24 bits wide.
 const COUNTER_BITS: u32 = 24;
 
@@ -201,6 +214,52 @@ impl Daq for ComediBoard {
             }
             Ok(AnalogRange { index, min_v, max_v, max_code })
         }
+    }
+
+    fn configure_digital(&mut self, c: ChannelAddr, direction: Direction) -> Result<(), DaqError> {
+        // SAFETY: a valid handle; every call is checked.
+        unsafe {
+            let kind = comedi_get_subdevice_type(self.it, c.subdevice);
+            let fits = match direction {
+                Direction::Input => kind == COMEDI_SUBD_DIO || kind == COMEDI_SUBD_DI,
+                Direction::Output => kind == COMEDI_SUBD_DIO || kind == COMEDI_SUBD_DO,
+            };
+            if !fits {
+                let what = if direction == Direction::Input { "input" } else { "output" };
+                return Err(DaqError::new(
+                    "channel",
+                    format!("{c} is not a digital {what} (the PCI-6024E's DIO0–7 are subdevice 2 on ni_pcimio)"),
+                ));
+            }
+            let channels = comedi_get_n_channels(self.it, c.subdevice);
+            if channels >= 0 && c.channel >= channels as c_uint {
+                return Err(DaqError::new("channel", format!("{c}: the subdevice has {channels} lines")));
+            }
+            if kind == COMEDI_SUBD_DIO {
+                let dir = if direction == Direction::Input { COMEDI_INPUT } else { COMEDI_OUTPUT };
+                if comedi_dio_config(self.it, c.subdevice, c.channel, dir) < 0 {
+                    return Err(DaqError::new("channel", format!("setting {c}'s direction failed: {}", last_error())));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    #[inline]
+    fn read_digital(&mut self, c: ChannelAddr) -> Result<bool, DaqFault> {
+        let mut bit: c_uint = 0;
+        // SAFETY: a valid handle and a pointer to a local.
+        if unsafe { comedi_dio_read(self.it, c.subdevice, c.channel, &mut bit) } < 0 {
+            return Err(DaqFault::Read);
+        }
+        Ok(bit != 0)
+    }
+
+    #[inline]
+    fn write_digital(&mut self, c: ChannelAddr, high: bool) -> Result<(), DaqFault> {
+        // SAFETY: a valid handle.
+        let written = unsafe { comedi_dio_write(self.it, c.subdevice, c.channel, c_uint::from(high)) };
+        if written < 0 { Err(DaqFault::Write) } else { Ok(()) }
     }
 
     #[inline]
