@@ -220,6 +220,14 @@ pub struct Rig {
     /// The trip that holds the rig in its safe state, if any.
     pub trip: Value,
     pub tripped: bool,
+    /// A hardware rig's E-STOP chain (`[estop_input]` in its rig file): `closed`, or `open` (a
+    /// button pressed: the rig is tripped `hardware_estop` and a clear-trip is refused until it
+    /// closes); null when the rig has none, or before the core reported it.
+    pub estop_input: Option<rt_core::rig::ChainState>,
+    /// A hardware rig's valve power (`[enable_output]`): `enabled` while the core drives the power
+    /// relay's charge pump (running and armed), `off` while it holds it low (tripped, exiting);
+    /// null when the rig has no enable line.
+    pub valve_power: Option<rt_core::protocol::ValvePower>,
     pub running_run: Option<i64>,
     /// `control` or `observer` (another client controls the core); null until connected.
     pub role: Option<String>,

@@ -375,6 +375,9 @@ impl RigHandle {
             "state": s.core,
             "trip": s.core.and_then(|c| c.trip),
             "tripped": s.core.is_some_and(|c| c.trip.is_some()),
+            // A hardware rig's safety lines, where its rig file wires them (null otherwise).
+            "estop_input": s.core.and_then(|c| c.estop_input),
+            "valve_power": s.core.and_then(|c| c.valve_power),
             "running_run": s.active.as_ref().map(|a| a.run_id),
             "role": s.role,
             "restarts": s.restarts,

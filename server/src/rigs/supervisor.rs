@@ -8,8 +8,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rt_core::client::Client;
-use rt_core::experiment::Sample;
-use rt_core::protocol::{CoreEvent, CoreMessage, EndReason, Role};
+use rt_core::experiment::{Sample, TripReason};
+use rt_core::protocol::{CoreEvent, CoreMessage, EndReason, Role, ValvePower};
+use rt_core::rig::ChainState;
 use serde_json::json;
 use tokio::io::AsyncBufReadExt;
 use tokio::sync::mpsc;
@@ -350,6 +351,17 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                 core.trip = None;
             }
         }
+        // The hardware safety lines' edges, likewise (and archived as the run's events below).
+        CoreEvent::EstopInput { open } => {
+            if let Some(core) = rig.state.lock().await.core.as_mut() {
+                core.estop_input = Some(if open { ChainState::Open } else { ChainState::Closed });
+            }
+        }
+        CoreEvent::ValvePower { enabled } => {
+            if let Some(core) = rig.state.lock().await.core.as_mut() {
+                core.valve_power = Some(if enabled { ValvePower::Enabled } else { ValvePower::Off });
+            }
+        }
         CoreEvent::ExperimentStarted { run, .. } => {
             let mut state = rig.state.lock().await;
             // The start's ack may have named the core's run already.
@@ -371,13 +383,16 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                     Some(_) => (RunStatus::Aborted, RunEnd::ArchiveFailed),
                     None => crate::status::from_core(reason, trip),
                 };
-                let detail = (reason == EndReason::Watchdog).then(|| {
+                let detail = if reason == EndReason::Watchdog {
                     let (side, detail) = watchdog_cause(alive, trip);
                     tracing::warn!("rig {}: run {} ended by the core's watchdog: {detail}", rig.name, active.run_id);
                     body["silent_side"] = json!(side);
                     body["detail"] = json!(detail);
-                    detail
-                });
+                    Some(detail)
+                } else {
+                    // The rig's own E-STOP chain: the core's words say it was not the console's.
+                    trip.filter(|t| t.reason == TripReason::HardwareEstop).map(|t| t.to_string())
+                };
                 let timing = json!({"overruns": overruns, "worst_lateness_us": worst_lateness_us});
                 // Closing the run reads its samples for the metrics: off this loop, which must keep
                 // taking the core's messages (the next run may already be starting).

@@ -26,6 +26,8 @@ const ui = {
   analysis: null, socket: null, reconnectMs: 500, gainsConfirmedAt: -1, identified: null,
   /** The running run's gains as JSON (null: not known), so Apply is offered only for a change. */
   appliedGains: null,
+  /** A hardware rig's E-STOP chain is open (Clear trip waits for it). */
+  chainOpen: false,
 };
 /** Live plot figures the page exposes (the E2E tests and the closing note read them). */
 const live = window.mlLive = { frames: 0, samplesReceived: 0, pointsPlotted: 0, redraws: 0, fps: 0, gaps: 0, predictedPoints: 0 };
@@ -63,6 +65,7 @@ function showStatus(rig) {
     $('#st-theta').textContent = `${fmt(state.theta_deg, 2)}°`;
     $('#st-pressures').textContent = `${fmt(state.p1_psi, 1)} / ${fmt(state.p2_psi, 1)} psi`;
     setTrip(state.trip);
+    setSafetyLines({ estop_input: state.estop_input || null, valve_power: state.valve_power || null });
   }
   if ('running_run' in rig) {
     const now = rig.running_run;
@@ -93,6 +96,35 @@ function setTrip(trip) {
   $('#start').disabled = !!trip || !mayAct('operator');
   $('#start').title = trip ? 'The rig is tripped: clear the trip first' : '';
   $('#launch-error').textContent = trip ? `Rig tripped (${tripText(trip)}): clear the trip before starting.` : '';
+}
+
+/**
+ * A hardware rig's safety lines, when its rig file wires them (null otherwise; a key left out is
+ * left as shown): the E-STOP chain (`estop_input`: closed, or open, an alarm) and the valves' power
+ * relay the core drives (`valve_power`: enabled, off). Clear trip waits for the chain to close; the
+ * core refuses it anyway.
+ */
+function setSafetyLines(lines) {
+  if ('estop_input' in lines) {
+    const chain = lines.estop_input;
+    const open = chain === 'open';
+    $('#st-estop-chip').hidden = !chain;
+    $('#st-estop').textContent = open ? 'OPEN' : 'closed';
+    $('#st-estop').className = open ? 'bad' : 'ok';
+    $('#estop-open').hidden = !open;
+    document.body.classList.toggle('estop-open', open);
+    if (open !== !!ui.chainOpen) {
+      ui.chainOpen = open;
+      $('#clear-trip').disabled = open || !mayAct('operator');
+      $('#clear-trip').title = open ? 'The hardware E-STOP chain is open: release the E-STOP button first' : '';
+    }
+  }
+  if ('valve_power' in lines) {
+    const power = lines.valve_power;
+    $('#st-power-chip').hidden = !power;
+    $('#st-power').textContent = power === 'enabled' ? 'on' : 'off';
+    $('#st-power').className = power === 'enabled' ? 'ok' : 'warn';
+  }
 }
 
 function tripText(trip) {
@@ -671,6 +703,12 @@ function onEvent(event) {
     toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
   } else if (event.kind === 'trip_cleared') {
     setTrip(null);
+  } else if (event.kind === 'estop_input') {
+    // Between the once-a-second status frames, at once.
+    setSafetyLines({ estop_input: event.open ? 'open' : 'closed' });
+    if (event.open) toast('The hardware E-STOP chain opened: the rig is tripped', { error: true });
+  } else if (event.kind === 'valve_power') {
+    setSafetyLines({ valve_power: event.enabled ? 'enabled' : 'off' });
   } else if (event.kind === 'experiment_ended') {
     mark(`end: ${event.reason}`);
     live.markers = liveMarkers.length;
