@@ -219,3 +219,67 @@ async fn a_rig_files_identified_parameters_are_the_preflight_model() {
     let error = run["metrics"]["model_error_rms_deg"].as_f64().expect("a model error");
     eprintln!("FIGURE pre-flight on a rig file's Kd 160: the run's θ against the prediction, RMS {error:.3}°");
 }
+
+/// A real rig's hardware safety lines on the virtual board: the E-STOP chain (`[estop_input]`) and
+/// the valves' power relay's charge pump (`[enable_output]`). The chain opens 6 s into the board's
+/// life, mid-run, and closes again at 10 s: the run ends `estop` with the trip `hardware_estop` and
+/// the lines' edges among its events, the rig shows the chain open and the valve power off, and a
+/// clear-trip is refused (409) while the chain is open and works once it has closed.
+#[tokio::test]
+async fn the_rigs_own_estop_chain_ends_a_run_and_holds_the_trip_until_it_closes() {
+    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
+    let lines = "[estop_input]\nsubdevice = 2\nchannel = 0\n\n[enable_output]\nsubdevice = 2\nchannel = 1\n\n";
+    let wired = example.replacen(
+        "[daq]\nkind = \"virtual\"",
+        &format!("{lines}[daq]\nkind = \"virtual\"\nestop_open_between_s = [6.0, 10.0]"),
+        1,
+    );
+    assert_ne!(wired, example);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("rig.toml");
+    std::fs::write(&file, wired).unwrap();
+    let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let client = server.client();
+    let path = format!("/api/v1/rigs/{RIG}");
+    let rig = server
+        .poll(&client, &path, Duration::from_secs(20), |rig| {
+            rig["connected"] == true && rig["estop_input"] == "closed" && rig["valve_power"] == "enabled"
+        })
+        .await;
+    assert_eq!(rig["rig"]["safety_lines"], json!({"estop_input": true, "enable_output": true}), "{rig}");
+    assert_eq!((&rig["state"]["estop_input"], &rig["tripped"]), (&json!("closed"), &json!(false)), "{rig}");
+
+    let body = json!({"rig": RIG, "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "launched before the chain opens: {created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    let run = server.wait_for_run(&client, id, Duration::from_secs(20)).await;
+    assert_eq!((&run["status"], &run["end_reason"]), (&json!("stopped"), &json!("estop")), "{run}");
+    let detail = run["end_detail"].as_str().unwrap_or_default();
+    assert!(detail.starts_with("the hardware E-STOP chain opened at t = "), "{run}");
+    let events = run["events"].as_array().expect("the run's events");
+    let has = |kind: &str, field: &str, value: Value| {
+        events.iter().any(|e| e["kind"] == kind && (e["body"][field] == value || e[field] == value))
+    };
+    assert!(has("estop_input", "open", json!(true)), "the chain's edge: {events:?}");
+    assert!(has("valve_power", "enabled", json!(false)), "the valves' power off: {events:?}");
+    let ended = events.iter().find(|e| e["kind"] == "experiment_ended").expect("its end");
+    let ended = if ended["body"].is_object() { &ended["body"] } else { ended };
+    assert_eq!((&ended["reason"], &ended["trip"]["reason"]), (&json!("estop"), &json!("hardware_estop")), "{ended}");
+
+    let rig = server.poll(&client, &path, Duration::from_secs(5), |rig| rig["valve_power"] == "off").await;
+    assert_eq!((&rig["estop_input"], &rig["trip"]["reason"]), (&json!("open"), &json!("hardware_estop")), "{rig}");
+    let clear = format!("/api/v1/rigs/{RIG}/clear-trip");
+    let (status, refused) = server.post_json(&client, &clear, json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::CONFLICT, "refused while the chain is open: {refused}");
+    assert!(refused["detail"].as_str().is_some_and(|d| d.contains("E-STOP chain is open")), "{refused}");
+
+    let rig = server.poll(&client, &path, Duration::from_secs(15), |rig| rig["estop_input"] == "closed").await;
+    assert_eq!(rig["tripped"], true, "a closed chain clears nothing by itself: {rig}");
+    let (status, cleared) = server.post_json(&client, &clear, json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{cleared}");
+    server
+        .poll(&client, &path, Duration::from_secs(5), |rig| rig["tripped"] == false && rig["valve_power"] == "enabled")
+        .await;
+}
