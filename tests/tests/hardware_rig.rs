@@ -255,7 +255,7 @@ async fn the_rigs_own_estop_chain_ends_a_run_and_holds_the_trip_until_it_closes(
     assert_eq!(status, reqwest::StatusCode::CREATED, "launched before the chain opens: {created}");
     let id = created["run_id"].as_i64().expect("a run id");
     let run = server.wait_for_run(&client, id, Duration::from_secs(20)).await;
-    assert_eq!((&run["status"], &run["end_reason"]), (&json!("stopped"), &json!("estop")), "{run}");
+    assert_eq!((&run["status"], &run["end_reason"]), (&json!("tripped"), &json!("estop")), "{run}");
     let detail = run["end_detail"].as_str().unwrap_or_default();
     assert!(detail.starts_with("the hardware E-STOP chain opened at t = "), "{run}");
     let events = run["events"].as_array().expect("the run's events");
