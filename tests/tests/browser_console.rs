@@ -1008,6 +1008,72 @@ async fn a_hardware_rig_is_zeroed_from_the_console() {
     browser.close().await;
 }
 
+/// A rig file's hardware safety lines on the virtual board, as the console shows them: the E-STOP
+/// chain closed and valve power on; when the chain opens (4 s into the board's life) the chain reads
+/// OPEN with an alarm banner, the valves' power off, and Clear trip is disabled until it closes
+/// again (8 s), after which a click clears the trip.
+#[tokio::test]
+async fn the_console_shows_a_hardware_rigs_estop_chain_and_valve_power() {
+    let _turn = SERIAL.lock().await;
+    let example = std::fs::read_to_string(system_tests::workspace_root().join("examples/rigs/virtual-rub-125.toml"))
+        .expect("the example rig file");
+    let lines = "[estop_input]\nsubdevice = 2\nchannel = 0\n\n[enable_output]\nsubdevice = 2\nchannel = 1\n\n";
+    let wired = example.replacen(
+        "[daq]\nkind = \"virtual\"",
+        &format!("{lines}[daq]\nkind = \"virtual\"\nestop_open_between_s = [4.0, 8.0]"),
+        1,
+    );
+    assert_ne!(wired, example);
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("rig.toml");
+    std::fs::write(&file, wired).unwrap();
+    let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
+    let http = server.client();
+    server.poll(&http, "/api/v1/rigs/virtual-rub-125", LONG, |rig| rig["estop_input"] == "closed").await;
+    let Some(browser) = Browser::start().await else { return };
+    browser.sign_in(&server).await;
+    browser.wait_for("#rig", SHORT).await;
+    browser
+        .eval("document.querySelector('#rig').value = 'virtual-rub-125'; document.querySelector('#rig').dispatchEvent(new Event('change')); return true")
+        .await;
+    let text = |css: &str| format!("document.querySelector('{css}').textContent");
+    let chain = text("#st-estop");
+    let power = text("#st-power");
+    // Before the chain opens (it may already have, on a slow machine: then straight on).
+    let shown = browser
+        .wait_until(
+            "the safety lines shown",
+            &format!(
+                "!document.querySelector('#st-estop-chip').hidden && ({chain} === 'closed' || {chain} === 'OPEN')"
+            ),
+            SHORT,
+        )
+        .await;
+    assert_eq!(shown, true);
+    browser
+        .wait_until(
+            "the chain OPEN, an alarm, the valves' power off",
+            &format!("{chain} === 'OPEN' && !document.querySelector('#estop-open').hidden && {power} === 'off'"),
+            LONG,
+        )
+        .await;
+    assert_eq!(browser.eval("return document.querySelector('#clear-trip').disabled").await, true, "Clear trip waits");
+    browser.screenshot("console-estop-chain-open").await;
+    browser
+        .wait_until(
+            "the chain closed again, the alarm gone",
+            &format!("{chain} === 'closed' && document.querySelector('#estop-open').hidden && !document.querySelector('#clear-trip').disabled"),
+            LONG,
+        )
+        .await;
+    browser.click("#clear-trip").await;
+    browser.wait_until("armed, the valves' power on", &format!("{power} === 'on'"), SHORT).await;
+    let rig = server.get_json(&http, "/api/v1/rigs/virtual-rub-125").await;
+    assert_eq!((&rig["tripped"], &rig["valve_power"]), (&json!(false), &json!("enabled")), "{rig}");
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}
+
 #[tokio::test]
 async fn the_console_queues_an_experiment_and_shows_the_queue_run_it() {
     let _turn = SERIAL.lock().await;
