@@ -665,6 +665,231 @@ fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
     }
 }
 
+/// A backup or restore refused for its input (the destination exists, the source is not an archive,
+/// the archive is missing): the command line's exit code 2.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct Unusable(pub String);
+
+/// What [`backup`] wrote.
+#[derive(Debug, Clone, Serialize)]
+pub struct BackupDone {
+    pub bytes: u64,
+    /// The runs in the backup (counted in the written file).
+    pub runs: i64,
+}
+
+/// `path` with `suffix` appended to its file name (`archive.sqlite` + `-wal`).
+fn with_suffix(path: &Path, suffix: &str) -> std::path::PathBuf {
+    let mut name = path.as_os_str().to_os_string();
+    name.push(suffix);
+    name.into()
+}
+
+/// Fsyncs a folder, so a rename in it survives a power cut.
+fn sync_dir(dir: &Path) -> std::io::Result<()> {
+    std::fs::File::open(if dir.as_os_str().is_empty() { Path::new(".") } else { dir })?.sync_all()
+}
+
+/// Opens an archive file for reading only, changing nothing beside it: `immutable` (no locks, no
+/// `-shm`), which is right for a file no one writes (a backup; never the live archive).
+async fn open_file_read_only(path: &Path) -> sqlx::Result<sqlx::SqliteConnection> {
+    use sqlx::ConnectOptions;
+    SqliteConnectOptions::new().filename(path).read_only(true).immutable(true).connect().await
+}
+
+/// Backs the archive in `dir` up into the new file `dest`: `VACUUM INTO` on a read-only connection
+/// to `dir/archive.sqlite`, which copies one consistent snapshot (a read transaction in WAL mode:
+/// the server goes on writing, and nothing it commits later is in the copy) into a compact
+/// single-file database. It needs no lock on the data folder, so it runs beside a serving
+/// `muscle-lab`. It writes `dest.partial` and renames it once complete and fsynced, so `dest` is
+/// never half a file; it refuses an existing `dest` (or `dest.partial`: a backup under way or one
+/// that crashed) and a folder without an archive ([`Unusable`]).
+pub async fn backup(dir: &Path, dest: &Path) -> anyhow::Result<BackupDone> {
+    use anyhow::Context;
+    use sqlx::{ConnectOptions, Connection};
+    use std::os::unix::fs::OpenOptionsExt;
+    let source = dir.join("archive.sqlite");
+    if !source.is_file() {
+        return Err(Unusable(format!("no archive {} to back up", source.display())).into());
+    }
+    if dest.symlink_metadata().is_ok() {
+        return Err(Unusable(format!("{} exists; a backup never replaces a file", dest.display())).into());
+    }
+    let partial = with_suffix(dest, ".partial");
+    // An empty file VACUUM INTO fills (it accepts one), made owner-only: it holds the lab's data.
+    match std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(&partial) {
+        Ok(_) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+            return Err(Unusable(format!(
+                "{} exists: another backup to {} is under way, or one was interrupted (remove it then)",
+                partial.display(),
+                dest.display()
+            ))
+            .into());
+        }
+        Err(e) => return Err(e).with_context(|| format!("creating {}", partial.display())),
+    }
+    let written = async {
+        // Read-only, no journal-mode change, no migration: this connection writes nothing to the
+        // archive. The busy timeout rides over a writer's momentary lock (a checkpoint, recovery).
+        let mut conn = SqliteConnectOptions::new()
+            .filename(&source)
+            .read_only(true)
+            .busy_timeout(std::time::Duration::from_secs(30))
+            .connect()
+            .await
+            .with_context(|| format!("opening {}", source.display()))?;
+        let into = partial.to_str().with_context(|| format!("{} is not UTF-8", partial.display()))?;
+        sqlx::query("VACUUM INTO ?")
+            .bind(into)
+            .execute(&mut conn)
+            .await
+            .with_context(|| format!("VACUUM INTO {}", partial.display()))?;
+        conn.close().await?;
+        std::fs::File::open(&partial)
+            .and_then(|f| f.sync_all())
+            .with_context(|| format!("fsyncing {}", partial.display()))?;
+        let mut copy = open_file_read_only(&partial).await.with_context(|| format!("opening {}", partial.display()))?;
+        let runs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs")
+            .fetch_one(&mut copy)
+            .await
+            .with_context(|| format!("counting the runs in {}", partial.display()))?;
+        copy.close().await?;
+        if dest.symlink_metadata().is_ok() {
+            return Err(Unusable(format!("{} appeared during the backup; it is left alone", dest.display())).into());
+        }
+        std::fs::rename(&partial, dest)
+            .with_context(|| format!("renaming {} to {}", partial.display(), dest.display()))?;
+        sync_dir(dest.parent().unwrap_or(Path::new(".")))
+            .with_context(|| format!("fsyncing {}'s folder", dest.display()))?;
+        let bytes = std::fs::metadata(dest).with_context(|| format!("reading {}", dest.display()))?.len();
+        anyhow::Ok(BackupDone { bytes, runs })
+    }
+    .await;
+    if written.is_err() {
+        // Our own unfinished file (never `dest`).
+        let _ = std::fs::remove_file(&partial);
+    }
+    written
+}
+
+/// Checks that `src` is an archive a server can open: a single-file SQLite database (no
+/// write-ahead log beside it, which a plain copy would lose) whose `PRAGMA integrity_check` is `ok`
+/// and which has the archive's tables (`runs`, `_sqlx_migrations`). Returns its run count; any
+/// failure is [`Unusable`]. It opens `src` immutable and read-only: nothing is written beside it.
+pub async fn check_backup(src: &Path) -> Result<i64, Unusable> {
+    use sqlx::Connection;
+    let unusable = |why: String| Unusable(format!("{} is not a Muscle Lab archive: {why}", src.display()));
+    match std::fs::metadata(src) {
+        Ok(m) if m.is_file() => {}
+        Ok(_) => return Err(unusable("not a file".into())),
+        Err(e) => return Err(Unusable(format!("{}: {e}", src.display()))),
+    }
+    let wal = with_suffix(src, "-wal");
+    if std::fs::metadata(&wal).is_ok_and(|m| m.len() > 0) {
+        return Err(Unusable(format!(
+            "{} has a write-ahead log beside it ({}): it is a live archive or was not closed; make a backup of it \
+             with `muscle-lab --data-dir DIR backup DEST`",
+            src.display(),
+            wal.display()
+        )));
+    }
+    let mut conn = open_file_read_only(src).await.map_err(|e| unusable(e.to_string()))?;
+    let checked = async {
+        let verdict: Vec<String> = sqlx::query_scalar("PRAGMA integrity_check").fetch_all(&mut conn).await?;
+        if verdict != ["ok"] {
+            return Ok(Err(unusable(format!("integrity_check says {}", verdict.join("; ")))));
+        }
+        for table in ["runs", "_sqlx_migrations"] {
+            let found: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sqlite_schema WHERE type = 'table' AND name = ?")
+                .bind(table)
+                .fetch_one(&mut conn)
+                .await?;
+            if found == 0 {
+                return Ok(Err(unusable(format!("it has no table {table}"))));
+            }
+        }
+        let runs: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM runs").fetch_one(&mut conn).await?;
+        sqlx::Result::Ok(Ok(runs))
+    }
+    .await;
+    let _ = conn.close().await;
+    checked.map_err(|e: sqlx::Error| unusable(e.to_string()))?
+}
+
+/// What [`restore`] did.
+#[derive(Debug, Clone, Serialize)]
+pub struct RestoreDone {
+    pub runs: i64,
+    /// Where the archive it replaced went (with `--force`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub previous: Option<std::path::PathBuf>,
+}
+
+/// Restores the backup `src` as `dir/archive.sqlite`. `src` is checked first ([`check_backup`], so a
+/// refused one leaves the folder as it was), then `lock` takes the data folder's lock, held until
+/// the end (no server may run on it); an archive already there (or a
+/// `-wal`/`-shm` of one) is refused unless `force`, and then moved aside, never deleted, to
+/// `archive.sqlite.before-restore-<unix_time>` with its `-wal` and `-shm` renamed alike (so SQLite
+/// still opens it whole). The copy goes to `archive.sqlite.partial`, is fsynced and renamed; the next
+/// server start migrates an older backup as usual.
+pub async fn restore<Lock>(
+    dir: &Path,
+    src: &Path,
+    force: bool,
+    unix_time: u64,
+    lock: impl FnOnce() -> anyhow::Result<Lock>,
+) -> anyhow::Result<RestoreDone> {
+    use anyhow::Context;
+    use std::os::unix::fs::PermissionsExt;
+    let runs = check_backup(src).await?;
+    let _lock = lock()?;
+    let target = dir.join("archive.sqlite");
+    let companions = ["", "-wal", "-shm"];
+    let present: Vec<&str> =
+        companions.iter().copied().filter(|s| with_suffix(&target, s).symlink_metadata().is_ok()).collect();
+    if !present.is_empty() && !force {
+        return Err(Unusable(format!(
+            "{} already holds an archive ({}); restore replaces it only with --force, which keeps it as \
+             archive.sqlite.before-restore-<unix time>",
+            dir.display(),
+            present.iter().map(|s| format!("archive.sqlite{s}")).collect::<Vec<_>>().join(", ")
+        ))
+        .into());
+    }
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))
+        .with_context(|| format!("making {} owner-only", dir.display()))?;
+    let partial = dir.join("archive.sqlite.partial");
+    let copied = (|| {
+        std::fs::copy(src, &partial).with_context(|| format!("copying {} to {}", src.display(), partial.display()))?;
+        std::fs::set_permissions(&partial, std::fs::Permissions::from_mode(0o600))?;
+        std::fs::File::open(&partial)?.sync_all().with_context(|| format!("fsyncing {}", partial.display()))
+    })();
+    if let Err(e) = copied {
+        let _ = std::fs::remove_file(&partial);
+        return Err(e);
+    }
+    let mut previous = None;
+    if !present.is_empty() {
+        let aside = dir.join(format!("archive.sqlite.before-restore-{unix_time}"));
+        anyhow::ensure!(
+            companions.iter().all(|s| with_suffix(&aside, s).symlink_metadata().is_err()),
+            "{} exists already; try again in a second",
+            aside.display()
+        );
+        for suffix in present {
+            let (from, to) = (with_suffix(&target, suffix), with_suffix(&aside, suffix));
+            std::fs::rename(&from, &to).with_context(|| format!("moving {} to {}", from.display(), to.display()))?;
+        }
+        previous = Some(aside);
+    }
+    std::fs::rename(&partial, &target)
+        .with_context(|| format!("renaming {} to {}", partial.display(), target.display()))?;
+    sync_dir(dir).with_context(|| format!("fsyncing {}", dir.display()))?;
+    Ok(RestoreDone { runs, previous })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -683,5 +908,56 @@ mod tests {
         let data = encode_chunk(&samples);
         assert_eq!(decode_chunk(&data, samples.len()).unwrap(), samples);
         assert!(decode_chunk(&data, samples.len() + 1).is_none());
+    }
+
+    /// `--force` keeps the archive it replaces, with its write-ahead log, under one new name; a
+    /// leftover `DEST.partial` is refused rather than deleted.
+    #[tokio::test]
+    async fn a_forced_restore_moves_the_old_archive_and_its_log_aside_and_a_backup_never_clobbers() {
+        let dir = tempfile::tempdir().unwrap();
+        let (data, other) = (dir.path().join("data"), dir.path().join("other"));
+        let archive = Archive::open(&data).await.unwrap();
+        let spec = serde_json::json!({});
+        let run = NewRun {
+            rig: None,
+            muscle: "rub-125",
+            mode: "simulate",
+            spec: &spec,
+            controller_kind: None,
+            reference_kind: "step",
+            rate_hz: 1000.0,
+            status: RunStatus::Completed,
+            batch_id: None,
+            launched_by: None,
+            queue_item: None,
+            core_version: None,
+            rig_file_sha256: None,
+        };
+        archive.create_run(run).await.unwrap();
+        let dest = dir.path().join("backup.sqlite");
+        assert_eq!(backup(&data, &dest).await.unwrap().runs, 1);
+        assert!(backup(&data, &dest).await.unwrap_err().downcast_ref::<Unusable>().is_some());
+        std::fs::write(with_suffix(&dir.path().join("b2"), ".partial"), "").unwrap();
+        let refused = backup(&data, &dir.path().join("b2")).await.unwrap_err();
+        assert!(refused.downcast_ref::<Unusable>().is_some(), "{refused:#}");
+        assert!(!dir.path().join("b2").exists());
+
+        // Left open, as a crashed server leaves it: its -wal and -shm are there too.
+        let _open = Archive::open(&other).await.unwrap();
+        let no_lock = || anyhow::Ok(());
+        let refused = restore(&other, &dest, false, 7, no_lock).await.unwrap_err();
+        assert!(refused.downcast_ref::<Unusable>().is_some(), "{refused:#}");
+        let present: Vec<bool> =
+            ["", "-wal", "-shm"].iter().map(|s| with_suffix(&other.join("archive.sqlite"), s).exists()).collect();
+        assert_eq!(present, [true, true, true]);
+        let done = restore(&other, &dest, true, 7, no_lock).await.unwrap();
+        assert_eq!(done.runs, 1);
+        let aside = other.join("archive.sqlite.before-restore-7");
+        assert_eq!(done.previous.as_deref(), Some(aside.as_path()));
+        for (suffix, was) in ["", "-wal", "-shm"].iter().zip(present) {
+            assert_eq!(with_suffix(&aside, suffix).exists(), was, "{suffix}");
+        }
+        assert!(!other.join("archive.sqlite-wal").exists() && !other.join("archive.sqlite.partial").exists());
+        assert_eq!(check_backup(&other.join("archive.sqlite")).await.unwrap(), 1);
     }
 }

@@ -96,6 +96,21 @@ enum Command {
         #[command(subcommand)]
         action: TokenAction,
     },
+    /// Backs the archive (`DATA_DIR/archive.sqlite`) up into the new file DEST, consistent while a
+    /// server runs and archives (SQLite's `VACUUM INTO` on a read-only connection; no lock taken).
+    /// Refuses an existing DEST (exit code 2). Prints `{"backup": DEST, "bytes": N, "runs": R,
+    /// "seconds": S}`.
+    Backup { dest: PathBuf },
+    /// Restores a backup as the data folder's archive; no server may be running on the folder (it
+    /// takes the folder's lock). SRC is checked first (integrity, the archive's tables). Prints
+    /// `{"restored": SRC, "runs": R}`; the next server start migrates an older backup.
+    Restore {
+        src: PathBuf,
+        /// Replace an archive already in the folder; it is kept as
+        /// `archive.sqlite.before-restore-<unix time>`, never deleted.
+        #[arg(long)]
+        force: bool,
+    },
     /// E-STOP a rig this server supervises by talking straight to its core over the local socket
     /// in the data folder (no HTTP, no archive): for the technician at the rig PC when the web
     /// side is unreachable. Prints `{"rig": …, "acknowledged": true, "latency_ms": …}`.
@@ -172,6 +187,8 @@ fn main() -> ExitCode {
             match cli.command {
                 Some(Command::User { ref action }) => user(&cli.data_dir, action).await,
                 Some(Command::Token { ref action }) => token(&cli.data_dir, action).await,
+                Some(Command::Backup { ref dest }) => backup(&cli.data_dir, dest).await,
+                Some(Command::Restore { ref src, force }) => restore(&cli.data_dir, src, force).await,
                 Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
                 None => serve(cli).await,
             }
@@ -181,7 +198,9 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("muscle-lab: {e:#}");
-            if e.downcast_ref::<DataDirInUse>().is_some() { ExitCode::from(2) } else { ExitCode::FAILURE }
+            let unusable = e.downcast_ref::<DataDirInUse>().is_some()
+                || e.downcast_ref::<muscle_lab::archive::Unusable>().is_some();
+            if unusable { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
 }
@@ -196,8 +215,8 @@ struct DataDirInUse {
 
 /// Takes the data folder's lock (`DATA_DIR/lock`, an exclusive advisory lock the kernel drops when
 /// the process ends, however it ends) and writes this process's pid into it for the next one to
-/// name. The command-line tools (`user`, `token`, `estop`) work beside a running server and take
-/// no lock.
+/// name. The command-line tools (`user`, `token`, `estop`, `backup`) work beside a running server
+/// and take no lock; `restore` takes it.
 fn lock_data_dir(dir: &std::path::Path) -> anyhow::Result<std::fs::File> {
     use std::io::{Read, Seek, Write};
     std::fs::create_dir_all(dir).with_context(|| format!("creating the data folder {}", dir.display()))?;
@@ -456,4 +475,30 @@ async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Resu
             Ok(())
         }
     }
+}
+
+/// `muscle-lab backup DEST`: beside a running server, without its lock.
+async fn backup(data_dir: &std::path::Path, dest: &std::path::Path) -> anyhow::Result<()> {
+    let start = std::time::Instant::now();
+    let done = muscle_lab::archive::backup(data_dir, dest)
+        .await
+        .with_context(|| format!("backing {} up to {}", data_dir.display(), dest.display()))?;
+    let line = serde_json::json!({"backup": dest, "bytes": done.bytes, "runs": done.runs,
+        "seconds": start.elapsed().as_secs_f64()});
+    print_line(&line.to_string());
+    Ok(())
+}
+
+/// `muscle-lab restore SRC [--force]`: only into a folder no server serves (its lock).
+async fn restore(data_dir: &std::path::Path, src: &std::path::Path, force: bool) -> anyhow::Result<()> {
+    let unix_time = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+    let done = muscle_lab::archive::restore(data_dir, src, force, unix_time, || lock_data_dir(data_dir))
+        .await
+        .with_context(|| format!("restoring {} into {}", src.display(), data_dir.display()))?;
+    let mut line = serde_json::json!({"restored": src, "runs": done.runs});
+    if let Some(previous) = &done.previous {
+        line["previous"] = serde_json::json!(previous);
+    }
+    print_line(&line.to_string());
+    Ok(())
 }
