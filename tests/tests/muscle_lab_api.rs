@@ -268,6 +268,24 @@ async fn a_killed_core_aborts_its_run_and_is_restarted_tripped_until_cleared() {
     let run_id = body["run_id"].as_i64().unwrap();
     tokio::time::sleep(Duration::from_millis(1500)).await;
     std::process::Command::new("kill").args(["-9", &pid.to_string()]).status().unwrap();
+    // From the moment the new core is connected, nothing of the dead one (its running run, its
+    // armed state) may pass for the new one's: polled as fast as a script could.
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        let rig = server.get_json(&client, "/api/v1/rigs/sim").await;
+        if rig["connected"] == true && rig["core_pid"].as_u64().is_some_and(|p| p != pid) {
+            let state = &rig["state"];
+            assert!(
+                state.is_null() || state["trip"]["reason"] == "core_restarted",
+                "a new core shown with the old one's state: {rig}"
+            );
+            if !state.is_null() {
+                break;
+            }
+        }
+        assert!(std::time::Instant::now() < deadline, "the core came back: {rig}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let run = server.wait_for_run(&client, run_id, Duration::from_secs(10)).await;
     assert_eq!(run["status"], "aborted", "{run}");
     assert!(run["sample_count"].as_i64().unwrap() > 500, "the samples before the crash are kept: {run}");

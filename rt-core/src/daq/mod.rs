@@ -466,26 +466,12 @@ impl<D: Daq> Drop for HardwareRig<D> {
 /// settings (`log_csv`) are taken from `base_dir`, the rig file's folder.
 pub fn open(config: &RigConfig, base_dir: &Path) -> Result<HardwareRig<Box<dyn Daq>>, DaqError> {
     let daq: Box<dyn Daq> = match &config.daq {
-        DaqSection::Virtual {
-            log_csv,
-            fail_reads_after_s,
-            unplugged,
-            counter_at_rest,
-            sensor_zero_error_v,
-            estop_open_between_s,
-            relay_hold_ms,
-        } => {
+        DaqSection::Virtual { log_csv, .. } => {
             let log_csv = log_csv.as_ref().map(|p| base_dir.join(p));
-            let board = virtual_board::VirtualBoard::new(virtual_board::VirtualOptions {
-                config,
-                log_csv: log_csv.as_deref(),
-                fail_reads_after_s: *fail_reads_after_s,
-                unplugged,
-                counter_at_rest: *counter_at_rest,
-                sensor_zero_error_v: *sensor_zero_error_v,
-                estop_open_between_s: *estop_open_between_s,
-                relay_hold_s: *relay_hold_ms / 1000.0,
-            })?;
+            let Some(options) = virtual_board::VirtualOptions::of(config, log_csv.as_deref()) else {
+                unreachable!("a virtual [daq] section gives virtual options")
+            };
+            let board = virtual_board::VirtualBoard::new(options)?;
             Box::new(board)
         }
         #[cfg(feature = "comedi")]

@@ -29,7 +29,7 @@ use std::path::Path;
 use crate::muscle::ENCODER_COUNT_RAD;
 use crate::plant::{PlantConfig, SimRig};
 use crate::rig::{PressureCommand, Rig};
-use crate::rigfile::{ChannelAddr, RigConfig};
+use crate::rigfile::{ChannelAddr, DaqSection, RigConfig};
 
 use super::csv_log::{CsvLog, LogChannel, OutputWrite};
 use super::{AnalogRange, Daq, DaqError, DaqFault, Direction};
@@ -69,6 +69,35 @@ pub struct VirtualOptions<'a> {
     pub estop_open_between_s: Option<[f64; 2]>,
     /// How long the watchdog relay holds the valves' power after the enable line's last edge.
     pub relay_hold_s: f64,
+}
+
+impl<'a> VirtualOptions<'a> {
+    /// The options a rig file's virtual `[daq]` section gives, with the board's log at `log_csv`
+    /// (already taken from the rig file's folder); None for a `[daq]` of another kind.
+    pub fn of(config: &'a RigConfig, log_csv: Option<&'a Path>) -> Option<VirtualOptions<'a>> {
+        let DaqSection::Virtual {
+            fail_reads_after_s,
+            unplugged,
+            counter_at_rest,
+            sensor_zero_error_v,
+            estop_open_between_s,
+            relay_hold_ms,
+            ..
+        } = &config.daq
+        else {
+            return None;
+        };
+        Some(VirtualOptions {
+            config,
+            log_csv,
+            fail_reads_after_s: *fail_reads_after_s,
+            unplugged,
+            counter_at_rest: *counter_at_rest,
+            sensor_zero_error_v: *sensor_zero_error_v,
+            estop_open_between_s: *estop_open_between_s,
+            relay_hold_s: relay_hold_ms / 1000.0,
+        })
+    }
 }
 
 pub struct VirtualBoard {
@@ -356,29 +385,7 @@ pub(crate) fn with_safety_lines(text: &str, daq: &str) -> String {
 #[cfg(test)]
 pub(crate) fn test_rig(text: &str, log_csv: Option<&Path>) -> (RigConfig, super::HardwareRig<VirtualBoard>) {
     let config = crate::rigfile::parse(text).unwrap();
-    let crate::rigfile::DaqSection::Virtual {
-        fail_reads_after_s,
-        unplugged,
-        counter_at_rest,
-        sensor_zero_error_v,
-        estop_open_between_s,
-        relay_hold_ms,
-        ..
-    } = &config.daq
-    else {
-        panic!("a virtual rig file")
-    };
-    let board = VirtualBoard::new(VirtualOptions {
-        config: &config,
-        log_csv,
-        fail_reads_after_s: *fail_reads_after_s,
-        unplugged,
-        counter_at_rest: *counter_at_rest,
-        sensor_zero_error_v: *sensor_zero_error_v,
-        estop_open_between_s: *estop_open_between_s,
-        relay_hold_s: relay_hold_ms / 1000.0,
-    })
-    .unwrap();
+    let board = VirtualBoard::new(VirtualOptions::of(&config, log_csv).expect("a virtual rig file")).unwrap();
     let rig = super::HardwareRig::open_with_safety(board, config.calibration, config.safety).unwrap();
     (config, rig)
 }
@@ -393,28 +400,8 @@ mod tests {
 
     fn make(text: &str) -> (RigConfig, VirtualBoard) {
         let config = crate::rigfile::parse(text).unwrap();
-        let crate::rigfile::DaqSection::Virtual {
-            unplugged,
-            counter_at_rest,
-            sensor_zero_error_v,
-            estop_open_between_s,
-            relay_hold_ms,
-            ..
-        } = &config.daq
-        else {
-            unreachable!("a virtual example")
-        };
-        let board = VirtualBoard::new(VirtualOptions {
-            config: &config,
-            log_csv: None,
-            fail_reads_after_s: None,
-            unplugged,
-            counter_at_rest: *counter_at_rest,
-            sensor_zero_error_v: *sensor_zero_error_v,
-            estop_open_between_s: *estop_open_between_s,
-            relay_hold_s: relay_hold_ms / 1000.0,
-        })
-        .unwrap();
+        let options = VirtualOptions::of(&config, None).expect("a virtual example");
+        let board = VirtualBoard::new(VirtualOptions { fail_reads_after_s: None, ..options }).unwrap();
         (config, board)
     }
 

@@ -180,6 +180,10 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     {
         let mut state = rig.state.lock().await;
         state.connected = true;
+        // Nothing of a previous core (its trip, its run, its loop figures) may pass for this one's:
+        // this core's state follows its hello, and its loop figures within a second.
+        state.core = None;
+        state.stats = Default::default();
         state.description = Some(client.rig.clone());
         state.role = Some(client.role);
         state.last_error = None;
