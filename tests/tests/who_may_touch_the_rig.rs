@@ -203,11 +203,20 @@ async fn a_revoked_token_is_refused_at_once_and_secrets_are_never_listed() {
         (status, me["name"].as_str(), me["role"].as_str()),
         (StatusCode::OK, Some("token:nightly sweep"), Some("operator"))
     );
-    let listed = admin.get(server.url("/api/v1/tokens")).send().await.expect("an answer").text().await.expect("text");
-    assert!(!listed.contains(&secret), "the list shows a secret");
-    let tokens: Value = serde_json::from_str(&listed).expect("JSON");
-    let entry = tokens["tokens"].as_array().expect("tokens").iter().find(|t| t["name"] == "nightly sweep").cloned();
-    let entry = entry.expect("the token is listed");
+    // Its use is recorded after the answer (bookkeeping never delays a request): soon, not at once.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    let entry = loop {
+        let listed =
+            admin.get(server.url("/api/v1/tokens")).send().await.expect("an answer").text().await.expect("text");
+        assert!(!listed.contains(&secret), "the list shows a secret");
+        let tokens: Value = serde_json::from_str(&listed).expect("JSON");
+        let entry = tokens["tokens"].as_array().expect("tokens").iter().find(|t| t["name"] == "nightly sweep").cloned();
+        let entry = entry.expect("the token is listed");
+        if entry["last_used_at"].is_string() || std::time::Instant::now() > deadline {
+            break entry;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    };
     assert!(entry["last_used_at"].is_string(), "its use is recorded: {entry}");
     let id = entry["id"].as_i64().expect("an id");
     let response = admin.delete(server.url(&format!("/api/v1/tokens/{id}"))).send().await.expect("an answer");
