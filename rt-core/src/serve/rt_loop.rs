@@ -407,11 +407,17 @@ impl<R: Rig> RtLoop<R> {
         if !open {
             return;
         }
+        self.stop_or_latch(StopReason::HardwareEstop, TripReason::HardwareEstop);
+    }
+
+    /// A safety line's fault: the running experiment stops (this tick ends it with the safe
+    /// command and its trip), or at rest the trip latches at once.
+    fn stop_or_latch(&mut self, stop: StopReason, trip: TripReason) {
         match &mut self.active {
-            Some((_, experiment)) => experiment.stop(StopReason::HardwareEstop),
+            Some((_, experiment)) => experiment.stop(stop),
             None => {
                 let t_s = self.tick as f64 * self.dt_s;
-                self.latch(Trip::without_value(TripReason::HardwareEstop, t_s));
+                self.latch(Trip::without_value(trip, t_s));
             }
         }
     }
@@ -427,13 +433,7 @@ impl<R: Rig> RtLoop<R> {
             self.emit(Telemetry::Event(CoreEvent::ValvePower { enabled: armed }));
         }
         if driven.is_err() {
-            match &mut self.active {
-                Some((_, experiment)) => experiment.stop(StopReason::DaqError),
-                None => {
-                    let t_s = self.tick as f64 * self.dt_s;
-                    self.latch(Trip::without_value(TripReason::DaqError, t_s));
-                }
-            }
+            self.stop_or_latch(StopReason::DaqError, TripReason::DaqError);
         }
     }
 
