@@ -400,3 +400,21 @@ impl Server {
         }
     }
 }
+
+/// The example virtual rig's file with both hardware safety lines wired (`[estop_input]` on DIO0,
+/// `[enable_output]` on DIO1) and its E-STOP chain open from `open_s` to `close_s` of the board's
+/// time, written into `dir`; its path.
+pub fn virtual_rig_with_safety_lines(dir: &Path, open_s: f64, close_s: f64) -> PathBuf {
+    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml"))
+        .expect("the example rig file");
+    let lines = "[estop_input]\nsubdevice = 2\nchannel = 0\n\n[enable_output]\nsubdevice = 2\nchannel = 1\n\n";
+    let wired = example.replacen(
+        "[daq]\nkind = \"virtual\"",
+        &format!("{lines}[daq]\nkind = \"virtual\"\nestop_open_between_s = [{open_s:?}, {close_s:?}]"),
+        1,
+    );
+    assert_ne!(wired, example, "the example's [daq] section");
+    let file = dir.join("rig.toml");
+    std::fs::write(&file, wired).expect("the rig file written");
+    file
+}

@@ -1015,18 +1015,8 @@ async fn a_hardware_rig_is_zeroed_from_the_console() {
 #[tokio::test]
 async fn the_console_shows_a_hardware_rigs_estop_chain_and_valve_power() {
     let _turn = SERIAL.lock().await;
-    let example = std::fs::read_to_string(system_tests::workspace_root().join("examples/rigs/virtual-rub-125.toml"))
-        .expect("the example rig file");
-    let lines = "[estop_input]\nsubdevice = 2\nchannel = 0\n\n[enable_output]\nsubdevice = 2\nchannel = 1\n\n";
-    let wired = example.replacen(
-        "[daq]\nkind = \"virtual\"",
-        &format!("{lines}[daq]\nkind = \"virtual\"\nestop_open_between_s = [4.0, 8.0]"),
-        1,
-    );
-    assert_ne!(wired, example);
     let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("rig.toml");
-    std::fs::write(&file, wired).unwrap();
+    let file = system_tests::virtual_rig_with_safety_lines(dir.path(), 4.0, 8.0);
     let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
     let http = server.client();
     server.poll(&http, "/api/v1/rigs/virtual-rub-125", LONG, |rig| rig["estop_input"] == "closed").await;

@@ -227,17 +227,8 @@ async fn a_rig_files_identified_parameters_are_the_preflight_model() {
 /// clear-trip is refused (409) while the chain is open and works once it has closed.
 #[tokio::test]
 async fn the_rigs_own_estop_chain_ends_a_run_and_holds_the_trip_until_it_closes() {
-    let example = std::fs::read_to_string(workspace_root().join("examples/rigs/virtual-rub-125.toml")).unwrap();
-    let lines = "[estop_input]\nsubdevice = 2\nchannel = 0\n\n[enable_output]\nsubdevice = 2\nchannel = 1\n\n";
-    let wired = example.replacen(
-        "[daq]\nkind = \"virtual\"",
-        &format!("{lines}[daq]\nkind = \"virtual\"\nestop_open_between_s = [6.0, 10.0]"),
-        1,
-    );
-    assert_ne!(wired, example);
     let dir = tempfile::tempdir().unwrap();
-    let file = dir.path().join("rig.toml");
-    std::fs::write(&file, wired).unwrap();
+    let file = system_tests::virtual_rig_with_safety_lines(dir.path(), 6.0, 10.0);
     let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
     let client = server.client();
     let path = format!("/api/v1/rigs/{RIG}");
