@@ -112,8 +112,10 @@ fn after_seconds(at: &str, seconds: f64) -> Option<String> {
 #[derive(Clone)]
 pub struct Archive {
     pub pool: SqlitePool,
-    /// The data folder the archive lives in (spill files go beside it).
+    /// The data folder the archive lives in.
     pub dir: std::path::PathBuf,
+    /// Where a realtime run's samples and close wait when this archive refuses them.
+    spill: crate::spill::SpillDir,
 }
 
 /// A new run to record.
@@ -227,7 +229,67 @@ impl Archive {
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
         crate::auth::migrate_sessions(&pool).await?;
-        Ok(Archive { pool, dir: dir.to_path_buf() })
+        let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
+        Ok(Archive { pool, dir: dir.to_path_buf(), spill })
+    }
+
+    /// Spill files go to `dir` (`--spill-dir`) rather than the data folder's `spill/`.
+    pub fn with_spill_dir(mut self, dir: std::path::PathBuf) -> Archive {
+        self.spill = crate::spill::SpillDir::new(dir, &self.dir);
+        self
+    }
+
+    /// Where a realtime run's samples and close wait when this archive refuses them.
+    pub fn spill(&self) -> &crate::spill::SpillDir {
+        &self.spill
+    }
+
+    /// Closes run `record.run_id` as its close record says, with the record's events, in one
+    /// transaction, if the archive still has it open (`ended_at` unset): applying a record twice
+    /// changes nothing. Whether it closed the run.
+    pub async fn close_from_record(&self, record: &crate::spill::CloseRecord) -> sqlx::Result<bool> {
+        let mut tx = self.pool.begin().await?;
+        let closed = sqlx::query(
+            "UPDATE runs SET status = ?, end_reason = ?, end_detail = ?, ended_at = ?, metrics = ?, identification = ?
+             WHERE id = ? AND ended_at IS NULL",
+        )
+        .bind(record.status)
+        .bind(record.end_reason)
+        .bind(&record.end_detail)
+        .bind(&record.ended_at)
+        .bind(record.metrics.to_string())
+        .bind(record.identification.to_string())
+        .bind(record.run_id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected()
+            > 0;
+        if closed {
+            let rig: Option<String> =
+                sqlx::query_scalar("SELECT rig FROM runs WHERE id = ?").bind(record.run_id).fetch_one(&mut *tx).await?;
+            for event in &record.events {
+                sqlx::query("INSERT INTO events (run_id, rig, at, kind, body) VALUES (?, ?, ?, ?, ?)")
+                    .bind(record.run_id)
+                    .bind(&rig)
+                    .bind(&event.at)
+                    .bind(&event.kind)
+                    .bind(event.body.to_string())
+                    .execute(&mut *tx)
+                    .await?;
+            }
+        }
+        tx.commit().await?;
+        Ok(closed)
+    }
+
+    /// The (first sequence number, count) of each archived sample chunk of a run, in order.
+    pub async fn archived_seq_ranges(&self, run_id: i64) -> sqlx::Result<Vec<(u64, u64)>> {
+        let rows: Vec<(i64, i64)> =
+            sqlx::query_as("SELECT first_seq, count FROM sample_chunks WHERE run_id = ? ORDER BY first_seq")
+                .bind(run_id)
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(rows.into_iter().map(|(first, count)| (first.max(0) as u64, count.max(0) as u64)).collect())
     }
 
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their

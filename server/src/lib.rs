@@ -23,6 +23,7 @@ pub mod replay;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
+pub mod spill;
 pub mod status;
 
 use std::collections::BTreeMap;
@@ -117,6 +118,9 @@ pub struct Config {
     /// Days of audit log kept (`--audit-retention-days`, at least 1): the server deletes older rows at
     /// start and every hour (`auth::audit::prune`). None keeps every row.
     pub audit_retention_days: Option<u32>,
+    /// Where realtime runs keep room for their samples and close outside the archive
+    /// (`--spill-dir`); none for `DATA_DIR/spill`.
+    pub spill_dir: Option<PathBuf>,
 }
 
 /// Reads a PEM certificate chain and private key for HTTPS.
@@ -198,10 +202,22 @@ pub async fn run(
     listener: tokio::net::TcpListener,
     foxglove: Option<tokio::net::TcpListener>,
 ) -> anyhow::Result<()> {
-    let archive = Archive::open(&config.data_dir).await?;
+    let mut archive = Archive::open(&config.data_dir).await?;
+    if let Some(dir) = &config.spill_dir {
+        archive = archive.with_spill_dir(dir.clone());
+    }
+    // Runs whose close waited in the spill folder end as they ended; only the rest were cut short.
+    let closed = spill::apply_close_records(&archive).await?;
+    if !closed.is_empty() {
+        tracing::warn!("run(s) {closed:?} closed from the close records their server left in the spill folder");
+    }
     let interrupted = archive.interrupt_leftovers().await?;
     if interrupted > 0 {
         tracing::warn!("{interrupted} run(s) left running by a previous server are now interrupted");
+    }
+    spill::import_spilled_samples(&archive).await;
+    if let Err(e) = archive.spill().keep_archive_reserve() {
+        tracing::warn!("{e}: realtime runs are refused (507) until there is room");
     }
     let mut rigs = BTreeMap::new();
     if config.remote_rigs.is_empty() {

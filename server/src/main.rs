@@ -75,6 +75,11 @@ struct Cli {
     /// into itself (`muscle-lab rt-core serve`), so it needs nothing beside it.
     #[arg(long, value_name = "PATH")]
     core_bin: Option<PathBuf>,
+    /// Where a realtime run keeps room, from its launch to its end, for all its samples (about
+    /// 350 bytes each) and its close, in case the archive's disk fills: another disk makes the
+    /// archive's full disk cost nothing. Default: DATA_DIR/spill.
+    #[arg(long, value_name = "DIR")]
+    spill_dir: Option<PathBuf>,
     /// Days of audit log to keep (1 to 36500): the server itself deletes older rows at start and
     /// every hour, in small batches, and logs each pruning as an `audit_pruned` row. Without it,
     /// every row is kept. The archive never lets a row of the last day be deleted.
@@ -355,6 +360,7 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         lease_timeout: std::time::Duration::from_secs_f64(cli.lease_timeout_s),
         core_bin,
         audit_retention_days: cli.audit_retention_days,
+        spill_dir: cli.spill_dir,
         connections: muscle_lab::listen::ConnLimits::for_this_process(cli.max_connections_per_address.max(1)),
     };
     let foxglove = match &cli.foxglove {

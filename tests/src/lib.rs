@@ -418,3 +418,57 @@ pub fn virtual_rig_with_safety_lines(dir: &Path, open_s: f64, close_s: f64) -> P
     std::fs::write(&file, wired).expect("the rig file written");
     file
 }
+
+/// Whether this test may mount a tmpfs (root); outside CI a test that needs one is skipped without.
+pub fn may_mount() -> bool {
+    // SAFETY: geteuid has no preconditions.
+    let root = unsafe { libc::geteuid() } == 0;
+    if !root {
+        assert!(std::env::var_os("CI").is_none_or(|v| v.is_empty()), "CI runs as root: the disk-full tests must run");
+        eprintln!("SKIPPED: mounting a small tmpfs needs root");
+    }
+    root
+}
+
+/// A small tmpfs (a disk a test can fill in a moment), unmounted on drop.
+pub struct SmallDisk {
+    pub dir: tempfile::TempDir,
+}
+
+impl SmallDisk {
+    pub fn mount(size_mib: u32) -> SmallDisk {
+        let dir = tempfile::tempdir().expect("a temporary folder");
+        let size = format!("size={size_mib}m");
+        let status = Command::new("mount").args(["-t", "tmpfs", "-o", &size, "tmpfs"]).arg(dir.path()).status();
+        assert!(status.is_ok_and(|s| s.success()), "mount -t tmpfs");
+        SmallDisk { dir }
+    }
+
+    /// Fills it to the last byte.
+    pub fn fill(&self) {
+        let out = Command::new("dd")
+            .args(["if=/dev/zero", "bs=1M"])
+            .arg(format!("of={}", self.dir.path().join("filler").display()))
+            .output()
+            .expect("dd runs");
+        assert!(String::from_utf8_lossy(&out.stderr).contains("No space left"), "the disk is full");
+        // The last partial blocks too.
+        let _ = Command::new("dd")
+            .args(["if=/dev/zero", "bs=1"])
+            .arg(format!("of={}", self.dir.path().join("filler2").display()))
+            .output();
+    }
+
+    /// Gives back what [`SmallDisk::fill`] took.
+    pub fn free(&self) {
+        for filler in ["filler", "filler2"] {
+            let _ = std::fs::remove_file(self.dir.path().join(filler));
+        }
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(self.dir.path()).status();
+    }
+}

@@ -188,3 +188,208 @@ async fn an_acknowledged_gain_change_the_archive_refuses_answers_200_and_reaches
     let (status, _) = server.post_json(&admin, "/api/v1/rigs/sim/stop", json!({})).await;
     assert!(status.is_success());
 }
+
+/// The sequence numbers in a CSV (a download or a spill file) with a `seq` column.
+fn seqs_in_csv(text: &str) -> Vec<u64> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let Some(column) = header.iter().position(|c| *c == "seq") else { return Vec::new() };
+    lines.map(|l| l.split(',').nth(column).and_then(|v| v.parse::<f64>().ok()).expect("a seq") as u64).collect()
+}
+
+/// Every sample the core produced, once: `archived` and `spilled` together are 0, 1, … `produced - 1`.
+fn assert_every_sample_once(archived: &[u64], spilled: &[u64], produced: u64) {
+    let mut all: Vec<u64> = archived.iter().chain(spilled).copied().collect();
+    all.sort_unstable();
+    let unique = all.windows(2).all(|w| w[0] != w[1]);
+    assert!(unique, "no sample is both archived and spilled");
+    assert_eq!(all.len() as u64, produced, "{} archived + {} spilled = produced", archived.len(), spilled.len());
+    assert!(all.iter().enumerate().all(|(i, s)| *s == i as u64), "no gap");
+}
+
+/// The archived samples' sequence numbers of run `id` (its CSV download).
+async fn archived_seqs(server: &Server, client: &reqwest::Client, id: i64) -> Vec<u64> {
+    let csv = client.get(server.url(&format!("/api/v1/runs/{id}/samples?format=csv"))).send().await.unwrap();
+    assert_eq!(csv.status(), 200);
+    seqs_in_csv(&csv.text().await.unwrap())
+}
+
+/// How many samples the core said it produced for the run (its `experiment_ended` event).
+fn produced(run: &serde_json::Value) -> u64 {
+    let events = run["events"].as_array().expect("events");
+    let ended = events.iter().find(|e| e["kind"] == "experiment_ended").unwrap_or_else(|| panic!("{events:?}"));
+    ended["body"]["samples"].as_u64().unwrap_or_else(|| panic!("{ended}"))
+}
+
+/// A disk that fills to the last byte in the middle of a run: the run stops `aborted` /
+/// `archive_failed` and is closed (its spill file had its room kept from launch, the archive's
+/// reserve lets the close in), and not one sample is lost — the archived and the spilled make
+/// exactly what the core produced; the next start imports the spilled ones into the archive.
+#[tokio::test]
+async fn a_disk_that_fills_mid_run_loses_no_sample_and_the_run_is_closed() {
+    if !system_tests::may_mount() {
+        return;
+    }
+    let disk = system_tests::SmallDisk::mount(64);
+    let data = disk.dir.path().join("data");
+    let mut server = Server::start_in_with_args(&data, &["--disk-reserve-mib", "0"]);
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 40});
+    let (status, created) = server.post_json(&admin, "/api/v1/experiments", body).await;
+    assert!(status.is_success(), "{created}");
+    let id = created["run_id"].as_i64().unwrap();
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"] == id).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    disk.fill();
+
+    let run = server.wait_for_run(&admin, id, Duration::from_secs(30)).await;
+    assert_eq!((&run["status"], &run["end_reason"]), (&json!("aborted"), &json!("archive_failed")), "{run}");
+    assert!(run["ended_at"].is_string(), "the run is closed: {run}");
+    let rig = server.get_json(&admin, "/api/v1/rigs/sim").await;
+    assert_eq!(rig["running_run"], serde_json::Value::Null, "{rig}");
+    let failed = run["events"].as_array().unwrap().iter().find(|e| e["kind"] == "archive_failed").cloned();
+    let failed = failed.unwrap_or_else(|| panic!("an archive_failed event: {run}"));
+    assert_eq!(failed["body"]["spill_written"], true, "{failed}");
+    let spill_file = failed["body"]["spill_file"].as_str().unwrap().to_string();
+    assert!(spill_file.starts_with(data.to_str().unwrap()), "{spill_file}");
+
+    let produced = produced(&run);
+    let archived = archived_seqs(&server, &admin, id).await;
+    let spilled = seqs_in_csv(&std::fs::read_to_string(&spill_file).unwrap());
+    assert_eq!(archived.len() as i64, run["sample_count"].as_i64().unwrap(), "{run}");
+    assert_every_sample_once(&archived, &spilled, produced);
+    assert!(archived.len() > 2000 && spilled.len() > 1000, "{} archived, {} spilled", archived.len(), spilled.len());
+    eprintln!(
+        "FIGURE disk full mid-run: produced {produced}, archived {}, spilled {} (to {spill_file}), lost {}",
+        archived.len(),
+        spilled.len(),
+        produced as usize - archived.len() - spilled.len()
+    );
+    // Room again, and a restart: the spilled samples are imported and the spill file goes.
+    disk.free();
+    assert!(server.terminate(Duration::from_secs(20)).success());
+    let server = Server::start_in_with_args(&data, &["--disk-reserve-mib", "0"]);
+    let admin = server.client();
+    let run = server.get_json(&admin, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(run["sample_count"].as_u64(), Some(produced), "{run}");
+    assert_every_sample_once(&archived_seqs(&server, &admin, id).await, &[], produced);
+    assert!(run["events"].as_array().unwrap().iter().any(|e| e["kind"] == "spill_imported"), "{run}");
+    assert!(!std::path::Path::new(&spill_file).exists(), "the imported spill file is gone");
+}
+
+/// Makes the archive refuse what a full disk refuses, through SQLite from outside the server:
+/// every new sample chunk, and with `close` every run's close.
+fn archive_refuses(data_dir: &std::path::Path, close: bool) {
+    let mut sql = "CREATE TRIGGER refuse_samples BEFORE INSERT ON sample_chunks BEGIN SELECT RAISE(ABORT, 'disk full (test)'); END;"
+        .to_string();
+    if close {
+        sql += "CREATE TRIGGER refuse_close BEFORE UPDATE OF ended_at ON runs BEGIN SELECT RAISE(ABORT, 'disk full (test)'); END;";
+    }
+    sqlite(data_dir, &sql);
+}
+
+fn sqlite(data_dir: &std::path::Path, sql: &str) {
+    let status = Command::new("python3")
+        .args(["-c", "import sqlite3, sys; c = sqlite3.connect(sys.argv[1], timeout=10); c.executescript(sys.argv[2]); c.commit()"])
+        .arg(data_dir.join("archive.sqlite"))
+        .arg(sql)
+        .status()
+        .expect("python3 runs");
+    assert!(status.success(), "{sql}");
+}
+
+/// When the archive takes neither the samples nor the close, the close waits in its record in the
+/// spill folder: the rig is at rest at once, the close is retried, and a server killed meanwhile
+/// applies it at its next start (the run ends `aborted`/`archive_failed` as it ended, not
+/// `interrupted`), with every sample archived or imported from the spill file.
+#[tokio::test]
+async fn a_close_the_archive_refuses_waits_in_the_spill_folder_and_the_next_start_applies_it() {
+    let data = tempfile::tempdir().unwrap();
+    let mut server = Server::start_in_with_args(data.path(), &[]);
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+        "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 30});
+    let (status, created) = server.post_json(&admin, "/api/v1/experiments", body).await;
+    assert!(status.is_success(), "{created}");
+    let id = created["run_id"].as_i64().unwrap();
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"] == id).await;
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    archive_refuses(data.path(), true);
+
+    // Stopped after the 2 s grace; the rig is at rest though the archive still says running.
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"].is_null()).await;
+    let close_file = data.path().join(format!("spill/run-{id}-close.json"));
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    let record: serde_json::Value = loop {
+        let text = std::fs::read(&close_file).unwrap_or_default();
+        if let Ok(record) = serde_json::from_slice(&text) {
+            break record;
+        }
+        assert!(std::time::Instant::now() < deadline, "no close record in {}", close_file.display());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    assert_eq!((&record["status"], &record["end_reason"]), (&json!("aborted"), &json!("archive_failed")), "{record}");
+    let still = server.get_json(&admin, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!(still["status"], "running", "the archive refused the close: {still}");
+    let spill_file = data.path().join(format!("spill/run-{id}-samples.csv"));
+    let spilled = seqs_in_csv(&std::fs::read_to_string(&spill_file).unwrap());
+
+    // Killed while the close waits; the archive takes writes again before the next start.
+    server.kill();
+    sqlite(data.path(), "DROP TRIGGER refuse_samples; DROP TRIGGER refuse_close;");
+    let server = Server::start_in_with_args(data.path(), &[]);
+    let admin = server.client();
+    let run = server.get_json(&admin, &format!("/api/v1/runs/{id}")).await;
+    assert_eq!((&run["status"], &run["end_reason"]), (&json!("aborted"), &json!("archive_failed")), "{run}");
+    assert_eq!(run["ended_at"], record["ended_at"], "it ended when it ended, not at the restart");
+    let produced = produced(&run);
+    assert_every_sample_once(&archived_seqs(&server, &admin, id).await, &[], produced);
+    assert!(!spilled.is_empty() && spilled.len() < produced as usize, "{} of {produced} spilled", spilled.len());
+    assert!(!close_file.exists() && !spill_file.exists(), "both applied, both gone");
+}
+
+/// A realtime run keeps room for all its samples outside the archive from its launch to its end
+/// (`--spill-dir`, here another small disk): a run whose samples would not fit there is refused
+/// before it starts (507), one that fits holds its room while it runs and gives it all back when
+/// it ends with nothing spilled.
+#[tokio::test]
+async fn a_run_keeps_room_for_its_samples_from_launch_to_end_or_is_refused_up_front() {
+    use std::os::unix::fs::MetadataExt;
+    if !system_tests::may_mount() {
+        return;
+    }
+    let spill_disk = system_tests::SmallDisk::mount(16);
+    let data = tempfile::tempdir().unwrap();
+    let spill_dir = spill_disk.dir.path().to_str().unwrap();
+    let server = Server::start_in_with_args(data.path(), &["--spill-dir", spill_dir]);
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let step = |duration_s: f64| {
+        json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+               "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s})
+    };
+    // 60 s at 1 kHz: room for 60,000 samples is about 21 MB, more than the 16 MiB disk.
+    let (status, problem) = server.post_json(&admin, "/api/v1/experiments", step(60.0)).await;
+    assert_eq!(status, 507, "{problem}");
+    let detail = problem["detail"].as_str().unwrap_or_default();
+    assert!(detail.contains(spill_dir) && detail.contains("--spill-dir"), "{problem}");
+    assert_eq!(server.get_json(&admin, "/api/v1/runs").await["total"], 0, "nothing was recorded");
+
+    let (status, created) = server.post_json(&admin, "/api/v1/experiments", step(6.0)).await;
+    assert!(status.is_success(), "{created}");
+    let id = created["run_id"].as_i64().unwrap();
+    let spill_file = spill_disk.dir.path().join(format!("run-{id}-samples.csv"));
+    let kept = std::fs::metadata(&spill_file).expect("the run's spill file").blocks() * 512;
+    assert!(kept >= 6000 * 300, "room for 6,000 samples is kept: {kept} bytes");
+    let run = server.wait_for_run(&admin, id, Duration::from_secs(30)).await;
+    assert_eq!(run["status"], "completed", "{run}");
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    while spill_file.exists() {
+        assert!(std::time::Instant::now() < deadline, "the room is given back at the run's end");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(std::fs::read_dir(spill_disk.dir.path()).unwrap().count(), 0, "nothing is left in the spill folder");
+}

@@ -196,58 +196,12 @@ async fn estop_every_way(rig: &Rig, fault: &str) {
     }
 }
 
-/// Whether this test may mount a tmpfs (root); outside CI it is skipped without.
-fn may_mount() -> bool {
-    // SAFETY: geteuid has no preconditions.
-    let root = unsafe { libc::geteuid() } == 0;
-    if !root {
-        assert!(std::env::var_os("CI").is_none_or(|v| v.is_empty()), "CI runs as root: the disk-full test must run");
-        eprintln!("SKIPPED: mounting a small tmpfs needs root");
-    }
-    root
-}
-
-/// A 64 MiB tmpfs, unmounted on drop.
-struct SmallDisk {
-    dir: tempfile::TempDir,
-}
-
-impl SmallDisk {
-    fn mount() -> SmallDisk {
-        let dir = tempfile::tempdir().unwrap();
-        let status = Command::new("mount").args(["-t", "tmpfs", "-o", "size=64m", "tmpfs"]).arg(dir.path()).status();
-        assert!(status.is_ok_and(|s| s.success()), "mount -t tmpfs");
-        SmallDisk { dir }
-    }
-
-    /// Fills it to the last byte.
-    fn fill(&self) {
-        let out = Command::new("dd")
-            .args(["if=/dev/zero", "bs=1M"])
-            .arg(format!("of={}", self.dir.path().join("filler").display()))
-            .output()
-            .unwrap();
-        assert!(String::from_utf8_lossy(&out.stderr).contains("No space left"), "the disk is full");
-        // The last partial blocks too.
-        let _ = Command::new("dd")
-            .args(["if=/dev/zero", "bs=1"])
-            .arg(format!("of={}", self.dir.path().join("filler2").display()))
-            .output();
-    }
-}
-
-impl Drop for SmallDisk {
-    fn drop(&mut self) {
-        let _ = Command::new("umount").arg("-l").arg(self.dir.path()).status();
-    }
-}
-
 #[tokio::test]
 async fn on_a_full_disk_every_estop_path_trips_the_core_and_answers_200() {
-    if !may_mount() {
+    if !system_tests::may_mount() {
         return;
     }
-    let disk = SmallDisk::mount();
+    let disk = system_tests::SmallDisk::mount(64);
     let data = disk.dir.path().join("data");
     std::fs::create_dir(&data).unwrap();
     let rig = rig_in(&data, &["--disk-reserve-mib", "0"]).await;

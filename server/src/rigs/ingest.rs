@@ -10,6 +10,7 @@ use serde_json::json;
 
 use super::{ActiveRun, LiveItem, RigHandle, with_run};
 use crate::archive::Archive;
+use crate::spill::{CloseRecord, EndEvent};
 use crate::status::{RunEnd, RunStatus};
 
 /// How long the archive may refuse a run's samples (held and retried meanwhile) before the run is
@@ -42,14 +43,15 @@ impl Ingest {
         if self.samples.is_empty() {
             return;
         }
-        let active = rig.state.lock().await.active.as_ref().map(|a| (a.run_id, a.spilled_to.clone()));
-        let Some((run_id, spilled_to)) = active else {
+        let active =
+            rig.state.lock().await.active.as_ref().map(|a| (a.run_id, a.archive_failed.is_some(), a.spill.clone()));
+        let Some((run_id, spilling, spill)) = active else {
             self.samples.clear(); // samples of no archived run (the rig at rest)
             return;
         };
-        if let Some(path) = spilled_to {
-            if let Err(e) = spill(&path, &self.samples) {
-                tracing::error!("rig {}: spilling run {run_id}'s samples to {} failed: {e}", rig.name, path.display());
+        if spilling {
+            if let Err(e) = spill.lock().expect("not poisoned").append(&self.samples) {
+                tracing::error!("rig {}: spilling run {run_id}'s samples failed: {e}", rig.name);
             }
             self.samples.clear();
             return;
@@ -66,19 +68,22 @@ impl Ingest {
         if since.elapsed() < ARCHIVE_GRACE && !last {
             return;
         }
-        let path = archive.dir.join("spill").join(format!("run-{run_id}-samples.csv"));
         let spilled = self.samples.len();
-        let written = spill(&path, &self.samples);
+        let (path, written) = {
+            let mut spill = spill.lock().expect("not poisoned");
+            let written = spill.append(&self.samples);
+            (spill.samples_path().to_path_buf(), written)
+        };
         self.samples.clear();
         self.failing_since = None;
-        if let Some(active) = rig.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
-            active.spilled_to = Some(path.clone());
-        }
-        let _ = rig.send(ClientMessage::Stop);
         let event = json!({"kind": "archive_failed", "error": e.to_string(), "spill_file": path,
                            "spilled_samples": spilled, "spill_written": written.is_ok()});
+        // Recorded with the run's close, which has room kept for it whatever the disk.
+        if let Some(active) = rig.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
+            active.archive_failed = Some(EndEvent::now("archive_failed", event.clone()));
+        }
+        let _ = rig.send(ClientMessage::Stop);
         tracing::error!("rig {}: run {run_id} stopped: the archive refused its samples; {event}", rig.name);
-        let _ = archive.add_event(Some(run_id), Some(&rig.name), "archive_failed", &event).await;
         let _ = rig.live.send(LiveItem::Event(with_run(event, Some(run_id))));
     }
 
@@ -87,35 +92,27 @@ impl Ingest {
     }
 }
 
-/// Appends samples to a CSV spill file (with a header row when it is new).
-fn spill(path: &std::path::Path, samples: &[Sample]) -> std::io::Result<()> {
-    use std::io::Write;
-    if let Some(dir) = path.parent() {
-        std::fs::create_dir_all(dir)?;
-    }
-    let new = !path.exists();
-    let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
-    let mut text = Vec::with_capacity(samples.len() * 200);
-    if new {
-        crate::series::csv_header(&mut text);
-    }
-    samples.iter().for_each(|s| crate::series::csv_row(&mut text, s));
-    file.write_all(&text)?;
-    file.sync_all()
+/// How a run ended, for [`end_run`].
+pub(super) struct Ending<'a> {
+    pub status: RunStatus,
+    pub end: RunEnd,
+    /// The core's account of the run's loop (`overruns`, `worst_lateness_us`), kept with its
+    /// metrics so a run that suffered late ticks says so.
+    pub timing: Option<serde_json::Value>,
+    pub detail: Option<&'a str>,
+    /// The event that tells the end, recorded with the close.
+    pub event: Option<EndEvent>,
 }
 
+/// How often a close the archive refused is tried again.
+const CLOSE_RETRY: Duration = Duration::from_secs(2);
+
 /// Closes a run: metrics from the archived samples in one streaming pass, then the final status.
-/// `timing` is the core's account of the run's loop (`overruns`, `worst_lateness_us`), kept with
-/// its metrics so a run that suffered late ticks says so.
-pub(super) async fn end_run(
-    rig: &RigHandle,
-    archive: &Archive,
-    active: &ActiveRun,
-    status: RunStatus,
-    end: RunEnd,
-    timing: Option<serde_json::Value>,
-    detail: Option<&str>,
-) {
+/// A close the archive refuses (a full disk) waits in the run's close record (room kept at launch)
+/// while the archive's reserve is given back and the close retried, here every [`CLOSE_RETRY`]
+/// and at the next start from the record.
+pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveRun, ending: Ending<'_>) {
+    let Ending { status, end, timing, detail, event } = ending;
     let (metrics, identification, model_error) = match run_analysis(archive, active.run_id, &active.config).await {
         Ok(RunAnalysis { metrics, identification, identify_skipped, model_error_rms_deg }) => {
             if let Some(samples) = identify_skipped {
@@ -140,13 +137,60 @@ pub(super) async fn end_run(
         m.extend(timing.into_iter().filter(|(_, v)| !v.is_null()));
     }
     let identification = serde_json::to_value(identification).unwrap_or_default();
-    if let Err(e) = archive.finish_run(active.run_id, status, end, detail, &metrics, &identification).await {
-        tracing::error!("rig {}: closing run {} failed: {e}", rig.name, active.run_id);
+    let record = CloseRecord {
+        run_id: active.run_id,
+        status,
+        end_reason: end,
+        end_detail: detail.map(str::to_string),
+        ended_at: crate::archive::now(),
+        metrics,
+        identification,
+        events: active.archive_failed.iter().cloned().chain(event).collect(),
+    };
+    let refused = match archive.close_from_record(&record).await {
+        Ok(_) => None,
+        Err(e) => {
+            tracing::error!(
+                "rig {}: closing run {} failed ({e}); its close waits in the spill folder",
+                rig.name,
+                record.run_id
+            );
+            if let Err(e) = active.spill.lock().expect("not poisoned").write_close(&record) {
+                tracing::error!("rig {}: writing run {}'s close record failed: {e}", rig.name, record.run_id);
+            }
+            if archive.spill().release_archive_reserve() {
+                tracing::warn!(
+                    "rig {}: the archive's reserve is given back to its disk for run {}'s close",
+                    rig.name,
+                    record.run_id
+                );
+            }
+            archive.close_from_record(&record).await.err()
+        }
+    };
+    if refused.is_none() {
+        active.spill.lock().expect("not poisoned").finish();
+        if let Err(e) = archive.make_durable().await {
+            let run = active.run_id;
+            crate::coalesce::error("archive checkpoint", || format!("after closing run {run}: {e}"));
+        }
+        return;
     }
-    if let Err(e) = archive.make_durable().await {
-        let run = active.run_id;
-        crate::coalesce::error("archive checkpoint", || format!("after closing run {run}: {e}"));
-    }
+    // The archive's disk is full to the last byte: keep trying (the record keeps it meanwhile).
+    let (name, archive, spill) = (rig.name.clone(), archive.clone(), active.spill.clone());
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(CLOSE_RETRY).await;
+            match archive.close_from_record(&record).await {
+                Ok(_) => {
+                    tracing::warn!("rig {name}: run {} is closed at last", record.run_id);
+                    spill.lock().expect("not poisoned").finish();
+                    return;
+                }
+                Err(e) => crate::coalesce::error("run close", || format!("rig {name}: run {}: {e}", record.run_id)),
+            }
+        }
+    });
 }
 
 /// Identification reads a whole record; only free-vibration and static runs of at most this many

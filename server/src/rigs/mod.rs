@@ -75,8 +75,10 @@ pub struct ActiveRun {
     /// The core's run number once it has started the experiment.
     pub core_run: Option<u64>,
     /// Set when the archive would not take this run's samples: the run was stopped and its samples
-    /// go to this file instead.
-    pub spilled_to: Option<PathBuf>,
+    /// go to its spill file instead. The `archive_failed` event, recorded with the run's close.
+    pub archive_failed: Option<crate::spill::EndEvent>,
+    /// The room kept for the run's samples and close outside the archive (see [`crate::spill`]).
+    pub spill: Arc<std::sync::Mutex<crate::spill::RunSpill>>,
     /// The gains the run has now, as requested (the launch's, then each applied change).
     pub gains: Option<ControllerSpec>,
     /// The run time of the latest sample received, seconds.
@@ -400,6 +402,13 @@ impl RigHandle {
         origin: LaunchOrigin<'_>,
     ) -> Result<i64, ApiError> {
         let LaunchOrigin { preflight, launched_by, queue_item, batch_id } = origin;
+        // Room for the whole run outside the archive, and for its close in it, before anything
+        // starts: a run that has started can always keep its samples and be closed.
+        let room = archive.spill().keep_archive_reserve().and_then(|()| archive.spill().reserve(config.total_ticks));
+        let room = room.map_err(|e| match e {
+            crate::spill::SpillError::Io { .. } => ApiError::Internal(e.into()),
+            _ => ApiError::InsufficientStorage(e.to_string()),
+        })?;
         let mut state = self.state.lock().await;
         if !state.connected {
             return Err(ApiError::Unavailable(format!("rig {} is not connected", self.name)));
@@ -441,8 +450,19 @@ impl RigHandle {
         if let Some(event) = &preflight {
             archive.add_event(Some(run_id), Some(&self.name), "preflight", event).await?;
         }
+        let spill = match room.assign(run_id) {
+            Ok(spill) => Arc::new(std::sync::Mutex::new(spill)),
+            Err(e) => {
+                let detail = format!("naming the spill file of run {run_id}: {e}");
+                archive
+                    .finish_run(run_id, RunStatus::Aborted, RunEnd::Refused, Some(&detail), &json!({}), &json!({}))
+                    .await?;
+                return Err(ApiError::Internal(anyhow::anyhow!(detail)));
+            }
+        };
         let gains = spec.controller.clone();
-        state.active = Some(ActiveRun { run_id, config, core_run: None, spilled_to: None, gains, last_t_s: 0.0 });
+        state.active =
+            Some(ActiveRun { run_id, config, core_run: None, archive_failed: None, spill, gains, last_t_s: 0.0 });
         drop(state);
         match self.request(ClientMessage::start(spec)).await {
             Ok(core_run) => {
@@ -453,7 +473,8 @@ impl RigHandle {
             }
             Err(e) => {
                 let refused = self.state.lock().await.active.take_if(|a| a.run_id == run_id && a.core_run.is_none());
-                if refused.is_some() {
+                if let Some(refused) = refused {
+                    refused.spill.lock().expect("not poisoned").finish();
                     let detail = e.to_string();
                     archive
                         .finish_run(run_id, RunStatus::Aborted, RunEnd::Refused, Some(&detail), &json!({}), &json!({}))

@@ -16,7 +16,7 @@ use tokio::io::AsyncBufReadExt;
 use tokio::sync::mpsc;
 
 use super::bridge::{Liveness, RUNTIME_TICK, bridge};
-use super::ingest::{Ingest, end_run};
+use super::ingest::{Ending, Ingest, end_run};
 use super::{LiveItem, Reply, RigHandle, RigSource, with_run};
 use crate::archive::Archive;
 use crate::status::{RunEnd, RunStatus};
@@ -259,7 +259,14 @@ async fn serve_connection(rig: &Arc<RigHandle>, archive: &Archive, client: Clien
     state.role = None;
     if let Some(active) = state.active.take() {
         drop(state);
-        end_run(rig, archive, &active, RunStatus::Aborted, RunEnd::CoreConnectionLost, None, None).await;
+        let ending = Ending {
+            status: RunStatus::Aborted,
+            end: RunEnd::CoreConnectionLost,
+            timing: None,
+            detail: None,
+            event: None,
+        };
+        end_run(rig, archive, &active, ending).await;
     }
     ended
 }
@@ -383,7 +390,7 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
             drop(state);
             if let Some(active) = active {
                 run_id = Some(active.run_id);
-                let (status, end) = match active.spilled_to {
+                let (status, end) = match active.archive_failed {
                     Some(_) => (RunStatus::Aborted, RunEnd::ArchiveFailed),
                     None => crate::status::from_core(reason, trip),
                 };
@@ -402,8 +409,9 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                 // taking the core's messages (the next run may already be starting).
                 let (rig, archive) = (rig.clone(), archive.clone());
                 tokio::spawn(async move {
-                    let _ = archive.add_event(run_id, Some(&rig.name), &kind, &body).await;
-                    end_run(&rig, &archive, &active, status, end, Some(timing), detail.as_deref()).await;
+                    let event = Some(crate::spill::EndEvent::now(&kind, body.clone()));
+                    let ending = Ending { status, end, timing: Some(timing), detail: detail.as_deref(), event };
+                    end_run(&rig, &archive, &active, ending).await;
                     let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
                 });
                 return;
