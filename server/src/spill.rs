@@ -83,7 +83,11 @@ impl SpillDir {
     pub fn reserve(&self, samples: u64) -> Result<Reservation, SpillError> {
         use std::sync::atomic::{AtomicU64, Ordering};
         static NEXT: AtomicU64 = AtomicU64::new(0);
-        std::fs::create_dir_all(&self.dir).map_err(|e| self.io_error(e))?;
+        use std::os::unix::fs::PermissionsExt;
+        // The lab's data, as the archive's folder: the owner's alone.
+        std::fs::create_dir_all(&self.dir)
+            .and_then(|()| std::fs::set_permissions(&self.dir, std::fs::Permissions::from_mode(0o700)))
+            .map_err(|e| self.io_error(e))?;
         let n = NEXT.fetch_add(1, Ordering::Relaxed);
         let stem = format!(".reserve-{}-{n}", std::process::id());
         let samples_path = self.dir.join(format!("{stem}-samples.csv"));
@@ -120,7 +124,10 @@ impl SpillDir {
         if std::fs::metadata(&self.archive_reserve).is_ok_and(|m| m.len() >= ARCHIVE_RESERVE_BYTES) {
             return Ok(());
         }
-        let made = File::create(&self.archive_reserve).and_then(|file| {
+        use std::os::unix::fs::OpenOptionsExt;
+        let created =
+            std::fs::OpenOptions::new().write(true).create(true).truncate(true).mode(0o600).open(&self.archive_reserve);
+        let made = created.and_then(|file| {
             rustix::fs::fallocate(&file, rustix::fs::FallocateFlags::empty(), 0, ARCHIVE_RESERVE_BYTES)?;
             file.sync_all()
         });
@@ -167,7 +174,8 @@ impl SpillDir {
 
 /// Opens `path` (new) with `bytes` allocated beyond its end.
 fn keep_room(path: &Path, bytes: u64) -> io::Result<File> {
-    let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).open(path)?;
+    use std::os::unix::fs::OpenOptionsExt;
+    let file = std::fs::OpenOptions::new().read(true).write(true).create_new(true).mode(0o600).open(path)?;
     rustix::fs::fallocate(&file, rustix::fs::FallocateFlags::KEEP_SIZE, 0, bytes)?;
     Ok(file)
 }
@@ -456,8 +464,11 @@ mod tests {
         let spill = SpillDir::new(dir.path().to_path_buf(), dir.path());
         drop(spill.reserve(1000).unwrap());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+        use std::os::unix::fs::PermissionsExt;
+        assert_eq!(std::fs::metadata(dir.path()).unwrap().permissions().mode() & 0o777, 0o700, "the owner's alone");
         let mut run = spill.reserve(1000).unwrap().assign(3).unwrap();
-        assert!(run.samples_path().exists());
+        let mode = std::fs::metadata(run.samples_path()).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o600, "the owner's alone");
         run.finish();
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }

@@ -382,8 +382,12 @@ async fn a_run_keeps_room_for_its_samples_from_launch_to_end_or_is_refused_up_fr
     assert!(status.is_success(), "{created}");
     let id = created["run_id"].as_i64().unwrap();
     let spill_file = spill_disk.dir.path().join(format!("run-{id}-samples.csv"));
-    let kept = std::fs::metadata(&spill_file).expect("the run's spill file").blocks() * 512;
+    let metadata = std::fs::metadata(&spill_file).expect("the run's spill file");
+    let kept = metadata.blocks() * 512;
     assert!(kept >= 6000 * 300, "room for 6,000 samples is kept: {kept} bytes");
+    // The lab's data, like the archive: the owner's alone.
+    assert_eq!(metadata.mode() & 0o777, 0o600);
+    assert_eq!(std::fs::metadata(spill_disk.dir.path()).unwrap().mode() & 0o777, 0o700);
     let run = server.wait_for_run(&admin, id, Duration::from_secs(30)).await;
     assert_eq!(run["status"], "completed", "{run}");
     let deadline = std::time::Instant::now() + Duration::from_secs(5);
