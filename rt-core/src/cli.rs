@@ -70,11 +70,20 @@ enum Command {
         /// name, muscle, rate and watchdog replace --name, --muscle, --rate and --watchdog-ms.
         #[arg(long, value_name = "FILE")]
         rig_file: Option<PathBuf>,
-        /// A file holding the shared secret every client must say in its hello (a TCP core is then
-        /// not open to whoever connects first). The muscle-lab server keeps its own in
+        /// A file holding the shared secret every client must prove (a Noise handshake with it as
+        /// the pre-shared key; it never crosses the wire), after which the link is encrypted. Needed
+        /// for a --tcp address that is not loopback. The muscle-lab server keeps its own in
         /// `DATA_DIR/core.token`.
         #[arg(long, value_name = "PATH")]
         token_file: Option<PathBuf>,
+        /// The one client key that may control the rig (64 hex digits; the muscle-lab server's is in
+        /// `DATA_DIR/core-link.pub`): any other client that proves the secret only observes (and may
+        /// E-STOP). Without it the first client to say hello controls.
+        #[arg(long, value_name = "HEX", requires = "token_file", conflicts_with = "controller_key_file")]
+        controller_key: Option<String>,
+        /// As --controller-key, read from a file (e.g. a copy of the server's `core-link.pub`).
+        #[arg(long, value_name = "PATH", requires = "token_file")]
+        controller_key_file: Option<PathBuf>,
         /// Keep the trip latch in this file across restarts: a trip stays until `clear_trip`, and
         /// a start after a core that did not end cleanly (a crash, a kill, its server gone) is
         /// tripped `core_restarted`. The muscle-lab server gives its cores `DATA_DIR/NAME.latch`.
@@ -176,6 +185,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             parent_pid,
             rig_file,
             token_file,
+            controller_key,
+            controller_key_file,
             latch_file,
         } => {
             let rig = match &rig_file {
@@ -185,6 +196,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let token = match token_file {
                 Some(path) => Some(read_secret(&path)?),
                 None => None,
+            };
+            let controller_key = match (controller_key, controller_key_file) {
+                (Some(hex), _) => Some(
+                    crate::link::public_key_from_hex(&hex).map_err(|e| UsageError(format!("--controller-key: {e}")))?,
+                ),
+                (None, Some(path)) => {
+                    let text = std::fs::read_to_string(&path)
+                        .map_err(|e| UsageError(format!("--controller-key-file {}: {e}", path.display())))?;
+                    Some(
+                        crate::link::public_key_from_hex(&text)
+                            .map_err(|e| UsageError(format!("--controller-key-file {}: {e}", path.display())))?,
+                    )
+                }
+                (None, None) => None,
             };
             let muscle = crate::muscle::MuscleId::from_name(&muscle)
                 .ok_or_else(|| UsageError(format!("unknown muscle {muscle:?} (rub-125, am-02, am-04)")))?;
@@ -201,6 +226,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 realtime: !no_realtime,
                 parent_pid,
                 token,
+                controller_key,
                 latch_file,
             };
             let print_listening = |listening: &crate::serve::Listening| {

@@ -1,6 +1,8 @@
 //! The one client of the core's protocol: connect over a Unix socket or TCP, say hello, send
 //! commands, receive telemetry. Blocking std I/O with a reader thread that decodes frames into a
-//! channel, so any caller (a test, the async server through a blocking task) can use it.
+//! channel, so any caller (a test, the async server through a blocking task) can use it. Given the
+//! core's shared secret, it first runs the link's handshake ([`crate::link`]) and then speaks in
+//! encrypted records; the secret itself is never sent.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
@@ -9,6 +11,7 @@ use std::sync::mpsc::{self, Receiver};
 use std::thread;
 use std::time::Duration;
 
+use crate::link::{Identity, Link, LinkError, LinkKey};
 use crate::protocol::{
     ClientMessage, CoreMessage, FrameDecoder, PROTOCOL_VERSION, RigDescription, Role, encode, encode_request,
 };
@@ -24,6 +27,13 @@ pub enum ClientError {
     Io(#[from] std::io::Error),
     #[error("the core did not say hello in time")]
     NoHello,
+    #[error(
+        "the core closed the connection before its hello: it refused the link's handshake (this shared secret is \
+         not the core's), or it does not expect one (it has no --token-file)"
+    )]
+    LinkRefused,
+    #[error(transparent)]
+    Link(#[from] LinkError),
     #[error("the core refused the hello: {0}")]
     Refused(String),
     #[error("the core refused the E-STOP: {0}")]
@@ -83,15 +93,45 @@ impl Client {
         Client::connect_with_token(endpoint, name, None)
     }
 
-    /// [`Client::connect`], with the core's shared secret in the hello (for a core started with
-    /// `serve --token-file`).
+    /// [`Client::connect`] to a core started with `serve --token-file`: the link's handshake
+    /// proves `token` (with a key made for this connection, so the core sees an observer unless it
+    /// has no `--controller-key`).
     pub fn connect_with_token(endpoint: &str, name: &str, token: Option<&str>) -> Result<Client, ClientError> {
+        Client::connect_as(endpoint, name, token, None)
+    }
+
+    /// [`Client::connect_with_token`] as `identity` (the key a core's `--controller-key` names
+    /// controls; none: a key made for this connection).
+    pub fn connect_as(
+        endpoint: &str,
+        name: &str,
+        token: Option<&str>,
+        identity: Option<&Identity>,
+    ) -> Result<Client, ClientError> {
+        match Client::connect_once(endpoint, name, token, identity) {
+            // A core with no secret on this machine (a developer's, a test's) speaks plain frames;
+            // nothing secret was sent to it. Over a network the link is insisted on.
+            Err(ClientError::Link(LinkError::PlainPeer)) if is_local(endpoint) => {
+                Client::connect_once(endpoint, name, None, None)
+            }
+            other => other,
+        }
+    }
+
+    fn connect_once(
+        endpoint: &str,
+        name: &str,
+        token: Option<&str>,
+        identity: Option<&Identity>,
+    ) -> Result<Client, ClientError> {
         let connect_err = |source| ClientError::Connect { endpoint: endpoint.to_string(), source };
         if let Some(addr) = endpoint.strip_prefix("tcp://") {
             let stream = TcpStream::connect(addr).map_err(connect_err)?;
             let _ = stream.set_nodelay(true);
             let reader = stream.try_clone()?;
-            Client::handshake(Box::new(stream), Box::new(reader), name, token)
+            let timeouts = stream.try_clone()?;
+            let set = move |t| timeouts.set_read_timeout(t);
+            Client::open(stream, reader, set, name, token, identity)
         } else {
             let path = endpoint.strip_prefix("unix:").unwrap_or(endpoint);
             if path.is_empty() || path.contains("://") {
@@ -99,15 +139,49 @@ impl Client {
             }
             let stream = UnixStream::connect(path).map_err(connect_err)?;
             let reader = stream.try_clone()?;
-            Client::handshake(Box::new(stream), Box::new(reader), name, token)
+            let timeouts = stream.try_clone()?;
+            let set = move |t| timeouts.set_read_timeout(t);
+            Client::open(stream, reader, set, name, token, identity)
         }
+    }
+
+    /// The link's handshake when there is a secret, then the hello.
+    fn open<S: Read + Write + Send + 'static>(
+        mut stream: S,
+        reader: S,
+        set_read_timeout: impl Fn(Option<Duration>) -> std::io::Result<()>,
+        name: &str,
+        token: Option<&str>,
+        identity: Option<&Identity>,
+    ) -> Result<Client, ClientError> {
+        let Some(token) = token else {
+            return Client::handshake(Box::new(stream), Box::new(reader), name);
+        };
+        let fresh;
+        let me = match identity {
+            Some(me) => me,
+            None => {
+                fresh = Identity::generate()?;
+                &fresh
+            }
+        };
+        set_read_timeout(Some(Duration::from_secs(5)))?;
+        let link = match Link::initiate(&mut stream, &LinkKey::from_secret(token), me) {
+            Ok(link) => link,
+            Err(LinkError::Io(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                return Err(ClientError::LinkRefused);
+            }
+            Err(e) => return Err(e.into()),
+        };
+        set_read_timeout(None)?;
+        let (reader, writer) = link.split(reader, stream);
+        Client::handshake(Box::new(writer), Box::new(reader), name)
     }
 
     fn handshake(
         mut writer: Box<dyn Write + Send>,
         mut reader: Box<dyn Read + Send>,
         name: &str,
-        token: Option<&str>,
     ) -> Result<Client, ClientError> {
         let (tx, rx) = mpsc::channel();
         thread::Builder::new().name("rt-client-read".into()).spawn(move || {
@@ -131,11 +205,8 @@ impl Client {
                 }
             }
         })?;
-        let hello = ClientMessage::Hello {
-            protocol: PROTOCOL_VERSION,
-            client: Some(name.to_string()),
-            token: token.map(str::to_string),
-        };
+        // The secret is proved by the link, never sent: no token in the hello.
+        let hello = ClientMessage::Hello { protocol: PROTOCOL_VERSION, client: Some(name.to_string()), token: None };
         writer.write_all(&encode(&hello))?;
         loop {
             match rx.recv_timeout(Duration::from_secs(5)) {
@@ -144,7 +215,8 @@ impl Client {
                 }
                 Ok(CoreMessage::Error { message, .. }) => return Err(ClientError::Refused(message)),
                 Ok(_) => continue,
-                Err(_) => return Err(ClientError::NoHello),
+                Err(mpsc::RecvTimeoutError::Disconnected) => return Err(ClientError::LinkRefused),
+                Err(mpsc::RecvTimeoutError::Timeout) => return Err(ClientError::NoHello),
             }
         }
     }
@@ -179,6 +251,15 @@ impl Client {
             Err(mpsc::RecvTimeoutError::Timeout) => Ok(None),
             Err(mpsc::RecvTimeoutError::Disconnected) => Err(Disconnected),
         }
+    }
+}
+
+/// A Unix socket, or TCP to a loopback address.
+fn is_local(endpoint: &str) -> bool {
+    use std::net::ToSocketAddrs;
+    match endpoint.strip_prefix("tcp://") {
+        Some(addr) => addr.to_socket_addrs().is_ok_and(|mut all| all.all(|a| a.ip().is_loopback())),
+        None => true,
     }
 }
 

@@ -17,6 +17,7 @@ pub mod daq;
 pub mod error;
 pub mod experiment;
 pub mod identify;
+pub mod link;
 pub mod metrics;
 pub mod muscle;
 pub mod plant;

@@ -371,33 +371,41 @@ fn refusing_core(refusals: Vec<Option<(ErrorCode, Option<&'static str>)>>) -> St
     let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("a port");
     let endpoint = format!("tcp://{}", listener.local_addr().expect("an address"));
     std::thread::spawn(move || {
-        let Ok((mut stream, _)) = listener.accept() else { return };
         let rig = rt_core::serve::describe_sim("fake", rt_core::muscle::MuscleId::Rub125, 1000.0, 0.25);
-        let mut decoder = FrameDecoder::new();
         let mut refusals = refusals.into_iter();
-        let mut buffer = [0u8; 65536];
-        while let Ok(n @ 1..) = stream.read(&mut buffer) {
-            decoder.push(&buffer[..n]);
-            while let Some(Ok(ClientRequest { id, message })) = decoder.next_message::<ClientRequest>() {
-                let reply = match message {
-                    ClientMessage::Hello { .. } => Some(CoreMessage::Hello {
-                        protocol: PROTOCOL_VERSION,
-                        rig: rig.clone(),
-                        role: Role::Control,
-                        id,
-                    }),
-                    ClientMessage::Start { .. } => refusals.next().flatten().map(|(code, field)| CoreMessage::Error {
-                        code,
-                        message: format!("start: refused by the stand-in core ({code:?})"),
-                        field: field.map(str::to_string),
-                        id,
-                    }),
-                    _ => None,
-                };
-                if let Some(reply) = reply
-                    && stream.write_all(&rt_core::protocol::encode(&reply)).is_err()
-                {
-                    return;
+        // A core without a secret, as the real one: what does not parse (the server's offer of
+        // the link's handshake) gets a plain error, and the server comes again in plain frames.
+        for mut stream in listener.incoming().flatten() {
+            let mut decoder = FrameDecoder::new();
+            let mut buffer = [0u8; 65536];
+            'connection: while let Ok(n @ 1..) = stream.read(&mut buffer) {
+                decoder.push(&buffer[..n]);
+                while let Some(frame) = decoder.next_message::<ClientRequest>() {
+                    let reply = match frame {
+                        Err(e) => {
+                            Some(CoreMessage::Error { code: e.code(), message: e.to_string(), field: None, id: None })
+                        }
+                        Ok(ClientRequest { id, message: ClientMessage::Hello { .. } }) => Some(CoreMessage::Hello {
+                            protocol: PROTOCOL_VERSION,
+                            rig: rig.clone(),
+                            role: Role::Control,
+                            id,
+                        }),
+                        Ok(ClientRequest { id, message: ClientMessage::Start { .. } }) => {
+                            refusals.next().flatten().map(|(code, field)| CoreMessage::Error {
+                                code,
+                                message: format!("start: refused by the stand-in core ({code:?})"),
+                                field: field.map(str::to_string),
+                                id,
+                            })
+                        }
+                        Ok(_) => None,
+                    };
+                    if let Some(reply) = reply
+                        && stream.write_all(&rt_core::protocol::encode(&reply)).is_err()
+                    {
+                        break 'connection;
+                    }
                 }
             }
         }

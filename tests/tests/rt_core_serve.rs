@@ -514,19 +514,28 @@ fn a_core_with_a_token_file_refuses_every_hello_without_its_secret() {
     std::fs::write(&file, "0123456789abcdef0123456789abcdef\n").expect("the secret is written");
     let core = Core::start(&["--tcp", "127.0.0.1:0", "--token-file", file.to_str().expect("utf-8")]);
     let tcp = core.tcp_endpoint().expect("a TCP endpoint");
-    // Whoever connects first does not get control without the secret: not without one, not with another.
-    for token in [None, Some("0123456789abcdef0123456789abcdeX")] {
-        match Client::connect_with_token(&tcp, "stranger", token) {
-            Err(rt_core::client::ClientError::Refused(message)) => {
-                assert!(message.contains("shared secret"), "{message}")
-            }
-            Err(e) => panic!("{token:?}: refused for another reason: {e}"),
-            Ok(client) => panic!("{token:?}: a hello without the secret got {:?}", client.role),
-        }
+    // Whoever connects first does not get control without the secret: not without one (told why
+    // in a plain frame), not with another (the link's handshake fails and the core hangs up).
+    match Client::connect_with_token(&tcp, "stranger", None) {
+        Err(rt_core::client::ClientError::Refused(message)) => assert!(message.contains("shared secret"), "{message}"),
+        Err(e) => panic!("no secret: refused for another reason: {e}"),
+        Ok(client) => panic!("a hello without the secret got {:?}", client.role),
+    }
+    match Client::connect_with_token(&tcp, "stranger", Some("0123456789abcdef0123456789abcdeX")) {
+        Err(rt_core::client::ClientError::LinkRefused) => {}
+        Err(e) => panic!("another secret: refused for another reason: {e}"),
+        Ok(client) => panic!("a hello with another secret got {:?}", client.role),
     }
     let client =
         Client::connect_with_token(&tcp, "server", Some("0123456789abcdef0123456789abcdef")).expect("connects");
     assert_eq!(client.role, Role::Control, "the secret's holder controls the rig");
+    // A core open to the network must have a secret: its link is then encrypted.
+    let output = std::process::Command::new(system_tests::binary("rt-core"))
+        .args(["serve", "--tcp", "0.0.0.0:0", "--no-realtime"])
+        .output()
+        .expect("rt-core runs");
+    let said = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success() && said.contains("--token-file") && said.contains("loopback"), "{said}");
     // A secret too short to be one is refused at start, naming the flag.
     std::fs::write(&file, "short").expect("written");
     let output = std::process::Command::new(system_tests::binary("rt-core"))
@@ -539,4 +548,60 @@ fn a_core_with_a_token_file_refuses_every_hello_without_its_secret() {
         "{}",
         String::from_utf8_lossy(&output.stderr)
     );
+}
+
+/// A client that proves the core's secret but is not the controller's key (`--controller-key`)
+/// never controls: connected first, it observes, every command but the E-STOP is refused, and the
+/// controller's key takes control when it connects, even from an older connection of its own.
+#[test]
+fn a_client_with_the_secret_but_not_the_controller_key_only_observes() {
+    let dir = tempfile::tempdir().expect("a temp dir");
+    let file = dir.path().join("core.token");
+    let secret = "0123456789abcdef0123456789abcdef";
+    std::fs::write(&file, format!("{secret}\n")).expect("the secret is written");
+    let server_key = rt_core::link::Identity::generate().expect("a key");
+    let core = Core::start(&[
+        "--tcp",
+        "127.0.0.1:0",
+        "--token-file",
+        file.to_str().expect("utf-8"),
+        "--controller-key",
+        &server_key.public_hex(),
+    ]);
+    let tcp = core.tcp_endpoint().expect("a TCP endpoint");
+    let mut rogue = Client::connect_with_token(&tcp, "rogue", Some(secret)).expect("the secret's holder connects");
+    assert_eq!(rogue.role, Role::Observer, "first, but not the controller");
+    let spec: rt_core::spec::ExperimentSpec =
+        serde_json::from_value(serde_json::json!({"muscle": "rub-125", "controller": {"kind": "pi", "kp": 100000},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}))
+        .expect("a description");
+    for (id, message) in [(1, ClientMessage::start(spec)), (2, ClientMessage::ClearTrip), (3, ClientMessage::Stop)] {
+        rogue.send_request(id, &message).expect("sent");
+        let reply = wait_for_reply(&rogue, id);
+        let refused = matches!(&reply, CoreMessage::Error { message, .. } if message.contains("read-only"));
+        assert!(refused, "{} from an observer: {reply:?}", message.command());
+    }
+    rogue.send_request(4, &ClientMessage::Estop).expect("sent");
+    assert!(matches!(wait_for_reply(&rogue, 4), CoreMessage::Ack { .. }), "an observer may always E-STOP");
+
+    let first = Client::connect_as(&tcp, "server", Some(secret), Some(&server_key)).expect("connects");
+    assert_eq!(first.role, Role::Control, "the controller's key controls");
+    // Its server reconnecting (the old connection not yet gone) takes control back.
+    let mut second = Client::connect_as(&tcp, "server again", Some(secret), Some(&server_key)).expect("connects");
+    assert_eq!(second.role, Role::Control);
+    second.send_request(5, &ClientMessage::ClearTrip).expect("sent");
+    assert!(matches!(wait_for_reply(&second, 5), CoreMessage::Ack { .. }));
+}
+
+/// The ack or error answering request `id`.
+fn wait_for_reply(client: &Client, id: u64) -> CoreMessage {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        match client.recv_timeout(Duration::from_millis(100)) {
+            Some(m @ (CoreMessage::Ack { id: Some(i), .. } | CoreMessage::Error { id: Some(i), .. })) if i == id => {
+                return m;
+            }
+            _ => assert!(Instant::now() < deadline, "no answer to request {id}"),
+        }
+    }
 }

@@ -34,6 +34,8 @@ pub enum HubInput {
     Connected {
         id: ConnId,
         out: SyncSender<Frame>,
+        /// The client's link key, once it has proved the core's secret.
+        peer: Option<[u8; 32]>,
     },
     Message {
         id: ConnId,
@@ -56,6 +58,8 @@ pub enum HubInput {
 struct Connection {
     out: SyncSender<Frame>,
     role: Option<Role>,
+    /// The client's key, proved in the link's handshake (none on a core without a secret).
+    peer: Option<[u8; 32]>,
 }
 
 /// Frames of samples are flushed at least this often...
@@ -131,8 +135,8 @@ pub struct Hub {
     /// The hardware safety lines as the loop last reported them (None: not wired, or not yet read).
     estop_input: Option<crate::rig::ChainState>,
     valve_power: Option<crate::protocol::ValvePower>,
-    /// The shared secret a hello must carry (`serve --token-file`), if any.
-    token: Option<String>,
+    /// The one client key that may control (`serve --controller-key`), if any.
+    controller_key: Option<[u8; 32]>,
     /// Where the trip latch is kept across restarts (`serve --latch-file`), if anywhere.
     latch: Option<Arc<super::latch::LatchFile>>,
 }
@@ -159,7 +163,7 @@ impl Hub {
             reading: SensorReading::default(),
             estop_input: None,
             valve_power: None,
-            token: None,
+            controller_key: None,
             latch: None,
         }
     }
@@ -176,9 +180,10 @@ impl Hub {
         self
     }
 
-    /// Refuses every hello that does not carry `token` (none: any hello is welcome).
-    pub fn require_token(mut self, token: Option<String>) -> Hub {
-        self.token = token;
+    /// Grants control only to the client whose link key is `key` (none: to the first to say hello).
+    /// The key's newest connection takes control from an older one (its server reconnecting).
+    pub fn control_only_for(mut self, key: Option<[u8; 32]>) -> Hub {
+        self.controller_key = key;
         self
     }
 
@@ -245,8 +250,8 @@ impl Hub {
 
     fn handle(&mut self, input: HubInput) {
         match input {
-            HubInput::Connected { id, out } => {
-                self.connections.insert(id, Connection { out, role: None });
+            HubInput::Connected { id, out, peer } => {
+                self.connections.insert(id, Connection { out, role: None, peer });
             }
             HubInput::Disconnected { id } => {
                 self.connections.remove(&id);
@@ -269,23 +274,28 @@ impl Hub {
         };
         let tag = Tag { conn: id, id: request };
         match (role, message) {
-            (None, ClientMessage::Hello { protocol, token, .. }) => {
+            (None, ClientMessage::Hello { protocol, .. }) => {
                 if protocol != PROTOCOL_VERSION {
                     let message = format!("protocol {protocol} not supported; this core speaks {PROTOCOL_VERSION}");
                     return self.refuse(tag, ErrorCode::Protocol, None, message);
                 }
-                if let Some(expected) = &self.token
-                    && !secrets_match(expected, token.as_deref().unwrap_or(""))
-                {
-                    let message =
-                        "this core needs its shared secret (the file of --token-file) in the hello's token".into();
-                    return self.refuse(tag, ErrorCode::Unauthorized, None, message);
-                }
-                let role = if self.controller.is_none() {
-                    self.controller = Some(id);
-                    Role::Control
-                } else {
-                    Role::Observer
+                let peer = self.connections.get(&id).and_then(|c| c.peer);
+                let role = match self.controller_key {
+                    // Only the controller's key controls: its newest connection takes over.
+                    Some(key) if peer == Some(key) => {
+                        if let Some(old) = self.controller.replace(id)
+                            && let Some(c) = self.connections.get_mut(&old)
+                        {
+                            c.role = Some(Role::Observer);
+                        }
+                        Role::Control
+                    }
+                    Some(_) => Role::Observer,
+                    None if self.controller.is_none() => {
+                        self.controller = Some(id);
+                        Role::Control
+                    }
+                    None => Role::Observer,
                 };
                 if let Some(c) = self.connections.get_mut(&id) {
                     c.role = Some(role);
@@ -554,12 +564,6 @@ pub fn summarize(late_ns: &mut [u64], overruns: u64) -> LoopStats {
         (stats.p50_us, stats.p99_us, stats.p999_us, stats.max_us) = (p50, p99, p999, max);
     }
     stats
-}
-
-/// Compares secrets in time that does not depend on where they differ.
-fn secrets_match(expected: &str, given: &str) -> bool {
-    let (a, b) = (expected.as_bytes(), given.as_bytes());
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 #[cfg(test)]

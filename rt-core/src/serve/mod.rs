@@ -46,8 +46,13 @@ pub struct ServeOptions {
     /// is no longer our parent: a server's own simulated core goes when its server goes, even after a
     /// SIGKILL.
     pub parent_pid: Option<u32>,
-    /// The shared secret every client's hello must carry (from `--token-file`); `None` admits any.
+    /// The shared secret every client must prove in the core link's handshake (from
+    /// `--token-file`; see [`crate::link`]), after which the link is encrypted; `None` admits any
+    /// client in plain frames (loopback and Unix sockets only).
     pub token: Option<String>,
+    /// The only client key that may control the rig (`--controller-key`): others that prove the
+    /// secret are observers. `None`: the first client to say hello controls.
+    pub controller_key: Option<[u8; 32]>,
     /// Where the trip latch is kept across restarts (`--latch-file`, see [`latch`]); `None` keeps
     /// it in memory only, and every start is armed.
     pub latch_file: Option<PathBuf>,
@@ -69,6 +74,13 @@ pub enum ServeError {
     Rig(crate::daq::DaqError),
     #[error("cannot keep the trip latch in {path}: {source}")]
     Latch { path: String, source: std::io::Error },
+    #[error(
+        "--tcp {0} is not a loopback address: give --token-file, so that the link is encrypted and only the \
+         secret's holders connect"
+    )]
+    OpenTcp(String),
+    #[error("the core link: {0}")]
+    Link(#[from] crate::link::LinkError),
 }
 
 /// Where the core listens once started (the TCP address resolved, for port 0).
@@ -199,6 +211,19 @@ fn run_core<R: Rig + Send + 'static>(
     };
     let listening =
         Listening { unix_socket: options.unix_socket.clone(), tcp: tcp.as_ref().and_then(|l| l.local_addr().ok()) };
+    if let (Some(addr), None) = (listening.tcp, &options.token)
+        && !addr.ip().is_loopback()
+    {
+        return Err(ServeError::OpenTcp(addr.to_string()));
+    }
+    // This core's key is made anew each start: clients prove the secret, not who the core is.
+    let link = match &options.token {
+        Some(secret) => Some(std::sync::Arc::new(conn::LinkConfig {
+            key: crate::link::LinkKey::from_secret(secret),
+            me: crate::link::Identity::generate()?,
+        })),
+        None => None,
+    };
 
     let (latch, start_trip) = match &options.latch_file {
         Some(path) => {
@@ -234,15 +259,15 @@ fn run_core<R: Rig + Send + 'static>(
 
     let (hub_tx, hub_rx) = mpsc::channel();
     if let Some(listener) = unix {
-        conn::accept_unix(listener, hub_tx.clone());
+        conn::accept_unix(listener, hub_tx.clone(), link.clone());
     }
     if let Some(listener) = tcp {
-        conn::accept_tcp(listener, hub_tx.clone());
+        conn::accept_tcp(listener, hub_tx.clone(), link);
     }
     watch_for_exit(options.parent_pid, stop, hub_tx.clone());
     on_listening(&listening);
     let hub = hub::Hub::new(description, ends, hub_rx)
-        .require_token(options.token.clone())
+        .control_only_for(options.controller_key)
         .keep_latch(latch.clone(), start_trip);
     let hub_thread = thread::Builder::new().name("hub".into()).spawn(move || hub.run()).expect("spawning the hub");
     let _keep_open = hub_tx;

@@ -27,12 +27,15 @@ const FLUSH_EVERY: Duration = Duration::from_millis(250);
 const RECLAIM_EVERY: Duration = Duration::from_secs(2);
 
 /// The shared secret of the core link: `core.token` in the data folder (made on first start,
-/// readable by this user only). The supervised core is started with `--token-file` on it; a core
-/// elsewhere is started with a copy of it, and every hello says it.
+/// readable by this user only), proved in the link's handshake and never sent; and this server's
+/// own link key, `core-link.key` (0600), whose public half `core-link.pub` names the one client a
+/// core lets control it. The supervised core is started with `--token-file` on the secret and
+/// `--controller-key` on the public key; a core elsewhere with copies of both files.
 #[derive(Clone)]
 pub struct CoreSecret {
     pub file: PathBuf,
     pub secret: Arc<str>,
+    pub identity: Arc<rt_core::link::Identity>,
 }
 
 impl CoreSecret {
@@ -53,8 +56,35 @@ impl CoreSecret {
             writeln!(out, "{secret}").with_context(|| format!("writing {}", file.display()))?;
         }
         let secret = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
-        Ok(CoreSecret { file, secret: secret.trim().into() })
+        let identity = Arc::new(load_or_create_identity(data_dir)?);
+        Ok(CoreSecret { file, secret: secret.trim().into(), identity })
     }
+}
+
+/// Reads `DIR/core-link.key`, creating it (0600) with a fresh key pair if it is not there, and
+/// (re)writes its public half to `DIR/core-link.pub` for remote cores' `--controller-key-file`.
+fn load_or_create_identity(data_dir: &std::path::Path) -> anyhow::Result<rt_core::link::Identity> {
+    use anyhow::Context;
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let file = data_dir.join("core-link.key");
+    if !file.exists() {
+        let identity = rt_core::link::Identity::generate()?;
+        let mut out = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .open(&file)
+            .with_context(|| format!("creating {}", file.display()))?;
+        out.write_all(identity.to_file_text().as_bytes()).with_context(|| format!("writing {}", file.display()))?;
+    }
+    let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let identity =
+        rt_core::link::Identity::from_file_text(&text).with_context(|| format!("reading {}", file.display()))?;
+    let public = data_dir.join("core-link.pub");
+    std::fs::write(&public, format!("{}\n", identity.public_hex()))
+        .with_context(|| format!("writing {}", public.display()))?;
+    Ok(identity)
 }
 
 /// Runs a rig's supervisor for ever.
@@ -136,6 +166,8 @@ async fn spawn_core(
         .arg(socket)
         .arg("--token-file")
         .arg(&secret.file)
+        .arg("--controller-key")
+        .arg(secret.identity.public_hex())
         // The trip latch outlives the core: a respawned core comes back tripped, never armed.
         .arg("--latch-file")
         .arg(socket.with_extension("latch"));
@@ -156,8 +188,8 @@ async fn connect(endpoint: &str, name: &str, secret: &CoreSecret) -> anyhow::Res
     let name = format!("muscle-lab/{name}");
     let mut last = None;
     for _ in 0..20 {
-        let (e, n, s) = (endpoint.clone(), name.clone(), secret.secret.clone());
-        match tokio::task::spawn_blocking(move || Client::connect_with_token(&e, &n, Some(&s))).await? {
+        let (e, n, s, me) = (endpoint.clone(), name.clone(), secret.secret.clone(), secret.identity.clone());
+        match tokio::task::spawn_blocking(move || Client::connect_as(&e, &n, Some(&s), Some(&me))).await? {
             Ok(client) => return Ok(client),
             Err(e) => last = Some(e),
         }
