@@ -648,7 +648,7 @@ pub struct SamplesQuery {
         (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "max_points outside 4..=100000, from_s after to_s, unknown format, or a full-resolution JSON span of more than 2,000,000 samples", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_samples(
@@ -692,17 +692,10 @@ pub async fn get_samples(
         };
         return Ok(Json(body).into_response());
     }
-    let (tx, body) = download::channel_body();
-    let out = download::BodyWriter::new(tx);
-    let archive = state.archive.clone();
-    if csv {
-        tokio::spawn(download::csv(archive, request, out));
-        return Ok(csv_response(id, body));
-    }
     // Full resolution as JSON: bounded by what the span holds (sample `seq` is at `seq / rate_hz`).
     let last_s = (run.sample_count.max(1) - 1) as f64 / run.rate_hz;
     let in_span = ((span.to_s.min(last_s) - span.from_s.max(0.0)) * run.rate_hz).floor() + 1.0;
-    if in_span > download::MAX_JSON_SAMPLES as f64 {
+    if !csv && in_span > download::MAX_JSON_SAMPLES as f64 {
         return Err(ApiError::Rejected {
             status: StatusCode::UNPROCESSABLE_ENTITY,
             detail: format!(
@@ -711,6 +704,15 @@ pub async fn get_samples(
                 download::MAX_JSON_SAMPLES
             ),
         });
+    }
+    // Damage the archive already shows is a problem document, never a 200 that breaks off.
+    download::verify(&state.archive, &request).await?;
+    let (tx, body) = download::channel_body();
+    let out = download::BodyWriter::new(tx);
+    let archive = state.archive.clone();
+    if csv {
+        tokio::spawn(download::csv(archive, request, out));
+        return Ok(csv_response(id, body));
     }
     tokio::spawn(download::json_full(archive, request, out));
     Ok(([(header::CONTENT_TYPE, "application/json")], body).into_response())
@@ -730,12 +732,14 @@ fn csv_response(id: i64, body: axum::body::Body) -> Response {
         (status = 200, description = "The run as an MCAP file (streamed)", content_type = "application/octet-stream"),
         (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
     let run = run_or_404(&state, id).await?;
     let events = state.archive.events(id).await?;
+    // As for samples: a damaged run is refused before the first byte (the whole run is exported).
+    state.archive.verify_chunks(id, i64::MIN, i64::MAX).await?;
     let (tx, body) = download::channel_body();
     let archive = state.archive.clone();
     tokio::task::spawn_blocking(move || {

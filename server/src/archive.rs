@@ -68,7 +68,7 @@ pub fn encode_chunk(samples: &[Sample]) -> Vec<u8> {
 
 /// Decodes a chunk of `count` samples; None if the blob is not that size.
 pub fn decode_chunk(data: &[u8], count: usize) -> Option<Vec<Sample>> {
-    if data.len() != count * 14 * 8 {
+    if count.checked_mul(14 * 8) != Some(data.len()) {
         return None;
     }
     let value = |column: usize, i: usize| {
@@ -107,6 +107,51 @@ fn after_seconds(at: &str, seconds: f64) -> Option<String> {
     use time::format_description::well_known::Rfc3339;
     let at = time::OffsetDateTime::parse(at, &Rfc3339).ok()?;
     (at + time::Duration::seconds_f64(seconds)).format(&Rfc3339).ok()
+}
+
+/// Bytes a chunk of `count` samples takes: 14 columns of 8 bytes.
+const SAMPLE_BYTES: i64 = 14 * 8;
+
+/// A run's archived samples that do not read back: a chunk of the wrong size, or pages SQLite
+/// reports corrupt. Carried inside `sqlx::Error::Decode`, so every reader of chunks passes it on as
+/// it passes any archive error, and the API answers it with a problem document that says so
+/// ([`damage`]) instead of a generic 500 or, worse, a download that silently ends early.
+#[derive(Debug, thiserror::Error)]
+#[error("run {run_id}'s archived samples are damaged: {detail}")]
+pub struct Damaged {
+    pub run_id: i64,
+    pub detail: String,
+}
+
+fn damaged(run_id: i64, detail: String) -> sqlx::Error {
+    sqlx::Error::Decode(Box::new(Damaged { run_id, detail }))
+}
+
+fn size_mismatch(first_seq: i64, count: i64, bytes: i64) -> String {
+    format!(
+        "the chunk from sample {first_seq} is {bytes} bytes, but its {count} samples take {}",
+        count.saturating_mul(SAMPLE_BYTES)
+    )
+}
+
+/// A `count, data, first_seq` row of `sample_chunks` decoded, or [`Damaged`].
+fn decoded(run_id: i64, row: &sqlx::sqlite::SqliteRow) -> sqlx::Result<Vec<Sample>> {
+    let (count, data, first_seq): (i64, Vec<u8>, i64) = (row.try_get(0)?, row.try_get(1)?, row.try_get(2)?);
+    let samples = usize::try_from(count).ok().and_then(|n| decode_chunk(&data, n));
+    samples.ok_or_else(|| damaged(run_id, size_mismatch(first_seq, count, data.len() as i64)))
+}
+
+/// What is damaged, in words, if `e` says the archive is: [`Damaged`] samples, or SQLite's
+/// `SQLITE_CORRUPT` / `SQLITE_NOTADB` (primary codes 11 and 26, whatever the extended code).
+pub fn damage(e: &sqlx::Error) -> Option<String> {
+    match e {
+        sqlx::Error::Decode(inner) => inner.downcast_ref::<Damaged>().map(Damaged::to_string),
+        sqlx::Error::Database(db) => {
+            let code = db.code().and_then(|c| c.parse::<i64>().ok())?;
+            matches!(code & 0xff, 11 | 26).then(|| format!("the archive file is damaged: {}", db.message()))
+        }
+        _ => None,
+    }
 }
 
 #[derive(Clone)]
@@ -292,6 +337,49 @@ impl Archive {
         Ok(rows.into_iter().map(|(first, count)| (first.max(0) as u64, count.max(0) as u64)).collect())
     }
 
+    /// Opens the archive in `dir` for the read-only rescue server (`--read-only`): SQLite's read-only
+    /// mode, no journal-mode change, no migration, nothing created; so a damaged archive is
+    /// served as it is and never written into. Refused ([`Unusable`]) when there is no archive, or
+    /// when its schema lacks a migration this build needs (a read-only server cannot migrate it:
+    /// start once normally, or use the `muscle-lab` that wrote it).
+    pub async fn open_read_only(dir: &Path) -> anyhow::Result<Archive> {
+        use anyhow::Context;
+        let path = dir.join("archive.sqlite");
+        if !path.is_file() {
+            return Err(Unusable(format!("no archive {} to serve read-only", path.display())).into());
+        }
+        let options = SqliteConnectOptions::new()
+            .filename(&path)
+            .read_only(true)
+            .foreign_keys(true)
+            .busy_timeout(std::time::Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await
+            .with_context(|| format!("opening {} read-only", path.display()))?;
+        let applied: Vec<i64> = sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success = 1")
+            .fetch_all(&pool)
+            .await
+            .with_context(|| format!("reading the schema version of {}", path.display()))?;
+        let missing: Vec<String> = sqlx::migrate!("../migrations")
+            .iter()
+            .filter(|m| !m.migration_type.is_down_migration() && !applied.contains(&m.version))
+            .map(|m| format!("{} {}", m.version, m.description))
+            .collect();
+        if !missing.is_empty() {
+            pool.close().await;
+            return Err(Unusable(format!(
+                "{}'s schema is older than this muscle-lab needs (migrations not applied: {}); --read-only never \
+                 migrates: serve it with the muscle-lab that wrote it, or start once without --read-only to migrate",
+                path.display(),
+                missing.join(", ")
+            ))
+            .into());
+        }
+        Ok(Archive { pool, dir: dir.to_path_buf() })
+    }
+
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
     /// data. Returns how many.
     pub async fn interrupt_leftovers(&self) -> sqlx::Result<u64> {
@@ -302,7 +390,17 @@ impl Archive {
         for row in &leftovers {
             let (id, started): (i64, String) = (row.get(0), row.get(1));
             // It ended when its last archived sample was taken, not when the server came back.
-            let last_s = self.time_span(id).await?.map_or(0.0, |(_, last)| last);
+            // A damaged run is still closed (at its start); its samples stay as they are.
+            let last_s = match self.time_span(id).await {
+                Ok(span) => span.map_or(0.0, |(_, last)| last),
+                Err(e) => match damage(&e) {
+                    Some(why) => {
+                        tracing::warn!("run {id} left running: its last sample cannot be read ({why})");
+                        0.0
+                    }
+                    None => return Err(e),
+                },
+            };
             sqlx::query(
                 "UPDATE runs SET status = 'interrupted', end_reason = 'server_restarted', ended_at = ? WHERE id = ?",
             )
@@ -495,17 +593,13 @@ impl Archive {
     /// The chunk rows of a run in order, for streaming without holding the run in memory.
     pub async fn sample_chunk_after(&self, id: i64, after_seq: i64) -> sqlx::Result<Option<Vec<Sample>>> {
         let row = sqlx::query(
-            "SELECT count, data FROM sample_chunks WHERE run_id = ? AND first_seq > ? ORDER BY first_seq LIMIT 1",
+            "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = ? AND first_seq > ? ORDER BY first_seq LIMIT 1",
         )
         .bind(id)
         .bind(after_seq)
         .fetch_optional(&self.pool)
         .await?;
-        Ok(row.and_then(|row| {
-            let count: i64 = row.get(0);
-            let data: Vec<u8> = row.get(1);
-            decode_chunk(&data, count as usize)
-        }))
+        row.map(|row| decoded(id, &row)).transpose()
     }
 
     /// The first sequence number from which to read a run so that no sample at or after `seq` is
@@ -523,8 +617,8 @@ impl Archive {
 
     /// The run's first and last archived samples' times, if it has any.
     pub async fn time_span(&self, id: i64) -> sqlx::Result<Option<(f64, f64)>> {
-        let first = "SELECT count, data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq ASC LIMIT 1";
-        let last = "SELECT count, data FROM sample_chunks WHERE run_id = ? ORDER BY first_seq DESC LIMIT 1";
+        let first = "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = ? ORDER BY first_seq ASC LIMIT 1";
+        let last = "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = ? ORDER BY first_seq DESC LIMIT 1";
         let (Some(first), Some(last)) = (self.one_chunk(first, id).await?, self.one_chunk(last, id).await?) else {
             return Ok(None);
         };
@@ -533,7 +627,41 @@ impl Archive {
 
     async fn one_chunk(&self, sql: &'static str, id: i64) -> sqlx::Result<Option<Vec<Sample>>> {
         let row = sqlx::query(sql).bind(id).fetch_optional(&self.pool).await?;
-        Ok(row.and_then(|row| decode_chunk(&row.get::<Vec<u8>, _>(1), row.get::<i64, _>(0) as usize)))
+        row.map(|row| decoded(id, &row)).transpose()
+    }
+
+    /// Reads every chunk of run `id` that starts within `from_seq..=to_seq` through SQLite, without
+    /// decoding or keeping it (one chunk in memory at a time, inside SQLite), so that a download can
+    /// refuse a damaged run with a problem document before its first byte rather than break off
+    /// mid-stream: a chunk whose size is not its count's ([`Damaged`]), or whose pages SQLite
+    /// cannot read (a broken overflow chain: `SQLITE_CORRUPT`, also reported as [`Damaged`]). It
+    /// costs one read of the span's pages; bytes overwritten in place with the right length cannot
+    /// be seen (chunks carry no checksum).
+    pub async fn verify_chunks(&self, id: i64, from_seq: i64, to_seq: i64) -> sqlx::Result<()> {
+        // `substr(data, -1)` makes SQLite load the whole blob, walking its overflow pages;
+        // `length` alone reads only the record's header.
+        let bad = sqlx::query(
+            "SELECT first_seq, count, length(data) FROM sample_chunks
+             WHERE run_id = ? AND first_seq BETWEEN ? AND ?
+               AND (length(data) != count * 112 OR substr(data, -1) IS NULL)
+             ORDER BY first_seq LIMIT 1",
+        )
+        .bind(id)
+        .bind(from_seq)
+        .bind(to_seq)
+        .fetch_optional(&self.pool)
+        .await
+        .map_err(|e| match damage(&e) {
+            Some(why) => damaged(id, why),
+            None => e,
+        })?;
+        match bad {
+            None => Ok(()),
+            Some(row) => {
+                let (first_seq, count, bytes): (i64, i64, i64) = (row.get(0), row.get(1), row.get(2));
+                Err(damaged(id, size_mismatch(first_seq, count, bytes)))
+            }
+        }
     }
 
     pub async fn create_batch(&self, total: i64, request: &serde_json::Value) -> sqlx::Result<i64> {
@@ -732,6 +860,136 @@ fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct Unusable(pub String);
+
+/// Problems SQLite reports at most, by the `check` command and in the start's refusal.
+pub const MAX_PROBLEMS: usize = 100;
+/// Problems the start's refusal quotes.
+const START_PROBLEMS: usize = 5;
+
+/// What SQLite says of the archive file `path` on a connection that writes nothing (read-only;
+/// it reads a crashed server's write-ahead log like any reader): `PRAGMA quick_check` (`full`:
+/// `integrity_check`, which also checks indexes against their tables) and, with `chunks`, every
+/// sample chunk whose size is not its count's, a damage SQLite cannot see. At most `limit` lines;
+/// none when it is sound. Corruption that stops the check itself (`file is not a database`) is a
+/// problem line too; any other failure (permissions) is an error.
+pub async fn problems(path: &Path, full: bool, chunks: bool, limit: usize) -> anyhow::Result<Vec<String>> {
+    use anyhow::Context;
+    use sqlx::{ConnectOptions, Connection};
+    let mut conn = SqliteConnectOptions::new()
+        .filename(path)
+        .read_only(true)
+        .busy_timeout(std::time::Duration::from_secs(30))
+        .connect()
+        .await
+        .with_context(|| format!("opening {} read-only", path.display()))?;
+    let pragma = if full { "integrity_check" } else { "quick_check" };
+    let limit = limit.max(1);
+    let mut found = Vec::new();
+    let checked: sqlx::Result<Vec<String>> =
+        sqlx::query_scalar(sqlx::AssertSqlSafe(format!("PRAGMA {pragma}({limit})"))).fetch_all(&mut conn).await;
+    match checked {
+        Ok(lines) if lines == ["ok"] => {}
+        Ok(lines) => found.extend(lines),
+        Err(e) => match damage(&e) {
+            Some(why) => found.push(why),
+            None => return Err(e).with_context(|| format!("PRAGMA {pragma} of {}", path.display())),
+        },
+    }
+    if chunks && found.len() < limit {
+        let sizes = sqlx::query(
+            "SELECT run_id, first_seq, count, length(data) FROM sample_chunks WHERE length(data) != count * 112
+             ORDER BY run_id, first_seq LIMIT ?",
+        )
+        .bind((limit - found.len()) as i64)
+        .fetch_all(&mut conn)
+        .await;
+        match sizes {
+            Ok(rows) => found.extend(rows.iter().map(|row| {
+                let (run_id, first_seq, count, bytes): (i64, i64, i64, i64) =
+                    (row.get(0), row.get(1), row.get(2), row.get(3));
+                Damaged { run_id, detail: size_mismatch(first_seq, count, bytes) }.to_string()
+            })),
+            Err(e) => match damage(&e) {
+                Some(why) => found.push(format!("reading the sample chunks: {why}")),
+                // An archive without the table yet (a fresh one) has nothing to check there.
+                None if e.to_string().contains("no such table") => {}
+                None => return Err(e).with_context(|| format!("reading the sample chunks of {}", path.display())),
+            },
+        }
+    }
+    let _ = conn.close().await;
+    found.truncate(limit);
+    Ok(found)
+}
+
+/// The start's integrity check (`PRAGMA quick_check`), before the server migrates or writes
+/// anything: a server writing into a damaged file can spread the damage (a page SQLite reuses, a
+/// b-tree it rebalances), and its users would see runs vanish or downloads break with no word of
+/// why. Refused with [`Unusable`] (exit code 2), quoting SQLite's first problems and the ways to
+/// recover. `read_only` (the rescue server) only warns: it is what the refusal recommends. A folder
+/// without an archive (or with an empty file: a fresh start) passes.
+pub async fn check_at_start(dir: &Path, read_only: bool) -> anyhow::Result<()> {
+    let path = dir.join("archive.sqlite");
+    if !std::fs::metadata(&path).is_ok_and(|m| m.is_file() && m.len() > 0) {
+        return Ok(());
+    }
+    let started = std::time::Instant::now();
+    let found = problems(&path, false, false, START_PROBLEMS + 1).await?;
+    tracing::debug!("quick_check of {} took {:?}", path.display(), started.elapsed());
+    if found.is_empty() {
+        return Ok(());
+    }
+    let quoted: Vec<&str> = found.iter().take(START_PROBLEMS).map(String::as_str).collect();
+    let more = if found.len() > START_PROBLEMS { "\n  … (more: muscle-lab --data-dir DIR check)" } else { "" };
+    if read_only {
+        tracing::warn!(
+            "{} is damaged (PRAGMA quick_check: {}); serving read-only what can be read",
+            path.display(),
+            quoted.join("; ")
+        );
+        return Ok(());
+    }
+    let dir = dir.display();
+    Err(Unusable(format!(
+        "the archive {} is damaged; PRAGMA quick_check says:\n  {}{more}\n\
+         The server does not start on a damaged archive (it would write into it). To recover:\n\
+         - restore a backup (the damaged archive is kept aside): muscle-lab --data-dir {dir} restore BACKUP --force\n\
+         - or rescue what can still be read: muscle-lab --data-dir {dir} --read-only (serves the runs and their \
+         downloads, changes nothing), or try a backup of it: muscle-lab --data-dir {dir} backup DEST\n\
+         - as a last resort: sqlite3 {} .recover | sqlite3 recovered.sqlite, then restore recovered.sqlite\n\
+         The whole check: muscle-lab --data-dir {dir} check",
+        path.display(),
+        quoted.join("\n  "),
+        path.display(),
+    ))
+    .into())
+}
+
+/// What the `check` command found.
+#[derive(Debug, Clone, Serialize)]
+pub struct CheckReport {
+    pub archive: std::path::PathBuf,
+    pub ok: bool,
+    /// SQLite's `integrity_check` lines, then the chunks whose size is wrong (at most
+    /// [`MAX_PROBLEMS`]).
+    pub problems: Vec<String>,
+    pub seconds: f64,
+}
+
+/// `muscle-lab check`: the full `PRAGMA integrity_check` of `dir/archive.sqlite` and the chunk size
+/// scan, on a read-only connection and without the data folder's lock, so it runs beside a
+/// serving `muscle-lab` (a read transaction: the server goes on writing). A missing archive is a
+/// report with `ok: false`.
+pub async fn check(dir: &Path) -> anyhow::Result<CheckReport> {
+    let started = std::time::Instant::now();
+    let archive = dir.join("archive.sqlite");
+    let problems = if archive.is_file() {
+        problems(&archive, true, true, MAX_PROBLEMS).await?
+    } else {
+        vec![format!("no archive {}", archive.display())]
+    };
+    Ok(CheckReport { archive, ok: problems.is_empty(), problems, seconds: started.elapsed().as_secs_f64() })
+}
 
 /// What [`backup`] wrote.
 #[derive(Debug, Clone, Serialize)]
@@ -970,6 +1228,55 @@ mod tests {
         let data = encode_chunk(&samples);
         assert_eq!(decode_chunk(&data, samples.len()).unwrap(), samples);
         assert!(decode_chunk(&data, samples.len() + 1).is_none());
+    }
+
+    /// A chunk cut short reads back as [`Damaged`] (never as the run's end), is found before a
+    /// download starts and by the check, and a run left running with it is still closed at start.
+    #[tokio::test]
+    async fn a_chunk_of_the_wrong_size_is_damage_everywhere_it_is_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let archive = Archive::open(dir.path()).await.unwrap();
+        let spec = serde_json::json!({});
+        let run = NewRun {
+            rig: None,
+            muscle: "rub-125",
+            mode: "simulate",
+            spec: &spec,
+            controller_kind: None,
+            reference_kind: "step",
+            rate_hz: 1000.0,
+            status: RunStatus::Running,
+            batch_id: None,
+            launched_by: None,
+            queue_item: None,
+            core_version: None,
+            rig_file_sha256: None,
+        };
+        let id = archive.create_run(run).await.unwrap();
+        let samples: Vec<Sample> =
+            (0..2500).map(|i| Sample { seq: i, t_s: i as f64 * 1e-3, ..Sample::default() }).collect();
+        archive.append_samples(id, &samples).await.unwrap();
+        assert!(archive.verify_chunks(id, i64::MIN, i64::MAX).await.is_ok());
+        assert!(check(dir.path()).await.unwrap().ok);
+        sqlx::query("UPDATE sample_chunks SET data = substr(data, 1, 800) WHERE run_id = ? AND first_seq = 1000")
+            .bind(id)
+            .execute(&archive.pool)
+            .await
+            .unwrap();
+        let first = archive.sample_chunk_after(id, -1).await.unwrap().unwrap();
+        assert_eq!(first.len(), 1000, "the chunk before the damage reads as ever");
+        let e = archive.sample_chunk_after(id, 999).await.unwrap_err();
+        let why = damage(&e).expect("damage");
+        assert!(why.contains(&format!("run {id}")) && why.contains("800 bytes"), "{why}");
+        assert!(archive.verify_chunks(id, 0, 999).await.is_ok(), "the span before it is sound");
+        let e = archive.verify_chunks(id, 0, i64::MAX).await.unwrap_err();
+        assert!(damage(&e).is_some_and(|w| w.contains("sample 1000")), "{e}");
+        let report = check(dir.path()).await.unwrap();
+        assert!(!report.ok && report.problems.len() == 1, "{report:?}");
+        assert!(report.problems[0].contains("the chunk from sample 1000 is 800 bytes"), "{report:?}");
+        assert_eq!(archive.interrupt_leftovers().await.unwrap(), 1);
+        let missing = check(&dir.path().join("nowhere")).await.unwrap();
+        assert!(!missing.ok && missing.problems[0].starts_with("no archive"), "{missing:?}");
     }
 
     /// `--force` keeps the archive it replaces, with its write-ahead log, under one new name; a

@@ -151,6 +151,23 @@ impl SpanCursor {
     }
 }
 
+/// Refuses a damaged span before the first byte of its download: [`Archive::verify_chunks`] over
+/// the chunks the span's stream would read (from the chunk holding its first sample to the last
+/// one starting by its end). A run of any length is checked in the memory of one chunk; the price
+/// is one more read of the span's pages, which the stream then mostly finds in the page cache.
+/// Damage that appears after this check still ends the body with an error ([`end`]).
+pub async fn verify(archive: &Archive, request: &SamplesRequest) -> sqlx::Result<()> {
+    let seq_at = |t_s: f64, otherwise: i64| {
+        let seq = (t_s * request.rate_hz).floor();
+        if seq.is_finite() { seq.clamp(0.0, i64::MAX as f64) as i64 } else { otherwise }
+    };
+    let first = seq_at(request.span.from_s, 0).max(0) as u64;
+    let start = archive.chunk_start_for(request.run_id, first).await?;
+    let end = seq_at(request.span.to_s, i64::MAX).saturating_add(1);
+    let start = i64::try_from(start).unwrap_or(i64::MAX);
+    archive.verify_chunks(request.run_id, start, end).await
+}
+
 /// What a samples request streams.
 pub struct SamplesRequest {
     pub run_id: i64,

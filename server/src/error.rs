@@ -41,6 +41,13 @@ pub enum ApiError {
     /// A rejection with its own 4xx status (body too large: 413, wrong content type: 415, ...).
     #[error("{detail}")]
     Rejected { status: StatusCode, detail: String },
+    /// The archive's data for the request does not read back (`archive::damage`): a 500 that says
+    /// so, rather than the generic one, so the user knows to check and restore the archive.
+    #[error("{0}")]
+    Damaged(String),
+    /// A request that would write, refused by the read-only rescue server (`--read-only`): 503.
+    #[error("{0}")]
+    ReadOnly(String),
     #[error(transparent)]
     Internal(#[from] anyhow::Error),
 }
@@ -93,6 +100,9 @@ impl From<QueryRejection> for ApiError {
 
 impl From<sqlx::Error> for ApiError {
     fn from(e: sqlx::Error) -> ApiError {
+        if let Some(why) = crate::archive::damage(&e) {
+            return ApiError::Damaged(why);
+        }
         ApiError::Internal(e.into())
     }
 }
@@ -138,6 +148,11 @@ impl IntoResponse for ApiError {
             }
             ApiError::InsufficientStorage(_) => (StatusCode::INSUFFICIENT_STORAGE, "Not enough disk", json!({})),
             ApiError::Rejected { status, .. } => (*status, "Request refused", json!({})),
+            ApiError::Damaged(why) => {
+                tracing::error!("damaged archive: {why}");
+                (StatusCode::INTERNAL_SERVER_ERROR, "Archived data damaged", json!({}))
+            }
+            ApiError::ReadOnly(_) => (StatusCode::SERVICE_UNAVAILABLE, "Read-only rescue mode", json!({})),
             ApiError::Internal(e) => {
                 tracing::error!("internal error: {e:#}");
                 (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", json!({}))

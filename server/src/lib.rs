@@ -64,6 +64,9 @@ pub struct AppState {
     pub sign_ins: Arc<auth::throttle::SignInThrottle>,
     /// Refused unauthenticated requests, summarised into the audit log per address and minute.
     pub unauthenticated: Arc<auth::audit::Unauthenticated>,
+    /// The read-only rescue server (`--read-only`): the access guard refuses every request that
+    /// would write (503), writes no audit row, and sessions live in memory.
+    pub read_only: bool,
 }
 
 impl AppState {
@@ -87,6 +90,7 @@ impl AppState {
             security: Arc::new(security),
             sign_ins: Arc::default(),
             unauthenticated: Arc::default(),
+            read_only: false,
         }
     }
 }
@@ -121,6 +125,8 @@ pub struct Config {
     /// Where realtime runs keep room for their samples and close outside the archive
     /// (`--spill-dir`); none for `DATA_DIR/spill`.
     pub spill_dir: Option<PathBuf>,
+    /// Serve a damaged archive read-only to rescue it (`--read-only`, see [`run`]).
+    pub read_only: bool,
 }
 
 /// Reads a PEM certificate chain and private key for HTTPS.
@@ -178,17 +184,28 @@ pub fn api() -> OpenApiRouter<AppState> {
 pub fn app(state: AppState) -> Router {
     use axum::middleware::from_fn_with_state;
     let (api, _document) = api().split_for_parts();
-    let sessions = tower_sessions::SessionManagerLayer::new(auth::session_store(&state.archive.pool))
-        .with_name("muscle_lab_session")
-        .with_http_only(true)
-        .with_same_site(tower_sessions::cookie::SameSite::Strict)
-        .with_secure(state.security.tls)
-        .with_expiry(tower_sessions::Expiry::OnInactivity(time::Duration::hours(12)));
-    Router::new()
+    fn sessions<S: tower_sessions::SessionStore + Clone>(
+        store: S,
+        tls: bool,
+    ) -> tower_sessions::SessionManagerLayer<S> {
+        tower_sessions::SessionManagerLayer::new(store)
+            .with_name("muscle_lab_session")
+            .with_http_only(true)
+            .with_same_site(tower_sessions::cookie::SameSite::Strict)
+            .with_secure(tls)
+            .with_expiry(tower_sessions::Expiry::OnInactivity(time::Duration::hours(12)))
+    }
+    let router = Router::new()
         .merge(pages::router().route_layer(from_fn_with_state(state.clone(), auth::guard::page_guard)))
         .merge(api.route_layer(from_fn_with_state(state.clone(), auth::guard::access_guard)))
-        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
-        .layer(sessions)
+        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES));
+    // The rescue server cannot write sessions into the archive: it keeps them in memory.
+    let router = if state.read_only {
+        router.layer(sessions(auth::MemorySessions::default(), state.security.tls))
+    } else {
+        router.layer(sessions(auth::session_store(&state.archive.pool), state.security.tls))
+    };
+    router
         .layer(from_fn_with_state(state.clone(), auth::guard::transport_guard))
         .layer(tower_http::compression::CompressionLayer::new())
         .layer(tower_http::trace::TraceLayer::new_for_http())
@@ -202,6 +219,9 @@ pub async fn run(
     listener: tokio::net::TcpListener,
     foxglove: Option<tokio::net::TcpListener>,
 ) -> anyhow::Result<()> {
+    if config.read_only {
+        return run_read_only(config, listener, foxglove).await;
+    }
     let mut archive = Archive::open(&config.data_dir).await?;
     if let Some(dir) = &config.spill_dir {
         archive = archive.with_spill_dir(dir.clone());
@@ -289,6 +309,49 @@ pub async fn run(
         signal = stop_signal() => tracing::info!("{signal}: stopping the rigs' cores cleanly"),
     }
     stop(&state).await;
+    Ok(())
+}
+
+/// The read-only rescue server (`--read-only`), for an archive the start's integrity check refused:
+/// the archive opened read-only ([`Archive::open_read_only`]: no migration), and nothing that
+/// writes at start: no leftover runs interrupted, no queue recovered, no first-start admin, no
+/// session or audit clean-up, no core token; no rig is supervised at all (there is nothing to
+/// archive a run into), so the rig list is empty and nothing can actuate. It serves the pages, the
+/// runs and their downloads (a damaged run's answer is a problem document), sign-in with a password
+/// (sessions in memory, gone at stop) and API tokens (their last use is not noted).
+async fn run_read_only(
+    config: Config,
+    listener: tokio::net::TcpListener,
+    foxglove: Option<tokio::net::TcpListener>,
+) -> anyhow::Result<()> {
+    let archive = Archive::open_read_only(&config.data_dir).await?;
+    let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let address = listener.local_addr()?;
+    let security = auth::guard::Security::new(address.port(), config.tls.is_some(), &config.public_urls);
+    let mut state = AppState::new(archive, BTreeMap::new(), workers, config.limits, security, config.lease_timeout);
+    state.accounts = state.accounts.without_bookkeeping();
+    state.read_only = true;
+    tracing::warn!(
+        "read-only rescue mode on {}: no rigs, nothing is written; download what you need or take a backup \
+         (muscle-lab --data-dir DIR backup DEST), then restore",
+        config.data_dir.display()
+    );
+    tracing::info!("listening on {}", base_url(&config, address));
+    let router = app(state.clone());
+    if let Some(listener) = foxglove {
+        let (state, router, tls) = (state.clone(), router.clone(), config.tls.clone());
+        tokio::spawn(async move {
+            if let Err(e) = foxglove::serve(state, router, listener, tls).await {
+                tracing::error!("the Foxglove endpoint stopped: {e:#}");
+            }
+        });
+    }
+    let served = listen::serve(listener, router, config.tls.clone(), config.connections);
+    tokio::select! {
+        result = served => result?,
+        signal = stop_signal() => tracing::info!("{signal}: stopping"),
+    }
+    state.archive.pool.close().await;
     Ok(())
 }
 

@@ -85,6 +85,11 @@ struct Cli {
     /// every row is kept. The archive never lets a row of the last day be deleted.
     #[arg(long, value_name = "DAYS", value_parser = clap::value_parser!(u32).range(1..=36_500))]
     audit_retention_days: Option<u32>,
+    /// Rescue mode for a damaged archive: open it read-only (never migrated, never written), start
+    /// no rig, and serve the runs, their pages and downloads; every request that would write is
+    /// refused with 503. Sign-in works (sessions are kept in memory); API tokens too.
+    #[arg(long)]
+    read_only: bool,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -116,6 +121,11 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// Checks the archive's integrity (SQLite's full `PRAGMA integrity_check`, and every sample
+    /// chunk's size) on a read-only connection, beside a running server (no lock taken). Prints
+    /// `{"archive": PATH, "ok": BOOL, "problems": [...], "seconds": S}` (at most 100 problems);
+    /// exit code 2 when the archive is damaged or missing.
+    Check,
     /// E-STOP a rig this server supervises by talking straight to its core over the local socket
     /// in the data folder (no HTTP, no archive): for the technician at the rig PC when the web
     /// side is unreachable. Prints `{"rig": …, "acknowledged": true, "latency_ms": …}`.
@@ -194,6 +204,7 @@ fn main() -> ExitCode {
                 Some(Command::Token { ref action }) => token(&cli.data_dir, action).await,
                 Some(Command::Backup { ref dest }) => backup(&cli.data_dir, dest).await,
                 Some(Command::Restore { ref src, force }) => restore(&cli.data_dir, src, force).await,
+                Some(Command::Check) => check(&cli.data_dir).await,
                 Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
                 None => serve(cli).await,
             }
@@ -298,6 +309,8 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
     // Held until the server exits: a second server on this folder would interrupt this one's runs,
     // replace its cores' sockets and run a second queue worker over the same rows.
     let _folder = lock_data_dir(&cli.data_dir)?;
+    // Before anything opens the archive to write: a damaged one is refused (exit code 2).
+    muscle_lab::archive::check_at_start(&cli.data_dir, cli.read_only).await?;
     let mut remote_rigs = Vec::new();
     for rig in &cli.rigs {
         let (name, endpoint) =
@@ -362,6 +375,7 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         audit_retention_days: cli.audit_retention_days,
         spill_dir: cli.spill_dir,
         connections: muscle_lab::listen::ConnLimits::for_this_process(cli.max_connections_per_address.max(1)),
+        read_only: cli.read_only,
     };
     let foxglove = match &cli.foxglove {
         Some(bind) => {
@@ -507,4 +521,22 @@ async fn restore(data_dir: &std::path::Path, src: &std::path::Path, force: bool)
     }
     print_line(&line.to_string());
     Ok(())
+}
+
+/// `muscle-lab check`: beside a running server, without its lock; exit code 2 unless sound.
+async fn check(data_dir: &std::path::Path) -> anyhow::Result<()> {
+    let report = muscle_lab::archive::check(data_dir).await?;
+    print_line(&serde_json::to_string(&report)?);
+    if report.ok {
+        return Ok(());
+    }
+    let first = report.problems.first().map_or("", String::as_str);
+    Err(muscle_lab::archive::Unusable(format!(
+        "{} failed its check ({} problem(s); the first: {first}); to recover, restore a backup \
+         (muscle-lab --data-dir DIR restore BACKUP --force) or rescue what can be read (muscle-lab --data-dir DIR \
+         --read-only); README's \"Integrity\" says more",
+        report.archive.display(),
+        report.problems.len()
+    ))
+    .into())
 }

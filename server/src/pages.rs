@@ -236,6 +236,11 @@ async fn sign_in_link(
     crate::auth::guard::Remote(remote): crate::auth::guard::Remote,
     Query(q): Query<SignInQuery>,
 ) -> Response {
+    if state.read_only {
+        let detail = "This server is in read-only rescue mode: a sign-in link cannot be used up. Sign in with your \
+                      password, or use an API token.";
+        return message_page(Who(None), StatusCode::SERVICE_UNAVAILABLE, "Read-only rescue mode", detail);
+    }
     let user = match q.code.as_deref() {
         Some(code) => match state.accounts.redeem_sign_in_code(code).await {
             Ok(user) => user,

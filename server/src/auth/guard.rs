@@ -242,6 +242,20 @@ pub async fn access_guard(
             (principal, allowed)
         }
     };
+    // The read-only rescue server refuses every route that writes (exactly the audited ones, by the
+    // policy's own test) before its handler runs; but signing in and out, whose sessions it keeps
+    // in memory. Here, once, rather than in each handler.
+    if state.read_only && rule.audit.is_some() && rule.path != "/api/v1/session" {
+        if let Err(refusal) = allowed {
+            return refusal.into_response();
+        }
+        return ApiError::ReadOnly(format!(
+            "{method} {matched} is refused: this server is in read-only rescue mode (--read-only) and changes \
+             nothing (no rigs, no runs, no accounts); it serves the archive's runs and downloads. Restore the \
+             archive, then start the server without --read-only"
+        ))
+        .into_response();
+    }
     let Some(action) = rule.audit else {
         return match allowed {
             Ok(()) => next.run(with_principal(request, principal)).await,
@@ -302,7 +316,10 @@ pub async fn access_guard(
     };
     // The action happened (or was refused) already: an unwritable log must not change the answer,
     // but it must be seen (once a second at most: a flood on a full disk would flood the log).
-    if principal.is_none() && status.is_client_error() {
+    if state.read_only {
+        // Nothing is written in rescue mode, the audit log included (only sign-ins and sign-outs get here).
+        tracing::info!("read-only: {} (not in the audit log)", entry.brief());
+    } else if principal.is_none() && status.is_client_error() {
         audit::record_unauthenticated(&state.archive.pool, &state.unauthenticated, &entry).await;
     } else if let Err(e) = audit::record(&state.archive.pool, &entry).await {
         crate::coalesce::error("writing the audit log failed", || format!("{e}; entry {}", entry.brief()));

@@ -230,11 +230,18 @@ pub struct UserChange {
 #[derive(Clone)]
 pub struct Accounts {
     pool: SqlitePool,
+    /// Note tokens' last use (off on the read-only rescue server, which writes nothing).
+    bookkeeping: bool,
 }
 
 impl Accounts {
     pub fn new(pool: SqlitePool) -> Accounts {
-        Accounts { pool }
+        Accounts { pool, bookkeeping: true }
+    }
+
+    /// The same accounts, but a token's use is not noted (`last_used_at`): for `--read-only`.
+    pub fn without_bookkeeping(self) -> Accounts {
+        Accounts { bookkeeping: false, ..self }
     }
 
     pub async fn user_count(&self) -> sqlx::Result<i64> {
@@ -412,7 +419,7 @@ impl Accounts {
         // Last use to the minute: one write a minute per token, not one a request. Bookkeeping, so
         // it runs apart from the request: a full disk must not turn an E-STOP into a 500.
         let stale = token.last_used_at.as_deref().is_none_or(|t| t.get(..16) != now.get(..16));
-        if stale {
+        if stale && self.bookkeeping {
             let pool = self.pool.clone();
             tokio::spawn(async move {
                 let touched =
@@ -464,6 +471,60 @@ pub fn session_store(pool: &SqlitePool) -> tower_sessions_sqlx_store::SqliteStor
 /// Creates the session table (the store's own migration), beside the archive's.
 pub async fn migrate_sessions(pool: &SqlitePool) -> sqlx::Result<()> {
     session_store(pool).migrate().await
+}
+
+/// Sessions in memory, for the read-only rescue server (`--read-only`), which cannot write them
+/// into the archive: sign-in works, and every session ends when that server stops. Expired ones are
+/// dropped whenever a session is created (sign-ins are throttled, so the map stays small).
+#[derive(Debug, Clone, Default)]
+pub struct MemorySessions(
+    std::sync::Arc<
+        std::sync::Mutex<std::collections::HashMap<tower_sessions::session::Id, tower_sessions::session::Record>>,
+    >,
+);
+
+impl MemorySessions {
+    fn map(
+        &self,
+    ) -> std::sync::MutexGuard<
+        '_,
+        std::collections::HashMap<tower_sessions::session::Id, tower_sessions::session::Record>,
+    > {
+        // A panic while holding it leaves only session records: keep using them.
+        self.0.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+}
+
+#[async_trait::async_trait]
+impl tower_sessions::SessionStore for MemorySessions {
+    async fn create(&self, record: &mut tower_sessions::session::Record) -> tower_sessions::session_store::Result<()> {
+        let now = time::OffsetDateTime::now_utc();
+        let mut map = self.map();
+        map.retain(|_, r| r.expiry_date > now);
+        while map.contains_key(&record.id) {
+            record.id = tower_sessions::session::Id::default();
+        }
+        map.insert(record.id, record.clone());
+        Ok(())
+    }
+
+    async fn save(&self, record: &tower_sessions::session::Record) -> tower_sessions::session_store::Result<()> {
+        self.map().insert(record.id, record.clone());
+        Ok(())
+    }
+
+    async fn load(
+        &self,
+        id: &tower_sessions::session::Id,
+    ) -> tower_sessions::session_store::Result<Option<tower_sessions::session::Record>> {
+        let now = time::OffsetDateTime::now_utc();
+        Ok(self.map().get(id).filter(|r| r.expiry_date > now).cloned())
+    }
+
+    async fn delete(&self, id: &tower_sessions::session::Id) -> tower_sessions::session_store::Result<()> {
+        self.map().remove(id);
+        Ok(())
+    }
 }
 
 /// Deletes expired sessions every hour, for as long as the server runs.
