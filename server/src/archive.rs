@@ -127,6 +127,18 @@ fn damaged(run_id: i64, detail: String) -> sqlx::Error {
     sqlx::Error::Decode(Box::new(Damaged { run_id, detail }))
 }
 
+/// `e`, as [`Damaged`] samples of run `run_id` when SQLite says the file is damaged (so the answer
+/// names the run), else unchanged.
+fn of_run(run_id: i64, e: sqlx::Error) -> sqlx::Error {
+    match &e {
+        sqlx::Error::Database(_) => match damage(&e) {
+            Some(why) => damaged(run_id, why),
+            None => e,
+        },
+        _ => e,
+    }
+}
+
 fn size_mismatch(first_seq: i64, count: i64, bytes: i64) -> String {
     format!(
         "the chunk from sample {first_seq} is {bytes} bytes, but its {count} samples take {}",
@@ -598,7 +610,8 @@ impl Archive {
         .bind(id)
         .bind(after_seq)
         .fetch_optional(&self.pool)
-        .await?;
+        .await
+        .map_err(|e| of_run(id, e))?;
         row.map(|row| decoded(id, &row)).transpose()
     }
 
@@ -611,7 +624,8 @@ impl Archive {
         .bind(id)
         .bind(seq as i64)
         .fetch_optional(&self.pool)
-        .await?;
+        .await
+        .map_err(|e| of_run(id, e))?;
         Ok(row.map_or(0, |row| row.get::<i64, _>(0) as u64))
     }
 
@@ -626,7 +640,7 @@ impl Archive {
     }
 
     async fn one_chunk(&self, sql: &'static str, id: i64) -> sqlx::Result<Option<Vec<Sample>>> {
-        let row = sqlx::query(sql).bind(id).fetch_optional(&self.pool).await?;
+        let row = sqlx::query(sql).bind(id).fetch_optional(&self.pool).await.map_err(|e| of_run(id, e))?;
         row.map(|row| decoded(id, &row)).transpose()
     }
 
@@ -651,10 +665,7 @@ impl Archive {
         .bind(to_seq)
         .fetch_optional(&self.pool)
         .await
-        .map_err(|e| match damage(&e) {
-            Some(why) => damaged(id, why),
-            None => e,
-        })?;
+        .map_err(|e| of_run(id, e))?;
         match bad {
             None => Ok(()),
             Some(row) => {
