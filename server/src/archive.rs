@@ -867,7 +867,8 @@ fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
 }
 
 /// A backup or restore refused for its input (the destination exists, the source is not an archive,
-/// the archive is missing): the command line's exit code 2.
+/// the archive is missing), an archive the start's integrity check or `check` finds damaged, or one
+/// `--read-only` cannot serve: the command line's exit code 2.
 #[derive(Debug, thiserror::Error)]
 #[error("{0}")]
 pub struct Unusable(pub String);
