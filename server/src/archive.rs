@@ -887,13 +887,19 @@ const START_PROBLEMS: usize = 5;
 pub async fn problems(path: &Path, full: bool, chunks: bool, limit: usize) -> anyhow::Result<Vec<String>> {
     use anyhow::Context;
     use sqlx::{ConnectOptions, Connection};
-    let mut conn = SqliteConnectOptions::new()
+    let opened = SqliteConnectOptions::new()
         .filename(path)
         .read_only(true)
         .busy_timeout(std::time::Duration::from_secs(30))
         .connect()
-        .await
-        .with_context(|| format!("opening {} read-only", path.display()))?;
+        .await;
+    let mut conn = match opened {
+        Ok(conn) => conn,
+        Err(e) => match damage(&e) {
+            Some(why) => return Ok(vec![why]),
+            None => return Err(e).with_context(|| format!("opening {} read-only", path.display())),
+        },
+    };
     let pragma = if full { "integrity_check" } else { "quick_check" };
     let limit = limit.max(1);
     let mut found = Vec::new();
@@ -1289,6 +1295,22 @@ mod tests {
         assert_eq!(archive.interrupt_leftovers().await.unwrap(), 1);
         let missing = check(&dir.path().join("nowhere")).await.unwrap();
         assert!(!missing.ok && missing.problems[0].starts_with("no archive"), "{missing:?}");
+    }
+
+    /// A file that is not SQLite at all is damage too: the start refuses it with the way out, and
+    /// the check says so; an empty file (a fresh start) passes.
+    #[tokio::test]
+    async fn a_file_that_is_not_a_database_is_refused_at_start() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("archive.sqlite"), "").unwrap();
+        check_at_start(dir.path(), false).await.unwrap();
+        std::fs::write(dir.path().join("archive.sqlite"), vec![0x5a; 8192]).unwrap();
+        let refused = check_at_start(dir.path(), false).await.unwrap_err();
+        let said = refused.downcast_ref::<Unusable>().map(|u| u.0.clone()).unwrap_or_else(|| format!("{refused:#}"));
+        assert!(said.contains("is damaged") && said.contains("--read-only"), "{said}");
+        assert!(check_at_start(dir.path(), true).await.is_ok(), "the rescue server only warns");
+        let report = check(dir.path()).await.unwrap();
+        assert!(!report.ok && report.problems[0].contains("not a database"), "{report:?}");
     }
 
     /// `--force` keeps the archive it replaces, with its write-ahead log, under one new name; a
