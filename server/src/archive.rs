@@ -1297,6 +1297,27 @@ mod tests {
         assert!(!missing.ok && missing.problems[0].starts_with("no archive"), "{missing:?}");
     }
 
+    /// The rescue server's archive never migrates: one whose schema lacks a migration this build
+    /// needs is refused, naming it, and left as it was; a current one opens and refuses writes.
+    #[tokio::test]
+    async fn read_only_refuses_an_older_schema_and_never_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = Archive::open_read_only(dir.path()).await.err().expect("no archive: refused");
+        assert!(missing.downcast_ref::<Unusable>().is_some(), "{missing:#}");
+        let archive = Archive::open(dir.path()).await.unwrap();
+        archive.checkpoint_and_close().await.unwrap();
+        let rescue = Archive::open_read_only(dir.path()).await.unwrap();
+        let write = sqlx::query("UPDATE runs SET notes = 'x'").execute(&rescue.pool).await;
+        assert!(write.is_err(), "a read-only archive refuses writes");
+        rescue.pool.close().await;
+        let archive = Archive::open(dir.path()).await.unwrap();
+        sqlx::query("DELETE FROM _sqlx_migrations WHERE version = 9").execute(&archive.pool).await.unwrap();
+        archive.checkpoint_and_close().await.unwrap();
+        let refused = Archive::open_read_only(dir.path()).await.err().expect("an older schema: refused");
+        let said = refused.downcast_ref::<Unusable>().map(|u| u.0.clone()).unwrap_or_else(|| format!("{refused:#}"));
+        assert!(said.contains("older than this muscle-lab needs") && said.contains("9 estop"), "{said}");
+    }
+
     /// A file that is not SQLite at all is damage too: the start refuses it with the way out, and
     /// the check says so; an empty file (a fresh start) passes.
     #[tokio::test]
