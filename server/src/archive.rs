@@ -389,7 +389,8 @@ impl Archive {
             ))
             .into());
         }
-        Ok(Archive { pool, dir: dir.to_path_buf() })
+        let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
+        Ok(Archive { pool, dir: dir.to_path_buf(), spill })
     }
 
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
