@@ -501,7 +501,7 @@ pub struct RunsQuery {
     responses(
         (status = 200, description = "Matching runs, newest first", body = crate::openapi::RunList),
         (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "limit outside 1..=1000 or offset negative", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "limit outside 1..=1000, offset negative, from/to that is not an RFC 3339 time or a date, or text with control characters", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -510,6 +510,18 @@ pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>
     let offset = q.offset.unwrap_or(0);
     if offset < 0 {
         return Err(ApiError::invalid("offset must be ≥ 0", Some("offset".into())));
+    }
+    // A filter that is not what it names would match everything (`from=%` sorts before every time).
+    for (name, value) in [("from", &q.from), ("to", &q.to)] {
+        if let Some(value) = value
+            && !crate::auth::routes::is_time(value)
+        {
+            let detail = format!("{name} must be an RFC 3339 time or a date (2026-12-16), not {value:?}");
+            return Err(ApiError::invalid(detail, Some(name.into())));
+        }
+    }
+    if q.text.as_deref().is_some_and(|t| t.chars().any(char::is_control)) {
+        return Err(ApiError::invalid("text must not contain control characters", Some("text".into())));
     }
     let filter = RunFilter {
         muscle: q.muscle,

@@ -563,3 +563,31 @@ async fn end_of_run_metrics_are_the_streaming_pass_over_the_archived_samples() {
     assert!(samples.len() > 500 && samples.len() < 10_000, "{}", samples.len());
     assert_archived_metrics_match(&run, &samples);
 }
+
+/// A run filter that is not what it names is refused (422 naming it), never read as "everything":
+/// `from=%` sorted before every time, and a NUL in `text` ended the pattern.
+#[tokio::test]
+async fn run_filters_that_are_not_what_they_name_get_422() {
+    let server = Server::start();
+    let client = server.client();
+    let simulated = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"},
+                           "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 0.2});
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", simulated).await;
+    assert!(status.is_success(), "{created}");
+    for (query, field) in [
+        ("from=%25", "from"),
+        ("to=yesterday", "to"),
+        ("from=2026-13-45", "from"),
+        ("text=%00", "text"),
+        ("text=a%0Ab", "text"),
+    ] {
+        let response = client.get(server.url(&format!("/api/v1/runs?{query}"))).send().await.unwrap();
+        assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY, "{query}");
+        let problem: Value = response.json().await.unwrap();
+        assert_eq!(problem["field"], field, "{query}: {problem}");
+    }
+    for (query, total) in [("from=2000-01-01", 1), ("to=2000-01-01T00:00:00Z", 0), ("text=nothing-like-it", 0)] {
+        let list = server.get_json(&client, &format!("/api/v1/runs?{query}")).await;
+        assert_eq!(list["total"], total, "{query}: {list}");
+    }
+}

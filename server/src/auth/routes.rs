@@ -325,7 +325,8 @@ pub async fn list_audit(State(state): State<AppState>, Query(filter): Query<Filt
     Ok(Json(AuditList { entries: audit::query(&state.archive.pool, &filter, limit).await? }))
 }
 
-fn is_time(value: &str) -> bool {
+/// Whether `value` is an RFC 3339 time or a date (2026-12-16): what the time filters take.
+pub(crate) fn is_time(value: &str) -> bool {
     use time::format_description::well_known::Rfc3339;
     let parses = |v: &str| time::OffsetDateTime::parse(v, &Rfc3339).is_ok();
     parses(value) || (value.len() == 10 && parses(&format!("{value}T00:00:00Z")))
