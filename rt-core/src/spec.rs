@@ -252,13 +252,13 @@ pub struct PlantSpec {
     /// Identified parameters in place of Table 4.1's (e.g. a rig's, from `/identify`): the
     /// mechanics use them and the nonlinear force laws are re-derived to linearize to them.
     #[serde(skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 10000.0))]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.001, maximum = 10000.0))]
     pub kd_nm_per_rad: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 1000.0))]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.000001, maximum = 1000.0))]
     pub c_nm_s_per_rad: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
-    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, maximum = 1.0))]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.000000001, maximum = 1.0))]
     pub kc_m3: Option<f64>,
 }
 
@@ -341,19 +341,28 @@ impl IdentifiedParameters {
     pub const MAX_C_NM_S_PER_RAD: f64 = 1e3;
     /// Largest torque-per-pressure Kc accepted, m³.
     pub const MAX_KC_M3: f64 = 1.0;
+    /// Smallest values accepted, four to five orders of magnitude below the three muscles' (Kd
+    /// 12.7–82 N·m/rad, c 0.24–0.48 N·m·s/rad, Kc ~1.6e-4 m³): a value like 5e-324 is a typo or a
+    /// probe, never a rig, and would make every stability check meaningless.
+    pub const MIN_KD_NM_PER_RAD: f64 = 1e-3;
+    pub const MIN_C_NM_S_PER_RAD: f64 = 1e-6;
+    pub const MIN_KC_M3: f64 = 1e-9;
 
-    /// Refuses a value that is not finite, not above 0 or above its maximum; the error names the
-    /// field as this struct spells it (`kd_nm_per_rad`; a description's errors say `plant.kd_nm_per_rad`).
+    /// Refuses a value that is not finite or outside its range; the error names the field as this
+    /// struct spells it (`kd_nm_per_rad`; a description's errors say `plant.kd_nm_per_rad`).
     pub fn validate(&self) -> Result<(), SpecError> {
-        for (field, value, max) in [
-            ("kd_nm_per_rad", self.kd_nm_per_rad, Self::MAX_KD_NM_PER_RAD),
-            ("c_nm_s_per_rad", self.c_nm_s_per_rad, Self::MAX_C_NM_S_PER_RAD),
-            ("kc_m3", self.kc_m3, Self::MAX_KC_M3),
+        for (field, value, min, max) in [
+            ("kd_nm_per_rad", self.kd_nm_per_rad, Self::MIN_KD_NM_PER_RAD, Self::MAX_KD_NM_PER_RAD),
+            ("c_nm_s_per_rad", self.c_nm_s_per_rad, Self::MIN_C_NM_S_PER_RAD, Self::MAX_C_NM_S_PER_RAD),
+            ("kc_m3", self.kc_m3, Self::MIN_KC_M3, Self::MAX_KC_M3),
         ] {
             if let Some(value) = value {
                 check_finite(field, value)?;
-                if value <= 0.0 || value > max {
-                    return Err(SpecError::invalid(field, format!("{value} must be above 0 and at most {max} (SI)")));
+                if !(min..=max).contains(&value) {
+                    return Err(SpecError::invalid(
+                        field,
+                        format!("{value} must be above 0: at least {min} and at most {max} (SI)"),
+                    ));
                 }
             }
         }

@@ -263,6 +263,13 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
                 return Err(ApiError::invalid(format!("{name} is required"), Some(name.into())));
             }
             Some(value) => match value.as_f64() {
+                // θ/ΔP's range here (rt-core checks the others'): the muscles' are 0.7–2e-6 rad/Pa.
+                Some(x) if name == "theta_per_dp_rad_per_pa" && !(1e-12..=1e-2).contains(&x) => {
+                    return Err(ApiError::invalid(
+                        format!("{name} must be within 1e-12..=0.01 rad/Pa, not {value}"),
+                        Some(name.into()),
+                    ));
+                }
                 Some(x) if x.is_finite() && x > 0.0 => {
                     parameters.insert(name.into(), json!(x));
                 }

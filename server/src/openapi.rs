@@ -313,21 +313,21 @@ pub struct CommandSent {
 }
 
 /// `PUT /rigs/{rig}/parameters`: identified parameters to save as the rig's own. Every number is
-/// finite and > 0; absent or null optional fields are not saved.
+/// finite and within its range; absent or null optional fields are not saved.
 #[derive(Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RigParametersRequest {
-    /// N·m/rad, above 0 and at most 10,000.
-    #[schema(exclusive_minimum = 0.0, maximum = 1.0e4)]
+    /// N·m/rad, 0.001 to 10,000.
+    #[schema(minimum = 1.0e-3, maximum = 1.0e4)]
     pub kd_nm_per_rad: f64,
-    /// N·m·s/rad, above 0 and at most 1,000.
-    #[schema(exclusive_minimum = 0.0, maximum = 1.0e3)]
+    /// N·m·s/rad, 1e-6 to 1,000.
+    #[schema(minimum = 1.0e-6, maximum = 1.0e3)]
     pub c_nm_s_per_rad: f64,
-    /// m³, above 0 and at most 1.
-    #[schema(exclusive_minimum = 0.0, maximum = 1.0)]
+    /// m³, 1e-9 to 1.
+    #[schema(minimum = 1.0e-9, maximum = 1.0)]
     pub kc_m3: Option<f64>,
-    /// Positive in rt-core's sign convention (Table 3.2 prints it negative).
-    #[schema(exclusive_minimum = 0.0)]
+    /// rad/Pa, 1e-12 to 0.01; positive in rt-core's sign convention (Table 3.2 prints it negative).
+    #[schema(minimum = 1.0e-12, maximum = 1.0e-2)]
     pub theta_per_dp_rad_per_pa: Option<f64>,
     /// Ids of existing runs the parameters were identified from (at most 100).
     #[schema(max_items = 100)]

@@ -463,6 +463,17 @@ async fn rig_parameters_are_held_to_the_ranges_every_stability_check_applies() {
     let stiff = json!({"kd_nm_per_rad": 2e4, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
     let (status, problem) = server.put_json(&client, "/api/v1/rigs/sim/parameters", stiff).await;
     assert_eq!((status, &problem["field"]), (StatusCode::UNPROCESSABLE_ENTITY, &json!("kd_nm_per_rad")), "{problem}");
+    // The smallest double is no rig's value either, in any field.
+    let base =
+        json!({"kd_nm_per_rad": 82.2, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4, "theta_per_dp_rad_per_pa": 2e-6});
+    for field in ["kd_nm_per_rad", "c_nm_s_per_rad", "kc_m3", "theta_per_dp_rad_per_pa"] {
+        let mut tiny = base.clone();
+        tiny[field] = json!(5e-324);
+        let (status, problem) = server.put_json(&client, "/api/v1/rigs/sim/parameters", tiny).await;
+        assert_eq!((status, &problem["field"]), (StatusCode::UNPROCESSABLE_ENTITY, &json!(field)), "{problem}");
+    }
+    let (status, saved) = server.put_json(&client, "/api/v1/rigs/sim/parameters", base).await;
+    assert_eq!(status, StatusCode::OK, "the report's values are accepted: {saved}");
     // What is saved, a stability check with it accepts.
     let fine = json!({"kd_nm_per_rad": 9e3, "c_nm_s_per_rad": 0.476, "kc_m3": 1.644e-4});
     let (status, saved) = server.put_json(&client, "/api/v1/rigs/sim/parameters", fine.clone()).await;

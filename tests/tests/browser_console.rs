@@ -1016,11 +1016,13 @@ async fn a_hardware_rig_is_zeroed_from_the_console() {
 async fn the_console_shows_a_hardware_rigs_estop_chain_and_valve_power() {
     let _turn = SERIAL.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let file = system_tests::virtual_rig_with_safety_lines(dir.path(), 4.0, 8.0);
+    // The chain opens 10 s after the core starts and closes at 20 s, in the core's time: the browser
+    // (the slow part to start on a busy machine) is ready before the server and its core start.
+    let Some(browser) = Browser::start().await else { return };
+    let file = system_tests::virtual_rig_with_safety_lines(dir.path(), 10.0, 20.0);
     let server = Server::start_with(&["--rig-file", file.to_str().expect("utf-8 path")]);
     let http = server.client();
     server.poll(&http, "/api/v1/rigs/virtual-rub-125", LONG, |rig| rig["estop_input"] == "closed").await;
-    let Some(browser) = Browser::start().await else { return };
     browser.sign_in(&server).await;
     browser.wait_for("#rig", SHORT).await;
     browser
