@@ -163,6 +163,7 @@ pub fn api() -> OpenApiRouter<AppState> {
         .routes(routes!(api::compare))
         .routes(routes!(auth::routes::get_lease, auth::routes::take_lease, auth::routes::release_lease))
         .routes(routes!(auth::routes::sign_in, auth::routes::who_am_i, auth::routes::sign_out))
+        .routes(routes!(auth::routes::set_password))
         .routes(routes!(auth::routes::list_users, auth::routes::add_user))
         .routes(routes!(auth::routes::change_user))
         .routes(routes!(auth::routes::list_tokens, auth::routes::create_token))
@@ -291,7 +292,8 @@ pub async fn run(
     // A fresh data folder: an admin, and a one-time sign-in link for them (as Jupyter prints its token).
     if let Some(url) = auth::bootstrap_admin(&accounts, &base).await? {
         print_line(&serde_json::json!({"sign_in_url": url, "user": "admin"}).to_string());
-        tracing::info!("first start: sign in as admin at {url} (one-time link, valid 24 h)");
+        // The code is a password: stdout only (journald keeps stderr, and logs are shared).
+        tracing::info!("first start: the one-time sign-in link for admin (valid 24 h) is on standard output");
     }
     tracing::info!("listening on {base}");
     let router = app(state.clone());

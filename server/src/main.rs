@@ -126,6 +126,15 @@ enum Command {
     /// `{"archive": PATH, "ok": BOOL, "problems": [...], "seconds": S}` (at most 100 problems);
     /// exit code 2 when the archive is damaged or missing.
     Check,
+    /// Prints a new one-time sign-in link for user NAME (valid 24 h, once), as
+    /// `{"sign_in_url": …, "code": …, "user": NAME, "expires_at": …}` on standard output only: for
+    /// a user who lost their password. Works beside a running server.
+    SignInLink {
+        name: String,
+        /// Where people reach the server (the link's start).
+        #[arg(long, default_value = "http://127.0.0.1:8080")]
+        base_url: url::Url,
+    },
     /// E-STOP a rig this server supervises by talking straight to its core over the local socket
     /// in the data folder (no HTTP, no archive): for the technician at the rig PC when the web
     /// side is unreachable. Prints `{"rig": …, "acknowledged": true, "latency_ms": …}`.
@@ -144,6 +153,9 @@ enum UserAction {
         #[arg(long, value_enum)]
         role: Role,
     },
+    /// Sets a user's password (prompted for, or one line from standard input) and ends the user's
+    /// sessions.
+    Passwd { name: String },
     /// Lists the users as JSON lines.
     List,
 }
@@ -205,6 +217,9 @@ fn main() -> ExitCode {
                 Some(Command::Backup { ref dest }) => backup(&cli.data_dir, dest).await,
                 Some(Command::Restore { ref src, force }) => restore(&cli.data_dir, src, force).await,
                 Some(Command::Check) => check(&cli.data_dir).await,
+                Some(Command::SignInLink { ref name, ref base_url }) => {
+                    sign_in_link(&cli.data_dir, name, base_url).await
+                }
                 Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
                 None => serve(cli).await,
             }
@@ -231,8 +246,8 @@ struct DataDirInUse {
 
 /// Takes the data folder's lock (`DATA_DIR/lock`, an exclusive advisory lock the kernel drops when
 /// the process ends, however it ends) and writes this process's pid into it for the next one to
-/// name. The command-line tools (`user`, `token`, `estop`, `backup`) work beside a running server
-/// and take no lock; `restore` takes it.
+/// name. The command-line tools (`user`, `token`, `sign-in-link`, `estop`, `backup`) work beside a
+/// running server and take no lock; `restore` takes it.
 fn lock_data_dir(dir: &std::path::Path) -> anyhow::Result<std::fs::File> {
     use std::io::{Read, Seek, Write};
     std::fs::create_dir_all(dir).with_context(|| format!("creating the data folder {}", dir.display()))?;
@@ -456,6 +471,13 @@ async fn user(data_dir: &std::path::Path, action: &UserAction) -> anyhow::Result
             print_line(&serde_json::to_string(&user)?);
             Ok(())
         }
+        UserAction::Passwd { name } => {
+            let password = read_password()?;
+            let set = accounts.set_password_of(name, &password).await;
+            let user = audited(&archive, "user_passwd", serde_json::json!({"name": name}), set).await?;
+            print_line(&serde_json::to_string(&user)?);
+            Ok(())
+        }
         UserAction::List => {
             for user in accounts.users().await? {
                 print_line(&serde_json::to_string(&user)?);
@@ -495,6 +517,21 @@ async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Resu
             Ok(())
         }
     }
+}
+
+/// `muscle-lab sign-in-link NAME`: the first start's kind of link, for any enabled user; the code
+/// goes to standard output only (never a log).
+async fn sign_in_link(data_dir: &std::path::Path, name: &str, base_url: &url::Url) -> anyhow::Result<()> {
+    let (archive, accounts) = open(data_dir).await?;
+    let ttl = time::Duration::hours(24);
+    let code = accounts.sign_in_code_for(name, ttl).await;
+    let code = audited(&archive, "sign_in_link", serde_json::json!({"name": name}), code).await?;
+    let url = format!("{}/sign-in?code={code}", base_url.as_str().trim_end_matches('/'));
+    let expires_at = muscle_lab::auth::timestamp(time::OffsetDateTime::now_utc() + ttl);
+    print_line(
+        &serde_json::json!({"sign_in_url": url, "code": code, "user": name, "expires_at": expires_at}).to_string(),
+    );
+    Ok(())
 }
 
 /// `muscle-lab backup DEST`: beside a running server, without its lock.

@@ -14,7 +14,7 @@ use serde::Deserialize;
 
 use crate::AppState;
 use crate::api::Path;
-use crate::auth::{Principal, Role, SESSION_USER_ID};
+use crate::auth::{Principal, Role, SESSION_BY_LINK, SESSION_USER_ID};
 use crate::error::ApiError;
 
 /// The navigation bar: (href, page key, label, admins only).
@@ -215,13 +215,9 @@ struct LoginQuery {
     next: Option<String>,
 }
 
-/// Where to go after signing in: a path on this server, else the console.
-fn local_path(next: Option<String>) -> String {
-    next.filter(|n| n.starts_with('/') && !n.starts_with("//") && !n.contains('\\')).unwrap_or_else(|| "/".into())
-}
-
 async fn login(Query(q): Query<LoginQuery>) -> Response {
-    render(LoginPage { nav: "", who: Who(None), next: local_path(q.next) })
+    // Where to go after signing in: a path on this server, else the console.
+    render(LoginPage { nav: "", who: Who(None), next: crate::auth::local_path(q.next.as_deref()) })
 }
 
 #[derive(Deserialize)]
@@ -267,7 +263,8 @@ async fn sign_in_link(
     };
     let signed_in = async {
         session.cycle_id().await?;
-        session.insert(SESSION_USER_ID, user.id).await
+        session.insert(SESSION_USER_ID, user.id).await?;
+        session.insert(SESSION_BY_LINK, true).await
     };
     if let Err(e) = signed_in.await {
         return ApiError::Internal(anyhow::anyhow!("session store: {e}")).into_response();

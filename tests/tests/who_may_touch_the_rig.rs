@@ -21,7 +21,10 @@ fn needed(method: &str, path: &str) -> Option<&'static str> {
             Some("admin")
         }
         ("PUT", "/api/v1/rigs/{rig}/parameters") => Some("admin"),
-        ("GET", _) | ("POST", "/api/v1/analysis") | ("DELETE", "/api/v1/session") => Some("viewer"),
+        ("GET", _)
+        | ("POST", "/api/v1/analysis")
+        | ("DELETE", "/api/v1/session")
+        | ("PUT", "/api/v1/session/password") => Some("viewer"),
         _ => Some("operator"),
     }
 }
@@ -557,9 +560,9 @@ fn with_a_certificate_it_serves_https_and_its_cookies_are_secure() {
     assert!(plain.map(|o| !String::from_utf8_lossy(&o.stdout).contains("\"rigs\"")).unwrap_or(true));
 }
 
-/// A password guesser is held to ten tries a minute for a user name: the eleventh is a 429 with
-/// Retry-After, even with the right password, before any password is checked; other users are not
-/// affected, and every attempt is in the audit log.
+/// A password guesser is held back per user name and address: after five wrong passwords the sixth
+/// try is a 429 with Retry-After, even with the right password, before any password is checked;
+/// other users are not affected, and every attempt is in the audit log.
 #[tokio::test]
 async fn password_guessing_is_throttled_per_user_name() {
     let server = Server::start();
@@ -571,13 +574,13 @@ async fn password_guessing_is_throttled_per_user_name() {
     }
     let guesser = reqwest::Client::new();
     let started = std::time::Instant::now();
-    for i in 0..10 {
+    for i in 0..5 {
         let (status, _) = server
             .post_json(&guesser, "/api/v1/session", json!({"user": "vera", "password": format!("guess {i}")}))
             .await;
         assert_eq!(status, StatusCode::UNAUTHORIZED, "guess {i}");
     }
-    eprintln!("FIGURE sign-in: 10 wrong passwords took {:.2} s", started.elapsed().as_secs_f64());
+    eprintln!("FIGURE sign-in: 5 wrong passwords took {:.2} s", started.elapsed().as_secs_f64());
     let response = guesser
         .post(server.url("/api/v1/session"))
         .json(&json!({"user": "vera", "password": "vera-secret-1"}))
@@ -586,9 +589,9 @@ async fn password_guessing_is_throttled_per_user_name() {
         .expect("an answer");
     assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
     let retry: u64 = response.headers()["retry-after"].to_str().ok().and_then(|r| r.parse().ok()).expect("Retry-After");
-    assert!((1..=7).contains(&retry), "a token every 6 s: {retry}");
+    assert_eq!(retry, 1, "the back-off starts at 1 s");
     let body: Value = response.json().await.expect("a problem");
-    assert!(body["detail"].as_str().unwrap_or("").contains("too many sign-in attempts for \"vera\""), "{body}");
+    assert!(body["detail"].as_str().unwrap_or("").contains("too many failed sign-ins for \"vera\""), "{body}");
     let (status, me) = server
         .post_json(&reqwest::Client::new(), "/api/v1/session", json!({"user": "walt", "password": "walt-secret-1"}))
         .await;
@@ -596,6 +599,6 @@ async fn password_guessing_is_throttled_per_user_name() {
     let audit = server.get_json(&admin, "/api/v1/audit?actor=vera&limit=100").await;
     let statuses: Vec<i64> =
         audit["entries"].as_array().into_iter().flatten().filter_map(|e| e["status"].as_i64()).collect();
-    assert_eq!(statuses.iter().filter(|s| **s == 401).count(), 10, "{audit}");
+    assert_eq!(statuses.iter().filter(|s| **s == 401).count(), 5, "{audit}");
     assert_eq!(statuses.iter().filter(|s| **s == 429).count(), 1, "{audit}");
 }

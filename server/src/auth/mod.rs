@@ -23,6 +23,9 @@ use crate::error::ApiError;
 
 /// The session key holding the signed-in user's id.
 pub const SESSION_USER_ID: &str = "user_id";
+/// The session key saying the session was signed in by a one-time link (its user may then set a
+/// password without the current one: the way back for a user who lost theirs).
+pub const SESSION_BY_LINK: &str = "by_link";
 
 /// What a user or token may do; each role may do everything the ones before it may.
 #[derive(
@@ -115,6 +118,8 @@ pub enum AccountError {
     BadTokenName,
     #[error("expires_days must be 1..=3650")]
     BadExpiry,
+    #[error("user {0:?} is disabled")]
+    Disabled(String),
     #[error("the last admin cannot be demoted or disabled")]
     LastAdmin,
     #[error("hashing the password failed: {0}")]
@@ -128,7 +133,7 @@ impl From<AccountError> for ApiError {
         match e {
             AccountError::Db(e) => ApiError::from(e),
             AccountError::Hash(e) => ApiError::Internal(anyhow::anyhow!("hashing a password: {e}")),
-            AccountError::Exists(_) | AccountError::LastAdmin => {
+            AccountError::Exists(_) | AccountError::LastAdmin | AccountError::Disabled(_) => {
                 ApiError::Conflict { detail: e.to_string(), running_run: None }
             }
             AccountError::NoSuchUser(name) => ApiError::invalid(format!("no user named {name:?}"), Some("user".into())),
@@ -285,8 +290,9 @@ impl Accounts {
         Ok(row.as_ref().map(user_from))
     }
 
-    /// Changes a user's role, password or disabled flag; the last enabled admin stays one.
-    pub async fn change_user(&self, name: &str, change: &UserChange) -> Result<User, AccountError> {
+    /// Changes a user's role, password or disabled flag; the last enabled admin stays one. A new
+    /// password or a disable ends the user's sessions, but for the session `keep` (the caller's).
+    pub async fn change_user(&self, name: &str, change: &UserChange, keep: Option<&str>) -> Result<User, AccountError> {
         let user = self.user_by_name(name).await?.ok_or_else(|| AccountError::NoSuchUser(name.to_string()))?;
         let demoted = change.role.is_some_and(|r| r != Role::Admin) || change.disabled == Some(true);
         if user.role == Role::Admin && !user.disabled && demoted {
@@ -312,7 +318,53 @@ impl Accounts {
         .bind(user.id)
         .fetch_one(&self.pool)
         .await?;
+        if change.password.is_some() || change.disabled == Some(true) {
+            self.end_sessions(user.id, keep).await?;
+        }
         Ok(user_from(&row))
+    }
+
+    /// Sets user `user_id`'s password and ends their sessions but `keep` (the one that set it).
+    pub async fn set_password(&self, user_id: i64, password: &str, keep: Option<&str>) -> Result<User, AccountError> {
+        let hash = spawn_hash(password.to_string()).await?;
+        let row = sqlx::query("UPDATE users SET password_hash = ? WHERE id = ? RETURNING *")
+            .bind(hash)
+            .bind(user_id)
+            .fetch_optional(&self.pool)
+            .await?;
+        let user = row.as_ref().map(user_from).ok_or_else(|| AccountError::NoSuchUser(format!("#{user_id}")))?;
+        self.end_sessions(user_id, keep).await?;
+        Ok(user)
+    }
+
+    /// Sets `name`'s password and ends every session of theirs (`muscle-lab user passwd`).
+    pub async fn set_password_of(&self, name: &str, password: &str) -> Result<User, AccountError> {
+        let user = self.user_by_name(name).await?.ok_or_else(|| AccountError::NoSuchUser(name.to_string()))?;
+        self.set_password(user.id, password, None).await
+    }
+
+    /// Deletes every stored session signed in as `user_id` but the one whose id is `keep`; how
+    /// many. The store (tower-sessions' SQLite store) keeps each session as a MessagePack record,
+    /// read here; a record that does not decode is left to expire.
+    pub async fn end_sessions(&self, user_id: i64, keep: Option<&str>) -> sqlx::Result<u64> {
+        let rows = sqlx::query("SELECT id, data FROM tower_sessions").fetch_all(&self.pool).await?;
+        let mut ended = 0;
+        for row in rows {
+            let id: String = row.get("id");
+            if keep == Some(id.as_str()) {
+                continue;
+            }
+            let data: Vec<u8> = row.get("data");
+            let Ok(record) = rmp_serde::from_slice::<tower_sessions::session::Record>(&data) else { continue };
+            if record.data.get(SESSION_USER_ID).and_then(serde_json::Value::as_i64) == Some(user_id) {
+                ended += sqlx::query("DELETE FROM tower_sessions WHERE id = ?")
+                    .bind(&id)
+                    .execute(&self.pool)
+                    .await?
+                    .rows_affected();
+            }
+        }
+        Ok(ended)
     }
 
     /// The user if `password` is theirs (and they are not disabled). Takes as long for a name that
@@ -444,6 +496,15 @@ impl Accounts {
         Ok(code)
     }
 
+    /// A one-time sign-in code for the enabled user `name` (`muscle-lab sign-in-link`).
+    pub async fn sign_in_code_for(&self, name: &str, ttl: time::Duration) -> Result<String, AccountError> {
+        match self.user_by_name(name).await? {
+            Some(user) if user.disabled => Err(AccountError::Disabled(name.to_string())),
+            Some(user) => self.create_sign_in_code(user.id, ttl).await,
+            None => Err(AccountError::NoSuchUser(name.to_string())),
+        }
+    }
+
     /// Uses up a sign-in code: the user it signs in, if it is valid, unused and unexpired.
     pub async fn redeem_sign_in_code(&self, code: &str) -> sqlx::Result<Option<User>> {
         let now = now_ts();
@@ -460,6 +521,28 @@ impl Accounts {
             Some(row) => Ok(self.user_by_id(row.get(0)).await?.filter(|u| !u.disabled)),
             None => Ok(None),
         }
+    }
+}
+
+/// Where a browser may be sent after signing in (`/login?next=…`): a path on this server, else `/`.
+/// `next` is parsed as a URL against this server's base (the `url` crate, which removes tabs and
+/// newlines and reads a backslash as `/`, as browsers do), and accepted only if it stays on the same origin
+/// and its path starts with one `/`; any control character or backslash refuses it outright. The
+/// answer is the parsed path, query and fragment, so what a browser is sent to is what was checked.
+pub fn local_path(next: Option<&str>) -> String {
+    const HOME: &str = "/";
+    let Some(next) = next else { return HOME.into() };
+    let plain = next.len() <= 2048 && !next.chars().any(|c| c.is_control() || c == '\\');
+    let one_slash = next.starts_with('/') && !next.starts_with("//");
+    if !plain || !one_slash {
+        return HOME.into();
+    }
+    let Ok(base) = url::Url::parse("http://this-server.invalid/") else { return HOME.into() };
+    match base.join(next) {
+        Ok(url) if url.origin() == base.origin() && url.path().starts_with('/') && !url.path().starts_with("//") => {
+            url[url::Position::BeforePath..].to_string()
+        }
+        _ => HOME.into(),
     }
 }
 
@@ -567,6 +650,31 @@ mod tests {
         let b = a + time::Duration::seconds(7);
         assert_eq!(timestamp(a), "2026-12-16T09:05:03Z");
         assert!(timestamp(a) < timestamp(b));
+    }
+
+    #[test]
+    fn only_same_origin_paths_are_where_a_sign_in_leads() {
+        for evil in [
+            "/\t/evil.example/x",
+            "/\n/evil.example/x",
+            "/\r/evil.example",
+            "/\\evil.example",
+            "\\\\evil.example",
+            "//evil.example",
+            "///evil.example",
+            "https://evil.example/",
+            "http:evil.example",
+            "javascript:alert(1)",
+            "evil.example",
+            " /x",
+            "",
+        ] {
+            assert_eq!(local_path(Some(evil)), "/", "{evil:?}");
+        }
+        assert_eq!(local_path(None), "/");
+        assert_eq!(local_path(Some("/runs?x=1#top")), "/runs?x=1#top");
+        assert_eq!(local_path(Some("/runs/../admin")), "/admin");
+        assert_eq!(local_path(Some("/%2F%2Fevil.example")), "/%2F%2Fevil.example");
     }
 
     #[test]

@@ -53,6 +53,7 @@ pub const RULES: &[Rule] = &[
     rule("POST", "/api/v1/session", Need::Public, Some("sign_in")),
     rule("GET", "/api/v1/session", VIEWER, None),
     rule("DELETE", "/api/v1/session", VIEWER, Some("sign_out")),
+    rule("PUT", "/api/v1/session/password", VIEWER, Some("password_set")),
     rule("GET", "/api/v1/rigs", VIEWER, None),
     rule("GET", "/api/v1/rigs/{rig}", VIEWER, None),
     rule("GET", "/api/v1/rigs/{rig}/live", VIEWER, None),

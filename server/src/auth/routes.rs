@@ -12,7 +12,7 @@ use tower_sessions::Session;
 use super::audit::{self, Filter, Record};
 use super::guard::{AuditNote, Remote};
 use super::lease::{LeaseKind, LeaseView};
-use super::{Principal, Role, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
+use super::{Principal, Role, SESSION_BY_LINK, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
 use crate::AppState;
 use crate::api::{Body, Path, Query};
 use crate::error::{ApiError, ApiResult};
@@ -64,6 +64,10 @@ fn with_note(response: impl IntoResponse, note: AuditNote) -> Response {
 pub struct SignIn {
     pub user: String,
     pub password: String,
+    /// Where the console was sent from (`/login?next=…`); the answer's `next` is it if it is a path
+    /// on this server, else `/`.
+    #[serde(default)]
+    pub next: Option<String>,
 }
 
 /// Who is signed in (or which token is used).
@@ -72,6 +76,28 @@ pub struct Me {
     pub name: String,
     pub role: Role,
     pub via: Via,
+    /// Whether the user has a password (one signed in by a one-time link has none until they set
+    /// it, `PUT /session/password`); null for a token that acts as no user.
+    pub password_set: Option<bool>,
+    /// This session was signed in by a one-time link: its user may set a password without the
+    /// current one (until they do).
+    pub by_link: bool,
+}
+
+/// A sign-in's answer: who, and where the browser goes next.
+#[derive(Serialize, utoipa::ToSchema)]
+pub struct SignedIn {
+    #[serde(flatten)]
+    pub me: Me,
+    /// A path on this server (the request's `next` if it was one, else `/`), never another site.
+    pub next: String,
+}
+
+/// The user a request's session is signed in as, if any (and not disabled).
+async fn session_user(state: &AppState, session: &Session) -> Result<Option<User>, ApiError> {
+    let id: Option<i64> = session.get(SESSION_USER_ID).await.map_err(session_error)?;
+    let Some(id) = id else { return Ok(None) };
+    Ok(state.accounts.user_by_id(id).await?.filter(|u| !u.disabled))
 }
 
 #[utoipa::path(
@@ -80,12 +106,12 @@ pub struct Me {
     tag = "accounts",
     request_body(content = SignIn, content_type = "application/json"),
     responses(
-        (status = 200, description = "Signed in: the session cookie is set (HttpOnly, SameSite=Strict)", body = Me),
+        (status = 200, description = "Signed in: the session cookie is set (HttpOnly, SameSite=Strict)", body = SignedIn),
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 401, description = "Wrong user name or password", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "Too many attempts a minute for this user name (10) or from this address (30); Retry-After says when to try again", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 429, description = "This address failed for this user name 5 times or more and must wait (1 s, doubling per failure, at most 15 min), or the name had 300 failures this hour, or the address 30 this minute; Retry-After says when to try again", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn sign_in(
@@ -96,18 +122,25 @@ pub async fn sign_in(
 ) -> Response {
     let note = AuditNote { actor: Some(body.user.clone()), ..AuditNote::default() };
     let result = async {
-        // Before any password is checked: a guesser is held to a few tries a minute.
-        state.sign_ins.attempt(&body.user, address.as_deref())?;
+        // A client signed in as this user already is not held back by guessers elsewhere.
+        let current = session_user(&state, &session).await?;
+        let signed_in_as_user = current.is_some_and(|u| u.name == body.user);
+        // Before any password is checked: a guesser is made to wait, the owner elsewhere is not.
+        let attempt = state.sign_ins.attempt(&body.user, address.as_deref(), signed_in_as_user)?;
         // No user has a longer name (1 to 64 characters): no account to look up or hash to check.
         if body.user.chars().count() > 64 {
             return Err(ApiError::Unauthorized("wrong user name or password".into()));
         }
         let user = state.accounts.check_password(&body.user, &body.password).await?;
         let user = user.ok_or_else(|| ApiError::Unauthorized("wrong user name or password".into()))?;
+        attempt.succeeded();
         // A new session id on every sign-in (no fixation).
         session.cycle_id().await.map_err(session_error)?;
         session.insert(SESSION_USER_ID, user.id).await.map_err(session_error)?;
-        Ok::<_, ApiError>(Json(Me { name: user.name, role: user.role, via: Via::Session }))
+        session.remove::<bool>(SESSION_BY_LINK).await.map_err(session_error)?;
+        let password_set = Some(user.has_password);
+        let me = Me { name: user.name, role: user.role, via: Via::Session, password_set, by_link: false };
+        Ok::<_, ApiError>(Json(SignedIn { me, next: super::local_path(body.next.as_deref()) }))
     }
     .await;
     with_note(result, note)
@@ -119,8 +152,78 @@ pub async fn sign_in(
     tag = "accounts",
     responses((status = 200, description = "Who this request acts as", body = Me))
 )]
-pub async fn who_am_i(Caller(caller): Caller) -> Json<Me> {
-    Json(Me { name: caller.name, role: caller.role, via: caller.via })
+pub async fn who_am_i(
+    State(state): State<AppState>,
+    Sessions(session): Sessions,
+    Caller(caller): Caller,
+) -> ApiResult<Json<Me>> {
+    // A token made on the command line acts as `token:NAME`, which no user is called.
+    let password_set = state.accounts.user_by_name(&caller.name).await?.map(|u| u.has_password);
+    let by_link = caller.via == Via::Session && by_link(&session).await?;
+    Ok(Json(Me { name: caller.name, role: caller.role, via: caller.via, password_set, by_link }))
+}
+
+async fn by_link(session: &Session) -> Result<bool, ApiError> {
+    Ok(session.get::<bool>(SESSION_BY_LINK).await.map_err(session_error)?.unwrap_or(false))
+}
+
+/// `PUT /session/password`: the signed-in user's new password.
+#[derive(Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PasswordChange {
+    /// At least 8 characters.
+    #[schema(min_length = 8)]
+    pub password: String,
+    /// The password now, when the user has one (not needed in a session signed in by a one-time
+    /// link, the way back for a user who lost theirs).
+    #[serde(default)]
+    pub current_password: Option<String>,
+}
+
+#[utoipa::path(
+    put,
+    path = "/session/password",
+    tag = "accounts",
+    request_body(content = PasswordChange, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The password is set; every other session of the user has ended", body = Me),
+        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "Not a signed-in session (a token cannot set a password), or a wrong current_password", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A short password, or current_password missing for a user who has one (in a session not signed in by a one-time link)", body = crate::openapi::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn set_password(
+    State(state): State<AppState>,
+    Sessions(session): Sessions,
+    Caller(caller): Caller,
+    Body(body): Body<PasswordChange>,
+) -> ApiResult<Json<Me>> {
+    let user = match caller.via {
+        Via::Session => session_user(&state, &session).await?,
+        Via::Token => None,
+    };
+    let Some(user) = user else {
+        return Err(ApiError::Forbidden("a password is set from a signed-in session, not with a token".into()));
+    };
+    if user.has_password && !by_link(&session).await? {
+        let Some(current) = &body.current_password else {
+            return Err(ApiError::invalid(
+                "current_password is needed to change a password",
+                Some("current_password".into()),
+            ));
+        };
+        if state.accounts.check_password(&user.name, current).await?.is_none() {
+            return Err(ApiError::Forbidden("current_password is not this user's password".into()));
+        }
+    }
+    let keep = session.id().map(|id| id.to_string());
+    let user = state.accounts.set_password(user.id, &body.password, keep.as_deref()).await?;
+    // The link's licence is used up: a further change needs the password just set.
+    session.remove::<bool>(SESSION_BY_LINK).await.map_err(session_error)?;
+    let password_set = Some(user.has_password);
+    Ok(Json(Me { name: user.name, role: user.role, via: Via::Session, password_set, by_link: false }))
 }
 
 #[utoipa::path(
@@ -191,7 +294,7 @@ pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) 
     params(("name" = String, Path, description = "User name")),
     request_body(content = UserChange, content_type = "application/json"),
     responses(
-        (status = 200, description = "The changed user", body = User),
+        (status = 200, description = "The changed user; a new password or a disable ends the user's sessions (but the caller's own)", body = User),
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such user", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The last admin cannot be demoted or disabled", body = crate::openapi::Problem, content_type = "application/problem+json"),
@@ -202,10 +305,13 @@ pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) 
 )]
 pub async fn change_user(
     State(state): State<AppState>,
+    Sessions(session): Sessions,
     Path(name): Path<String>,
     Body(change): Body<UserChange>,
 ) -> ApiResult<Json<User>> {
-    state.accounts.change_user(&name, &change).await.map(Json).map_err(|e| match e {
+    // An admin who changes their own password stays signed in here; their other sessions end.
+    let keep = session.id().map(|id| id.to_string());
+    state.accounts.change_user(&name, &change, keep.as_deref()).await.map(Json).map_err(|e| match e {
         super::AccountError::NoSuchUser(name) => ApiError::NotFound(format!("no user named {name:?}")),
         e => e.into(),
     })
