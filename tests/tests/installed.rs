@@ -222,6 +222,8 @@ fn the_service_unit_and_the_containerfile_start_the_server_with_flags_it_has() {
         "LimitRTPRIO=",
         "LimitMEMLOCK=",
         "Restart=on-failure",
+        // The first start's one-time sign-in link (stdout) stays out of the journal.
+        "StandardOutput=null",
         "--data-dir /var/lib/muscle-lab",
     ] {
         assert!(unit.contains(setting), "the unit lacks {setting}");
