@@ -148,24 +148,47 @@ impl Default for SignInThrottle {
     }
 }
 
-/// An attempt let through, counted as a failure until [`Attempt::succeeded`] says otherwise.
+/// An attempt let through, counted as a failure until [`Attempt::succeeded`] says otherwise; a
+/// failed one, dropped, starts its pair's back-off from the moment it is answered (a slow password
+/// check does not eat into the wait).
 #[must_use]
 pub struct Attempt<'a> {
     throttle: &'a SignInThrottle,
     pair: Key,
     name: Key,
     address: Option<Key>,
+    /// When it was let through, on the throttle's clock, and on the process's.
+    admitted: Instant,
+    admitted_real: Instant,
+    succeeded: bool,
 }
 
 impl Attempt<'_> {
     /// The password was right: this pair's failures are forgotten, and this attempt is not counted
     /// against the name or the address.
-    pub fn succeeded(self) {
+    pub fn succeeded(mut self) {
+        self.succeeded = true;
         let mut tables = self.throttle.lock();
         tables.pairs.remove(&self.pair);
         tables.names.forgive(&self.name);
         if let Some(address) = &self.address {
             tables.addresses.forgive(address);
+        }
+    }
+}
+
+impl Drop for Attempt<'_> {
+    fn drop(&mut self) {
+        if self.succeeded {
+            return;
+        }
+        let answered = self.admitted + self.admitted_real.elapsed();
+        let mut tables = self.throttle.lock();
+        if let Some(backoff) = tables.pairs.get_mut(&self.pair) {
+            backoff.last = backoff.last.max(answered);
+            if let Some(wait) = backoff_after(backoff.failures) {
+                backoff.until = backoff.until.max(Some(answered + wait));
+            }
         }
     }
 }
@@ -238,7 +261,9 @@ impl SignInThrottle {
         if let Some(key) = address_key {
             tables.addresses.fail(key, now);
         }
-        Ok(Attempt { throttle: self, pair, name, address: address_key })
+        drop(tables);
+        let admitted_real = Instant::now();
+        Ok(Attempt { throttle: self, pair, name, address: address_key, admitted: now, admitted_real, succeeded: false })
     }
 
     #[cfg(test)]
@@ -268,11 +293,15 @@ mod tests {
         }
         // The fifth failure starts the back-off: 1 s, then 2, 4, ... up to 15 min.
         let _ = throttle.attempt_at("alice", Some("10.0.0.1"), false, now).expect("free");
-        let mut expected = 1;
+        let mut expected: u64 = 1;
         for _ in 0..20 {
             let refused = throttle.attempt_at("alice", Some("10.0.0.1"), false, now).err().expect("waits");
-            assert_eq!(retry_after(&refused), expected.min(900));
-            now += Duration::from_secs(expected.min(900));
+            // Counted from the answer, a few microseconds after `now` here: rounded up, a second more.
+            let retry = retry_after(&refused);
+            assert!((expected.min(900)..=expected.min(900) + 1).contains(&retry), "{retry} after {expected}");
+            let early = now + Duration::from_secs(expected.min(900)) - Duration::from_millis(1);
+            assert!(throttle.attempt_at("alice", Some("10.0.0.1"), false, early).is_err(), "not before");
+            now += Duration::from_secs(retry);
             let _ = throttle.attempt_at("alice", Some("10.0.0.1"), false, now).expect("after the wait");
             expected *= 2;
         }
