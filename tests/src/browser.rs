@@ -33,6 +33,9 @@ pub struct Browser {
     _scratch: tempfile::TempDir,
 }
 
+/// The password [`Browser::sign_in`] gives the first admin.
+pub const ADMIN_PASSWORD: &str = "browser-admin-1";
+
 impl Browser {
     /// Starts chromedriver on a free port and opens a session in a fresh headless Chromium.
     ///
@@ -108,12 +111,19 @@ impl Browser {
     }
 
     /// The underlying WebDriver client, for whatever the helpers here do not cover.
-    /// Signs in as the server's first admin with the one-time link it printed, as a technician
-    /// does on a fresh install; the session cookie then carries every page.
+    /// Signs in as the server's first admin with the one-time link it printed, and sets the password
+    /// ([`ADMIN_PASSWORD`]) the console then asks for, as a technician does on a fresh install; the
+    /// session cookie then carries every page.
     pub async fn sign_in(&self, server: &crate::Server) {
         self.goto(&server.sign_in_url()).await;
         let signed_in = "location.pathname === '/' && !!document.querySelector('#who')";
         self.wait_until("signed in by the one-time link", signed_in, Duration::from_secs(10)).await;
+        self.wait_for("#set-password", Duration::from_secs(10)).await;
+        self.fill("#set-password-new", ADMIN_PASSWORD).await;
+        self.fill("#set-password-again", ADMIN_PASSWORD).await;
+        self.click("#set-password-submit").await;
+        let set = "!document.querySelector('#set-password')";
+        self.wait_until("the password the console asked for is set", set, Duration::from_secs(10)).await;
     }
 
     pub fn client(&self) -> &Client {

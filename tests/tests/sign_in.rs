@@ -341,7 +341,7 @@ async fn in_a_browser_the_console_asks_for_a_password_and_next_stays_on_this_ser
     let server = Server::start();
     let Some(browser) = system_tests::browser::Browser::start().await else { return };
     let short = Duration::from_secs(10);
-    browser.sign_in(&server).await;
+    browser.goto(&server.sign_in_url()).await;
     browser.wait_for("#set-password", short).await;
     browser.fill("#set-password-new", "console-secret-1").await;
     browser.fill("#set-password-again", "console-secret-2").await;
