@@ -365,6 +365,29 @@ async fn next_step(state: &AppState, rig: &str) -> sqlx::Result<Step> {
     Ok(Step::Wait)
 }
 
+/// An item whose owner may no longer launch: it fails, the queue pauses saying why, and the audit
+/// log records the refusal (as the server's own act).
+async fn refuse_lapsed(state: &AppState, rig: &str, item: &Item, why: &str) -> sqlx::Result<()> {
+    let queues = &state.queues;
+    queues.set_running(rig, None);
+    let reason = format!("item {}: not launched: its owner may no longer launch ({why})", item.id);
+    queues.finish(item.id, "failed", Some(&reason)).await?;
+    let entry = crate::auth::audit::Entry {
+        actor: Some(item.owner.clone()),
+        role: Some(item.owner_role.clone()),
+        via: "server".into(),
+        action: "queue_launch".into(),
+        rig: Some(rig.to_string()),
+        status: 403,
+        message: Some(reason.clone()),
+        ..Default::default()
+    };
+    if let Err(e) = crate::auth::audit::record(&state.archive.pool, &entry).await {
+        crate::coalesce::error("audit", || format!("recording a refused queue launch: {e}"));
+    }
+    queues.pause(state, rig, &format!("{reason}: check the queue, then resume")).await
+}
+
 /// Why a run should pause an unattended queue, if it should.
 fn trouble(run: &crate::archive::RunRecord) -> Option<String> {
     if run.status != RunStatus::Completed {
@@ -406,11 +429,18 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
     let queues = &state.queues;
     queues.set_item_status(item.id, "running").await?;
     queues.set_running(rig, Some(item.id));
-    let owner = Principal {
-        name: item.owner.clone(),
-        role: Role::parse(&item.owner_role).unwrap_or(Role::Operator),
-        via: Via::Token,
+    // The owner's authority now, not when the item was queued: a disabled, demoted or revoked
+    // owner's items do not run.
+    let queued_role = Role::parse(&item.owner_role).unwrap_or(Role::Operator);
+    let role = match state.accounts.authority_now(&item.owner, queued_role).await? {
+        Ok(role) if role >= Role::Operator => role,
+        Ok(role) => {
+            let why = format!("{} is now a {}, who may not launch", item.owner, role.as_str());
+            return refuse_lapsed(state, rig, &item, &why).await;
+        }
+        Err(why) => return refuse_lapsed(state, rig, &item, &why).await,
     };
+    let owner = Principal { name: item.owner.clone(), role, via: Via::Token };
     let launched = crate::api::launch_realtime(state, rig, experiment, &owner, Some(item.id), item.batch_id).await;
     let run_id = match launched {
         Ok(run_id) => run_id,

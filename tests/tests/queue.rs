@@ -303,3 +303,64 @@ async fn a_realtime_batch_whose_item_is_removed_ends_incomplete() {
     let listed = server.get_json(&client, "/api/v1/batches").await;
     assert_eq!(listed["batches"][0]["status"], "incomplete", "{listed}");
 }
+
+/// Authority is checked when a queued item acts, not when it was queued: the items of a user
+/// disabled since, or of a token revoked since, never run. Each fails saying why, the queue pauses
+/// saying why, the audit log records the refusal, and no run is launched as them.
+#[tokio::test]
+async fn a_queued_item_whose_owner_was_disabled_or_revoked_since_never_runs() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let (status, body) = server.post_json(&admin, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert!(status.is_success(), "{body}");
+    let (status, body) = server
+        .post_json(
+            &admin,
+            "/api/v1/users",
+            json!({"name": "carl", "role": "operator", "password": "carl's long passphrase"}),
+        )
+        .await;
+    assert!(status.is_success(), "{body}");
+    let token = |name: &str, user: Option<&str>| {
+        let body = match user {
+            Some(user) => json!({"name": name, "role": "operator", "user": user}),
+            None => json!({"name": name, "role": "operator"}),
+        };
+        let (admin, server) = (&admin, &server);
+        async move {
+            let (status, created) = server.post_json(admin, "/api/v1/tokens", body).await;
+            assert!(status.is_success(), "{created}");
+            (created["id"].as_i64().unwrap(), system_tests::client_with_token(created["token"].as_str().unwrap()))
+        }
+    };
+    let (_, carl) = token("carl-script", Some("carl")).await;
+    let (night_id, night) = token("night-script", None).await;
+    for client in [&carl, &night] {
+        let (status, created) =
+            server.post_json(client, "/api/v1/rigs/sim/queue", json!({"experiment": step(5.0)})).await;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+    }
+    // Then carl is disabled and the script's token revoked, and the queue resumed.
+    let response = admin.patch(server.url("/api/v1/users/carl")).json(&json!({"disabled": true})).send().await.unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    let response = admin.delete(server.url(&format!("/api/v1/tokens/{night_id}"))).send().await.unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    for (owner, why) in [("carl", "is disabled"), ("token:night-script", "was revoked")] {
+        let (status, body) = server.post_json(&admin, "/api/v1/rigs/sim/queue/resume", json!({})).await;
+        assert!(status.is_success(), "{body}");
+        let paused = server
+            .poll(&admin, "/api/v1/rigs/sim/queue", Duration::from_secs(20), |q| {
+                q["state"] == "paused"
+                    && q["items"].as_array().unwrap().iter().any(|i| i["owner"] == owner && i["status"] == "failed")
+            })
+            .await;
+        let reason = paused["paused_reason"].as_str().unwrap_or_default();
+        assert!(reason.contains(why), "the queue says why: {paused}");
+    }
+    let runs = server.get_json(&admin, "/api/v1/runs").await;
+    assert_eq!(runs["total"], 0, "nothing was launched as them: {runs}");
+    let audit = server.get_json(&admin, "/api/v1/audit?action=queue_launch").await;
+    let refused: Vec<_> = audit["entries"].as_array().unwrap().iter().filter(|e| e["outcome"] == "refused").collect();
+    assert_eq!(refused.len(), 2, "{audit}");
+}

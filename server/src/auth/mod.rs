@@ -8,6 +8,7 @@
 //! (one operator per rig) and `routes` (sessions, users, tokens, audit, leases).
 
 pub mod audit;
+pub mod authority;
 pub mod guard;
 pub mod lease;
 pub mod policy;
