@@ -1029,6 +1029,8 @@ pub async fn live(
     State(state): State<AppState>,
     Path(name): Path<String>,
     Query(q): Query<LiveQuery>,
+    headers: axum::http::HeaderMap,
+    session: Option<axum::Extension<tower_sessions::Session>>,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     let rig = rig(&state, &name)?;
@@ -1043,7 +1045,8 @@ pub async fn live(
         detail: format!("{}: this route is the rig's live WebSocket (see PROTOCOL.md)", e.body_text()),
     })?;
     let ws = ws.max_message_size(live::CONTROL_MESSAGE_BYTES).max_frame_size(live::CONTROL_MESSAGE_BYTES);
-    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat)))
+    let credentials = crate::auth::guard::Credentials::new(&state, headers, session.map(|s| s.0));
+    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat, credentials)))
 }
 
 #[utoipa::path(

@@ -67,6 +67,9 @@ pub struct AppState {
     /// The read-only rescue server (`--read-only`): the access guard refuses every request that
     /// would write (503), writes no audit row, and sessions live in memory.
     pub read_only: bool,
+    /// Bumped whenever a user, a token or a session changes through the API: every open socket then
+    /// checks its sign-in again and closes if it no longer holds (`auth::guard::Credentials`).
+    pub authority: Arc<tokio::sync::watch::Sender<u64>>,
 }
 
 impl AppState {
@@ -91,6 +94,7 @@ impl AppState {
             sign_ins: Arc::default(),
             unauthenticated: Arc::default(),
             read_only: false,
+            authority: Arc::new(tokio::sync::watch::channel(0).0),
         }
     }
 }

@@ -106,8 +106,15 @@ impl Fanout {
 }
 
 /// Serves one client until it leaves.
-pub async fn stream(socket: WebSocket, rig: Arc<RigHandle>, fps: f64, seat: Seat) {
+pub async fn stream(
+    socket: WebSocket,
+    rig: Arc<RigHandle>,
+    fps: f64,
+    seat: Seat,
+    credentials: crate::auth::guard::Credentials,
+) {
     let _seat = seat;
+    let mut changes = credentials.changes();
     let (mut sink, mut incoming) = socket.split();
     let mut frames = rig.fanout.subscribe(&rig, fps);
     let hello = json!({"type": "status", "rig": rig.describe().await});
@@ -144,6 +151,17 @@ pub async fn stream(socket: WebSocket, rig: Arc<RigHandle>, fps: f64, seat: Seat
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 _ => {}
             },
+            // A revoked token, a disabled or demoted user, an ended session: the stream ends.
+            Ok(()) = changes.changed() => {
+                if !credentials.still_gives(crate::auth::Role::Viewer).await {
+                    let close = axum::extract::ws::CloseFrame {
+                        code: axum::extract::ws::close_code::POLICY,
+                        reason: "your sign-in was revoked".into(),
+                    };
+                    let _ = sink.send(Message::Close(Some(close))).await;
+                    break;
+                }
+            }
         }
     }
 }

@@ -602,3 +602,54 @@ async fn password_guessing_is_throttled_per_user_name() {
     assert_eq!(statuses.iter().filter(|s| **s == 401).count(), 5, "{audit}");
     assert_eq!(statuses.iter().filter(|s| **s == 429).count(), 1, "{audit}");
 }
+
+/// Revocation reaches open sockets: a live stream opened with a token closes within a second of
+/// the token's revocation, and one opened with a user's token within a second of the user's
+/// disable, with a close frame that says why.
+#[tokio::test]
+async fn revoking_a_token_or_disabling_its_user_closes_their_live_streams_within_a_second() {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::Message;
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let (status, body) = server
+        .post_json(&admin, "/api/v1/users", json!({"name": "wendy", "role": "viewer", "password": "correct horse"}))
+        .await;
+    assert!(status.is_success(), "{body}");
+    for (name, user, revoke) in [("kiosk", None, true), ("wendy-wall", Some("wendy"), false)] {
+        let mut body = json!({"name": name, "role": "viewer"});
+        if let Some(user) = user {
+            body["user"] = json!(user);
+        }
+        let (status, created) = server.post_json(&admin, "/api/v1/tokens", body).await;
+        assert!(status.is_success(), "{created}");
+        let mut request = server.ws_request("/api/v1/rigs/sim/live?fps=5");
+        let bearer = format!("Bearer {}", created["token"].as_str().unwrap()).parse().unwrap();
+        request.headers_mut().insert("authorization", bearer);
+        let (mut socket, _) = tokio_tungstenite::connect_async(request).await.expect("a live stream");
+        let first = socket.next().await.expect("a frame").expect("a frame");
+        assert!(matches!(first, Message::Text(_)), "{first:?}");
+        let response = if revoke {
+            admin.delete(server.url(&format!("/api/v1/tokens/{}", created["id"]))).send().await.unwrap()
+        } else {
+            admin.patch(server.url("/api/v1/users/wendy")).json(&json!({"disabled": true})).send().await.unwrap()
+        };
+        assert_eq!(response.status(), StatusCode::OK);
+        let changed = std::time::Instant::now();
+        let closed = tokio::time::timeout(Duration::from_secs(5), async {
+            while let Some(Ok(message)) = socket.next().await {
+                if let Message::Close(frame) = message {
+                    return frame.map(|f| f.reason.to_string());
+                }
+            }
+            None
+        })
+        .await
+        .expect("the stream ends");
+        let after = changed.elapsed();
+        assert!(closed.as_deref().is_some_and(|r| r.contains("revoked")), "{name}: {closed:?}");
+        assert!(after < Duration::from_secs(1), "{name}: closed {after:?} after the change");
+        eprintln!("FIGURE live stream of {name} closed {:.0} ms after the change", after.as_secs_f64() * 1e3);
+    }
+}

@@ -162,6 +162,32 @@ pub async fn principal_of(
     }
 }
 
+/// A socket's sign-in as it was shown when the socket opened (its headers and session), so that
+/// the socket can be checked again when accounts change ([`crate::AppState::authority`]).
+#[derive(Clone)]
+pub struct Credentials {
+    state: AppState,
+    headers: HeaderMap,
+    session: Option<Session>,
+}
+
+impl Credentials {
+    pub fn new(state: &AppState, headers: HeaderMap, session: Option<Session>) -> Credentials {
+        Credentials { state: state.clone(), headers, session }
+    }
+
+    /// Whether the same sign-in still gives at least `role` (a revoked token, a disabled or demoted
+    /// user, an ended session: no).
+    pub async fn still_gives(&self, role: crate::auth::Role) -> bool {
+        matches!(principal_of(&self.state, &self.headers, self.session.as_ref()).await, Ok(Some(p)) if p.role >= role)
+    }
+
+    /// Changes to who may do what, to wait on.
+    pub fn changes(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.state.authority.subscribe()
+    }
+}
+
 /// What a handler adds to its request's audit row (put in the response's extensions).
 #[derive(Debug, Clone, Default)]
 pub struct AuditNote {
@@ -285,6 +311,12 @@ pub async fn access_guard(
     };
     let note = response.extensions().get::<AuditNote>().cloned().unwrap_or_default();
     let status = response.status();
+    // Who may do what may have shrunk (a user changed or disabled, a token revoked, a session
+    // ended, a password changed; a POST only adds): open sockets check their sign-in again.
+    let accounts = ["/api/v1/users", "/api/v1/tokens", "/api/v1/session"];
+    if status.is_success() && method != "POST" && accounts.iter().any(|p| matched.starts_with(p)) {
+        state.authority.send_modify(|epoch| *epoch += 1);
+    }
     // The reply's detail when it is a refusal or a failure (problem documents are small).
     let (response, message) = if status.is_client_error() || status.is_server_error() {
         let (parts, body) = response.into_parts();
