@@ -653,3 +653,21 @@ async fn revoking_a_token_or_disabling_its_user_closes_their_live_streams_within
         eprintln!("FIGURE live stream of {name} closed {:.0} ms after the change", after.as_secs_f64() * 1e3);
     }
 }
+
+/// A `Host` that only starts like one of this server's names is not one of them.
+#[tokio::test]
+async fn a_host_header_that_only_starts_like_this_servers_name_is_refused() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = Server::start();
+    for (host, expected) in
+        [("[::1]evil.com", "400"), ("localhost@evil.com", "400"), ("evil.com", "421"), ("localhost", "200")]
+    {
+        let mut stream = tokio::net::TcpStream::connect(server.addr()).await.unwrap();
+        let request = format!("GET /api/v1/openapi.json HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n");
+        stream.write_all(request.as_bytes()).await.unwrap();
+        let mut answer = vec![0u8; 64];
+        let n = stream.read(&mut answer).await.unwrap();
+        let status = String::from_utf8_lossy(&answer[..n]);
+        assert!(status.starts_with(&format!("HTTP/1.1 {expected}")), "Host {host}: {status}");
+    }
+}

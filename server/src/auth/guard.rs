@@ -63,13 +63,20 @@ impl Security {
     }
 }
 
-/// The host name of a `Host` header value (`[::1]:8080` → `[::1]`, `Lab.example:80` → `lab.example`).
-fn host_name(value: &str) -> String {
-    let value = value.trim().to_ascii_lowercase();
-    if value.starts_with('[') {
-        return value.split_inclusive(']').next().unwrap_or_default().to_string();
-    }
-    value.split(':').next().unwrap_or_default().to_string()
+/// The host name of a `Host` header value (`[::1]:8080` → `[::1]`, `Lab.example:80` → `lab.example`),
+/// parsed as a URL's host and port (the `url` crate) and given back only if that is all the value
+/// is: `[::1]evil.com`, a user part or a path is no host at all.
+fn host_name(value: &str) -> Option<String> {
+    let value = value.trim();
+    let url = url::Url::parse(&format!("http://{value}/")).ok()?;
+    let host = url.host_str()?.to_ascii_lowercase();
+    let whole = match url.port() {
+        Some(port) => format!("{host}:{port}"),
+        None => host.clone(),
+    };
+    let plain = url.username().is_empty() && url.password().is_none() && url.path() == "/";
+    // The URL drops a default port (`:80`) it was given.
+    (plain && (value.eq_ignore_ascii_case(&whole) || value.eq_ignore_ascii_case(&format!("{host}:80")))).then_some(host)
 }
 
 fn is_websocket_upgrade(headers: &HeaderMap) -> bool {
@@ -84,7 +91,10 @@ pub fn transport_refusal(
     headers: &HeaderMap,
 ) -> Option<ApiError> {
     // HTTP/2 (over TLS) names the host in the `:authority` pseudo-header, which is the URI's.
-    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok()).or(authority).map(host_name);
+    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok()).or(authority);
+    let Some(host) = host.map(host_name) else {
+        return Some(ApiError::bad_request("the request has no Host header"));
+    };
     match host {
         Some(host) if security.hosts.contains(&host) => {}
         Some(host) => {
@@ -95,7 +105,7 @@ pub fn transport_refusal(
                 ),
             });
         }
-        None => return Some(ApiError::bad_request("the request has no Host header")),
+        None => return Some(ApiError::bad_request("the Host header is not a host name with an optional port")),
     }
     let changes = !matches!(*method, Method::GET | Method::HEAD | Method::OPTIONS) || is_websocket_upgrade(headers);
     if !changes {
@@ -414,9 +424,13 @@ mod tests {
 
     #[test]
     fn host_names_lose_their_port_and_case() {
-        assert_eq!(host_name("LocalHost:8080"), "localhost");
-        assert_eq!(host_name("[::1]:8080"), "[::1]");
-        assert_eq!(host_name("127.0.0.1"), "127.0.0.1");
+        assert_eq!(host_name("LocalHost:8080").as_deref(), Some("localhost"));
+        assert_eq!(host_name("[::1]:8080").as_deref(), Some("[::1]"));
+        assert_eq!(host_name("127.0.0.1").as_deref(), Some("127.0.0.1"));
+        // Not a host with a port: nothing to compare with this server's names.
+        for bad in ["[::1]evil.com", "[::1]:8080evil", "localhost@evil.com", "user@localhost", "local host", ""] {
+            assert_eq!(host_name(bad), None, "{bad:?}");
+        }
     }
 
     #[test]
