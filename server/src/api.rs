@@ -425,11 +425,17 @@ pub async fn post_experiment(
                 .as_ref()
                 .and_then(Value::as_str)
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
-            if let Some(item) = state.queues.running_item(name) {
+            // The queue holds the rig while it runs, its rests between runs included.
+            let queue_running = state.queues.state(name).await?.0 == crate::queue::QueueState::Running;
+            if let Some(item) = state.queues.running_item(name).or(queue_running.then_some(0)) {
                 return Err(ApiError::Conflict {
-                    detail: format!(
-                        "rig {name} is running its queue (item {item}): add this to the queue, or pause it"
-                    ),
+                    detail: if item > 0 {
+                        format!("rig {name} is running its queue (item {item}): add this to the queue, or pause it")
+                    } else {
+                        format!(
+                            "rig {name} is running its queue (resting between runs): add this to the queue, or pause it"
+                        )
+                    },
                     running_run: None,
                 });
             }
@@ -446,14 +452,60 @@ pub async fn post_experiment(
 pub async fn launch_realtime(
     state: &AppState,
     name: &str,
-    mut body: Value,
+    body: Value,
     caller: &crate::auth::Principal,
     queue_item: Option<i64>,
     batch_id: Option<i64>,
 ) -> ApiResult<i64> {
     let rig = rig(state, name)?;
-    // One operator per rig: the launch takes the rig's lease, or is refused naming its holder.
+    // One operator per rig: the launch takes the rig's lease, or is refused naming its holder. A
+    // launch that is then refused gives back a lease it took.
+    let was_free = state.leases.current(name).is_none();
     state.leases.claim(name, caller, LeaseKind::Request)?;
+    let launched = launch_holding_the_lease(state, &rig, name, body, caller, queue_item, batch_id).await;
+    match launched {
+        Ok(run_id) => {
+            keep_lease_while_running(state, rig, caller, run_id);
+            Ok(run_id)
+        }
+        Err(e) => {
+            if was_free {
+                let _ = state.leases.release(name, caller);
+            }
+            Err(e)
+        }
+    }
+}
+
+/// The launcher holds the rig's lease for the whole run, however long, renewed every second until
+/// the run has ended (a silence of the script while its run goes does not hand the rig to another).
+fn keep_lease_while_running(
+    state: &AppState,
+    rig: Arc<crate::rigs::RigHandle>,
+    caller: &crate::auth::Principal,
+    run_id: i64,
+) {
+    let (leases, caller) = (state.leases.clone(), caller.clone());
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+            if rig.running_run().await != Some(run_id) {
+                return;
+            }
+            let _ = leases.claim(&rig.name, &caller, LeaseKind::Request);
+        }
+    });
+}
+
+async fn launch_holding_the_lease(
+    state: &AppState,
+    rig: &Arc<crate::rigs::RigHandle>,
+    name: &str,
+    mut body: Value,
+    caller: &crate::auth::Principal,
+    queue_item: Option<i64>,
+    batch_id: Option<i64>,
+) -> ApiResult<i64> {
     let assumptions = preflight::Assumptions::take_from(&mut body)?;
     let description = rig.description().await;
     let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;

@@ -19,6 +19,7 @@ use tokio::sync::Notify;
 
 use crate::AppState;
 use crate::api::{Body, Path};
+use crate::auth::lease::LeaseKind;
 use crate::auth::routes::Caller;
 use crate::auth::{Principal, Role, Via};
 use crate::error::{ApiError, ApiResult};
@@ -235,7 +236,8 @@ impl Queues {
         Ok(())
     }
 
-    async fn state(&self, rig: &str) -> sqlx::Result<(QueueState, Option<String>)> {
+    /// The queue's state and, when paused, why.
+    pub async fn state(&self, rig: &str) -> sqlx::Result<(QueueState, Option<String>)> {
         let row = sqlx::query("SELECT state, paused_reason FROM queue_state WHERE rig = ?")
             .bind(rig)
             .fetch_optional(&self.pool)
@@ -363,6 +365,16 @@ async fn next_step(state: &AppState, rig: &str) -> sqlx::Result<Step> {
     }
     queues.set_state(rig, QueueState::Idle, None).await?;
     Ok(Step::Wait)
+}
+
+/// One rule for who may act on a rig's queue: an admin; the owner of the item acted on (`item_owner`);
+/// or whoever holds the rig's lease (taking it when it is free). Anyone else gets 409 naming the
+/// holder, as a stop or a gain change does.
+fn may_act_on_queue(state: &AppState, rig: &str, caller: &Principal, item_owner: Option<&str>) -> ApiResult<()> {
+    if caller.role >= Role::Admin || item_owner == Some(caller.name.as_str()) {
+        return Ok(());
+    }
+    state.leases.claim(rig, caller, LeaseKind::Request).map(|_| ())
 }
 
 /// An item whose owner may no longer launch: it fails, the queue pauses saying why, and the audit
@@ -719,12 +731,14 @@ pub async fn enqueue(
 )]
 pub async fn move_item(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Path((rig, item_id)): Path<(String, i64)>,
     Body(moved): Body<MoveItem>,
 ) -> ApiResult<Json<QueueView>> {
     crate::api::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
+    may_act_on_queue(&state, &rig, &caller, Some(&item.owner))?;
     if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
         return Err(ApiError::Conflict {
             detail: format!("item {item_id} is {}: it cannot move", item.status),
@@ -769,11 +783,13 @@ pub async fn move_item(
 )]
 pub async fn remove_item(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Path((rig, item_id)): Path<(String, i64)>,
 ) -> ApiResult<Json<QueueView>> {
     crate::api::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
+    may_act_on_queue(&state, &rig, &caller, Some(&item.owner))?;
     if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
         let detail =
             format!("item {item_id} is {}: only a queued item is removed (abort stops a running one)", item.status);
@@ -799,6 +815,7 @@ pub async fn pause_queue(
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
     crate::api::rig(&state, &rig)?;
+    may_act_on_queue(&state, &rig, &caller, None)?;
     state.queues.pause(&state, &rig, &format!("paused by {}", caller.name)).await?;
     Ok(Json(state.queues.view(&rig).await?))
 }
@@ -813,8 +830,27 @@ pub async fn pause_queue(
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn resume_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
+pub async fn resume_queue(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(rig): Path<String>,
+) -> ApiResult<Json<QueueView>> {
     crate::api::rig(&state, &rig)?;
+    // Resuming runs the next item as its owner: only they (holding the lease) or an admin may.
+    if caller.role < Role::Admin
+        && let Some(next) = state.queues.pending(&rig).await?.first()
+    {
+        if next.owner != caller.name {
+            return Err(ApiError::Conflict {
+                detail: format!(
+                    "the next item ({}) is {}'s: they or an admin resume the queue (it runs their items as them)",
+                    next.id, next.owner
+                ),
+                running_run: None,
+            });
+        }
+        state.leases.claim(&rig, &caller, LeaseKind::Request)?;
+    }
     state.queues.set_state(&rig, QueueState::Running, None).await?;
     state.queues.wake(&rig).notify_one();
     Ok(Json(state.queues.view(&rig).await?))
@@ -837,6 +873,7 @@ pub async fn abort_queue(
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
     crate::api::rig(&state, &rig)?;
+    may_act_on_queue(&state, &rig, &caller, None)?;
     state.queues.pause(&state, &rig, &format!("aborted by {}", caller.name)).await?;
     if state.queues.running_item(&rig).is_some()
         && let Some(handle) = state.rigs.get(&rig)

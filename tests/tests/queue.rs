@@ -364,3 +364,116 @@ async fn a_queued_item_whose_owner_was_disabled_or_revoked_since_never_runs() {
     let refused: Vec<_> = audit["entries"].as_array().unwrap().iter().filter(|e| e["outcome"] == "refused").collect();
     assert_eq!(refused.len(), 2, "{audit}");
 }
+
+/// Whoever does not hold the rig's lease (nor own the item) touches no one else's queue: abort,
+/// pause, remove and move are 409 naming the holder; resume is only for the next item's owner (it
+/// runs their items as them) or an admin; an admin may do all of it.
+#[tokio::test]
+async fn one_rule_for_the_queue_controls_the_lease_or_the_item() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let alice = system_tests::client_with_token(&server.token("alice", "operator"));
+    let bob = system_tests::client_with_token(&server.token("bob", "operator"));
+    let mut alices = Vec::new();
+    for _ in 0..2 {
+        let (status, created) =
+            server.post_json(&alice, "/api/v1/rigs/sim/queue", json!({"experiment": step(5.0)})).await;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+        alices.push(created["item_id"].as_i64().unwrap());
+    }
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(10), |r| r["running_run"].is_i64()).await;
+    let second = alices[1];
+    let refused = [
+        server.post_json(&bob, "/api/v1/rigs/sim/queue/abort", json!({})).await,
+        server.post_json(&bob, "/api/v1/rigs/sim/queue/pause", json!({})).await,
+        {
+            let response = bob.delete(server.url(&format!("/api/v1/rigs/sim/queue/{second}"))).send().await.unwrap();
+            (response.status(), response.json::<Value>().await.unwrap())
+        },
+        {
+            let url = server.url(&format!("/api/v1/rigs/sim/queue/{second}"));
+            let response = bob.patch(url).json(&json!({"position": 1})).send().await.unwrap();
+            (response.status(), response.json::<Value>().await.unwrap())
+        },
+    ];
+    for (status, problem) in refused {
+        assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+        assert!(problem["detail"].as_str().unwrap_or_default().contains("token:alice"), "names the holder: {problem}");
+    }
+    // Bob's own item is his to remove, whoever holds the rig.
+    let (status, created) = server.post_json(&bob, "/api/v1/rigs/sim/queue", json!({"experiment": step(5.0)})).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let bobs = created["item_id"].as_i64().unwrap();
+    let response = bob.delete(server.url(&format!("/api/v1/rigs/sim/queue/{bobs}"))).send().await.unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    // Alice pauses her queue; Bob may not resume it (the next item is hers), she may.
+    let (status, body) = server.post_json(&alice, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(20), |r| r["running_run"].is_null()).await;
+    let (status, problem) = server.post_json(&bob, "/api/v1/rigs/sim/queue/resume", json!({})).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    assert_eq!(queue(&server, &admin).await["state"], "paused");
+    let (status, body) = server.post_json(&alice, "/api/v1/rigs/sim/queue/resume", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    // An admin may stop it all.
+    let (status, body) = server.post_json(&admin, "/api/v1/rigs/sim/queue/abort", json!({})).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+}
+
+/// A run is held by its launcher for its whole length: a script silent for longer than the lease's
+/// timeout keeps its rig while its run goes, and a launch that was refused took no lease at all.
+#[tokio::test]
+async fn a_run_keeps_its_launchers_lease_to_its_end_and_a_refused_launch_takes_none() {
+    let server = Server::start_with(&["--lease-timeout-s", "1"]);
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let alice = system_tests::client_with_token(&server.token("alice", "operator"));
+    let bob = system_tests::client_with_token(&server.token("bob", "operator"));
+    let launch = |amplitude_deg: f64, duration_s: f64| {
+        json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+               "reference": {"kind": "step", "amplitude_deg": amplitude_deg}, "duration_s": duration_s})
+    };
+    let (status, problem) = server.post_json(&alice, "/api/v1/experiments", launch(500.0, 1.0)).await;
+    assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
+    assert_eq!(server.get_json(&admin, "/api/v1/rigs/sim/lease").await["lease"], Value::Null, "no lease taken");
+
+    let (status, created) = server.post_json(&alice, "/api/v1/experiments", launch(5.0, 6.0)).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().unwrap();
+    // Three lease timeouts of silence from alice, her run going.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let (status, problem) =
+        server.put_json(&bob, "/api/v1/rigs/sim/gains", json!({"kind": "pi", "kp": 50, "ki": 900})).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    let (status, problem) = server.post_json(&bob, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem}");
+    let run = server.wait_for_run(&admin, id, Duration::from_secs(20)).await;
+    assert_eq!(run["status"], "completed", "alice's run went to its end: {run}");
+}
+
+/// The queue holds the rig through its rests between runs: a direct launch then is refused, naming
+/// the queue, and does not pause it.
+#[tokio::test]
+async fn a_direct_launch_during_a_queue_rest_is_refused_and_the_queue_goes_on() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let item = json!({"experiment": step(5.0), "repeat": 2, "rest_s": 5});
+    let (status, created) = server.post_json(&admin, "/api/v1/rigs/sim/queue", item).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    // The first run ends; the rig rests.
+    server.poll(&admin, "/api/v1/runs", Duration::from_secs(20), |r| r["runs"][0]["status"] == "completed").await;
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1});
+    let resting = queue(&server, &admin).await;
+    let (status, problem) = server.post_json(&admin, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CONFLICT, "{problem} (the queue: {resting})");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("queue"), "{problem}");
+    let done = server.poll(&admin, "/api/v1/rigs/sim/queue", Duration::from_secs(30), |q| q["state"] == "idle").await;
+    assert_eq!(
+        server.get_json(&admin, "/api/v1/runs").await["total"],
+        2,
+        "both of the queue's runs, nothing else: {done}"
+    );
+}
