@@ -300,6 +300,20 @@ pub async fn run(
         tracing::info!("first start: the one-time sign-in link for admin (valid 24 h) is on standard output");
     }
     tracing::info!("listening on {base}");
+    let signal = serve_until_signalled(&state, &config, listener, foxglove).await?;
+    tracing::info!("{signal}: stopping the rigs' cores cleanly");
+    stop(&state).await;
+    Ok(())
+}
+
+/// Serves the router on `listener` (and the Foxglove endpoint on `foxglove`) until SIGTERM or
+/// SIGINT, which it names.
+async fn serve_until_signalled(
+    state: &AppState,
+    config: &Config,
+    listener: tokio::net::TcpListener,
+    foxglove: Option<tokio::net::TcpListener>,
+) -> anyhow::Result<&'static str> {
     let router = app(state.clone());
     if let Some(listener) = foxglove {
         let (state, router, tls) = (state.clone(), router.clone(), config.tls.clone());
@@ -311,11 +325,9 @@ pub async fn run(
     }
     let served = listen::serve(listener, router, config.tls.clone(), config.connections);
     tokio::select! {
-        result = served => result?,
-        signal = stop_signal() => tracing::info!("{signal}: stopping the rigs' cores cleanly"),
+        result = served => result.map(|()| "the listener ended"),
+        signal = stop_signal() => Ok(signal),
     }
-    stop(&state).await;
-    Ok(())
 }
 
 /// The read-only rescue server (`--read-only`), for an archive the start's integrity check refused:
@@ -343,20 +355,8 @@ async fn run_read_only(
         config.data_dir.display()
     );
     tracing::info!("listening on {}", base_url(&config, address));
-    let router = app(state.clone());
-    if let Some(listener) = foxglove {
-        let (state, router, tls) = (state.clone(), router.clone(), config.tls.clone());
-        tokio::spawn(async move {
-            if let Err(e) = foxglove::serve(state, router, listener, tls).await {
-                tracing::error!("the Foxglove endpoint stopped: {e:#}");
-            }
-        });
-    }
-    let served = listen::serve(listener, router, config.tls.clone(), config.connections);
-    tokio::select! {
-        result = served => result?,
-        signal = stop_signal() => tracing::info!("{signal}: stopping"),
-    }
+    let signal = serve_until_signalled(&state, &config, listener, foxglove).await?;
+    tracing::info!("{signal}: stopping");
     state.archive.pool.close().await;
     Ok(())
 }

@@ -44,16 +44,7 @@ impl CoreSecret {
         use anyhow::Context;
         let file = data_dir.join("core.token");
         if !file.exists() {
-            let secret = crate::auth::secret_hex()?;
-            use std::io::Write;
-            use std::os::unix::fs::OpenOptionsExt;
-            let mut out = std::fs::OpenOptions::new()
-                .write(true)
-                .create_new(true)
-                .mode(0o600)
-                .open(&file)
-                .with_context(|| format!("creating {}", file.display()))?;
-            writeln!(out, "{secret}").with_context(|| format!("writing {}", file.display()))?;
+            write_private_file(&file, &format!("{}\n", crate::auth::secret_hex()?))?;
         }
         let secret = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
         let identity = Arc::new(load_or_create_identity(data_dir)?);
@@ -61,22 +52,27 @@ impl CoreSecret {
     }
 }
 
+/// Writes `text` into the new file `path`, readable by this user only (a secret: never replaced).
+fn write_private_file(path: &std::path::Path, text: &str) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use std::io::Write;
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut out = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .open(path)
+        .with_context(|| format!("creating {}", path.display()))?;
+    out.write_all(text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+}
+
 /// Reads `DIR/core-link.key`, creating it (0600) with a fresh key pair if it is not there, and
 /// (re)writes its public half to `DIR/core-link.pub` for remote cores' `--controller-key-file`.
 fn load_or_create_identity(data_dir: &std::path::Path) -> anyhow::Result<rt_core::link::Identity> {
     use anyhow::Context;
-    use std::io::Write;
-    use std::os::unix::fs::OpenOptionsExt;
     let file = data_dir.join("core-link.key");
     if !file.exists() {
-        let identity = rt_core::link::Identity::generate()?;
-        let mut out = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .mode(0o600)
-            .open(&file)
-            .with_context(|| format!("creating {}", file.display()))?;
-        out.write_all(identity.to_file_text().as_bytes()).with_context(|| format!("writing {}", file.display()))?;
+        write_private_file(&file, &rt_core::link::Identity::generate()?.to_file_text())?;
     }
     let text = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
     let identity =
