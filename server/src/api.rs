@@ -570,7 +570,10 @@ pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>
     if offset < 0 {
         return Err(ApiError::invalid("offset must be ≥ 0", Some("offset".into())));
     }
-    // A filter that is not what it names would match everything (`from=%` sorts before every time).
+    // An empty filter is no filter (as a form sends it); one that is not what it names would match
+    // everything (`from=%` sorts before every time).
+    let given = |v: Option<String>| v.filter(|v| !v.is_empty());
+    let q = RunsQuery { from: given(q.from), to: given(q.to), text: given(q.text), ..q };
     for (name, value) in [("from", &q.from), ("to", &q.to)] {
         if let Some(value) = value
             && !crate::auth::routes::is_time(value)

@@ -586,7 +586,9 @@ async fn run_filters_that_are_not_what_they_name_get_422() {
         let problem: Value = response.json().await.unwrap();
         assert_eq!(problem["field"], field, "{query}: {problem}");
     }
-    for (query, total) in [("from=2000-01-01", 1), ("to=2000-01-01T00:00:00Z", 0), ("text=nothing-like-it", 0)] {
+    for (query, total) in
+        [("from=2000-01-01", 1), ("to=2000-01-01T00:00:00Z", 0), ("text=nothing-like-it", 0), ("from=&to=&text=", 1)]
+    {
         let list = server.get_json(&client, &format!("/api/v1/runs?{query}")).await;
         assert_eq!(list["total"], total, "{query}: {list}");
     }
