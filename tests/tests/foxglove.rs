@@ -595,3 +595,29 @@ async fn an_archived_run_plays_back_at_2x_in_half_its_duration_with_pause_and_se
     }
     assert_eq!(first_after, Some(1000), "playback resumes at the seek: 1 s at 1 kHz");
 }
+
+/// A Foxglove session ends the moment its token is revoked (close 1008, saying why).
+#[tokio::test]
+async fn a_foxglove_session_ends_when_its_token_is_revoked() {
+    let server = start_server();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let (status, created) = server.post_json(&admin, "/api/v1/tokens", json!({"name": "wall", "role": "viewer"})).await;
+    assert!(status.is_success(), "{created}");
+    let mut client = SdkClient::connect(&endpoint(&server, created["token"].as_str().unwrap(), "")).await;
+    let response = admin.delete(server.url(&format!("/api/v1/tokens/{}", created["id"]))).send().await.unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    let revoked = Instant::now();
+    let closed = tokio::time::timeout(Duration::from_secs(5), async {
+        while let Some(Ok(message)) = client.socket.next().await {
+            if let Message::Close(frame) = message {
+                return frame.map(|f| f.reason.to_string());
+            }
+        }
+        None
+    })
+    .await
+    .expect("the session ends");
+    assert!(closed.as_deref().is_some_and(|r| r.contains("revoked")), "{closed:?}");
+    assert!(revoked.elapsed() < Duration::from_secs(1), "closed {:?} after the revocation", revoked.elapsed());
+}

@@ -134,8 +134,14 @@ async fn connect(
         None => state.rigs.keys().next().cloned().ok_or_else(|| ApiError::NotFound("this server has no rig".into()))?,
     };
     let rig = crate::api::rig(&state, &name)?;
+    // The same token, checked again whenever accounts change: a revoked one ends the session.
+    let mut shown = HeaderMap::new();
+    let bearer =
+        format!("Bearer {}", api.token).parse().map_err(|_| ApiError::bad_request("a token that is not text"))?;
+    shown.insert(header::AUTHORIZATION, bearer);
+    let credentials = crate::auth::guard::Credentials::new(&state, shown, None);
     Ok(upgrade.on_upgrade(move |socket| async move {
-        session::live(socket, session::Live { state, rig, principal, api, sdk }).await;
+        session::live(socket, session::Live { state, rig, principal, api, sdk, credentials }).await;
         drop(seat);
     }))
 }

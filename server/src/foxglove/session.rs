@@ -42,6 +42,8 @@ pub struct Live {
     pub principal: Principal,
     pub api: Api,
     pub sdk: bool,
+    /// The client's token, checked again when accounts change (a revoked one ends the session).
+    pub credentials: crate::auth::guard::Credentials,
 }
 
 /// The channels: the MCAP export's three, and live also the rig's status.
@@ -147,7 +149,8 @@ fn now_ns() -> u64 {
 }
 
 pub async fn live(socket: WebSocket, live: Live) {
-    let Live { state, rig, principal, api, sdk } = live;
+    let Live { state, rig, principal, api, sdk, credentials } = live;
+    let mut changes = credentials.changes();
     let (mut sink, mut incoming) = socket.split();
     let mut feed = rig.live.subscribe();
     let muscle = rig.description().await.and_then(|d| serde_json::to_value(d.muscle).ok());
@@ -216,6 +219,17 @@ pub async fn live(socket: WebSocket, live: Live) {
                     Err(RecvError::Closed) => false,
                 };
                 if !sent {
+                    return;
+                }
+            }
+            // A revoked token, or its user disabled or demoted: the session ends.
+            Ok(()) = changes.changed() => {
+                if !credentials.still_gives(crate::auth::Role::Viewer).await {
+                    let close = axum::extract::ws::CloseFrame {
+                        code: axum::extract::ws::close_code::POLICY,
+                        reason: "your sign-in was revoked".into(),
+                    };
+                    let _ = sink.send(Message::Close(Some(close))).await;
                     return;
                 }
             }
