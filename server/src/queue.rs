@@ -467,10 +467,9 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
     if let Some(tag) = &item.tag {
         let _ = state.archive.update_notes_tags(run_id, None, Some(std::slice::from_ref(tag))).await;
     }
-    // Wait for the run's end, keeping the owner's lease while it runs.
+    // Wait for the run's end (the launch keeps the owner's lease while it runs).
     let run = loop {
         tokio::time::sleep(POLL).await;
-        let _ = state.leases.claim(rig, &owner, crate::auth::lease::LeaseKind::Request);
         match state.archive.run(run_id).await? {
             Some(run) if !matches!(run.status, RunStatus::Queued | RunStatus::Running) => break run,
             Some(_) => {}
