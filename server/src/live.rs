@@ -153,12 +153,8 @@ pub async fn stream(
             },
             // A revoked token, a disabled or demoted user, an ended session: the stream ends.
             Ok(()) = changes.changed() => {
-                if !credentials.still_gives(crate::auth::Role::Viewer).await {
-                    let close = axum::extract::ws::CloseFrame {
-                        code: axum::extract::ws::close_code::POLICY,
-                        reason: "your sign-in was revoked".into(),
-                    };
-                    let _ = sink.send(Message::Close(Some(close))).await;
+                if let Some(close) = credentials.revoked().await {
+                    let _ = sink.send(close).await;
                     break;
                 }
             }

@@ -192,6 +192,16 @@ impl Credentials {
         matches!(principal_of(&self.state, &self.headers, self.session.as_ref()).await, Ok(Some(p)) if p.role >= role)
     }
 
+    /// The close frame that ends a socket whose sign-in no longer gives a viewer's rights, if it
+    /// no longer does: what the live stream and a Foxglove session send before they end.
+    pub async fn revoked(&self) -> Option<axum::extract::ws::Message> {
+        use axum::extract::ws::{CloseFrame, Message, close_code};
+        if self.still_gives(crate::auth::Role::Viewer).await {
+            return None;
+        }
+        Some(Message::Close(Some(CloseFrame { code: close_code::POLICY, reason: "your sign-in was revoked".into() })))
+    }
+
     /// Changes to who may do what, to wait on.
     pub fn changes(&self) -> tokio::sync::watch::Receiver<u64> {
         self.state.authority.subscribe()

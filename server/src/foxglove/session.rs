@@ -224,12 +224,8 @@ pub async fn live(socket: WebSocket, live: Live) {
             }
             // A revoked token, or its user disabled or demoted: the session ends.
             Ok(()) = changes.changed() => {
-                if !credentials.still_gives(crate::auth::Role::Viewer).await {
-                    let close = axum::extract::ws::CloseFrame {
-                        code: axum::extract::ws::close_code::POLICY,
-                        reason: "your sign-in was revoked".into(),
-                    };
-                    let _ = sink.send(Message::Close(Some(close))).await;
+                if let Some(close) = credentials.revoked().await {
+                    let _ = sink.send(close).await;
                     return;
                 }
             }
