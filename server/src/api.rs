@@ -1086,6 +1086,7 @@ pub async fn live(
     Query(q): Query<LiveQuery>,
     headers: axum::http::HeaderMap,
     session: Option<axum::Extension<tower_sessions::Session>>,
+    Caller(caller): Caller,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     let rig = rig(&state, &name)?;
@@ -1093,7 +1094,7 @@ pub async fn live(
     if !(fps.is_finite() && (1.0..=200.0).contains(&fps)) {
         return Err(ApiError::invalid("fps must be 1..=200", Some("fps".into())));
     }
-    let seat = state.viewers.take()?;
+    let seat = state.viewers.take(&caller)?;
     // A plain GET (or a broken upgrade) gets a problem document saying what this route is.
     let ws = ws.map_err(|e| ApiError::Rejected {
         status: e.status(),
@@ -1101,7 +1102,8 @@ pub async fn live(
     })?;
     let ws = ws.max_message_size(live::CONTROL_MESSAGE_BYTES).max_frame_size(live::CONTROL_MESSAGE_BYTES);
     let credentials = crate::auth::guard::Credentials::new(&state, headers, session.map(|s| s.0));
-    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat, credentials)))
+    let idle = state.simulations.limits.socket_idle;
+    Ok(ws.on_upgrade(move |socket| live::stream(socket, rig, fps, seat, credentials, idle)))
 }
 
 #[utoipa::path(
@@ -1121,6 +1123,9 @@ pub async fn replay_run(
     State(state): State<AppState>,
     Path(id): Path<i64>,
     Query(q): Query<replay::ReplayQuery>,
+    headers: axum::http::HeaderMap,
+    session: Option<axum::Extension<tower_sessions::Session>>,
+    Caller(caller): Caller,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> ApiResult<Response> {
     let run = run_or_404(&state, id).await?;
@@ -1130,11 +1135,13 @@ pub async fn replay_run(
         detail: format!("{}: this route replays the run over a WebSocket", e.body_text()),
     })?;
     // A replay is a viewer like any other: it takes one of the `--max-viewers` places.
-    let seat = state.viewers.take()?;
+    let seat = state.viewers.take(&caller)?;
     let ws = ws.max_message_size(live::CONTROL_MESSAGE_BYTES).max_frame_size(live::CONTROL_MESSAGE_BYTES);
     let archive = state.archive.clone();
+    let credentials = crate::auth::guard::Credentials::new(&state, headers, session.map(|s| s.0));
+    let idle = state.simulations.limits.socket_idle;
     Ok(ws.on_upgrade(move |socket| async move {
-        replay::stream(socket, archive, run, options).await;
+        replay::stream(socket, archive, run, options, credentials, idle).await;
         drop(seat);
     }))
 }

@@ -23,6 +23,7 @@ pub mod replay;
 pub mod rigs;
 pub mod series;
 pub mod simulate;
+pub mod sockets;
 pub mod spill;
 pub mod status;
 
@@ -67,8 +68,9 @@ pub struct AppState {
     /// The read-only rescue server (`--read-only`): the access guard refuses every request that
     /// would write (503), writes no audit row, and sessions live in memory.
     pub read_only: bool,
-    /// Bumped whenever a user, a token or a session changes through the API: every open socket then
-    /// checks its sign-in again and closes if it no longer holds (`auth::guard::Credentials`).
+    /// Bumped whenever the archive's authority epoch moves (a user, a token or a session changed,
+    /// by anyone: `auth::watch_authority`): every open socket then checks its sign-in again and
+    /// closes if it no longer holds (`auth::guard::Credentials::revocation`).
     pub authority: Arc<tokio::sync::watch::Sender<u64>>,
 }
 
@@ -88,7 +90,7 @@ impl AppState {
             archive,
             rigs: Arc::new(rigs),
             simulations: simulate::SimQueue::new(workers, limits),
-            viewers: live::Seats::new(limits.max_viewers),
+            viewers: live::Seats::new(limits.max_viewers, limits.max_viewers_each),
             leases: Arc::new(auth::lease::Leases::new(lease_timeout)),
             security: Arc::new(security),
             sign_ins: Arc::default(),
@@ -283,6 +285,7 @@ pub async fn run(
     tokio::spawn(auth::delete_expired_sessions(archive.pool.clone()));
     let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
     let accounts = state.accounts.clone();
+    tokio::spawn(auth::watch_authority(state.archive.pool.clone(), state.authority.clone()));
     tokio::spawn(auth::audit::summarise_unauthenticated(state.archive.pool.clone(), state.unauthenticated.clone()));
     if let Some(days) = config.audit_retention_days {
         tokio::spawn(auth::audit::prune_every_hour(state.archive.pool.clone(), days));

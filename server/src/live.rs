@@ -8,22 +8,23 @@
 //! rate. A client's task only copies references onto its socket. A client that reads too slowly
 //! falls behind the broadcast's buffer of [`CLIENT_QUEUE_FRAMES`], loses frames, and gets a `gap`
 //! frame saying how many frames and samples it missed; the rig's link, the core and the other
-//! clients never wait for it. At most [`MAX_CLIENTS`] clients watch at once (503 past that; `--max-viewers`).
+//! clients never wait for it. At most [`MAX_CLIENTS`] clients watch at once (503 past that; `--max-viewers`),
+//! and [`MAX_CLIENTS_EACH`] of them per principal (429; `--max-viewers-per-principal`).
 
 use std::collections::HashMap;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use axum::extract::ws::{Message, Utf8Bytes, WebSocket};
-use futures_util::{SinkExt, StreamExt};
+use futures_util::StreamExt;
 use rt_core::experiment::Sample;
 use serde_json::{Value, json};
 use tokio::sync::broadcast::{self, error::RecvError};
 
+use crate::auth::PrincipalId;
 use crate::error::ApiError;
 use crate::rigs::{LiveItem, RigHandle};
-use crate::series;
+use crate::{series, sockets};
 
 /// Frames a client may fall behind before it loses some.
 pub const CLIENT_QUEUE_FRAMES: usize = 256;
@@ -31,6 +32,8 @@ pub const CLIENT_QUEUE_FRAMES: usize = 256;
 pub const CONTROL_MESSAGE_BYTES: usize = 64 * 1024;
 /// Most live clients the server serves at once, unless configured otherwise.
 pub const MAX_CLIENTS: usize = 2000;
+/// Most of them one principal (a user, or a token without one) may hold, unless configured otherwise.
+pub const MAX_CLIENTS_EACH: usize = 50;
 
 /// One serialized frame, with what a client needs to notice what it missed.
 #[derive(Debug)]
@@ -46,37 +49,76 @@ pub struct Fanout {
     rates: std::sync::Mutex<HashMap<u32, broadcast::Sender<Arc<Frame>>>>,
 }
 
-/// The server's live clients across all rigs, and how many it takes.
+/// The server's live clients across all rigs (live streams, replays, Foxglove sessions): at most
+/// `max` in all and `max_each` per principal, so that one token cannot take every seat.
 pub struct Seats {
-    taken: AtomicUsize,
+    taken: std::sync::Mutex<SeatCount>,
     max: usize,
+    max_each: usize,
+}
+
+#[derive(Default)]
+struct SeatCount {
+    all: usize,
+    by_principal: HashMap<PrincipalId, usize>,
 }
 
 /// A client's place among the [`Seats`], given back when it leaves.
-pub struct Seat(Arc<Seats>);
+pub struct Seat {
+    seats: Arc<Seats>,
+    holder: PrincipalId,
+}
 
 impl Seats {
-    pub fn new(max: usize) -> Arc<Seats> {
-        Arc::new(Seats { taken: AtomicUsize::new(0), max })
+    pub fn new(max: usize, max_each: usize) -> Arc<Seats> {
+        Arc::new(Seats { taken: Default::default(), max, max_each })
     }
 
-    /// A seat, or 503 when every seat is taken.
-    pub fn take(self: &Arc<Self>) -> Result<Seat, ApiError> {
-        let before = self.taken.fetch_add(1, Ordering::AcqRel);
-        let seat = Seat(self.clone()); // gives the place back if refused below
-        if before >= self.max {
+    fn count(&self) -> std::sync::MutexGuard<'_, SeatCount> {
+        self.taken.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// A seat for `holder`: 429 when they hold `max_each` already, 503 when every seat is taken.
+    pub fn take(self: &Arc<Self>, holder: &crate::auth::Principal) -> Result<Seat, ApiError> {
+        let mut count = self.count();
+        let theirs = count.by_principal.get(&holder.id).copied().unwrap_or(0);
+        if theirs >= self.max_each {
+            return Err(ApiError::TooBusy {
+                detail: format!(
+                    "{} has {theirs} live connections open already, the most one sign-in may hold                      (--max-viewers-per-principal); close one first",
+                    holder.name
+                ),
+                retry_after_s: 5,
+            });
+        }
+        if count.all >= self.max {
             return Err(ApiError::Unavailable(format!(
                 "{} live clients are watching already; try again later",
                 self.max
             )));
         }
-        Ok(seat)
+        count.all += 1;
+        *count.by_principal.entry(holder.id).or_default() += 1;
+        Ok(Seat { seats: self.clone(), holder: holder.id })
+    }
+
+    /// Seats taken, in all and by `holder`.
+    pub fn taken(&self, holder: PrincipalId) -> (usize, usize) {
+        let count = self.count();
+        (count.all, count.by_principal.get(&holder).copied().unwrap_or(0))
     }
 }
 
 impl Drop for Seat {
     fn drop(&mut self) {
-        self.0.taken.fetch_sub(1, Ordering::AcqRel);
+        let mut count = self.seats.count();
+        count.all = count.all.saturating_sub(1);
+        if let Some(n) = count.by_principal.get_mut(&self.holder) {
+            *n -= 1;
+            if *n == 0 {
+                count.by_principal.remove(&self.holder);
+            }
+        }
     }
 }
 
@@ -105,28 +147,31 @@ impl Fanout {
     }
 }
 
-/// Serves one client until it leaves.
+/// Serves one client until it leaves, stops taking frames, goes silent, or loses its sign-in.
 pub async fn stream(
     socket: WebSocket,
     rig: Arc<RigHandle>,
     fps: f64,
     seat: Seat,
     credentials: crate::auth::guard::Credentials,
+    idle_limit: Duration,
 ) {
     let _seat = seat;
-    let mut changes = credentials.changes();
     let (mut sink, mut incoming) = socket.split();
     let mut frames = rig.fanout.subscribe(&rig, fps);
     let hello = json!({"type": "status", "rig": rig.describe().await});
-    if sink.send(Message::Text(hello.to_string().into())).await.is_err() {
+    if !sockets::send(&mut sink, Message::Text(hello.to_string().into())).await {
         return;
     }
     // The recent past first, so a reload shows the rig as it just was rather than a blank plot.
     let (run_id, recent) = rig.recent();
-    if !recent.is_empty() && sink.send(Message::Text(samples_frame(run_id, &recent).text)).await.is_err() {
+    if !recent.is_empty() && !sockets::send(&mut sink, Message::Text(samples_frame(run_id, &recent).text)).await {
         return;
     }
     let mut missed = Missed::default();
+    let mut keepalive = sockets::Keepalive::new(idle_limit);
+    let revocation = credentials.revocation();
+    tokio::pin!(revocation);
     loop {
         tokio::select! {
             frame = frames.recv() => {
@@ -139,24 +184,26 @@ pub async fn stream(
                     Err(RecvError::Closed) => break,
                 };
                 if let Some(gap) = missed.before(&frame)
-                    && sink.send(Message::Text(gap.into())).await.is_err()
+                    && !sockets::send(&mut sink, Message::Text(gap.into())).await
                 {
                     break;
                 }
-                if sink.send(Message::Text(frame.text.clone())).await.is_err() {
+                if !sockets::send(&mut sink, Message::Text(frame.text.clone())).await {
                     break;
                 }
             }
             message = incoming.next() => match message {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
-                _ => {}
+                _ => keepalive.heard(),
+            },
+            due = keepalive.due() => match due {
+                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { break },
+                sockets::Due::Silent => break,
             },
             // A revoked token, a disabled or demoted user, an ended session: the stream ends.
-            Ok(()) = changes.changed() => {
-                if let Some(close) = credentials.revoked().await {
-                    let _ = sink.send(close).await;
-                    break;
-                }
+            close = &mut revocation => {
+                let _ = sockets::send(&mut sink, close).await;
+                break;
             }
         }
     }

@@ -43,6 +43,13 @@ struct Cli {
     /// Most live WebSocket clients at once (more get 503).
     #[arg(long, default_value_t = muscle_lab::live::MAX_CLIENTS)]
     max_viewers: usize,
+    /// Most live WebSocket clients one user (or one token without a user) may hold (more get 429).
+    #[arg(long, default_value_t = muscle_lab::live::MAX_CLIENTS_EACH)]
+    max_viewers_per_principal: usize,
+    /// Seconds a WebSocket client may stay silent (clients answer the server's pings by
+    /// themselves) before the server drops it.
+    #[arg(long, default_value_t = muscle_lab::sockets::IDLE_LIMIT.as_secs_f64())]
+    socket_idle_s: f64,
     /// A URL people reach this server at (repeatable), e.g. https://rig1.lab.example:8443: its host
     /// is accepted in `Host` and its origin in `Origin`, beside the loopback names.
     #[arg(long = "public-url", value_name = "URL")]
@@ -356,6 +363,11 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         cli.lease_timeout_s.is_finite() && (0.1..=3600.0).contains(&cli.lease_timeout_s),
         "--lease-timeout-s must be 0.1..=3600"
     );
+    anyhow::ensure!(
+        cli.socket_idle_s.is_finite() && (1.0..=3600.0).contains(&cli.socket_idle_s),
+        "--socket-idle-s must be 1..=3600"
+    );
+    anyhow::ensure!(cli.max_viewers_per_principal >= 1, "--max-viewers-per-principal must be at least 1");
     let tls = match (&cli.tls_cert, &cli.tls_key) {
         (Some(cert), Some(key)) => Some(muscle_lab::load_tls(cert, key).await?),
         _ => None,
@@ -365,6 +377,8 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
         max_queued_samples: cli.max_queued_samples,
         disk_reserve_bytes: cli.disk_reserve_mib.saturating_mul(1 << 20),
         max_viewers: cli.max_viewers,
+        max_viewers_each: cli.max_viewers_per_principal,
+        socket_idle: std::time::Duration::from_secs_f64(cli.socket_idle_s),
     };
     let listener = tokio::net::TcpListener::bind(&cli.bind).await.with_context(|| format!("binding {}", cli.bind))?;
     let address: SocketAddr = listener.local_addr()?;

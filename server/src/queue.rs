@@ -19,9 +19,10 @@ use tokio::sync::Notify;
 
 use crate::AppState;
 use crate::api::{Body, Path};
+use crate::auth::authority::Owner;
 use crate::auth::lease::LeaseKind;
 use crate::auth::routes::Caller;
-use crate::auth::{Principal, Role, Via};
+use crate::auth::{Principal, PrincipalId, Role, Via};
 use crate::error::{ApiError, ApiResult};
 use crate::status::RunStatus;
 
@@ -125,6 +126,8 @@ struct Item {
     tag: Option<String>,
     owner: String,
     owner_role: String,
+    owner_user_id: Option<i64>,
+    owner_token_id: Option<i64>,
     created_at: String,
     ended_at: Option<String>,
     detail: Option<String>,
@@ -143,6 +146,8 @@ fn item_from(row: &sqlx::sqlite::SqliteRow) -> Item {
         tag: row.get("tag"),
         owner: row.get("owner"),
         owner_role: row.get("owner_role"),
+        owner_user_id: row.get("owner_user_id"),
+        owner_token_id: row.get("owner_token_id"),
         created_at: row.get("created_at"),
         ended_at: row.get("ended_at"),
         detail: row.get("detail"),
@@ -155,6 +160,32 @@ fn duration_of(experiment: &Value) -> f64 {
 }
 
 impl Item {
+    /// Who queued it: a user (whatever credential they used), else the token itself.
+    fn owner_id(&self) -> PrincipalId {
+        match (self.owner_user_id, self.owner_token_id) {
+            (Some(user), _) => PrincipalId::User(user),
+            (None, Some(token)) => PrincipalId::Token(token),
+            (None, None) => PrincipalId::Legacy,
+        }
+    }
+
+    /// Whether `caller` is who queued it (by id; items archived before ids, by name).
+    fn is_owned_by(&self, caller: &Principal) -> bool {
+        match self.owner_id() {
+            PrincipalId::Legacy => self.owner == caller.name,
+            id => id == caller.id,
+        }
+    }
+
+    fn owner(&self) -> Owner {
+        Owner {
+            name: self.owner.clone(),
+            id: self.owner_id(),
+            token_id: self.owner_token_id,
+            role: Role::parse(&self.owner_role).unwrap_or(Role::Operator),
+        }
+    }
+
     /// Seconds its experiments still take, the one running now counted whole.
     fn remaining_s(&self) -> f64 {
         let from = if self.status == "running" { self.next_index.saturating_sub(1) } else { self.next_index };
@@ -367,11 +398,11 @@ async fn next_step(state: &AppState, rig: &str) -> sqlx::Result<Step> {
     Ok(Step::Wait)
 }
 
-/// One rule for who may act on a rig's queue: an admin; the owner of the item acted on (`item_owner`);
+/// One rule for who may act on a rig's queue: an admin; the owner of the item acted on (`item`);
 /// or whoever holds the rig's lease (taking it when it is free). Anyone else gets 409 naming the
 /// holder, as a stop or a gain change does.
-fn may_act_on_queue(state: &AppState, rig: &str, caller: &Principal, item_owner: Option<&str>) -> ApiResult<()> {
-    if caller.role >= Role::Admin || item_owner == Some(caller.name.as_str()) {
+fn may_act_on_queue(state: &AppState, rig: &str, caller: &Principal, item: Option<&Item>) -> ApiResult<()> {
+    if caller.role >= Role::Admin || item.is_some_and(|item| item.is_owned_by(caller)) {
         return Ok(());
     }
     state.leases.claim(rig, caller, LeaseKind::Request).map(|_| ())
@@ -443,8 +474,8 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
     queues.set_running(rig, Some(item.id));
     // The owner's authority now, not when the item was queued: a disabled, demoted or revoked
     // owner's items do not run.
-    let queued_role = Role::parse(&item.owner_role).unwrap_or(Role::Operator);
-    let role = match state.accounts.authority_now(&item.owner, queued_role).await? {
+    let owner = item.owner();
+    let role = match state.accounts.authority_now(&owner).await? {
         Ok(role) if role >= Role::Operator => role,
         Ok(role) => {
             let why = format!("{} is now a {}, who may not launch", item.owner, role.as_str());
@@ -452,7 +483,7 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
         }
         Err(why) => return refuse_lapsed(state, rig, &item, &why).await,
     };
-    let owner = Principal { name: item.owner.clone(), role, via: Via::Token };
+    let owner = Principal { name: owner.name, role, via: Via::Token, id: owner.id, token_id: owner.token_id };
     let launched = crate::api::launch_realtime(state, rig, experiment, &owner, Some(item.id), item.batch_id).await;
     let run_id = match launched {
         Ok(run_id) => run_id,
@@ -688,8 +719,9 @@ pub async fn enqueue(
     };
     let request = json!({"experiment": item.experiment, "sweep": item.sweep, "repeat": item.repeat, "rest_s": item.rest_s, "tag": item.tag});
     let row = sqlx::query(
-        "INSERT INTO queue_items (rig, position, status, request, experiments, rest_s, tag, owner, owner_role, created_at, batch_id)
-         VALUES (?, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = ?), 'queued', ?, ?, ?, ?, ?, ?, ?, ?)
+        "INSERT INTO queue_items (rig, position, status, request, experiments, rest_s, tag, owner, owner_role,
+                                  owner_user_id, owner_token_id, created_at, batch_id)
+         VALUES (?, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = ?), 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
          RETURNING id",
     )
     .bind(rig)
@@ -700,6 +732,11 @@ pub async fn enqueue(
     .bind(&item.tag)
     .bind(&caller.name)
     .bind(caller.role.as_str())
+    .bind(match caller.id {
+        PrincipalId::User(id) => Some(id),
+        _ => None,
+    })
+    .bind(caller.token_id)
     .bind(crate::archive::now())
     .bind(batch_id)
     .fetch_one(&state.archive.pool)
@@ -737,7 +774,7 @@ pub async fn move_item(
     crate::api::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
-    may_act_on_queue(&state, &rig, &caller, Some(&item.owner))?;
+    may_act_on_queue(&state, &rig, &caller, Some(&item))?;
     if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
         return Err(ApiError::Conflict {
             detail: format!("item {item_id} is {}: it cannot move", item.status),
@@ -788,7 +825,7 @@ pub async fn remove_item(
     crate::api::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
-    may_act_on_queue(&state, &rig, &caller, Some(&item.owner))?;
+    may_act_on_queue(&state, &rig, &caller, Some(&item))?;
     if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
         let detail =
             format!("item {item_id} is {}: only a queued item is removed (abort stops a running one)", item.status);
@@ -839,7 +876,7 @@ pub async fn resume_queue(
     if caller.role < Role::Admin
         && let Some(next) = state.queues.pending(&rig).await?.first()
     {
-        if next.owner != caller.name {
+        if !next.is_owned_by(&caller) {
             return Err(ApiError::Conflict {
                 detail: format!(
                     "the next item ({}) is {}'s: they or an admin resume the queue (it runs their items as them)",

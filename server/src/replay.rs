@@ -18,6 +18,7 @@ use serde_json::{Value, json};
 
 use crate::archive::{Archive, RunRecord};
 use crate::error::ApiError;
+use crate::sockets;
 
 /// Frames a second while playing.
 const FPS: f64 = 30.0;
@@ -140,8 +141,16 @@ fn frame(run_id: i64, samples: &[Sample]) -> String {
     format!("{},{}", &head[..head.len() - 1], &columns[1..])
 }
 
-/// Plays `run` to one client until it leaves (or the run ends and it does not loop).
-pub async fn stream(socket: WebSocket, archive: Archive, run: RunRecord, options: Options) {
+/// Plays `run` to one client until it leaves (or the run ends and it does not loop, or the client
+/// stops taking frames, goes silent, or loses its sign-in).
+pub async fn stream(
+    socket: WebSocket,
+    archive: Archive,
+    run: RunRecord,
+    options: Options,
+    credentials: crate::auth::guard::Credentials,
+    idle_limit: Duration,
+) {
     let (mut sink, mut incoming) = socket.split();
     let duration_s = run.sample_count as f64 / run.rate_hz;
     let mut speed = options.speed;
@@ -154,7 +163,7 @@ pub async fn stream(socket: WebSocket, archive: Archive, run: RunRecord, options
     if cursor.seek(options.from_s, run.rate_hz).await.is_err() {
         return;
     }
-    if sink.send(Message::Text(head("playing", options.from_s, speed).into())).await.is_err() {
+    if !sockets::send(&mut sink, Message::Text(head("playing", options.from_s, speed).into())).await {
         return;
     }
     // Run time now = `position_s` + (wall time since `since`) × speed, while playing.
@@ -162,25 +171,36 @@ pub async fn stream(socket: WebSocket, archive: Archive, run: RunRecord, options
     let mut since = Instant::now();
     let mut paused = false;
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / FPS));
+    let mut keepalive = sockets::Keepalive::new(idle_limit);
+    let revocation = credentials.revocation();
+    tokio::pin!(revocation);
     loop {
         tokio::select! {
+            close = &mut revocation => {
+                let _ = sockets::send(&mut sink, close).await;
+                return;
+            }
+            due = keepalive.due() => match due {
+                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { return },
+                sockets::Due::Silent => return,
+            },
             _ = ticker.tick() => {
                 if paused {
                     continue;
                 }
                 let now_s = position_s + since.elapsed().as_secs_f64() * speed;
                 let Ok(samples) = cursor.until(now_s).await else { return };
-                if !samples.is_empty() && sink.send(Message::Text(frame(run.id, &samples).into())).await.is_err() {
+                if !samples.is_empty() && !sockets::send(&mut sink, Message::Text(frame(run.id, &samples).into())).await {
                     return;
                 }
                 if cursor.exhausted && cursor.buffer.is_empty() {
                     if !options.repeat {
-                        let _ = sink.send(Message::Text(head("ended", duration_s, speed).into())).await;
+                        let _ = sockets::send(&mut sink, Message::Text(head("ended", duration_s, speed).into())).await;
                         let _ = sink.close().await;
                         return;
                     }
                     if cursor.seek(options.from_s, run.rate_hz).await.is_err()
-                        || sink.send(Message::Text(head("looped", options.from_s, speed).into())).await.is_err()
+                        || !sockets::send(&mut sink, Message::Text(head("looped", options.from_s, speed).into())).await
                     {
                         return;
                     }
@@ -190,9 +210,15 @@ pub async fn stream(socket: WebSocket, archive: Archive, run: RunRecord, options
             }
             message = incoming.next() => {
                 let text = match message {
-                    Some(Ok(Message::Text(text))) => text,
                     Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
-                    _ => continue,
+                    Some(Ok(Message::Text(text))) => {
+                        keepalive.heard();
+                        text
+                    }
+                    _ => {
+                        keepalive.heard();
+                        continue;
+                    }
                 };
                 let now_s = position_s + if paused { 0.0 } else { since.elapsed().as_secs_f64() * speed };
                 let reply = match serde_json::from_str::<Control>(text.as_str()) {
@@ -219,7 +245,7 @@ pub async fn stream(socket: WebSocket, archive: Archive, run: RunRecord, options
                     Err(e) => json!({"type": "error", "replay": true,
                                      "detail": format!("send pause, play, {{\"type\": \"seek\", \"t_s\": S}} or {{\"type\": \"speed\", \"speed\": X}}: {e}")}).to_string(),
                 };
-                if sink.send(Message::Text(reply.into())).await.is_err() {
+                if !sockets::send(&mut sink, Message::Text(reply.into())).await {
                     return;
                 }
             }

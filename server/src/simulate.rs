@@ -68,6 +68,10 @@ pub struct Limits {
     pub disk_reserve_bytes: u64,
     /// Most live WebSocket clients at once.
     pub max_viewers: usize,
+    /// Most of them one principal may hold.
+    pub max_viewers_each: usize,
+    /// Longest a WebSocket client may stay silent (it answers pings) before it is dropped.
+    pub socket_idle: std::time::Duration,
 }
 
 impl Default for Limits {
@@ -77,6 +81,8 @@ impl Default for Limits {
             max_queued_samples: 200_000_000,
             disk_reserve_bytes: 256 * 1024 * 1024,
             max_viewers: crate::live::MAX_CLIENTS,
+            max_viewers_each: crate::live::MAX_CLIENTS_EACH,
+            socket_idle: crate::sockets::IDLE_LIMIT,
         }
     }
 }

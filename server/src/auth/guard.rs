@@ -162,14 +162,26 @@ pub async fn principal_of(
     let user_id: Option<i64> =
         session.get(SESSION_USER_ID).await.map_err(|e| ApiError::Internal(anyhow::anyhow!("session store: {e}")))?;
     let Some(user_id) = user_id else { return Ok(None) };
-    match state.accounts.user_by_id(user_id).await? {
-        Some(user) if !user.disabled => Ok(Some(Principal { name: user.name, role: user.role, via: Via::Session })),
+    let principal = user_principal(state, user_id).await?;
+    if principal.is_none() {
         // A disabled or deleted user's sessions end at their next request.
-        _ => {
-            let _ = session.flush().await;
-            Ok(None)
-        }
+        let _ = session.flush().await;
     }
+    Ok(principal)
+}
+
+/// The enabled user `user_id` as a principal; `None` if disabled or deleted.
+async fn user_principal(state: &AppState, user_id: i64) -> Result<Option<Principal>, ApiError> {
+    Ok(match state.accounts.user_by_id(user_id).await? {
+        Some(user) if !user.disabled => Some(Principal {
+            id: crate::auth::PrincipalId::User(user.id),
+            name: user.name,
+            role: user.role,
+            via: Via::Session,
+            token_id: None,
+        }),
+        _ => None,
+    })
 }
 
 /// A socket's sign-in as it was shown when the socket opened (its headers and session), so that
@@ -186,14 +198,30 @@ impl Credentials {
         Credentials { state: state.clone(), headers, session }
     }
 
+    /// Who the same sign-in is now. A session is read from the store again (the socket's copy is
+    /// what it loaded when it opened): signed out, ended by a password change, or expired, it is
+    /// nobody. The rescue server's sessions live in memory, in that copy.
+    async fn principal_now(&self) -> Result<Option<Principal>, ApiError> {
+        let stored = self.session.as_ref().and_then(Session::id);
+        match stored {
+            Some(id) if bearer_token(&self.headers)?.is_none() && !self.state.read_only => {
+                match crate::auth::session_user_now(&self.state.archive.pool, &id).await? {
+                    Some(user_id) => user_principal(&self.state, user_id).await,
+                    None => Ok(None),
+                }
+            }
+            _ => principal_of(&self.state, &self.headers, self.session.as_ref()).await,
+        }
+    }
+
     /// Whether the same sign-in still gives at least `role` (a revoked token, a disabled or demoted
     /// user, an ended session: no).
     pub async fn still_gives(&self, role: crate::auth::Role) -> bool {
-        matches!(principal_of(&self.state, &self.headers, self.session.as_ref()).await, Ok(Some(p)) if p.role >= role)
+        matches!(self.principal_now().await, Ok(Some(p)) if p.role >= role)
     }
 
     /// The close frame that ends a socket whose sign-in no longer gives a viewer's rights, if it
-    /// no longer does: what the live stream and a Foxglove session send before they end.
+    /// no longer does.
     pub async fn revoked(&self) -> Option<axum::extract::ws::Message> {
         use axum::extract::ws::{CloseFrame, Message, close_code};
         if self.still_gives(crate::auth::Role::Viewer).await {
@@ -202,9 +230,19 @@ impl Credentials {
         Some(Message::Close(Some(CloseFrame { code: close_code::POLICY, reason: "your sign-in was revoked".into() })))
     }
 
-    /// Changes to who may do what, to wait on.
-    pub fn changes(&self) -> tokio::sync::watch::Receiver<u64> {
-        self.state.authority.subscribe()
+    /// Resolves, with the close frame to send, once the sign-in no longer holds: every socket
+    /// (live, replay, Foxglove) waits on this beside its work and ends when it resolves.
+    pub async fn revocation(&self) -> axum::extract::ws::Message {
+        let mut changes = self.state.authority.subscribe();
+        loop {
+            if changes.changed().await.is_err() {
+                // The server is going away; nothing will be revoked any more.
+                std::future::pending::<()>().await;
+            }
+            if let Some(close) = self.revoked().await {
+                return close;
+            }
+        }
     }
 }
 
@@ -331,12 +369,6 @@ pub async fn access_guard(
     };
     let note = response.extensions().get::<AuditNote>().cloned().unwrap_or_default();
     let status = response.status();
-    // Who may do what may have shrunk (a user changed or disabled, a token revoked, a session
-    // ended, a password changed; a POST only adds): open sockets check their sign-in again.
-    let accounts = ["/api/v1/users", "/api/v1/tokens", "/api/v1/session"];
-    if status.is_success() && method != "POST" && accounts.iter().any(|p| matched.starts_with(p)) {
-        state.authority.send_modify(|epoch| *epoch += 1);
-    }
     // The reply's detail when it is a refusal or a failure (problem documents are small).
     let (response, message) = if status.is_client_error() || status.is_server_error() {
         let (parts, body) = response.into_parts();

@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::{Principal, Role};
+use super::{Principal, PrincipalId, Role};
 use crate::error::ApiError;
 
 /// A rig's lease as the API shows it.
@@ -39,6 +39,8 @@ pub enum LeaseKind {
 #[derive(Debug, Clone)]
 struct Lease {
     holder: String,
+    /// Who holds it: names are for showing (two tokens may share one).
+    holder_id: PrincipalId,
     kind: LeaseKind,
     since: String,
     renewed: Instant,
@@ -98,7 +100,7 @@ impl Leases {
         let now = Instant::now();
         let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
         match self.live(&mut held, rig, now) {
-            Some(lease) if lease.holder == who.name => {
+            Some(lease) if lease.holder_id == who.id => {
                 lease.renewed = now;
                 if kind == LeaseKind::Console {
                     lease.kind = LeaseKind::Console;
@@ -120,7 +122,13 @@ impl Leases {
                 })
             }
             None => {
-                let lease = Lease { holder: who.name.clone(), kind, since: crate::archive::now(), renewed: now };
+                let lease = Lease {
+                    holder: who.name.clone(),
+                    holder_id: who.id,
+                    kind,
+                    since: crate::archive::now(),
+                    renewed: now,
+                };
                 held.insert(rig.to_string(), lease.clone());
                 Ok(self.view(rig, &lease, now))
             }
@@ -131,9 +139,14 @@ impl Leases {
     pub fn take_over(&self, rig: &str, who: &Principal) -> TakeOver {
         let now = Instant::now();
         let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
-        let from = self.live(&mut held, rig, now).map(|l| l.holder.clone()).filter(|h| *h != who.name);
-        let lease =
-            Lease { holder: who.name.clone(), kind: LeaseKind::Console, since: crate::archive::now(), renewed: now };
+        let from = self.live(&mut held, rig, now).filter(|l| l.holder_id != who.id).map(|l| l.holder.clone());
+        let lease = Lease {
+            holder: who.name.clone(),
+            holder_id: who.id,
+            kind: LeaseKind::Console,
+            since: crate::archive::now(),
+            renewed: now,
+        };
         held.insert(rig.to_string(), lease.clone());
         TakeOver { lease: self.view(rig, &lease, now), from }
     }
@@ -145,7 +158,7 @@ impl Leases {
         let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
         match self.live(&mut held, rig, now) {
             None => Ok(false),
-            Some(lease) if lease.holder == who.name || who.role >= Role::Admin => {
+            Some(lease) if lease.holder_id == who.id || who.role >= Role::Admin => {
                 held.remove(rig);
                 Ok(true)
             }
@@ -163,7 +176,24 @@ mod tests {
     use crate::auth::Via;
 
     fn user(name: &str, role: Role) -> Principal {
-        Principal { name: name.into(), role, via: Via::Token }
+        let id = PrincipalId::User(name.bytes().map(i64::from).sum());
+        Principal { name: name.into(), role, via: Via::Token, id, token_id: None }
+    }
+
+    #[test]
+    fn two_tokens_of_one_name_are_two_holders() {
+        let leases = Leases::new(Duration::from_secs(30));
+        let token = |id| Principal {
+            name: "token:lab".into(),
+            role: Role::Operator,
+            via: Via::Token,
+            id: PrincipalId::Token(id),
+            token_id: Some(id),
+        };
+        leases.claim("sim", &token(1), LeaseKind::Request).unwrap();
+        assert!(matches!(leases.claim("sim", &token(2), LeaseKind::Request), Err(ApiError::Held { .. })));
+        assert!(leases.release("sim", &token(2)).is_err(), "nor may it release the other's");
+        assert!(leases.claim("sim", &token(1), LeaseKind::Request).is_ok());
     }
 
     #[test]

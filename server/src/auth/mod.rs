@@ -73,9 +73,27 @@ pub enum Via {
 /// created it, when it acts as that user with at most the token's role).
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct Principal {
+    /// For display and the audit log; two tokens may share one. Identity is [`Principal::id`].
     pub name: String,
     pub role: Role,
     pub via: Via,
+    #[serde(skip)]
+    pub id: PrincipalId,
+    /// The token the request came with, if any (a user's token acts as the user, but revoking it
+    /// still ends what it queued).
+    #[serde(skip)]
+    pub token_id: Option<i64>,
+}
+
+/// Who a principal is, by id: leases, queue items and live seats belong to one, so two tokens of
+/// one name, or a token named like a user, never share them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default)]
+pub enum PrincipalId {
+    User(i64),
+    Token(i64),
+    /// Nobody: a queue item archived before principals had ids acts by its owner's name.
+    #[default]
+    Legacy,
 }
 
 /// A user as the API shows it (never the password hash).
@@ -439,7 +457,7 @@ impl Accounts {
     /// Who a bearer token acts as, or why it is refused (401).
     pub async fn token_principal(&self, secret: &str) -> Result<Principal, ApiError> {
         let row = sqlx::query(
-            "SELECT t.*, u.role AS owner_role, u.disabled AS owner_disabled FROM api_tokens t
+            "SELECT t.*, u.id AS owner_id, u.role AS owner_role, u.disabled AS owner_disabled FROM api_tokens t
              LEFT JOIN users u ON u.name = t.owner WHERE t.secret_sha256 = ?",
         )
         .bind(sha256_hex(secret))
@@ -457,6 +475,7 @@ impl Accounts {
             return Err(ApiError::Unauthorized(format!("token {:?} has expired", token.name)));
         }
         let mut role = token.role;
+        let mut id = PrincipalId::Token(token.id);
         let name = match &token.owner {
             Some(owner) => {
                 // A user's token never outlives the user's own rights.
@@ -465,6 +484,9 @@ impl Accounts {
                 }
                 let owner_role = row.get::<Option<String>, _>("owner_role").as_deref().and_then(Role::parse);
                 role = role.min(owner_role.unwrap_or(Role::Viewer));
+                if let Some(owner_id) = row.get::<Option<i64>, _>("owner_id") {
+                    id = PrincipalId::User(owner_id);
+                }
                 owner.clone()
             }
             None => format!("token:{}", token.name),
@@ -482,7 +504,7 @@ impl Accounts {
                 }
             });
         }
-        Ok(Principal { name, role, via: Via::Token })
+        Ok(Principal { name, role, via: Via::Token, id, token_id: Some(token.id) })
     }
 
     /// A one-time sign-in code for `user_id`, valid for `ttl`.
@@ -552,9 +574,46 @@ pub fn session_store(pool: &SqlitePool) -> tower_sessions_sqlx_store::SqliteStor
     tower_sessions_sqlx_store::SqliteStore::new(pool.clone())
 }
 
-/// Creates the session table (the store's own migration), beside the archive's.
+/// Creates the session table (the store's own migration), beside the archive's; an ended session
+/// moves the authority epoch (migration 0010) as an account change does.
 pub async fn migrate_sessions(pool: &SqlitePool) -> sqlx::Result<()> {
-    session_store(pool).migrate().await
+    session_store(pool).migrate().await?;
+    sqlx::query(
+        "CREATE TRIGGER IF NOT EXISTS authority_session_ended AFTER DELETE ON tower_sessions
+         BEGIN UPDATE authority_epoch SET epoch = epoch + 1; END",
+    )
+    .execute(pool)
+    .await?;
+    Ok(())
+}
+
+/// Watches the authority epoch for as long as the server runs and bumps `changed` when it moves,
+/// whoever moved it (this server, the command line, another server on the folder): open sockets
+/// then check their sign-in again. Four reads a second: a revocation reaches them within 250 ms.
+pub async fn watch_authority(pool: SqlitePool, changed: std::sync::Arc<tokio::sync::watch::Sender<u64>>) {
+    let mut seen: Option<i64> = None;
+    let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        match sqlx::query_scalar::<_, i64>("SELECT epoch FROM authority_epoch WHERE id = 1").fetch_one(&pool).await {
+            Ok(epoch) if seen.is_some_and(|s| s != epoch) => {
+                seen = Some(epoch);
+                changed.send_modify(|e| *e += 1);
+            }
+            Ok(epoch) => seen = Some(epoch),
+            Err(e) => crate::coalesce::error("reading the authority epoch failed", || e.to_string()),
+        }
+    }
+}
+
+/// The user a stored session is signed in as, read from the store now (a socket's [`Session`]
+/// keeps what it loaded when it opened); `None` if the session ended or expired.
+pub async fn session_user_now(pool: &SqlitePool, id: &tower_sessions::session::Id) -> sqlx::Result<Option<i64>> {
+    use tower_sessions::SessionStore;
+    let record =
+        session_store(pool).load(id).await.map_err(|e| sqlx::Error::Protocol(format!("session store: {e}")))?;
+    Ok(record.and_then(|r| r.data.get(SESSION_USER_ID).and_then(serde_json::Value::as_i64)))
 }
 
 /// Sessions in memory, for the read-only rescue server (`--read-only`), which cannot write them

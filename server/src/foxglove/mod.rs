@@ -104,7 +104,12 @@ async fn connect(
         status: e.status(),
         detail: format!("{}: this is the Foxglove WebSocket endpoint", e.body_text()),
     })?;
-    let seat = endpoint.state.viewers.take()?;
+    let seat = endpoint.state.viewers.take(&principal)?;
+    // The same token, checked again whenever accounts change: a revoked one ends the session.
+    let mut shown = HeaderMap::new();
+    let bearer = format!("Bearer {token}").parse().map_err(|_| ApiError::bad_request("a token that is not text"))?;
+    shown.insert(header::AUTHORIZATION, bearer);
+    let credentials = crate::auth::guard::Credentials::new(&endpoint.state, shown, None);
     let api = Api { router: endpoint.api.clone(), token, peer };
     let state = endpoint.state.clone();
     let sdk = subprotocol == protocol::SDK_V1;
@@ -122,7 +127,7 @@ async fn connect(
             });
         }
         return Ok(upgrade.on_upgrade(move |socket| async move {
-            playback::play(socket, state, run, options, sdk).await;
+            playback::play(socket, state, run, options, sdk, credentials).await;
             drop(seat);
         }));
     }
@@ -134,12 +139,6 @@ async fn connect(
         None => state.rigs.keys().next().cloned().ok_or_else(|| ApiError::NotFound("this server has no rig".into()))?,
     };
     let rig = crate::api::rig(&state, &name)?;
-    // The same token, checked again whenever accounts change: a revoked one ends the session.
-    let mut shown = HeaderMap::new();
-    let bearer =
-        format!("Bearer {}", api.token).parse().map_err(|_| ApiError::bad_request("a token that is not text"))?;
-    shown.insert(header::AUTHORIZATION, bearer);
-    let credentials = crate::auth::guard::Credentials::new(&state, shown, None);
     Ok(upgrade.on_upgrade(move |socket| async move {
         session::live(socket, session::Live { state, rig, principal, api, sdk, credentials }).await;
         drop(seat);

@@ -9,7 +9,7 @@
 use std::time::{Duration, Instant};
 
 use axum::extract::ws::{Message, WebSocket};
-use futures_util::{SinkExt, StreamExt};
+use futures_util::StreamExt;
 use serde_json::{Value, json};
 
 use super::protocol::{self, ClientBinary, ClientOp, PlaybackStatus};
@@ -18,6 +18,7 @@ use crate::AppState;
 use crate::archive::RunRecord;
 use crate::mcap_export;
 use crate::replay::{Cursor, Options};
+use crate::sockets;
 
 const FPS: f64 = 30.0;
 
@@ -28,7 +29,16 @@ fn event_time_ns(event: &Value, start_ns: u64) -> u64 {
         .map_or(start_ns, |t| t.unix_timestamp_nanos().max(0) as u64)
 }
 
-pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: Options, sdk: bool) {
+/// Plays `run` to a Foxglove client until it leaves, stops taking messages, goes silent, or loses
+/// its sign-in (`credentials`).
+pub async fn play(
+    socket: WebSocket,
+    state: AppState,
+    run: RunRecord,
+    options: Options,
+    sdk: bool,
+    credentials: crate::auth::guard::Credentials,
+) {
     let (mut sink, mut incoming) = socket.split();
     let start_ns = mcap_export::start_ns(&run);
     let duration_s = run.sample_count as f64 / run.rate_hz;
@@ -52,7 +62,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
     }
     let label = format!("REPLAY of run {} at {}× — archived data, not the rig", run.id, options.speed);
     for text in [info.to_string(), channels(false).to_string(), protocol::status(protocol::INFO, &label)] {
-        if sink.send(Message::Text(text.into())).await.is_err() {
+        if !sockets::send(&mut sink, Message::Text(text.into())).await {
             return;
         }
     }
@@ -73,8 +83,19 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
     let event_at = |t_s: f64| events.partition_point(|e| e.0 < start_ns + (t_s * 1e9) as u64);
     let mut next_event = event_at(position_s);
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / FPS));
+    let mut keepalive = sockets::Keepalive::new(state.simulations.limits.socket_idle);
+    let revocation = credentials.revocation();
+    tokio::pin!(revocation);
     loop {
         tokio::select! {
+            close = &mut revocation => {
+                let _ = sockets::send(&mut sink, close).await;
+                return;
+            }
+            due = keepalive.due() => match due {
+                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { return },
+                sockets::Due::Silent => return,
+            },
             _ = ticker.tick() => {
                 if paused || ended || !started {
                     continue;
@@ -91,7 +112,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                         && send_on(&mut sink, &subscriptions, LOG, *at, &log).await;
                     next_event += 1;
                 }
-                if !ok || sink.flush().await.is_err() {
+                if !ok || !sockets::flush(&mut sink).await {
                     return;
                 }
                 if cursor.finished() {
@@ -105,16 +126,17 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                     }
                     ended = true;
                     let text = protocol::status(protocol::INFO, &format!("replay of run {} ended", run.id));
-                    if sink.send(Message::Text(text.into())).await.is_err() {
+                    if !sockets::send(&mut sink, Message::Text(text.into())).await {
                         return;
                     }
                     let state = protocol::playback_state(PlaybackStatus::Ended, end_ns, speed as f32, false, "");
-                    if sdk && sink.send(Message::Binary(state.into())).await.is_err() {
+                    if sdk && !sockets::send(&mut sink, Message::Binary(state.into())).await {
                         return;
                     }
                 }
             }
             message = incoming.next() => {
+                keepalive.heard();
                 let reply: Option<Message> = match message {
                     Some(Ok(Message::Text(text))) => match serde_json::from_str::<ClientOp>(text.as_str()) {
                         Ok(op @ (ClientOp::Subscribe { .. } | ClientOp::Unsubscribe { .. })) => {
@@ -158,7 +180,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                             paused = !request.play;
                             (started, since) = (true, Instant::now());
                             if let Some(problem) = problem
-                                && sink.send(Message::Text(protocol::status(protocol::ERROR, &problem).into())).await.is_err()
+                                && !sockets::send(&mut sink, Message::Text(protocol::status(protocol::ERROR, &problem).into())).await
                             {
                                 return;
                             }
@@ -174,7 +196,7 @@ pub async fn play(socket: WebSocket, state: AppState, run: RunRecord, options: O
                     Some(Ok(_)) => None,
                 };
                 if let Some(reply) = reply
-                    && sink.send(reply).await.is_err()
+                    && !sockets::send(&mut sink, reply).await
                 {
                     return;
                 }

@@ -9,8 +9,7 @@ use std::time::Duration;
 
 use axum::extract::ws::{Message, WebSocket};
 use axum::http::Method;
-use futures_util::stream::SplitSink;
-use futures_util::{SinkExt, StreamExt};
+use futures_util::StreamExt;
 use serde_json::{Value, json};
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::mpsc;
@@ -21,6 +20,7 @@ use crate::AppState;
 use crate::auth::Principal;
 use crate::mcap_export;
 use crate::rigs::{LiveItem, RigHandle};
+use crate::sockets::{self, Sink};
 use rt_core::experiment::Sample;
 
 /// Channel ids (the same on every connection).
@@ -112,10 +112,8 @@ fn services(principal: &Principal) -> Value {
     json!({"op": "advertiseServices", "services": list})
 }
 
-type Sink = SplitSink<WebSocket, Message>;
-
 async fn send_text(sink: &mut Sink, text: String) -> bool {
-    sink.send(Message::Text(text.into())).await.is_ok()
+    sockets::send(sink, Message::Text(text.into())).await
 }
 
 fn parameter_values(parameters: &[Parameter], id: Option<&str>) -> String {
@@ -150,7 +148,6 @@ fn now_ns() -> u64 {
 
 pub async fn live(socket: WebSocket, live: Live) {
     let Live { state, rig, principal, api, sdk, credentials } = live;
-    let mut changes = credentials.changes();
     let (mut sink, mut incoming) = socket.split();
     let mut feed = rig.live.subscribe();
     let muscle = rig.description().await.and_then(|d| serde_json::to_value(d.muscle).ok());
@@ -177,6 +174,9 @@ pub async fn live(socket: WebSocket, live: Live) {
     let calls = Arc::new(tokio::sync::Semaphore::new(CALLS_IN_FLIGHT));
     let mut anchor: Option<Anchor> = None;
     let mut parameter_check = tokio::time::interval(Duration::from_millis(250));
+    let mut keepalive = sockets::Keepalive::new(state.simulations.limits.socket_idle);
+    let revocation = credentials.revocation();
+    tokio::pin!(revocation);
     loop {
         tokio::select! {
             item = feed.recv() => {
@@ -200,7 +200,7 @@ pub async fn live(socket: WebSocket, live: Live) {
                         let start_ns = anchor.as_ref().map_or(0, |a| a.start_ns);
                         let encoded = crate::rigs::samples_json(&samples, &json);
                         feed_samples(&mut sink, &subscriptions, start_ns, &samples, encoded).await
-                            && sink.flush().await.is_ok()
+                            && sockets::flush(&mut sink).await
                     }
                     Ok(LiveItem::Status(status)) => {
                         let payload = status.to_string().into_bytes();
@@ -223,12 +223,14 @@ pub async fn live(socket: WebSocket, live: Live) {
                 }
             }
             // A revoked token, or its user disabled or demoted: the session ends.
-            Ok(()) = changes.changed() => {
-                if let Some(close) = credentials.revoked().await {
-                    let _ = sink.send(close).await;
-                    return;
-                }
+            close = &mut revocation => {
+                let _ = sockets::send(&mut sink, close).await;
+                return;
             }
+            due = keepalive.due() => match due {
+                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { return },
+                sockets::Due::Silent => return,
+            },
             _ = parameter_check.tick() => {
                 // Gains change by this client, another, the console or a run's start and end.
                 if watched_parameters.is_empty() {
@@ -253,12 +255,13 @@ pub async fn live(socket: WebSocket, live: Live) {
             }
             Some(messages) = answered.recv() => {
                 for message in messages {
-                    if sink.send(message).await.is_err() {
+                    if !sockets::send(&mut sink, message).await {
                         return;
                     }
                 }
             }
             message = incoming.next() => {
+                keepalive.heard();
                 let reply = match message {
                     Some(Ok(Message::Text(text))) => match serde_json::from_str::<ClientOp>(text.as_str()) {
                         Ok(op) => on_op(op, &rig, &api, (&answers, &calls), &mut subscriptions, &mut watched_parameters).await,
@@ -291,7 +294,7 @@ pub async fn live(socket: WebSocket, live: Live) {
 async fn feed_on(sink: &mut Sink, subscriptions: &[(u32, u32)], channel: u32, log_time: u64, payload: &[u8]) -> bool {
     for &(subscription, _) in subscriptions.iter().filter(|s| s.1 == channel) {
         let frame = protocol::message_data(subscription, log_time, payload);
-        if sink.feed(Message::Binary(frame.into())).await.is_err() {
+        if !sockets::feed(sink, Message::Binary(frame.into())).await {
             return false;
         }
     }
@@ -306,7 +309,7 @@ pub async fn send_on(
     log_time: u64,
     payload: &[u8],
 ) -> bool {
-    feed_on(sink, subscriptions, channel, log_time, payload).await && sink.flush().await.is_ok()
+    feed_on(sink, subscriptions, channel, log_time, payload).await && sockets::flush(sink).await
 }
 
 /// Queues (unflushed) each sample, as its JSON `payloads`, on the samples channel's subscriptions,
