@@ -872,9 +872,18 @@ pub async fn resume_queue(
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
     crate::api::rig(&state, &rig)?;
-    // Resuming runs the next item as its owner: only they (holding the lease) or an admin may.
+    // Resuming runs the next item as its owner: only they (holding the lease) or an admin may. An
+    // admin resuming somebody else's items hands the rig to the queue (their lease, if they hold
+    // it, is given back, so that the owner's launch takes it).
+    let pending = state.queues.pending(&rig).await?;
+    if caller.role >= Role::Admin
+        && let Some(next) = pending.first()
+        && !next.is_owned_by(&caller)
+    {
+        state.leases.release_own(&rig, &caller);
+    }
     if caller.role < Role::Admin
-        && let Some(next) = state.queues.pending(&rig).await?.first()
+        && let Some(next) = pending.first()
     {
         if !next.is_owned_by(&caller) {
             return Err(ApiError::Conflict {

@@ -596,28 +596,39 @@ async fn an_archived_run_plays_back_at_2x_in_half_its_duration_with_pause_and_se
     assert_eq!(first_after, Some(1000), "playback resumes at the seek: 1 s at 1 kHz");
 }
 
-/// A Foxglove session ends the moment its token is revoked (close 1008, saying why).
+/// A Foxglove session ends the moment its token is revoked (close 1008, saying why): a live one and
+/// a replay alike.
 #[tokio::test]
 async fn a_foxglove_session_ends_when_its_token_is_revoked() {
     let server = start_server();
     let admin = server.client();
     server.wait_for_rig(&admin).await;
-    let (status, created) = server.post_json(&admin, "/api/v1/tokens", json!({"name": "wall", "role": "viewer"})).await;
-    assert!(status.is_success(), "{created}");
-    let mut client = SdkClient::connect(&endpoint(&server, created["token"].as_str().unwrap(), "")).await;
-    let response = admin.delete(server.url(&format!("/api/v1/tokens/{}", created["id"]))).send().await.unwrap();
-    assert_eq!(response.status(), StatusCode::OK);
-    let revoked = Instant::now();
-    let closed = tokio::time::timeout(Duration::from_secs(5), async {
-        while let Some(Ok(message)) = client.socket.next().await {
-            if let Message::Close(frame) = message {
-                return frame.map(|f| f.reason.to_string());
+    let body = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 2});
+    let (status, created) = server.post_json(&admin, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let run_id = created["run_id"].as_i64().expect("a run");
+    server.wait_for_run(&admin, run_id, Duration::from_secs(30)).await;
+    for (what, query) in [("live", String::new()), ("replay", format!("&replay={run_id}&speed=0.1&loop=true"))] {
+        let (status, created) =
+            server.post_json(&admin, "/api/v1/tokens", json!({"name": format!("wall-{what}"), "role": "viewer"})).await;
+        assert!(status.is_success(), "{created}");
+        let mut client = SdkClient::connect(&endpoint(&server, created["token"].as_str().unwrap(), &query)).await;
+        let response = admin.delete(server.url(&format!("/api/v1/tokens/{}", created["id"]))).send().await.unwrap();
+        assert_eq!(response.status(), StatusCode::OK);
+        let revoked = Instant::now();
+        let closed = tokio::time::timeout(Duration::from_secs(5), async {
+            while let Some(Ok(message)) = client.socket.next().await {
+                if let Message::Close(frame) = message {
+                    return frame.map(|f| f.reason.to_string());
+                }
             }
-        }
-        None
-    })
-    .await
-    .expect("the session ends");
-    assert!(closed.as_deref().is_some_and(|r| r.contains("revoked")), "{closed:?}");
-    assert!(revoked.elapsed() < Duration::from_secs(1), "closed {:?} after the revocation", revoked.elapsed());
+            None
+        })
+        .await
+        .expect("the session ends");
+        assert!(closed.as_deref().is_some_and(|r| r.contains("revoked")), "{what}: {closed:?}");
+        let after = revoked.elapsed();
+        assert!(after < Duration::from_secs(1), "{what}: closed {after:?} after the revocation");
+    }
 }

@@ -151,6 +151,18 @@ impl Leases {
         TakeOver { lease: self.view(rig, &lease, now), from }
     }
 
+    /// Gives the rig back if `who` holds it (and only then); whether it did. An admin who resumes
+    /// somebody else's queue hands the rig to it this way.
+    pub fn release_own(&self, rig: &str, who: &Principal) -> bool {
+        let now = Instant::now();
+        let mut held = self.held.lock().unwrap_or_else(|e| e.into_inner());
+        if self.live(&mut held, rig, now).is_some_and(|l| l.holder_id == who.id) {
+            held.remove(rig);
+            return true;
+        }
+        false
+    }
+
     /// Gives the rig back: the holder may, and an admin may release anybody's. Whether a lease was
     /// released.
     pub fn release(&self, rig: &str, who: &Principal) -> Result<bool, ApiError> {
