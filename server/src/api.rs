@@ -396,8 +396,8 @@ pub async fn presets() -> Json<Presets> {
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The simulation queue is full (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have, or a simulated run larger than the simulation queue holds even when empty (it can never fit; field duration_s)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full, and the run would fit once it drains (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected, or its core refused or did not answer the start", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 507, description = "The archive's disk has no room for the run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
@@ -414,7 +414,7 @@ pub async fn post_experiment(
     let run_id = match mode.as_str() {
         Some("simulate") => {
             let (spec, config) = simulate::prepare(&body)?;
-            let ticket = state.simulations.admit(&state.archive, &[&config])?.pop().expect("one ticket a run");
+            let ticket = state.simulations.admit(&state.archive, &[&config], None)?.pop().expect("one ticket a run");
             let run_id = simulate::create(&state.archive, &body, &spec, &config, None, &caller.name).await?;
             let queue = state.simulations.clone();
             tokio::spawn(simulate::run_on_worker(state.archive.clone(), queue, ticket, run_id, config));
@@ -841,8 +841,8 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid list, grid or description (nothing runs)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The simulation queue is full (Retry-After says when to try again; a batch is admitted whole or not at all)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid list, grid or description, or more runs or samples than the simulation queue holds even when empty (they can never fit; field names the grid or experiments) (nothing runs)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full, and the batch would fit once it drains (Retry-After says when to try again; a batch is admitted whole or not at all)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 507, description = "The archive's disk has no room for the batch", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )

@@ -1,7 +1,7 @@
 //! Simulated runs in this process: one run, or a batch of them in parallel on every core. Each run is
 //! archived like a realtime one (mode `simulate`). Admission is bounded ([`SimQueue`]): a per-run
-//! sample budget, a cap on queued runs and samples (429 with `Retry-After` past it), and room on
-//! disk for what is accepted.
+//! sample budget, a cap on queued runs and samples (429 with `Retry-After` past it; 422 for work
+//! larger than a cap by itself, which could never fit), and room on disk for what is accepted.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -120,20 +120,46 @@ impl SimQueue {
         })
     }
 
-    /// Admits runs of these configs (all or none): each within the sample budget, the queue within
-    /// its caps (429 otherwise), and the archive's disk with room for what the queue will write.
-    pub fn admit(self: &Arc<Self>, archive: &Archive, configs: &[&ExperimentConfig]) -> Result<Vec<Ticket>, ApiError> {
+    /// Admits runs of these configs (all or none): each within the sample budget, the runs together
+    /// within the queue's caps — 422 when they exceed a cap by themselves (they could never fit, so
+    /// waiting would not help; `field` names what sets their size, for a single run its `duration_s`
+    /// when it is the samples), 429 with `Retry-After` when they would fit once the queue drains —
+    /// and the archive's disk with room for what the queue will write.
+    pub fn admit(
+        self: &Arc<Self>,
+        archive: &Archive,
+        configs: &[&ExperimentConfig],
+        field: Option<&str>,
+    ) -> Result<Vec<Ticket>, ApiError> {
         for (i, config) in configs.iter().enumerate() {
             check_budget(config, MAX_SIMULATED_SAMPLES)
                 .map_err(|e| if configs.len() > 1 { e.in_experiment(i) } else { e })?;
         }
         let runs = configs.len() as u64;
         let samples: u64 = configs.iter().map(|c| c.total_ticks).sum();
+        let Limits { max_queued_runs, max_queued_samples, .. } = self.limits;
+        if runs > max_queued_runs {
+            return Err(ApiError::invalid(
+                format!(
+                    "these can never fit the simulation queue: {runs} runs of at most {max_queued_runs} it holds \
+                     (--max-queued-runs) even when empty; send at most {max_queued_runs} at a time"
+                ),
+                field.map(str::to_string),
+            ));
+        }
+        if samples > max_queued_samples {
+            return Err(ApiError::invalid(
+                format!(
+                    "these can never fit the simulation queue: {samples} samples of at most {max_queued_samples} \
+                     it holds (--max-queued-samples) even when empty; shorten them or send fewer at a time"
+                ),
+                Some(field.unwrap_or("duration_s").to_string()),
+            ));
+        }
         let queued_runs = self.queued_runs.fetch_add(runs, Ordering::AcqRel) + runs;
         let queued_samples = self.queued_samples.fetch_add(samples, Ordering::AcqRel) + samples;
         let tickets: Vec<Ticket> =
             configs.iter().map(|c| Ticket { queue: self.clone(), samples: c.total_ticks }).collect(); // from here, an early return gives the places back
-        let Limits { max_queued_runs, max_queued_samples, .. } = self.limits;
         if queued_runs > max_queued_runs || queued_samples > max_queued_samples {
             // The workers run about two million samples a second each.
             let retry_after_s = (queued_samples / (self.worker_count.max(1) * 2_000_000)).clamp(1, 3600);
@@ -341,7 +367,8 @@ pub async fn start_batch(
             .map_err(|e| e.in_experiment(i))?;
         prepared.push((spec_json.clone(), spec, config));
     }
-    let tickets = queue.admit(archive, &prepared.iter().map(|p| &p.2).collect::<Vec<_>>())?;
+    let field = if grid { "grid" } else { "experiments" };
+    let tickets = queue.admit(archive, &prepared.iter().map(|p| &p.2).collect::<Vec<_>>(), Some(field))?;
     let batch_id = archive.create_batch(prepared.len() as i64, request).await?;
     let mut runs = Vec::with_capacity(prepared.len());
     for (spec_json, spec, config) in prepared {

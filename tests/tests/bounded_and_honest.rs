@@ -275,7 +275,7 @@ fn sweep(runs: usize, duration_s: f64) -> Value {
 
 #[tokio::test]
 async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
-    let server = Server::start_with(&["--max-queued-runs", "4"]);
+    let server = Server::start_with(&["--max-queued-runs", "4", "--max-queued-samples", "2000000"]);
     let client = server.client();
     // One run may not cost more than its budget: 3600 s at 10 kHz is 36 M samples.
     let huge = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
@@ -285,13 +285,22 @@ async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
     assert_eq!(problem["field"], "duration_s");
     assert!(problem["detail"].as_str().unwrap_or_default().contains("36000000 samples"), "{problem}");
 
-    // More than the queue holds is refused whole, with a time to come back.
-    let response = client.post(server.url("/api/v1/batches")).json(&sweep(5, 2.0)).send().await.expect("an answer");
-    assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
-    let retry = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
-    assert!(retry.is_some_and(|s| s >= 1), "Retry-After in seconds: {retry:?}");
-    let problem: Value = response.json().await.expect("a problem document");
-    assert!(problem["detail"].as_str().unwrap_or_default().contains("5 runs of at most 4"), "{problem}");
+    // More than the queue holds even when empty can never fit: refused whole, as invalid, with no
+    // time to come back (waiting would not help).
+    let never_fit = [
+        (sweep(5, 2.0), "5 runs of at most 4"),
+        // 3 runs of 800 s at 1 kHz: 2.4 M samples of a queue of 2 M.
+        (sweep(3, 800.0), "2400000 samples of at most 2000000"),
+    ];
+    for (body, says) in never_fit {
+        let response = client.post(server.url("/api/v1/batches")).json(&body).send().await.expect("an answer");
+        assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY, "{says}");
+        assert!(response.headers().get("retry-after").is_none(), "no Retry-After for what can never fit: {says}");
+        let problem: Value = response.json().await.expect("a problem document");
+        let detail = problem["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains(says) && detail.contains("can never fit"), "{problem}");
+        assert_eq!(problem["field"], "grid", "{problem}");
+    }
     assert_eq!(server.get_json(&client, "/api/v1/runs").await["total"], 0, "nothing of it was recorded");
 
     // What fits is accepted, and its places come back when it ends: the same again fits after.
@@ -303,6 +312,18 @@ async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
             .poll(&client, &format!("/api/v1/batches/{id}"), Duration::from_secs(30), |b| b["status"] == "completed")
             .await;
     }
+
+    // What would fit, arriving while the queue is full, is told when to come back: 4 long runs fill
+    // it, and one more is a 429 with Retry-After.
+    let (status, created) = server.post_json(&client, "/api/v1/batches", sweep(4, 300.0)).await;
+    assert_eq!(status, StatusCode::ACCEPTED, "{created}");
+    let response = client.post(server.url("/api/v1/batches")).json(&sweep(1, 2.0)).send().await.expect("an answer");
+    assert_eq!(response.status(), StatusCode::TOO_MANY_REQUESTS);
+    let retry = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    assert!(retry.is_some_and(|s| s >= 1), "Retry-After in seconds: {retry:?}");
+    let problem: Value = response.json().await.expect("a problem document");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("5 runs of at most 4"), "{problem}");
+    assert!(problem["detail"].as_str().unwrap_or_default().contains("queue is full"), "{problem}");
 }
 
 #[tokio::test]
