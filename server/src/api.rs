@@ -111,6 +111,7 @@ async fn describe(state: &AppState, rig: &RigHandle) -> Value {
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The rig runs no experiment", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid controller or gains", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The server's pre-flight dry runs stayed busy for 30 s (Retry-After: 1)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
@@ -141,7 +142,7 @@ pub async fn put_gains(
     with_gains["controller"] = serde_json::to_value(&controller).map_err(anyhow::Error::from)?;
     let rig_file = rig.description().await.map(|d| d.identified);
     let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
-    let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
+    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the gain change", &assumptions.acknowledge)?;
     // The core has acknowledged the change: from here on the reply is a success, and what the
     // archive does not take yet is held, retried and named in `warnings`.
@@ -397,7 +398,7 @@ pub async fn presets() -> Json<Presets> {
         (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have, or a simulated run larger than the simulation queue holds even when empty (it can never fit; field duration_s)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The simulation queue is full, and the run would fit once it drains (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full, and the run would fit once it drains, or (realtime) the server's pre-flight dry runs stayed busy for 30 s (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected, or its core refused or did not answer the start", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 507, description = "The archive's disk has no room for the run", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
@@ -521,7 +522,7 @@ async fn launch_holding_the_lease(
     // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
     let model =
         preflight::on_rig_model(&state.archive, name, Some(&description.identified), &body, &assumptions).await?;
-    let checked = preflight::Preflight::of(simulate::prepare(&model)?.1).await?;
+    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);
     let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };
@@ -966,11 +967,12 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
         (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid experiment description", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description, or a dry run of more than 1,000,000 ticks (field duration_s)", body = crate::openapi::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The server's pre-flight dry runs stayed busy for 2 s (Retry-After: 1)", body = crate::openapi::Problem, content_type = "application/problem+json"),
         (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
     )
 )]
-pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<preflight::Preflight>> {
+pub async fn post_analysis(State(state): State<AppState>, Body(body): Body) -> ApiResult<Json<preflight::Preflight>> {
     let mut body = body;
     if let Some(o) = body.as_object_mut() {
         o.remove("rig");
@@ -978,7 +980,8 @@ pub async fn post_analysis(Body(body): Body) -> ApiResult<Json<preflight::Prefli
         o.remove("acknowledge");
     }
     let (_, config) = simulate::prepare(&body)?;
-    Ok(Json(preflight::Preflight::of(config).await?))
+    preflight::check_analysis_budget(&config)?;
+    Ok(Json(state.dry_runs.check(config, preflight::ANALYSIS_PATIENCE).await?))
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]

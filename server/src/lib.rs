@@ -72,6 +72,8 @@ pub struct AppState {
     /// by anyone: `auth::watch_authority`): every open socket then checks its sign-in again and
     /// closes if it no longer holds (`auth::guard::Credentials::revocation`).
     pub authority: Arc<tokio::sync::watch::Sender<u64>>,
+    /// The pre-flight dry runs: a few at once, server-wide.
+    pub dry_runs: Arc<preflight::DryRuns>,
 }
 
 impl AppState {
@@ -97,6 +99,7 @@ impl AppState {
             unauthenticated: Arc::default(),
             read_only: false,
             authority: Arc::new(tokio::sync::watch::channel(0).0),
+            dry_runs: Arc::new(preflight::DryRuns::for_cores(workers)),
         }
     }
 }

@@ -9,11 +9,15 @@
 //! when there are any, and the valve lag the request assumes (`"model": {"pressure_lag_s": ...}`,
 //! else the preset's assumption).
 
+use std::sync::Arc;
+use std::time::Duration;
+
 use rt_core::analysis::LoopAnalysis;
 use rt_core::predict::{Level, Prediction, Reason};
 use rt_core::spec::ExperimentConfig;
 use serde::Serialize;
 use serde_json::{Value, json};
+use tokio::sync::Semaphore;
 
 use crate::archive::Archive;
 use crate::error::ApiError;
@@ -31,16 +35,13 @@ pub struct Preflight {
 }
 
 impl Preflight {
-    /// Checks a configuration (the loop analysis and the dry run; a few milliseconds, on a blocking
-    /// thread).
-    pub async fn of(config: ExperimentConfig) -> Result<Preflight, ApiError> {
-        let checked = tokio::task::spawn_blocking(move || {
-            let analysis = rt_core::analysis::analyze(&config);
-            let prediction = rt_core::predict::predict(&config);
-            let verdict = rt_core::predict::verdict(&analysis, &prediction);
-            Preflight { analysis, prediction, verdict: verdict.verdict, reasons: verdict.reasons }
-        });
-        Ok(checked.await.map_err(anyhow::Error::from)?)
+    /// Checks a configuration: the loop analysis and the dry run, on the calling thread (CPU work
+    /// linear in the run's ticks; the server goes through [`DryRuns::check`]).
+    pub fn compute(config: &ExperimentConfig) -> Preflight {
+        let analysis = rt_core::analysis::analyze(config);
+        let prediction = rt_core::predict::predict(config);
+        let verdict = rt_core::predict::verdict(&analysis, &prediction);
+        Preflight { analysis, prediction, verdict: verdict.verdict, reasons: verdict.reasons }
     }
 
     /// The reasons that make it unsafe and were not acknowledged.
@@ -85,6 +86,85 @@ impl Preflight {
         event["trace"] = serde_json::to_value(&self.prediction.trace).unwrap_or_default();
         event
     }
+}
+
+/// Most ticks the dry run of one `POST /analysis` may simulate: the per-run sample budget of a
+/// simulated run (`simulate::MAX_SIMULATED_SAMPLES`), so a check costs at most what a simulated run
+/// may (about a tenth of a second of one core). A realtime launch and a live gain change check their
+/// whole run (at most `simulate::MAX_REALTIME_SAMPLES`), through the same [`DryRuns`].
+pub const MAX_ANALYSIS_TICKS: u64 = crate::simulate::MAX_SIMULATED_SAMPLES;
+
+/// How long `POST /analysis` (anyone signed in, a viewer too) waits for a dry-run place before its
+/// 429: short, so a flood of checks is refused rather than queued, and whoever waits behind it
+/// (a launch, a gain change) waits at most this long for those ahead of it.
+pub const ANALYSIS_PATIENCE: Duration = Duration::from_secs(2);
+
+/// How long a realtime launch or a live gain change (an operator's, holding the rig's lease) waits
+/// for a dry-run place before its 429.
+pub const ACTING_PATIENCE: Duration = Duration::from_secs(30);
+
+/// The server's pre-flight dry runs: at most `limit` at once, server-wide (half the cores, at least
+/// one), so checks never take the cores a realtime run's supervision and the archive need. A caller
+/// waits for a place in arrival order for at most its patience ([`ANALYSIS_PATIENCE`],
+/// [`ACTING_PATIENCE`]), then is refused with a 429 (`Retry-After: 1`) problem document. A place is
+/// held until the dry run ends, even when its client has gone (the CPU work cannot be stopped).
+pub struct DryRuns {
+    places: Arc<Semaphore>,
+    limit: usize,
+}
+
+impl DryRuns {
+    /// Places for a machine with `cores` cores: half of them, at least one.
+    pub fn for_cores(cores: usize) -> DryRuns {
+        let limit = (cores / 2).max(1);
+        DryRuns { places: Arc::new(Semaphore::new(limit)), limit }
+    }
+
+    /// How many dry runs may go at once.
+    pub fn limit(&self) -> usize {
+        self.limit
+    }
+
+    /// The pre-flight check of `config` on a blocking thread, once a place is free (429 if none
+    /// frees within `patience`).
+    pub async fn check(&self, config: ExperimentConfig, patience: Duration) -> Result<Preflight, ApiError> {
+        let place = match tokio::time::timeout(patience, self.places.clone().acquire_owned()).await {
+            Ok(Ok(place)) => place,
+            Ok(Err(closed)) => return Err(ApiError::Internal(anyhow::anyhow!("the dry-run places: {closed}"))),
+            Err(_) => {
+                return Err(ApiError::TooBusy {
+                    detail: format!(
+                        "the server's pre-flight dry runs are busy (at most {} at once; none was free within {} s); \
+                         retry shortly",
+                        self.limit,
+                        patience.as_secs()
+                    ),
+                    retry_after_s: 1,
+                });
+            }
+        };
+        let checked = tokio::task::spawn_blocking(move || {
+            let _place = place;
+            Preflight::compute(&config)
+        });
+        Ok(checked.await.map_err(anyhow::Error::from)?)
+    }
+}
+
+/// A dry run `POST /analysis` may ask for: at most [`MAX_ANALYSIS_TICKS`] ticks (422 naming
+/// `duration_s` otherwise).
+pub fn check_analysis_budget(config: &ExperimentConfig) -> Result<(), ApiError> {
+    if config.total_ticks > MAX_ANALYSIS_TICKS {
+        return Err(ApiError::invalid(
+            format!(
+                "{} s at {} Hz is {} ticks; a pre-flight check (POST /analysis) dry-runs at most {MAX_ANALYSIS_TICKS}: \
+                 shorten it or lower rate_hz (a realtime launch still checks its whole run)",
+                config.duration_s, config.rate_hz, config.total_ticks
+            ),
+            Some("duration_s".into()),
+        ));
+    }
+    Ok(())
 }
 
 /// What a request says about the check: the reasons it acknowledges (`acknowledge`) and the valve lag
@@ -160,4 +240,46 @@ pub async fn on_rig_model(
         object.insert("plant".into(), Value::Object(plant));
     }
     Ok(model)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(duration_s: f64) -> ExperimentConfig {
+        let spec = json!({"muscle": "rub-125", "controller": {"kind": "pi"},
+                          "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s});
+        crate::simulate::prepare(&spec).expect("a description").1
+    }
+
+    #[test]
+    fn dry_runs_take_half_the_cores_and_at_least_one() {
+        assert_eq!([1, 2, 3, 8].map(|n| DryRuns::for_cores(n).limit()), [1, 1, 1, 4]);
+    }
+
+    #[tokio::test]
+    async fn a_check_waits_its_patience_for_a_place_then_is_told_to_retry() {
+        let dry_runs = DryRuns::for_cores(2);
+        let taken = dry_runs.places.clone().acquire_owned().await.expect("the one place");
+        let Err(ApiError::TooBusy { detail, retry_after_s }) =
+            dry_runs.check(config(1.0), Duration::from_millis(20)).await
+        else {
+            panic!("refused while the place is taken")
+        };
+        assert!(detail.contains("at most 1 at once") && retry_after_s == 1, "{detail}");
+        drop(taken);
+        let checked = dry_runs.check(config(1.0), Duration::from_millis(20)).await.expect("a free place");
+        assert!(!checked.prediction.trace.t_s.is_empty(), "the dry run ran");
+        assert_eq!(dry_runs.places.available_permits(), 1, "the place is given back");
+    }
+
+    #[test]
+    fn an_analysis_may_dry_run_the_budget_of_a_simulated_run_and_no_more() {
+        assert!(check_analysis_budget(&config(1000.0)).is_ok(), "1000 s at 1 kHz is the budget");
+        let Err(ApiError::Unprocessable { detail, field, .. }) = check_analysis_budget(&config(1000.5)) else {
+            panic!("over the budget")
+        };
+        assert_eq!(field.as_deref(), Some("duration_s"));
+        assert!(detail.contains("1000500 ticks") && detail.contains("at most 1000000"), "{detail}");
+    }
 }

@@ -326,6 +326,75 @@ async fn simulated_work_is_bounded_per_run_in_the_queue_and_on_disk() {
     assert!(problem["detail"].as_str().unwrap_or_default().contains("queue is full"), "{problem}");
 }
 
+/// A viewer may ask for pre-flight checks, but not for unbounded CPU: a dry run longer than a
+/// simulated run's budget is a 422 naming `duration_s`, the checks within it go a few at a time
+/// server-wide (the others are told to retry), and the server answers everyone meanwhile.
+#[tokio::test]
+async fn a_viewers_pre_flight_checks_are_bounded_and_the_server_stays_responsive() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let viewer = system_tests::client_with_token(&server.token("vera", "viewer"));
+    let check = |duration_s: f64, rate_hz: f64| {
+        json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+               "duration_s": duration_s, "rate_hz": rate_hz})
+    };
+    let ask = |body: Value| {
+        let (viewer, url) = (viewer.clone(), server.url("/api/v1/analysis"));
+        tokio::spawn(async move {
+            let response = viewer.post(url).json(&body).send().await.expect("an answer");
+            let retry = response.headers().get("retry-after").and_then(|v| v.to_str().ok()).map(str::to_string);
+            let kind = response.headers().get("content-type").and_then(|v| v.to_str().ok()).map(str::to_string);
+            (response.status(), retry, kind, response.json::<Value>().await.unwrap_or(Value::Null))
+        })
+    };
+    // 36 M ticks a request (3600 s at 10 kHz), several at once: each refused before any dry run.
+    let huge: Vec<_> = (0..6).map(|_| ask(check(3600.0, 10_000.0))).collect();
+    // And several at the budget (1 M ticks) at once, while the console keeps reading.
+    let at_budget: Vec<_> = (0..8).map(|_| ask(check(1000.0, 1000.0))).collect();
+    let mut reads = 0;
+    while !at_budget.iter().all(|t| t.is_finished()) {
+        let asked = std::time::Instant::now();
+        let response = tokio::time::timeout(Duration::from_secs(2), viewer.get(server.url("/api/v1/rigs")).send())
+            .await
+            .expect("GET /api/v1/rigs answers within 2 s while the checks run")
+            .expect("an answer");
+        assert_eq!(response.status(), StatusCode::OK);
+        assert!(asked.elapsed() < Duration::from_secs(2), "answered after {:?}", asked.elapsed());
+        reads += 1;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(reads > 0, "the server was read while the checks ran");
+    for task in huge {
+        let (status, retry, _, problem) = task.await.expect("the request");
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY, "{problem}");
+        assert_eq!((&problem["field"], retry), (&json!("duration_s"), None), "{problem}");
+        let detail = problem["detail"].as_str().unwrap_or_default();
+        assert!(detail.contains("36000000 ticks") && detail.contains("at most 1000000"), "{problem}");
+    }
+    let mut checked = 0;
+    for task in at_budget {
+        let (status, retry, kind, answer) = task.await.expect("the request");
+        match status {
+            StatusCode::OK => {
+                assert!(answer["verdict"].is_string(), "{answer}");
+                checked += 1;
+            }
+            // Told to come back: the dry-run places were taken for longer than the request waits.
+            StatusCode::TOO_MANY_REQUESTS => {
+                assert_eq!(retry.as_deref(), Some("1"), "{answer}");
+                assert_eq!(kind.as_deref(), Some("application/problem+json"), "{answer}");
+                assert!(answer["detail"].as_str().unwrap_or_default().contains("dry runs are busy"), "{answer}");
+            }
+            other => panic!("a check at the budget is done or told to retry, not {other}: {answer}"),
+        }
+    }
+    assert!(checked >= 1, "the first check at the budget is done");
+    // The places are given back: a check after them is done at once.
+    let (status, answer) = server.post_json(&viewer, "/api/v1/analysis", check(5.0, 1000.0)).await;
+    assert_eq!(status, StatusCode::OK, "{answer}");
+}
+
 #[tokio::test]
 async fn runs_that_would_not_fit_on_disk_are_refused_up_front() {
     // Keep a petabyte free: no disk here has room for anything more.
