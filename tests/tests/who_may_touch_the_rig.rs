@@ -192,6 +192,52 @@ async fn cross_site_forms_foreign_hosts_and_foreign_websockets_are_refused() {
     assert!(tokio_tungstenite::connect_async(own).await.is_ok(), "the console's own origin connects");
 }
 
+/// A browser that sends no Origin still says where a request comes from: `Sec-Fetch-Site`, else the
+/// `Referer`. A state change with the session cookie from another site is refused by either.
+#[tokio::test]
+async fn a_cookie_request_without_origin_is_judged_by_sec_fetch_site_then_referer() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let (status, _) = server
+        .post_json(&admin, "/api/v1/users", json!({"name": "tech", "role": "operator", "password": "correct horse"}))
+        .await;
+    assert_eq!(status, StatusCode::CREATED);
+    let browser = reqwest::Client::builder().cookie_store(true).build().expect("a client");
+    let (status, _) =
+        server.post_json(&browser, "/api/v1/session", json!({"user": "tech", "password": "correct horse"})).await;
+    assert_eq!(status, StatusCode::OK);
+    let estop = |header: &'static str, value: String| {
+        browser.post(server.url("/api/v1/rigs/sim/estop")).header(header, value).send()
+    };
+    let forged = [
+        ("referer", "http://evil.example/attack.html".to_string(), "evil.example"),
+        ("sec-fetch-site", "cross-site".to_string(), "cross-site"),
+        ("sec-fetch-site", "same-site".to_string(), "same-site"),
+    ];
+    for (header, value, named) in forged {
+        let response = estop(header, value.clone()).await.expect("an answer");
+        let status = response.status();
+        let body: Value = response.json().await.unwrap_or(Value::Null);
+        assert_problem(status, &body, StatusCode::FORBIDDEN, &format!("{header}: {value}"));
+        assert!(body["detail"].as_str().unwrap_or("").contains(named), "{body}");
+    }
+    // Nothing reached the rig: it is not tripped (the forged E-STOP would have latched a trip).
+    let rig = server.get_json(&admin, "/api/v1/rigs/sim").await;
+    assert_eq!(rig["tripped"], false, "{rig}");
+    // The console's own page says so, either way, and is obeyed.
+    let response = estop("sec-fetch-site", "same-origin".into()).await.expect("an answer");
+    assert_eq!(response.status(), StatusCode::OK);
+    server.poll(&admin, "/api/v1/rigs/sim", Duration::from_secs(5), |r| r["tripped"] == true).await;
+    let response = browser
+        .post(server.url("/api/v1/rigs/sim/clear-trip"))
+        .header("referer", format!("{}/console", server.base))
+        .send()
+        .await
+        .expect("an answer");
+    assert_eq!(response.status(), StatusCode::OK);
+}
+
 #[tokio::test]
 async fn a_revoked_token_is_refused_at_once_and_secrets_are_never_listed() {
     let server = Server::start();

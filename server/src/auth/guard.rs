@@ -2,7 +2,8 @@
 //!
 //! - [`transport_guard`] (every request): the `Host` must be one of this server's names (DNS
 //!   rebinding), and a state-changing request or a WebSocket upgrade that a browser sends from
-//!   another origin is refused (cross-site request forgery).
+//!   another origin is refused (cross-site request forgery): by its `Origin`, else its
+//!   `Sec-Fetch-Site`, else its `Referer`; a request with none of them (a script) is not refused.
 //! - [`access_guard`] (every `/api/v1` route, after routing): who is asking (a bearer token or the
 //!   session cookie), whether the route's [`policy`](super::policy) lets their role, and, for every
 //!   audited route, the audit row — written before the reply leaves, whatever the outcome.
@@ -118,12 +119,40 @@ pub fn transport_refusal(
                 "cross-origin request refused: Origin {origin:?} is not this server's (see --public-url)"
             )));
         }
-    } else if headers
-        .get("sec-fetch-site")
-        .and_then(|v| v.to_str().ok())
-        .is_some_and(|v| v == "cross-site" || v == "same-site")
-    {
-        return Some(ApiError::Forbidden("cross-site request refused".into()));
+    } else if let Some(site) = headers.get("sec-fetch-site") {
+        // No Origin: what the browser says of the request's site, when it says it. Only this origin
+        // (`same-origin`) or the user (`none`: typed, bookmarked) may change anything; a sibling
+        // site (`same-site`) is another origin too.
+        let site = site.to_str().unwrap_or("(not text)").to_ascii_lowercase();
+        if site != "same-origin" && site != "none" {
+            return Some(ApiError::Forbidden(format!(
+                "cross-site request refused: it has no Origin and Sec-Fetch-Site {site:?} (only same-origin \
+                 requests may change anything)"
+            )));
+        }
+    } else if let Some(referer) = headers.get(header::REFERER) {
+        // Neither: the page the request came from, if the client names one, must be this server's.
+        // A client that sends none of the three (a script with a token, curl) is not a browser on
+        // another site.
+        let origin = referer
+            .to_str()
+            .ok()
+            .and_then(|r| url::Url::parse(r).ok())
+            .map(|u| u.origin().ascii_serialization().to_ascii_lowercase());
+        match origin {
+            Some(origin) if security.origins.contains(&origin) => {}
+            Some(origin) => {
+                return Some(ApiError::Forbidden(format!(
+                    "cross-origin request refused: it has no Origin and its Referer is from {origin:?}, not this \
+                     server (see --public-url)"
+                )));
+            }
+            None => {
+                return Some(ApiError::Forbidden(
+                    "cross-origin request refused: it has no Origin and its Referer is not a URL".into(),
+                ));
+            }
+        }
     }
     None
 }
@@ -499,5 +528,45 @@ mod tests {
         assert!(transport_refusal(&security, &Method::POST, None, &public).is_none());
         let other_port = headers(&[("host", "localhost:8080"), ("origin", "http://localhost:3000")]);
         assert!(transport_refusal(&security, &Method::POST, None, &other_port).is_some());
+    }
+
+    #[test]
+    fn without_origin_sec_fetch_site_then_referer_decide() {
+        let url = url::Url::parse("https://lab.example.org").unwrap();
+        let security = Security::new(8080, false, &[url]);
+        let refused = |pairs: &[(&'static str, &'static str)], method: &Method| {
+            let mut all = vec![("host", "localhost:8080")];
+            all.extend_from_slice(pairs);
+            transport_refusal(&security, method, None, &headers(&all))
+        };
+        // The browser's word on the site: only this origin, or the user, may change anything.
+        for site in ["cross-site", "same-site", "Cross-Site", "something-new"] {
+            let why = refused(&[("sec-fetch-site", site)], &Method::POST);
+            assert!(matches!(&why, Some(ApiError::Forbidden(d)) if d.contains("Sec-Fetch-Site")), "{site}: {why:?}");
+            assert!(refused(&[("sec-fetch-site", site)], &Method::GET).is_none(), "{site}: reads are not changes");
+        }
+        for site in ["same-origin", "none"] {
+            assert!(refused(&[("sec-fetch-site", site)], &Method::POST).is_none(), "{site}");
+        }
+        // It outranks a Referer (which a page may strip or fake less well).
+        let cross_site_with_our_referer = [("sec-fetch-site", "cross-site"), ("referer", "http://localhost:8080/")];
+        assert!(refused(&cross_site_with_our_referer, &Method::POST).is_some());
+        // Else the page it came from.
+        for referer in
+            ["http://evil.example/attack.html", "http://localhost:3000/", "https://localhost:8080/", "not a url"]
+        {
+            let why = refused(&[("referer", referer)], &Method::DELETE);
+            assert!(matches!(&why, Some(ApiError::Forbidden(d)) if d.contains("Referer")), "{referer}: {why:?}");
+            assert!(refused(&[("referer", referer)], &Method::GET).is_none(), "{referer}: reads are not changes");
+        }
+        for referer in
+            ["http://localhost:8080/console?rig=sim", "http://127.0.0.1:8080/", "https://lab.example.org/runs/4"]
+        {
+            assert!(refused(&[("referer", referer)], &Method::POST).is_none(), "{referer}");
+        }
+        let upgrade = [("upgrade", "websocket"), ("referer", "http://evil.example/")];
+        assert!(refused(&upgrade, &Method::GET).is_some(), "a WebSocket upgrade is checked as a change");
+        // A script sends none of them: not refused.
+        assert!(refused(&[], &Method::POST).is_none());
     }
 }
