@@ -154,6 +154,35 @@ async fn a_queued_item_fails_when_the_token_it_was_queued_with_is_revoked() {
     assert_eq!(runs["total"], 0, "nothing was launched as ursula: {runs}");
 }
 
+/// A user demoted to viewer after queueing an item: the item fails when it comes up (a viewer may not
+/// launch), the queue pauses saying so, and nothing is launched as them.
+#[tokio::test]
+async fn a_queued_item_of_a_user_demoted_since_never_runs() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    add_user(&server, "dora", "operator").await;
+    let (status, body) = server.post_json(&admin, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert!(status.is_success(), "{body}");
+    let (_, _, script) = api_token(&server, json!({"name": "dora-day", "role": "operator", "user": "dora"})).await;
+    let mut item = step(2.0);
+    item.as_object_mut().expect("an object").retain(|k, _| k != "rig" && k != "mode");
+    let (status, created) = server.post_json(&script, "/api/v1/rigs/sim/queue", json!({"experiment": item})).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let response = admin.patch(server.url("/api/v1/users/dora")).json(&json!({"role": "viewer"})).send().await.unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    let (status, body) = server.post_json(&admin, "/api/v1/rigs/sim/queue/resume", json!({})).await;
+    assert!(status.is_success(), "{body}");
+    let paused = server
+        .poll(&admin, "/api/v1/rigs/sim/queue", Duration::from_secs(20), |q| {
+            q["state"] == "paused" && q["items"].as_array().is_some_and(|i| i.iter().any(|i| i["status"] == "failed"))
+        })
+        .await;
+    let reason = paused["paused_reason"].as_str().unwrap_or_default();
+    assert!(reason.contains("viewer") && reason.contains("may not launch"), "the queue says why: {paused}");
+    assert_eq!(server.get_json(&admin, "/api/v1/runs").await["total"], 0, "nothing was launched as dora");
+}
+
 /// A token revoked on the command line (another process), a password set on the command line, and
 /// a sign-out each close the open sockets they stood behind within a second: live streams and a
 /// replay alike, with a close frame saying why.
