@@ -113,9 +113,11 @@ async fn the_simulation_queue_and_the_batch_grid_are_bounded() {
     let grid = json!({"base": step(), "grid": {"controller.kp": axis, "controller.ki": axis}});
     let p = problem(app.call("POST", "/api/v1/batches", Some(grid)).await, StatusCode::UNPROCESSABLE_ENTITY);
     assert!(p["detail"].as_str().unwrap_or_default().contains("1000 × 1000 = 1000000 runs"), "{p}");
+    // More runs than the empty queue holds can never fit: 422 naming the cap, not a retry later.
     let four = json!({"base": step(), "grid": {"controller.kp": [40, 50, 60, 70]}});
-    let p = problem(app.call("POST", "/api/v1/batches", Some(four)).await, StatusCode::TOO_MANY_REQUESTS);
-    assert!(p["retry_after_s"].as_u64().is_some_and(|s| s >= 1), "{p}");
+    let p = problem(app.call("POST", "/api/v1/batches", Some(four)).await, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(p["detail"].as_str().unwrap_or_default().contains("4 runs of at most 3"), "{p}");
+    assert_eq!(p["field"], "grid", "{p}");
     let three = json!({"base": step(), "grid": {"controller.kp": [40, 50, 60]}});
     let (status, _, created) = app.call("POST", "/api/v1/batches", Some(three)).await;
     assert_eq!(status, StatusCode::ACCEPTED, "{created}");
