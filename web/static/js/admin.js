@@ -1,9 +1,13 @@
 // Users and API tokens (admins only): list, add, change role, disable, set a password; create and
 // revoke tokens. Every change goes through the REST API, which writes the audit log.
 
-import { $, api, el, toast } from './common.js';
+import { $, api, el, toast, ready } from './common.js';
+import { enumValues } from './contract.js';
 
-const ROLES = ['viewer', 'operator', 'admin'];
+/** The roles, from the API's contract (`Role`), least first; filled before anything is shown. */
+let ROLES = [];
+/** The role a new user or token starts with when the form is reset. */
+const DEFAULT_ROLE = 'operator';
 
 function roleSelect(current, onChange) {
   const select = el('select', { 'aria-label': 'Role', onchange: (e) => onChange(e.target.value) },
@@ -73,5 +77,16 @@ $('#token-form').addEventListener('submit', async (event) => {
   await loadTokens();
 });
 
-loadUsers();
-loadTokens();
+async function start() {
+  try {
+    ROLES = enumValues(await ready(), 'Role');
+  } catch (e) { toast(`Cannot read the API's contract: ${e.message}`, { error: true }); }
+  const preset = ROLES.includes(DEFAULT_ROLE) ? DEFAULT_ROLE : ROLES[0];
+  for (const select of [$('#u-role'), $('#t-role')]) {
+    select.replaceChildren(...ROLES.map((r) => el('option', { value: r, selected: r === preset }, r)));
+  }
+  await loadUsers();
+  await loadTokens();
+}
+
+start();

@@ -1,16 +1,36 @@
 // Gain sweeps: a grid over any two gains, simulated as a batch; its progress, every run's metrics,
 // and a heat map of one metric over the grid whose cells link to their runs.
 
-import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, LAW_GAINS, GAIN_UNITS, setBadge, settling } from './common.js';
+import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, gainLabel, setBadge, settling, ready } from './common.js';
+import { enumValues, lawGains, referenceKinds } from './contract.js';
+import { labelOf } from './labels.js';
+import { kindInfo } from './reference-form.js';
 
-/** Each law's sweepable gains: [grid path, label with unit]. */
-const GAINS = Object.fromEntries(Object.entries(LAW_GAINS).map(([law, names]) =>
-  [law, names.map((n) => [`controller.${n}`, `${GAIN_UNITS[n][0]} (${GAIN_UNITS[n][1]})`])]));
+/** The reference fields this form has inputs for: a kind needing no other field can be swept. */
+const FORM_FIELDS = { amplitude_deg: '#b-amplitude', period_s: '#b-period' };
+
+/**
+ * The sweep form's choices from the API's contract: each law's sweepable gains ([grid path,
+ * label with unit]) and the reference kinds whose required fields this form has.
+ */
+const choices = { gains: {}, references: [] };
+
+function fillChoices(doc) {
+  choices.gains = Object.fromEntries(Object.entries(lawGains(doc)).map(([law, names]) =>
+    [law, names.map((n) => { const [label, unit] = gainLabel(n); return [`controller.${n}`, unit ? `${label} (${unit})` : label]; })]));
+  choices.references = referenceKinds(doc)
+    .filter((k) => !kindInfo(k.kind).openLoop && k.fields.every((f) => !f.required || f.name in FORM_FIELDS));
+  const fill = (select, values, label = (v) => v) => select.replaceChildren(...values.map((v) => el('option', { value: v }, label(v))));
+  fill($('#b-muscle'), enumValues(doc, 'MuscleId'));
+  fill($('#b-controller'), Object.keys(choices.gains), labelOf);
+  fill($('#b-reference'), choices.references.map((k) => k.kind));
+}
 let polling = 0;
 let latest = null;
 
 function fillGainSelects() {
-  const gains = GAINS[$('#b-controller').value];
+  const gains = choices.gains[$('#b-controller').value] || [];
+  if (!gains.length) return;
   for (const [select, fallback] of [[$('#b-x-gain'), 0], [$('#b-y-gain'), 1]]) {
     const previous = select.value;
     select.replaceChildren(...gains.map(([path, label]) => el('option', { value: path }, label)));
@@ -50,8 +70,11 @@ function request() {
   if (!x || !y || [amplitude, period, duration].includes(null)) return [null, 'Fix the marked fields first.'];
   if (xPath === yPath) return [null, 'Sweep two different gains.'];
   const kind = $('#b-reference').value;
-  const reference = { kind, amplitude_deg: amplitude };
-  if (kind !== 'step') reference.period_s = period;
+  // The form's fields this kind has (amplitude, and the period of a periodic one).
+  const variant = choices.references.find((k) => k.kind === kind);
+  const values = { amplitude_deg: amplitude, period_s: period };
+  const reference = { kind };
+  for (const f of variant ? variant.fields : []) if (f.name in values) reference[f.name] = values[f.name];
   return [{
     base: { muscle: $('#b-muscle').value, controller: { kind: $('#b-controller').value }, reference, duration_s: duration },
     grid: { [xPath]: x, [yPath]: y },
@@ -200,7 +223,9 @@ $('#b-controller').addEventListener('change', fillGainSelects);
 $('#batch-form').addEventListener('input', updateSize);
 $('#batch-form').addEventListener('submit', start);
 $('#b-metric').addEventListener('change', () => latest && render(latest));
-fillGainSelects();
-const id = new URLSearchParams(location.search).get('id');
-if (id && /^\d+$/.test(id)) watch(Number(id));
-recent();
+ready().then(fillChoices).catch((e) => toast(`Cannot read the API's contract: ${e.message}`, { error: true })).then(() => {
+  fillGainSelects();
+  const id = new URLSearchParams(location.search).get('id');
+  if (id && /^\d+$/.test(id)) watch(Number(id));
+  recent();
+});

@@ -1,5 +1,9 @@
 // Shared by every page: the REST client, number formatting with units, small DOM helpers and the
 // labels of metrics. Values arrive from the API in the report's units (degrees, psi, seconds).
+// Importable without a DOM (node's tests): nothing here touches `document` until it is called.
+
+import { contract, enumValues } from './contract.js';
+import { labelOf, unitOf } from './labels.js';
 
 /** An API error: the problem document's `detail`, and the offending `field` when it names one. */
 class ApiProblem extends Error {
@@ -36,11 +40,27 @@ export function me() {
   return who ? { name: who.dataset.user, role: who.dataset.role } : null;
 }
 
-/** Whether the signed-in user has at least `role` (viewer < operator < admin). */
+/** The roles in the contract's order (`Role`: each may do everything the ones before it may). */
+let roleOrder = null;
+
+/** Loads what every page needs of the API's contract (the role order); resolves to the document. */
+export async function ready() {
+  const doc = await contract();
+  roleOrder = enumValues(doc, 'Role');
+  return doc;
+}
+
+/** Whether a user of role `held` has at least `role`, in the order `roles` (the contract's `Role`). */
+export function roleAtLeast(roles, held, role) {
+  const rank = roles.indexOf(held);
+  return rank >= 0 && roles.indexOf(role) >= 0 && rank >= roles.indexOf(role);
+}
+
+/** Whether the signed-in user has at least `role` (the page awaited `ready()`). */
 export function mayAct(role) {
-  const order = ['viewer', 'operator', 'admin'];
+  if (!roleOrder) throw new Error('mayAct before ready(): the role order comes from the contract');
   const who = me();
-  return !!who && order.indexOf(who.role) >= order.indexOf(role);
+  return !!who && roleAtLeast(roleOrder, who.role, role);
 }
 
 /** A number with `digits` decimals, or an en dash when absent. */
@@ -82,13 +102,8 @@ export function toast(message, { error = false } = {}) {
   setTimeout(() => p.remove(), error ? 8000 : 4000);
 }
 
-/** The gains of each control law, in the API's names. */
-export const LAW_GAINS = { pi: ['kp', 'ki'], pi_ff: ['kp', 'ki', 'kfp', 'kfv', 'lpf_tau_s'] };
-
-/** Gain names → label and unit (the report's psi units). */
-export const GAIN_UNITS = {
-  kp: ['Kp', 'psi/rad'], ki: ['Ki', 'psi/(rad·s)'], kfp: ['Kfp', 'psi/rad'], kfv: ['Kfv', 'psi·s/rad'], lpf_tau_s: ['Filter τ', 's'],
-};
+/** A gain's (or any API name's) label and unit: `[label, unit]` (labels.js, else the name and its suffix's unit). */
+export const gainLabel = (name) => [labelOf(name), unitOf(name)];
 
 /** The report's gains for a law, by gain name: Table 4.1 (`pi`) or 4.2 (`pi_ff`) of a preset. */
 export function tableGains(preset, kind) {

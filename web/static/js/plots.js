@@ -162,6 +162,35 @@ export class LiveWindow {
 }
 
 /**
+ * Every how many samples a live window keeps so that a window of `windowS` seconds at `rateHz`
+ * draws at most `points` points (1: every sample).
+ */
+export function decimationFor(rateHz, windowS, points) {
+  if (!(rateHz > 0) || !(windowS > 0) || !(points > 0)) return 1;
+  return Math.max(1, Math.ceil((rateHz * windowS) / points));
+}
+
+/**
+ * Thins a live frame (`{t_s, [column]: values}`) into `push(t, values)`: every `every`-th sample,
+ * counting on from `skip` (samples since the last one kept, carried from frame to frame); a
+ * column the frame lacks reads undefined. Returns `{skip, received}` (the new count, samples seen).
+ */
+export function thinFrame(frame, columns, every, skip, push) {
+  const t = frame.t_s || [];
+  const data = columns.map((c) => frame[c] || []);
+  const values = new Array(columns.length);
+  let count = skip;
+  for (let i = 0; i < t.length; i += 1) {
+    count += 1;
+    if (count < every) continue;
+    count = 0;
+    for (let c = 0; c < columns.length; c += 1) values[c] = data[c][i];
+    push(t[i], values);
+  }
+  return { skip: count, received: t.length };
+}
+
+/**
  * Scope tools under a plot: fixed or automatic y-limits, and exports of what it shows: the plot as
  * PNG and its visible span as CSV, named `{prefix}-{name}`.
  */

@@ -1,7 +1,7 @@
 // One archived run: its description, gains, metrics, notes, events, and plots of the whole run
 // that the server downsamples; zooming in fetches the span again at full resolution.
 
-import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, GAIN_UNITS, tableGains, splitList, waitForRun, settleBadge } from './common.js';
+import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, gainLabel, tableGains, splitList, waitForRun, settleBadge } from './common.js';
 import { signalPlots, PREDICTED, predictedAt, addScopeTools } from './plots.js';
 
 const runId = Number($('#run').dataset.runId);
@@ -13,7 +13,10 @@ let predicted = null;
 let markers = [];
 let busy = false;
 
-const GAIN_LABELS = { ...GAIN_UNITS, error_against: ['Error against', ''] };
+/** A gain's [label, unit]; `error_against` says what it is. */
+const GAIN_LABEL = (key) => (key === 'error_against' ? ['Error against', ''] : gainLabel(key));
+/** The entries of a gains object worth listing: every gain the run was given, not its law's tag. */
+const givenGains = (gains) => Object.entries(gains || {}).filter(([k, v]) => k !== 'kind' && v !== null && v !== undefined);
 
 function describe(run) {
   const spec = run.spec || {};
@@ -48,7 +51,7 @@ async function describeGains(run) {
   const source = controller.kind === 'pi' ? 'Table 4.1' : 'Table 4.2';
   const rows = [el('dt', {}, 'Law'), el('dd', {}, controller.kind === 'pi' ? 'PI' : 'PI + feed-forward')];
   for (const [key, fallback] of Object.entries(defaults)) {
-    const [label, unit] = GAIN_LABELS[key];
+    const [label, unit] = GAIN_LABEL(key);
     const given = controller[key] !== undefined && controller[key] !== null;
     const value = given ? controller[key] : fallback;
     rows.push(el('dt', {}, label), el('dd', { 'data-gain': key }, `${value}${unit ? ` ${unit}` : ''}${given ? '' : ` (${source})`}`));
@@ -62,8 +65,8 @@ function showGainHistory(history) {
   $('#gain-changes').textContent = changes.length === 0 ? 'Launch gains, never changed.'
     : `Launch gains above, changed ${changes.length} time${changes.length === 1 ? '' : 's'} during the run:`;
   $('#gain-history').replaceChildren(...changes.map((change) => {
-    const gains = Object.entries(change.gains || {}).filter(([k]) => k !== 'kind' && GAIN_LABELS[k])
-      .map(([k, v]) => `${GAIN_LABELS[k][0]} ${v}${GAIN_LABELS[k][1] ? ` ${GAIN_LABELS[k][1]}` : ''}`).join(', ');
+    const gains = givenGains(change.gains)
+      .map(([k, v]) => { const [label, unit] = GAIN_LABEL(k); return `${label} ${v}${unit ? ` ${unit}` : ''}`; }).join(', ');
     return el('li', { 'data-t': change.t_s }, `t = ${fmt(change.t_s, 3)} s: ${gains}`);
   }));
 }
@@ -78,7 +81,7 @@ function eventText(kind, b) {
     case 'experiment_started': return `started: ${b.total_ticks} ticks planned`;
     case 'experiment_ended': return `ended: ${b.reason}, ${b.samples} samples${b.overruns ? `, ${b.overruns} late ticks (worst ${fmt(b.worst_lateness_us, 0)} µs)` : ''}`;
     case 'gains_applied': {
-      const gains = Object.entries(b.gains || {}).filter(([k]) => GAIN_LABELS[k]).map(([k, v]) => `${GAIN_LABELS[k][0]} ${v}`).join(', ');
+      const gains = givenGains(b.gains).map(([k, v]) => `${GAIN_LABEL(k)[0]} ${v}`).join(', ');
       return `gains changed to ${gains} at t = ${fmt(b.t_s, 3)} s`;
     }
     case 'gains_changed': return 'the core applied the new gains (bumpless)';

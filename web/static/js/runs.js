@@ -1,7 +1,9 @@
 // The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
 // edited in place, selection for comparison, and export links.
 
-import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, GAIN_UNITS, settleBadge } from './common.js';
+import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, gainLabel, settleBadge, ready } from './common.js';
+import { runFilters } from './contract.js';
+import { labelOf } from './labels.js';
 
 const PAGE = 200;
 const state = { runs: [], total: 0, sortKey: 'id', ascending: false, selected: new Set() };
@@ -54,8 +56,8 @@ async function load({ append = false } = {}) {
 function gainsText(run) {
   const controller = (run.spec || {}).controller;
   if (!controller) return '–';
-  const given = Object.entries(GAIN_UNITS).filter(([k]) => typeof controller[k] === 'number')
-    .map(([k, [label]]) => `${label} ${controller[k]}`);
+  const given = Object.entries(controller).filter(([, v]) => typeof v === 'number')
+    .map(([k, v]) => `${gainLabel(k)[0]} ${v}`);
   const table = controller.kind === 'pi' ? 'Table 4.1' : 'Table 4.2';
   const text = given.length ? given.join(', ') : table;
   return run.gain_changes ? `${text} · changed ${run.gain_changes}×` : text;
@@ -144,7 +146,25 @@ function updateCompare() {
   button.textContent = n ? `Compare ${n} selected` : 'Compare selected';
 }
 
-function start() {
+/**
+ * Fills the filter selects from the API's contract (`runFilters`): every option is a value
+ * `GET /runs` takes, so the page cannot offer one it refuses.
+ */
+function fillFilters(doc) {
+  for (const [name, values] of Object.entries(runFilters(doc))) {
+    const select = $(`#filters select[name=${name}]`);
+    if (!select) continue;
+    select.replaceChildren(el('option', { value: '' }, 'any'),
+      ...values.map((v) => el('option', { value: v }, name === 'controller' ? labelOf(v) : v)));
+  }
+}
+
+async function start() {
+  try {
+    fillFilters(await ready());
+  } catch (e) {
+    toast(`Cannot read the API's contract: ${e.message}`, { error: true });
+  }
   const params = new URLSearchParams(location.search);
   for (const input of $$('#filters input, #filters select')) {
     if (params.has(input.name)) input.value = input.name === 'to' ? params.get('to').slice(0, 10) : params.get(input.name);
