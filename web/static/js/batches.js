@@ -3,7 +3,7 @@
 
 import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, gainLabel, setBadge, settling, ready } from './common.js';
 import { enumValues, lawGains, referenceKinds } from './contract.js';
-import { labelOf } from './labels.js';
+import { inReadingOrder, labelOf } from './labels.js';
 import { kindInfo } from './reference-form.js';
 
 /** The reference fields this form has inputs for: a kind needing no other field can be swept. */
@@ -17,7 +17,7 @@ const choices = { gains: {}, references: [] };
 
 function fillChoices(doc) {
   choices.gains = Object.fromEntries(Object.entries(lawGains(doc)).map(([law, names]) =>
-    [law, names.map((n) => { const [label, unit] = gainLabel(n); return [`controller.${n}`, unit ? `${label} (${unit})` : label]; })]));
+    [law, inReadingOrder(names).map((n) => { const [label, unit] = gainLabel(n); return [`controller.${n}`, unit ? `${label} (${unit})` : label]; })]));
   choices.references = referenceKinds(doc)
     .filter((k) => !kindInfo(k.kind).openLoop && k.fields.every((f) => !f.required || f.name in FORM_FIELDS));
   const fill = (select, values, label = (v) => v) => select.replaceChildren(...values.map((v) => el('option', { value: v }, label(v))));

@@ -4,7 +4,7 @@
 
 import { $, $$, el, toast, tableGains, setInvalid } from './common.js';
 import { controlLaws } from './contract.js';
-import { labelOf, LABELS } from './labels.js';
+import { inReadingOrder, labelOf, LABELS } from './labels.js';
 import { formFields, readField } from './reference-form.js';
 
 /** The laws by kind: `{kind, gains, options}` with the form's fields (label, unit, bounds). */
@@ -18,9 +18,11 @@ function gainLabel(text) {
 
 /** Builds the law select and every law's fields from the contract's document. */
 export function buildControllerForm(doc) {
-  laws = Object.fromEntries(controlLaws(doc).map((law) => [law.kind, {
-    ...law, fields: formFields({ kind: law.kind, fields: [...law.gains, ...law.options] }),
-  }]));
+  laws = Object.fromEntries(controlLaws(doc).map((law) => {
+    const fields = formFields({ kind: law.kind, fields: [...law.gains, ...law.options] });
+    const order = inReadingOrder(fields.map((f) => f.name));
+    return [law.kind, { ...law, fields: order.map((n) => fields.find((f) => f.name === n)) }];
+  }));
   $('#controller-kind').replaceChildren(...Object.keys(laws).map((kind) => {
     const table = (LABELS[kind] || {}).table;
     return el('option', { value: kind }, table ? `${labelOf(kind)} (Table ${table})` : labelOf(kind));

@@ -64,3 +64,13 @@ export function unitOf(name, table = LABELS) {
   const entry = table[name];
   return entry && entry.unit !== undefined ? entry.unit : unitFromName(name);
 }
+
+/**
+ * Names in the order people read them: those this table knows in its order (Kp before Ki, as the
+ * report writes them), then the others in the order given (the document sorts its properties).
+ */
+export function inReadingOrder(names, table = LABELS) {
+  const keys = Object.keys(table);
+  const rank = (n) => (n in table ? keys.indexOf(n) : keys.length);
+  return names.map((n, i) => [rank(n), i, n]).sort((a, b) => a[0] - b[0] || a[1] - b[1]).map(([, , n]) => n);
+}

@@ -1,0 +1,67 @@
+// common.js and labels.js: number formatting, metric labels (unknown metrics still show), the
+// settling of a run, lists, roles in the contract's order, and the label fallbacks.
+
+import { test } from 'node:test';
+import assert from 'node:assert/strict';
+import { fmt, fmtMetric, metricLabel, settling, splitList, roleAtLeast, gainLabel, IDENTIFICATION, mayAct } from '../static/js/common.js';
+import { labelOf, unitOf, inReadingOrder } from '../static/js/labels.js';
+
+test('fmt: decimals, an en dash for nothing, small and huge numbers keep their digits', () => {
+  assert.equal(fmt(1.23456), '1.235');
+  assert.equal(fmt(2, 0), '2');
+  assert.equal(fmt(null), '–');
+  assert.equal(fmt(undefined), '–');
+  assert.equal(fmt(Number.NaN), '–');
+  assert.equal(fmt('text'), 'text');
+  assert.equal(fmt(0), '0.000');
+  assert.equal(fmt(0.00512, 3), '0.00512');
+  assert.equal(fmt(1.5e-5, 3), '1.50e-5');
+  assert.equal(fmt(2.5e7, 3), '2.50e+7');
+});
+
+test('metrics: labels with units, digits, booleans, oscillations, and unknown metrics by name', () => {
+  assert.equal(metricLabel('overshoot_pct'), 'Overshoot (%)');
+  assert.equal(metricLabel('settled'), 'Settled');
+  assert.equal(metricLabel('brand_new_metric_s'), 'brand_new_metric_s');
+  assert.equal(fmtMetric('overshoot_pct', 12.345), '12.3');
+  assert.equal(fmtMetric('overruns', 3), '3');
+  assert.equal(fmtMetric('brand_new_metric_s', 1.23456), '1.235');
+  assert.equal(fmtMetric('settled', true), 'yes');
+  assert.equal(fmtMetric('sustained_oscillation', { amplitude_deg: 1.234, frequency_hz: 2.06 }), '1.23° at 2.1 Hz');
+  assert.equal(metricLabel('kc_m3', IDENTIFICATION), 'Kc (m³)');
+  assert.equal(fmtMetric('kc_m3', 0.0000123, IDENTIFICATION), '1.230e-5');
+});
+
+test('settling: oscillating, unsettled, settled, or not a step', () => {
+  assert.equal(settling(null), null);
+  assert.equal(settling({}), null);
+  assert.equal(settling({ settled: true }), 'settled');
+  assert.equal(settling({ settled: false }), 'unsettled');
+  assert.equal(settling({ settled: false, sustained_oscillation: { amplitude_deg: 1, frequency_hz: 2 } }), 'oscillating');
+});
+
+test('splitList trims and drops empties', () => {
+  assert.deepEqual(splitList(' a, b ,,c '), ['a', 'b', 'c']);
+  assert.deepEqual(splitList(''), []);
+});
+
+test('roles in the contract\'s order; mayAct refuses to guess before the contract is read', () => {
+  const roles = ['viewer', 'operator', 'admin'];
+  assert.equal(roleAtLeast(roles, 'admin', 'operator'), true);
+  assert.equal(roleAtLeast(roles, 'operator', 'operator'), true);
+  assert.equal(roleAtLeast(roles, 'viewer', 'operator'), false);
+  assert.equal(roleAtLeast(roles, 'stranger', 'viewer'), false);
+  assert.equal(roleAtLeast(roles, 'admin', 'emperor'), false);
+  assert.throws(() => mayAct('operator'), /ready\(\)/);
+});
+
+test('labels: the table\'s, else the name and its suffix\'s unit; reading order', () => {
+  assert.deepEqual(gainLabel('kp'), ['Kp', 'psi/rad']);
+  assert.deepEqual(gainLabel('lpf_tau_s'), ['Filter τ', 's']);
+  assert.deepEqual(gainLabel('kd_new'), ['kd_new', '']);
+  assert.equal(labelOf('small_gain_margin'), 'the gain margin is small');
+  assert.equal(labelOf('new_reason'), 'new_reason');
+  assert.equal(unitOf('dp_psi'), 'psi, comma-separated');
+  assert.equal(unitOf('depth_psi'), 'psi');
+  assert.deepEqual(inReadingOrder(['ki', 'kind', 'kp', 'lpf_tau_s', 'kfp']), ['kp', 'ki', 'kfp', 'lpf_tau_s', 'kind']);
+});
