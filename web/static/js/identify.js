@@ -3,8 +3,9 @@
 // as a rig's parameters.
 
 import {
-  $, api, el, fmt, toast, presets, waitForRun, readNumber, readNumberList, setInvalid, metricLabel, fmtMetric, IDENTIFICATION,
+  $, api, el, fmt, toast, presets, waitForRun, readNumber, readNumberList, setInvalid, metricLabel, fmtMetric, IDENTIFICATION, ready,
 } from './common.js';
+import { enumValues } from './contract.js';
 
 let identified = null;
 
@@ -127,6 +128,10 @@ $('#identify-form').addEventListener('submit', identify);
 $('#save-parameters').addEventListener('click', save);
 $('#save-rig').addEventListener('change', showSaved);
 $('#id-target').addEventListener('change', () => { $('#id-muscle').disabled = $('#id-target').value !== 'simulate'; });
-presets().then((all) => showTable(all[$('#id-muscle').value], null, null));
+// The muscles from the API's contract (`MuscleId`), then the chosen one's Table 3.2.
+ready().then((doc) => {
+  $('#id-muscle').replaceChildren(...enumValues(doc, 'MuscleId').map((m) => el('option', { value: m }, m)));
+}).catch((e) => toast(`Cannot read the API's contract: ${e.message}`, { error: true }))
+  .then(() => presets()).then((all) => showTable(all[$('#id-muscle').value], null, null));
 $('#id-muscle').addEventListener('change', async () => showTable((await presets())[$('#id-muscle').value], null, null));
 showSaved();
