@@ -29,10 +29,11 @@ export async function launch(event) {
   try {
     const body = { rig: rig.name, mode: 'realtime', ...experiment, ...(experiment.controller ? checkTerms() : {}) };
     const { run_id: runId } = await api('/experiments', { method: 'POST', body });
+    // The run's gains first, so following it offers no Apply for the gains it was launched with.
+    launchedWith(experiment.controller);
     follow(runId);
     const analysis = lastAnalysis();
     setPredicted(analysis && analysis.prediction ? analysis.prediction.trace : null);
-    launchedWith(experiment.controller);
     clearWindow();
     $('#st-run').replaceChildren(el('a', { href: `/runs/${runId}` }, `run ${runId} running`));
     toast(`Run ${runId} started`);
