@@ -2,23 +2,22 @@
 //! analysis, comparison.
 //! JSON in and out; every error a problem document (see `error`).
 
-use std::sync::Arc;
-
 use axum::Json;
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::{State, WebSocketUpgrade};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use rt_core::protocol::ClientMessage;
-use rt_core::spec::{ControllerSpec, ExperimentSpec};
+use rt_core::spec::ControllerSpec;
 use serde::Deserialize;
 use serde_json::{Value, json};
 
 use crate::AppState;
 use crate::archive::{RigParameters, RunFilter, RunRecord};
+use crate::auth::Caller;
 use crate::auth::lease::LeaseKind;
-use crate::auth::routes::Caller;
 use crate::error::{ApiError, ApiResult};
+use crate::http::{Body, Path, Query, list_limit, rig};
 use crate::openapi::{
     BatchCreated, BatchList, BatchRun, BatchStatus, CommandSent, GainChange, GainsChanged, Presets, RigCommand,
     RigList, RunCreated, RunList, RunWithEvents, SampleColumns, SavedRigParameters,
@@ -26,38 +25,6 @@ use crate::openapi::{
 use crate::rigs::RigHandle;
 use crate::status::RunStatus;
 use crate::{download, live, mcap_export, preflight, replay, series, simulate};
-
-// The extractors handlers use: axum's, with their rejections turned into problem documents (see
-// the `From` impls in `error`).
-
-/// A JSON body.
-#[derive(axum::extract::FromRequest)]
-#[from_request(via(Json), rejection(ApiError))]
-pub struct Body<T = Value>(pub T);
-
-/// Path parameters (`/runs/abc` is a 400 problem document).
-#[derive(axum::extract::FromRequestParts)]
-#[from_request(via(axum::extract::Path), rejection(ApiError))]
-pub struct Path<T>(pub T);
-
-/// A query string (`limit=abc` is a 400 problem document).
-#[derive(axum::extract::FromRequestParts)]
-#[from_request(via(axum::extract::Query), rejection(ApiError))]
-pub struct Query<T>(pub T);
-
-/// A list's `limit`: 50 unless given, at most 1000.
-fn list_limit(limit: Option<i64>) -> ApiResult<i64> {
-    let limit = limit.unwrap_or(50);
-    if !(1..=1000).contains(&limit) {
-        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
-    }
-    Ok(limit)
-}
-
-/// The rig named `name`, or a 404 problem saying so (every route with `{rig}` comes here).
-pub(crate) fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
-    state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
-}
 
 #[utoipa::path(
     get,
@@ -82,7 +49,7 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "The rig", body = crate::openapi::Rig),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
@@ -105,14 +72,14 @@ async fn describe(state: &AppState, rig: &RigHandle) -> Value {
     request_body(content = crate::openapi::GainsRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "Gains sent to the running experiment", body = crate::openapi::GainsChanged),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The rig runs no experiment", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid controller or gains", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The server's pre-flight dry runs stayed busy for 30 s (Retry-After: 1)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The rig runs no experiment", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid controller or gains", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The server's pre-flight dry runs stayed busy for 30 s (Retry-After: 1)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn put_gains(
@@ -161,11 +128,11 @@ pub async fn put_gains(
     request_body(content = Option<crate::openapi::ZeroRequest>, content_type = "application/json", description = "Only `zero` reads a body (optional); the other commands ignore theirs"),
     responses(
         (status = 200, description = "The core acknowledged the command (for zero, with what it measured)", body = crate::openapi::CommandSent),
-        (status = 400, description = "A zero body that is not a ZeroRequest", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig or command", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The core refused it: this server only observes the rig (another client controls it), nothing to stop, or a run is going (zero)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "zero on a simulated rig, or a rest pressure out of range", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected, or its core did not answer within 2 s", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "A zero body that is not a ZeroRequest", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig or command", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The core refused it: this server only observes the rig (another client controls it), nothing to stop, or a run is going (zero)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "zero on a simulated rig, or a rest pressure out of range", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected, or its core did not answer within 2 s", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn rig_command(
@@ -225,20 +192,6 @@ fn integral_i64(value: &Value) -> Option<i64> {
         let x = value.as_f64()?;
         (x.fract() == 0.0 && x.abs() < 9.0e15).then_some(x as i64)
     })
-}
-
-/// A whole number written `3` or `3.0` (as JSON allows), for optional fields.
-pub fn whole_number<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<u32>, D::Error> {
-    let Some(x) = Option::<f64>::deserialize(deserializer)? else { return Ok(None) };
-    if x.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&x) {
-        return Err(serde::de::Error::custom(format!("expected a whole number, not {x}")));
-    }
-    Ok(Some(x as u32))
-}
-
-/// [`whole_number`] for a required field.
-pub fn whole_number_required<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<u32, D::Error> {
-    whole_number(deserializer)?.ok_or_else(|| serde::de::Error::custom("expected a whole number"))
 }
 
 /// Most source runs a save may name.
@@ -313,8 +266,8 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "The parameters saved as the rig's own (parameters and saved_at null, source_runs empty, when none were saved), and those its rig file gives", body = crate::openapi::SavedRigParameters),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_rig_parameters(
@@ -347,12 +300,12 @@ pub async fn get_rig_parameters(
     request_body(content = crate::openapi::RigParametersRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "The saved parameters", body = crate::archive::RigParameters),
-        (status = 400, description = "Malformed JSON body, or not an object", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Unknown field, a parameter missing, not finite or not positive, or a source run that does not exist (field names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body, or not an object", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Unknown field, a parameter missing, not finite or not positive, or a source run that does not exist (field names it)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn put_rig_parameters(
@@ -392,16 +345,16 @@ pub async fn presets() -> Json<Presets> {
     request_body(content = crate::openapi::ExperimentRequest, content_type = "application/json"),
     responses(
         (status = 201, description = "Run created (simulated in the background, or launched on the rig)", body = crate::openapi::RunCreated),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have, or a simulated run larger than the simulation queue holds even when empty (it can never fit; field duration_s)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The simulation queue is full, and the run would fit once it drains, or (realtime) the server's pre-flight dry runs stayed busy for 30 s (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected, or its core refused or did not answer the start", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 507, description = "The archive's disk has no room for the run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have, or a simulated run larger than the simulation queue holds even when empty (it can never fit; field duration_s)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full, and the run would fit once it drains, or (realtime) the server's pre-flight dry runs stayed busy for 30 s (Retry-After says when to try again)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected, or its core refused or did not answer the start", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The archive's disk has no room for the run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn post_experiment(
@@ -440,93 +393,11 @@ pub async fn post_experiment(
                     running_run: None,
                 });
             }
-            launch_realtime(&state, name, body, &caller, None, None).await?
+            crate::launch::launch_realtime(&state, name, body, &caller, None, None).await?
         }
         _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
     Ok((StatusCode::CREATED, Json(RunCreated { run_id })))
-}
-
-/// Launches a realtime experiment on rig `name` as `caller` (the description without `mode` and
-/// `rig`): the rig's lease, the start rules, the run's budget, the disk and the pre-flight check,
-/// then the core's start. The console's launch and the rig's queue both come here.
-pub async fn launch_realtime(
-    state: &AppState,
-    name: &str,
-    body: Value,
-    caller: &crate::auth::Principal,
-    queue_item: Option<i64>,
-    batch_id: Option<i64>,
-) -> ApiResult<i64> {
-    let rig = rig(state, name)?;
-    // One operator per rig: the launch takes the rig's lease, or is refused naming its holder. A
-    // launch that is then refused gives back a lease it took.
-    let was_free = state.leases.current(name).is_none();
-    state.leases.claim(name, caller, LeaseKind::Request)?;
-    let launched = launch_holding_the_lease(state, &rig, name, body, caller, queue_item, batch_id).await;
-    match launched {
-        Ok(run_id) => {
-            keep_lease_while_running(state, rig, caller, run_id);
-            Ok(run_id)
-        }
-        Err(e) => {
-            if was_free {
-                let _ = state.leases.release(name, caller);
-            }
-            Err(e)
-        }
-    }
-}
-
-/// The launcher holds the rig's lease for the whole run, however long, renewed every second until
-/// the run has ended (a silence of the script while its run goes does not hand the rig to another).
-fn keep_lease_while_running(
-    state: &AppState,
-    rig: Arc<crate::rigs::RigHandle>,
-    caller: &crate::auth::Principal,
-    run_id: i64,
-) {
-    let (leases, caller) = (state.leases.clone(), caller.clone());
-    tokio::spawn(async move {
-        loop {
-            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
-            if rig.running_run().await != Some(run_id) {
-                return;
-            }
-            let _ = leases.claim(&rig.name, &caller, LeaseKind::Request);
-        }
-    });
-}
-
-async fn launch_holding_the_lease(
-    state: &AppState,
-    rig: &Arc<crate::rigs::RigHandle>,
-    name: &str,
-    mut body: Value,
-    caller: &crate::auth::Principal,
-    queue_item: Option<i64>,
-    batch_id: Option<i64>,
-) -> ApiResult<i64> {
-    let assumptions = preflight::Assumptions::take_from(&mut body)?;
-    let description = rig.description().await;
-    let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
-    // The rig's muscle unless the description names one (then the rig's rules check it).
-    let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
-    object.entry("muscle").or_insert(json!(description.muscle));
-    object.entry("rate_hz").or_insert(json!(description.rate_hz));
-    let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
-    // The start rules are rt-core's, the very ones the core applies.
-    let config = description.check_start(&spec)?;
-    simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
-    simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
-    // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
-    let model =
-        preflight::on_rig_model(&state.archive, name, Some(&description.identified), &body, &assumptions).await?;
-    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
-    checked.enforce("the launch", &assumptions.acknowledge)?;
-    let event = checked.event("launch", &assumptions.acknowledge);
-    let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };
-    rig.launch(&state.archive, &body, spec, config, origin).await
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
@@ -560,9 +431,9 @@ pub struct RunsQuery {
     params(RunsQuery),
     responses(
         (status = 200, description = "Matching runs, newest first", body = crate::openapi::RunList),
-        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "limit outside 1..=1000, offset negative, from/to that is not an RFC 3339 time or a date, or text with control characters", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "limit outside 1..=1000, offset negative, from/to that is not an RFC 3339 time or a date, or text with control characters", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn list_runs(State(state): State<AppState>, Query(q): Query<RunsQuery>) -> ApiResult<Json<RunList>> {
@@ -620,9 +491,9 @@ async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::archive::RunR
     params(("id" = i64, Path, description = "Run id")),
     responses(
         (status = 200, description = "The run and its events", body = crate::openapi::RunWithEvents),
-        (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<RunWithEvents>> {
@@ -649,12 +520,12 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
     request_body(content = crate::openapi::RunPatch, content_type = "application/json"),
     responses(
         (status = 200, description = "The updated run", body = crate::archive::RunRecord),
-        (status = 400, description = "Malformed JSON body, or not an object, or a path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Unknown field, or notes or tags out of bounds", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body, or not an object, or a path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Unknown field, or notes or tags out of bounds", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn patch_run(
@@ -720,10 +591,10 @@ pub struct SamplesQuery {
     params(("id" = i64, Path, description = "Run id"), SamplesQuery),
     responses(
         (status = 200, description = "The run's samples: columns as JSON, or CSV with a header row", content((crate::openapi::SampleColumns = "application/json"), (String = "text/csv"))),
-        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "max_points outside 4..=100000, from_s after to_s, unknown format, or a full-resolution JSON span of more than 2,000,000 samples", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "max_points outside 4..=100000, from_s after to_s, unknown format, or a full-resolution JSON span of more than 2,000,000 samples", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_samples(
@@ -805,9 +676,9 @@ fn csv_response(id: i64, body: axum::body::Body) -> Response {
     params(("id" = i64, Path, description = "Run id")),
     responses(
         (status = 200, description = "The run as an MCAP file (streamed)", content_type = "application/octet-stream"),
-        (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
@@ -837,15 +708,15 @@ pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> Api
     request_body(content = crate::openapi::BatchRequest, content_type = "application/json"),
     responses(
         (status = 202, description = "Batch accepted; its runs simulate in the background, or (mode realtime) run from the rig's queue", body = crate::openapi::BatchCreated),
-        (status = 404, description = "A realtime batch's rig does not exist", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "A realtime batch's rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid list, grid or description, or more runs or samples than the simulation queue holds even when empty (they can never fit; field names the grid or experiments) (nothing runs)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The simulation queue is full, and the batch would fit once it drains (Retry-After says when to try again; a batch is admitted whole or not at all)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 507, description = "The archive's disk has no room for the batch", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "A realtime batch's rig does not exist", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "A realtime batch's rig is not connected", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid list, grid or description, or more runs or samples than the simulation queue holds even when empty (they can never fit; field names the grid or experiments) (nothing runs)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The simulation queue is full, and the batch would fit once it drains (Retry-After says when to try again; a batch is admitted whole or not at all)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The archive's disk has no room for the batch", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn post_batch(
@@ -918,9 +789,9 @@ pub struct BatchesQuery {
     params(BatchesQuery),
     responses(
         (status = 200, description = "Batches, newest first, with their progress and request", body = crate::openapi::BatchList),
-        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "limit outside 1..=1000", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "limit outside 1..=1000", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn list_batches(State(state): State<AppState>, Query(q): Query<BatchesQuery>) -> ApiResult<Json<BatchList>> {
@@ -935,9 +806,9 @@ pub async fn list_batches(State(state): State<AppState>, Query(q): Query<Batches
     params(("id" = i64, Path, description = "Batch id")),
     responses(
         (status = 200, description = "The batch and its runs", body = crate::openapi::BatchStatus),
-        (status = 400, description = "Path id that is not an integer", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such batch", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such batch", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<BatchStatus>> {
@@ -964,12 +835,12 @@ pub async fn get_batch(State(state): State<AppState>, Path(id): Path<i64>) -> Ap
     request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
     responses(
         (status = 200, description = "The pre-flight check: poles and margins of the linearized loop, a dry run of the experiment on the nonlinear simulator (class, metrics, trace), and the one verdict (ok, caution, unsafe) with its reasons; thresholds: a gain margin below 2 dB or a phase margin below 5 degrees, or more than 25 % of ticks saturated, or a step not settled, is caution; an unstable linear loop, a sustained oscillation, divergence or an envelope trip is unsafe", body = crate::preflight::Preflight),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "Invalid experiment description, or a dry run of more than 1,000,000 ticks (field duration_s)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The server's pre-flight dry runs stayed busy for 2 s (Retry-After: 1)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid experiment description, or a dry run of more than 1,000,000 ticks (field duration_s)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The server's pre-flight dry runs stayed busy for 2 s (Retry-After: 1)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn post_analysis(State(state): State<AppState>, Body(body): Body) -> ApiResult<Json<preflight::Preflight>> {
@@ -1005,10 +876,10 @@ const MAX_COMPARE_POINTS: usize = 20_000;
     params(CompareQuery),
     responses(
         (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = series::Comparison),
-        (status = 400, description = "Query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "runs missing, not ids, or not 1 to 12 of them; max_points outside 2..=20000", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "runs missing, not ids, or not 1 to 12 of them; max_points outside 2..=20000", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn compare(
@@ -1077,10 +948,10 @@ pub struct LiveQuery {
     params(("rig" = String, Path, description = "Rig name"), LiveQuery),
     responses(
         (status = 101, description = "WebSocket upgrade: the rig's live stream"),
-        (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "fps outside 1..=200", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Too many live clients already (2000)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "fps outside 1..=200", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Too many live clients already (2000)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn live(
@@ -1116,10 +987,10 @@ pub async fn live(
     params(("id" = i64, Path, description = "Run id"), replay::ReplayQuery),
     responses(
         (status = 101, description = "WebSocket upgrade: the run played back in the live view's frames (see server/src/replay.rs)"),
-        (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn replay_run(

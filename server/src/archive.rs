@@ -166,6 +166,20 @@ pub fn damage(e: &sqlx::Error) -> Option<String> {
     }
 }
 
+/// Creates the session table (tower-sessions' store's own migration) beside the archive's, for
+/// `auth`'s sessions; an ended session moves the authority epoch (migration 0010) as an account
+/// change does.
+async fn migrate_sessions(pool: &SqlitePool) -> sqlx::Result<()> {
+    tower_sessions_sqlx_store::SqliteStore::new(pool.clone()).migrate().await?;
+    sqlx::query(
+        "CREATE TRIGGER IF NOT EXISTS authority_session_ended AFTER DELETE ON tower_sessions
+         BEGIN UPDATE authority_epoch SET epoch = epoch + 1; END",
+    )
+    .execute(pool)
+    .await?;
+    Ok(())
+}
+
 #[derive(Clone)]
 pub struct Archive {
     pub pool: SqlitePool,
@@ -285,7 +299,7 @@ impl Archive {
             .busy_timeout(std::time::Duration::from_secs(5));
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
-        crate::auth::migrate_sessions(&pool).await?;
+        migrate_sessions(&pool).await?;
         let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
         Ok(Archive { pool, dir: dir.to_path_buf(), spill })
     }

@@ -12,6 +12,8 @@ pub mod coalesce;
 pub mod download;
 pub mod error;
 pub mod foxglove;
+pub mod http;
+pub mod launch;
 pub mod listen;
 pub mod live;
 pub mod mcap_export;
@@ -19,8 +21,10 @@ pub mod openapi;
 pub mod pages;
 pub mod preflight;
 pub mod queue;
+pub mod recovery;
 pub mod replay;
 pub mod rigs;
+pub mod secret;
 pub mod series;
 pub mod simulate;
 pub mod sockets;
@@ -237,7 +241,7 @@ pub async fn run(
         archive = archive.with_spill_dir(dir.clone());
     }
     // Runs whose close waited in the spill folder end as they ended; only the rest were cut short.
-    let closed = spill::apply_close_records(&archive).await?;
+    let closed = recovery::apply_close_records(&archive).await?;
     if !closed.is_empty() {
         tracing::warn!("run(s) {closed:?} closed from the close records their server left in the spill folder");
     }
@@ -245,7 +249,7 @@ pub async fn run(
     if interrupted > 0 {
         tracing::warn!("{interrupted} run(s) left running by a previous server are now interrupted");
     }
-    spill::import_spilled_samples(&archive).await;
+    recovery::import_spilled_samples(&archive).await;
     if let Err(e) = archive.spill().keep_archive_reserve() {
         tracing::warn!("{e}: realtime runs are refused (507) until there is room");
     }

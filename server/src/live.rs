@@ -2,11 +2,9 @@
 //! `samples` (columnar, every sample, batched at the client's `?fps=` rate, default 30) and `gap`
 //! (what this client was too slow to receive).
 //!
-//! Frames are made once per rig and rate, not once per client: a [`Fanout`] runs one producer task
-//! per rate in use (fps rounded to whole frames per second) that batches the rig's telemetry,
-//! serializes each frame once, and broadcasts the text (a shared buffer) to every client at that
-//! rate. A client's task only copies references onto its socket. A client that reads too slowly
-//! falls behind the broadcast's buffer of [`CLIENT_QUEUE_FRAMES`], loses frames, and gets a `gap`
+//! Frames are made once per rig and rate, not once per client (`rigs::fanout`); a client's task only
+//! copies references onto its socket. A client that reads too slowly falls behind the broadcast's
+//! buffer of `rigs::fanout::CLIENT_QUEUE_FRAMES`, loses frames, and gets a `gap`
 //! frame saying how many frames and samples it missed; the rig's link, the core and the other
 //! clients never wait for it. At most [`MAX_CLIENTS`] clients watch at once (503 past that; `--max-viewers`),
 //! and [`MAX_CLIENTS_EACH`] of them per principal (429; `--max-viewers-per-principal`).
@@ -15,39 +13,23 @@ use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
-use axum::extract::ws::{Message, Utf8Bytes, WebSocket};
+use axum::extract::ws::{Message, WebSocket};
 use futures_util::StreamExt;
-use rt_core::experiment::Sample;
-use serde_json::{Value, json};
-use tokio::sync::broadcast::{self, error::RecvError};
+use serde_json::json;
+use tokio::sync::broadcast::error::RecvError;
 
 use crate::auth::PrincipalId;
 use crate::error::ApiError;
-use crate::rigs::{LiveItem, RigHandle};
-use crate::{series, sockets};
+use crate::rigs::RigHandle;
+use crate::rigs::fanout::{Frame, samples_frame};
+use crate::sockets;
 
-/// Frames a client may fall behind before it loses some.
-pub const CLIENT_QUEUE_FRAMES: usize = 256;
 /// Largest message a live or replay client may send: its controls are a few bytes.
 pub const CONTROL_MESSAGE_BYTES: usize = 64 * 1024;
 /// Most live clients the server serves at once, unless configured otherwise.
 pub const MAX_CLIENTS: usize = 2000;
 /// Most of them one principal (a user, or a token without one) may hold, unless configured otherwise.
 pub const MAX_CLIENTS_EACH: usize = 50;
-
-/// One serialized frame, with what a client needs to notice what it missed.
-#[derive(Debug)]
-pub struct Frame {
-    pub text: Utf8Bytes,
-    /// For a `samples` frame: its run, first sequence number and count.
-    pub samples: Option<(Option<i64>, u64, u64)>,
-}
-
-/// The rig's live frames at each rate in use, and the number of clients watching.
-#[derive(Default)]
-pub struct Fanout {
-    rates: std::sync::Mutex<HashMap<u32, broadcast::Sender<Arc<Frame>>>>,
-}
 
 /// The server's live clients across all rigs (live streams, replays, Foxglove sessions): at most
 /// `max` in all and `max_each` per principal, so that one token cannot take every seat.
@@ -119,31 +101,6 @@ impl Drop for Seat {
                 count.by_principal.remove(&self.holder);
             }
         }
-    }
-}
-
-impl Fanout {
-    /// The frames at `fps` (rounded to a whole rate), starting that rate's producer if none runs.
-    fn subscribe(&self, rig: &Arc<RigHandle>, fps: f64) -> broadcast::Receiver<Arc<Frame>> {
-        let rate = (fps.round() as u32).max(1);
-        let mut rates = self.rates.lock().expect("not poisoned");
-        if let Some(tx) = rates.get(&rate) {
-            return tx.subscribe();
-        }
-        let (tx, rx) = broadcast::channel(CLIENT_QUEUE_FRAMES);
-        rates.insert(rate, tx.clone());
-        tokio::spawn(produce(rig.clone(), rate, tx));
-        rx
-    }
-
-    /// Ends the producer of `rate` when nobody listens any more; true if it should stop.
-    fn retire_if_unwatched(&self, rate: u32, tx: &broadcast::Sender<Arc<Frame>>) -> bool {
-        let mut rates = self.rates.lock().expect("not poisoned");
-        if tx.receiver_count() == 0 {
-            rates.remove(&rate);
-            return true;
-        }
-        false
     }
 }
 
@@ -240,73 +197,13 @@ impl Missed {
     }
 }
 
-/// The producer of one rate: batches the rig's telemetry and serializes each frame once.
-async fn produce(rig: Arc<RigHandle>, rate: u32, tx: broadcast::Sender<Arc<Frame>>) {
-    let mut live = rig.live.subscribe();
-    let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / f64::from(rate)));
-    let mut batch: Vec<Sample> = Vec::new();
-    let mut batch_run: Option<i64> = None;
-    loop {
-        let mut frames: Vec<Frame> = Vec::new();
-        tokio::select! {
-            item = live.recv() => match item {
-                Ok(LiveItem::Samples { run_id, samples, .. }) => {
-                    if run_id != batch_run && !batch.is_empty() {
-                        frames.push(samples_frame(batch_run, &batch));
-                        batch.clear();
-                    }
-                    batch_run = run_id;
-                    batch.extend_from_slice(&samples);
-                }
-                Ok(LiveItem::Event(event)) => {
-                    // Samples that came before the event go out before it.
-                    if !batch.is_empty() {
-                        frames.push(samples_frame(batch_run, &batch));
-                        batch.clear();
-                    }
-                    frames.push(text_frame(json!({"type": "event", "event": event})));
-                }
-                Ok(LiveItem::Status(status)) => frames.push(text_frame(json!({"type": "status", "rig": status}))),
-                // The producer fell behind the rig (never expected): clients see the hole in the
-                // sequence numbers as a gap.
-                Err(RecvError::Lagged(_)) => batch.clear(),
-                Err(RecvError::Closed) => return,
-            },
-            _ = tick.tick() => {
-                if !batch.is_empty() {
-                    frames.push(samples_frame(batch_run, &batch));
-                    batch.clear();
-                }
-                if rig.fanout.retire_if_unwatched(rate, &tx) {
-                    return;
-                }
-            }
-        }
-        for frame in frames {
-            let _ = tx.send(Arc::new(frame)); // no receivers: retired on the next tick
-        }
-    }
-}
-
-fn text_frame(value: Value) -> Frame {
-    Frame { text: value.to_string().into(), samples: None }
-}
-
-/// A `samples` frame; its `type`, `run_id`, `first_seq` and `count` come first, so a client can
-/// read them without parsing the columns.
-fn samples_frame(run_id: Option<i64>, samples: &[Sample]) -> Frame {
-    let first_seq = samples.first().map_or(0, |s| s.seq);
-    let count = samples.len() as u64;
-    let head = json!({"type": "samples", "run_id": run_id, "first_seq": first_seq, "count": count}).to_string();
-    let columns = Value::Object(series::columns(samples)).to_string();
-    // Join the two objects: the head without its closing brace, the columns without their opening one.
-    let text = format!("{},{}", &head[..head.len() - 1], &columns[1..]);
-    Frame { text: text.into(), samples: Some((run_id, first_seq, count)) }
-}
-
 #[cfg(test)]
 mod tests {
+    use rt_core::experiment::Sample;
+    use serde_json::Value;
+
     use super::*;
+    use crate::rigs::fanout::text_frame;
 
     fn samples(run: i64, first_seq: u64, count: u64) -> Frame {
         let batch: Vec<Sample> =

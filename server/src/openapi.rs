@@ -20,6 +20,7 @@ use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, ObjectBuilder,
 use utoipa::{OpenApi, ToSchema};
 
 use crate::archive::{RigParameters, RunRecord};
+use crate::http::Problem;
 
 /// The API document.
 #[derive(OpenApi)]
@@ -168,24 +169,6 @@ fn add_security(document: &mut Value) {
 )]
 pub async fn openapi_json() -> Json<&'static Value> {
     Json(document())
-}
-
-/// An RFC 9457 problem document, as `error::ApiError` renders every error.
-#[derive(Serialize, ToSchema)]
-pub struct Problem {
-    /// Always `about:blank`.
-    #[serde(rename = "type")]
-    pub type_: String,
-    pub title: String,
-    /// The HTTP status code.
-    pub status: u16,
-    pub detail: String,
-    /// The offending field or parameter (422 only, when known).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub field: Option<String>,
-    /// The run that holds the rig (409 only, when one does).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub running_run: Option<i64>,
 }
 
 /// `GET /rigs`.

@@ -13,9 +13,9 @@ use axum::routing::get;
 use serde::Deserialize;
 
 use crate::AppState;
-use crate::api::Path;
 use crate::auth::{Principal, Role, SESSION_BY_LINK, SESSION_USER_ID};
 use crate::error::ApiError;
+use crate::http::Path;
 
 /// The navigation bar: (href, page key, label, admins only).
 pub const NAV: &[(&str, &str, &str, bool)] = &[

@@ -18,12 +18,12 @@ use sqlx::{Row, SqlitePool};
 use tokio::sync::Notify;
 
 use crate::AppState;
-use crate::api::{Body, Path};
+use crate::auth::Caller;
 use crate::auth::authority::Owner;
 use crate::auth::lease::LeaseKind;
-use crate::auth::routes::Caller;
 use crate::auth::{Principal, PrincipalId, Role, Via};
 use crate::error::{ApiError, ApiResult};
+use crate::http::{Body, Path};
 use crate::status::RunStatus;
 
 /// Most experiments one queue item may expand to (repeats included).
@@ -92,7 +92,7 @@ pub struct NewItem {
     pub sweep: Option<Value>,
     /// Run it this many times (1..=100, default 1).
     #[schema(minimum = 1, maximum = 100, value_type = Option<u32>)]
-    #[serde(default, deserialize_with = "crate::api::whole_number")]
+    #[serde(default, deserialize_with = "crate::http::whole_number")]
     pub repeat: Option<u32>,
     /// Seconds the rig rests (safe state) after each of its runs (0..=600, default 0).
     #[schema(minimum = 0, maximum = 600)]
@@ -112,7 +112,7 @@ pub struct ItemCreated {
 #[serde(deny_unknown_fields)]
 pub struct MoveItem {
     #[schema(minimum = 1, value_type = u32)]
-    #[serde(deserialize_with = "crate::api::whole_number_required")]
+    #[serde(deserialize_with = "crate::http::whole_number_required")]
     pub position: u32,
 }
 
@@ -484,7 +484,7 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
         Err(why) => return refuse_lapsed(state, rig, &item, &why).await,
     };
     let owner = Principal { name: owner.name, role, via: Via::Token, id: owner.id, token_id: owner.token_id };
-    let launched = crate::api::launch_realtime(state, rig, experiment, &owner, Some(item.id), item.batch_id).await;
+    let launched = crate::launch::launch_realtime(state, rig, experiment, &owner, Some(item.id), item.batch_id).await;
     let run_id = match launched {
         Ok(run_id) => run_id,
         Err(e) => {
@@ -595,7 +595,7 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
             Some("repeat".into()),
         ));
     }
-    let handle = crate::api::rig(state, rig)?;
+    let handle = crate::http::rig(state, rig)?;
     let description = handle.description().await;
     let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {rig} is not connected")))?;
     let mut checked = Vec::with_capacity(base.len());
@@ -633,11 +633,11 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "The rig's queue: its state, the items still to run, then the finished ones", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     Ok(Json(state.queues.view(&rig).await?))
 }
 
@@ -649,13 +649,13 @@ pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -
     request_body(content = NewItem, content_type = "application/json"),
     responses(
         (status = 201, description = "Queued; it runs when the queue is running and its turn comes", body = ItemCreated),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A description the rig cannot run, or too many experiments", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "The rig's queue holds 1000 items, or 10,000 waiting experiments, already (Retry-After says when to try again)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A description the rig cannot run, or too many experiments", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The rig's queue holds 1000 items, or 10,000 waiting experiments, already (Retry-After says when to try again)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn add_item(
@@ -664,7 +664,7 @@ pub async fn add_item(
     Path(rig): Path<String>,
     Body(item): Body<NewItem>,
 ) -> ApiResult<(StatusCode, Json<ItemCreated>)> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     let (created, _) = enqueue(&state, &rig, &item, &caller, None).await?;
     Ok((StatusCode::CREATED, Json(created)))
 }
@@ -758,11 +758,11 @@ pub async fn enqueue(
     request_body(content = MoveItem, content_type = "application/json"),
     responses(
         (status = 200, description = "Moved: the queue as it is now", body = QueueView),
-        (status = 400, description = "Malformed JSON body or item id", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig or item", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The item is running or finished", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body or item id", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig or item", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The item is running or finished", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn move_item(
@@ -771,7 +771,7 @@ pub async fn move_item(
     Path((rig, item_id)): Path<(String, i64)>,
     Body(moved): Body<MoveItem>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
     may_act_on_queue(&state, &rig, &caller, Some(&item))?;
@@ -812,9 +812,9 @@ pub async fn move_item(
     params(("rig" = String, Path, description = "Rig name"), ("item_id" = i64, Path, description = "Queue item")),
     responses(
         (status = 200, description = "Removed: the queue as it is now", body = QueueView),
-        (status = 400, description = "An item id that is not a number", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig or item", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The item is running (abort the queue) or finished", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "An item id that is not a number", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig or item", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The item is running (abort the queue) or finished", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn remove_item(
@@ -822,7 +822,7 @@ pub async fn remove_item(
     Caller(caller): Caller,
     Path((rig, item_id)): Path<(String, i64)>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     let item =
         state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
     may_act_on_queue(&state, &rig, &caller, Some(&item))?;
@@ -842,7 +842,7 @@ pub async fn remove_item(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Paused: no new run starts (the one going now finishes)", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn pause_queue(
@@ -850,7 +850,7 @@ pub async fn pause_queue(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     may_act_on_queue(&state, &rig, &caller, None)?;
     state.queues.pause(&state, &rig, &format!("paused by {}", caller.name)).await?;
     Ok(Json(state.queues.view(&rig).await?))
@@ -863,7 +863,7 @@ pub async fn pause_queue(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Running: the next item's next experiment starts", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn resume_queue(
@@ -871,7 +871,7 @@ pub async fn resume_queue(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     // Resuming runs the next item as its owner: only they (holding the lease) or an admin may. An
     // admin resuming somebody else's items hands the rig to the queue (their lease, if they hold
     // it, is given back, so that the owner's launch takes it).
@@ -908,8 +908,8 @@ pub async fn resume_queue(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Paused, and the queue's run going now stopped (safe state)", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig's core did not answer the stop", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig's core did not answer the stop", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn abort_queue(
@@ -917,7 +917,7 @@ pub async fn abort_queue(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     may_act_on_queue(&state, &rig, &caller, None)?;
     state.queues.pause(&state, &rig, &format!("aborted by {}", caller.name)).await?;
     if state.queues.running_item(&rig).is_some()

@@ -14,8 +14,8 @@
 //!   archive's disk), is deleted when the archive refuses a run's close, so the close gets in.
 //!
 //! A run that ends with nothing spilled gives its room back at once. At the next start
-//! ([`apply_close_records`], [`import_spilled_samples`]) waiting closes are applied and spilled
-//! samples imported into the archive, after which their files go.
+//! (`crate::recovery`) waiting closes are applied and spilled samples imported into the archive,
+//! after which their files go.
 
 use std::fs::File;
 use std::io::{self, Write};
@@ -25,7 +25,6 @@ use std::path::{Path, PathBuf};
 use rt_core::experiment::Sample;
 use serde::{Deserialize, Serialize};
 
-use crate::archive::Archive;
 use crate::status::{RunEnd, RunStatus};
 
 /// The longest CSV row a sample can take: 13 floats of at most 24 characters (the shortest
@@ -36,7 +35,7 @@ const SPILL_MARGIN_BYTES: u64 = 64 * 1024;
 /// Room kept on the archive's disk for closing runs when that disk is full.
 pub const ARCHIVE_RESERVE_BYTES: u64 = 8 << 20;
 /// Spilled samples are imported this many at a time (memory: one batch, whatever the file's size).
-const IMPORT_BATCH: usize = 10_000;
+pub const IMPORT_BATCH: usize = 10_000;
 
 /// Why room could not be kept.
 #[derive(Debug, thiserror::Error)]
@@ -147,7 +146,7 @@ impl SpillDir {
     }
 
     /// The run ids that have a file named `run-N-{suffix}` here.
-    fn runs_with(&self, suffix: &str) -> Vec<(i64, PathBuf)> {
+    pub fn runs_with(&self, suffix: &str) -> Vec<(i64, PathBuf)> {
         let Ok(entries) = std::fs::read_dir(&self.dir) else { return Vec::new() };
         let mut runs: Vec<(i64, PathBuf)> = entries
             .flatten()
@@ -162,7 +161,7 @@ impl SpillDir {
     }
 
     /// Deletes reservations a previous process made for runs it never launched.
-    fn remove_stale_reservations(&self) {
+    pub fn remove_stale_reservations(&self) {
         let Ok(entries) = std::fs::read_dir(&self.dir) else { return };
         for entry in entries.flatten() {
             if entry.file_name().to_string_lossy().starts_with(".reserve-") {
@@ -318,104 +317,9 @@ pub struct EndEvent {
 impl EndEvent {
     /// An event that happens now.
     pub fn now(kind: &str, body: serde_json::Value) -> EndEvent {
-        EndEvent { at: crate::archive::now(), kind: kind.to_string(), body }
+        let at = time::OffsetDateTime::now_utc().format(&time::format_description::well_known::Rfc3339);
+        EndEvent { at: at.unwrap_or_default(), kind: kind.to_string(), body }
     }
-}
-
-/// At start, before runs left open are called interrupted: closes each run whose close record
-/// waited in the spill folder, as it ended. Returns the runs closed.
-pub async fn apply_close_records(archive: &Archive) -> anyhow::Result<Vec<i64>> {
-    let spill = archive.spill();
-    spill.remove_stale_reservations();
-    let mut closed = Vec::new();
-    for (run_id, path) in spill.runs_with("-close.json") {
-        let text = std::fs::read(&path).unwrap_or_default();
-        if text.is_empty() {
-            // Room for a close that was never needed (the process ended while the run ran).
-            let _ = std::fs::remove_file(&path);
-            continue;
-        }
-        let record: CloseRecord = match serde_json::from_slice(&text) {
-            Ok(record) => record,
-            Err(e) => {
-                tracing::error!("{}: not a close record ({e}); left where it is", path.display());
-                continue;
-            }
-        };
-        if record.run_id != run_id {
-            tracing::error!("{}: the record is of run {}; left where it is", path.display(), record.run_id);
-            continue;
-        }
-        if archive.close_from_record(&record).await? {
-            tracing::warn!("run {run_id}: closed from its close record in {}", path.display());
-            closed.push(run_id);
-        }
-        let _ = std::fs::remove_file(&path);
-    }
-    Ok(closed)
-}
-
-/// At start, once every run is closed: imports each spill file's samples the archive lacks into
-/// their run, then deletes the file. A file the archive will not take (still full) stays for the
-/// next start. Returns (run, samples imported) for each file imported.
-pub async fn import_spilled_samples(archive: &Archive) -> Vec<(i64, u64)> {
-    let mut imported = Vec::new();
-    for (run_id, path) in archive.spill().runs_with("-samples.csv") {
-        match import_file(archive, run_id, &path).await {
-            Ok(count) => {
-                let _ = std::fs::remove_file(&path);
-                if count > 0 {
-                    let body = serde_json::json!({"kind": "spill_imported", "spill_file": path, "samples": count});
-                    let _ = archive.add_event(Some(run_id), None, "spill_imported", &body).await;
-                    tracing::warn!("run {run_id}: {count} spilled samples imported from {}", path.display());
-                    imported.push((run_id, count));
-                }
-            }
-            Err(e) => tracing::error!(
-                "run {run_id}: importing its spilled samples from {} failed ({e:#}); the file stays for the next start",
-                path.display()
-            ),
-        }
-    }
-    imported
-}
-
-async fn import_file(archive: &Archive, run_id: i64, path: &Path) -> anyhow::Result<u64> {
-    use anyhow::Context;
-    if std::fs::metadata(path)?.len() == 0 {
-        return Ok(0);
-    }
-    anyhow::ensure!(archive.run(run_id).await?.is_some(), "the archive has no run {run_id}");
-    let archived = archive.archived_seq_ranges(run_id).await?;
-    // Sorted by first sequence number, so the one chunk that could hold `seq` is found by halving.
-    let is_archived = |seq: u64| {
-        let after = archived.partition_point(|(first, _)| *first <= seq);
-        after > 0 && seq < archived[after - 1].0 + archived[after - 1].1
-    };
-    let mut rows = csv::Reader::from_path(path).context("opening it")?;
-    let (mut batch, mut count) = (Vec::with_capacity(IMPORT_BATCH), 0u64);
-    for (line, row) in rows.deserialize::<Sample>().enumerate() {
-        match row {
-            Ok(sample) if !is_archived(sample.seq) => batch.push(sample),
-            Ok(_) => {}
-            // A row cut short by a crash mid-write: the rows before it are whole.
-            Err(e) => {
-                tracing::warn!(
-                    "{}: row {} is not a sample ({e}); the rows after it are skipped",
-                    path.display(),
-                    line + 2
-                );
-                break;
-            }
-        }
-        if batch.len() == IMPORT_BATCH {
-            archive.append_samples(run_id, &batch).await?;
-            count += batch.len() as u64;
-            batch.clear();
-        }
-    }
-    archive.append_samples(run_id, &batch).await?;
-    Ok(count + batch.len() as u64)
 }
 
 #[cfg(test)]

@@ -102,3 +102,90 @@ fn every_console_script_says_what_it_is_for_and_every_loaded_one_exists() {
         assert!(loads > 0 || !text.contains("<script type=\"module\""), "a template loads a script another way");
     }
 }
+
+/// The server's top-level modules (a file or folder of `server/src`, the crate root aside) and the
+/// ones each names as `crate::NAME` outside its tests and comments.
+fn server_module_graph() -> std::collections::BTreeMap<String, std::collections::BTreeSet<String>> {
+    use std::collections::{BTreeMap, BTreeSet};
+    let src = workspace_root().join("server/src");
+    let mut files = Vec::new();
+    rust_files(&src, &mut files);
+    let top = |path: &Path| -> String {
+        let relative = path.strip_prefix(&src).expect("under server/src");
+        let first = relative.components().next().expect("a component").as_os_str().to_string_lossy();
+        first.trim_end_matches(".rs").to_string()
+    };
+    let modules: BTreeSet<String> = files.iter().map(|f| top(f)).filter(|m| m != "lib" && m != "main").collect();
+    let mut graph: BTreeMap<String, BTreeSet<String>> = modules.iter().map(|m| (m.clone(), BTreeSet::new())).collect();
+    for file in &files {
+        let module = top(file);
+        if !modules.contains(&module) {
+            continue;
+        }
+        let text = std::fs::read_to_string(file).unwrap();
+        let code = text.split("#[cfg(test)]").next().unwrap_or_default();
+        let code: String =
+            code.lines().map(|l| l.split("//").next().unwrap_or_default()).collect::<Vec<_>>().join("\n");
+        let mut named = Vec::new();
+        for (i, _) in code.match_indices("crate::") {
+            let rest = &code[i + "crate::".len()..];
+            if let Some(group) = rest.strip_prefix('{') {
+                // `use crate::{a::B, c}`: the first name of each path in the group.
+                let group = &group[..group.find('}').unwrap_or(group.len())];
+                named.extend(group.split(',').map(|p| p.trim().split("::").next().unwrap_or_default().to_string()));
+                continue;
+            }
+            let name: String = rest.chars().take_while(|c| c.is_ascii_lowercase() || *c == '_').collect();
+            // `crate::api()` and `crate::AppState` are the crate root's, not a module's.
+            if rest[name.len()..].starts_with("::") {
+                named.push(name);
+            }
+        }
+        for name in named {
+            if name != module && modules.contains(&name) {
+                graph.get_mut(&module).expect("a module").insert(name);
+            }
+        }
+    }
+    graph
+}
+
+/// The layering of the server is a DAG: no module depends, through any chain, on one that depends
+/// on it (the crate root, with `AppState` and the router, is the only thing that knows them all).
+#[test]
+fn the_servers_modules_import_no_cycle() {
+    let graph = server_module_graph();
+    // Depth-first search with a path: a back edge is a cycle.
+    fn visit(
+        m: &str,
+        graph: &std::collections::BTreeMap<String, std::collections::BTreeSet<String>>,
+        done: &mut std::collections::BTreeSet<String>,
+        path: &mut Vec<String>,
+    ) -> Option<Vec<String>> {
+        if let Some(i) = path.iter().position(|p| p == m) {
+            let mut cycle = path[i..].to_vec();
+            cycle.push(m.to_string());
+            return Some(cycle);
+        }
+        if done.contains(m) {
+            return None;
+        }
+        path.push(m.to_string());
+        for next in &graph[m] {
+            if let Some(cycle) = visit(next, graph, done, path) {
+                return Some(cycle);
+            }
+        }
+        path.pop();
+        done.insert(m.to_string());
+        None
+    }
+    let mut done = std::collections::BTreeSet::new();
+    for module in graph.keys() {
+        if let Some(cycle) = visit(module, &graph, &mut done, &mut Vec::new()) {
+            panic!("server modules import each other in a cycle: {}", cycle.join(" -> "));
+        }
+    }
+    // The check sees what it should: the API builds on the HTTP edge, and the edge on none of the API.
+    assert!(graph["api"].contains("http") && !graph["http"].contains("api"), "{graph:?}");
+}

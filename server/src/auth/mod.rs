@@ -96,6 +96,22 @@ pub enum PrincipalId {
     Legacy,
 }
 
+/// The principal the guard put in the request (a 401 if it did not, which the policy prevents).
+pub struct Caller(pub Principal);
+
+impl<S: Send + Sync> axum::extract::FromRequestParts<S> for Caller {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut axum::http::request::Parts, _state: &S) -> Result<Caller, ApiError> {
+        parts
+            .extensions
+            .get::<Principal>()
+            .cloned()
+            .map(Caller)
+            .ok_or_else(|| ApiError::Unauthorized("sign in, or send Authorization: Bearer <token>".into()))
+    }
+}
+
 /// A user as the API shows it (never the password hash).
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 pub struct User {
@@ -183,12 +199,9 @@ fn now_ts() -> String {
     timestamp(time::OffsetDateTime::now_utc())
 }
 
-/// A fresh 256-bit secret as 64 hex digits, from the OS random source (tokens, sign-in codes, the
-/// core link's `core.token`).
+/// A fresh 256-bit secret (`crate::secret`), as an account error when the OS cannot give one.
 pub fn secret_hex() -> Result<String, AccountError> {
-    let mut bytes = [0u8; 32];
-    getrandom::fill(&mut bytes).map_err(|e| AccountError::Hash(format!("the OS random source failed: {e}")))?;
-    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+    crate::secret::secret_hex().map_err(|e| AccountError::Hash(e.to_string()))
 }
 
 fn sha256_hex(secret: &str) -> String {
@@ -572,19 +585,6 @@ pub fn local_path(next: Option<&str>) -> String {
 /// The session store: the archive's database, table `tower_sessions`.
 pub fn session_store(pool: &SqlitePool) -> tower_sessions_sqlx_store::SqliteStore {
     tower_sessions_sqlx_store::SqliteStore::new(pool.clone())
-}
-
-/// Creates the session table (the store's own migration), beside the archive's; an ended session
-/// moves the authority epoch (migration 0010) as an account change does.
-pub async fn migrate_sessions(pool: &SqlitePool) -> sqlx::Result<()> {
-    session_store(pool).migrate().await?;
-    sqlx::query(
-        "CREATE TRIGGER IF NOT EXISTS authority_session_ended AFTER DELETE ON tower_sessions
-         BEGIN UPDATE authority_epoch SET epoch = epoch + 1; END",
-    )
-    .execute(pool)
-    .await?;
-    Ok(())
 }
 
 /// Watches the authority epoch for as long as the server runs and bumps `changed` when it moves,

@@ -12,26 +12,10 @@ use tower_sessions::Session;
 use super::audit::{self, Filter, Record};
 use super::guard::{AuditNote, Remote};
 use super::lease::{LeaseKind, LeaseView};
-use super::{Principal, Role, SESSION_BY_LINK, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
+use super::{Caller, Role, SESSION_BY_LINK, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
 use crate::AppState;
-use crate::api::{Body, Path, Query};
 use crate::error::{ApiError, ApiResult};
-
-/// The principal the guard put in the request (a 401 if it did not, which the policy prevents).
-pub struct Caller(pub Principal);
-
-impl<S: Send + Sync> FromRequestParts<S> for Caller {
-    type Rejection = ApiError;
-
-    async fn from_request_parts(parts: &mut Parts, _state: &S) -> Result<Caller, ApiError> {
-        parts
-            .extensions
-            .get::<Principal>()
-            .cloned()
-            .map(Caller)
-            .ok_or_else(|| ApiError::Unauthorized("sign in, or send Authorization: Bearer <token>".into()))
-    }
-}
+use crate::http::{Body, Path, Query};
 
 fn session_of(parts: &Parts) -> Result<Session, ApiError> {
     parts.extensions.get::<Session>().cloned().ok_or_else(|| ApiError::Internal(anyhow::anyhow!("no session layer")))
@@ -107,11 +91,11 @@ async fn session_user(state: &AppState, session: &Session) -> Result<Option<User
     request_body(content = SignIn, content_type = "application/json"),
     responses(
         (status = 200, description = "Signed in: the session cookie is set (HttpOnly, SameSite=Strict)", body = SignedIn),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 401, description = "Wrong user name or password", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "This address failed for this user name 5 times or more and must wait (1 s, doubling per failure, at most 15 min), or the name had 300 failures this hour, or the address 30 this minute; Retry-After says when to try again", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 401, description = "Wrong user name or password", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "This address failed for this user name 5 times or more and must wait (1 s, doubling per failure, at most 15 min), or the name had 300 failures this hour, or the address 30 this minute; Retry-After says when to try again", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn sign_in(
@@ -187,11 +171,11 @@ pub struct PasswordChange {
     request_body(content = PasswordChange, content_type = "application/json"),
     responses(
         (status = 200, description = "The password is set; every other session of the user has ended", body = Me),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "Not a signed-in session (a token cannot set a password), or a wrong current_password", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A short password, or current_password missing for a user who has one (in a session not signed in by a one-time link)", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "Not a signed-in session (a token cannot set a password), or a wrong current_password", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A short password, or current_password missing for a user who has one (in a session not signed in by a one-time link)", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn set_password(
@@ -275,11 +259,11 @@ pub async fn list_users(State(state): State<AppState>) -> ApiResult<Json<UserLis
     request_body(content = NewUser, content_type = "application/json"),
     responses(
         (status = 201, description = "The user", body = User),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "A user of that name exists", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A bad name or a short password", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "A user of that name exists", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A bad name or a short password", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) -> ApiResult<(StatusCode, Json<User>)> {
@@ -295,12 +279,12 @@ pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) 
     request_body(content = UserChange, content_type = "application/json"),
     responses(
         (status = 200, description = "The changed user; a new password or a disable ends the user's sessions (but the caller's own)", body = User),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such user", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "The last admin cannot be demoted or disabled", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A short password", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such user", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The last admin cannot be demoted or disabled", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A short password", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn change_user(
@@ -332,7 +316,7 @@ pub struct NewToken {
     pub role: Role,
     /// Days until it expires (1..=3650); without, it lasts until revoked.
     #[schema(minimum = 1, maximum = 3650, value_type = Option<u32>)]
-    #[serde(default, deserialize_with = "crate::api::whole_number")]
+    #[serde(default, deserialize_with = "crate::http::whole_number")]
     pub expires_days: Option<u32>,
     /// The user it acts as (never above their role; disabled with them). Without, it acts as
     /// `token:NAME`.
@@ -364,10 +348,10 @@ pub async fn list_tokens(State(state): State<AppState>) -> ApiResult<Json<TokenL
     request_body(content = NewToken, content_type = "application/json"),
     responses(
         (status = 201, description = "The token; its secret is shown only now", body = TokenCreated),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A bad name or expiry", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A bad name or expiry", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn create_token(
@@ -386,8 +370,8 @@ pub async fn create_token(
     params(("id" = i64, Path, description = "Token id")),
     responses(
         (status = 200, description = "Revoked: it is refused from now on", body = TokenInfo),
-        (status = 400, description = "An id that is not a number", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such token", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "An id that is not a number", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such token", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn revoke_token(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<TokenInfo>> {
@@ -407,8 +391,8 @@ pub struct AuditList {
     params(Filter),
     responses(
         (status = 200, description = "Audit entries, newest first. Rows are never changed; a server started with --audit-retention-days deletes those older than that itself, each pruning an `audit_pruned` entry", body = AuditList),
-        (status = 400, description = "A query string that does not parse", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "limit outside 1..=1000, or from/to that is not an RFC 3339 time or a date", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "A query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "limit outside 1..=1000, or from/to that is not an RFC 3339 time or a date", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn list_audit(State(state): State<AppState>, Query(filter): Query<Filter>) -> ApiResult<Json<AuditList>> {
@@ -463,11 +447,11 @@ pub struct LeaseRequest {
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Who controls the rig", body = LeaseState),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<LeaseState>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     let timeout_s = state.leases.timeout().as_secs_f64();
     Ok(Json(LeaseState { lease: state.leases.current(&rig), rig, timeout_s }))
 }
@@ -480,12 +464,12 @@ pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -
     request_body(content = LeaseRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "The caller controls the rig (taken, renewed or taken over)", body = LeaseView),
-        (status = 400, description = "Malformed JSON body", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 403, description = "take_over without being an admin", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Another user controls the rig (holder names them)", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 403, description = "take_over without being an admin", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Another user controls the rig (holder names them)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn take_lease(
@@ -494,7 +478,7 @@ pub async fn take_lease(
     Path(rig): Path<String>,
     body: axum::body::Bytes,
 ) -> ApiResult<Response> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     // The console's heartbeat sends no body; a body is a `LeaseRequest`.
     let request: LeaseRequest = if body.iter().all(u8::is_ascii_whitespace) {
         LeaseRequest::default()
@@ -524,8 +508,8 @@ pub async fn take_lease(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Released (or nothing was held)", body = Object),
-        (status = 404, description = "No such rig", body = crate::openapi::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Another user controls the rig", body = crate::openapi::Problem, content_type = "application/problem+json")
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "Another user controls the rig", body = crate::http::Problem, content_type = "application/problem+json")
     )
 )]
 pub async fn release_lease(
@@ -533,7 +517,7 @@ pub async fn release_lease(
     Caller(caller): Caller,
     Path(rig): Path<String>,
 ) -> ApiResult<Json<serde_json::Value>> {
-    crate::api::rig(&state, &rig)?;
+    crate::http::rig(&state, &rig)?;
     let released = state.leases.release(&rig, &caller)?;
     Ok(Json(serde_json::json!({ "rig": rig, "released": released })))
 }

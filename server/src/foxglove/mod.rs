@@ -138,7 +138,7 @@ async fn connect(
         Some(name) => name.clone(),
         None => state.rigs.keys().next().cloned().ok_or_else(|| ApiError::NotFound("this server has no rig".into()))?,
     };
-    let rig = crate::api::rig(&state, &name)?;
+    let rig = crate::http::rig(&state, &name)?;
     Ok(upgrade.on_upgrade(move |socket| async move {
         session::live(socket, session::Live { state, rig, principal, api, sdk, credentials }).await;
         drop(seat);

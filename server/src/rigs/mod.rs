@@ -25,6 +25,7 @@ use crate::error::ApiError;
 use crate::status::{RunEnd, RunStatus};
 
 mod bridge;
+pub mod fanout;
 mod ingest;
 mod supervisor;
 
@@ -109,7 +110,7 @@ pub struct RigHandle {
     next_request: AtomicU64,
     pub live: broadcast::Sender<LiveItem>,
     /// Live frames serialized once per rate for every viewer (see `live`).
-    pub fanout: crate::live::Fanout,
+    pub fanout: fanout::Fanout,
     /// The last [`RECENT_S`] of what viewers were sent (the running run's, or the rig at rest), so a
     /// viewer that connects (a reload) sees the rig's recent past at once.
     recent: std::sync::Mutex<Recent>,
@@ -156,7 +157,7 @@ impl RigHandle {
             replies: std::sync::Mutex::new(HashMap::new()),
             next_request: AtomicU64::new(1),
             live,
-            fanout: crate::live::Fanout::default(),
+            fanout: fanout::Fanout::default(),
             recent: std::sync::Mutex::new(Recent::default()),
             stopping: std::sync::atomic::AtomicBool::new(false),
             heard_ms: AtomicU64::new(0),

@@ -44,7 +44,7 @@ impl CoreSecret {
         use anyhow::Context;
         let file = data_dir.join("core.token");
         if !file.exists() {
-            write_private_file(&file, &format!("{}\n", crate::auth::secret_hex()?))?;
+            write_private_file(&file, &format!("{}\n", crate::secret::secret_hex()?))?;
         }
         let secret = std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
         let identity = Arc::new(load_or_create_identity(data_dir)?);

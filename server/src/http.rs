@@ -1,0 +1,101 @@
+//! The ground floor of the HTTP edge, which every route module builds on and which depends on none
+//! of them: axum's extractors with their rejections turned into problem documents, the rig a path
+//! names, list limits, number formats, and the problem document's schema.
+
+use std::sync::Arc;
+
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use utoipa::ToSchema;
+
+use crate::AppState;
+use crate::error::{ApiError, ApiResult};
+use crate::rigs::RigHandle;
+
+// The extractors handlers use: axum's, with their rejections turned into problem documents (see
+// the `From` impls in `error`).
+
+/// A JSON body.
+#[derive(axum::extract::FromRequest)]
+#[from_request(via(Json), rejection(ApiError))]
+pub struct Body<T = Value>(pub T);
+
+/// Path parameters (`/runs/abc` is a 400 problem document).
+#[derive(axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Path), rejection(ApiError))]
+pub struct Path<T>(pub T);
+
+/// A query string (`limit=abc` is a 400 problem document).
+#[derive(axum::extract::FromRequestParts)]
+#[from_request(via(axum::extract::Query), rejection(ApiError))]
+pub struct Query<T>(pub T);
+
+/// A list's `limit`: 50 unless given, at most 1000.
+pub fn list_limit(limit: Option<i64>) -> ApiResult<i64> {
+    let limit = limit.unwrap_or(50);
+    if !(1..=1000).contains(&limit) {
+        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
+    }
+    Ok(limit)
+}
+
+/// The rig named `name`, or a 404 problem saying so (every route with `{rig}` comes here).
+pub fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
+    state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
+}
+
+/// The rig a route's `{rig}` names (404 when there is none): `RigParam(rig)` in a handler's
+/// arguments instead of looking it up by hand.
+pub struct RigParam(pub Arc<RigHandle>);
+
+impl axum::extract::FromRequestParts<AppState> for RigParam {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        state: &AppState,
+    ) -> Result<RigParam, ApiError> {
+        let params = axum::extract::RawPathParams::from_request_parts(parts, state)
+            .await
+            .map_err(|e| ApiError::bad_request(format!("path parameters: {e}")))?;
+        let name = params
+            .iter()
+            .find(|(k, _)| *k == "rig")
+            .map(|(_, v)| v.to_string())
+            .ok_or_else(|| ApiError::Internal(anyhow::anyhow!("RigParam on a route without {{rig}}")))?;
+        rig(state, &name).map(RigParam)
+    }
+}
+
+/// A whole number written `3` or `3.0` (as JSON allows), for optional fields.
+pub fn whole_number<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<u32>, D::Error> {
+    let Some(x) = Option::<f64>::deserialize(deserializer)? else { return Ok(None) };
+    if x.fract() != 0.0 || !(0.0..=f64::from(u32::MAX)).contains(&x) {
+        return Err(serde::de::Error::custom(format!("expected a whole number, not {x}")));
+    }
+    Ok(Some(x as u32))
+}
+
+/// [`whole_number`] for a required field.
+pub fn whole_number_required<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<u32, D::Error> {
+    whole_number(deserializer)?.ok_or_else(|| serde::de::Error::custom("expected a whole number"))
+}
+
+/// An RFC 9457 problem document, as `error::ApiError` renders every error.
+#[derive(Serialize, ToSchema)]
+pub struct Problem {
+    /// Always `about:blank`.
+    #[serde(rename = "type")]
+    pub type_: String,
+    pub title: String,
+    /// The HTTP status code.
+    pub status: u16,
+    pub detail: String,
+    /// The offending field or parameter (422 only, when known).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
+    /// The run that holds the rig (409 only, when one does).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub running_run: Option<i64>,
+}

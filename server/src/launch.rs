@@ -1,0 +1,97 @@
+//! The one way a realtime experiment starts, whoever asks (`POST /experiments`, a rig's queue, a
+//! realtime batch; Foxglove's `start` is that same REST request): the rig's lease, rt-core's start
+//! rules, the run's budget, the disk, the pre-flight check on the rig's model, then the core's start,
+//! and the launcher's lease kept for the run's whole length.
+
+use std::sync::Arc;
+
+use rt_core::spec::ExperimentSpec;
+use serde_json::{Value, json};
+
+use crate::AppState;
+use crate::auth::lease::LeaseKind;
+use crate::error::{ApiError, ApiResult};
+use crate::http::rig;
+use crate::{preflight, simulate};
+
+/// Launches a realtime experiment on rig `name` as `caller` (the description without `mode` and
+/// `rig`): the rig's lease, the start rules, the run's budget, the disk and the pre-flight check,
+/// then the core's start. The console's launch and the rig's queue both come here.
+pub async fn launch_realtime(
+    state: &AppState,
+    name: &str,
+    body: Value,
+    caller: &crate::auth::Principal,
+    queue_item: Option<i64>,
+    batch_id: Option<i64>,
+) -> ApiResult<i64> {
+    let rig = rig(state, name)?;
+    // One operator per rig: the launch takes the rig's lease, or is refused naming its holder. A
+    // launch that is then refused gives back a lease it took.
+    let was_free = state.leases.current(name).is_none();
+    state.leases.claim(name, caller, LeaseKind::Request)?;
+    let launched = launch_holding_the_lease(state, &rig, name, body, caller, queue_item, batch_id).await;
+    match launched {
+        Ok(run_id) => {
+            keep_lease_while_running(state, rig, caller, run_id);
+            Ok(run_id)
+        }
+        Err(e) => {
+            if was_free {
+                let _ = state.leases.release(name, caller);
+            }
+            Err(e)
+        }
+    }
+}
+
+/// The launcher holds the rig's lease for the whole run, however long, renewed every second until
+/// the run has ended (a silence of the script while its run goes does not hand the rig to another).
+fn keep_lease_while_running(
+    state: &AppState,
+    rig: Arc<crate::rigs::RigHandle>,
+    caller: &crate::auth::Principal,
+    run_id: i64,
+) {
+    let (leases, caller) = (state.leases.clone(), caller.clone());
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+            if rig.running_run().await != Some(run_id) {
+                return;
+            }
+            let _ = leases.claim(&rig.name, &caller, LeaseKind::Request);
+        }
+    });
+}
+
+async fn launch_holding_the_lease(
+    state: &AppState,
+    rig: &Arc<crate::rigs::RigHandle>,
+    name: &str,
+    mut body: Value,
+    caller: &crate::auth::Principal,
+    queue_item: Option<i64>,
+    batch_id: Option<i64>,
+) -> ApiResult<i64> {
+    let assumptions = preflight::Assumptions::take_from(&mut body)?;
+    let description = rig.description().await;
+    let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
+    // The rig's muscle unless the description names one (then the rig's rules check it).
+    let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    object.entry("muscle").or_insert(json!(description.muscle));
+    object.entry("rate_hz").or_insert(json!(description.rate_hz));
+    let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
+    // The start rules are rt-core's, the very ones the core applies.
+    let config = description.check_start(&spec)?;
+    simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
+    simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
+    // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
+    let model =
+        preflight::on_rig_model(&state.archive, name, Some(&description.identified), &body, &assumptions).await?;
+    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
+    checked.enforce("the launch", &assumptions.acknowledge)?;
+    let event = checked.event("launch", &assumptions.acknowledge);
+    let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };
+    rig.launch(&state.archive, &body, spec, config, origin).await
+}
