@@ -1,0 +1,331 @@
+//! `/rigs`: the rigs, their gains, commands (stop, E-STOP, clear-trip, zero) and saved parameters, and
+//! the presets the console offers.
+
+use axum::Json;
+use axum::extract::State;
+use rt_core::protocol::ClientMessage;
+use rt_core::spec::ControllerSpec;
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use super::runs::run_or_404;
+use crate::AppState;
+use crate::archive::RigParameters;
+use crate::auth::Caller;
+use crate::auth::lease::LeaseKind;
+use crate::error::{ApiError, ApiResult};
+use crate::http::{Body, Path, rig};
+use crate::openapi::{CommandSent, GainsChanged, Presets, RigCommand, RigList, SavedRigParameters};
+use crate::rigs::RigHandle;
+use crate::{preflight, simulate};
+
+#[utoipa::path(
+    get,
+    path = "/rigs",
+    tag = "rigs",
+    responses(
+        (status = 200, description = "The supervised and remote rigs", body = crate::openapi::RigList)
+    )
+)]
+pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
+    let mut rigs = Vec::new();
+    for rig in state.rigs.values() {
+        rigs.push(describe(&state, rig).await);
+    }
+    Json(RigList { rigs })
+}
+
+#[utoipa::path(
+    get,
+    path = "/rigs/{rig}",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "The rig", body = crate::openapi::Rig),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
+    let rig = rig(&state, &name)?;
+    Ok(Json(describe(&state, &rig).await))
+}
+
+/// A rig as the API shows it: the supervisor's view and who holds its lease.
+async fn describe(state: &AppState, rig: &RigHandle) -> Value {
+    let mut described = rig.describe().await;
+    described["lease"] = json!(state.leases.current(&rig.name));
+    described
+}
+
+#[utoipa::path(
+    put,
+    path = "/rigs/{rig}/gains",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = crate::openapi::GainsRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "Gains sent to the running experiment", body = crate::openapi::GainsChanged),
+        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The rig runs no experiment", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid controller or gains", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The server's pre-flight dry runs stayed busy for 30 s (Retry-After: 1)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn put_gains(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path(name): Path<String>,
+    Body(body): Body,
+) -> ApiResult<Json<GainsChanged>> {
+    let rig = rig(&state, &name)?;
+    state.leases.claim(&name, &caller, LeaseKind::Request)?;
+    let mut body = body;
+    let assumptions = preflight::Assumptions::take_from(&mut body)?;
+    let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
+        .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
+    let muscle = rig.description().await.map(|d| d.muscle);
+    let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
+    let gains = controller.resolve(muscle.preset())?;
+    let Some(running) = rig.running_run().await else {
+        return Err(ApiError::Conflict {
+            detail: format!("rig {name} runs no experiment to change gains of"),
+            running_run: None,
+        });
+    };
+    // The same pre-flight check as a launch: the running experiment with these gains, from its start.
+    let run = run_or_404(&state, running).await?;
+    let mut with_gains = run.spec.clone();
+    with_gains["controller"] = serde_json::to_value(&controller).map_err(anyhow::Error::from)?;
+    let rig_file = rig.description().await.map(|d| d.identified);
+    let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
+    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
+    checked.enforce("the gain change", &assumptions.acknowledge)?;
+    // The core has acknowledged the change: from here on the reply is a success, and what the
+    // archive does not take yet is held, retried and named in `warnings`.
+    let (run_id, t_s, warning) = rig.apply_gains(&state.archive, controller.clone()).await?;
+    let event = checked.event("gains", &assumptions.acknowledge);
+    let preflight_warning = rig.record_event(&state.archive, Some(run_id), "preflight", event).await;
+    let warnings = warning.into_iter().chain(preflight_warning).collect();
+    Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s, warnings }))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/{command}",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name"), ("command" = crate::openapi::RigCommand, Path, description = "stop, estop, clear-trip or zero")),
+    request_body(content = Option<crate::openapi::ZeroRequest>, content_type = "application/json", description = "Only `zero` reads a body (optional); the other commands ignore theirs"),
+    responses(
+        (status = 200, description = "The core acknowledged the command (for zero, with what it measured)", body = crate::openapi::CommandSent),
+        (status = 400, description = "A zero body that is not a ZeroRequest", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig or command", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 409, description = "The core refused it: this server only observes the rig (another client controls it), nothing to stop, or a run is going (zero)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "zero on a simulated rig, or a rest pressure out of range", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected, or its core did not answer within 2 s", body = crate::http::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn rig_command(
+    State(state): State<AppState>,
+    Caller(caller): Caller,
+    Path((name, command)): Path<(String, String)>,
+    body: axum::body::Bytes,
+) -> ApiResult<Json<CommandSent>> {
+    let rig = rig(&state, &name)?;
+    let (command, message) = match command.as_str() {
+        "stop" => (RigCommand::Stop, ClientMessage::Stop),
+        "estop" => (RigCommand::Estop, ClientMessage::Estop),
+        "clear-trip" => (RigCommand::ClearTrip, ClientMessage::ClearTrip),
+        "zero" => (RigCommand::Zero, ClientMessage::Zero { rest_pressure_psi: zero_request(&body)? }),
+        other => {
+            return Err(ApiError::NotFound(format!("no rig command {other:?} (stop, estop, clear-trip, zero)")));
+        }
+    };
+    // E-STOP is never gated, by role or by lease; a stop or clear-trip is the lease holder's.
+    if command != RigCommand::Estop {
+        state.leases.claim(&name, &caller, LeaseKind::Request)?;
+    }
+    // The answer says what the core did: its acknowledgement, or why not (409, 503).
+    let acked = rig.request_acked(message).await?;
+    Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true, zero: acked.zero }))
+}
+
+/// `zero`'s optional body: `{"rest_pressure_psi": P}` (default: the rig's safe outputs). Other
+/// commands ignore their body, as forms send one.
+fn zero_request(body: &[u8]) -> ApiResult<Option<f64>> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Ok(None);
+    }
+    #[derive(Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Zero {
+        rest_pressure_psi: Option<f64>,
+    }
+    // `null` is no request, as the document allows.
+    let zero: Option<Zero> =
+        serde_json::from_slice(body).map_err(|e| ApiError::bad_request(format!("invalid zero request: {e}")))?;
+    let Some(zero) = zero else { return Ok(None) };
+    if zero.rest_pressure_psi.is_some_and(|p| !(p.is_finite() && (0.0..=150.0).contains(&p))) {
+        return Err(ApiError::invalid("rest_pressure_psi must be 0..=150", Some("rest_pressure_psi".into())));
+    }
+    Ok(zero.rest_pressure_psi)
+}
+
+/// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is
+/// finite and positive (θ/ΔP in rt-core's sign convention, where it is positive).
+const RIG_PARAMETERS: [(&str, bool); 4] =
+    [("kd_nm_per_rad", true), ("c_nm_s_per_rad", true), ("kc_m3", false), ("theta_per_dp_rad_per_pa", false)];
+
+/// An integral JSON number (`3` or `3.0`) that fits an i64.
+fn integral_i64(value: &Value) -> Option<i64> {
+    value.as_i64().or_else(|| {
+        let x = value.as_f64()?;
+        (x.fract() == 0.0 && x.abs() < 9.0e15).then_some(x as i64)
+    })
+}
+
+/// Most source runs a save may name.
+const MAX_SOURCE_RUNS: usize = 100;
+
+/// The parameters object and source run ids of a `PUT /rigs/{rig}/parameters` body, validated (but
+/// for the runs' existence).
+fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
+    let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
+    if let Some(key) = object.keys().find(|k| *k != "source_runs" && !RIG_PARAMETERS.iter().any(|(n, _)| n == k)) {
+        return Err(ApiError::invalid(
+            format!(
+                "unknown field {key:?}: give kd_nm_per_rad, c_nm_s_per_rad, kc_m3, theta_per_dp_rad_per_pa, source_runs"
+            ),
+            Some(key.clone()),
+        ));
+    }
+    let mut parameters = serde_json::Map::new();
+    for (name, required) in RIG_PARAMETERS {
+        match object.get(name) {
+            None | Some(Value::Null) if !required => {}
+            None | Some(Value::Null) => {
+                return Err(ApiError::invalid(format!("{name} is required"), Some(name.into())));
+            }
+            Some(value) => match value.as_f64() {
+                // θ/ΔP's range here (rt-core checks the others'): the muscles' are 0.7–2e-6 rad/Pa.
+                Some(x) if name == "theta_per_dp_rad_per_pa" && !(1e-12..=1e-2).contains(&x) => {
+                    return Err(ApiError::invalid(
+                        format!("{name} must be within 1e-12..=0.01 rad/Pa, not {value}"),
+                        Some(name.into()),
+                    ));
+                }
+                Some(x) if x.is_finite() && x > 0.0 => {
+                    parameters.insert(name.into(), json!(x));
+                }
+                _ => {
+                    return Err(ApiError::invalid(
+                        format!("{name} must be a finite number > 0, not {value}"),
+                        Some(name.into()),
+                    ));
+                }
+            },
+        }
+    }
+    // The same ranges every later stability check and description applies (rt-core's, once).
+    let number = |name: &str| parameters.get(name).and_then(Value::as_f64);
+    rt_core::spec::IdentifiedParameters {
+        kd_nm_per_rad: number("kd_nm_per_rad"),
+        c_nm_s_per_rad: number("c_nm_s_per_rad"),
+        kc_m3: number("kc_m3"),
+    }
+    .validate()?;
+    let source_runs: Vec<i64> = match object.get("source_runs") {
+        None | Some(Value::Null) => Vec::new(),
+        Some(v) => {
+            let not_ids = || ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into()));
+            let items = v.as_array().ok_or_else(not_ids)?;
+            // A JSON integer may be written 3.0: any integral number that fits is an id.
+            items.iter().map(|id| integral_i64(id).ok_or_else(not_ids)).collect::<ApiResult<_>>()?
+        }
+    };
+    if source_runs.len() > MAX_SOURCE_RUNS {
+        return Err(ApiError::invalid(format!("at most {MAX_SOURCE_RUNS} source runs"), Some("source_runs".into())));
+    }
+    Ok((Value::Object(parameters), source_runs))
+}
+
+#[utoipa::path(
+    get,
+    path = "/rigs/{rig}/parameters",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    responses(
+        (status = 200, description = "The parameters saved as the rig's own (parameters and saved_at null, source_runs empty, when none were saved), and those its rig file gives", body = crate::openapi::SavedRigParameters),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn get_rig_parameters(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+) -> ApiResult<Json<SavedRigParameters>> {
+    let handle = rig(&state, &name)?;
+    // What the rig file gives, for what nothing was saved for (the pre-flight model's fallback).
+    let identified = handle.description().await.map(|d| d.identified).unwrap_or_default();
+    let rig_file = (identified != Default::default()).then(|| serde_json::to_value(identified).unwrap_or_default());
+    Ok(Json(match state.archive.rig_parameters(&name).await? {
+        Some(saved) => SavedRigParameters {
+            rig: saved.rig,
+            parameters: Some(saved.parameters),
+            source_runs: saved.source_runs,
+            saved_at: Some(saved.saved_at),
+            rig_file,
+        },
+        None => SavedRigParameters { rig: name, parameters: None, source_runs: Vec::new(), saved_at: None, rig_file },
+    }))
+}
+
+/// `PUT /rigs/{rig}/parameters`: the Identify page saves identified Kd, c (and Kc, θ/ΔP) as the
+/// rig's parameters, replacing what was saved before.
+#[utoipa::path(
+    put,
+    path = "/rigs/{rig}/parameters",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = crate::openapi::RigParametersRequest, content_type = "application/json"),
+    responses(
+        (status = 200, description = "The saved parameters", body = crate::archive::RigParameters),
+        (status = 400, description = "Malformed JSON body, or not an object", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Unknown field, a parameter missing, not finite or not positive, or a source run that does not exist (field names it)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+    )
+)]
+pub async fn put_rig_parameters(
+    State(state): State<AppState>,
+    Path(name): Path<String>,
+    Body(body): Body,
+) -> ApiResult<Json<RigParameters>> {
+    rig(&state, &name)?;
+    let (parameters, source_runs) = rig_parameters_from(&body)?;
+    for id in &source_runs {
+        if state.archive.run(*id).await?.is_none() {
+            return Err(ApiError::invalid(format!("source run {id} does not exist"), Some("source_runs".into())));
+        }
+    }
+    let saved = state.archive.save_rig_parameters(&name, &parameters, &source_runs).await?;
+    Ok(Json(saved))
+}
+
+#[utoipa::path(
+    get,
+    path = "/presets",
+    tag = "rigs",
+    responses(
+        (status = 200, description = "The muscle presets and the sign convention", body = crate::openapi::Presets)
+    )
+)]
+pub async fn presets() -> Json<Presets> {
+    let presets = rt_core::muscle::MuscleId::ALL.iter().map(|m| *m.preset()).collect();
+    Json(Presets { presets, sign_convention: rt_core::muscle::SIGN_CONVENTION })
+}
