@@ -99,3 +99,51 @@ pub struct Problem {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub running_run: Option<i64>,
 }
+
+// The responses many routes share, written once: a route lists the set instead of its lines.
+
+/// What a route that takes a JSON body answers to a body it cannot read.
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // documents responses; never constructed
+pub enum JsonBodyErrors {
+    #[response(status = 400, description = "Malformed JSON body", content_type = "application/problem+json")]
+    Malformed(Problem),
+    #[response(status = 413, description = "Body larger than 2 MiB", content_type = "application/problem+json")]
+    TooLarge(Problem),
+    #[response(
+        status = 415,
+        description = "Body not sent as application/json",
+        content_type = "application/problem+json"
+    )]
+    NotJson(Problem),
+}
+
+/// [`JsonBodyErrors`] for a route that says more of its 400 itself.
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // documents responses; never constructed
+pub enum BodySizeAndType {
+    #[response(status = 413, description = "Body larger than 2 MiB", content_type = "application/problem+json")]
+    TooLarge(Problem),
+    #[response(
+        status = 415,
+        description = "Body not sent as application/json",
+        content_type = "application/problem+json"
+    )]
+    NotJson(Problem),
+}
+
+/// What a route with `{rig}` answers when there is no such rig.
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // documents responses; never constructed
+pub enum NoSuchRig {
+    #[response(status = 404, description = "No such rig", content_type = "application/problem+json")]
+    NotFound(Problem),
+}
+
+/// What a route with a run's `{id}` answers when there is no such run.
+#[derive(utoipa::IntoResponses)]
+#[allow(dead_code)] // documents responses; never constructed
+pub enum NoSuchRun {
+    #[response(status = 404, description = "No such run", content_type = "application/problem+json")]
+    NotFound(Problem),
+}

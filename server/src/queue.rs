@@ -633,7 +633,7 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "The rig's queue: its state, the items still to run, then the finished ones", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::NoSuchRig
     )
 )]
 pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
@@ -649,13 +649,11 @@ pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -
     request_body(content = NewItem, content_type = "application/json"),
     responses(
         (status = 201, description = "Queued; it runs when the queue is running and its turn comes", body = ItemCreated),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "A description the rig cannot run, or too many experiments", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 429, description = "The rig's queue holds 1000 items, or 10,000 waiting experiments, already (Retry-After says when to try again)", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors,
+        crate::http::NoSuchRig
     )
 )]
 pub async fn add_item(
@@ -761,8 +759,7 @@ pub async fn enqueue(
         (status = 400, description = "Malformed JSON body or item id", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such rig or item", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The item is running or finished", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::BodySizeAndType
     )
 )]
 pub async fn move_item(
@@ -842,7 +839,7 @@ pub async fn remove_item(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Paused: no new run starts (the one going now finishes)", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::NoSuchRig
     )
 )]
 pub async fn pause_queue(
@@ -863,7 +860,7 @@ pub async fn pause_queue(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Running: the next item's next experiment starts", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::NoSuchRig
     )
 )]
 pub async fn resume_queue(
@@ -908,8 +905,8 @@ pub async fn resume_queue(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Paused, and the queue's run going now stopped (safe state)", body = QueueView),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig's core did not answer the stop", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 503, description = "The rig's core did not answer the stop", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRig
     )
 )]
 pub async fn abort_queue(

@@ -15,12 +15,10 @@ use crate::{preflight, simulate};
     request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
     responses(
         (status = 200, description = "The pre-flight check: poles and margins of the linearized loop, a dry run of the experiment on the nonlinear simulator (class, metrics, trace), and the one verdict (ok, caution, unsafe) with its reasons; thresholds: a gain margin below 2 dB or a phase margin below 5 degrees, or more than 25 % of ticks saturated, or a step not settled, is caution; an unstable linear loop, a sustained oscillation, divergence or an envelope trip is unsafe", body = crate::preflight::Preflight),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid experiment description, or a dry run of more than 1,000,000 ticks (field duration_s)", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 429, description = "The server's pre-flight dry runs stayed busy for 2 s (Retry-After: 1)", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn post_analysis(State(state): State<AppState>, Body(body): Body) -> ApiResult<Json<preflight::Preflight>> {

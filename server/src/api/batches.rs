@@ -23,13 +23,11 @@ use crate::simulate;
         (status = 202, description = "Batch accepted; its runs simulate in the background, or (mode realtime) run from the rig's queue", body = crate::openapi::BatchCreated),
         (status = 404, description = "A realtime batch's rig does not exist", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 503, description = "A realtime batch's rig is not connected", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid list, grid or description, or more runs or samples than the simulation queue holds even when empty (they can never fit; field names the grid or experiments) (nothing runs)", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 429, description = "The simulation queue is full, and the batch would fit once it drains (Retry-After says when to try again; a batch is admitted whole or not at all)", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 507, description = "The archive's disk has no room for the batch", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn post_batch(

@@ -20,16 +20,14 @@ use crate::simulate;
     request_body(content = crate::openapi::ExperimentRequest, content_type = "application/json"),
     responses(
         (status = 201, description = "Run created (simulated in the background, or launched on the rig)", body = crate::openapi::RunCreated),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The rig already runs an experiment (running_run names it)", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid experiment description or mode, or more samples than a run may have, or a simulated run larger than the simulation queue holds even when empty (it can never fit; field duration_s)", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 429, description = "The simulation queue is full, and the run would fit once it drains, or (realtime) the server's pre-flight dry runs stayed busy for 30 s (Retry-After says when to try again)", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 503, description = "The rig is not connected, or its core refused or did not answer the start", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 507, description = "The archive's disk has no room for the run", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors,
+        crate::http::NoSuchRig
     )
 )]
 pub async fn post_experiment(

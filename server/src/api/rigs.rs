@@ -42,7 +42,7 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "The rig", body = crate::openapi::Rig),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::NoSuchRig
     )
 )]
 pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
@@ -65,14 +65,12 @@ async fn describe(state: &AppState, rig: &RigHandle) -> Value {
     request_body(content = crate::openapi::GainsRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "Gains sent to the running experiment", body = crate::openapi::GainsChanged),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The rig runs no experiment", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Invalid controller or gains", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 429, description = "The server's pre-flight dry runs stayed busy for 30 s (Retry-After: 1)", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors,
+        crate::http::NoSuchRig
     )
 )]
 pub async fn put_gains(
@@ -259,8 +257,8 @@ fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "The parameters saved as the rig's own (parameters and saved_at null, source_runs empty, when none were saved), and those its rig file gives", body = crate::openapi::SavedRigParameters),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRig
     )
 )]
 pub async fn get_rig_parameters(
@@ -294,11 +292,10 @@ pub async fn get_rig_parameters(
     responses(
         (status = 200, description = "The saved parameters", body = crate::archive::RigParameters),
         (status = 400, description = "Malformed JSON body, or not an object", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Unknown field, a parameter missing, not finite or not positive, or a source run that does not exist (field names it)", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::BodySizeAndType,
+        crate::http::NoSuchRig
     )
 )]
 pub async fn put_rig_parameters(

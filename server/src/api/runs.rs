@@ -108,8 +108,8 @@ pub(super) async fn run_or_404(state: &AppState, id: i64) -> ApiResult<crate::ar
     responses(
         (status = 200, description = "The run and its events", body = crate::openapi::RunWithEvents),
         (status = 400, description = "Path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRun
     )
 )]
 pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Json<RunWithEvents>> {
@@ -137,11 +137,10 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
     responses(
         (status = 200, description = "The updated run", body = crate::archive::RunRecord),
         (status = 400, description = "Malformed JSON body, or not an object, or a path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "Unknown field, or notes or tags out of bounds", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::BodySizeAndType,
+        crate::http::NoSuchRun
     )
 )]
 pub async fn patch_run(
@@ -208,9 +207,9 @@ pub struct SamplesQuery {
     responses(
         (status = 200, description = "The run's samples: columns as JSON, or CSV with a header row", content((crate::openapi::SampleColumns = "application/json"), (String = "text/csv"))),
         (status = 400, description = "Query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "max_points outside 4..=100000, from_s after to_s, unknown format, or a full-resolution JSON span of more than 2,000,000 samples", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRun
     )
 )]
 pub async fn get_samples(
@@ -293,8 +292,8 @@ fn csv_response(id: i64, body: axum::body::Body) -> Response {
     responses(
         (status = 200, description = "The run as an MCAP file (streamed)", content_type = "application/octet-stream"),
         (status = 400, description = "Path id that is not an integer", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged), or the run's archived samples are damaged (title `Archived data damaged`, said before the first byte)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRun
     )
 )]
 pub async fn get_mcap(State(state): State<AppState>, Path(id): Path<i64>) -> ApiResult<Response> {
@@ -339,9 +338,9 @@ const MAX_COMPARE_POINTS: usize = 20_000;
     responses(
         (status = 200, description = "The runs' series on a common time base, differences and metric deltas", body = series::Comparison),
         (status = 400, description = "Query string that does not parse", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "runs missing, not ids, or not 1 to 12 of them; max_points outside 2..=20000", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 500, description = "Internal error (logged)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRun
     )
 )]
 pub async fn compare(

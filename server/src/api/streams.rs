@@ -28,9 +28,9 @@ pub struct LiveQuery {
     responses(
         (status = 101, description = "WebSocket upgrade: the rig's live stream"),
         (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "fps outside 1..=200", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Too many live clients already (2000)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 503, description = "Too many live clients already (2000)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRig
     )
 )]
 pub async fn live(
@@ -67,9 +67,9 @@ pub async fn live(
     responses(
         (status = 101, description = "WebSocket upgrade: the run played back in the live view's frames (see server/src/replay.rs)"),
         (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such run", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRun
     )
 )]
 pub async fn replay_run(

@@ -91,11 +91,9 @@ async fn session_user(state: &AppState, session: &Session) -> Result<Option<User
     request_body(content = SignIn, content_type = "application/json"),
     responses(
         (status = 200, description = "Signed in: the session cookie is set (HttpOnly, SameSite=Strict)", body = SignedIn),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 401, description = "Wrong user name or password", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 429, description = "This address failed for this user name 5 times or more and must wait (1 s, doubling per failure, at most 15 min), or the name had 300 failures this hour, or the address 30 this minute; Retry-After says when to try again", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 429, description = "This address failed for this user name 5 times or more and must wait (1 s, doubling per failure, at most 15 min), or the name had 300 failures this hour, or the address 30 this minute; Retry-After says when to try again", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn sign_in(
@@ -171,11 +169,9 @@ pub struct PasswordChange {
     request_body(content = PasswordChange, content_type = "application/json"),
     responses(
         (status = 200, description = "The password is set; every other session of the user has ended", body = Me),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 403, description = "Not a signed-in session (a token cannot set a password), or a wrong current_password", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A short password, or current_password missing for a user who has one (in a session not signed in by a one-time link)", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 422, description = "A short password, or current_password missing for a user who has one (in a session not signed in by a one-time link)", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn set_password(
@@ -259,11 +255,9 @@ pub async fn list_users(State(state): State<AppState>) -> ApiResult<Json<UserLis
     request_body(content = NewUser, content_type = "application/json"),
     responses(
         (status = 201, description = "The user", body = User),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 409, description = "A user of that name exists", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A bad name or a short password", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 422, description = "A bad name or a short password", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) -> ApiResult<(StatusCode, Json<User>)> {
@@ -279,12 +273,10 @@ pub async fn add_user(State(state): State<AppState>, Body(body): Body<NewUser>) 
     request_body(content = UserChange, content_type = "application/json"),
     responses(
         (status = 200, description = "The changed user; a new password or a disable ends the user's sessions (but the caller's own)", body = User),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 404, description = "No such user", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 409, description = "The last admin cannot be demoted or disabled", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A short password", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 422, description = "A short password", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn change_user(
@@ -348,10 +340,8 @@ pub async fn list_tokens(State(state): State<AppState>) -> ApiResult<Json<TokenL
     request_body(content = NewToken, content_type = "application/json"),
     responses(
         (status = 201, description = "The token; its secret is shown only now", body = TokenCreated),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 422, description = "A bad name or expiry", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 422, description = "A bad name or expiry", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors
     )
 )]
 pub async fn create_token(
@@ -447,7 +437,7 @@ pub struct LeaseRequest {
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Who controls the rig", body = LeaseState),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::NoSuchRig
     )
 )]
 pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<LeaseState>> {
@@ -464,12 +454,10 @@ pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -
     request_body(content = LeaseRequest, content_type = "application/json"),
     responses(
         (status = 200, description = "The caller controls the rig (taken, renewed or taken over)", body = LeaseView),
-        (status = 400, description = "Malformed JSON body", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 403, description = "take_over without being an admin", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 409, description = "Another user controls the rig (holder names them)", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 413, description = "Body larger than 2 MiB", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 415, description = "Body not sent as application/json", body = crate::http::Problem, content_type = "application/problem+json")
+        crate::http::JsonBodyErrors,
+        crate::http::NoSuchRig
     )
 )]
 pub async fn take_lease(
@@ -508,8 +496,8 @@ pub async fn take_lease(
     params(("rig" = String, Path, description = "Rig name")),
     responses(
         (status = 200, description = "Released (or nothing was held)", body = Object),
-        (status = 404, description = "No such rig", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 409, description = "Another user controls the rig", body = crate::http::Problem, content_type = "application/problem+json")
+        (status = 409, description = "Another user controls the rig", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::NoSuchRig
     )
 )]
 pub async fn release_lease(
