@@ -186,7 +186,7 @@ impl ControllerSpec {
             ControllerSpec::PiFf { kp, ki, kfp, kfv, lpf_tau_s, error_against } => {
                 let ff = preset.feed_forward;
                 let lpf_tau_s = lpf_tau_s.unwrap_or(ff.lpf_tau_s);
-                check_range("controller.lpf_tau_s", lpf_tau_s, 1e-3, 10.0, "s")?;
+                check_range("controller.lpf_tau_s", lpf_tau_s, MIN_LPF_TAU_S, MAX_LPF_TAU_S, "s")?;
                 Ok(Gains {
                     kp_pa_per_rad: gain("controller.kp", *kp, ff.kp_psi_per_rad)?,
                     ki_pa_per_rad_s: gain("controller.ki", *ki, ff.ki_psi_per_rad_s)?,
@@ -378,6 +378,29 @@ pub const MAX_RATE_HZ: f64 = 10_000.0;
 pub const MAX_DURATION_S: f64 = 3600.0;
 /// Largest gain accepted, in the report's units (psi/rad and kin).
 pub const MAX_GAIN: f64 = 1.0e5;
+/// The feed-forward's low-pass time constant accepted, s.
+pub const MIN_LPF_TAU_S: f64 = 1e-3;
+pub const MAX_LPF_TAU_S: f64 = 10.0;
+/// The ramp slopes accepted, °/s.
+pub const MIN_SLOPE_DEG_PER_S: f64 = 1e-3;
+pub const MAX_SLOPE_DEG_PER_S: f64 = 1000.0;
+/// Highest chirp frequency at the highest rate: a tenth of the rate (the check uses the run's own).
+pub const MAX_CHIRP_HZ: f64 = MAX_RATE_HZ / 10.0;
+/// Longest hold of one step of a static staircase, s, and the most steps.
+pub const MAX_HOLD_S: f64 = 600.0;
+pub const MAX_STATIC_STEPS: usize = 1000;
+/// Longest first-order valve lag a plant may assume, s.
+pub const MAX_PRESSURE_LAG_S: f64 = 1.0;
+/// The valves' slew rates a plant may assume, psi/s.
+pub const MIN_PRESSURE_RATE_PSI_PER_S: f64 = 1e-3;
+pub const MAX_PRESSURE_RATE_PSI_PER_S: f64 = 1e5;
+/// The valves' range, psi: a plant's `max_pressure_psi` and the basic pressure P0 lie in it.
+pub const MIN_VALVE_PSI: f64 = 1.0;
+pub const MAX_VALVE_PSI: f64 = 100.0;
+/// Highest pressure envelope accepted, psi (the sensors' range).
+pub const MAX_ENVELOPE_PSI: f64 = 145.0;
+/// Smallest angle envelope accepted, °.
+pub const MIN_ANGLE_LIMIT_DEG: f64 = 0.1;
 
 impl ExperimentSpec {
     /// Parses and validates a JSON description.
@@ -438,7 +461,13 @@ impl ExperimentSpec {
             }
             ReferenceSpec::Ramp { amplitude_deg, slope_deg_per_s, delay_s } => {
                 check_amplitude("reference.amplitude_deg", amplitude_deg)?;
-                check_range("reference.slope_deg_per_s", slope_deg_per_s, 1e-3, 1000.0, "°/s")?;
+                check_range(
+                    "reference.slope_deg_per_s",
+                    slope_deg_per_s,
+                    MIN_SLOPE_DEG_PER_S,
+                    MAX_SLOPE_DEG_PER_S,
+                    "°/s",
+                )?;
                 check_delay("reference.delay_s", delay_s)?;
                 Some(Reference::Ramp {
                     amplitude_rad: deg_to_rad(amplitude_deg),
@@ -478,10 +507,11 @@ impl ExperimentSpec {
             }
             (ReferenceSpec::Static { dp_psi, hold_s }, None) => {
                 self.forbid_controller()?;
-                if dp_psi.is_empty() || dp_psi.len() > 1000 {
-                    return Err(SpecError::invalid("reference.dp_psi", "must hold 1 to 1000 pressure differences"));
+                if dp_psi.is_empty() || dp_psi.len() > MAX_STATIC_STEPS {
+                    let detail = format!("must hold 1 to {MAX_STATIC_STEPS} pressure differences");
+                    return Err(SpecError::invalid("reference.dp_psi", detail));
                 }
-                check_range("reference.hold_s", *hold_s, 10.0 * dt, 600.0, "s")?;
+                check_range("reference.hold_s", *hold_s, 10.0 * dt, MAX_HOLD_S, "s")?;
                 let reach = 2.0 * crate::units::pa_to_psi(p0.min(plant.max_pressure_pa - p0));
                 for (i, dp) in dp_psi.iter().enumerate() {
                     check_range(&format!("reference.dp_psi[{i}]"), *dp, -reach, reach, "psi")?;
@@ -540,22 +570,28 @@ impl ExperimentSpec {
             plant.force_law = ForceLaw::theoretical(preset);
         }
         if let Some(lag) = p.pressure_lag_s {
-            check_range("plant.pressure_lag_s", lag, 0.0, 1.0, "s")?;
+            check_range("plant.pressure_lag_s", lag, 0.0, MAX_PRESSURE_LAG_S, "s")?;
             plant.pressure.lag_s = lag;
         }
         if let Some(rate) = p.max_pressure_rate_psi_per_s {
-            check_range("plant.max_pressure_rate_psi_per_s", rate, 1e-3, 1e5, "psi/s")?;
+            check_range(
+                "plant.max_pressure_rate_psi_per_s",
+                rate,
+                MIN_PRESSURE_RATE_PSI_PER_S,
+                MAX_PRESSURE_RATE_PSI_PER_S,
+                "psi/s",
+            )?;
             plant.pressure.max_rate_pa_per_s = Some(psi_to_pa(rate));
         }
         if p.flow_limit == Some(false) {
             plant.pressure.max_rate_pa_per_s = None;
         }
         if let Some(max) = p.max_pressure_psi {
-            check_range("plant.max_pressure_psi", max, 1.0, 100.0, "psi (the valves' range)")?;
+            check_range("plant.max_pressure_psi", max, MIN_VALVE_PSI, MAX_VALVE_PSI, "psi (the valves' range)")?;
             plant.max_pressure_pa = psi_to_pa(max);
         }
         if let Some(p0) = self.basic_pressure_psi {
-            check_range("basic_pressure_psi", p0, 1.0, 100.0, "psi")?;
+            check_range("basic_pressure_psi", p0, MIN_VALVE_PSI, MAX_VALVE_PSI, "psi")?;
             plant.basic_pressure_pa = psi_to_pa(p0);
         }
         if plant.basic_pressure_pa >= plant.max_pressure_pa {
@@ -573,15 +609,23 @@ impl ExperimentSpec {
     fn resolve_envelope(&self, preset: &MusclePreset, plant: &PlantConfig) -> Result<Envelope, SpecError> {
         let stroke_deg = rad_to_deg(preset.stroke_limit_rad());
         let max_angle_deg = self.limits.max_angle_deg.unwrap_or(preset.default_max_angle_deg());
-        check_range("limits.max_angle_deg", max_angle_deg, 0.1, stroke_deg.floor(), "° (the muscles' stroke)")?;
+        check_range(
+            "limits.max_angle_deg",
+            max_angle_deg,
+            MIN_ANGLE_LIMIT_DEG,
+            stroke_deg.floor(),
+            "° (the muscles' stroke)",
+        )?;
         let p0_psi = crate::units::pa_to_psi(plant.basic_pressure_pa);
         let default_max_pressure = crate::units::pa_to_psi(plant.max_pressure_pa) + 5.0;
         let max_pressure_psi = self.limits.max_pressure_psi.unwrap_or(default_max_pressure);
         check_finite("limits.max_pressure_psi", max_pressure_psi)?;
-        if max_pressure_psi <= p0_psi || max_pressure_psi > 145.0 {
+        if max_pressure_psi <= p0_psi || max_pressure_psi > MAX_ENVELOPE_PSI {
             return Err(SpecError::invalid(
                 "limits.max_pressure_psi",
-                format!("must lie above the basic pressure ({p0_psi} psi) and within the sensors' 145 psi"),
+                format!(
+                    "must lie above the basic pressure ({p0_psi} psi) and within the sensors' {MAX_ENVELOPE_PSI} psi"
+                ),
             ));
         }
         Ok(Envelope { max_angle_rad: deg_to_rad(max_angle_deg), max_pressure_pa: psi_to_pa(max_pressure_psi) })

@@ -31,11 +31,21 @@ pub struct Path<T>(pub T);
 #[from_request(via(axum::extract::Query), rejection(ApiError))]
 pub struct Query<T>(pub T);
 
-/// A list's `limit`: 50 unless given, at most 1000.
+/// Most items one page of a list holds (`limit`).
+pub const MAX_LIST_LIMIT: i64 = 1000;
+/// A page's items unless `limit` says otherwise.
+pub const DEFAULT_LIST_LIMIT: i64 = 50;
+
+/// A list's `limit`: [`DEFAULT_LIST_LIMIT`] unless given, at most [`MAX_LIST_LIMIT`].
 pub fn list_limit(limit: Option<i64>) -> ApiResult<i64> {
-    let limit = limit.unwrap_or(50);
-    if !(1..=1000).contains(&limit) {
-        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
+    list_limit_or(limit, DEFAULT_LIST_LIMIT)
+}
+
+/// [`list_limit`] with a default of its own.
+pub fn list_limit_or(limit: Option<i64>, default: i64) -> ApiResult<i64> {
+    let limit = limit.unwrap_or(default);
+    if !(1..=MAX_LIST_LIMIT).contains(&limit) {
+        return Err(ApiError::invalid(format!("limit must be 1..={MAX_LIST_LIMIT}"), Some("limit".into())));
     }
     Ok(limit)
 }

@@ -595,3 +595,133 @@ pub struct BatchRun {
 #[derive(Serialize, ToSchema)]
 #[schema(value_type = Object)]
 pub struct Object(pub serde_json::Map<String, Value>);
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use rt_core::spec::*;
+    use serde_json::Value;
+
+    /// Every numeric bound the document states for a description (its fields, controller, reference,
+    /// plant and limits), as `Schema[.kind].field.bound`.
+    fn stated_bounds(document: &Value) -> BTreeMap<String, f64> {
+        let mut found = BTreeMap::new();
+        for name in ["ExperimentSpec", "ControllerSpec", "ReferenceSpec", "PlantSpec", "LimitsSpec"] {
+            let schema = &document["components"]["schemas"][name];
+            let variants: Vec<(String, &Value)> = match schema["oneOf"].as_array() {
+                Some(variants) => variants
+                    .iter()
+                    .map(|v| (format!("{name}.{}.", v["properties"]["kind"]["enum"][0].as_str().unwrap_or("?")), v))
+                    .collect(),
+                None => vec![(format!("{name}."), schema)],
+            };
+            for (prefix, variant) in variants {
+                for (field, property) in variant["properties"].as_object().into_iter().flatten() {
+                    for bound in ["minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "minItems", "maxItems"]
+                    {
+                        if let Some(value) = property[bound].as_f64() {
+                            found.insert(format!("{prefix}{field}.{bound}"), value);
+                        }
+                    }
+                }
+            }
+        }
+        found
+    }
+
+    /// The bounds the document gives are the very constants rt-core checks with: a bound written in
+    /// a schema attribute that drifts from the code, or a new bound no one named here, fails.
+    #[test]
+    fn every_bound_the_document_states_is_rt_cores_constant() {
+        let gains = |law: &str, names: &[&str]| -> Vec<(String, f64)> {
+            names
+                .iter()
+                .flat_map(|g| {
+                    [
+                        (format!("ControllerSpec.{law}.{g}.minimum"), 0.0),
+                        (format!("ControllerSpec.{law}.{g}.maximum"), MAX_GAIN),
+                    ]
+                })
+                .collect()
+        };
+        let mut expected: BTreeMap<String, f64> = [
+            ("ExperimentSpec.duration_s.exclusiveMinimum", 0.0),
+            ("ExperimentSpec.duration_s.maximum", MAX_DURATION_S),
+            ("ExperimentSpec.rate_hz.minimum", MIN_RATE_HZ),
+            ("ExperimentSpec.rate_hz.maximum", MAX_RATE_HZ),
+            // A u64.
+            ("ExperimentSpec.seed.minimum", 0.0),
+            ("ExperimentSpec.basic_pressure_psi.minimum", MIN_VALVE_PSI),
+            ("ExperimentSpec.basic_pressure_psi.maximum", MAX_VALVE_PSI),
+            ("ControllerSpec.pi_ff.lpf_tau_s.minimum", MIN_LPF_TAU_S),
+            ("ControllerSpec.pi_ff.lpf_tau_s.maximum", MAX_LPF_TAU_S),
+            ("ReferenceSpec.step.delay_s.minimum", 0.0),
+            ("ReferenceSpec.sine.period_s.exclusiveMinimum", 0.0),
+            ("ReferenceSpec.sine.period_s.maximum", MAX_DURATION_S),
+            ("ReferenceSpec.ramp.slope_deg_per_s.minimum", MIN_SLOPE_DEG_PER_S),
+            ("ReferenceSpec.ramp.slope_deg_per_s.maximum", MAX_SLOPE_DEG_PER_S),
+            ("ReferenceSpec.ramp.delay_s.minimum", 0.0),
+            ("ReferenceSpec.square.period_s.exclusiveMinimum", 0.0),
+            ("ReferenceSpec.square.period_s.maximum", MAX_DURATION_S),
+            ("ReferenceSpec.chirp.f0_hz.minimum", 0.0),
+            ("ReferenceSpec.chirp.f0_hz.maximum", MAX_CHIRP_HZ),
+            ("ReferenceSpec.chirp.f1_hz.minimum", 0.0),
+            ("ReferenceSpec.chirp.f1_hz.maximum", MAX_CHIRP_HZ),
+            ("ReferenceSpec.chirp.sweep_s.exclusiveMinimum", 0.0),
+            ("ReferenceSpec.chirp.sweep_s.maximum", MAX_DURATION_S),
+            ("ReferenceSpec.static.dp_psi.minItems", 1.0),
+            ("ReferenceSpec.static.dp_psi.maxItems", MAX_STATIC_STEPS as f64),
+            ("ReferenceSpec.static.hold_s.exclusiveMinimum", 0.0),
+            ("ReferenceSpec.static.hold_s.maximum", MAX_HOLD_S),
+            ("PlantSpec.pressure_lag_s.minimum", 0.0),
+            ("PlantSpec.pressure_lag_s.maximum", MAX_PRESSURE_LAG_S),
+            ("PlantSpec.max_pressure_rate_psi_per_s.minimum", MIN_PRESSURE_RATE_PSI_PER_S),
+            ("PlantSpec.max_pressure_rate_psi_per_s.maximum", MAX_PRESSURE_RATE_PSI_PER_S),
+            ("PlantSpec.max_pressure_psi.minimum", MIN_VALVE_PSI),
+            ("PlantSpec.max_pressure_psi.maximum", MAX_VALVE_PSI),
+            ("PlantSpec.kd_nm_per_rad.minimum", IdentifiedParameters::MIN_KD_NM_PER_RAD),
+            ("PlantSpec.kd_nm_per_rad.maximum", IdentifiedParameters::MAX_KD_NM_PER_RAD),
+            ("PlantSpec.c_nm_s_per_rad.minimum", IdentifiedParameters::MIN_C_NM_S_PER_RAD),
+            ("PlantSpec.c_nm_s_per_rad.maximum", IdentifiedParameters::MAX_C_NM_S_PER_RAD),
+            ("PlantSpec.kc_m3.minimum", IdentifiedParameters::MIN_KC_M3),
+            ("PlantSpec.kc_m3.maximum", IdentifiedParameters::MAX_KC_M3),
+            ("LimitsSpec.max_angle_deg.minimum", MIN_ANGLE_LIMIT_DEG),
+            // Above the basic pressure, which is at least the valves' lowest.
+            ("LimitsSpec.max_pressure_psi.exclusiveMinimum", MIN_VALVE_PSI),
+            ("LimitsSpec.max_pressure_psi.maximum", MAX_ENVELOPE_PSI),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        expected.extend(gains("pi", &["kp", "ki"]));
+        expected.extend(gains("pi_ff", &["kp", "ki", "kfp", "kfv"]));
+        let document = serde_json::to_value(super::document()).expect("the document serializes");
+        let stated = stated_bounds(&document);
+        let unnamed: Vec<&String> = stated.keys().filter(|k| !expected.contains_key(*k)).collect();
+        assert!(
+            unnamed.is_empty(),
+            "bounds the document states that no rt-core constant is checked against: {unnamed:?}"
+        );
+        for (key, constant) in &expected {
+            assert_eq!(stated.get(key), Some(constant), "{key}: the document's bound is not rt-core's constant");
+        }
+    }
+
+    /// Every list's `limit` parameter states the bound `http::list_limit` enforces.
+    #[test]
+    fn every_limit_parameter_states_the_list_limit() {
+        let document = serde_json::to_value(super::document()).expect("the document serializes");
+        let mut seen = 0;
+        for (path, item) in document["paths"].as_object().into_iter().flatten() {
+            for parameter in item["get"]["parameters"].as_array().into_iter().flatten() {
+                if parameter["name"] == "limit" {
+                    seen += 1;
+                    let maximum = parameter["schema"]["maximum"].as_i64();
+                    assert_eq!(maximum, Some(crate::http::MAX_LIST_LIMIT), "{path}: {parameter}");
+                }
+            }
+        }
+        assert!(seen >= 3, "runs, batches and the audit log are lists: {seen}");
+    }
+}

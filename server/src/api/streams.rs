@@ -29,7 +29,8 @@ pub struct LiveQuery {
         (status = 101, description = "WebSocket upgrade: the rig's live stream"),
         (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "fps outside 1..=200", body = crate::http::Problem, content_type = "application/problem+json"),
-        (status = 503, description = "Too many live clients already (2000)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "This user or token holds its share of live connections already (--max-viewers-per-principal); Retry-After says when to try again", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::http::Problem, content_type = "application/problem+json"),
         crate::http::NoSuchRig
     )
 )]
@@ -68,6 +69,7 @@ pub async fn live(
         (status = 101, description = "WebSocket upgrade: the run played back in the live view's frames (see server/src/replay.rs)"),
         (status = 400, description = "Query string that does not parse, or not a WebSocket upgrade", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 422, description = "speed outside 0.1..=10, or a negative from_s", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "This user or token holds its share of live connections already (--max-viewers-per-principal); Retry-After says when to try again", body = crate::http::Problem, content_type = "application/problem+json"),
         (status = 503, description = "Every viewer place is taken (--max-viewers)", body = crate::http::Problem, content_type = "application/problem+json"),
         crate::http::NoSuchRun
     )

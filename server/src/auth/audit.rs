@@ -203,6 +203,9 @@ pub async fn record(pool: &SqlitePool, entry: &Entry) -> sqlx::Result<()> {
     Ok(())
 }
 
+/// The audit log's page size unless `limit` says otherwise (`GET /audit`).
+pub const DEFAULT_AUDIT_LIMIT: i64 = 100;
+
 pub async fn query(pool: &SqlitePool, filter: &Filter, limit: i64) -> sqlx::Result<Vec<Record>> {
     let mut q = QueryBuilder::new("SELECT * FROM audit WHERE 1 = 1");
     if let Some(actor) = &filter.actor {

@@ -387,10 +387,7 @@ pub struct AuditList {
 )]
 pub async fn list_audit(State(state): State<AppState>, Query(filter): Query<Filter>) -> ApiResult<Json<AuditList>> {
     let filter = filter.without_empty();
-    let limit = filter.limit.unwrap_or(100);
-    if !(1..=1000).contains(&limit) {
-        return Err(ApiError::invalid("limit must be 1..=1000", Some("limit".into())));
-    }
+    let limit = crate::http::list_limit_or(filter.limit, super::audit::DEFAULT_AUDIT_LIMIT)?;
     if filter.outcome.as_deref().is_some_and(|o| !matches!(o, "ok" | "refused" | "failed")) {
         return Err(ApiError::invalid("outcome must be ok, refused or failed", Some("outcome".into())));
     }
