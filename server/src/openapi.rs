@@ -174,49 +174,14 @@ pub async fn openapi_json() -> Json<&'static Value> {
 /// `GET /rigs`.
 #[derive(Serialize, ToSchema)]
 pub struct RigList {
-    /// Each as `rigs::RigHandle::describe` shows it.
-    #[schema(value_type = Vec<Rig>)]
-    pub rigs: Vec<Value>,
+    pub rigs: Vec<Rig>,
 }
 
-/// A rig as `GET /rigs/{rig}` shows it.
+/// A rig as `GET /rigs/{rig}` shows it: what the rig says of itself, and who controls it.
 #[derive(Serialize, ToSchema)]
 pub struct Rig {
-    pub name: String,
-    pub connected: bool,
-    /// Milliseconds since the server last heard from the core (null before it ever has): the age
-    /// of `state`, `loop` and `trip`.
-    pub state_age_ms: Option<u64>,
-    /// The core has been silent past its watchdog while connected (frozen, or a link that carries
-    /// nothing): what this shows of it is old.
-    pub stale: bool,
-    /// `simulator` for the supervised simulated core, else the remote endpoint.
-    pub source: String,
-    pub muscle: Option<MuscleId>,
-    /// The core's description of itself (null until it connects).
-    pub rig: Value,
-    /// Loop timing statistics (null until reported).
-    #[serde(rename = "loop")]
-    pub loop_: Value,
-    /// The core's last reported state (null until reported).
-    pub state: Value,
-    /// The trip that holds the rig in its safe state, if any.
-    pub trip: Value,
-    pub tripped: bool,
-    /// A hardware rig's E-STOP chain (`[estop_input]` in its rig file): `closed`, or `open` (a
-    /// button pressed: the rig is tripped `hardware_estop` and a clear-trip is refused until it
-    /// closes); null when the rig has none, or before the core reported it.
-    pub estop_input: Option<rt_core::rig::ChainState>,
-    /// A hardware rig's valve power (`[enable_output]`): `enabled` while the core drives the power
-    /// relay's charge pump (running and armed), `off` while it holds it low (tripped, exiting);
-    /// null when the rig has no enable line.
-    pub valve_power: Option<rt_core::protocol::ValvePower>,
-    pub running_run: Option<i64>,
-    /// `control` or `observer` (another client controls the core); null until connected.
-    pub role: Option<String>,
-    pub restarts: u64,
-    pub core_pid: Option<u32>,
-    pub last_error: Option<String>,
+    #[serde(flatten)]
+    pub rig: crate::rigs::RigView,
     /// Who controls the rig (null when nobody holds its lease).
     pub lease: Option<crate::auth::lease::LeaseView>,
 }
@@ -723,5 +688,29 @@ mod tests {
             }
         }
         assert!(seen >= 3, "runs, batches and the audit log are lists: {seen}");
+    }
+
+    /// What `GET /rigs/{rig}` answers is what the document says it answers, field for field: the
+    /// response is the documented type itself, so the two cannot drift apart.
+    #[tokio::test]
+    async fn a_described_rig_has_exactly_the_documented_fields() {
+        let rig = crate::rigs::RigHandle::new(
+            "bench".into(),
+            crate::rigs::RigSource::Remote { endpoint: "tcp://127.0.0.1:7000".into() },
+        );
+        let shown = serde_json::to_value(super::Rig { rig: rig.describe().await, lease: None }).expect("serializes");
+        let shown: std::collections::BTreeSet<&str> =
+            shown.as_object().expect("an object").keys().map(String::as_str).collect();
+        let document = serde_json::to_value(super::document()).expect("the document serializes");
+        let schemas = &document["components"]["schemas"];
+        let mut documented = std::collections::BTreeSet::new();
+        for part in schemas["Rig"]["allOf"].as_array().expect("Rig is the view and its lease") {
+            let part = match part["$ref"].as_str() {
+                Some(reference) => &schemas[reference.trim_start_matches("#/components/schemas/")],
+                None => part,
+            };
+            documented.extend(part["properties"].as_object().expect("properties").keys().map(String::as_str));
+        }
+        assert_eq!(shown, documented);
     }
 }

@@ -45,16 +45,14 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
         crate::http::NoSuchRig
     )
 )]
-pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<Value>> {
+pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<crate::openapi::Rig>> {
     let rig = rig(&state, &name)?;
     Ok(Json(describe(&state, &rig).await))
 }
 
 /// A rig as the API shows it: the supervisor's view and who holds its lease.
-async fn describe(state: &AppState, rig: &RigHandle) -> Value {
-    let mut described = rig.describe().await;
-    described["lease"] = json!(state.leases.current(&rig.name));
-    described
+async fn describe(state: &AppState, rig: &RigHandle) -> crate::openapi::Rig {
+    crate::openapi::Rig { rig: rig.describe().await, lease: state.leases.current(&rig.name) }
 }
 
 #[utoipa::path(

@@ -15,6 +15,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
 use rt_core::experiment::Sample;
+use rt_core::muscle::MuscleId;
 use rt_core::protocol::{ClientMessage, CoreState, ErrorCode, LoopStats, RigDescription, Role, StartRefusal};
 use rt_core::spec::{ControllerSpec, ExperimentConfig, ExperimentSpec};
 use serde_json::json;
@@ -98,6 +99,52 @@ struct RigState {
     pub last_error: Option<String>,
     /// Whether this server controls the core or only observes it (another client controls it).
     pub role: Option<Role>,
+}
+
+/// A rig as the API and the live stream show it (`GET /rigs/{rig}` adds its lease).
+#[derive(Debug, Clone, serde::Serialize, utoipa::ToSchema)]
+pub struct RigView {
+    pub name: String,
+    pub connected: bool,
+    /// Milliseconds since the server last heard from the core (null before it ever has): the age
+    /// of `state`, `loop` and `trip`.
+    pub state_age_ms: Option<u64>,
+    /// The core has been silent past its watchdog while connected (frozen, or a link that carries
+    /// nothing): what this shows of it is old.
+    pub stale: bool,
+    /// `simulator` for the supervised simulated core, `rig file PATH` for a supervised hardware
+    /// rig, else the remote endpoint.
+    pub source: String,
+    pub muscle: Option<MuscleId>,
+    /// The core's description of itself (null until it connects).
+    #[schema(value_type = Value)]
+    pub rig: Option<RigDescription>,
+    /// Loop timing statistics (null until reported).
+    #[serde(rename = "loop")]
+    #[schema(value_type = Value)]
+    pub loop_: LoopStats,
+    /// The core's last reported state (null until reported).
+    #[schema(value_type = Value)]
+    pub state: Option<CoreState>,
+    /// The trip that holds the rig in its safe state, if any.
+    #[schema(value_type = Value)]
+    pub trip: Option<rt_core::experiment::Trip>,
+    pub tripped: bool,
+    /// A hardware rig's E-STOP chain (`[estop_input]` in its rig file): `closed`, or `open` (a
+    /// button pressed: the rig is tripped `hardware_estop` and a clear-trip is refused until it
+    /// closes); null when the rig has none, or before the core reported it.
+    pub estop_input: Option<rt_core::rig::ChainState>,
+    /// A hardware rig's valve power (`[enable_output]`): `enabled` while the core drives the power
+    /// relay's charge pump (running and armed), `off` while it holds it low (tripped, exiting);
+    /// null when the rig has no enable line.
+    pub valve_power: Option<rt_core::protocol::ValvePower>,
+    pub running_run: Option<i64>,
+    /// `control` or `observer` (another client controls the core); null until connected.
+    #[schema(value_type = Option<String>)]
+    pub role: Option<Role>,
+    pub restarts: u64,
+    pub core_pid: Option<u32>,
+    pub last_error: Option<String>,
 }
 
 pub struct RigHandle {
@@ -359,34 +406,34 @@ impl RigHandle {
     }
 
     /// The rig as `GET /rigs/{rig}` shows it.
-    pub async fn describe(&self) -> serde_json::Value {
+    pub async fn describe(&self) -> RigView {
         let s = self.state.lock().await;
-        json!({
-            "name": self.name,
-            "connected": s.connected,
+        RigView {
+            name: self.name.clone(),
+            connected: s.connected,
             // How old this state is, and whether the core has been silent past its watchdog.
-            "state_age_ms": self.state_age().map(|a| a.as_millis() as u64),
-            "stale": self.stale(s.connected, s.description.as_ref()),
-            "source": match &self.source {
+            state_age_ms: self.state_age().map(|a| a.as_millis() as u64),
+            stale: self.stale(s.connected, s.description.as_ref()),
+            source: match &self.source {
                 RigSource::Supervised { rig_file: Some(path), .. } => format!("rig file {}", path.display()),
                 RigSource::Supervised { .. } => "simulator".to_string(),
                 RigSource::Remote { endpoint } => endpoint.clone(),
             },
-            "muscle": s.description.as_ref().map(|d| d.muscle),
-            "rig": s.description,
-            "loop": s.stats,
-            "state": s.core,
-            "trip": s.core.and_then(|c| c.trip),
-            "tripped": s.core.is_some_and(|c| c.trip.is_some()),
+            muscle: s.description.as_ref().map(|d| d.muscle),
+            rig: s.description.clone(),
+            loop_: s.stats,
+            state: s.core,
+            trip: s.core.and_then(|c| c.trip),
+            tripped: s.core.is_some_and(|c| c.trip.is_some()),
             // A hardware rig's safety lines, where its rig file wires them (null otherwise).
-            "estop_input": s.core.and_then(|c| c.estop_input),
-            "valve_power": s.core.and_then(|c| c.valve_power),
-            "running_run": s.active.as_ref().map(|a| a.run_id),
-            "role": s.role,
-            "restarts": s.restarts,
-            "core_pid": s.core_pid,
-            "last_error": s.last_error,
-        })
+            estop_input: s.core.and_then(|c| c.estop_input),
+            valve_power: s.core.and_then(|c| c.valve_power),
+            running_run: s.active.as_ref().map(|a| a.run_id),
+            role: s.role,
+            restarts: s.restarts,
+            core_pid: s.core_pid,
+            last_error: s.last_error.clone(),
+        }
     }
 
     /// Starts an experiment on this rig (`config` from `RigDescription::check_start`; `origin` says
