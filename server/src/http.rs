@@ -55,6 +55,35 @@ pub fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
     state.rigs.get(name).cloned().ok_or_else(|| ApiError::NotFound(format!("no rig named {name:?}")))
 }
 
+/// A JSON object body of type `T`, read once at the edge: a body that is not a JSON object is a 400
+/// (413 too large, 415 not `application/json`), and an object of the wrong shape a 422 whose `field` is where it went
+/// wrong (`notes`, `tags[3]`, or the unknown field's name).
+pub struct Typed<T>(pub T);
+
+impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<S> for Typed<T> {
+    type Rejection = ApiError;
+
+    async fn from_request(request: axum::extract::Request, state: &S) -> Result<Typed<T>, ApiError> {
+        let Body(value) = Body::<Value>::from_request(request, state).await?;
+        // Every typed body is an object (serde would also read a struct from an array).
+        if !value.is_object() {
+            return Err(ApiError::bad_request("the body must be a JSON object"));
+        }
+        serde_path_to_error::deserialize(value).map(Typed).map_err(|e| {
+            let path = e.path().to_string();
+            let detail = e.inner().to_string();
+            let field = if path == "." { unknown_field(&detail) } else { Some(path) };
+            ApiError::invalid(detail, field)
+        })
+    }
+}
+
+/// The name in serde's "unknown field `x`, expected ..." (the root has no path of its own).
+fn unknown_field(detail: &str) -> Option<String> {
+    let rest = detail.strip_prefix("unknown field `")?;
+    Some(rest[..rest.find('`')?].to_string())
+}
+
 /// The rig a route's `{rig}` names (404 when there is none): `RigParam(rig)` in a handler's
 /// arguments instead of looking it up by hand.
 pub struct RigParam(pub Arc<RigHandle>);

@@ -13,7 +13,7 @@ use rt_core::metrics::Metrics;
 use rt_core::muscle::MuscleId;
 use rt_core::plant::PlantModel;
 use rt_core::spec::{ControllerSpec, ExperimentSpec, ForceLawName, LimitsSpec, PlantSpec, ReferenceSpec};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::openapi::RefOr;
 use utoipa::openapi::schema::{AdditionalProperties, ArrayBuilder, ObjectBuilder, Schema, SchemaType, Type};
@@ -438,7 +438,7 @@ pub struct GainChange {
 }
 
 /// `PATCH /runs/{id}`: only notes and tags can change.
-#[derive(Serialize, ToSchema)]
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RunPatch {
     /// At most 100,000 characters.

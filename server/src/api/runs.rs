@@ -6,12 +6,12 @@ use axum::extract::State;
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
-use serde_json::{Value, json};
+use serde_json::json;
 
 use crate::AppState;
 use crate::archive::{RunFilter, RunRecord};
 use crate::error::{ApiError, ApiResult};
-use crate::http::{Body, Path, Query, list_limit};
+use crate::http::{Path, Query, Typed, list_limit};
 use crate::openapi::{GainChange, RunList, RunWithEvents, SampleColumns};
 use crate::status::RunStatus;
 use crate::{download, mcap_export, series};
@@ -39,6 +39,12 @@ pub struct RunsQuery {
     #[param(minimum = 0)]
     offset: Option<i64>,
 }
+
+/// Longest notes a run keeps, characters.
+pub const MAX_NOTES_CHARS: usize = 100_000;
+/// Most tags a run has, and the longest tag, characters.
+pub const MAX_TAGS: usize = 100;
+pub const MAX_TAG_CHARS: usize = 100;
 
 #[utoipa::path(
     get,
@@ -146,37 +152,20 @@ pub async fn get_run(State(state): State<AppState>, Path(id): Path<i64>) -> ApiR
 pub async fn patch_run(
     State(state): State<AppState>,
     Path(id): Path<i64>,
-    Body(body): Body,
+    Typed(patch): Typed<crate::openapi::RunPatch>,
 ) -> ApiResult<Json<RunRecord>> {
-    let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
-    if let Some(key) = object.keys().find(|k| *k != "notes" && *k != "tags") {
-        return Err(ApiError::invalid(
-            format!("unknown field {key:?}: only notes and tags can change"),
-            Some(key.clone()),
-        ));
-    }
     // null is no change, like an absent field.
-    let notes = match object.get("notes") {
-        None | Some(Value::Null) => None,
-        Some(Value::String(s)) if s.chars().count() <= 100_000 => Some(s.as_str()),
-        Some(_) => {
-            return Err(ApiError::invalid(
-                "notes must be a string of at most 100,000 characters",
-                Some("notes".into()),
-            ));
-        }
-    };
-    let tags: Option<Vec<String>> = match object.get("tags") {
-        None | Some(Value::Null) => None,
-        Some(v) => {
-            let tags: Vec<String> = serde_json::from_value(v.clone())
-                .map_err(|_| ApiError::invalid("tags must be an array of strings", Some("tags".into())))?;
-            if tags.len() > 100 || tags.iter().any(|t| t.is_empty() || t.chars().count() > 100) {
-                return Err(ApiError::invalid("at most 100 tags of 1 to 100 characters", Some("tags".into())));
-            }
-            Some(tags)
-        }
-    };
+    let notes = patch.notes.as_deref();
+    if notes.is_some_and(|n| n.chars().count() > MAX_NOTES_CHARS) {
+        let detail = format!("notes must be a string of at most {MAX_NOTES_CHARS} characters");
+        return Err(ApiError::invalid(detail, Some("notes".into())));
+    }
+    let tags = patch.tags;
+    let bad_tag = |t: &String| t.is_empty() || t.chars().count() > MAX_TAG_CHARS;
+    if tags.as_ref().is_some_and(|tags| tags.len() > MAX_TAGS || tags.iter().any(bad_tag)) {
+        let detail = format!("at most {MAX_TAGS} tags of 1 to {MAX_TAG_CHARS} characters");
+        return Err(ApiError::invalid(detail, Some("tags".into())));
+    }
     if !state.archive.update_notes_tags(id, notes, tags.as_deref()).await? {
         return Err(ApiError::NotFound(format!("no run {id}")));
     }
