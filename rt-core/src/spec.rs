@@ -334,7 +334,32 @@ pub struct IdentifiedParameters {
     pub kc_m3: Option<f64>,
 }
 
+impl PlantSpec {
+    /// The model of a rig whose identified parameters are `identified` (Table 4.1's where one is
+    /// not given), its valves assumed to lag `pressure_lag_s`, nothing else overridden: what the
+    /// pre-flight check dry-runs a rig's experiments on, whatever plant the description asked for.
+    pub fn of_rig(identified: IdentifiedParameters, pressure_lag_s: Option<f64>) -> PlantSpec {
+        PlantSpec {
+            kd_nm_per_rad: identified.kd_nm_per_rad,
+            c_nm_s_per_rad: identified.c_nm_s_per_rad,
+            kc_m3: identified.kc_m3,
+            pressure_lag_s,
+            ..PlantSpec::default()
+        }
+    }
+}
+
 impl IdentifiedParameters {
+    /// These parameters with each one `over` gives in its place (a rig's saved parameters over
+    /// those its rig file gives).
+    pub fn overlaid(self, over: IdentifiedParameters) -> IdentifiedParameters {
+        IdentifiedParameters {
+            kd_nm_per_rad: over.kd_nm_per_rad.or(self.kd_nm_per_rad),
+            c_nm_s_per_rad: over.c_nm_s_per_rad.or(self.c_nm_s_per_rad),
+            kc_m3: over.kc_m3.or(self.kc_m3),
+        }
+    }
+
     /// Largest stiffness Kd accepted, N·m/rad.
     pub const MAX_KD_NM_PER_RAD: f64 = 1e4;
     /// Largest damping c accepted, N·m·s/rad.
@@ -780,5 +805,18 @@ mod tests {
             let err = resolve(&json).expect_err(&json).to_string();
             assert!(err.contains(expected), "{json}\n  gave: {err}\n  expected: {expected}");
         }
+    }
+
+    #[test]
+    fn a_rigs_model_takes_its_saved_parameters_over_its_files_and_nothing_of_the_request() {
+        let file = IdentifiedParameters { kd_nm_per_rad: Some(80.0), c_nm_s_per_rad: Some(0.5), kc_m3: None };
+        let saved = IdentifiedParameters { kd_nm_per_rad: Some(60.0), c_nm_s_per_rad: None, kc_m3: Some(2e-4) };
+        let plant = PlantSpec::of_rig(file.overlaid(saved), Some(0.02));
+        assert_eq!(
+            (plant.kd_nm_per_rad, plant.c_nm_s_per_rad, plant.kc_m3, plant.pressure_lag_s),
+            (Some(60.0), Some(0.5), Some(2e-4), Some(0.02))
+        );
+        assert_eq!(PlantSpec { noise: None, ..plant.clone() }, plant, "no other override");
+        assert_eq!(PlantSpec::of_rig(IdentifiedParameters::default(), None), PlantSpec::default());
     }
 }

@@ -88,8 +88,8 @@ async fn launch_holding_the_lease(
     simulate::check_disk(&state.archive, config.total_ticks, state.simulations.limits.disk_reserve_bytes)?;
     // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
     let model =
-        preflight::on_rig_model(&state.archive, name, Some(&description.identified), &body, &assumptions).await?;
-    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
+        preflight::on_rig_model(&state.archive, name, Some(&description.identified), &spec, &assumptions).await?;
+    let checked = state.dry_runs.check(model.resolve()?, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);
     let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };

@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use rt_core::analysis::LoopAnalysis;
 use rt_core::predict::{Level, Prediction, Reason};
-use rt_core::spec::ExperimentConfig;
+use rt_core::spec::{ExperimentConfig, ExperimentSpec, IdentifiedParameters, PlantSpec};
 use serde::Serialize;
 use serde_json::{Value, json};
 use tokio::sync::Semaphore;
@@ -211,35 +211,26 @@ impl Assumptions {
     }
 }
 
-/// The rig's model of a description meant for it: the description with a `plant` block holding,
-/// parameter by parameter, the rig's saved ones, else those its rig file gives (`rig_file`, from the
-/// core's description), else none (Table 4.1's), and the assumed lag, ready for `simulate::prepare`.
+/// The rig's model of a description meant for it: the description on `PlantSpec::of_rig`, whose
+/// parameters are, one by one, the rig's saved ones, else those its rig file gives (`rig_file`, from
+/// the core's description), else none (Table 4.1's), with the assumed lag.
 pub async fn on_rig_model(
     archive: &Archive,
     rig: &str,
-    rig_file: Option<&rt_core::spec::IdentifiedParameters>,
-    spec_json: &Value,
+    rig_file: Option<&IdentifiedParameters>,
+    spec: &ExperimentSpec,
     assumptions: &Assumptions,
-) -> Result<Value, ApiError> {
-    let mut model = spec_json.clone();
-    let mut plant = serde_json::Map::new();
-    if let Some(file) = rig_file.and_then(|f| serde_json::to_value(f).ok()).and_then(|v| v.as_object().cloned()) {
-        plant.extend(file);
-    }
-    if let Some(saved) = archive.rig_parameters(rig).await? {
-        for key in ["kd_nm_per_rad", "c_nm_s_per_rad", "kc_m3"] {
-            if let Some(v) = saved.parameters.get(key).filter(|v| v.is_number()) {
-                plant.insert(key.into(), v.clone());
-            }
+) -> Result<ExperimentSpec, ApiError> {
+    let saved = archive.rig_parameters(rig).await?.map(|saved| {
+        let number = |key: &str| saved.parameters.get(key).and_then(Value::as_f64);
+        IdentifiedParameters {
+            kd_nm_per_rad: number("kd_nm_per_rad"),
+            c_nm_s_per_rad: number("c_nm_s_per_rad"),
+            kc_m3: number("kc_m3"),
         }
-    }
-    if let Some(lag) = assumptions.pressure_lag_s {
-        plant.insert("pressure_lag_s".into(), json!(lag));
-    }
-    if let Some(object) = model.as_object_mut() {
-        object.insert("plant".into(), Value::Object(plant));
-    }
-    Ok(model)
+    });
+    let identified = rig_file.copied().unwrap_or_default().overlaid(saved.unwrap_or_default());
+    Ok(ExperimentSpec { plant: PlantSpec::of_rig(identified, assumptions.pressure_lag_s), ..spec.clone() })
 }
 
 #[cfg(test)]

@@ -16,8 +16,8 @@ use crate::auth::lease::LeaseKind;
 use crate::error::{ApiError, ApiResult};
 use crate::http::{Body, Path, rig};
 use crate::openapi::{CommandSent, GainsChanged, Presets, RigCommand, RigList, SavedRigParameters};
+use crate::preflight;
 use crate::rigs::RigHandle;
-use crate::{preflight, simulate};
 
 #[utoipa::path(
     get,
@@ -94,11 +94,12 @@ pub async fn put_gains(
     };
     // The same pre-flight check as a launch: the running experiment with these gains, from its start.
     let run = run_or_404(&state, running).await?;
-    let mut with_gains = run.spec.clone();
-    with_gains["controller"] = serde_json::to_value(&controller).map_err(anyhow::Error::from)?;
+    let running_spec: rt_core::spec::ExperimentSpec =
+        serde_json::from_value(run.spec.clone()).map_err(|e| anyhow::anyhow!("run {running}'s archived spec: {e}"))?;
+    let with_gains = rt_core::spec::ExperimentSpec { controller: Some(controller.clone()), ..running_spec };
     let rig_file = rig.description().await.map(|d| d.identified);
     let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
-    let checked = state.dry_runs.check(simulate::prepare(&model)?.1, preflight::ACTING_PATIENCE).await?;
+    let checked = state.dry_runs.check(model.resolve()?, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the gain change", &assumptions.acknowledge)?;
     // The core has acknowledged the change: from here on the reply is a success, and what the
     // archive does not take yet is held, retried and named in `warnings`.
