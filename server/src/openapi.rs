@@ -5,7 +5,6 @@
 
 use std::collections::BTreeMap;
 
-use axum::Json;
 use rt_core::analysis::{LoopAnalysis, Pole};
 use rt_core::controller::{ErrorAgainst, FeedForward, Gains};
 use rt_core::identify::{Identification, StaticPoint};
@@ -165,10 +164,30 @@ fn add_security(document: &mut Value) {
     get,
     path = "/openapi.json",
     tag = "meta",
-    responses((status = 200, description = "This OpenAPI 3.1 document", body = Object))
+    responses(
+        (status = 200, description = "This OpenAPI 3.1 document, with an ETag (it changes only with the server's version)", body = Object),
+        (status = 304, description = "The document the client holds (If-None-Match) is this one")
+    )
 )]
-pub async fn openapi_json() -> Json<&'static Value> {
-    Json(document())
+pub async fn openapi_json(headers: axum::http::HeaderMap) -> axum::response::Response {
+    use axum::http::{StatusCode, header};
+    use axum::response::IntoResponse;
+    use sha2::Digest;
+    // Every page reads the contract: serialized once, and not sent again to a client that has it.
+    static SERVED: std::sync::LazyLock<(String, String)> = std::sync::LazyLock::new(|| {
+        let text = document().to_string();
+        let digest = sha2::Sha256::digest(text.as_bytes());
+        let tag: String = digest.iter().take(12).map(|b| format!("{b:02x}")).collect();
+        (text, format!("\"{tag}\""))
+    });
+    let (text, etag) = &*SERVED;
+    let held = headers.get_all(header::IF_NONE_MATCH).iter().filter_map(|v| v.to_str().ok());
+    let cached = held.flat_map(|v| v.split(',')).any(|t| t.trim() == etag || t.trim() == "*");
+    let tag = [(header::ETAG, etag.clone()), (header::CACHE_CONTROL, "no-cache".to_string())];
+    if cached {
+        return (StatusCode::NOT_MODIFIED, tag).into_response();
+    }
+    (tag, [(header::CONTENT_TYPE, "application/json")], text.clone()).into_response()
 }
 
 /// `GET /rigs`.

@@ -159,3 +159,28 @@ async fn pages_that_do_not_exist_are_html_pages_saying_so() {
         assert!(page.contains("<h1>Not found</h1>") && page.contains("Back to the runs"), "{path}: {page}");
     }
 }
+
+/// The contract every page reads is sent once: an ETag, and 304 with no body to a client that
+/// holds it (the console revalidates it at each page load).
+#[tokio::test]
+async fn the_document_is_not_sent_again_to_a_client_that_holds_it() {
+    let app = TestApp::new(Limits::default()).await;
+    let get = |etag: Option<&str>| {
+        let mut request = Request::builder().uri("/api/v1/openapi.json").header(header::HOST, "localhost");
+        if let Some(etag) = etag {
+            request = request.header(header::IF_NONE_MATCH, etag);
+        }
+        app.router.clone().oneshot(request.body(Body::empty()).expect("a request"))
+    };
+    let first = get(None).await.expect("an answer");
+    assert_eq!(first.status(), StatusCode::OK);
+    let etag = first.headers().get(header::ETAG).and_then(|v| v.to_str().ok()).expect("an ETag").to_string();
+    let bytes = axum::body::to_bytes(first.into_body(), 8 << 20).await.expect("a body");
+    let document: Value = serde_json::from_slice(&bytes).expect("the document");
+    assert_eq!(document["openapi"].as_str().map(|v| &v[..3]), Some("3.1"));
+    let again = get(Some(&etag)).await.expect("an answer");
+    assert_eq!(again.status(), StatusCode::NOT_MODIFIED);
+    assert!(axum::body::to_bytes(again.into_body(), 1024).await.expect("a body").is_empty());
+    let other = get(Some("\"not-this-one\"")).await.expect("an answer");
+    assert_eq!(other.status(), StatusCode::OK, "a stale copy gets the document");
+}
