@@ -78,9 +78,10 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<
     }
 }
 
-/// The name in serde's "unknown field `x`, expected ..." (the root has no path of its own).
+/// The name in serde's "unknown field `x`, expected ..." or "missing field `x`" (the root has no
+/// path of its own).
 fn unknown_field(detail: &str) -> Option<String> {
-    let rest = detail.strip_prefix("unknown field `")?;
+    let rest = detail.strip_prefix("unknown field `").or_else(|| detail.strip_prefix("missing field `"))?;
     Some(rest[..rest.find('`')?].to_string())
 }
 
@@ -137,6 +138,22 @@ pub struct Problem {
     /// The run that holds the rig (409 only, when one does).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub running_run: Option<i64>,
+}
+
+/// Ids written as JSON allows (`3` or `3.0`), for an optional list.
+pub fn whole_numbers<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<Vec<i64>>, D::Error> {
+    let Some(numbers) = Option::<Vec<f64>>::deserialize(deserializer)? else { return Ok(None) };
+    numbers
+        .into_iter()
+        .map(|x| {
+            if x.fract() == 0.0 && x.abs() < 9.0e15 {
+                Ok(x as i64)
+            } else {
+                Err(serde::de::Error::custom(format!("expected a run id (a whole number), not {x}")))
+            }
+        })
+        .collect::<Result<Vec<i64>, D::Error>>()
+        .map(Some)
 }
 
 // The responses many routes share, written once: a route lists the set instead of its lines.

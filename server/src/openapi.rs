@@ -281,7 +281,7 @@ pub struct CommandSent {
 
 /// `PUT /rigs/{rig}/parameters`: identified parameters to save as the rig's own. Every number is
 /// finite and within its range; absent or null optional fields are not saved.
-#[derive(Serialize, ToSchema)]
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RigParametersRequest {
     /// N·m/rad, 0.001 to 10,000.
@@ -298,6 +298,7 @@ pub struct RigParametersRequest {
     pub theta_per_dp_rad_per_pa: Option<f64>,
     /// Ids of existing runs the parameters were identified from (at most 100).
     #[schema(max_items = 100)]
+    #[serde(default, deserialize_with = "crate::http::whole_numbers")]
     pub source_runs: Option<Vec<i64>>,
 }
 

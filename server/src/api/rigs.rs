@@ -14,7 +14,7 @@ use crate::archive::RigParameters;
 use crate::auth::Caller;
 use crate::auth::lease::LeaseKind;
 use crate::error::{ApiError, ApiResult};
-use crate::http::{Body, Path, rig};
+use crate::http::{Body, Path, RigParam, Typed, rig};
 use crate::openapi::{CommandSent, GainsChanged, Presets, RigCommand, RigList, SavedRigParameters};
 use crate::preflight;
 use crate::rigs::RigHandle;
@@ -173,78 +173,41 @@ fn zero_request(body: &[u8]) -> ApiResult<Option<f64>> {
 
 /// The fields of `PUT /rigs/{rig}/parameters`: name, and whether it is required. Every number is
 /// finite and positive (θ/ΔP in rt-core's sign convention, where it is positive).
-const RIG_PARAMETERS: [(&str, bool); 4] =
-    [("kd_nm_per_rad", true), ("c_nm_s_per_rad", true), ("kc_m3", false), ("theta_per_dp_rad_per_pa", false)];
-
-/// An integral JSON number (`3` or `3.0`) that fits an i64.
-fn integral_i64(value: &Value) -> Option<i64> {
-    value.as_i64().or_else(|| {
-        let x = value.as_f64()?;
-        (x.fract() == 0.0 && x.abs() < 9.0e15).then_some(x as i64)
-    })
-}
-
 /// Most source runs a save may name.
 const MAX_SOURCE_RUNS: usize = 100;
+/// The range of θ/ΔP accepted, rad/Pa (the muscles' are 0.7–2e-6; rt-core checks the others').
+const THETA_PER_DP_RAD_PER_PA: std::ops::RangeInclusive<f64> = 1e-12..=1e-2;
 
-/// The parameters object and source run ids of a `PUT /rigs/{rig}/parameters` body, validated (but
-/// for the runs' existence).
-fn rig_parameters_from(body: &Value) -> ApiResult<(Value, Vec<i64>)> {
-    let object = body.as_object().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
-    if let Some(key) = object.keys().find(|k| *k != "source_runs" && !RIG_PARAMETERS.iter().any(|(n, _)| n == k)) {
+/// The parameters object to save and its source runs, validated (but for the runs' existence)
+/// against the ranges every later stability check and description applies (rt-core's, once).
+fn rig_parameters_from(request: crate::openapi::RigParametersRequest) -> ApiResult<(Value, Vec<i64>)> {
+    if let Some(theta) = request.theta_per_dp_rad_per_pa
+        && !THETA_PER_DP_RAD_PER_PA.contains(&theta)
+    {
+        let (lo, hi) = (THETA_PER_DP_RAD_PER_PA.start(), THETA_PER_DP_RAD_PER_PA.end());
         return Err(ApiError::invalid(
-            format!(
-                "unknown field {key:?}: give kd_nm_per_rad, c_nm_s_per_rad, kc_m3, theta_per_dp_rad_per_pa, source_runs"
-            ),
-            Some(key.clone()),
+            format!("theta_per_dp_rad_per_pa must be within {lo:e}..={hi} rad/Pa, not {theta:e}"),
+            Some("theta_per_dp_rad_per_pa".into()),
         ));
     }
-    let mut parameters = serde_json::Map::new();
-    for (name, required) in RIG_PARAMETERS {
-        match object.get(name) {
-            None | Some(Value::Null) if !required => {}
-            None | Some(Value::Null) => {
-                return Err(ApiError::invalid(format!("{name} is required"), Some(name.into())));
-            }
-            Some(value) => match value.as_f64() {
-                // θ/ΔP's range here (rt-core checks the others'): the muscles' are 0.7–2e-6 rad/Pa.
-                Some(x) if name == "theta_per_dp_rad_per_pa" && !(1e-12..=1e-2).contains(&x) => {
-                    return Err(ApiError::invalid(
-                        format!("{name} must be within 1e-12..=0.01 rad/Pa, not {value}"),
-                        Some(name.into()),
-                    ));
-                }
-                Some(x) if x.is_finite() && x > 0.0 => {
-                    parameters.insert(name.into(), json!(x));
-                }
-                _ => {
-                    return Err(ApiError::invalid(
-                        format!("{name} must be a finite number > 0, not {value}"),
-                        Some(name.into()),
-                    ));
-                }
-            },
-        }
-    }
-    // The same ranges every later stability check and description applies (rt-core's, once).
-    let number = |name: &str| parameters.get(name).and_then(Value::as_f64);
     rt_core::spec::IdentifiedParameters {
-        kd_nm_per_rad: number("kd_nm_per_rad"),
-        c_nm_s_per_rad: number("c_nm_s_per_rad"),
-        kc_m3: number("kc_m3"),
+        kd_nm_per_rad: Some(request.kd_nm_per_rad),
+        c_nm_s_per_rad: Some(request.c_nm_s_per_rad),
+        kc_m3: request.kc_m3,
     }
     .validate()?;
-    let source_runs: Vec<i64> = match object.get("source_runs") {
-        None | Some(Value::Null) => Vec::new(),
-        Some(v) => {
-            let not_ids = || ApiError::invalid("source_runs must be an array of run ids", Some("source_runs".into()));
-            let items = v.as_array().ok_or_else(not_ids)?;
-            // A JSON integer may be written 3.0: any integral number that fits is an id.
-            items.iter().map(|id| integral_i64(id).ok_or_else(not_ids)).collect::<ApiResult<_>>()?
-        }
-    };
+    let source_runs = request.source_runs.unwrap_or_default();
     if source_runs.len() > MAX_SOURCE_RUNS {
         return Err(ApiError::invalid(format!("at most {MAX_SOURCE_RUNS} source runs"), Some("source_runs".into())));
+    }
+    let mut parameters = serde_json::Map::new();
+    parameters.insert("kd_nm_per_rad".into(), json!(request.kd_nm_per_rad));
+    parameters.insert("c_nm_s_per_rad".into(), json!(request.c_nm_s_per_rad));
+    if let Some(kc) = request.kc_m3 {
+        parameters.insert("kc_m3".into(), json!(kc));
+    }
+    if let Some(theta) = request.theta_per_dp_rad_per_pa {
+        parameters.insert("theta_per_dp_rad_per_pa".into(), json!(theta));
     }
     Ok((Value::Object(parameters), source_runs))
 }
@@ -299,11 +262,11 @@ pub async fn get_rig_parameters(
 )]
 pub async fn put_rig_parameters(
     State(state): State<AppState>,
-    Path(name): Path<String>,
-    Body(body): Body,
+    RigParam(rig): RigParam,
+    Typed(request): Typed<crate::openapi::RigParametersRequest>,
 ) -> ApiResult<Json<RigParameters>> {
-    rig(&state, &name)?;
-    let (parameters, source_runs) = rig_parameters_from(&body)?;
+    let name = rig.name.clone();
+    let (parameters, source_runs) = rig_parameters_from(request)?;
     for id in &source_runs {
         if state.archive.run(*id).await?.is_none() {
             return Err(ApiError::invalid(format!("source run {id} does not exist"), Some("source_runs".into())));
