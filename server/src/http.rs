@@ -57,7 +57,8 @@ pub fn rig(state: &AppState, name: &str) -> ApiResult<Arc<RigHandle>> {
 
 /// A JSON object body of type `T`, read once at the edge: a body that is not a JSON object is a 400
 /// (413 too large, 415 not `application/json`), and an object of the wrong shape a 422 whose `field` is where it went
-/// wrong (`notes`, `tags[3]`, or the unknown field's name).
+/// wrong (`notes`, `model.pressure_lag_s`, `tags` for any of its items, or the unknown or missing
+/// field's name).
 pub struct Typed<T>(pub T);
 
 impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<S> for Typed<T> {
@@ -70,7 +71,10 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<
             return Err(ApiError::bad_request("the body must be a JSON object"));
         }
         serde_path_to_error::deserialize(value).map(Typed).map_err(|e| {
+            // The field, as the API's problems name fields: dotted, without an item's index
+            // (`tags`, not `tags[3]`).
             let path = e.path().to_string();
+            let path = path.split('[').next().unwrap_or_default().to_string();
             let detail = e.inner().to_string();
             let field = if path == "." { unknown_field(&detail) } else { Some(path) };
             ApiError::invalid(detail, field)
