@@ -221,14 +221,8 @@ pub async fn on_rig_model(
     spec: &ExperimentSpec,
     assumptions: &Assumptions,
 ) -> Result<ExperimentSpec, ApiError> {
-    let saved = archive.rig_parameters(rig).await?.map(|saved| {
-        let number = |key: &str| saved.parameters.get(key).and_then(Value::as_f64);
-        IdentifiedParameters {
-            kd_nm_per_rad: number("kd_nm_per_rad"),
-            c_nm_s_per_rad: number("c_nm_s_per_rad"),
-            kc_m3: number("kc_m3"),
-        }
-    });
+    // Saved parameters were checked when saved; θ/ΔP beside them is no model parameter.
+    let saved = archive.rig_parameters(rig).await?.and_then(|saved| serde_json::from_value(saved.parameters).ok());
     let identified = rig_file.copied().unwrap_or_default().overlaid(saved.unwrap_or_default());
     Ok(ExperimentSpec { plant: PlantSpec::of_rig(identified, assumptions.pressure_lag_s), ..spec.clone() })
 }
@@ -272,5 +266,33 @@ mod tests {
         };
         assert_eq!(field.as_deref(), Some("duration_s"));
         assert!(detail.contains("1000500 ticks") && detail.contains("at most 1000000"), "{detail}");
+    }
+
+    /// The rig's model takes its saved parameters over its rig file's, one by one, and ignores
+    /// θ/ΔP saved beside them and whatever plant the description asked for.
+    #[tokio::test]
+    async fn the_rigs_model_is_its_saved_parameters_over_its_files() {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let archive = Archive::open(dir.path()).await.expect("an archive");
+        let saved = json!({"kd_nm_per_rad": 60.0, "theta_per_dp_rad_per_pa": 2e-6});
+        archive.save_rig_parameters("bench", &saved, &[]).await.expect("saved");
+        let file = IdentifiedParameters { kd_nm_per_rad: Some(80.0), c_nm_s_per_rad: Some(0.5), kc_m3: None };
+        let asked: ExperimentSpec = serde_json::from_value(json!({"muscle": "rub-125", "controller": {"kind": "pi"},
+            "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1, "plant": {"noise": true}}))
+        .expect("a description");
+        let assumptions = Assumptions { pressure_lag_s: Some(0.01), ..Assumptions::default() };
+        let model = on_rig_model(&archive, "bench", Some(&file), &asked, &assumptions).await.expect("a model");
+        assert_eq!(
+            model.plant,
+            PlantSpec::of_rig(
+                file.overlaid(IdentifiedParameters { kd_nm_per_rad: Some(60.0), ..IdentifiedParameters::default() }),
+                Some(0.01)
+            )
+        );
+        assert_eq!(
+            (model.plant.kd_nm_per_rad, model.plant.c_nm_s_per_rad, model.plant.noise),
+            (Some(60.0), Some(0.5), None)
+        );
+        assert_eq!(model.reference, asked.reference, "only the plant is the rig's");
     }
 }

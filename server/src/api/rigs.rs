@@ -190,22 +190,21 @@ fn rig_parameters_from(request: crate::openapi::RigParametersRequest) -> ApiResu
             Some("theta_per_dp_rad_per_pa".into()),
         ));
     }
-    rt_core::spec::IdentifiedParameters {
+    let identified = rt_core::spec::IdentifiedParameters {
         kd_nm_per_rad: Some(request.kd_nm_per_rad),
         c_nm_s_per_rad: Some(request.c_nm_s_per_rad),
         kc_m3: request.kc_m3,
-    }
-    .validate()?;
+    };
+    identified.validate()?;
     let source_runs = request.source_runs.unwrap_or_default();
     if source_runs.len() > MAX_SOURCE_RUNS {
         return Err(ApiError::invalid(format!("at most {MAX_SOURCE_RUNS} source runs"), Some("source_runs".into())));
     }
-    let mut parameters = serde_json::Map::new();
-    parameters.insert("kd_nm_per_rad".into(), json!(request.kd_nm_per_rad));
-    parameters.insert("c_nm_s_per_rad".into(), json!(request.c_nm_s_per_rad));
-    if let Some(kc) = request.kc_m3 {
-        parameters.insert("kc_m3".into(), json!(kc));
-    }
+    // rt-core's names for the model's parameters (absent ones are not saved), and θ/ΔP beside them.
+    let mut parameters = match serde_json::to_value(identified).map_err(anyhow::Error::from)? {
+        Value::Object(parameters) => parameters,
+        _ => serde_json::Map::new(),
+    };
     if let Some(theta) = request.theta_per_dp_rad_per_pa {
         parameters.insert("theta_per_dp_rad_per_pa".into(), json!(theta));
     }
