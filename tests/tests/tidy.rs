@@ -189,3 +189,36 @@ fn the_servers_modules_import_no_cycle() {
     // The check sees what it should: the API builds on the HTTP edge, and the edge on none of the API.
     assert!(graph["api"].contains("http") && !graph["http"].contains("api"), "{graph:?}");
 }
+
+/// Every constant ARCHITECTURE.md names (`` `MAX_CLIENTS` ``, `` `live::MAX_CLIENTS` ``) is a
+/// constant of the code, so the document names what the code uses rather than restating numbers
+/// that drift.
+#[test]
+fn every_constant_the_architecture_names_exists() {
+    let root = workspace_root();
+    let text = std::fs::read_to_string(root.join("ARCHITECTURE.md")).unwrap();
+    let mut sources = String::new();
+    for dir in ["server/src", "rt-core/src"] {
+        let mut files = Vec::new();
+        rust_files(&root.join(dir), &mut files);
+        for file in files {
+            sources.push_str(&std::fs::read_to_string(file).unwrap());
+        }
+    }
+    let mut named = Vec::new();
+    for quoted in text.split('`').skip(1).step_by(2) {
+        let last = quoted.rsplit("::").next().unwrap_or_default();
+        let looks_constant = last.len() >= 4
+            && last.chars().all(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || c == '_')
+            && last.contains('_');
+        if looks_constant {
+            named.push(last.to_string());
+        }
+    }
+    assert!(named.len() >= 20, "the architecture names its limits by their constants: {named:?}");
+    // Names that are not the code's constants: an environment variable, SQLite's result codes.
+    let not_ours = ["MUSCLE_LAB_GIT_COMMIT", "SQLITE_CORRUPT", "SQLITE_NOTADB"];
+    let missing: Vec<&String> =
+        named.iter().filter(|n| !not_ours.contains(&n.as_str()) && !sources.contains(&format!("const {n}:"))).collect();
+    assert!(missing.is_empty(), "ARCHITECTURE.md names constants the code does not have (a renamed or removed constant: name the new one): {missing:?}");
+}
