@@ -220,5 +220,8 @@ fn every_constant_the_architecture_names_exists() {
     let not_ours = ["MUSCLE_LAB_GIT_COMMIT", "SQLITE_CORRUPT", "SQLITE_NOTADB"];
     let missing: Vec<&String> =
         named.iter().filter(|n| !not_ours.contains(&n.as_str()) && !sources.contains(&format!("const {n}:"))).collect();
-    assert!(missing.is_empty(), "ARCHITECTURE.md names constants the code does not have (a renamed or removed constant: name the new one): {missing:?}");
+    assert!(
+        missing.is_empty(),
+        "ARCHITECTURE.md names constants the code does not have (a renamed or removed constant: name the new one): {missing:?}"
+    );
 }
