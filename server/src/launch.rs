@@ -89,8 +89,7 @@ async fn launch_holding_the_lease(
     // The pre-flight check on the rig's model: an unsafe launch needs its reasons acknowledged.
     let model =
         preflight::on_rig_model(&state.archive, name, Some(&description.identified), &spec, &assumptions).await?;
-    let checked =
-        state.dry_runs.check(model.resolve()?, preflight::Purpose::Acting, preflight::ACTING_PATIENCE).await?;
+    let checked = state.dry_runs.check(model.resolve()?, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);
     let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };

@@ -103,70 +103,40 @@ pub const ANALYSIS_PATIENCE: Duration = Duration::from_secs(2);
 /// for a dry-run place before its 429.
 pub const ACTING_PATIENCE: Duration = Duration::from_secs(30);
 
-/// Who a dry run is for: a check anyone signed in may ask for (`POST /analysis`), or one an
-/// operator's actuating request needs (a launch, a gain change).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Purpose {
-    Analysis,
-    Acting,
-}
-
-/// The server's pre-flight dry runs: at most `limit` analyses at once, server-wide (half the cores,
-/// at least one), so checks never take the cores a realtime run's supervision and the archive need;
-/// and one more place kept for actuating requests, so that a flood of analyses (a viewer may ask
-/// for them) never holds a launch or a gain change up. An actuating check takes whichever place
-/// frees first. A caller waits for at most its patience ([`ANALYSIS_PATIENCE`],
+/// The server's pre-flight dry runs: at most `limit` at once, server-wide (half the cores, at least
+/// one), so checks never take the cores a realtime run's supervision and the archive need. A caller
+/// waits for a place in arrival order for at most its patience ([`ANALYSIS_PATIENCE`],
 /// [`ACTING_PATIENCE`]), then is refused with a 429 (`Retry-After: 1`) problem document. A place is
 /// held until the dry run ends, even when its client has gone (the CPU work cannot be stopped).
 pub struct DryRuns {
     places: Arc<Semaphore>,
-    acting: Arc<Semaphore>,
     limit: usize,
 }
 
 impl DryRuns {
-    /// Places for a machine with `cores` cores: half of them, at least one, and the acting place.
+    /// Places for a machine with `cores` cores: half of them, at least one.
     pub fn for_cores(cores: usize) -> DryRuns {
         let limit = (cores / 2).max(1);
-        DryRuns { places: Arc::new(Semaphore::new(limit)), acting: Arc::new(Semaphore::new(1)), limit }
+        DryRuns { places: Arc::new(Semaphore::new(limit)), limit }
     }
 
-    /// How many analyses may go at once.
+    /// How many dry runs may go at once.
     pub fn limit(&self) -> usize {
         self.limit
     }
 
-    /// The pre-flight check of `config` on a blocking thread, once a place for `purpose` is free
-    /// (429 if none frees within `patience`).
-    pub async fn check(
-        &self,
-        config: ExperimentConfig,
-        purpose: Purpose,
-        patience: Duration,
-    ) -> Result<Preflight, ApiError> {
-        let shared = self.places.clone().acquire_owned();
-        let place = match purpose {
-            Purpose::Analysis => tokio::time::timeout(patience, shared).await,
-            Purpose::Acting => {
-                let kept = self.acting.clone().acquire_owned();
-                tokio::time::timeout(patience, async {
-                    tokio::select! {
-                        place = kept => place,
-                        place = shared => place,
-                    }
-                })
-                .await
-            }
-        };
-        let place = match place {
+    /// The pre-flight check of `config` on a blocking thread, once a place is free (429 if none
+    /// frees within `patience`).
+    pub async fn check(&self, config: ExperimentConfig, patience: Duration) -> Result<Preflight, ApiError> {
+        let place = match tokio::time::timeout(patience, self.places.clone().acquire_owned()).await {
             Ok(Ok(place)) => place,
             Ok(Err(closed)) => return Err(ApiError::Internal(anyhow::anyhow!("the dry-run places: {closed}"))),
             Err(_) => {
-                let places = if purpose == Purpose::Acting { self.limit + 1 } else { self.limit };
                 return Err(ApiError::TooBusy {
                     detail: format!(
-                        "the server's pre-flight dry runs are busy (at most {places} at once; none was free within {} s); \
+                        "the server's pre-flight dry runs are busy (at most {} at once; none was free within {} s); \
                          retry shortly",
+                        self.limit,
                         patience.as_secs()
                     ),
                     retry_after_s: 1,
@@ -275,21 +245,15 @@ mod tests {
     #[tokio::test]
     async fn a_check_waits_its_patience_for_a_place_then_is_told_to_retry() {
         let dry_runs = DryRuns::for_cores(2);
-        let patience = Duration::from_millis(20);
         let taken = dry_runs.places.clone().acquire_owned().await.expect("the one place");
         let Err(ApiError::TooBusy { detail, retry_after_s }) =
-            dry_runs.check(config(1.0), Purpose::Analysis, patience).await
+            dry_runs.check(config(1.0), Duration::from_millis(20)).await
         else {
             panic!("refused while the place is taken")
         };
         assert!(detail.contains("at most 1 at once") && retry_after_s == 1, "{detail}");
-        // An analysis flood never holds up a launch: it has a place of its own.
-        let checked = dry_runs.check(config(1.0), Purpose::Acting, patience).await.expect("the acting place");
-        assert!(!checked.prediction.trace.t_s.is_empty(), "the dry run ran");
-        let kept = dry_runs.acting.clone().acquire_owned().await.expect("the acting place, given back");
-        assert!(dry_runs.check(config(1.0), Purpose::Acting, patience).await.is_err(), "both places taken");
-        drop((taken, kept));
-        let checked = dry_runs.check(config(1.0), Purpose::Analysis, patience).await.expect("a free place");
+        drop(taken);
+        let checked = dry_runs.check(config(1.0), Duration::from_millis(20)).await.expect("a free place");
         assert!(!checked.prediction.trace.t_s.is_empty(), "the dry run ran");
         assert_eq!(dry_runs.places.available_permits(), 1, "the place is given back");
     }

@@ -30,5 +30,5 @@ pub async fn post_analysis(State(state): State<AppState>, Body(body): Body) -> A
     }
     let (_, config) = simulate::prepare(&body)?;
     preflight::check_analysis_budget(&config)?;
-    Ok(Json(state.dry_runs.check(config, preflight::Purpose::Analysis, preflight::ANALYSIS_PATIENCE).await?))
+    Ok(Json(state.dry_runs.check(config, preflight::ANALYSIS_PATIENCE).await?))
 }

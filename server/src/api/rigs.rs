@@ -99,8 +99,7 @@ pub async fn put_gains(
     let with_gains = rt_core::spec::ExperimentSpec { controller: Some(controller.clone()), ..running_spec };
     let rig_file = rig.description().await.map(|d| d.identified);
     let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
-    let checked =
-        state.dry_runs.check(model.resolve()?, preflight::Purpose::Acting, preflight::ACTING_PATIENCE).await?;
+    let checked = state.dry_runs.check(model.resolve()?, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the gain change", &assumptions.acknowledge)?;
     // The core has acknowledged the change: from here on the reply is a success, and what the
     // archive does not take yet is held, retried and named in `warnings`.
