@@ -83,12 +83,6 @@ impl Seats {
         *count.by_principal.entry(holder.id).or_default() += 1;
         Ok(Seat { seats: self.clone(), holder: holder.id })
     }
-
-    /// Seats taken, in all and by `holder`.
-    pub fn taken(&self, holder: PrincipalId) -> (usize, usize) {
-        let count = self.count();
-        (count.all, count.by_principal.get(&holder).copied().unwrap_or(0))
-    }
 }
 
 impl Drop for Seat {

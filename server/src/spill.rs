@@ -314,14 +314,6 @@ pub struct EndEvent {
     pub body: serde_json::Value,
 }
 
-impl EndEvent {
-    /// An event that happens now.
-    pub fn now(kind: &str, body: serde_json::Value) -> EndEvent {
-        let at = time::OffsetDateTime::now_utc().format(&time::format_description::well_known::Rfc3339);
-        EndEvent { at: at.unwrap_or_default(), kind: kind.to_string(), body }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

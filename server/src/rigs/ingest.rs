@@ -80,7 +80,8 @@ impl Ingest {
                            "spilled_samples": spilled, "spill_written": written.is_ok()});
         // Recorded with the run's close, which has room kept for it whatever the disk.
         if let Some(active) = rig.state.lock().await.active.as_mut().filter(|a| a.run_id == run_id) {
-            active.archive_failed = Some(EndEvent::now("archive_failed", event.clone()));
+            active.archive_failed =
+                Some(EndEvent { at: crate::archive::now(), kind: "archive_failed".into(), body: event.clone() });
         }
         let _ = rig.send(ClientMessage::Stop);
         tracing::error!("rig {}: run {run_id} stopped: the archive refused its samples; {event}", rig.name);

@@ -437,7 +437,11 @@ async fn on_event(rig: &Arc<RigHandle>, archive: &Archive, pending: &mut Ingest,
                 // taking the core's messages (the next run may already be starting).
                 let (rig, archive) = (rig.clone(), archive.clone());
                 tokio::spawn(async move {
-                    let event = Some(crate::spill::EndEvent::now(&kind, body.clone()));
+                    let event = Some(crate::spill::EndEvent {
+                        at: crate::archive::now(),
+                        kind: kind.clone(),
+                        body: body.clone(),
+                    });
                     let ending = Ending { status, end, timing: Some(timing), detail: detail.as_deref(), event };
                     end_run(&rig, &archive, &active, ending).await;
                     let _ = rig.live.send(LiveItem::Event(with_run(body, run_id)));
