@@ -120,9 +120,7 @@ pub async fn stream(
         return;
     }
     let mut missed = Missed::default();
-    let mut keepalive = sockets::Keepalive::new(idle_limit);
-    let revocation = credentials.revocation();
-    tokio::pin!(revocation);
+    let mut watch = sockets::Watch::new(credentials, idle_limit);
     loop {
         tokio::select! {
             frame = frames.recv() => {
@@ -145,17 +143,10 @@ pub async fn stream(
             }
             message = incoming.next() => match message {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
-                _ => keepalive.heard(),
+                _ => watch.heard(),
             },
-            due = keepalive.due() => match due {
-                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { break },
-                sockets::Due::Silent => break,
-            },
-            // A revoked token, a disabled or demoted user, an ended session: the stream ends.
-            close = &mut revocation => {
-                let _ = sockets::send(&mut sink, close).await;
-                break;
-            }
+            // A revoked sign-in, a silent client: the socket ends (pings in between).
+            watched = watch.next() => if !sockets::tend(&mut sink, watched).await { break },
         }
     }
 }

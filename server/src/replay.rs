@@ -171,19 +171,11 @@ pub async fn stream(
     let mut since = Instant::now();
     let mut paused = false;
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / FPS));
-    let mut keepalive = sockets::Keepalive::new(idle_limit);
-    let revocation = credentials.revocation();
-    tokio::pin!(revocation);
+    let mut watch = sockets::Watch::new(credentials, idle_limit);
     loop {
         tokio::select! {
-            close = &mut revocation => {
-                let _ = sockets::send(&mut sink, close).await;
-                return;
-            }
-            due = keepalive.due() => match due {
-                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { return },
-                sockets::Due::Silent => return,
-            },
+            // A revoked sign-in, a silent client: the socket ends (pings in between).
+            watched = watch.next() => if !sockets::tend(&mut sink, watched).await { return },
             _ = ticker.tick() => {
                 if paused {
                     continue;
@@ -212,11 +204,11 @@ pub async fn stream(
                 let text = match message {
                     Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
                     Some(Ok(Message::Text(text))) => {
-                        keepalive.heard();
+                        watch.heard();
                         text
                     }
                     _ => {
-                        keepalive.heard();
+                        watch.heard();
                         continue;
                     }
                 };

@@ -4,7 +4,8 @@
 //!   stopped reading, or a peer that vanished without a FIN);
 //! - [`Keepalive`] pings every third of the idle limit and ends a socket silent for the whole of
 //!   it (browsers and WebSocket libraries answer pings by themselves);
-//! - each socket also waits on [`crate::auth::guard::Credentials::revocation`].
+//! - each socket also waits on [`crate::auth::guard::Credentials::revocation`]; [`Watch`] is the
+//!   one place that watches both (a loop needs one `select!` arm for them).
 
 use std::time::Duration;
 
@@ -69,4 +70,55 @@ pub async fn feed(sink: &mut Sink, message: Message) -> bool {
 /// Flushes what was fed; false as [`send`].
 pub async fn flush(sink: &mut Sink) -> bool {
     matches!(tokio::time::timeout(SEND_TIMEOUT, sink.flush()).await, Ok(Ok(())))
+}
+
+/// What ends a socket besides its own work, watched in one place: the sign-in's revocation and the
+/// client's silence, and the pings between.
+pub struct Watch {
+    keepalive: Keepalive,
+    revocation: std::pin::Pin<Box<dyn std::future::Future<Output = Message> + Send>>,
+}
+
+/// What [`Watch::next`] found.
+pub enum Watched {
+    /// Send this ping, and go on.
+    Ping(Message),
+    /// End the socket, sending this close frame first if there is one.
+    End(Option<Message>),
+}
+
+impl Watch {
+    pub fn new(credentials: crate::auth::guard::Credentials, idle_limit: Duration) -> Watch {
+        let revocation = Box::pin(async move { credentials.revocation().await });
+        Watch { keepalive: Keepalive::new(idle_limit), revocation }
+    }
+
+    /// The client said something (a pong, a control, anything).
+    pub fn heard(&mut self) {
+        self.keepalive.heard();
+    }
+
+    /// Resolves when a ping is due or the socket must end.
+    pub async fn next(&mut self) -> Watched {
+        tokio::select! {
+            close = &mut self.revocation => Watched::End(Some(close)),
+            due = self.keepalive.due() => match due {
+                Due::Ping(ping) => Watched::Ping(ping),
+                Due::Silent => Watched::End(None),
+            },
+        }
+    }
+}
+
+/// Acts on what a [`Watch`] found; false when the socket must end.
+pub async fn tend(sink: &mut Sink, watched: Watched) -> bool {
+    match watched {
+        Watched::Ping(ping) => send(sink, ping).await,
+        Watched::End(close) => {
+            if let Some(close) = close {
+                let _ = send(sink, close).await;
+            }
+            false
+        }
+    }
 }

@@ -83,19 +83,11 @@ pub async fn play(
     let event_at = |t_s: f64| events.partition_point(|e| e.0 < start_ns + (t_s * 1e9) as u64);
     let mut next_event = event_at(position_s);
     let mut ticker = tokio::time::interval(Duration::from_secs_f64(1.0 / FPS));
-    let mut keepalive = sockets::Keepalive::new(state.simulations.limits.socket_idle);
-    let revocation = credentials.revocation();
-    tokio::pin!(revocation);
+    let mut watch = sockets::Watch::new(credentials, state.simulations.limits.socket_idle);
     loop {
         tokio::select! {
-            close = &mut revocation => {
-                let _ = sockets::send(&mut sink, close).await;
-                return;
-            }
-            due = keepalive.due() => match due {
-                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { return },
-                sockets::Due::Silent => return,
-            },
+            // A revoked sign-in, a silent client: the socket ends (pings in between).
+            watched = watch.next() => if !sockets::tend(&mut sink, watched).await { return },
             _ = ticker.tick() => {
                 if paused || ended || !started {
                     continue;
@@ -136,7 +128,7 @@ pub async fn play(
                 }
             }
             message = incoming.next() => {
-                keepalive.heard();
+                watch.heard();
                 let reply: Option<Message> = match message {
                     Some(Ok(Message::Text(text))) => match serde_json::from_str::<ClientOp>(text.as_str()) {
                         Ok(op @ (ClientOp::Subscribe { .. } | ClientOp::Unsubscribe { .. })) => {

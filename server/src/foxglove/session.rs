@@ -174,9 +174,7 @@ pub async fn live(socket: WebSocket, live: Live) {
     let calls = Arc::new(tokio::sync::Semaphore::new(CALLS_IN_FLIGHT));
     let mut anchor: Option<Anchor> = None;
     let mut parameter_check = tokio::time::interval(Duration::from_millis(250));
-    let mut keepalive = sockets::Keepalive::new(state.simulations.limits.socket_idle);
-    let revocation = credentials.revocation();
-    tokio::pin!(revocation);
+    let mut watch = sockets::Watch::new(credentials, state.simulations.limits.socket_idle);
     loop {
         tokio::select! {
             item = feed.recv() => {
@@ -222,15 +220,8 @@ pub async fn live(socket: WebSocket, live: Live) {
                     return;
                 }
             }
-            // A revoked token, or its user disabled or demoted: the session ends.
-            close = &mut revocation => {
-                let _ = sockets::send(&mut sink, close).await;
-                return;
-            }
-            due = keepalive.due() => match due {
-                sockets::Due::Ping(ping) => if !sockets::send(&mut sink, ping).await { return },
-                sockets::Due::Silent => return,
-            },
+            // A revoked sign-in, a silent client: the socket ends (pings in between).
+            watched = watch.next() => if !sockets::tend(&mut sink, watched).await { return },
             _ = parameter_check.tick() => {
                 // Gains change by this client, another, the console or a run's start and end.
                 if watched_parameters.is_empty() {
@@ -261,7 +252,7 @@ pub async fn live(socket: WebSocket, live: Live) {
                 }
             }
             message = incoming.next() => {
-                keepalive.heard();
+                watch.heard();
                 let reply = match message {
                     Some(Ok(Message::Text(text))) => match serde_json::from_str::<ClientOp>(text.as_str()) {
                         Ok(op) => on_op(op, &rig, &api, (&answers, &calls), &mut subscriptions, &mut watched_parameters).await,
