@@ -130,20 +130,24 @@ async fn every_route_of_the_router_refuses_strangers_and_too_little_role() {
     }
 }
 
-#[tokio::test]
-async fn cross_site_forms_foreign_hosts_and_foreign_websockets_are_refused() {
-    let server = Server::start();
-    let admin = server.client();
-    server.wait_for_rig(&admin).await;
-    // A technician signed in with a password; their browser holds the session cookie.
-    let (status, _) = server
-        .post_json(&admin, "/api/v1/users", json!({"name": "tech", "role": "operator", "password": "correct horse"}))
-        .await;
+/// A technician (operator) signed in with a password, as their browser holds the session cookie.
+async fn signed_in_operator(server: &Server, admin: &reqwest::Client) -> reqwest::Client {
+    let body = json!({"name": "tech", "role": "operator", "password": "correct horse"});
+    let (status, _) = server.post_json(admin, "/api/v1/users", body).await;
     assert_eq!(status, StatusCode::CREATED);
     let browser = reqwest::Client::builder().cookie_store(true).build().expect("a client");
     let (status, _) =
         server.post_json(&browser, "/api/v1/session", json!({"user": "tech", "password": "correct horse"})).await;
     assert_eq!(status, StatusCode::OK);
+    browser
+}
+
+#[tokio::test]
+async fn cross_site_forms_foreign_hosts_and_foreign_websockets_are_refused() {
+    let server = Server::start();
+    let admin = server.client();
+    server.wait_for_rig(&admin).await;
+    let browser = signed_in_operator(&server, &admin).await;
     // A page on another site posts a body-less form to the rig, with the cookie (as a lax browser would).
     for command in ["clear-trip", "stop", "estop"] {
         let response = browser
@@ -199,14 +203,7 @@ async fn a_cookie_request_without_origin_is_judged_by_sec_fetch_site_then_refere
     let server = Server::start();
     let admin = server.client();
     server.wait_for_rig(&admin).await;
-    let (status, _) = server
-        .post_json(&admin, "/api/v1/users", json!({"name": "tech", "role": "operator", "password": "correct horse"}))
-        .await;
-    assert_eq!(status, StatusCode::CREATED);
-    let browser = reqwest::Client::builder().cookie_store(true).build().expect("a client");
-    let (status, _) =
-        server.post_json(&browser, "/api/v1/session", json!({"user": "tech", "password": "correct horse"})).await;
-    assert_eq!(status, StatusCode::OK);
+    let browser = signed_in_operator(&server, &admin).await;
     let estop = |header: &'static str, value: String| {
         browser.post(server.url("/api/v1/rigs/sim/estop")).header(header, value).send()
     };
