@@ -245,6 +245,13 @@ pub struct StartRefusal {
 }
 
 impl RigDescription {
+    /// `written` as it runs on this rig: the rig's muscle and rate where the description names
+    /// none (one that names them is held to the rig's by [`RigDescription::check_start`]).
+    pub fn complete(&self, written: &mut crate::spec::WrittenSpec) {
+        written.0.entry("muscle").or_insert_with(|| serde_json::json!(self.muscle));
+        written.0.entry("rate_hz").or_insert_with(|| serde_json::json!(self.rate_hz));
+    }
+
     /// The start rules, in one place: whether this rig may run `spec`, and if so its resolved
     /// configuration (at the rig's rate when the description names none). Refused with
     /// [`ErrorCode::WrongRig`] for another muscle, a `plant` block, another `rate_hz` or limits wider
@@ -788,6 +795,30 @@ mod tests {
         let mut narrow = step_json();
         narrow["limits"] = serde_json::json!({"max_angle_deg": 10});
         assert!(rig().check_start(&serde_json::from_value(narrow).unwrap()).is_ok());
+    }
+
+    /// A realtime description may leave out the rig's muscle and rate; one that names another
+    /// muscle keeps it, and the start rules refuse it.
+    #[test]
+    fn a_written_description_is_completed_with_the_rigs_muscle_and_rate_only_where_it_names_none() {
+        let written = |json: serde_json::Value| crate::spec::WrittenSpec::try_from(json).unwrap();
+        let mut bare = step_json();
+        bare.as_object_mut().unwrap().remove("muscle");
+        let mut bare = written(bare);
+        rig().complete(&mut bare);
+        let spec = bare.parse().unwrap();
+        assert_eq!((spec.muscle, spec.rate_hz), (MuscleId::Rub125, Some(2000.0)));
+        rig().check_start(&spec).expect("a description for this rig");
+
+        let mut other = written(serde_json::json!({"muscle": "am-04", "reference": {"kind": "step", "amplitude_deg": 5}}));
+        rig().complete(&mut other);
+        let spec = other.parse().unwrap();
+        assert_eq!(spec.muscle, MuscleId::Am04, "the description's own muscle is kept");
+        assert_eq!(rig().check_start(&spec).unwrap_err().code, ErrorCode::WrongRig);
+
+        let unknown = written(serde_json::json!({"muscle": "rub-125", "reference": {"kind": "step"}, "kp": 3}));
+        assert!(unknown.parse().unwrap_err().to_string().contains("unknown field `kp`"));
+        assert!(crate::spec::WrittenSpec::try_from(serde_json::json!([1])).is_err(), "not an object");
     }
 
     /// The safety lines' state and events: snake_case, absent when not wired, and a state or hello

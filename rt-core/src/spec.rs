@@ -427,6 +427,59 @@ pub const MAX_ENVELOPE_PSI: f64 = 145.0;
 /// Smallest angle envelope accepted, °.
 pub const MIN_ANGLE_LIMIT_DEG: f64 = 0.1;
 
+/// A description as its author wrote it: the JSON object the archive keeps and a grid edits by
+/// dotted path (`controller.kp`), read into an [`ExperimentSpec`] once, when it is judged
+/// ([`WrittenSpec::parse`]). A realtime one may leave out what its rig supplies
+/// ([`crate::protocol::RigDescription::complete`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct WrittenSpec(pub serde_json::Map<String, serde_json::Value>);
+
+impl WrittenSpec {
+    /// The description, parsed (unknown fields refused, as [`ExperimentSpec`] does), not yet
+    /// validated: [`ExperimentSpec::resolve`] does that.
+    pub fn parse(&self) -> Result<ExperimentSpec, SpecError> {
+        Ok(ExperimentSpec::deserialize(serde_json::Value::Object(self.0.clone()))?)
+    }
+
+    /// The description as a JSON value, as the archive stores it.
+    pub fn to_value(&self) -> serde_json::Value {
+        serde_json::Value::Object(self.0.clone())
+    }
+
+    /// Takes `key` out of the description (a request's own fields, such as `acknowledge`, that
+    /// were stored with it).
+    pub fn take(&mut self, key: &str) -> Option<serde_json::Value> {
+        self.0.remove(key)
+    }
+}
+
+impl TryFrom<serde_json::Value> for WrittenSpec {
+    type Error = SpecError;
+
+    /// A description must be a JSON object.
+    fn try_from(value: serde_json::Value) -> Result<WrittenSpec, SpecError> {
+        match value {
+            serde_json::Value::Object(object) => Ok(WrittenSpec(object)),
+            other => Err(SpecError::Json(serde::de::Error::invalid_type(
+                serde::de::Unexpected::Other(json_kind(&other)),
+                &"an experiment description (a JSON object)",
+            ))),
+        }
+    }
+}
+
+fn json_kind(value: &serde_json::Value) -> &'static str {
+    match value {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
 impl ExperimentSpec {
     /// Parses and validates a JSON description.
     pub fn from_json(text: &str) -> Result<ExperimentSpec, SpecError> {

@@ -66,20 +66,26 @@ impl<S: Send + Sync, T: serde::de::DeserializeOwned> axum::extract::FromRequest<
 
     async fn from_request(request: axum::extract::Request, state: &S) -> Result<Typed<T>, ApiError> {
         let Body(value) = Body::<Value>::from_request(request, state).await?;
-        // Every typed body is an object (serde would also read a struct from an array).
-        if !value.is_object() {
-            return Err(ApiError::bad_request("the body must be a JSON object"));
-        }
-        serde_path_to_error::deserialize(value).map(Typed).map_err(|e| {
-            // The field, as the API's problems name fields: dotted, without an item's index
-            // (`tags`, not `tags[3]`).
-            let path = e.path().to_string();
-            let path = path.split('[').next().unwrap_or_default().to_string();
-            let detail = e.inner().to_string();
-            let field = if path == "." { unknown_field(&detail) } else { Some(path) };
-            ApiError::invalid(detail, field)
-        })
+        read_object(value).map(Typed)
     }
+}
+
+/// A JSON object read into `T` as [`Typed`] reads a body: not an object is a 400, the wrong shape a
+/// 422 naming where.
+pub fn read_object<T: serde::de::DeserializeOwned>(value: Value) -> ApiResult<T> {
+    // Every typed body is an object (serde would also read a struct from an array).
+    if !value.is_object() {
+        return Err(ApiError::bad_request("the body must be a JSON object"));
+    }
+    serde_path_to_error::deserialize(value).map_err(|e| {
+        // The field, as the API's problems name fields: dotted, without an item's index
+        // (`tags`, not `tags[3]`).
+        let path = e.path().to_string();
+        let path = path.split('[').next().unwrap_or_default().to_string();
+        let detail = e.inner().to_string();
+        let field = if path == "." { unknown_field(&detail) } else { Some(path) };
+        ApiError::invalid(detail, field)
+    })
 }
 
 /// The name in serde's "unknown field `x`, expected ..." or "missing field `x`" (the root has no

@@ -5,8 +5,7 @@
 
 use std::sync::Arc;
 
-use rt_core::spec::ExperimentSpec;
-use serde_json::{Value, json};
+use rt_core::spec::WrittenSpec;
 
 use crate::AppState;
 use crate::auth::lease::LeaseKind;
@@ -14,23 +13,40 @@ use crate::error::{ApiError, ApiResult};
 use crate::http::rig;
 use crate::{preflight, simulate};
 
-/// Launches a realtime experiment on rig `name` as `caller` (the description without `mode` and
-/// `rig`): the rig's lease, the start rules, the run's budget, the disk and the pre-flight check,
-/// then the core's start. The console's launch and the rig's queue both come here.
+/// A realtime launch as the launch service takes it.
+pub struct Launch {
+    /// The description as its author wrote it; the rig supplies what it leaves out.
+    pub written: WrittenSpec,
+    /// What the pre-flight check is told.
+    pub assumptions: preflight::Assumptions,
+    /// The rig's queue item that launches it, if one does.
+    pub queue_item: Option<i64>,
+    /// The batch it belongs to, if any.
+    pub batch_id: Option<i64>,
+}
+
+impl Launch {
+    /// A launch at a request's asking (no queue item, no batch).
+    pub fn requested(written: WrittenSpec, assumptions: preflight::Assumptions) -> Launch {
+        Launch { written, assumptions, queue_item: None, batch_id: None }
+    }
+}
+
+/// Launches `launch` on rig `name` as `caller`: the rig's lease, the start rules, the run's budget,
+/// the disk and the pre-flight check, then the core's start. The console's launch and the rig's
+/// queue both come here.
 pub async fn launch_realtime(
     state: &AppState,
     name: &str,
-    body: Value,
+    launch: Launch,
     caller: &crate::auth::Principal,
-    queue_item: Option<i64>,
-    batch_id: Option<i64>,
 ) -> ApiResult<i64> {
     let rig = rig(state, name)?;
     // One operator per rig: the launch takes the rig's lease, or is refused naming its holder. A
     // launch that is then refused gives back a lease it took.
     let was_free = state.leases.current(name).is_none();
     state.leases.claim(name, caller, LeaseKind::Request)?;
-    let launched = launch_holding_the_lease(state, &rig, name, body, caller, queue_item, batch_id).await;
+    let launched = launch_holding_the_lease(state, &rig, name, launch, caller).await;
     match launched {
         Ok(run_id) => {
             keep_lease_while_running(state, rig, caller, run_id);
@@ -69,19 +85,14 @@ async fn launch_holding_the_lease(
     state: &AppState,
     rig: &Arc<crate::rigs::RigHandle>,
     name: &str,
-    mut body: Value,
+    launch: Launch,
     caller: &crate::auth::Principal,
-    queue_item: Option<i64>,
-    batch_id: Option<i64>,
 ) -> ApiResult<i64> {
-    let assumptions = preflight::Assumptions::take_from(&mut body)?;
+    let Launch { mut written, assumptions, queue_item, batch_id } = launch;
     let description = rig.description().await;
     let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
-    // The rig's muscle unless the description names one (then the rig's rules check it).
-    let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
-    object.entry("muscle").or_insert(json!(description.muscle));
-    object.entry("rate_hz").or_insert(json!(description.rate_hz));
-    let spec: ExperimentSpec = serde_json::from_value(body.clone()).map_err(rt_core::SpecError::from)?;
+    description.complete(&mut written);
+    let spec = written.parse()?;
     // The start rules are rt-core's, the very ones the core applies.
     let config = description.check_start(&spec)?;
     simulate::check_budget(&config, simulate::MAX_REALTIME_SAMPLES)?;
@@ -93,5 +104,5 @@ async fn launch_holding_the_lease(
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);
     let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };
-    rig.launch(&state.archive, &body, spec, config, origin).await
+    rig.launch(&state.archive, &written.to_value(), spec, config, origin).await
 }

@@ -11,7 +11,7 @@ use rt_core::identify::{Identification, StaticPoint};
 use rt_core::metrics::Metrics;
 use rt_core::muscle::MuscleId;
 use rt_core::plant::PlantModel;
-use rt_core::spec::{ControllerSpec, ExperimentSpec, ForceLawName, LimitsSpec, PlantSpec, ReferenceSpec};
+use rt_core::spec::{ControllerSpec, ExperimentSpec, ForceLawName, LimitsSpec, PlantSpec, ReferenceSpec, WrittenSpec};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use utoipa::openapi::RefOr;
@@ -20,6 +20,7 @@ use utoipa::{OpenApi, ToSchema};
 
 use crate::archive::{RigParameters, RunRecord};
 use crate::http::Problem;
+use crate::preflight::AssumedModel;
 
 /// The API document.
 #[derive(OpenApi)]
@@ -206,25 +207,71 @@ pub struct Rig {
 }
 
 /// `PUT /rigs/{rig}/gains`: a controller, bare or as `{"controller": ...}` with what the pre-flight
-/// check may assume (an unsafe change is refused unless `acknowledge` names its reasons).
-#[derive(Serialize, ToSchema)]
-#[serde(untagged)]
-pub enum GainsRequest {
-    Wrapped {
-        controller: ControllerSpec,
-        /// Reasons of an unsafe pre-flight verdict the operator accepts (e.g. `sustained_oscillation`).
-        acknowledge: Option<Vec<rt_core::predict::Reason>>,
-        model: Option<AssumedModel>,
-    },
-    Bare(ControllerSpec),
+/// check may assume (an unsafe change is refused unless `acknowledge` names its reasons). The bare
+/// form is read as `{"controller": <the body>}`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GainsRequest {
+    pub controller: ControllerSpec,
+    pub acknowledge: Option<Vec<rt_core::predict::Reason>>,
+    pub model: Option<AssumedModel>,
 }
 
-/// What the pre-flight check assumes of the rig beyond its saved parameters.
-#[derive(Serialize, ToSchema)]
-pub struct AssumedModel {
-    /// The valves' first-order lag, seconds (0 to 1; default the preset's assumption).
-    #[schema(minimum = 0.0, maximum = 1.0)]
-    pub pressure_lag_s: Option<f64>,
+/// The body, in either form, read as [`crate::http::Typed`] reads one (a 422's `field` is where:
+/// `controller.kp`, `acknowledge`).
+impl<S: Send + Sync> axum::extract::FromRequest<S> for GainsRequest {
+    type Rejection = crate::error::ApiError;
+
+    async fn from_request(request: axum::extract::Request, state: &S) -> Result<GainsRequest, Self::Rejection> {
+        let crate::http::Body(body) = crate::http::Body::<Value>::from_request(request, state).await?;
+        if !body.is_object() {
+            return Err(crate::error::ApiError::bad_request("the body must be a JSON object"));
+        }
+        let wrapped = if body.get("controller").is_some() { body } else { serde_json::json!({ "controller": body }) };
+        crate::http::read_object(wrapped)
+    }
+}
+
+impl GainsRequest {
+    /// What the pre-flight check is told.
+    pub fn assumptions(&mut self) -> crate::preflight::Assumptions {
+        crate::preflight::Assumptions {
+            acknowledge: self.acknowledge.take().unwrap_or_default(),
+            model: self.model.take().unwrap_or_default(),
+        }
+    }
+}
+
+/// [`GainsRequest`]'s two forms: the object, or a bare controller.
+impl utoipa::PartialSchema for GainsRequest {
+    fn schema() -> RefOr<Schema> {
+        let reason = <rt_core::predict::Reason as utoipa::PartialSchema>::schema();
+        let acknowledge = ArrayBuilder::new().items(reason).description(Some(
+            "Reasons of an unsafe pre-flight verdict the operator accepts (e.g. `sustained_oscillation`).",
+        ));
+        let wrapped = ObjectBuilder::new()
+            .property("controller", RefOr::Ref(utoipa::openapi::Ref::from_schema_name(ControllerSpec::name())))
+            .required("controller")
+            .property("acknowledge", or_null(acknowledge))
+            .property("model", or_null(<AssumedModel as utoipa::PartialSchema>::schema()))
+            .additional_properties(Some(AdditionalProperties::FreeForm(false)));
+        let bare = RefOr::Ref(utoipa::openapi::Ref::from_schema_name(ControllerSpec::name()));
+        utoipa::openapi::schema::OneOfBuilder::new().item(wrapped).item(bare).into()
+    }
+}
+
+/// `schema`, or null (an `Option` serde reads from null too).
+fn or_null(schema: impl Into<RefOr<Schema>>) -> RefOr<Schema> {
+    let one_of =
+        utoipa::openapi::schema::OneOfBuilder::new().item(schema).item(ObjectBuilder::new().schema_type(Type::Null));
+    RefOr::T(Schema::OneOf(one_of.build()))
+}
+
+impl ToSchema for GainsRequest {
+    fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
+        schemas.push((ControllerSpec::name().into(), <ControllerSpec as utoipa::PartialSchema>::schema()));
+        <ControllerSpec as ToSchema>::schemas(schemas);
+    }
 }
 
 /// The gains sent to the running experiment.
@@ -332,18 +379,42 @@ pub struct Presets {
 }
 
 /// Where an experiment runs.
-#[derive(Serialize, ToSchema)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Mode {
+    #[default]
     Simulate,
     Realtime,
 }
 
-/// `POST /experiments`: rt-core's [`ExperimentSpec`] plus `mode` and `rig`. Its schema is one of
-/// two: a simulation (`mode` absent or `simulate`, `muscle` required) or a realtime run (`mode`
+/// `POST /experiments`: rt-core's description, as written, plus where it runs (`mode`, `rig`) and
+/// what the pre-flight check of a realtime launch is told (`acknowledge`, `model`). Its schema is one
+/// of two: a simulation (`mode` absent or `simulate`, `muscle` required) or a realtime run (`mode`
 /// `realtime`, `rig` required, `muscle` and `rate_hz` defaulting to the rig's); both have
-/// `ExperimentSpec`'s properties, and unknown fields are still refused.
-pub struct ExperimentRequest;
+/// `ExperimentSpec`'s properties, and unknown fields are still refused (when the description is
+/// parsed: [`WrittenSpec::parse`]).
+#[derive(Debug, Deserialize)]
+pub struct ExperimentRequest {
+    #[serde(default)]
+    pub mode: Mode,
+    pub rig: Option<String>,
+    #[serde(default)]
+    pub acknowledge: Vec<rt_core::predict::Reason>,
+    pub model: Option<AssumedModel>,
+    #[serde(flatten)]
+    pub description: WrittenSpec,
+}
+
+impl ExperimentRequest {
+    /// What the pre-flight check is told, for a realtime launch; a simulation is judged by its own
+    /// plant, so telling it anything is a mistake (422 naming the field).
+    pub fn assumptions(&mut self) -> crate::preflight::Assumptions {
+        crate::preflight::Assumptions {
+            acknowledge: std::mem::take(&mut self.acknowledge),
+            model: self.model.take().unwrap_or_default(),
+        }
+    }
+}
 
 /// `ExperimentSpec`'s object schema with `mode` and `rig` added: `mode` one of `modes` (required
 /// when `mode_required`), `rig` required when `rig_required`, `muscle` required when
@@ -366,16 +437,25 @@ fn spec_with_mode(modes: &[&str], mode_required: bool, rig_required: bool, muscl
         }
         if rig_required {
             object.required.push("rig".into());
-            // What the pre-flight check of a realtime launch may be told.
-            let reason = <rt_core::predict::Reason as utoipa::PartialSchema>::schema();
-            let acknowledge = utoipa::openapi::schema::ArrayBuilder::new().items(reason).description(Some(
-                "Reasons of an unsafe pre-flight verdict the operator accepts; without them an unsafe launch is a 422.",
-            ));
-            object.properties.insert("acknowledge".into(), acknowledge.into());
-            object.properties.insert("model".into(), <AssumedModel as utoipa::PartialSchema>::schema());
         }
     }
+    if rig_required {
+        with_assumptions(
+            &mut schema,
+            "Reasons of an unsafe pre-flight verdict the operator accepts; without them an unsafe launch is a 422.",
+        );
+    }
     schema
+}
+
+/// `schema` (an object) with what the pre-flight check of a realtime launch may be told.
+fn with_assumptions(schema: &mut RefOr<Schema>, acknowledge: &'static str) {
+    if let RefOr::T(Schema::Object(object)) = schema {
+        let reason = <rt_core::predict::Reason as utoipa::PartialSchema>::schema();
+        let acknowledge = ArrayBuilder::new().items(reason).description(Some(acknowledge));
+        object.properties.insert("acknowledge".into(), acknowledge.into());
+        object.properties.insert("model".into(), or_null(<AssumedModel as utoipa::PartialSchema>::schema()));
+    }
 }
 
 impl utoipa::PartialSchema for ExperimentRequest {
@@ -400,13 +480,18 @@ impl ToSchema for ExperimentRequest {
     }
 }
 
-/// `POST /analysis`: an [`ExperimentSpec`] (`muscle` required); `mode` and `rig` are accepted and
-/// ignored.
-pub struct AnalysisRequest;
+/// `POST /analysis`: an [`ExperimentSpec`] (`muscle` required), judged on its own plant; the fields
+/// of a launch (`mode`, `rig`, `acknowledge`, `model`) are accepted, so that a launch's body may be
+/// checked as it is, and ignored.
+#[derive(Debug, Deserialize)]
+#[serde(transparent)]
+pub struct AnalysisRequest(pub ExperimentRequest);
 
 impl utoipa::PartialSchema for AnalysisRequest {
     fn schema() -> RefOr<Schema> {
-        spec_with_mode(&["simulate", "realtime"], false, false, true)
+        let mut schema = spec_with_mode(&["simulate", "realtime"], false, false, true);
+        with_assumptions(&mut schema, "Accepted and ignored: the check judges, it does not launch.");
+        schema
     }
 }
 
@@ -504,34 +589,79 @@ pub struct SampleColumns {
 }
 
 /// `POST /batches`: an explicit list of descriptions, or a grid over numeric fields (dotted paths,
-/// e.g. `controller.kp`) of a base description. At most 10,000 runs.
-#[derive(Serialize, ToSchema)]
-#[serde(untagged)]
-pub enum BatchRequest {
-    List {
-        experiments: Vec<ExperimentSpec>,
-        #[serde(flatten)]
-        realtime: BatchOptions,
-    },
-    Grid {
-        base: Box<ExperimentSpec>,
-        grid: BTreeMap<String, Vec<f64>>,
-        #[serde(flatten)]
-        realtime: BatchOptions,
-    },
-}
-
-/// Where a batch runs: simulated on every core (`mode` absent or `simulate`), or queued on a rig
-/// (`mode` `realtime` with `rig`, and the queue's `repeat`, `rest_s` and `tag`).
-#[derive(Serialize, ToSchema)]
-pub struct BatchOptions {
-    pub mode: Option<Mode>,
+/// e.g. `controller.kp`) of a base description (at most [`crate::simulate::MAX_BATCH_RUNS`] runs),
+/// and where the batch runs: simulated on every core (`mode` absent or `simulate`), or queued on a
+/// rig (`mode` `realtime` with `rig`, and the queue's `repeat`, `rest_s` and `tag`).
+#[derive(Debug, Deserialize)]
+pub struct BatchRequest {
+    #[serde(default)]
+    pub mode: Mode,
     pub rig: Option<String>,
-    #[schema(minimum = 1, maximum = 100)]
+    #[serde(default, deserialize_with = "crate::http::whole_number")]
     pub repeat: Option<u32>,
-    #[schema(minimum = 0, maximum = 600)]
     pub rest_s: Option<f64>,
     pub tag: Option<String>,
+    /// `experiments`, or `base` and `grid`, as written: a grid edits its base by path, and
+    /// [`crate::simulate::expand`] judges the sweep, naming what is wrong in it.
+    #[serde(flatten)]
+    pub sweep: serde_json::Map<String, Value>,
+}
+
+impl BatchRequest {
+    /// The batch as it was asked for, which the archive keeps (`GET /batches` shows it).
+    pub fn asked(&self) -> Value {
+        let mut asked = self.sweep.clone();
+        asked.insert("mode".into(), serde_json::json!(self.mode));
+        let options = [
+            ("rig", serde_json::json!(self.rig)),
+            ("repeat", serde_json::json!(self.repeat)),
+            ("rest_s", serde_json::json!(self.rest_s)),
+            ("tag", serde_json::json!(self.tag)),
+        ];
+        asked.extend(options.into_iter().filter(|(_, value)| !value.is_null()).map(|(k, v)| (k.to_string(), v)));
+        Value::Object(asked)
+    }
+}
+
+/// [`BatchRequest`]'s two forms, each with where it runs.
+impl utoipa::PartialSchema for BatchRequest {
+    fn schema() -> RefOr<Schema> {
+        let spec = || RefOr::Ref(utoipa::openapi::Ref::from_schema_name(ExperimentSpec::name()));
+        let options = || {
+            ObjectBuilder::new()
+                .property("mode", or_null(RefOr::Ref(utoipa::openapi::Ref::from_schema_name(Mode::name()))))
+                .property("rig", or_null(ObjectBuilder::new().schema_type(Type::String)))
+                .property(
+                    "repeat",
+                    or_null(ObjectBuilder::new().schema_type(Type::Integer).minimum(Some(1)).maximum(Some(100))),
+                )
+                .property(
+                    "rest_s",
+                    or_null(ObjectBuilder::new().schema_type(Type::Number).minimum(Some(0)).maximum(Some(600))),
+                )
+                .property("tag", or_null(ObjectBuilder::new().schema_type(Type::String)))
+        };
+        let list = options().property("experiments", ArrayBuilder::new().items(spec())).required("experiments");
+        let grid = options()
+            .property("base", spec())
+            .property(
+                "grid",
+                ObjectBuilder::new().additional_properties(Some(
+                    ArrayBuilder::new().items(ObjectBuilder::new().schema_type(Type::Number)),
+                )),
+            )
+            .required("base")
+            .required("grid");
+        utoipa::openapi::schema::OneOfBuilder::new().item(list).item(grid).into()
+    }
+}
+
+impl ToSchema for BatchRequest {
+    fn schemas(schemas: &mut Vec<(String, RefOr<Schema>)>) {
+        schemas.push((ExperimentSpec::name().into(), <ExperimentSpec as utoipa::PartialSchema>::schema()));
+        <ExperimentSpec as ToSchema>::schemas(schemas);
+        schemas.push((Mode::name().into(), <Mode as utoipa::PartialSchema>::schema()));
+    }
 }
 
 /// A batch was accepted; its runs simulate in the background.

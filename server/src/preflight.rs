@@ -14,8 +14,8 @@ use std::time::Duration;
 
 use rt_core::analysis::LoopAnalysis;
 use rt_core::predict::{Level, Prediction, Reason};
-use rt_core::spec::{ExperimentConfig, ExperimentSpec, IdentifiedParameters, PlantSpec};
-use serde::Serialize;
+use rt_core::spec::{ExperimentConfig, ExperimentSpec, IdentifiedParameters, PlantSpec, WrittenSpec};
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use tokio::sync::Semaphore;
 
@@ -167,47 +167,52 @@ pub fn check_analysis_budget(config: &ExperimentConfig) -> Result<(), ApiError> 
     Ok(())
 }
 
-/// What a request says about the check: the reasons it acknowledges (`acknowledge`) and the valve lag
-/// it assumes (`model.pressure_lag_s`), both taken out of the body (the description has neither).
-#[derive(Debug, Default, Clone)]
+/// What a request says about the check: the reasons it acknowledges (`acknowledge`) and what it
+/// assumes of the rig beyond its saved parameters (`model`). A launch's body carries them beside its
+/// description, a gain change beside its controller; a queued item keeps them in its description,
+/// and [`Assumptions::take_from`] takes them out again when it runs.
+#[derive(Debug, Default, Clone, Deserialize)]
 pub struct Assumptions {
+    /// Reasons of an unsafe pre-flight verdict the operator accepts (e.g. `sustained_oscillation`).
+    #[serde(default)]
     pub acknowledge: Vec<Reason>,
+    #[serde(default)]
+    pub model: AssumedModel,
+}
+
+/// What the pre-flight check assumes of the rig beyond its saved parameters.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Deserialize, Serialize, utoipa::ToSchema)]
+pub struct AssumedModel {
+    /// The valves' first-order lag, seconds (0 to [`MAX_ASSUMED_LAG_S`]; default the preset's
+    /// assumption).
+    #[schema(minimum = 0.0, maximum = 1.0)]
+    #[serde(default, deserialize_with = "assumed_lag")]
     pub pressure_lag_s: Option<f64>,
 }
 
+/// Longest valve lag a request may assume, seconds.
+pub const MAX_ASSUMED_LAG_S: f64 = 1.0;
+
+fn assumed_lag<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<Option<f64>, D::Error> {
+    match Option::<f64>::deserialize(deserializer)? {
+        Some(lag) if !(0.0..=MAX_ASSUMED_LAG_S).contains(&lag) => {
+            Err(serde::de::Error::custom(format!("must be a number of seconds, 0 to {MAX_ASSUMED_LAG_S}, not {lag}")))
+        }
+        lag => Ok(lag),
+    }
+}
+
 impl Assumptions {
-    pub fn take_from(body: &mut Value) -> Result<Assumptions, ApiError> {
-        let Some(object) = body.as_object_mut() else { return Ok(Assumptions::default()) };
-        let mut assumptions = Assumptions::default();
-        if let Some(list) = object.remove("acknowledge") {
-            let names = list.as_array().ok_or_else(|| {
-                ApiError::invalid("acknowledge must be an array of reason names", Some("acknowledge".into()))
-            })?;
-            for name in names {
-                let reason = name.as_str().and_then(Reason::from_name).ok_or_else(|| {
-                    let known: Vec<&str> = Reason::ALL.iter().map(|r| r.as_str()).collect();
-                    ApiError::invalid(
-                        format!("acknowledge: {name} is not a reason (one of {})", known.join(", ")),
-                        Some("acknowledge".into()),
-                    )
-                })?;
-                assumptions.acknowledge.push(reason);
+    /// Takes `acknowledge` and `model` out of a stored description (a queued item's), read as a
+    /// request's are (422 naming the field when they are not what they should be).
+    pub fn take_from(written: &mut WrittenSpec) -> Result<Assumptions, ApiError> {
+        let mut own = serde_json::Map::new();
+        for key in ["acknowledge", "model"] {
+            if let Some(value) = written.take(key) {
+                own.insert(key.into(), value);
             }
         }
-        if let Some(model) = object.remove("model") {
-            let lag = model.get("pressure_lag_s");
-            match lag.and_then(Value::as_f64) {
-                Some(lag) if lag.is_finite() && (0.0..=1.0).contains(&lag) => assumptions.pressure_lag_s = Some(lag),
-                None if lag.is_none() || lag == Some(&Value::Null) => {}
-                _ => {
-                    return Err(ApiError::invalid(
-                        "model.pressure_lag_s must be a number of seconds, 0 to 1",
-                        Some("model.pressure_lag_s".into()),
-                    ));
-                }
-            }
-        }
-        Ok(assumptions)
+        crate::http::read_object(Value::Object(own))
     }
 }
 
@@ -224,7 +229,7 @@ pub async fn on_rig_model(
     // Saved parameters were checked when saved; θ/ΔP beside them is no model parameter.
     let saved = archive.rig_parameters(rig).await?.and_then(|saved| serde_json::from_value(saved.parameters).ok());
     let identified = rig_file.copied().unwrap_or_default().overlaid(saved.unwrap_or_default());
-    Ok(ExperimentSpec { plant: PlantSpec::of_rig(identified, assumptions.pressure_lag_s), ..spec.clone() })
+    Ok(ExperimentSpec { plant: PlantSpec::of_rig(identified, assumptions.model.pressure_lag_s), ..spec.clone() })
 }
 
 #[cfg(test)]
@@ -234,7 +239,7 @@ mod tests {
     fn config(duration_s: f64) -> ExperimentConfig {
         let spec = json!({"muscle": "rub-125", "controller": {"kind": "pi"},
                           "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": duration_s});
-        crate::simulate::prepare(&spec).expect("a description").1
+        crate::simulate::prepare(&WrittenSpec::try_from(spec).expect("an object")).expect("a description").1
     }
 
     #[test]
@@ -280,7 +285,7 @@ mod tests {
         let asked: ExperimentSpec = serde_json::from_value(json!({"muscle": "rub-125", "controller": {"kind": "pi"},
             "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1, "plant": {"noise": true}}))
         .expect("a description");
-        let assumptions = Assumptions { pressure_lag_s: Some(0.01), ..Assumptions::default() };
+        let assumptions = Assumptions { model: AssumedModel { pressure_lag_s: Some(0.01) }, ..Assumptions::default() };
         let model = on_rig_model(&archive, "bench", Some(&file), &asked, &assumptions).await.expect("a model");
         assert_eq!(
             model.plant,

@@ -12,6 +12,7 @@ use std::time::Duration;
 use axum::Json;
 use axum::extract::State;
 use axum::http::StatusCode;
+use rt_core::spec::WrittenSpec;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use sqlx::{Row, SqlitePool};
@@ -23,7 +24,7 @@ use crate::auth::authority::Owner;
 use crate::auth::lease::LeaseKind;
 use crate::auth::{Principal, PrincipalId, Role, Via};
 use crate::error::{ApiError, ApiResult};
-use crate::http::{Body, Path};
+use crate::http::{Body, Path, RigParam};
 use crate::status::RunStatus;
 
 /// Most experiments one queue item may expand to (repeats included).
@@ -468,6 +469,14 @@ pub async fn worker(state: AppState, rig: String) {
     }
 }
 
+/// An item's stored description as the launch service takes it, with the acknowledgement and model
+/// it was queued with.
+fn stored_launch(experiment: Value, item: &Item) -> ApiResult<crate::launch::Launch> {
+    let mut written = WrittenSpec::try_from(experiment)?;
+    let assumptions = crate::preflight::Assumptions::take_from(&mut written)?;
+    Ok(crate::launch::Launch { written, assumptions, queue_item: Some(item.id), batch_id: item.batch_id })
+}
+
 async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value) -> sqlx::Result<()> {
     let queues = &state.queues;
     queues.set_item_status(item.id, "running").await?;
@@ -484,7 +493,10 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
         Err(why) => return refuse_lapsed(state, rig, &item, &why).await,
     };
     let owner = Principal { name: owner.name, role, via: Via::Token, id: owner.id, token_id: owner.token_id };
-    let launched = crate::launch::launch_realtime(state, rig, experiment, &owner, Some(item.id), item.batch_id).await;
+    let launched = match stored_launch(experiment, &item) {
+        Ok(launch) => crate::launch::launch_realtime(state, rig, launch, &owner).await,
+        Err(e) => Err(e),
+    };
     let run_id = match launched {
         Ok(run_id) => run_id,
         Err(e) => {
@@ -600,24 +612,22 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
     let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {rig} is not connected")))?;
     let mut checked = Vec::with_capacity(base.len());
     for (i, experiment) in base.into_iter().enumerate() {
-        let mut experiment = experiment;
-        let object = experiment.as_object_mut().ok_or_else(|| {
+        let mut experiment = WrittenSpec::try_from(experiment).map_err(|_| {
             ApiError::invalid(format!("experiment {i} must be a JSON object"), Some("experiment".into()))
         })?;
-        object.remove("mode");
-        object.remove("rig");
-        object.entry("muscle").or_insert(json!(description.muscle));
-        object.entry("rate_hz").or_insert(json!(description.rate_hz));
+        experiment.take("mode");
+        experiment.take("rig");
+        description.complete(&mut experiment);
         let mut spec_json = experiment.clone();
         crate::preflight::Assumptions::take_from(&mut spec_json).map_err(|e| e.in_experiment(i))?;
         // The item's schema leaves descriptions free-form: one that does not parse is a 422 naming it.
-        let spec: rt_core::spec::ExperimentSpec = serde_json::from_value(spec_json).map_err(|e| {
+        let spec = spec_json.parse().map_err(|e| {
             ApiError::invalid(format!("experiment {i}: not a description: {e}"), Some("experiment".into()))
         })?;
         let config = description.check_start(&spec).map_err(|e| ApiError::from(e).in_experiment(i))?;
         crate::simulate::check_budget(&config, crate::simulate::MAX_REALTIME_SAMPLES)
             .map_err(|e| e.in_experiment(i))?;
-        checked.push(experiment);
+        checked.push(experiment.to_value());
     }
     let mut all = Vec::with_capacity(total);
     for _ in 0..repeat {
@@ -636,9 +646,9 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
         crate::http::NoSuchRig
     )
 )]
-pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<QueueView>> {
-    crate::http::rig(&state, &rig)?;
-    Ok(Json(state.queues.view(&rig).await?))
+pub async fn get_queue(State(state): State<AppState>, RigParam(handle): RigParam) -> ApiResult<Json<QueueView>> {
+    let rig = handle.name.as_str();
+    Ok(Json(state.queues.view(rig).await?))
 }
 
 #[utoipa::path(
@@ -659,11 +669,11 @@ pub async fn get_queue(State(state): State<AppState>, Path(rig): Path<String>) -
 pub async fn add_item(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(rig): Path<String>,
+    RigParam(handle): RigParam,
     Body(item): Body<NewItem>,
 ) -> ApiResult<(StatusCode, Json<ItemCreated>)> {
-    crate::http::rig(&state, &rig)?;
-    let (created, _) = enqueue(&state, &rig, &item, &caller, None).await?;
+    let rig = handle.name.as_str();
+    let (created, _) = enqueue(&state, rig, &item, &caller, None).await?;
     Ok((StatusCode::CREATED, Json(created)))
 }
 
@@ -765,27 +775,28 @@ pub async fn enqueue(
 pub async fn move_item(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path((rig, item_id)): Path<(String, i64)>,
+    RigParam(handle): RigParam,
+    Path((_, item_id)): Path<(String, i64)>,
     Body(moved): Body<MoveItem>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::http::rig(&state, &rig)?;
+    let rig = handle.name.as_str();
     let item =
-        state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
-    may_act_on_queue(&state, &rig, &caller, Some(&item))?;
-    if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
+        state.queues.item(rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
+    may_act_on_queue(&state, rig, &caller, Some(&item))?;
+    if item.status != "queued" || state.queues.running_item(rig) == Some(item_id) {
         return Err(ApiError::Conflict {
             detail: format!("item {item_id} is {}: it cannot move", item.status),
             running_run: None,
         });
     }
     let mut order: Vec<i64> =
-        state.queues.pending(&rig).await?.iter().map(|i| i.id).filter(|id| *id != item_id).collect();
+        state.queues.pending(rig).await?.iter().map(|i| i.id).filter(|id| *id != item_id).collect();
     if moved.position < 1 {
         return Err(ApiError::invalid("position must be 1 or more (1 is next)", Some("position".into())));
     }
     let at = (moved.position as usize).clamp(1, order.len() + 1) - 1;
     // The running item stays first.
-    let at = match state.queues.running_item(&rig) {
+    let at = match state.queues.running_item(rig) {
         Some(running) if order.first() == Some(&running) => at.max(1),
         _ => at,
     };
@@ -799,7 +810,7 @@ pub async fn move_item(
             .await?;
     }
     tx.commit().await?;
-    Ok(Json(state.queues.view(&rig).await?))
+    Ok(Json(state.queues.view(rig).await?))
 }
 
 #[utoipa::path(
@@ -817,19 +828,20 @@ pub async fn move_item(
 pub async fn remove_item(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path((rig, item_id)): Path<(String, i64)>,
+    RigParam(handle): RigParam,
+    Path((_, item_id)): Path<(String, i64)>,
 ) -> ApiResult<Json<QueueView>> {
-    crate::http::rig(&state, &rig)?;
+    let rig = handle.name.as_str();
     let item =
-        state.queues.item(&rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
-    may_act_on_queue(&state, &rig, &caller, Some(&item))?;
-    if item.status != "queued" || state.queues.running_item(&rig) == Some(item_id) {
+        state.queues.item(rig, item_id).await?.ok_or_else(|| ApiError::NotFound(format!("no item {item_id}")))?;
+    may_act_on_queue(&state, rig, &caller, Some(&item))?;
+    if item.status != "queued" || state.queues.running_item(rig) == Some(item_id) {
         let detail =
             format!("item {item_id} is {}: only a queued item is removed (abort stops a running one)", item.status);
         return Err(ApiError::Conflict { detail, running_run: None });
     }
     state.queues.finish(item_id, "removed", None).await?;
-    Ok(Json(state.queues.view(&rig).await?))
+    Ok(Json(state.queues.view(rig).await?))
 }
 
 #[utoipa::path(
@@ -845,12 +857,12 @@ pub async fn remove_item(
 pub async fn pause_queue(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(rig): Path<String>,
+    RigParam(handle): RigParam,
 ) -> ApiResult<Json<QueueView>> {
-    crate::http::rig(&state, &rig)?;
-    may_act_on_queue(&state, &rig, &caller, None)?;
-    state.queues.pause(&state, &rig, &format!("paused by {}", caller.name)).await?;
-    Ok(Json(state.queues.view(&rig).await?))
+    let rig = handle.name.as_str();
+    may_act_on_queue(&state, rig, &caller, None)?;
+    state.queues.pause(&state, rig, &format!("paused by {}", caller.name)).await?;
+    Ok(Json(state.queues.view(rig).await?))
 }
 
 #[utoipa::path(
@@ -866,18 +878,18 @@ pub async fn pause_queue(
 pub async fn resume_queue(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(rig): Path<String>,
+    RigParam(handle): RigParam,
 ) -> ApiResult<Json<QueueView>> {
-    crate::http::rig(&state, &rig)?;
+    let rig = handle.name.as_str();
     // Resuming runs the next item as its owner: only they (holding the lease) or an admin may. An
     // admin resuming somebody else's items hands the rig to the queue (their lease, if they hold
     // it, is given back, so that the owner's launch takes it).
-    let pending = state.queues.pending(&rig).await?;
+    let pending = state.queues.pending(rig).await?;
     if caller.role >= Role::Admin
         && let Some(next) = pending.first()
         && !next.is_owned_by(&caller)
     {
-        state.leases.release_own(&rig, &caller);
+        state.leases.release_own(rig, &caller);
     }
     if caller.role < Role::Admin
         && let Some(next) = pending.first()
@@ -891,11 +903,11 @@ pub async fn resume_queue(
                 running_run: None,
             });
         }
-        state.leases.claim(&rig, &caller, LeaseKind::Request)?;
+        state.leases.claim(rig, &caller, LeaseKind::Request)?;
     }
-    state.queues.set_state(&rig, QueueState::Running, None).await?;
-    state.queues.wake(&rig).notify_one();
-    Ok(Json(state.queues.view(&rig).await?))
+    state.queues.set_state(rig, QueueState::Running, None).await?;
+    state.queues.wake(rig).notify_one();
+    Ok(Json(state.queues.view(rig).await?))
 }
 
 #[utoipa::path(
@@ -912,18 +924,15 @@ pub async fn resume_queue(
 pub async fn abort_queue(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(rig): Path<String>,
+    RigParam(handle): RigParam,
 ) -> ApiResult<Json<QueueView>> {
-    crate::http::rig(&state, &rig)?;
-    may_act_on_queue(&state, &rig, &caller, None)?;
-    state.queues.pause(&state, &rig, &format!("aborted by {}", caller.name)).await?;
-    if state.queues.running_item(&rig).is_some()
-        && let Some(handle) = state.rigs.get(&rig)
-        && handle.running_run().await.is_some()
-    {
+    let rig = handle.name.as_str();
+    may_act_on_queue(&state, rig, &caller, None)?;
+    state.queues.pause(&state, rig, &format!("aborted by {}", caller.name)).await?;
+    if state.queues.running_item(rig).is_some() && handle.running_run().await.is_some() {
         handle.request(rt_core::protocol::ClientMessage::Stop).await?;
     }
-    Ok(Json(state.queues.view(&rig).await?))
+    Ok(Json(state.queues.view(rig).await?))
 }
 
 #[cfg(test)]

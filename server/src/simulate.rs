@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use rt_core::runner::{self, RunSummary};
-use rt_core::spec::{ExperimentConfig, ExperimentSpec};
+use rt_core::spec::{ExperimentConfig, ExperimentSpec, WrittenSpec};
 use serde_json::{Value, json};
 use tokio::sync::Semaphore;
 
@@ -16,8 +16,8 @@ use crate::error::ApiError;
 use crate::status::{RunEnd, RunStatus};
 
 /// Validates a description for simulation: the config, ready to run.
-pub fn prepare(spec_json: &Value) -> Result<(ExperimentSpec, ExperimentConfig), ApiError> {
-    let spec: ExperimentSpec = serde_json::from_value(spec_json.clone()).map_err(rt_core::SpecError::from)?;
+pub fn prepare(written: &WrittenSpec) -> Result<(ExperimentSpec, ExperimentConfig), ApiError> {
+    let spec = written.parse()?;
     let config = spec.resolve()?;
     Ok((spec, config))
 }
@@ -354,7 +354,9 @@ pub async fn start_batch(
     let grid = request.get("experiments").is_none();
     let mut prepared = Vec::with_capacity(specs.len());
     for (i, spec_json) in specs.iter().enumerate() {
-        let (spec, config) = prepare(spec_json)
+        let (spec, config) = WrittenSpec::try_from(spec_json.clone())
+            .map_err(ApiError::from)
+            .and_then(|written| prepare(&written))
             .map_err(|e| match e {
                 // A grid's path that names no field of a description is the grid's fault: its base with
                 // that path set does not parse (the base alone is a description the schema states).

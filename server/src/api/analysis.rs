@@ -5,14 +5,15 @@ use axum::extract::State;
 
 use crate::AppState;
 use crate::error::ApiResult;
-use crate::http::Body;
+use crate::http::Typed;
+use crate::openapi::AnalysisRequest;
 use crate::{preflight, simulate};
 
 #[utoipa::path(
     post,
     path = "/analysis",
     tag = "analysis",
-    request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig and mode are ignored", content_type = "application/json"),
+    request_body(content = crate::openapi::AnalysisRequest, description = "An experiment description; rig, mode, acknowledge and model are ignored", content_type = "application/json"),
     responses(
         (status = 200, description = "The pre-flight check: poles and margins of the linearized loop, a dry run of the experiment on the nonlinear simulator (class, metrics, trace), and the one verdict (ok, caution, unsafe) with its reasons; thresholds: a gain margin below 2 dB or a phase margin below 5 degrees, or more than 25 % of ticks saturated, or a step not settled, is caution; an unstable linear loop, a sustained oscillation, divergence or an envelope trip is unsafe", body = crate::preflight::Preflight),
         (status = 422, description = "Invalid experiment description, or a dry run of more than 1,000,000 ticks (field duration_s)", body = crate::http::Problem, content_type = "application/problem+json"),
@@ -21,14 +22,11 @@ use crate::{preflight, simulate};
         crate::http::JsonBodyErrors
     )
 )]
-pub async fn post_analysis(State(state): State<AppState>, Body(body): Body) -> ApiResult<Json<preflight::Preflight>> {
-    let mut body = body;
-    if let Some(o) = body.as_object_mut() {
-        o.remove("rig");
-        o.remove("mode");
-        o.remove("acknowledge");
-    }
-    let (_, config) = simulate::prepare(&body)?;
+pub async fn post_analysis(
+    State(state): State<AppState>,
+    Typed(AnalysisRequest(request)): Typed<AnalysisRequest>,
+) -> ApiResult<Json<preflight::Preflight>> {
+    let (_, config) = simulate::prepare(&request.description)?;
     preflight::check_analysis_budget(&config)?;
     Ok(Json(state.dry_runs.check(config, preflight::ANALYSIS_PATIENCE).await?))
 }

@@ -10,8 +10,8 @@ use crate::AppState;
 use crate::archive::RunFilter;
 use crate::auth::Caller;
 use crate::error::{ApiError, ApiResult};
-use crate::http::{Body, Path, Query, list_limit, rig};
-use crate::openapi::{BatchCreated, BatchList, BatchRun, BatchStatus};
+use crate::http::{Path, Query, Typed, list_limit, rig};
+use crate::openapi::{BatchCreated, BatchList, BatchRequest, BatchRun, BatchStatus, Mode};
 use crate::simulate;
 
 #[utoipa::path(
@@ -33,15 +33,13 @@ use crate::simulate;
 pub async fn post_batch(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Body(body): Body,
+    Typed(request): Typed<BatchRequest>,
 ) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
-    if body.get("mode").and_then(Value::as_str) == Some("realtime") {
-        return realtime_batch(&state, &caller, body).await;
+    if request.mode == Mode::Realtime {
+        return realtime_batch(&state, &caller, request).await;
     }
-    if body.get("mode").is_some_and(|m| m != "simulate") {
-        return Err(ApiError::invalid("mode must be \"simulate\" or \"realtime\"", Some("mode".into())));
-    }
-    let batch_id = simulate::start_batch(&state.archive, &body, &state.simulations, &caller.name).await?;
+    let asked = request.asked();
+    let batch_id = simulate::start_batch(&state.archive, &asked, &state.simulations, &caller.name).await?;
     Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id, queue_item: None })))
 }
 
@@ -50,36 +48,21 @@ pub async fn post_batch(
 async fn realtime_batch(
     state: &AppState,
     caller: &crate::auth::Principal,
-    body: Value,
+    request: BatchRequest,
 ) -> ApiResult<(StatusCode, Json<BatchCreated>)> {
-    let name = body
-        .get("rig")
-        .and_then(Value::as_str)
-        .ok_or_else(|| ApiError::invalid("a realtime batch needs \"rig\"", Some("rig".into())))?
-        .to_string();
+    let name =
+        request.rig.clone().ok_or_else(|| ApiError::invalid("a realtime batch needs \"rig\"", Some("rig".into())))?;
     rig(state, &name)?;
-    let mut sweep = body.clone();
-    let object = sweep.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
-    let take = |object: &mut serde_json::Map<String, Value>, key: &str| object.remove(key);
-    for key in ["mode", "rig"] {
-        take(object, key);
-    }
+    let asked = request.asked();
+    let sweep = Value::Object(request.sweep);
     let item = crate::queue::NewItem {
         experiment: None,
-        repeat: take(object, "repeat")
-            .map(|r| {
-                r.as_u64()
-                    .and_then(|r| u32::try_from(r).ok())
-                    .ok_or_else(|| ApiError::invalid("repeat must be 1..=100", Some("repeat".into())))
-            })
-            .transpose()?,
-        rest_s: take(object, "rest_s")
-            .map(|r| r.as_f64().ok_or_else(|| ApiError::invalid("rest_s must be a number", Some("rest_s".into()))))
-            .transpose()?,
-        tag: take(object, "tag").and_then(|t| t.as_str().map(str::to_string)),
+        repeat: request.repeat,
+        rest_s: request.rest_s,
+        tag: request.tag,
         sweep: Some(sweep),
     };
-    let (created, batch_id) = crate::queue::enqueue(state, &name, &item, caller, Some(&body)).await?;
+    let (created, batch_id) = crate::queue::enqueue(state, &name, &item, caller, Some(&asked)).await?;
     let batch_id =
         batch_id.ok_or_else(|| ApiError::Internal(anyhow::anyhow!("a realtime batch without a batch id")))?;
     Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id, queue_item: Some(created.item_id) })))

@@ -3,13 +3,12 @@
 use axum::Json;
 use axum::extract::State;
 use axum::http::StatusCode;
-use serde_json::{Value, json};
 
 use crate::AppState;
 use crate::auth::Caller;
 use crate::error::{ApiError, ApiResult};
-use crate::http::Body;
-use crate::openapi::RunCreated;
+use crate::http::Typed;
+use crate::openapi::{ExperimentRequest, Mode, RunCreated};
 use crate::simulate;
 
 /// `POST /experiments`: the description of `rt-core simulate` plus `rig` and `mode`.
@@ -33,28 +32,35 @@ use crate::simulate;
 pub async fn post_experiment(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Body(mut body): Body,
+    Typed(mut request): Typed<ExperimentRequest>,
 ) -> ApiResult<(StatusCode, Json<RunCreated>)> {
-    let object = body.as_object_mut().ok_or_else(|| ApiError::bad_request("the body must be a JSON object"))?;
-    let mode = object.remove("mode").unwrap_or(json!("simulate"));
-    let rig_name = object.remove("rig");
-    let run_id = match mode.as_str() {
-        Some("simulate") => {
-            let (spec, config) = simulate::prepare(&body)?;
+    let run_id = match request.mode {
+        Mode::Simulate => {
+            // A simulation is judged by its own plant: there is nothing to acknowledge or assume.
+            for (given, field) in [(!request.acknowledge.is_empty(), "acknowledge"), (request.model.is_some(), "model")]
+            {
+                if given {
+                    let detail = format!("{field} is for realtime launches (mode \"realtime\"); a simulation has none");
+                    return Err(ApiError::invalid(detail, Some(field.into())));
+                }
+            }
+            let written = &request.description;
+            let (spec, config) = simulate::prepare(written)?;
             let ticket = state.simulations.admit(&state.archive, &[&config], None)?.pop().expect("one ticket a run");
-            let run_id = simulate::create(&state.archive, &body, &spec, &config, None, &caller.name).await?;
+            let run_id =
+                simulate::create(&state.archive, &written.to_value(), &spec, &config, None, &caller.name).await?;
             let queue = state.simulations.clone();
             tokio::spawn(simulate::run_on_worker(state.archive.clone(), queue, ticket, run_id, config));
             run_id
         }
-        Some("realtime") => {
-            let name = rig_name
-                .as_ref()
-                .and_then(Value::as_str)
+        Mode::Realtime => {
+            let name = request
+                .rig
+                .clone()
                 .ok_or_else(|| ApiError::invalid("a realtime experiment needs \"rig\"", Some("rig".into())))?;
             // The queue holds the rig while it runs, its rests between runs included.
-            let queue_running = state.queues.state(name).await?.0 == crate::queue::QueueState::Running;
-            if let Some(item) = state.queues.running_item(name).or(queue_running.then_some(0)) {
+            let queue_running = state.queues.state(&name).await?.0 == crate::queue::QueueState::Running;
+            if let Some(item) = state.queues.running_item(&name).or(queue_running.then_some(0)) {
                 return Err(ApiError::Conflict {
                     detail: if item > 0 {
                         format!("rig {name} is running its queue (item {item}): add this to the queue, or pause it")
@@ -66,9 +72,10 @@ pub async fn post_experiment(
                     running_run: None,
                 });
             }
-            crate::launch::launch_realtime(&state, name, body, &caller, None, None).await?
+            let assumptions = request.assumptions();
+            let launch = crate::launch::Launch::requested(request.description, assumptions);
+            crate::launch::launch_realtime(&state, &name, launch, &caller).await?
         }
-        _ => return Err(ApiError::invalid("mode must be \"realtime\" or \"simulate\"", Some("mode".into()))),
     };
     Ok((StatusCode::CREATED, Json(RunCreated { run_id })))
 }

@@ -4,7 +4,6 @@
 use axum::Json;
 use axum::extract::State;
 use rt_core::protocol::ClientMessage;
-use rt_core::spec::ControllerSpec;
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -14,8 +13,8 @@ use crate::archive::RigParameters;
 use crate::auth::Caller;
 use crate::auth::lease::LeaseKind;
 use crate::error::{ApiError, ApiResult};
-use crate::http::{Body, Path, RigParam, Typed, rig};
-use crate::openapi::{CommandSent, GainsChanged, Presets, RigCommand, RigList, SavedRigParameters};
+use crate::http::{Path, RigParam, Typed, rig};
+use crate::openapi::{CommandSent, GainsChanged, GainsRequest, Presets, RigCommand, RigList, SavedRigParameters};
 use crate::preflight;
 use crate::rigs::RigHandle;
 
@@ -45,8 +44,7 @@ pub async fn list_rigs(State(state): State<AppState>) -> Json<RigList> {
         crate::http::NoSuchRig
     )
 )]
-pub async fn get_rig(State(state): State<AppState>, Path(name): Path<String>) -> ApiResult<Json<crate::openapi::Rig>> {
-    let rig = rig(&state, &name)?;
+pub async fn get_rig(State(state): State<AppState>, RigParam(rig): RigParam) -> ApiResult<Json<crate::openapi::Rig>> {
     Ok(Json(describe(&state, &rig).await))
 }
 
@@ -74,15 +72,13 @@ async fn describe(state: &AppState, rig: &RigHandle) -> crate::openapi::Rig {
 pub async fn put_gains(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(name): Path<String>,
-    Body(body): Body,
+    RigParam(rig): RigParam,
+    mut request: GainsRequest,
 ) -> ApiResult<Json<GainsChanged>> {
-    let rig = rig(&state, &name)?;
+    let name = rig.name.clone();
     state.leases.claim(&name, &caller, LeaseKind::Request)?;
-    let mut body = body;
-    let assumptions = preflight::Assumptions::take_from(&mut body)?;
-    let controller: ControllerSpec = serde_json::from_value(body.get("controller").cloned().unwrap_or(body))
-        .map_err(|e| ApiError::invalid(format!("invalid controller: {e}"), Some("controller".into())))?;
+    let assumptions = request.assumptions();
+    let controller = request.controller;
     let muscle = rig.description().await.map(|d| d.muscle);
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
@@ -224,13 +220,13 @@ fn rig_parameters_from(request: crate::openapi::RigParametersRequest) -> ApiResu
 )]
 pub async fn get_rig_parameters(
     State(state): State<AppState>,
-    Path(name): Path<String>,
+    RigParam(handle): RigParam,
 ) -> ApiResult<Json<SavedRigParameters>> {
-    let handle = rig(&state, &name)?;
+    let name = handle.name.as_str();
     // What the rig file gives, for what nothing was saved for (the pre-flight model's fallback).
     let identified = handle.description().await.map(|d| d.identified).unwrap_or_default();
     let rig_file = (identified != Default::default()).then(|| serde_json::to_value(identified).unwrap_or_default());
-    Ok(Json(match state.archive.rig_parameters(&name).await? {
+    Ok(Json(match state.archive.rig_parameters(name).await? {
         Some(saved) => SavedRigParameters {
             rig: saved.rig,
             parameters: Some(saved.parameters),
@@ -238,7 +234,13 @@ pub async fn get_rig_parameters(
             saved_at: Some(saved.saved_at),
             rig_file,
         },
-        None => SavedRigParameters { rig: name, parameters: None, source_runs: Vec::new(), saved_at: None, rig_file },
+        None => SavedRigParameters {
+            rig: name.to_string(),
+            parameters: None,
+            source_runs: Vec::new(),
+            saved_at: None,
+            rig_file,
+        },
     }))
 }
 

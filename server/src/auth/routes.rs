@@ -15,7 +15,7 @@ use super::lease::{LeaseKind, LeaseView};
 use super::{Caller, Role, SESSION_BY_LINK, SESSION_USER_ID, TokenInfo, User, UserChange, Via};
 use crate::AppState;
 use crate::error::{ApiError, ApiResult};
-use crate::http::{Body, Path, Query};
+use crate::http::{Body, Path, Query, RigParam};
 
 fn session_of(parts: &Parts) -> Result<Session, ApiError> {
     parts.extensions.get::<Session>().cloned().ok_or_else(|| ApiError::Internal(anyhow::anyhow!("no session layer")))
@@ -437,10 +437,9 @@ pub struct LeaseRequest {
         crate::http::NoSuchRig
     )
 )]
-pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -> ApiResult<Json<LeaseState>> {
-    crate::http::rig(&state, &rig)?;
+pub async fn get_lease(State(state): State<AppState>, RigParam(handle): RigParam) -> ApiResult<Json<LeaseState>> {
     let timeout_s = state.leases.timeout().as_secs_f64();
-    Ok(Json(LeaseState { lease: state.leases.current(&rig), rig, timeout_s }))
+    Ok(Json(LeaseState { lease: state.leases.current(&handle.name), rig: handle.name.clone(), timeout_s }))
 }
 
 #[utoipa::path(
@@ -460,10 +459,10 @@ pub async fn get_lease(State(state): State<AppState>, Path(rig): Path<String>) -
 pub async fn take_lease(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(rig): Path<String>,
+    RigParam(handle): RigParam,
     body: axum::body::Bytes,
 ) -> ApiResult<Response> {
-    crate::http::rig(&state, &rig)?;
+    let rig = handle.name.as_str();
     // The console's heartbeat sends no body; a body is a `LeaseRequest`.
     let request: LeaseRequest = if body.iter().all(u8::is_ascii_whitespace) {
         LeaseRequest::default()
@@ -471,17 +470,17 @@ pub async fn take_lease(
         serde_json::from_slice(&body).map_err(|e| ApiError::bad_request(format!("invalid lease request: {e}")))?
     };
     if !request.take_over {
-        return Ok(Json(state.leases.claim(&rig, &caller, LeaseKind::Console)?).into_response());
+        return Ok(Json(state.leases.claim(rig, &caller, LeaseKind::Console)?).into_response());
     }
     if caller.role < Role::Admin {
         return Err(ApiError::Forbidden(format!("{} is not an admin; only an admin takes a lease over", caller.name)));
     }
-    let taken = state.leases.take_over(&rig, &caller);
+    let taken = state.leases.take_over(rig, &caller);
     let message = taken.from.as_ref().map(|from| format!("took rig {rig} over from {from}"));
     let note = AuditNote { action: Some("lease_takeover"), message, ..AuditNote::default() };
     if let Some(from) = &taken.from {
         let event = serde_json::json!({"by": caller.name, "from": from});
-        state.archive.add_event(None, Some(&rig), "lease_takeover", &event).await?;
+        state.archive.add_event(None, Some(rig), "lease_takeover", &event).await?;
     }
     Ok(with_note(Json(taken.lease), note))
 }
@@ -500,9 +499,9 @@ pub async fn take_lease(
 pub async fn release_lease(
     State(state): State<AppState>,
     Caller(caller): Caller,
-    Path(rig): Path<String>,
+    RigParam(handle): RigParam,
 ) -> ApiResult<Json<serde_json::Value>> {
-    crate::http::rig(&state, &rig)?;
-    let released = state.leases.release(&rig, &caller)?;
+    let rig = handle.name.as_str();
+    let released = state.leases.release(rig, &caller)?;
     Ok(Json(serde_json::json!({ "rig": rig, "released": released })))
 }
