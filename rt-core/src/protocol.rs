@@ -810,7 +810,8 @@ mod tests {
         assert_eq!((spec.muscle, spec.rate_hz), (MuscleId::Rub125, Some(2000.0)));
         rig().check_start(&spec).expect("a description for this rig");
 
-        let mut other = written(serde_json::json!({"muscle": "am-04", "reference": {"kind": "step", "amplitude_deg": 5}}));
+        let mut other =
+            written(serde_json::json!({"muscle": "am-04", "reference": {"kind": "step", "amplitude_deg": 5}}));
         rig().complete(&mut other);
         let spec = other.parse().unwrap();
         assert_eq!(spec.muscle, MuscleId::Am04, "the description's own muscle is kept");

@@ -633,11 +633,21 @@ impl utoipa::PartialSchema for BatchRequest {
                 .property("rig", or_null(ObjectBuilder::new().schema_type(Type::String)))
                 .property(
                     "repeat",
-                    or_null(ObjectBuilder::new().schema_type(Type::Integer).minimum(Some(1)).maximum(Some(100))),
+                    or_null(
+                        ObjectBuilder::new()
+                            .schema_type(Type::Integer)
+                            .minimum(Some(1))
+                            .maximum(Some(crate::queue::MAX_REPEAT)),
+                    ),
                 )
                 .property(
                     "rest_s",
-                    or_null(ObjectBuilder::new().schema_type(Type::Number).minimum(Some(0)).maximum(Some(600))),
+                    or_null(
+                        ObjectBuilder::new()
+                            .schema_type(Type::Number)
+                            .minimum(Some(0))
+                            .maximum(Some(crate::queue::MAX_REST_S)),
+                    ),
                 )
                 .property("tag", or_null(ObjectBuilder::new().schema_type(Type::String)))
         };
@@ -838,6 +848,26 @@ mod tests {
             }
         }
         assert!(seen >= 3, "runs, batches and the audit log are lists: {seen}");
+    }
+
+    /// A queue item's and a realtime batch's `repeat` and `rest_s` state the queue's own bounds.
+    #[test]
+    fn the_queues_bounds_are_stated_as_the_queue_enforces_them() {
+        let document = serde_json::to_value(super::document()).expect("the document serializes");
+        let schemas = &document["components"]["schemas"];
+        let item = &schemas["NewItem"]["properties"];
+        let maximum = |schema: &Value| {
+            // An optional field is the bound's schema, or that or null.
+            let bounded = schema["oneOf"].as_array().and_then(|one_of| one_of.first()).unwrap_or(schema);
+            bounded["maximum"].as_f64()
+        };
+        let expected = (Some(f64::from(crate::queue::MAX_REPEAT)), Some(crate::queue::MAX_REST_S));
+        assert_eq!((maximum(&item["repeat"]), maximum(&item["rest_s"])), expected, "{item}");
+        let forms = schemas["BatchRequest"]["oneOf"].as_array().expect("a list or a grid");
+        for form in forms {
+            let properties = &form["properties"];
+            assert_eq!((maximum(&properties["repeat"]), maximum(&properties["rest_s"])), expected, "{form}");
+        }
     }
 
     /// What `GET /rigs/{rig}` answers is what the document says it answers, field for field: the

@@ -27,6 +27,11 @@ use crate::error::{ApiError, ApiResult};
 use crate::http::{Body, Path, RigParam};
 use crate::status::RunStatus;
 
+/// Most times an item may run its experiments (`repeat`).
+pub const MAX_REPEAT: u32 = 100;
+/// Longest rest after each of an item's runs, seconds (`rest_s`).
+pub const MAX_REST_S: f64 = 600.0;
+
 /// Most experiments one queue item may expand to (repeats included).
 pub const MAX_ITEM_EXPERIMENTS: usize = 10_000;
 /// How often the worker looks at a running run (the idle time between runs is about this).
@@ -91,11 +96,11 @@ pub struct NewItem {
     pub experiment: Option<Value>,
     #[schema(value_type = Option<Object>)]
     pub sweep: Option<Value>,
-    /// Run it this many times (1..=100, default 1).
+    /// Run it this many times (1..=[`MAX_REPEAT`], default 1).
     #[schema(minimum = 1, maximum = 100, value_type = Option<u32>)]
     #[serde(default, deserialize_with = "crate::http::whole_number")]
     pub repeat: Option<u32>,
-    /// Seconds the rig rests (safe state) after each of its runs (0..=600, default 0).
+    /// Seconds the rig rests (safe state) after each of its runs (0..=[`MAX_REST_S`], default 0).
     #[schema(minimum = 0, maximum = 600)]
     pub rest_s: Option<f64>,
     pub tag: Option<String>,
@@ -594,8 +599,8 @@ async fn expand_item(state: &AppState, rig: &str, item: &NewItem) -> ApiResult<V
         _ => return Err(ApiError::invalid("give exactly one of experiment and sweep", Some("experiment".into()))),
     };
     let repeat = item.repeat.unwrap_or(1);
-    if !(1..=100).contains(&repeat) {
-        return Err(ApiError::invalid("repeat must be 1..=100", Some("repeat".into())));
+    if !(1..=MAX_REPEAT).contains(&repeat) {
+        return Err(ApiError::invalid(format!("repeat must be 1..={MAX_REPEAT}"), Some("repeat".into())));
     }
     let total = base.len() * repeat as usize;
     if total > MAX_ITEM_EXPERIMENTS {
@@ -693,8 +698,8 @@ pub async fn enqueue(
     batch: Option<&Value>,
 ) -> ApiResult<(ItemCreated, Option<i64>)> {
     let rest_s = item.rest_s.unwrap_or(0.0);
-    if !(rest_s.is_finite() && (0.0..=600.0).contains(&rest_s)) {
-        return Err(ApiError::invalid("rest_s must be 0..=600", Some("rest_s".into())));
+    if !(rest_s.is_finite() && (0.0..=MAX_REST_S).contains(&rest_s)) {
+        return Err(ApiError::invalid(format!("rest_s must be 0..={MAX_REST_S}"), Some("rest_s".into())));
     }
     // What waits already: items, and the experiments they have still to launch.
     let row = sqlx::query(

@@ -587,12 +587,15 @@ pub fn session_store(pool: &SqlitePool) -> tower_sessions_sqlx_store::SqliteStor
     tower_sessions_sqlx_store::SqliteStore::new(pool.clone())
 }
 
+/// How often [`watch_authority`] reads the epoch: a revocation reaches open sockets within it.
+pub const AUTHORITY_POLL: std::time::Duration = std::time::Duration::from_millis(250);
+
 /// Watches the authority epoch for as long as the server runs and bumps `changed` when it moves,
 /// whoever moved it (this server, the command line, another server on the folder): open sockets
-/// then check their sign-in again. Four reads a second: a revocation reaches them within 250 ms.
+/// then check their sign-in again, within [`AUTHORITY_POLL`].
 pub async fn watch_authority(pool: SqlitePool, changed: std::sync::Arc<tokio::sync::watch::Sender<u64>>) {
     let mut seen: Option<i64> = None;
-    let mut tick = tokio::time::interval(std::time::Duration::from_millis(250));
+    let mut tick = tokio::time::interval(AUTHORITY_POLL);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         tick.tick().await;
