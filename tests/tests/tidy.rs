@@ -70,6 +70,17 @@ fn rt_core_depends_on_no_async_http_sql_or_mcap_crate() {
     }
 }
 
+/// The Foxglove protocol crate says what goes on the wire and nothing else: serde, and no crate
+/// that does I/O or knows the server.
+#[test]
+fn the_foxglove_protocol_crate_depends_on_serde_alone() {
+    let manifest = std::fs::read_to_string(workspace_root().join("foxglove-ws/Cargo.toml")).unwrap();
+    let deps = manifest.split("[dependencies]").nth(1).unwrap().split("\n[").next().unwrap();
+    let names: Vec<&str> =
+        deps.lines().filter_map(|l| l.split(['.', ' ', '=']).next()).filter(|n| !n.is_empty()).collect();
+    assert_eq!(names, ["serde", "serde_json", "thiserror"], "foxglove-ws's dependencies");
+}
+
 /// The console's scripts follow the same rule (a leading `//` comment saying what the file is for),
 /// every script a template loads exists, and no third-party code sits in `web/static/js` (npm
 /// brings it: see `web/package.json`).

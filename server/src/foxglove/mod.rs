@@ -16,7 +16,7 @@
 //!
 //! The protocol is implemented here on axum's WebSocket: the Foxglove SDK crate (0.30) serves only
 //! `foxglove.sdk.v1`/`v1.1` and has no hook to authenticate a connection, and Lichtblick and
-//! `@foxglove/ws-protocol` speak `foxglove.websocket.v1`. See [`protocol`].
+//! `@foxglove/ws-protocol` speak `foxglove.websocket.v1`. See the `foxglove-ws` crate.
 
 use std::net::SocketAddr;
 use std::sync::Arc;
@@ -37,8 +37,9 @@ use crate::auth::{Principal, Role};
 use crate::error::ApiError;
 
 mod playback;
-pub mod protocol;
 mod session;
+
+use foxglove_ws as protocol;
 
 /// The live status channel's topic (the others are the MCAP export's).
 pub const STATUS_TOPIC: &str = "/muscle_lab/status";

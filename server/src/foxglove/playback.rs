@@ -12,13 +12,13 @@ use axum::extract::ws::{Message, WebSocket};
 use futures_util::StreamExt;
 use serde_json::{Value, json};
 
-use super::protocol::{self, ClientBinary, ClientOp, PlaybackStatus};
 use super::session::{EVENTS, LOG, SAMPLES, channels, feed_samples, on_subscription, send_on};
 use crate::AppState;
 use crate::archive::RunRecord;
 use crate::mcap_export;
 use crate::replay::{Cursor, Options};
 use crate::sockets;
+use foxglove_ws::{self as protocol, ClientBinary, ClientOp, PlaybackStatus};
 
 const FPS: f64 = 30.0;
 

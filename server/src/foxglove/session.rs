@@ -14,13 +14,13 @@ use serde_json::{Value, json};
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::mpsc;
 
-use super::protocol::{self, ClientBinary, ClientOp, Parameter};
 use super::{Api, gain_parameters};
 use crate::AppState;
 use crate::auth::Principal;
 use crate::mcap_export;
 use crate::rigs::{LiveItem, RigHandle};
 use crate::sockets::{self, Sink};
+use foxglove_ws::{self as protocol, ClientBinary, ClientOp, Parameter};
 use rt_core::experiment::Sample;
 
 /// Channel ids (the same on every connection).

@@ -1,5 +1,6 @@
-//! The Foxglove WebSocket protocol's messages, as far as this server speaks it: JSON text messages
-//! tagged by `op`, and the little-endian binary ones (opcode byte first). Pure: no sockets here.
+//! The Foxglove WebSocket protocol's messages, as far as Muscle Lab's server speaks it: JSON text
+//! messages tagged by `op`, and the little-endian binary ones (opcode byte first). Pure: no sockets
+//! here, and nothing of the server's (its `foxglove` module holds a session's state).
 //!
 //! `foxglove.websocket.v1` (Lichtblick, PlotJuggler's bridge, npm `@foxglove/ws-protocol`) and
 //! `foxglove.sdk.v1` (the current Foxglove app and SDKs) share these messages; the SDK's adds
