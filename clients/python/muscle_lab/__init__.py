@@ -12,6 +12,7 @@ token (``muscle-lab token create``). Quantities keep the API's units: degrees, p
 
 from __future__ import annotations
 
+import builtins
 import json
 import os
 import time
@@ -19,9 +20,12 @@ from typing import Any, AsyncIterator, Iterable
 
 import httpx
 
-__all__ = ["Client", "MuscleLabError"]
+__all__ = ["Client", "MuscleLabError", "ConnectionError", "DEFAULT_URL"]
 
 Json = dict[str, Any]
+
+DEFAULT_URL = "http://127.0.0.1:8080"
+"""The server a :class:`Client` tries when given no ``url`` and ``MUSCLE_LAB_URL`` is unset."""
 
 
 class MuscleLabError(Exception):
@@ -34,11 +38,38 @@ class MuscleLabError(Exception):
         super().__init__(f"HTTP {status}: {problem.get('detail') or problem.get('title') or problem}")
 
 
+class ConnectionError(builtins.ConnectionError, httpx.ConnectError):
+    """The server could not be reached at all (nothing listening, unknown host, no route, or the
+    connection timed out). The message names the URL tried and where it came from; ``url`` holds it.
+
+    It is the builtin :class:`ConnectionError` (an :class:`OSError`) and, as before, an
+    ``httpx.ConnectError`` (``httpx.ConnectTimeout`` for a timeout), so either ``except`` catches it.
+    """
+
+    def __init__(self, message: str, url: str, request: httpx.Request | None = None):
+        builtins.ConnectionError.__init__(self, message)
+        self.url = url
+        self._request = request
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class _ConnectTimeout(ConnectionError, httpx.ConnectTimeout):
+    """A :class:`ConnectionError` for a connection that timed out (still an ``httpx.ConnectTimeout``)."""
+
+
 class Client:
     """One server. ``url`` and ``token`` default to ``MUSCLE_LAB_URL`` and ``MUSCLE_LAB_TOKEN``."""
 
     def __init__(self, url: str | None = None, token: str | None = None, timeout_s: float = 60.0):
-        self.url = (url or os.environ.get("MUSCLE_LAB_URL") or "http://127.0.0.1:8080").rstrip("/")
+        if url:
+            self.url_source = "the url argument"
+        elif os.environ.get("MUSCLE_LAB_URL"):
+            self.url_source = "MUSCLE_LAB_URL"
+        else:
+            self.url_source = "the default"
+        self.url = (url or os.environ.get("MUSCLE_LAB_URL") or DEFAULT_URL).rstrip("/")
         self.token = token if token is not None else os.environ.get("MUSCLE_LAB_TOKEN")
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
         self.http = httpx.Client(base_url=f"{self.url}/api/v1", headers=headers, timeout=timeout_s)
@@ -54,10 +85,26 @@ class Client:
 
     # ------------------------------------------------------------------ plumbing
 
+    def _unreachable(self, error: Exception) -> ConnectionError:
+        """The short :class:`ConnectionError` for a failure to connect: the URL tried, where it came
+        from, and why (raised ``from None``: httpcore's and the socket's frames stay in ``__context__``)."""
+        where = {
+            "the default": " (the default: set MUSCLE_LAB_URL to the server's address, or pass url=)",
+            "MUSCLE_LAB_URL": " (from MUSCLE_LAB_URL)",
+        }.get(self.url_source, "")
+        cls = _ConnectTimeout if isinstance(error, (httpx.TimeoutException, TimeoutError)) else ConnectionError
+        request = getattr(error, "_request", None)
+        reason = str(error) or type(error).__name__
+        return cls(f"cannot reach the Muscle Lab server at {self.url}{where}: {reason}", self.url, request)
+
     def request(self, method: str, path: str, body: Any = None, **params: Any) -> Any:
-        """``method path`` with a JSON body; the JSON answer, or :class:`MuscleLabError`."""
+        """``method path`` with a JSON body; the JSON answer, or :class:`MuscleLabError` (a refusal)
+        or :class:`ConnectionError` (no server at :attr:`url`)."""
         query = {k: v for k, v in params.items() if v is not None}
-        response = self.http.request(method, path, json=body, params=query)
+        try:
+            response = self.http.request(method, path, json=body, params=query)
+        except (httpx.ConnectError, httpx.ConnectTimeout) as error:
+            raise self._unreachable(error) from None
         if response.status_code >= 400:
             try:
                 problem = response.json()
@@ -154,13 +201,19 @@ class Client:
         return self._download(f"/runs/{run_id}/mcap", path)
 
     def _download(self, route: str, path: str, **params: Any) -> str:
-        with self.http.stream("GET", route, params=params) as response:
+        try:
+            response = self.http.send(self.http.build_request("GET", route, params=params), stream=True)
+        except (httpx.ConnectError, httpx.ConnectTimeout) as error:
+            raise self._unreachable(error) from None
+        try:
             if response.status_code >= 400:
                 response.read()
                 raise MuscleLabError(response.status_code, response.json())
             with open(path, "wb") as out:
                 for chunk in response.iter_bytes():
                     out.write(chunk)
+        finally:
+            response.close()
         return path
 
     # ------------------------------------------------------------------ batches, queues, sweeps
@@ -228,6 +281,11 @@ class Client:
 
         url = self.url.replace("http", "ws", 1) + f"/api/v1/rigs/{rig}/live?fps={fps}"
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
-        async with websockets.connect(url, additional_headers=headers) as socket:
+        try:
+            connection = await websockets.connect(url, additional_headers=headers)
+        except (OSError, TimeoutError) as error:
+            raise self._unreachable(error) from None
+        async with connection as socket:
             async for message in socket:
                 yield json.loads(message)
+

@@ -2,13 +2,18 @@
 a client generated from the server's OpenAPI document by openapi-python-client."""
 
 import asyncio
+import builtins
 import os
 import pathlib
+import re
+import socket
 import subprocess
 import sys
 
+import httpx
 import pytest
 
+import muscle_lab
 from muscle_lab import Client, MuscleLabError
 
 HERE = pathlib.Path(__file__).resolve().parent
@@ -113,3 +118,37 @@ def test_a_generated_client_works(server, tmp_path):
     response = list_rigs.sync_detailed(client=client)
     assert response.status_code == 200, response.content
     assert "sim" in [rig["name"] for rig in __import__("json").loads(response.content)["rigs"]]
+
+
+def closed_port_url():
+    """A URL nothing listens on: a port the kernel just handed out and that was closed again."""
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    return f"http://127.0.0.1:{port}"
+
+
+def test_an_unreachable_server_is_one_short_error_naming_the_url(monkeypatch):
+    url = closed_port_url()
+    with pytest.raises(muscle_lab.ConnectionError) as failed:
+        Client(url).presets()
+    error = failed.value
+    assert url in str(error) and error.url == url, error
+    assert isinstance(error, builtins.ConnectionError) and isinstance(error, httpx.ConnectError)  # old excepts still catch it
+    assert error.__cause__ is None and error.__suppress_context__, "no chained traceback"
+    with pytest.raises(muscle_lab.ConnectionError, match=re.escape(url)):
+        Client(url).download_csv(1, os.devnull)
+    # The URL came from the default: the message says so and names the variable that sets it.
+    monkeypatch.delenv("MUSCLE_LAB_URL", raising=False)
+    monkeypatch.setattr(muscle_lab, "DEFAULT_URL", url)
+    with pytest.raises(muscle_lab.ConnectionError) as failed:
+        Client().rigs()
+    assert url in str(failed.value) and "MUSCLE_LAB_URL" in str(failed.value) and "default" in str(failed.value)
+    # A script run with a wrong MUSCLE_LAB_URL: a few lines on stderr, ending with the URL and the variable.
+    script = subprocess.run([sys.executable, "-c", "from muscle_lab import Client; Client().presets()"],
+                            capture_output=True, text=True, env={**os.environ, "MUSCLE_LAB_URL": url})
+    lines = script.stderr.strip().splitlines()
+    assert script.returncode == 1 and lines[-1].startswith("muscle_lab.ConnectionError: "), script.stderr
+    assert url in lines[-1] and "MUSCLE_LAB_URL" in lines[-1], lines[-1]
+    assert len(lines) <= 12 and "direct cause" not in script.stderr and "During handling" not in script.stderr, script.stderr
+
