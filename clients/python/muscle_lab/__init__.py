@@ -20,12 +20,15 @@ from typing import Any, AsyncIterator, Iterable
 
 import httpx
 
-__all__ = ["Client", "MuscleLabError", "ConnectionError", "DEFAULT_URL"]
+__all__ = ["Client", "MuscleLabError", "ConnectionError", "DEFAULT_URL", "SAMPLE_FORMATS"]
 
 Json = dict[str, Any]
 
 DEFAULT_URL = "http://127.0.0.1:8080"
 """The server a :class:`Client` tries when given no ``url`` and ``MUSCLE_LAB_URL`` is unset."""
+
+SAMPLE_FORMATS = ("lists", "numpy", "pandas", "polars")
+"""What :meth:`Client.samples` accepts as ``as_``."""
 
 
 class MuscleLabError(Exception):
@@ -180,18 +183,22 @@ class Client:
         return self.post("/analysis", description)
 
     def samples(self, run_id: int, max_points: int | None = None, as_: str = "lists") -> Any:
-        """A run's samples in columns (``t_s``, ``theta_deg``, ``p1_psi`` …): as lists, ``"numpy"``
-        arrays, or a ``"pandas"`` DataFrame."""
+        """A run's samples in columns (``t_s``, ``theta_deg``, ``p1_psi`` …): as ``"lists"`` (a dict
+        of lists), ``"numpy"`` arrays, a ``"pandas"`` DataFrame or a ``"polars"`` DataFrame (the
+        ``numpy``, ``pandas`` and ``polars`` extras). Any other ``as_`` is a :class:`ValueError`."""
+        if as_ not in SAMPLE_FORMATS:
+            raise ValueError(f"as_={as_!r} is not a sample format: use one of {', '.join(map(repr, SAMPLE_FORMATS))}")
         columns = self.get(f"/runs/{run_id}/samples", max_points=max_points)
         series = {k: v for k, v in columns.items() if isinstance(v, list)}
         if as_ == "numpy":
-            import numpy as np
-
+            np = _optional("numpy", "numpy")
             return {k: np.asarray(v, dtype=float) for k, v in series.items()}
         if as_ == "pandas":
-            import pandas as pd
-
+            pd = _optional("pandas", "pandas")
             return pd.DataFrame(series)
+        if as_ == "polars":
+            pl = _optional("polars", "polars")
+            return pl.DataFrame(series, strict=False)
         return series
 
     def download_csv(self, run_id: int, path: str) -> str:
@@ -289,3 +296,15 @@ class Client:
             async for message in socket:
                 yield json.loads(message)
 
+
+def _optional(module: str, extra: str) -> Any:
+    """Imports an optional dependency, or says which extra installs it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as missing:
+        if missing.name != module:
+            raise
+        raise ModuleNotFoundError(f"{module} is not installed: pip install 'muscle-lab-client[{extra}]'",
+                                  name=module) from None

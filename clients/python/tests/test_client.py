@@ -152,3 +152,21 @@ def test_an_unreachable_server_is_one_short_error_naming_the_url(monkeypatch):
     assert url in lines[-1] and "MUSCLE_LAB_URL" in lines[-1], lines[-1]
     assert len(lines) <= 12 and "direct cause" not in script.stderr and "During handling" not in script.stderr, script.stderr
 
+
+def test_samples_refuse_a_format_they_do_not_know(lab):
+    run = lab.simulate(STEP)
+    with pytest.raises(ValueError) as refused:
+        lab.samples(run["id"], as_="polar")
+    assert "'polar'" in str(refused.value), refused.value
+    for accepted in ("lists", "numpy", "pandas", "polars"):
+        assert repr(accepted) in str(refused.value), refused.value
+    assert isinstance(lab.samples(run["id"], max_points=10, as_="lists")["t_s"], list)
+
+
+def test_samples_as_a_polars_frame(lab):
+    polars = pytest.importorskip("polars")
+    run = lab.simulate(STEP)
+    frame = lab.samples(run["id"], as_="polars")
+    assert isinstance(frame, polars.DataFrame) and frame.height == 2000, frame
+    assert {"t_s", "theta_deg", "p1_psi", "p2_psi"} <= set(frame.columns), frame.columns
+    assert frame["theta_deg"].dtype == polars.Float64 and abs(frame["theta_deg"][-1] - 5) < 1
