@@ -102,6 +102,21 @@ def test_the_example_sweep_prints_its_table(server):
     assert [float(line.split()[0]) for line in lines[1:]] == [40.0, 80.0], out
 
 
+def test_the_example_sweep_says_never_settled_not_nan(lab, server):
+    url, token = server
+    sweep = subprocess.run([sys.executable, str(HERE.parent / "examples" / "sweep.py"), "--kp", "60", "400"],
+                           capture_output=True, text=True, env={**os.environ, "MUSCLE_LAB_URL": url,
+                                                                "MUSCLE_LAB_TOKEN": token or ""})
+    assert sweep.returncode == 0, sweep.stderr
+    rows = sweep.stdout.strip().splitlines()
+    assert rows[0].split() == ["Kp", "overshoot", "%", "settling", "s"], sweep.stdout
+    assert "nan" not in sweep.stdout.lower(), sweep.stdout
+    settled, unsettled = rows[1:]
+    assert float(settled.split()[0]) == 60 and float(settled.split()[2]) > 0, sweep.stdout
+    assert float(unsettled.split()[0]) == 400 and re.search(r"never settled|not settled|oscillates", unsettled), sweep.stdout
+    assert "0.72 %" in sweep.stderr and "encoder count" in sweep.stderr, sweep.stderr
+
+
 def test_a_generated_client_works(server, tmp_path):
     """openapi-python-client generates a client from the server's own document, and a call succeeds."""
     url, token = server
