@@ -1,0 +1,74 @@
+"""The client's documentation against the real server: the Python examples of its README run as
+written, and what it says of the metrics holds."""
+
+import pathlib
+import re
+
+import pytest
+
+HERE = pathlib.Path(__file__).resolve().parent
+CLIENT = HERE.parent
+ROOT = HERE.parents[2]
+STEP = {"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 3}
+
+
+def python_blocks(markdown: pathlib.Path) -> list[str]:
+    """The ```python blocks of a Markdown file, in order."""
+    return re.findall(r"^```python\n(.*?)^```$", markdown.read_text(), flags=re.S | re.M)
+
+
+def run_blocks(blocks, server, monkeypatch, tmp_path) -> dict:
+    """Runs the blocks one after another in one namespace, as a reader would paste them, with the
+    environment the README tells them to set (and in a scratch folder, for the downloads)."""
+    url, token = server
+    monkeypatch.setenv("MUSCLE_LAB_URL", url)
+    monkeypatch.setenv("MUSCLE_LAB_TOKEN", token or "")
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {"__name__": "__readme__"}
+    for block in blocks:
+        exec(compile(block, "README", "exec"), namespace)
+    return namespace
+
+
+def encoder_count_deg() -> float:
+    """One encoder count in degrees, from rt-core's own constant."""
+    source = (ROOT / "rt-core" / "src" / "muscle.rs").read_text()
+    counts = float(re.search(r"pub const ENCODER_COUNTS_PER_REV: f64 = ([0-9_.]+);", source).group(1).replace("_", ""))
+    return 360 / counts
+
+
+def test_the_client_readme_examples_run_and_its_metrics_section_holds(lab, server, monkeypatch, tmp_path):
+    pd = pytest.importorskip("pandas")
+    readme = CLIENT / "README.md"
+    text = readme.read_text()
+    for needed in ("MUSCLE_LAB_URL", "MUSCLE_LAB_TOKEN", "pip install", "muscle_lab.ConnectionError"):
+        assert needed in text, needed
+    blocks = python_blocks(readme)
+    assert len(blocks) >= 6, blocks
+    ns = run_blocks(blocks, server, monkeypatch, tmp_path)
+    assert ns["run"]["status"] == "completed" and ns["run"]["rig"] == "sim", ns["run"]
+    assert isinstance(ns["frame"], dict) and ns["frame"]["t_s"], "the live example's frame"
+    assert ns["check"]["verdict"] in ("ok", "caution", "unsafe"), ns["check"]
+    assert isinstance(ns["table"], pd.DataFrame) and len(ns["table"]) == len(ns["batch"]["runs"]) == 6
+    assert (tmp_path / "run.csv").stat().st_size > 0 and (tmp_path / "run.mcap").read_bytes()[:5] == b"\x89MCAP"
+
+    # Settling: the README says an unsettled run has none (None, NaN in a DataFrame).
+    assert re.search(r"[Ss]ettling time is `None` \(NaN in a DataFrame\) when a run never settles", text)
+    oscillating = lab.simulate({**STEP, "controller": {"kind": "pi_ff"}})
+    assert oscillating["metrics"].get("sustained_oscillation") and oscillating["metrics"].get("settling_time_s") is None, \
+        oscillating["metrics"]
+    # Overshoot: one encoder count of a 5° step, figured from rt-core's encoder, is the README's 0.72 %.
+    count = encoder_count_deg()
+    step_pct = count / 5 * 100
+    assert f"{count:g}°" in text and f"**{step_pct:.2f} %**" in text and f"{step_pct:.2f}" == "0.72", (count, step_pct)
+    # ... and the server's overshoots of a 5° step are whole counts: 0 or n · 0.72 − 100.
+    batch = lab.sweep(STEP, {"controller.kp": [30, 45, 60, 75, 90], "controller.ki": [600, 1000]})
+    overshoots = [r["metrics"]["overshoot_pct"] for r in batch["runs"]]
+    assert len(set(overshoots)) > 1, overshoots
+    for overshoot in overshoots:
+        counts = (overshoot + 100) / step_pct
+        assert overshoot == 0 or abs(counts - round(counts)) < 1e-6, (overshoot, counts)
+    listed = re.search(r"overshoot is 0 or one of ([0-9., %]+)", text).group(1)
+    assert [float(v) for v in re.findall(r"[0-9.]+(?= %)", listed)] == [
+        round((n * count / 5 - 1) * 100, 2) for n in range(139, 139 + 4)], listed
+
