@@ -1,10 +1,13 @@
-"""The client's documentation against the real server: the Python examples of its README run as
-written, and what it says of the metrics holds."""
+"""The client's documentation against the real server: the Python examples of the client's README
+and of the root README run as written, and what they say of the metrics and the pre-flight check
+holds."""
 
 import pathlib
 import re
 
 import pytest
+
+from muscle_lab import MuscleLabError
 
 HERE = pathlib.Path(__file__).resolve().parent
 CLIENT = HERE.parent
@@ -71,4 +74,32 @@ def test_the_client_readme_examples_run_and_its_metrics_section_holds(lab, serve
     listed = re.search(r"overshoot is 0 or one of ([0-9., %]+)", text).group(1)
     assert [float(v) for v in re.findall(r"[0-9.]+(?= %)", listed)] == [
         round((n * count / 5 - 1) * 100, 2) for n in range(139, 139 + 4)], listed
+
+
+def root_readme_client_block() -> str:
+    """The root README's example of the Python client (the Python section's first ```python block)."""
+    blocks = [b for b in python_blocks(ROOT / "README.md") if "from muscle_lab import Client" in b]
+    assert len(blocks) == 1, blocks
+    return blocks[0]
+
+
+def test_the_root_readme_client_example_runs_and_its_lag_is_a_plant_override(lab, server, monkeypatch, tmp_path):
+    pytest.importorskip("pandas")
+    ns = run_blocks([root_readme_client_block()], server, monkeypatch, tmp_path)
+    assert ns["run"]["status"] == "completed" and len(ns["frame"]) == ns["run"]["sample_count"], ns["run"]
+    # The example's pre-flight check assumes the valve lag it names: in `plant`, what POST /analysis
+    # takes (its `model` is a launch's and a gain change's word for what to assume of a rig).
+    check = ns["check"]
+    description = ns["description"]
+    lag = description["plant"]["pressure_lag_s"]
+    without = lab.analysis({k: v for k, v in description.items() if k != "plant"})
+    assert check["phase_margin_deg"] < without["phase_margin_deg"], (check["phase_margin_deg"], without["phase_margin_deg"])
+    # The word the README used before, `model`, is no override of POST /analysis: refused, or (as
+    # today) passed over, the check then assuming no lag at all.
+    try:
+        as_model = lab.analysis({**{k: v for k, v in description.items() if k != "plant"}, "model": {"pressure_lag_s": lag}})
+    except MuscleLabError as refused:
+        assert refused.status == 422, refused
+    else:
+        assert as_model["phase_margin_deg"] == without["phase_margin_deg"], (as_model, without)
 
