@@ -50,7 +50,8 @@ def test_the_client_readme_examples_run_and_its_metrics_section_holds(lab, serve
     assert len(blocks) >= 6, blocks
     ns = run_blocks(blocks, server, monkeypatch, tmp_path)
     assert ns["run"]["status"] == "completed" and ns["run"]["rig"] == "sim", ns["run"]
-    assert isinstance(ns["frame"], dict) and ns["frame"]["t_s"], "the live example's frame"
+    assert isinstance(ns["frame"], pd.DataFrame) and len(ns["frame"]) == ns["run"]["sample_count"], ns["run"]
+    assert ns["first"]["type"] == "samples" and ns["first"]["t_s"], ns["first"]
     assert ns["check"]["verdict"] in ("ok", "caution", "unsafe"), ns["check"]
     assert isinstance(ns["table"], pd.DataFrame) and len(ns["table"]) == len(ns["batch"]["runs"]) == 6
     assert (tmp_path / "run.csv").stat().st_size > 0 and (tmp_path / "run.mcap").read_bytes()[:5] == b"\x89MCAP"
@@ -94,8 +95,8 @@ def test_the_root_readme_client_example_runs_and_its_lag_is_a_plant_override(lab
     lag = description["plant"]["pressure_lag_s"]
     without = lab.analysis({k: v for k, v in description.items() if k != "plant"})
     assert check["phase_margin_deg"] < without["phase_margin_deg"], (check["phase_margin_deg"], without["phase_margin_deg"])
-    # The word the README used before, `model`, is no override of POST /analysis: refused, or (as
-    # today) passed over, the check then assuming no lag at all.
+    # `model`, a launch's word for the lag (the API tour's curl), is no override of POST /analysis:
+    # refused, or (as today) passed over, the check then assuming the preset's lag.
     try:
         as_model = lab.analysis({**{k: v for k, v in description.items() if k != "plant"}, "model": {"pressure_lag_s": lag}})
     except MuscleLabError as refused:
