@@ -4,6 +4,7 @@ holds."""
 
 import pathlib
 import re
+import time
 
 import pytest
 
@@ -20,9 +21,14 @@ def python_blocks(markdown: pathlib.Path) -> list[str]:
     return re.findall(r"^```python\n(.*?)^```$", markdown.read_text(), flags=re.S | re.M)
 
 
-def run_blocks(blocks, server, monkeypatch, tmp_path) -> dict:
+def run_blocks(blocks, lab, server, monkeypatch, tmp_path) -> dict:
     """Runs the blocks one after another in one namespace, as a reader would paste them, with the
-    environment the README tells them to set (and in a scratch folder, for the downloads)."""
+    environment the README tells them to set (and in a scratch folder, for the downloads), once the
+    sim rig's queue runs nothing (a direct launch is refused while it does: what an earlier test
+    left queued must not fail these)."""
+    deadline = time.monotonic() + 120
+    while lab.queue("sim")["state"] == "running" and time.monotonic() < deadline:
+        time.sleep(0.5)
     url, token = server
     monkeypatch.setenv("MUSCLE_LAB_URL", url)
     monkeypatch.setenv("MUSCLE_LAB_TOKEN", token or "")
@@ -48,7 +54,7 @@ def test_the_client_readme_examples_run_and_its_metrics_section_holds(lab, serve
         assert needed in text, needed
     blocks = python_blocks(readme)
     assert len(blocks) >= 6, blocks
-    ns = run_blocks(blocks, server, monkeypatch, tmp_path)
+    ns = run_blocks(blocks, lab, server, monkeypatch, tmp_path)
     assert ns["run"]["status"] == "completed" and ns["run"]["rig"] == "sim", ns["run"]
     assert isinstance(ns["frame"], pd.DataFrame) and len(ns["frame"]) == ns["run"]["sample_count"], ns["run"]
     assert ns["first"]["type"] == "samples" and ns["first"]["t_s"], ns["first"]
@@ -86,7 +92,7 @@ def root_readme_client_block() -> str:
 
 def test_the_root_readme_client_example_runs_and_its_lag_is_a_plant_override(lab, server, monkeypatch, tmp_path):
     pytest.importorskip("pandas")
-    ns = run_blocks([root_readme_client_block()], server, monkeypatch, tmp_path)
+    ns = run_blocks([root_readme_client_block()], lab, server, monkeypatch, tmp_path)
     assert ns["run"]["status"] == "completed" and len(ns["frame"]) == ns["run"]["sample_count"], ns["run"]
     # The example's pre-flight check assumes the valve lag it names: in `plant`, what POST /analysis
     # takes (its `model` is a launch's and a gain change's word for what to assume of a rig).
