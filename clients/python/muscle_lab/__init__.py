@@ -182,10 +182,13 @@ class Client:
         """The pre-flight check: margins, the dry run's prediction, and the verdict with its reasons."""
         return self.post("/analysis", description)
 
-    def samples(self, run_id: int, max_points: int | None = None, as_: str = "lists") -> Any:
+    def samples(self, run_id: int, max_points: int | None = None, as_: str | None = "lists") -> Any:
         """A run's samples in columns (``t_s``, ``theta_deg``, ``p1_psi`` …): as ``"lists"`` (a dict
         of lists), ``"numpy"`` arrays, a ``"pandas"`` DataFrame or a ``"polars"`` DataFrame (the
-        ``numpy``, ``pandas`` and ``polars`` extras). Any other ``as_`` is a :class:`ValueError`."""
+        ``numpy``, ``pandas`` and ``polars`` extras); ``None`` is ``"lists"``, as it always was. Any
+        other ``as_`` is a :class:`ValueError`."""
+        if as_ is None:
+            as_ = "lists"
         if as_ not in SAMPLE_FORMATS:
             raise ValueError(f"as_={as_!r} is not a sample format: use one of {', '.join(map(repr, SAMPLE_FORMATS))}")
         columns = self.get(f"/runs/{run_id}/samples", max_points=max_points)
