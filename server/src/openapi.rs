@@ -480,9 +480,10 @@ impl ToSchema for ExperimentRequest {
     }
 }
 
-/// `POST /analysis`: an [`ExperimentSpec`] (`muscle` required), judged on its own plant; the fields
-/// of a launch (`mode`, `rig`, `acknowledge`, `model`) are accepted, so that a launch's body may be
-/// checked as it is, and ignored.
+/// `POST /analysis`: an [`ExperimentSpec`] (`muscle` required), judged on its own plant; a launch's
+/// `mode`, `rig` and `acknowledge` are accepted and ignored, so that a launch's body may be checked
+/// as it is, but not its `model`: the check would pass it over, so it is refused (422), and the
+/// assumed lag goes in `plant.pressure_lag_s`.
 #[derive(Debug, Deserialize)]
 #[serde(transparent)]
 pub struct AnalysisRequest(pub ExperimentRequest);
@@ -490,7 +491,13 @@ pub struct AnalysisRequest(pub ExperimentRequest);
 impl utoipa::PartialSchema for AnalysisRequest {
     fn schema() -> RefOr<Schema> {
         let mut schema = spec_with_mode(&["simulate", "realtime"], false, false, true);
-        with_assumptions(&mut schema, "Accepted and ignored: the check judges, it does not launch.");
+        if let RefOr::T(Schema::Object(object)) = &mut schema {
+            let reason = <rt_core::predict::Reason as utoipa::PartialSchema>::schema();
+            let acknowledge = ArrayBuilder::new()
+                .items(reason)
+                .description(Some("Accepted and ignored: the check judges, it does not launch."));
+            object.properties.insert("acknowledge".into(), acknowledge.into());
+        }
         schema
     }
 }

@@ -66,6 +66,8 @@ fn problem((status, kind, body): (StatusCode, String, Value), expected: StatusCo
     body
 }
 
+const UNPROCESSABLE: StatusCode = StatusCode::UNPROCESSABLE_ENTITY;
+
 fn step() -> Value {
     json!({"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1})
 }
@@ -90,6 +92,63 @@ async fn bad_requests_get_problem_documents_naming_what_was_wrong() {
     let p =
         problem(app.call("GET", "/api/v1/compare?runs=1&max_points=1", None).await, StatusCode::UNPROCESSABLE_ENTITY);
     assert_eq!(p["field"], "max_points");
+}
+
+/// The typed edge of a launch, a check and a batch: a field of the request around the description
+/// is judged where it stands and named; a field that would be passed over is refused.
+#[tokio::test]
+async fn the_fields_around_a_description_are_read_once_and_named_when_wrong() {
+    let app = TestApp::new(Limits::default()).await;
+    let with = |key: &str, value: Value| {
+        let mut body = step();
+        body[key] = value;
+        Some(body)
+    };
+    let field = |body: Value| body["field"].as_str().map(str::to_string);
+    // A check judges the description's own plant: a launch's model would be passed over.
+    let p = problem(
+        app.call("POST", "/api/v1/analysis", with("model", json!({"pressure_lag_s": 0.002}))).await,
+        UNPROCESSABLE,
+    );
+    assert_eq!(field(p.clone()).as_deref(), Some("model"));
+    assert!(p["detail"].as_str().is_some_and(|d| d.contains("plant.pressure_lag_s")), "{p}");
+    // ... but a launch's acknowledge and mode are accepted there, so a launch's body checks as it is.
+    let (status, _, checked) = app.call("POST", "/api/v1/analysis", with("acknowledge", json!(["saturated"]))).await;
+    assert_eq!(status, StatusCode::OK, "{checked}");
+    // A simulation has nothing to acknowledge or assume.
+    let p = problem(
+        app.call("POST", "/api/v1/experiments", with("acknowledge", json!(["saturated"]))).await,
+        UNPROCESSABLE,
+    );
+    assert_eq!(field(p).as_deref(), Some("acknowledge"));
+    let p = problem(app.call("POST", "/api/v1/experiments", with("mode", json!("orbit"))).await, UNPROCESSABLE);
+    assert_eq!(field(p).as_deref(), Some("mode"));
+    let mut realtime = step();
+    realtime["mode"] = json!("realtime");
+    realtime["rig"] = json!("sim");
+    realtime["acknowledge"] = json!(["not_a_reason"]);
+    let p = problem(app.call("POST", "/api/v1/experiments", Some(realtime)).await, UNPROCESSABLE);
+    assert_eq!(field(p).as_deref(), Some("acknowledge"));
+    // A batch's options are typed; its sweep is judged by the sweep's rules.
+    let batch = json!({"experiments": [step()], "mode": "realtime", "rig": "sim", "rest_s": "long"});
+    let p = problem(app.call("POST", "/api/v1/batches", Some(batch)).await, UNPROCESSABLE);
+    assert_eq!(field(p).as_deref(), Some("rest_s"));
+    let p = problem(app.call("POST", "/api/v1/batches", Some(json!({"experiments": []}))).await, UNPROCESSABLE);
+    assert_eq!(field(p).as_deref(), Some("experiments"));
+    // A bare controller and a wrapped one are one body; a wrong gain is named inside it.
+    let p =
+        problem(app.call("PUT", "/api/v1/rigs/sim/gains", Some(json!({"kind": "pi", "kp": "x"}))).await, UNPROCESSABLE);
+    assert!(field(p.clone()).is_some_and(|f| f.starts_with("controller")), "{p}");
+    let p = problem(
+        app.call(
+            "PUT",
+            "/api/v1/rigs/sim/gains",
+            Some(json!({"controller": {"kind": "pi"}, "model": {"pressure_lag_s": 5}})),
+        )
+        .await,
+        UNPROCESSABLE,
+    );
+    assert_eq!(field(p).as_deref(), Some("model.pressure_lag_s"));
 }
 
 #[tokio::test]
