@@ -175,16 +175,19 @@ async fn an_acknowledged_gain_change_the_archive_refuses_answers_200_and_reaches
     assert_eq!(run["gain_history"], json!([]), "not recorded yet: {run}");
 
     sqlx::query("DROP TRIGGER full_disk").execute(&archive).await.unwrap();
+    // Both held records arrive, each on its own retry: the change, and its pre-flight check beside
+    // the launch's.
+    let checks = |run: &serde_json::Value| {
+        run["events"].as_array().map_or(0, |e| e.iter().filter(|e| e["kind"] == "preflight").count())
+    };
     let run = server
         .poll(&admin, &format!("/api/v1/runs/{run_id}"), Duration::from_secs(10), |r| {
-            r["gain_history"].as_array().is_some_and(|h| !h.is_empty())
+            r["gain_history"].as_array().is_some_and(|h| !h.is_empty()) && checks(r) == 2
         })
         .await;
     let change = &run["gain_history"][0];
     assert_eq!((&change["gains"]["kp"], &change["gains"]["ki"]), (&json!(60.0), &json!(900.0)), "{run}");
-    // The launch's pre-flight check and the change's, which waited with it.
-    let checks = run["events"].as_array().unwrap().iter().filter(|e| e["kind"] == "preflight").count();
-    assert_eq!(checks, 2, "{run}");
+    assert_eq!(checks(&run), 2, "{run}");
     let (status, _) = server.post_json(&admin, "/api/v1/rigs/sim/stop", json!({})).await;
     assert!(status.is_success());
 }
