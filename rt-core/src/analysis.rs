@@ -83,6 +83,10 @@ pub struct LoopAnalysis {
     pub crossover_hz: Option<f64>,
     /// Phase-crossover frequency of the reported gain margin, Hz.
     pub phase_crossover_hz: Option<f64>,
+    /// The sensitivity peak Ms = max over ω of |1 / (1 + L(e^{jωT}))| (1/Ms is the Nyquist curve's
+    /// nearest distance to −1, which covers gain and phase at once); `None` for an unstable loop or
+    /// without a controller.
+    pub sensitivity_peak: Option<f64>,
 }
 
 impl LoopAnalysis {
@@ -94,6 +98,7 @@ impl LoopAnalysis {
             gain_margin_db: None,
             phase_margin_deg: None,
             delay_margin_s: None,
+            sensitivity_peak: None,
             spectral_radius: f64::INFINITY,
             crossover_hz: None,
             phase_crossover_hz: None,
@@ -130,6 +135,7 @@ pub fn analyze_loop(plant: &PlantConfig, gains: &Gains, rate_hz: f64) -> LoopAna
         gain_margin_db: margins.gain_margin_db,
         phase_margin_deg: margins.phase_margin_deg,
         delay_margin_s: margins.delay_margin_s,
+        sensitivity_peak: margins.sensitivity_peak,
         spectral_radius,
         crossover_hz: margins.crossover_hz,
         phase_crossover_hz: margins.phase_crossover_hz,
@@ -449,6 +455,7 @@ struct Margins {
     delay_margin_s: Option<f64>,
     crossover_hz: Option<f64>,
     phase_crossover_hz: Option<f64>,
+    sensitivity_peak: Option<f64>,
 }
 
 impl Margins {
@@ -516,7 +523,9 @@ impl Margins {
         };
 
         let hz = |w: f64| w / std::f64::consts::TAU;
+        let sensitivity_peak = if stable { sensitivity_peak(&open, &grid) } else { None };
         Margins {
+            sensitivity_peak,
             gain_margin_db: gm.map(|g| g.1),
             phase_margin_deg: pm.map(|p| p.1),
             delay_margin_s,
@@ -524,6 +533,30 @@ impl Margins {
             phase_crossover_hz: gm.map(|g| hz(g.0)),
         }
     }
+}
+
+/// Ms on the grid, refined by a golden-section search between the best point's neighbours.
+fn sensitivity_peak(open: &OpenLoop, grid: &[(f64, Option<Complex<f64>>)]) -> Option<f64> {
+    let distance = |l: Complex<f64>| (l + 1.0).norm();
+    let (best, _) = grid
+        .iter()
+        .enumerate()
+        .filter_map(|(i, (_, l))| l.map(|l| (i, distance(l))))
+        .filter(|(_, d)| d.is_finite())
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    let (mut lo, mut hi) = (grid[best.saturating_sub(1)].0.ln(), grid[(best + 1).min(grid.len() - 1)].0.ln());
+    let at = |log_w: f64| open.at(log_w.exp()).map_or(f64::INFINITY, distance);
+    let golden = (5f64.sqrt() - 1.0) / 2.0;
+    for _ in 0..BISECTIONS {
+        let (a, b) = (hi - golden * (hi - lo), lo + golden * (hi - lo));
+        if at(a) < at(b) {
+            hi = b;
+        } else {
+            lo = a;
+        }
+    }
+    let nearest = at((lo + hi) / 2.0).min(grid[best].1.map_or(f64::INFINITY, distance));
+    (nearest > 0.0 && nearest.is_finite()).then(|| 1.0 / nearest)
 }
 
 /// Wraps degrees to (−180, 180].
@@ -633,6 +666,48 @@ mod tests {
             }
         }
         assert!(checked[0] >= 3 && checked[1] >= 3, "{checked:?}");
+    }
+
+    /// Ms bounds both margins (GM ≥ Ms/(Ms−1), PM ≥ 2·asin(1/(2·Ms))), is at least 1 wherever the
+    /// loop has a crossover, grows as the gain nears the stability limit, and is absent once the
+    /// loop is unstable.
+    #[test]
+    fn the_sensitivity_peak_bounds_both_margins_and_grows_toward_instability() {
+        let g = table_4_1(MuscleId::Rub125);
+        let scaled = |f: f64| Gains {
+            kp_pa_per_rad: g.kp_pa_per_rad * f,
+            ki_pa_per_rad_s: g.ki_pa_per_rad_s * f,
+            feed_forward: None,
+        };
+        let mut peaks = Vec::new();
+        for m in MuscleId::ALL {
+            for lag in [0.0, 0.001, 0.005] {
+                let a = analyze_loop(&plant(m, lag), &table_4_1(m), 1000.0);
+                if !a.stable {
+                    assert_eq!(a.sensitivity_peak, None, "{m} lag {lag}: {a:?}");
+                    continue;
+                }
+                let ms = a.sensitivity_peak.expect("a stable loop has a peak");
+                assert!(ms >= 1.0, "{m} lag {lag}: Ms {ms}");
+                if let Some(gm) = a.gain_margin_db {
+                    let bound = 20.0 * (ms / (ms - 1.0)).log10();
+                    assert!(gm >= bound - 1e-6, "{m} lag {lag}: GM {gm} dB below Ms's bound {bound}");
+                }
+                if let Some(pm) = a.phase_margin_deg {
+                    let bound = 2.0 * (1.0 / (2.0 * ms)).asin().to_degrees();
+                    assert!(pm >= bound - 1e-6, "{m} lag {lag}: PM {pm}° below Ms's bound {bound}");
+                }
+            }
+        }
+        let p = plant(MuscleId::Rub125, 0.001);
+        let gm = analyze_loop(&p, &g, 1000.0).gain_margin_db.expect("a gain margin");
+        let limit = 10f64.powf(gm / 20.0);
+        for f in [0.25, 0.5, 0.8, 0.95] {
+            peaks.push(analyze_loop(&p, &scaled(limit * f), 1000.0).sensitivity_peak.expect("stable"));
+        }
+        assert!(peaks.windows(2).all(|w| w[1] > w[0]), "Ms grows toward the limit: {peaks:?}");
+        assert!(peaks[3] > 10.0, "5 % below the limit the curve passes close to −1: {peaks:?}");
+        assert_eq!(analyze_loop(&p, &scaled(limit * 1.05), 1000.0).sensitivity_peak, None);
     }
 
     #[test]

@@ -47,14 +47,17 @@
 //!
 //! Then a run that would be `settles` is `saturated` {fraction} when more than
 //! [`SATURATED_FRACTION`] of its ticks had a command at a limit ([`Experiment::saturated`]) or the flow
-//! limit binding ([`crate::plant::SimRig::flow_limited`]). Every prediction also carries that `saturated_fraction`.
+//! limit binding ([`crate::plant::SimRig::flow_limited`]). A step that settles is judged on its ticks
+//! until it settled, so the fraction does not fall as the run goes on at rest after it. Every
+//! prediction also carries that `saturated_fraction`.
 //!
 //! # The verdict ([`verdict`])
 //!
 //! `unsafe` when the linear loop is unstable (`unstable_linear`) or the dry run does not settle onto
 //! the reference (`sustained_oscillation`, `diverges`, `trips_envelope`); `caution` for a small
 //! margin (`small_gain_margin` below [`SMALL_GAIN_MARGIN_DB`], `small_phase_margin` below
-//! [`SMALL_PHASE_MARGIN_DEG`], judged on a stable linear loop), a saturated fraction above
+//! [`SMALL_PHASE_MARGIN_DEG`], `high_sensitivity` for a sensitivity peak above
+//! [`MAX_SENSITIVITY_PEAK`], judged on a stable linear loop), a saturated fraction above
 //! [`SATURATED_FRACTION`] (`saturated`, whatever the class) or `slow`; `ok` otherwise. Reason names are
 //! a contract (requests acknowledge them by name): extend, never rename.
 
@@ -72,10 +75,14 @@ use crate::units::psi_to_pa;
 
 /// Beyond this fraction of ticks at a limit a settling run is `saturated`, and the verdict cautions.
 pub const SATURATED_FRACTION: f64 = 0.25;
-/// A gain margin below this (dB) on a stable linear loop cautions.
-pub const SMALL_GAIN_MARGIN_DB: f64 = 2.0;
-/// A phase margin below this (degrees) on a stable linear loop cautions.
-pub const SMALL_PHASE_MARGIN_DEG: f64 = 5.0;
+/// A gain margin below this (dB) on a stable linear loop cautions (the common floor of practice).
+pub const SMALL_GAIN_MARGIN_DB: f64 = 6.0;
+/// A phase margin below this (degrees) on a stable linear loop cautions (the common floor of
+/// practice is 30° to 45°).
+pub const SMALL_PHASE_MARGIN_DEG: f64 = 30.0;
+/// A sensitivity peak Ms above this on a stable linear loop cautions (the Nyquist curve passes
+/// within 1/Ms of −1: a gain margin of at most 6 dB and a phase margin of at most 29°).
+pub const MAX_SENSITIVITY_PEAK: f64 = 2.0;
 /// Most points of a prediction's trace.
 pub const TRACE_MAX_POINTS: usize = 500;
 /// Tracking: the error's high-pass corner, in multiples of the reference's frequency.
@@ -147,7 +154,13 @@ pub fn predict(config: &ExperimentConfig) -> Prediction {
     let mut tracking = TrackingSwing::new(&dry);
     let mut trace = TraceBuilder::new(dry.total_ticks);
     let dt = dry.dt_s();
-    let mut limited = 0u64;
+    // Which ticks were limited, one bit each, so a settled step is judged on its transient alone.
+    let mut limited = vec![0u64; (dry.total_ticks as usize).div_ceil(64).max(1)];
+    let mut mark = |index: u64, at_limit: bool| {
+        if at_limit && let Some(word) = limited.get_mut((index / 64) as usize) {
+            *word |= 1 << (index % 64);
+        }
+    };
     let mut index = 0u64;
     let status = loop {
         let outcome = experiment.tick(&mut rig);
@@ -157,18 +170,26 @@ pub fn predict(config: &ExperimentConfig) -> Prediction {
             t.push(index, s);
         }
         trace.push(s);
-        index += 1;
         let command_limited = experiment.saturated();
         if let Some(status) = outcome.ended {
-            limited += u64::from(command_limited);
+            mark(index, command_limited);
+            index += 1;
             break status;
         }
         rig.advance(dt);
-        limited += u64::from(command_limited || rig.flow_limited());
+        mark(index, command_limited || rig.flow_limited());
+        index += 1;
     };
-    let saturated_fraction = limited as f64 / index.max(1) as f64;
     let step_swing = metrics.step_swing();
     let metrics = metrics.finish();
+    let judged = judged_ticks(&dry, &metrics, index);
+    let whole_words = (judged / 64) as usize;
+    let mut judged_limited: u64 = limited.iter().take(whole_words).map(|w| u64::from(w.count_ones())).sum();
+    if !judged.is_multiple_of(64) {
+        let tail = limited.get(whole_words).copied().unwrap_or(0) & ((1u64 << (judged % 64)) - 1);
+        judged_limited += u64::from(tail.count_ones());
+    }
+    let saturated_fraction = judged_limited as f64 / judged as f64;
     let outcome = match status {
         Status::Tripped { trip } => Outcome::Trips { limit: trip.reason, t_s: trip.t_s },
         _ => match &dry.program {
@@ -184,6 +205,18 @@ pub fn predict(config: &ExperimentConfig) -> Prediction {
         other => other,
     };
     Prediction { outcome, saturated_fraction, metrics, trace: trace.finish() }
+}
+
+/// How many of a dry run's first ticks its saturation is judged on: a settled step's until it
+/// settled (at least one), every tick of anything else.
+fn judged_ticks(dry: &ExperimentConfig, metrics: &Metrics, ticks: u64) -> u64 {
+    let settled_at = match &dry.program {
+        Program::ClosedLoop { reference: Reference::Step { delay_s, .. }, .. } if metrics.settled == Some(true) => {
+            metrics.settling_time_s.map(|settling_s| delay_s + settling_s)
+        }
+        _ => None,
+    };
+    settled_at.map_or(ticks, |t_s| ((t_s * dry.rate_hz).ceil() as u64).clamp(1, ticks.max(1))).max(1)
 }
 
 /// A step's class from its metrics (`settled`, `sustained_oscillation`) and the swing they came from.
@@ -365,10 +398,12 @@ pub enum Reason {
     SmallGainMargin,
     /// Phase margin below [`SMALL_PHASE_MARGIN_DEG`].
     SmallPhaseMargin,
+    /// Sensitivity peak Ms above [`MAX_SENSITIVITY_PEAK`].
+    HighSensitivity,
 }
 
 impl Reason {
-    pub const ALL: [Reason; 8] = [
+    pub const ALL: [Reason; 9] = [
         Reason::UnstableLinear,
         Reason::SustainedOscillation,
         Reason::Diverges,
@@ -377,6 +412,7 @@ impl Reason {
         Reason::Slow,
         Reason::SmallGainMargin,
         Reason::SmallPhaseMargin,
+        Reason::HighSensitivity,
     ];
 
     /// The reason's name on the wire.
@@ -390,6 +426,7 @@ impl Reason {
             Reason::Slow => "slow",
             Reason::SmallGainMargin => "small_gain_margin",
             Reason::SmallPhaseMargin => "small_phase_margin",
+            Reason::HighSensitivity => "high_sensitivity",
         }
     }
 
@@ -404,7 +441,11 @@ impl Reason {
             Reason::UnstableLinear | Reason::SustainedOscillation | Reason::Diverges | Reason::TripsEnvelope => {
                 Level::Unsafe
             }
-            Reason::Saturated | Reason::Slow | Reason::SmallGainMargin | Reason::SmallPhaseMargin => Level::Caution,
+            Reason::Saturated
+            | Reason::Slow
+            | Reason::SmallGainMargin
+            | Reason::SmallPhaseMargin
+            | Reason::HighSensitivity => Level::Caution,
         }
     }
 }
@@ -441,6 +482,9 @@ pub fn verdict(analysis: &LoopAnalysis, prediction: &Prediction) -> Verdict {
         if analysis.phase_margin_deg.is_some_and(|pm| pm < SMALL_PHASE_MARGIN_DEG) {
             reasons.push(Reason::SmallPhaseMargin);
         }
+        if analysis.sensitivity_peak.is_some_and(|ms| ms > MAX_SENSITIVITY_PEAK) {
+            reasons.push(Reason::HighSensitivity);
+        }
     }
     reasons.sort();
     let verdict = reasons.iter().map(|r| r.level()).max().unwrap_or(Level::Ok);
@@ -455,6 +499,49 @@ mod tests {
 
     fn config(json: &str) -> ExperimentConfig {
         serde_json::from_str::<ExperimentSpec>(json).expect(json).resolve().expect(json)
+    }
+
+    /// A settled step's saturation is judged on its transient: the same 5° step has the same
+    /// fraction and the same verdict however long the run goes on at rest after it settles.
+    #[test]
+    fn a_settled_steps_saturation_does_not_depend_on_how_long_it_rests_after() {
+        let step = |duration_s: f64| {
+            config(&format!(
+                r#"{{"muscle": "rub-125", "controller": {{"kind": "pi"}},
+                    "reference": {{"kind": "step", "amplitude_deg": 5}}, "duration_s": {duration_s}}}"#
+            ))
+        };
+        let judged: Vec<(f64, Verdict)> = [2.0, 3.0, 6.0]
+            .into_iter()
+            .map(|d| {
+                let c = step(d);
+                let p = predict(&c);
+                assert_eq!(p.metrics.settled, Some(true), "{d} s: the step settles");
+                (p.saturated_fraction, verdict(&analyze(&c), &p))
+            })
+            .collect();
+        for pair in judged.windows(2) {
+            assert!((pair[0].0 - pair[1].0).abs() < 1e-9, "{judged:?}");
+            assert_eq!(pair[0].1, pair[1].1, "{judged:?}");
+        }
+        assert!(judged[0].0 > 0.0, "the valves do saturate during the step: {judged:?}");
+    }
+
+    /// Table 4.1's RUB-125 gains with a 1 ms valve lag: margins of about 5 dB and 9° are stable but
+    /// far below practice, and the verdict says so with each reason.
+    #[test]
+    fn margins_below_practice_caution_with_each_reason() {
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5},
+                "duration_s": 3, "plant": {"pressure_lag_s": 0.001}}"#,
+        );
+        let a = analyze(&c);
+        assert!(a.stable, "{a:?}");
+        let v = verdict(&a, &predict(&c));
+        assert!(v.verdict >= Level::Caution, "{v:?} for {a:?}");
+        for reason in [Reason::SmallGainMargin, Reason::SmallPhaseMargin, Reason::HighSensitivity] {
+            assert!(v.reasons.contains(&reason), "{reason:?} missing from {v:?} for {a:?}");
+        }
     }
 
     #[test]

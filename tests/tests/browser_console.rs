@@ -146,10 +146,15 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     assert_eq!(value_of(&browser, "#g-kp").await, "65");
     assert_eq!(value_of(&browser, "#g-ki").await, "1000");
     assert_eq!(browser.eval("return document.querySelector('#g-kp').getAttribute('aria-invalid')").await, "false");
-    // The stability check beside the gains: Table 4.1 at 1 ms of valve lag has PM 8.8°, GM 5.1 dB.
-    wait_for_verdict(&browser, "ok").await;
+    // The stability check beside the gains: Table 4.1 at 1 ms of valve lag has PM 8.8°, GM 5.1 dB,
+    // stable but far below practice's margins: a caution that says how little delay it survives.
+    wait_for_verdict(&browser, "caution").await;
     let pm = browser.text("#an-pm").await;
     assert!(pm.starts_with("8.8"), "phase margin {pm}");
+    let said = browser.text("#stability-verdict").await;
+    assert!(said.contains("phase margin is small") && said.contains("Lightly damped: an extra delay of 2"), "{said}");
+    let ms: f64 = browser.text("#an-ms").await.parse().expect("Ms is shown");
+    assert!(ms > 2.0, "Ms {ms}");
     browser.screenshot("console-gains").await;
     // With no saved parameters their checkbox is not shown (a hidden row once showed it).
     let shown = browser.eval("return getComputedStyle(document.querySelector('#identified-row')).display").await;
@@ -175,7 +180,7 @@ async fn console_loads_the_reports_gains_runs_a_step_live_and_archives_it() {
     let runs = server.get_json(&http, "/api/v1/runs").await;
     assert_eq!(runs["total"], 0, "a cancelled launch starts nothing: {runs}");
     browser.fill("#valve-lag", "1").await;
-    wait_for_verdict(&browser, "ok").await;
+    wait_for_verdict(&browser, "caution").await;
 
     // A 5° step for 4 s: the live plot receives data while it runs.
     browser.fill("#duration", "4").await;
@@ -591,7 +596,7 @@ async fn identification_matches_table_3_2_and_is_saved_as_the_rigs_parameters() 
     let with_identified = browser.text("#an-pm").await;
     assert!(!with_identified.starts_with("8.8"), "{with_identified}");
     browser.click("#use-identified").await;
-    wait_for_verdict(&browser, "ok").await;
+    wait_for_verdict(&browser, "caution").await;
     let table = browser.text("#an-pm").await;
     assert!(table.starts_with("8.8"), "Table 4.1's margins again: {table}");
     browser.screenshot("console-identified").await;
@@ -1155,6 +1160,67 @@ async fn a_run_replays_in_the_console_labelled_as_a_replay() {
     // The rig itself stays live beside the replay.
     assert_eq!(browser.text("#st-connected").await, "connected");
     assert_page_is_clean(&browser, "console (replay)").await;
+    browser.close().await;
+}
+
+/// Every way the console actuates passes one gate: with an unsafe verdict on screen, Start and Add to
+/// queue each show the confirmation naming the reasons, a declined one sends nothing, and only the
+/// click on it acknowledges them (the request then carries exactly the reasons shown). Apply's
+/// confirmation is `estop_is_fixed_in_place_and_works_while_a_confirmation_is_open`'s.
+#[tokio::test]
+async fn every_actuating_path_asks_before_an_unsafe_experiment_and_only_a_click_acknowledges() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    // The queue waits, so the item is looked at, not run.
+    let (status, paused) = server.post_json(&http, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{paused}");
+    open_console(&browser, &server).await;
+    browser.fill("#g-kp", "1500").await;
+    wait_for_verdict(&browser, "unsafe").await;
+    let open = "document.querySelector('#unstable-dialog').open";
+    let queued = || async { server.get_json(&http, "/api/v1/rigs/sim/queue").await["items"].as_array().map(Vec::len) };
+    let runs = || async { server.get_json(&http, "/api/v1/runs?limit=1").await["total"].as_i64() };
+    let runs_before = runs().await;
+
+    // Add to queue asks, names the reasons and that it runs unattended; declined, nothing is queued.
+    browser.click("#queue-add").await;
+    browser.wait_until("Add to queue asks first", open, SHORT).await;
+    let (title, text) = (browser.text("#unstable-title").await, browser.text("#unstable-text").await);
+    assert!(title.contains("queue") && title.contains("unattended"), "{title}");
+    assert!(text.starts_with("Unsafe: "), "the confirmation names the verdict and its reasons: {text}");
+    browser.screenshot("console-confirm-queue").await;
+    browser.click("#unstable-dialog button[value=cancel]").await;
+    browser.wait_until("declined", "document.querySelector('#toast').textContent.includes('Not queued')", SHORT).await;
+    assert_eq!(queued().await, Some(0), "a declined item is not queued");
+
+    // Start asks the same; declined, nothing is launched.
+    browser.click("#start").await;
+    browser.wait_until("Start asks first", open, SHORT).await;
+    assert!(browser.text("#unstable-text").await.starts_with("Unsafe: "));
+    browser.screenshot("console-confirm-launch").await;
+    browser.click("#unstable-dialog button[value=cancel]").await;
+    tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+    assert_eq!(runs().await, runs_before, "a declined launch launches nothing");
+
+    // Accepted, the item carries the reasons the person accepted: those of the verdict shown.
+    browser.click("#queue-add").await;
+    browser.wait_until("Add to queue asks again", open, SHORT).await;
+    browser.click("#launch-anyway").await;
+    browser
+        .wait_until("queued", "document.querySelector('#toast').textContent.includes('Queued as item')", SHORT)
+        .await;
+    assert_eq!(queued().await, Some(1));
+    // What the console checked, checked again by the API: its reasons are the ones to accept.
+    let checked = browser.eval("return window.mlConsole.analysisKey()").await;
+    let checked: Value = serde_json::from_str(checked.as_str().expect("the form as JSON")).expect("JSON");
+    let (status, verdict) = server.post_json(&http, "/api/v1/analysis", checked).await;
+    assert_eq!((status, verdict["verdict"].as_str()), (reqwest::StatusCode::OK, Some("unsafe")), "{verdict}");
+    let audit = server.get_json(&http, "/api/v1/audit?action=queue_add").await;
+    let request = &audit["entries"][0]["request"];
+    let acknowledged = request["experiment"]["acknowledge"].as_array().cloned().unwrap_or_default();
+    assert!(!acknowledged.is_empty(), "the accepted reasons are sent: {request}");
+    assert_eq!(Some(&acknowledged), verdict["reasons"].as_array(), "exactly the reasons of the verdict shown");
+    assert_page_is_clean(&browser, "console").await;
     browser.close().await;
 }
 

@@ -37,9 +37,18 @@ async fn the_verdict_sees_the_limit_cycle_the_margins_miss() {
     let run = server.run_to_end(&client, body, Duration::from_secs(30)).await;
     assert_eq!(run["metrics"]["settled"], false, "{}", run["metrics"]);
     assert!(run["metrics"]["sustained_oscillation"]["frequency_hz"].as_f64().is_some_and(|f| (f - hz).abs() < 0.5));
-    // Table 4.1 is fine, and its full run settles.
+    // Table 4.1 settles (its valves at a limit for much of the way), with margins below practice's:
+    // a caution, which a launch does not need to acknowledge.
     let (_, check) = server.post_json(&client, "/api/v1/analysis", step(json!({"kind": "pi"}))).await;
-    assert_eq!((&check["verdict"], &check["prediction"]["class"]), (&json!("ok"), &json!("settles")), "{check}");
+    assert_eq!(
+        (&check["verdict"], &check["prediction"]["metrics"]["settled"]),
+        (&json!("caution"), &json!(true)),
+        "{check}"
+    );
+    assert!(["settles", "saturated"].contains(&check["prediction"]["class"].as_str().unwrap_or_default()), "{check}");
+    let reasons = check["reasons"].as_array().expect("reasons");
+    assert!(reasons.iter().all(|r| r != "sustained_oscillation" && r != "unstable_linear"), "{check}");
+    assert!(check["sensitivity_peak"].as_f64().is_some_and(|ms| ms > 2.0), "{check}");
 }
 
 #[tokio::test]

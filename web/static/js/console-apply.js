@@ -1,12 +1,12 @@
 // Gains changed during a run: Apply is offered for valid gains that differ from the run's (nothing
-// is sent per keystroke), asks first when the check is not OK, and says when the core applied them.
+// is sent per keystroke), passes the stability check's gate on the running run's own description
+// with those gains, and says when the core applied them.
 
 import { $, api, mayAct } from './common.js';
-import { askFirst } from './console-dialogs.js';
 import { readController } from './console-gains.js';
 import { rigPath } from './console-rig.js';
 import { onRunChange, runId } from './console-run.js';
-import { checkTerms, verdictNow, verdictText } from './console-stability.js';
+import { confirmedTerms } from './console-stability.js';
 
 /** The running run's gains as JSON (null: not known), and when the core last confirmed a change. */
 const applied = { gains: null, confirmedAt: -1 };
@@ -45,15 +45,21 @@ export async function applyGainsLive(event) {
   const controller = readController();
   const id = runId();
   if (!controller || !id || $('#apply-gains').disabled) return;
-  const kind = await verdictNow();
-  if (kind !== 'ok'
-    && !await askFirst(`Apply these gains to run ${id}?`, verdictText(kind), 'Apply anyway')) {
+  let spec;
+  try {
+    ({ spec } = await api(`/runs/${id}`));
+  } catch (e) {
+    $('#gains-live').textContent = `Not applied: cannot read run ${id} to check these gains on it: ${e.message}`;
+    return;
+  }
+  const terms = await confirmedTerms(`Apply these gains to run ${id}?`, 'Apply anyway', { spec, controller });
+  if (terms === null) {
     $('#gains-live').textContent = `Not applied: run ${id} keeps its gains.`;
     return;
   }
   const sentAt = performance.now();
   try {
-    await api(rigPath('/gains'), { method: 'PUT', body: { controller, ...checkTerms() } });
+    await api(rigPath('/gains'), { method: 'PUT', body: { controller, ...terms } });
     applied.gains = JSON.stringify(controller);
     updateApply();
     // The core's confirmation (an event on the live socket) may overtake this answer.

@@ -1,15 +1,15 @@
-// Launching, queueing, Stop, Clear trip and E-STOP (the button and the keyboard), with the
-// confirmation a launch asks for when the stability check is not OK.
+// Launching, queueing, Stop, Clear trip and E-STOP (the button and the keyboard); a launch and an
+// item queued pass the stability check's gate (`confirmedTerms`) first.
 
 import { $, api, el, fmt, toast, setInvalid } from './common.js';
 import { launchedWith } from './console-apply.js';
-import { askFirst, closeDialogs } from './console-dialogs.js';
+import { closeDialogs } from './console-dialogs.js';
 import { openLoop, readExperiment } from './console-experiment.js';
 import { watchControl } from './console-lease.js';
 import { clearWindow, setPredicted } from './console-plots.js';
 import { rig, rigPath } from './console-rig.js';
 import { follow } from './console-run.js';
-import { checkTerms, lastAnalysis, verdictNow, verdictText } from './console-stability.js';
+import { confirmedTerms, lastAnalysis } from './console-stability.js';
 import { isTripped } from './console-status.js';
 
 /** Starts the form's experiment on the rig (the experiment form's submit). */
@@ -22,12 +22,10 @@ export async function launch(event) {
     $('#launch-error').textContent = 'Fix the marked fields first.';
     return;
   }
-  if (!openLoop()) {
-    const kind = await verdictNow();
-    if (kind !== 'ok' && !await askFirst('Launch with these gains?', verdictText(kind), 'Launch anyway')) return;
-  }
+  const terms = openLoop() || !experiment.controller ? {} : await confirmedTerms('Launch with these gains?', 'Launch anyway');
+  if (terms === null) return;
   try {
-    const body = { rig: rig.name, mode: 'realtime', ...experiment, ...(experiment.controller ? checkTerms() : {}) };
+    const body = { rig: rig.name, mode: 'realtime', ...experiment, ...terms };
     const { run_id: runId } = await api('/experiments', { method: 'POST', body });
     // The run's gains first, so following it offers no Apply for the gains it was launched with.
     launchedWith(experiment.controller);
@@ -49,8 +47,13 @@ export async function launch(event) {
 export async function enqueue(refresh) {
   const experiment = readExperiment();
   if (!experiment) { $('#launch-error').textContent = 'Fix the marked fields first.'; return; }
+  // It runs later, unattended: the person accepts its reasons now, or it is not queued.
+  const terms = openLoop() || !experiment.controller
+    ? {}
+    : await confirmedTerms('Add to the queue with these gains? It runs later, unattended.', 'Queue anyway');
+  if (terms === null) { toast('Not queued'); return; }
   try {
-    const { item_id: item, estimated_s: s } = await api(rigPath('/queue'), { method: 'POST', body: { experiment: { ...experiment, ...(experiment.controller ? checkTerms() : {}) } } });
+    const { item_id: item, estimated_s: s } = await api(rigPath('/queue'), { method: 'POST', body: { experiment: { ...experiment, ...terms } } });
     toast(`Queued as item ${item} (${fmt(s, 0)} s)`);
   } catch (e) { $('#launch-error').textContent = e.message; }
   refresh();

@@ -1,7 +1,10 @@
 // The console's stability check: the server's `POST /analysis` verdict on the form as it is now
-// (shortly after each edit), its margins and poles, and the terms a confirmed request carries.
+// (shortly after each edit), its margins and poles, and the one gate every request that actuates
+// (Start, Apply, Add to queue) passes: the verdict on exactly what it sends, a confirmation naming
+// the reasons when that is not OK, and the reasons only the person's click acknowledges.
 
 import { $, api, el, fmt, readNumber } from './common.js';
+import { askFirst } from './console-dialogs.js';
 import { labelOf } from './labels.js';
 import { openLoop, readExperiment } from './console-experiment.js';
 import { rig } from './console-rig.js';
@@ -32,18 +35,25 @@ export function analyzeNow() {
   return analyze();
 }
 
-function analysisBody() {
-  const experiment = readExperiment();
-  if (!experiment || !rig.preset || !experiment.controller) return null;
+/** The plant the check assumes: the rig's model as the form says (valve lag, identified values). */
+function modelPlant() {
   const [lagMs, lagError] = readNumber($('#valve-lag'));
   if (lagError) return null;
-  const body = { muscle: rig.preset.id, ...experiment, plant: {} };
-  if (lagMs !== null) body.plant.pressure_lag_s = lagMs / 1000;
+  const plant = {};
+  if (lagMs !== null) plant.pressure_lag_s = lagMs / 1000;
   if (rig.identified && $('#use-identified').checked) {
     for (const key of ['kd_nm_per_rad', 'c_nm_s_per_rad', 'kc_m3']) {
-      if (rig.identified[key]) body.plant[key] = rig.identified[key];
+      if (rig.identified[key]) plant[key] = rig.identified[key];
     }
   }
+  return plant;
+}
+
+function analysisBody() {
+  const experiment = readExperiment();
+  const plant = modelPlant();
+  if (!experiment || !rig.preset || !experiment.controller || !plant) return null;
+  const body = { muscle: rig.preset.id, ...experiment, plant };
   if (rig.description) body.rate_hz = rig.description.rate_hz;
   return body;
 }
@@ -89,16 +99,66 @@ export function analysisKey() {
 }
 
 /** The verdict on the form as it is now ('ok', 'caution', 'unsafe' or 'unknown'). */
-export async function verdictNow() {
+async function verdictNow() {
   if (!analysis || analysis.key !== analysisKey()) await analyze();
   return analysis ? analysis.result.verdict : 'unknown';
 }
 
-/** The verdict in words, for a confirmation. */
-export function verdictText(kind) {
-  return kind === 'unknown'
-    ? 'The stability check could not run for these gains.'
-    : `${$('#stability-verdict').textContent} Gain margin ${$('#an-gm').textContent}, phase margin ${$('#an-pm').textContent}.`;
+/** A verdict in words, for a confirmation: its reasons, margins and what the dry run did. */
+function verdictText(result) {
+  if (!result) return 'The stability check could not run for these gains.';
+  const why = (result.reasons || []).map((r) => labelOf(r)).join('; ');
+  const margin = (x, unit, digits) => (x === null || x === undefined ? '∞' : `${fmt(x, digits)}${unit}`);
+  const head = { unsafe: 'Unsafe', caution: 'Caution', ok: 'OK' }[result.verdict] || result.verdict;
+  return `${head}${why ? `: ${why}` : ''}.${predictionText(result.prediction)}${dampingText(result)} `
+    + `Gain margin ${margin(result.gain_margin_db, ' dB', 1)}, phase margin ${margin(result.phase_margin_deg, '°', 1)}, `
+    + `Ms ${result.sensitivity_peak ? fmt(result.sensitivity_peak, 2) : '–'}.`;
+}
+
+/** The check of a running run with new gains: its own description, not the form's. */
+let runCheck = null;
+
+async function checkOf(body) {
+  const key = JSON.stringify(body);
+  if (runCheck && runCheck.key === key) return runCheck.result;
+  try {
+    runCheck = { key, result: await api('/analysis', { method: 'POST', body }) };
+    return runCheck.result;
+  } catch {
+    return null;
+  }
+}
+
+/**
+ * The gate before a request that actuates: the verdict on what it sends (`running`: the running
+ * run's description, whose gains `controller` replaces; else the form), then, when it is unsafe or
+ * could not be checked, a confirmation titled `title` naming its reasons. Resolves to what the request tells the server's
+ * check — the reasons the person accepted by their click, and the valve lag assumed — or null when
+ * they declined (or an E-STOP closed the question).
+ */
+export async function confirmedTerms(title, confirmLabel, running = null) {
+  let result;
+  if (running) {
+    const plant = modelPlant();
+    const { acknowledge, model, ...spec } = running.spec;
+    result = plant ? await checkOf({ ...spec, controller: running.controller, plant }) : null;
+  } else {
+    await verdictNow();
+    result = analysis ? analysis.result : null;
+  }
+  // A caution is shown beside the gains and recorded with the run; what is unsafe, or could not be
+  // checked, waits for the person's click.
+  const kind = result ? result.verdict : 'unknown';
+  if (kind === 'ok' || kind === 'caution') return termsOf([]);
+  if (!await askFirst(title, verdictText(result), confirmLabel)) return null;
+  return termsOf(result ? result.reasons : []);
+}
+
+/** A stable loop with little margin, in the terms a technician acts on: the extra delay it survives. */
+function dampingText(a) {
+  const margins = ['small_gain_margin', 'small_phase_margin', 'high_sensitivity'];
+  if (!a.stable || !(a.reasons || []).some((r) => margins.includes(r)) || !a.delay_margin_s) return '';
+  return ` Lightly damped: an extra delay of ${fmt(a.delay_margin_s * 1000, 1)} ms makes it unstable.`;
 }
 
 function predictionText(p) {
@@ -117,7 +177,7 @@ function showAnalysis(a) {
   const why = (a.reasons || []).map((r) => labelOf(r)).join('; ');
   verdict.textContent = {
     unsafe: `Unsafe: ${why}.${predictionText(a.prediction)}`,
-    caution: `Caution: ${why}.${predictionText(a.prediction)}`,
+    caution: `Caution: ${why}.${predictionText(a.prediction)}${dampingText(a)}`,
     ok: 'OK: the margins are fine and the dry run settles onto the reference.',
   }[kind];
   verdict.className = `verdict ${{ unsafe: 'bad', caution: 'warn', ok: 'ok' }[kind]}`;
@@ -126,14 +186,15 @@ function showAnalysis(a) {
   $('#an-pm').textContent = a.phase_margin_deg === null ? '∞' : `${fmt(a.phase_margin_deg, 1)}°`;
   $('#an-dm').textContent = !a.stable ? 'none' : a.delay_margin_s === null ? '∞' : `${fmt(a.delay_margin_s * 1000, 1)} ms`;
   $('#an-xo').textContent = a.crossover_hz === null ? '–' : `${fmt(a.crossover_hz, 2)} Hz`;
+  $('#an-ms').textContent = a.sensitivity_peak === null || a.sensitivity_peak === undefined ? '–' : fmt(a.sensitivity_peak, 2);
   $('#an-poles').replaceChildren(...a.poles.map((p) => el('li', { class: p.re >= 0 ? 'bad' : '' },
     `${fmt(p.re, 2)} ${p.im < 0 ? '−' : '+'} ${fmt(Math.abs(p.im), 2)}j`)));
 }
 
 /** What a confirmed request tells the server's check: the reasons accepted and the valve lag assumed. */
-export function checkTerms() {
+function termsOf(acknowledge) {
   const [lagMs] = readNumber($('#valve-lag'));
-  const terms = { acknowledge: analysis ? analysis.result.reasons : [] };
+  const terms = { acknowledge };
   if (lagMs !== null) terms.model = { pressure_lag_s: lagMs / 1000 };
   return terms;
 }

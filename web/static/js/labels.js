@@ -51,6 +51,7 @@ export const LABELS = {
   slow: { label: 'it does not settle within the duration' },
   small_gain_margin: { label: 'the gain margin is small' },
   small_phase_margin: { label: 'the phase margin is small' },
+  high_sensitivity: { label: 'the sensitivity peak Ms is above 2' },
 };
 
 /** A name's label: the table's, else the name itself. */
