@@ -121,41 +121,53 @@ impl From<rt_core::SpecError> for ApiError {
     }
 }
 
+impl ApiError {
+    /// The HTTP status this error answers with.
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadRequest { .. } => StatusCode::BAD_REQUEST,
+            ApiError::Unprocessable { .. } | ApiError::Unsafe { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::Conflict { .. } | ApiError::Held { .. } => StatusCode::CONFLICT,
+            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            ApiError::Forbidden(_) => StatusCode::FORBIDDEN,
+            ApiError::Unavailable(_) | ApiError::ReadOnly(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::TooBusy { .. } => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::InsufficientStorage(_) => StatusCode::INSUFFICIENT_STORAGE,
+            ApiError::Rejected { status, .. } => *status,
+            ApiError::Damaged(_) | ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        }
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        let (status, title, extra) = match &self {
-            ApiError::BadRequest { title, .. } => (StatusCode::BAD_REQUEST, *title, json!({})),
-            ApiError::Unprocessable { title, field, .. } => {
-                (StatusCode::UNPROCESSABLE_ENTITY, *title, json!({ "field": field }))
+        let status = self.status();
+        let (title, extra) = match &self {
+            ApiError::BadRequest { title, .. } => (*title, json!({})),
+            ApiError::Unprocessable { title, field, .. } => (*title, json!({ "field": field })),
+            ApiError::NotFound(_) => ("Not found", json!({})),
+            ApiError::Unsafe { preflight, .. } => {
+                ("Unsafe by the pre-flight check", json!({"field": "acknowledge", "preflight": preflight}))
             }
-            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "Not found", json!({})),
-            ApiError::Unsafe { preflight, .. } => (
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "Unsafe by the pre-flight check",
-                json!({"field": "acknowledge", "preflight": preflight}),
-            ),
-            ApiError::Conflict { running_run, .. } => {
-                (StatusCode::CONFLICT, "Conflict", json!({ "running_run": running_run }))
-            }
-            ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, "Not signed in", json!({})),
-            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "Forbidden", json!({})),
-            ApiError::Held { holder, .. } => {
-                (StatusCode::CONFLICT, "The rig is controlled by another user", json!({ "holder": holder }))
-            }
-            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "Rig unavailable", json!({})),
+            ApiError::Conflict { running_run, .. } => ("Conflict", json!({ "running_run": running_run })),
+            ApiError::Unauthorized(_) => ("Not signed in", json!({})),
+            ApiError::Forbidden(_) => ("Forbidden", json!({})),
+            ApiError::Held { holder, .. } => ("The rig is controlled by another user", json!({ "holder": holder })),
+            ApiError::Unavailable(_) => ("Rig unavailable", json!({})),
             ApiError::TooBusy { retry_after_s, .. } => {
-                (StatusCode::TOO_MANY_REQUESTS, "Too much work queued", json!({ "retry_after_s": retry_after_s }))
+                ("Too much work queued", json!({ "retry_after_s": retry_after_s }))
             }
-            ApiError::InsufficientStorage(_) => (StatusCode::INSUFFICIENT_STORAGE, "Not enough disk", json!({})),
-            ApiError::Rejected { status, .. } => (*status, "Request refused", json!({})),
+            ApiError::InsufficientStorage(_) => ("Not enough disk", json!({})),
+            ApiError::Rejected { .. } => ("Request refused", json!({})),
             ApiError::Damaged(why) => {
                 tracing::error!("damaged archive: {why}");
-                (StatusCode::INTERNAL_SERVER_ERROR, "Archived data damaged", json!({}))
+                ("Archived data damaged", json!({}))
             }
-            ApiError::ReadOnly(_) => (StatusCode::SERVICE_UNAVAILABLE, "Read-only rescue mode", json!({})),
+            ApiError::ReadOnly(_) => ("Read-only rescue mode", json!({})),
             ApiError::Internal(e) => {
                 tracing::error!("internal error: {e:#}");
-                (StatusCode::INTERNAL_SERVER_ERROR, "Internal error", json!({}))
+                ("Internal error", json!({}))
             }
         };
         let detail = match &self {

@@ -45,20 +45,68 @@ pub async fn launch_realtime(
     // One operator per rig: the launch takes the rig's lease, or is refused naming its holder. A
     // launch that is then refused gives back a lease it took.
     let was_free = state.leases.current(name).is_none();
-    state.leases.claim(name, caller, LeaseKind::Request)?;
+    let queue_item = launch.queue_item;
+    if let Err(e) = state.leases.claim(name, caller, LeaseKind::Request) {
+        refused("launch", name, caller, queue_item, &e);
+        return Err(e);
+    }
     let launched = launch_holding_the_lease(state, &rig, name, launch, caller).await;
     match launched {
-        Ok(run_id) => {
-            keep_lease_while_running(state, rig, caller, run_id);
-            Ok(run_id)
+        Ok(launched) => {
+            keep_lease_while_running(state, rig, caller, launched.run_id);
+            // Bookkeeping after the act: the core has started the run.
+            tracing::info!(
+                rig = name,
+                run_id = launched.run_id,
+                mode = "realtime",
+                launched_by = crate::logging::name(&caller.name).as_str(),
+                queue_item,
+                batch_id = launched.batch_id,
+                reference_kind = launched.reference_kind,
+                controller_kind = launched.controller_kind,
+                rate_hz = launched.rate_hz,
+                duration_s = launched.duration_s,
+                "run launched"
+            );
+            Ok(launched.run_id)
         }
         Err(e) => {
             if was_free {
                 let _ = state.leases.release(name, caller);
             }
+            refused("launch", name, caller, queue_item, &e);
             Err(e)
         }
     }
+}
+
+/// Logs a launch or gain change (`what`) that was refused, once it was: the rig, who asked, the
+/// answer's status and its words. A 5xx is the server's fault, logged as an error.
+pub fn refused(
+    what: &'static str,
+    rig: &str,
+    caller: &crate::auth::Principal,
+    queue_item: Option<i64>,
+    error: &ApiError,
+) {
+    let status = error.status().as_u16();
+    let by = crate::logging::name(&caller.name);
+    let why = crate::logging::why(&error.to_string());
+    if status >= 500 {
+        tracing::error!(rig, what, by = by.as_str(), queue_item, status, why = why.as_str(), "{what} failed");
+    } else {
+        tracing::warn!(rig, what, by = by.as_str(), queue_item, status, why = why.as_str(), "{what} refused");
+    }
+}
+
+/// What a launch that went says about its run, for its log line.
+struct Launched {
+    run_id: i64,
+    batch_id: Option<i64>,
+    reference_kind: &'static str,
+    controller_kind: Option<&'static str>,
+    rate_hz: f64,
+    duration_s: f64,
 }
 
 /// The launcher holds the rig's lease for the whole run, however long, renewed every second until
@@ -87,7 +135,7 @@ async fn launch_holding_the_lease(
     name: &str,
     launch: Launch,
     caller: &crate::auth::Principal,
-) -> ApiResult<i64> {
+) -> ApiResult<Launched> {
     let Launch { mut written, assumptions, queue_item, batch_id } = launch;
     let description = rig.description().await;
     let description = description.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
@@ -104,5 +152,8 @@ async fn launch_holding_the_lease(
     checked.enforce("the launch", &assumptions.acknowledge)?;
     let event = checked.event("launch", &assumptions.acknowledge);
     let origin = crate::rigs::LaunchOrigin { preflight: Some(event), launched_by: &caller.name, queue_item, batch_id };
-    rig.launch(&state.archive, &written.to_value(), spec, config, origin).await
+    let (reference_kind, controller_kind) = (spec.reference.kind(), spec.controller.as_ref().map(|c| c.kind()));
+    let (rate_hz, duration_s) = (config.rate_hz, config.duration_s);
+    let run_id = rig.launch(&state.archive, &written.to_value(), spec, config, origin).await?;
+    Ok(Launched { run_id, batch_id, reference_kind, controller_kind, rate_hz, duration_s })
 }

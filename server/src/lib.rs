@@ -16,6 +16,7 @@ pub mod http;
 pub mod launch;
 pub mod listen;
 pub mod live;
+pub mod logging;
 pub mod mcap_export;
 pub mod openapi;
 pub mod pages;

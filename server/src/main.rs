@@ -97,6 +97,11 @@ struct Cli {
     /// refused with 503. Sign-in works (sessions are kept in memory); API tokens too.
     #[arg(long)]
     read_only: bool,
+    /// How the log on standard error is written: `text` (human lines) or `json` (one JSON object a
+    /// line, the event's fields at its top level: `rig`, `run_id`, ...). `RUST_LOG` filters it
+    /// (default `info`). Standard output is never the log's.
+    #[arg(long, value_enum, default_value_t = muscle_lab::logging::LogFormat::Text, global = true)]
+    log_format: muscle_lab::logging::LogFormat,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -212,10 +217,7 @@ fn main() -> ExitCode {
             }
         };
     }
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    muscle_lab::logging::init(cli.log_format);
     let result = tokio::runtime::Runtime::new().context("starting the async runtime").and_then(|runtime| {
         runtime.block_on(async {
             match cli.command {

@@ -377,7 +377,7 @@ impl Queues {
         self.set_state(rig, QueueState::Paused, Some(reason)).await?;
         let event = json!({"kind": "queue_paused", "reason": reason});
         state.archive.add_event(None, Some(rig), "queue_paused", &event).await?;
-        tracing::warn!("rig {rig}: queue paused: {reason}");
+        tracing::warn!(rig, why = crate::logging::why(reason).as_str(), "queue paused");
         Ok(())
     }
 }

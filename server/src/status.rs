@@ -92,6 +92,11 @@ pub fn from_core(reason: EndReason, trip: Option<Trip>) -> (RunStatus, RunEnd) {
     }
 }
 
+/// The snake_case name a status or an end goes by on the wire and in the archive (for a log line).
+pub fn name(value: impl Serialize) -> String {
+    serde_json::to_value(value).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -115,5 +120,11 @@ mod tests {
         assert_eq!(RunEnd::of_trip(TripReason::HardwareEstop), RunEnd::Estop);
         assert_eq!(from_core(EndReason::Shutdown, None), (RunStatus::Interrupted, RunEnd::CoreShutdown));
         assert!(!RunStatus::Running.ended() && RunStatus::Aborted.ended());
+    }
+
+    #[test]
+    fn a_log_line_names_them_as_the_api_does() {
+        assert_eq!(name(RunStatus::Tripped), "tripped");
+        assert_eq!(name(RunEnd::CoreConnectionLost), "core_connection_lost");
     }
 }

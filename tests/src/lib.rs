@@ -38,31 +38,58 @@ pub fn binary(name: &str) -> PathBuf {
 /// The JSON lines a process printed on stdout after its first, as they arrive.
 type Lines = std::sync::Arc<(std::sync::Mutex<Vec<serde_json::Value>>, std::sync::Condvar)>;
 
+/// Every line a process printed on one stream, as they arrive.
+type Text = std::sync::Arc<(std::sync::Mutex<Vec<String>>, std::sync::Condvar)>;
+
+/// What a process printed: the JSON lines after the listening one, every line of its stdout (the
+/// listening line first), and its stderr's lines when they were captured.
+struct Printed {
+    json: Lines,
+    stdout: Text,
+    stderr: Option<Text>,
+}
+
+/// Reads `stream`'s lines into `text` as they arrive (each also to this process's stderr when
+/// `echo`, so a failing test still shows the log), and into `json` those that parse.
+fn read_lines(stream: impl std::io::BufRead + Send + 'static, text: Text, json: Option<Lines>, echo: bool) {
+    std::thread::spawn(move || {
+        for line in stream.lines().map_while(Result::ok) {
+            if echo {
+                eprintln!("{line}");
+            }
+            if let Some(json) = &json
+                && let Ok(value) = serde_json::from_str(&line)
+            {
+                json.0.lock().expect("lines").push(value);
+                json.1.notify_all();
+            }
+            text.0.lock().expect("lines").push(line);
+            text.1.notify_all();
+        }
+    });
+}
+
 /// Starts `command` and reads the one JSON line both binaries print once they listen; a thread
-/// keeps reading what follows (the server's one-time sign-in link) into `Lines`.
-fn spawn_listening(mut command: Command) -> (std::process::Child, serde_json::Value, Lines) {
+/// keeps reading what follows (the server's one-time sign-in link) into `Printed`. With
+/// `capture_stderr`, its stderr is read line by line too (else it is this process's).
+fn spawn_listening(mut command: Command, capture_stderr: bool) -> (std::process::Child, serde_json::Value, Printed) {
     use std::io::BufRead;
-    let mut child = command
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::inherit())
-        .spawn()
-        .expect("the binary starts");
+    let stderr = if capture_stderr { std::process::Stdio::piped() } else { std::process::Stdio::inherit() };
+    let mut child = command.stdout(std::process::Stdio::piped()).stderr(stderr).spawn().expect("the binary starts");
+    let stderr = child.stderr.take().map(|stderr| {
+        let text: Text = Default::default();
+        read_lines(std::io::BufReader::new(stderr), text.clone(), None, true);
+        text
+    });
     let stdout = child.stdout.take().expect("piped stdout");
     let mut reader = std::io::BufReader::new(stdout);
     let mut line = String::new();
     reader.read_line(&mut line).expect("a listening line");
     let listening = serde_json::from_str(&line).unwrap_or_else(|e| panic!("not a JSON listening line ({e}): {line}"));
-    let lines: Lines = Default::default();
-    let sink = lines.clone();
-    std::thread::spawn(move || {
-        for line in reader.lines().map_while(Result::ok) {
-            if let Ok(value) = serde_json::from_str(&line) {
-                sink.0.lock().expect("lines").push(value);
-                sink.1.notify_all();
-            }
-        }
-    });
-    (child, listening, lines)
+    let (json, stdout): (Lines, Text) = Default::default();
+    stdout.0.lock().expect("lines").push(line.trim_end().to_string());
+    read_lines(reader, stdout.clone(), Some(json.clone()), false);
+    (child, listening, Printed { json, stdout, stderr })
 }
 
 /// Creates an API token in `data_dir` with the real command line (`muscle-lab token create`) and
@@ -114,7 +141,7 @@ impl Core {
         let socket = dir.path().join("core.sock");
         let mut command = Command::new(binary("rt-core"));
         command.args(["serve", "--socket", socket.to_str().expect("utf-8 path")]).args(args);
-        let (child, listening, _) = spawn_listening(command);
+        let (child, listening, _) = spawn_listening(command, false);
         assert!(listening["listening"].is_object(), "unexpected first line: {listening}");
         Core { child, socket, listening, _dir: dir }
     }
@@ -153,6 +180,8 @@ pub struct Server {
     /// The Foxglove endpoint's URL (`ws://127.0.0.1:PORT`), when started with `--foxglove`.
     pub foxglove: Option<String>,
     lines: Lines,
+    stdout: Text,
+    stderr: Option<Text>,
     _dir: Option<tempfile::TempDir>,
 }
 
@@ -197,7 +226,25 @@ impl Server {
     /// line (an installed binary, or one run in another mount namespace), whose admin token is
     /// `token`.
     pub fn from_command(command: Command, data_dir: &Path, token: String) -> Server {
-        let (child, listening, lines) = spawn_listening(command);
+        Server::from_command_capturing(command, data_dir, token, false)
+    }
+
+    /// Starts the server with `args`, a fresh data folder and `RUST_LOG=rust_log`, reading its
+    /// stderr (the log) line by line: see [`Server::wait_for_log`] and [`Server::stdout_lines`].
+    pub fn start_logging(args: &[&str], rust_log: &str) -> Server {
+        let dir = tempfile::tempdir().expect("a temp dir");
+        let data_dir = dir.path().to_path_buf();
+        let token = create_token(&data_dir, "tests-admin", "admin");
+        let mut command = Command::new(binary("muscle-lab"));
+        command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(&data_dir).args(args).env("RUST_LOG", rust_log);
+        let mut server = Server::from_command_capturing(command, &data_dir, token, true);
+        server._dir = Some(dir);
+        server
+    }
+
+    fn from_command_capturing(command: Command, data_dir: &Path, token: String, capture_stderr: bool) -> Server {
+        let (child, listening, printed) = spawn_listening(command, capture_stderr);
+        let Printed { json: lines, stdout, stderr } = printed;
         let addr = listening["listening"].as_str().expect("an address").to_string();
         let foxglove = listening["foxglove"].as_str().map(str::to_string);
         Server {
@@ -207,8 +254,32 @@ impl Server {
             token,
             foxglove,
             lines,
+            stdout,
+            stderr,
             _dir: None,
         }
+    }
+
+    /// Every line the server printed on stdout so far, its listening line first.
+    pub fn stdout_lines(&self) -> Vec<String> {
+        self.stdout.0.lock().expect("lines").clone()
+    }
+
+    /// Waits up to `timeout` until the log (stderr; the server must have been started by
+    /// [`Server::start_logging`]) has a line for which `found` holds, and returns that line.
+    pub fn wait_for_log(&self, timeout: std::time::Duration, found: impl Fn(&str) -> bool) -> String {
+        let (lines, arrived) = &**self.stderr.as_ref().expect("the server was started by start_logging");
+        let lines = lines.lock().expect("lines");
+        let (lines, _) = arrived.wait_timeout_while(lines, timeout, |l| !l.iter().any(|l| found(l))).expect("lines");
+        match lines.iter().find(|l| found(l)) {
+            Some(line) => line.clone(),
+            None => panic!("no such line in the log within {timeout:?}:\n{}", lines.join("\n")),
+        }
+    }
+
+    /// Every line of the log (stderr) so far ([`Server::start_logging`] only).
+    pub fn log_lines(&self) -> Vec<String> {
+        self.stderr.as_ref().expect("the server was started by start_logging").0.lock().expect("lines").clone()
     }
 
     /// A client that acts as this server's admin token.

@@ -73,10 +73,38 @@ pub async fn put_gains(
     State(state): State<AppState>,
     Caller(caller): Caller,
     RigParam(rig): RigParam,
-    mut request: GainsRequest,
+    request: GainsRequest,
 ) -> ApiResult<Json<GainsChanged>> {
+    let changed = change_gains(&state, &caller, &rig, request).await;
+    match changed {
+        Ok(changed) => {
+            // Bookkeeping after the act: the core has applied the gains.
+            tracing::info!(
+                rig = changed.rig.as_str(),
+                run_id = changed.run_id,
+                controller_kind = changed.controller.kind(),
+                by = crate::logging::name(&caller.name).as_str(),
+                t_s = changed.t_s,
+                "gains changed"
+            );
+            Ok(Json(changed))
+        }
+        Err(e) => {
+            crate::launch::refused("gain change", &rig.name, &caller, None, &e);
+            Err(e)
+        }
+    }
+}
+
+/// `PUT /rigs/{rig}/gains`: the lease, the gains, the pre-flight check, then the core's change.
+async fn change_gains(
+    state: &AppState,
+    caller: &crate::auth::Principal,
+    rig: &RigHandle,
+    mut request: GainsRequest,
+) -> ApiResult<GainsChanged> {
     let name = rig.name.clone();
-    state.leases.claim(&name, &caller, LeaseKind::Request)?;
+    state.leases.claim(&name, caller, LeaseKind::Request)?;
     let assumptions = request.assumptions();
     let controller = request.controller;
     let muscle = rig.description().await.map(|d| d.muscle);
@@ -89,7 +117,7 @@ pub async fn put_gains(
         });
     };
     // The same pre-flight check as a launch: the running experiment with these gains, from its start.
-    let run = run_or_404(&state, running).await?;
+    let run = run_or_404(state, running).await?;
     let running_spec: rt_core::spec::ExperimentSpec =
         serde_json::from_value(run.spec.clone()).map_err(|e| anyhow::anyhow!("run {running}'s archived spec: {e}"))?;
     let with_gains = rt_core::spec::ExperimentSpec { controller: Some(controller.clone()), ..running_spec };
@@ -103,7 +131,7 @@ pub async fn put_gains(
     let event = checked.event("gains", &assumptions.acknowledge);
     let preflight_warning = rig.record_event(&state.archive, Some(run_id), "preflight", event).await;
     let warnings = warning.into_iter().chain(preflight_warning).collect();
-    Ok(Json(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s, warnings }))
+    Ok(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s, warnings })
 }
 
 #[utoipa::path(
@@ -142,8 +170,42 @@ pub async fn rig_command(
         state.leases.claim(&name, &caller, LeaseKind::Request)?;
     }
     // The answer says what the core did: its acknowledgement, or why not (409, 503).
-    let acked = rig.request_acked(message).await?;
+    let acked = rig.request_acked(message).await;
+    log_command(&name, &command, &caller, &acked);
+    let acked = acked?;
     Ok(Json(CommandSent { rig: name, command, sent: true, acknowledged: true, zero: acked.zero }))
+}
+
+/// One line for a rig command, once the core has answered it: an E-STOP at WARN (an unanswered
+/// one at ERROR), the others at INFO. The line is written by a task of its own, so that the
+/// command's answer never waits on the log's writer (a full pipe to journald).
+fn log_command(
+    rig: &str,
+    command: &RigCommand,
+    caller: &crate::auth::Principal,
+    acked: &ApiResult<crate::rigs::Acked>,
+) {
+    let words = |v: serde_json::Result<Value>| v.ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+    let (command, via) = (words(serde_json::to_value(command)), words(serde_json::to_value(caller.via)));
+    let (rig, by) = (rig.to_string(), crate::logging::name(&caller.name));
+    let failure = acked.as_ref().err().map(|e| (e.status().as_u16(), crate::logging::why(&e.to_string())));
+    let log = move || {
+        let (rig, by, via, command) = (rig.as_str(), by.as_str(), via.as_str(), command.as_str());
+        match (&failure, command == "estop") {
+            (None, true) => tracing::warn!(rig, by, via, command, "E-STOP"),
+            (None, false) => tracing::info!(rig, by, via, command, "rig command"),
+            (Some((status, why)), true) => {
+                tracing::error!(rig, by, via, command, status, why = why.as_str(), "E-STOP not acknowledged")
+            }
+            (Some((status, why)), false) => {
+                tracing::warn!(rig, by, via, command, status, why = why.as_str(), "rig command refused")
+            }
+        }
+    };
+    match tokio::runtime::Handle::try_current() {
+        Ok(runtime) => drop(runtime.spawn(async move { log() })),
+        Err(_) => log(),
+    }
 }
 
 /// `zero`'s optional body: `{"rest_pressure_psi": P}` (default: the rig's safe outputs). Other

@@ -169,6 +169,7 @@ pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveR
             archive.close_from_record(&record).await.err()
         }
     };
+    log_end(&rig.name, &record, refused.is_none());
     if refused.is_none() {
         active.spill.lock().expect("not poisoned").finish();
         if let Err(e) = archive.make_durable().await {
@@ -192,6 +193,21 @@ pub(super) async fn end_run(rig: &RigHandle, archive: &Archive, active: &ActiveR
             }
         }
     });
+}
+
+/// One line for a run's end, once its close is archived (or waits in the spill folder): a safety
+/// stop (a trip, the watchdog, an E-STOP) or a fault at WARN, a run that completed or was stopped
+/// at INFO.
+fn log_end(rig: &str, record: &CloseRecord, archived: bool) {
+    let (status, end_reason) = (crate::status::name(record.status), crate::status::name(record.end_reason));
+    let (status, end_reason) = (status.as_str(), end_reason.as_str());
+    let detail = record.end_detail.as_deref().map(crate::logging::why);
+    let (run_id, detail) = (record.run_id, detail.as_deref());
+    if matches!(record.status, RunStatus::Completed | RunStatus::Stopped) {
+        tracing::info!(rig, run_id, status, end_reason, detail, archived, "run ended");
+    } else {
+        tracing::warn!(rig, run_id, status, end_reason, detail, archived, "run ended");
+    }
 }
 
 /// Identification reads a whole record; only free-vibration and static runs of at most this many
