@@ -17,14 +17,15 @@ fn step(duration_s: f64) -> Value {
 
 const PATIENCE: Duration = Duration::from_secs(10);
 
-/// The first log line that is JSON and whose `message` is `message` and `run_id` is `run_id` (if
-/// given), waited for.
-fn json_line(server: &Server, message: &str, run_id: Option<i64>) -> Value {
-    let found = |line: &str| {
-        serde_json::from_str::<Value>(line)
-            .is_ok_and(|v| v["message"] == message && run_id.is_none_or(|id| v["run_id"] == id))
-    };
+/// The first log line that is JSON and of which `found` holds, waited for.
+fn json_line(server: &Server, found: impl Fn(&Value) -> bool) -> Value {
+    let found = |line: &str| serde_json::from_str::<Value>(line).is_ok_and(|v| found(&v));
     serde_json::from_str(&server.wait_for_log(PATIENCE, found)).expect("JSON")
+}
+
+/// The first JSON log line whose `message` is `message`, waited for.
+fn message(server: &Server, message: &str) -> Value {
+    json_line(server, |v| v["message"] == message)
 }
 
 #[tokio::test]
@@ -36,7 +37,7 @@ async fn the_json_log_has_a_line_for_each_launch_refusal_end_estop_and_pause() {
     let (status, body) = server.post_json(&client, "/api/v1/experiments", step(10.0)).await;
     assert_eq!(status, StatusCode::CREATED, "{body}");
     let run_id = body["run_id"].as_i64().unwrap();
-    let launched = json_line(&server, "run launched", Some(run_id));
+    let launched = json_line(&server, |v| v["message"] == "run launched" && v["run_id"] == run_id);
     assert_eq!(launched["level"], "INFO", "{launched}");
     assert_eq!(launched["target"], "muscle_lab::launch", "{launched}");
     assert!(launched["timestamp"].is_string(), "{launched}");
@@ -50,7 +51,7 @@ async fn the_json_log_has_a_line_for_each_launch_refusal_end_estop_and_pause() {
     // A second launch during the run is refused: one line with the answer's status.
     let (status, _) = server.post_json(&client, "/api/v1/experiments", step(1.0)).await;
     assert_eq!(status, StatusCode::CONFLICT);
-    let refused = json_line(&server, "launch refused", None);
+    let refused = message(&server, "launch refused");
     assert_eq!((refused["level"].as_str(), refused["status"].as_u64()), (Some("WARN"), Some(409)), "{refused}");
     assert_eq!(refused["rig"], "sim", "{refused}");
     assert!(refused["why"].as_str().unwrap().contains(&format!("run {run_id}")), "{refused}");
@@ -58,18 +59,33 @@ async fn the_json_log_has_a_line_for_each_launch_refusal_end_estop_and_pause() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/estop", json!({})).await;
     assert_eq!(status, StatusCode::OK);
-    let estop = json_line(&server, "E-STOP", None);
+    let estop = message(&server, "E-STOP");
     assert_eq!((estop["level"].as_str(), estop["rig"].as_str()), (Some("WARN"), Some("sim")), "{estop}");
     assert_eq!((estop["by"].as_str(), estop["via"].as_str()), (Some("token:tests-admin"), Some("token")), "{estop}");
-    let ended = json_line(&server, "run ended", Some(run_id));
+    let ended = json_line(&server, |v| v["message"] == "run ended" && v["run_id"] == run_id);
     assert_eq!(ended["level"], "WARN", "a safety stop is a warning: {ended}");
     assert_eq!((ended["status"].as_str(), ended["end_reason"].as_str()), (Some("tripped"), Some("estop")), "{ended}");
     assert_eq!((ended["rig"].as_str(), ended["archived"].as_bool()), (Some("sim"), Some(true)), "{ended}");
 
+    // A gain change with no run going is refused, as a launch is.
+    let (status, _) = server.put_json(&client, "/api/v1/rigs/sim/gains", json!({"controller": {"kind": "pi"}})).await;
+    assert_eq!(status, StatusCode::CONFLICT);
+    let refused = message(&server, "gain change refused");
+    assert_eq!((refused["status"].as_u64(), refused["what"].as_str()), (Some(409), Some("gain change")), "{refused}");
+
+    // The rig is tripped: a queued item's launch is refused, naming the item, and the queue pauses.
+    let item = json!({"experiment": {"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}});
+    let (status, created) = server.post_json(&client, "/api/v1/rigs/sim/queue", item).await;
+    assert_eq!(status, StatusCode::CREATED, "{created}");
+    let item_id = created["item_id"].as_i64().unwrap();
+    let refused = json_line(&server, |v| v["message"] == "launch refused" && v["queue_item"] == item_id);
+    assert!(refused["why"].as_str().unwrap().contains("tripped"), "{refused}");
+    let paused = message(&server, "queue paused");
+    assert_eq!(paused["rig"], "sim", "{paused}");
+    assert!(paused["why"].as_str().unwrap().contains(&format!("item {item_id}: the launch was refused")), "{paused}");
     let (status, body) = server.post_json(&client, "/api/v1/rigs/sim/queue/pause", json!({})).await;
     assert_eq!(status, StatusCode::OK, "{body}");
-    let paused = json_line(&server, "queue paused", None);
-    assert_eq!((paused["rig"].as_str(), paused["why"].as_str()), (Some("sim"), Some("paused by token:tests-admin")));
+    json_line(&server, |v| v["message"] == "queue paused" && v["why"] == "paused by token:tests-admin");
 
     // Every line of the server's own is one JSON object (the supervised core's warnings, from
     // another process on the same stderr, are its plain `rt-core: ...` lines).
