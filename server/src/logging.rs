@@ -56,14 +56,19 @@ where
 }
 
 /// Installs the process's log: `format` on standard error, filtered by `RUST_LOG` (default `info`);
-/// text is coloured only on a terminal (never in the journal or a file).
-pub fn init(format: LogFormat) {
+/// text is coloured only on a terminal (never in the journal or a file). Lines are written by a
+/// thread of their own (`tracing_appender::non_blocking`, lossy past its buffer), so a log call never
+/// waits for the reader of stderr and never delays what it records; keep the guard for the
+/// process's life, so the lines still buffered are written at exit.
+pub fn init(format: LogFormat) -> tracing_appender::non_blocking::WorkerGuard {
     use std::io::IsTerminal;
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let ansi = std::io::stderr().is_terminal();
+    let (writer, guard) = tracing_appender::non_blocking(std::io::stderr());
     // `try_init` also takes the `log` crate's records (sqlx's, hyper's), as `fmt().init()` does.
     use tracing_subscriber::util::SubscriberInitExt;
-    let _ = subscriber(format, filter, std::io::stderr, ansi).try_init();
+    let _ = subscriber(format, filter, writer, ansi).try_init();
+    guard
 }
 
 #[cfg(test)]

@@ -217,7 +217,7 @@ fn main() -> ExitCode {
             }
         };
     }
-    muscle_lab::logging::init(cli.log_format);
+    let _log = muscle_lab::logging::init(cli.log_format);
     let result = tokio::runtime::Runtime::new().context("starting the async runtime").and_then(|runtime| {
         runtime.block_on(async {
             match cli.command {
