@@ -97,6 +97,11 @@ async fn estop_stops_the_run_and_trips_the_rig_until_cleared() {
 
     let rig = server.poll(&client, "/api/v1/rigs/sim", Duration::from_secs(3), |rig| rig["tripped"] == true).await;
     assert_eq!(rig["trip"]["reason"], "estop");
+    // The audit log files the launch (its rig in the body) and the E-STOP (in the path) under the rig.
+    for action in ["launch", "estop"] {
+        let audit = server.get_json(&client, &format!("/api/v1/audit?rig=sim&action={action}")).await;
+        assert_eq!(audit["entries"].as_array().map(Vec::len), Some(1), "{action}: {audit}");
+    }
     let (status, problem) = server.post_json(&client, "/api/v1/experiments", step(1.0)).await;
     assert_eq!(status, StatusCode::CONFLICT, "{problem}");
     assert!(problem["detail"].as_str().unwrap().contains("tripped"));

@@ -286,6 +286,12 @@ pub struct AuditNote {
     pub message: Option<String>,
 }
 
+/// The rig a JSON body names at its top level (`"rig": "sim"`), if it does.
+fn rig_named_by(body: &[u8]) -> Option<String> {
+    let value: serde_json::Value = serde_json::from_slice(body).ok()?;
+    value.get("rig")?.as_str().map(str::to_string)
+}
+
 fn remote_of(request: &Request) -> Option<String> {
     request.extensions().get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip().to_string())
 }
@@ -391,6 +397,7 @@ pub async fn access_guard(
         }
     };
     let summary = audit::summarize_request(&bytes);
+    let rig_in_body = param("rig").is_none().then(|| rig_named_by(&bytes)).flatten();
     let request = Request::from_parts(parts, Body::from(bytes));
     let response = match allowed {
         Ok(()) => next.run(with_principal(request, principal.clone())).await,
@@ -420,7 +427,8 @@ pub async fn access_guard(
         .into(),
         remote,
         action: note.action.map(str::to_string).unwrap_or(action),
-        rig: param("rig"),
+        // A launch or a batch names its rig in the body, not the path.
+        rig: param("rig").or(rig_in_body),
         method: Some(method),
         path: Some(path),
         request: summary,
