@@ -1163,6 +1163,37 @@ async fn a_run_replays_in_the_console_labelled_as_a_replay() {
     browser.close().await;
 }
 
+/// A run the console did not launch (a script's, another user's) is followed with its own gains:
+/// the form's Table 4.1 is no change from a run launched with the table's gains, so nothing says
+/// "not applied" and Apply is not offered until a gain really differs.
+#[tokio::test]
+async fn a_run_launched_elsewhere_shows_no_change_until_a_gain_differs() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 20});
+    let (status, created) = server.post_json(&http, "/api/v1/experiments", body).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    open_console(&browser, &server).await;
+    browser.wait_until("the run is followed", "!document.querySelector('#apply-gains').hidden", SHORT).await;
+    tokio::time::sleep(std::time::Duration::from_millis(700)).await;
+    let state =
+        "return [document.querySelector('#apply-gains').disabled, document.querySelector('#gains-live').textContent]";
+    let shown = browser.eval(state).await;
+    assert_eq!(shown[0], true, "nothing to apply: {shown}");
+    assert!(!shown[1].as_str().unwrap_or_default().contains("not applied"), "{shown}");
+    browser.fill("#g-kp", "70").await;
+    browser.wait_until("Apply is offered", "!document.querySelector('#apply-gains').disabled", SHORT).await;
+    assert!(browser.text("#gains-live").await.contains("Changed: not applied"));
+    browser.fill("#g-kp", "65").await;
+    browser.wait_until("no change again", "document.querySelector('#apply-gains').disabled", SHORT).await;
+    let said = browser.eval("return document.querySelector('#gains-live').textContent").await;
+    assert!(!said.as_str().unwrap_or_default().contains("not applied"), "{said}");
+    let (status, _) = server.post_json(&http, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert!(status.is_success());
+    browser.close().await;
+}
+
 /// Every way the console actuates passes one gate: with an unsafe verdict on screen, Start and Add to
 /// queue each show the confirmation naming the reasons, a declined one sends nothing, and only the
 /// click on it acknowledges them (the request then carries exactly the reasons shown). Apply's

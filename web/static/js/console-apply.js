@@ -2,9 +2,9 @@
 // is sent per keystroke), passes the stability check's gate on the running run's own description
 // with those gains, and says when the core applied them.
 
-import { $, api, mayAct } from './common.js';
+import { $, api, mayAct, tableGains } from './common.js';
 import { readController } from './console-gains.js';
-import { rigPath } from './console-rig.js';
+import { rig, rigPath } from './console-rig.js';
 import { onRunChange, runId } from './console-run.js';
 import { confirmedTerms } from './console-stability.js';
 
@@ -13,12 +13,39 @@ const applied = { gains: null, confirmedAt: -1 };
 
 onRunChange((id) => {
   if (!id) applied.gains = null;
+  else if (applied.gains === null) learnGains(id);
   updateApply();
 });
 
+/**
+ * A controller as comparable text: its kind and each gain by name, a blank one as the report's
+ * table gives it (as the server fills it in), so `{kind: pi}` and Table 4.1 typed out are the same.
+ */
+function comparable(controller) {
+  if (!controller) return null;
+  const tabled = rig.preset && (controller.kind === 'pi' || controller.kind === 'pi_ff');
+  const defaults = tabled ? tableGains(rig.preset, controller.kind) : {};
+  const names = [...new Set([...Object.keys(defaults), ...Object.keys(controller)])].filter((k) => k !== 'kind').sort();
+  return JSON.stringify([controller.kind, ...names.map((k) => [k, controller[k] ?? defaults[k] ?? null])]);
+}
+
+/** The gains of a run this page did not launch: its last change, else its description's. */
+async function learnGains(id) {
+  try {
+    const run = await api(`/runs/${id}`);
+    if (runId() !== id || applied.gains !== null) return;
+    const history = run.gain_history || [];
+    const controller = history.length ? history[history.length - 1].gains : run.spec && run.spec.controller;
+    applied.gains = controller ? comparable(controller) : null;
+    updateApply();
+  } catch {
+    // Not known: Apply stays offered for any valid gains, as before.
+  }
+}
+
 /** The running run was launched here with `controller` (undefined: open loop). */
 export function launchedWith(controller) {
-  applied.gains = controller ? JSON.stringify(controller) : null;
+  applied.gains = controller ? comparable(controller) : null;
   updateApply();
 }
 
@@ -27,10 +54,11 @@ export function updateApply() {
   const button = $('#apply-gains');
   const id = runId();
   const controller = readController();
-  const changed = !!controller && JSON.stringify(controller) !== applied.gains;
+  const changed = !!controller && comparable(controller) !== applied.gains;
   button.hidden = !id;
   button.disabled = !id || !changed || !mayAct('operator');
   if (id && changed) $('#gains-live').textContent = `Changed: not applied to run ${id} until you press Apply (or Enter).`;
+  else if (id && $('#gains-live').textContent.startsWith('Changed:')) $('#gains-live').textContent = '';
 }
 
 /** The core applied new gains (its event on the live socket). */
@@ -60,7 +88,7 @@ export async function applyGainsLive(event) {
   const sentAt = performance.now();
   try {
     await api(rigPath('/gains'), { method: 'PUT', body: { controller, ...terms } });
-    applied.gains = JSON.stringify(controller);
+    applied.gains = comparable(controller);
     updateApply();
     // The core's confirmation (an event on the live socket) may overtake this answer.
     if (applied.confirmedAt < sentAt) $('#gains-live').textContent = `Acknowledged by the core for run ${id}…`;
