@@ -88,3 +88,27 @@ fn a_retention_of_zero_days_or_of_words_is_refused_at_start() {
     }
     assert!(!data.path().join("archive.sqlite").exists(), "refused before anything is made");
 }
+
+/// A console's heartbeat renews the lease its user holds every few seconds: taking the lease is a
+/// row, each renewal is not (they once wrote a row every 10 s for as long as a console was open),
+/// and taking it again once it was released is a row again.
+#[tokio::test]
+async fn renewing_a_held_lease_writes_no_audit_row() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let takes = || async {
+        let audit = server.get_json(&client, "/api/v1/audit?action=lease_take").await;
+        audit["entries"].as_array().map_or(0, Vec::len)
+    };
+    for _ in 0..4 {
+        let (status, lease) = server.post_json(&client, "/api/v1/rigs/sim/lease", serde_json::json!({})).await;
+        assert!(status.is_success(), "{lease}");
+    }
+    assert_eq!(takes().await, 1, "one take, three renewals");
+    let released = client.delete(server.url("/api/v1/rigs/sim/lease")).send().await.expect("released");
+    assert!(released.status().is_success());
+    let (status, _) = server.post_json(&client, "/api/v1/rigs/sim/lease", serde_json::json!({})).await;
+    assert!(status.is_success());
+    assert_eq!(takes().await, 2, "a new take after a release is a row");
+}

@@ -284,6 +284,9 @@ pub struct AuditNote {
     pub action: Option<&'static str>,
     /// What happened, in words (`took the lease from alice`).
     pub message: Option<String>,
+    /// Nothing changed that a row would record (a console's heartbeat renewing the lease its user
+    /// already holds): a success writes no row.
+    pub unchanged: bool,
 }
 
 /// The rig a JSON body names at its top level (`"rig": "sim"`), if it does.
@@ -405,6 +408,9 @@ pub async fn access_guard(
     };
     let note = response.extensions().get::<AuditNote>().cloned().unwrap_or_default();
     let status = response.status();
+    if note.unchanged && status.is_success() {
+        return response;
+    }
     // The reply's detail when it is a refusal or a failure (problem documents are small).
     let (response, message) = if status.is_client_error() || status.is_server_error() {
         let (parts, body) = response.into_parts();

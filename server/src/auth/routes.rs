@@ -470,7 +470,11 @@ pub async fn take_lease(
         serde_json::from_slice(&body).map_err(|e| ApiError::bad_request(format!("invalid lease request: {e}")))?
     };
     if !request.take_over {
-        return Ok(Json(state.leases.claim(rig, &caller, LeaseKind::Console)?).into_response());
+        let before = state.leases.current(rig);
+        let lease = state.leases.claim(rig, &caller, LeaseKind::Console)?;
+        // The heartbeat of a console whose user holds the lease already: the same lease, renewed.
+        let renewed = before.is_some_and(|before| before.since == lease.since && before.holder == lease.holder);
+        return Ok(with_note(Json(lease), AuditNote { unchanged: renewed, ..AuditNote::default() }));
     }
     if caller.role < Role::Admin {
         return Err(ApiError::Forbidden(format!("{} is not an admin; only an admin takes a lease over", caller.name)));
