@@ -65,6 +65,10 @@ pub struct QueueItem {
     /// How many experiments it expands to, and how many have been launched.
     pub experiments: usize,
     pub launched: usize,
+    /// What it runs: the experiment running or next to run (the last one, once finished), as it
+    /// was queued (without `rig` and `mode`; with the rig's muscle and rate filled in).
+    #[schema(value_type = Option<Object>)]
+    pub experiment: Option<Value>,
     /// Seconds its remaining experiments take, rests included.
     pub estimated_s: f64,
     pub rest_s: f64,
@@ -192,6 +196,12 @@ impl Item {
         }
     }
 
+    /// The experiment running now or next, else (finished) the last one launched.
+    fn current_experiment(&self) -> Option<&Value> {
+        let at = if self.status == "running" { self.next_index.saturating_sub(1) } else { self.next_index };
+        self.experiments.get(at).or_else(|| self.experiments.last())
+    }
+
     /// Seconds its experiments still take, the one running now counted whole.
     fn remaining_s(&self) -> f64 {
         let from = if self.status == "running" { self.next_index.saturating_sub(1) } else { self.next_index };
@@ -206,6 +216,7 @@ impl Item {
             run_ids: self.run_ids.clone(),
             experiments: self.experiments.len(),
             launched: self.next_index,
+            experiment: self.current_experiment().cloned(),
             estimated_s: if position.is_some() { self.remaining_s() } else { 0.0 },
             rest_s: self.rest_s,
             tag: self.tag.clone(),

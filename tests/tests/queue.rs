@@ -48,6 +48,15 @@ async fn a_queue_survives_a_restart_paused_and_archives_every_run_once_in_order(
     let listed = queue(&server, &client).await;
     assert_eq!(listed["state"], "running", "an idle queue starts when given work: {listed}");
     assert!(listed["estimated_s"].as_f64().is_some_and(|s| s >= 23.0), "an ETA: {listed}");
+    // Each item says what it runs: its 5°, 6°, … step, not only "item 3".
+    let amplitudes: Vec<f64> = listed["items"]
+        .as_array()
+        .expect("items")
+        .iter()
+        .take(5)
+        .map(|item| item["experiment"]["reference"]["amplitude_deg"].as_f64().unwrap_or(f64::NAN))
+        .collect();
+    assert_eq!(amplitudes, [5.0, 6.0, 7.0, 8.0, 9.0], "{listed}");
     // A console launch while the queue runs is refused, naming it.
     let (status, refused) = server
         .post_json(&client, "/api/v1/experiments", json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1}))

@@ -3,7 +3,7 @@
 
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { fmt, fmtMetric, metricLabel, settling, splitList, roleAtLeast, gainLabel, IDENTIFICATION, mayAct } from '../static/js/common.js';
+import { fmt, fmtMetric, metricLabel, settling, splitList, roleAtLeast, gainLabel, IDENTIFICATION, mayAct, describeReference, describeExperiment } from '../static/js/common.js';
 import { labelOf, unitOf, inReadingOrder } from '../static/js/labels.js';
 
 test('fmt: decimals, an en dash for nothing, small and huge numbers keep their digits', () => {
@@ -64,4 +64,16 @@ test('labels: the table\'s, else the name and its suffix\'s unit; reading order'
   assert.equal(unitOf('dp_psi'), 'psi, comma-separated');
   assert.equal(unitOf('depth_psi'), 'psi');
   assert.deepEqual(inReadingOrder(['ki', 'kind', 'kp', 'lpf_tau_s', 'kfp']), ['kp', 'ki', 'kfp', 'lpf_tau_s', 'kind']);
+});
+
+test('a run or a queued item says what it was: its reference, duration, law and gains', () => {
+  const step = (amplitude) => ({ muscle: 'rub-125', reference: { kind: 'step', amplitude_deg: amplitude }, duration_s: 3 });
+  // 2°, 5° and 8° steps no longer look alike.
+  assert.deepEqual([2, 5, 8].map((a) => describeReference(step(a))), ['step 2.0° · 3.0 s', 'step 5.0° · 3.0 s', 'step 8.0° · 3.0 s']);
+  assert.equal(describeReference({ reference: { kind: 'sine', amplitude_deg: 4, period_s: 2 } }), 'sine 4.0° / 2.00 s');
+  assert.equal(describeReference({}), '');
+  assert.equal(describeExperiment({ ...step(5), controller: { kind: 'pi', kp: 65, ki: 1000 }, acknowledge: ['saturated'] }),
+    'step 5.0° · 3.0 s · pi Kp 65 Ki 1000 · acknowledged: saturated');
+  assert.equal(describeExperiment({ reference: { kind: 'static' } }), 'static · open loop');
+  assert.equal(describeExperiment(null), '');
 });

@@ -113,6 +113,27 @@ export function tableGains(preset, kind) {
   return gains;
 }
 
+/** A description's reference in a few words: its kind, amplitude and period, and its duration ("step 5° · 3 s"). */
+export function describeReference(spec) {
+  if (!spec || !spec.reference) return '';
+  const r = spec.reference;
+  let text = r.kind;
+  if (typeof r.amplitude_deg === 'number') text += ` ${fmt(r.amplitude_deg, 1)}°`;
+  if (typeof r.period_s === 'number') text += ` / ${fmt(r.period_s, 2)} s`;
+  return typeof spec.duration_s === 'number' ? `${text} · ${fmt(spec.duration_s, 1)} s` : text;
+}
+
+/** A description in a few words: its reference, its law and gains, what was acknowledged. */
+export function describeExperiment(spec) {
+  if (!spec) return '';
+  const parts = [describeReference(spec)];
+  const c = spec.controller;
+  const gain = (name) => (typeof c[name] === 'number' ? ` ${name[0].toUpperCase()}${name.slice(1)} ${fmt(c[name], 0)}` : '');
+  parts.push(c ? `${c.kind}${['kp', 'ki', 'kfp', 'kfv'].map(gain).join('')}` : 'open loop');
+  if ((spec.acknowledge || []).length) parts.push(`acknowledged: ${spec.acknowledge.join(', ')}`);
+  return parts.filter(Boolean).join(' · ');
+}
+
 /** Metric names of the API → label with unit, and decimals. */
 export const METRICS = {
   delay_s: ['Delay', 's', 3],

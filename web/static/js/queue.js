@@ -2,7 +2,7 @@
 // paused, the items still to run (progress, ETA, move up, remove), pause, resume and abort, and the
 // finished items with their runs. Refreshed every 2 s from GET /api/v1/rigs/{rig}/queue.
 
-import { $, api, el, fmt, mayAct, toast } from './common.js';
+import { $, api, describeExperiment, el, fmt, mayAct, toast } from './common.js';
 
 function eta(seconds) {
   if (!seconds) return '–';
@@ -36,7 +36,7 @@ export function mountQueue(root, rig) {
       const links = runs.flatMap((a, i) => (i ? [', ', a] : [a]));
       return el('tr', { 'data-item': item.item_id, class: item.status },
         el('td', {}, pending ? item.position : '–'),
-        el('td', {}, `${item.tag || `item ${item.item_id}`}`),
+        el('td', {}, `${item.tag || `item ${item.item_id}`}`, el('br'), el('small', { class: 'what' }, describeExperiment(item.experiment))),
         el('td', {}, `${item.launched} / ${item.experiments}`),
         el('td', {}, item.status + (item.detail ? `: ${item.detail}` : '')),
         el('td', {}, pending ? eta(item.estimated_s) : ''),

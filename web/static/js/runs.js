@@ -1,7 +1,7 @@
 // The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
 // edited in place, selection for comparison, and export links.
 
-import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, gainLabel, settleBadge, ready } from './common.js';
+import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, gainLabel, settleBadge, ready, describeReference } from './common.js';
 import { runFilters } from './contract.js';
 import { labelOf } from './labels.js';
 
@@ -114,12 +114,12 @@ function render() {
       el('td', {}, check),
       el('td', { class: 'num' }, el('a', { href: `/runs/${run.id}` }, run.id)),
       el('td', {}, el('time', { datetime: run.created_at }, new Date(run.created_at).toLocaleString())),
-      el('td', {}, run.rig ? `${run.rig} (${run.mode})` : run.mode),
+      el('td', {}, run.rig ? `${run.rig} (${run.mode})` : run.mode, run.launched_by ? el('small', { class: 'by' }, ` by ${run.launched_by}`) : ''),
       el('td', {}, run.muscle),
       el('td', {}, run.controller_kind || 'open loop'),
       el('td', { class: 'gains-cell' }, gainsText(run)),
       el('td', { class: 'num' }, run.batch_id ? el('a', { href: `/batches?id=${run.batch_id}` }, `batch ${run.batch_id}`) : '–'),
-      el('td', {}, run.reference_kind),
+      el('td', { class: 'what' }, describeReference(run.spec) || run.reference_kind),
       el('td', { class: 'status-cell' }, badge(run.status, run.metrics), ' ', settleBadge(run.metrics) || ''),
       el('td', { class: 'headline' }, label),
       el('td', {}, tagsCell(run)),
