@@ -1194,6 +1194,48 @@ async fn a_run_launched_elsewhere_shows_no_change_until_a_gain_differs() {
     browser.close().await;
 }
 
+/// The rig bar never shows a run running beside TRIPPED: at the moment the trip shows, the run
+/// reads as ended; and θ follows the sample frames, not only the once-a-second status.
+#[tokio::test]
+async fn the_rig_bar_never_shows_a_run_running_beside_a_trip() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    open_console(&browser, &server).await;
+    browser.fill("#duration", "30").await;
+    browser.click("#start").await;
+    browser.wait_until("samples arrive", "window.mlLive.samplesReceived > 200", SHORT).await;
+    browser
+        .wait_until("the run shows", "document.querySelector('#st-run').textContent.includes('running')", SHORT)
+        .await;
+    browser
+        .eval(
+            "window.mlSeen = { atTrip: null, thetaChanges: 0 };
+             const trip = document.querySelector('#st-trip');
+             new MutationObserver(() => {
+               if (window.mlSeen.atTrip === null && trip.textContent.startsWith('TRIPPED'))
+                 window.mlSeen.atTrip = document.querySelector('#st-run').textContent;
+             }).observe(trip, { childList: true, characterData: true, subtree: true });
+             new MutationObserver(() => { window.mlSeen.thetaChanges += 1; })
+               .observe(document.querySelector('#st-theta'), { childList: true, characterData: true, subtree: true });
+             return 1",
+        )
+        .await;
+    tokio::time::sleep(std::time::Duration::from_millis(2500)).await;
+    let changes = browser.eval("return window.mlSeen.thetaChanges").await.as_i64().unwrap_or_default();
+    assert!(changes >= 4, "θ follows the frames (the status alone comes once a second): {changes} changes in 2.5 s");
+    browser.click("#estop").await;
+    browser
+        .wait_until("the trip shows", "document.querySelector('#st-trip').textContent.startsWith('TRIPPED')", SHORT)
+        .await;
+    let at_trip = browser.eval("return window.mlSeen.atTrip").await;
+    assert!(!at_trip.as_str().unwrap_or("running").contains("running"), "beside TRIPPED the bar said {at_trip}");
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    assert!(!browser.text("#st-run").await.contains("running"), "a status frame did not bring the run back");
+    let rig = server.get_json(&http, "/api/v1/rigs/sim").await;
+    assert_eq!(rig["running_run"], json!(null), "the run did end: {rig}");
+    browser.close().await;
+}
+
 /// Every way the console actuates passes one gate: with an unsafe verdict on screen, Start and Add to
 /// queue each show the confirmation naming the reasons, a declined one sends nothing, and only the
 /// click on it acknowledges them (the request then carries exactly the reasons shown). Apply's

@@ -48,11 +48,30 @@ export function showStatus(rig) {
     setSafetyLines({ estop_input: state.estop_input || null, valve_power: state.valve_power || null });
   }
   if ('running_run' in rig) {
-    const now = rig.running_run;
+    // A trip ends the run at the core, whatever the server's view has caught up with.
+    const now = state && state.trip ? null : rig.running_run;
     if (!now) runEnded();
     else follow(now);
     $('#st-run').replaceChildren(now ? el('a', { href: `/runs/${now}` }, `run ${now} running`) : 'none');
   }
+}
+
+/**
+ * The rig's latest reading from a sample frame (every frame, not the once-a-second status), so θ
+ * and the pressures follow the core and never sit beside a trip with an old value.
+ */
+export function showLatest(frame) {
+  const last = (name) => { const column = frame[name]; return column && column.length ? column[column.length - 1] : undefined; };
+  const theta = last('theta_deg');
+  if (theta !== undefined) $('#st-theta').textContent = `${fmt(theta, 2)}°`;
+  const [p1, p2] = [last('p1_psi'), last('p2_psi')];
+  if (p1 !== undefined && p2 !== undefined) $('#st-pressures').textContent = `${fmt(p1, 1)} / ${fmt(p2, 1)} psi`;
+}
+
+/** The run has ended (its event, or a trip, which ends it): the bar says so at once. */
+export function showRunEnded() {
+  $('#st-run').replaceChildren('none');
+  runEnded();
 }
 
 /** Shows the rig tripped (`trip`: {reason, limit, value}) or armed (null). */

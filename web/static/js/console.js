@@ -14,9 +14,8 @@ import { connect, watchSilence } from './console-live.js';
 import { countGap, draw, makePlots, mark, onSamples, setDecimation } from './console-plots.js';
 import { replaying, startReplay } from './console-replay.js';
 import { rig, rateHz } from './console-rig.js';
-import { runEnded } from './console-run.js';
 import { analysisKey, analyzeNow, scheduleAnalysis } from './console-stability.js';
-import { setSafetyLines, setTrip, showStatus, tripText } from './console-status.js';
+import { setSafetyLines, setTrip, showLatest, showRunEnded, showStatus, tripText } from './console-status.js';
 
 window.mlConsole = { analysisKey, holdsRig };
 
@@ -42,6 +41,7 @@ function onEvent(event) {
   if (event.kind === 'tripped') {
     mark(`trip: ${(event.trip || {}).reason || 'trip'}`, (event.trip || {}).t_s);
     setTrip(event.trip || { reason: event.reason || 'trip' });
+    showRunEnded(); // a trip ends the run: the bar must not say it runs beside TRIPPED
     toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
   } else if (event.kind === 'trip_cleared') {
     setTrip(null);
@@ -53,7 +53,7 @@ function onEvent(event) {
     setSafetyLines({ valve_power: event.enabled ? 'enabled' : 'off' });
   } else if (event.kind === 'experiment_ended') {
     mark(`end: ${event.reason}`);
-    runEnded();
+    showRunEnded();
   } else if (event.kind === 'gains_changed') {
     mark('gains');
     gainsConfirmed();
@@ -93,7 +93,7 @@ async function selectRig(name) {
   if (muscleChanged) tableLoaded(controllerKind() === 'pi_ff' ? '4.2' : '4.1');
   setDecimation(rateHz());
   connect(name, {
-    samples: (frame) => { if (!replaying()) onSamples(frame); }, // a replay draws the archive instead
+    samples: (frame) => { if (!replaying()) { onSamples(frame); showLatest(frame); } }, // a replay draws the archive instead
     status: showStatus,
     event: onEvent,
     gap: countGap,
