@@ -109,8 +109,8 @@ struct Launched {
     duration_s: f64,
 }
 
-/// The launcher holds the rig's lease for the whole run, however long, renewed every second until
-/// the run has ended (a silence of the script while its run goes does not hand the rig to another).
+/// The launcher holds the rig's lease for the whole run, however long, renewed every second (more
+/// often for a lease shorter than 4 s) until the run has ended (a silence of the script while its run goes does not hand the rig to another).
 fn keep_lease_while_running(
     state: &AppState,
     rig: Arc<crate::rigs::RigHandle>,
@@ -118,9 +118,12 @@ fn keep_lease_while_running(
     run_id: i64,
 ) {
     let (leases, caller) = (state.leases.clone(), caller.clone());
+    // Well within the lease's timeout, however short `--lease-timeout-s` is: renewed only as often
+    // as it lapses, it would lapse between two renewals and another could take the rig mid-run.
+    let every = (leases.timeout() / 4).min(std::time::Duration::from_secs(1));
     tokio::spawn(async move {
         loop {
-            tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+            tokio::time::sleep(every).await;
             if rig.running_run().await != Some(run_id) {
                 return;
             }
