@@ -6,6 +6,7 @@ use std::process::Command;
 use std::sync::OnceLock;
 
 pub mod browser;
+pub mod console;
 
 /// The workspace root (the parent of this crate's folder).
 pub fn workspace_root() -> &'static Path {
