@@ -51,6 +51,9 @@
 //! until it settled, so the fraction does not fall as the run goes on at rest after it. Every
 //! prediction also carries that `saturated_fraction`.
 //!
+//! A live gain change ([`predict_change`]) is dry-run from the running run's time now: its gains
+//! until then, the new ones after, and its saturation judged from the change on.
+//!
 //! # The verdict ([`verdict`])
 //!
 //! `unsafe` when the linear loop is unstable (`unstable_linear`) or the dry run does not settle onto
@@ -64,6 +67,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::analysis::LoopAnalysis;
+use crate::controller::Gains;
 use crate::experiment::{Experiment, Sample, Status, TripReason};
 use crate::metrics::{Metrics, MetricsAccumulator, Swing, SwingDetector, settling_band_rad};
 use crate::plant::PlantModel;
@@ -127,8 +131,11 @@ pub struct Trace {
 pub struct Prediction {
     #[serde(flatten)]
     pub outcome: Outcome,
-    /// Fraction of ticks with a command at a limit or the flow limit binding, 0..=1.
+    /// Fraction of ticks with a command at a limit or the flow limit binding, 0..=1, from `from_s`.
     pub saturated_fraction: f64,
+    /// The run time the dry run judges from, seconds: 0 for a launch, the run's time now for a
+    /// live gain change.
+    pub from_s: f64,
     pub metrics: Metrics,
     pub trace: Trace,
 }
@@ -145,8 +152,29 @@ pub fn dry_run_config(config: &ExperimentConfig) -> ExperimentConfig {
     dry
 }
 
+/// A live gain change to dry-run: the run had `before` until `at_s` (its time now), and the
+/// configuration's gains from then on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GainChange {
+    pub before: Gains,
+    pub at_s: f64,
+}
+
 /// Dry-runs the experiment and classifies it.
 pub fn predict(config: &ExperimentConfig) -> Prediction {
+    predict_from(config, None)
+}
+
+/// Dry-runs a running experiment whose gains change to the configuration's at `change.at_s`: its
+/// gains until then are `change.before`, and saturation is judged from the change on (the run's
+/// past is not the new gains' doing). The gains it has now stand for any earlier changes, whose
+/// history the dry run does not replay. The class is still the whole run's, so a step that the new
+/// gains set oscillating is judged on its last third as any step is.
+pub fn predict_change(config: &ExperimentConfig, change: &GainChange) -> Prediction {
+    predict_from(config, Some(change))
+}
+
+fn predict_from(config: &ExperimentConfig, change: Option<&GainChange>) -> Prediction {
     let dry = dry_run_config(config);
     let mut rig = rig_for(&dry);
     let mut experiment = Experiment::new(&dry);
@@ -161,8 +189,22 @@ pub fn predict(config: &ExperimentConfig) -> Prediction {
             *word |= 1 << (index % 64);
         }
     };
+    // The tick from which the configuration's gains act (0 for a launch).
+    let change_tick = change.map_or(0, |c| ((c.at_s.max(0.0) * dry.rate_hz).round() as u64).min(dry.total_ticks));
+    let new_gains = match (&dry.program, change) {
+        (Program::ClosedLoop { gains, .. }, Some(c)) if change_tick > 0 => {
+            experiment.set_gains(c.before);
+            Some(*gains)
+        }
+        _ => None,
+    };
     let mut index = 0u64;
     let status = loop {
+        if index == change_tick
+            && let Some(gains) = new_gains
+        {
+            experiment.set_gains(gains);
+        }
         let outcome = experiment.tick(&mut rig);
         let s = &outcome.sample;
         metrics.push(s);
@@ -182,14 +224,9 @@ pub fn predict(config: &ExperimentConfig) -> Prediction {
     };
     let step_swing = metrics.step_swing();
     let metrics = metrics.finish();
-    let judged = judged_ticks(&dry, &metrics, index);
-    let whole_words = (judged / 64) as usize;
-    let mut judged_limited: u64 = limited.iter().take(whole_words).map(|w| u64::from(w.count_ones())).sum();
-    if !judged.is_multiple_of(64) {
-        let tail = limited.get(whole_words).copied().unwrap_or(0) & ((1u64 << (judged % 64)) - 1);
-        judged_limited += u64::from(tail.count_ones());
-    }
-    let saturated_fraction = judged_limited as f64 / judged as f64;
+    let from = change_tick.min(index.saturating_sub(1));
+    let to = judged_until(&dry, &metrics, index, from);
+    let saturated_fraction = count_ones(&limited, from, to) as f64 / (to - from) as f64;
     let outcome = match status {
         Status::Tripped { trip } => Outcome::Trips { limit: trip.reason, t_s: trip.t_s },
         _ => match &dry.program {
@@ -204,19 +241,26 @@ pub fn predict(config: &ExperimentConfig) -> Prediction {
         }
         other => other,
     };
-    Prediction { outcome, saturated_fraction, metrics, trace: trace.finish() }
+    let from_s = from as f64 / dry.rate_hz;
+    Prediction { outcome, saturated_fraction, from_s, metrics, trace: trace.finish() }
 }
 
-/// How many of a dry run's first ticks its saturation is judged on: a settled step's until it
-/// settled (at least one), every tick of anything else.
-fn judged_ticks(dry: &ExperimentConfig, metrics: &Metrics, ticks: u64) -> u64 {
+/// The end (exclusive) of the ticks a dry run's saturation is judged on, from tick `from`: a settled
+/// step's until it settled, if that is after `from`; every tick to the end otherwise. At least one.
+fn judged_until(dry: &ExperimentConfig, metrics: &Metrics, ticks: u64, from: u64) -> u64 {
     let settled_at = match &dry.program {
         Program::ClosedLoop { reference: Reference::Step { delay_s, .. }, .. } if metrics.settled == Some(true) => {
-            metrics.settling_time_s.map(|settling_s| delay_s + settling_s)
+            metrics.settling_time_s.map(|settling_s| ((delay_s + settling_s) * dry.rate_hz).ceil() as u64)
         }
         _ => None,
     };
-    settled_at.map_or(ticks, |t_s| ((t_s * dry.rate_hz).ceil() as u64).clamp(1, ticks.max(1))).max(1)
+    let end = settled_at.filter(|&t| t > from).unwrap_or(ticks).min(ticks);
+    end.max(from + 1)
+}
+
+/// How many bits of `bits` (tick i is bit i % 64 of word i / 64) are set in `from..to`.
+fn count_ones(bits: &[u64], from: u64, to: u64) -> u64 {
+    (from..to).filter(|&i| bits.get((i / 64) as usize).is_some_and(|w| w & (1 << (i % 64)) != 0)).count() as u64
 }
 
 /// A step's class from its metrics (`settled`, `sustained_oscillation`) and the swing they came from.
@@ -525,6 +569,66 @@ mod tests {
             assert_eq!(pair[0].1, pair[1].1, "{judged:?}");
         }
         assert!(judged[0].0 > 0.0, "the valves do saturate during the step: {judged:?}");
+    }
+
+    fn gains_of(c: &ExperimentConfig) -> Gains {
+        let Program::ClosedLoop { gains, .. } = c.program else { panic!("closed loop") };
+        gains
+    }
+
+    /// A change to the gains the run already has is the launch's dry run, bit for bit, save that
+    /// its saturation is judged from the change on.
+    #[test]
+    fn a_change_to_the_same_gains_runs_as_the_launch_did() {
+        let c = config(
+            r#"{"muscle": "am-02", "controller": {"kind": "pi"}, "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 4}"#,
+        );
+        let launch = predict(&c);
+        let change = predict_change(&c, &GainChange { before: gains_of(&c), at_s: 1.5 });
+        assert_eq!(change.trace, launch.trace);
+        assert_eq!(change.metrics, launch.metrics);
+        assert_eq!(std::mem::discriminant(&change.outcome), std::mem::discriminant(&launch.outcome));
+        assert_eq!((launch.from_s, change.from_s), (0.0, 1.5));
+        assert_eq!(predict_change(&c, &GainChange { before: gains_of(&c), at_s: 0.0 }), launch);
+    }
+
+    /// The dry run of a change follows the run's own gains until its time now and the new ones
+    /// after: θ is the old gains' until then and parts from it after.
+    #[test]
+    fn a_live_change_is_dry_run_from_the_runs_time_now() {
+        let written = |kp: f64| {
+            config(&format!(
+                r#"{{"muscle": "am-02", "controller": {{"kind": "pi", "kp": {kp}}},
+                    "reference": {{"kind": "sine", "amplitude_deg": 5, "period_s": 2}}, "duration_s": 4}}"#
+            ))
+        };
+        let (old, new) = (written(65.0), written(400.0));
+        let before = predict(&old);
+        let change = predict_change(&new, &GainChange { before: gains_of(&old), at_s: 2.0 });
+        let from_start = predict(&new);
+        let split = before.trace.t_s.iter().position(|&t| t >= 1.9).expect("a point before the change");
+        assert_eq!(change.trace.theta_deg[..split], before.trace.theta_deg[..split], "the old gains until the change");
+        assert_ne!(change.trace.theta_deg[..split], from_start.trace.theta_deg[..split], "not the new gains' start");
+        let after = |p: &Prediction| p.trace.theta_deg.last().copied().unwrap_or_default();
+        assert_ne!(after(&change), after(&before), "the new gains act after the change");
+    }
+
+    /// A step whose valves saturate while it moves is `saturated` from its start, but a change of
+    /// gains once it rests is judged on what follows the change.
+    #[test]
+    fn a_change_is_not_blamed_for_the_saturation_before_it() {
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 10}, "duration_s": 4}"#,
+        );
+        let launch = predict(&c);
+        assert!(launch.saturated_fraction > SATURATED_FRACTION, "the launch saturates: {launch:?}");
+        let change = predict_change(&c, &GainChange { before: gains_of(&c), at_s: 3.0 });
+        assert!(
+            change.saturated_fraction < SATURATED_FRACTION,
+            "at rest after the change: {}",
+            change.saturated_fraction
+        );
+        assert_eq!(change.outcome, Outcome::Settles);
     }
 
     /// Table 4.1's RUB-125 gains with a 1 ms valve lag: margins of about 5 dB and 9° are stable but

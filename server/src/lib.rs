@@ -161,6 +161,7 @@ pub fn api() -> OpenApiRouter<AppState> {
         .routes(routes!(api::rigs::list_rigs))
         .routes(routes!(api::rigs::get_rig))
         .routes(routes!(api::rigs::put_gains))
+        .routes(routes!(api::rigs::check_gains))
         .routes(routes!(api::streams::live))
         .routes(routes!(api::rigs::get_rig_parameters, api::rigs::put_rig_parameters))
         .routes(routes!(api::rigs::rig_command))

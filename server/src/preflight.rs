@@ -1,6 +1,6 @@
 //! The pre-flight check the server enforces: the linear loop's margins and a dry run of the exact
 //! experiment on the rig's model (`rt_core::predict`), combined into one verdict (`ok`, `caution`,
-//! `unsafe`). `POST /analysis` answers it; a realtime launch or a live gain change whose verdict is
+//! `unsafe`). `POST /analysis` answers it; a realtime launch or a live gain change (dry-run from the run's time now) whose verdict is
 //! `unsafe` is refused with a 422 carrying the verdict unless the request acknowledges every reason
 //! that makes it unsafe (`"acknowledge": ["sustained_oscillation"]`). A `caution` verdict is
 //! accepted; every verdict and acknowledgement is recorded in the run's events.
@@ -13,7 +13,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use rt_core::analysis::LoopAnalysis;
-use rt_core::predict::{Level, Prediction, Reason};
+use rt_core::predict::{GainChange, Level, Prediction, Reason};
 use rt_core::spec::{ExperimentConfig, ExperimentSpec, IdentifiedParameters, PlantSpec, WrittenSpec};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -38,8 +38,17 @@ impl Preflight {
     /// Checks a configuration: the loop analysis and the dry run, on the calling thread (CPU work
     /// linear in the run's ticks; the server goes through [`DryRuns::check`]).
     pub fn compute(config: &ExperimentConfig) -> Preflight {
+        Preflight::judge(config, rt_core::predict::predict(config))
+    }
+
+    /// Checks a live change of a running run to `config`'s gains: the loop analysis of the new
+    /// gains, and the dry run from the run's time now (`change`).
+    pub fn compute_change(config: &ExperimentConfig, change: &GainChange) -> Preflight {
+        Preflight::judge(config, rt_core::predict::predict_change(config, change))
+    }
+
+    fn judge(config: &ExperimentConfig, prediction: Prediction) -> Preflight {
         let analysis = rt_core::analysis::analyze(config);
-        let prediction = rt_core::predict::predict(config);
         let verdict = rt_core::predict::verdict(&analysis, &prediction);
         Preflight { analysis, prediction, verdict: verdict.verdict, reasons: verdict.reasons }
     }
@@ -128,6 +137,25 @@ impl DryRuns {
     /// The pre-flight check of `config` on a blocking thread, once a place is free (429 if none
     /// frees within `patience`).
     pub async fn check(&self, config: ExperimentConfig, patience: Duration) -> Result<Preflight, ApiError> {
+        self.check_from(config, None, patience).await
+    }
+
+    /// [`DryRuns::check`] of a live change to `config`'s gains (see [`Preflight::compute_change`]).
+    pub async fn check_change(
+        &self,
+        config: ExperimentConfig,
+        change: GainChange,
+        patience: Duration,
+    ) -> Result<Preflight, ApiError> {
+        self.check_from(config, Some(change), patience).await
+    }
+
+    async fn check_from(
+        &self,
+        config: ExperimentConfig,
+        change: Option<GainChange>,
+        patience: Duration,
+    ) -> Result<Preflight, ApiError> {
         let place = match tokio::time::timeout(patience, self.places.clone().acquire_owned()).await {
             Ok(Ok(place)) => place,
             Ok(Err(closed)) => return Err(ApiError::Internal(anyhow::anyhow!("the dry-run places: {closed}"))),
@@ -145,7 +173,10 @@ impl DryRuns {
         };
         let checked = tokio::task::spawn_blocking(move || {
             let _place = place;
-            Preflight::compute(&config)
+            match change {
+                Some(change) => Preflight::compute_change(&config, &change),
+                None => Preflight::compute(&config),
+            }
         });
         Ok(checked.await.map_err(anyhow::Error::from)?)
     }

@@ -1119,6 +1119,64 @@ async fn a_run_launched_elsewhere_shows_no_change_until_a_gain_differs() {
 
 /// The rig bar never shows a run running beside TRIPPED: at the moment the trip shows, the run
 /// reads as ended; and θ follows the sample frames, not only the once-a-second status.
+/// Apply judges the change the core would make: the running run's own experiment (another
+/// user's sine, whatever the form says) from its time now. Kp 100 on RUB-125 is unsafe for the
+/// form's 5° step and a caution on the running sine, so it is applied without a question; Kp 1500
+/// is unsafe on both, so Apply asks, naming the reasons, and declined nothing reaches the core.
+#[tokio::test]
+async fn apply_judges_the_running_run_from_its_time_now_not_the_form() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let body = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 25});
+    let (status, created) = server.post_json(&http, "/api/v1/experiments", body).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    open_console(&browser, &server).await;
+    assert_eq!(value_of(&browser, "#ref-kind").await, "step", "the form says step");
+    browser.wait_until("the run is followed", "!document.querySelector('#apply-gains').hidden", SHORT).await;
+    // The run's launcher (the tests' token) holds the rig: this admin takes it over.
+    browser.click("#take-over").await;
+    browser.wait_until("asked to take over", "document.querySelector('#unstable-dialog').open", SHORT).await;
+    browser.click("#launch-anyway").await;
+    browser.wait_until("in control", "document.querySelector('#take-over').hidden", SHORT).await;
+    let history = || async {
+        let run = server.get_json(&http, &format!("/api/v1/runs/{id}")).await;
+        run["gain_history"].as_array().map(Vec::len).unwrap_or_default()
+    };
+    let open = "document.querySelector('#unstable-dialog').open";
+
+    browser.fill("#g-kp", "100").await;
+    wait_for_verdict(&browser, "unsafe").await;
+    browser.wait_until("Apply is offered", "!document.querySelector('#apply-gains').disabled", SHORT).await;
+    browser.click("#apply-gains").await;
+    browser
+        .wait_until(
+            "applied without a question",
+            "document.querySelector('#gains-live').textContent.match(/applied by the core|Acknowledged by the core/)",
+            SHORT,
+        )
+        .await;
+    assert_eq!(browser.eval(&format!("return {open}")).await, false, "no confirmation for a caution");
+    assert_eq!(history().await, 1, "the change reached the core");
+
+    browser.fill("#g-kp", "1500").await;
+    browser.wait_until("Apply is offered again", "!document.querySelector('#apply-gains').disabled", SHORT).await;
+    browser.click("#apply-gains").await;
+    browser.wait_until("Apply asks first", open, SHORT).await;
+    let (title, text) = (browser.text("#unstable-title").await, browser.text("#unstable-text").await);
+    assert!(title.contains(&format!("run {id}")), "{title}");
+    assert!(text.starts_with("Unsafe: "), "the confirmation names the verdict and its reasons: {text}");
+    browser.screenshot("console-confirm-apply").await;
+    browser.click("#unstable-dialog button[value=cancel]").await;
+    browser
+        .wait_until("declined", "document.querySelector('#gains-live').textContent.includes('keeps its gains')", SHORT)
+        .await;
+    assert_eq!(history().await, 1, "a declined change is not sent");
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}
+
 #[tokio::test]
 async fn the_rig_bar_never_shows_a_run_running_beside_a_trip() {
     let _turn = SERIAL.lock().await;

@@ -129,6 +129,42 @@ async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
     assert_eq!(checks[1]["body"]["for"], "gains");
 }
 
+/// A live gain change is judged as what it is: the running run's own experiment, from its time now
+/// with the gains it had until then. The valves of a 10° step saturate while it moves (its launch's
+/// check says `saturated`); the same gains sent once it rests are not blamed for that past, and the
+/// check and the change say from when they judged.
+#[tokio::test]
+async fn a_gain_change_is_judged_from_the_runs_time_now() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let gains = json!({"controller": {"kind": "pi"}});
+    let (status, problem) = server.post_json(&client, "/api/v1/rigs/sim/gains/check", gains.clone()).await;
+    assert_eq!(status, StatusCode::CONFLICT, "no run to change: {problem}");
+    let mut body = realtime(json!({"kind": "pi"}), 8.0);
+    body["reference"]["amplitude_deg"] = json!(10);
+    let (status, created) = server.post_json(&client, "/api/v1/experiments", body).await;
+    assert_eq!(status, StatusCode::CREATED, "a caution launches: {created}");
+    let id = created["run_id"].as_i64().expect("a run id");
+    tokio::time::sleep(Duration::from_millis(3500)).await;
+    let (status, check) = server.post_json(&client, "/api/v1/rigs/sim/gains/check", gains.clone()).await;
+    assert_eq!(status, StatusCode::OK, "{check}");
+    let from_s = check["prediction"]["from_s"].as_f64().expect("from_s");
+    assert!((2.5..8.0).contains(&from_s), "judged from the run's time now: {from_s}");
+    assert!(!check["reasons"].as_array().expect("reasons").contains(&json!("saturated")), "{}", check["reasons"]);
+    let (status, changed) = server.put_json(&client, "/api/v1/rigs/sim/gains", gains).await;
+    assert_eq!(status, StatusCode::OK, "{changed}");
+    let run = server.wait_for_run(&client, id, Duration::from_secs(15)).await;
+    let checks: Vec<&Value> =
+        run["events"].as_array().expect("events").iter().filter(|e| e["kind"] == "preflight").collect();
+    assert_eq!(checks.len(), 2, "the launch's check and the change's: {checks:?}");
+    let (launch, change) = (&checks[0]["body"], &checks[1]["body"]);
+    assert_eq!(launch["prediction"]["from_s"], 0.0, "{launch}");
+    assert!(launch["reasons"].as_array().expect("reasons").contains(&json!("saturated")), "the launch's: {launch}");
+    assert!(change["prediction"]["from_s"].as_f64().is_some_and(|t| t >= from_s), "{change}");
+    assert!(!change["reasons"].as_array().expect("reasons").contains(&json!("saturated")), "{change}");
+}
+
 #[tokio::test]
 async fn the_prediction_of_a_step_matches_what_the_rig_then_does() {
     let server = Server::start();

@@ -110,20 +110,7 @@ async fn change_gains(
     let muscle = rig.description().await.map(|d| d.muscle);
     let muscle = muscle.ok_or_else(|| ApiError::Unavailable(format!("rig {name} is not connected")))?;
     let gains = controller.resolve(muscle.preset())?;
-    let Some(running) = rig.running_run().await else {
-        return Err(ApiError::Conflict {
-            detail: format!("rig {name} runs no experiment to change gains of"),
-            running_run: None,
-        });
-    };
-    // The same pre-flight check as a launch: the running experiment with these gains, from its start.
-    let run = run_or_404(state, running).await?;
-    let running_spec: rt_core::spec::ExperimentSpec =
-        serde_json::from_value(run.spec.clone()).map_err(|e| anyhow::anyhow!("run {running}'s archived spec: {e}"))?;
-    let with_gains = rt_core::spec::ExperimentSpec { controller: Some(controller.clone()), ..running_spec };
-    let rig_file = rig.description().await.map(|d| d.identified);
-    let model = preflight::on_rig_model(&state.archive, &name, rig_file.as_ref(), &with_gains, &assumptions).await?;
-    let checked = state.dry_runs.check(model.resolve()?, preflight::ACTING_PATIENCE).await?;
+    let (_, checked) = check_change(state, rig, &controller, &assumptions, preflight::ACTING_PATIENCE).await?;
     checked.enforce("the gain change", &assumptions.acknowledge)?;
     // The core has acknowledged the change: from here on the reply is a success, and what the
     // archive does not take yet is held, retried and named in `warnings`.
@@ -132,6 +119,62 @@ async fn change_gains(
     let preflight_warning = rig.record_event(&state.archive, Some(run_id), "preflight", event).await;
     let warnings = warning.into_iter().chain(preflight_warning).collect();
     Ok(GainsChanged { rig: name, run_id, controller, gains_si: gains, acknowledged: true, t_s, warnings })
+}
+
+/// The pre-flight check of changing the running run's gains to `controller` now: the run's own
+/// description on the rig's model with those gains, dry-run from the run's time now with the gains
+/// it has until then. Returns the run's id and the check; 409 when no closed-loop run is going.
+async fn check_change(
+    state: &AppState,
+    rig: &RigHandle,
+    controller: &rt_core::spec::ControllerSpec,
+    assumptions: &preflight::Assumptions,
+    patience: std::time::Duration,
+) -> ApiResult<(i64, preflight::Preflight)> {
+    let name = &rig.name;
+    let Some((running, gains_now, t_s)) = rig.running_change_point().await else {
+        return Err(ApiError::Conflict {
+            detail: format!("rig {name} runs no closed-loop experiment to change gains of"),
+            running_run: None,
+        });
+    };
+    let run = run_or_404(state, running).await?;
+    let running_spec: rt_core::spec::ExperimentSpec =
+        serde_json::from_value(run.spec.clone()).map_err(|e| anyhow::anyhow!("run {running}'s archived spec: {e}"))?;
+    let with_gains = rt_core::spec::ExperimentSpec { controller: Some(controller.clone()), ..running_spec };
+    let rig_file = rig.description().await.map(|d| d.identified);
+    let model = preflight::on_rig_model(&state.archive, name, rig_file.as_ref(), &with_gains, assumptions).await?;
+    let config = model.resolve()?;
+    let before = gains_now.resolve(config.muscle.preset())?;
+    let change = rt_core::predict::GainChange { before, at_s: t_s };
+    Ok((running, state.dry_runs.check_change(config, change, patience).await?))
+}
+
+#[utoipa::path(
+    post,
+    path = "/rigs/{rig}/gains/check",
+    tag = "rigs",
+    params(("rig" = String, Path, description = "Rig name")),
+    request_body(content = crate::openapi::GainsRequest, content_type = "application/json", description = "The gains PUT /rigs/{rig}/gains would send; acknowledge and model as there (acknowledge is ignored)"),
+    responses(
+        (status = 200, description = "What changing the running run's gains to these now would do: the pre-flight check of the run's own description with these gains, dry-run from the run's time now (prediction.from_s) with its gains until then; changes nothing", body = crate::preflight::Preflight),
+        (status = 409, description = "The rig runs no closed-loop experiment", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Invalid controller, gains or assumed lag", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 429, description = "The server's pre-flight dry runs stayed busy for 2 s (Retry-After: 1)", body = crate::http::Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The rig is not connected", body = crate::http::Problem, content_type = "application/problem+json"),
+        crate::http::JsonBodyErrors,
+        crate::http::NoSuchRig
+    )
+)]
+pub async fn check_gains(
+    State(state): State<AppState>,
+    RigParam(rig): RigParam,
+    mut request: GainsRequest,
+) -> ApiResult<Json<preflight::Preflight>> {
+    let assumptions = request.assumptions();
+    let (_, checked) =
+        check_change(&state, &rig, &request.controller, &assumptions, preflight::ANALYSIS_PATIENCE).await?;
+    Ok(Json(checked))
 }
 
 #[utoipa::path(

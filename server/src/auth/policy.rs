@@ -58,6 +58,8 @@ pub const RULES: &[Rule] = &[
     rule("GET", "/api/v1/rigs/{rig}", VIEWER, None),
     rule("GET", "/api/v1/rigs/{rig}/live", VIEWER, None),
     rule("PUT", "/api/v1/rigs/{rig}/gains", OPERATOR, Some("gains")),
+    // A pure computation, as /analysis: what a gain change would do now.
+    rule("POST", "/api/v1/rigs/{rig}/gains/check", VIEWER, None),
     rule("POST", "/api/v1/rigs/{rig}/{command}", Need::RigCommand, Some("rig_command")),
     rule("GET", "/api/v1/rigs/{rig}/parameters", VIEWER, None),
     rule("PUT", "/api/v1/rigs/{rig}/parameters", ADMIN, Some("parameters")),
@@ -128,7 +130,8 @@ mod tests {
     #[test]
     fn every_state_changing_route_is_audited() {
         for rule in RULES {
-            let changes = rule.method != "GET" && rule.path != "/api/v1/analysis";
+            let pure = ["/api/v1/analysis", "/api/v1/rigs/{rig}/gains/check"];
+            let changes = rule.method != "GET" && !pure.contains(&rule.path);
             assert_eq!(rule.audit.is_some(), changes, "{} {}", rule.method, rule.path);
         }
     }

@@ -396,6 +396,14 @@ impl RigHandle {
         Some((active.run_id, active.gains.clone()?))
     }
 
+    /// The running closed-loop run, its gains now and its time now (the latest sample's, seconds):
+    /// where a live gain change would take over. `None` when no closed-loop run is going.
+    pub async fn running_change_point(&self) -> Option<(i64, ControllerSpec, f64)> {
+        let s = self.state.lock().await;
+        let active = s.active.as_ref()?;
+        Some((active.run_id, active.gains.clone()?, active.last_t_s))
+    }
+
     /// The status viewers get while the core is silent past its watchdog (none while it speaks).
     pub(crate) async fn stale_status(&self) -> Option<serde_json::Value> {
         let s = self.state.lock().await;

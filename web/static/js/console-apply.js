@@ -1,6 +1,6 @@
 // Gains changed during a run: Apply is offered for valid gains that differ from the run's (nothing
-// is sent per keystroke), passes the stability check's gate on the running run's own description
-// with those gains, and says when the core applied them.
+// is sent per keystroke), passes the stability check's gate on the change (the running run's own
+// description with those gains, from its time now), and says when the core applied them.
 
 import { $, api, mayAct, tableGains } from './common.js';
 import { readController } from './console-gains.js';
@@ -73,14 +73,7 @@ export async function applyGainsLive(event) {
   const controller = readController();
   const id = runId();
   if (!controller || !id || $('#apply-gains').disabled) return;
-  let spec;
-  try {
-    ({ spec } = await api(`/runs/${id}`));
-  } catch (e) {
-    $('#gains-live').textContent = `Not applied: cannot read run ${id} to check these gains on it: ${e.message}`;
-    return;
-  }
-  const terms = await confirmedTerms(`Apply these gains to run ${id}?`, 'Apply anyway', { spec, controller });
+  const terms = await confirmedTerms(`Apply these gains to run ${id}?`, 'Apply anyway', { controller });
   if (terms === null) {
     $('#gains-live').textContent = `Not applied: run ${id} keeps its gains.`;
     return;

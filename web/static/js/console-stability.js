@@ -7,7 +7,7 @@ import { $, api, el, fmt, readNumber } from './common.js';
 import { askFirst } from './console-dialogs.js';
 import { labelOf } from './labels.js';
 import { openLoop, readExperiment } from './console-experiment.js';
-import { rig } from './console-rig.js';
+import { rig, rigPath } from './console-rig.js';
 
 /** The last check: `{key: the request as JSON, result}`, or null. */
 let analysis = null;
@@ -110,38 +110,29 @@ function verdictText(result) {
   const why = (result.reasons || []).map((r) => labelOf(r)).join('; ');
   const margin = (x, unit, digits) => (x === null || x === undefined ? '∞' : `${fmt(x, digits)}${unit}`);
   const head = { unsafe: 'Unsafe', caution: 'Caution', ok: 'OK' }[result.verdict] || result.verdict;
-  return `${head}${why ? `: ${why}` : ''}.${predictionText(result.prediction)}${dampingText(result)} `
+  const from = result.prediction && result.prediction.from_s > 0
+    ? ` Judged on the running run from its time now (t = ${fmt(result.prediction.from_s, 1)} s).` : '';
+  return `${head}${why ? `: ${why}` : ''}.${from}${predictionText(result.prediction)}${dampingText(result)} `
     + `Gain margin ${margin(result.gain_margin_db, ' dB', 1)}, phase margin ${margin(result.phase_margin_deg, '°', 1)}, `
     + `Ms ${result.sensitivity_peak ? fmt(result.sensitivity_peak, 2) : '–'}.`;
 }
 
-/** The check of a running run with new gains: its own description, not the form's. */
-let runCheck = null;
-
-async function checkOf(body) {
-  const key = JSON.stringify(body);
-  if (runCheck && runCheck.key === key) return runCheck.result;
-  try {
-    runCheck = { key, result: await api('/analysis', { method: 'POST', body }) };
-    return runCheck.result;
-  } catch {
-    return null;
-  }
-}
-
 /**
- * The gate before a request that actuates: the verdict on what it sends (`running`: the running
- * run's description, whose gains `controller` replaces; else the form), then, when it is unsafe or
- * could not be checked, a confirmation titled `title` naming its reasons. Resolves to what the request tells the server's
+ * The gate before a request that actuates: the verdict on what it sends (`running`: new gains
+ * `controller` for the running run, judged by the server's check of that change — the run's own
+ * description, from its time now; else the form), then, when it is unsafe or could not be checked,
+ * a confirmation titled `title` naming its reasons. Resolves to what the request tells the server's
  * check — the reasons the person accepted by their click, and the valve lag assumed — or null when
  * they declined (or an E-STOP closed the question).
  */
 export async function confirmedTerms(title, confirmLabel, running = null) {
   let result;
   if (running) {
-    const plant = modelPlant();
-    const { acknowledge, model, ...spec } = running.spec;
-    result = plant ? await checkOf({ ...spec, controller: running.controller, plant }) : null;
+    try {
+      result = await api(rigPath('/gains/check'), { method: 'POST', body: { controller: running.controller, ...termsOf([]) } });
+    } catch {
+      result = null;
+    }
   } else {
     await verdictNow();
     result = analysis ? analysis.result : null;
