@@ -23,6 +23,7 @@ fn needed(method: &str, path: &str) -> Option<&'static str> {
         ("PUT", "/api/v1/rigs/{rig}/parameters") => Some("admin"),
         ("GET", _)
         | ("POST", "/api/v1/analysis")
+        | ("POST", "/api/v1/rigs/{rig}/gains/check")
         | ("DELETE", "/api/v1/session")
         | ("PUT", "/api/v1/session/password") => Some("viewer"),
         _ => Some("operator"),
