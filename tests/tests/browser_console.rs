@@ -1177,6 +1177,51 @@ async fn apply_judges_the_running_run_from_its_time_now_not_the_form() {
     browser.close().await;
 }
 
+/// Another user's console follows who runs the rig and how their runs end: control shows the
+/// launcher as soon as their run starts (not "free" until the next poll), and "Last run" is the
+/// run that just tripped, even one that started and tripped between two status frames.
+#[tokio::test]
+async fn another_users_run_shows_its_holder_at_once_and_its_trip_as_the_last_run() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    open_console(&browser, &server).await;
+    browser
+        .wait_until("control is free", "document.querySelector('#st-control').textContent.startsWith('free')", SHORT)
+        .await;
+    tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+    let step = |duration_s: f64| {
+        json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+               "reference": {"kind": "step", "amplitude_deg": 3}, "duration_s": duration_s})
+    };
+    let (status, created) = server.post_json(&http, "/api/v1/experiments", step(20.0)).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    let first = created["run_id"].as_i64().expect("a run id");
+    browser
+        .wait_until(
+            "the launcher shown in control",
+            "document.querySelector('#st-control').textContent.includes('tests-admin')",
+            std::time::Duration::from_millis(2500),
+        )
+        .await;
+    let (status, stopped) = server.post_json(&http, "/api/v1/rigs/sim/stop", json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{stopped}");
+    let shows = |id: i64| format!("document.querySelector('#result-link').textContent === 'run {id}'");
+    browser.wait_until("the stopped run is the last run", &shows(first), SHORT).await;
+
+    // A run that trips at once: launched and E-STOPped within one status frame.
+    let (status, created) = server.post_json(&http, "/api/v1/experiments", step(5.0)).await;
+    assert_eq!(status, reqwest::StatusCode::CREATED, "{created}");
+    let (status, _) = server.post_json(&http, "/api/v1/rigs/sim/estop", json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::OK);
+    let second = created["run_id"].as_i64().expect("a run id");
+    browser.wait_until("the tripped run is the last run", &shows(second), SHORT).await;
+    let badge = browser.text("#result-status").await;
+    assert!(badge.contains("tripped") || badge.contains("aborted"), "{badge}");
+    assert_eq!(browser.eval("return document.querySelector('#st-run').textContent").await, "none");
+    assert_page_is_clean(&browser, "console").await;
+    browser.close().await;
+}
+
 #[tokio::test]
 async fn the_rig_bar_never_shows_a_run_running_beside_a_trip() {
     let _turn = SERIAL.lock().await;

@@ -5,8 +5,12 @@ import { $, api, fmt, toast, me, mayAct } from './common.js';
 import { askFirst } from './console-dialogs.js';
 import { rig, rigPath } from './console-rig.js';
 
-/** The rig's lease as last seen ({holder, ...} or null), and the server's silence timeout. */
-const control = { lease: null, timeoutS: 30, timer: null };
+/** The rig's lease as last seen ({holder, ...} or null), the server's silence timeout, and whether
+ * the last look failed (then the read-out says it is not current). */
+const control = { lease: null, timeoutS: 30, timer: null, stale: false };
+
+/** How often the console looks at the lease, seconds, at most: another's take shows within it. */
+const LOOK_EVERY_S = 3;
 
 /** Whether the signed-in user holds the rig. */
 export function holdsRig() { return !!control.lease && control.lease.holder === (me() || {}).name; }
@@ -14,7 +18,9 @@ export function holdsRig() { return !!control.lease && control.lease.holder === 
 function showControl() {
   const lease = control.lease;
   const mine = holdsRig();
-  $('#st-control').textContent = !lease ? 'free: your first action takes it' : mine ? 'you' : `${lease.holder} (since ${new Date(lease.since).toLocaleTimeString()})`;
+  const said = !lease ? 'free: your first action takes it' : mine ? 'you' : `${lease.holder} (since ${new Date(lease.since).toLocaleTimeString()})`;
+  $('#st-control').textContent = control.stale ? `unknown (server not answering; last seen: ${said})` : said;
+  $('#st-control').classList.toggle('stale', control.stale);
   $('#held').hidden = !lease || mine;
   if (lease && !mine) $('#held-by').textContent = lease.holder;
   $('#release-control').hidden = !mine;
@@ -32,11 +38,13 @@ export async function watchControl() {
     control.timeoutS = state.timeout_s;
     control.lease = state.lease;
     if (holdsRig() && mayAct('operator')) control.lease = await api(rigPath('/lease'), { method: 'POST' });
+    control.stale = false;
   } catch (e) {
+    control.stale = e.status !== 409;
     if (e.status === 409) control.lease = { holder: e.problem.holder, since: new Date().toISOString() };
   }
   showControl();
-  control.timer = setTimeout(watchControl, Math.min(10, Math.max(0.5, control.timeoutS / 3)) * 1000);
+  control.timer = setTimeout(watchControl, Math.min(LOOK_EVERY_S, Math.max(0.5, control.timeoutS / 3)) * 1000);
 }
 
 /** Gives the rig back. */

@@ -28,18 +28,27 @@ export function follow(id) {
   changed();
 }
 
-/** The run this page followed has ended (by the status or by its event, whichever comes first). */
-export function runEnded() {
-  if (!running.id) return;
-  const ended = running.id;
-  running.id = null;
-  changed();
-  showResult(ended);
+/** The newest run whose result was asked for: an older one's answer, arriving late, is not shown. */
+let newestResult = 0;
+
+/**
+ * A run has ended (by the status or by its event, whichever comes first): the followed one, or
+ * `endedId` (the event's run), which may have started and ended between two status frames.
+ */
+export function runEnded(endedId = null) {
+  const ended = endedId || running.id;
+  if (running.id && (!endedId || endedId === running.id)) {
+    running.id = null;
+    changed();
+  }
+  if (ended && ended > newestResult) showResult(ended);
 }
 
 async function showResult(id) {
+  newestResult = Math.max(newestResult, id);
   try {
     const run = await waitForRun(id);
+    if (id !== newestResult) return; // a newer run ended meanwhile: "Last run" is that one
     $('#result').hidden = false;
     const link = $('#result-link');
     link.href = `/runs/${run.id}`;

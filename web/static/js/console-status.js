@@ -68,10 +68,10 @@ export function showLatest(frame) {
   if (p1 !== undefined && p2 !== undefined) $('#st-pressures').textContent = `${fmt(p1, 1)} / ${fmt(p2, 1)} psi`;
 }
 
-/** The run has ended (its event, or a trip, which ends it): the bar says so at once. */
-export function showRunEnded() {
+/** Run `id` (null: the followed one) has ended (its event, or a trip, which ends it): the bar says so at once. */
+export function showRunEnded(id = null) {
   $('#st-run').replaceChildren('none');
-  runEnded();
+  runEnded(id);
 }
 
 /** Shows the rig tripped (`trip`: {reason, limit, value}) or armed (null). */

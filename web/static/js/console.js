@@ -14,10 +14,15 @@ import { connect, watchSilence } from './console-live.js';
 import { countGap, draw, makePlots, mark, onSamples, setDecimation } from './console-plots.js';
 import { replaying, startReplay } from './console-replay.js';
 import { rig, rateHz } from './console-rig.js';
+import { onRunChange } from './console-run.js';
 import { analysisKey, analyzeNow, scheduleAnalysis } from './console-stability.js';
 import { setSafetyLines, setTrip, showLatest, showRunEnded, showStatus, tripText } from './console-status.js';
 
 window.mlConsole = { analysisKey, holdsRig };
+
+// A run that starts or ends changes who holds the rig (its launcher keeps the lease to its end):
+// look again at once rather than at the next poll.
+onRunChange(() => watchControl());
 
 /** A gain was edited: mark it, check again, offer Apply during a run. */
 function gainsChanged() {
@@ -41,7 +46,7 @@ function onEvent(event) {
   if (event.kind === 'tripped') {
     mark(`trip: ${(event.trip || {}).reason || 'trip'}`, (event.trip || {}).t_s);
     setTrip(event.trip || { reason: event.reason || 'trip' });
-    showRunEnded(); // a trip ends the run: the bar must not say it runs beside TRIPPED
+    showRunEnded(event.run_id || null); // a trip ends the run: the bar must not say it runs beside TRIPPED
     toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
   } else if (event.kind === 'trip_cleared') {
     setTrip(null);
@@ -53,7 +58,7 @@ function onEvent(event) {
     setSafetyLines({ valve_power: event.enabled ? 'enabled' : 'off' });
   } else if (event.kind === 'experiment_ended') {
     mark(`end: ${event.reason}`);
-    showRunEnded();
+    showRunEnded(event.run_id || null);
   } else if (event.kind === 'gains_changed') {
     mark('gains');
     gainsConfirmed();
