@@ -190,6 +190,14 @@ async fn the_npm_foxglove_client_watches_a_live_run_sets_kp_and_starts_it_as_a_s
     fox.send(json!({"do": "set", "parameters": [{"name": "/muscle_lab/gains/kind", "value": "pi_ff"}], "id": "kind"}));
     let refused = fox.expect("status", Duration::from_secs(5));
     assert!(refused["status"]["message"].as_str().unwrap_or("").contains("read-only"), "{refused}");
+    // An unsafe Kp goes through the same check as the console's Apply: Foxglove cannot ask a
+    // person, so it is refused, naming the verdict and its reasons, and nothing reaches the core.
+    fox.send(json!({"do": "set", "parameters": [{"name": "/muscle_lab/gains/kp", "value": 1500}], "id": "unsafe"}));
+    let refused = fox.expect("status", Duration::from_secs(20));
+    let message = refused["status"]["message"].as_str().unwrap_or("");
+    assert!(message.contains("unsafe") && message.contains("unstable_linear"), "{refused}");
+    let kept = fox.expect("parameterValues", Duration::from_secs(5));
+    assert_eq!(param(&kept, "/muscle_lab/gains/kp").and_then(|v| v.as_f64()), Some(50.0), "{kept}");
 
     let run = server.wait_for_run(&client, run_id, Duration::from_secs(30)).await;
     assert_eq!(run["status"], "completed", "{}", run);
