@@ -11,7 +11,7 @@ import { buildExperimentForm, buildReferenceFields, readReference } from './cons
 import { buildControllerForm, controllerKind, loadTable, readController, showGainFields } from './console-gains.js';
 import { holdsRig, releaseControl, releaseOnLeave, takeOver, watchControl, zeroRig } from './console-lease.js';
 import { connect, watchSilence } from './console-live.js';
-import { countGap, draw, makePlots, mark, onSamples, setDecimation } from './console-plots.js';
+import { countGap, draw, makePlots, mark, onSamples, runOver, setDecimation } from './console-plots.js';
 import { replaying, startReplay } from './console-replay.js';
 import { rig, rateHz } from './console-rig.js';
 import { onRunChange } from './console-run.js';
@@ -45,6 +45,7 @@ function tableLoaded(table) {
 function onEvent(event) {
   if (event.kind === 'tripped') {
     mark(`trip: ${(event.trip || {}).reason || 'trip'}`, (event.trip || {}).t_s);
+    runOver(event); // the scope keeps the run's last window, frozen
     setTrip(event.trip || { reason: event.reason || 'trip' });
     showRunEnded(event.run_id || null); // a trip ends the run: the bar must not say it runs beside TRIPPED
     toast(`Rig tripped: ${tripText(event.trip || { reason: event.reason || 'trip' })}`, { error: true });
@@ -58,6 +59,7 @@ function onEvent(event) {
     setSafetyLines({ valve_power: event.enabled ? 'enabled' : 'off' });
   } else if (event.kind === 'experiment_ended') {
     mark(`end: ${event.reason}`);
+    runOver(event);
     showRunEnded(event.run_id || null);
   } else if (event.kind === 'gains_changed') {
     mark('gains');

@@ -57,9 +57,13 @@ export function signalPlots(names, options = {}) {
 /**
  * A uPlot time plot in `container`. `series`: [{label, stroke, dash, width}]. `yLabel` names the
  * axis with its unit. Options: `height`, `syncKey` (a shared cursor), `onZoom(min, max)` after a
- * drag-zoom. Returns the uPlot instance.
+ * drag-zoom, `live` (a scope: its x span and y envelope are the caller's, `plot.xSpan` and
+ * `plot.yEnvelope`, and its legend reads the latest values while no cursor is over it),
+ * `markers`. Returns the uPlot instance, which follows its container's width.
  */
 export function timePlot(container, { series, yLabel, height = 190, syncKey, onZoom, live = false, markers }) {
+  // Off the plot, a scope's legend reads each signal's newest value rather than "–".
+  const readOut = (u, v, si, idx) => fmt(live && idx == null ? lastValue(u.data[si]) : v, 3);
   const opts = {
     width: Math.max(300, container.clientWidth),
     height,
@@ -67,17 +71,20 @@ export function timePlot(container, { series, yLabel, height = 190, syncKey, onZ
     legend: { live: true },
     cursor: { sync: syncKey ? { key: syncKey } : undefined, drag: { x: !live, y: false } },
     scales: {
-      x: { time: false },
-      // Automatic unless the scope tools fixed the limits (`plot.yLimits`).
-      y: { range: (u, min, max) => u.yLimits || uPlot.rangeNum(min, max, 0.1, true) },
+      // A scope's span is the window it shows, whatever part of it has data yet.
+      x: live ? { time: false, range: (u, min, max) => u.xSpan || [min, max] } : { time: false },
+      // Automatic unless the scope tools fixed the limits (`plot.yLimits`) or a scope at rest
+      // shows its envelope (`plot.yEnvelope`); never narrower than `plot.yMinSpan`.
+      y: { range: (u, min, max) => scopeYRange(uPlot.rangeNum(min, max, 0.1, true), { limits: u.yLimits, envelope: u.yEnvelope, minSpan: u.yMinSpan }) },
     },
     axes: [
-      { label: 'time (s)', size: 36 },
+      // Plain seconds: uPlot's default groups thousands ("1,160.5").
+      { label: 'time (s)', size: 36, values: (u, splits) => plainTicks(splits) },
       { label: yLabel, size: 56 },
     ],
-    series: [{ label: 't (s)', value: (u, v) => fmt(v, 3) },
+    series: [{ label: 't (s)', value: readOut },
       ...series.map((s) => ({ label: s.label, stroke: s.stroke, dash: s.dash, width: s.width || 1.5,
-        points: { show: false }, value: (u, v) => fmt(v, 3) }))],
+        points: { show: false }, value: readOut }))],
     hooks: {},
   };
   if (markers) {
@@ -89,14 +96,18 @@ export function timePlot(container, { series, yLabel, height = 190, syncKey, onZ
       ctx.fillStyle = '#6a4c93';
       ctx.setLineDash([4, 3]);
       ctx.font = `${Math.round(11 * devicePixelRatio)}px sans-serif`;
+      // Labels of marks close together (a trip and the end it caused) stack rather than overlap.
+      let [lastX, row] = [-Infinity, 0];
       for (const { t_s: t, label } of markers()) {
         const x = Math.round(u.valToPos(t, 'x', true));
         if (x < bbox.left || x > bbox.left + bbox.width) continue;
+        row = x - lastX < 80 * devicePixelRatio ? row + 1 : 0;
+        lastX = x;
         ctx.beginPath();
         ctx.moveTo(x, bbox.top);
         ctx.lineTo(x, bbox.top + bbox.height);
         ctx.stroke();
-        ctx.fillText(label, x + 3, bbox.top + 12 * devicePixelRatio);
+        ctx.fillText(label, x + 3, bbox.top + (12 + 12 * row) * devicePixelRatio);
       }
       ctx.restore();
     }];
@@ -110,13 +121,78 @@ export function timePlot(container, { series, yLabel, height = 190, syncKey, onZ
       }
     }];
   }
-  const data = [[], ...series.map(() => [])];
-  const plot = new uPlot(opts, data, container);
-  new ResizeObserver(() => {
+  // The plot follows its container (a resized window, a phone turned); a plot replaced by another
+  // (compare) stops watching.
+  const resized = new ResizeObserver(() => {
     const width = Math.max(300, container.clientWidth);
     if (Math.abs(width - plot.width) > 1) plot.setSize({ width, height });
-  }).observe(container);
+  });
+  opts.hooks.destroy = [() => resized.disconnect()];
+  const data = [[], ...series.map(() => [])];
+  const plot = new uPlot(opts, data, container);
+  resized.observe(container);
   return plot;
+}
+
+/** The newest value of a plotted column that is a number (null: none yet). */
+export function lastValue(column) {
+  for (let i = (column ? column.length : 0) - 1; i >= 0; i -= 1) {
+    if (typeof column[i] === 'number' && Number.isFinite(column[i])) return column[i];
+  }
+  return null;
+}
+
+/**
+ * A scope's y range: the scope tools' fixed `limits`, else its `envelope` (at rest), else `auto`
+ * ([min, max] from the data) widened about its middle to at least `minSpan`.
+ */
+export function scopeYRange(auto, { limits = null, envelope = null, minSpan = 0 } = {}) {
+  if (limits) return limits;
+  if (envelope) return envelope;
+  const [lo, hi] = auto;
+  if (!Number.isFinite(lo) || !Number.isFinite(hi) || !(minSpan > 0) || hi - lo >= minSpan) return auto;
+  const middle = (lo + hi) / 2;
+  return [middle - minSpan / 2, middle + minSpan / 2];
+}
+
+/**
+ * A scope's x span for a window of `windowS` seconds: at rest the seconds before now (its times
+ * are made relative to the newest reading), else run time, the window from the run's start
+ * until the newest sample `newestS` passes it, then the window that ends there.
+ */
+export function scopeXSpan(state, newestS, windowS) {
+  if (state === 'rest') return [-windowS, 0];
+  return newestS > windowS ? [newestS - windowS, newestS] : [0, windowS];
+}
+
+/** Tick labels with as few decimals as the ticks need and no digit grouping. */
+export function plainTicks(splits) {
+  let decimals = 0;
+  while (decimals < 6 && !splits.every((v) => v == null || Math.abs(v * 10 ** decimals - Math.round(v * 10 ** decimals)) < 1e-6)) decimals += 1;
+  return splits.map((v) => (v == null ? '' : (Math.abs(v) < 0.5 * 10 ** -decimals ? 0 : v).toFixed(decimals)));
+}
+
+/**
+ * How a run left the scope, in words, from its `tripped` or `experiment_ended` event: "tripped
+ * (estop)", "ended (completed)".
+ */
+export function runOutcome(event) {
+  const trip = event.trip || null;
+  if (event.kind === 'tripped') return `tripped (${(trip && trip.reason) || event.reason || 'trip'})`;
+  const reason = event.reason || 'ended';
+  if (trip || ['estop', 'tripped', 'watchdog'].includes(reason)) return `tripped (${(trip && trip.reason) || reason})`;
+  return `ended (${reason})`;
+}
+
+/**
+ * What the scope shows, in words: `state` 'rest' (the rig's readings), 'run' (run `run` live) or
+ * 'ended' (run `run`'s last window, frozen, `outcome` from `runOutcome`, else unknown yet).
+ */
+export function scopeCaption({ state, run, outcome, windowS, starting = false }) {
+  if (state === 'rest') return `The rig at rest: its last ${windowS} s (time 0 is now)`;
+  if (state === 'run') return `Run ${run}: live, time from its start`;
+  const next = starting ? 'the next run is starting' : 'until the next run starts';
+  return `Run ${run} — ${outcome || 'ended'}: its last ${windowS} s, frozen ${next}`;
 }
 
 /**
