@@ -109,7 +109,7 @@ async fn at_rest_the_scope_spans_the_rigs_envelope_and_its_legends_read_the_late
 #[tokio::test]
 async fn a_tripped_run_stays_on_the_scope_frozen_and_labelled_until_the_next_run() {
     let _turn = SERIAL.lock().await;
-    let Some((server, browser, _http)) = setup().await else { return };
+    let Some((server, browser, http)) = setup().await else { return };
     open_console(&browser, &server).await;
     browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value === '65'", SHORT).await;
     verdict_now(&browser).await;
@@ -151,6 +151,15 @@ async fn a_tripped_run_stays_on_the_scope_frozen_and_labelled_until_the_next_run
         assert!(first >= min && first < min + 0.1, "{plot}: the 10 s before the trip: {frozen}");
         assert!(frozen[plot]["points"].as_u64().unwrap_or(0) > 100, "{plot}: the run's samples: {frozen}");
     }
+    // The window ends where the run did: at its trip, in run time (not the rig's readings since).
+    let archived = server.get_json(&http, &format!("/api/v1/runs/{run}")).await;
+    let trip_t_s = archived["events"]
+        .as_array()
+        .and_then(|events| events.iter().find(|e| e["kind"] == "tripped"))
+        .and_then(|e| e["body"]["trip"]["t_s"].as_f64())
+        .unwrap_or_else(|| panic!("the run's trip and its time: {}", archived["events"]));
+    let (_, last) = pair(&frozen["angle"]["t"]);
+    assert!((last - trip_t_s).abs() < 0.05, "the frozen window ends at the trip ({trip_t_s} s): {frozen}");
     let state = scope_state(&browser).await;
     let caption = state["text"].as_str().unwrap_or_default();
     assert_eq!(state["state"], "ended", "{state}");
