@@ -5,7 +5,7 @@ import { test } from 'node:test';
 import assert from 'node:assert/strict';
 import { readFileSync } from 'node:fs';
 import { referenceKind } from '../static/js/contract.js';
-import { boundError, buildReference, formFields, kindInfo, kindOptionText, readField } from '../static/js/reference-form.js';
+import { boundError, buildReference, decodeForm, encodeForm, formFields, kindInfo, kindOptionText, readField, savedFormKey } from '../static/js/reference-form.js';
 
 const DOC = JSON.parse(readFileSync(new URL('./openapi-fixture.json', import.meta.url), 'utf8'));
 
@@ -69,4 +69,30 @@ test('buildReference: the API\'s reference, optional blanks left out, every erro
     { reference: null, errors: { amplitude_deg: 'at most 20', period_s: 'more than 0' } });
   const wobble = formFields(referenceKind(DOC, 'wobble'));
   assert.deepEqual(buildReference('wobble', wobble, { wobble_hz: '1', depth_psi: '2' }).reference, { kind: 'wobble', wobble_hz: 1, depth_psi: 2 });
+});
+
+test('the kept form: one key per user and rig, and back as it was typed', () => {
+  assert.notEqual(savedFormKey('tech', 'sim'), savedFormKey('alice', 'sim'));
+  assert.notEqual(savedFormKey('tech', 'sim'), savedFormKey('tech', 'bench'));
+  // A name with a dot cannot make two users' keys meet.
+  assert.notEqual(savedFormKey('a.b', 'c'), savedFormKey('a', 'b.c'));
+  const state = {
+    reference: { kind: 'sine', fields: { amplitude_deg: '5', period_s: '12', offset_deg: '' } },
+    duration: '24',
+    controller: { kind: 'pi', gains: { kp: '80', ki: 'x' } },
+  };
+  const known = { kinds: ['step', 'sine'], laws: ['pi', 'pi_ff'] };
+  assert.deepEqual(decodeForm(encodeForm(state), known), state);
+});
+
+test('the kept form: nothing, garbage, another version or a kind the contract lost restore nothing', () => {
+  const known = { kinds: ['step', 'sine'], laws: ['pi'] };
+  const state = { reference: { kind: 'sine', fields: { period_s: '12' } }, duration: '6', controller: { kind: 'pi', gains: { kp: '80' } } };
+  assert.equal(decodeForm(null, known), null);
+  assert.equal(decodeForm('{not json', known), null);
+  assert.equal(decodeForm(JSON.stringify({ ...state, version: 2 }), known), null);
+  assert.equal(decodeForm(encodeForm({ ...state, reference: { kind: 'wobble', fields: {} } }), known), null);
+  assert.equal(decodeForm(encodeForm({ ...state, controller: { kind: 'pi_ff', gains: {} } }), known), null);
+  assert.equal(decodeForm(encodeForm({ ...state, controller: { kind: 'pi', gains: { kp: 80 } } }), known), null);
+  assert.equal(decodeForm(encodeForm({ ...state, duration: 6 }), known), null);
 });

@@ -4,9 +4,9 @@
 
 import { $, el, setInvalid } from './common.js';
 import { objectFields, referenceKinds } from './contract.js';
-import { buildReference, formFields, kindInfo, kindOptionText, readField } from './reference-form.js';
-import { readController } from './console-gains.js';
-import { maxAngleDeg } from './console-rig.js';
+import { buildReference, decodeForm, encodeForm, formFields, kindInfo, kindOptionText, readField, savedFormKey } from './reference-form.js';
+import { gainsState, lawKinds, readController, restoreGains } from './console-gains.js';
+import { maxAngleDeg, rig } from './console-rig.js';
 
 /** The contract's reference kinds by name, and the duration's field (its bounds). */
 const form = { kinds: {}, duration: null, fields: [] };
@@ -79,4 +79,40 @@ export function readExperiment() {
   const body = { reference, duration_s: duration };
   if (controller) body.controller = controller;
   return body;
+}
+
+/** Where this user's form for the selected rig is kept, or null (no user or rig yet). */
+function formKey() {
+  const user = document.getElementById('who')?.dataset.user;
+  return user && rig.name ? savedFormKey(user, rig.name) : null;
+}
+
+/** Keeps the form (reference, duration, law and gains) for this user and rig, as typed. */
+export function keepForm() {
+  const key = formKey();
+  if (!key) return;
+  const fields = Object.fromEntries(form.fields.map((f) => [f.name, $(`#r-${f.name}`).value]));
+  const state = { reference: { kind: referenceKind(), fields }, duration: $('#duration').value, controller: gainsState() };
+  try { localStorage.setItem(key, encodeForm(state)); } catch { /* storage full or off: the form still works */ }
+}
+
+/**
+ * Puts back the form this user last left on the selected rig: true if there was one (the caller
+ * then does not load the report's table over it), false to start from the report's.
+ */
+export function restoreForm() {
+  const key = formKey();
+  let text = null;
+  try { text = key && localStorage.getItem(key); } catch { text = null; }
+  const saved = text && decodeForm(text, { kinds: Object.keys(form.kinds), laws: lawKinds() });
+  if (!saved) return false;
+  $('#ref-kind').value = saved.reference.kind;
+  buildReferenceFields();
+  for (const f of form.fields) {
+    const typed = saved.reference.fields[f.name];
+    if (typed !== undefined) $(`#r-${f.name}`).value = typed;
+  }
+  $('#duration').value = saved.duration;
+  restoreGains(saved.controller);
+  return true;
 }

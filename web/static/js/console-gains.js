@@ -72,6 +72,30 @@ export function loadTable(table, preset) {
   toast(`Table ${table} gains for ${preset.id.toUpperCase()} loaded`);
 }
 
+/** The law's kinds the form offers. */
+export function lawKinds() {
+  return Object.keys(laws);
+}
+
+/** The chosen law and its gains' text as typed, to keep (`{kind, gains: {name: text}}`). */
+export function gainsState() {
+  const kind = controllerKind();
+  const gains = {};
+  for (const f of (laws[kind] || { fields: [] }).fields) gains[f.name] = $(`#g-${f.name}`).value;
+  return { kind, gains };
+}
+
+/** Puts a kept law and its gains back into the form (gains the law no longer has are ignored). */
+export function restoreGains({ kind, gains }) {
+  if (!laws[kind]) return;
+  $('#controller-kind').value = kind;
+  for (const f of laws[kind].fields) {
+    const input = $(`#g-${f.name}`);
+    if (input && gains[f.name] !== undefined) input.value = gains[f.name];
+  }
+  showGainFields();
+}
+
 /** The controller as the API takes it, or null with the inputs marked when one is invalid. */
 export function readController() {
   const kind = controllerKind();

@@ -7,7 +7,7 @@ import { $, $$, api, fmt, toast, presets, mayAct, ready } from './common.js';
 import { mountQueue } from './queue.js';
 import { applyGainsLive, gainsConfirmed, updateApply } from './console-apply.js';
 import { command, enqueue, estop, keyboard, launch } from './console-commands.js';
-import { buildExperimentForm, buildReferenceFields, readReference } from './console-experiment.js';
+import { buildExperimentForm, buildReferenceFields, keepForm, readReference, restoreForm } from './console-experiment.js';
 import { buildControllerForm, controllerKind, loadTable, readController, showGainFields } from './console-gains.js';
 import { holdsRig, releaseControl, releaseOnLeave, takeOver, watchControl, zeroRig } from './console-lease.js';
 import { connect, watchSilence } from './console-live.js';
@@ -27,6 +27,7 @@ onRunChange(() => watchControl());
 /** A gain was edited: mark it, check again, offer Apply during a run. */
 function gainsChanged() {
   readController();
+  keepForm();
   scheduleAnalysis();
   updateApply();
 }
@@ -34,6 +35,7 @@ function gainsChanged() {
 /** The experiment (or the check's model) was edited. */
 function experimentChanged() {
   readReference();
+  keepForm();
   scheduleAnalysis();
 }
 
@@ -84,6 +86,7 @@ async function loadIdentified(name) {
 }
 
 async function selectRig(name) {
+  const previous = rig.name;
   rig.name = name;
   localStorage.setItem('muscle-lab.rig', name);
   const described = await api(`/rigs/${encodeURIComponent(name)}`);
@@ -96,8 +99,15 @@ async function selectRig(name) {
   const muscleChanged = !rig.preset || rig.preset.id !== preset.id;
   rig.preset = preset;
   $('#valve-lag').value = preset.assumptions.pressure_lag_s * 1000;
-  buildReferenceFields();
-  if (muscleChanged) tableLoaded(controllerKind() === 'pi_ff' ? '4.2' : '4.1');
+  // What this user left on this rig (kept per user and rig), else the report's table.
+  if (restoreForm()) {
+    gainsChanged();
+    experimentChanged();
+    toast(`Your last experiment on ${name} restored (Load Table 4.1 or 4.2 for the report's gains)`);
+  } else {
+    buildReferenceFields();
+    if (muscleChanged || previous !== name) tableLoaded(controllerKind() === 'pi_ff' ? '4.2' : '4.1');
+  }
   setDecimation(rateHz());
   connect(name, {
     samples: (frame) => { if (!replaying()) { onSamples(frame); showLatest(frame); } }, // a replay draws the archive instead

@@ -91,3 +91,48 @@ export function buildReference(kind, fields, texts) {
   }
   return { reference: Object.keys(errors).length ? null : reference, errors };
 }
+
+/**
+ * Where a user's form for a rig is kept (`localStorage`): one entry per signed-in user and rig, so
+ * what one technician set up on one rig is never another's starting point.
+ */
+export function savedFormKey(user, rigName) {
+  // JSON, not a separator: no user or rig name (dots and all) can make two keys meet.
+  return `muscle-lab.form.v1.${JSON.stringify([user, rigName])}`;
+}
+
+/**
+ * The form as text to keep: `{reference: {kind, fields: {name: text}}, duration, controller:
+ * {kind, gains: {name: text}}}`. The inputs' text is kept as typed (not the values read), so a
+ * field left invalid comes back as it was and is marked again.
+ */
+export function encodeForm(state) {
+  return JSON.stringify({ version: 1, ...state });
+}
+
+/** A map of names to text, or null when it is not one. */
+function texts(value) {
+  if (!value || typeof value !== 'object' || Array.isArray(value)) return null;
+  const entries = Object.entries(value);
+  return entries.every(([, v]) => typeof v === 'string') ? Object.fromEntries(entries) : null;
+}
+
+/**
+ * The kept text back into the form's state, or null when there is none to restore: nothing kept,
+ * text that does not parse, another version, or a reference kind (`kinds`) or law (`laws`) the
+ * contract no longer has. Field names the kind no longer has are the caller's to ignore.
+ */
+export function decodeForm(text, { kinds, laws }) {
+  let saved;
+  try { saved = JSON.parse(text ?? ''); } catch { return null; }
+  if (!saved || saved.version !== 1) return null;
+  const { reference, controller, duration } = saved;
+  if (!reference || !kinds.includes(reference.kind) || !texts(reference.fields)) return null;
+  if (!controller || !laws.includes(controller.kind) || !texts(controller.gains)) return null;
+  if (typeof duration !== 'string') return null;
+  return {
+    reference: { kind: reference.kind, fields: texts(reference.fields) },
+    duration,
+    controller: { kind: controller.kind, gains: texts(controller.gains) },
+  };
+}

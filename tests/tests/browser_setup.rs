@@ -1,0 +1,79 @@
+//! The console keeps what the technician set up: the experiment form and the gains survive a
+//! visit to another page and a reload, per signed-in user and rig, in a real headless Chromium
+//! against the real `muscle-lab`.
+
+use serde_json::json;
+use system_tests::console::*;
+
+/// One browser test at a time.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// The form as the console shows it: reference kind, period, duration, law and Kp.
+async fn form_shown(browser: &system_tests::browser::Browser) -> serde_json::Value {
+    browser
+        .eval(
+            "const v = (id) => document.querySelector(id)?.value ?? null;
+             return [v('#ref-kind'), v('#r-period_s'), v('#duration'), v('#controller-kind'), v('#g-kp')]",
+        )
+        .await
+}
+
+#[tokio::test]
+async fn the_console_keeps_the_form_per_user_and_rig_across_pages() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let tech = json!({"name": "tech", "role": "operator", "password": "tech-lab-day"});
+    assert_eq!(server.post_json(&http, "/api/v1/users", tech).await.0, reqwest::StatusCode::CREATED);
+    open_console(&browser, &server).await;
+    let table = form_shown(&browser).await;
+    assert_eq!(table[0], "step", "{table}");
+    let table_kp = table[4].as_str().unwrap_or_default().to_string();
+    assert_ne!(table_kp, "80", "Table 4.1's Kp is not the one typed here");
+
+    // A 12 s sine with Kp 80, as a technician types it.
+    browser
+        .eval(
+            "const k = document.querySelector('#ref-kind'); k.value = 'sine';
+             k.dispatchEvent(new Event('change'))",
+        )
+        .await;
+    browser.wait_for("#r-period_s", SHORT).await;
+    browser.fill("#r-period_s", "12").await;
+    browser.fill("#duration", "24").await;
+    browser.fill("#g-kp", "80").await;
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_for("#runs-table", SHORT).await;
+    open_console(&browser, &server).await;
+    let kept = "document.querySelector('#ref-kind').value === 'sine'";
+    browser.wait_until("the sine kept", kept, SHORT).await;
+    assert_eq!(
+        form_shown(&browser).await,
+        json!(["sine", "12", "24", "pi", "80"]),
+        "the form came back as it was left"
+    );
+    // The verdict answers the form shown, not Table 4.1.
+    let verdict = verdict_now(&browser).await;
+    assert!(["ok", "caution", "unsafe"].contains(&verdict.as_str()), "{verdict}");
+    let key = browser.eval("return window.mlConsole.analysisKey()").await;
+    assert!(key.as_str().unwrap_or_default().contains("\"kp\":80"), "{key}");
+    // The report's gains are one click away.
+    browser.click("#load-table-41").await;
+    let back = format!("document.querySelector('#g-kp').value === {table_kp:?}");
+    browser.wait_until("Table 4.1 again", &back, SHORT).await;
+    browser.fill("#g-kp", "80").await;
+    assert_page_is_clean(&browser, "console").await;
+
+    // Another user on the same browser and rig starts from the report's, not from these.
+    browser.click("#sign-out").await;
+    browser.wait_until("signed out", "location.pathname === '/login'", SHORT).await;
+    browser.fill("#login-user", "tech").await;
+    browser.fill("#login-password", "tech-lab-day").await;
+    browser.click("#login-submit").await;
+    let signed_in = "location.pathname === '/' && document.querySelector('#who')?.dataset.user === 'tech'";
+    browser.wait_until("signed in as tech", signed_in, SHORT).await;
+    browser.wait_until("the gains are loaded", "document.querySelector('#g-kp').value !== ''", SHORT).await;
+    let theirs = form_shown(&browser).await;
+    assert_eq!(theirs[0], "step", "{theirs}");
+    assert_eq!(theirs[4].as_str(), Some(table_kp.as_str()), "{theirs}");
+    browser.close().await;
+}
