@@ -15,6 +15,10 @@
 //!   (sine, square), after the delay (ramp) or over the whole run (chirp); for sines also
 //!   `phase_lag_s` and `amplitude_ratio` of θ against θr at the reference frequency, from their Fourier
 //!   coefficients over whole periods after the first.
+//! - Tracking, honestly: `sustained_oscillation` when the error, high-passed above the reference's
+//!   frequency, keeps swinging over the last third at ≥ 3× the reference's frequency
+//!   ([`TrackingSwing`], also the pre-flight prediction's), so a sine that rings at 8.5 Hz is not
+//!   listed as a plain completed run.
 //! - Every run: `max_speed_rad_s`, the peak |dθ/dt| from a central difference over ±10 ms, wide enough
 //!   that one encoder count (0.63 mrad) moves it by at most 0.031 rad/s.
 //!
@@ -58,6 +62,8 @@ pub struct Metrics {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub settled: Option<bool>,
     /// Steps: the last third still swings beyond the settling band at a consistent frequency.
+    /// Tracking (sine, square, ramp, chirp): the error, high-passed above the reference's frequency,
+    /// does so at ≥ 3× the reference's frequency (see [`TrackingSwing`]).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sustained_oscillation: Option<Oscillation>,
 }
@@ -242,6 +248,89 @@ impl SwingDetector {
     }
 }
 
+/// Tracking: the error's high-pass corner, in multiples of the reference's frequency.
+pub const TRACKING_HIGH_PASS_MULTIPLE: f64 = 5.0;
+/// Tracking: an oscillation counts at or above this multiple of the reference's frequency.
+pub const TRACKING_OSCILLATION_MULTIPLE: f64 = 3.0;
+
+/// A tracking run's (sine, square, ramp, chirp) oscillation, in fixed memory: the tracking error
+/// e = θr − θ through a second-order high-pass at [`TRACKING_HIGH_PASS_MULTIPLE`] × the reference's
+/// frequency (1/period; the chirp's highest; none for a ramp), so the error a lagging loop makes at
+/// the reference's own frequency is filtered out and a loop's own oscillation is left, into a
+/// [`SwingDetector`] against ±2 % of the reference's amplitude (with the floor). It oscillates when
+/// the detector finds a sustained swing at ≥ [`TRACKING_OSCILLATION_MULTIPLE`] × the reference's
+/// frequency (a square's ringing that lasts through its half-periods counts). The archived run's
+/// `sustained_oscillation` and the pre-flight prediction both come from here.
+#[derive(Debug, Clone)]
+pub struct TrackingSwing {
+    detector: SwingDetector,
+    reference_hz: f64,
+    /// Each first-order stage's coefficient τ/(τ + dt), 1 for no high-pass; its last input and output.
+    a: f64,
+    stages: [(f64, f64); 2],
+    started: bool,
+}
+
+impl TrackingSwing {
+    /// The detector for a tracking `reference` at a tick of `dt_s`, over the last third of
+    /// `planned_len` samples; `None` for a step or no reference.
+    pub fn new(reference: Reference, dt_s: f64, planned_len: u64) -> Option<TrackingSwing> {
+        let (amplitude, reference_hz) = match reference {
+            Reference::Sine { amplitude_rad, period_s, .. } | Reference::Square { amplitude_rad, period_s } => {
+                (amplitude_rad, 1.0 / period_s)
+            }
+            Reference::Chirp { amplitude_rad, f0_hz, f1_hz, .. } => (amplitude_rad, f0_hz.max(f1_hz)),
+            Reference::Ramp { amplitude_rad, .. } => (amplitude_rad, 0.0),
+            Reference::Step { .. } | Reference::Zero => return None,
+        };
+        let a = if reference_hz > 0.0 {
+            let tau = 1.0 / (TAU * TRACKING_HIGH_PASS_MULTIPLE * reference_hz);
+            tau / (tau + dt_s)
+        } else {
+            1.0
+        };
+        Some(TrackingSwing {
+            detector: SwingDetector::new(settling_band_rad(amplitude), planned_len),
+            reference_hz,
+            a,
+            stages: [(0.0, 0.0); 2],
+            started: false,
+        })
+    }
+
+    /// Takes sample number `index` (from 0).
+    pub fn push(&mut self, index: u64, s: &Sample) {
+        let mut x = s.error_rad;
+        if self.a < 1.0 {
+            if !self.started {
+                self.stages = [(x, 0.0), (0.0, 0.0)];
+                self.started = true;
+            }
+            for (last_in, last_out) in &mut self.stages {
+                let y = self.a * (*last_out + x - *last_in);
+                (*last_in, *last_out) = (x, y);
+                x = y;
+            }
+        }
+        self.detector.push(index, s.t_s, x);
+    }
+
+    /// The high-passed error's swing over the last third; `None` before the window.
+    pub fn swing(&self) -> Option<Swing> {
+        self.detector.finish()
+    }
+
+    /// The loop's own sustained oscillation, at ≥ [`TRACKING_OSCILLATION_MULTIPLE`] × the
+    /// reference's frequency; `None` when it tracks (or diverges: see [`Swing::growing`]).
+    pub fn oscillation(&self) -> Option<Oscillation> {
+        let swing = self.swing()?;
+        if !swing.finite || (swing.beyond_band() && swing.growing()) {
+            return None;
+        }
+        swing.sustained().filter(|o| o.frequency_hz >= TRACKING_OSCILLATION_MULTIPLE * self.reference_hz)
+    }
+}
+
 /// Half-width of the speed estimator's window, seconds.
 pub const SPEED_WINDOW_S: f64 = 0.010;
 
@@ -297,7 +386,7 @@ enum Kind {
     /// Open-loop programs: speed only.
     None,
     Step(StepState),
-    Tracking(TrackingError, Option<PhaseSums>),
+    Tracking(TrackingError, Option<PhaseSums>, Option<TrackingSwing>),
 }
 
 impl MetricsAccumulator {
@@ -309,15 +398,20 @@ impl MetricsAccumulator {
     /// An accumulator for a record of `len` samples (a run that ended early, read back whole).
     pub fn with_len(config: &ExperimentConfig, len: u64) -> MetricsAccumulator {
         let kind = match config.program {
-            Program::ClosedLoop { reference, .. } => match reference {
-                Reference::Step { amplitude_rad, delay_s } => Kind::Step(StepState::new(amplitude_rad, delay_s, len)),
-                Reference::Sine { period_s, .. } => {
-                    Kind::Tracking(TrackingError::new(period_s), Some(PhaseSums::new(period_s)))
+            Program::ClosedLoop { reference, .. } => {
+                let swing = TrackingSwing::new(reference, config.dt_s(), len);
+                match reference {
+                    Reference::Step { amplitude_rad, delay_s } => {
+                        Kind::Step(StepState::new(amplitude_rad, delay_s, len))
+                    }
+                    Reference::Sine { period_s, .. } => {
+                        Kind::Tracking(TrackingError::new(period_s), Some(PhaseSums::new(period_s)), swing)
+                    }
+                    Reference::Square { period_s, .. } => Kind::Tracking(TrackingError::new(period_s), None, swing),
+                    Reference::Ramp { delay_s, .. } => Kind::Tracking(TrackingError::new(delay_s), None, swing),
+                    Reference::Chirp { .. } | Reference::Zero => Kind::Tracking(TrackingError::new(0.0), None, swing),
                 }
-                Reference::Square { period_s, .. } => Kind::Tracking(TrackingError::new(period_s), None),
-                Reference::Ramp { delay_s, .. } => Kind::Tracking(TrackingError::new(delay_s), None),
-                Reference::Chirp { .. } | Reference::Zero => Kind::Tracking(TrackingError::new(0.0), None),
-            },
+            }
             Program::FreeVibration { .. } | Program::Static { .. } => Kind::None,
         };
         MetricsAccumulator { speed: SpeedPeak::new(config.dt_s()), kind, pushed: 0 }
@@ -329,10 +423,13 @@ impl MetricsAccumulator {
         match &mut self.kind {
             Kind::None => {}
             Kind::Step(step) => step.push(s, self.pushed),
-            Kind::Tracking(errors, phase) => {
+            Kind::Tracking(errors, phase, swing) => {
                 errors.push(s);
                 if let Some(phase) = phase {
                     phase.push(s);
+                }
+                if let Some(swing) = swing {
+                    swing.push(self.pushed, s);
                 }
             }
         }
@@ -353,14 +450,24 @@ impl MetricsAccumulator {
         }
     }
 
+    /// For tracking runs, the detector of the error's oscillation (what `sustained_oscillation` is
+    /// decided from); `None` for steps and open-loop programs.
+    pub fn tracking_swing(&self) -> Option<&TrackingSwing> {
+        match &self.kind {
+            Kind::Tracking(_, _, swing) => swing.as_ref(),
+            _ => None,
+        }
+    }
+
     /// The metrics of the samples taken.
     pub fn finish(self) -> Metrics {
         let mut m = Metrics { max_speed_rad_s: self.speed.peak, ..Metrics::default() };
         match self.kind {
             Kind::None => {}
             Kind::Step(step) => step.finish(&mut m, self.pushed),
-            Kind::Tracking(errors, phase) => {
+            Kind::Tracking(errors, phase, swing) => {
                 errors.finish(&mut m);
+                m.sustained_oscillation = swing.and_then(|w| w.oscillation());
                 if let Some(phase) = phase {
                     let (lag, ratio) = phase.finish().unzip();
                     m.phase_lag_s = lag;
@@ -723,6 +830,58 @@ mod tests {
     fn speed_of_a_ramp_is_its_slope() {
         let s = samples_from(1e-3, 1000, |t| (0.0, 0.2 * t));
         assert!((max_speed_rad_s(&s, 1e-3).unwrap() - 0.2).abs() < 1e-9);
+    }
+
+    /// A sine tracked with a lag leaves an error at the reference's own frequency: no oscillation.
+    /// The same with the loop's own 8.5 Hz ringing on it is one, at 8.5 Hz, whatever the lag.
+    #[test]
+    fn a_tracking_runs_oscillation_is_the_errors_swing_well_above_the_references_frequency() {
+        let c = config(
+            r#"{"muscle": "rub-125", "controller": {"kind": "pi"},
+                "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 2}, "duration_s": 12}"#,
+        );
+        let amplitude = 5f64.to_radians();
+        let lagging = |t: f64| {
+            let r = amplitude * (TAU * t / 2.0).sin();
+            (r, 0.8 * amplitude * (TAU * (t - 0.15) / 2.0).sin())
+        };
+        let calm = samples_from(c.dt_s(), c.total_ticks as usize, lagging);
+        let m = compute(&c, &calm);
+        assert!(m.rms_error_deg.is_some_and(|e| e > 1.0), "a real lag: {m:?}");
+        assert_eq!(m.sustained_oscillation, None, "{m:?}");
+        let ringing = samples_from(c.dt_s(), c.total_ticks as usize, |t| {
+            let (r, y) = lagging(t);
+            (r, y + 0.5f64.to_radians() * (TAU * 8.5 * t).sin())
+        });
+        let o = compute(&c, &ringing).sustained_oscillation.expect("the 8.5 Hz ringing");
+        assert!((o.frequency_hz - 8.5).abs() < 0.3, "{o:?}");
+        assert!(o.amplitude_deg > 0.3 && o.amplitude_deg < 0.8, "{o:?}");
+        // Ringing that dies away within the run is no sustained oscillation.
+        let dying = samples_from(c.dt_s(), c.total_ticks as usize, |t| {
+            let (r, y) = lagging(t);
+            (r, y + 0.5f64.to_radians() * (-t).exp() * (TAU * 8.5 * t).sin())
+        });
+        assert_eq!(compute(&c, &dying).sustained_oscillation, None);
+    }
+
+    /// On the simulator: RUB-125 with 300 psi/rad of Kp (4.6× Table 4.1's) rings at 8.5 Hz on a slow
+    /// sine, with the valves' lag; Table 4.1's gains track it calmly. Steps are judged as before.
+    #[test]
+    fn simulated_sines_that_oscillate_carry_it_in_their_metrics_and_calm_ones_do_not() {
+        let sine = |kp: &str| {
+            config(&format!(
+                r#"{{"muscle": "rub-125", "controller": {{"kind": "pi"{kp}}}, "plant": {{"noise": true}},
+                    "reference": {{"kind": "sine", "amplitude_deg": 5, "period_s": 4}}, "duration_s": 8}}"#
+            ))
+        };
+        let bad = sine(r#", "kp": 300"#);
+        let m = compute(&bad, &crate::runner::simulate(&bad).samples);
+        let o = m.sustained_oscillation.unwrap_or_else(|| panic!("RUB-125 Kp 300 sine: {m:?}"));
+        assert!((o.frequency_hz - 8.5).abs() < 1.0, "{o:?}");
+        let calm = sine("");
+        let m = compute(&calm, &crate::runner::simulate(&calm).samples);
+        assert_eq!(m.sustained_oscillation, None, "{m:?}");
+        assert_eq!(m.settled, None, "settled stays a step's");
     }
 
     /// The batch formulas the accumulator replaced, verbatim, to hold it to them.

@@ -69,7 +69,7 @@ use serde::{Deserialize, Serialize};
 use crate::analysis::LoopAnalysis;
 use crate::controller::Gains;
 use crate::experiment::{Experiment, Sample, Status, TripReason};
-use crate::metrics::{Metrics, MetricsAccumulator, Swing, SwingDetector, settling_band_rad};
+use crate::metrics::{Metrics, MetricsAccumulator, Swing, TrackingSwing};
 use crate::plant::PlantModel;
 use crate::reference::Reference;
 use crate::rig::Rig;
@@ -89,10 +89,7 @@ pub const SMALL_PHASE_MARGIN_DEG: f64 = 30.0;
 pub const MAX_SENSITIVITY_PEAK: f64 = 2.0;
 /// Most points of a prediction's trace.
 pub const TRACE_MAX_POINTS: usize = 500;
-/// Tracking: the error's high-pass corner, in multiples of the reference's frequency.
-pub const TRACKING_HIGH_PASS_MULTIPLE: f64 = 5.0;
-/// Tracking: an oscillation counts at or above this multiple of the reference's frequency.
-pub const TRACKING_OSCILLATION_MULTIPLE: f64 = 3.0;
+pub use crate::metrics::{TRACKING_HIGH_PASS_MULTIPLE, TRACKING_OSCILLATION_MULTIPLE};
 
 /// What the dry run did.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -179,7 +176,6 @@ fn predict_from(config: &ExperimentConfig, change: Option<&GainChange>) -> Predi
     let mut rig = rig_for(&dry);
     let mut experiment = Experiment::new(&dry);
     let mut metrics = MetricsAccumulator::new(&dry);
-    let mut tracking = TrackingSwing::new(&dry);
     let mut trace = TraceBuilder::new(dry.total_ticks);
     let dt = dry.dt_s();
     // Which ticks were limited, one bit each, so a settled step is judged on its transient alone.
@@ -208,9 +204,6 @@ fn predict_from(config: &ExperimentConfig, change: Option<&GainChange>) -> Predi
         let outcome = experiment.tick(&mut rig);
         let s = &outcome.sample;
         metrics.push(s);
-        if let Some(t) = &mut tracking {
-            t.push(index, s);
-        }
         trace.push(s);
         let command_limited = experiment.saturated();
         if let Some(status) = outcome.ended {
@@ -223,6 +216,7 @@ fn predict_from(config: &ExperimentConfig, change: Option<&GainChange>) -> Predi
         index += 1;
     };
     let step_swing = metrics.step_swing();
+    let tracking = metrics.tracking_swing().map(classify_tracking);
     let metrics = metrics.finish();
     let from = change_tick.min(index.saturating_sub(1));
     let to = judged_until(&dry, &metrics, index, from);
@@ -231,7 +225,7 @@ fn predict_from(config: &ExperimentConfig, change: Option<&GainChange>) -> Predi
         Status::Tripped { trip } => Outcome::Trips { limit: trip.reason, t_s: trip.t_s },
         _ => match &dry.program {
             Program::ClosedLoop { reference: Reference::Step { .. }, .. } => classify_step(&metrics, step_swing),
-            Program::ClosedLoop { .. } => tracking.map_or(Outcome::Settles, |t| t.classify()),
+            Program::ClosedLoop { .. } => tracking.unwrap_or(Outcome::Settles),
             Program::FreeVibration { .. } | Program::Static { .. } => Outcome::Settles,
         },
     };
@@ -274,73 +268,18 @@ fn classify_step(metrics: &Metrics, swing: Option<Swing>) -> Outcome {
     }
 }
 
-/// The tracking error through a second-order high-pass, into a [`SwingDetector`].
-struct TrackingSwing {
-    detector: SwingDetector,
-    reference_hz: f64,
-    /// Each first-order stage's coefficient τ/(τ + dt), 1 for no high-pass; its last input and output.
-    a: f64,
-    stages: [(f64, f64); 2],
-    started: bool,
-}
-
-impl TrackingSwing {
-    fn new(config: &ExperimentConfig) -> Option<TrackingSwing> {
-        let Program::ClosedLoop { reference, .. } = config.program else {
-            return None;
-        };
-        let (amplitude, reference_hz) = match reference {
-            Reference::Sine { amplitude_rad, period_s, .. } | Reference::Square { amplitude_rad, period_s } => {
-                (amplitude_rad, 1.0 / period_s)
-            }
-            Reference::Chirp { amplitude_rad, f0_hz, f1_hz, .. } => (amplitude_rad, f0_hz.max(f1_hz)),
-            Reference::Ramp { amplitude_rad, .. } => (amplitude_rad, 0.0),
-            Reference::Step { .. } | Reference::Zero => return None,
-        };
-        let a = if reference_hz > 0.0 {
-            let tau = 1.0 / (std::f64::consts::TAU * TRACKING_HIGH_PASS_MULTIPLE * reference_hz);
-            tau / (tau + config.dt_s())
-        } else {
-            1.0
-        };
-        Some(TrackingSwing {
-            detector: SwingDetector::new(settling_band_rad(amplitude), config.total_ticks),
-            reference_hz,
-            a,
-            stages: [(0.0, 0.0); 2],
-            started: false,
-        })
+/// A tracking run's class from the metrics' own detection of its error's swing (the archived
+/// run's `sustained_oscillation` comes from the very same [`TrackingSwing`]).
+fn classify_tracking(tracking: &TrackingSwing) -> Outcome {
+    let Some(swing) = tracking.swing() else {
+        return Outcome::Settles;
+    };
+    if !swing.finite || (swing.beyond_band() && swing.growing()) {
+        return Outcome::Diverges;
     }
-
-    fn push(&mut self, index: u64, s: &Sample) {
-        let mut x = s.error_rad;
-        if self.a < 1.0 {
-            if !self.started {
-                self.stages = [(x, 0.0), (0.0, 0.0)];
-                self.started = true;
-            }
-            for (last_in, last_out) in &mut self.stages {
-                let y = self.a * (*last_out + x - *last_in);
-                (*last_in, *last_out) = (x, y);
-                x = y;
-            }
-        }
-        self.detector.push(index, s.t_s, x);
-    }
-
-    fn classify(&self) -> Outcome {
-        let Some(swing) = self.detector.finish() else {
-            return Outcome::Settles;
-        };
-        if !swing.finite || (swing.beyond_band() && swing.growing()) {
-            return Outcome::Diverges;
-        }
-        match swing.sustained() {
-            Some(o) if o.frequency_hz >= TRACKING_OSCILLATION_MULTIPLE * self.reference_hz => {
-                Outcome::SustainedOscillation { amplitude_deg: o.amplitude_deg, frequency_hz: o.frequency_hz }
-            }
-            _ => Outcome::Settles,
-        }
+    match tracking.oscillation() {
+        Some(o) => Outcome::SustainedOscillation { amplitude_deg: o.amplitude_deg, frequency_hz: o.frequency_hz },
+        None => Outcome::Settles,
     }
 }
 

@@ -160,6 +160,23 @@ fn the_prediction_and_the_run_metrics_agree_on_the_dry_run() {
     }
 }
 
+/// Tracking: the prediction's class is the archived metrics' `sustained_oscillation`, one detector.
+#[test]
+fn the_prediction_and_the_run_metrics_agree_on_tracking_oscillations() {
+    for kp in [65, 300] {
+        let c = config(&format!(
+            r#"{{"muscle": "rub-125", "controller": {{"kind": "pi", "kp": {kp}}}, "reference": {{"kind": "sine", "amplitude_deg": 5, "period_s": 4}}, "duration_s": 8}}"#
+        ));
+        let p = predict(&c);
+        let run = simulate(&rt_core::predict::dry_run_config(&c));
+        let archived = metrics::compute(&c, &run.samples);
+        assert_eq!(p.metrics, archived, "Kp {kp}");
+        let oscillates = matches!(p.outcome, Outcome::SustainedOscillation { .. });
+        assert_eq!(oscillates, archived.sustained_oscillation.is_some(), "Kp {kp}: {:?}", p.outcome);
+        assert_eq!(oscillates, kp == 300, "Kp {kp}: {:?}", p.outcome);
+    }
+}
+
 /// Tracking: the report's sines track without an oscillation for PI + FF on AM-02; RUB-125's Table 4.2
 /// gains on a slow sine carry the same limit cycle in the error, well above the reference's frequency.
 #[test]

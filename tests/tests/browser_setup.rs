@@ -77,3 +77,32 @@ async fn the_console_keeps_the_form_per_user_and_rig_across_pages() {
     assert_eq!(theirs[4].as_str(), Some(table_kp.as_str()), "{theirs}");
     browser.close().await;
 }
+
+/// A sine whose loop rings at 8.5 Hz (RUB-125 with 300 psi/rad of Kp, the valves' lag) gets the
+/// same red "oscillating" badge as a step that does, in the API's metrics and the runs list; Table
+/// 4.1's calm sine stays green.
+#[tokio::test]
+async fn a_sine_that_oscillates_is_listed_as_oscillating_and_a_calm_one_is_not() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let sine = |controller: serde_json::Value| {
+        json!({"mode": "simulate", "muscle": "rub-125", "controller": controller,
+               "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 4}, "duration_s": 8})
+    };
+    let ringing = simulate(&server, &http, sine(json!({"kind": "pi", "kp": 300}))).await;
+    let calm = simulate(&server, &http, sine(json!({"kind": "pi"}))).await;
+    let run = server.get_json(&http, &format!("/api/v1/runs/{ringing}")).await;
+    let hz = run["metrics"]["sustained_oscillation"]["frequency_hz"].as_f64();
+    assert!(hz.is_some_and(|f| (f - 8.5).abs() < 1.0), "the ringing in the run's metrics: {run}");
+    let run = server.get_json(&http, &format!("/api/v1/runs/{calm}")).await;
+    assert!(run["metrics"].get("sustained_oscillation").is_none(), "{run}");
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_for(&format!("#runs-table tr[data-run='{ringing}']"), SHORT).await;
+    let row = |id: i64, css: &str| format!("return !!document.querySelector(\"tr[data-run='{id}'] {css}\")");
+    assert_eq!(browser.eval(&row(ringing, ".badge.oscillating")).await, true, "a red oscillating badge");
+    assert_eq!(browser.eval(&row(ringing, ".badge.completed")).await, false, "and not the green completed one");
+    assert_eq!(browser.eval(&row(calm, ".badge.completed")).await, true, "the calm sine is green");
+    assert_eq!(browser.eval(&row(calm, ".badge.oscillating, .badge.unsettled")).await, false);
+    assert_page_is_clean(&browser, "runs").await;
+    browser.close().await;
+}
