@@ -1,7 +1,9 @@
-//! The console keeps what the technician set up: the experiment form and the gains survive a
-//! visit to another page and a reload, per signed-in user and rig, in a real headless Chromium
-//! against the real `muscle-lab`.
+//! The console keeps what the technician set up, and the run pages say plainly what a run did, in a
+//! real headless Chromium against the real `muscle-lab`: the experiment form and the gains survive
+//! a visit to another page and a reload, per signed-in user and rig; a tracking run that rings is
+//! badged as oscillating; Compare overlays several signals at once.
 
+use fantoccini::actions::{InputSource, MouseActions, PointerAction};
 use serde_json::json;
 use system_tests::console::*;
 
@@ -104,5 +106,59 @@ async fn a_sine_that_oscillates_is_listed_as_oscillating_and_a_calm_one_is_not()
     assert_eq!(browser.eval(&row(calm, ".badge.completed")).await, true, "the calm sine is green");
     assert_eq!(browser.eval(&row(calm, ".badge.oscillating, .badge.unsettled")).await, false);
     assert_page_is_clean(&browser, "runs").await;
+    browser.close().await;
+}
+
+/// Compare overlays several signals at once, one plot each with a shared cursor, and names each
+/// run by its id, law, reference amplitude and muscle.
+#[tokio::test]
+async fn compare_overlays_several_signals_each_run_named_by_amplitude_and_muscle() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let step = |muscle: &str, amplitude_deg: f64| {
+        json!({"mode": "simulate", "muscle": muscle, "controller": {"kind": "pi"},
+               "reference": {"kind": "step", "amplitude_deg": amplitude_deg}, "duration_s": 2})
+    };
+    let a = simulate(&server, &http, step("am-02", 5.0)).await;
+    let b = simulate(&server, &http, step("rub-125", 3.0)).await;
+    browser.goto(&server.url(&format!("/compare?runs={a},{b}"))).await;
+    browser.wait_until("the comparison", "document.querySelector('#plot-overlay').dataset.runs === '2'", SHORT).await;
+    for signal in ["error_deg", "p1_psi"] {
+        browser.click(&format!("#compare-signals input[value={signal}]")).await;
+    }
+    let three = "document.querySelector('#plot-overlay').dataset.signals === 'theta_deg,error_deg,p1_psi'";
+    browser.wait_until("three signals overlaid", three, SHORT).await;
+    let plots = browser
+        .eval(
+            "return ['#plot-overlay', '#plot-difference'].map(box =>
+               [...document.querySelectorAll(`${box} > .plot`)].map(p => [p.dataset.signal, !!p.querySelector('canvas'), p.textContent]))",
+        )
+        .await;
+    let (legend_a, legend_b) =
+        (format!("run {a} · pi · step 5.0° · AM-02"), format!("run {b} · pi · step 3.0° · RUB-125"));
+    for (i, signal) in ["theta_deg", "error_deg", "p1_psi"].into_iter().enumerate() {
+        let overlay = &plots[0][i];
+        assert_eq!(overlay[0], signal, "{plots}");
+        assert_eq!(overlay[1], true, "drawn: {plots}");
+        let text = overlay[2].as_str().unwrap_or_default();
+        assert!(text.contains(&legend_a) && text.contains(&legend_b), "each run named in the {signal} plot: {text}");
+        assert_eq!(plots[1][i][0], signal, "a difference plot per signal: {plots}");
+    }
+    // One cursor: hovering the θ plot reads every plot out at that time.
+    let over = browser.wait_for("#plot-overlay > .plot[data-signal=theta_deg] .u-over", SHORT).await;
+    let mouse = MouseActions::new("mouse".into()).then(PointerAction::MoveToElement {
+        element: over,
+        duration: None,
+        x: 20.0,
+        y: 10.0,
+    });
+    browser.client().perform_actions(mouse).await.expect("hover");
+    let cursor = "const left = (s) => document.querySelector(`#plot-overlay > .plot[data-signal=${s}] .u-cursor-x`)?.style.transform || '';
+                  return left('p1_psi') !== '' && left('p1_psi') === left('theta_deg')";
+    browser.wait_until("the cursor shared by every plot", &format!("(() => {{ {cursor} }})()"), SHORT).await;
+    // The signals stay in the address: a reload (or a shared link) shows the same plots.
+    browser.client().refresh().await.expect("reload");
+    browser.wait_until("the same three signals after a reload", three, SHORT).await;
+    assert_page_is_clean(&browser, "compare").await;
     browser.close().await;
 }

@@ -3,7 +3,7 @@
 
 import { test } from 'node:test';
 import assert from 'node:assert/strict';
-import { fmt, fmtMetric, metricLabel, settling, splitList, roleAtLeast, gainLabel, IDENTIFICATION, mayAct, describeReference, describeExperiment } from '../static/js/common.js';
+import { fmt, fmtMetric, metricLabel, settling, splitList, roleAtLeast, gainLabel, IDENTIFICATION, mayAct, describeReference, describeExperiment, runLegend } from '../static/js/common.js';
 import { labelOf, unitOf, inReadingOrder } from '../static/js/labels.js';
 
 test('fmt: decimals, an en dash for nothing, small and huge numbers keep their digits', () => {
@@ -76,4 +76,14 @@ test('a run or a queued item says what it was: its reference, duration, law and 
     'step 5.0° · 3.0 s · pi Kp 65 Ki 1000 · acknowledged: saturated');
   assert.equal(describeExperiment({ reference: { kind: 'static' } }), 'static · open loop');
   assert.equal(describeExperiment(null), '');
+});
+
+test('runLegend: a compared run by its id, law and gains, reference amplitude and muscle', () => {
+  const run = { id: 12, muscle: 'am-02', controller_kind: 'pi', reference_kind: 'step',
+    spec: { controller: { kind: 'pi', kp: 60 }, reference: { kind: 'step', amplitude_deg: 5 } } };
+  assert.equal(runLegend(run), 'run 12 · pi kp 60 · step 5.0° · AM-02');
+  assert.equal(runLegend({ id: 3, muscle: 'rub-125', reference_kind: 'free_vibration',
+    spec: { reference: { kind: 'free_vibration', initial_deg: 10 } } }), 'run 3 · open loop · free_vibration 10.0° · RUB-125');
+  const many = { ...run, spec: { ...run.spec, controller: { kind: 'pi_ff', kp: 1, ki: 2, kfp: 3 } }, controller_kind: 'pi_ff' };
+  assert.equal(runLegend(many), 'run 12 · pi_ff kp 1 ki 2 … · step 5.0° · AM-02');
 });

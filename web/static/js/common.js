@@ -287,3 +287,19 @@ export async function waitForRun(id, { timeoutMs = 600000, everyMs = 300 } = {})
     await sleep(everyMs);
   }
 }
+
+/**
+ * A compared run's legend: its id, law and up to two of the gains it set, its reference with its
+ * amplitude, and its muscle ("run 12 · pi kp 60 · step 5.0° · AM-02"), what tells overlaid runs apart.
+ */
+export function runLegend(run) {
+  const spec = run.spec || {};
+  const controller = spec.controller || {};
+  const gains = Object.entries(controller).filter(([k, v]) => k !== 'kind' && typeof v === 'number').map(([k, v]) => `${k} ${v}`);
+  const short = gains.slice(0, 2).join(' ') + (gains.length > 2 ? ' …' : '');
+  const r = spec.reference || { kind: run.reference_kind };
+  const angle = typeof r.amplitude_deg === 'number' ? r.amplitude_deg : r.initial_deg;
+  const reference = `${r.kind || run.reference_kind || '?'}${typeof angle === 'number' ? ` ${fmt(angle, 1)}°` : ''}`;
+  const muscle = (run.muscle || spec.muscle || '').toUpperCase();
+  return [`run ${run.id}`, `${run.controller_kind || 'open loop'}${short ? ` ${short}` : ''}`, reference, muscle].filter(Boolean).join(' · ');
+}

@@ -1,23 +1,16 @@
-// Comparison of up to 12 runs: the chosen signal overlaid on a common time base (aligned at each
-// experiment's start), each run's difference from the first, and a metrics table with deltas.
+// Comparison of up to 12 runs: the chosen signals (θ, error, pressures) overlaid on a common time
+// base (aligned at each experiment's start), one plot per signal stacked with a shared cursor, as
+// SDI and PlotJuggler do; each run's difference from the first, per signal; and a metrics table with
+// deltas.
 
-import { $, api, el, toast, metricLabel, fmtMetric, splitList, settleBadge } from './common.js';
+import { $, $$, api, el, toast, metricLabel, fmtMetric, splitList, settleBadge, runLegend } from './common.js';
 import { timePlot, PALETTE } from './plots.js';
 
-let overlay = null;
-let difference = null;
+/** The plots drawn, destroyed before the next drawing. */
+let plots = [];
 
 function ids() {
   return splitList($('#compare-runs').value);
-}
-
-/** "run 7: am-02 pi kp 60 sine": what tells the runs apart, gains the description set included. */
-/** A short label for a run: its id, law and up to two of the gains it set (all of them on hover). */
-function describe(run) {
-  const controller = (run.spec || {}).controller || {};
-  const gains = Object.entries(controller).filter(([k, v]) => k !== 'kind' && typeof v === 'number').map(([k, v]) => `${k} ${v}`);
-  const short = gains.slice(0, 2).join(' ') + (gains.length > 2 ? ' …' : '');
-  return `run ${run.id} · ${run.controller_kind || 'open loop'}${short ? ` ${short}` : ''}`;
 }
 
 /** Everything that tells a run apart, for its hover title. */
@@ -39,12 +32,19 @@ function judge(key, value, base) {
   return size(value) < size(base) ? 'better' : 'worse';
 }
 
-function replot(container, existing, opts, data) {
-  if (existing) existing.destroy();
-  container.replaceChildren();
-  const plot = timePlot(container, opts);
+/** The signals ticked, in the form's order (θ when none is). */
+function chosenSignals() {
+  const ticked = $$('#compare-signals input:checked').map((i) => ({ name: i.value, label: i.dataset.label }));
+  return ticked.length ? ticked : [{ name: 'theta_deg', label: 'Angle θ (°)' }];
+}
+
+/** A plot of its own in `box`, for one signal. */
+function addPlot(box, signal, opts, data) {
+  const container = el('div', { class: 'plot', 'data-signal': signal, role: 'img', 'aria-label': `${opts.yLabel} of every run against time` });
+  box.append(container);
+  const plot = timePlot(container, { syncKey: 'compare', ...opts });
   plot.setData(data);
-  return plot;
+  plots.push(plot);
 }
 
 /** The last comparison fetched: the id list it was for, the API's answer and the runs by id. */
@@ -58,7 +58,7 @@ async function compare() {
     return;
   }
   const key = list.join(',');
-  history.replaceState(null, '', `/compare?runs=${key}`);
+  keepInAddress();
   if (!fetched || fetched.key !== key) {
     try {
       const [body, runs] = await Promise.all([
@@ -74,26 +74,42 @@ async function compare() {
   plot(fetched.body, fetched.runs);
 }
 
-/** Draws the chosen signal of every compared run, and its difference from the first. */
+/** The runs and the signals in the address (θ alone, the default, unsaid), so a comparison can be
+ * bookmarked and shared. */
+function keepInAddress() {
+  const signals = chosenSignals().map((s) => s.name).join(',');
+  const extra = signals === 'theta_deg' ? '' : `&signals=${signals}`;
+  history.replaceState(null, '', `/compare?runs=${ids().join(',')}${extra}`);
+}
+
+/** Draws each chosen signal of every compared run, and its difference from the first. */
 function plot(body, runs) {
-  const signal = $('#compare-signal').value;
-  const label = $('#compare-signal').selectedOptions[0].textContent;
+  plots.forEach((p) => p.destroy());
+  plots = [];
+  const overlayBox = $('#plot-overlay');
+  const differenceBox = $('#plot-difference');
+  overlayBox.replaceChildren();
+  differenceBox.replaceChildren();
   const compared = body.runs.map((r) => runs.get(r.run)); // the API leaves out runs without samples
-  const series = compared.map((run, i) => ({ label: describe(run), stroke: PALETTE[i % PALETTE.length], width: i === 0 ? 2 : 1.5 }));
-  const overlaySeries = [...series];
-  const overlayData = [body.t_s, ...body.runs.map((r) => r.series[signal])];
-  if (signal === 'theta_deg' && body.runs.length) {
-    overlaySeries.push({ label: `θ ref of run ${body.runs[0].run}`, stroke: '#57606a', dash: [6, 4], width: 1 });
-    overlayData.push(body.runs[0].series.theta_ref_deg);
-  }
-  overlay = replot($('#plot-overlay'), overlay, { yLabel: label, height: 280, syncKey: 'compare', series: overlaySeries }, overlayData);
+  const series = compared.map((run, i) => ({ label: runLegend(run), stroke: PALETTE[i % PALETTE.length], width: i === 0 ? 2 : 1.5 }));
   const first = body.runs.length ? body.runs[0].run : '–';
+  const signals = chosenSignals();
+  for (const { name, label } of signals) {
+    const overlaySeries = [...series];
+    const overlayData = [body.t_s, ...body.runs.map((r) => r.series[name])];
+    if (name === 'theta_deg' && body.runs.length) {
+      overlaySeries.push({ label: `θ ref of run ${first}`, stroke: '#57606a', dash: [6, 4], width: 1 });
+      overlayData.push(body.runs[0].series.theta_ref_deg);
+    }
+    addPlot(overlayBox, name, { yLabel: label, height: signals.length > 1 ? 200 : 280, series: overlaySeries }, overlayData);
+    addPlot(differenceBox, name, {
+      yLabel: `Δ ${label}`, height: signals.length > 1 ? 150 : 200,
+      series: series.slice(1).map((s) => ({ ...s, label: `${s.label} − run ${first}` })),
+    }, [body.t_s, ...body.differences.map((d) => d[name])]);
+  }
   $('#first-run').textContent = first;
-  difference = replot($('#plot-difference'), difference, {
-    yLabel: `Δ ${label}`, height: 200, syncKey: 'compare',
-    series: series.slice(1).map((s) => ({ ...s, label: `${s.label} − run ${first}` })),
-  }, [body.t_s, ...body.differences.map((d) => d[signal])]);
-  $('#plot-overlay').dataset.runs = String(body.runs.length);
+  overlayBox.dataset.runs = String(body.runs.length);
+  overlayBox.dataset.signals = signals.map((s) => s.name).join(',');
   metricsTable(body.metrics, body.metrics.map((m) => runs.get(m.run)));
 }
 
@@ -116,7 +132,19 @@ function metricsTable(metrics, runs) {
   }));
 }
 
+/** Ticks the signals the address names (`?signals=theta_deg,error_deg`), else leaves θ ticked. */
+function signalsFromAddress() {
+  const named = splitList(new URLSearchParams(location.search).get('signals') || '');
+  if (!named.length) return;
+  $$('#compare-signals input').forEach((i) => { i.checked = named.includes(i.value); });
+}
+
+signalsFromAddress();
 $('#compare-form').addEventListener('submit', (e) => { e.preventDefault(); compare(); });
-$('#compare-signal').addEventListener('change', () => fetched && plot(fetched.body, fetched.runs));
+$$('#compare-signals input').forEach((i) => i.addEventListener('change', () => {
+  if (!fetched) return;
+  keepInAddress();
+  plot(fetched.body, fetched.runs);
+}));
 if (ids().length) compare().catch((e) => toast(e.message, { error: true }));
 else $('#compare-error').textContent = 'Give run ids above, or select runs on the Runs page.';
