@@ -162,3 +162,68 @@ async fn compare_overlays_several_signals_each_run_named_by_amplitude_and_muscle
     assert_page_is_clean(&browser, "compare").await;
     browser.close().await;
 }
+
+/// One format per quantity: the runs list's headline sort keeps each metric (and so each unit)
+/// together; a run page writes its degrees alike; a free vibration's two Kd say which is which.
+#[tokio::test]
+async fn headlines_sort_within_their_unit_and_the_two_kd_say_which_is_which() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let run = |controller: serde_json::Value, reference: serde_json::Value, duration_s: f64| json!({"mode": "simulate", "muscle": "rub-125", "controller": controller, "reference": reference, "duration_s": duration_s});
+    let step = json!({"kind": "step", "amplitude_deg": 5});
+    let sine = json!({"kind": "sine", "amplitude_deg": 5, "period_s": 4});
+    let mut ids = Vec::new();
+    for (controller, reference) in [
+        (json!({"kind": "pi"}), &sine),
+        (json!({"kind": "pi", "kp": 40}), &step),
+        (json!({"kind": "pi", "kp": 300}), &sine),
+        (json!({"kind": "pi"}), &step),
+    ] {
+        // A sine's errors are measured after its first period.
+        let duration_s = if reference["kind"] == "sine" { 8.0 } else { 3.0 };
+        ids.push(simulate(&server, &http, run(controller, reference.clone(), duration_s)).await);
+    }
+    let free = json!({"mode": "simulate", "muscle": "rub-125",
+                      "reference": {"kind": "free_vibration", "initial_deg": 10}, "duration_s": 3});
+    let free = simulate(&server, &http, free).await;
+    browser.goto(&server.url("/runs")).await;
+    browser.wait_for(&format!("#runs-table tr[data-run='{free}']"), SHORT).await;
+    let headlines =
+        "return [...document.querySelectorAll('#runs-table tbody tr .headline')].map(c => c.textContent.split(' ')[0])";
+    for direction in ["ascending", "descending"] {
+        browser.click("th[data-sort=headline] button").await;
+        let sorted =
+            format!("document.querySelector('th[data-sort=headline]').getAttribute('aria-sort') === '{direction}'");
+        browser.wait_until("sorted by headline", &sorted, SHORT).await;
+        let shown = browser.eval(headlines).await;
+        let shown: Vec<&str> = shown.as_array().expect("rows").iter().filter_map(serde_json::Value::as_str).collect();
+        // Each metric in one block: a unit never interleaves with another.
+        let mut blocks = shown.clone();
+        blocks.dedup();
+        assert_eq!(blocks, ["Overshoot", "RMS", "Kd"], "{direction}: {shown:?}");
+    }
+    // The step's degrees on its page are written alike (three decimals, never 4.00e-5).
+    browser.goto(&server.url(&format!("/runs/{}", ids[3]))).await;
+    browser.wait_for("#run-metrics tr[data-metric=steady_state_error_deg]", SHORT).await;
+    let degrees = browser
+        .eval(
+            "return ['steady_state_error_deg', 'model_error_rms_deg'].map(k =>
+               document.querySelector(`#run-metrics tr[data-metric=${k}] td`)?.textContent).filter(Boolean)",
+        )
+        .await;
+    for text in degrees.as_array().expect("cells").iter().filter_map(serde_json::Value::as_str) {
+        let (whole, decimals) = text.trim_start_matches('-').split_once('.').unwrap_or_default();
+        assert!(!whole.is_empty() && decimals.len() == 3 && !decimals.contains('e'), "{degrees}");
+    }
+    // The free vibration's two Kd: which formula each is.
+    browser.goto(&server.url(&format!("/runs/{free}"))).await;
+    browser.wait_for("#run-identification tr[data-metric=kd_report_formula_nm_per_rad]", SHORT).await;
+    let kd = browser.text("#run-identification tr[data-metric=kd_nm_per_rad]").await;
+    let report = browser.text("#run-identification tr[data-metric=kd_report_formula_nm_per_rad]").await;
+    assert!(
+        kd.contains("Kd = J·ωn²") && report.contains("Kd = 4π²J/T²") && report.contains("report"),
+        "{kd} / {report}"
+    );
+    assert_page_is_clean(&browser, "run").await;
+    browser.close().await;
+}

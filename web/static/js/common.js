@@ -2,7 +2,7 @@
 // labels of metrics. Values arrive from the API in the report's units (degrees, psi, seconds).
 // Importable without a DOM (node's tests): nothing here touches `document` until it is called.
 
-import { contract, enumValues } from './contract.js';
+import { contract, enumValues, unitFromName } from './contract.js';
 import { labelOf, unitOf } from './labels.js';
 
 /** An API error: the problem document's `detail`, and the offending `field` when it names one. */
@@ -73,6 +73,43 @@ export function fmt(value, digits = 3) {
   return value.toFixed(digits);
 }
 
+/** A number in `decimals` fixed decimals, never "-0.000" (a value that rounds to zero has no sign). */
+export function fixed(value, decimals) {
+  if (typeof value !== 'number' || Number.isNaN(value)) return fmt(value);
+  const text = value.toFixed(decimals);
+  return Number(text) === 0 ? (0).toFixed(decimals) : text;
+}
+
+/** A number in scientific notation with `digits` significant digits ("1.644e-4"). */
+export function sci(value, digits) {
+  if (typeof value !== 'number' || Number.isNaN(value)) return fmt(value);
+  return value.toExponential(Math.max(0, digits - 1));
+}
+
+/**
+ * How each quantity is written, by its unit: one style and precision each, wherever it shows, so
+ * two values of one quantity never read differently (`0.000560` beside `-4.00e-5`). Angles to the
+ * milli-degree (an encoder count is 0.036°), time to the millisecond, pressures to 0.01 psi; the
+ * tiny identified constants (m³, rad/Pa) always in scientific notation.
+ */
+export const QUANTITY_FORMATS = {
+  '°': { decimals: 3 }, s: { decimals: 3 }, '%': { decimals: 1 }, psi: { decimals: 2 }, Hz: { decimals: 2 },
+  'rad/s': { decimals: 3 }, 'N·m/rad': { decimals: 2 }, 'N·m·s/rad': { decimals: 4 }, 'µs': { decimals: 0 },
+  'm³': { sci: 4 }, 'rad/Pa': { sci: 4 }, '': { decimals: 3 },
+};
+
+/** A value of the quantity measured in `unit`, in that quantity's one style (3 decimals if unknown). */
+export function fmtQuantity(value, unit) {
+  const style = QUANTITY_FORMATS[unit] || QUANTITY_FORMATS[''];
+  return style.sci ? sci(value, style.sci) : fixed(value, style.decimals);
+}
+
+/** A gain (psi/rad, psi·s/rad, …): plain decimals with at most 4 significant digits ("65", "1000", "0.7"). */
+export function fmtGain(value) {
+  if (typeof value !== 'number' || !Number.isFinite(value)) return fmt(value);
+  return String(Number(value.toPrecision(4)));
+}
+
 /** Builds an element: `el('a', {href: '/x', class: 'y'}, 'text', child)`. */
 export function el(tag, attrs = {}, ...children) {
   const node = document.createElement(tag);
@@ -128,55 +165,61 @@ export function describeExperiment(spec) {
   if (!spec) return '';
   const parts = [describeReference(spec)];
   const c = spec.controller;
-  const gain = (name) => (typeof c[name] === 'number' ? ` ${name[0].toUpperCase()}${name.slice(1)} ${fmt(c[name], 0)}` : '');
+  const gain = (name) => (typeof c[name] === 'number' ? ` ${name[0].toUpperCase()}${name.slice(1)} ${fmtGain(c[name])}` : '');
   parts.push(c ? `${c.kind}${['kp', 'ki', 'kfp', 'kfv'].map(gain).join('')}` : 'open loop');
   if ((spec.acknowledge || []).length) parts.push(`acknowledged: ${spec.acknowledge.join(', ')}`);
   return parts.filter(Boolean).join(' · ');
 }
 
-/** Metric names of the API → label with unit, and decimals. */
+/** Metric names of the API → label and unit; the unit says how it is written (`QUANTITY_FORMATS`). */
 export const METRICS = {
-  delay_s: ['Delay', 's', 3],
-  rise_time_s: ['Rise time', 's', 3],
-  overshoot_pct: ['Overshoot', '%', 1],
-  settling_time_s: ['Settling time', 's', 3],
-  steady_state_error_deg: ['Steady-state error', '°', 3],
+  delay_s: ['Delay', 's'],
+  rise_time_s: ['Rise time', 's'],
+  overshoot_pct: ['Overshoot', '%'],
+  settling_time_s: ['Settling time', 's'],
+  steady_state_error_deg: ['Steady-state error', '°'],
   settled: ['Settled', ''],
   sustained_oscillation: ['Sustained oscillation', ''],
-  max_speed_rad_s: ['Max speed', 'rad/s', 3],
-  max_error_deg: ['Max error', '°', 3],
-  rms_error_deg: ['RMS error', '°', 3],
-  phase_lag_s: ['Phase lag', 's', 3],
-  amplitude_ratio: ['Amplitude ratio', '', 3],
-  model_error_rms_deg: ['Model error (RMS, vs prediction)', '°', 3],
+  max_speed_rad_s: ['Max speed', 'rad/s'],
+  max_error_deg: ['Max error', '°'],
+  rms_error_deg: ['RMS error', '°'],
+  phase_lag_s: ['Phase lag', 's'],
+  amplitude_ratio: ['Amplitude ratio', ''],
+  model_error_rms_deg: ['Model error (RMS, vs prediction)', '°'],
   overruns: ['Loop overruns', '', 0],
-  worst_lateness_us: ['Worst tick lateness', 'µs', 0],
+  worst_lateness_us: ['Worst tick lateness', 'µs'],
 };
 
-/** Identification results of the API → label with unit. */
+/**
+ * Identification results of the API → label and unit. The two Kd are the spring stiffness from the
+ * same free vibration by two formulas: J·ωn² with ωn the undamped natural frequency (from the damped
+ * period T and ζ), and the report's 4π²J/T², which takes ωn as 2π/T.
+ */
 export const IDENTIFICATION = {
-  kd_nm_per_rad: ['Kd', 'N·m/rad', 3],
-  c_nm_s_per_rad: ['c', 'N·m·s/rad', 4],
-  kc_m3: ['Kc', 'm³', 4],
-  theta_per_dp_rad_per_pa: ['θ/ΔP', 'rad/Pa', 4],
-  period_s: ['Period', 's', 4],
+  kd_nm_per_rad: ['Kd = J·ωn² (undamped ωn)', 'N·m/rad'],
+  c_nm_s_per_rad: ['c', 'N·m·s/rad'],
+  kc_m3: ['Kc', 'm³'],
+  theta_per_dp_rad_per_pa: ['θ/ΔP', 'rad/Pa'],
+  period_s: ['Period', 's'],
   damping_ratio: ['Damping ratio ζ', '', 4],
-  natural_frequency_hz: ['Natural frequency', 'Hz', 3],
-  kd_report_formula_nm_per_rad: ['Kd (report\'s formula)', 'N·m/rad', 3],
+  natural_frequency_hz: ['Natural frequency', 'Hz'],
+  kd_report_formula_nm_per_rad: ['Kd = 4π²J/T² (report\'s formula, ωn ≈ 2π/T)', 'N·m/rad'],
 };
 
-/** How many decimals a metric is shown with. */
-function metricDigits(key, table = METRICS) {
-  return table[key] ? table[key][2] : 3;
+/** The unit of a metric (its table's, else its name's suffix'). */
+function metricUnit(key, table = METRICS) {
+  return table[key] ? table[key][1] : unitFromName(key);
 }
 
-/** A metric's value formatted with its decimals. */
+/** A metric's value in its quantity's one style (a count, such as overruns, as a whole number). */
 export const fmtMetric = (key, value, table = METRICS) => {
   if (typeof value === 'boolean') return value ? 'yes' : 'no';
   if (value && typeof value === 'object' && 'frequency_hz' in value) {
-    return `${fmt(value.amplitude_deg, 2)}° at ${fmt(value.frequency_hz, 1)} Hz`;
+    return `${fmtQuantity(value.amplitude_deg, '°')}° at ${fmtQuantity(value.frequency_hz, 'Hz')} Hz`;
   }
-  return fmt(value, metricDigits(key, table));
+  const entry = table[key];
+  if (entry && entry[2] !== undefined) return fixed(value, entry[2]);
+  return fmtQuantity(value, metricUnit(key, table));
 };
 
 /**
@@ -302,4 +345,44 @@ export function runLegend(run) {
   const reference = `${r.kind || run.reference_kind || '?'}${typeof angle === 'number' ? ` ${fmt(angle, 1)}°` : ''}`;
   const muscle = (run.muscle || spec.muscle || '').toUpperCase();
   return [`run ${run.id}`, `${run.controller_kind || 'open loop'}${short ? ` ${short}` : ''}`, reference, muscle].filter(Boolean).join(' · ');
+}
+
+/** The one metric a runs-list row shows, by reference kind: `[key, value]` (a metric or an
+ * identified parameter's name), or null. */
+export function headline(run) {
+  const m = run.metrics || {};
+  const pick = (key) => (m[key] === undefined ? null : [key, m[key]]);
+  const byKind = {
+    step: ['overshoot_pct', 'rise_time_s'], ramp: ['max_error_deg'], sine: ['rms_error_deg', 'max_error_deg'],
+    square: ['rms_error_deg'], chirp: ['rms_error_deg'], free_vibration: [], static: [],
+  }[run.reference_kind] || Object.keys(m);
+  for (const key of byKind) { const hit = pick(key); if (hit && typeof hit[1] === 'number') return hit; }
+  const id = run.identification || {};
+  if (id.kd_nm_per_rad !== undefined) return ['kd_nm_per_rad', id.kd_nm_per_rad];
+  if (id.kc_m3 !== undefined) return ['kc_m3', id.kc_m3];
+  return null;
+}
+
+/** A headline as the row shows it, with its label and unit ("Overshoot 12.3 %"). */
+export function headlineText(h) {
+  if (!h) return '–';
+  const table = h[0] in IDENTIFICATION ? IDENTIFICATION : METRICS;
+  // "Kd = J·ωn² (…)" reads as Kd in a cell.
+  const [label, unit] = table[h[0]] ? [table[h[0]][0].split(' = ')[0], table[h[0]][1]] : [h[0], unitFromName(h[0])];
+  return `${label} ${fmtMetric(h[0], h[1], table)}${unit ? ` ${unit}` : ''}`;
+}
+
+/**
+ * Orders two runs by their headline metric without mixing units: runs of one metric (overshoot in
+ * %, RMS error in degrees, …) stay together, the metrics in the report's order, and within one the
+ * values sort (`ascending` or not); runs with no headline last.
+ */
+export function compareHeadlines(a, b, ascending = true) {
+  const [x, y] = [headline(a), headline(b)];
+  if (!x || !y) return (x ? -1 : 0) + (y ? 1 : 0);
+  const order = [...Object.keys(METRICS), ...Object.keys(IDENTIFICATION)];
+  const rank = (key) => (order.includes(key) ? order.indexOf(key) : order.length);
+  if (x[0] !== y[0]) return rank(x[0]) - rank(y[0]) || (x[0] < y[0] ? -1 : 1);
+  if (x[1] === y[1]) return 0;
+  return (x[1] < y[1] ? -1 : 1) * (ascending ? 1 : -1);
 }

@@ -1,7 +1,7 @@
 // One archived run: its description, gains, metrics, notes, events, and plots of the whole run
 // that the server downsamples; zooming in fetches the span again at full resolution.
 
-import { $, api, el, fmt, toast, setBadge, fillMetrics, IDENTIFICATION, presets, gainLabel, tableGains, splitList, waitForRun, settleBadge } from './common.js';
+import { $, api, el, fmt, fmtGain, toast, setBadge, fillMetrics, IDENTIFICATION, presets, gainLabel, tableGains, splitList, waitForRun, settleBadge } from './common.js';
 import { signalPlots, PREDICTED, predictedAt, addScopeTools } from './plots.js';
 
 const runId = Number($('#run').dataset.runId);
@@ -54,7 +54,7 @@ async function describeGains(run) {
     const [label, unit] = GAIN_LABEL(key);
     const given = controller[key] !== undefined && controller[key] !== null;
     const value = given ? controller[key] : fallback;
-    rows.push(el('dt', {}, label), el('dd', { 'data-gain': key }, `${value}${unit ? ` ${unit}` : ''}${given ? '' : ` (${source})`}`));
+    rows.push(el('dt', {}, label), el('dd', { 'data-gain': key }, `${typeof value === 'number' ? fmtGain(value) : value}${unit ? ` ${unit}` : ''}${given ? '' : ` (${source})`}`));
   }
   box.replaceChildren(...rows);
 }
@@ -66,7 +66,7 @@ function showGainHistory(history) {
     : `Launch gains above, changed ${changes.length} time${changes.length === 1 ? '' : 's'} during the run:`;
   $('#gain-history').replaceChildren(...changes.map((change) => {
     const gains = givenGains(change.gains)
-      .map(([k, v]) => { const [label, unit] = GAIN_LABEL(k); return `${label} ${v}${unit ? ` ${unit}` : ''}`; }).join(', ');
+      .map(([k, v]) => { const [label, unit] = GAIN_LABEL(k); return `${label} ${typeof v === 'number' ? fmtGain(v) : v}${unit ? ` ${unit}` : ''}`; }).join(', ');
     return el('li', { 'data-t': change.t_s }, `t = ${fmt(change.t_s, 3)} s: ${gains}`);
   }));
 }

@@ -1,31 +1,15 @@
 // The archive: a filterable (by the API), sortable (here) table of runs, with notes and tags
 // edited in place, selection for comparison, and export links.
 
-import { $, $$, api, el, fmt, toast, badge, METRICS, fmtMetric, splitList, gainLabel, settleBadge, ready, describeReference } from './common.js';
+import { $, $$, api, el, toast, badge, splitList, gainLabel, settleBadge, ready, describeReference, headline, headlineText, compareHeadlines } from './common.js';
 import { runFilters } from './contract.js';
 import { labelOf } from './labels.js';
 
 const PAGE = 200;
 const state = { runs: [], total: 0, sortKey: 'id', ascending: false, selected: new Set() };
 
-/** The one metric a row shows, by reference kind. */
-function headline(run) {
-  const m = run.metrics || {};
-  const pick = (key) => (m[key] === undefined ? null : [key, m[key]]);
-  const byKind = {
-    step: ['overshoot_pct', 'rise_time_s'], ramp: ['max_error_deg'], sine: ['rms_error_deg', 'max_error_deg'],
-    square: ['rms_error_deg'], chirp: ['rms_error_deg'], free_vibration: [], static: [],
-  }[run.reference_kind] || Object.keys(m);
-  for (const key of byKind) { const hit = pick(key); if (hit) return hit; }
-  const id = run.identification || {};
-  if (id.kd_nm_per_rad !== undefined) return ['Kd', id.kd_nm_per_rad];
-  if (id.kc_m3 !== undefined) return ['Kc', id.kc_m3];
-  return null;
-}
-
 function sortValue(run, key) {
   if (key === 'source') return run.rig || run.mode;
-  if (key === 'headline') { const h = headline(run); return h ? h[1] : null; }
   return run[key];
 }
 
@@ -91,6 +75,8 @@ async function save(run, patch, input) {
 function render() {
   const { sortKey, ascending } = state;
   const rows = [...state.runs].sort((a, b) => {
+    // A headline sorts within its metric only: overshoot in % never interleaves with errors in °.
+    if (sortKey === 'headline') return compareHeadlines(a, b, ascending);
     const x = sortValue(a, sortKey);
     const y = sortValue(b, sortKey);
     if (x === y) return 0;
@@ -108,8 +94,7 @@ function render() {
       if (check.checked) state.selected.add(run.id); else state.selected.delete(run.id);
       updateCompare();
     });
-    const h = headline(run);
-    const label = h ? (METRICS[h[0]] ? `${METRICS[h[0]][0]} ${fmtMetric(h[0], h[1])} ${METRICS[h[0]][1]}` : `${h[0]} ${fmt(h[1], 4)}`) : '–';
+    const label = headlineText(headline(run));
     return el('tr', { 'data-run': run.id },
       el('td', {}, check),
       el('td', { class: 'num' }, el('a', { href: `/runs/${run.id}` }, run.id)),
