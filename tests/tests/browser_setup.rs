@@ -178,6 +178,8 @@ async fn headlines_sort_within_their_unit_and_the_two_kd_say_which_is_which() {
         (json!({"kind": "pi", "kp": 40}), &step),
         (json!({"kind": "pi", "kp": 300}), &sine),
         (json!({"kind": "pi"}), &step),
+        // Soft enough not to overshoot: 0 % sorts among the sines' degrees by value alone.
+        (json!({"kind": "pi", "kp": 10, "ki": 100}), &step),
     ] {
         // A sine's errors are measured after its first period.
         let duration_s = if reference["kind"] == "sine" { 8.0 } else { 3.0 };
