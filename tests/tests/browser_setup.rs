@@ -156,6 +156,7 @@ async fn compare_overlays_several_signals_each_run_named_by_amplitude_and_muscle
     let cursor = "const left = (s) => document.querySelector(`#plot-overlay > .plot[data-signal=${s}] .u-cursor-x`)?.style.transform || '';
                   return left('p1_psi') !== '' && left('p1_psi') === left('theta_deg')";
     browser.wait_until("the cursor shared by every plot", &format!("(() => {{ {cursor} }})()"), SHORT).await;
+    browser.screenshot("compare-several-signals").await;
     // The signals stay in the address: a reload (or a shared link) shows the same plots.
     browser.client().refresh().await.expect("reload");
     browser.wait_until("the same three signals after a reload", three, SHORT).await;
