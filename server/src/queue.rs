@@ -459,6 +459,12 @@ fn trouble(run: &crate::archive::RunRecord) -> Option<String> {
     if run.metrics.get("settled") == Some(&Value::Bool(false)) {
         return Some(format!("run {} did not settle", run.id));
     }
+    // A tracking run (sine, square, chirp) has no settling: its trouble is an oscillation.
+    if let Some(o) = run.metrics.get("sustained_oscillation").filter(|o| !o.is_null()) {
+        let (amplitude, hz) =
+            (o["amplitude_deg"].as_f64().unwrap_or(f64::NAN), o["frequency_hz"].as_f64().unwrap_or(f64::NAN));
+        return Some(format!("run {} kept oscillating ({amplitude:.2}° at {hz:.1} Hz)", run.id));
+    }
     None
 }
 

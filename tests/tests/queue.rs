@@ -374,6 +374,45 @@ async fn a_queued_item_whose_owner_was_disabled_or_revoked_since_never_runs() {
     assert_eq!(refused.len(), 2, "{audit}");
 }
 
+/// An unattended queue stops at a tracking run that rings as it stops at a step that does not
+/// settle: a sine with Kp 300 on RUB-125 oscillates at about 8.5 Hz, the queue pauses saying so,
+/// and the next item waits.
+#[tokio::test]
+async fn a_queue_pauses_at_a_sine_that_keeps_oscillating() {
+    let server = Server::start();
+    let client = server.client();
+    server.wait_for_rig(&client).await;
+    let sine = json!({"controller": {"kind": "pi", "kp": 300}, "reference": {"kind": "sine", "amplitude_deg": 5, "period_s": 4},
+                      "duration_s": 4});
+    let mut checked = sine.clone();
+    checked["muscle"] = json!("rub-125");
+    let (status, check) = server.post_json(&client, "/api/v1/analysis", checked).await;
+    assert_eq!(status, StatusCode::OK, "{check}");
+    let unsafe_reasons: Vec<Value> = check["reasons"]
+        .as_array()
+        .expect("reasons")
+        .iter()
+        .filter(|r| {
+            ["unstable_linear", "sustained_oscillation", "diverges", "trips_envelope"]
+                .contains(&r.as_str().unwrap_or(""))
+        })
+        .cloned()
+        .collect();
+    let mut ringing = sine;
+    ringing["acknowledge"] = json!(unsafe_reasons);
+    for experiment in [ringing, step(5.0)] {
+        let (status, created) =
+            server.post_json(&client, "/api/v1/rigs/sim/queue", json!({"experiment": experiment})).await;
+        assert_eq!(status, StatusCode::CREATED, "{created}");
+    }
+    let paused =
+        server.poll(&client, "/api/v1/rigs/sim/queue", Duration::from_secs(40), |q| q["state"] == "paused").await;
+    let reason = paused["paused_reason"].as_str().unwrap_or_default();
+    assert!(reason.contains("kept oscillating"), "the queue says why: {paused}");
+    let runs = server.get_json(&client, "/api/v1/runs").await;
+    assert_eq!(runs["total"], 1, "the step waits: {runs}");
+}
+
 /// Whoever does not hold the rig's lease (nor own the item) touches no one else's queue: abort,
 /// pause, remove and move are 409 naming the holder; resume is only for the next item's owner (it
 /// runs their items as them) or an admin; an admin may do all of it.
