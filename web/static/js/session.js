@@ -3,6 +3,7 @@
 // (PUT /api/v1/session/password) until they do.
 
 import { api, el, toast } from './common.js';
+import './tables.js'; // every page's tables fit a phone
 
 document.getElementById('sign-out')?.addEventListener('click', async () => {
   try { await api('/session', { method: 'DELETE' }); } finally { location.assign('/login'); }
