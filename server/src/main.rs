@@ -508,7 +508,7 @@ async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Resu
     match action {
         TokenAction::Create { name, role, expires_days, user } => {
             let request = serde_json::json!({"name": name, "role": role, "expires_days": expires_days, "user": user});
-            let created = accounts.create_token(name, *role, user.as_deref(), *expires_days).await;
+            let created = accounts.create_token(name, *role, user.as_deref(), None, *expires_days).await;
             let (_, token) = audited(&archive, "token_create", request, created).await?;
             print_line(&serde_json::json!({ "token": token }).to_string());
             Ok(())

@@ -31,7 +31,7 @@ impl TestApp {
         let security = muscle_lab::auth::guard::Security::new(80, false, &[]);
         let state = AppState::new(archive, rigs, 1, limits, security, std::time::Duration::from_secs(30));
         let (_, token) =
-            state.accounts.create_token("contract", Role::Admin, None, None).await.expect("an admin token");
+            state.accounts.create_token("contract", Role::Admin, None, None, None).await.expect("an admin token");
         TestApp { router: app(state), token, _dir: dir }
     }
 

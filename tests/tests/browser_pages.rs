@@ -137,3 +137,71 @@ async fn every_table_on_every_page_fits_a_phone_and_a_wide_screen() {
     assert!(problems.is_empty(), "tables hidden or clipped:\n{}", problems.join("\n"));
     browser.close().await;
 }
+
+#[tokio::test]
+async fn admin_sets_a_password_in_a_masked_dialog_and_a_token_made_there_names_its_maker() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    let (status, user) = server
+        .post_json(&http, "/api/v1/users", json!({"name": "tech", "role": "operator", "password": "first-pass-1"}))
+        .await;
+    assert!(status.is_success(), "{status} {user}");
+    browser.goto(&server.url("/admin")).await;
+    browser.wait_for("#users-table tbody tr[data-user=tech]", SHORT).await;
+    let me = browser.eval("return document.querySelector('#who').dataset.user").await;
+    let me = me.as_str().expect("who is signed in").to_string();
+
+    // A token made on this page is listed as made by the admin signed in, acting as token:NAME.
+    browser.fill("#t-name", "nightly sweep").await;
+    browser.click("#token-form button[type=submit]").await;
+    browser.wait_until("the new token's secret", "!document.querySelector('#token-secret').hidden", SHORT).await;
+    let row = browser
+        .wait_until(
+            "the new token listed",
+            "(() => { const r = [...document.querySelectorAll('#tokens-table tbody tr')].find(r => r.textContent.includes('nightly sweep'));
+               return r && {made: r.querySelector('.made-by').textContent, acts: r.querySelector('.acts-as').textContent}; })()",
+            SHORT,
+        )
+        .await;
+    assert_eq!(row["made"], me.as_str(), "the token's maker: {row}");
+    assert_eq!(row["acts"], "token:nightly sweep", "{row}");
+    let tokens = server.get_json(&http, "/api/v1/tokens").await;
+    let made = tokens["tokens"].as_array().into_iter().flatten().find(|t| t["name"] == "nightly sweep");
+    assert_eq!(made.map(|t| t["created_by"].clone()), Some(json!(me)), "{tokens}");
+
+    // Set password: the page's own dialog, with a masked, labelled field (never window.prompt).
+    browser.eval("window.prompt = () => { window.prompted = true; return 'prompted-pass-1'; }; return true").await;
+    browser.click("#users-table tbody tr[data-user=tech] button:nth-of-type(2)").await;
+    browser.wait_until("the password dialog", "document.querySelector('#password-dialog').open", SHORT).await;
+    let field = browser
+        .eval("const i = document.activeElement; return {type: i.type, label: i.labels[0].textContent, dialog: !!i.closest('#password-dialog')}")
+        .await;
+    assert_eq!(field["type"], "password", "a masked field has the focus: {field}");
+    assert!(field["dialog"] == true && field["label"].as_str().is_some_and(|l| l.contains("password")), "{field}");
+    browser.screenshot("admin-password-dialog").await;
+    // Two that differ are refused in the dialog; the same twice sets it.
+    browser.fill("#pw-new", "second-pass-2").await;
+    browser.fill("#pw-again", "second-pass-3").await;
+    browser.click("#password-save").await;
+    let error = browser.text("#password-error").await;
+    assert!(error.contains("differ"), "{error}");
+    browser.fill("#pw-again", "second-pass-2").await;
+    browser.click("#password-save").await;
+    browser.wait_until("the dialog closes", "!document.querySelector('#password-dialog').open", SHORT).await;
+    browser
+        .wait_until(
+            "the password is set",
+            "document.querySelector('#toast').textContent.includes('tech: password set')",
+            SHORT,
+        )
+        .await;
+    assert_eq!(browser.eval("return !!window.prompted").await, false, "the browser's prompt was not used");
+    let sign_in = |password: &str| json!({"user": "tech", "password": password});
+    let fresh = reqwest::Client::new();
+    let (new, _) = server.post_json(&fresh, "/api/v1/session", sign_in("second-pass-2")).await;
+    assert!(new.is_success(), "the new password signs in: {new}");
+    let (old, _) = server.post_json(&fresh, "/api/v1/session", sign_in("first-pass-1")).await;
+    assert!(!old.is_success(), "the old one no longer does: {old}");
+    assert_page_is_clean(&browser, "admin").await;
+    browser.close().await;
+}

@@ -130,8 +130,11 @@ pub struct TokenInfo {
     pub id: i64,
     pub name: String,
     pub role: Role,
-    /// The user who created it; null when made on the command line.
+    /// The user it acts as (never above their role); null when it acts as `token:NAME`.
     pub owner: Option<String>,
+    /// Who made it: the user (or token principal) that called `POST /tokens`; null when made on
+    /// the command line.
+    pub created_by: Option<String>,
     pub created_at: String,
     pub expires_at: Option<String>,
     pub last_used_at: Option<String>,
@@ -245,6 +248,7 @@ fn token_from(row: &sqlx::sqlite::SqliteRow) -> TokenInfo {
         name: row.get("name"),
         role: Role::parse(row.get::<&str, _>("role")).unwrap_or(Role::Viewer),
         owner: row.get("owner"),
+        created_by: row.get("created_by"),
         created_at: row.get("created_at"),
         expires_at: row.get("expires_at"),
         last_used_at: row.get("last_used_at"),
@@ -415,12 +419,15 @@ impl Accounts {
         Ok(user.filter(|u| matches && stored.is_some() && !u.disabled))
     }
 
-    /// Creates an API token; the secret is returned once and stored only as its hash.
+    /// Creates an API token acting as `owner` (a user's name) or as `token:NAME`, made by
+    /// `created_by` (None: on the command line); the secret is returned once and stored only as
+    /// its hash.
     pub async fn create_token(
         &self,
         name: &str,
         role: Role,
         owner: Option<&str>,
+        created_by: Option<&str>,
         expires_days: Option<u32>,
     ) -> Result<(TokenInfo, String), AccountError> {
         if name.trim().is_empty() || name.chars().count() > 64 {
@@ -438,13 +445,14 @@ impl Accounts {
         let expires_at =
             expires_days.map(|d| timestamp(time::OffsetDateTime::now_utc() + time::Duration::days(i64::from(d))));
         let row = sqlx::query(
-            "INSERT INTO api_tokens (name, role, secret_sha256, owner, created_at, expires_at)
-             VALUES (?, ?, ?, ?, ?, ?) RETURNING *",
+            "INSERT INTO api_tokens (name, role, secret_sha256, owner, created_by, created_at, expires_at)
+             VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING *",
         )
         .bind(name)
         .bind(role.as_str())
         .bind(sha256_hex(&secret))
         .bind(owner)
+        .bind(created_by)
         .bind(now_ts())
         .bind(expires_at)
         .fetch_one(&self.pool)

@@ -346,10 +346,13 @@ pub async fn list_tokens(State(state): State<AppState>) -> ApiResult<Json<TokenL
 )]
 pub async fn create_token(
     State(state): State<AppState>,
+    Caller(caller): Caller,
     Body(body): Body<NewToken>,
 ) -> ApiResult<(StatusCode, Json<TokenCreated>)> {
+    // Made by whoever asked (the admin signed in on the Admin page), whomever it acts as.
+    let made_by = Some(caller.name.as_str());
     let (info, token) =
-        state.accounts.create_token(&body.name, body.role, body.user.as_deref(), body.expires_days).await?;
+        state.accounts.create_token(&body.name, body.role, body.user.as_deref(), made_by, body.expires_days).await?;
     Ok((StatusCode::CREATED, Json(TokenCreated { token, info })))
 }
 

@@ -35,16 +35,42 @@ async function loadUsers() {
     el('td', {},
       el('button', { type: 'button', class: 'secondary', onclick: () => change(u.name, { disabled: !u.disabled }, u.disabled ? 'enabled' : 'disabled') },
         u.disabled ? 'Enable' : 'Disable'),
-      el('button', { type: 'button', class: 'secondary', onclick: () => {
-        const password = prompt(`New password for ${u.name} (at least 8 characters)`);
-        if (password) change(u.name, { password }, 'password set');
-      } }, 'Set password')))));
+      el('button', { type: 'button', class: 'secondary', onclick: () => askPassword(u.name) }, 'Set password')))));
 }
+
+/**
+ * Asks for `name`'s new password in the page's dialog (a masked, labelled field, typed twice), not
+ * the browser's unmasked prompt; resolves once it is set or the dialog is cancelled.
+ */
+function askPassword(name) {
+  const dialog = $('#password-dialog');
+  const form = $('#password-form');
+  form.reset();
+  $('#password-user').textContent = name;
+  $('#password-error').textContent = '';
+  dialog.dataset.user = name;
+  dialog.showModal();
+  $('#pw-new').focus();
+}
+
+$('#password-form').addEventListener('submit', async (event) => {
+  event.preventDefault();
+  const name = $('#password-dialog').dataset.user;
+  const [password, again] = [$('#pw-new').value, $('#pw-again').value];
+  const problem = password.length < 8 ? 'At least 8 characters.' : password !== again ? 'The two passwords differ.' : '';
+  $('#password-error').textContent = problem;
+  if (problem) return;
+  $('#password-dialog').close();
+  await change(name, { password }, 'password set');
+});
+$('#password-cancel').addEventListener('click', () => $('#password-dialog').close());
 
 async function loadTokens() {
   const { tokens } = await api('/tokens');
   $('#tokens-table tbody').replaceChildren(...tokens.map((t) => el('tr', { 'data-token': t.id },
-    el('td', {}, t.id), el('td', {}, t.name), el('td', {}, t.role), el('td', {}, t.owner || '(command line)'),
+    el('td', {}, t.id), el('td', {}, t.name), el('td', {}, t.role),
+    // Who made it (the admin signed in here, or the command line), and whom it acts as.
+    el('td', { class: 'made-by' }, t.created_by || '(command line)'), el('td', { class: 'acts-as' }, t.owner || `token:${t.name}`),
     el('td', {}, t.expires_at || 'never'), el('td', {}, t.last_used_at || '–'),
     el('td', {}, t.revoked_at ? `revoked ${t.revoked_at}` : 'active'),
     el('td', {}, t.revoked_at ? '' : el('button', { type: 'button', class: 'secondary', onclick: async () => {
