@@ -93,6 +93,8 @@ struct IdentifyPage {
 struct BatchesPage {
     nav: &'static str,
     who: Who,
+    /// The rigs a sweep may run on in real time (through the rig's queue).
+    rigs: Vec<String>,
 }
 
 #[derive(Template)]
@@ -188,8 +190,8 @@ async fn identify(State(state): State<AppState>, who: Who) -> Response {
     render(IdentifyPage { nav: "identify", who, rigs: rig_names(&state) })
 }
 
-async fn batches(who: Who) -> Response {
-    render(BatchesPage { nav: "batches", who })
+async fn batches(State(state): State<AppState>, who: Who) -> Response {
+    render(BatchesPage { nav: "batches", who, rigs: rig_names(&state) })
 }
 
 async fn queue(State(state): State<AppState>, who: Who) -> Response {

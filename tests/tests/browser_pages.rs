@@ -205,3 +205,74 @@ async fn admin_sets_a_password_in_a_masked_dialog_and_a_token_made_there_names_i
     assert_page_is_clean(&browser, "admin").await;
     browser.close().await;
 }
+
+/// Sets a form field by script (a select, or a number input) and tells the page it changed.
+async fn set_field(browser: &system_tests::browser::Browser, css: &str, value: &str) {
+    let js = format!(
+        "const e = document.querySelector({css:?}); e.value = {value:?};
+         e.dispatchEvent(new Event('input', {{bubbles: true}})); e.dispatchEvent(new Event('change', {{bubbles: true}})); return e.value"
+    );
+    assert_eq!(browser.eval(&js).await, value, "{css} takes {value}");
+}
+
+#[tokio::test]
+async fn a_realtime_sweep_of_unsafe_gains_asks_first_and_only_a_click_acknowledges() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    // The queue waits, so the item is looked at, not run.
+    let (status, paused) = server.post_json(&http, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert_eq!(status, reqwest::StatusCode::OK, "{paused}");
+    let queued = || async { server.get_json(&http, "/api/v1/rigs/sim/queue").await["items"].as_array().map(Vec::len) };
+    browser.goto(&server.url("/batches")).await;
+    browser
+        .wait_until("the grid size", "document.querySelector('#batch-size').textContent.includes('runs')", SHORT)
+        .await;
+    // One point, Kp 1500 (unsafe, as on the console), in real time on rig sim.
+    set_field(&browser, "#b-target", "rig:sim").await;
+    set_field(&browser, "#b-x-from", "1500").await;
+    set_field(&browser, "#b-x-n", "1").await;
+    set_field(&browser, "#b-y-n", "1").await;
+    let open = "document.querySelector('#unstable-dialog').open";
+    browser.click("#start-batch").await;
+    browser.wait_until("the sweep asks first", open, LONG).await;
+    let (title, text) = (browser.text("#unstable-title").await, browser.text("#unstable-text").await);
+    assert!(title.contains("rig sim") && title.contains("unattended"), "{title}");
+    assert!(text.starts_with("Unsafe: "), "the confirmation names the verdict and its reasons: {text}");
+    browser.screenshot("batches-confirm-realtime").await;
+    browser.click("#unstable-dialog button[value=cancel]").await;
+    browser
+        .wait_until("declined", "document.querySelector('#batch-error').textContent.includes('Not queued')", SHORT)
+        .await;
+    assert_eq!(queued().await, Some(0), "a declined sweep is not queued");
+
+    // Accepted, the sweep is queued with the reasons of the verdict shown, acknowledged by the click.
+    browser.click("#start-batch").await;
+    browser.wait_until("the sweep asks again", open, LONG).await;
+    browser.click("#launch-anyway").await;
+    browser.wait_until("the batch is shown", "!document.querySelector('#batch-result').hidden", SHORT).await;
+    assert_eq!(queued().await, Some(1), "the sweep is one queue item");
+    let audit = server.get_json(&http, "/api/v1/audit?action=batch").await;
+    let request = &audit["entries"][0]["request"];
+    assert_eq!(request["mode"], "realtime", "{request}");
+    assert_eq!(request["rig"], "sim", "{request}");
+    let acknowledged = request["base"]["acknowledge"].as_array().cloned().unwrap_or_default();
+    let mut point = request["base"].clone();
+    point["controller"]["kp"] = json!(1500);
+    point["controller"]["ki"] = request["grid"]["controller.ki"][0].clone();
+    if let Some(p) = point.as_object_mut() {
+        p.remove("acknowledge");
+        p.insert("muscle".into(), json!("rub-125"));
+    }
+    let (status, verdict) = server.post_json(&http, "/api/v1/analysis", point).await;
+    assert_eq!((status, verdict["verdict"].as_str()), (reqwest::StatusCode::OK, Some("unsafe")), "{verdict}");
+    assert_eq!(Some(&acknowledged), verdict["reasons"].as_array(), "exactly the reasons shown: {request}");
+    // A simulated sweep of the same gains actuates nothing, and asks nothing.
+    let realtime = browser.eval("return document.querySelector('#batch-id').textContent").await;
+    set_field(&browser, "#b-target", "simulate").await;
+    browser.click("#start-batch").await;
+    let another = format!("document.querySelector('#batch-id').textContent !== {realtime}");
+    browser.wait_until("a simulated batch", &another, SHORT).await;
+    assert_eq!(browser.eval(&format!("return {open}")).await, false, "a simulation is not gated");
+    assert_page_is_clean(&browser, "batches").await;
+    browser.close().await;
+}

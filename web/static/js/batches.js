@@ -1,10 +1,13 @@
-// Gain sweeps: a grid over any two gains, simulated as a batch; its progress, every run's metrics,
-// and a heat map of one metric over the grid whose cells link to their runs.
+// Gain sweeps: a grid over any two gains, simulated as a batch or run in real time from a rig's
+// queue (after the one confirmation gate, gate.js, for points that are unsafe or could not be
+// checked); its progress, every run's metrics, and a heat map of one metric over the grid whose
+// cells link to their runs.
 
 import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, gainLabel, setBadge, settling, ready } from './common.js';
 import { enumValues, lawGains, referenceKinds } from './contract.js';
 import { inReadingOrder, labelOf } from './labels.js';
 import { kindInfo } from './reference-form.js';
+import { passGate } from './gate.js';
 
 /** The reference fields this form has inputs for: a kind needing no other field can be swept. */
 const FORM_FIELDS = { amplitude_deg: '#b-amplitude', period_s: '#b-period' };
@@ -81,12 +84,63 @@ function request() {
   }, null];
 }
 
+/** The grid's experiments: the base with each combination of the grid's values set at its path. */
+function gridPoints(base, grid) {
+  let points = [{ experiment: base, label: [] }];
+  for (const [path, values] of Object.entries(grid)) {
+    points = points.flatMap(({ experiment, label }) => values.map((v) => {
+      const copy = structuredClone(experiment);
+      const keys = path.split('.');
+      let at = copy;
+      for (const k of keys.slice(0, -1)) at = at[k] = at[k] || {};
+      at[keys[keys.length - 1]] = v;
+      return { experiment: copy, label: [...label, `${keys[keys.length - 1]} ${v}`] };
+    }));
+  }
+  return points.map(({ experiment, label }) => ({ experiment, label: label.join(', ') }));
+}
+
+/** Each grid point's pre-flight check on rig `name` (its muscle, rate and identified parameters). */
+async function checksOn(name, body) {
+  const path = `/rigs/${encodeURIComponent(name)}`;
+  const described = await api(path);
+  const saved = await api(`${path}/parameters`).catch(() => ({}));
+  const identified = { ...(saved.rig_file || {}), ...(saved.parameters || {}) };
+  const plant = Object.fromEntries(['kd_nm_per_rad', 'c_nm_s_per_rad', 'kc_m3'].filter((k) => identified[k]).map((k) => [k, identified[k]]));
+  const rate = described.rig ? { rate_hz: described.rig.rate_hz } : {};
+  const points = gridPoints(body.base, body.grid);
+  // A few at a time: each check is a dry run on the server's cores.
+  const checks = [];
+  for (let i = 0; i < points.length; i += 4) {
+    checks.push(...await Promise.all(points.slice(i, i + 4).map(async ({ experiment, label }) => {
+      const result = await api('/analysis', { method: 'POST', body: { muscle: described.muscle, ...experiment, plant, ...rate } }).catch(() => null);
+      return { label, result };
+    })));
+  }
+  return checks;
+}
+
+/** A realtime sweep's body, once the gate is passed: null when the person declined. */
+async function realtimeBody(name, body) {
+  const { muscle, ...base } = body.base;
+  const asked = { ...body, base };
+  const acknowledge = await passGate(`Queue this sweep on rig ${name}, to run unattended?`, 'Queue anyway', await checksOn(name, asked));
+  if (acknowledge === null) return null;
+  if (acknowledge.length) base.acknowledge = acknowledge;
+  return { ...asked, mode: 'realtime', rig: name };
+}
+
 async function start(event) {
   event.preventDefault();
-  const [body, problem] = request();
+  let [body, problem] = request();
   $('#batch-error').textContent = problem || '';
   if (!body) return;
   try {
+    const target = $('#b-target').value;
+    if (target.startsWith('rig:')) {
+      body = await realtimeBody(target.slice(4), body);
+      if (!body) { $('#batch-error').textContent = 'Not queued: the sweep was declined.'; return; }
+    }
     const { batch_id: id } = await api('/batches', { method: 'POST', body });
     const [rows, cols] = Object.keys(body.grid);
     history.replaceState(null, '', `/batches?id=${id}&rows=${rows}&cols=${cols}`);
@@ -220,6 +274,7 @@ async function recent() {
 }
 
 $('#b-controller').addEventListener('change', fillGainSelects);
+$('#b-target').addEventListener('change', () => { $('#b-muscle').disabled = $('#b-target').value !== 'simulate'; });
 $('#batch-form').addEventListener('input', updateSize);
 $('#batch-form').addEventListener('submit', start);
 $('#b-metric').addEventListener('change', () => latest && render(latest));

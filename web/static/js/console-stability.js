@@ -4,7 +4,7 @@
 // the reasons when that is not OK, and the reasons only the person's click acknowledges.
 
 import { $, api, el, fmt, readNumber } from './common.js';
-import { askFirst } from './console-dialogs.js';
+import { dampingText, passGate, predictionText } from './gate.js';
 import { labelOf } from './labels.js';
 import { openLoop, readExperiment } from './console-experiment.js';
 import { rig, rigPath } from './console-rig.js';
@@ -104,19 +104,6 @@ async function verdictNow() {
   return analysis ? analysis.result.verdict : 'unknown';
 }
 
-/** A verdict in words, for a confirmation: its reasons, margins and what the dry run did. */
-function verdictText(result) {
-  if (!result) return 'The stability check could not run for these gains.';
-  const why = (result.reasons || []).map((r) => labelOf(r)).join('; ');
-  const margin = (x, unit, digits) => (x === null || x === undefined ? '∞' : `${fmt(x, digits)}${unit}`);
-  const head = { unsafe: 'Unsafe', caution: 'Caution', ok: 'OK' }[result.verdict] || result.verdict;
-  const from = result.prediction && result.prediction.from_s > 0
-    ? ` Judged on the running run from its time now (t = ${fmt(result.prediction.from_s, 1)} s).` : '';
-  return `${head}${why ? `: ${why}` : ''}.${from}${predictionText(result.prediction)}${dampingText(result)} `
-    + `Gain margin ${margin(result.gain_margin_db, ' dB', 1)}, phase margin ${margin(result.phase_margin_deg, '°', 1)}, `
-    + `Ms ${result.sensitivity_peak ? fmt(result.sensitivity_peak, 2) : '–'}.`;
-}
-
 /**
  * The gate before a request that actuates: the verdict on what it sends (`running`: new gains
  * `controller` for the running run, judged by the server's check of that change — the run's own
@@ -137,28 +124,9 @@ export async function confirmedTerms(title, confirmLabel, running = null) {
     await verdictNow();
     result = analysis ? analysis.result : null;
   }
-  // A caution is shown beside the gains and recorded with the run; what is unsafe, or could not be
-  // checked, waits for the person's click.
-  const kind = result ? result.verdict : 'unknown';
-  if (kind === 'ok' || kind === 'caution') return termsOf([]);
-  if (!await askFirst(title, verdictText(result), confirmLabel)) return null;
-  return termsOf(result ? result.reasons : []);
-}
-
-/** A stable loop with little margin, in the terms a technician acts on: the extra delay it survives. */
-function dampingText(a) {
-  const margins = ['small_gain_margin', 'small_phase_margin', 'high_sensitivity'];
-  if (!a.stable || !(a.reasons || []).some((r) => margins.includes(r)) || !a.delay_margin_s) return '';
-  return ` Lightly damped: an extra delay of ${fmt(a.delay_margin_s * 1000, 1)} ms makes it unstable.`;
-}
-
-function predictionText(p) {
-  if (!p) return '';
-  if (p.class === 'sustained_oscillation') return ` The dry run oscillates ${fmt(p.amplitude_deg, 2)}° at ${fmt(p.frequency_hz, 1)} Hz.`;
-  if (p.class === 'trips') return ` The dry run trips (${p.limit}) at ${fmt(p.t_s, 2)} s.`;
-  if (p.class === 'diverges') return ' The dry run diverges.';
-  if (p.class === 'slow') return ' The dry run does not settle within the duration.';
-  return '';
+  // The one gate (gate.js): what is unsafe, or could not be checked, waits for the person's click.
+  const acknowledge = await passGate(title, confirmLabel, [{ label: 'these gains', result }]);
+  return acknowledge === null ? null : termsOf(acknowledge);
 }
 
 function showAnalysis(a) {
