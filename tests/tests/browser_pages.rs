@@ -7,7 +7,7 @@
 
 use std::time::Duration;
 
-use serde_json::json;
+use serde_json::{Value, json};
 use system_tests::Server;
 use system_tests::console::*;
 
@@ -119,6 +119,15 @@ async fn every_table_on_every_page_fits_a_phone_and_a_wide_screen() {
                         LONG,
                     )
                     .await;
+                // The colour scale says its range in the metric's unit, from zero.
+                let scale = browser
+                    .eval("return [...document.querySelectorAll('#heatmap-scale .lo, #heatmap-scale .hi')].map(e => e.textContent)")
+                    .await;
+                let ends: Vec<&str> = scale.as_array().into_iter().flatten().filter_map(Value::as_str).collect();
+                assert!(
+                    ends.len() == 2 && ends[0].starts_with('0') && ends.iter().all(|e| e.ends_with(" %")),
+                    "{scale}"
+                );
                 // Every run's metrics too (the widest table on the page).
                 browser.eval("document.querySelector('#batch-result details').open = true; return true").await;
             }

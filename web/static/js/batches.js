@@ -3,11 +3,12 @@
 // checked); its progress, every run's metrics, and a heat map of one metric over the grid whose
 // cells link to their runs.
 
-import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, sleep, gainLabel, setBadge, settling, ready } from './common.js';
+import { $, api, el, toast, readNumber, setInvalid, metricLabel, fmtMetric, METRICS, sleep, gainLabel, setBadge, settling, ready } from './common.js';
 import { enumValues, lawGains, referenceKinds } from './contract.js';
 import { inReadingOrder, labelOf } from './labels.js';
 import { kindInfo } from './reference-form.js';
 import { passGate } from './gate.js';
+import { colourOf, colourSpan } from './heatmap-scale.js';
 
 /** The reference fields this form has inputs for: a kind needing no other field can be swept. */
 const FORM_FIELDS = { amplitude_deg: '#b-amplitude', period_s: '#b-period' };
@@ -182,16 +183,6 @@ function metricKeys(batch) {
 /** A grid value as typed: 6 significant digits, no trailing zeros. */
 const num = (v) => (typeof v === 'number' ? String(Number(v.toPrecision(6))) : '–');
 
-function colour(fraction) {
-  // A perceptually ordered ramp (viridis, five stops), low = dark purple, high = yellow.
-  const stops = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
-  const f = Math.min(1, Math.max(0, fraction)) * (stops.length - 1);
-  const i = Math.min(stops.length - 2, Math.floor(f));
-  const t = f - i;
-  const rgb = stops[i].map((c, k) => Math.round(c + (stops[i + 1][k] - c) * t));
-  return [`rgb(${rgb.join(',')})`, f < 2.2];
-}
-
 function render(batch) {
   setBadge('batch-status', batch.status);
   $('#batch-progress').max = batch.total;
@@ -220,9 +211,15 @@ function heatmap(batch, [xPath, yPath], metric) {
   const hi = Math.max(...values);
   $('#heatmap-caption').textContent = `${metricLabel(metric)}: rows ${xPath.replace('controller.', '')}, columns ${yPath.replace('controller.', '')}` +
     (values.length ? ` (${fmtMetric(metric, lo)} to ${fmtMetric(metric, hi)})` : '');
-  // The colour scale: what the darkest and brightest cells stand for.
-  $('#heatmap-scale').replaceChildren(...(values.length
-    ? [el('span', { class: 'lo' }, fmtMetric(metric, lo)), el('span', { class: 'bar', role: 'img', 'aria-label': `colour scale from ${fmtMetric(metric, lo)} (dark) to ${fmtMetric(metric, hi)} (bright)` }), el('span', { class: 'hi' }, fmtMetric(metric, hi)), el('span', { class: 'unit' }, metricLabel(metric))]
+  // The colour scale: what the darkest and brightest colours stand for (from zero to a round
+  // number past the largest value), in the metric's unit, and the values the cells span.
+  const span = colourSpan(values);
+  const unit = (METRICS[metric] || [])[1] || '';
+  const withUnit = (v) => `${fmtMetric(metric, v)}${unit ? ` ${unit}` : ''}`;
+  $('#heatmap-scale').replaceChildren(...(span
+    ? [el('span', { class: 'label' }, `Colour: ${metricLabel(metric)}`), el('span', { class: 'lo' }, withUnit(span[0])),
+      el('span', { class: 'bar', role: 'img', 'aria-label': `colour scale from ${withUnit(span[0])} (dark) to ${withUnit(span[1])} (bright)` }),
+      el('span', { class: 'hi' }, withUnit(span[1])), el('span', { class: 'unit' }, `cells ${withUnit(lo)} to ${withUnit(hi)}`)]
     : []));
   $('#heatmap thead').replaceChildren(el('tr', {}, el('th', { scope: 'col' }, `${xPath.replace('controller.', '')} \\ ${yPath.replace('controller.', '')}`),
     ...ys.map((y) => el('th', { scope: 'col' }, num(y)))));
@@ -233,7 +230,7 @@ function heatmap(batch, [xPath, yPath], metric) {
     if (typeof value !== 'number') {
       return el('td', {}, el('a', { href: `/runs/${run.run_id}`, 'data-run': run.run_id, title: `run ${run.run_id}: ${run.status}` }, run.status === 'completed' ? '–' : run.status));
     }
-    const [background, dark] = colour(hi > lo ? (value - lo) / (hi - lo) : 0.5);
+    const [background, dark] = colourOf(value, span);
     // A run that did not settle is marked (amber dashes, or red for one still oscillating).
     const how = settling(run.metrics);
     const marked = how === 'oscillating' || how === 'unsettled' ? ` ${how}` : '';
