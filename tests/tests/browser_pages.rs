@@ -285,3 +285,50 @@ async fn a_realtime_sweep_of_unsafe_gains_asks_first_and_only_a_click_acknowledg
     assert_page_is_clean(&browser, "batches").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn identify_runs_one_test_shows_its_decay_and_keeps_its_results_across_a_reload() {
+    let _turn = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    browser.goto(&server.url("/identify")).await;
+    browser.wait_for("#identify-table tbody tr[data-parameter=kd_nm_per_rad]", SHORT).await;
+    let identified = |key: &str| {
+        format!("document.querySelector('#identify-table tr[data-parameter={key}] .identified').textContent")
+    };
+    // The free vibration alone: one run, its Kd and c, and the decay they were fitted to.
+    set_field(&browser, "#id-tests", "free_vibration").await;
+    assert_eq!(browser.text("#run-identification").await, "Run the free vibration");
+    browser.click("#run-identification").await;
+    let decay = "(() => { const d = document.querySelector('#decay');
+                   return !d.hidden && Number(d.dataset.points) > 100 && Number(d.dataset.envelope) > 100 && d.dataset.run; })()";
+    let run = browser.wait_until("the free decay with its envelope", decay, LONG).await;
+    let kd = browser.eval(&format!("return {}", identified("kd_nm_per_rad"))).await;
+    assert!(kd.as_str().is_some_and(|k| k != "–" && !k.is_empty()), "Kd identified: {kd}");
+    assert_eq!(browser.eval(&format!("return {}", identified("kc_m3"))).await, "–", "no static test ran");
+    let runs = server.get_json(&http, "/api/v1/runs").await;
+    assert_eq!(runs["total"], 1, "one test, one run: {runs}");
+    assert_eq!(runs["runs"][0]["reference_kind"], "free_vibration", "{runs}");
+    browser.screenshot("identify-free-decay").await;
+
+    // A reload shows the same results from the archive, the decay, and the run among the past ones.
+    browser.goto(&server.url("/identify")).await;
+    browser.wait_until("the decay again", decay, SHORT).await;
+    let again = browser.eval(&format!("return {}", identified("kd_nm_per_rad"))).await;
+    assert_eq!(again, kd, "the table after a reload");
+    assert_eq!(browser.eval("return document.querySelector('#decay').dataset.run").await, run);
+    let listed =
+        format!("document.querySelector('#identify-history li[data-run=\"{}\"]')", run.as_str().unwrap_or_default());
+    browser.wait_until("the run among the past identifications", &listed, SHORT).await;
+
+    // The static staircase alone then adds Kc beside the archived Kd.
+    set_field(&browser, "#id-tests", "static").await;
+    set_field(&browser, "#id-hold", "0.5").await;
+    browser.click("#run-identification").await;
+    let kc = format!("{} !== '–' && {}", identified("kc_m3"), identified("kc_m3"));
+    browser.wait_until("Kc identified", &kc, LONG).await;
+    assert_eq!(browser.eval(&format!("return {}", identified("kd_nm_per_rad"))).await, kd, "Kd still shown");
+    assert_eq!(server.get_json(&http, "/api/v1/runs").await["total"], 2, "one more run");
+    browser.screenshot("identify-both").await;
+    assert_page_is_clean(&browser, "identify").await;
+    browser.close().await;
+}
