@@ -75,6 +75,13 @@ async fn every_table_on_every_page_fits_a_phone_and_a_wide_screen() {
         )
         .await;
     assert!(status.is_success(), "{status} {token}");
+    // An item waiting in the rig's paused queue, for the queue's table.
+    let (status, paused) = server.post_json(&http, "/api/v1/rigs/sim/queue/pause", json!({})).await;
+    assert!(status.is_success(), "{status} {paused}");
+    let item = json!({"experiment": {"controller": {"kind": "pi"}, "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 1},
+                      "tag": "a queued step with a long descriptive tag"});
+    let (status, queued) = server.post_json(&http, "/api/v1/rigs/sim/queue", item).await;
+    assert!(status.is_success(), "{status} {queued}");
     let pages: Vec<(String, &str, &str)> = vec![
         ("/".into(), "console", "#start"),
         ("/runs".into(), "runs", "#runs-table tbody tr"),
@@ -86,7 +93,7 @@ async fn every_table_on_every_page_fits_a_phone_and_a_wide_screen() {
             "#recent-batches tbody tr a, #heatmap td a[data-value]",
         ),
         ("/identify".into(), "identify", "#identify-table tbody tr"),
-        ("/queue".into(), "queue", "main"),
+        ("/queue".into(), "queue", ".queue-items tbody tr"),
         ("/admin".into(), "admin", "#tokens-table tbody tr"),
         ("/audit".into(), "audit", "#audit-table tbody tr"),
     ];
@@ -134,9 +141,7 @@ async fn every_table_on_every_page_fits_a_phone_and_a_wide_screen() {
             tokio::time::sleep(Duration::from_millis(400)).await;
             browser.screenshot(&format!("page-{page}-{size}")).await;
             let found = browser.eval(CLIPPED_TABLES).await;
-            if *page != "queue" {
-                assert!(found["tables"].as_u64().unwrap_or(0) > 0, "{page} at {width} px shows a table: {found}");
-            }
+            assert!(found["tables"].as_u64().unwrap_or(0) > 0, "{page} at {width} px shows a table: {found}");
             for problem in found["problems"].as_array().into_iter().flatten() {
                 problems.push(format!("{page} at {width} px: {}", problem.as_str().unwrap_or_default()));
             }
