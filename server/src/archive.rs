@@ -57,10 +57,14 @@ pub fn fields(s: &Sample) -> [f64; 14] {
 
 /// Encodes consecutive samples as one chunk.
 pub fn encode_chunk(samples: &[Sample]) -> Vec<u8> {
-    let mut data = Vec::with_capacity(samples.len() * 14 * 8);
-    for column in 0..14 {
-        for s in samples {
-            data.extend_from_slice(&fields(s)[column].to_le_bytes());
+    // Column-major: sample i's field c goes at (c * count + i) * 8. Each sample's fields are read
+    // once (building them per column made this a tenth of a simulated sweep's server time).
+    let count = samples.len();
+    let mut data = vec![0u8; count * 14 * 8];
+    for (i, s) in samples.iter().enumerate() {
+        for (column, value) in fields(s).iter().enumerate() {
+            let at = (column * count + i) * 8;
+            data[at..at + 8].copy_from_slice(&value.to_le_bytes());
         }
     }
     data
@@ -1261,6 +1265,9 @@ mod tests {
         let data = encode_chunk(&samples);
         assert_eq!(decode_chunk(&data, samples.len()).unwrap(), samples);
         assert!(decode_chunk(&data, samples.len() + 1).is_none());
+        // The layout archives already hold: little-endian f64 columns in `fields` order.
+        let at = |column: usize, i: usize| f64::from_le_bytes(data[(column * 37 + i) * 8..][..8].try_into().unwrap());
+        assert_eq!((at(0, 5), at(2, 7), at(13, 36)), (samples[5].t_s, samples[7].theta_rad, 136.0));
     }
 
     /// A chunk cut short reads back as [`Damaged`] (never as the run's end), is found before a
