@@ -132,7 +132,7 @@ async fn check_change(
     patience: std::time::Duration,
 ) -> ApiResult<(i64, preflight::Preflight)> {
     let name = &rig.name;
-    let Some((running, gains_now, t_s)) = rig.running_change_point().await else {
+    let Some((running, gains_now, t_s)) = rig.running_gains().await else {
         return Err(ApiError::Conflict {
             detail: format!("rig {name} runs no closed-loop experiment to change gains of"),
             running_run: None,

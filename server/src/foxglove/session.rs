@@ -126,7 +126,7 @@ fn parameter_values(parameters: &[Parameter], id: Option<&str>) -> String {
 
 async fn current_parameters(rig: &RigHandle) -> Vec<Parameter> {
     let muscle = rig.description().await.map(|d| d.muscle);
-    gain_parameters(rig.running_gains().await, muscle)
+    gain_parameters(rig.running_gains().await.map(|(run, gains, _)| (run, gains)), muscle)
 }
 
 fn pick(parameters: &[Parameter], names: &[String]) -> Vec<Parameter> {

@@ -388,17 +388,10 @@ impl RigHandle {
         self.state.lock().await.active.as_ref().map(|a| a.run_id)
     }
 
-    /// The running run and its gains now (as requested: the launch's, then each applied change);
-    /// `None` when no closed-loop run is going.
-    pub async fn running_gains(&self) -> Option<(i64, ControllerSpec)> {
-        let s = self.state.lock().await;
-        let active = s.active.as_ref()?;
-        Some((active.run_id, active.gains.clone()?))
-    }
-
-    /// The running closed-loop run, its gains now and its time now (the latest sample's, seconds):
-    /// where a live gain change would take over. `None` when no closed-loop run is going.
-    pub async fn running_change_point(&self) -> Option<(i64, ControllerSpec, f64)> {
+    /// The running closed-loop run, its gains now (as requested: the launch's, then each applied
+    /// change) and its time now (the latest sample's, seconds), where a live gain change would take
+    /// over. `None` when no closed-loop run is going.
+    pub async fn running_gains(&self) -> Option<(i64, ControllerSpec, f64)> {
         let s = self.state.lock().await;
         let active = s.active.as_ref()?;
         Some((active.run_id, active.gains.clone()?, active.last_t_s))
