@@ -544,3 +544,14 @@ impl Drop for SmallDisk {
         let _ = Command::new("umount").arg("-l").arg(self.dir.path()).status();
     }
 }
+
+/// The reasons of a pre-flight check (`{"reasons": [...]}`) that make it unsafe, by rt-core's own
+/// levels: what a request must acknowledge to go ahead.
+pub fn unsafe_reasons(check: &serde_json::Value) -> Vec<serde_json::Value> {
+    use rt_core::predict::{Level, Reason};
+    let reasons = check["reasons"].as_array().into_iter().flatten();
+    reasons
+        .filter(|r| r.as_str().and_then(Reason::from_name).is_some_and(|r| r.level() == Level::Unsafe))
+        .cloned()
+        .collect()
+}

@@ -105,16 +105,7 @@ async fn an_unsafe_gain_change_is_refused_unless_acknowledged() {
     let run = server.get_json(&client, &format!("/api/v1/runs/{id}")).await;
     assert_eq!(run["gain_history"], json!([]), "nothing applied: {}", run["gain_history"]);
     // Acknowledging exactly the reasons it gave lets it through, and it is recorded.
-    let unsafe_reasons: Vec<Value> = problem["preflight"]["reasons"]
-        .as_array()
-        .expect("reasons")
-        .iter()
-        .filter(|r| {
-            ["unstable_linear", "sustained_oscillation", "diverges", "trips_envelope"]
-                .contains(&r.as_str().unwrap_or(""))
-        })
-        .cloned()
-        .collect();
+    let unsafe_reasons = system_tests::unsafe_reasons(&problem["preflight"]);
     let mut acknowledged = risky;
     acknowledged["acknowledge"] = json!(unsafe_reasons);
     let (status, applied) = server.put_json(&client, "/api/v1/rigs/sim/gains", acknowledged).await;

@@ -388,16 +388,7 @@ async fn a_queue_pauses_at_a_sine_that_keeps_oscillating() {
     checked["muscle"] = json!("rub-125");
     let (status, check) = server.post_json(&client, "/api/v1/analysis", checked).await;
     assert_eq!(status, StatusCode::OK, "{check}");
-    let unsafe_reasons: Vec<Value> = check["reasons"]
-        .as_array()
-        .expect("reasons")
-        .iter()
-        .filter(|r| {
-            ["unstable_linear", "sustained_oscillation", "diverges", "trips_envelope"]
-                .contains(&r.as_str().unwrap_or(""))
-        })
-        .cloned()
-        .collect();
+    let unsafe_reasons = system_tests::unsafe_reasons(&check);
     let mut ringing = sine;
     ringing["acknowledge"] = json!(unsafe_reasons);
     for experiment in [ringing, step(5.0)] {
