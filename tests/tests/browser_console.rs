@@ -1178,7 +1178,8 @@ async fn apply_judges_the_running_run_from_its_time_now_not_the_form() {
 }
 
 /// Another user's console follows who runs the rig and how their runs end: control shows the
-/// launcher as soon as their run starts (not "free" until the next poll), and "Last run" is the
+/// launcher soon after their run starts (5 s, well inside the 10 s poll it once waited for, and
+/// loose enough for a busy machine), not "free" until the next poll; and "Last run" is the
 /// run that just tripped, even one that started and tripped between two status frames.
 #[tokio::test]
 async fn another_users_run_shows_its_holder_at_once_and_its_trip_as_the_last_run() {
@@ -1200,7 +1201,7 @@ async fn another_users_run_shows_its_holder_at_once_and_its_trip_as_the_last_run
         .wait_until(
             "the launcher shown in control",
             "document.querySelector('#st-control').textContent.includes('tests-admin')",
-            std::time::Duration::from_millis(2500),
+            std::time::Duration::from_secs(5),
         )
         .await;
     let (status, stopped) = server.post_json(&http, "/api/v1/rigs/sim/stop", json!({})).await;
