@@ -7,6 +7,7 @@ use std::sync::OnceLock;
 
 pub mod browser;
 pub mod console;
+pub mod postgres;
 
 /// The workspace root (the parent of this crate's folder).
 pub fn workspace_root() -> &'static Path {
