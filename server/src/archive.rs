@@ -8,12 +8,12 @@
 //! needs no database.
 
 use std::path::Path;
-use std::str::FromStr;
 
+use crate::db::{Engine, Pool, Statement};
 use rt_core::experiment::Sample;
 use serde::Serialize;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
-use sqlx::{QueryBuilder, Row};
+use sqlx::Row;
+use sqlx::sqlite::SqliteConnectOptions;
 
 use crate::status::{RunEnd, RunStatus};
 
@@ -151,7 +151,7 @@ fn size_mismatch(first_seq: i64, count: i64, bytes: i64) -> String {
 }
 
 /// A `count, data, first_seq` row of `sample_chunks` decoded, or [`Damaged`].
-fn decoded(run_id: i64, row: &sqlx::sqlite::SqliteRow) -> sqlx::Result<Vec<Sample>> {
+fn decoded(run_id: i64, row: &crate::db::Row) -> sqlx::Result<Vec<Sample>> {
     let (count, data, first_seq): (i64, Vec<u8>, i64) = (row.try_get(0)?, row.try_get(1)?, row.try_get(2)?);
     let samples = usize::try_from(count).ok().and_then(|n| decode_chunk(&data, n));
     samples.ok_or_else(|| damaged(run_id, size_mismatch(first_seq, count, data.len() as i64)))
@@ -173,20 +173,28 @@ pub fn damage(e: &sqlx::Error) -> Option<String> {
 /// Creates the session table (tower-sessions' store's own migration) beside the archive's, for
 /// `auth`'s sessions; an ended session moves the authority epoch (migration 0010) as an account
 /// change does.
-async fn migrate_sessions(pool: &SqlitePool) -> sqlx::Result<()> {
-    tower_sessions_sqlx_store::SqliteStore::new(pool.clone()).migrate().await?;
-    sqlx::query(
-        "CREATE TRIGGER IF NOT EXISTS authority_session_ended AFTER DELETE ON tower_sessions
-         BEGIN UPDATE authority_epoch SET epoch = epoch + 1; END",
-    )
-    .execute(pool)
-    .await?;
+async fn migrate_sessions(pool: &Pool, native: &crate::db::Native) -> sqlx::Result<()> {
+    crate::auth::session_store(native).migrate().await?;
+    let trigger = match Engine::of(pool) {
+        Engine::Sqlite => {
+            "CREATE TRIGGER IF NOT EXISTS authority_session_ended AFTER DELETE ON tower_sessions
+             BEGIN UPDATE authority_epoch SET epoch = epoch + 1; END"
+        }
+        // The function is migrations/postgres/0010's.
+        Engine::Postgres => {
+            "CREATE OR REPLACE TRIGGER authority_session_ended AFTER DELETE ON tower_sessions.session
+             FOR EACH ROW EXECUTE FUNCTION authority_moved()"
+        }
+    };
+    sqlx::query(trigger).execute(pool).await?;
     Ok(())
 }
 
 #[derive(Clone)]
 pub struct Archive {
-    pub pool: SqlitePool,
+    pub pool: Pool,
+    /// The engine's own pool, for tower-sessions' store.
+    pub native: crate::db::Native,
     /// The data folder the archive lives in.
     pub dir: std::path::PathBuf,
     /// Where a realtime run's samples and close wait when this archive refuses them.
@@ -295,17 +303,42 @@ impl Archive {
         let path = dir.join("archive.sqlite");
         std::fs::OpenOptions::new().create(true).append(true).mode(0o600).open(&path)?;
         std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
-        let options = SqliteConnectOptions::from_str(&format!("sqlite://{}", path.display()))?
-            .create_if_missing(true)
-            .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
-            .foreign_keys(true)
-            .busy_timeout(std::time::Duration::from_secs(5));
-        let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options).await?;
+        let url = crate::db::sqlite_url(&path, false).map_err(anyhow::Error::msg)?;
+        let pool = crate::db::connect(&url, 4, crate::db::SQLITE_SETUP).await?;
         sqlx::migrate!("../migrations").run(&pool).await?;
-        migrate_sessions(&pool).await?;
+        let native = crate::db::Native::sqlite(&path, false).await?;
+        migrate_sessions(&pool, &native).await?;
         let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
-        Ok(Archive { pool, dir: dir.to_path_buf(), spill })
+        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill })
+    }
+
+    /// Opens the archive where `--database` says, keeping this server's own files in `dir`.
+    pub async fn open_at(location: &crate::db::Location, dir: &Path) -> anyhow::Result<Archive> {
+        match location {
+            crate::db::Location::Folder => Archive::open(dir).await,
+            crate::db::Location::Postgres(url) => Archive::open_postgres(url, dir).await,
+        }
+    }
+
+    /// Opens the PostgreSQL archive `url` (`--database`) and migrates it; the data folder `dir`
+    /// still keeps this server's own files (spilled samples, its secret, its lock).
+    pub async fn open_postgres(url: &str, dir: &Path) -> anyhow::Result<Archive> {
+        use anyhow::Context;
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::create_dir_all(dir)?;
+        std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))?;
+        let named = crate::db::redacted(url);
+        let pool = crate::db::connect(url, 8, "").await.with_context(|| format!("connecting to {named}"))?;
+        sqlx::migrate!("../migrations/postgres").run(&pool).await.with_context(|| format!("migrating {named}"))?;
+        let native = crate::db::Native::postgres(url).await.with_context(|| format!("connecting to {named}"))?;
+        migrate_sessions(&pool, &native).await.with_context(|| format!("migrating {named}'s sessions"))?;
+        let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
+        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill })
+    }
+
+    /// The engine the archive is kept in.
+    pub fn engine(&self) -> Engine {
+        Engine::of(&self.pool)
     }
 
     /// Spill files go to `dir` (`--spill-dir`) rather than the data folder's `spill/`.
@@ -325,8 +358,8 @@ impl Archive {
     pub async fn close_from_record(&self, record: &crate::spill::CloseRecord) -> sqlx::Result<bool> {
         let mut tx = self.pool.begin().await?;
         let closed = sqlx::query(
-            "UPDATE runs SET status = ?, end_reason = ?, end_detail = ?, ended_at = ?, metrics = ?, identification = ?
-             WHERE id = ? AND ended_at IS NULL",
+            "UPDATE runs SET status = $1, end_reason = $2, end_detail = $3, ended_at = $4, metrics = $5, identification = $6
+             WHERE id = $7 AND ended_at IS NULL",
         )
         .bind(record.status)
         .bind(record.end_reason)
@@ -340,10 +373,12 @@ impl Archive {
         .rows_affected()
             > 0;
         if closed {
-            let rig: Option<String> =
-                sqlx::query_scalar("SELECT rig FROM runs WHERE id = ?").bind(record.run_id).fetch_one(&mut *tx).await?;
+            let rig: Option<String> = sqlx::query_scalar("SELECT rig FROM runs WHERE id = $1")
+                .bind(record.run_id)
+                .fetch_one(&mut *tx)
+                .await?;
             for event in &record.events {
-                sqlx::query("INSERT INTO events (run_id, rig, at, kind, body) VALUES (?, ?, ?, ?, ?)")
+                sqlx::query("INSERT INTO events (run_id, rig, at, kind, body) VALUES ($1, $2, $3, $4, $5)")
                     .bind(record.run_id)
                     .bind(&rig)
                     .bind(&event.at)
@@ -360,7 +395,7 @@ impl Archive {
     /// The (first sequence number, count) of each archived sample chunk of a run, in order.
     pub async fn archived_seq_ranges(&self, run_id: i64) -> sqlx::Result<Vec<(u64, u64)>> {
         let rows: Vec<(i64, i64)> =
-            sqlx::query_as("SELECT first_seq, count FROM sample_chunks WHERE run_id = ? ORDER BY first_seq")
+            sqlx::query_as("SELECT first_seq, count FROM sample_chunks WHERE run_id = $1 ORDER BY first_seq")
                 .bind(run_id)
                 .fetch_all(&self.pool)
                 .await?;
@@ -378,14 +413,8 @@ impl Archive {
         if !path.is_file() {
             return Err(Unusable(format!("no archive {} to serve read-only", path.display())).into());
         }
-        let options = SqliteConnectOptions::new()
-            .filename(&path)
-            .read_only(true)
-            .foreign_keys(true)
-            .busy_timeout(std::time::Duration::from_secs(5));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(options)
+        let url = crate::db::sqlite_url(&path, true).map_err(anyhow::Error::msg)?;
+        let pool = crate::db::connect(&url, 4, crate::db::SQLITE_READ_ONLY_SETUP)
             .await
             .with_context(|| format!("opening {} read-only", path.display()))?;
         let applied: Vec<i64> = sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success = 1")
@@ -407,8 +436,9 @@ impl Archive {
             ))
             .into());
         }
+        let native = crate::db::Native::sqlite(&path, true).await?;
         let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
-        Ok(Archive { pool, dir: dir.to_path_buf(), spill })
+        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill })
     }
 
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
@@ -433,7 +463,7 @@ impl Archive {
                 },
             };
             sqlx::query(
-                "UPDATE runs SET status = 'interrupted', end_reason = 'server_restarted', ended_at = ? WHERE id = ?",
+                "UPDATE runs SET status = 'interrupted', end_reason = 'server_restarted', ended_at = $1 WHERE id = $2",
             )
             .bind(after_seconds(&started, last_s).unwrap_or(started))
             .bind(id)
@@ -450,7 +480,7 @@ impl Archive {
             "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
                                rate_hz, created_at, started_at, status, batch_id, launched_by, queue_item,
                                git_commit, core_version, rig_file_sha256)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17) RETURNING id",
         )
         .bind(run.rig)
         .bind(run.muscle)
@@ -485,20 +515,27 @@ impl Archive {
     /// commit is safe from a crash of this process at once, but reaches the disk only when the WAL
     /// is synced, which SQLite does at a checkpoint; a closed run is checkpointed so that its
     /// record is on the disk. PASSIVE: it never waits for readers or writers.
+    /// PostgreSQL's commits are durable as they return.
     pub async fn make_durable(&self) -> sqlx::Result<()> {
-        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(&self.pool).await.map(|_| ())
+        match self.engine() {
+            Engine::Sqlite => sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(&self.pool).await.map(|_| ()),
+            Engine::Postgres => Ok(()),
+        }
     }
 
     /// Moves everything in the write-ahead log into the database file and closes the pool: what
     /// a clean stop leaves is `archive.sqlite` alone, whatever happens to the `-wal` file after.
     pub async fn checkpoint_and_close(&self) -> sqlx::Result<()> {
-        sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&self.pool).await?;
+        self.native.close().await;
+        if self.engine() == Engine::Sqlite {
+            sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&self.pool).await?;
+        }
         self.pool.close().await;
         Ok(())
     }
 
     pub async fn mark_running(&self, id: i64) -> sqlx::Result<()> {
-        sqlx::query("UPDATE runs SET status = 'running', started_at = ? WHERE id = ?")
+        sqlx::query("UPDATE runs SET status = 'running', started_at = $1 WHERE id = $2")
             .bind(now())
             .bind(id)
             .execute(&self.pool)
@@ -513,7 +550,7 @@ impl Archive {
         }
         let mut tx = self.pool.begin().await?;
         for chunk in samples.chunks(1000) {
-            sqlx::query("INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES (?, ?, ?, ?)")
+            sqlx::query("INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ($1, $2, $3, $4)")
                 .bind(id)
                 .bind(chunk[0].seq as i64)
                 .bind(chunk.len() as i64)
@@ -521,7 +558,7 @@ impl Archive {
                 .execute(&mut *tx)
                 .await?;
         }
-        sqlx::query("UPDATE runs SET sample_count = sample_count + ? WHERE id = ?")
+        sqlx::query("UPDATE runs SET sample_count = sample_count + $1 WHERE id = $2")
             .bind(samples.len() as i64)
             .bind(id)
             .execute(&mut *tx)
@@ -539,8 +576,8 @@ impl Archive {
         identification: &serde_json::Value,
     ) -> sqlx::Result<()> {
         sqlx::query(
-            "UPDATE runs SET status = ?, end_reason = ?, end_detail = ?, ended_at = ?, metrics = ?, identification = ?
-             WHERE id = ?",
+            "UPDATE runs SET status = $1, end_reason = $2, end_detail = $3, ended_at = $4, metrics = $5, identification = $6
+             WHERE id = $7",
         )
         .bind(status)
         .bind(end)
@@ -561,7 +598,7 @@ impl Archive {
         kind: &str,
         body: &serde_json::Value,
     ) -> sqlx::Result<()> {
-        sqlx::query("INSERT INTO events (run_id, rig, at, kind, body) VALUES (?, ?, ?, ?, ?)")
+        sqlx::query("INSERT INTO events (run_id, rig, at, kind, body) VALUES ($1, $2, $3, $4, $5)")
             .bind(run_id)
             .bind(rig)
             .bind(now())
@@ -573,7 +610,7 @@ impl Archive {
     }
 
     pub async fn events(&self, run_id: i64) -> sqlx::Result<Vec<serde_json::Value>> {
-        let rows = sqlx::query("SELECT at, kind, body FROM events WHERE run_id = ? ORDER BY id")
+        let rows = sqlx::query("SELECT at, kind, body FROM events WHERE run_id = $1 ORDER BY id")
             .bind(run_id)
             .fetch_all(&self.pool)
             .await?;
@@ -591,7 +628,7 @@ impl Archive {
     }
 
     pub async fn run(&self, id: i64) -> sqlx::Result<Option<RunRecord>> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?")))
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = $1")))
             .bind(id)
             .fetch_optional(&self.pool)
             .await?;
@@ -600,7 +637,7 @@ impl Archive {
 
     pub async fn update_notes_tags(&self, id: i64, notes: Option<&str>, tags: Option<&[String]>) -> sqlx::Result<bool> {
         let tags = tags.map(|t| serde_json::to_string(t).expect("strings serialize"));
-        let done = sqlx::query("UPDATE runs SET notes = COALESCE(?, notes), tags = COALESCE(?, tags) WHERE id = ?")
+        let done = sqlx::query("UPDATE runs SET notes = COALESCE($1, notes), tags = COALESCE($2, tags) WHERE id = $3")
             .bind(notes)
             .bind(tags)
             .bind(id)
@@ -611,11 +648,12 @@ impl Archive {
 
     /// Runs matching `filter`, newest first, and the total count before pagination.
     pub async fn runs(&self, filter: &RunFilter) -> sqlx::Result<(Vec<RunRecord>, i64)> {
-        let mut count = QueryBuilder::new("SELECT COUNT(*) FROM runs WHERE 1 = 1");
-        push_filter(&mut count, filter);
+        let engine = self.engine();
+        let mut count = Statement::new("SELECT COUNT(*) FROM runs WHERE 1 = 1");
+        push_filter(&mut count, filter, engine);
         let total: i64 = count.build().fetch_one(&self.pool).await?.get(0);
-        let mut query = QueryBuilder::new(format!("SELECT {RUN_COLUMNS} FROM runs WHERE 1 = 1"));
-        push_filter(&mut query, filter);
+        let mut query = Statement::new(format!("SELECT {RUN_COLUMNS} FROM runs WHERE 1 = 1"));
+        push_filter(&mut query, filter, engine);
         query.push(" ORDER BY id DESC LIMIT ").push_bind(filter.limit).push(" OFFSET ").push_bind(filter.offset);
         let rows = query.build().fetch_all(&self.pool).await?;
         Ok((rows.iter().map(run_from_row).collect(), total))
@@ -624,7 +662,7 @@ impl Archive {
     /// The chunk rows of a run in order, for streaming without holding the run in memory.
     pub async fn sample_chunk_after(&self, id: i64, after_seq: i64) -> sqlx::Result<Option<Vec<Sample>>> {
         let row = sqlx::query(
-            "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = ? AND first_seq > ? ORDER BY first_seq LIMIT 1",
+            "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = $1 AND first_seq > $2 ORDER BY first_seq LIMIT 1",
         )
         .bind(id)
         .bind(after_seq)
@@ -638,7 +676,7 @@ impl Archive {
     /// missed: the first sequence of the chunk that holds `seq` (0 when none does).
     pub async fn chunk_start_for(&self, id: i64, seq: u64) -> sqlx::Result<u64> {
         let row = sqlx::query(
-            "SELECT first_seq FROM sample_chunks WHERE run_id = ? AND first_seq <= ? ORDER BY first_seq DESC LIMIT 1",
+            "SELECT first_seq FROM sample_chunks WHERE run_id = $1 AND first_seq <= $2 ORDER BY first_seq DESC LIMIT 1",
         )
         .bind(id)
         .bind(seq as i64)
@@ -650,8 +688,8 @@ impl Archive {
 
     /// The run's first and last archived samples' times, if it has any.
     pub async fn time_span(&self, id: i64) -> sqlx::Result<Option<(f64, f64)>> {
-        let first = "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = ? ORDER BY first_seq ASC LIMIT 1";
-        let last = "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = ? ORDER BY first_seq DESC LIMIT 1";
+        let first = "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = $1 ORDER BY first_seq ASC LIMIT 1";
+        let last = "SELECT count, data, first_seq FROM sample_chunks WHERE run_id = $1 ORDER BY first_seq DESC LIMIT 1";
         let (Some(first), Some(last)) = (self.one_chunk(first, id).await?, self.one_chunk(last, id).await?) else {
             return Ok(None);
         };
@@ -671,14 +709,17 @@ impl Archive {
     /// costs one read of the span's pages; bytes overwritten in place with the right length cannot
     /// be seen (chunks carry no checksum).
     pub async fn verify_chunks(&self, id: i64, from_seq: i64, to_seq: i64) -> sqlx::Result<()> {
-        // `substr(data, -1)` makes SQLite load the whole blob, walking its overflow pages;
-        // `length` alone reads only the record's header.
-        let bad = sqlx::query(
-            "SELECT first_seq, count, length(data) FROM sample_chunks
-             WHERE run_id = ? AND first_seq BETWEEN ? AND ?
-               AND (length(data) != count * 112 OR substr(data, -1) IS NULL)
+        // The never-true read of the whole blob makes SQLite walk its overflow pages; `length`
+        // alone reads only the record's header.
+        let engine = self.engine();
+        let length = engine.blob_length("data");
+        let bad = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT first_seq, count, {length} FROM sample_chunks
+             WHERE run_id = $1 AND first_seq BETWEEN $2 AND $3
+               AND ({length} != count * 112 OR {})
              ORDER BY first_seq LIMIT 1",
-        )
+            engine.blob_read_fails("data")
+        )))
         .bind(id)
         .bind(from_seq)
         .bind(to_seq)
@@ -696,7 +737,7 @@ impl Archive {
 
     pub async fn create_batch(&self, total: i64, request: &serde_json::Value) -> sqlx::Result<i64> {
         let row = sqlx::query(
-            "INSERT INTO batches (created_at, status, total, request) VALUES (?, 'running', ?, ?) RETURNING id",
+            "INSERT INTO batches (created_at, status, total, request) VALUES ($1, 'running', $2, $3) RETURNING id",
         )
         .bind(now())
         .bind(total)
@@ -720,7 +761,7 @@ impl Archive {
             saved_at: now(),
         };
         sqlx::query(
-            "INSERT INTO rig_parameters (rig, parameters, source_runs, saved_at) VALUES (?, ?, ?, ?)
+            "INSERT INTO rig_parameters (rig, parameters, source_runs, saved_at) VALUES ($1, $2, $3, $4)
              ON CONFLICT (rig) DO UPDATE
              SET parameters = excluded.parameters, source_runs = excluded.source_runs, saved_at = excluded.saved_at",
         )
@@ -735,7 +776,7 @@ impl Archive {
 
     /// The parameters saved as `rig`'s own, if any.
     pub async fn rig_parameters(&self, rig: &str) -> sqlx::Result<Option<RigParameters>> {
-        let row = sqlx::query("SELECT rig, parameters, source_runs, saved_at FROM rig_parameters WHERE rig = ?")
+        let row = sqlx::query("SELECT rig, parameters, source_runs, saved_at FROM rig_parameters WHERE rig = $1")
             .bind(rig)
             .fetch_optional(&self.pool)
             .await?;
@@ -750,14 +791,14 @@ impl Archive {
     /// The newest batches first: id, created_at, status, total, done (runs neither queued nor
     /// running) and the request they were made from.
     pub async fn batches(&self, limit: i64) -> sqlx::Result<Vec<BatchSummary>> {
-        let query = format!("{BATCH_SELECT} ORDER BY id DESC LIMIT ?");
+        let query = format!("{BATCH_SELECT} ORDER BY id DESC LIMIT $1");
         let rows = sqlx::query(sqlx::AssertSqlSafe(query)).bind(limit).fetch_all(&self.pool).await?;
         Ok(rows.iter().map(batch_from_row).collect())
     }
 
     /// One batch, as `batches` lists it.
     pub async fn batch(&self, id: i64) -> sqlx::Result<Option<BatchSummary>> {
-        let query = format!("{BATCH_SELECT} WHERE id = ?");
+        let query = format!("{BATCH_SELECT} WHERE id = $1");
         let row = sqlx::query(sqlx::AssertSqlSafe(query)).bind(id).fetch_optional(&self.pool).await?;
         Ok(row.as_ref().map(batch_from_row))
     }
@@ -777,7 +818,7 @@ const BATCH_SELECT: &str = "SELECT id, created_at, total, request, done,
           (SELECT COUNT(*) FROM runs r WHERE r.batch_id = b.id AND r.status NOT IN ('queued', 'running')) AS done
           FROM batches b) b";
 
-fn batch_from_row(r: &sqlx::sqlite::SqliteRow) -> BatchSummary {
+fn batch_from_row(r: &crate::db::Row) -> BatchSummary {
     BatchSummary {
         batch_id: r.get("id"),
         created_at: r.get("created_at"),
@@ -808,13 +849,13 @@ const RUN_COLUMNS: &str = "id, rig, muscle, mode, status, end_reason, end_detail
     (SELECT COUNT(*) FROM events e WHERE e.run_id = runs.id AND e.kind = 'gains_applied') AS gain_changes, \
     software_version, git_commit, core_version, rig_file_sha256, rate_hz, created_at, started_at, ended_at, metrics, identification, notes, tags, sample_count, batch_id, launched_by";
 
-fn json_column(row: &sqlx::sqlite::SqliteRow, name: &str) -> serde_json::Value {
+fn json_column(row: &crate::db::Row, name: &str) -> serde_json::Value {
     row.get::<Option<String>, _>(name)
         .and_then(|s| serde_json::from_str(&s).ok())
         .unwrap_or(serde_json::Value::Object(Default::default()))
 }
 
-fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
+fn run_from_row(row: &crate::db::Row) -> RunRecord {
     RunRecord {
         id: row.get("id"),
         rig: row.get("rig"),
@@ -845,10 +886,10 @@ fn run_from_row(row: &sqlx::sqlite::SqliteRow) -> RunRecord {
     }
 }
 
-fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
-    let eq = |q: &mut QueryBuilder<sqlx::Sqlite>, column: &str, value: &Option<String>| {
+fn push_filter(q: &mut Statement, f: &RunFilter, engine: Engine) {
+    let eq = |q: &mut Statement, column: &str, value: &Option<String>| {
         if let Some(v) = value {
-            q.push(format!(" AND {column} = ")).push_bind(v.clone());
+            q.push(&format!(" AND {column} = ")).push_bind(v.clone());
         }
     };
     eq(q, "muscle", &f.muscle);
@@ -865,12 +906,11 @@ fn push_filter(q: &mut QueryBuilder<sqlx::Sqlite>, f: &RunFilter) {
     }
     eq(q, "rig", &f.rig);
     if let Some(tag) = &f.tag {
-        q.push(" AND EXISTS (SELECT 1 FROM json_each(runs.tags) WHERE json_each.value = ")
-            .push_bind(tag.clone())
-            .push(")");
+        let tag = q.bind(tag.clone());
+        q.push(" AND ").push(&engine.json_array_holds("runs.tags", &tag));
     }
     if let Some(text) = &f.text {
-        q.push(" AND notes LIKE ")
+        q.push(&format!(" AND notes {} ", engine.like()))
             .push_bind(format!("%{}%", text.replace('%', "\\%").replace('_', "\\_")))
             .push(" ESCAPE '\\'");
     }
@@ -935,7 +975,7 @@ pub async fn problems(path: &Path, full: bool, chunks: bool, limit: usize) -> an
     if chunks && found.len() < limit {
         let sizes = sqlx::query(
             "SELECT run_id, first_seq, count, length(data) FROM sample_chunks WHERE length(data) != count * 112
-             ORDER BY run_id, first_seq LIMIT ?",
+             ORDER BY run_id, first_seq LIMIT $1",
         )
         .bind((limit - found.len()) as i64)
         .fetch_all(&mut conn)
@@ -1159,10 +1199,11 @@ pub async fn check_backup(src: &Path) -> Result<i64, Unusable> {
             return Ok(Err(unusable(format!("integrity_check says {}", verdict.join("; ")))));
         }
         for table in ["runs", "_sqlx_migrations"] {
-            let found: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM sqlite_schema WHERE type = 'table' AND name = ?")
-                .bind(table)
-                .fetch_one(&mut conn)
-                .await?;
+            let found: i64 =
+                sqlx::query_scalar("SELECT COUNT(*) FROM sqlite_schema WHERE type = 'table' AND name = $1")
+                    .bind(table)
+                    .fetch_one(&mut conn)
+                    .await?;
             if found == 0 {
                 return Ok(Err(unusable(format!("it has no table {table}"))));
             }
@@ -1298,7 +1339,7 @@ mod tests {
         archive.append_samples(id, &samples).await.unwrap();
         assert!(archive.verify_chunks(id, i64::MIN, i64::MAX).await.is_ok());
         assert!(check(dir.path()).await.unwrap().ok);
-        sqlx::query("UPDATE sample_chunks SET data = substr(data, 1, 800) WHERE run_id = ? AND first_seq = 1000")
+        sqlx::query("UPDATE sample_chunks SET data = substr(data, 1, 800) WHERE run_id = $1 AND first_seq = 1000")
             .bind(id)
             .execute(&archive.pool)
             .await

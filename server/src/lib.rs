@@ -9,6 +9,7 @@ pub mod archive;
 pub mod assets;
 pub mod auth;
 pub mod coalesce;
+pub mod db;
 pub mod download;
 pub mod error;
 pub mod foxglove;
@@ -113,6 +114,8 @@ impl AppState {
 #[derive(Clone)]
 pub struct Config {
     pub data_dir: PathBuf,
+    /// Where the archive lives (`--database`): the data folder's SQLite file, or PostgreSQL.
+    pub database: db::Location,
     /// `NAME=tcp://HOST:PORT` rigs; when empty, a simulated RUB-125 rig named `sim` is supervised.
     pub remote_rigs: Vec<(String, String)>,
     /// Hardware rigs from rig files (`--rig-file FILE`): (the file's rig name, muscle, path), each
@@ -219,7 +222,7 @@ pub fn app(state: AppState) -> Router {
     let router = if state.read_only {
         router.layer(sessions(auth::MemorySessions::default(), state.security.tls))
     } else {
-        router.layer(sessions(auth::session_store(&state.archive.pool), state.security.tls))
+        router.layer(sessions(auth::session_store(&state.archive.native), state.security.tls))
     };
     router
         .layer(from_fn_with_state(state.clone(), auth::guard::transport_guard))
@@ -238,7 +241,7 @@ pub async fn run(
     if config.read_only {
         return run_read_only(config, listener, foxglove).await;
     }
-    let mut archive = Archive::open(&config.data_dir).await?;
+    let mut archive = Archive::open_at(&config.database, &config.data_dir).await?;
     if let Some(dir) = &config.spill_dir {
         archive = archive.with_spill_dir(dir.clone());
     }
@@ -291,7 +294,7 @@ pub async fn run(
     let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
     let address = listener.local_addr()?;
     let security = auth::guard::Security::new(address.port(), config.tls.is_some(), &config.public_urls);
-    tokio::spawn(auth::delete_expired_sessions(archive.pool.clone()));
+    tokio::spawn(auth::delete_expired_sessions(archive.native.clone()));
     let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
     let accounts = state.accounts.clone();
     tokio::spawn(auth::watch_authority(state.archive.pool.clone(), state.authority.clone()));

@@ -22,6 +22,12 @@ struct Cli {
     /// Where the archive and sockets live.
     #[arg(long, default_value = "./data", global = true)]
     data_dir: PathBuf,
+    /// Keep the archive in this PostgreSQL database (postgres://USER[:PASSWORD]@HOST:PORT/DATABASE)
+    /// instead of the data folder's SQLite file, so that a lab's rig servers share one archive:
+    /// runs, queues, users, tokens, sessions and the audit. The data folder still holds this
+    /// server's sockets, secret and spill files. The password may come from PGPASSWORD instead.
+    #[arg(long, value_name = "URL", global = true)]
+    database: Option<String>,
     /// A core running elsewhere, as NAME=tcp://HOST:PORT (repeatable). Without any, the server runs
     /// the built-in simulated RUB-125 rig `sim`.
     #[arg(long = "rig", value_name = "NAME=tcp://HOST:PORT")]
@@ -218,19 +224,26 @@ fn main() -> ExitCode {
         };
     }
     let _log = muscle_lab::logging::init(cli.log_format);
+    let database = match muscle_lab::db::Location::parse(cli.database.as_deref()) {
+        Ok(database) => database,
+        Err(e) => {
+            eprintln!("muscle-lab: {e}");
+            return ExitCode::from(2);
+        }
+    };
     let result = tokio::runtime::Runtime::new().context("starting the async runtime").and_then(|runtime| {
         runtime.block_on(async {
             match cli.command {
-                Some(Command::User { ref action }) => user(&cli.data_dir, action).await,
-                Some(Command::Token { ref action }) => token(&cli.data_dir, action).await,
+                Some(Command::User { ref action }) => user(&cli.data_dir, &database, action).await,
+                Some(Command::Token { ref action }) => token(&cli.data_dir, &database, action).await,
                 Some(Command::Backup { ref dest }) => backup(&cli.data_dir, dest).await,
                 Some(Command::Restore { ref src, force }) => restore(&cli.data_dir, src, force).await,
                 Some(Command::Check) => check(&cli.data_dir).await,
                 Some(Command::SignInLink { ref name, ref base_url }) => {
-                    sign_in_link(&cli.data_dir, name, base_url).await
+                    sign_in_link(&cli.data_dir, &database, name, base_url).await
                 }
                 Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
-                None => serve(cli).await,
+                None => serve(cli, database).await,
             }
         })
     });
@@ -329,12 +342,18 @@ fn check_core_bin(bin: &std::path::Path) -> anyhow::Result<PathBuf> {
     Ok(bin.to_path_buf())
 }
 
-async fn serve(cli: Cli) -> anyhow::Result<()> {
+async fn serve(cli: Cli, database: muscle_lab::db::Location) -> anyhow::Result<()> {
     // Held until the server exits: a second server on this folder would interrupt this one's runs,
     // replace its cores' sockets and run a second queue worker over the same rows.
     let _folder = lock_data_dir(&cli.data_dir)?;
+    anyhow::ensure!(
+        !(cli.read_only && database != muscle_lab::db::Location::Folder),
+        "--read-only rescues a damaged SQLite archive in the data folder; it does not take --database"
+    );
     // Before anything opens the archive to write: a damaged one is refused (exit code 2).
-    muscle_lab::archive::check_at_start(&cli.data_dir, cli.read_only).await?;
+    if database == muscle_lab::db::Location::Folder {
+        muscle_lab::archive::check_at_start(&cli.data_dir, cli.read_only).await?;
+    }
     let mut remote_rigs = Vec::new();
     for rig in &cli.rigs {
         let (name, endpoint) =
@@ -396,6 +415,7 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
     };
     let config = muscle_lab::Config {
         data_dir: cli.data_dir,
+        database,
         remote_rigs,
         rig_files,
         limits,
@@ -431,10 +451,13 @@ async fn serve(cli: Cli) -> anyhow::Result<()> {
     muscle_lab::run(config, listener, foxglove).await
 }
 
-async fn open(data_dir: &std::path::Path) -> anyhow::Result<(muscle_lab::archive::Archive, Accounts)> {
-    let archive = muscle_lab::archive::Archive::open(data_dir)
+async fn open(
+    data_dir: &std::path::Path,
+    database: &muscle_lab::db::Location,
+) -> anyhow::Result<(muscle_lab::archive::Archive, Accounts)> {
+    let archive = muscle_lab::archive::Archive::open_at(database, data_dir)
         .await
-        .with_context(|| format!("opening the archive in {}", data_dir.display()))?;
+        .with_context(|| format!("opening the archive {}", database.describe(data_dir)))?;
     let accounts = Accounts::new(archive.pool.clone());
     Ok((archive, accounts))
 }
@@ -476,8 +499,12 @@ fn read_password() -> anyhow::Result<String> {
     Ok(line.trim_end_matches(['\n', '\r']).to_string())
 }
 
-async fn user(data_dir: &std::path::Path, action: &UserAction) -> anyhow::Result<()> {
-    let (archive, accounts) = open(data_dir).await?;
+async fn user(
+    data_dir: &std::path::Path,
+    database: &muscle_lab::db::Location,
+    action: &UserAction,
+) -> anyhow::Result<()> {
+    let (archive, accounts) = open(data_dir, database).await?;
     match action {
         UserAction::Add { name, role } => {
             let password = read_password()?;
@@ -503,8 +530,12 @@ async fn user(data_dir: &std::path::Path, action: &UserAction) -> anyhow::Result
     }
 }
 
-async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Result<()> {
-    let (archive, accounts) = open(data_dir).await?;
+async fn token(
+    data_dir: &std::path::Path,
+    database: &muscle_lab::db::Location,
+    action: &TokenAction,
+) -> anyhow::Result<()> {
+    let (archive, accounts) = open(data_dir, database).await?;
     match action {
         TokenAction::Create { name, role, expires_days, user } => {
             let request = serde_json::json!({"name": name, "role": role, "expires_days": expires_days, "user": user});
@@ -537,8 +568,13 @@ async fn token(data_dir: &std::path::Path, action: &TokenAction) -> anyhow::Resu
 
 /// `muscle-lab sign-in-link NAME`: the first start's kind of link, for any enabled user; the code
 /// goes to standard output only (never a log).
-async fn sign_in_link(data_dir: &std::path::Path, name: &str, base_url: &url::Url) -> anyhow::Result<()> {
-    let (archive, accounts) = open(data_dir).await?;
+async fn sign_in_link(
+    data_dir: &std::path::Path,
+    database: &muscle_lab::db::Location,
+    name: &str,
+    base_url: &url::Url,
+) -> anyhow::Result<()> {
+    let (archive, accounts) = open(data_dir, database).await?;
     let ttl = time::Duration::hours(24);
     let code = accounts.sign_in_code_for(name, ttl).await;
     let code = audited(&archive, "sign_in_link", serde_json::json!({"name": name}), code).await?;

@@ -9,13 +9,14 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use crate::db::Pool;
 use axum::Json;
 use axum::extract::State;
 use axum::http::StatusCode;
 use rt_core::spec::WrittenSpec;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
-use sqlx::{Row, SqlitePool};
+use sqlx::Row;
 use tokio::sync::Notify;
 
 use crate::AppState;
@@ -39,7 +40,7 @@ const POLL: Duration = Duration::from_millis(50);
 
 /// The queues of every rig: the worker's wake-ups and which item each is running.
 pub struct Queues {
-    pool: SqlitePool,
+    pool: Pool,
     wake: Mutex<HashMap<String, Arc<Notify>>>,
     running: Mutex<HashMap<String, i64>>,
 }
@@ -144,7 +145,7 @@ struct Item {
     batch_id: Option<i64>,
 }
 
-fn item_from(row: &sqlx::sqlite::SqliteRow) -> Item {
+fn item_from(row: &crate::db::Row) -> Item {
     let json = |name: &str| serde_json::from_str::<Value>(row.get::<&str, _>(name)).unwrap_or(Value::Null);
     Item {
         id: row.get("id"),
@@ -229,7 +230,7 @@ impl Item {
 }
 
 impl Queues {
-    pub fn new(pool: SqlitePool) -> Queues {
+    pub fn new(pool: Pool) -> Queues {
         Queues { pool, wake: Mutex::new(HashMap::new()), running: Mutex::new(HashMap::new()) }
     }
 
@@ -258,20 +259,23 @@ impl Queues {
     ///
     /// Call after [`crate::archive::Archive::interrupt_leftovers`], which settles the runs' statuses.
     pub async fn recover(&self) -> sqlx::Result<()> {
-        sqlx::query(
+        let engine = crate::db::Engine::of(&self.pool);
+        sqlx::query(sqlx::AssertSqlSafe(format!(
             "UPDATE queue_items SET
-               run_ids = (SELECT json_group_array(id) FROM (SELECT id FROM runs WHERE queue_item = queue_items.id ORDER BY id)),
+               run_ids = {},
                next_index = (SELECT COUNT(*) FROM runs WHERE queue_item = queue_items.id)
              WHERE status = 'running'",
-        )
+            engine.json_array_of("id", "FROM runs WHERE queue_item = queue_items.id ORDER BY id")
+        )))
         .execute(&self.pool)
         .await?;
-        sqlx::query(
+        let last_run = engine.json_array_last_int("queue_items.run_ids");
+        sqlx::query(sqlx::AssertSqlSafe(format!(
             "UPDATE queue_items SET
-               detail = 'its run ' || json_extract(run_ids, '$[#-1]') || ' was interrupted by a server restart'
+               detail = 'its run ' || {last_run} || ' was interrupted by a server restart'
              WHERE status = 'running'
-               AND (SELECT status FROM runs WHERE id = json_extract(queue_items.run_ids, '$[#-1]')) = 'interrupted'",
-        )
+               AND (SELECT status FROM runs WHERE id = {last_run}) = 'interrupted'"
+        )))
         .execute(&self.pool)
         .await?;
         sqlx::query("UPDATE queue_items SET status = 'queued' WHERE status = 'running'").execute(&self.pool).await?;
@@ -286,7 +290,7 @@ impl Queues {
 
     /// The queue's state and, when paused, why.
     pub async fn state(&self, rig: &str) -> sqlx::Result<(QueueState, Option<String>)> {
-        let row = sqlx::query("SELECT state, paused_reason FROM queue_state WHERE rig = ?")
+        let row = sqlx::query("SELECT state, paused_reason FROM queue_state WHERE rig = $1")
             .bind(rig)
             .fetch_optional(&self.pool)
             .await?;
@@ -310,7 +314,7 @@ impl Queues {
             QueueState::Paused => "paused",
         };
         sqlx::query(
-            "INSERT INTO queue_state (rig, state, paused_reason) VALUES (?, ?, ?)
+            "INSERT INTO queue_state (rig, state, paused_reason) VALUES ($1, $2, $3)
              ON CONFLICT (rig) DO UPDATE SET state = excluded.state, paused_reason = excluded.paused_reason",
         )
         .bind(rig)
@@ -323,7 +327,7 @@ impl Queues {
 
     async fn pending(&self, rig: &str) -> sqlx::Result<Vec<Item>> {
         let rows = sqlx::query(
-            "SELECT * FROM queue_items WHERE rig = ? AND status IN ('queued', 'running') ORDER BY position, id",
+            "SELECT * FROM queue_items WHERE rig = $1 AND status IN ('queued', 'running') ORDER BY position, id",
         )
         .bind(rig)
         .fetch_all(&self.pool)
@@ -332,7 +336,7 @@ impl Queues {
     }
 
     async fn item(&self, rig: &str, id: i64) -> sqlx::Result<Option<Item>> {
-        let row = sqlx::query("SELECT * FROM queue_items WHERE rig = ? AND id = ?")
+        let row = sqlx::query("SELECT * FROM queue_items WHERE rig = $1 AND id = $2")
             .bind(rig)
             .bind(id)
             .fetch_optional(&self.pool)
@@ -341,7 +345,7 @@ impl Queues {
     }
 
     async fn finish(&self, id: i64, status: &str, detail: Option<&str>) -> sqlx::Result<()> {
-        sqlx::query("UPDATE queue_items SET status = ?, ended_at = ?, detail = COALESCE(?, detail) WHERE id = ?")
+        sqlx::query("UPDATE queue_items SET status = $1, ended_at = $2, detail = COALESCE($3, detail) WHERE id = $4")
             .bind(status)
             .bind(crate::archive::now())
             .bind(detail)
@@ -352,7 +356,11 @@ impl Queues {
     }
 
     async fn set_item_status(&self, id: i64, status: &str) -> sqlx::Result<()> {
-        sqlx::query("UPDATE queue_items SET status = ? WHERE id = ?").bind(status).bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE queue_items SET status = $1 WHERE id = $2")
+            .bind(status)
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -360,7 +368,7 @@ impl Queues {
     async fn launched(&self, item: &Item, run_id: i64) -> sqlx::Result<()> {
         let mut run_ids = item.run_ids.clone();
         run_ids.push(run_id);
-        sqlx::query("UPDATE queue_items SET next_index = next_index + 1, run_ids = ? WHERE id = ?")
+        sqlx::query("UPDATE queue_items SET next_index = next_index + 1, run_ids = $1 WHERE id = $2")
             .bind(serde_json::to_string(&run_ids).unwrap_or_else(|_| "[]".into()))
             .bind(item.id)
             .execute(&self.pool)
@@ -374,7 +382,7 @@ impl Queues {
         let estimated_s = pending.iter().map(Item::remaining_s).sum();
         let mut items: Vec<QueueItem> = pending.iter().enumerate().map(|(i, item)| item.view(Some(i + 1))).collect();
         let done = sqlx::query(
-            "SELECT * FROM queue_items WHERE rig = ? AND status NOT IN ('queued', 'running') ORDER BY id DESC LIMIT 100",
+            "SELECT * FROM queue_items WHERE rig = $1 AND status NOT IN ('queued', 'running') ORDER BY id DESC LIMIT 100",
         )
         .bind(rig)
         .fetch_all(&self.pool)
@@ -545,7 +553,7 @@ async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value
     let last = item.next_index + 1 >= item.experiments.len();
     if let Some(reason) = trouble(&run) {
         queues.set_item_status(item.id, "queued").await?;
-        sqlx::query("UPDATE queue_items SET detail = ? WHERE id = ?")
+        sqlx::query("UPDATE queue_items SET detail = $1 WHERE id = $2")
             .bind(&reason)
             .bind(item.id)
             .execute(&queues.pool)
@@ -719,10 +727,11 @@ pub async fn enqueue(
         return Err(ApiError::invalid(format!("rest_s must be 0..={MAX_REST_S}"), Some("rest_s".into())));
     }
     // What waits already: items, and the experiments they have still to launch.
-    let row = sqlx::query(
-        "SELECT COUNT(*), COALESCE(SUM(json_array_length(experiments) - next_index), 0) FROM queue_items
-         WHERE rig = ? AND status IN ('queued', 'running')",
-    )
+    let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+        "SELECT COUNT(*), CAST(COALESCE(SUM({} - next_index), 0) AS BIGINT) FROM queue_items
+         WHERE rig = $1 AND status IN ('queued', 'running')",
+        crate::db::Engine::of(&state.archive.pool).json_array_length("experiments")
+    )))
     .bind(rig)
     .fetch_one(&state.archive.pool)
     .await?;
@@ -751,7 +760,7 @@ pub async fn enqueue(
     let row = sqlx::query(
         "INSERT INTO queue_items (rig, position, status, request, experiments, rest_s, tag, owner, owner_role,
                                   owner_user_id, owner_token_id, created_at, batch_id)
-         VALUES (?, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = ?), 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+         VALUES ($1, (SELECT COALESCE(MAX(position), 0) + 1 FROM queue_items WHERE rig = $2), 'queued', $3, $4, $5, $6, $7, $8, $9, $10, $11, $12)
          RETURNING id",
     )
     .bind(rig)
@@ -825,7 +834,7 @@ pub async fn move_item(
     order.insert(at.min(order.len()), item_id);
     let mut tx = state.archive.pool.begin().await?;
     for (i, id) in order.iter().enumerate() {
-        sqlx::query("UPDATE queue_items SET position = ? WHERE id = ?")
+        sqlx::query("UPDATE queue_items SET position = $1 WHERE id = $2")
             .bind(i as f64 + 1.0)
             .bind(id)
             .execute(&mut *tx)
@@ -999,7 +1008,7 @@ mod tests {
         let item = crashed_item(&archive, run_status).await;
         archive.interrupt_leftovers().await.expect("leftovers settled");
         Queues::new(archive.pool.clone()).recover().await.expect("recovered");
-        let row = sqlx::query("SELECT status, detail, next_index FROM queue_items WHERE id = ?")
+        let row = sqlx::query("SELECT status, detail, next_index FROM queue_items WHERE id = $1")
             .bind(item)
             .fetch_one(&archive.pool)
             .await

@@ -7,9 +7,8 @@ use rt_core::protocol::EndReason;
 use serde::{Deserialize, Serialize};
 
 /// Where a run is in its life.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
-#[sqlx(rename_all = "snake_case")]
 pub enum RunStatus {
     /// Recorded, waiting for the core (realtime) or a worker (simulated).
     Queued,
@@ -34,9 +33,8 @@ impl RunStatus {
 }
 
 /// Why a run ended (its `end_reason`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
-#[sqlx(rename_all = "snake_case")]
 pub enum RunEnd {
     Completed,
     /// The Stop command.
@@ -91,6 +89,40 @@ pub fn from_core(reason: EndReason, trip: Option<Trip>) -> (RunStatus, RunEnd) {
         EndReason::Shutdown => (RunStatus::Interrupted, RunEnd::CoreShutdown),
     }
 }
+
+/// Stores a closed set as its serde name (text) in either engine (sqlx's `Any` driver, which its
+/// derive does not cover).
+macro_rules! stored_by_name {
+    ($t:ty) => {
+        impl sqlx::Type<sqlx::Any> for $t {
+            fn type_info() -> sqlx::any::AnyTypeInfo {
+                <String as sqlx::Type<sqlx::Any>>::type_info()
+            }
+
+            fn compatible(ty: &sqlx::any::AnyTypeInfo) -> bool {
+                <String as sqlx::Type<sqlx::Any>>::compatible(ty)
+            }
+        }
+
+        impl<'q> sqlx::Encode<'q, sqlx::Any> for $t {
+            fn encode_by_ref(
+                &self,
+                buf: &mut <sqlx::Any as sqlx::Database>::ArgumentBuffer,
+            ) -> Result<sqlx::encode::IsNull, sqlx::error::BoxDynError> {
+                <String as sqlx::Encode<'q, sqlx::Any>>::encode(name(self), buf)
+            }
+        }
+
+        impl<'r> sqlx::Decode<'r, sqlx::Any> for $t {
+            fn decode(value: sqlx::any::AnyValueRef<'r>) -> Result<Self, sqlx::error::BoxDynError> {
+                let text = <String as sqlx::Decode<'r, sqlx::Any>>::decode(value)?;
+                Ok(serde_json::from_value(serde_json::Value::String(text))?)
+            }
+        }
+    };
+}
+stored_by_name!(RunStatus);
+stored_by_name!(RunEnd);
 
 /// The snake_case name a status or an end goes by on the wire and in the archive (for a log line).
 pub fn name(value: impl Serialize) -> String {

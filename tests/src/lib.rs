@@ -7,6 +7,7 @@ use std::sync::OnceLock;
 
 pub mod browser;
 pub mod console;
+pub mod engine;
 pub mod postgres;
 
 /// The workspace root (the parent of this crate's folder).
@@ -105,6 +106,7 @@ pub fn create_token_with(muscle_lab: &Path, data_dir: &Path, name: &str, role: &
     let output = Command::new(muscle_lab)
         .arg("--data-dir")
         .arg(data_dir)
+        .args(engine::archive_args(data_dir))
         .args(["token", "create", "--name", name, "--role", role])
         .env("RUST_LOG", "warn")
         .output()
@@ -220,7 +222,12 @@ impl Server {
     fn spawn(data_dir: &Path, addr: &str, args: &[&str]) -> Server {
         let token = create_token(data_dir, "tests-admin", "admin");
         let mut command = Command::new(binary("muscle-lab"));
-        command.args(["--bind", addr, "--data-dir"]).arg(data_dir).args(args).env("RUST_LOG", "warn");
+        command
+            .args(["--bind", addr, "--data-dir"])
+            .arg(data_dir)
+            .args(engine::archive_args(data_dir))
+            .args(args)
+            .env("RUST_LOG", "warn");
         Server::from_command(command, data_dir, token)
     }
 
@@ -238,7 +245,12 @@ impl Server {
         let data_dir = dir.path().to_path_buf();
         let token = create_token(&data_dir, "tests-admin", "admin");
         let mut command = Command::new(binary("muscle-lab"));
-        command.args(["--bind", "127.0.0.1:0", "--data-dir"]).arg(&data_dir).args(args).env("RUST_LOG", rust_log);
+        command
+            .args(["--bind", "127.0.0.1:0", "--data-dir"])
+            .arg(&data_dir)
+            .args(engine::archive_args(&data_dir))
+            .args(args)
+            .env("RUST_LOG", rust_log);
         let mut server = Server::from_command_capturing(command, &data_dir, token, true);
         server._dir = Some(dir);
         server

@@ -220,6 +220,15 @@ impl Postgres {
 
 impl Drop for Postgres {
     fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+impl Postgres {
+    /// Stops the server (`pg_ctl stop -m immediate`, else SIGKILL); drop does, and so does the
+    /// exit of a test process whose cluster is a static ([`crate::engine`]), which then also
+    /// deletes the folder.
+    pub fn stop(&self) {
         let mut pg_ctl = self.server_command("pg_ctl");
         pg_ctl.arg("-D").arg(&self.data).args(["-m", "immediate", "-w", "-t", "30", "stop"]);
         // No panic here: a drop while a test unwinds would abort and hide the test's own failure.

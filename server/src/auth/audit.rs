@@ -7,8 +7,9 @@
 //! cutoff (`audit_retention`, migration 0008, which refuses one within the last day) to N days ago and
 //! deletes the older rows in bounded batches, at start and every hour ([`prune_every_hour`]).
 
+use crate::db::{Engine, Pool, Statement};
 use serde::{Deserialize, Serialize};
-use sqlx::{QueryBuilder, Row, SqlitePool};
+use sqlx::Row;
 
 /// Longest request summary kept (bytes of JSON).
 pub const MAX_REQUEST_BYTES: usize = 4096;
@@ -179,11 +180,11 @@ fn redact(value: &mut serde_json::Value) {
 }
 
 /// Appends `entry`, every field bounded ([`MAX_FIELD_BYTES`], [`MAX_REQUEST_BYTES`]).
-pub async fn record(pool: &SqlitePool, entry: &Entry) -> sqlx::Result<()> {
+pub async fn record(pool: &Pool, entry: &Entry) -> sqlx::Result<()> {
     let entry = entry.bounded();
     sqlx::query(
         "INSERT INTO audit (at, actor, role, via, remote, action, rig, method, path, request, status, outcome, message)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13)",
     )
     .bind(crate::archive::now())
     .bind(&entry.actor)
@@ -206,8 +207,9 @@ pub async fn record(pool: &SqlitePool, entry: &Entry) -> sqlx::Result<()> {
 /// The audit log's page size unless `limit` says otherwise (`GET /audit`).
 pub const DEFAULT_AUDIT_LIMIT: i64 = 100;
 
-pub async fn query(pool: &SqlitePool, filter: &Filter, limit: i64) -> sqlx::Result<Vec<Record>> {
-    let mut q = QueryBuilder::new("SELECT * FROM audit WHERE 1 = 1");
+pub async fn query(pool: &Pool, filter: &Filter, limit: i64) -> sqlx::Result<Vec<Record>> {
+    let engine = Engine::of(pool);
+    let mut q = Statement::new("SELECT * FROM audit WHERE 1 = 1");
     if let Some(actor) = &filter.actor {
         q.push(" AND actor = ").push_bind(actor.clone());
     }
@@ -221,10 +223,12 @@ pub async fn query(pool: &SqlitePool, filter: &Filter, limit: i64) -> sqlx::Resu
         q.push(" AND outcome = ").push_bind(outcome.clone());
     }
     if let Some(from) = &filter.from {
-        q.push(" AND julianday(at) >= julianday(").push_bind(from.clone()).push(")");
+        let from = q.bind(from.clone());
+        q.push(&format!(" AND {} >= {}", engine.instant("at"), engine.instant(&from)));
     }
     if let Some(to) = &filter.to {
-        q.push(" AND julianday(at) < julianday(").push_bind(to.clone()).push(")");
+        let to = q.bind(to.clone());
+        q.push(&format!(" AND {} < {}", engine.instant("at"), engine.instant(&to)));
     }
     q.push(" ORDER BY id DESC LIMIT ").push_bind(limit);
     let rows = q.build().fetch_all(pool).await?;
@@ -281,10 +285,10 @@ pub struct Pruned {
 /// within the last day), deletes the rows older than it, at most [`PRUNE_BATCH_ROWS`] a statement
 /// with a [`PRUNE_PAUSE`] between, and, when it deleted any, appends one `audit_pruned` row (via
 /// `server`) saying how many and before when.
-pub async fn prune(pool: &SqlitePool, days: u32) -> sqlx::Result<Pruned> {
+pub async fn prune(pool: &Pool, days: u32) -> sqlx::Result<Pruned> {
     let before = retention_cutoff(time::OffsetDateTime::now_utc(), days);
     sqlx::query(
-        "INSERT INTO audit_retention (id, keep_after) VALUES (1, ?)
+        "INSERT INTO audit_retention (id, keep_after) VALUES (1, $1)
          ON CONFLICT (id) DO UPDATE SET keep_after = excluded.keep_after",
     )
     .bind(&before)
@@ -294,10 +298,13 @@ pub async fn prune(pool: &SqlitePool, days: u32) -> sqlx::Result<Pruned> {
     loop {
         // The text range walks the `at` index in order (bounded work a batch); julianday is the
         // trigger's own test, so no row is picked that it would refuse (which would undo the batch).
-        let batch = sqlx::query(
+        let engine = Engine::of(pool);
+        let batch = sqlx::query(sqlx::AssertSqlSafe(format!(
             "DELETE FROM audit WHERE id IN (
-                 SELECT id FROM audit WHERE at < ?1 AND julianday(at) < julianday(?1) ORDER BY at LIMIT ?2)",
-        )
+                 SELECT id FROM audit WHERE at < $1 AND {} < {} ORDER BY at LIMIT $2)",
+            engine.instant("at"),
+            engine.instant("$1")
+        )))
         .bind(&before)
         .bind(PRUNE_BATCH_ROWS)
         .execute(pool)
@@ -325,7 +332,7 @@ pub async fn prune(pool: &SqlitePool, days: u32) -> sqlx::Result<Pruned> {
 
 /// [`prune`] at start and then every [`PRUNE_EVERY`], for ever; a failure is logged (coalesced)
 /// and tried again next time. It runs on a task of its own, so no command ever waits for it.
-pub async fn prune_every_hour(pool: SqlitePool, days: u32) {
+pub async fn prune_every_hour(pool: Pool, days: u32) {
     let mut every = tokio::time::interval(PRUNE_EVERY);
     every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -445,7 +452,7 @@ fn summary(window: Window) -> Option<Entry> {
 
 /// Appends a refused unauthenticated request's row through `limiter` (see [`Unauthenticated`]);
 /// a failure to write is logged (coalesced) and never changes the answer.
-pub async fn record_unauthenticated(pool: &SqlitePool, limiter: &Unauthenticated, entry: &Entry) {
+pub async fn record_unauthenticated(pool: &Pool, limiter: &Unauthenticated, entry: &Entry) {
     let (now, summary) = limiter.admit(entry, unix_minute());
     for entry in summary.iter().chain(now.then_some(entry)) {
         if let Err(e) = record(pool, entry).await {
@@ -455,7 +462,7 @@ pub async fn record_unauthenticated(pool: &SqlitePool, limiter: &Unauthenticated
 }
 
 /// Writes the summaries of finished windows every minute, for ever.
-pub async fn summarise_unauthenticated(pool: SqlitePool, limiter: std::sync::Arc<Unauthenticated>) {
+pub async fn summarise_unauthenticated(pool: Pool, limiter: std::sync::Arc<Unauthenticated>) {
     let mut every = tokio::time::interval(std::time::Duration::from_secs(60));
     loop {
         every.tick().await;
@@ -516,18 +523,18 @@ mod bounds {
 mod retention {
     use super::*;
 
-    async fn archive() -> (tempfile::TempDir, SqlitePool) {
+    async fn archive() -> (tempfile::TempDir, Pool) {
         let dir = tempfile::tempdir().expect("a temp dir");
         let archive = crate::archive::Archive::open(dir.path()).await.expect("an archive");
         (dir, archive.pool)
     }
 
     /// A row dated `days_ago` days ago (and `hours_ago` hours more); its id.
-    async fn row(pool: &SqlitePool, action: &str, days_ago: i64, hours_ago: i64) -> i64 {
+    async fn row(pool: &Pool, action: &str, days_ago: i64, hours_ago: i64) -> i64 {
         let at = time::OffsetDateTime::now_utc() - time::Duration::days(days_ago) - time::Duration::hours(hours_ago);
         let at = at.format(&time::format_description::well_known::Rfc3339).expect("formats");
         sqlx::query(
-            "INSERT INTO audit (at, via, action, status, outcome) VALUES (?, 'none', ?, 200, 'ok') RETURNING id",
+            "INSERT INTO audit (at, via, action, status, outcome) VALUES ($1, 'none', $2, 200, 'ok') RETURNING id",
         )
         .bind(at)
         .bind(action)
@@ -537,8 +544,8 @@ mod retention {
         .get(0)
     }
 
-    async fn delete(pool: &SqlitePool, id: i64) -> Result<u64, String> {
-        sqlx::query("DELETE FROM audit WHERE id = ?")
+    async fn delete(pool: &Pool, id: i64) -> Result<u64, String> {
+        sqlx::query("DELETE FROM audit WHERE id = $1")
             .bind(id)
             .execute(pool)
             .await
@@ -546,9 +553,9 @@ mod retention {
             .map_err(|e| e.to_string())
     }
 
-    async fn set_cutoff(pool: &SqlitePool, at: time::OffsetDateTime) -> Result<(), String> {
+    async fn set_cutoff(pool: &Pool, at: time::OffsetDateTime) -> Result<(), String> {
         let at = at.format(&time::format_description::well_known::Rfc3339).expect("formats");
-        sqlx::query("UPDATE audit_retention SET keep_after = ? WHERE id = 1")
+        sqlx::query("UPDATE audit_retention SET keep_after = $1 WHERE id = 1")
             .bind(at)
             .execute(pool)
             .await
@@ -584,7 +591,7 @@ mod retention {
 
         // A row is never changed, cutoff or not.
         let kept = row(&pool, "kept", 3, 0).await;
-        let refused = sqlx::query("UPDATE audit SET action = 'forged' WHERE id = ?").bind(kept).execute(&pool).await;
+        let refused = sqlx::query("UPDATE audit SET action = 'forged' WHERE id = $1").bind(kept).execute(&pool).await;
         assert!(refused.expect_err("refused").to_string().contains("append-only"));
     }
 
@@ -593,7 +600,7 @@ mod retention {
         let (_dir, pool) = archive().await;
         let total = PRUNE_BATCH_ROWS + 5;
         sqlx::query(
-            "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < ?)
+            "WITH RECURSIVE n(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM n WHERE i < $1)
              INSERT INTO audit (at, via, action, status, outcome)
              SELECT strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '-40 days', '-' || i || ' seconds'), 'none', 'old', 200, 'ok' FROM n",
         )

@@ -24,8 +24,8 @@ impl Accounts {
         let mut role = owner.role;
         if let Some(token_id) = owner.token_id {
             let row: Option<(String, String)> = sqlx::query_as(
-                "SELECT name, role FROM api_tokens WHERE id = ? AND revoked_at IS NULL
-                 AND (expires_at IS NULL OR expires_at > ?)",
+                "SELECT name, role FROM api_tokens WHERE id = $1 AND revoked_at IS NULL
+                 AND (expires_at IS NULL OR expires_at > $2)",
             )
             .bind(token_id)
             .bind(now_ts())
@@ -54,8 +54,8 @@ impl Accounts {
 
     async fn legacy_token_authority(&self, token: &str, queued_role: Role) -> sqlx::Result<Result<Role, String>> {
         let roles: Vec<String> = sqlx::query_scalar(
-            "SELECT role FROM api_tokens WHERE name = ? AND owner IS NULL AND revoked_at IS NULL
-             AND (expires_at IS NULL OR expires_at > ?)",
+            "SELECT role FROM api_tokens WHERE name = $1 AND owner IS NULL AND revoked_at IS NULL
+             AND (expires_at IS NULL OR expires_at > $2)",
         )
         .bind(token)
         .bind(now_ts())

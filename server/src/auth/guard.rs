@@ -234,7 +234,7 @@ impl Credentials {
         let stored = self.session.as_ref().and_then(Session::id);
         match stored {
             Some(id) if bearer_token(&self.headers)?.is_none() && !self.state.read_only => {
-                match crate::auth::session_user_now(&self.state.archive.pool, &id).await? {
+                match crate::auth::session_user_now(&self.state.archive.native, &id).await? {
                     Some(user_id) => user_principal(&self.state, user_id).await,
                     None => Ok(None),
                 }

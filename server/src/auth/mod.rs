@@ -15,10 +15,11 @@ pub mod policy;
 pub mod routes;
 pub mod throttle;
 
+use crate::db::Pool;
 use argon2::{Argon2, PasswordHasher, PasswordVerifier};
 use serde::{Deserialize, Serialize};
 use sha2::Digest;
-use sqlx::{Row, SqlitePool};
+use sqlx::Row;
 
 use crate::error::ApiError;
 
@@ -231,7 +232,7 @@ fn hash_password(password: &str) -> Result<String, AccountError> {
         .map_err(|e| AccountError::Hash(e.to_string()))
 }
 
-fn user_from(row: &sqlx::sqlite::SqliteRow) -> User {
+fn user_from(row: &crate::db::Row) -> User {
     User {
         id: row.get("id"),
         name: row.get("name"),
@@ -242,7 +243,7 @@ fn user_from(row: &sqlx::sqlite::SqliteRow) -> User {
     }
 }
 
-fn token_from(row: &sqlx::sqlite::SqliteRow) -> TokenInfo {
+fn token_from(row: &crate::db::Row) -> TokenInfo {
     TokenInfo {
         id: row.get("id"),
         name: row.get("name"),
@@ -270,13 +271,13 @@ pub struct UserChange {
 /// The account tables, on the archive's database.
 #[derive(Clone)]
 pub struct Accounts {
-    pool: SqlitePool,
+    pool: Pool,
     /// Note tokens' last use (off on the read-only rescue server, which writes nothing).
     bookkeeping: bool,
 }
 
 impl Accounts {
-    pub fn new(pool: SqlitePool) -> Accounts {
+    pub fn new(pool: Pool) -> Accounts {
         Accounts { pool, bookkeeping: true }
     }
 
@@ -299,7 +300,7 @@ impl Accounts {
             None => None,
         };
         let row = sqlx::query(
-            "INSERT INTO users (name, role, password_hash, created_at) VALUES (?, ?, ?, ?)
+            "INSERT INTO users (name, role, password_hash, created_at) VALUES ($1, $2, $3, $4)
              ON CONFLICT (name) DO NOTHING RETURNING *",
         )
         .bind(name)
@@ -317,12 +318,12 @@ impl Accounts {
     }
 
     pub async fn user_by_id(&self, id: i64) -> sqlx::Result<Option<User>> {
-        let row = sqlx::query("SELECT * FROM users WHERE id = ?").bind(id).fetch_optional(&self.pool).await?;
+        let row = sqlx::query("SELECT * FROM users WHERE id = $1").bind(id).fetch_optional(&self.pool).await?;
         Ok(row.as_ref().map(user_from))
     }
 
     pub async fn user_by_name(&self, name: &str) -> sqlx::Result<Option<User>> {
-        let row = sqlx::query("SELECT * FROM users WHERE name = ?").bind(name).fetch_optional(&self.pool).await?;
+        let row = sqlx::query("SELECT * FROM users WHERE name = $1").bind(name).fetch_optional(&self.pool).await?;
         Ok(row.as_ref().map(user_from))
     }
 
@@ -345,8 +346,8 @@ impl Accounts {
             None => None,
         };
         let row = sqlx::query(
-            "UPDATE users SET role = COALESCE(?, role), password_hash = COALESCE(?, password_hash),
-             disabled = COALESCE(?, disabled) WHERE id = ? RETURNING *",
+            "UPDATE users SET role = COALESCE($1, role), password_hash = COALESCE($2, password_hash),
+             disabled = COALESCE($3, disabled) WHERE id = $4 RETURNING *",
         )
         .bind(change.role.map(Role::as_str))
         .bind(hash)
@@ -363,7 +364,7 @@ impl Accounts {
     /// Sets user `user_id`'s password and ends their sessions but `keep` (the one that set it).
     pub async fn set_password(&self, user_id: i64, password: &str, keep: Option<&str>) -> Result<User, AccountError> {
         let hash = spawn_hash(password.to_string()).await?;
-        let row = sqlx::query("UPDATE users SET password_hash = ? WHERE id = ? RETURNING *")
+        let row = sqlx::query("UPDATE users SET password_hash = $1 WHERE id = $2 RETURNING *")
             .bind(hash)
             .bind(user_id)
             .fetch_optional(&self.pool)
@@ -383,7 +384,9 @@ impl Accounts {
     /// many. The store (tower-sessions' SQLite store) keeps each session as a MessagePack record,
     /// read here; a record that does not decode is left to expire.
     pub async fn end_sessions(&self, user_id: i64, keep: Option<&str>) -> sqlx::Result<u64> {
-        let rows = sqlx::query("SELECT id, data FROM tower_sessions").fetch_all(&self.pool).await?;
+        let table = crate::db::Engine::of(&self.pool).sessions_table();
+        let rows =
+            sqlx::query(sqlx::AssertSqlSafe(format!("SELECT id, data FROM {table}"))).fetch_all(&self.pool).await?;
         let mut ended = 0;
         for row in rows {
             let id: String = row.get("id");
@@ -393,7 +396,7 @@ impl Accounts {
             let data: Vec<u8> = row.get("data");
             let Ok(record) = rmp_serde::from_slice::<tower_sessions::session::Record>(&data) else { continue };
             if record.data.get(SESSION_USER_ID).and_then(serde_json::Value::as_i64) == Some(user_id) {
-                ended += sqlx::query("DELETE FROM tower_sessions WHERE id = ?")
+                ended += sqlx::query(sqlx::AssertSqlSafe(format!("DELETE FROM {table} WHERE id = $1")))
                     .bind(&id)
                     .execute(&self.pool)
                     .await?
@@ -406,7 +409,7 @@ impl Accounts {
     /// The user if `password` is theirs (and they are not disabled). Takes as long for a name that
     /// does not exist.
     pub async fn check_password(&self, name: &str, password: &str) -> sqlx::Result<Option<User>> {
-        let row = sqlx::query("SELECT * FROM users WHERE name = ?").bind(name).fetch_optional(&self.pool).await?;
+        let row = sqlx::query("SELECT * FROM users WHERE name = $1").bind(name).fetch_optional(&self.pool).await?;
         let stored = row.as_ref().and_then(|r| r.get::<Option<String>, _>("password_hash"));
         let hash = stored.clone().unwrap_or_else(|| DUMMY_HASH.clone());
         let password = password.to_string();
@@ -446,7 +449,7 @@ impl Accounts {
             expires_days.map(|d| timestamp(time::OffsetDateTime::now_utc() + time::Duration::days(i64::from(d))));
         let row = sqlx::query(
             "INSERT INTO api_tokens (name, role, secret_sha256, owner, created_by, created_at, expires_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?) RETURNING *",
+             VALUES ($1, $2, $3, $4, $5, $6, $7) RETURNING *",
         )
         .bind(name)
         .bind(role.as_str())
@@ -467,7 +470,7 @@ impl Accounts {
 
     /// Revokes a token at once; `None` if there is no such token.
     pub async fn revoke_token(&self, id: i64) -> sqlx::Result<Option<TokenInfo>> {
-        let row = sqlx::query("UPDATE api_tokens SET revoked_at = COALESCE(revoked_at, ?) WHERE id = ? RETURNING *")
+        let row = sqlx::query("UPDATE api_tokens SET revoked_at = COALESCE(revoked_at, $1) WHERE id = $2 RETURNING *")
             .bind(now_ts())
             .bind(id)
             .fetch_optional(&self.pool)
@@ -479,7 +482,7 @@ impl Accounts {
     pub async fn token_principal(&self, secret: &str) -> Result<Principal, ApiError> {
         let row = sqlx::query(
             "SELECT t.*, u.id AS owner_id, u.role AS owner_role, u.disabled AS owner_disabled FROM api_tokens t
-             LEFT JOIN users u ON u.name = t.owner WHERE t.secret_sha256 = ?",
+             LEFT JOIN users u ON u.name = t.owner WHERE t.secret_sha256 = $1",
         )
         .bind(sha256_hex(secret))
         .fetch_optional(&self.pool)
@@ -519,7 +522,7 @@ impl Accounts {
             let pool = self.pool.clone();
             tokio::spawn(async move {
                 let touched =
-                    sqlx::query("UPDATE api_tokens SET last_used_at = ? WHERE id = ?").bind(&now).bind(token.id);
+                    sqlx::query("UPDATE api_tokens SET last_used_at = $1 WHERE id = $2").bind(&now).bind(token.id);
                 if let Err(e) = touched.execute(&pool).await {
                     crate::coalesce::error("noting a token's last use failed", || e.to_string());
                 }
@@ -531,7 +534,7 @@ impl Accounts {
     /// A one-time sign-in code for `user_id`, valid for `ttl`.
     pub async fn create_sign_in_code(&self, user_id: i64, ttl: time::Duration) -> Result<String, AccountError> {
         let code = secret_hex()?;
-        sqlx::query("INSERT INTO sign_in_codes (code_sha256, user_id, expires_at) VALUES (?, ?, ?)")
+        sqlx::query("INSERT INTO sign_in_codes (code_sha256, user_id, expires_at) VALUES ($1, $2, $3)")
             .bind(sha256_hex(&code))
             .bind(user_id)
             .bind(timestamp(time::OffsetDateTime::now_utc() + ttl))
@@ -553,7 +556,7 @@ impl Accounts {
     pub async fn redeem_sign_in_code(&self, code: &str) -> sqlx::Result<Option<User>> {
         let now = now_ts();
         let row = sqlx::query(
-            "UPDATE sign_in_codes SET used_at = ? WHERE code_sha256 = ? AND used_at IS NULL AND expires_at > ?
+            "UPDATE sign_in_codes SET used_at = $1 WHERE code_sha256 = $2 AND used_at IS NULL AND expires_at > $3
              RETURNING user_id",
         )
         .bind(&now)
@@ -590,9 +593,77 @@ pub fn local_path(next: Option<&str>) -> String {
     }
 }
 
-/// The session store: the archive's database, table `tower_sessions`.
-pub fn session_store(pool: &SqlitePool) -> tower_sessions_sqlx_store::SqliteStore {
-    tower_sessions_sqlx_store::SqliteStore::new(pool.clone())
+/// The session store: the archive's database (SQLite's table `tower_sessions`, PostgreSQL's
+/// `tower_sessions.session`), through tower-sessions' own stores.
+#[derive(Debug, Clone)]
+pub enum SessionStore {
+    Sqlite(tower_sessions_sqlx_store::SqliteStore),
+    Postgres(tower_sessions_sqlx_store::PostgresStore),
+}
+
+pub fn session_store(native: &crate::db::Native) -> SessionStore {
+    match native {
+        crate::db::Native::Sqlite(pool) => {
+            SessionStore::Sqlite(tower_sessions_sqlx_store::SqliteStore::new(pool.clone()))
+        }
+        crate::db::Native::Postgres(pool) => {
+            SessionStore::Postgres(tower_sessions_sqlx_store::PostgresStore::new(pool.clone()))
+        }
+    }
+}
+
+impl SessionStore {
+    /// Creates the store's table, as its library defines it.
+    pub async fn migrate(&self) -> sqlx::Result<()> {
+        match self {
+            SessionStore::Sqlite(store) => store.migrate().await,
+            SessionStore::Postgres(store) => store.migrate().await,
+        }
+    }
+}
+
+#[async_trait::async_trait]
+impl tower_sessions::SessionStore for SessionStore {
+    async fn create(&self, record: &mut tower_sessions::session::Record) -> tower_sessions::session_store::Result<()> {
+        match self {
+            SessionStore::Sqlite(store) => store.create(record).await,
+            SessionStore::Postgres(store) => store.create(record).await,
+        }
+    }
+
+    async fn save(&self, record: &tower_sessions::session::Record) -> tower_sessions::session_store::Result<()> {
+        match self {
+            SessionStore::Sqlite(store) => store.save(record).await,
+            SessionStore::Postgres(store) => store.save(record).await,
+        }
+    }
+
+    async fn load(
+        &self,
+        id: &tower_sessions::session::Id,
+    ) -> tower_sessions::session_store::Result<Option<tower_sessions::session::Record>> {
+        match self {
+            SessionStore::Sqlite(store) => store.load(id).await,
+            SessionStore::Postgres(store) => store.load(id).await,
+        }
+    }
+
+    async fn delete(&self, id: &tower_sessions::session::Id) -> tower_sessions::session_store::Result<()> {
+        match self {
+            SessionStore::Sqlite(store) => store.delete(id).await,
+            SessionStore::Postgres(store) => store.delete(id).await,
+        }
+    }
+}
+
+#[async_trait::async_trait]
+impl tower_sessions::ExpiredDeletion for SessionStore {
+    async fn delete_expired(&self) -> tower_sessions::session_store::Result<()> {
+        match self {
+            SessionStore::Sqlite(store) => store.delete_expired().await,
+            SessionStore::Postgres(store) => store.delete_expired().await,
+        }
+    }
 }
 
 /// How often [`watch_authority`] reads the epoch: a revocation reaches open sockets within it.
@@ -601,7 +672,7 @@ pub const AUTHORITY_POLL: std::time::Duration = std::time::Duration::from_millis
 /// Watches the authority epoch for as long as the server runs and bumps `changed` when it moves,
 /// whoever moved it (this server, the command line, another server on the folder): open sockets
 /// then check their sign-in again, within [`AUTHORITY_POLL`].
-pub async fn watch_authority(pool: SqlitePool, changed: std::sync::Arc<tokio::sync::watch::Sender<u64>>) {
+pub async fn watch_authority(pool: Pool, changed: std::sync::Arc<tokio::sync::watch::Sender<u64>>) {
     let mut seen: Option<i64> = None;
     let mut tick = tokio::time::interval(AUTHORITY_POLL);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -620,10 +691,13 @@ pub async fn watch_authority(pool: SqlitePool, changed: std::sync::Arc<tokio::sy
 
 /// The user a stored session is signed in as, read from the store now (a socket's [`Session`]
 /// keeps what it loaded when it opened); `None` if the session ended or expired.
-pub async fn session_user_now(pool: &SqlitePool, id: &tower_sessions::session::Id) -> sqlx::Result<Option<i64>> {
+pub async fn session_user_now(
+    native: &crate::db::Native,
+    id: &tower_sessions::session::Id,
+) -> sqlx::Result<Option<i64>> {
     use tower_sessions::SessionStore;
     let record =
-        session_store(pool).load(id).await.map_err(|e| sqlx::Error::Protocol(format!("session store: {e}")))?;
+        session_store(native).load(id).await.map_err(|e| sqlx::Error::Protocol(format!("session store: {e}")))?;
     Ok(record.and_then(|r| r.data.get(SESSION_USER_ID).and_then(serde_json::Value::as_i64)))
 }
 
@@ -682,9 +756,9 @@ impl tower_sessions::SessionStore for MemorySessions {
 }
 
 /// Deletes expired sessions every hour, for as long as the server runs.
-pub async fn delete_expired_sessions(pool: SqlitePool) {
+pub async fn delete_expired_sessions(native: crate::db::Native) {
     use tower_sessions::ExpiredDeletion;
-    if let Err(e) = session_store(&pool).continuously_delete_expired(std::time::Duration::from_secs(3600)).await {
+    if let Err(e) = session_store(&native).continuously_delete_expired(std::time::Duration::from_secs(3600)).await {
         tracing::warn!("deleting expired sessions stopped: {e}");
     }
 }
