@@ -35,17 +35,36 @@ fn cluster() -> &'static Postgres {
     })
 }
 
-/// The database of `data_dir` in the shared cluster, created on first use.
-fn database_of(data_dir: &Path) -> String {
+/// The PostgreSQL database each data folder's archive is kept in, when not the folder's SQLite.
+fn databases() -> std::sync::MutexGuard<'static, HashMap<PathBuf, String>> {
     static DATABASES: OnceLock<Mutex<HashMap<PathBuf, String>>> = OnceLock::new();
-    let mut databases = DATABASES.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner());
-    let key = data_dir.canonicalize().unwrap_or_else(|_| data_dir.to_path_buf());
-    let next = databases.len();
-    databases.entry(key).or_insert_with(|| cluster().create_database(&format!("archive_{next}"))).clone()
+    DATABASES.get_or_init(Default::default).lock().unwrap_or_else(|e| e.into_inner())
+}
+
+fn key(data_dir: &Path) -> PathBuf {
+    data_dir.canonicalize().unwrap_or_else(|_| data_dir.to_path_buf())
+}
+
+/// From now on, the servers and commands the harness runs on `data_dir` keep its archive in the
+/// PostgreSQL database `url` (a test of PostgreSQL itself, with its own cluster).
+pub fn keep_archive_in(data_dir: &Path, url: &str) {
+    databases().insert(key(data_dir), url.to_string());
 }
 
 /// The arguments that put `data_dir`'s archive where this test process keeps archives: none for
-/// SQLite, `--database URL` for PostgreSQL.
+/// SQLite, `--database URL` for PostgreSQL (a database of its own in the shared cluster, made on
+/// first use, or the one [`keep_archive_in`] named).
 pub fn archive_args(data_dir: &Path) -> Vec<OsString> {
-    if on_postgres() { vec!["--database".into(), database_of(data_dir).into()] } else { Vec::new() }
+    let mut databases = databases();
+    let next = databases.len();
+    let url = match databases.get(&key(data_dir)) {
+        Some(url) => url.clone(),
+        None if on_postgres() => {
+            let url = cluster().create_database(&format!("archive_{next}"));
+            databases.insert(key(data_dir), url.clone());
+            url
+        }
+        None => return Vec::new(),
+    };
+    vec!["--database".into(), url.into()]
 }
