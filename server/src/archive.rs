@@ -199,6 +199,8 @@ pub struct Archive {
     pub dir: std::path::PathBuf,
     /// Where a realtime run's samples and close wait when this archive refuses them.
     spill: crate::spill::SpillDir,
+    /// The server this process is (`--server-name`), recorded with each run it creates.
+    server: Option<std::sync::Arc<str>>,
 }
 
 /// A new run to record.
@@ -309,7 +311,7 @@ impl Archive {
         let native = crate::db::Native::sqlite(&path, false).await?;
         migrate_sessions(&pool, &native).await?;
         let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
-        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill })
+        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill, server: None })
     }
 
     /// Opens the archive where `--database` says, keeping this server's own files in `dir`.
@@ -333,12 +335,19 @@ impl Archive {
         let native = crate::db::Native::postgres(url).await.with_context(|| format!("connecting to {named}"))?;
         migrate_sessions(&pool, &native).await.with_context(|| format!("migrating {named}'s sessions"))?;
         let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
-        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill })
+        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill, server: None })
     }
 
     /// The engine the archive is kept in.
     pub fn engine(&self) -> Engine {
         Engine::of(&self.pool)
+    }
+
+    /// The runs this archive creates are `server`'s, and the runs it finds left running are
+    /// interrupted only if they were `server`'s (or archived before servers were named).
+    pub fn with_server(mut self, server: &str) -> Archive {
+        self.server = Some(server.into());
+        self
     }
 
     /// Spill files go to `dir` (`--spill-dir`) rather than the data folder's `spill/`.
@@ -438,16 +447,20 @@ impl Archive {
         }
         let native = crate::db::Native::sqlite(&path, true).await?;
         let spill = crate::spill::SpillDir::new(dir.join("spill"), dir);
-        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill })
+        Ok(Archive { pool, native, dir: dir.to_path_buf(), spill, server: None })
     }
 
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
     /// data. Returns how many.
+    /// Another server's runs, on an archive many share, are its own to settle.
     pub async fn interrupt_leftovers(&self) -> sqlx::Result<u64> {
-        let leftovers =
-            sqlx::query("SELECT id, COALESCE(started_at, created_at) FROM runs WHERE status IN ('running', 'queued')")
-                .fetch_all(&self.pool)
-                .await?;
+        let leftovers = sqlx::query(
+            "SELECT id, COALESCE(started_at, created_at) FROM runs
+             WHERE status IN ('running', 'queued') AND (server IS NULL OR server = $1)",
+        )
+        .bind(self.server.as_deref())
+        .fetch_all(&self.pool)
+        .await?;
         for row in &leftovers {
             let (id, started): (i64, String) = (row.get(0), row.get(1));
             // It ended when its last archived sample was taken, not when the server came back.
@@ -479,8 +492,8 @@ impl Archive {
         let row = sqlx::query(
             "INSERT INTO runs (rig, muscle, mode, spec, controller_kind, reference_kind, software_version,
                                rate_hz, created_at, started_at, status, batch_id, launched_by, queue_item,
-                               git_commit, core_version, rig_file_sha256)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17) RETURNING id",
+                               git_commit, core_version, rig_file_sha256, server)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15, $16, $17, $18) RETURNING id",
         )
         .bind(run.rig)
         .bind(run.muscle)
@@ -499,6 +512,7 @@ impl Archive {
         .bind(rt_core::build_info::GIT_COMMIT)
         .bind(run.core_version.unwrap_or(rt_core::build_info::LONG_VERSION))
         .bind(run.rig_file_sha256)
+        .bind(self.server.as_deref())
         .fetch_one(&self.pool)
         .await?;
         row.try_get(0)

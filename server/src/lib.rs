@@ -20,6 +20,7 @@ pub mod live;
 pub mod logging;
 pub mod mcap_export;
 pub mod openapi;
+pub mod ownership;
 pub mod pages;
 pub mod preflight;
 pub mod queue;
@@ -116,6 +117,10 @@ pub struct Config {
     pub data_dir: PathBuf,
     /// Where the archive lives (`--database`): the data folder's SQLite file, or PostgreSQL.
     pub database: db::Location,
+    /// Who this server is in the archive (`--server-name`; see [`ownership::ServerIdentity`]).
+    pub server_name: String,
+    /// The built-in simulated rig's name, when this server runs one (no `--rig` nor `--no-rigs`).
+    pub sim_rig: Option<String>,
     /// `NAME=tcp://HOST:PORT` rigs; when empty, a simulated RUB-125 rig named `sim` is supervised.
     pub remote_rigs: Vec<(String, String)>,
     /// Hardware rigs from rig files (`--rig-file FILE`): (the file's rig name, muscle, path), each
@@ -241,10 +246,17 @@ pub async fn run(
     if config.read_only {
         return run_read_only(config, listener, foxglove).await;
     }
-    let mut archive = Archive::open_at(&config.database, &config.data_dir).await?;
+    let mut archive = Archive::open_at(&config.database, &config.data_dir).await?.with_server(&config.server_name);
     if let Some(dir) = &config.spill_dir {
         archive = archive.with_spill_dir(dir.clone());
     }
+    let rigs = rig_handles(&config);
+    let address = listener.local_addr()?;
+    // This server's rigs are its own before anything of theirs is settled or started: on an archive
+    // many servers share, a rig another server drives is refused here, naming that server.
+    let me = ownership::ServerIdentity { name: config.server_name.clone(), url: base_url(&config, address) };
+    let names: Vec<String> = rigs.keys().cloned().collect();
+    let _owned = ownership::claim(&archive, &me, &names).await?;
     // Runs whose close waited in the spill folder end as they ended; only the rest were cut short.
     let closed = recovery::apply_close_records(&archive).await?;
     if !closed.is_empty() {
@@ -258,13 +270,50 @@ pub async fn run(
     if let Err(e) = archive.spill().keep_archive_reserve() {
         tracing::warn!("{e}: realtime runs are refused (507) until there is room");
     }
+    let core_secret = rigs::CoreSecret::load_or_create(&config.data_dir)?;
+    for rig in rigs.values() {
+        tokio::spawn(rigs::supervise(rig.clone(), archive.clone(), core_secret.clone()));
+    }
+    let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let security = auth::guard::Security::new(address.port(), config.tls.is_some(), &config.public_urls);
+    tokio::spawn(auth::delete_expired_sessions(archive.native.clone()));
+    let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
+    let accounts = state.accounts.clone();
+    tokio::spawn(auth::watch_authority(state.archive.pool.clone(), state.authority.clone()));
+    tokio::spawn(auth::audit::summarise_unauthenticated(state.archive.pool.clone(), state.unauthenticated.clone()));
+    if let Some(days) = config.audit_retention_days {
+        tokio::spawn(auth::audit::prune_every_hour(state.archive.pool.clone(), days));
+    }
+    // Queues come back paused after a restart; one worker per rig runs them.
+    state.queues.recover(&names).await?;
+    for name in state.rigs.keys() {
+        tokio::spawn(queue::worker(state.clone(), name.clone()));
+    }
+    let base = base_url(&config, address);
+    // A fresh data folder: an admin, and a one-time sign-in link for them (as Jupyter prints its token).
+    if let Some(url) = auth::bootstrap_admin(&accounts, &base).await? {
+        print_line(&serde_json::json!({"sign_in_url": url, "user": "admin"}).to_string());
+        // The code is a password: stdout only (journald keeps stderr, and logs are shared).
+        tracing::info!("first start: the one-time sign-in link for admin (valid 24 h) is on standard output");
+    }
+    tracing::info!("listening on {base}");
+    let signal = serve_until_signalled(&state, &config, listener, foxglove).await?;
+    tracing::info!("{signal}: stopping the rigs' cores cleanly");
+    stop(&state).await;
+    Ok(())
+}
+
+/// The rigs `config` names (the simulated one, rig files, remote cores), none started yet.
+fn rig_handles(config: &Config) -> BTreeMap<String, Arc<RigHandle>> {
     let mut rigs = BTreeMap::new();
-    if config.remote_rigs.is_empty() {
-        let socket = config.data_dir.join("sim.sock");
+    if let Some(name) = &config.sim_rig {
+        // `muscle-lab estop sim` finds the simulated rig `sim` at sim.sock, any other rig at rig-NAME.sock.
+        let socket =
+            config.data_dir.join(if name == "sim" { "sim.sock".to_string() } else { format!("rig-{name}.sock") });
         rigs.insert(
-            "sim".to_string(),
+            name.clone(),
             RigHandle::new(
-                "sim".into(),
+                name.clone(),
                 RigSource::Supervised {
                     socket,
                     muscle: "rub-125".into(),
@@ -287,38 +336,7 @@ pub async fn run(
     for (name, endpoint) in &config.remote_rigs {
         rigs.insert(name.clone(), RigHandle::new(name.clone(), RigSource::Remote { endpoint: endpoint.clone() }));
     }
-    let core_secret = rigs::CoreSecret::load_or_create(&config.data_dir)?;
-    for rig in rigs.values() {
-        tokio::spawn(rigs::supervise(rig.clone(), archive.clone(), core_secret.clone()));
-    }
-    let workers = std::thread::available_parallelism().map_or(2, |n| n.get());
-    let address = listener.local_addr()?;
-    let security = auth::guard::Security::new(address.port(), config.tls.is_some(), &config.public_urls);
-    tokio::spawn(auth::delete_expired_sessions(archive.native.clone()));
-    let state = AppState::new(archive, rigs, workers, config.limits, security, config.lease_timeout);
-    let accounts = state.accounts.clone();
-    tokio::spawn(auth::watch_authority(state.archive.pool.clone(), state.authority.clone()));
-    tokio::spawn(auth::audit::summarise_unauthenticated(state.archive.pool.clone(), state.unauthenticated.clone()));
-    if let Some(days) = config.audit_retention_days {
-        tokio::spawn(auth::audit::prune_every_hour(state.archive.pool.clone(), days));
-    }
-    // Queues come back paused after a restart; one worker per rig runs them.
-    state.queues.recover().await?;
-    for name in state.rigs.keys() {
-        tokio::spawn(queue::worker(state.clone(), name.clone()));
-    }
-    let base = base_url(&config, address);
-    // A fresh data folder: an admin, and a one-time sign-in link for them (as Jupyter prints its token).
-    if let Some(url) = auth::bootstrap_admin(&accounts, &base).await? {
-        print_line(&serde_json::json!({"sign_in_url": url, "user": "admin"}).to_string());
-        // The code is a password: stdout only (journald keeps stderr, and logs are shared).
-        tracing::info!("first start: the one-time sign-in link for admin (valid 24 h) is on standard output");
-    }
-    tracing::info!("listening on {base}");
-    let signal = serve_until_signalled(&state, &config, listener, foxglove).await?;
-    tracing::info!("{signal}: stopping the rigs' cores cleanly");
-    stop(&state).await;
-    Ok(())
+    rigs
 }
 
 /// Serves the router on `listener` (and the Foxglove endpoint on `foxglove`) until SIGTERM or

@@ -32,6 +32,18 @@ struct Cli {
     /// the built-in simulated RUB-125 rig `sim`.
     #[arg(long = "rig", value_name = "NAME=tcp://HOST:PORT")]
     rigs: Vec<String>,
+    /// The name of the built-in simulated rig (when no --rig is given): on an archive several servers
+    /// share, each server's simulated rig needs its own name.
+    #[arg(long, value_name = "NAME", default_value = "sim")]
+    sim_rig: String,
+    /// Serve the archive alone: no simulated rig, no cores, no queues. With --database, one such
+    /// server shows the runs of every rig in the lab.
+    #[arg(long, conflicts_with_all = ["rigs", "rig_files"])]
+    no_rigs: bool,
+    /// This server's name in the archive (each run records the server that ran it, and each rig the
+    /// server that drives it). Default: HOST:DATA_DIR, the same across restarts of one data folder.
+    #[arg(long, value_name = "NAME")]
+    server_name: Option<String>,
     /// A hardware rig described by a rig file (TOML; repeatable; see HARDWARE.md): the server
     /// supervises a core `rt-core serve --rig-file FILE` for it, named by the file, beside the
     /// simulated rig and the `--rig`s. A malformed or unsafe file is refused here, naming the key.
@@ -368,7 +380,7 @@ async fn serve(cli: Cli, database: muscle_lab::db::Location) -> anyhow::Result<(
     for path in &cli.rig_files {
         let text = std::fs::read_to_string(path).with_context(|| format!("--rig-file {}", path.display()))?;
         let rig = rt_core::rigfile::parse(&text).with_context(|| format!("--rig-file {}", path.display()))?;
-        let taken = (remote_rigs.is_empty() && rig.name == "sim")
+        let taken = (remote_rigs.is_empty() && rig.name == cli.sim_rig)
             || remote_rigs.iter().any(|(n, _)| *n == rig.name)
             || rig_files.iter().any(|(n, ..)| *n == rig.name);
         anyhow::ensure!(
@@ -413,9 +425,21 @@ async fn serve(cli: Cli, database: muscle_lab::db::Location) -> anyhow::Result<(
         Some(bin) => Some(check_core_bin(bin)?),
         None => None,
     };
+    anyhow::ensure!(
+        !cli.sim_rig.is_empty()
+            && cli.sim_rig.len() <= 64
+            && cli.sim_rig.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_'),
+        "--sim-rig {:?}: a rig name is 1 to 64 letters, digits, '-' or '_'",
+        cli.sim_rig
+    );
+    let server_name =
+        cli.server_name.clone().unwrap_or_else(|| muscle_lab::ownership::ServerIdentity::default_name(&cli.data_dir));
+    let sim_rig = (remote_rigs.is_empty() && !cli.no_rigs).then(|| cli.sim_rig.clone());
     let config = muscle_lab::Config {
         data_dir: cli.data_dir,
         database,
+        server_name,
+        sim_rig,
         remote_rigs,
         rig_files,
         limits,

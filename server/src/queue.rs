@@ -258,33 +258,44 @@ impl Queues {
     /// before the crash, before the queue could record it, counts as done.
     ///
     /// Call after [`crate::archive::Archive::interrupt_leftovers`], which settles the runs' statuses.
-    pub async fn recover(&self) -> sqlx::Result<()> {
+    /// Only `rigs`' queues, this server's: on an archive many servers share, the others' are theirs.
+    pub async fn recover(&self, rigs: &[String]) -> sqlx::Result<()> {
         let engine = crate::db::Engine::of(&self.pool);
-        sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE queue_items SET
-               run_ids = {},
-               next_index = (SELECT COUNT(*) FROM runs WHERE queue_item = queue_items.id)
-             WHERE status = 'running'",
-            engine.json_array_of("id", "FROM runs WHERE queue_item = queue_items.id ORDER BY id")
-        )))
-        .execute(&self.pool)
-        .await?;
+        let run_ids = engine.json_array_of("id", "FROM runs WHERE queue_item = queue_items.id ORDER BY id");
         let last_run = engine.json_array_last_int("queue_items.run_ids");
-        sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE queue_items SET
-               detail = 'its run ' || {last_run} || ' was interrupted by a server restart'
-             WHERE status = 'running'
-               AND (SELECT status FROM runs WHERE id = {last_run}) = 'interrupted'"
-        )))
-        .execute(&self.pool)
-        .await?;
-        sqlx::query("UPDATE queue_items SET status = 'queued' WHERE status = 'running'").execute(&self.pool).await?;
-        sqlx::query(
-            "UPDATE queue_state SET state = 'paused', paused_reason = 'the server restarted: check the rig, then resume'
-             WHERE state = 'running'",
-        )
-        .execute(&self.pool)
-        .await?;
+        for rig in rigs {
+            let mut tx = self.pool.begin().await?;
+            sqlx::query(sqlx::AssertSqlSafe(format!(
+                "UPDATE queue_items SET
+                   run_ids = {run_ids},
+                   next_index = (SELECT COUNT(*) FROM runs WHERE queue_item = queue_items.id)
+                 WHERE status = 'running' AND rig = $1"
+            )))
+            .bind(rig)
+            .execute(&mut *tx)
+            .await?;
+            sqlx::query(sqlx::AssertSqlSafe(format!(
+                "UPDATE queue_items SET
+                   detail = 'its run ' || {last_run} || ' was interrupted by a server restart'
+                 WHERE status = 'running' AND rig = $1
+                   AND (SELECT status FROM runs WHERE id = {last_run}) = 'interrupted'"
+            )))
+            .bind(rig)
+            .execute(&mut *tx)
+            .await?;
+            sqlx::query("UPDATE queue_items SET status = 'queued' WHERE status = 'running' AND rig = $1")
+                .bind(rig)
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query(
+                "UPDATE queue_state SET state = 'paused', paused_reason = 'the server restarted: check the rig, then resume'
+                 WHERE state = 'running' AND rig = $1",
+            )
+            .bind(rig)
+            .execute(&mut *tx)
+            .await?;
+            tx.commit().await?;
+        }
         Ok(())
     }
 
@@ -1007,7 +1018,7 @@ mod tests {
         let archive = Archive::open(dir.path()).await.expect("an archive");
         let item = crashed_item(&archive, run_status).await;
         archive.interrupt_leftovers().await.expect("leftovers settled");
-        Queues::new(archive.pool.clone()).recover().await.expect("recovered");
+        Queues::new(archive.pool.clone()).recover(&["sim".to_string()]).await.expect("recovered");
         let row = sqlx::query("SELECT status, detail, next_index FROM queue_items WHERE id = $1")
             .bind(item)
             .fetch_one(&archive.pool)

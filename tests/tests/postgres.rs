@@ -41,16 +41,17 @@ fn sqlite_schema(file: &std::path::Path) -> BTreeMap<String, Columns> {
     tables
         .lines()
         .map(|table| {
-            let columns = sqlite(file, &format!("SELECT name, type, \"notnull\", pk FROM pragma_table_info('{table}')"))
-                .lines()
-                .map(|line| {
-                    let f: Vec<&str> = line.split('|').collect();
-                    // SQLite lets a primary key's column be null unless it is declared NOT NULL;
-                    // PostgreSQL never does, and no row of ours has one.
-                    let not_null = f[2] == "1" || f[3] != "0";
-                    (f[0].to_string(), (kind(f[1]), not_null))
-                })
-                .collect();
+            let columns =
+                sqlite(file, &format!("SELECT name, type, \"notnull\", pk FROM pragma_table_info('{table}')"))
+                    .lines()
+                    .map(|line| {
+                        let f: Vec<&str> = line.split('|').collect();
+                        // SQLite lets a primary key's column be null unless it is declared NOT NULL;
+                        // PostgreSQL never does, and no row of ours has one.
+                        let not_null = f[2] == "1" || f[3] != "0";
+                        (f[0].to_string(), (kind(f[1]), not_null))
+                    })
+                    .collect();
             (table.to_string(), columns)
         })
         .collect()
@@ -113,8 +114,10 @@ fn both_engines_migrate_to_the_same_tables_columns_and_indexes() {
     }
     assert_eq!(index_names_sqlite(&file), index_names_postgres(&pg, "schema"));
     // Both apply the same migration versions.
-    let versions_lite = sqlite(&file, "SELECT group_concat(version) FROM (SELECT version FROM _sqlx_migrations ORDER BY version)");
-    let versions_post = pg.psql("schema", "SELECT string_agg(version::text, ',' ORDER BY version) FROM _sqlx_migrations");
+    let versions_lite =
+        sqlite(&file, "SELECT group_concat(version) FROM (SELECT version FROM _sqlx_migrations ORDER BY version)");
+    let versions_post =
+        pg.psql("schema", "SELECT string_agg(version::text, ',' ORDER BY version) FROM _sqlx_migrations");
     assert_eq!(versions_lite, versions_post);
 }
 
@@ -143,7 +146,8 @@ fn masked(mut value: Value) -> Value {
 async fn wait_ended(server: &Server, id: i64) {
     let client = server.client();
     for _ in 0..200 {
-        let run: Value = client.get(server.url(&format!("/api/v1/runs/{id}"))).send().await.unwrap().json().await.unwrap();
+        let run: Value =
+            client.get(server.url(&format!("/api/v1/runs/{id}"))).send().await.unwrap().json().await.unwrap();
         if !matches!(run["status"].as_str(), Some("queued" | "running")) {
             return;
         }

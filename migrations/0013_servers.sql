@@ -1,0 +1,13 @@
+-- Many servers, one archive: which server ran each run (its `--server-name`), so that a server
+-- coming back interrupts only the runs it left running, not another's; and which server drives each
+-- rig now, so that a second one asking for it is told whose it is. On PostgreSQL an advisory lock
+-- held for the server's life is the ownership itself; this row only names the holder.
+ALTER TABLE runs ADD COLUMN server TEXT;    -- NULL: archived before servers were named
+
+CREATE TABLE rig_owners (
+    rig    TEXT PRIMARY KEY,
+    server TEXT NOT NULL,                  -- the holder's --server-name
+    url    TEXT NOT NULL,                  -- where it serves the console
+    pid    INTEGER NOT NULL,
+    since  TEXT NOT NULL                   -- RFC 3339, UTC
+);
