@@ -5,6 +5,7 @@
 
 use std::time::Duration;
 
+use rt_core::units::{pa_to_psi, rad_to_deg};
 use sha2::{Digest, Sha256};
 use system_tests::{Server, client_with_token, workspace_root};
 
@@ -75,4 +76,103 @@ async fn an_estopped_run_the_previous_release_called_stopped_reads_tripped_after
     assert_eq!(ids, vec![1], "{tripped}");
     // A run that completed stays completed.
     assert_eq!(server.get_json(&old, "/api/v1/runs/2").await["status"], "completed");
+}
+
+/// A stored SI value to the API's unit.
+type ToApi = fn(f64) -> f64;
+
+/// Each JSON series of `GET /runs/{id}/samples` as (name, its column in a stored chunk, the unit
+/// conversion the API applies): chunks hold `rt_core::experiment::Sample`'s fields in SI as
+/// little-endian f64 columns, in this storage order (server/src/archive.rs, `COLUMNS`).
+const SERIES_FROM_COLUMN: [(&str, usize, ToApi); 14] = [
+    ("t_s", 0, |v| v),
+    ("theta_ref_deg", 1, rad_to_deg),
+    ("theta_deg", 2, rad_to_deg),
+    ("error_deg", 3, rad_to_deg),
+    ("p1_cmd_psi", 4, pa_to_psi),
+    ("p2_cmd_psi", 5, pa_to_psi),
+    ("p1_psi", 6, pa_to_psi),
+    ("p2_psi", 7, pa_to_psi),
+    ("v1_volts", 8, |v| v),
+    ("v2_volts", 9, |v| v),
+    ("u_p_psi", 10, pa_to_psi),
+    ("u_i_psi", 11, pa_to_psi),
+    ("u_ff_psi", 12, pa_to_psi),
+    ("seq", 13, |v| v),
+];
+
+/// A stored chunk: `(run_id, first_seq, count, data)`.
+type Chunk = (i64, i64, i64, Vec<u8>);
+
+/// Every stored chunk, in key order.
+async fn chunks(archive: &std::path::Path) -> Vec<Chunk> {
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", archive.display())).await.expect("the archive opens");
+    let rows = sqlx::query_as("SELECT run_id, first_seq, count, data FROM sample_chunks ORDER BY run_id, first_seq")
+        .fetch_all(&pool)
+        .await
+        .unwrap();
+    pool.close().await;
+    rows
+}
+
+/// Migration 0012 rebuilds `sample_chunks`, written WITHOUT ROWID until then (each ~112 KB chunk
+/// inside its key's b-tree), as a rowid table with a unique index on its key. An archive whose
+/// chunks the previous release wrote keeps every chunk byte for byte, and the API reads back every
+/// sample of every run as the chunks hold it.
+#[tokio::test]
+async fn chunks_written_before_the_rowid_rebuild_read_back_every_sample_after_it() {
+    let data = tempfile::tempdir().unwrap();
+    let archive = data.path().join("archive.sqlite");
+    std::fs::copy(workspace_root().join("tests/fixtures/archive-0.1.0.sqlite"), &archive).unwrap();
+    let before = chunks(&archive).await;
+    assert!(before.len() > 2 && before.iter().any(|c| c.1 > 0), "the fixture holds runs of several chunks");
+
+    let mut server = Server::start_in(data.path());
+    let old = client_with_token(FIXTURE_TOKEN);
+    for run_id in [1, 2] {
+        let got = server.get_json(&old, &format!("/api/v1/runs/{run_id}/samples")).await;
+        let stored: Vec<&Chunk> = before.iter().filter(|c| c.0 == run_id).collect();
+        let samples: i64 = stored.iter().map(|c| c.2).sum();
+        assert_eq!(got["returned"].as_i64(), Some(samples), "run {run_id}: every sample");
+        for (name, column, to_api) in SERIES_FROM_COLUMN {
+            let expected: Vec<f64> = stored
+                .iter()
+                .flat_map(|(_, _, count, data)| {
+                    let count = *count as usize;
+                    (0..count).map(move |i| {
+                        let at = (column * count + i) * 8;
+                        to_api(f64::from_le_bytes(data[at..at + 8].try_into().unwrap()))
+                    })
+                })
+                .collect();
+            let served: Vec<f64> = got[name].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert!(served == expected, "run {run_id}'s {name} reads back as stored");
+        }
+    }
+    server.terminate(Duration::from_secs(10));
+
+    assert_eq!(chunks(&archive).await, before, "every chunk kept byte for byte");
+    let pool = sqlx::SqlitePool::connect(&format!("sqlite://{}", archive.display())).await.unwrap();
+    let (sql,): (String,) =
+        sqlx::query_as("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = 'sample_chunks'")
+            .fetch_one(&pool)
+            .await
+            .unwrap();
+    assert!(!sql.to_uppercase().contains("WITHOUT ROWID"), "a rowid table now: {sql}");
+    let key: Vec<(String,)> = sqlx::query_as(
+        "SELECT ii.name FROM pragma_index_list('sample_chunks') il, pragma_index_info(il.name) ii
+         WHERE il.\"unique\" = 1 ORDER BY ii.seqno",
+    )
+    .fetch_all(&pool)
+    .await
+    .unwrap();
+    assert_eq!(key, vec![("run_id".to_string(),), ("first_seq".to_string(),)], "its key is a unique index");
+    // The foreign key came through the rebuild: deleting a run deletes its chunks.
+    sqlx::query("PRAGMA foreign_keys = ON").execute(&pool).await.unwrap();
+    sqlx::query("DELETE FROM events WHERE run_id = 2").execute(&pool).await.unwrap();
+    sqlx::query("DELETE FROM runs WHERE id = 2").execute(&pool).await.unwrap();
+    let (left,): (i64,) =
+        sqlx::query_as("SELECT count(*) FROM sample_chunks WHERE run_id = 2").fetch_one(&pool).await.unwrap();
+    assert_eq!(left, 0, "ON DELETE CASCADE kept");
+    pool.close().await;
 }
