@@ -11,3 +11,7 @@ CREATE TABLE rig_owners (
     pid    INTEGER NOT NULL,
     since  TEXT NOT NULL                   -- RFC 3339, UTC
 );
+
+-- The experiment of a queue item whose launch a worker has claimed (its index): one worker launches
+-- it, however many race for it. NULL: none claimed since the last restart.
+ALTER TABLE queue_items ADD COLUMN claimed_index INTEGER;

@@ -8,3 +8,5 @@ CREATE TABLE rig_owners (
     pid    BIGINT NOT NULL,
     since  TEXT NOT NULL
 );
+
+ALTER TABLE queue_items ADD COLUMN claimed_index BIGINT;

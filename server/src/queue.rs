@@ -283,10 +283,13 @@ impl Queues {
             .bind(rig)
             .execute(&mut *tx)
             .await?;
-            sqlx::query("UPDATE queue_items SET status = 'queued' WHERE status = 'running' AND rig = $1")
-                .bind(rig)
-                .execute(&mut *tx)
-                .await?;
+            // A claim whose launch the restart cut short is no one's now.
+            sqlx::query(
+                "UPDATE queue_items SET status = 'queued', claimed_index = NULL WHERE status = 'running' AND rig = $1",
+            )
+            .bind(rig)
+            .execute(&mut *tx)
+            .await?;
             sqlx::query(
                 "UPDATE queue_state SET state = 'paused', paused_reason = 'the server restarted: check the rig, then resume'
                  WHERE state = 'running' AND rig = $1",
@@ -364,6 +367,28 @@ impl Queues {
             .execute(&self.pool)
             .await?;
         Ok(())
+    }
+
+    /// Claims the launch of item `id`'s experiment `index` for this worker: true for exactly one
+    /// claimant however many workers race for it. On PostgreSQL the row is taken `FOR UPDATE SKIP
+    /// LOCKED`, so a loser skips it instead of waiting, and the winner's claim is what every later
+    /// reader sees; SQLite has one writer at a time.
+    pub async fn claim(&self, id: i64, index: usize) -> sqlx::Result<bool> {
+        let lock = match crate::db::Engine::of(&self.pool) {
+            crate::db::Engine::Postgres => " FOR UPDATE SKIP LOCKED",
+            crate::db::Engine::Sqlite => "",
+        };
+        let claimed = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE queue_items SET status = 'running', claimed_index = $2
+             WHERE id = (SELECT id FROM queue_items
+                         WHERE id = $1 AND status IN ('queued', 'running') AND next_index = $2
+                           AND (claimed_index IS NULL OR claimed_index < $2){lock})"
+        )))
+        .bind(id)
+        .bind(index as i64)
+        .execute(&self.pool)
+        .await?;
+        Ok(claimed.rows_affected() == 1)
     }
 
     async fn set_item_status(&self, id: i64, status: &str) -> sqlx::Result<()> {
@@ -520,7 +545,10 @@ fn stored_launch(experiment: Value, item: &Item) -> ApiResult<crate::launch::Lau
 
 async fn run_one(state: &AppState, rig: &str, item: Box<Item>, experiment: Value) -> sqlx::Result<()> {
     let queues = &state.queues;
-    queues.set_item_status(item.id, "running").await?;
+    if !queues.claim(item.id, item.next_index).await? {
+        // Another worker launches this one.
+        return Ok(());
+    }
     queues.set_running(rig, Some(item.id));
     // The owner's authority now, not when the item was queued: a disabled, demoted or revoked
     // owner's items do not run.
@@ -1039,5 +1067,95 @@ mod tests {
         let (status, detail, next_index) = item_after_recovery(RunStatus::Completed).await;
         assert_eq!((status.as_str(), next_index), ("queued", 1));
         assert_eq!(detail, None, "the run completed: nothing went wrong with it");
+    }
+
+    /// Two servers' workers (each its own pool) racing, in opposite orders, to claim the launch of
+    /// each of 100 items: every item is launched by exactly one.
+    async fn a_hundred_items_raced_for_by_two_workers_are_each_claimed_once(one: Archive, two: Archive) {
+        let mut ids = Vec::new();
+        for i in 0..100 {
+            let id: i64 = sqlx::query_scalar(
+                "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
+                 VALUES ('sim', $1, 'queued', '{}', '[{}]', 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
+            )
+            .bind(f64::from(i))
+            .fetch_one(&one.pool)
+            .await
+            .expect("an item");
+            ids.push(id);
+        }
+        let race = |archive: Archive, ids: Vec<i64>| {
+            tokio::spawn(async move {
+                let queues = Queues::new(archive.pool.clone());
+                let mut won = Vec::new();
+                for id in ids {
+                    if queues.claim(id, 0).await.expect("a claim is answered") {
+                        won.push(id);
+                    }
+                }
+                won
+            })
+        };
+        let reversed: Vec<i64> = ids.iter().rev().copied().collect();
+        let (a, b) = (race(one, ids.clone()), race(two, reversed));
+        let (mut a, b) = (a.await.unwrap(), b.await.unwrap());
+        assert!(
+            a.iter().all(|id| !b.contains(id)),
+            "an item was claimed by both: {:?}",
+            a.iter().filter(|id| b.contains(id)).collect::<Vec<_>>()
+        );
+        a.extend(b);
+        a.sort_unstable();
+        assert_eq!(a, ids, "every item is claimed by one of them");
+    }
+
+    #[tokio::test]
+    async fn on_postgresql_no_item_is_launched_twice_by_two_servers_racing_for_it() {
+        let Some(pg) = system_tests::postgres::Postgres::start() else { return };
+        let url = pg.create_database("race");
+        let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let one = Archive::open_postgres(&url, d1.path()).await.expect("server one's archive");
+        let two = Archive::open_postgres(&url, d2.path()).await.expect("server two's archive");
+        a_hundred_items_raced_for_by_two_workers_are_each_claimed_once(one, two).await;
+    }
+
+    #[tokio::test]
+    async fn on_sqlite_no_item_is_launched_twice_by_two_pools_racing_for_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let one = Archive::open(dir.path()).await.expect("an archive");
+        let two = Archive::open(dir.path()).await.expect("the same archive again");
+        a_hundred_items_raced_for_by_two_workers_are_each_claimed_once(one, two).await;
+    }
+
+    #[tokio::test]
+    async fn a_claimed_launch_is_not_claimed_again_and_the_next_experiment_is() {
+        let dir = tempfile::tempdir().unwrap();
+        let archive = Archive::open(dir.path()).await.expect("an archive");
+        let queues = Queues::new(archive.pool.clone());
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
+             VALUES ('sim', 1, 'queued', '{}', '[{}, {}]', 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
+        )
+        .fetch_one(&archive.pool)
+        .await
+        .expect("an item");
+        assert!(queues.claim(id, 0).await.unwrap());
+        assert!(!queues.claim(id, 0).await.unwrap(), "claimed twice");
+        assert!(!queues.claim(id, 1).await.unwrap(), "experiment 1 before experiment 0 was launched");
+        sqlx::query("UPDATE queue_items SET next_index = 1, status = 'queued' WHERE id = $1")
+            .bind(id)
+            .execute(&archive.pool)
+            .await
+            .unwrap();
+        assert!(queues.claim(id, 1).await.unwrap());
+        // A restart frees a claim whose launch it cut short (and counts the runs really launched:
+        // none here, so experiment 0 is next again).
+        sqlx::query("UPDATE queue_items SET status = 'running' WHERE id = $1")
+            .bind(id)
+            .execute(&archive.pool)
+            .await
+            .unwrap();
+        queues.recover(&["sim".to_string()]).await.unwrap();
+        assert!(queues.claim(id, 0).await.unwrap(), "a claim survives no restart");
     }
 }
