@@ -174,7 +174,7 @@ pub fn damage(e: &sqlx::Error) -> Option<String> {
 /// `auth`'s sessions; an ended session moves the authority epoch (migration 0010) as an account
 /// change does.
 async fn migrate_sessions(pool: &Pool, native: &crate::db::Native) -> sqlx::Result<()> {
-    crate::auth::session_store(native).migrate().await?;
+    native.session_store().migrate().await?;
     let trigger = match Engine::of(pool) {
         Engine::Sqlite => {
             "CREATE TRIGGER IF NOT EXISTS authority_session_ended AFTER DELETE ON tower_sessions

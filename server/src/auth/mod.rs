@@ -595,75 +595,10 @@ pub fn local_path(next: Option<&str>) -> String {
 
 /// The session store: the archive's database (SQLite's table `tower_sessions`, PostgreSQL's
 /// `tower_sessions.session`), through tower-sessions' own stores.
-#[derive(Debug, Clone)]
-pub enum SessionStore {
-    Sqlite(tower_sessions_sqlx_store::SqliteStore),
-    Postgres(tower_sessions_sqlx_store::PostgresStore),
-}
+pub use crate::db::SessionStore;
 
 pub fn session_store(native: &crate::db::Native) -> SessionStore {
-    match native {
-        crate::db::Native::Sqlite(pool) => {
-            SessionStore::Sqlite(tower_sessions_sqlx_store::SqliteStore::new(pool.clone()))
-        }
-        crate::db::Native::Postgres(pool) => {
-            SessionStore::Postgres(tower_sessions_sqlx_store::PostgresStore::new(pool.clone()))
-        }
-    }
-}
-
-impl SessionStore {
-    /// Creates the store's table, as its library defines it.
-    pub async fn migrate(&self) -> sqlx::Result<()> {
-        match self {
-            SessionStore::Sqlite(store) => store.migrate().await,
-            SessionStore::Postgres(store) => store.migrate().await,
-        }
-    }
-}
-
-#[async_trait::async_trait]
-impl tower_sessions::SessionStore for SessionStore {
-    async fn create(&self, record: &mut tower_sessions::session::Record) -> tower_sessions::session_store::Result<()> {
-        match self {
-            SessionStore::Sqlite(store) => store.create(record).await,
-            SessionStore::Postgres(store) => store.create(record).await,
-        }
-    }
-
-    async fn save(&self, record: &tower_sessions::session::Record) -> tower_sessions::session_store::Result<()> {
-        match self {
-            SessionStore::Sqlite(store) => store.save(record).await,
-            SessionStore::Postgres(store) => store.save(record).await,
-        }
-    }
-
-    async fn load(
-        &self,
-        id: &tower_sessions::session::Id,
-    ) -> tower_sessions::session_store::Result<Option<tower_sessions::session::Record>> {
-        match self {
-            SessionStore::Sqlite(store) => store.load(id).await,
-            SessionStore::Postgres(store) => store.load(id).await,
-        }
-    }
-
-    async fn delete(&self, id: &tower_sessions::session::Id) -> tower_sessions::session_store::Result<()> {
-        match self {
-            SessionStore::Sqlite(store) => store.delete(id).await,
-            SessionStore::Postgres(store) => store.delete(id).await,
-        }
-    }
-}
-
-#[async_trait::async_trait]
-impl tower_sessions::ExpiredDeletion for SessionStore {
-    async fn delete_expired(&self) -> tower_sessions::session_store::Result<()> {
-        match self {
-            SessionStore::Sqlite(store) => store.delete_expired().await,
-            SessionStore::Postgres(store) => store.delete_expired().await,
-        }
-    }
+    native.session_store()
 }
 
 /// How often [`watch_authority`] reads the epoch: a revocation reaches open sockets within it.
