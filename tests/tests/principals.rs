@@ -81,6 +81,7 @@ fn cli(server: &Server, args: &[&str], stdin: &str) -> String {
     let mut child = std::process::Command::new(system_tests::binary("muscle-lab"))
         .arg("--data-dir")
         .arg(&server.data_dir)
+        .args(system_tests::engine::archive_args(&server.data_dir))
         .args(args)
         .stdin(std::process::Stdio::piped())
         .stdout(std::process::Stdio::piped())

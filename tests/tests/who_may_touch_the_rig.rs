@@ -494,6 +494,7 @@ async fn the_first_start_prints_a_one_time_link_and_passwords_sign_in_with_a_str
     let mut add = std::process::Command::new(system_tests::binary("muscle-lab"))
         .arg("--data-dir")
         .arg(&server.data_dir)
+        .args(system_tests::engine::archive_args(&server.data_dir))
         .args(["user", "add", "tech", "--role", "operator"])
         .stdin(std::process::Stdio::piped())
         .stdout(std::process::Stdio::piped())
