@@ -13,6 +13,8 @@ use clap::{Parser, Subcommand};
 use muscle_lab::auth::{Accounts, Role, audit};
 use muscle_lab::print_line;
 
+mod migrate_archive;
+
 #[derive(Parser)]
 #[command(name = "muscle-lab", version = rt_core::build_info::LONG_VERSION, about = "Muscle Lab console server")]
 struct Cli {
@@ -173,6 +175,21 @@ enum Command {
         #[arg(default_value = "sim")]
         rig: String,
     },
+    /// Copies the SQLite archive of the data folder --from into the PostgreSQL database --to
+    /// (migrated first), keeping every id; no server may serve --from meanwhile. Idempotent and
+    /// resumable: rows the target holds are skipped, so a killed copy continues when run again. A
+    /// target holding another archive's rows under the same ids is refused (exit code 2) before
+    /// anything is written. Sign-in sessions are not copied (people sign in again). Every run's
+    /// samples are hashed on both sides afterwards. Prints `{"from": …, "to": …, "runs": N,
+    /// "copied": {TABLE: ROWS}, "skipped": {…}, "bytes": B, "seconds": S, "verified": true}`.
+    MigrateArchive {
+        /// The data folder holding archive.sqlite.
+        #[arg(long, value_name = "DIR")]
+        from: PathBuf,
+        /// The PostgreSQL database: postgres://USER[:PASSWORD]@HOST:PORT/DATABASE.
+        #[arg(long, value_name = "URL")]
+        to: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -253,6 +270,11 @@ fn main() -> ExitCode {
                 Some(Command::Check) => check(&cli.data_dir).await,
                 Some(Command::SignInLink { ref name, ref base_url }) => {
                     sign_in_link(&cli.data_dir, &database, name, base_url).await
+                }
+                Some(Command::MigrateArchive { ref from, ref to }) => {
+                    let done = migrate_archive::migrate(from, to).await?;
+                    print_line(&serde_json::to_string(&done)?);
+                    Ok(())
                 }
                 Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
                 None => serve(cli, database).await,
