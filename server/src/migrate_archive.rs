@@ -62,6 +62,9 @@ const ROWS_PER_BATCH: i64 = 500;
 /// Sample bytes per batch of chunks (one transaction): a few of the ~112 kB chunks.
 const CHUNK_BYTES_PER_BATCH: i64 = 8 << 20;
 
+/// Chunks per batch at most (PostgreSQL takes at most 65535 parameters a statement; a chunk has 4).
+const CHUNKS_PER_BATCH: usize = 2_000;
+
 /// A hidden switch for the tests of a resumed copy: after this many batches that wrote rows, the
 /// copy says so on stderr and waits forever, to be killed there.
 const STALL_VARIABLE: &str = "MUSCLE_LAB_MIGRATE_STALL_AFTER_BATCHES";
@@ -502,7 +505,7 @@ impl Copy<'_> {
             let mut size = 0;
             for (seq, length) in missing {
                 match batches.last_mut() {
-                    Some(batch) if size + length <= CHUNK_BYTES_PER_BATCH => {
+                    Some(batch) if size + length <= CHUNK_BYTES_PER_BATCH && batch.len() < CHUNKS_PER_BATCH => {
                         batch.push(seq);
                         size += length;
                     }
@@ -623,10 +626,16 @@ impl Copy<'_> {
             let keys: Vec<String> = sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).fetch_all(&mut *self.source).await?;
             let mut found = 0;
             for page in keys.chunks(10_000) {
-                let sql =
-                    format!("SELECT count(*) FROM {} WHERE CAST({} AS TEXT) = ANY($1)", table.name, quoted(table.key));
-                let n: i64 = sqlx::query_scalar(sqlx::AssertSqlSafe(sql)).bind(page).fetch_one(self.pg).await?;
-                found += n as usize;
+                let sql = format!("SELECT count(*) FROM {} WHERE {} = ANY($1)", table.name, quoted(table.key));
+                let query = sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql));
+                // Integer keys as integers, so that the primary key's index answers.
+                let query = if table.key == "id" {
+                    let ids: Vec<i64> = page.iter().filter_map(|k| k.parse().ok()).collect();
+                    query.bind(ids)
+                } else {
+                    query.bind(page)
+                };
+                found += query.fetch_one(self.pg).await? as usize;
             }
             anyhow::ensure!(
                 found == keys.len(),

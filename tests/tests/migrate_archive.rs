@@ -2,7 +2,8 @@
 //! server moves into PostgreSQL, and a server on the PostgreSQL archive answers the same (runs,
 //! samples byte for byte, the copied token); a second copy copies nothing; a copy killed partway
 //! finishes when run again, every row arriving once; a database holding another archive's run 1
-//! is refused (exit code 2) with nothing written. Skipped without PostgreSQL (not under CI).
+//! is refused (exit code 2) with nothing written, and so is the folder of a running server.
+//! Skipped without PostgreSQL (not under CI).
 
 use std::io::BufRead;
 use std::path::Path;
@@ -204,6 +205,17 @@ async fn a_killed_copy_resumes_and_another_archives_database_is_refused_untouche
     let source = fill_source(3).await;
     let chunks = source_chunks(source.dir.path()).await;
     assert!(chunks >= 3, "each run has chunks: {chunks}");
+
+    // The folder of a running server is refused (its archive is being written).
+    let mut server = Server::start_in(source.dir.path());
+    let busy = migrate(source.dir.path(), &pg.url("postgres"));
+    let said = String::from_utf8_lossy(&busy.stderr);
+    assert_eq!(busy.status.code(), Some(2), "{said}");
+    assert!(said.contains(&format!("(pid {}) serves", server.child.id())), "{said}");
+    server.wait_for_rig(&server.client()).await;
+    let stopped = server.terminate(Duration::from_secs(20));
+    assert!(stopped.success(), "the source server stops cleanly: {stopped}");
+    drop(server);
 
     // A database holding another lab's run 1 is refused before anything is written.
     let other = pg.create_database("other");
