@@ -55,7 +55,10 @@ const TABLES: &[Table] = &[
 ];
 
 /// Tables of the source that are not copied, and why.
-const NOT_COPIED: &[(&str, &str)] = &[("tower_sessions", "sign-in sessions: people sign in again")];
+const NOT_COPIED: &[(&str, &str)] = &[
+    ("tower_sessions", "sign-in sessions: people sign in again"),
+    ("rig_owners", "which server drives each rig: each server names itself when it starts on the new archive"),
+];
 
 /// Rows of a table per batch (one statement, committed on its own).
 const ROWS_PER_BATCH: i64 = 500;
