@@ -91,6 +91,11 @@ impl Default for Limits {
 pub struct SimQueue {
     pub limits: Limits,
     workers: Arc<Semaphore>,
+    /// Runs simulated or simulating whose samples are not archived yet, at most two per worker: a
+    /// run gives its worker back once simulated, so the next simulates while SQLite, one writer at
+    /// a time, takes this one's samples (a writer waiting on its lock sleeps, and held the worker
+    /// meanwhile), and memory stays a few runs' samples.
+    holding: Arc<Semaphore>,
     worker_count: u64,
     queued_runs: AtomicU64,
     queued_samples: AtomicU64,
@@ -114,6 +119,7 @@ impl SimQueue {
         Arc::new(SimQueue {
             limits,
             workers: Arc::new(Semaphore::new(worker_count)),
+            holding: Arc::new(Semaphore::new(2 * worker_count)),
             worker_count: worker_count as u64,
             queued_runs: AtomicU64::new(0),
             queued_samples: AtomicU64::new(0),
@@ -215,8 +221,8 @@ pub async fn run_on_worker(
     config: ExperimentConfig,
 ) {
     let _ticket = ticket;
-    let _permit = queue.workers.clone().acquire_owned().await;
-    if let Err(e) = execute(&archive, run_id, config).await {
+    let _holding = queue.holding.clone().acquire_owned().await;
+    if let Err(e) = execute(&archive, &queue, run_id, config).await {
         tracing::error!("simulated run {run_id} failed: {e:#}");
         let detail = format!("{e:#}");
         let _ = archive
@@ -226,13 +232,15 @@ pub async fn run_on_worker(
 }
 
 /// Runs a recorded simulated run to its end and archives samples, metrics and status.
-async fn execute(archive: &Archive, run_id: i64, config: ExperimentConfig) -> anyhow::Result<()> {
+async fn execute(archive: &Archive, queue: &SimQueue, run_id: i64, config: ExperimentConfig) -> anyhow::Result<()> {
+    let worker = queue.workers.clone().acquire_owned().await?;
     let (samples, summary, run_status) = tokio::task::spawn_blocking(move || {
         let run = runner::simulate(&config);
         let summary = RunSummary::new(&config, &run.samples, run.status);
         (run.samples, summary, run.status)
     })
     .await?;
+    drop(worker);
     archive.append_samples(run_id, &samples).await?;
     let metrics = serde_json::to_value(&summary.metrics)?;
     let identification = serde_json::to_value(&summary.identification)?;
