@@ -452,13 +452,19 @@ impl Archive {
 
     /// Marks runs left `running` (or `queued`) by a previous process as `interrupted`, keeping their
     /// data. Returns how many.
-    /// Another server's runs, on an archive many share, are its own to settle.
+    /// Another server's runs, on a PostgreSQL archive many share, are its own to settle. A SQLite
+    /// archive has one server, its folder's (the folder's lock): every run left running is its
+    /// own, whatever the folder was called when it ran (a restored backup, a moved folder).
     pub async fn interrupt_leftovers(&self) -> sqlx::Result<u64> {
+        let only_of = match self.engine() {
+            Engine::Sqlite => None,
+            Engine::Postgres => self.server.as_deref(),
+        };
         let leftovers = sqlx::query(
             "SELECT id, COALESCE(started_at, created_at) FROM runs
-             WHERE status IN ('running', 'queued') AND (server IS NULL OR server = $1)",
+             WHERE status IN ('running', 'queued') AND ($1 IS NULL OR server IS NULL OR server = $1)",
         )
-        .bind(self.server.as_deref())
+        .bind(only_of)
         .fetch_all(&self.pool)
         .await?;
         for row in &leftovers {
