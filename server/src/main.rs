@@ -177,11 +177,12 @@ enum Command {
     },
     /// Copies the SQLite archive of the data folder --from into the PostgreSQL database --to
     /// (migrated first), keeping every id; no server may serve --from meanwhile. Idempotent and
-    /// resumable: rows the target holds are skipped, so a killed copy continues when run again. A
-    /// target holding another archive's rows under the same ids is refused (exit code 2) before
-    /// anything is written. Sign-in sessions are not copied (people sign in again). Every run's
-    /// samples are hashed on both sides afterwards. Prints `{"from": …, "to": …, "runs": N,
-    /// "copied": {TABLE: ROWS}, "skipped": {…}, "bytes": B, "seconds": S, "verified": true}`.
+    /// resumable: rows the target holds are skipped, so a killed copy continues when run again
+    /// (serve the target only once a copy has finished and printed its line). A target holding
+    /// another archive's rows under the same ids is refused (exit code 2) before anything is
+    /// written. Sign-in sessions are not copied (people sign in again). Every run's samples are
+    /// hashed on both sides afterwards. Prints `{"from": …, "to": …, "runs": N, "copied": {TABLE:
+    /// ROWS}, "skipped": {…}, "bytes": B, "seconds": S, "verified": true}`.
     MigrateArchive {
         /// The data folder holding archive.sqlite.
         #[arg(long, value_name = "DIR")]

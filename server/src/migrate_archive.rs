@@ -10,11 +10,12 @@
 //! The tables are copied in foreign-key order, each in batches that commit as they go; a row whose
 //! key the target already holds is skipped (`ON CONFLICT DO NOTHING`), and a run's sample chunks
 //! are copied by `(run_id, first_seq)`, so a copy that was killed continues where it stopped when
-//! run again, and a second run copies nothing. The audit retention cutoff and the authority epoch
-//! take the later (greater) of the two; sign-in sessions are not copied (people sign in again).
-//! Afterwards each identity restarts above the copied ids, and the copy is verified: every table
-//! holds each of the source's keys, and every run's samples hash (SHA-256 over its chunks in
-//! `first_seq` order) the same on both sides.
+//! run again, and a second run copies nothing. Until a copy has printed its line, the target is not
+//! whole (a killed copy's runs may lack samples): serve it only then. The audit retention cutoff
+//! and the authority epoch take the later (greater) of the two; sign-in sessions are not copied
+//! (people sign in again). Afterwards each identity restarts above the copied ids, and the copy is
+//! verified: every table holds each of the source's keys, and every run's samples hash (SHA-256
+//! over its chunks in `first_seq` order) the same on both sides.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
