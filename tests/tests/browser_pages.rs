@@ -337,3 +337,37 @@ async fn identify_runs_one_test_shows_its_decay_and_keeps_its_results_across_a_r
     assert_page_is_clean(&browser, "identify").await;
     browser.close().await;
 }
+
+#[tokio::test]
+async fn the_runs_list_filters_by_rig_and_offers_the_rigs_it_knows() {
+    let _serial = SERIAL.lock().await;
+    let Some((server, browser, http)) = setup().await else { return };
+    // One realtime run on the rig `sim`, one simulated (no rig).
+    let step = json!({"rig": "sim", "mode": "realtime", "controller": {"kind": "pi"},
+                      "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 0.5});
+    let (status, realtime) = server.post_json(&http, "/api/v1/experiments", step).await;
+    assert_eq!(status, 201, "{realtime}");
+    let realtime = realtime["run_id"].as_i64().unwrap();
+    server.wait_for_run(&http, realtime, LONG).await;
+    let simulated = json!({"mode": "simulate", "muscle": "rub-125", "controller": {"kind": "pi"},
+                           "reference": {"kind": "step", "amplitude_deg": 5}, "duration_s": 0.5});
+    simulate(&server, &http, simulated).await;
+    browser.goto(&server.url("/runs")).await;
+    browser
+        .wait_until("both runs listed", "document.querySelectorAll('#runs-table tbody tr').length === 2", LONG)
+        .await;
+    let offered = browser.eval("return [...document.querySelectorAll('#rig-names option')].map(o => o.value)").await;
+    assert_eq!(offered, json!(["sim"]));
+    browser.fill("#f-rig", "sim").await;
+    browser.click("#filters button[type=submit]").await;
+    browser
+        .wait_until("only the rig's run", "document.querySelectorAll('#runs-table tbody tr').length === 1", LONG)
+        .await;
+    let shown = browser.eval("return document.querySelector('#runs-table tbody tr td:nth-child(2)').textContent").await;
+    assert!(shown.as_str().unwrap_or("").contains(&realtime.to_string()), "{shown}");
+    // The filter is in the address, so the list can be linked and reloaded.
+    let at = browser.eval("return location.search").await;
+    assert!(at.as_str().unwrap_or("").contains("rig=sim"), "{at}");
+    assert_page_is_clean(&browser, "runs").await;
+    browser.close().await;
+}

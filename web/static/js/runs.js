@@ -31,6 +31,7 @@ async function load({ append = false } = {}) {
     state.runs = append ? state.runs.concat(body.runs) : body.runs;
     state.total = body.total;
     render();
+    offerRigs(state.runs);
   } catch (e) {
     toast(`Cannot list runs: ${e.message}`, { error: true });
   }
@@ -142,6 +143,20 @@ function fillFilters(doc) {
     select.replaceChildren(el('option', { value: '' }, 'any'),
       ...values.map((v) => el('option', { value: v }, name === 'controller' ? labelOf(v) : v)));
   }
+}
+
+/**
+ * Offers the rigs this server drives and those of the runs shown as the rig filter's choices: an
+ * archive several servers share (or an archive-only server's) holds runs of rigs driven elsewhere.
+ */
+async function offerRigs(runs = []) {
+  const names = new Set(runs.map((run) => run.rig).filter(Boolean));
+  try {
+    for (const rig of (await api('/rigs')).rigs) names.add(rig.name);
+  } catch {
+    // The runs' own rigs are offered all the same.
+  }
+  $('#rig-names').replaceChildren(...[...names].sort().map((name) => el('option', { value: name })));
 }
 
 async function start() {
