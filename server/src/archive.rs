@@ -154,7 +154,17 @@ fn size_mismatch(first_seq: i64, count: i64, bytes: i64) -> String {
 fn decoded(run_id: i64, row: &crate::db::Row) -> sqlx::Result<Vec<Sample>> {
     let (count, data, first_seq): (i64, Vec<u8>, i64) = (row.try_get(0)?, row.try_get(1)?, row.try_get(2)?);
     let samples = usize::try_from(count).ok().and_then(|n| decode_chunk(&data, n));
-    samples.ok_or_else(|| damaged(run_id, size_mismatch(first_seq, count, data.len() as i64)))
+    let samples = samples.ok_or_else(|| damaged(run_id, size_mismatch(first_seq, count, data.len() as i64)))?;
+    // A chunk's samples are numbered from its first_seq on, one by one: anything else is damage
+    // SQLite could not see (bytes overwritten in place), and a reader that followed such numbers
+    // backwards would read the same chunks for ever.
+    match samples.iter().enumerate().find(|(i, s)| s.seq as i64 != first_seq + *i as i64) {
+        Some((i, s)) => Err(damaged(
+            run_id,
+            format!("the chunk from sample {first_seq} holds sample number {} at its place {i}", s.seq),
+        )),
+        None => Ok(samples),
+    }
 }
 
 /// What is damaged, in words, if `e` says the archive is: [`Damaged`] samples, or SQLite's
@@ -1378,6 +1388,25 @@ mod tests {
         assert_eq!(archive.interrupt_leftovers().await.unwrap(), 1);
         let missing = check(&dir.path().join("nowhere")).await.unwrap();
         assert!(!missing.ok && missing.problems[0].starts_with("no archive"), "{missing:?}");
+        // Bytes overwritten in place at the right length: the sample numbers no longer follow the
+        // chunk's first one, and the chunk is damage rather than samples a reader would follow back.
+        let mut data: Vec<u8> =
+            sqlx::query_scalar("SELECT data FROM sample_chunks WHERE run_id = $1 AND first_seq = 0")
+                .bind(id)
+                .fetch_one(&archive.pool)
+                .await
+                .unwrap();
+        let last_seq_at = data.len() - 8;
+        data[last_seq_at..].copy_from_slice(&[0xa5; 8]);
+        sqlx::query("UPDATE sample_chunks SET data = $1 WHERE run_id = $2 AND first_seq = 0")
+            .bind(data)
+            .bind(id)
+            .execute(&archive.pool)
+            .await
+            .unwrap();
+        let e = archive.sample_chunk_after(id, -1).await.unwrap_err();
+        let why = damage(&e).expect("damage");
+        assert!(why.contains("the chunk from sample 0 holds sample number 0 at its place 999"), "{why}");
     }
 
     /// The rescue server's archive never migrates: one whose schema lacks a migration this build
