@@ -120,6 +120,11 @@ fn rows(pg: &Postgres, database: &str, table: &str) -> i64 {
 
 /// The source's sample chunks, counted in its SQLite file.
 async fn source_chunks(dir: &Path) -> i64 {
+    source_rows(dir, "sample_chunks").await
+}
+
+/// The rows of one of the source's tables, counted in its SQLite file.
+async fn source_rows(dir: &Path, table: &str) -> i64 {
     use sqlx::ConnectOptions;
     let mut conn = sqlx::sqlite::SqliteConnectOptions::new()
         .filename(dir.join("archive.sqlite"))
@@ -127,7 +132,10 @@ async fn source_chunks(dir: &Path) -> i64 {
         .connect()
         .await
         .expect("the source opens");
-    sqlx::query_scalar("SELECT count(*) FROM sample_chunks").fetch_one(&mut conn).await.expect("a count")
+    sqlx::query_scalar(sqlx::AssertSqlSafe(format!("SELECT count(*) FROM {table}")))
+        .fetch_one(&mut conn)
+        .await
+        .expect("a count")
 }
 
 fn skip() -> bool {
@@ -282,8 +290,9 @@ async fn a_killed_copy_resumes_and_another_archives_database_is_refused_untouche
     assert_eq!((&line["copied"]["runs"], &line["skipped"]["runs"]), (&json!(0), &json!(3)), "{line}");
     assert_eq!(line["copied"]["sample_chunks"].as_i64(), Some(chunks - partial), "{line}");
     assert_eq!(line["skipped"]["sample_chunks"].as_i64(), Some(partial), "{line}");
-    assert!(line["copied"]["events"].as_i64() > Some(0), "{line}");
+    // The source's events are the rig's (its core connecting, …), as many as the timing made.
+    let events = source_rows(source.dir.path(), "events").await;
+    assert_eq!(line["copied"]["events"].as_i64(), Some(events), "{line}");
     assert_eq!(rows(&pg, "resumed", "sample_chunks"), chunks);
-    let events: i64 = line["copied"]["events"].as_i64().unwrap();
     assert_eq!(rows(&pg, "resumed", "events"), events);
 }
