@@ -365,7 +365,9 @@ async fn a_core_killed_after_an_estop_comes_back_tripped_and_a_launch_is_refused
     let after = rig
         .server
         .poll(&rig.admin, "/api/v1/rigs/sim", Duration::from_secs(20), |r| {
-            r["connected"] == true && r["core_pid"].as_u64().is_some_and(|p| p != pid)
+            // Connected to the new core, and its state heard (the status between its hello and
+            // its first state frame has none yet).
+            r["connected"] == true && r["core_pid"].as_u64().is_some_and(|p| p != pid) && r["state"].is_object()
         })
         .await;
     assert_eq!((&after["tripped"], &after["state"]["trip"]["reason"]), (&json!(true), &json!("estop")), "{after}");
