@@ -242,19 +242,22 @@ pub enum Native {
 }
 
 impl Native {
-    /// Two connections to the SQLite file `path`, set up as [`SQLITE_SETUP`] says.
+    /// Two connections to the SQLite file `path`, set up with the same pragmas as the `Any` pool's
+    /// ([`SQLITE_SETUP`], or [`SQLITE_READ_ONLY_SETUP`]), so the settings are stated once.
     pub async fn sqlite(path: &Path, read_only: bool) -> sqlx::Result<Native> {
-        use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
-        let mut options = SqliteConnectOptions::new()
-            .filename(path)
-            .foreign_keys(true)
-            .busy_timeout(std::time::Duration::from_secs(5));
-        options = if read_only {
-            options.read_only(true)
-        } else {
-            options.journal_mode(SqliteJournalMode::Wal).synchronous(SqliteSynchronous::Normal)
-        };
-        Ok(Native::Sqlite(SqlitePoolOptions::new().max_connections(2).connect_with(options).await?))
+        let url = sqlite_url(path, read_only).map_err(|e| sqlx::Error::Configuration(e.into()))?;
+        let setup = if read_only { SQLITE_READ_ONLY_SETUP } else { SQLITE_SETUP };
+        let pool = sqlx::sqlite::SqlitePoolOptions::new()
+            .max_connections(2)
+            .after_connect(move |conn, _| {
+                Box::pin(async move {
+                    sqlx::raw_sql(sqlx::AssertSqlSafe(setup)).execute(conn).await?;
+                    Ok(())
+                })
+            })
+            .connect(&url)
+            .await?;
+        Ok(Native::Sqlite(pool))
     }
 
     /// Two connections to the PostgreSQL database `url`.
