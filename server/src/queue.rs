@@ -1011,16 +1011,25 @@ mod tests {
     use crate::archive::{Archive, NewRun};
     use crate::status::RunStatus;
 
+    /// An item on rig `sim` of `tech`'s, at `position`, in `status`, expanding to `experiments`
+    /// (empty descriptions); its id.
+    async fn item_of(pool: &crate::db::Pool, position: f64, status: &str, experiments: usize) -> i64 {
+        sqlx::query_scalar(
+            "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
+             VALUES ('sim', $1, $2, '{}', $3, 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
+        )
+        .bind(position)
+        .bind(status)
+        .bind(serde_json::to_string(&vec![json!({}); experiments]).expect("serializes"))
+        .fetch_one(pool)
+        .await
+        .expect("an item")
+    }
+
     /// An item the queue was running when the server died, with one run launched for it whose
     /// status is `run_status` when the archive comes back (before `interrupt_leftovers`).
     async fn crashed_item(archive: &Archive, run_status: RunStatus) -> i64 {
-        let item: i64 = sqlx::query_scalar(
-            "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
-             VALUES ('sim', 1, 'running', '{}', '[{}, {}]', 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
-        )
-        .fetch_one(&archive.pool)
-        .await
-        .expect("an item");
+        let item = item_of(&archive.pool, 1.0, "running", 2).await;
         let spec = json!({});
         let run = NewRun {
             rig: Some("sim"),
@@ -1074,14 +1083,7 @@ mod tests {
     async fn a_hundred_items_raced_for_by_two_workers_are_each_claimed_once(one: Archive, two: Archive) {
         let mut ids = Vec::new();
         for i in 0..100 {
-            let id: i64 = sqlx::query_scalar(
-                "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
-                 VALUES ('sim', $1, 'queued', '{}', '[{}]', 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
-            )
-            .bind(f64::from(i))
-            .fetch_one(&one.pool)
-            .await
-            .expect("an item");
+            let id = item_of(&one.pool, f64::from(i), "queued", 1).await;
             ids.push(id);
         }
         let race = |archive: Archive, ids: Vec<i64>| {
@@ -1132,13 +1134,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let archive = Archive::open(dir.path()).await.expect("an archive");
         let queues = Queues::new(archive.pool.clone());
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO queue_items (rig, position, status, request, experiments, owner, owner_role, created_at)
-             VALUES ('sim', 1, 'queued', '{}', '[{}, {}]', 'tech', 'operator', '2026-12-17T00:00:00Z') RETURNING id",
-        )
-        .fetch_one(&archive.pool)
-        .await
-        .expect("an item");
+        let id = item_of(&archive.pool, 1.0, "queued", 2).await;
         assert!(queues.claim(id, 0).await.unwrap());
         assert!(!queues.claim(id, 0).await.unwrap(), "claimed twice");
         assert!(!queues.claim(id, 1).await.unwrap(), "experiment 1 before experiment 0 was launched");
