@@ -465,6 +465,7 @@ impl Archive {
     /// Another server's runs, on a PostgreSQL archive many share, are its own to settle. A SQLite
     /// archive has one server, its folder's (the folder's lock): every run left running is its
     /// own, whatever the folder was called when it ran (a restored backup, a moved folder).
+    /// A simulation job still to do is not cut short by a restart: a worker (`crate::jobs`) runs it.
     pub async fn interrupt_leftovers(&self) -> sqlx::Result<u64> {
         let only_of = match self.engine() {
             Engine::Sqlite => None,
@@ -472,7 +473,8 @@ impl Archive {
         };
         let leftovers = sqlx::query(
             "SELECT id, COALESCE(started_at, created_at) FROM runs
-             WHERE status IN ('running', 'queued') AND ($1 IS NULL OR server IS NULL OR server = $1)",
+             WHERE status IN ('running', 'queued') AND ($1 IS NULL OR server IS NULL OR server = $1)
+               AND NOT EXISTS (SELECT 1 FROM sim_jobs j WHERE j.run_id = runs.id AND j.done_at IS NULL)",
         )
         .bind(only_of)
         .fetch_all(&self.pool)
@@ -579,20 +581,7 @@ impl Archive {
             return Ok(());
         }
         let mut tx = self.pool.begin().await?;
-        for chunk in samples.chunks(1000) {
-            sqlx::query("INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ($1, $2, $3, $4)")
-                .bind(id)
-                .bind(chunk[0].seq as i64)
-                .bind(chunk.len() as i64)
-                .bind(encode_chunk(chunk))
-                .execute(&mut *tx)
-                .await?;
-        }
-        sqlx::query("UPDATE runs SET sample_count = sample_count + $1 WHERE id = $2")
-            .bind(samples.len() as i64)
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
+        insert_samples(&mut tx, id, samples).await?;
         tx.commit().await
     }
 
@@ -605,20 +594,8 @@ impl Archive {
         metrics: &serde_json::Value,
         identification: &serde_json::Value,
     ) -> sqlx::Result<()> {
-        sqlx::query(
-            "UPDATE runs SET status = $1, end_reason = $2, end_detail = $3, ended_at = $4, metrics = $5, identification = $6
-             WHERE id = $7",
-        )
-        .bind(status)
-        .bind(end)
-        .bind(detail)
-        .bind(now())
-        .bind(metrics.to_string())
-        .bind(identification.to_string())
-        .bind(id)
-        .execute(&self.pool)
-        .await?;
-        Ok(())
+        let mut conn = self.pool.acquire().await?;
+        write_finish(&mut conn, id, &RunClose { status, end, detail, metrics, identification }).await
     }
 
     pub async fn add_event(
@@ -832,6 +809,53 @@ impl Archive {
         let row = sqlx::query(sqlx::AssertSqlSafe(query)).bind(id).fetch_optional(&self.pool).await?;
         Ok(row.as_ref().map(batch_from_row))
     }
+}
+
+/// How a run ended, as [`Archive::finish_run`] records it.
+pub struct RunClose<'a> {
+    pub status: RunStatus,
+    pub end: RunEnd,
+    pub detail: Option<&'a str>,
+    pub metrics: &'a serde_json::Value,
+    pub identification: &'a serde_json::Value,
+}
+
+/// Appends samples (consecutive, in order) to a run on `conn`, a transaction's when they must land
+/// with something else (a simulation job's close, `jobs`).
+pub async fn insert_samples(conn: &mut sqlx::AnyConnection, id: i64, samples: &[Sample]) -> sqlx::Result<()> {
+    for chunk in samples.chunks(1000) {
+        sqlx::query("INSERT INTO sample_chunks (run_id, first_seq, count, data) VALUES ($1, $2, $3, $4)")
+            .bind(id)
+            .bind(chunk[0].seq as i64)
+            .bind(chunk.len() as i64)
+            .bind(encode_chunk(chunk))
+            .execute(&mut *conn)
+            .await?;
+    }
+    sqlx::query("UPDATE runs SET sample_count = sample_count + $1 WHERE id = $2")
+        .bind(samples.len() as i64)
+        .bind(id)
+        .execute(&mut *conn)
+        .await?;
+    Ok(())
+}
+
+/// Records how a run ended on `conn`.
+pub async fn write_finish(conn: &mut sqlx::AnyConnection, id: i64, close: &RunClose<'_>) -> sqlx::Result<()> {
+    sqlx::query(
+        "UPDATE runs SET status = $1, end_reason = $2, end_detail = $3, ended_at = $4, metrics = $5, identification = $6
+         WHERE id = $7",
+    )
+    .bind(close.status)
+    .bind(close.end)
+    .bind(close.detail)
+    .bind(now())
+    .bind(close.metrics.to_string())
+    .bind(close.identification.to_string())
+    .bind(id)
+    .execute(&mut *conn)
+    .await?;
+    Ok(())
 }
 
 /// A batch with its progress counted from its runs, and its status derived from that: `completed`

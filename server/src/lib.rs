@@ -14,6 +14,7 @@ pub mod download;
 pub mod error;
 pub mod foxglove;
 pub mod http;
+pub mod jobs;
 pub mod launch;
 pub mod listen;
 pub mod live;
@@ -284,6 +285,14 @@ pub async fn run(
     if let Some(days) = config.audit_retention_days {
         tokio::spawn(auth::audit::prune_every_hour(state.archive.pool.clone(), days));
     }
+    // On PostgreSQL a batch's simulated runs are jobs that this server takes beside any `muscle-lab
+    // worker`; it stops taking them as it stops (`_stop_jobs` dropped), and a job it held then is
+    // taken again by another.
+    let (_stop_jobs, jobs_stop) = tokio::sync::watch::channel(false);
+    if state.archive.engine() == db::Engine::Postgres {
+        let taker = jobs::Taker { name: config.server_name.clone(), slots: workers, retake_after: jobs::RETAKE_AFTER };
+        tokio::spawn(jobs::work(state.archive.pool.clone(), taker, jobs_stop));
+    }
     // Queues come back paused after a restart; one worker per rig runs them.
     state.queues.recover(&names).await?;
     for name in state.rigs.keys() {
@@ -395,7 +404,8 @@ async fn run_read_only(
 }
 
 /// SIGTERM or SIGINT, whichever comes first, by name.
-async fn stop_signal() -> &'static str {
+/// Waits for SIGTERM or SIGINT and names it.
+pub async fn stop_signal() -> &'static str {
     use tokio::signal::unix::{SignalKind, signal};
     match (signal(SignalKind::terminate()), signal(SignalKind::interrupt())) {
         (Ok(mut term), Ok(mut int)) => tokio::select! {

@@ -183,6 +183,23 @@ enum Command {
     /// written. Sign-in sessions are not copied (people sign in again). Every run's samples are
     /// hashed on both sides afterwards. Prints `{"from": …, "to": …, "runs": N, "copied": {TABLE:
     /// ROWS}, "skipped": {…}, "bytes": B, "seconds": S, "verified": true}`.
+    /// Takes the simulated runs of batches from the PostgreSQL archive --database and runs them on
+    /// this machine, beside the server and any other worker: a large sweep spreads over every
+    /// machine that runs one. Each job is taken by one worker (`FOR UPDATE SKIP LOCKED`), kept
+    /// alive by a heartbeat, taken again when its worker falls silent, and archived exactly once.
+    /// Prints `{"worker": NAME, "database": …, "slots": N}` once ready; SIGTERM or SIGINT stops
+    /// it after the jobs it holds, then it prints `{"worker": NAME, "archived": RUNS}`.
+    Worker {
+        /// This worker's name in the archive (each job records who ran it). Default: HOST:worker-PID.
+        #[arg(long, value_name = "NAME")]
+        name: Option<String>,
+        /// Jobs run at once. Default: this machine's cores.
+        #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
+        slots: Option<u32>,
+        /// Seconds a job's worker may be silent (it beats every 2 s) before another takes the job again.
+        #[arg(long, default_value_t = muscle_lab::jobs::RETAKE_AFTER.as_secs_f64())]
+        retake_after_s: f64,
+    },
     MigrateArchive {
         /// The data folder holding archive.sqlite.
         #[arg(long, value_name = "DIR")]
@@ -277,6 +294,9 @@ fn main() -> ExitCode {
                     print_line(&serde_json::to_string(&done)?);
                     Ok(())
                 }
+                Some(Command::Worker { ref name, slots, retake_after_s }) => {
+                    worker(&database, name.as_deref(), slots, retake_after_s).await
+                }
                 Some(Command::Estop { .. }) => unreachable!("handled before the runtime starts"),
                 None => serve(cli, database).await,
             }
@@ -291,6 +311,43 @@ fn main() -> ExitCode {
             if unusable { ExitCode::from(2) } else { ExitCode::FAILURE }
         }
     }
+}
+
+/// `muscle-lab worker`: takes simulation jobs from the PostgreSQL archive until signalled.
+async fn worker(
+    database: &muscle_lab::db::Location,
+    name: Option<&str>,
+    slots: Option<u32>,
+    retake_after_s: f64,
+) -> anyhow::Result<()> {
+    let muscle_lab::db::Location::Postgres(url) = database else {
+        anyhow::bail!(
+            "muscle-lab worker takes jobs from a PostgreSQL archive: give --database postgres://…; \
+             a SQLite archive's batches run in its server"
+        );
+    };
+    if !(retake_after_s.is_finite() && retake_after_s >= 0.1) {
+        anyhow::bail!("--retake-after-s must be at least 0.1 s, not {retake_after_s}");
+    }
+    let slots = slots.map_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()), |n| n as usize);
+    let name = name.map_or_else(muscle_lab::jobs::default_name, str::to_string);
+    let pool = muscle_lab::jobs::connect(url, slots).await?;
+    let taker = muscle_lab::jobs::Taker {
+        name: name.clone(),
+        slots,
+        retake_after: std::time::Duration::from_secs_f64(retake_after_s),
+    };
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let working = tokio::spawn(muscle_lab::jobs::work(pool, taker, stopped));
+    print_line(
+        &serde_json::json!({"worker": name, "database": muscle_lab::db::redacted(url), "slots": slots}).to_string(),
+    );
+    let signal = muscle_lab::stop_signal().await;
+    tracing::info!("{signal}: finishing the jobs this worker holds");
+    let _ = stop.send(true);
+    let archived = working.await.context("the worker's slots")?;
+    print_line(&serde_json::json!({"worker": name, "archived": archived}).to_string());
+    Ok(())
 }
 
 /// Another server serves this data folder (exit code 2).

@@ -59,6 +59,7 @@ const TABLES: &[Table] = &[
 const NOT_COPIED: &[(&str, &str)] = &[
     ("tower_sessions", "sign-in sessions: people sign in again"),
     ("rig_owners", "which server drives each rig: each server names itself when it starts on the new archive"),
+    ("sim_jobs", "PostgreSQL's simulation jobs: a SQLite archive's batches ran in its server and left none"),
 ];
 
 /// Rows of a table per batch (one statement, committed on its own).

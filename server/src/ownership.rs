@@ -29,7 +29,8 @@ impl ServerIdentity {
     }
 }
 
-fn hostname() -> String {
+/// This machine's host name (localhost when it has none).
+pub fn hostname() -> String {
     std::fs::read_to_string("/proc/sys/kernel/hostname")
         .map(|h| h.trim().to_string())
         .ok()

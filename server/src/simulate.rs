@@ -11,9 +11,10 @@ use rt_core::spec::{ExperimentConfig, ExperimentSpec, WrittenSpec};
 use serde_json::{Value, json};
 use tokio::sync::Semaphore;
 
-use crate::archive::{Archive, NewRun};
+use crate::archive::{Archive, NewRun, RunClose};
 use crate::error::ApiError;
 use crate::status::{RunEnd, RunStatus};
+use rt_core::experiment::Sample;
 
 /// Validates a description for simulation: the config, ready to run.
 pub fn prepare(written: &WrittenSpec) -> Result<(ExperimentSpec, ExperimentConfig), ApiError> {
@@ -31,6 +32,19 @@ pub async fn create(
     batch_id: Option<i64>,
     launched_by: &str,
 ) -> Result<i64, ApiError> {
+    record(archive, spec_json, spec, config, batch_id, launched_by, RunStatus::Running).await
+}
+
+/// Records a new simulated run with `status` (`queued` for a job a worker will take).
+pub async fn record(
+    archive: &Archive,
+    spec_json: &Value,
+    spec: &ExperimentSpec,
+    config: &ExperimentConfig,
+    batch_id: Option<i64>,
+    launched_by: &str,
+    status: RunStatus,
+) -> Result<i64, ApiError> {
     Ok(archive
         .create_run(NewRun {
             rig: None,
@@ -40,7 +54,7 @@ pub async fn create(
             controller_kind: spec.controller.as_ref().map(|c| c.kind()),
             reference_kind: spec.reference.kind(),
             rate_hz: config.rate_hz,
-            status: RunStatus::Running,
+            status,
             batch_id,
             launched_by: Some(launched_by),
             queue_item: None,
@@ -137,6 +151,18 @@ impl SimQueue {
         configs: &[&ExperimentConfig],
         field: Option<&str>,
     ) -> Result<Vec<Ticket>, ApiError> {
+        self.admit_beside(archive, configs, field, (0, 0))
+    }
+
+    /// As [`SimQueue::admit`], with `elsewhere` (runs, samples) already waiting outside this
+    /// process: the jobs of a PostgreSQL archive (`crate::jobs::pending`), counted against the caps.
+    pub fn admit_beside(
+        self: &Arc<Self>,
+        archive: &Archive,
+        configs: &[&ExperimentConfig],
+        field: Option<&str>,
+        elsewhere: (u64, u64),
+    ) -> Result<Vec<Ticket>, ApiError> {
         for (i, config) in configs.iter().enumerate() {
             check_budget(config, MAX_SIMULATED_SAMPLES)
                 .map_err(|e| if configs.len() > 1 { e.in_experiment(i) } else { e })?;
@@ -162,8 +188,8 @@ impl SimQueue {
                 Some(field.unwrap_or("duration_s").to_string()),
             ));
         }
-        let queued_runs = self.queued_runs.fetch_add(runs, Ordering::AcqRel) + runs;
-        let queued_samples = self.queued_samples.fetch_add(samples, Ordering::AcqRel) + samples;
+        let queued_runs = self.queued_runs.fetch_add(runs, Ordering::AcqRel) + runs + elsewhere.0;
+        let queued_samples = self.queued_samples.fetch_add(samples, Ordering::AcqRel) + samples + elsewhere.1;
         let tickets: Vec<Ticket> =
             configs.iter().map(|c| Ticket { queue: self.clone(), samples: c.total_ticks }).collect(); // from here, an early return gives the places back
         if queued_runs > max_queued_runs || queued_samples > max_queued_samples {
@@ -234,22 +260,55 @@ pub async fn run_on_worker(
 /// Runs a recorded simulated run to its end and archives samples, metrics and status.
 async fn execute(archive: &Archive, queue: &SimQueue, run_id: i64, config: ExperimentConfig) -> anyhow::Result<()> {
     let worker = queue.workers.clone().acquire_owned().await?;
+    let run = simulate_off_runtime(config).await?;
+    drop(worker);
+    archive.append_samples(run_id, &run.samples).await?;
+    let close = run.close();
+    archive.finish_run(run_id, close.status, close.end, close.detail, close.metrics, close.identification).await?;
+    Ok(())
+}
+
+/// A simulated run's samples and how it ended, ready to archive.
+pub struct Simulated {
+    pub samples: Vec<Sample>,
+    pub status: RunStatus,
+    pub end: RunEnd,
+    pub metrics: Value,
+    pub identification: Value,
+}
+
+impl Simulated {
+    /// How the run ended, as the archive records it.
+    pub fn close(&self) -> RunClose<'_> {
+        RunClose {
+            status: self.status,
+            end: self.end,
+            detail: None,
+            metrics: &self.metrics,
+            identification: &self.identification,
+        }
+    }
+}
+
+/// Simulates `config` to its end on a blocking thread (the physics never runs on the runtime's).
+pub async fn simulate_off_runtime(config: ExperimentConfig) -> anyhow::Result<Simulated> {
     let (samples, summary, run_status) = tokio::task::spawn_blocking(move || {
         let run = runner::simulate(&config);
         let summary = RunSummary::new(&config, &run.samples, run.status);
         (run.samples, summary, run.status)
     })
     .await?;
-    drop(worker);
-    archive.append_samples(run_id, &samples).await?;
-    let metrics = serde_json::to_value(&summary.metrics)?;
-    let identification = serde_json::to_value(&summary.identification)?;
     let (status, end) = match run_status {
         rt_core::experiment::Status::Tripped { trip } => (RunStatus::Tripped, RunEnd::of_trip(trip.reason)),
         _ => (RunStatus::Completed, RunEnd::Completed),
     };
-    archive.finish_run(run_id, status, end, None, &metrics, &identification).await?;
-    Ok(())
+    Ok(Simulated {
+        samples,
+        status,
+        end,
+        metrics: serde_json::to_value(&summary.metrics)?,
+        identification: serde_json::to_value(&summary.identification)?,
+    })
 }
 
 /// Sets the number at dotted `path` (e.g. `controller.kp`) in a description.
@@ -350,17 +409,26 @@ pub fn expand(request: &Value) -> Result<Vec<Value>, ApiError> {
     Ok(specs)
 }
 
-/// Starts a batch: validates every description first (nothing runs if one is bad), records the batch
-/// and its runs, then simulates them on all cores in the background.
-pub async fn start_batch(
-    archive: &Archive,
-    request: &Value,
-    queue: &Arc<SimQueue>,
-    launched_by: &str,
-) -> Result<i64, ApiError> {
+/// A batch's descriptions, every one validated: nothing runs if one is bad.
+pub struct PreparedBatch {
+    /// Each run's description as written, parsed, and resolved.
+    pub runs: Vec<(Value, ExperimentSpec, ExperimentConfig)>,
+    /// What a refusal of the batch's size names: `grid` or `experiments`.
+    pub field: &'static str,
+}
+
+impl PreparedBatch {
+    /// The runs' configs, for admission.
+    pub fn configs(&self) -> Vec<&ExperimentConfig> {
+        self.runs.iter().map(|p| &p.2).collect()
+    }
+}
+
+/// Expands a batch request and validates every description it makes.
+pub fn prepare_batch(request: &Value) -> Result<PreparedBatch, ApiError> {
     let specs = expand(request)?;
     let grid = request.get("experiments").is_none();
-    let mut prepared = Vec::with_capacity(specs.len());
+    let mut runs = Vec::with_capacity(specs.len());
     for (i, spec_json) in specs.iter().enumerate() {
         let (spec, config) = WrittenSpec::try_from(spec_json.clone())
             .map_err(ApiError::from)
@@ -375,13 +443,24 @@ pub async fn start_batch(
                 e => e,
             })
             .map_err(|e| e.in_experiment(i))?;
-        prepared.push((spec_json.clone(), spec, config));
+        runs.push((spec_json.clone(), spec, config));
     }
-    let field = if grid { "grid" } else { "experiments" };
-    let tickets = queue.admit(archive, &prepared.iter().map(|p| &p.2).collect::<Vec<_>>(), Some(field))?;
-    let batch_id = archive.create_batch(prepared.len() as i64, request).await?;
-    let mut runs = Vec::with_capacity(prepared.len());
-    for (spec_json, spec, config) in prepared {
+    Ok(PreparedBatch { runs, field: if grid { "grid" } else { "experiments" } })
+}
+
+/// Starts a batch in this process: records the batch and its runs, then simulates them on all
+/// cores in the background (a PostgreSQL archive's batches are jobs instead: `crate::jobs`).
+pub async fn start_batch(
+    archive: &Archive,
+    request: &Value,
+    batch: PreparedBatch,
+    queue: &Arc<SimQueue>,
+    launched_by: &str,
+) -> Result<i64, ApiError> {
+    let tickets = queue.admit(archive, &batch.configs(), Some(batch.field))?;
+    let batch_id = archive.create_batch(batch.runs.len() as i64, request).await?;
+    let mut runs = Vec::with_capacity(batch.runs.len());
+    for (spec_json, spec, config) in batch.runs {
         let run_id = create(archive, &spec_json, &spec, &config, Some(batch_id), launched_by).await?;
         runs.push((run_id, config));
     }

@@ -9,10 +9,11 @@ use serde_json::Value;
 use crate::AppState;
 use crate::archive::RunFilter;
 use crate::auth::Caller;
+use crate::db::Engine;
 use crate::error::{ApiError, ApiResult};
 use crate::http::{Path, Query, Typed, list_limit, rig};
 use crate::openapi::{BatchCreated, BatchList, BatchRequest, BatchRun, BatchStatus, Mode};
-use crate::simulate;
+use crate::{jobs, simulate};
 
 #[utoipa::path(
     post,
@@ -39,7 +40,13 @@ pub async fn post_batch(
         return realtime_batch(&state, &caller, request).await;
     }
     let asked = request.asked();
-    let batch_id = simulate::start_batch(&state.archive, &asked, &state.simulations, &caller.name).await?;
+    let batch = simulate::prepare_batch(&asked)?;
+    let batch_id = match state.archive.engine() {
+        Engine::Sqlite => {
+            simulate::start_batch(&state.archive, &asked, batch, &state.simulations, &caller.name).await?
+        }
+        Engine::Postgres => jobs::start_batch(&state.archive, &asked, batch, &state.simulations, &caller.name).await?,
+    };
     Ok((StatusCode::ACCEPTED, Json(BatchCreated { batch_id, queue_item: None })))
 }
 
