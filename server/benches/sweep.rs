@@ -8,26 +8,22 @@
 //! 1000 s run at ≥ 10,000× real time. Figures depend on what else the machine runs: compare the
 //! server's CPU time a run when it is shared.
 //!
+//! `DATABASE=postgres` keeps the archive in a throwaway PostgreSQL (`system_tests::postgres`), or
+//! `DATABASE=postgres://…` in that (empty) database; `WORKERS=N` (default 0) then starts N
+//! `muscle-lab worker`s on this machine beside the server, which take the batch's jobs with it
+//! (their CPU time is reported too).
+//!
 //! `cargo bench -p muscle-lab --bench sweep`
+//! `DATABASE=postgres WORKERS=2 LONG_RUNS=0 cargo bench -p muscle-lab --bench sweep`
 
 use std::time::{Duration, Instant};
 
 mod common;
+use common::cpu_s;
 use serde_json::{Value, json};
 
 fn count_env(name: &str, default: usize) -> usize {
     std::env::var(name).ok().and_then(|v| v.parse().ok()).unwrap_or(default)
-}
-
-/// The process's CPU time so far (user + system), in seconds.
-fn cpu_s(pid: u32) -> f64 {
-    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).expect("the server's /proc stat");
-    // The fields after the command's closing parenthesis; utime and stime are the 14th and 15th.
-    let after = &stat[stat.rfind(')').expect("a /proc stat line") + 2..];
-    let fields: Vec<&str> = after.split_whitespace().collect();
-    let ticks: f64 = fields[11].parse::<f64>().expect("utime") + fields[12].parse::<f64>().expect("stime");
-    // SAFETY: sysconf only reads a configuration value.
-    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
 }
 
 fn step(duration_s: f64) -> Value {
@@ -41,14 +37,28 @@ async fn main() {
     let runs = count_env("RUNS", 500);
     let long_runs = count_env("LONG_RUNS", 3);
     let dir = tempfile::tempdir().expect("a data folder");
-    let server = common::BenchServer::start(dir.path(), &[]);
+    let asked = std::env::var("DATABASE").unwrap_or_default();
+    let cluster = (asked == "postgres").then(|| {
+        system_tests::postgres::Postgres::start().expect("no PostgreSQL: install it, or give DATABASE=postgres://…")
+    });
+    let database = match &cluster {
+        Some(pg) => Some(pg.create_database("sweep")),
+        None => (!asked.is_empty()).then_some(asked),
+    };
+    let engine = if database.is_some() { "postgres" } else { "sqlite" };
+    let server = common::BenchServer::start_on(dir.path(), database.as_deref(), &[]);
+    let workers: Vec<common::BenchWorker> = match &database {
+        Some(url) => (1..=count_env("WORKERS", 0)).map(|i| common::BenchWorker::start(url, &format!("w{i}"))).collect(),
+        None => Vec::new(),
+    };
+    let worker_cpu_s = || workers.iter().map(|w| cpu_s(w.child.id())).sum::<f64>();
     let client = server.client();
     let base = server.base.clone();
     let pid = server.pid();
     for sweep in 1..=sweeps {
         let grid: Vec<f64> = (0..runs).map(|i| 40.0 + i as f64 * 0.1).collect();
         let body = json!({"base": step(10.0), "grid": {"controller.kp": grid}});
-        let (started, cpu_before) = (Instant::now(), cpu_s(pid));
+        let (started, cpu_before, workers_before) = (Instant::now(), cpu_s(pid), worker_cpu_s());
         let created: Value = client
             .post(format!("{base}/api/v1/batches"))
             .json(&body)
@@ -75,14 +85,18 @@ async fn main() {
         }
         let seconds = started.elapsed().as_secs_f64();
         let cpu_ms_per_run = (cpu_s(pid) - cpu_before) * 1000.0 / runs as f64;
+        let workers_ms_per_run = (worker_cpu_s() - workers_before) * 1000.0 / runs as f64;
         println!(
             "{}",
-            json!({"bench": "sweep", "sweep": sweep, "runs": runs, "simulated_s_each": 10.0,
+            json!({"bench": "sweep", "engine": engine, "workers": workers.len(), "sweep": sweep, "runs": runs,
+                   "simulated_s_each": 10.0,
                    "seconds": (seconds * 100.0).round() / 100.0,
                    "runs_per_s": (runs as f64 / seconds * 10.0).round() / 10.0,
-                   "server_cpu_ms_per_run": (cpu_ms_per_run * 10.0).round() / 10.0})
+                   "server_cpu_ms_per_run": (cpu_ms_per_run * 10.0).round() / 10.0,
+                   "workers_cpu_ms_per_run": (workers_ms_per_run * 10.0).round() / 10.0})
         );
     }
+    drop(workers);
     drop(server);
 
     let description = dir.path().join("long.json");

@@ -17,11 +17,12 @@ pub struct BenchServer {
     pub listening: serde_json::Value,
 }
 
-/// An admin token for `data_dir`, made with `muscle-lab token create`.
-fn create_token(data_dir: &Path) -> String {
+/// An admin token for `data_dir`'s archive (or `database`'s), made with `muscle-lab token create`.
+fn create_token(data_dir: &Path, database: Option<&str>) -> String {
     let output = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
         .arg("--data-dir")
         .arg(data_dir)
+        .args(database.map(|url| ["--database", url]).into_iter().flatten())
         .args(["token", "create", "--name", "bench", "--role", "admin"])
         .env("RUST_LOG", "error")
         .output()
@@ -48,10 +49,16 @@ pub fn ws_request(url: &str, token: &str) -> tokio_tungstenite::tungstenite::han
 impl BenchServer {
     /// Starts the server over `data_dir` with `args` added, and waits until it listens.
     pub fn start(data_dir: &Path, args: &[&str]) -> BenchServer {
-        let token = create_token(data_dir);
+        BenchServer::start_on(data_dir, None, args)
+    }
+
+    /// As [`BenchServer::start`], keeping the archive in PostgreSQL `database` when given.
+    pub fn start_on(data_dir: &Path, database: Option<&str>, args: &[&str]) -> BenchServer {
+        let token = create_token(data_dir, database);
         let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
             .args(["--bind", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
+            .args(database.map(|url| ["--database", url]).into_iter().flatten())
             .args(args)
             .env("RUST_LOG", "error")
             .stdout(Stdio::piped())
@@ -101,4 +108,44 @@ pub async fn record_run(archive: &muscle_lab::archive::Archive, spec: &serde_jso
         })
         .await
         .expect("a run is recorded")
+}
+
+/// The process's CPU time so far (user + system), in seconds.
+pub fn cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).expect("the process's /proc stat");
+    // The fields after the command's closing parenthesis; utime and stime are the 14th and 15th.
+    let after = &stat[stat.rfind(')').expect("a /proc stat line") + 2..];
+    let fields: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = fields[11].parse::<f64>().expect("utime") + fields[12].parse::<f64>().expect("stime");
+    // SAFETY: sysconf only reads a configuration value.
+    ticks / unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64
+}
+
+/// A `muscle-lab worker` on the PostgreSQL archive `database`, ready (it printed its line); killed on drop.
+pub struct BenchWorker {
+    pub child: Child,
+}
+
+impl BenchWorker {
+    pub fn start(database: &str, name: &str) -> BenchWorker {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_muscle-lab"))
+            .args(["worker", "--database", database, "--name", name])
+            .env("RUST_LOG", "error")
+            .stdout(Stdio::piped())
+            .spawn()
+            .expect("the worker starts");
+        let mut line = String::new();
+        let stdout = child.stdout.take().expect("piped stdout");
+        std::io::BufReader::new(stdout).read_line(&mut line).expect("a ready line");
+        let ready: serde_json::Value = serde_json::from_str(&line).expect("a JSON ready line");
+        assert_eq!(ready["worker"], name, "{ready}");
+        BenchWorker { child }
+    }
+}
+
+impl Drop for BenchWorker {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
 }
