@@ -30,8 +30,27 @@ pub fn rig_for(config: &ExperimentConfig) -> SimRig {
 /// Runs the experiment to its end (completion or trip) and returns every sample.
 pub fn simulate(config: &ExperimentConfig) -> RunOutput {
     let mut samples = Vec::with_capacity(config.total_ticks as usize);
+    advise_huge_pages(&mut samples);
     let status = simulate_with(config, |s| samples.push(*s));
     RunOutput { samples, status }
+}
+
+/// Asks the kernel to back a large sample buffer with transparent huge pages (where the kernel
+/// gives them on request, `madvise` mode): a 1000 s run's 112 MB otherwise costs ~28,000 page
+/// faults and their unmapping, nearly as much time as the physics. Small buffers are left alone.
+fn advise_huge_pages<T>(buffer: &mut Vec<T>) {
+    const HUGE_PAGE: usize = 2 << 20;
+    let bytes = buffer.capacity() * std::mem::size_of::<T>();
+    if bytes < 8 * HUGE_PAGE {
+        return;
+    }
+    let start = buffer.as_mut_ptr() as usize;
+    let (first, end) = (start.next_multiple_of(HUGE_PAGE), (start + bytes) & !(HUGE_PAGE - 1));
+    if end > first {
+        // SAFETY: the range lies inside the buffer's own allocation, none of it touched yet; the
+        // advice changes how it is backed, never its contents. A refusal leaves it as it was.
+        unsafe { libc::madvise(first as *mut libc::c_void, end - first, libc::MADV_HUGEPAGE) };
+    }
 }
 
 /// Runs the experiment, handing each sample to `sink` as it is produced. Returns the final status.
