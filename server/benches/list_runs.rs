@@ -6,6 +6,8 @@
 //! and the answer's p50/p99/max in ms (over HTTP, on loopback, one request at a time). Target
 //! (issue 25): p99 < 100 ms on both engines.
 //!
+//! On PostgreSQL the table is ANALYZEd after the bulk load, as autovacuum would soon do.
+//!
 //! `cargo bench -p muscle-lab --bench list_runs` (SQLite), and with `DATABASE=postgres` a
 //! throwaway PostgreSQL (`system_tests::postgres`), or `DATABASE=postgres://…` an empty database.
 
@@ -93,6 +95,11 @@ async fn main() {
         }
         .expect("the archive opens");
         fill(&archive, runs).await;
+        if database.is_some() {
+            // What autovacuum does soon after a bulk load; an archive that grows a run at a time
+            // keeps its statistics current the same way.
+            sqlx::query("ANALYZE").execute(&archive.pool).await.expect("ANALYZE");
+        }
         archive.checkpoint_and_close().await.expect("the archive closes");
     }
     eprintln!("{runs} runs written in {:.1} s", filled.elapsed().as_secs_f64());
@@ -105,7 +112,7 @@ async fn main() {
         ("muscle and controller", "muscle=am-02&controller=pi_ff".into()),
         ("status (rare)", "status=interrupted".into()),
         ("tag", "tag=sweep-42".into()),
-        ("text in notes", "text=pressure%2017%20psi".into()),
+        ("text in notes", "text=pressure%2015%20psi".into()),
         ("from (half the archive)", format!("from={middle}")),
         ("rig and status, deep page", "rig=rig-c&status=completed&offset=20000".into()),
         ("deep page", format!("offset={}", runs.saturating_sub(100))),

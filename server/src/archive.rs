@@ -340,7 +340,9 @@ impl Archive {
         std::fs::create_dir_all(dir)?;
         std::fs::set_permissions(dir, std::fs::Permissions::from_mode(0o700))?;
         let named = crate::db::redacted(url);
-        let pool = crate::db::connect(url, 8, "").await.with_context(|| format!("connecting to {named}"))?;
+        let pool = crate::db::connect(url, 8, crate::db::POSTGRES_SETUP)
+            .await
+            .with_context(|| format!("connecting to {named}"))?;
         sqlx::migrate!("../migrations/postgres").run(&pool).await.with_context(|| format!("migrating {named}"))?;
         let native = crate::db::Native::postgres(url).await.with_context(|| format!("connecting to {named}"))?;
         migrate_sessions(&pool, &native).await.with_context(|| format!("migrating {named}'s sessions"))?;
@@ -659,9 +661,13 @@ impl Archive {
         let mut count = Statement::new("SELECT COUNT(*) FROM runs WHERE 1 = 1");
         push_filter(&mut count, filter, engine);
         let total: i64 = count.build().fetch_one(&self.pool).await?.get(0);
-        let mut query = Statement::new(format!("SELECT {RUN_COLUMNS} FROM runs WHERE 1 = 1"));
+        // The page's ids first, then their columns: the per-run subqueries of RUN_COLUMNS run for
+        // the page alone, not for every row a deep OFFSET skips.
+        let mut query =
+            Statement::new(format!("SELECT {RUN_COLUMNS} FROM runs WHERE id IN (SELECT id FROM runs WHERE 1 = 1"));
         push_filter(&mut query, filter, engine);
         query.push(" ORDER BY id DESC LIMIT ").push_bind(filter.limit).push(" OFFSET ").push_bind(filter.offset);
+        query.push(") ORDER BY id DESC");
         let rows = query.build().fetch_all(&self.pool).await?;
         Ok((rows.iter().map(run_from_row).collect(), total))
     }
@@ -960,6 +966,14 @@ fn push_filter(q: &mut Statement, f: &RunFilter, engine: Engine) {
     }
     eq(q, "rig", &f.rig);
     if let Some(tag) = &f.tag {
+        // A tag that JSON writes as it is appears verbatim in the array's text: a substring test
+        // (cheap) rules out most runs before their JSON is parsed. LIKE's pattern is a superset
+        // (SQLite's ignores ASCII case); the JSON test decides.
+        if !tag.chars().any(|c| c == '"' || c == '\\' || c.is_control()) {
+            q.push(" AND runs.tags LIKE ")
+                .push_bind(format!("%{}%", tag.replace('%', "\\%").replace('_', "\\_")))
+                .push(" ESCAPE '\\'");
+        }
         let tag = q.bind(tag.clone());
         q.push(" AND ").push(&engine.json_array_holds("runs.tags", &tag));
     }
@@ -1363,6 +1377,46 @@ mod tests {
         // The layout archives already hold: little-endian f64 columns in `fields` order.
         let at = |column: usize, i: usize| f64::from_le_bytes(data[(column * 37 + i) * 8..][..8].try_into().unwrap());
         assert_eq!((at(0, 5), at(2, 7), at(13, 36)), (samples[5].t_s, samples[7].theta_rad, 136.0));
+    }
+
+    /// The tag filter matches whole tags only, case and all, whatever characters they hold: the
+    /// substring test that rules runs out first never lets a near miss through.
+    #[tokio::test]
+    async fn the_tag_filter_matches_whole_tags_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let archive = Archive::open(dir.path()).await.unwrap();
+        let spec = serde_json::json!({});
+        let tags = ["sweep-42", "sweep-4", "Sweep-42", "a\"b", "50%_off", "xzy", "x_y", "back\\slash"];
+        let mut ids = Vec::new();
+        for tag in tags {
+            let run = NewRun {
+                rig: None,
+                muscle: "rub-125",
+                mode: "simulate",
+                spec: &spec,
+                controller_kind: None,
+                reference_kind: "step",
+                rate_hz: 1000.0,
+                status: RunStatus::Completed,
+                batch_id: None,
+                launched_by: None,
+                queue_item: None,
+                core_version: None,
+                rig_file_sha256: None,
+            };
+            let id = archive.create_run(run).await.unwrap();
+            assert!(archive.update_notes_tags(id, None, Some(&[tag.to_string(), "other".to_string()])).await.unwrap());
+            ids.push(id);
+        }
+        for (i, tag) in tags.iter().enumerate() {
+            let filter = RunFilter { tag: Some(tag.to_string()), limit: 100, ..RunFilter::default() };
+            let (found, total) = archive.runs(&filter).await.unwrap();
+            assert_eq!((found.iter().map(|r| r.id).collect::<Vec<_>>(), total), (vec![ids[i]], 1), "tag {tag}");
+        }
+        for near_miss in ["sweep", "weep-42", "x", "%", "_"] {
+            let filter = RunFilter { tag: Some(near_miss.to_string()), limit: 100, ..RunFilter::default() };
+            assert_eq!(archive.runs(&filter).await.unwrap().1, 0, "tag {near_miss}");
+        }
     }
 
     /// A chunk cut short reads back as [`Damaged`] (never as the run's end), is found before a

@@ -345,6 +345,11 @@ impl tower_sessions::ExpiredDeletion for SessionStore {
     }
 }
 
+/// The settings of every connection to a PostgreSQL archive. No JIT: the archive's queries are
+/// short, and a filter over many runs that the planner costs high (JSON tags) spent more time
+/// compiling than scanning (EXPLAIN ANALYZE over `--bench list_runs`' 100,000 runs: 16 ms of 106).
+pub const POSTGRES_SETUP: &str = "SET jit = off";
+
 /// The pragmas of every connection to a writable SQLite archive: WAL (a crash of this process
 /// loses no commit), foreign keys, and 5 s of waiting for another writer.
 pub const SQLITE_SETUP: &str =

@@ -57,7 +57,9 @@ pub fn default_name() -> String {
 /// older than the archive is refused by the migrations it does not know).
 pub async fn connect(url: &str, slots: usize) -> anyhow::Result<Pool> {
     let named = crate::db::redacted(url);
-    let pool = crate::db::connect(url, slots as u32 + 2, "").await.with_context(|| format!("connecting to {named}"))?;
+    let pool = crate::db::connect(url, slots as u32 + 2, crate::db::POSTGRES_SETUP)
+        .await
+        .with_context(|| format!("connecting to {named}"))?;
     sqlx::migrate!("../migrations/postgres").run(&pool).await.with_context(|| format!("migrating {named}"))?;
     Ok(pool)
 }
