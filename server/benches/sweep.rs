@@ -98,7 +98,12 @@ async fn main() {
     }
     drop(workers);
     drop(server);
+    // The sweeps' archive (over a GB) goes, and its pages are written out, before the long runs:
+    // measured here is the process, not the kernel still flushing the last bench.
+    drop(dir);
+    let _ = std::process::Command::new("sync").status();
 
+    let dir = tempfile::tempdir().expect("a folder");
     let description = dir.path().join("long.json");
     std::fs::write(&description, step(1000.0).to_string()).expect("the description is written");
     for _ in 0..long_runs {

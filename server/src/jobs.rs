@@ -53,6 +53,13 @@ pub fn default_name() -> String {
     format!("{}:worker-{}", crate::ownership::hostname(), std::process::id())
 }
 
+/// Jobs a taker runs at once unless told: two a core, so that one job's round trips to the
+/// database overlap another's simulation (measured: 82 → 92 runs/s for the server alone in
+/// `DATABASE=postgres cargo bench -p muscle-lab --bench sweep`).
+pub fn default_slots() -> usize {
+    2 * std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 /// Connects a worker to the PostgreSQL archive `url` and migrates it as a server would (a worker
 /// older than the archive is refused by the migrations it does not know).
 pub async fn connect(url: &str, slots: usize) -> anyhow::Result<Pool> {

@@ -290,9 +290,11 @@ pub async fn run(
     // taken again by another.
     let (_stop_jobs, jobs_stop) = tokio::sync::watch::channel(false);
     if state.archive.engine() == db::Engine::Postgres {
-        // Two slots a core: one job's round trips to the database overlap another's simulation.
-        let taker =
-            jobs::Taker { name: config.server_name.clone(), slots: 2 * workers, retake_after: jobs::RETAKE_AFTER };
+        let taker = jobs::Taker {
+            name: config.server_name.clone(),
+            slots: jobs::default_slots(),
+            retake_after: jobs::RETAKE_AFTER,
+        };
         tokio::spawn(jobs::work(state.archive.pool.clone(), taker, jobs_stop));
     }
     // Queues come back paused after a restart; one worker per rig runs them.

@@ -193,7 +193,7 @@ enum Command {
         /// This worker's name in the archive (each job records who ran it). Default: HOST:worker-PID.
         #[arg(long, value_name = "NAME")]
         name: Option<String>,
-        /// Jobs run at once. Default: this machine's cores.
+        /// Jobs run at once. Default: two for each of this machine's cores.
         #[arg(long, value_parser = clap::value_parser!(u32).range(1..=1024))]
         slots: Option<u32>,
         /// Seconds a job's worker may be silent (it beats every 2 s) before another takes the job again.
@@ -329,7 +329,7 @@ async fn worker(
     if !(retake_after_s.is_finite() && retake_after_s >= 0.1) {
         anyhow::bail!("--retake-after-s must be at least 0.1 s, not {retake_after_s}");
     }
-    let slots = slots.map_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()), |n| n as usize);
+    let slots = slots.map_or_else(muscle_lab::jobs::default_slots, |n| n as usize);
     let name = name.map_or_else(muscle_lab::jobs::default_name, str::to_string);
     let pool = muscle_lab::jobs::connect(url, slots).await?;
     let taker = muscle_lab::jobs::Taker {

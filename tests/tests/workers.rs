@@ -92,8 +92,10 @@ async fn a_200_run_batch_spreads_over_two_workers_and_every_run_is_archived_once
     w1.signal("STOP");
     let held = pg.psql("sweep", "SELECT COUNT(*) FROM sim_jobs WHERE taken_by = 'w1' AND done_at IS NULL");
 
+    // Generous: 200 debug-build runs, a 15 s retake and a 10 s idle-in-transaction kill, on a
+    // machine that may be running the rest of the suite.
     let done = server
-        .poll(&client, &format!("/api/v1/batches/{batch_id}"), Duration::from_secs(180), |b| b["status"] == "completed")
+        .poll(&client, &format!("/api/v1/batches/{batch_id}"), Duration::from_secs(400), |b| b["status"] == "completed")
         .await;
     assert_eq!((done["total"].as_i64(), done["done"].as_i64()), (Some(200), Some(200)), "{done}");
     // w1 thaws and answers for the jobs it held: they were archived by another, so it writes nothing.
