@@ -113,23 +113,29 @@ async fn assert_damaged_downloads(server: &Server, client: &reqwest::Client, id:
     }
 }
 
-/// Overwrites one page of run `b`'s sample chunks with garbage: an overflow page of the sample
-/// chunks' b-tree among the newest ones (run `b` was archived last; found with SQLite's `dbstat`),
-/// so its chain of pages points nowhere. Returns the page number.
+/// Overwrites one page of run `b`'s sample chunks with garbage: the first overflow page of a
+/// chunk whose blob spans several, among the newest ones (run `b` was archived last; found with
+/// SQLite's `dbstat`, whose overflow paths end in `+` and the page's place in its chain), so the
+/// chain points nowhere. Not a chain's last page: SQLite never follows that one's pointer, and
+/// garbage there is bytes overwritten in place, which only decoding finds (mid-stream).
+/// Returns the page number.
 async fn overwrite_a_page_of_the_last_run(data_dir: &Path) -> i64 {
     use sqlx::{ConnectOptions, Connection};
     let path = data_dir.join("archive.sqlite");
     let mut conn = sqlx::sqlite::SqliteConnectOptions::new().filename(&path).read_only(true).connect().await.unwrap();
     let page_size: i64 = sqlx::query_scalar("PRAGMA page_size").fetch_one(&mut conn).await.unwrap();
     let pages: Vec<i64> = sqlx::query_scalar(
-        "SELECT pageno FROM dbstat WHERE name = 'sample_chunks' AND pagetype = 'overflow' ORDER BY pageno DESC",
+        "SELECT first.pageno FROM dbstat first JOIN dbstat second
+           ON second.name = first.name AND second.path = substr(first.path, 1, length(first.path) - 6) || '000001'
+         WHERE first.name = 'sample_chunks' AND first.pagetype = 'overflow' AND first.path LIKE '%+000000'
+         ORDER BY first.pageno DESC",
     )
     .fetch_all(&mut conn)
     .await
     .unwrap();
     conn.close().await.unwrap();
-    assert!(pages.len() > 40, "the runs' chunks have overflow pages: {pages:?}");
-    let page = pages[8];
+    assert!(pages.len() >= 3, "the runs' chunks span chains of overflow pages: {pages:?}");
+    let page = pages[0];
     let mut file = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
     file.seek(SeekFrom::Start(((page - 1) * page_size) as u64)).unwrap();
     file.write_all(&vec![0xa5; page_size as usize]).unwrap();
